@@ -1,0 +1,282 @@
+"""Configuration: frozen dataclasses, loaded from TOML and validated on construction.
+
+The scan-set file ``scan.toml`` is a contract (CONVENTIONS.md, "Scan set on disk"): unknown keys
+are errors, missing required keys and bad values name the key. Angles are degrees in files,
+lengths metres (the sensor's focal length and pixel size are millimetres, as camera data sheets
+give them).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import MISSING, asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from lvlgpu.errors import InputError
+
+LASER_COLORS = ("green", "red")
+
+
+def _require_number(value: Any, key: str, *, positive: bool = False, nonnegative: bool = False,
+                    integer: bool = False, path: str | None = None) -> float | int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f"must be a number, got {value!r}", path=path, key=key)
+    if integer and not isinstance(value, int):
+        raise InputError(f"must be a whole number, got {value!r}", path=path, key=key)
+    if not math.isfinite(value):
+        raise InputError(f"must be finite, got {value!r}", path=path, key=key)
+    if positive and value <= 0:
+        raise InputError(f"must be > 0, got {value!r}", path=path, key=key)
+    if nonnegative and value < 0:
+        raise InputError(f"must be >= 0, got {value!r}", path=path, key=key)
+    return value
+
+
+def _require_vector(value: Any, key: str, n: int, *, path: str | None = None) -> tuple[float, ...]:
+    if not isinstance(value, (list, tuple)) or len(value) != n:
+        raise InputError(f"must be a list of {n} numbers, got {value!r}", path=path, key=key)
+    return tuple(float(_require_number(v, key, path=path)) for v in value)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The camera: image size, focal length and pixel pitch (square pixels)."""
+
+    width_px: int
+    height_px: int
+    focal_length_mm: float
+    pixel_size_mm: float
+    principal_point_px: tuple[float, float] | None = None
+
+    def __post_init__(self):
+        _require_number(self.width_px, "camera.width_px", positive=True, integer=True)
+        _require_number(self.height_px, "camera.height_px", positive=True, integer=True)
+        _require_number(self.focal_length_mm, "camera.focal_length_mm", positive=True)
+        _require_number(self.pixel_size_mm, "camera.pixel_size_mm", positive=True)
+        if self.width_px < 8 or self.height_px < 8:
+            raise InputError("image must be at least 8x8 pixels", key="camera.width_px")
+        if self.principal_point_px is not None:
+            object.__setattr__(self, "principal_point_px",
+                               _require_vector(self.principal_point_px, "camera.principal_point_px", 2))
+
+    @property
+    def f_px(self) -> float:
+        """Focal length in pixels, f / Hr."""
+        return self.focal_length_mm / self.pixel_size_mm
+
+    @property
+    def cx(self) -> float:
+        return (self.width_px - 1) / 2.0 if self.principal_point_px is None else self.principal_point_px[0]
+
+    @property
+    def cy(self) -> float:
+        return (self.height_px - 1) / 2.0 if self.principal_point_px is None else self.principal_point_px[1]
+
+
+@dataclass(frozen=True)
+class LaserConfig:
+    """The laser sheet: lateral offset h from the optical axis (towards +u) and its colour."""
+
+    baseline_m: float
+    color: str = "green"
+
+    def __post_init__(self):
+        _require_number(self.baseline_m, "laser.baseline_m", positive=True)
+        if self.color not in LASER_COLORS:
+            raise InputError(f"must be one of {', '.join(LASER_COLORS)}, got {self.color!r}",
+                             key="laser.color")
+
+
+@dataclass(frozen=True)
+class ScanConfig:
+    """The head's motion: K steps over a full turn, starting angle, head position P."""
+
+    steps: int
+    start_angle_deg: float = 0.0
+    position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    frames: str = "frames/{k:06d}.png"
+
+    def __post_init__(self):
+        _require_number(self.steps, "scan.steps", positive=True, integer=True)
+        if self.steps < 2:
+            raise InputError(f"must be >= 2, got {self.steps}", key="scan.steps")
+        _require_number(self.start_angle_deg, "scan.start_angle_deg")
+        object.__setattr__(self, "position_m", _require_vector(self.position_m, "scan.position_m", 3))
+        _check_frame_pattern(self.frames)
+
+    def angles_deg(self) -> list[float]:
+        """phi_k = start + 360 k / K, k = 0..K-1 (eq. 6, counting from 0)."""
+        return [self.start_angle_deg + 360.0 * k / self.steps for k in range(self.steps)]
+
+
+def _check_frame_pattern(pattern: str) -> None:
+    key = "scan.frames"
+    if not isinstance(pattern, str) or not pattern:
+        raise InputError(f"must be a non-empty string, got {pattern!r}", key=key)
+    try:
+        a, b = pattern.format(k=0), pattern.format(k=1)
+    except (KeyError, IndexError, ValueError) as exc:
+        raise InputError(f"must be a format string using {{k}}, got {pattern!r} ({exc})", key=key) from None
+    if a == b:
+        raise InputError(f"must contain {{k}} so each frame has its own file, got {pattern!r}", key=key)
+    p = Path(a)
+    if p.is_absolute() or ".." in p.parts or pattern.startswith(("/", "\\")):
+        raise InputError(f"must stay inside the scan set, got {pattern!r}", key=key)
+    if p.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise InputError(f"frames must be .png or .jpg, got {pattern!r}", key=key)
+
+
+@dataclass(frozen=True)
+class ScanSetConfig:
+    """Everything in ``scan.toml``."""
+
+    camera: CameraConfig
+    laser: LaserConfig
+    scan: ScanConfig
+
+    @property
+    def standard_shift_px(self) -> float:
+        """The standard inter-frame shift f_px tan(360 deg / K) (CONVENTIONS.md, eq. 10)."""
+        return self.camera.f_px * math.tan(2.0 * math.pi / self.scan.steps)
+
+    def to_dict(self) -> dict:
+        d = {"camera": asdict(self.camera), "laser": asdict(self.laser), "scan": asdict(self.scan)}
+        if d["camera"]["principal_point_px"] is None:
+            del d["camera"]["principal_point_px"]
+        else:
+            d["camera"]["principal_point_px"] = list(d["camera"]["principal_point_px"])
+        d["scan"]["position_m"] = list(d["scan"]["position_m"])
+        return d
+
+
+_SECTIONS = {"camera": CameraConfig, "laser": LaserConfig, "scan": ScanConfig}
+
+
+def _build_section(cls, table: Any, section: str, path: str | None):
+    if not isinstance(table, dict):
+        raise InputError("must be a table", path=path, key=section)
+    known = {f.name: f for f in fields(cls)}
+    for key in table:
+        if key not in known:
+            raise InputError(f"unknown key (known: {', '.join(known)})", path=path, key=f"{section}.{key}")
+    for name, f in known.items():
+        if name not in table and f.default is MISSING and f.default_factory is MISSING:
+            raise InputError("missing required key", path=path, key=f"{section}.{name}")
+    try:
+        return cls(**table)
+    except InputError as exc:
+        raise InputError(exc.reason, path=path, key=exc.key) from None
+    except TypeError as exc:  # wrong value types that slipped past the checks
+        raise InputError(str(exc), path=path, key=section) from None
+
+
+
+def scanset_config_from_dict(data: dict, *, path: str | None = None) -> ScanSetConfig:
+    """Validate a parsed ``scan.toml`` and build the config; errors name the key."""
+    for key in data:
+        if key not in _SECTIONS:
+            raise InputError(f"unknown section (known: {', '.join(_SECTIONS)})", path=path, key=key)
+    for section in _SECTIONS:
+        if section not in data:
+            raise InputError("missing required section", path=path, key=f"[{section}]")
+    built = {name: _build_section(cls, data[name], name, path) for name, cls in _SECTIONS.items()}
+    return ScanSetConfig(**built)
+
+
+def load_toml(path: str | Path) -> dict:
+    """Read a TOML file, turning I/O and syntax errors into InputError naming the file."""
+    path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise InputError("no such file", path=path) from None
+    except IsADirectoryError:
+        raise InputError("is a folder, not a file", path=path) from None
+    except PermissionError:
+        raise InputError("permission denied", path=path) from None
+    except UnicodeDecodeError:
+        raise InputError("not UTF-8 text", path=path) from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"bad TOML ({exc})", path=path) from None
+
+
+def load_scanset_config(path: str | Path) -> ScanSetConfig:
+    """Load and validate a ``scan.toml``."""
+    return scanset_config_from_dict(load_toml(path), path=str(path))
+
+
+def dumps_scanset_config(config: ScanSetConfig) -> str:
+    import tomli_w
+
+    return tomli_w.dumps(config.to_dict())
+
+
+# ----------------------------------------------------------------------------------------------
+# Pipeline settings
+
+
+GEOMETRIES = ("exact", "paper")
+SHIFT_METHODS = ("ncc", "sad", "corr", "fixed")
+COLOUR_MODES = ("reproject", "shift")
+BACKENDS = ("numpy", "torch", "jax")
+
+
+@dataclass(frozen=True)
+class CloudSettings:
+    """How frames become a cloud (``lvlgpu cloud`` flags)."""
+
+    geometry: str = "exact"
+    shift: str = "ncc"
+    colour: str = "reproject"
+    points_per_frame: int | None = None
+    gamma: float = 1.0
+    backend: str = "numpy"
+    device: str = "cpu"
+    chunk_frames: int = 16
+
+    def __post_init__(self):
+        for name, allowed in (("geometry", GEOMETRIES), ("shift", SHIFT_METHODS),
+                              ("colour", COLOUR_MODES), ("backend", BACKENDS)):
+            value = getattr(self, name)
+            if value not in allowed:
+                raise InputError(f"must be one of {', '.join(allowed)}, got {value!r}", key=f"--{name}")
+        if self.points_per_frame is not None:
+            _require_number(self.points_per_frame, "--points-per-frame", positive=True, integer=True)
+        _require_number(self.gamma, "--gamma", positive=True)
+        _require_number(self.chunk_frames, "--chunk", positive=True, integer=True)
+
+
+@dataclass(frozen=True)
+class LevelSettings:
+    """How a cloud becomes planes (``lvlgpu planes`` flags; the paper: qD 5 cm, area > 1 m^2)."""
+
+    qd_m: float = 0.05
+    min_area_m2: float = 1.0
+    level_step_m: float = 0.02
+    thickness_m: float | None = None
+    polygons: str = "edges"
+    backend: str = "numpy"
+    device: str = "cpu"
+
+    def __post_init__(self):
+        _require_number(self.qd_m, "--qd", positive=True)
+        _require_number(self.min_area_m2, "--min-area", nonnegative=True)
+        _require_number(self.level_step_m, "--level-step", positive=True)
+        if self.thickness_m is not None:
+            _require_number(self.thickness_m, "--thickness", positive=True)
+        if self.polygons not in ("edges", "strips"):
+            raise InputError(f"must be edges or strips, got {self.polygons!r}", key="--polygons")
+        if self.backend not in BACKENDS:
+            raise InputError(f"must be one of {', '.join(BACKENDS)}, got {self.backend!r}", key="--backend")
+
+
+def preset_path(name: str) -> Path:
+    """Path of a preset shipped in the package (``lvlgpu/presets/NAME.toml``)."""
+    p = Path(__file__).parent / "presets" / f"{name}.toml"
+    if not p.is_file():
+        raise InputError("no such preset", key=name)
+    return p

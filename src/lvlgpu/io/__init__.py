@@ -1,0 +1,1 @@
+"""I/O at the edges: clouds, scan sets, images, meshes, atomic writes."""

@@ -1,0 +1,97 @@
+"""Image files: RGB in the API, OpenCV's BGR only in here."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from lvlgpu.errors import InputError
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _looks_truncated(data: bytes) -> str | None:
+    """Why an encoded PNG/JPEG is incomplete (OpenCV decodes truncated JPEGs silently)."""
+    if data.startswith(_PNG_MAGIC):
+        if b"IEND" not in data[-16:]:
+            return "truncated PNG (no IEND chunk)"
+    elif data.startswith(b"\xff\xd8"):
+        if not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
+            return "truncated JPEG (no end-of-image marker)"
+    return None
+
+
+def read_image_rgb(path: str | Path, *, expect_shape: tuple[int, int] | None = None) -> np.ndarray:
+    """Read an 8-bit image as RGB.
+
+    Args:
+        path: PNG or JPEG file.
+        expect_shape: (H, W) the image must have, if given.
+
+    Returns:
+        (H, W, 3) uint8 RGB.
+
+    Raises:
+        InputError: missing, unreadable, truncated or wrong-sized file (the message names it).
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError("missing frame file", path=path) from None
+    except OSError as exc:
+        raise InputError(f"cannot read ({exc.strerror or exc})", path=path) from None
+    if not data:
+        raise InputError("empty image file", path=path)
+    why = _looks_truncated(data)
+    if why:
+        raise InputError(why, path=path)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError("not a readable PNG/JPEG image", path=path)
+    if expect_shape is not None and img.shape[:2] != tuple(expect_shape):
+        raise InputError(f"frame is {img.shape[1]}x{img.shape[0]} px, scan.toml says "
+                         f"{expect_shape[1]}x{expect_shape[0]}", path=path)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def encode_image(rgb_or_rgba: np.ndarray, suffix: str = ".png") -> bytes:
+    """Encode (H, W, 3) RGB or (H, W, 4) RGBA uint8 (or (H, W) grey) to PNG/JPEG bytes."""
+    img = np.asarray(rgb_or_rgba)
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_RGBA2BGRA)
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 1] if suffix.lower() == ".png" else [cv2.IMWRITE_JPEG_QUALITY, 95]
+    ok, buf = cv2.imencode(suffix, img, params)
+    if not ok:
+        raise InputError(f"cannot encode image as {suffix}")
+    return buf.tobytes()
+
+
+def write_image(path: str | Path, image: np.ndarray) -> None:
+    """Write an RGB/RGBA image atomically (format by suffix)."""
+    from lvlgpu.io.atomic import write_bytes_atomic
+
+    path = Path(path)
+    write_bytes_atomic(path, encode_image(image, path.suffix or ".png"))
+
+
+def write_float_tiff(path: str | Path, image: np.ndarray) -> None:
+    """Write a (H, W) float32 image (NaN kept) as TIFF, atomically."""
+    from lvlgpu.io.atomic import write_bytes_atomic
+
+    img = np.ascontiguousarray(image, dtype=np.float32)
+    ok, buf = cv2.imencode(".tiff", img)
+    if not ok:
+        raise InputError("cannot encode float TIFF", path=path)
+    write_bytes_atomic(path, buf.tobytes())
+
+
+def read_float_tiff(path: str | Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError("not a readable TIFF", path=path)
+    return img

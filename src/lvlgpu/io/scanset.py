@@ -1,0 +1,109 @@
+"""Scan sets on disk: ``scan.toml`` plus K frames (CONVENTIONS.md, "Scan set on disk").
+
+Frames are read lazily, one at a time; nothing holds all K in memory.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+
+from lvlgpu.config import ScanSetConfig, dumps_scanset_config, load_scanset_config
+from lvlgpu.errors import InputError
+from lvlgpu.io.atomic import write_bytes_atomic, write_text_atomic
+from lvlgpu.io.images import encode_image, read_image_rgb
+
+SCAN_TOML = "scan.toml"
+
+
+class ScanSet:
+    """A scan set folder.
+
+    Args:
+        root: the folder holding ``scan.toml``.
+        check_frames: check at open time that every frame file exists (cheap: no decoding).
+    """
+
+    def __init__(self, root: str | Path, *, check_frames: bool = True):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise InputError("no such scan set folder", path=self.root)
+        toml = self.root / SCAN_TOML
+        if not toml.is_file():
+            raise InputError(f"not a scan set (no {SCAN_TOML})", path=self.root)
+        self.config: ScanSetConfig = load_scanset_config(toml)
+        self._root_resolved = self.root.resolve()
+        if check_frames:
+            for k in range(len(self)):
+                p = self.frame_path(k)
+                if not p.is_file():
+                    raise InputError(f"missing frame {k} of {len(self)}", path=p)
+
+    @property
+    def name(self) -> str:
+        return self.root.resolve().name
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) of every frame."""
+        cam = self.config.camera
+        return cam.height_px, cam.width_px
+
+    def __len__(self) -> int:
+        return self.config.scan.steps
+
+    def frame_path(self, k: int) -> Path:
+        """Path of frame k; InputError if the pattern leaves the scan set (through a link, say)."""
+        if not 0 <= k < len(self):
+            raise IndexError(f"frame {k} out of range 0..{len(self) - 1}")
+        p = self.root / self.config.scan.frames.format(k=k)
+        resolved = p.resolve()
+        if self._root_resolved not in resolved.parents:
+            raise InputError("frame path leaves the scan set", path=p, key="scan.frames")
+        return p
+
+    def read_frame(self, k: int) -> np.ndarray:
+        """Frame k as (H, W, 3) uint8 RGB, checked against the camera size."""
+        return read_image_rgb(self.frame_path(k), expect_shape=self.shape)
+
+    def frames(self, indices: Iterable[int] | None = None) -> Iterator[np.ndarray]:
+        """Frames one at a time (lazy)."""
+        for k in range(len(self)) if indices is None else indices:
+            yield self.read_frame(k)
+
+    def angles_rad(self) -> np.ndarray:
+        """(K,) head angle phi_k of each frame, radians (float64)."""
+        return np.deg2rad(np.asarray(self.config.scan.angles_deg(), dtype=np.float64))
+
+
+def write_scan_toml(root: str | Path, config: ScanSetConfig) -> Path:
+    root = Path(root)
+    path = root / SCAN_TOML
+    write_text_atomic(path, dumps_scanset_config(config))
+    return path
+
+
+def write_frame(root: str | Path, config: ScanSetConfig, k: int, rgb: np.ndarray) -> Path:
+    """Write frame k atomically (lossless PNG unless the pattern says JPEG)."""
+    cam = config.camera
+    if rgb.shape != (cam.height_px, cam.width_px, 3) or rgb.dtype != np.uint8:
+        raise InputError(f"frame {k} must be ({cam.height_px}, {cam.width_px}, 3) uint8, "
+                         f"got {rgb.shape} {rgb.dtype}", key="frame")
+    path = Path(root) / config.scan.frames.format(k=k)
+    write_bytes_atomic(path, encode_image(rgb, path.suffix))
+    return path
+
+
+def write_scanset(root: str | Path, config: ScanSetConfig, frames: Iterable[np.ndarray]) -> ScanSet:
+    """Write a whole scan set: the frames (each atomically) then ``scan.toml``."""
+    root = Path(root)
+    n = 0
+    for k, rgb in enumerate(frames):
+        write_frame(root, config, k, rgb)
+        n += 1
+    if n != config.scan.steps:
+        raise InputError(f"got {n} frames, scan.steps is {config.scan.steps}", key="scan.steps")
+    write_scan_toml(root, config)
+    return ScanSet(root)
