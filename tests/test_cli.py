@@ -1,0 +1,44 @@
+"""The command line frame: help everywhere, exit codes, no heavy imports at start-up."""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+
+import pytest
+
+from lvlgpu.cli.main import COMMANDS, main
+
+
+def test_every_command_has_a_module():
+    missing = [n for n in COMMANDS if importlib.util.find_spec(f"lvlgpu.cli.{n}") is None]
+    assert not missing, f"commands without a module: {missing}"
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+def test_help_of_each_command(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    assert "usage: lvlgpu " + command in capsys.readouterr().out
+
+
+def test_help_imports_no_heavy_backend():
+    code = ("import sys\n"
+            "from lvlgpu.cli.main import main\n"
+            "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "for c in %r:\n"
+            "    try:\n        main([c, '--help'])\n    except SystemExit:\n        pass\n"
+            "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'jax', 'kornia', "
+            "'dask', 'distributed', 'open3d', 'skimage', 'trimesh'))\n"
+            "print('HEAVY', heavy)\n") % (list(COMMANDS),)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "HEAVY []" in out, out
+
+
+def test_usage_errors_exit_2(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["no-such-command"])
+    assert exc.value.code == 2
+    assert main([]) == 2
