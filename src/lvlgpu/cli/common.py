@@ -21,3 +21,46 @@ def progress(iterable=None, *, total=None, desc=None, disable=None, unit="it"):
     if disable is None:
         disable = logging.getLogger("lvlgpu").level > logging.INFO or not sys.stderr.isatty()
     return tqdm(iterable, total=total, desc=desc, disable=disable, unit=unit, leave=False)
+
+
+def add_cloud_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``lvlgpu cloud`` (also taken by ``run``, ``batch`` and ``demo``)."""
+    g = parser.add_argument_group("cloud")
+    g.add_argument("--geometry", choices=("exact", "paper"), default="exact",
+                   help="exact (default) adds the laser's lateral offset h that the paper's eq. 5 omits")
+    g.add_argument("--shift", choices=("ncc", "sad", "corr", "fixed"), default="ncc",
+                   help="inter-frame shift: NCC template matching (default), SAD, plain "
+                        "correlation, or the fixed standard shift f tan(360/K)")
+    g.add_argument("--colour", "--color", dest="colour", choices=("reproject", "shift"),
+                   default="reproject", help="colour by reprojecting each point into the next frame "
+                   "(default) or by the paper's single global shift (eq. 10)")
+    g.add_argument("--points-per-frame", type=int, default=None, metavar="N",
+                   help="sample N evenly spaced rows per frame (the paper: 80); default every row")
+    g.add_argument("--gamma", type=float, default=1.0, metavar="G", help="gamma for dark scans")
+    g.add_argument("--chunk", type=int, default=16, metavar="N", help="frames per compute chunk")
+    add_backend_arguments(parser)
+
+
+def add_level_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``lvlgpu planes`` (also taken by ``run``, ``batch`` and ``demo``)."""
+    g = parser.add_argument_group("planes")
+    g.add_argument("--qd", type=float, default=0.05, metavar="M", help="cell size qD (default 0.05 m)")
+    g.add_argument("--min-area", type=float, default=1.0, metavar="M2",
+                   help="keep planes larger than this (default 1 m^2)")
+    g.add_argument("--polygons", choices=("edges", "strips"), default="edges",
+                   help="plane outlines along cell edges (default) or the paper's column strips")
+
+
+def cloud_settings_from_args(args):
+    from lvlgpu.config import CloudSettings
+
+    return CloudSettings(geometry=args.geometry, shift=args.shift, colour=args.colour,
+                         points_per_frame=args.points_per_frame, gamma=args.gamma,
+                         backend=args.backend, device=args.device, chunk_frames=args.chunk)
+
+
+def level_settings_from_args(args):
+    from lvlgpu.config import LevelSettings
+
+    return LevelSettings(qd_m=args.qd, min_area_m2=args.min_area, polygons=args.polygons,
+                         backend=args.backend, device=args.device)

@@ -1,0 +1,92 @@
+"""One scan set to the ``lvlgpu run`` layout (CONVENTIONS.md, "Outputs of lvlgpu run").
+
+OUT/cloud.ply, planes.json, planes.ply, planes.glb, levels/plane-NNN/, preview.png, summary.json.
+The folder is built under a temporary name beside OUT and renamed when complete, so a failed or
+interrupted run leaves no partial output and an earlier OUT intact.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable
+
+from lvlgpu.config import CloudSettings, LevelSettings
+from lvlgpu.io.atomic import atomic_dir, write_text_atomic
+
+OUTPUT_FILES = ("cloud.ply", "planes.json", "planes.ply", "planes.glb", "preview.png", "summary.json")
+
+
+def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
+                cloud_settings: CloudSettings | None = None,
+                level_settings: LevelSettings | None = None,
+                progress: Callable | None = None) -> dict:
+    """Scan set -> coloured cloud -> planes -> preview, written to ``out_dir``.
+
+    Args:
+        scanset_dir: a scan set folder (scan.toml + frames).
+        out_dir: the output folder; replaced atomically when the run succeeds.
+        cloud_settings: how frames become the cloud (defaults: CloudSettings()).
+        level_settings: how the cloud becomes planes (defaults: the paper's qD 5 cm, > 1 m^2).
+        progress: optional tqdm-like factory passed to the stages.
+
+    Returns:
+        The summary (also written as OUT/summary.json).
+    """
+    from lvlgpu.io.clouds import write_cloud
+    from lvlgpu.io.scanset import ScanSet
+    from lvlgpu.planes import extract_planes, write_planes_outputs
+    from lvlgpu.rangefinder import scan_to_cloud
+
+    cloud_settings = cloud_settings or CloudSettings()
+    level_settings = level_settings or LevelSettings(backend=cloud_settings.backend,
+                                                     device=cloud_settings.device)
+    t_start = time.perf_counter()
+    scan = ScanSet(scanset_dir)
+    timings: dict[str, float] = {}
+
+    t = time.perf_counter()
+    cloud = scan_to_cloud(scan, cloud_settings, progress=progress)
+    timings["cloud_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    planes = extract_planes(cloud.points, cloud.colors, settings=level_settings, progress=progress)
+    timings["planes_s"] = time.perf_counter() - t
+
+    with atomic_dir(out_dir) as tmp:
+        t = time.perf_counter()
+        write_cloud(tmp / "cloud.ply", cloud.points, cloud.colors)
+        write_planes_outputs(tmp, planes, cloud_points=cloud.points, cloud_colors=cloud.colors)
+        timings["write_s"] = time.perf_counter() - t
+        timings["total_s"] = time.perf_counter() - t_start
+        summary = {
+            "scanset": str(Path(scanset_dir)),
+            "frames": len(scan),
+            "frame_size_px": [scan.shape[1], scan.shape[0]],
+            "points": int(len(cloud.points)),
+            "planes": len(planes.planes),
+            "timings": {**{k: round(v, 4) for k, v in timings.items()},
+                        **{f"cloud.{k}": v for k, v in cloud.stats.get("timings", {}).items()},
+                        **{f"planes.{k}": v for k, v in getattr(planes, "timings", {}).items()}},
+            "cloud_stats": {k: v for k, v in cloud.stats.items() if k != "timings"},
+            "settings": {"cloud": asdict(cloud_settings), "levels": asdict(level_settings)},
+            "machine": {"python": platform.python_version(), "platform": platform.platform()},
+        }
+        write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2, default=_jsonable))
+    return summary
+
+
+def _jsonable(value):
+    try:
+        import numpy as np
+
+        if isinstance(value, np.generic):
+            return value.item()
+        if isinstance(value, np.ndarray):
+            return value.tolist()
+    except ImportError:
+        pass
+    return str(value)
