@@ -1,0 +1,303 @@
+"""Inter-frame shift by template matching (seed paper eq. 11-13), batched over frame pairs.
+
+A template cut from frame a (the middle of the image, a third of its width and half its height)
+is searched in frame b within a window around the expected shift (the standard shift
+f_px tan(360 deg / K)): +-search_x columns, +-search_y rows. Three scores, larger-is-better
+surfaces of shape (P, 2 search_y + 1, 2 search_x + 1):
+
+- "ncc" (eq. 13): the zero-mean normalised cross-correlation, equal to OpenCV's
+  ``matchTemplate(..., TM_CCOEFF_NORMED)``; numerator by FFT, window sums by integral images.
+- "corr" (eq. 12): the plain correlation sum T S by FFT (no normalisation: biased to bright areas).
+- "sad" (eq. 11): minus the mean absolute difference (one vectorised pass per offset).
+
+The peak is refined to sub-pixel precision by a parabola through its neighbours in x and y.
+Reliability: a pair is reliable when the template has texture (grey-level std >= ``min_std``),
+the peak is inside the window (not on its edge), the peak stands out of the rest of the surface
+(peak-to-sidelobe ratio >= ``min_psr``, sidelobe = the surface outside +-``exclude`` px of the
+peak) and, for NCC, the peak coefficient is >= ``min_score``. An unreliable pair gets the
+expected shift (dx = expected_dx, dy = 0), which is what eq. 10 falls back to.
+
+The FFT part runs on any backend (``xp`` of the inputs); the small surfaces are analysed on the
+host.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from lvlgpu.errors import InputError
+
+METHODS = ("ncc", "sad", "corr")
+
+
+@dataclass(frozen=True)
+class ShiftResult:
+    """Shift of each consecutive pair (a, b): a point at (u, v) in a is near (u + dx, v + dy) in b.
+
+    Attributes:
+        dx: (P,) float64 horizontal shift, pixels (the expected shift where unreliable).
+        dy: (P,) float64 vertical shift, pixels (0 where unreliable).
+        score: (P,) float64 peak score: NCC coefficient (ncc), correlation per pixel (corr) or
+            minus the mean absolute difference in grey levels (sad).
+        reliable: (P,) bool, the match was trusted.
+        measured_dx: (P,) float64 the peak's dx before the fallback (NaN where there was no peak).
+        psr: (P,) float64 peak-to-sidelobe ratio.
+    """
+
+    dx: np.ndarray
+    dy: np.ndarray
+    score: np.ndarray
+    reliable: np.ndarray
+    measured_dx: np.ndarray
+    psr: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.dx)
+
+    def to_records(self, pairs) -> list[dict]:
+        """JSON-ready list: ``{"pair": [i, j], "dx", "dy", "score", "reliable"}`` per pair."""
+        return [{"pair": [int(i), int(j)], "dx": round(float(self.dx[n]), 3),
+                 "dy": round(float(self.dy[n]), 3), "score": round(float(self.score[n]), 4),
+                 "reliable": bool(self.reliable[n])} for n, (i, j) in enumerate(pairs)]
+
+
+def shift_grey(frames: np.ndarray, *, laser_color: str | None = None) -> np.ndarray:
+    """Grey images for matching, leaving out the laser's channel.
+
+    Args:
+        frames: (B, H, W, 3) uint8 RGB.
+        laser_color: "green" (grey = (R + B) / 2), "red" (grey = (G + B) / 2) or None
+            (OpenCV's luma), so the laser stripe, which does not move with the scene, does not
+            pull the match towards zero shift.
+
+    Returns:
+        (B, H, W) float32 grey levels 0-255.
+    """
+    frames = np.asarray(frames)
+    if frames.ndim == 3:
+        frames = frames[None]
+    if frames.ndim != 4 or frames.shape[-1] != 3:
+        raise InputError(f"must be (B, H, W, 3) RGB, got shape {frames.shape}", key="frames")
+    b, h, w, _ = frames.shape
+    flat = frames.reshape(b * h, w, 3)
+    if laser_color is None:
+        grey = cv2.cvtColor(np.ascontiguousarray(flat), cv2.COLOR_RGB2GRAY)
+        return grey.reshape(b, h, w).astype(np.float32)
+    pick = {"green": (0, 2), "red": (1, 2)}
+    if laser_color not in pick:
+        raise InputError(f"must be green, red or None, got {laser_color!r}", key="laser_color")
+    i, j = pick[laser_color]
+    grey = cv2.addWeighted(np.ascontiguousarray(flat[..., i]), 0.5, np.ascontiguousarray(flat[..., j]),
+                           0.5, 0.0, dtype=cv2.CV_32F)
+    return grey.reshape(b, h, w)
+
+
+def standard_shift(f_px: float, steps: int) -> float:
+    """f_px tan(360 deg / K), the shift of a point at the image centre (CONVENTIONS.md)."""
+    return f_px * math.tan(2.0 * math.pi / steps)
+
+
+@dataclass(frozen=True)
+class MatchGeometry:
+    """Where the template and the search window sit (integer pixels)."""
+
+    ty: int
+    tx: int
+    th: int
+    tw: int
+    sy: int
+    sx: int
+    ex: int
+
+    @property
+    def window(self) -> tuple[int, int, int, int]:
+        """(row0, col0, rows, cols) of the search window in frame b."""
+        return (self.ty - self.sy, self.tx + self.ex - self.sx, self.th + 2 * self.sy,
+                self.tw + 2 * self.sx)
+
+
+def match_geometry(shape: tuple[int, int], *, expected_dx: float, search_x: int | None = None,
+                   search_y: int | None = None, template_size: tuple[int, int] | None = None
+                   ) -> MatchGeometry:
+    """Template and window placement for (H, W) frames.
+
+    Args:
+        shape: (H, W) of the frames.
+        expected_dx: the expected horizontal shift, pixels.
+        search_x: half-width of the search in x (default max(8, ceil(|expected| / 2))).
+        search_y: half-height in y (default max(2, H / 50)).
+        template_size: (th, tw) (default (H / 2, W / 3), shrunk to fit).
+    """
+    h, w = shape
+    if not math.isfinite(expected_dx):
+        raise InputError(f"must be finite, got {expected_dx!r}", key="expected_dx")
+    ex = int(round(expected_dx))
+    sx = max(8, math.ceil(abs(expected_dx) / 2)) if search_x is None else int(search_x)
+    sy = max(2, h // 50) if search_y is None else int(search_y)
+    if sx < 1 or sy < 0:
+        raise InputError(f"search window must be >= 1 x 0, got {sx} x {sy}", key="search_x")
+    th, tw = (h // 2, w // 3) if template_size is None else (int(template_size[0]), int(template_size[1]))
+    tw = min(tw, w - abs(ex) - 2 * sx)
+    th = min(th, h - 2 * sy)
+    if tw < 8 or th < 8:
+        raise InputError(f"frames of {w}x{h} px are too small for a shift of {expected_dx:.1f} px "
+                         f"searched +-{sx} px", key="expected_dx")
+    # the template's centre sits half the shift left of the image centre, its match half right
+    tx = int(round((w - tw) / 2 - ex / 2))
+    tx = min(max(tx, sx - min(ex, 0)), w - tw - ex - sx)
+    ty = (h - th) // 2
+    return MatchGeometry(ty=ty, tx=tx, th=th, tw=tw, sy=sy, sx=sx, ex=ex)
+
+
+def match_surfaces(templates, windows, *, method: str = "ncc"):
+    """Score surfaces of templates slid over windows (batched, any backend).
+
+    Args:
+        templates: (P, th, tw) float32 grey.
+        windows: (P, th + 2 sy, tw + 2 sx) float32 grey.
+        method: "ncc", "corr" or "sad".
+
+    Returns:
+        (P, 2 sy + 1, 2 sx + 1) float32, larger is better; entry (oy, ox) compares the template
+        with ``windows[:, oy:oy + th, ox:ox + tw]`` (OpenCV's matchTemplate layout).
+    """
+    import array_api_compat
+
+    if method not in METHODS:
+        raise InputError(f"must be one of {', '.join(METHODS)}, got {method!r}", key="--shift")
+    xp = array_api_compat.array_namespace(templates, windows)
+    p, th, tw = templates.shape
+    _, wh, ww = windows.shape
+    oh, ow = wh - th + 1, ww - tw + 1
+    if oh < 1 or ow < 1:
+        raise InputError("window must be at least as large as the template", key="windows")
+    if method == "sad":
+        rows = []
+        for oy in range(oh):
+            cols = [xp.mean(xp.abs(windows[:, oy:oy + th, ox:ox + tw] - templates), axis=(1, 2))
+                    for ox in range(ow)]
+            rows.append(xp.stack(cols, axis=-1))
+        return -xp.stack(rows, axis=1)
+    n = float(th * tw)
+    if method == "ncc":
+        t = templates - xp.mean(templates, axis=(1, 2), keepdims=True)
+        s = windows - xp.mean(windows, axis=(1, 2), keepdims=True)  # NCC ignores constant offsets
+    else:
+        t, s = templates, windows
+    ft = xp.fft.rfftn(t, s=(wh, ww), axes=(1, 2))
+    fs = xp.fft.rfftn(s, s=(wh, ww), axes=(1, 2))
+    num = xp.fft.irfftn(fs * xp.conj(ft), s=(wh, ww), axes=(1, 2))[:, :oh, :ow]
+    if method == "corr":
+        return num / n
+    s1 = _box_sums(xp, s, th, tw)
+    s2 = _box_sums(xp, s * s, th, tw)
+    var_s = s2 - s1 * s1 / n
+    var_t = xp.sum(t * t, axis=(1, 2))[:, None, None]
+    den = var_t * var_s
+    eps = 1e-6 * n
+    ok = (var_s > eps) & (var_t > eps)
+    safe = xp.where(ok, den, xp.ones_like(den))
+    return xp.where(ok, num / xp.sqrt(safe), xp.zeros_like(num))
+
+
+def _box_sums(xp, a, th, tw):
+    """Sums of a over every th x tw window: (P, Hs - th + 1, Ws - tw + 1), by integral images."""
+    p, hs, ws = a.shape
+    c = xp.cumulative_sum(xp.cumulative_sum(a, axis=1), axis=2)
+    c = xp.concat([xp.zeros_like(c[:, :1, :]), c], axis=1)
+    c = xp.concat([xp.zeros_like(c[:, :, :1]), c], axis=2)
+    return c[:, th:, tw:] - c[:, :-th, tw:] - c[:, th:, :-tw] + c[:, :-th, :-tw]
+
+
+def estimate_shifts(grey, *, expected_dx: float, method: str = "ncc", cyclic: bool = True,
+                    search_x: int | None = None, search_y: int | None = None,
+                    template_size: tuple[int, int] | None = None, min_std: float = 6.0,
+                    min_score: float = 0.5, min_psr: float = 4.0, exclude: int = 3,
+                    to_numpy=None) -> ShiftResult:
+    """Shift of every consecutive pair of grey frames (batched).
+
+    Args:
+        grey: (B, H, W) float32 grey frames (:func:`shift_grey`), numpy or any backend's array.
+        expected_dx: the expected shift (the standard shift), pixels.
+        method: "ncc" (eq. 13), "sad" (eq. 11) or "corr" (eq. 12).
+        cyclic: pair the last frame with the first (B pairs) or not (B - 1 pairs).
+        search_x, search_y, template_size: see :func:`match_geometry`.
+        min_std: smallest template grey-level std that counts as texture.
+        min_score: smallest NCC peak that counts (ncc only).
+        min_psr: smallest peak-to-sidelobe ratio.
+        exclude: half-size in px of the peak's neighbourhood left out of the sidelobe.
+        to_numpy: function copying a backend array to numpy (default ``numpy.asarray``).
+
+    Returns:
+        ShiftResult with one entry per pair (i, i + 1), and (B - 1, 0) last when cyclic.
+    """
+    import array_api_compat
+
+    if method not in METHODS:
+        raise InputError(f"must be one of {', '.join(METHODS)}, got {method!r}", key="--shift")
+    if grey.ndim != 3:
+        raise InputError(f"must be (B, H, W) grey, got shape {tuple(grey.shape)}", key="grey")
+    b, h, w = grey.shape
+    if b < 2:
+        raise InputError(f"need at least 2 frames, got {b}", key="frames")
+    xp = array_api_compat.array_namespace(grey)
+    to_numpy = to_numpy or np.asarray
+    g = match_geometry((h, w), expected_dx=expected_dx, search_x=search_x, search_y=search_y,
+                       template_size=template_size)
+    a_idx = list(range(b - 1)) + ([b - 1] if cyclic else [])
+    b_idx = list(range(1, b)) + ([0] if cyclic else [])
+    wy, wx, wh, ww = g.window
+    tmpl = grey[:, g.ty:g.ty + g.th, g.tx:g.tx + g.tw]
+    win = grey[:, wy:wy + wh, wx:wx + ww]
+    if cyclic:
+        templates = tmpl
+        windows = xp.concat([win[1:], win[:1]], axis=0)
+    else:
+        templates, windows = tmpl[:-1], win[1:]
+    surf = to_numpy(match_surfaces(templates, windows, method=method)).astype(np.float64)
+    t_std = to_numpy(xp.std(templates, axis=(1, 2))).astype(np.float64)
+    return _analyse(surf, t_std, g, expected_dx=expected_dx, method=method, min_std=min_std,
+                    min_score=min_score, min_psr=min_psr, exclude=exclude)
+
+
+def _analyse(surf: np.ndarray, t_std: np.ndarray, g: MatchGeometry, *, expected_dx, method,
+             min_std, min_score, min_psr, exclude) -> ShiftResult:
+    p, oh, ow = surf.shape
+    flat = surf.reshape(p, -1)
+    k = np.argmax(flat, axis=1)
+    oy, ox = np.divmod(k, ow)
+    ar = np.arange(p)
+    peak = flat[ar, k]
+    interior_x = (ox > 0) & (ox < ow - 1)
+    interior_y = (oy > 0) & (oy < oh - 1) if oh > 1 else np.ones(p, bool)
+    l = surf[ar, oy, np.clip(ox - 1, 0, ow - 1)]
+    r = surf[ar, oy, np.clip(ox + 1, 0, ow - 1)]
+    den = l - 2 * peak + r
+    fx = np.where(interior_x & (den < 0), 0.5 * (l - r) / np.where(den < 0, den, -1.0), 0.0)
+    if oh > 1:
+        up = surf[ar, np.clip(oy - 1, 0, oh - 1), ox]
+        dn = surf[ar, np.clip(oy + 1, 0, oh - 1), ox]
+        deny = up - 2 * peak + dn
+        fy = np.where(interior_y & (deny < 0), 0.5 * (up - dn) / np.where(deny < 0, deny, -1.0), 0.0)
+    else:
+        fy = np.zeros(p)
+    fx, fy = np.clip(fx, -0.5, 0.5), np.clip(fy, -0.5, 0.5)
+    dx = g.ex - g.sx + ox + fx
+    dy = oy - g.sy + fy
+    yy, xx = np.mgrid[0:oh, 0:ow]
+    far = (np.abs(yy[None] - oy[:, None, None]) > exclude) | (np.abs(xx[None] - ox[:, None, None]) > exclude)
+    n_far = far.sum(axis=(1, 2))
+    side_mean = np.where(far, surf, 0).sum(axis=(1, 2)) / np.maximum(n_far, 1)
+    side_var = np.where(far, (surf - side_mean[:, None, None]) ** 2, 0).sum(axis=(1, 2)) / np.maximum(n_far, 1)
+    side_std = np.sqrt(side_var)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        psr = np.where(side_std > 0, (peak - side_mean) / side_std, 0.0)
+    reliable = (t_std >= min_std) & interior_x & (interior_y | (oh == 1)) & (psr >= min_psr) & (n_far > 0)
+    if method == "ncc":
+        reliable &= peak >= min_score
+    return ShiftResult(dx=np.where(reliable, dx, float(expected_dx)), dy=np.where(reliable, dy, 0.0),
+                       score=peak, reliable=reliable, measured_dx=dx.astype(np.float64), psr=psr)
