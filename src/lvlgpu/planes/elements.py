@@ -1,0 +1,307 @@
+"""Elements of a level image: connected components, their boundaries and their properties.
+
+An element (level-image paper, section 3) is an 8-connected component of occupied cells. Masks
+are ``(H, W)`` bool, True = occupied; labels are ``(H, W)`` int32 with 0 = background and
+consecutive ids 1..n. Background (holes) is 4-connected, the dual of the 8-connected foreground.
+
+Thin strips that perpendicular surfaces leave where they cross a slab (a floor crossing a wall's
+slab is a 1-cell line along the wall's foot) are removed before measuring with a morphological
+opening by a ``min_width_px`` square (:func:`remove_thin_parts`), so a door notch is not closed
+into a hole and no strip adds area. Measurements use float64 (sums over many points).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from lvlgpu.errors import InputError
+
+
+def _check_mask(mask, name: str = "mask") -> np.ndarray:
+    mask = np.asarray(mask)
+    if mask.ndim != 2:
+        raise InputError(f"must be a 2-D array, got shape {mask.shape}", key=name)
+    return mask.astype(bool, copy=False)
+
+
+def label_elements(mask) -> tuple[np.ndarray, int]:
+    """Label the 8-connected elements of a mask.
+
+    Args:
+        mask: (H, W) bool, True = occupied cell.
+
+    Returns:
+        labels: (H, W) int32, 0 = background, elements numbered 1..n in raster order of their
+            first cell.
+        n: the number of elements.
+    """
+    mask = _check_mask(mask)
+    if mask.size == 0:
+        return np.zeros(mask.shape, np.int32), 0
+    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8, ltype=cv2.CV_32S)
+    return labels.astype(np.int32, copy=False), int(n - 1)
+
+
+def eq7_boundary(mask) -> np.ndarray:
+    """The paper's eq. 7 boundary: the element minus its erosion by a 3-px disk.
+
+    Args:
+        mask: (H, W) bool.
+
+    Returns:
+        (H, W) bool, True on cells of the mask with a 4-neighbour outside it (the image border
+        counts as outside).
+    """
+    mask = _check_mask(mask)
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+    eroded = cv2.erode(mask.astype(np.uint8), disk, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return mask & ~eroded.astype(bool)
+
+
+def remove_thin_parts(mask, *, min_width_px: int = 2) -> np.ndarray:
+    """Remove parts narrower than ``min_width_px`` cells (morphological opening by a square).
+
+    A cell survives when some ``min_width_px`` x ``min_width_px`` block of occupied cells covers
+    it, so 1-cell-wide lines (the paper's "1-px parts", strips of perpendicular surfaces) vanish
+    while 2-D regions keep their cells, square corners included.
+
+    Args:
+        mask: (H, W) bool.
+        min_width_px: the narrowest part kept, in cells; 1 keeps everything.
+
+    Returns:
+        (H, W) bool, a subset of ``mask``.
+    """
+    mask = _check_mask(mask)
+    if isinstance(min_width_px, bool) or not isinstance(min_width_px, (int, np.integer)) or min_width_px < 1:
+        raise InputError(f"must be a whole number >= 1, got {min_width_px!r}", key="min_width_px")
+    if min_width_px == 1 or mask.size == 0:
+        return mask.copy()
+    k = np.ones((min_width_px, min_width_px), np.uint8)
+    # explicit anchors: erode marks each block's top-left cell, dilate spreads it back over the block
+    # (OpenCV centres even kernels, which would shift the result by a cell)
+    blocks = cv2.erode(mask.astype(np.uint8), k, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT,
+                       borderValue=0)
+    opened = cv2.dilate(blocks, k, anchor=(min_width_px - 1, min_width_px - 1),
+                        borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return opened.astype(bool) & mask
+
+
+def hole_labels(mask) -> tuple[np.ndarray, int]:
+    """Label the interior holes of a mask: 4-connected background not reaching the image border.
+
+    Args:
+        mask: (H, W) bool (usually one element cropped to its bounding box).
+
+    Returns:
+        labels: (H, W) int32, 0 outside holes, holes numbered 1..n.
+        n: the number of holes.
+    """
+    mask = _check_mask(mask)
+    if mask.size == 0:
+        return np.zeros(mask.shape, np.int32), 0
+    # the padding joins all background that touches the image border into one component
+    background = np.pad(~mask, 1, constant_values=True).astype(np.uint8)
+    n, lab = cv2.connectedComponents(background, connectivity=4, ltype=cv2.CV_32S)
+    border_label = lab[0, 0]
+    lab = lab[1:-1, 1:-1]
+    keep = (lab > 0) & (lab != border_label)
+    ids = np.unique(lab[keep])
+    remap = np.zeros(n, np.int32)
+    remap[ids] = np.arange(1, ids.size + 1, dtype=np.int32)
+    return np.where(keep, remap[lab], 0).astype(np.int32), int(ids.size)
+
+
+def fill_holes(mask) -> np.ndarray:
+    """The mask with its interior holes filled, (H, W) bool."""
+    mask = _check_mask(mask)
+    return mask | (hole_labels(mask)[0] > 0)
+
+
+def cell_edge_count(mask) -> int:
+    """Number of cell edges between the mask and the rest (outline plus holes), an integer."""
+    mask = _check_mask(mask)
+    m = np.pad(mask, 1).astype(np.int8)
+    return int(np.count_nonzero(np.diff(m, axis=0)) + np.count_nonzero(np.diff(m, axis=1)))
+
+
+@dataclass(frozen=True)
+class Element:
+    """One element of a level image, measured.
+
+    Attributes:
+        label: its id in the label image (1..n).
+        bbox: (row0, col0, row1, col1), rows and columns [row0, row1) x [col0, col1).
+        mask: (row1-row0, col1-col0) bool, the element's cells inside its bbox.
+        cells: number of cells.
+        area_m2: cells x qD^2.
+        total_area_m2: with interior holes filled.
+        perimeter_m: cell-edge length of the outline plus the holes.
+        holes: number of interior holes.
+        points: points in the element's cells (0 when no points were given).
+        centroid_m: (3,) mean of those points (NaN without points).
+        color: (3,) mean RGB, 0-255 floats (NaN without colours).
+        normal: (3,) unit normal of the least-squares plane through the points (NaN with < 3).
+        offset_m: plane offset, normal . x = offset_m.
+        rms_m: rms distance of the points to that plane.
+    """
+
+    label: int
+    bbox: tuple[int, int, int, int]
+    mask: np.ndarray
+    cells: int
+    area_m2: float
+    total_area_m2: float
+    perimeter_m: float
+    holes: int
+    points: int = 0
+    centroid_m: np.ndarray | None = None
+    color: np.ndarray | None = None
+    normal: np.ndarray | None = None
+    offset_m: float = float("nan")
+    rms_m: float = float("nan")
+
+    def full_mask(self, shape: tuple[int, int]) -> np.ndarray:
+        """The element's cells as an (H, W) bool mask of the whole image."""
+        out = np.zeros(shape, bool)
+        r0, c0, r1, c1 = self.bbox
+        out[r0:r1, c0:c1] = self.mask
+        return out
+
+
+def _plane_fits(sums, n: np.ndarray):
+    """Least-squares planes from per-element moment sums (float64).
+
+    Args:
+        sums: dict of (E,) arrays: x, y, z, xx, xy, xz, yy, yz, zz.
+        n: (E,) point counts.
+
+    Returns:
+        centroid (E, 3), normal (E, 3), offset (E,), rms (E,); NaN where n < 3.
+    """
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nn = np.maximum(n, 1).astype(np.float64)
+        c = np.stack([sums["x"], sums["y"], sums["z"]], 1) / nn[:, None]
+        names = (("xx", "xy", "xz"), ("xy", "yy", "yz"), ("xz", "yz", "zz"))
+        cov = np.empty((n.size, 3, 3))
+        for a in range(3):
+            for b in range(3):
+                cov[:, a, b] = sums[names[a][b]] / nn - c[:, a] * c[:, b]
+        w, v = np.linalg.eigh(cov)
+        normal = v[:, :, 0]
+        rms = np.sqrt(np.maximum(w[:, 0], 0.0))
+        offset = np.einsum("ij,ij->i", normal, c)
+    bad = n < 3
+    normal[bad] = np.nan
+    offset[bad] = np.nan
+    rms[bad] = np.nan
+    c[n < 1] = np.nan
+    return c, normal, offset, rms
+
+
+def measure_elements(labels, *, qd_m: float, point_cells=None, points=None, colors=None) -> list[Element]:
+    """Measure every element of a label image.
+
+    Args:
+        labels: (H, W) int32 label image (0 = background, 1..n).
+        qd_m: cell size qD in metres.
+        point_cells: optional (N, 2) int (row, col) cell of each point; rows outside the image
+            or on background are ignored.
+        points: (N, 3) float points in the input cloud's coordinates, with ``point_cells``.
+        colors: optional (N, 3) uint8 RGB of the points.
+
+    Returns:
+        One :class:`Element` per label, in label order.
+    """
+    labels = np.asarray(labels)
+    if labels.ndim != 2:
+        raise InputError(f"must be a 2-D label image, got shape {labels.shape}", key="labels")
+    if not (qd_m > 0):
+        raise InputError(f"must be > 0, got {qd_m!r}", key="qd_m")
+    n = int(labels.max()) if labels.size else 0
+    if n == 0:
+        return []
+    cell_area = qd_m * qd_m
+    # bounding boxes of each label, vectorised
+    rows, cols = np.nonzero(labels)
+    lab = labels[rows, cols]
+    r0 = np.full(n + 1, labels.shape[0]); c0 = np.full(n + 1, labels.shape[1])
+    r1 = np.zeros(n + 1, int); c1 = np.zeros(n + 1, int)
+    np.minimum.at(r0, lab, rows); np.minimum.at(c0, lab, cols)
+    np.maximum.at(r1, lab, rows + 1); np.maximum.at(c1, lab, cols + 1)
+    counts = np.bincount(lab, minlength=n + 1)
+
+    per_point = None
+    if point_cells is not None and points is not None:
+        pc = np.asarray(point_cells)
+        pts = np.asarray(points, np.float64)
+        if pc.ndim != 2 or pc.shape[1] != 2 or pts.shape != (pc.shape[0], 3):
+            raise InputError(f"point_cells (N, 2) and points (N, 3) must match, got {pc.shape} and "
+                             f"{pts.shape}", key="points")
+        inside = (pc[:, 0] >= 0) & (pc[:, 0] < labels.shape[0]) & (pc[:, 1] >= 0) & (pc[:, 1] < labels.shape[1])
+        pl = np.zeros(pc.shape[0], np.int64)
+        pl[inside] = labels[pc[inside, 0], pc[inside, 1]]
+        sel = pl > 0
+        pl, pts = pl[sel], pts[sel]
+        np_ = np.bincount(pl, minlength=n + 1).astype(np.int64)
+        # moments about a reference point keep float64 sums well-conditioned
+        ref = pts.mean(axis=0) if pts.size else np.zeros(3)
+        q = pts - ref
+        sums = {}
+        for i, a in enumerate("xyz"):
+            sums[a] = np.bincount(pl, weights=q[:, i], minlength=n + 1)
+        for a, b in (("x", "x"), ("x", "y"), ("x", "z"), ("y", "y"), ("y", "z"), ("z", "z")):
+            sums[a + b] = np.bincount(pl, weights=q[:, "xyz".index(a)] * q[:, "xyz".index(b)],
+                                      minlength=n + 1)
+        cent, normal, offset, rms = _plane_fits(sums, np_)
+        cent = cent + ref
+        offset = offset + normal @ ref
+        col = np.full((n + 1, 3), np.nan)
+        if colors is not None:
+            cl = np.asarray(colors)[sel].astype(np.float64)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                col = np.stack([np.bincount(pl, weights=cl[:, i], minlength=n + 1) for i in range(3)], 1)
+                col = col / np_[:, None]
+        per_point = (np_, cent, col, normal, offset, rms)
+
+    out = []
+    for k in range(1, n + 1):
+        sub = labels[r0[k]:r1[k], c0[k]:c1[k]] == k
+        filled = fill_holes(sub)
+        extra = {}
+        if per_point is not None:
+            np_, cent, col, normal, offset, rms = per_point
+            extra = dict(points=int(np_[k]), centroid_m=cent[k], color=col[k], normal=normal[k],
+                         offset_m=float(offset[k]), rms_m=float(rms[k]))
+        out.append(Element(
+            label=k, bbox=(int(r0[k]), int(c0[k]), int(r1[k]), int(c1[k])), mask=sub,
+            cells=int(counts[k]), area_m2=float(counts[k] * cell_area),
+            total_area_m2=float(np.count_nonzero(filled) * cell_area),
+            perimeter_m=float(cell_edge_count(sub) * qd_m), holes=hole_labels(sub)[1], **extra))
+    return out
+
+
+def filter_elements(elements, *, min_area_m2: float = 1.0, max_rms_m: float | None = None,
+                    min_points: int = 0) -> list[Element]:
+    """Keep the elements with area > ``min_area_m2`` (the paper: > 1 m^2 at qD = 5 cm).
+
+    Args:
+        elements: measured :class:`Element` objects.
+        min_area_m2: keep area_m2 strictly above this.
+        max_rms_m: if given, drop elements whose points lie farther than this (rms) from their
+            plane.
+        min_points: drop elements backed by fewer points.
+    """
+    if min_area_m2 < 0:
+        raise InputError(f"must be >= 0, got {min_area_m2!r}", key="min_area_m2")
+    kept = []
+    for e in elements:
+        if e.area_m2 <= min_area_m2 or e.points < min_points:
+            continue
+        if max_rms_m is not None and not (e.rms_m <= max_rms_m):
+            continue
+        kept.append(e)
+    return kept

@@ -1,0 +1,102 @@
+"""Elements: labels vs scikit-image, eq. 7 boundary, holes, perimeter, thin parts, plane fits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from skimage import measure, morphology
+from scipy import ndimage
+
+from lvlgpu.planes.elements import (
+    cell_edge_count, eq7_boundary, fill_holes, filter_elements, hole_labels, label_elements,
+    measure_elements, remove_thin_parts)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.2, 0.7))
+def test_labels_match_skimage_up_to_relabelling(seed, p):
+    m = np.random.default_rng(seed).random((23, 31)) < p
+    ours, n = label_elements(m)
+    ref = measure.label(m, connectivity=2)
+    assert ours.dtype == np.int32 and n == ref.max()
+    assert set(np.unique(ours)) == set(range(n + 1))  # consecutive ids
+    pairs = set(zip(ours.ravel().tolist(), ref.ravel().tolist()))
+    assert len(pairs) == n + 1  # a bijection between the two labellings
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_filled_area_and_holes_match_skimage(seed):
+    m = np.random.default_rng(seed).random((20, 20)) < 0.6
+    labels, n = label_elements(m)
+    for e in measure_elements(labels, qd_m=1.0):
+        props = measure.regionprops((e.mask).astype(np.uint8))[0]
+        # skimage's area_filled floods 8-connected background; holes here are 4-connected (the
+        # dual of 8-connected elements), as scipy's default structure floods
+        assert e.total_area_m2 == ndimage.binary_fill_holes(e.mask).sum()
+        assert e.cells == props.area
+        # holes: 4-connected background not reaching the bbox border; Euler number (8-conn) = 1 - holes
+        assert e.holes == 1 - measure.euler_number(e.mask, connectivity=2)
+        assert np.array_equal(fill_holes(e.mask), ndimage.binary_fill_holes(e.mask))
+
+
+def test_hand_checked_rectangle_with_hole_and_notch():
+    m = np.zeros((8, 10), bool)
+    m[1:7, 1:9] = True          # 6 x 8 = 48 cells
+    m[2:4, 2:4] = False         # a 2x2 hole
+    m[5:7, 6:8] = False         # a notch open to the outline: not a hole
+    labels, n = label_elements(m)
+    (e,) = measure_elements(labels, qd_m=0.5)
+    assert n == 1 and e.cells == 48 - 4 - 4 and e.holes == 1
+    assert e.area_m2 == pytest.approx(40 * 0.25)
+    assert e.total_area_m2 == pytest.approx(44 * 0.25)
+    # outline 2*(6+8) + notch sides 2*2 = 32 edges, hole 8 edges
+    assert cell_edge_count(e.mask) == 40 and e.perimeter_m == pytest.approx(20.0)
+
+
+def test_eq7_boundary_is_mask_minus_erosion():
+    m = np.zeros((7, 7), bool)
+    m[1:6, 1:6] = True
+    b = eq7_boundary(m)
+    ref = m & ~ndimage.binary_erosion(m, morphology.disk(1))
+    assert np.array_equal(b, ref) and b.sum() == 16
+
+
+def test_thin_strip_does_not_close_a_door_notch():
+    # a wall 20 x 12 cells with a door notch at the bottom; the floor crosses the slab as a
+    # 1-cell line along the bottom row, closing the notch
+    m = np.zeros((14, 22), bool)
+    m[1:13, 1:21] = True
+    m[6:13, 8:12] = False       # the door, open to the bottom
+    raw = m.copy()
+    raw[12, :] = True           # the floor strip (1 px), and a perpendicular wall whose line
+    raw[:, 20] = True           # runs past the wall's edge
+    assert hole_labels(raw)[1] == 1  # without the filter the door became a hole
+    clean = remove_thin_parts(raw, min_width_px=2)
+    assert np.array_equal(clean, m)
+    (e,) = measure_elements(label_elements(clean)[0], qd_m=0.05)
+    assert e.holes == 0 and e.cells == 20 * 12 - 7 * 4
+
+
+def test_plane_fit_and_filter():
+    rng = np.random.default_rng(0)
+    labels = np.zeros((10, 10), np.int32)
+    labels[:5] = 1
+    labels[6:, :2] = 2
+    n = 4000
+    cells = np.stack([rng.integers(0, 10, n), rng.integers(0, 10, n)], 1)
+    normal = np.array([0.6, 0.0, 0.8])
+    uv = rng.normal(size=(n, 2))
+    pts = uv[:, :1] * np.array([0.8, 0, -0.6]) + uv[:, 1:] * np.array([0, 1.0, 0]) + 2.0 * normal
+    pts += rng.normal(scale=0.002, size=(n, 1)) * normal
+    cols = np.tile(np.array([[10, 20, 30]], np.uint8), (n, 1))
+    e1, e2 = measure_elements(labels, qd_m=0.1, point_cells=cells, points=pts, colors=cols)
+    in1 = labels[cells[:, 0], cells[:, 1]] == 1
+    assert e1.points == in1.sum()
+    assert abs(abs(e1.normal @ normal) - 1) < 1e-4
+    assert np.sign(e1.normal @ normal) * e1.offset_m == pytest.approx(2.0, abs=1e-3)
+    assert e1.rms_m == pytest.approx(0.002, rel=0.1)
+    assert np.allclose(e1.color, [10, 20, 30]) and np.allclose(e1.centroid_m, pts[in1].mean(0))
+    assert [e.label for e in filter_elements([e1, e2], min_area_m2=0.1)] == [1]
+    assert filter_elements([e1, e2], min_area_m2=0.0, max_rms_m=1e-4) == []
