@@ -1,0 +1,152 @@
+"""Point colours from the next frame (seed paper eq. 10), by shift or by reprojection.
+
+Frame k holds the laser stripe, so a point found in frame k takes its colour from frame k + 1
+(frame 0 for the last), where the stripe has moved on:
+
+- "shift" (eq. 10): sample frame k + 1 at (u + Delta_k, v), one global shift per pair. It is
+  exact only at the image centre; towards the edges the rotation moves pixels further
+  (f tan(theta + alpha) - f tan(theta)).
+- "reproject": project the 3D point into frame k + 1, whose head angle is phi_k + dphi_k with
+  dphi_k = atan(Delta_k / f_px) from the measured shift (the nominal step where unreliable), so the
+  perspective is right across the whole image.
+
+Both sample bilinearly, clamped to the image, then apply ``gamma``: c' = 255 (c / 255)^(1 / gamma).
+Written against the array namespace of the inputs (numpy, torch via array-api-compat, jax).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lvlgpu.errors import InputError
+
+MODES = ("reproject", "shift")
+
+
+def _xp(*arrays):
+    import array_api_compat
+
+    return array_api_compat.array_namespace(*arrays)
+
+
+def bilinear_sample(images, index, x, y):
+    """Bilinear colour of points in a batch of images, clamped to the image.
+
+    Args:
+        images: (B, H, W, C) uint8 or float images.
+        index: (N,) integer image of each point, 0 <= index < B.
+        x: (N,) float column, pixels (integer = pixel centre).
+        y: (N,) float row, pixels.
+
+    Returns:
+        (N, C) float32 sampled values.
+    """
+    xp = _xp(images, x)
+    if images.ndim != 4:
+        raise InputError(f"must be (B, H, W, C), got shape {tuple(images.shape)}", key="images")
+    b, h, w, c = images.shape
+    it = xp.int32 if b * h * w < 2**31 else xp.int64  # jax has no int64 unless x64 is enabled
+    x = xp.clip(xp.astype(x, xp.float32), 0.0, float(w - 1))
+    y = xp.clip(xp.astype(y, xp.float32), 0.0, float(h - 1))
+    x0 = xp.clip(xp.astype(xp.floor(x), it), 0, max(w - 2, 0))
+    y0 = xp.clip(xp.astype(xp.floor(y), it), 0, max(h - 2, 0))
+    fx = (x - xp.astype(x0, xp.float32))[:, None]
+    fy = (y - xp.astype(y0, xp.float32))[:, None]
+    x1 = xp.clip(x0 + 1, 0, w - 1)
+    y1 = xp.clip(y0 + 1, 0, h - 1)
+    flat = xp.reshape(images, (b * h * w, c))
+    base = xp.astype(index, it) * (h * w)
+
+    def at(yy, xx):
+        return xp.astype(xp.take(flat, base + yy * w + xx, axis=0), xp.float32)
+
+    top = at(y0, x0) * (1 - fx) + at(y0, x1) * fx
+    bot = at(y1, x0) * (1 - fx) + at(y1, x1) * fx
+    return top * (1 - fy) + bot * fy
+
+
+def apply_gamma(colors, *, gamma: float = 1.0):
+    """(N, 3) float colours 0-255 to uint8 with c' = 255 (c / 255)^(1 / gamma), rounded."""
+    if not (isinstance(gamma, (int, float)) and gamma > 0):
+        raise InputError(f"must be a number > 0, got {gamma!r}", key="--gamma")
+    xp = _xp(colors)
+    c = xp.clip(colors, 0.0, 255.0)
+    if gamma != 1.0:
+        c = 255.0 * (c / 255.0) ** (1.0 / gamma)
+    return xp.astype(xp.round(c), xp.uint8)
+
+
+def colour_by_shift(next_frames, index, u, v, *, dx, dy=None, gamma: float = 1.0):
+    """Eq. 10: colour of the point found at (u, v) in frame k from frame k + 1 at (u + dx_k, v).
+
+    Args:
+        next_frames: (B, H, W, 3) uint8, entry k is the frame after the point's frame.
+        index: (N,) point's frame within the batch.
+        u, v: (N,) pixel of the point in its own frame.
+        dx: (B,) shift of each pair (k, k + 1), pixels.
+        dy: (B,) optional vertical shift (default none: eq. 10 shifts horizontally only).
+        gamma: colour correction.
+
+    Returns:
+        (N, 3) uint8 RGB.
+    """
+    xp = _xp(next_frames, u)
+    idx = xp.astype(index, xp.int32)
+    x = u + xp.take(xp.astype(dx, u.dtype), idx, axis=0)
+    y = v if dy is None else v + xp.take(xp.astype(dy, v.dtype), idx, axis=0)
+    return apply_gamma(bilinear_sample(next_frames, idx, x, y), gamma=gamma)
+
+
+def project(points, *, angles_rad, index, f_px: float, cx: float, cy: float, position_m):
+    """Pixel (u, v) of points seen from the head at angle phi (CONVENTIONS.md camera model).
+
+    Args:
+        points: (N, 3) metres.
+        angles_rad: (B,) head angle of each image.
+        index: (N,) image of each point.
+        f_px, cx, cy: camera, pixels.
+        position_m: (3,) head position P (the camera centre, on the rotation axis).
+
+    Returns:
+        u, v: (N,) float pixel coordinates (NaN where the point is behind the camera).
+    """
+    xp = _xp(points)
+    phi = xp.take(xp.astype(angles_rad, points.dtype), xp.astype(index, xp.int32), axis=0)
+    q = points - xp.asarray(np.asarray(position_m, dtype=np.float64), dtype=points.dtype,
+                            device=_device(points))
+    cos, sin = xp.cos(phi), xp.sin(phi)
+    zc = -q[:, 0] * cos - q[:, 1] * sin  # along d = (-cos, -sin, 0)
+    xc = -q[:, 0] * sin + q[:, 1] * cos  # along r = (-sin, cos, 0)
+    ok = zc > 1e-9
+    safe = xp.where(ok, zc, xp.ones_like(zc))
+    nan = xp.full_like(zc, float("nan"))
+    return (xp.where(ok, cx + f_px * xc / safe, nan), xp.where(ok, cy - f_px * q[:, 2] / safe, nan))
+
+
+def _device(x):
+    import array_api_compat
+
+    return array_api_compat.device(x)
+
+
+def colour_by_reprojection(next_frames, index, points, *, next_angles_rad, f_px: float, cx: float,
+                           cy: float, position_m, gamma: float = 1.0):
+    """Colour each 3D point from the frame after its own, by projecting it into that frame.
+
+    Args:
+        next_frames: (B, H, W, 3) uint8, entry k is the frame after the point's frame.
+        index: (N,) point's frame within the batch.
+        points: (N, 3) metres.
+        next_angles_rad: (B,) head angle of each next frame, phi_k + atan(dx_k / f_px).
+        f_px, cx, cy, position_m: camera and head (see :func:`project`).
+        gamma: colour correction.
+
+    Returns:
+        (N, 3) uint8 RGB (clamped to the image; points behind the camera sample its centre).
+    """
+    xp = _xp(next_frames, points)
+    up, vp = project(points, angles_rad=next_angles_rad, index=index, f_px=f_px, cx=cx, cy=cy,
+                     position_m=position_m)
+    up = xp.where(xp.isnan(up), xp.full_like(up, cx), up)
+    vp = xp.where(xp.isnan(vp), xp.full_like(vp, cy), vp)
+    return apply_gamma(bilinear_sample(next_frames, index, up, vp), gamma=gamma)
