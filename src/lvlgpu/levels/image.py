@@ -1,0 +1,431 @@
+"""Level images (seed paper "Point cloud plane visualization by using level image", eq. 1-6).
+
+A level is the slab ``level_m - thickness_m/2 <= c < level_m + thickness_m/2`` of the scanning
+axis c of the levelled points q = R(h, v) p (see :mod:`lvlgpu.levels.rotation`). Its points are
+binned into square cells of size qD along the image axes
+
+    scanning axis z -> image axes (y, x);  x -> (z, y);  y -> (z, x)
+
+with the origin at the minimum of the slab's points along each image axis (eq. 1, 5), width
+floor((max - min) / qD) + 1 (likewise height), cell index floor((coord - origin) / qD), row 0 at
+the minimum. Cell (i, j) covers [origin + i qD, origin + (i + 1) qD). The depth image (eq. 4) is
+the mean scanning coordinate per cell (NaN where empty); the colour image (eq. 6) the mean R, G, B
+rounded half to even (alpha 0 where empty, 255 elsewhere).
+
+Float policy: cell indices and sums are computed in float64 on every backend (jax inside
+``jax.enable_x64``), so every backend puts each point in the same cell; images are float32.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lvlgpu.backend import get_backend
+from lvlgpu.errors import InputError
+from lvlgpu.levels.rotation import _check_rotation, rotation_matrix
+
+AXES = ("x", "y", "z")
+AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
+IMAGE_AXES = {"z": ("y", "x"), "x": ("z", "y"), "y": ("z", "x")}
+_JSON_KEYS = ("axis", "image_axes", "level_m", "thickness_m", "qd_m", "origin_m", "width_px",
+              "height_px", "rotation_deg", "points")
+
+
+def check_axis(axis) -> str:
+    if axis not in AXIS_INDEX:
+        raise InputError(f"must be x, y or z, got {axis!r}", key="axis")
+    return axis
+
+
+def _positive(value, key: str) -> float:
+    try:
+        val = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"must be a number, got {value!r}", key=key) from None
+    if not (math.isfinite(val) and val > 0):
+        raise InputError(f"must be a positive number, got {value!r}", key=key)
+    return val
+
+
+@dataclass(frozen=True, eq=False)
+class LevelImage:
+    """One level rasterised: depth, colour and count images plus the raster's placement.
+
+    Attributes:
+        depth: (H, W) float32 mean scanning coordinate (levelled frame, metres), NaN empty.
+        color: (H, W, 4) uint8 RGBA, alpha 0 where empty.
+        count: (H, W) int32 points per cell.
+        axis: scanning axis, "x" | "y" | "z".
+        image_axes: (image x, image y) axis names.
+        level_m, thickness_m, qd_m: the slab centre, its thickness and the cell size, metres.
+        origin_m: (o_x, o_y) minimum of the slab along (image x, image y), levelled frame.
+        rotation_deg: (h, v) of R applied before levelling, degrees; (0, 0) when none.
+        points: number of points in the slab.
+    """
+
+    depth: np.ndarray
+    color: np.ndarray
+    count: np.ndarray
+    axis: str
+    image_axes: tuple[str, str]
+    level_m: float
+    thickness_m: float
+    qd_m: float
+    origin_m: tuple[float, float]
+    rotation_deg: tuple[float, float]
+    points: int
+
+    @property
+    def height_px(self) -> int:
+        return int(self.count.shape[0])
+
+    @property
+    def width_px(self) -> int:
+        return int(self.count.shape[1])
+
+    @property
+    def occupancy(self) -> np.ndarray:
+        """(H, W) bool, True where the cell holds at least one point."""
+        return self.count > 0
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """(3, 3) float64 R(h, v) (q = R p)."""
+        return rotation_matrix(*self.rotation_deg)
+
+    def _levelled_to_space(self, img_x, img_y, c) -> np.ndarray:
+        img_x, img_y, c = np.broadcast_arrays(np.asarray(img_x, np.float64), np.asarray(img_y, np.float64),
+                                              np.asarray(c, np.float64))
+        q = np.empty(img_x.shape + (3,), np.float64)
+        q[..., AXIS_INDEX[self.image_axes[0]]] = img_x
+        q[..., AXIS_INDEX[self.image_axes[1]]] = img_y
+        q[..., AXIS_INDEX[self.axis]] = c
+        if tuple(self.rotation_deg) == (0.0, 0.0):
+            return q
+        return q @ self.rotation  # p = R^T q, row-wise
+
+    def cell_to_space(self, i_col, j_row, *, use_depth: bool = True) -> np.ndarray:
+        """Centres of cells (i_col, j_row) in the input cloud's coordinates (R undone).
+
+        Args:
+            i_col, j_row: (N,) integer column and row indices (broadcastable).
+            use_depth: scanning coordinate from the depth image where the cell is occupied
+                (``level_m`` where empty); False: always ``level_m``.
+
+        Returns:
+            (N, 3) float64 points, metres.
+        """
+        i = np.asarray(i_col)
+        j = np.asarray(j_row)
+        x = self.origin_m[0] + (i + 0.5) * self.qd_m
+        y = self.origin_m[1] + (j + 0.5) * self.qd_m
+        c = np.full(np.broadcast_shapes(i.shape, j.shape), self.level_m, np.float64)
+        if use_depth:
+            inside = (i >= 0) & (i < self.width_px) & (j >= 0) & (j < self.height_px)
+            ii, jj = np.broadcast_arrays(i, j)
+            d = np.full(c.shape, np.nan)
+            d[inside] = self.depth[jj[inside], ii[inside]]
+            c = np.where(np.isfinite(d), d, c)
+        return self._levelled_to_space(x, y, c)
+
+    def cell_corner_to_space(self, x_img, y_img, *, level_m=None) -> np.ndarray:
+        """Continuous image coordinates (cell edges at integers) to space, for polygons.
+
+        Args:
+            x_img, y_img: (N,) image coordinates; x_img = i is the left edge of column i.
+            level_m: scanning coordinate (scalar or (N,)); default the level's centre.
+
+        Returns:
+            (N, 3) float64 points in the input cloud's coordinates, metres.
+        """
+        x = self.origin_m[0] + np.asarray(x_img, np.float64) * self.qd_m
+        y = self.origin_m[1] + np.asarray(y_img, np.float64) * self.qd_m
+        return self._levelled_to_space(x, y, self.level_m if level_m is None else level_m)
+
+    def space_to_cell(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """Cells holding ``points`` (input coordinates): (cols, rows) int64, possibly outside.
+
+        Args:
+            points: (N, 3) metres.
+
+        Returns:
+            cols, rows: (N,) int64 = floor((coord - origin) / qD) along (image x, image y); the
+            caller checks 0 <= cols < width_px and 0 <= rows < height_px.
+        """
+        from lvlgpu.levels.rotation import level_points
+
+        q = level_points(points, self.rotation_deg)
+        a = q[:, AXIS_INDEX[self.image_axes[0]]]
+        b = q[:, AXIS_INDEX[self.image_axes[1]]]
+        return (np.floor((a - self.origin_m[0]) / self.qd_m).astype(np.int64),
+                np.floor((b - self.origin_m[1]) / self.qd_m).astype(np.int64))
+
+    def to_json(self) -> dict:
+        """The level.json object (CONVENTIONS.md, exactly these keys)."""
+        return {
+            "axis": self.axis,
+            "image_axes": list(self.image_axes),
+            "level_m": float(self.level_m),
+            "thickness_m": float(self.thickness_m),
+            "qd_m": float(self.qd_m),
+            "origin_m": [float(self.origin_m[0]), float(self.origin_m[1])],
+            "width_px": self.width_px,
+            "height_px": self.height_px,
+            "rotation_deg": [float(self.rotation_deg[0]), float(self.rotation_deg[1])],
+            "points": int(self.points),
+        }
+
+    def save(self, directory: str | Path) -> Path:
+        """Write DIR/level.tiff, DIR/color.png and DIR/level.json atomically (one folder swap)."""
+        from lvlgpu.io.atomic import atomic_dir
+        from lvlgpu.io.images import write_float_tiff, write_image
+
+        directory = Path(directory)
+        with atomic_dir(directory) as tmp:
+            write_float_tiff(tmp / "level.tiff", self.depth)
+            write_image(tmp / "color.png", self.color)
+            (tmp / "level.json").write_text(json.dumps(self.to_json(), indent=2) + "\n")
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path) -> "LevelImage":
+        """Read a folder written by :meth:`save` (count is 1 where occupied: files keep no counts)."""
+        import cv2
+
+        from lvlgpu.io.images import read_float_tiff
+
+        directory = Path(directory)
+        path = directory / "level.json"
+        try:
+            meta = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise InputError("missing level.json", path=path) from None
+        except (OSError, ValueError) as exc:
+            raise InputError(f"not a readable level.json ({exc})", path=path) from None
+        missing = [k for k in _JSON_KEYS if k not in meta]
+        if missing:
+            raise InputError(f"missing key {missing[0]!r}", path=path)
+        depth = read_float_tiff(directory / "level.tiff").astype(np.float32)
+        bgra = cv2.imread(str(directory / "color.png"), cv2.IMREAD_UNCHANGED)
+        if bgra is None or bgra.ndim != 3 or bgra.shape[2] != 4:
+            raise InputError("not an RGBA PNG", path=directory / "color.png")
+        color = cv2.cvtColor(bgra, cv2.COLOR_BGRA2RGBA)
+        shape = (int(meta["height_px"]), int(meta["width_px"]))
+        if depth.shape != shape or color.shape[:2] != shape:
+            raise InputError(f"images are not {shape[1]}x{shape[0]} px as level.json says", path=path)
+        return cls(depth=depth, color=color, count=np.isfinite(depth).astype(np.int32),
+                   axis=check_axis(meta["axis"]), image_axes=tuple(meta["image_axes"]),
+                   level_m=float(meta["level_m"]), thickness_m=float(meta["thickness_m"]),
+                   qd_m=float(meta["qd_m"]), origin_m=tuple(float(o) for o in meta["origin_m"]),
+                   rotation_deg=tuple(float(a) for a in meta["rotation_deg"]), points=int(meta["points"]))
+
+
+@dataclass(frozen=True)
+class CellMeans:
+    """Result of :func:`scatter_mean` (host numpy arrays).
+
+    Attributes:
+        count: (S,) int64 points per cell.
+        depth: (S,) float64 mean depth, NaN where empty.
+        color: (S, 3) float64 mean colour, NaN where empty; None when no colours were given.
+    """
+
+    count: np.ndarray
+    depth: np.ndarray
+    color: np.ndarray | None
+
+
+def _bincount_packed_colors(flat: np.ndarray, colors: np.ndarray, size: int, max_count: int) -> np.ndarray:
+    """Per-cell sums of uint8 colour channels with as few np.bincount passes as exactness allows.
+
+    A cell's channel sum is at most 255 * max_count < 2^b; float64 holds integers exactly up to
+    2^53, so floor(53 / b) channels are packed into one weight (c0 + c1 2^b + c2 2^2b) and one
+    bincount sums them all; the integer sums are unpacked exactly afterwards.
+    """
+    bits = max(1, (255 * max_count).bit_length())
+    per_pass = max(1, 53 // bits)
+    n_ch = colors.shape[1]
+    out = np.empty((size, n_ch), np.float64)
+    for c0 in range(0, n_ch, per_pass):  # at most 3 passes over the channels, never over points
+        chans = range(c0, min(n_ch, c0 + per_pass))
+        w = np.zeros(len(flat), np.float64)
+        for k, c in enumerate(chans):
+            w += colors[:, c] * float(1 << (bits * k)) if k else colors[:, c]
+        total = np.bincount(flat, weights=w, minlength=size).astype(np.int64)
+        mask = (1 << bits) - 1
+        for k, c in enumerate(chans):
+            out[:, c] = (total >> (bits * k)) & mask
+    return out
+
+
+def scatter_mean(index, depth, colors=None, *, size: int, backend: str = "numpy",
+                 device: str = "cpu") -> CellMeans:
+    """Fused scatter-mean of depth and colour over cells: one vectorised kernel per backend.
+
+    numpy: one np.bincount for the counts, one for the depth sums, and one for all colour
+    channels packed exactly into one float64 weight (see ``_bincount_packed_colors``; two or
+    three passes only if a cell holds more than 514 points). torch: a single ``index_add_`` of
+    (N, 1 + 1 + 3) float64 columns. jax: a single ``segment_sum`` of the same columns in x64.
+
+    Args:
+        index: (N,) int cell index of each point, 0 <= index < size (numpy or backend array).
+        depth: (N,) scanning coordinate of each point, metres.
+        colors: (N, 3) uint8 RGB, or None.
+        size: number of cells S.
+        backend, device: where to compute.
+
+    Returns:
+        CellMeans with host numpy arrays.
+    """
+    bk = get_backend(backend, device)
+    size = int(size)
+    if bk.name == "numpy":
+        flat = np.asarray(index)
+        if flat.dtype != np.intp:
+            flat = flat.astype(np.intp)
+        count = np.bincount(flat, minlength=size)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            dmean = np.bincount(flat, weights=np.asarray(depth, np.float64), minlength=size) / count
+            cmean = None
+            if colors is not None:
+                cols = np.asarray(colors)
+                max_count = int(count.max()) if size else 0
+                if cols.dtype == np.uint8:
+                    sums = _bincount_packed_colors(flat, cols, size, max_count)
+                else:
+                    sums = np.stack([np.bincount(flat, weights=cols[:, c].astype(np.float64), minlength=size)
+                                     for c in range(cols.shape[1])], axis=1)
+                cmean = sums / count[:, None]
+        return CellMeans(count.astype(np.int64), dmean, cmean)
+    if bk.name == "jax":
+        import jax
+
+        with jax.enable_x64(True):
+            return _scatter_mean_xp(bk, index, depth, colors, size)
+    return _scatter_mean_xp(bk, index, depth, colors, size)
+
+
+def _scatter_mean_xp(bk, index, depth, colors, size):
+    xp = bk.xp
+    idx = bk.asarray(index)
+    d = bk.asarray(depth, np.float64)
+    n = int(d.shape[0])
+    cols = [xp.ones((n,), dtype=xp.float64, device=_dev(bk, d)), d]
+    if colors is not None:
+        c = xp.astype(bk.asarray(colors), xp.float64)
+        cols += [c[:, k] for k in range(c.shape[1])]
+    values = xp.stack(cols, axis=1)
+    if bk.name == "jax":
+        import jax
+
+        sums = jax.ops.segment_sum(values, xp.astype(idx, xp.int64), num_segments=size)
+    else:
+        sums = bk.scatter_add(idx, values, size)
+    sums = bk.to_numpy(bk.block(sums)).astype(np.float64)
+    count = sums[:, 0].astype(np.int64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = sums[:, 1:] / count[:, None]
+    return CellMeans(count, means[:, 0], None if colors is None else means[:, 1:])
+
+
+def _dev(bk, arr):
+    if bk.name == "torch":
+        return arr.device
+    return None
+
+
+def level_image(points, colors=None, *, axis: str, level_m: float, thickness_m: float, qd_m: float,
+                rotation_deg=(0.0, 0.0), backend: str = "numpy", device: str = "cpu") -> LevelImage:
+    """Rasterise one level of a cloud (eq. 1-6).
+
+    Args:
+        points: (N, 3) points, metres, input cloud coordinates (non-finite rows never fall in a
+            slab).
+        colors: (N, 3) uint8 RGB, or None (the colour image is then grey 128 where occupied).
+        axis: scanning axis "x", "y" or "z" (of the levelled frame).
+        level_m: slab centre, metres; the slab is level_m - t/2 <= c < level_m + t/2.
+        thickness_m: slab thickness t, metres.
+        qd_m: cell size qD, metres.
+        rotation_deg: (h, v), degrees: the slab is cut from q = R(h, v) p.
+        backend, device: where the slab selection, binning and scatter-mean run.
+
+    Returns:
+        LevelImage (host numpy images). A slab without points gives a 0x0 image.
+
+    Raises:
+        InputError: bad shapes or option values (the message names the argument).
+    """
+    axis = check_axis(axis)
+    level_m = float(level_m)
+    if not math.isfinite(level_m):
+        raise InputError(f"must be finite, got {level_m!r}", key="level_m")
+    thickness_m = _positive(thickness_m, "thickness_m")
+    qd_m = _positive(qd_m, "qd_m")
+    h, v = _check_rotation(rotation_deg)
+    pts = points if not isinstance(points, (list, tuple)) else np.asarray(points)
+    if len(pts.shape) != 2 or pts.shape[1] != 3:
+        raise InputError(f"must have shape (N, 3), got {tuple(pts.shape)}", key="points")
+    if colors is not None:
+        if tuple(colors.shape) != (pts.shape[0], 3):
+            raise InputError(f"must have shape ({pts.shape[0]}, 3), got {tuple(colors.shape)}", key="colors")
+    bk = get_backend(backend, device)
+    if bk.name == "jax":
+        import jax
+
+        with jax.enable_x64(True):
+            return _level_image(bk, pts, colors, axis, level_m, thickness_m, qd_m, (h, v))
+    return _level_image(bk, pts, colors, axis, level_m, thickness_m, qd_m, (h, v))
+
+
+def _level_image(bk, pts, colors, axis, level_m, thickness_m, qd_m, rot):
+    xp = bk.xp
+    ia, ib = (AXIS_INDEX[a] for a in IMAGE_AXES[axis])
+    ic = AXIS_INDEX[axis]
+    p = bk.asarray(pts)
+    if rot != (0.0, 0.0):
+        r = bk.asarray(rotation_matrix(*rot), np.float64)
+        q = xp.astype(p, xp.float64) @ xp.permute_dims(r, (1, 0))
+        c, a, b = q[:, ic], q[:, ia], q[:, ib]
+    else:
+        c, a, b = (xp.astype(p[:, k], xp.float64) for k in (ic, ia, ib))
+    lo, hi = level_m - thickness_m / 2.0, level_m + thickness_m / 2.0
+    sel = (c >= lo) & (c < hi)
+    if bk.name == "numpy":
+        sel &= np.isfinite(a) & np.isfinite(b)
+        keep = np.flatnonzero(sel)
+    else:
+        sel = sel & xp.isfinite(a) & xp.isfinite(b)
+        keep = xp.nonzero(sel)[0]
+    n = int(keep.shape[0])
+    image_axes = IMAGE_AXES[axis]
+    if n == 0:
+        return LevelImage(np.zeros((0, 0), np.float32), np.zeros((0, 0, 4), np.uint8), np.zeros((0, 0), np.int32),
+                          axis, image_axes, level_m, thickness_m, qd_m, (0.0, 0.0), rot, 0)
+    a, b, c = xp.take(a, keep), xp.take(b, keep), xp.take(c, keep)
+    ox, oy = float(xp.min(a)), float(xp.min(b))
+    width = int(math.floor((float(xp.max(a)) - ox) / qd_m)) + 1
+    height = int(math.floor((float(xp.max(b)) - oy) / qd_m)) + 1
+    col = xp.astype(xp.floor((a - ox) / qd_m), xp.int64)
+    row = xp.astype(xp.floor((b - oy) / qd_m), xp.int64)
+    flat = row * width + col
+    cols = None
+    if colors is not None:
+        cols = xp.take(bk.asarray(colors), keep, axis=0)
+    means = scatter_mean(flat, c, cols, size=width * height, backend=bk.name, device=bk.device)
+    count = means.count.reshape(height, width)
+    depth = means.depth.reshape(height, width).astype(np.float32)
+    color = np.zeros((height, width, 4), np.uint8)
+    occ = count > 0
+    if means.color is not None:
+        rgb = np.rint(np.nan_to_num(means.color)).clip(0, 255).astype(np.uint8).reshape(height, width, 3)
+        color[..., :3] = np.where(occ[..., None], rgb, 0)
+    else:
+        color[..., :3] = np.where(occ[..., None], 128, 0).astype(np.uint8)
+    color[..., 3] = np.where(occ, 255, 0).astype(np.uint8)
+    return LevelImage(depth, color, count.astype(np.int32), axis, image_axes, level_m, thickness_m, qd_m,
+                      (ox, oy), rot, n)

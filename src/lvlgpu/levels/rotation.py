@@ -1,0 +1,285 @@
+"""Levelling rotation R(h, v) and the search for it.
+
+Convention (CONVENTIONS.md; the plane stage relies on it):
+
+    q = R(h, v) p,   R(h, v) = R_x(v) @ R_z(h)
+
+with R_z, R_x the usual right-handed rotation matrices,
+
+    R_z(h) = [[cos h, -sin h, 0], [sin h, cos h, 0], [0, 0, 1]]
+    R_x(v) = [[1, 0, 0], [0, cos v, -sin v], [0, sin v, cos v]]
+
+p is a point of the input cloud, q the same point in the levelled frame, where the dominant
+planes are perpendicular to the axes. Angles are degrees in files and in this module's
+arguments named ``*_deg``; the kernels convert to radians once. A room sampled as
+p' = R_z(yaw) R_x(tilt) p is levelled by [h, v] = [-yaw, -tilt]; because a box room looks the same
+after a quarter turn, h is reported in (-45, 45].
+
+The search scores histogram sharpness (the sum of squared bin counts, normalised) along x, y
+and z of the levelled points, for a batch of candidate rotations at a time: rotations x points
+in one vectorised pass on the chosen backend, on a random subsample of the points. It runs
+coarse to fine: a full grid over h in (-45, 45] and v in [-max_tilt, max_tilt], then finer grids
+around the best, with finer bins, down to ``tolerance_deg``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lvlgpu.backend import get_backend
+from lvlgpu.errors import InputError
+
+
+def rotation_matrix(h_deg: float, v_deg: float) -> np.ndarray:
+    """R(h, v) = R_x(v) @ R_z(h).
+
+    Args:
+        h_deg: horizontal rotation about z, degrees.
+        v_deg: vertical rotation about x (applied after h), degrees.
+
+    Returns:
+        (3, 3) float64 rotation matrix; levelled points are q = R p.
+    """
+    h, v = math.radians(float(h_deg)), math.radians(float(v_deg))
+    ch, sh, cv, sv = math.cos(h), math.sin(h), math.cos(v), math.sin(v)
+    rz = np.array([[ch, -sh, 0.0], [sh, ch, 0.0], [0.0, 0.0, 1.0]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cv, -sv], [0.0, sv, cv]])
+    return rx @ rz
+
+
+def _check_points(points, name: str = "points") -> np.ndarray:
+    arr = np.asarray(points)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise InputError(f"must have shape (N, 3), got {arr.shape}", key=name)
+    return arr
+
+
+def level_points(points, rotation_deg=(0.0, 0.0)) -> np.ndarray:
+    """Levelled points q = R(h, v) p.
+
+    Args:
+        points: (N, 3) points in metres, input cloud coordinates.
+        rotation_deg: (h, v) in degrees.
+
+    Returns:
+        (N, 3) float64 levelled points (the input itself, as float64, when (h, v) = (0, 0)).
+    """
+    pts = _check_points(points)
+    h, v = _check_rotation(rotation_deg)
+    if h == 0.0 and v == 0.0:
+        return pts.astype(np.float64, copy=False)
+    return pts.astype(np.float64, copy=False) @ rotation_matrix(h, v).T
+
+
+def _check_rotation(rotation_deg) -> tuple[float, float]:
+    try:
+        h, v = (float(a) for a in rotation_deg)
+    except (TypeError, ValueError):
+        raise InputError(f"must be two angles (h, v) in degrees, got {rotation_deg!r}",
+                         key="rotation_deg") from None
+    if not (math.isfinite(h) and math.isfinite(v)):
+        raise InputError(f"angles must be finite, got {rotation_deg!r}", key="rotation_deg")
+    return h, v
+
+
+def wrap_h(h_deg: float) -> float:
+    """The horizontal angle folded into (-45, 45] (a box room's quarter-turn symmetry)."""
+    h = math.fmod(float(h_deg) + 45.0, 90.0)
+    if h <= 0.0:
+        h += 90.0
+    return h - 45.0
+
+
+@dataclass(frozen=True)
+class RotationFamily:
+    """One family of wall directions: the rotation that levels it and how sharp it is."""
+
+    h_deg: float
+    v_deg: float
+    sharpness: float
+
+
+@dataclass(frozen=True)
+class RotationResult:
+    """The levelling rotation found by :func:`find_rotation`.
+
+    Attributes:
+        h_deg, v_deg: the dominant family's rotation (degrees), h in (-45, 45].
+        sharpness: its score (sum over x, y, z of sum(counts^2) / M^2 of the subsample).
+        families: every family of wall directions found, the dominant first; several where the
+            walls of the cloud run in more than one set of directions (h differs, v shared).
+        step_deg: the grid step of the last refinement (the search's resolution).
+    """
+
+    h_deg: float
+    v_deg: float
+    sharpness: float
+    families: list[RotationFamily] = field(default_factory=list)
+    step_deg: float = 0.0
+
+    @property
+    def rotation_deg(self) -> tuple[float, float]:
+        return (self.h_deg, self.v_deg)
+
+
+def _scores(bk, pts, hs_deg, vs_deg, *, bin_m: float, radius: float, axes=(0, 1, 2),
+            chunk_elems: int = 6_000_000) -> np.ndarray:
+    """Sharpness of the levelled histograms for each candidate rotation.
+
+    Args:
+        bk: backend.
+        pts: (M, 3) centred points on the backend, float32.
+        hs_deg, vs_deg: (B,) candidate angles, degrees.
+        bin_m: histogram bin, metres.
+        radius: bound on |p| of the centred points (all rotations fit in [-radius, radius]).
+        axes: which levelled axes to score.
+
+    Returns:
+        (B,) float64 scores: sum over ``axes`` of sum(counts^2) / M^2.
+    """
+    xp = bk.xp
+    m = int(pts.shape[0])
+    n_bins = int(math.ceil(2.0 * radius / bin_m)) + 4
+    h = np.radians(np.asarray(hs_deg, np.float64))
+    v = np.radians(np.asarray(vs_deg, np.float64))
+    ch, sh, cv, sv = np.cos(h), np.sin(h), np.cos(v), np.sin(v)
+    # rows of R = R_x(v) R_z(h): x' = (ch, -sh, 0); y' = cv (sh, ch, 0) - sv (0, 0, 1) ...
+    rows = np.stack([
+        np.stack([ch, -sh, np.zeros_like(h)], -1),
+        np.stack([cv * sh, cv * ch, -sv], -1),
+        np.stack([sv * sh, sv * ch, cv], -1),
+    ], 1)[:, list(axes), :]  # (B, A, 3)
+    n_axes = len(axes)
+    per_chunk = max(1, chunk_elems // max(1, m * n_axes))
+    out = []
+    for start in range(0, len(h), per_chunk):  # chunks of rotations bound memory, not a point loop
+        r = bk.asarray(rows[start:start + per_chunk].astype(np.float32))
+        b = int(r.shape[0])
+        q = xp.reshape(r, (b * n_axes, 3)) @ xp.permute_dims(pts, (1, 0))  # (B*A, M)
+        # q + radius + bin_m > 0 (|q| <= radius), so truncation is floor; no clip is needed
+        itype = xp.int32 if bk.name == "jax" else xp.int64  # jax without x64 has no int64
+        idx = xp.astype((q + (radius + bin_m)) * (1.0 / bin_m), itype)
+        offs = xp.reshape(xp.arange(b * n_axes, dtype=itype) * n_bins, (b * n_axes, 1))
+        counts = bk.bincount(xp.reshape(idx + offs, (-1,)), b * n_axes * n_bins)
+        counts = xp.astype(xp.reshape(counts, (b, n_axes * n_bins)), xp.float32) / m
+        out.append(bk.to_numpy(xp.sum(counts * counts, axis=1)).astype(np.float64))
+    return np.concatenate(out)
+
+
+def _prepare(points, max_points: int, seed: int, bk):
+    pts = _check_points(points)
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():
+        pts = pts[finite]
+    if len(pts) < 10:
+        raise InputError(f"need at least 10 finite points, got {len(pts)}", key="points")
+    if len(pts) > max_points:
+        rng = np.random.default_rng(seed)
+        pts = pts[rng.choice(len(pts), size=max_points, replace=False)]
+    pts = pts.astype(np.float64)
+    centred = pts - pts.mean(axis=0)
+    radius = float(np.sqrt((centred ** 2).sum(axis=1).max())) + 1e-6
+    return bk.asarray(centred.astype(np.float32)), radius
+
+
+def _grid(centre: float, half: float, step: float) -> np.ndarray:
+    n = int(round(half / step))
+    return centre + step * np.arange(-n, n + 1)
+
+
+def _local_maxima_circular(s: np.ndarray) -> np.ndarray:
+    left, right = np.roll(s, 1), np.roll(s, -1)
+    return np.flatnonzero((s >= left) & (s > right))
+
+
+def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_tilt_deg: float = 10.0,
+                  coarse_step_deg: float = 1.0, tolerance_deg: float = 0.05, bin_m: float = 0.05,
+                  min_bin_m: float = 0.005, max_points: int = 50_000, coarse_points: int = 20_000,
+                  family_ratio: float = 0.25, family_separation_deg: float = 5.0,
+                  seed: int = 0) -> RotationResult:
+    """Find R(h, v) that makes the dominant planes perpendicular to the axes.
+
+    Args:
+        points: (N, 3) cloud, metres (non-finite rows are ignored).
+        backend, device: array backend for the batched scoring.
+        max_tilt_deg: v is searched in [-max_tilt_deg, max_tilt_deg].
+        coarse_step_deg: step of the first, full grid.
+        tolerance_deg: the refinement stops when the grid step is at most this (<= 0.1).
+        bin_m: histogram bin of the coarse grid; each refinement halves it down to ``min_bin_m``.
+        max_points: subsample size for the refinements; ``coarse_points`` for the coarse grid.
+        family_ratio: a secondary family of wall directions is kept when its sharpness above the
+            median of the h profile is at least this fraction of the dominant family's.
+        family_separation_deg: families closer than this in h are one family.
+        seed: seed of the subsample (the result is deterministic).
+
+    Returns:
+        RotationResult with the dominant (h, v), h in (-45, 45], and every family found.
+
+    Raises:
+        InputError: bad shape, too few points or bad options.
+    """
+    for name, val in (("max_tilt_deg", max_tilt_deg), ("coarse_step_deg", coarse_step_deg),
+                      ("tolerance_deg", tolerance_deg), ("bin_m", bin_m), ("min_bin_m", min_bin_m)):
+        if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
+            raise InputError(f"must be a positive number, got {val!r}", key=name)
+    if max_tilt_deg >= 45:
+        raise InputError("must be below 45 degrees", key="max_tilt_deg")
+    bk = get_backend(backend, device)
+    pts, radius = _prepare(points, max_points, seed, bk)
+    coarse = pts[:coarse_points] if int(pts.shape[0]) > coarse_points else pts
+
+    # coarse: the full grid of h in (-45, 45], v in [-max_tilt, max_tilt]
+    hs = np.arange(-45.0 + coarse_step_deg, 45.0 + 1e-9, coarse_step_deg)
+    vs = _grid(0.0, max_tilt_deg, coarse_step_deg)
+    hh, vv = np.meshgrid(hs, vs, indexing="ij")
+    s = _scores(bk, coarse, hh.ravel(), vv.ravel(), bin_m=bin_m, radius=radius).reshape(hh.shape)
+    bi, bj = np.unravel_index(int(np.argmax(s)), s.shape)
+    h0, v0 = float(hs[bi]), float(vs[bj])
+
+    # families: local maxima of the wall-only (x, y) h profile at the best v
+    prof_step = min(coarse_step_deg, 0.5)
+    hp = np.arange(-45.0 + prof_step, 45.0 + 1e-9, prof_step)
+    prof = _scores(bk, pts, hp, np.full_like(hp, v0), bin_m=min(bin_m, 0.02), radius=radius, axes=(0, 1))
+    peaks = _local_maxima_circular(prof)
+    base = float(np.median(prof))
+    top = float(prof.max()) - base
+    cands = sorted((p for p in peaks if prof[p] - base >= family_ratio * top), key=lambda p: -prof[p])
+    fam_h: list[float] = []
+    for p in cands:
+        hc = float(hp[p])
+        if all(abs(wrap_h(hc - f)) >= family_separation_deg for f in fam_h):
+            fam_h.append(hc)
+    # the dominant family is the one the full (x, y, z) coarse grid chose
+    fam_h = [h0] + [f for f in fam_h if abs(wrap_h(f - h0)) >= family_separation_deg]
+
+    families = []
+    final_step = coarse_step_deg
+    for k, hf in enumerate(fam_h):
+        h, v, score, final_step = _refine(bk, pts, hf, v0, coarse_step_deg, tolerance_deg, bin_m,
+                                          min_bin_m, radius, max_tilt_deg, refine_v=(k == 0))
+        if k == 0:
+            v0 = v
+        families.append(RotationFamily(wrap_h(h), v, score))
+    dom = families[0]
+    return RotationResult(dom.h_deg, dom.v_deg, dom.sharpness, families, final_step)
+
+
+def _refine(bk, pts, h, v, step, tol, bin_m, min_bin_m, radius, max_tilt, *, refine_v: bool):
+    """Coarse-to-fine grids around (h, v): each covers +-1 old step with a third of it; bins halve."""
+    score = -1.0
+    while True:
+        step = step / 3.0
+        bin_m = max(min_bin_m, bin_m / 2.0)
+        hs = _grid(h, 3 * step, step)
+        vs = _grid(v, 3 * step, step) if refine_v else np.array([v])
+        vs = vs[np.abs(vs) <= max_tilt + 1e-9]
+        hh, vv = np.meshgrid(hs, vs, indexing="ij")
+        axes = (0, 1, 2) if refine_v else (0, 1)
+        s = _scores(bk, pts, hh.ravel(), vv.ravel(), bin_m=bin_m, radius=radius, axes=axes)
+        k = int(np.argmax(s))
+        h, v, score = float(hh.ravel()[k]), float(vv.ravel()[k]), float(s[k])
+        if step <= tol:
+            return h, v, score, step

@@ -1,0 +1,180 @@
+"""3D level scanning: the number of points per level along an axis, and its peaks.
+
+For a scanning axis and a level size dL (``step_m``) the levelled points q = R(h, v) p are
+counted per level [e_k, e_k + dL), with edges at integer multiples of dL. A plane perpendicular
+to the axis is a peak of that histogram: it holds many more points than the levels beside it
+(which see only the planes crossing it). Each peak is reported as a :class:`Level`: the mean
+coordinate of its points, the thickness of the bins it spans and their point count.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lvlgpu.backend import get_backend
+from lvlgpu.errors import InputError
+from lvlgpu.levels.image import AXIS_INDEX, _positive, check_axis
+from lvlgpu.levels.rotation import _check_rotation, rotation_matrix
+
+
+@dataclass(frozen=True)
+class Level:
+    """A peak of the level histogram: a plane candidate perpendicular to ``axis``.
+
+    Attributes:
+        axis: scanning axis of the levelled frame.
+        level_m: mean coordinate of the peak's points along ``axis``, metres.
+        thickness_m: extent of the peak's bins (a multiple of the step), metres.
+        points: points in those bins.
+        rotation_deg: (h, v) of R(h, v) applied before levelling, degrees.
+    """
+
+    axis: str
+    level_m: float
+    thickness_m: float
+    points: int
+    rotation_deg: tuple[float, float] = (0.0, 0.0)
+
+
+def _axis_coords(bk, points, axis: str, rotation_deg):
+    xp = bk.xp
+    h, v = _check_rotation(rotation_deg)
+    pts = bk.asarray(points)
+    if len(pts.shape) != 2 or pts.shape[1] != 3:
+        raise InputError(f"must have shape (N, 3), got {tuple(pts.shape)}", key="points")
+    k = AXIS_INDEX[axis]
+    if (h, v) == (0.0, 0.0):
+        c = xp.astype(pts[:, k], xp.float64)
+    else:
+        row = bk.asarray(rotation_matrix(h, v)[k], np.float64)
+        c = xp.astype(pts, xp.float64) @ row
+    return xp.take(c, xp.nonzero(xp.isfinite(c))[0])
+
+
+def _histogram(bk, c, step_m: float, with_sums: bool):
+    xp = bk.xp
+    if int(c.shape[0]) == 0:
+        raise InputError("no finite points", key="points")
+    first = math.floor(float(xp.min(c)) / step_m)
+    n_bins = int(math.floor(float(xp.max(c)) / step_m)) - first + 1
+    idx = xp.clip(xp.astype(xp.floor(c / step_m), xp.int64) - first, 0, n_bins - 1)
+    counts = bk.to_numpy(bk.bincount(idx, n_bins)).astype(np.int64)
+    sums = bk.to_numpy(bk.scatter_add(idx, c, n_bins)).astype(np.float64) if with_sums else None
+    edges = (first + np.arange(n_bins + 1)) * step_m
+    return counts, edges, sums
+
+
+def _run(bk, fn, *args):
+    if bk.name == "jax":
+        import jax
+
+        with jax.enable_x64(True):
+            return fn(*args)
+    return fn(*args)
+
+
+def level_histogram(points, *, axis: str, step_m: float, rotation_deg=(0.0, 0.0), backend: str = "numpy",
+                    device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
+    """Points per level along an axis (scatter-count).
+
+    Args:
+        points: (N, 3) metres; non-finite rows are skipped.
+        axis: "x", "y" or "z" of the levelled frame.
+        step_m: level size dL, metres; edges are integer multiples of it.
+        rotation_deg: (h, v) applied before levelling, degrees.
+        backend, device: where to count.
+
+    Returns:
+        counts (L,) int64 and edges (L + 1,) float64 metres; level k is [edges[k], edges[k+1]).
+    """
+    axis = check_axis(axis)
+    step_m = _positive(step_m, "step_m")
+    bk = get_backend(backend, device)
+
+    def go():
+        c = _axis_coords(bk, points, axis, rotation_deg)
+        counts, edges, _ = _histogram(bk, c, step_m, False)
+        return counts, edges
+
+    return _run(bk, go)
+
+
+def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | None = None,
+                min_fraction: float = 0.002, prominence: float = 3.0, background_m: float = 0.5,
+                min_separation_m: float = 0.1, rotation_deg=(0.0, 0.0), backend: str = "numpy",
+                device: str = "cpu") -> list[Level]:
+    """Peaks of the level histogram: plane candidates perpendicular to ``axis``.
+
+    A bin is a peak when it is the largest within ``min_separation_m``, holds at least
+    ``min_points`` (default: ``min_fraction`` of the finite points, at least 20) and at least
+    ``prominence`` times the background (the median count within ``background_m`` each side).
+    The peak grows over neighbouring bins while they stay above half its height over the
+    background; its level is the mean coordinate of the points in those bins.
+
+    Args:
+        points: (N, 3) metres.
+        axis: "x", "y" or "z" of the levelled frame.
+        step_m: level size dL, metres.
+        min_points, min_fraction, prominence, background_m, min_separation_m: peak criteria.
+        rotation_deg: (h, v) applied before levelling, degrees (recorded in each Level).
+        backend, device: where to count.
+
+    Returns:
+        Levels sorted by level_m.
+    """
+    axis = check_axis(axis)
+    step_m = _positive(step_m, "step_m")
+    prominence = _positive(prominence, "prominence")
+    background_m = _positive(background_m, "background_m")
+    min_separation_m = _positive(min_separation_m, "min_separation_m")
+    h, v = _check_rotation(rotation_deg)
+    bk = get_backend(backend, device)
+
+    def go():
+        c = _axis_coords(bk, points, axis, (h, v))
+        return int(c.shape[0]), _histogram(bk, c, step_m, True)
+
+    n, (counts, edges, sums) = _run(bk, go)
+    if min_points is None:
+        min_points = max(20, int(math.ceil(min_fraction * n)))
+    return _peaks(counts, edges, sums, axis=axis, step_m=step_m, min_points=int(min_points),
+                  prominence=prominence, bg_bins=max(2, int(round(background_m / step_m))),
+                  sep_bins=max(1, int(round(min_separation_m / step_m))), rotation=(h, v))
+
+
+def _sliding(counts: np.ndarray, half: int, fn) -> np.ndarray:
+    pad = np.pad(counts.astype(np.float64), half, mode="constant", constant_values=np.nan)
+    win = np.lib.stride_tricks.sliding_window_view(pad, 2 * half + 1)
+    return fn(win, axis=1)
+
+
+def _peaks(counts, edges, sums, *, axis, step_m, min_points, prominence, bg_bins, sep_bins, rotation):
+    local_max = _sliding(counts, sep_bins, np.nanmax)
+    background = np.maximum(_sliding(counts, bg_bins, np.nanmedian), 1.0)
+    cand = np.flatnonzero((counts >= local_max) & (counts >= min_points) & (counts >= prominence * background))
+    levels = []
+    taken = np.zeros(len(counts), bool)
+    for k in cand[np.argsort(-counts[cand], kind="stable")]:  # a handful of peaks, not points
+        if taken[max(0, k - sep_bins):k + sep_bins + 1].any():
+            continue
+        half = background[k] + 0.5 * (counts[k] - background[k])
+        lo = k
+        while lo > 0 and counts[lo - 1] >= half and not taken[lo - 1]:
+            lo -= 1
+        hi = k
+        while hi < len(counts) - 1 and counts[hi + 1] >= half and not taken[hi + 1]:
+            hi += 1
+        taken[lo:hi + 1] = True
+        pts = int(counts[lo:hi + 1].sum())
+        levels.append(Level(axis, float(sums[lo:hi + 1].sum() / pts), float((hi - lo + 1) * step_m), pts,
+                            rotation))
+    return sorted(levels, key=lambda lv: lv.level_m)
+
+
+def scan_levels(points, *, step_m: float = 0.02, rotation_deg=(0.0, 0.0), **options) -> dict[str, list[Level]]:
+    """:func:`find_levels` along x, y and z (the 3D level scanning); options as there."""
+    return {axis: find_levels(points, axis=axis, step_m=step_m, rotation_deg=rotation_deg, **options)
+            for axis in ("x", "y", "z")}
