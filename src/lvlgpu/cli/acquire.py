@@ -1,0 +1,74 @@
+"""Drive a rotary head over GRBL 1.1 and capture a scan set.
+
+For k in 0..K-1: move the head (GRBL X axis, degrees) to phi_k, wait until Idle and the settle
+time, laser on, capture, write frame k atomically and log it (acquisition.jsonl). The laser is
+switched off at the end and on any error or Ctrl-C. --resume finishes an interrupted scan set.
+Ports: /dev/ttyUSB0, COM3, any pyserial URL, or sim:// (the simulated head). Cameras: an OpenCV
+index, /dev/videoN, replay:DIR or sim: (the simulator's view at the commanded angle).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--port", required=True, help="serial port or URL: /dev/ttyUSB0, COM3, sim://")
+    parser.add_argument("--camera", required=True, help="N, /dev/videoN, replay:DIR, sim: or sim:seed=S")
+    parser.add_argument("-o", "--output", required=True, metavar="SCANSET", help="scan set folder to write")
+    parser.add_argument("--config", metavar="FILE", help="scan.toml with the camera, laser and scan "
+                        "settings (a new scan needs it; --resume reads the scan set's own)")
+    parser.add_argument("--steps", type=int, metavar="K", help="frames per turn (overrides scan.steps)")
+    parser.add_argument("--resume", action="store_true", help="capture only the frames still missing")
+    parser.add_argument("--settle", type=float, default=0.2, metavar="S",
+                        help="seconds to wait after each move (default 0.2)")
+    parser.add_argument("--feed", type=float, default=1800.0, metavar="F",
+                        help="head speed, degrees per minute (default 1800)")
+    parser.add_argument("--baud", type=int, default=115200, metavar="B", help="baud rate (default 115200)")
+    parser.add_argument("--timeout", type=float, default=5.0, metavar="S",
+                        help="seconds to wait for any answer of the controller (default 5)")
+    parser.add_argument("--move-cmd", default="G90 G1 X{angle:.4f} F{feed:g}", metavar="FMT",
+                        help="move command, formatted with {angle} (deg) and {feed} (deg/min)")
+    parser.add_argument("--laser-on-cmd", default="M3 S1000", metavar="CMD", help="default 'M3 S1000'")
+    parser.add_argument("--laser-off-cmd", default="M5", metavar="CMD", help="default 'M5'")
+    parser.add_argument("--exposure", type=float, help="OpenCV camera exposure (driver units)")
+    parser.add_argument("--discard", type=int, default=4, metavar="N",
+                        help="buffered camera frames dropped after each move (default 4)")
+
+
+def run(args) -> int:
+    import logging
+
+    from lvlgpu.cli.common import progress
+    from lvlgpu.config import load_scanset_config
+    from lvlgpu.errors import InputError
+    from lvlgpu.hardware.acquire import acquire, missing_frames, resolve_config, start_scanset
+    from lvlgpu.hardware.camera import open_camera
+    from lvlgpu.hardware.grbl import GrblCommands, GrblHead
+    from lvlgpu.io.scanset import ScanSet
+
+    log = logging.getLogger("lvlgpu.acquire")
+    if args.steps is not None and args.steps < 2:
+        raise InputError(f"must be >= 2, got {args.steps}", key="--steps")
+    if args.feed <= 0:
+        raise InputError(f"must be > 0 degrees per minute, got {args.feed:g}", key="--feed")
+    if args.settle < 0:
+        raise InputError(f"must be >= 0 seconds, got {args.settle:g}", key="--settle")
+    if args.timeout <= 0:
+        raise InputError(f"must be > 0 seconds, got {args.timeout:g}", key="--timeout")
+    commands = GrblCommands(move=args.move_cmd, laser_on=args.laser_on_cmd, laser_off=args.laser_off_cmd)
+    config = None if args.config is None else load_scanset_config(args.config)
+    # Everything is checked before the hardware is touched, and nothing is written until the
+    # camera and the controller are both answering.
+    config = resolve_config(args.output, config, resume=args.resume, steps=args.steps)
+    with open_camera(args.camera, config=config, exposure=args.exposure, discard=args.discard) as camera:
+        with GrblHead(args.port, baudrate=args.baud, timeout=args.timeout, commands=commands) as head:
+            log.info("connected to Grbl %s at %s", head.version, args.port)
+            start_scanset(args.output, config)
+            todo = missing_frames(args.output, config)
+            bar = lambda it: progress(it, total=len(todo), desc="acquire", unit="frame")  # noqa: E731
+            result = acquire(head, camera, args.output, config, feed=args.feed, settle_s=args.settle,
+                             indices=todo, progress=bar)
+    ScanSet(args.output)  # every frame is there and readable as a scan set
+    log.info("%s: %d frames captured, %d already present", args.output, len(result.captured), result.skipped)
+    return 0

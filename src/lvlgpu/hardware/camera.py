@@ -1,0 +1,194 @@
+"""Cameras for acquisition: OpenCV devices, replayed image folders and the simulator.
+
+Every camera returns frames as (H, W, 3) uint8 RGB of the size ``scan.toml`` gives, and is
+told which frame k and head angle it is capturing (a replayed folder returns its k-th image,
+the simulator renders the view at that angle; a real camera ignores both but drops the frames
+buffered while the head was moving, so a frame never shows the previous angle).
+
+Specs for :func:`open_camera`: ``0`` (an OpenCV index), ``/dev/video0``, ``replay:DIR``, ``sim:``
+(or ``sim:seed=N``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+from lvlgpu.config import ScanSetConfig
+from lvlgpu.errors import HardwareError, InputError
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+class Camera:
+    """Base class: ``capture(k, angle_deg)`` returns (H, W, 3) uint8 RGB; ``close()``."""
+
+    def __init__(self, *, width_px: int, height_px: int):
+        self.width_px = int(width_px)
+        self.height_px = int(height_px)
+
+    def capture(self, k: int, angle_deg: float) -> np.ndarray:
+        raise HardwareError(f"{type(self).__name__} cannot capture")
+
+    def close(self) -> None:
+        """Release the device (nothing to do for most cameras)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def _checked(self, rgb: np.ndarray, what: str) -> np.ndarray:
+        expect = (self.height_px, self.width_px, 3)
+        if rgb.shape != expect or rgb.dtype != np.uint8:
+            raise HardwareError(f"{what} is {rgb.shape} {rgb.dtype}, scan.toml asks for "
+                                f"{self.width_px}x{self.height_px} RGB uint8")
+        return rgb
+
+
+class OpenCVCamera(Camera):
+    """A camera through ``cv2.VideoCapture``.
+
+    Args:
+        device: integer index or device path (``/dev/video0``).
+        width_px, height_px: resolution to request; a camera that delivers another size is an
+            error (the calibration in scan.toml would not fit).
+        exposure: value for ``CAP_PROP_EXPOSURE`` (driver units), or None to leave auto.
+        discard: frames grabbed and dropped before each capture (the driver's buffer holds
+            frames taken while the head was turning).
+    """
+
+    def __init__(self, device: int | str, *, width_px: int, height_px: int,
+                 exposure: float | None = None, discard: int = 4):
+        super().__init__(width_px=width_px, height_px=height_px)
+        import cv2
+
+        if discard < 0:
+            raise InputError(f"must be >= 0, got {discard}", key="--discard")
+        self.device = device
+        self.discard = int(discard)
+        self._cap = cv2.VideoCapture(device)
+        if not self._cap.isOpened():
+            raise HardwareError(f"cannot open camera {device!r} (is it connected and free?)")
+        self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width_px)
+        self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height_px)
+        if exposure is not None:
+            self._cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)  # V4L2: 1 = manual
+            self._cap.set(cv2.CAP_PROP_EXPOSURE, float(exposure))
+
+    def capture(self, k: int, angle_deg: float) -> np.ndarray:
+        import cv2
+
+        for _ in range(self.discard):
+            self._cap.grab()
+        ok, bgr = self._cap.read()
+        if not ok or bgr is None:
+            raise HardwareError(f"camera {self.device!r} returned no frame (frame {k})")
+        if bgr.ndim == 2:
+            bgr = cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
+        return self._checked(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), f"camera {self.device!r} frame")
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+
+class ReplayCamera(Camera):
+    """The images of a folder, in sorted file-name order: capture k returns image k."""
+
+    def __init__(self, folder: str | Path, *, width_px: int, height_px: int):
+        super().__init__(width_px=width_px, height_px=height_px)
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise InputError("no such folder to replay", path=self.folder, key="--camera")
+        self.paths = sorted(p for p in self.folder.iterdir()
+                            if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        if not self.paths:
+            raise InputError(f"no images ({', '.join(IMAGE_SUFFIXES)}) to replay", path=self.folder,
+                             key="--camera")
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def capture(self, k: int, angle_deg: float) -> np.ndarray:
+        from lvlgpu.io.images import read_image_rgb
+
+        if not 0 <= k < len(self.paths):
+            raise HardwareError(f"replay folder {self.folder} has {len(self.paths)} images, "
+                                f"frame {k} was asked for")
+        path = self.paths[k]
+        rgb = read_image_rgb(path)
+        if rgb.shape[:2] != (self.height_px, self.width_px):
+            raise InputError(f"image is {rgb.shape[1]}x{rgb.shape[0]} px, scan.toml says "
+                             f"{self.width_px}x{self.height_px}", path=path, key="--camera")
+        return rgb
+
+
+class SimCamera(Camera):
+    """The simulator's view of its room at the commanded angle (lvlgpu.sim.render_frame).
+
+    Args:
+        config: the scan set's settings (camera, laser, head position).
+        room: the simulator's room; its default room when None.
+        seed: seed of the sensor noise; frame k uses a generator seeded with (seed, k), so a
+            resumed scan renders the same frames as an uninterrupted one.
+    """
+
+    def __init__(self, config: ScanSetConfig, *, room=None, seed: int = 0):
+        super().__init__(width_px=config.camera.width_px, height_px=config.camera.height_px)
+        from lvlgpu import sim
+
+        self._sim = sim
+        self.config = config
+        self.room = room if room is not None else sim.default_room()
+        self.seed = int(seed)
+
+    def capture(self, k: int, angle_deg: float) -> np.ndarray:
+        rng = np.random.default_rng([self.seed, int(k)])
+        rgb = self._sim.render_frame(self.room, self.config, math.radians(angle_deg), rng=rng, laser=True)
+        return self._checked(np.asarray(rgb), "simulated frame")
+
+
+def open_camera(spec: str, *, config: ScanSetConfig, exposure: float | None = None,
+                discard: int = 4) -> Camera:
+    """Open the camera a ``--camera`` spec names.
+
+    Args:
+        spec: ``N`` (OpenCV index), ``/dev/videoN`` (or another device path), ``replay:DIR``,
+            ``sim:`` or ``sim:seed=S``.
+        config: the scan set's settings; the frame size comes from ``config.camera``.
+        exposure, discard: passed to :class:`OpenCVCamera`.
+
+    Raises:
+        InputError: a malformed spec or a replay folder that does not exist.
+        HardwareError: a device that cannot be opened.
+    """
+    size = dict(width_px=config.camera.width_px, height_px=config.camera.height_px)
+    spec = str(spec).strip()
+    if spec.startswith("replay:"):
+        return ReplayCamera(spec[len("replay:"):], **size)
+    if spec.startswith("sim:"):
+        opts = spec[len("sim:"):]
+        seed = 0
+        if opts:
+            key, sep, value = opts.partition("=")
+            if key != "seed" or not sep:
+                raise InputError(f"expected sim: or sim:seed=N, got {spec!r}", key="--camera")
+            try:
+                seed = int(value)
+            except ValueError:
+                raise InputError(f"seed must be a whole number, got {value!r}", key="--camera") from None
+        return SimCamera(config, seed=seed)
+    if spec.isdigit():
+        return OpenCVCamera(int(spec), exposure=exposure, discard=discard, **size)
+    if spec.startswith("/dev/") or Path(spec).exists():
+        return OpenCVCamera(spec, exposure=exposure, discard=discard, **size)
+    raise InputError(f"unknown camera {spec!r} (use an index, /dev/videoN, replay:DIR or sim:)",
+                     key="--camera")
