@@ -1,0 +1,53 @@
+"""Rasterise one level of a cloud: DIR/level.tiff (float32 depth), DIR/color.png (RGBA) and
+DIR/level.json. The level is the slab AT - T/2 <= c < AT + T/2 of the scanning axis c of the
+levelled points q = R(h, v) p (--rotation H V, degrees; default none)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from lvlgpu.cli.common import add_backend_arguments
+
+log = logging.getLogger("lvlgpu.cli.levels")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("cloud", metavar="CLOUD", help="point cloud (.ply .pcd .xyz .txt .npy .las .laz)")
+    parser.add_argument("-o", "--out", metavar="DIR", required=True, help="output folder (replaced atomically)")
+    parser.add_argument("--axis", choices=("x", "y", "z"), required=True, help="scanning axis")
+    parser.add_argument("--at", type=float, required=True, metavar="M", help="level centre, metres")
+    parser.add_argument("--thickness", type=float, required=True, metavar="M", help="slab thickness, metres")
+    parser.add_argument("--qd", type=float, required=True, metavar="M", help="cell size qD, metres")
+    parser.add_argument("--rotation", type=float, nargs=2, metavar=("H", "V"), default=(0.0, 0.0),
+                        help="levelling rotation R(h, v) = R_x(v) R_z(h) in degrees, applied first")
+    add_backend_arguments(parser)
+
+
+def run(args) -> int:
+    import math
+
+    from lvlgpu.errors import InputError
+    from lvlgpu.io.clouds import read_cloud
+    from lvlgpu.levels import level_image
+
+    for flag, value in (("--at", args.at), ("--thickness", args.thickness), ("--qd", args.qd)):
+        if not math.isfinite(value):
+            raise InputError(f"must be finite, got {value}", key=flag)
+    for flag, value in (("--thickness", args.thickness), ("--qd", args.qd)):
+        if value <= 0:
+            raise InputError(f"must be positive, got {value}", key=flag)
+    if not all(math.isfinite(a) for a in args.rotation):
+        raise InputError("angles must be finite", key="--rotation")
+    cloud = read_cloud(args.cloud)
+    if cloud.skipped_nonfinite:
+        log.info("%s: skipped %d non-finite points", args.cloud, cloud.skipped_nonfinite)
+    image = level_image(cloud.points, cloud.colors, axis=args.axis, level_m=args.at,
+                        thickness_m=args.thickness, qd_m=args.qd, rotation_deg=tuple(args.rotation),
+                        backend=args.backend, device=args.device)
+    if image.points == 0:
+        raise InputError(f"no points in the level {args.at} +- {args.thickness / 2} m along {args.axis}",
+                         key="--at")
+    image.save(args.out)
+    log.info("%s: %dx%d px, %d points", args.out, image.width_px, image.height_px, image.points)
+    return 0
