@@ -1,0 +1,206 @@
+"""Simulated scan sets on disk, with their ground truth beside them (``<scan set>.truth/``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from lvlgpu.config import CameraConfig, ScanSetConfig, load_scanset_config, preset_path
+from lvlgpu.errors import InputError
+from lvlgpu.io.atomic import write_bytes_atomic, write_text_atomic
+from lvlgpu.io.scanset import ScanSet, write_frame, write_scan_toml
+from lvlgpu.sim.render import ambient_frame, compose, frame_labels, laser_rows
+from lvlgpu.sim.room import Room, default_room
+
+TRUTH_SUFFIX = ".truth"
+PLAIN_PAIR_FRACTION = 0.5  # share of the central window that must be the plain wall, both frames
+
+
+def truth_dir_for(scanset_dir: str | Path) -> Path:
+    """``<scanset_dir>.truth``: the truth lives beside the scan set, never inside it."""
+    p = Path(scanset_dir)
+    return p.with_name(p.name + TRUTH_SUFFIX)
+
+
+def sim_config(*, steps: int = 180, width: int = 648, height: int = 486) -> ScanSetConfig:
+    """The test scanner preset at another size and step count, with the same horizontal field of view.
+
+    The focal length (mm) is scaled with the width; the pixel pitch stays the preset's.
+    """
+    base = load_scanset_config(preset_path("test-scanner"))
+    for name, value in (("--steps", steps), ("--width", width), ("--height", height)):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(f"must be a whole number, got {value!r}", key=name)
+    cam = base.camera
+    camera = CameraConfig(width_px=width, height_px=height,
+                          focal_length_mm=cam.focal_length_mm * width / cam.width_px,
+                          pixel_size_mm=cam.pixel_size_mm)
+    scan = dataclasses.replace(base.scan, steps=steps)
+    return ScanSetConfig(camera=camera, laser=base.laser, scan=scan)
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """What :func:`simulate_scanset` wrote.
+
+    Attributes:
+        config: the scan set's configuration (as in its scan.toml).
+        root: the scan set folder.
+        truth_dir: ``<root>.truth`` holding truth.npz and planes.json.
+        truth: the truth arrays (see :func:`load_truth`), plus "planes".
+        room: the scene.
+    """
+
+    config: ScanSetConfig
+    root: Path
+    truth_dir: Path
+    truth: dict
+    room: Room
+
+    def scanset(self) -> ScanSet:
+        return ScanSet(self.root)
+
+
+def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648, height: int = 486,
+                     seed: int = 0, config: ScanSetConfig | None = None, room: Room | None = None,
+                     jitter_deg: float = 0.0, noise_dn: float = 2.0, workers: int | None = None,
+                     progress: Callable[[int], None] | None = None) -> SimResult:
+    """Render a scan set of the room into ``out_dir`` and its truth into ``<out_dir>.truth/``.
+
+    Args:
+        out_dir: the scan set folder (created; existing frames are overwritten).
+        steps: K frames over a full turn (ignored when ``config`` is given).
+        width, height: frame size in pixels (ignored when ``config`` is given); the test scanner's
+            horizontal field of view is kept.
+        seed: seeds the sensor noise and the angle jitter.
+        config: a full scan set configuration (camera, laser, scan) to use instead.
+        room: the scene (default :func:`default_room`).
+        jitter_deg: standard deviation of the stepper's angle error per frame, degrees; the actual
+            angles are in the truth (``angles_rad``), scan.toml keeps the nominal ones.
+        noise_dn: sensor noise standard deviation, DN.
+        workers: threads rendering frames (default: the CPU count, at most 8).
+        progress: called with 1 after each frame is written.
+
+    Returns:
+        A :class:`SimResult`.
+    """
+    if config is None:
+        config = sim_config(steps=steps, width=width, height=height)
+    room = default_room() if room is None else room
+    room.check_inside(config.scan.position_m)
+    for name, value in (("jitter_deg", jitter_deg), ("noise_dn", noise_dn)):
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise InputError(f"must be a number >= 0, got {value!r}", key=name)
+    root = Path(out_dir)
+    truth_dir = truth_dir_for(root)
+    if root.exists() and not root.is_dir():
+        raise InputError("exists and is not a folder", path=root)
+    cam = config.camera
+    k_frames, height, width = config.scan.steps, cam.height_px, cam.width_px
+    nominal = np.deg2rad(np.asarray(config.scan.angles_deg(), np.float64))
+    jitter_rng = np.random.default_rng([seed, 0x5EED])
+    angles = nominal + np.deg2rad(jitter_deg) * jitter_rng.standard_normal(k_frames)
+
+    # the central window a shift estimator would match: the middle half in both directions
+    win = (slice(height // 4, height - height // 4), slice(width // 4, width - width // 4))
+    plain_id = room.surface(room.plain_wall).id
+
+    def one(k: int) -> dict:
+        rows = laser_rows(room, config, float(angles[k]))
+        image, saturated = compose(ambient_frame(room, config, float(angles[k])), rows,
+                                   laser_color=config.laser.color, rng=np.random.default_rng([seed, k]),
+                                   noise_dn=noise_dn)
+        write_frame(root, config, k, image)
+        sid, poster = frame_labels(room, config, float(angles[k]))
+        rows["saturated"] = saturated
+        rows["plain_fraction"] = float(np.mean(sid[win] == plain_id))
+        rows["laser_object_in_row"] = poster.any(axis=1)
+        if progress is not None:
+            progress(1)
+        return rows
+
+    workers = workers or min(8, os.cpu_count() or 1)
+    root.mkdir(parents=True, exist_ok=True)
+    ambient_frame(room, config, float(angles[0]))  # build the shared panorama once, before threads
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        per_frame = list(pool.map(one, range(k_frames)))
+    write_scan_toml(root, config)
+
+    def stack(key):
+        return np.stack([r[key] for r in per_frame])
+
+    nxt = np.roll(angles, -1)
+    nxt[-1] += 2.0 * math.pi
+    step = np.mod(nxt - angles + math.pi, 2.0 * math.pi) - math.pi
+    plain_fraction = np.array([r["plain_fraction"] for r in per_frame])
+    truth = {
+        "laser_u": stack("laser_u"),
+        "depth": stack("depth"),
+        "points": stack("points"),
+        "colors": np.clip(np.rint(stack("colors")), 0, 255).astype(np.uint8),
+        "surface_id": stack("surface_id").astype(np.int32),
+        "saturated": stack("saturated"),
+        "laser_object": stack("laser_object"),
+        "reflection_u": stack("reflection_u"),
+        "visible": stack("visible"),
+        "amplitude": stack("amplitude"),
+        "laser_object_in_row": stack("laser_object_in_row"),
+        "angles_rad": angles,
+        "shift_px": cam.f_px * np.tan(step),
+        "plain_fraction": plain_fraction,
+        "plain_wall_pair": (plain_fraction >= PLAIN_PAIR_FRACTION)
+        & (np.roll(plain_fraction, -1) >= PLAIN_PAIR_FRACTION),
+        "f_px": np.float64(cam.f_px),
+        "cx": np.float64(cam.cx),
+        "cy": np.float64(cam.cy),
+        "baseline_m": np.float64(config.laser.baseline_m),
+        "position_m": np.asarray(config.scan.position_m, np.float64),
+        "surface_names": np.array([s.name for s in room.surfaces]),
+        "surface_kinds": np.array([s.kind for s in room.surfaces]),
+        "seed": np.int64(seed),
+        "noise_dn": np.float64(noise_dn),
+        "jitter_deg": np.float64(jitter_deg),
+    }
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **truth)
+    write_bytes_atomic(truth_dir / "truth.npz", buf.getvalue())
+    planes = planes_document(room)
+    write_text_atomic(truth_dir / "planes.json", json.dumps(planes, indent=1) + "\n")
+    truth["planes"] = planes["planes"]
+    return SimResult(config=config, root=root, truth_dir=truth_dir, truth=truth, room=room)
+
+
+def planes_document(room: Room) -> dict:
+    """planes.json of the truth: the room's planes, and every surface's id, name and kind."""
+    return {"planes": room.planes(),
+            "surfaces": [{"id": s.id, "name": s.name, "kind": s.kind, "in_room": s.in_room}
+                         for s in room.surfaces]}
+
+
+def load_truth(scanset_dir: str | Path) -> dict:
+    """Read ``<scanset_dir>.truth/``: the truth.npz arrays plus "planes" from planes.json."""
+    tdir = truth_dir_for(scanset_dir)
+    npz = tdir / "truth.npz"
+    pj = tdir / "planes.json"
+    for p in (npz, pj):
+        if not p.is_file():
+            raise InputError("no simulator truth here", path=p)
+    try:
+        with np.load(npz, allow_pickle=False) as data:
+            truth = {k: data[k] for k in data.files}
+    except (OSError, ValueError) as exc:
+        raise InputError(f"unreadable truth ({exc})", path=npz) from None
+    try:
+        truth["planes"] = json.loads(pj.read_text("utf-8"))["planes"]
+    except (ValueError, KeyError) as exc:
+        raise InputError(f"unreadable planes ({exc})", path=pj) from None
+    return truth
