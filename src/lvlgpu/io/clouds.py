@@ -11,7 +11,6 @@ XYZ text, LAS). Every malformed file raises InputError naming the file.
 
 from __future__ import annotations
 
-import io
 import logging
 import os
 from dataclasses import dataclass, field
@@ -23,7 +22,7 @@ import numpy as np
 from lvlgpu.errors import InputError
 from lvlgpu.io.atomic import atomic_path
 from lvlgpu.io.pcd import read_pcd, write_pcd
-from lvlgpu.io.ply import COLOR_NAMES, read_ply, valid_property_name, write_ply
+from lvlgpu.io.ply import COLOR_NAMES, loadtxt_quiet, read_ply, valid_property_name, write_ply
 
 log = logging.getLogger(__name__)
 
@@ -114,7 +113,7 @@ def _make_cloud(columns: Mapping[str, np.ndarray], path: Path, skip_nonfinite: b
     used = {"x", "y", "z"}
     for names in COLOR_NAMES:
         if all(nm in columns and columns[nm].ndim == 1 for nm in names):
-            colors = _to_uint8(np.stack([columns[nm] for nm in names], axis=1), path, names[0])
+            colors = _colors_of([columns[nm] for nm in names], path, names)
             used.update(names)
             break
     extra = {k: np.ascontiguousarray(v) for k, v in columns.items() if k not in used}
@@ -130,6 +129,20 @@ def _make_cloud(columns: Mapping[str, np.ndarray], path: Path, skip_nonfinite: b
             extra = {k: v[ok] for k, v in extra.items()}
             log.info("%s: skipped %d non-finite points of %d", path, skipped, n)
     return Cloud(points, colors, extra, skipped, path)
+
+
+def _colors_of(channels: list[np.ndarray], path: Path, names) -> np.ndarray:
+    """Three colour channels -> (N, 3) uint8; the channels that are not uint8 are scaled
+    together (so a dark channel of a 0..255 file is not mistaken for 0..1)."""
+    out = np.empty((len(channels[0]), 3), np.uint8)
+    other = [i for i, ch in enumerate(channels) if ch.dtype != np.uint8]
+    for i, ch in enumerate(channels):
+        if i not in other:
+            out[:, i] = ch
+    if other:
+        out[:, other] = _to_uint8(np.stack([channels[i] for i in other], axis=1), path,
+                                  names[other[0]])
+    return out
 
 
 def _to_uint8(rgb: np.ndarray, path: Path, what: str) -> np.ndarray:
@@ -190,9 +203,10 @@ def _read_xyz(path: Path) -> dict[str, np.ndarray]:
         except ValueError:
             skip = i + 1
         break
+    if not any(s.strip() and not s.lstrip().startswith(("#", "//")) for s in lines[skip:]):
+        raise InputError("no points (no data lines)", path=path)
     try:
-        values = np.loadtxt(io.StringIO(text), dtype=np.float64, comments=("#", "//"),
-                            skiprows=skip, ndmin=2)
+        values = loadtxt_quiet(text, comments=("#", "//"), skiprows=skip)
     except ValueError as exc:
         raise InputError(f"bad text cloud ({str(exc).splitlines()[0][:80]})", path=path) from None
     if values.shape[0] == 0:

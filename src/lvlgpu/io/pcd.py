@@ -8,7 +8,6 @@ points here; the front door (clouds.py) drops them.
 
 from __future__ import annotations
 
-import io
 import os
 import struct
 from dataclasses import dataclass
@@ -17,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from lvlgpu.errors import InputError
+from lvlgpu.io.ply import loadtxt_quiet
 
 MAX_HEADER_BYTES = 1 << 16
 MAX_COUNT = 1 << 16  # COUNT per field: PCL's widest features are a few hundred values
@@ -308,8 +308,7 @@ def _read_ascii(body: bytes, header: _Header, dtype: np.dtype, path: Path) -> np
     n = header.points
     ncol = sum(f.count for f in header.fields)
     try:
-        values = np.loadtxt(io.StringIO(text), dtype=np.float64, comments=None, max_rows=n,
-                            ndmin=2)
+        values = loadtxt_quiet(text, max_rows=n)
     except ValueError as exc:
         raise InputError(f"bad ascii point data ({str(exc).splitlines()[0][:80]})",
                          path=path) from None

@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import os
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -213,8 +214,7 @@ def _read_ascii_vertices(fh, vertex: _Element, before: list[_Element], offset: i
         raise InputError("truncated ascii body (elements before vertex)", path=path)
     ncol = len(vertex.properties)
     try:
-        values = np.loadtxt(io.StringIO(text), dtype=np.float64, comments=None, skiprows=skip,
-                            max_rows=vertex.count, ndmin=2)
+        values = loadtxt_quiet(text, skiprows=skip, max_rows=vertex.count)
     except ValueError as exc:
         raise InputError(f"bad ascii vertex data ({str(exc).splitlines()[0][:80]})",
                          path=path) from None
@@ -268,6 +268,16 @@ def write_ply(path: Path, vertices: np.ndarray, *, binary: bool = True) -> None:
             np.savetxt(fh, vertices, fmt=fmt, delimiter=" ")
         fh.flush()
         os.fsync(fh.fileno())
+
+
+def loadtxt_quiet(text: str, *, skiprows: int = 0, max_rows: int | None = None,
+                  comments=None) -> np.ndarray:
+    """np.loadtxt of whitespace-separated numbers to (rows, cols) float64, without its warning
+    about empty input (an empty result is the caller's error to report)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return np.loadtxt(io.StringIO(text), dtype=np.float64, comments=comments,
+                          skiprows=skiprows, max_rows=max_rows, ndmin=2)
 
 
 def valid_property_name(name: str) -> bool:
