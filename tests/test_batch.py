@@ -325,3 +325,74 @@ def test_settings_changes_are_part_of_the_record(tmp_path, campaign):
     s = run_batch([campaign / "a"], root, work=frame_stats_work,
                   cloud_settings=replace(cs, points_per_frame=80))
     assert s["scansets"][0]["status"] == "ok"
+
+
+# ----------------------------------------------------------------------------------------------
+# End to end: the real run_scanset on tiny simulated scans, through the command line
+
+
+@pytest.fixture(scope="module")
+def sim_campaign(tmp_path_factory):
+    """Three simulated scan sets (128x96, 24 steps) and a fourth whose frame 7 is truncated."""
+    from lvlgpu.sim import simulate_scanset
+
+    camp = tmp_path_factory.mktemp("batch-sim") / "campaign"
+    for seed, name in ((1, "north"), (2, "south"), (3, "west"), (4, "cut")):
+        simulate_scanset(camp / name, steps=24, width=128, height=96, seed=seed)
+    truncate(camp / "cut" / "frames" / "000007.png")
+    return camp
+
+
+def test_cli_batch_isolates_bad_frame_and_resumes(sim_campaign, tmp_path, capsys, monkeypatch):
+    import functools
+
+    import lvlgpu.engine.job as job
+    from lvlgpu.cli.main import main
+
+    root = tmp_path / "root"
+    assert main(["batch", str(sim_campaign), "-o", str(root), "--workers", "2"]) == 1
+    err = capsys.readouterr().err
+    assert "cut: FAILED" in err and "000007.png" in err and "truncated" in err
+    summary = json.loads((root / "batch.json").read_text())
+    by = {r["name"]: r for r in summary["scansets"]}
+    assert {n: r["status"] for n, r in by.items()} == {"cut": "failed", "north": "ok", "south": "ok",
+                                                       "west": "ok"}
+    for n in ("north", "south", "west"):
+        for f in ("cloud.ply", "planes.json", "summary.json", RECORD_NAME):
+            assert (root / n / f).is_file()
+        assert by[n]["points"] > 500 and by[n]["frames"] == 24 and by[n]["backend"] == "numpy"
+        assert {"cloud_s", "planes_s", "write_s", "total_s"} <= set(by[n]["timings"])
+        run_summary = json.loads((root / n / "summary.json").read_text())
+        assert by[n]["points"] == run_summary["points"] and by[n]["planes"] == run_summary["planes"]
+    assert summary["totals"]["frames"] == 72 and summary["mode"] == "process"
+    mtimes = {n: (root / n / "cloud.ply").stat().st_mtime_ns for n in ("north", "south", "west")}
+
+    called = []
+    real = job.run_scanset
+
+    @functools.wraps(real)  # same name, so the same settings record
+    def counting(scanset_dir, out_dir, **kw):
+        called.append(Path(scanset_dir).name)
+        return real(scanset_dir, out_dir, **kw)
+
+    monkeypatch.setattr(job, "run_scanset", counting)
+    assert main(["batch", str(sim_campaign), "-o", str(root)]) == 1
+    assert called == ["cut"]  # the finished three were not run again
+    again = {r["name"]: r["status"] for r in json.loads((root / "batch.json").read_text())["scansets"]}
+    assert again == {"cut": "failed", "north": "skipped", "south": "skipped", "west": "skipped"}
+    assert mtimes == {n: (root / n / "cloud.ply").stat().st_mtime_ns for n in mtimes}
+
+    # a changed setting (--qd) redoes them; only the good ones given: exit 0
+    called.clear()
+    good = [str(sim_campaign / n) for n in ("north", "south", "west")]
+    assert main(["-q", "batch", *good, "-o", str(root), "--qd", "0.1"]) == 0
+    assert called == ["north", "south", "west"]
+
+
+def test_cli_batch_bad_input_exits_2(tmp_path, capsys):
+    from lvlgpu.cli.main import main
+
+    assert main(["batch", str(tmp_path / "nowhere"), "-o", str(tmp_path / "r")]) == 2
+    assert "nowhere" in capsys.readouterr().err
+    assert main(["batch", str(tmp_path), "-o", str(tmp_path / "r"), "--workers", "0"]) == 2
+    assert not (tmp_path / "r").exists()

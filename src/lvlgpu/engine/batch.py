@@ -42,6 +42,7 @@ SCAN_TOML = "scan.toml"
 SUMMARY_JSON = "batch.json"
 SUMMARY_CSV = "batch.csv"
 STATUSES = ("ok", "failed", "skipped", "interrupted")
+DASK_CONNECT_TIMEOUT = "20s"
 _RESERVED = {SUMMARY_JSON, SUMMARY_CSV, "batch-state"}
 _CSV_FIELDS = ("name", "status", "error", "frames", "points", "planes", "backend", "wall_s",
                "scanset", "out", "worker")
@@ -307,7 +308,7 @@ def _connect(scheduler: str):
     except ImportError:
         raise InputError("needs dask.distributed (pip install 'lvlgpu[dask]')", key="--scheduler") from None
     try:
-        return Client(scheduler, timeout="20s", set_as_default=False)
+        return Client(scheduler, timeout=DASK_CONNECT_TIMEOUT, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
         raise InputError(f"cannot reach the Dask scheduler {scheduler!r} ({exc})",
                          key="--scheduler") from None
@@ -384,7 +385,6 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
                                                      device=cloud_settings.device)
     work = work or _default_work()
     root = Path(root)
-    check_writable_dir(root / SUMMARY_JSON, flag="-o")
     items = plan_batch(inputs, root)
     distributed_run = scheduler is not None or client is not None
     if not distributed_run:
@@ -397,6 +397,12 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
                 "cloud": asdict(cloud_settings), "levels": asdict(level_settings)}
 
     own_client = _connect(scheduler) if distributed_run and client is None else None
+    try:
+        check_writable_dir(root / SUMMARY_JSON, flag="-o")
+    except BaseException:
+        if own_client is not None:
+            own_client.close()
+        raise
     client = client or own_client
     results: dict[str, dict] = {}
     bar = progress(total=len(items), desc="batch", unit="scan set") if progress else None
