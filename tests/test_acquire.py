@@ -155,6 +155,25 @@ def test_error_and_alarm_exit_nonzero_with_message_and_m5(setup, tmp_path, capsy
     assert sorted(p.name for p in (out / "frames").iterdir()) == ["000000.png", "000001.png"]
 
 
+def test_ctrl_c_mid_scan_switches_the_laser_off(setup, tmp_path, capsys, monkeypatch):
+    config, toml, replay, _ = setup
+    from lvlgpu.hardware.camera import ReplayCamera
+
+    real = ReplayCamera.capture
+
+    def capture(self, k, angle_deg):
+        if k == 2:
+            raise KeyboardInterrupt
+        return real(self, k, angle_deg)
+
+    monkeypatch.setattr(ReplayCamera, "capture", capture)
+    with PtyGrbl() as g:
+        assert _acquire(g.path, tmp_path / "scan", toml, replay) == 130
+        assert g.wait_for(lambda s: s.lines[-1] == "M5" and not s.laser, 1.0)
+    assert "interrupted" in capsys.readouterr().err
+    assert len(list((tmp_path / "scan" / "frames").iterdir())) == 2
+
+
 def test_bad_input_exits_2_and_writes_nothing(setup, tmp_path, capsys):
     config, toml, replay, _ = setup
     out = tmp_path / "scan"
