@@ -90,6 +90,40 @@ def remove_thin_parts(mask, *, min_width_px: int = 2) -> np.ndarray:
     return opened.astype(bool) & mask
 
 
+def coverage_mask(count, *, min_fraction: float = 0.5, window_px: int = 5, min_count: float = 8.0) -> np.ndarray:
+    """Occupied cells that a surface covers at least ``min_fraction`` of.
+
+    A cell on an element's outline is cut by the outline and holds fewer points than its fully
+    covered neighbours. An outline cell (one with a 4-neighbour empty, :func:`eq7_boundary`) is
+    kept when its count is at least ``min_fraction`` times the mean count of the occupied cells in
+    the ``window_px`` square around it; interior cells are always kept. This which keeps cells more than
+    about half covered and so removes the bias of counting every touched cell (up to a half-cell
+    band round the outline). Where that local mean is below ``min_count`` points (sparse clouds,
+    where counts are too noisy to tell), every occupied cell is kept.
+
+    Args:
+        count: (H, W) int points per cell.
+        min_fraction: 0 keeps every occupied cell.
+        window_px: odd window size, cells.
+        min_count: local mean below which no cell is dropped.
+
+    Returns:
+        (H, W) bool.
+    """
+    count = np.asarray(count)
+    if count.ndim != 2:
+        raise InputError(f"must be a 2-D array, got shape {count.shape}", key="count")
+    occ = count > 0
+    if min_fraction <= 0 or count.size == 0:
+        return occ
+    c = count.astype(np.float64)
+    k = (int(window_px), int(window_px))
+    total = cv2.boxFilter(c, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    n = cv2.boxFilter(occ.astype(np.float64), -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    mean = total / np.maximum(n, 1.0)
+    return occ & ((c >= min_fraction * mean) | (mean < min_count) | ~eq7_boundary(occ))
+
+
 def hole_labels(mask) -> tuple[np.ndarray, int]:
     """Label the interior holes of a mask: 4-connected background not reaching the image border.
 
