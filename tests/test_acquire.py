@@ -235,20 +235,21 @@ def _has_cloud_command() -> bool:
 
 
 @pytest.mark.skipif(not _has_cloud_command(), reason="lvlgpu cloud is not written yet")
-def test_lvlgpu_cloud_accepts_acquired_scansets(setup, sim_acquired, tmp_path):
-    config, toml, replay, _ = setup
-    with PtyGrbl() as g:
-        assert _acquire(g.path, tmp_path / "pty", toml, replay) == 0
-    assert main(["-q", "cloud", str(tmp_path / "pty"), "-o", str(tmp_path / "pty.ply")]) in (0, 1)
-    rc, out, reference = sim_acquired
-    assert main(["-q", "cloud", str(out), "-o", str(tmp_path / "sim.ply")]) == 0
-    from lvlgpu.io.clouds import read_cloud
-
-    cloud = read_cloud(tmp_path / "sim.ply")
-    points = np.asarray(cloud[0] if isinstance(cloud, tuple) else getattr(cloud, "points", cloud))
-    truth = reference.truth["points"].reshape(-1, 3)
-    truth = truth[np.isfinite(truth).all(axis=1)]
+def test_lvlgpu_cloud_accepts_acquired_scansets(sim_acquired, tmp_path):
+    """Both the sim:// scan and the simulator's frames replayed through the pty head become the room."""
     from scipy.spatial import cKDTree
 
-    dist, _ = cKDTree(truth).query(points[:, :3])
-    assert len(points) > 500 and np.median(dist) < 0.05
+    from lvlgpu.io.clouds import read_cloud
+
+    rc, out, reference = sim_acquired
+    over_pty = tmp_path / "pty"
+    with PtyGrbl() as g:
+        assert _acquire(g.path, over_pty, reference.root / "scan.toml", reference.root / "frames") == 0
+    truth = reference.truth["points"].reshape(-1, 3)
+    tree = cKDTree(truth[np.isfinite(truth).all(axis=1)])
+    for scanset in (out, over_pty):
+        ply = tmp_path / f"{scanset.name}.ply"
+        assert main(["-q", "cloud", str(scanset), "-o", str(ply)]) == 0
+        points = read_cloud(ply).points
+        dist, _ = tree.query(points)
+        assert len(points) > 500 and np.median(dist) < 0.05
