@@ -24,7 +24,7 @@ def rotation_matrix(yaw_deg: float, tilt_deg: float) -> np.ndarray:
 def _sample_surface(surf, count: int, rng: np.random.Generator) -> np.ndarray:
     (a0, a1), (b0, b1) = surf.bounds
     ia, ib = PLANE_AXES[surf.axis]
-    chunks, have = [], 0
+    chunks, have = [np.empty((0, 3))], 0
     for _ in range(_MAX_DRAWS):
         if have >= count:
             break
@@ -98,7 +98,7 @@ def sample_room_cloud(n_points: int, *, yaw_deg: float = 0.0, tilt_deg: float = 
         n = rot @ np.asarray(p["normal"])
         p["normal"] = [float(v) for v in n]
         p["points"] = int(c)
-    truth = {"rotation_deg": [-float(yaw_deg), -float(tilt_deg)], "yaw_deg": float(yaw_deg),
+    truth = {"rotation_deg": [0.0 - float(yaw_deg), 0.0 - float(tilt_deg)], "yaw_deg": float(yaw_deg),
              "tilt_deg": float(tilt_deg), "rotation_matrix": rot.tolist(), "rotation_about": [0.0, 0.0, 0.0],
              "noise_m": float(noise_m), "seed": int(seed), "n_points": int(n_points), "planes": planes,
              "surface_id": sid}

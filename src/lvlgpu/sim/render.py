@@ -144,7 +144,8 @@ def laser_rows(room: Room, config: ScanSetConfig, phi_rad: float) -> dict[str, n
 
     Returns:
         dict of (H,) arrays: ``laser_u`` (NaN: no laser in the row), ``depth`` D, ``points``
-        (H, 3), ``surface_id`` (-1 none), ``visible``, ``amplitude`` (stripe peak, DN),
+        (H, 3), ``surface_id`` (-1 none), ``visible``, ``occluded`` (the sheet hits a surface in
+        the image but the camera's view of that point is blocked), ``amplitude`` (stripe peak, DN),
         ``reflection_u`` (NaN none), ``laser_object``, ``glossy``, ``colors`` (H, 3) float32
         (the ambient colour at the point, 0..255).
     """
@@ -165,8 +166,8 @@ def laser_rows(room: Room, config: ScanSetConfig, phi_rad: float) -> dict[str, n
     in_image = hit & (u <= width - 0.5)
     # the camera must see the point: nothing on the segment P -> p before it
     t_cam, _ = cast(room, pos, np.where(in_image[:, None], points - pos, d[None, :]))
-    seen = in_image & (t_cam >= 1.0 - 1e-7)
-    visible = seen
+    visible = in_image & (t_cam >= 1.0 - 1e-7)
+    occluded = in_image & ~visible
     sid = np.where(visible, sid, -1).astype(np.int32)
     laser_u = np.where(visible, u, np.nan)
     depth = np.where(visible, depth, np.nan)
@@ -196,7 +197,7 @@ def laser_rows(room: Room, config: ScanSetConfig, phi_rad: float) -> dict[str, n
     reflection_u = np.where(right <= width - 1 - 3 * sigma, right, laser_u - offset)
     reflection_u = np.where(glossy, reflection_u, np.nan)
     return {"laser_u": laser_u, "depth": depth, "points": points, "surface_id": sid,
-            "visible": visible, "amplitude": amplitude, "reflection_u": reflection_u,
+            "visible": visible, "occluded": occluded, "amplitude": amplitude, "reflection_u": reflection_u,
             "laser_object": laser_object, "glossy": glossy, "colors": colors}
 
 

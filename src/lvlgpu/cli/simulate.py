@@ -1,0 +1,95 @@
+"""Render a simulated scan set of the built-in room, with ground truth beside it (OUT.truth/),
+or (--cloud) sample the room as a rotated, noisy point cloud with its truth (OUT.truth.json).
+
+Examples:
+  lvlgpu simulate myscan                         648x486, 180 steps, truth in myscan.truth/
+  lvlgpu simulate myscan --steps 36 --width 160 --height 120 --seed 3
+  lvlgpu simulate myscan --config scan.toml      camera, laser and scan from a scan.toml
+  lvlgpu simulate --cloud room.ply --points 1000000 --yaw 23.5 --tilt 3.2 --noise 0.003
+"""
+
+from __future__ import annotations
+
+
+def add_arguments(parser):
+    parser.add_argument("out", metavar="OUT", nargs="?",
+                        help="scan set folder to write (truth goes to OUT.truth/)")
+    parser.add_argument("--steps", type=int, default=180, metavar="K", help="frames per turn (default 180)")
+    parser.add_argument("--width", type=int, default=648, metavar="W", help="frame width, px (default 648)")
+    parser.add_argument("--height", type=int, default=486, metavar="H", help="frame height, px (default 486)")
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="noise / sampling seed (default 0)")
+    parser.add_argument("--config", metavar="FILE",
+                        help="a scan.toml to take camera, laser and scan from (overrides the size flags)")
+    parser.add_argument("--jitter", type=float, default=0.0, metavar="DEG",
+                        help="stepper angle error per frame, standard deviation in degrees (default 0)")
+    parser.add_argument("--noise-dn", type=float, default=2.0, metavar="DN",
+                        help="sensor noise standard deviation, DN (default 2)")
+    parser.add_argument("--cloud", metavar="OUT.ply",
+                        help="write the room as a point cloud instead (truth beside it: OUT.truth.json)")
+    parser.add_argument("--points", type=int, default=1_000_000, metavar="N",
+                        help="--cloud: number of points (default 1000000)")
+    parser.add_argument("--yaw", type=float, default=0.0, metavar="DEG", help="--cloud: rotation about z")
+    parser.add_argument("--tilt", type=float, default=0.0, metavar="DEG",
+                        help="--cloud: rotation about x (p' = Rz(yaw) Rx(tilt) p, about the origin)")
+    parser.add_argument("--noise", type=float, default=0.0, metavar="M",
+                        help="--cloud: Gaussian noise per coordinate, metres (default 0)")
+
+
+def _cloud(args) -> int:
+    import json
+    import logging
+    from pathlib import Path
+
+    from lvlgpu.io.atomic import check_writable_dir, write_text_atomic
+    from lvlgpu.io.clouds import write_cloud
+    from lvlgpu.sim import sample_room_cloud
+
+    out = Path(args.cloud)
+    if out.suffix.lower() != ".ply":
+        from lvlgpu.errors import InputError
+
+        raise InputError("the room cloud is written as PLY; give a .ply name", path=out, key="--cloud")
+    check_writable_dir(out, flag="--cloud")
+    points, colors, truth = sample_room_cloud(args.points, yaw_deg=args.yaw, tilt_deg=args.tilt,
+                                              noise_m=args.noise, seed=args.seed)
+    truth = {k: v for k, v in truth.items() if k != "surface_id"}
+    write_cloud(out, points, colors)
+    truth_path = out.with_name(out.name[: -len(out.suffix)] + ".truth.json")
+    write_text_atomic(truth_path, json.dumps(truth, indent=1) + "\n")
+    logging.getLogger("lvlgpu").info("%d points -> %s (truth %s)", len(points), out, truth_path)
+    return 0
+
+
+def run(args) -> int:
+    import logging
+    import time
+
+    from lvlgpu.errors import InputError
+
+    if args.cloud is not None:
+        if args.out is not None:
+            raise InputError("give either OUT or --cloud OUT.ply, not both", key="--cloud")
+        return _cloud(args)
+    if args.out is None:
+        raise InputError("missing the output folder (or --cloud OUT.ply)", key="OUT")
+
+    from lvlgpu.cli.common import progress
+    from lvlgpu.config import load_scanset_config
+    from lvlgpu.sim import sim_config, simulate_scanset
+
+    if args.config is not None:
+        config = load_scanset_config(args.config)
+    else:
+        for flag, value in (("--steps", args.steps), ("--width", args.width), ("--height", args.height)):
+            if value < (2 if flag == "--steps" else 8):
+                raise InputError(f"must be >= {2 if flag == '--steps' else 8}, got {value}", key=flag)
+        config = sim_config(steps=args.steps, width=args.width, height=args.height)
+    t = time.perf_counter()
+    with progress(total=config.scan.steps, desc="frames", unit="frame") as bar:
+        res = simulate_scanset(args.out, seed=args.seed, config=config, jitter_deg=args.jitter,
+                               noise_dn=args.noise_dn, progress=bar.update)
+    cam = config.camera
+    logging.getLogger("lvlgpu").info("%d frames %dx%d in %.1f s -> %s (truth %s)", config.scan.steps,
+                                     cam.width_px, cam.height_px, time.perf_counter() - t, res.root,
+                                     res.truth_dir)
+    return 0
