@@ -1,0 +1,16 @@
+"""The rangefinder path: frames -> laser line -> triangulation -> inter-frame shift -> colour.
+
+- :mod:`.laser`: laser colour model and row-by-row stripe centres (``detect_laser``)
+- :mod:`.triangulate`: eq. 1-9, paper or exact geometry (``triangulate``)
+- :mod:`.shift`: NCC / SAD / correlation template matching of frame pairs (``estimate_shifts``)
+- :mod:`.colour`: eq. 10 by shift, or by reprojection into the next frame
+- :mod:`.pipeline`: the streamed scan set to cloud (``scan_to_cloud``)
+"""
+
+from lvlgpu.rangefinder.laser import LaserLine, detect_laser, sample_rows
+from lvlgpu.rangefinder.pipeline import CloudResult, scan_to_cloud
+from lvlgpu.rangefinder.shift import ShiftResult, estimate_shifts, shift_grey, standard_shift
+from lvlgpu.rangefinder.triangulate import triangulate
+
+__all__ = ["CloudResult", "LaserLine", "ShiftResult", "detect_laser", "estimate_shifts",
+           "sample_rows", "scan_to_cloud", "shift_grey", "standard_shift", "triangulate"]

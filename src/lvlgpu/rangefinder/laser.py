@@ -84,6 +84,12 @@ def laser_score(frames: np.ndarray, *, color: str = "green", max_width: int | No
         score: (B, H, W) float32, 0-255 scale, large on the stripe.
         laser_channel: (B, H, W) uint8, the raw laser channel (for the saturation flag).
     """
+    score, lum, _ = _scores(frames, color=color, max_width=max_width, other_weight=other_weight)
+    return score, lum
+
+
+def _scores(frames, *, color, max_width, other_weight):
+    """laser_score's (score, laser channel) plus the laser channel's own top-hat (float32)."""
     frames = _check_frames(frames)
     if color not in ("green", "red"):
         raise InputError(f"must be green or red, got {color!r}", key="laser.color")
@@ -100,20 +106,26 @@ def laser_score(frames: np.ndarray, *, color: str = "green", max_width: int | No
     top_l = cv2.morphologyEx(lum, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
     top_o = cv2.morphologyEx(oth, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
     score = cv2.addWeighted(top_l, 1.0, top_o, -float(other_weight), 0.0, dtype=cv2.CV_32F)
-    return score.reshape(b, h, w), lum.reshape(b, h, w)
+    clipped = lum >= SATURATION_LEVEL  # a clipped laser channel: the other channels bleed up there
+    top_l = top_l.astype(np.float32)
+    score = np.where(clipped, top_l, score)
+    return score.reshape(b, h, w), lum.reshape(b, h, w), top_l.reshape(b, h, w)
 
 
-def detect_laser(frames: np.ndarray, *, color: str = "green", min_strength: float = 20.0,
-                 max_width: int | None = None, other_weight: float = 0.5,
-                 rows: np.ndarray | None = None, subpixel: str = "auto") -> LaserLine:
+def detect_laser(frames: np.ndarray, *, color: str = "green", min_strength: float = 25.0,
+                 max_width: int | None = None, other_weight: float = 1.0,
+                 min_width: int = 2, rows: np.ndarray | None = None,
+                 subpixel: str = "auto") -> LaserLine:
     """Find the laser stripe's sub-pixel column in each row of each frame.
 
     Args:
         frames: (B, H, W, 3) uint8 RGB.
         color: "green" or "red".
         min_strength: smallest peak score (0-255) that counts as laser.
-        max_width: widest above-half-maximum run accepted, pixels (wider: a laser-coloured
+        max_width: widest above-half-maximum run ever accepted, pixels (wider: a laser-coloured
             object or a smeared line; the row gets no point). Default W / 40, at least 8.
+            Within it, :func:`stripe_width_limit` adapts the limit to the batch's own stripe.
+        min_width: narrowest run accepted (a one-pixel run is noise or a speckle), pixels.
         other_weight: see :func:`laser_score`.
         rows: (R,) rows to analyse (``sample_rows``); the others get NaN. Default all.
         subpixel: "auto" (Gaussian fit on unsaturated peaks up to 4 px wide, centre of mass
@@ -133,9 +145,14 @@ def detect_laser(frames: np.ndarray, *, color: str = "green", min_strength: floa
         if rows.ndim != 1 or (rows.size and (rows.min() < 0 or rows.max() >= h)):
             raise InputError(f"must be 1-D row indices in 0..{h - 1}", key="rows")
         frames = frames[:, rows]
-    score, lum = laser_score(frames, color=color, max_width=max_width, other_weight=other_weight)
-    u, strength, width, saturated = _row_peaks(score, lum, min_strength=min_strength,
+    score, lum, profile = _scores(frames, color=color, max_width=max_width, other_weight=other_weight)
+    u, strength, width, saturated = _row_peaks(score, lum, profile, min_strength=min_strength,
                                                max_width=max_width, subpixel=subpixel)
+    limit = stripe_width_limit(width, strength, max_width=max_width, min_width=min_width)
+    bad = (width > limit) | (width < min_width)
+    u = np.where(bad, np.nan, u).astype(np.float32)
+    strength, width = np.where(bad, 0, strength), np.where(bad, 0, width)
+    saturated = saturated & ~bad
     if rows is not None:
         shape = (b, h)
         out = [np.full(shape, np.nan, np.float32), np.zeros(shape, np.float32),
@@ -144,6 +161,22 @@ def detect_laser(frames: np.ndarray, *, color: str = "green", min_strength: floa
             full[:, rows] = part
         u, strength, width, saturated = out
     return LaserLine(u=u, strength=strength, width=width, saturated=saturated)
+
+
+def stripe_width_limit(width: np.ndarray, strength: np.ndarray, *, max_width: int,
+                       min_width: int = 2) -> float:
+    """Widest run accepted in this batch: twice the stripe's own width plus one pixel.
+
+    The stripe's width is the median width of the stronger half of the detections (the laser's
+    optics give every row nearly the same profile, while texture blobs that pass the colour test
+    are wider). Clamped to [min_width + 1, max_width]; ``max_width`` when nothing was found.
+    """
+    found = (width >= min_width) & (width <= max_width) & (strength > 0)
+    if found.sum() < 8:
+        return float(max_width)
+    s = strength[found]
+    ref = float(np.median(width[found][s >= np.median(s)]))
+    return float(min(max_width, max(min_width + 1, 2.0 * ref + 1.0)))
 
 
 def _check_frames(frames) -> np.ndarray:
@@ -157,23 +190,31 @@ def _check_frames(frames) -> np.ndarray:
     return frames
 
 
-def _row_peaks(score: np.ndarray, lum: np.ndarray, *, min_strength: float, max_width: int,
-               subpixel: str):
-    """Strongest narrow peak per row: (u, strength, width, saturated), each (B, H)."""
+def _row_peaks(score: np.ndarray, lum: np.ndarray, profile: np.ndarray, *, min_strength: float,
+               max_width: int, subpixel: str):
+    """Strongest narrow peak per row: (u, strength, width, saturated), each (B, H).
+
+    ``score`` finds the peak (colour-gated); ``profile`` (the laser channel's top-hat, with less
+    noise than the score) gives its half-maximum run and sub-pixel centre.
+    """
     b, h, w = score.shape
     s = score.reshape(b * h, w)
+    prof = profile.reshape(b * h, w)
     n = s.shape[0]
     c0 = np.argmax(s, axis=1)
     ar = np.arange(n)
     peak = s[ar, c0]
+    near = np.clip(c0[:, None] + np.arange(-2, 3)[None, :], 0, w - 1)  # the profile's own top nearby
+    c0 = np.take_along_axis(near, np.argmax(np.take_along_axis(prof, near, axis=1), axis=1)[:, None],
+                            axis=1)[:, 0]
     m = max_width + 1  # a window of +-m around the peak; a run touching its ends is too wide
     offs = np.arange(-m, m + 1)
     idx = c0[:, None] + offs[None, :]
     inside = (idx >= 0) & (idx < w)
     idx_c = np.clip(idx, 0, w - 1)
-    win = np.where(inside, np.take_along_axis(s, idx_c, axis=1), -np.inf)
+    win = np.where(inside, np.take_along_axis(prof, idx_c, axis=1), -np.inf)
     lwin = np.where(inside, np.take_along_axis(lum.reshape(n, w), idx_c, axis=1), 0)
-    half = 0.5 * peak
+    half = 0.5 * win[:, m]
     above = win >= half[:, None]
     k = np.arange(2 * m + 1)
     left = np.maximum.accumulate(np.where(~above, k, -1), axis=1)[:, m]  # last index below, left of peak

@@ -1,0 +1,242 @@
+"""Scan set to coloured cloud, streamed chunk by chunk.
+
+Frames are decoded by a small thread pool ahead of the chunk being processed (OpenCV's decoder
+releases the GIL), so decoding overlaps laser detection, matching, triangulation and colouring.
+A chunk holds ``chunk_frames`` frames plus the frame after its last (frame 0 for the last chunk):
+that frame gives the chunk's last shift pair and its last colours. At most two chunks of frames
+are alive at once, so memory does not grow with K.
+
+Stages per chunk (B frames, B pairs):
+1. laser line: :func:`lvlgpu.rangefinder.laser.detect_laser` (numpy + OpenCV),
+2. shift of each pair (k, k + 1): :func:`lvlgpu.rangefinder.shift.estimate_shifts` (backend),
+3. triangulation: :func:`lvlgpu.rangefinder.triangulate.triangulate` (backend, jit on jax),
+4. colour from frame k + 1: by reprojection or by shift (backend).
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import functools
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from lvlgpu.config import CloudSettings
+from lvlgpu.errors import InputError
+from lvlgpu.io.scanset import ScanSet
+from lvlgpu.rangefinder.colour import colour_by_reprojection, colour_by_shift
+from lvlgpu.rangefinder.laser import detect_laser, sample_rows
+from lvlgpu.rangefinder.shift import ShiftResult, estimate_shifts, shift_grey, standard_shift
+from lvlgpu.rangefinder.triangulate import triangulate
+
+log = logging.getLogger(__name__)
+
+PIXELS_PER_CHUNK = 16 * 648 * 486  # caps the chunk on large frames (the paper's 2590 x 1942: 1 frame)
+
+
+@dataclass
+class CloudResult:
+    """A coloured cloud made from a scan set.
+
+    Attributes:
+        points: (N, 3) float32 metres.
+        colors: (N, 3) uint8 RGB.
+        extra: per-point (N,) arrays: "frame" int32, "row" int32, "ppx" float32 (u - cx),
+            "reliable" uint8 (1 where the shift of the point's pair was measured reliably).
+        stats: "timings" per stage in seconds, "counts" (frames, rows, points, reliable pairs), settings.
+        shifts: the shift of every pair (k, k + 1 mod K).
+    """
+
+    points: np.ndarray
+    colors: np.ndarray
+    extra: dict = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)
+    shifts: ShiftResult | None = None
+
+
+def chunk_size(settings: CloudSettings, shape: tuple[int, int]) -> int:
+    """Frames per chunk: ``settings.chunk_frames``, capped so a chunk stays near 5 Mpx."""
+    h, w = shape
+    return max(1, min(settings.chunk_frames, PIXELS_PER_CHUNK // (h * w)))
+
+
+def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
+                  progress: Callable | None = None, decode_threads: int = 2) -> CloudResult:
+    """Turn a scan set into a coloured point cloud.
+
+    Args:
+        scanset: the scan set (frames are read lazily).
+        settings: geometry, shift method, colour mode, points per frame, gamma, backend, chunk.
+        progress: a tqdm-like factory, called as ``progress(total=K, desc="cloud", unit="frame")``;
+            the bar it returns gets ``update(n)`` after each chunk and ``close()`` at the end.
+        decode_threads: threads decoding frames ahead of processing.
+
+    Returns:
+        CloudResult.
+    """
+    from lvlgpu.backend import get_backend
+
+    settings = settings or CloudSettings()
+    be = get_backend(settings.backend, settings.device)
+    cfg = scanset.config
+    cam, las, scan = cfg.camera, cfg.laser, cfg.scan
+    k_total = len(scanset)
+    h, w = scanset.shape
+    f_px, cx, cy = cam.f_px, cam.cx, cam.cy
+    expected = standard_shift(f_px, k_total)
+    angles = scanset.angles_rad()
+    rows = sample_rows(h, settings.points_per_frame)
+    chunk = chunk_size(settings, (h, w))
+    place = _placer(be, settings.geometry, f_px=f_px, cx=cx, cy=cy, baseline_m=las.baseline_m,
+                    position_m=scan.position_m)
+    timings = collections.defaultdict(float)
+    parts: list[dict] = []
+    shift_parts: list[ShiftResult] = []
+    bar = progress(total=k_total, desc="cloud", unit="frame") if progress is not None else None
+    t_start = time.perf_counter()
+    with _FrameReader(scanset, threads=decode_threads, lookahead=2 * chunk + 1) as reader:
+        for k0 in range(0, k_total, chunk):
+            k1 = min(k0 + chunk, k_total)
+            t0 = time.perf_counter()
+            frames = reader.get(list(range(k0, k1)) + [k1 % k_total])
+            t1 = time.perf_counter()
+            timings["decode_wait"] += t1 - t0
+            line = detect_laser(frames[:-1], color=las.color, rows=rows)
+            t2 = time.perf_counter()
+            timings["laser"] += t2 - t1
+            if settings.shift == "fixed":
+                b = k1 - k0
+                sh = ShiftResult(dx=np.full(b, expected), dy=np.zeros(b), score=np.full(b, np.nan),
+                                 reliable=np.zeros(b, bool), measured_dx=np.full(b, np.nan),
+                                 psr=np.full(b, np.nan))
+            else:
+                grey = be.asarray(shift_grey(frames, laser_color=las.color))
+                sh = estimate_shifts(grey, expected_dx=expected, method=settings.shift, cyclic=False,
+                                     to_numpy=be.to_numpy)
+            shift_parts.append(sh)
+            t3 = time.perf_counter()
+            timings["shift"] += t3 - t2
+            found = line.found
+            fi, ri = np.nonzero(found)
+            u_pts = line.u[fi, ri]
+            pts = be.to_numpy(place(be.asarray(line.u), be.asarray(angles[k0:k1])))[fi, ri]
+            keep = np.all(np.isfinite(pts), axis=1)
+            fi, ri, u_pts, pts = fi[keep], ri[keep], u_pts[keep], pts[keep]
+            t4 = time.perf_counter()
+            timings["triangulate"] += t4 - t3
+            cols = _colour(be, settings, frames[1:], fi, ri, u_pts, pts, sh,
+                           angles[k0:k1], f_px=f_px, cx=cx, cy=cy, position_m=scan.position_m)
+            timings["colour"] += time.perf_counter() - t4
+            parts.append({"points": pts.astype(np.float32), "colors": cols,
+                          "frame": (fi + k0).astype(np.int32), "row": ri.astype(np.int32),
+                          "ppx": (u_pts - cx).astype(np.float32),
+                          "reliable": sh.reliable[fi].astype(np.uint8)})
+            del frames
+            if bar is not None:
+                bar.update(k1 - k0)
+    if bar is not None and hasattr(bar, "close"):
+        bar.close()
+    total = time.perf_counter() - t_start
+    merged = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    shifts = ShiftResult(**{name: np.concatenate([getattr(s, name) for s in shift_parts])
+                            for name in ("dx", "dy", "score", "reliable", "measured_dx", "psr")})
+    timings["total"] = total
+    counts = {"frames": k_total, "rows_analysed": int(k_total * len(rows)),
+              "points": int(len(merged["points"])), "pairs": int(len(shifts)),
+              "reliable_pairs": int(shifts.reliable.sum()), "chunk_frames": chunk}
+    log.debug("cloud: %d points from %d frames in %.2f s", counts["points"], k_total, total)
+    stats = {"timings": dict(timings), "counts": counts,
+             "settings": {"geometry": settings.geometry, "shift": settings.shift,
+                          "colour": settings.colour, "points_per_frame": settings.points_per_frame,
+                          "gamma": settings.gamma, "backend": settings.backend, "device": settings.device},
+             "standard_shift_px": expected}
+    return CloudResult(points=merged.pop("points"), colors=merged.pop("colors"), extra=merged,
+                       stats=stats, shifts=shifts)
+
+
+def _placer(be, geometry, **kw):
+    """triangulate() bound to the scan's camera, jit-compiled on jax."""
+    fn = functools.partial(_place_fn, geometry=geometry, **kw)
+    return be.jit(fn)
+
+
+def _place_fn(u, angles, *, geometry, f_px, cx, cy, baseline_m, position_m):
+    return triangulate(u, angles_rad=angles, f_px=f_px, cx=cx, cy=cy, baseline_m=baseline_m,
+                       position_m=position_m, geometry=geometry)
+
+
+def _colour(be, settings, next_frames, fi, ri, u_pts, pts, sh, angles, *, f_px, cx, cy, position_m):
+    if len(fi) == 0:
+        return np.zeros((0, 3), np.uint8)
+    nf = be.asarray(next_frames)
+    idx = be.asarray(fi.astype(np.int32))
+    if settings.colour == "shift":
+        out = colour_by_shift(nf, idx, be.asarray(u_pts.astype(np.float32)),
+                              be.asarray(ri.astype(np.float32)), dx=be.asarray(sh.dx.astype(np.float32)),
+                              gamma=settings.gamma)
+    else:
+        nxt = angles + np.arctan(sh.dx / f_px)
+        out = colour_by_reprojection(nf, idx, be.asarray(pts.astype(np.float32)),
+                                     next_angles_rad=be.asarray(nxt.astype(np.float32)), f_px=f_px,
+                                     cx=cx, cy=cy, position_m=position_m, gamma=settings.gamma)
+    return be.to_numpy(out)
+
+
+class _FrameReader:
+    """Decodes frames ahead in a thread pool; ``get`` returns them stacked, in order.
+
+    Frames are requested in increasing order (with frame 0 again at the very end); the reader
+    keeps up to ``lookahead`` decoded or pending frames and drops the ones already consumed.
+    """
+
+    def __init__(self, scanset: ScanSet, *, threads: int, lookahead: int):
+        self.scanset = scanset
+        self.lookahead = lookahead
+        self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, threads),
+                                                          thread_name_prefix="lvlgpu-decode")
+        self.pending: dict[int, concurrent.futures.Future] = {}
+        self.next_submit = 0
+        self.first = None
+
+    def __enter__(self):
+        self._fill()
+        return self
+
+    def __exit__(self, *exc):
+        for fut in self.pending.values():
+            fut.cancel()
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def _fill(self, upto: int | None = None):
+        k_total = len(self.scanset)
+        limit = min(k_total, max(upto or 0, self.next_submit) + 1)
+        while self.next_submit < k_total and (len(self.pending) < self.lookahead
+                                              or self.next_submit < limit):
+            k = self.next_submit
+            self.pending[k] = self.pool.submit(self.scanset.read_frame, k)
+            self.next_submit += 1
+
+    def get(self, indices: list[int]) -> np.ndarray:
+        self._fill(max(indices))
+        out = []
+        for i in indices:
+            if i == 0 and self.first is not None:
+                out.append(self.first)
+                continue
+            fut = self.pending.get(i)
+            if fut is None:
+                raise InputError(f"frame {i} was requested out of order", key="frames")
+            out.append(fut.result())
+            if i == 0:
+                self.first = out[-1]
+        # the chunk's own frames are done; its last (the next chunk's first) stays pending
+        for i in indices[:-1]:
+            if i != indices[-1]:
+                self.pending.pop(i, None)
+        self._fill()
+        return np.stack(out)
