@@ -19,7 +19,6 @@ import csv
 import glob
 import io
 import json
-import logging
 import os
 import socket
 import statistics
@@ -35,8 +34,6 @@ from lvlgpu.config import CloudSettings, LevelSettings
 from lvlgpu.engine.records import finished_record, input_fingerprint, record_key, write_record
 from lvlgpu.errors import InputError, LvlgpuError
 from lvlgpu.io.atomic import check_writable_dir, write_text_atomic
-
-log = logging.getLogger(__name__)
 
 SCAN_TOML = "scan.toml"
 SUMMARY_JSON = "batch.json"
