@@ -138,7 +138,7 @@ def _scores(bk, pts, hs_deg, vs_deg, *, bin_m: float, radius: float, axes=(0, 1,
         axes: which levelled axes to score.
 
     Returns:
-        (B,) float64 scores: sum over ``axes`` of sum(counts^2) / M^2.
+        (B, A) float64 scores: per axis of ``axes``, sum(counts^2) / M^2.
     """
     xp = bk.xp
     m = int(pts.shape[0])
@@ -164,21 +164,43 @@ def _scores(bk, pts, hs_deg, vs_deg, *, bin_m: float, radius: float, axes=(0, 1,
         idx = xp.astype((q + (radius + bin_m)) * (1.0 / bin_m), itype)
         offs = xp.reshape(xp.arange(b * n_axes, dtype=itype) * n_bins, (b * n_axes, 1))
         counts = bk.bincount(xp.reshape(idx + offs, (-1,)), b * n_axes * n_bins)
-        counts = xp.astype(xp.reshape(counts, (b, n_axes * n_bins)), xp.float32) / m
-        out.append(bk.to_numpy(xp.sum(counts * counts, axis=1)).astype(np.float64))
+        counts = xp.astype(counts, xp.float32) / m
+        counts = xp.reshape(counts, (b, n_axes, n_bins))
+        out.append(bk.to_numpy(xp.sum(counts * counts, axis=2)).astype(np.float64))
     return np.concatenate(out)
 
 
-def _prepare(points, max_points: int, seed: int, bk):
+def voxel_thin(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """One point per occupied voxel (the first in input order): an even density.
+
+    Scanners sample near surfaces far more densely than far ones; a dense patch would otherwise
+    dominate the sharpness score whatever the rotation.
+
+    Args:
+        points: (N, 3) metres.
+        voxel_m: voxel edge, metres.
+
+    Returns:
+        (M, 3) points, M <= N, in input order.
+    """
+    keys = np.floor((points - points.min(axis=0)) / voxel_m).astype(np.int64)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, first = np.unique(flat, return_index=True)
+    return points[np.sort(first)]
+
+
+def _prepare(points, max_points: int, seed: int, bk, voxel_m: float | None):
     pts = _check_points(points)
     finite = np.isfinite(pts).all(axis=1)
     if not finite.all():
         pts = pts[finite]
     if len(pts) < 10:
         raise InputError(f"need at least 10 finite points, got {len(pts)}", key="points")
-    if len(pts) > max_points:
-        rng = np.random.default_rng(seed)
-        pts = pts[rng.choice(len(pts), size=max_points, replace=False)]
+    if voxel_m is not None:
+        pts = voxel_thin(pts, voxel_m)
+    rng = np.random.default_rng(seed)  # a random order: any prefix is a fair subsample
+    pts = pts[rng.permutation(len(pts))[:max_points]]
     pts = pts.astype(np.float64)
     centred = pts - pts.mean(axis=0)
     radius = float(np.sqrt((centred ** 2).sum(axis=1).max())) + 1e-6
@@ -199,7 +221,7 @@ def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_ti
                   coarse_step_deg: float = 1.0, tolerance_deg: float = 0.05, bin_m: float = 0.05,
                   min_bin_m: float = 0.005, max_points: int = 50_000, coarse_points: int = 20_000,
                   family_ratio: float = 0.25, family_separation_deg: float = 5.0,
-                  seed: int = 0) -> RotationResult:
+                  voxel_m: float | None = 0.05, seed: int = 0) -> RotationResult:
     """Find R(h, v) that makes the dominant planes perpendicular to the axes.
 
     Args:
@@ -213,6 +235,8 @@ def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_ti
         family_ratio: a secondary family of wall directions is kept when its sharpness above the
             median of the h profile is at least this fraction of the dominant family's.
         family_separation_deg: families closer than this in h are one family.
+        voxel_m: thin the cloud to one point per voxel of this edge first (even density);
+            None keeps every point.
         seed: seed of the subsample (the result is deterministic).
 
     Returns:
@@ -228,21 +252,23 @@ def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_ti
     if max_tilt_deg >= 45:
         raise InputError("must be below 45 degrees", key="max_tilt_deg")
     bk = get_backend(backend, device)
-    pts, radius = _prepare(points, max_points, seed, bk)
+    pts, radius = _prepare(points, max_points, seed, bk, voxel_m)
     coarse = pts[:coarse_points] if int(pts.shape[0]) > coarse_points else pts
 
     # coarse: the full grid of h in (-45, 45], v in [-max_tilt, max_tilt]
-    hs = np.arange(-45.0 + coarse_step_deg, 45.0 + 1e-9, coarse_step_deg)
+    # h over (-45, 45] plus a margin: near +-45 both quarter-turn twins compete, and only one
+    # of them can take out a tilt with R_x(v)
+    hs = np.arange(-47.0 + coarse_step_deg, 47.0 + 1e-9, coarse_step_deg)
     vs = _grid(0.0, max_tilt_deg, coarse_step_deg)
     hh, vv = np.meshgrid(hs, vs, indexing="ij")
-    s = _scores(bk, coarse, hh.ravel(), vv.ravel(), bin_m=bin_m, radius=radius).reshape(hh.shape)
-    bi, bj = np.unravel_index(int(np.argmax(s)), s.shape)
-    h0, v0 = float(hs[bi]), float(vs[bj])
+    s = _scores(bk, coarse, hh.ravel(), vv.ravel(), bin_m=bin_m, radius=radius)
+    h0, v0, _ = _pick(hh.ravel(), vv.ravel(), s)
 
     # families: local maxima of the wall-only (x, y) h profile at the best v
     prof_step = min(coarse_step_deg, 0.5)
     hp = np.arange(-45.0 + prof_step, 45.0 + 1e-9, prof_step)
-    prof = _scores(bk, pts, hp, np.full_like(hp, v0), bin_m=min(bin_m, 0.02), radius=radius, axes=(0, 1))
+    prof = _scores(bk, pts, hp, np.full_like(hp, v0), bin_m=min(bin_m, 0.02), radius=radius,
+                   axes=(0, 1)).sum(axis=1)
     peaks = _local_maxima_circular(prof)
     base = float(np.median(prof))
     top = float(prof.max()) - base
@@ -260,6 +286,13 @@ def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_ti
     for k, hf in enumerate(fam_h):
         h, v, score, final_step = _refine(bk, pts, hf, v0, coarse_step_deg, tolerance_deg, bin_m,
                                           min_bin_m, radius, max_tilt_deg, refine_v=(k == 0))
+        if wrap_h(h) != h and k == 0:  # the twin in range: its v is about another axis, find it again
+            h = wrap_h(h)
+            vs = _grid(0.0, max_tilt_deg, coarse_step_deg)
+            s = _scores(bk, pts, np.full_like(vs, h), vs, bin_m=bin_m, radius=radius)
+            _, v, _ = _pick(np.full_like(vs, h), vs, s)
+            h, v, score, final_step = _refine(bk, pts, h, v, coarse_step_deg, tolerance_deg, bin_m,
+                                              min_bin_m, radius, max_tilt_deg, refine_v=True, refine_h=False)
         if k == 0:
             v0 = v
         families.append(RotationFamily(wrap_h(h), v, score))
@@ -267,19 +300,31 @@ def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_ti
     return RotationResult(dom.h_deg, dom.v_deg, dom.sharpness, families, final_step)
 
 
-def _refine(bk, pts, h, v, step, tol, bin_m, min_bin_m, radius, max_tilt, *, refine_v: bool):
+def _pick(hs: np.ndarray, vs: np.ndarray, s: np.ndarray) -> tuple[float, float, float]:
+    """Choose (h, v) on a grid from per-axis scores s (B, 3).
+
+    h aligns the walls: the best x + y sharpness over the grid. v then levels the floor and the
+    walls v turns (y, z) at that h. Scoring z for h too would let a floor tilted about another
+    axis than x (R(h, v) has two degrees of freedom, not three) pull h off the walls.
+    """
+    walls = s[:, 0] + s[:, 1]
+    h = float(hs[int(np.argmax(walls))])
+    at_h = np.flatnonzero(np.isclose(hs, h, rtol=0.0, atol=1e-9))
+    k = int(at_h[np.argmax(s[at_h, 1] + s[at_h, 2])])
+    return h, float(vs[k]), float(s[k].sum())
+
+
+def _refine(bk, pts, h, v, step, tol, bin_m, min_bin_m, radius, max_tilt, *, refine_v: bool,
+            refine_h: bool = True):
     """Coarse-to-fine grids around (h, v): each covers +-1 old step with a third of it; bins halve."""
-    score = -1.0
     while True:
         step = step / 3.0
         bin_m = max(min_bin_m, bin_m / 2.0)
-        hs = _grid(h, 3 * step, step)
+        hs = _grid(h, 3 * step, step) if refine_h else np.array([h])
         vs = _grid(v, 3 * step, step) if refine_v else np.array([v])
         vs = vs[np.abs(vs) <= max_tilt + 1e-9]
         hh, vv = np.meshgrid(hs, vs, indexing="ij")
-        axes = (0, 1, 2) if refine_v else (0, 1)
-        s = _scores(bk, pts, hh.ravel(), vv.ravel(), bin_m=bin_m, radius=radius, axes=axes)
-        k = int(np.argmax(s))
-        h, v, score = float(hh.ravel()[k]), float(vv.ravel()[k]), float(s[k])
+        s = _scores(bk, pts, hh.ravel(), vv.ravel(), bin_m=bin_m, radius=radius)
+        h, v, score = _pick(hh.ravel(), vv.ravel(), s)
         if step <= tol:
             return h, v, score, step

@@ -103,14 +103,17 @@ def level_histogram(points, *, axis: str, step_m: float, rotation_deg=(0.0, 0.0)
 
 
 def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | None = None,
-                min_fraction: float = 0.002, prominence: float = 3.0, background_m: float = 0.5,
+                min_fraction: float = 0.001, prominence: float = 1.2, significance: float = 6.0,
+                background_m: float = 0.5,
                 min_separation_m: float = 0.1, rotation_deg=(0.0, 0.0), backend: str = "numpy",
                 device: str = "cpu") -> list[Level]:
     """Peaks of the level histogram: plane candidates perpendicular to ``axis``.
 
-    A bin is a peak when it is the largest within ``min_separation_m``, holds at least
-    ``min_points`` (default: ``min_fraction`` of the finite points, at least 20) and at least
-    ``prominence`` times the background (the median count within ``background_m`` each side).
+    Peaks are sought in the counts of adjacent pairs of levels (a plane on a level edge splits
+    over two). A pair is a peak when it is the largest within ``min_separation_m`` and rises above
+    the background b (the median pair count within ``background_m`` each side) by at least ``min_points``
+    (default: ``min_fraction`` of the finite points, at least 20) and by ``significance``
+    standard deviations of a Poisson background (sqrt b), to at least ``prominence`` times b.
     The peak grows over neighbouring bins while they stay above half its height over the
     background; its level is the mean coordinate of the points in those bins.
 
@@ -118,7 +121,8 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
         points: (N, 3) metres.
         axis: "x", "y" or "z" of the levelled frame.
         step_m: level size dL, metres.
-        min_points, min_fraction, prominence, background_m, min_separation_m: peak criteria.
+        min_points, min_fraction, prominence, significance, background_m, min_separation_m:
+            the peak criteria above.
         rotation_deg: (h, v) applied before levelling, degrees (recorded in each Level).
         backend, device: where to count.
 
@@ -128,6 +132,7 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
     axis = check_axis(axis)
     step_m = _positive(step_m, "step_m")
     prominence = _positive(prominence, "prominence")
+    significance = _positive(significance, "significance")
     background_m = _positive(background_m, "background_m")
     min_separation_m = _positive(min_separation_m, "min_separation_m")
     h, v = _check_rotation(rotation_deg)
@@ -141,7 +146,7 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
     if min_points is None:
         min_points = max(20, int(math.ceil(min_fraction * n)))
     return _peaks(counts, edges, sums, axis=axis, step_m=step_m, min_points=int(min_points),
-                  prominence=prominence, bg_bins=max(2, int(round(background_m / step_m))),
+                  prominence=prominence, significance=significance, bg_bins=max(2, int(round(background_m / step_m))),
                   sep_bins=max(1, int(round(min_separation_m / step_m))), rotation=(h, v))
 
 
@@ -151,20 +156,26 @@ def _sliding(counts: np.ndarray, half: int, fn) -> np.ndarray:
     return fn(win, axis=1)
 
 
-def _peaks(counts, edges, sums, *, axis, step_m, min_points, prominence, bg_bins, sep_bins, rotation):
-    local_max = _sliding(counts, sep_bins, np.nanmax)
-    background = np.maximum(_sliding(counts, bg_bins, np.nanmedian), 1.0)
-    cand = np.flatnonzero((counts >= local_max) & (counts >= min_points) & (counts >= prominence * background))
+def _peaks(counts, edges, sums, *, axis, step_m, min_points, prominence, significance, bg_bins, sep_bins,
+           rotation):
+    # a plane on a bin edge splits over two bins: detect peaks on the sums of adjacent pairs
+    pair = counts[:-1] + counts[1:] if len(counts) > 1 else counts.copy()
+    local_max = _sliding(pair, sep_bins, np.nanmax)
+    background = np.maximum(_sliding(pair, bg_bins, np.nanmedian), 1.0)
+    excess = pair - background
+    cand = np.flatnonzero((pair >= local_max) & (excess >= min_points) & (pair >= prominence * background)
+                          & (excess >= significance * np.sqrt(background)))
     levels = []
     taken = np.zeros(len(counts), bool)
-    for k in cand[np.argsort(-counts[cand], kind="stable")]:  # a handful of peaks, not points
-        if taken[max(0, k - sep_bins):k + sep_bins + 1].any():
+    for k in cand[np.argsort(-pair[cand], kind="stable")]:  # a handful of peaks, not points
+        if taken[max(0, k - sep_bins):k + sep_bins + 2].any():
             continue
-        half = background[k] + 0.5 * (counts[k] - background[k])
-        lo = k
+        bin_bg = background[k] / 2.0
+        top = k + 1 if len(counts) > 1 and counts[k + 1] > counts[k] else k
+        half = bin_bg + 0.5 * (counts[top] - bin_bg)
+        lo = hi = top
         while lo > 0 and counts[lo - 1] >= half and not taken[lo - 1]:
             lo -= 1
-        hi = k
         while hi < len(counts) - 1 and counts[hi + 1] >= half and not taken[hi + 1]:
             hi += 1
         taken[lo:hi + 1] = True
