@@ -11,6 +11,7 @@ Specs for :func:`open_camera`: ``0`` (an OpenCV index), ``/dev/video0``, ``repla
 
 from __future__ import annotations
 
+import abc
 import logging
 import math
 from pathlib import Path
@@ -25,15 +26,16 @@ log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
-class Camera:
+class Camera(abc.ABC):
     """Base class: ``capture(k, angle_deg)`` returns (H, W, 3) uint8 RGB; ``close()``."""
 
     def __init__(self, *, width_px: int, height_px: int):
         self.width_px = int(width_px)
         self.height_px = int(height_px)
 
+    @abc.abstractmethod
     def capture(self, k: int, angle_deg: float) -> np.ndarray:
-        raise HardwareError(f"{type(self).__name__} cannot capture")
+        """Frame k, taken with the head at ``angle_deg``: (H, W, 3) uint8 RGB."""
 
     def close(self) -> None:
         """Release the device (nothing to do for most cameras)."""
