@@ -274,6 +274,8 @@ def loadtxt_quiet(text: str, *, skiprows: int = 0, max_rows: int | None = None,
                   comments=None) -> np.ndarray:
     """np.loadtxt of whitespace-separated numbers to (rows, cols) float64, without its warning
     about empty input (an empty result is the caller's error to report)."""
+    if max_rows is not None:  # a header may claim more rows than the text holds (or int64 can)
+        max_rows = min(max_rows, text.count("\n") + 1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return np.loadtxt(io.StringIO(text), dtype=np.float64, comments=comments,
