@@ -1,0 +1,147 @@
+"""Writing a :class:`PlanesResult`: planes.json, planes.ply, planes.glb, levels/, preview.png.
+
+Layout and formats are CONVENTIONS.md's "planes.json" and "Outputs". Every file is written
+atomically; levels/ is replaced as one folder.
+
+Plane colouring in the glTF (``texture``):
+
+* ``"color"`` (default): each plane textured with its colour level image (eq. 6);
+* ``"levels"``: the level-image paper's eq. 11: the colour level image's intensity is cut into
+  ``intensity_levels`` levels and each connected region of one level is painted its mean colour;
+* ``"none"``: one flat colour per plane.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from lvlgpu.errors import InputError
+from lvlgpu.io.atomic import atomic_dir, write_text_atomic
+
+TEXTURE_MODES = ("color", "levels", "none")
+
+
+def intensity_level_colors(color, mask=None, *, levels: int = 8) -> np.ndarray:
+    """Eq. 11: colour each intensity-level region of a colour level image by its mean colour.
+
+    Args:
+        color: (H, W, 4) uint8 RGBA colour level image (alpha 0 = empty).
+        mask: optional (H, W) bool cells to colour (default: alpha > 0).
+        levels: number of intensity levels over 0..255.
+
+    Returns:
+        (H, W, 4) uint8 RGBA: every 4-connected region of cells in one intensity level holds the
+        mean RGB of its cells; alpha 255 inside the mask, 0 elsewhere.
+    """
+    color = np.asarray(color)
+    if color.ndim != 3 or color.shape[2] != 4:
+        raise InputError(f"must be (H, W, 4) RGBA, got {color.shape}", key="color")
+    if isinstance(levels, bool) or not isinstance(levels, (int, np.integer)) or levels < 1:
+        raise InputError(f"must be a whole number >= 1, got {levels!r}", key="levels")
+    mask = color[..., 3] > 0 if mask is None else np.asarray(mask, bool)
+    rgb = color[..., :3].astype(np.float64)
+    intensity = rgb.mean(axis=2)
+    lvl = np.minimum((intensity * levels / 256.0).astype(np.int64), levels - 1)
+    region = np.zeros(mask.shape, np.int64)
+    offset = 0
+    for k in range(levels):  # a handful of levels, each labelled at once
+        n, lab = cv2.connectedComponents(((lvl == k) & mask).astype(np.uint8), connectivity=4)
+        region = np.where(lab > 0, lab + offset, region)
+        offset += n
+    flat = region.ravel()
+    cnt = np.bincount(flat, minlength=offset + 1).astype(np.float64)
+    means = np.stack([np.bincount(flat, weights=rgb[..., c].ravel(), minlength=offset + 1) for c in range(3)], 1)
+    means /= np.maximum(cnt, 1)[:, None]
+    out = np.zeros_like(color)
+    out[..., :3] = np.rint(means[region]).astype(np.uint8)
+    out[..., 3] = np.where(mask, 255, 0)
+    out[~mask, :3] = 0
+    return out
+
+
+def _texture_png(plane, mode: str) -> bytes | None:
+    from lvlgpu.io.images import encode_image
+
+    if mode == "none":
+        return None
+    img = plane.level
+    mask = plane.element.full_mask((img.height_px, img.width_px))
+    tex = img.color.copy() if mode == "color" else intensity_level_colors(img.color, mask)
+    tex[..., 3] = 255  # the mesh decides what is drawn; empty cells inside a plane stay visible
+    # texture rows run along image y = v; glTF's v grows downwards in the image, as here
+    return encode_image(tex, ".png")
+
+
+def planes_mesh_arrays(result):
+    """All planes as one mesh: vertices (V, 3), triangles (T, 3), colours (V, 3) uint8."""
+    from lvlgpu.render.preview import plane_color
+
+    verts, tris, cols = [], [], []
+    base = 0
+    for i, p in enumerate(result.planes):
+        verts.append(p.vertices_m)
+        tris.append(p.triangles + base)
+        cols.append(np.tile(np.array(plane_color(i), np.uint8), (len(p.vertices_m), 1)))
+        base += len(p.vertices_m)
+    if not verts:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8)
+    return np.concatenate(verts), np.concatenate(tris), np.concatenate(cols)
+
+
+def write_planes_outputs(out_dir: str | Path, result, *, cloud_points=None, cloud_colors=None,
+                         texture: str = "color", preview: bool = True) -> dict[str, Path]:
+    """Write the planes outputs of one job.
+
+    Args:
+        out_dir: the output folder (created).
+        result: a :class:`lvlgpu.planes.extract.PlanesResult`.
+        cloud_points, cloud_colors: the cloud, drawn in preview.png (subsampled).
+        texture: glTF plane colouring, one of :data:`TEXTURE_MODES`.
+        preview: write preview.png.
+
+    Returns:
+        name -> path of each file or folder written: planes.json, planes.ply, planes.glb,
+        levels, preview.png.
+    """
+    from lvlgpu.io.images import write_image
+    from lvlgpu.io.meshes import MeshPart, write_glb, write_mesh_ply
+    from lvlgpu.render.preview import plane_color, render_preview
+
+    if texture not in TEXTURE_MODES:
+        raise InputError(f"must be one of {', '.join(TEXTURE_MODES)}, got {texture!r}", key="--texture")
+    out = Path(out_dir)
+    written: dict[str, Path] = {}
+    write_text_atomic(out / "planes.json", json.dumps(result.to_json(), indent=1) + "\n")
+    written["planes.json"] = out / "planes.json"
+
+    v, t, c = planes_mesh_arrays(result)
+    write_mesh_ply(out / "planes.ply", v, t, c)
+    written["planes.ply"] = out / "planes.ply"
+
+    parts = [MeshPart(name=f"plane-{i:03d}", vertices=p.vertices_m, triangles=p.triangles,
+                      color=plane_color(i), uv=p.uv, texture_png=_texture_png(p, texture))
+             for i, p in enumerate(result.planes)]
+    write_glb(out / "planes.glb", parts)
+    written["planes.glb"] = out / "planes.glb"
+
+    with atomic_dir(out / "levels") as tmp:
+        for i, p in enumerate(result.planes):
+            p.level.save(tmp / f"plane-{i:03d}")
+    written["levels"] = out / "levels"
+
+    if preview:
+        rings = [([np.asarray(r) for r in p.record["boundary_m"]], plane_color(i))
+                 for i, p in enumerate(result.planes)]
+        up = None
+        if result.planes:
+            from lvlgpu.levels import rotation_matrix
+
+            up = rotation_matrix(*result.rotation_deg)[2]  # levelled z in input coordinates
+        img = render_preview(cloud_points, cloud_colors, rings, up_vector=up)
+        write_image(out / "preview.png", img)
+        written["preview.png"] = out / "preview.png"
+    return written
