@@ -44,8 +44,11 @@ def frame_axes(phi_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def stripe_sigma_px(width_px: int) -> float:
-    """Gaussian sigma of the laser stripe across u: 1.2 px at 648 px wide, scaled with width."""
-    return 1.2 * width_px / 648.0
+    """Gaussian sigma of the laser stripe across u: 1.2 px at 648 px wide, scaled with width.
+
+    Never under 0.7 px, so that small test frames still sample the stripe's peak.
+    """
+    return max(0.7, 1.2 * width_px / 648.0)
 
 
 @dataclass(frozen=True)
