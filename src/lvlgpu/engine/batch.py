@@ -322,7 +322,7 @@ def _run_dask(tasks, client, backend: str, done: Callable[[dict], None]) -> None
                             key=f"lvlgpu-batch-{item.name}-{token}")
         futures[fut] = item
     try:
-        for fut in as_completed(list(futures)):
+        for fut in as_completed(list(futures), loop=client.loop):
             try:
                 res = fut.result()
             except Exception as exc:  # the worker died (KilledWorker) or lacks lvlgpu
@@ -339,7 +339,7 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
               level_settings: LevelSettings | None = None,
               workers: int = 1, scheduler: str | None = None, client=None,
               force: bool = False, hash_frames: bool = False, work: Work | None = None,
-              progress: Callable | None = None,
+              progress: Callable | None = None, work_progress: Callable | None = None,
               on_result: Callable[[dict], None] | None = None) -> dict:
     """Run many scan sets; write ROOT/<name>/ for each and ROOT/batch.json, ROOT/batch.csv.
 
@@ -357,8 +357,9 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
             progress) -> summary dict`` writing one output folder atomically; must be importable
             by name (a module-level function) for pool workers. Default
             :func:`lvlgpu.engine.job.run_scanset`.
-        progress: a tqdm-like factory for the batch's bar (one tick per scan set), also handed
-            to the work when it runs in this process.
+        progress: a tqdm-like factory for the batch's bar (one tick per scan set).
+        work_progress: handed to the work as its ``progress`` when it runs in this process
+            (``workers=1``; its form is the work's contract). Workers elsewhere get None.
         on_result: called with each scan set's result as it arrives (in completion order).
 
     Returns:
@@ -419,7 +420,7 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
                                    backend=cloud_settings.backend, done=done)
             if task is not None:
                 tasks.append({**task, "work": work, "cloud_settings": cloud_settings,
-                              "level_settings": level_settings, "progress": progress})
+                              "level_settings": level_settings, "progress": work_progress})
         if distributed_run:
             mode, n_workers = "dask", _dask_worker_count(client)
             if tasks:
