@@ -228,19 +228,19 @@ def compose(ambient: np.ndarray, rows: dict, *, laser_color: str, rng=None, nois
         half = int(math.ceil(4.0 * sigma))
         offsets = np.arange(-half, half + 1)
         colour = np.asarray(LASER_RGB[laser_color], np.float32)
-        prof = np.zeros((height, width), np.float32)
         for key, gain in (("laser_u", 1.0), ("reflection_u", REFLECTION_GAIN)):
             centre = rows[key]
             on = np.flatnonzero(np.isfinite(centre))
             if len(on):
-                # the Gaussian within +-4 sigma of each centre (columns unique within a row)
+                # the Gaussian within +-4 sigma of each centre (columns unique within a row, so
+                # the fancy-indexed += adds each value once)
                 cols = np.rint(centre[on]).astype(np.int64)[:, None] + offsets[None, :]
                 dx = (cols - centre[on, None]).astype(np.float32)
                 val = (gain * rows["amplitude"][on]).astype(np.float32)[:, None] * \
                     np.exp(dx * dx * np.float32(-0.5 / sigma ** 2))
                 keep = (cols >= 0) & (cols < width)
-                prof[np.broadcast_to(on[:, None], cols.shape)[keep], cols[keep]] += val[keep]
-        img += prof[:, :, None] * colour
+                rr = np.broadcast_to(on[:, None], cols.shape)[keep]
+                img[rr, cols[keep]] += val[keep][:, None] * colour[None, :]
         on = np.flatnonzero(np.isfinite(rows["laser_u"]))
         uc = np.clip(np.rint(rows["laser_u"][on]).astype(np.int64), 0, width - 1)
         saturated[on] = img[on, uc, LASER_CHANNEL[laser_color]] >= 255.0
