@@ -114,7 +114,7 @@ def _scores(frames, *, color, max_width, other_weight):
 
 def detect_laser(frames: np.ndarray, *, color: str = "green", min_strength: float = 25.0,
                  max_width: int | None = None, other_weight: float = 1.0,
-                 min_width: int = 2, rows: np.ndarray | None = None,
+                 min_width: int = 1, max_step: float = 0.35, rows: np.ndarray | None = None,
                  subpixel: str = "auto") -> LaserLine:
     """Find the laser stripe's sub-pixel column in each row of each frame.
 
@@ -125,7 +125,10 @@ def detect_laser(frames: np.ndarray, *, color: str = "green", min_strength: floa
         max_width: widest above-half-maximum run ever accepted, pixels (wider: a laser-coloured
             object or a smeared line; the row gets no point). Default W / 40, at least 8.
             Within it, :func:`stripe_width_limit` adapts the limit to the batch's own stripe.
-        min_width: narrowest run accepted (a one-pixel run is noise or a speckle), pixels.
+        min_width: narrowest run accepted, pixels.
+        max_step: drop unsaturated rows where the scene's grey-level step across the stripe
+            (between its flanks) exceeds this fraction of the stripe's amplitude: a texture edge
+            under the stripe biases the centre there.
         other_weight: see :func:`laser_score`.
         rows: (R,) rows to analyse (``sample_rows``); the others get NaN. Default all.
         subpixel: "auto" (Gaussian fit on unsaturated peaks up to 4 px wide, centre of mass
@@ -147,7 +150,8 @@ def detect_laser(frames: np.ndarray, *, color: str = "green", min_strength: floa
         frames = frames[:, rows]
     score, lum, profile = _scores(frames, color=color, max_width=max_width, other_weight=other_weight)
     u, strength, width, saturated = _row_peaks(score, lum, profile, min_strength=min_strength,
-                                               max_width=max_width, subpixel=subpixel)
+                                               max_width=max_width, subpixel=subpixel,
+                                               max_step=max_step)
     limit = stripe_width_limit(width, strength, max_width=max_width, min_width=min_width)
     bad = (width > limit) | (width < min_width)
     u = np.where(bad, np.nan, u).astype(np.float32)
@@ -191,7 +195,7 @@ def _check_frames(frames) -> np.ndarray:
 
 
 def _row_peaks(score: np.ndarray, lum: np.ndarray, profile: np.ndarray, *, min_strength: float,
-               max_width: int, subpixel: str):
+               max_width: int, subpixel: str, max_step: float):
     """Strongest narrow peak per row: (u, strength, width, saturated), each (B, H).
 
     ``score`` finds the peak (colour-gated); ``profile`` (the laser channel's top-hat, with less
@@ -227,7 +231,21 @@ def _row_peaks(score: np.ndarray, lum: np.ndarray, profile: np.ndarray, *, min_s
     sat_run = (lwin >= SATURATION_LEVEL) & run
     saturated = sat_run.any(axis=1)
 
-    wts = np.where(run, win - half[:, None], 0.0)
+    # the scene under the stripe as a ramp between the run's outer flanks (one pixel beyond the
+    # half-maximum crossings): a texture edge under the stripe would otherwise pull the centre
+    fa = np.clip(left - 1, 0, 2 * m)
+    fb = np.clip(right + 1, 0, 2 * m)
+    fa2, fb2 = np.clip(fa - 1, 0, 2 * m), np.clip(fb + 1, 0, 2 * m)
+    la = 0.5 * (lwin[ar, fa].astype(np.float32) + lwin[ar, fa2])  # two pixels each side: less noise
+    lb = 0.5 * (lwin[ar, fb].astype(np.float32) + lwin[ar, fb2])
+    fa, fb = fa - 0.5, fb + 0.5
+    span = np.maximum(fb - fa, 1).astype(np.float32)
+    ramp = la[:, None] + (lb - la)[:, None] * ((k[None, :] - fa[:, None]) / span[:, None])
+    flanks_ok = (left >= 2) & (right <= 2 * m - 2) & inside[ar, fa2] & inside[ar, fb2]
+    win = np.where(flanks_ok[:, None], lwin - ramp, win)
+    step = np.abs(la - lb) / np.maximum(win[:, m], 1.0)  # scene step across the stripe / amplitude
+    half = 0.5 * win[:, m]
+    wts = np.where(run, np.maximum(win - half[:, None], 0.0), 0.0)
     tot = wts.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         centroid = (wts * offs[None, :]).sum(axis=1) / tot
@@ -244,6 +262,7 @@ def _row_peaks(score: np.ndarray, lum: np.ndarray, profile: np.ndarray, *, min_s
     else:
         use_gauss = ~saturated & (width <= 4)
     off = np.where(use_gauss, gauss, centroid)
+    ok &= saturated | (step <= max_step)
     u = np.where(ok, c0 + off, np.nan).astype(np.float32)
     strength = np.where(ok, peak, 0.0).astype(np.float32)
     width = np.where(ok, width, 0.0).astype(np.float32)

@@ -117,7 +117,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
             else:
                 grey = be.asarray(shift_grey(frames, laser_color=las.color))
                 sh = estimate_shifts(grey, expected_dx=expected, method=settings.shift, cyclic=False,
-                                     to_numpy=be.to_numpy)
+                                     f_px=f_px, to_numpy=be.to_numpy)
             shift_parts.append(sh)
             t3 = time.perf_counter()
             timings["shift"] += t3 - t2

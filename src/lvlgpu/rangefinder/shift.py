@@ -1,6 +1,6 @@
 """Inter-frame shift by template matching (seed paper eq. 11-13), batched over frame pairs.
 
-A template cut from frame a (the middle of the image, a third of its width and half its height)
+A template cut from frame a (the middle half of the image in both directions)
 is searched in frame b within a window around the expected shift (the standard shift
 f_px tan(360 deg / K)): +-search_x columns, +-search_y rows. Three scores, larger-is-better
 surfaces of shape (P, 2 search_y + 1, 2 search_x + 1):
@@ -11,10 +11,12 @@ surfaces of shape (P, 2 search_y + 1, 2 search_x + 1):
 - "sad" (eq. 11): minus the mean absolute difference (one vectorised pass per offset).
 
 The peak is refined to sub-pixel precision by a parabola through its neighbours in x and y.
-Reliability: a pair is reliable when the template has texture (grey-level std >= ``min_std``),
-the peak is inside the window (not on its edge), the peak stands out of the rest of the surface
-(peak-to-sidelobe ratio >= ``min_psr``, sidelobe = the surface outside +-``exclude`` px of the
-peak) and, for NCC, the peak coefficient is >= ``min_score``. An unreliable pair gets the
+Reliability: a pair is reliable when the template has texture (grey-level std >= ``min_std``
+and at least ``min_texture`` of it textured: local std >= ``texture_std`` over windows of about
+W / 20 px, so a mostly plain wall with a textured corner is not trusted), the peak is inside the
+window (not on its edge), the peak stands out of the rest of the surface (peak-to-sidelobe ratio
+>= ``min_psr``, sidelobe = the surface outside +-``exclude`` px of the peak) and, for NCC, the
+peak coefficient is >= ``min_score``. An unreliable pair gets the
 expected shift (dx = expected_dx, dy = 0), which is what eq. 10 falls back to.
 
 The FFT part runs on any backend (``xp`` of the inputs); the small surfaces are analysed on the
@@ -130,7 +132,7 @@ def match_geometry(shape: tuple[int, int], *, expected_dx: float, search_x: int 
         expected_dx: the expected horizontal shift, pixels.
         search_x: half-width of the search in x (default max(8, ceil(|expected| / 2))).
         search_y: half-height in y (default max(2, H / 50)).
-        template_size: (th, tw) (default (H / 2, W / 3), shrunk to fit).
+        template_size: (th, tw) (default (H / 2, W / 2), shrunk to fit).
     """
     h, w = shape
     if not math.isfinite(expected_dx):
@@ -140,7 +142,7 @@ def match_geometry(shape: tuple[int, int], *, expected_dx: float, search_x: int 
     sy = max(2, h // 50) if search_y is None else int(search_y)
     if sx < 1 or sy < 0:
         raise InputError(f"search window must be >= 1 x 0, got {sx} x {sy}", key="search_x")
-    th, tw = (h // 2, w // 3) if template_size is None else (int(template_size[0]), int(template_size[1]))
+    th, tw = (h // 2, w // 2) if template_size is None else (int(template_size[0]), int(template_size[1]))
     tw = min(tw, w - abs(ex) - 2 * sx)
     th = min(th, h - 2 * sy)
     if tw < 8 or th < 8:
@@ -216,7 +218,8 @@ def _box_sums(xp, a, th, tw):
 def estimate_shifts(grey, *, expected_dx: float, method: str = "ncc", cyclic: bool = True,
                     search_x: int | None = None, search_y: int | None = None,
                     template_size: tuple[int, int] | None = None, min_std: float = 6.0,
-                    min_score: float = 0.5, min_psr: float = 4.0, exclude: int = 3,
+                    min_texture: float = 0.6, texture_std: float = 3.0, min_score: float = 0.5,
+                    min_psr: float = 1.5, exclude: int = 3, f_px: float | None = None,
                     to_numpy=None) -> ShiftResult:
     """Shift of every consecutive pair of grey frames (batched).
 
@@ -227,9 +230,16 @@ def estimate_shifts(grey, *, expected_dx: float, method: str = "ncc", cyclic: bo
         cyclic: pair the last frame with the first (B pairs) or not (B - 1 pairs).
         search_x, search_y, template_size: see :func:`match_geometry`.
         min_std: smallest template grey-level std that counts as texture.
+        min_texture: smallest fraction of the template whose local std is >= ``texture_std``.
+        texture_std: local grey-level std that counts as texture (sensor noise is about 1-2).
         min_score: smallest NCC peak that counts (ncc only).
         min_psr: smallest peak-to-sidelobe ratio.
         exclude: half-size in px of the peak's neighbourhood left out of the sidelobe.
+        f_px: focal length in pixels of a rotating camera. When given, the measured shift is
+            corrected to the shift at the image centre: under a rotation by alpha a pixel at
+            column u moves f tan(theta + alpha) - f tan(theta) (tan theta = (u - cx) / f), more
+            towards the edges, and a wide template measures about the mean of that over its
+            columns (+0.3 px for a 324 px template at f = 909 px, alpha = 2 deg).
         to_numpy: function copying a backend array to numpy (default ``numpy.asarray``).
 
     Returns:
@@ -260,12 +270,50 @@ def estimate_shifts(grey, *, expected_dx: float, method: str = "ncc", cyclic: bo
         templates, windows = tmpl[:-1], win[1:]
     surf = to_numpy(match_surfaces(templates, windows, method=method)).astype(np.float64)
     t_std = to_numpy(xp.std(templates, axis=(1, 2))).astype(np.float64)
+    texture = to_numpy(texture_fraction(templates, threshold=texture_std)).astype(np.float64)
+    t_std = np.where(texture >= min_texture, t_std, 0.0)  # too little texture counts as none
+    bias = 0.0 if f_px is None else perspective_bias(g, width=w, f_px=f_px, expected_dx=expected_dx)
     return _analyse(surf, t_std, g, expected_dx=expected_dx, method=method, min_std=min_std,
-                    min_score=min_score, min_psr=min_psr, exclude=exclude)
+                    min_score=min_score, min_psr=min_psr, exclude=exclude, bias=bias)
+
+
+def perspective_bias(g: MatchGeometry, *, width: int, f_px: float, expected_dx: float) -> float:
+    """Mean over the template's columns of the rotation shift, minus the shift at the centre."""
+    if not f_px > 0:
+        raise InputError(f"must be > 0, got {f_px!r}", key="f_px")
+    cx = (width - 1) / 2.0
+    alpha = math.atan(expected_dx / f_px)
+    tan_t = (np.arange(g.tx, g.tx + g.tw) - cx) / f_px
+    moved = f_px * np.tan(np.arctan(tan_t) + alpha) - f_px * tan_t
+    return float(moved.mean() - f_px * math.tan(alpha))
+
+
+def texture_fraction(images, *, threshold: float = 3.0, window: int | None = None):
+    """(P,) fraction of each image whose local grey-level std (window x window) is >= threshold.
+
+    Args:
+        images: (P, h, w) float32 grey.
+        threshold: local std that counts as texture, grey levels.
+        window: box size in px (default about w / 10, odd, >= 9: W / 20 of a frame whose
+            template is half its width).
+    """
+    import array_api_compat
+
+    xp = array_api_compat.array_namespace(images)
+    p, h, w = images.shape
+    if window is None:
+        window = max(9, (w // 10) | 1)
+    window = min(window, h, w)
+    a = images - xp.mean(images, axis=(1, 2), keepdims=True)
+    n = float(window * window)
+    s1 = _box_sums(xp, a, window, window)
+    s2 = _box_sums(xp, a * a, window, window)
+    var = (s2 - s1 * s1 / n) / n
+    return xp.mean(xp.astype(var >= threshold * threshold, xp.float32), axis=(1, 2))
 
 
 def _analyse(surf: np.ndarray, t_std: np.ndarray, g: MatchGeometry, *, expected_dx, method,
-             min_std, min_score, min_psr, exclude) -> ShiftResult:
+             min_std, min_score, min_psr, exclude, bias=0.0) -> ShiftResult:
     p, oh, ow = surf.shape
     flat = surf.reshape(p, -1)
     k = np.argmax(flat, axis=1)
@@ -286,7 +334,7 @@ def _analyse(surf: np.ndarray, t_std: np.ndarray, g: MatchGeometry, *, expected_
     else:
         fy = np.zeros(p)
     fx, fy = np.clip(fx, -0.5, 0.5), np.clip(fy, -0.5, 0.5)
-    dx = g.ex - g.sx + ox + fx
+    dx = g.ex - g.sx + ox + fx - bias
     dy = oy - g.sy + fy
     yy, xx = np.mgrid[0:oh, 0:ow]
     far = (np.abs(yy[None] - oy[:, None, None]) > exclude) | (np.abs(xx[None] - ox[:, None, None]) > exclude)
