@@ -106,9 +106,7 @@ def _make_cloud(columns: Mapping[str, np.ndarray], path: Path, skip_nonfinite: b
     if n == 0:
         raise InputError("no points", path=path)
     ftype = np.float32 if all(columns[c].dtype == np.float32 for c in "xyz") else np.float64
-    points = np.empty((n, 3), ftype)
-    for i, c in enumerate("xyz"):
-        points[:, i] = columns[c]
+    points = _gather([columns[c] for c in "xyz"], ftype)
     colors = None
     used = {"x", "y", "z"}
     for names in COLOR_NAMES:
@@ -119,9 +117,10 @@ def _make_cloud(columns: Mapping[str, np.ndarray], path: Path, skip_nonfinite: b
     extra = {k: np.ascontiguousarray(v) for k, v in columns.items() if k not in used}
     skipped = 0
     if skip_nonfinite:
-        ok = np.isfinite(points).all(axis=1)
-        skipped = int(n - np.count_nonzero(ok))
-        if skipped:
+        finite = np.isfinite(points)
+        if not finite.all():  # the flat check is fast; rows only when something is not finite
+            ok = finite[:, 0] & finite[:, 1] & finite[:, 2]
+            skipped = int(n - np.count_nonzero(ok))
             if skipped == n:
                 raise InputError(f"no points (all {n} are NaN or infinite)", path=path)
             points = points[ok]
@@ -131,11 +130,34 @@ def _make_cloud(columns: Mapping[str, np.ndarray], path: Path, skip_nonfinite: b
     return Cloud(points, colors, extra, skipped, path)
 
 
+def _gather(cols: list[np.ndarray], dtype) -> np.ndarray:
+    """Stack (N,) columns into a contiguous (N, k) array of ``dtype``.
+
+    Fields that sit side by side in one record array (x y z float32 of a binary PLY, say) are
+    copied in one strided pass; others column by column.
+    """
+    first = cols[0]
+    size = first.dtype.itemsize
+    adjacent = all(c.dtype == dtype and c.dtype.isnative and c.strides == first.strides
+                   and c.base is not None and c.base is first.base
+                   and c.ctypes.data == first.ctypes.data + i * size for i, c in enumerate(cols))
+    if adjacent and first.ndim == 1:
+        view = np.lib.stride_tricks.as_strided(first, shape=(len(first), len(cols)),
+                                               strides=(first.strides[0], size), writeable=False)
+        return np.ascontiguousarray(view)
+    out = np.empty((len(first), len(cols)), dtype)
+    for i, c in enumerate(cols):
+        out[:, i] = c
+    return out
+
+
 def _colors_of(channels: list[np.ndarray], path: Path, names) -> np.ndarray:
     """Three colour channels -> (N, 3) uint8; the channels that are not uint8 are scaled
     together (so a dark channel of a 0..255 file is not mistaken for 0..1)."""
-    out = np.empty((len(channels[0]), 3), np.uint8)
     other = [i for i, ch in enumerate(channels) if ch.dtype != np.uint8]
+    if not other:
+        return _gather(channels, np.uint8)
+    out = np.empty((len(channels[0]), 3), np.uint8)
     for i, ch in enumerate(channels):
         if i not in other:
             out[:, i] = ch
