@@ -1,0 +1,82 @@
+"""Find the planes of a point cloud: level scanning along x, y and z after levelling R(h, v),
+elements of each level image, their polygons with holes and areas. Writes DIR/planes.json,
+planes.ply, planes.glb, levels/plane-NNN/, preview.png and summary.json."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from lvlgpu.cli.common import add_backend_arguments
+
+log = logging.getLogger("lvlgpu.cli.planes")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("cloud", metavar="CLOUD", help="point cloud (.ply .pcd .xyz .txt .npy .las .laz)")
+    parser.add_argument("-o", "--out", metavar="DIR", required=True, help="output folder")
+    parser.add_argument("--qd", type=float, default=0.05, metavar="M", help="cell size qD, metres (default 0.05)")
+    parser.add_argument("--min-area", type=float, default=1.0, metavar="M2",
+                        help="keep elements larger than this, m^2 (default 1.0)")
+    parser.add_argument("--level-step", type=float, default=0.02, metavar="M",
+                        help="level histogram step dL, metres (default 0.02)")
+    parser.add_argument("--thickness", type=float, default=None, metavar="M",
+                        help="slab thickness, metres (default: from each level's peak)")
+    parser.add_argument("--polygons", choices=("edges", "strips"), default="edges",
+                        help="plane meshes from cell-edge rings (default) or the paper's column strips")
+    parser.add_argument("--strip", type=int, default=1, metavar="N", help="strip width nS in cells (strips)")
+    parser.add_argument("--texture", choices=("color", "levels", "none"), default="color",
+                        help="glTF plane colouring: colour level image, eq. 11 intensity levels, or flat")
+    parser.add_argument("--no-preview", action="store_true", help="do not render preview.png")
+    add_backend_arguments(parser)
+
+
+def run(args) -> int:
+    import json
+    import math
+    import time
+    from pathlib import Path
+
+    from lvlgpu.config import LevelSettings
+    from lvlgpu.errors import InputError
+    from lvlgpu.io.atomic import check_writable_dir, write_text_atomic
+    from lvlgpu.io.clouds import read_cloud
+    from lvlgpu.planes.export import write_planes_outputs
+    from lvlgpu.planes.extract import extract_planes
+
+    for flag, value in (("--qd", args.qd), ("--min-area", args.min_area), ("--level-step", args.level_step)):
+        if not math.isfinite(value):
+            raise InputError(f"must be finite, got {value}", key=flag)
+    if args.strip < 1:
+        raise InputError(f"must be >= 1, got {args.strip}", key="--strip")
+    settings = LevelSettings(qd_m=args.qd, min_area_m2=args.min_area, level_step_m=args.level_step,
+                             thickness_m=args.thickness, polygons=args.polygons, backend=args.backend,
+                             device=args.device)
+    out = Path(args.out)
+    check_writable_dir(out / "planes.json", flag="--out")
+    t0 = time.perf_counter()
+    cloud = read_cloud(args.cloud)
+    t_read = time.perf_counter() - t0
+    if cloud.skipped_nonfinite:
+        log.info("%s: skipped %d non-finite points", args.cloud, cloud.skipped_nonfinite)
+    result = extract_planes(cloud.points, cloud.colors, settings=settings, strip_px=args.strip)
+    t = time.perf_counter()
+    write_planes_outputs(out, result, cloud_points=cloud.points, cloud_colors=cloud.colors,
+                         texture=args.texture, preview=not args.no_preview)
+    t_write = time.perf_counter() - t
+    summary = {
+        "cloud": str(args.cloud), "points": len(cloud), "skipped_nonfinite": cloud.skipped_nonfinite,
+        "planes": len(result.planes), "levels_scanned": result.candidates,
+        "rotation_deg": list(result.rotation_deg),
+        "area_m2": sum(p.record["area_m2"] for p in result.planes),
+        "triangles": int(sum(len(p.triangles) for p in result.planes)),
+        "timings_s": dict(read_s=t_read, **result.timings_s, write_s=t_write),
+        "settings": {"qd_m": settings.qd_m, "min_area_m2": settings.min_area_m2,
+                     "level_step_m": settings.level_step_m, "thickness_m": settings.thickness_m,
+                     "polygons": settings.polygons, "strip_px": args.strip, "texture": args.texture,
+                     "backend": settings.backend, "device": settings.device},
+    }
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    log.info("%s: %d planes, %.1f m^2, %.2f s", out, len(result.planes), summary["area_m2"],
+             time.perf_counter() - t0)
+    return 0
