@@ -66,7 +66,7 @@ def _camera(config: ScanSetConfig):
     return cam.width_px, cam.height_px, cam.f_px, cam.cx, cam.cy
 
 
-@functools.lru_cache(maxsize=4)
+@functools.lru_cache(maxsize=2)  # a paper-size panorama is ~200 MB
 def _panorama(room: Room, position: tuple[float, float, float], f_px: float, tau_lo: float,
               tau_hi: float, laser_color: str) -> _Panorama:
     oversample = min(PANORAMA_OVERSAMPLE, 32000.0 / (2.0 * math.pi * f_px))  # cv2.remap size limit
