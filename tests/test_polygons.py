@@ -35,12 +35,13 @@ def test_rectangle_with_hole_hand_checked():
 def test_strips_paper_method():
     m = np.zeros((6, 6), bool)
     m[1:5, 1:5] = True
-    m[0, 3] = True            # a 1-px part: skipped
+    m[0, 3] = True            # extends column 3's run to rows 0-4
+    m[5, 0] = True            # a run one cell long: skipped
     s = strip_mesh(m, strip_px=1)
-    assert s.area == 16 and len(s.triangles) == 8
+    assert s.area == 17 and len(s.triangles) == 8
     s2 = strip_mesh(m, strip_px=2)
-    # strips [0,2) [2,4) [4,6) are filled where half their cells are: rows 1-4, 0-4, 1-4
-    assert s2.area == 2 * 4 + 2 * 5 + 2 * 4 and len(s2.triangles) == 6
+    # strips [0,2) [2,4) [4,6) are filled where half their cells are: rows 1-5, 0-4, 1-4
+    assert s2.area == 2 * 5 + 2 * 5 + 2 * 4 and len(s2.triangles) == 6
 
 
 def test_simplify_keeps_area_within_one_percent():
