@@ -33,7 +33,7 @@ def box_room(n, *, size=(6.0, 4.0, 3.0), yaw=0.0, tilt=0.0, noise=0.003, seed=0)
         u[face == f, f // 2] = 0.0 if f % 2 == 0 else size[f // 2]
     u += rng.normal(0.0, noise, u.shape)
     colors = rng.integers(0, 256, (n, 3), dtype=np.uint8)
-    r = rotation_matrix(yaw, 0.0).T @ rotation_matrix(0.0, tilt).T  # R_z(yaw) R_x(tilt)
+    r = rotation_matrix(yaw, 0.0) @ rotation_matrix(0.0, tilt)  # R_z(yaw) R_x(tilt)
     c = size / 2
     return ((u - c) @ r.T + c).astype(np.float32), colors
 

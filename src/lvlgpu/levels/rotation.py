@@ -219,7 +219,7 @@ def _local_maxima_circular(s: np.ndarray) -> np.ndarray:
 
 def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_tilt_deg: float = 10.0,
                   coarse_step_deg: float = 1.0, tolerance_deg: float = 0.05, bin_m: float = 0.05,
-                  min_bin_m: float = 0.005, max_points: int = 50_000, coarse_points: int = 20_000,
+                  min_bin_m: float = 0.005, max_points: int = 50_000, coarse_points: int = 10_000,
                   family_ratio: float = 0.25, family_separation_deg: float = 5.0,
                   voxel_m: float | None = 0.05, seed: int = 0) -> RotationResult:
     """Find R(h, v) that makes the dominant planes perpendicular to the axes.
