@@ -14,7 +14,9 @@ distributed = pytest.importorskip("distributed")
 from lvlgpu.cli.main import main  # noqa: E402
 from lvlgpu.engine.batch import run_batch  # noqa: E402
 
-SIZE = {"steps": 24, "width": 128, "height": 96}
+SIZE = {"steps": 72, "width": 128, "height": 96}
+FLAGS = ["--qd", "0.2"]  # coarse cells, so these small clouds give planes to compare
+VARYING = {"summary.json", ".lvlgpu-done.json"}  # hold timings
 
 
 @pytest.fixture(scope="module")
@@ -44,22 +46,27 @@ def _good(scans: Path) -> list[str]:
 
 def test_dask_run_is_identical_to_local_run(scans, cluster, tmp_path):
     local, remote = tmp_path / "local", tmp_path / "dask"
-    assert main(["-q", "batch", *_good(scans), "-o", str(local), "--workers", "1"]) == 0
-    assert main(["-q", "batch", *_good(scans), "-o", str(remote),
+    assert main(["-q", "batch", *_good(scans), "-o", str(local), "--workers", "1", *FLAGS]) == 0
+    assert main(["-q", "batch", *_good(scans), "-o", str(remote), *FLAGS,
                  "--scheduler", cluster.scheduler_address]) == 0
     summary = json.loads((remote / "batch.json").read_text())
     assert summary["mode"] == "dask" and summary["workers"] == 2
     assert [r["status"] for r in summary["scansets"]] == ["ok"] * 3
     workers = {r["worker"] for r in summary["scansets"]}
     assert all(not w.endswith(f":{os.getpid()}") for w in workers)  # computed on the workers
+    assert all(r["planes"] > 0 for r in summary["scansets"])
     for name in ("hall", "office", "store"):
         a, b = local / name, remote / name
-        assert (a / "cloud.ply").read_bytes() == (b / "cloud.ply").read_bytes()
-        assert (a / "planes.json").read_bytes() == (b / "planes.json").read_bytes()
         files = sorted(p.relative_to(a).as_posix() for p in a.rglob("*") if p.is_file())
         assert files == sorted(p.relative_to(b).as_posix() for p in b.rglob("*") if p.is_file())
+        assert "cloud.ply" in files and "planes.json" in files
+        for f in files:
+            if Path(f).name not in VARYING:
+                assert (a / f).read_bytes() == (b / f).read_bytes(), f"{name}/{f} differs"
     # records written on the workers resume a local run
-    again = run_batch(_good(scans), remote, workers=1)
+    from lvlgpu.config import LevelSettings
+
+    again = run_batch(_good(scans), remote, workers=1, level_settings=LevelSettings(qd_m=0.2))
     assert [r["status"] for r in again["scansets"]] == ["skipped"] * 3
 
 
