@@ -1,0 +1,143 @@
+"""Laser-line detection: synthetic stripes with known centres, the real Ciclop frame, the simulator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lvlgpu.errors import InputError
+from lvlgpu.rangefinder.laser import detect_laser, laser_score, sample_rows
+
+
+def _stripe_frames(centres, *, amp=120.0, sigma=1.2, width=96, bg=(60, 70, 50), color="green",
+                   noise=0.0, seed=0):
+    """(B, H, W, 3) frames with one Gaussian stripe per row at ``centres`` (B, H) (NaN: none)."""
+    rng = np.random.default_rng(seed)
+    b, h = centres.shape
+    cols = np.arange(width, dtype=np.float64)
+    prof = np.where(np.isfinite(centres)[..., None],
+                    amp * np.exp(-0.5 * ((cols - np.nan_to_num(centres)[..., None]) / sigma) ** 2), 0.0)
+    weights = np.array((0.16, 1.0, 0.10) if color == "green" else (1.0, 0.14, 0.10))
+    img = np.asarray(bg, np.float64) + prof[..., None] * weights
+    img = img + rng.normal(0, noise, img.shape) if noise else img
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def centres():
+    rng = np.random.default_rng(3)
+    return rng.uniform(20, 75, (3, 40))
+
+
+def test_subpixel_centre_unsaturated(centres):
+    frames = _stripe_frames(centres, noise=1.0)
+    line = detect_laser(frames, color="green")
+    err = line.u - centres
+    assert line.found.all()
+    assert np.sqrt(np.mean(err ** 2)) < 0.06
+    assert not line.saturated.any()
+
+
+def test_saturated_plateau_centre(centres):
+    frames = _stripe_frames(centres, amp=600.0, sigma=2.0, noise=1.0)
+    line = detect_laser(frames, color="green")
+    assert line.saturated.all()
+    assert np.sqrt(np.nanmean((line.u - centres) ** 2)) < 0.15
+    assert line.found.mean() == 1.0
+
+
+def test_red_laser_and_wrong_colour(centres):
+    frames = _stripe_frames(centres, color="red", noise=1.0)
+    assert np.sqrt(np.mean((detect_laser(frames, color="red").u - centres) ** 2)) < 0.06
+    assert detect_laser(frames, color="green").found.mean() < 0.05
+
+
+def test_second_weaker_line_is_not_averaged(centres):
+    main = _stripe_frames(centres, amp=120.0).astype(np.float64)
+    ghost = _stripe_frames(centres - 15.0, amp=45.0, bg=(0, 0, 0)).astype(np.float64)
+    frames = np.clip(main + ghost, 0, 255).astype(np.uint8)
+    line = detect_laser(frames, color="green")
+    ok = centres - 15.0 > 3
+    assert np.abs(line.u - centres)[ok].max() < 0.2
+
+
+def test_wide_green_object_is_rejected():
+    frames = np.full((1, 30, 120, 3), (60, 60, 60), np.uint8)
+    frames[:, :, 40:80] = (40, 200, 40)  # a laser-coloured poster, 40 px wide
+    line = detect_laser(frames, color="green")
+    assert not line.found.any()
+
+
+def test_points_per_frame_samples_rows(centres):
+    frames = _stripe_frames(centres)
+    rows = sample_rows(40, 8)
+    assert len(rows) == 8 and rows[0] == 0 and rows[-1] == 39
+    line = detect_laser(frames, color="green", rows=rows)
+    assert line.found[:, rows].all()
+    assert line.found.sum() == 3 * 8
+
+
+def test_batched_equals_per_frame(centres):
+    frames = _stripe_frames(centres, noise=2.0)
+    whole = detect_laser(frames, color="green").u
+    one = np.stack([detect_laser(f[None], color="green").u[0] for f in frames])
+    np.testing.assert_array_equal(whole, one)
+
+
+def test_bad_arguments():
+    with pytest.raises(InputError, match="frames"):
+        detect_laser(np.zeros((2, 10, 10), np.uint8))
+    with pytest.raises(InputError, match="laser.color"):
+        laser_score(np.zeros((1, 10, 10, 3), np.uint8), color="blue")
+    with pytest.raises(InputError, match="uint8"):
+        detect_laser(np.zeros((1, 10, 10, 3), np.float32))
+
+
+def test_real_ciclop_frame_matches_background_difference(real_data):
+    from lvlgpu.io.images import read_image_rgb
+
+    laser = read_image_rgb(real_data / "ciclop" / "laser.png")
+    back = read_image_rgb(real_data / "ciclop" / "laser_background.png")
+    diff = np.clip(laser[..., 0].astype(np.float32) - back[..., 0], 0, None)
+    peak_col = diff.argmax(axis=1)
+    peak = diff.max(axis=1)
+    strong = peak >= 60
+    cols = np.arange(diff.shape[1])
+    # reference: centre of mass of the difference above half its maximum, contiguous around the peak
+    half = peak / 2
+    above = diff >= half[:, None]
+    ar = np.arange(len(diff))
+    left = np.maximum.accumulate(np.where(~above, cols, -1), axis=1)[ar, peak_col]
+    right = np.minimum.accumulate(np.where(~above, cols, diff.shape[1])[:, ::-1], axis=1)[:, ::-1][ar, peak_col]
+    wts = np.where((cols > left[:, None]) & (cols < right[:, None]), diff - half[:, None], 0)
+    ref = (wts * cols).sum(axis=1) / np.maximum(wts.sum(axis=1), 1e-9)
+    line = detect_laser(laser, color="red")
+    agree = np.abs(line.u[0] - ref) <= 1.0
+    assert strong.sum() > 900
+    assert agree[strong].mean() >= 0.95
+
+
+@pytest.fixture(scope="module")
+def sim_line(default_scan):
+    from lvlgpu.io.scanset import ScanSet
+
+    scan = ScanSet(default_scan.root)
+    frames = list(range(0, len(scan), 3))
+    lines = [detect_laser(np.stack([scan.read_frame(k) for k in frames[i:i + 15]]), color="green")
+             for i in range(0, len(frames), 15)]
+    u = np.concatenate([ln.u for ln in lines])
+    return frames, u, default_scan.truth
+
+
+def test_simulator_centre_accuracy_and_recall(sim_line):
+    frames, u, truth = sim_line
+    tu = truth["laser_u"][frames]
+    sat = truth["saturated"][frames]
+    visible = truth["visible"][frames]
+    err = u - tu
+    good = np.abs(err) <= 2
+    assert np.sqrt(np.mean(err[good & ~sat] ** 2)) <= 0.1
+    assert np.sqrt(np.mean(err[good & sat] ** 2)) <= 0.2
+    assert good[visible].mean() >= 0.95
+    found = np.isfinite(u)
+    assert (found & ~good).sum() / found.sum() <= 0.005

@@ -1,0 +1,151 @@
+"""Inter-frame shift: OpenCV reference, real photographs with known shifts, textureless pairs."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from lvlgpu.errors import InputError
+from lvlgpu.rangefinder.shift import (estimate_shifts, match_geometry, match_surfaces, shift_grey,
+                                      standard_shift)
+
+
+@pytest.fixture(scope="module")
+def photo(real_data):
+    from lvlgpu.io.images import read_image_rgb
+
+    return shift_grey(read_image_rgb(real_data / "openpano" / "apartment-03.jpg"))[0]
+
+
+def _crops(grey, xs, *, y=40, h=300, w=400):
+    return np.stack([grey[y:y + h, x:x + w] for x in xs])
+
+
+def test_ncc_surface_equals_opencv(photo):
+    frames = _crops(photo, [150, 128])
+    g = match_geometry(frames.shape[1:], expected_dx=20.0)
+    wy, wx, wh, ww = g.window
+    t = frames[0, g.ty:g.ty + g.th, g.tx:g.tx + g.tw]
+    s = frames[1, wy:wy + wh, wx:wx + ww]
+    ref = cv2.matchTemplate(s, t, cv2.TM_CCOEFF_NORMED)
+    got = match_surfaces(t[None], s[None], method="ncc")[0]
+    assert got.shape == ref.shape
+    np.testing.assert_allclose(got, ref, atol=1e-4)
+
+
+def test_sad_and_corr_surfaces_against_direct_sums(photo):
+    frames = _crops(photo, [150, 140], h=60, w=80)
+    t = frames[0, 10:40, 20:50]
+    s = frames[1, 6:44, 12:58]
+    sad = match_surfaces(t[None], s[None], method="sad")[0]
+    corr = match_surfaces(t[None], s[None], method="corr")[0]
+    for oy, ox in [(0, 0), (4, 8), (8, 16)]:
+        win = s[oy:oy + 30, ox:ox + 30]
+        assert sad[oy, ox] == pytest.approx(-np.mean(np.abs(win - t)), rel=1e-5)
+        assert corr[oy, ox] == pytest.approx(np.mean(win * t), rel=1e-4)
+
+
+@pytest.mark.parametrize("method", ["ncc", "sad", "corr"])
+def test_known_integer_shifts_on_real_photo(photo, method):
+    shifts = [20, 23, 17, 25, 21]
+    xs = [180]
+    for s in shifts:
+        xs.append(xs[-1] - s)  # the scene moves towards +u from one frame to the next
+    res = estimate_shifts(_crops(photo, xs), expected_dx=21.0, method=method, cyclic=False)
+    assert res.reliable.all()
+    np.testing.assert_allclose(res.dx, shifts, atol=0.5 if method == "corr" else 0.1)
+    np.testing.assert_allclose(res.dy, 0.0, atol=0.1)
+
+
+def test_subpixel_shift_on_real_photo(photo):
+    h, w = photo.shape
+    for true in (20.3, 21.7, 19.5):
+        moved = cv2.warpAffine(photo, np.float32([[1, 0, true], [0, 1, 0]]), (w, h),
+                               flags=cv2.INTER_CUBIC)
+        frames = np.stack([photo[40:340, 100:500], moved[40:340, 100:500]])
+        res = estimate_shifts(frames, expected_dx=21.0, cyclic=False)
+        assert res.reliable[0]
+        assert abs(res.dx[0] - true) <= 0.5
+
+
+@settings(max_examples=15, deadline=None)
+@given(dx=st.integers(min_value=12, max_value=30), dy=st.integers(min_value=-3, max_value=3))
+def test_injected_shift_is_recovered(photo, dx, dy):
+    frames = np.stack([photo[50:350, 150:550], photo[50 - dy:350 - dy, 150 - dx:550 - dx]])
+    res = estimate_shifts(frames, expected_dx=21.0, cyclic=False, search_y=5)
+    assert res.reliable[0]
+    assert abs(res.dx[0] - dx) < 0.1 and abs(res.dy[0] - dy) < 0.1
+
+
+def test_textureless_pair_is_unreliable():
+    rng = np.random.default_rng(0)
+    flat = 128 + rng.normal(0, 1.5, (2, 300, 400)).astype(np.float32)
+    res = estimate_shifts(flat, expected_dx=20.0, cyclic=False)
+    assert not res.reliable[0]
+    assert res.dx[0] == 20.0 and res.dy[0] == 0.0
+
+
+def test_cyclic_pairs_last_with_first(photo):
+    xs = [160, 140, 120]
+    frames = _crops(photo, xs)
+    res = estimate_shifts(frames, expected_dx=20.0, cyclic=True, search_x=50)
+    assert len(res) == 3
+    np.testing.assert_allclose(res.dx[:2], 20.0, atol=0.1)
+    assert res.measured_dx[2] == pytest.approx(-40.0, abs=0.1) or not res.reliable[2]
+
+
+def test_standard_shift():
+    assert standard_shift(909.0909, 180) == pytest.approx(31.746, abs=1e-3)
+
+
+def test_bad_arguments():
+    with pytest.raises(InputError, match="--shift"):
+        estimate_shifts(np.zeros((2, 50, 50), np.float32), expected_dx=5.0, method="fft")
+    with pytest.raises(InputError, match="frames"):
+        estimate_shifts(np.zeros((1, 50, 50), np.float32), expected_dx=5.0)
+    with pytest.raises(InputError, match="expected_dx"):
+        estimate_shifts(np.zeros((2, 20, 20), np.float32), expected_dx=40.0)
+
+
+@pytest.mark.parametrize("name", ["torch", "jax"])
+def test_backend_parity(photo, name):
+    from lvlgpu.backend import available_backends, get_backend
+
+    if name not in available_backends():
+        pytest.skip(f"{name} not installed")
+    be = get_backend(name)
+    frames = _crops(photo, [180, 160, 137])
+    ref = estimate_shifts(frames, expected_dx=21.0, cyclic=False)
+    got = estimate_shifts(be.asarray(frames), expected_dx=21.0, cyclic=False, to_numpy=be.to_numpy)
+    np.testing.assert_allclose(got.dx, ref.dx, atol=1e-3)
+    np.testing.assert_array_equal(got.reliable, ref.reliable)
+
+
+def test_simulator_shifts_and_plain_wall(small_scan):
+    from lvlgpu.io.scanset import ScanSet
+
+    scan = ScanSet(small_scan.root)
+    t = small_scan.truth
+    grey = shift_grey(np.stack(list(scan.frames())), laser_color="green")
+    expected = standard_shift(scan.config.camera.f_px, len(scan))
+    res = estimate_shifts(grey, expected_dx=expected, f_px=scan.config.camera.f_px)
+    plain = t["plain_wall_pair"]
+    assert plain.any()
+    assert not res.reliable[plain].any()  # the plain wall falls back to the standard shift
+    np.testing.assert_allclose(res.dx[plain], expected)
+    assert res.reliable[~plain].mean() > 0.5
+    assert np.median(np.abs(res.dx - t["shift_px"])[res.reliable]) < 0.2
+
+
+def test_cli_shift_json(small_scan, capsys):
+    from lvlgpu.cli.main import main
+
+    assert main(["shift", str(small_scan.root), "--json"]) == 0
+    records = json.loads(capsys.readouterr().out)
+    assert len(records) == len(small_scan.truth["angles_rad"])
+    assert records[-1]["pair"] == [len(records) - 1, 0]
+    assert set(records[0]) == {"pair", "dx", "dy", "score", "reliable"}
