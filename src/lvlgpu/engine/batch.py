@@ -465,12 +465,8 @@ def _totals(results: list[dict], wall_s: float) -> dict:
 
 
 def summary_csv(summary: dict) -> str:
-    """batch.csv's text: one row per scan set, stage timings as ``time.<stage>`` columns."""
-    stages: list[str] = []
-    for r in summary["scansets"]:
-        for k in r.get("timings") or {}:
-            if k not in stages:
-                stages.append(k)
+    """batch.csv's text: one row per scan set, stage timings as ``time.<stage>`` columns (sorted)."""
+    stages = sorted({k for r in summary["scansets"] for k in r.get("timings") or {}})
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow([*_CSV_FIELDS, *(f"time.{s}" for s in stages)])
