@@ -9,6 +9,8 @@ import math
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from lvlgpu.cli.main import main
 from lvlgpu.errors import InputError
@@ -331,3 +333,37 @@ def test_cli_simulate(tmp_path, capsys):
     assert not (tmp_path / "bad").exists()
     assert main(["simulate", str(tmp_path / "bad"), "--config", str(tmp_path / "none.toml")]) == 2
     assert "none.toml" in capsys.readouterr().err
+
+
+@settings(max_examples=15, deadline=None)
+@given(phi=st.floats(-10.0, 10.0), px=st.floats(0.5, 4.5), py=st.floats(0.5, 3.5), pz=st.floats(0.5, 2.2))
+def test_laser_rows_geometry_property(phi, px, py, pz):
+    """Any head pose and angle: visible points re-derive from their column and lie on their surface."""
+    room = default_room()
+    cfg = sim_config(steps=36, width=64, height=48)
+    cfg = dataclasses.replace(cfg, scan=dataclasses.replace(cfg.scan, position_m=(px, py, pz)))
+    try:
+        room.check_inside(cfg.scan.position_m)
+    except InputError:
+        return  # inside the box
+    rows = laser_rows(room, cfg, phi)
+    cam, h = cfg.camera, cfg.laser.baseline_m
+    P = np.asarray(cfg.scan.position_m)
+    d, r, z = frame_axes(phi)
+    ok = rows["visible"]
+    v = np.arange(48.0)[ok]
+    D = h * cam.f_px / (rows["laser_u"][ok] - cam.cx)
+    p = P + D[:, None] * d + (D * (cam.cy - v) / cam.f_px)[:, None] * z + h * r
+    np.testing.assert_allclose(p, rows["points"][ok], atol=1e-9, rtol=0)
+    for sid, q in zip(rows["surface_id"][ok], p):
+        assert abs(q[room.surfaces[sid].axis] - room.surfaces[sid].offset_m) < 1e-9
+    assert np.all(rows["laser_u"][ok] <= 63.5) and np.all(rows["depth"][ok] > 0)
+
+
+def test_cli_config_outside_room_names_file(tmp_path, capsys):
+    cfg = tmp_path / "scan.toml"
+    cfg.write_text('[camera]\nwidth_px = 64\nheight_px = 48\nfocal_length_mm = 0.8\npixel_size_mm = 0.0088\n'
+                   '[laser]\nbaseline_m = 0.2\n[scan]\nsteps = 4\nposition_m = [7.0, 1.0, 1.0]\n')
+    assert main(["simulate", str(tmp_path / "o"), "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert "scan.toml" in err and "scan.position_m" in err and len(err.strip().splitlines()) == 1

@@ -78,7 +78,13 @@ def run(args) -> int:
     from lvlgpu.sim import sim_config, simulate_scanset
 
     if args.config is not None:
+        from lvlgpu.sim import default_room
+
         config = load_scanset_config(args.config)
+        try:
+            default_room().check_inside(config.scan.position_m)
+        except InputError as exc:
+            raise InputError(exc.reason, path=args.config, key=exc.key) from None
     else:
         for flag, value in (("--steps", args.steps), ("--width", args.width), ("--height", args.height)):
             if value < (2 if flag == "--steps" else 8):
