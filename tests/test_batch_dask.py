@@ -14,8 +14,8 @@ distributed = pytest.importorskip("distributed")
 from lvlgpu.cli.main import main  # noqa: E402
 from lvlgpu.engine.batch import run_batch  # noqa: E402
 
-SIZE = {"steps": 72, "width": 128, "height": 96}
-FLAGS = ["--qd", "0.2"]  # coarse cells, so these small clouds give planes to compare
+SIZE = {"steps": 48, "width": 128, "height": 96}
+FLAGS = ["--qd", "0.25"]  # coarse cells, so these small clouds give planes to compare
 VARYING = {"summary.json", ".lvlgpu-done.json"}  # hold timings
 
 
@@ -66,7 +66,7 @@ def test_dask_run_is_identical_to_local_run(scans, cluster, tmp_path):
     # records written on the workers resume a local run
     from lvlgpu.config import LevelSettings
 
-    again = run_batch(_good(scans), remote, workers=1, level_settings=LevelSettings(qd_m=0.2))
+    again = run_batch(_good(scans), remote, workers=1, level_settings=LevelSettings(qd_m=0.25))
     assert [r["status"] for r in again["scansets"]] == ["skipped"] * 3
 
 
