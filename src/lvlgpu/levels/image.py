@@ -333,6 +333,12 @@ def _scatter_mean_xp(bk, index, depth, colors, size):
     return CellMeans(count, means[:, 0], None if colors is None else means[:, 1:])
 
 
+def _nonzero(bk, mask):
+    if bk.name == "numpy":
+        return np.flatnonzero(mask)
+    return bk.xp.nonzero(mask)[0]
+
+
 def _dev(bk, arr):
     if bk.name == "torch":
         return arr.device
@@ -387,26 +393,28 @@ def _level_image(bk, pts, colors, axis, level_m, thickness_m, qd_m, rot):
     ia, ib = (AXIS_INDEX[a] for a in IMAGE_AXES[axis])
     ic = AXIS_INDEX[axis]
     p = bk.asarray(pts)
+    lo, hi = level_m - thickness_m / 2.0, level_m + thickness_m / 2.0
     if rot != (0.0, 0.0):
         r = bk.asarray(rotation_matrix(*rot), np.float64)
         q = xp.astype(p, xp.float64) @ xp.permute_dims(r, (1, 0))
-        c, a, b = q[:, ic], q[:, ia], q[:, ib]
-    else:
-        c, a, b = (xp.astype(p[:, k], xp.float64) for k in (ic, ia, ib))
-    lo, hi = level_m - thickness_m / 2.0, level_m + thickness_m / 2.0
-    sel = (c >= lo) & (c < hi)
-    if bk.name == "numpy":
-        sel &= np.isfinite(a) & np.isfinite(b)
-        keep = np.flatnonzero(sel)
-    else:
-        sel = sel & xp.isfinite(a) & xp.isfinite(b)
-        keep = xp.nonzero(sel)[0]
+        c = q[:, ic]
+        keep = _nonzero(bk, (c >= lo) & (c < hi))
+        a, b, c = xp.take(q[:, ia], keep), xp.take(q[:, ib], keep), xp.take(c, keep)
+    else:  # only the slab's points are converted to float64 along the image axes
+        c = xp.astype(p[:, ic], xp.float64)
+        keep = _nonzero(bk, (c >= lo) & (c < hi))
+        a = xp.astype(xp.take(p[:, ia], keep), xp.float64)
+        b = xp.astype(xp.take(p[:, ib], keep), xp.float64)
+        c = xp.take(c, keep)
+    ok = xp.isfinite(a) & xp.isfinite(b)
+    if not bool(xp.all(ok)):
+        sub = _nonzero(bk, ok)
+        keep, a, b, c = xp.take(keep, sub), xp.take(a, sub), xp.take(b, sub), xp.take(c, sub)
     n = int(keep.shape[0])
     image_axes = IMAGE_AXES[axis]
     if n == 0:
         return LevelImage(np.zeros((0, 0), np.float32), np.zeros((0, 0, 4), np.uint8), np.zeros((0, 0), np.int32),
                           axis, image_axes, level_m, thickness_m, qd_m, (0.0, 0.0), rot, 0)
-    a, b, c = xp.take(a, keep), xp.take(b, keep), xp.take(c, keep)
     ox, oy = float(xp.min(a)), float(xp.min(b))
     width = int(math.floor((float(xp.max(a)) - ox) / qd_m)) + 1
     height = int(math.floor((float(xp.max(b)) - oy) / qd_m)) + 1
