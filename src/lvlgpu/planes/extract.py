@@ -177,6 +177,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     rmat = rotation_matrix(*rotation)
     t_img = t_elem = 0.0
     candidates: list[tuple[object, Element]] = []
+    axis_coord: dict[str, np.ndarray] = {}
     for k, lv in enumerate(levels):
         if progress is not None:
             progress("levels", k, len(levels))
@@ -201,7 +202,9 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         if not (counts[1:] * cell_area > settings.min_area_m2).any():
             t_elem += time.perf_counter() - t
             continue
-        c = pts[:, _AXIS[lv.axis]] if rotation == (0.0, 0.0) else pts @ rmat[_AXIS[lv.axis]]
+        if lv.axis not in axis_coord:  # the levelled coordinate, once per axis
+            axis_coord[lv.axis] = pts @ rmat[_AXIS[lv.axis]]
+        c = axis_coord[lv.axis]
         sel = (c >= lv.level_m - thickness / 2) & (c < lv.level_m + thickness / 2)
         slab = pts[sel]
         ci, ri = img.space_to_cell(slab)
