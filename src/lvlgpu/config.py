@@ -9,6 +9,8 @@ give them).
 from __future__ import annotations
 
 import math
+import re
+import string
 import tomllib
 from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
@@ -17,6 +19,10 @@ from typing import Any
 from lvlgpu.errors import InputError
 
 LASER_COLORS = ("green", "red")
+MAX_SIDE_PX = 65536        # frame width and height: larger is a typo, not a camera
+MAX_STEPS = 1_000_000      # frames per turn (0.00036 deg a step)
+# A frame pattern's {k} format spec: fill/align, sign, 0, a width of at most two digits, integer type.
+_FRAME_SPEC = re.compile(r"(?:.?[<>=^])?[+ -]?#?0?\d{0,2}[dxXob]?")
 
 
 def _require_number(value: Any, key: str, *, positive: bool = False, nonnegative: bool = False,
@@ -55,8 +61,15 @@ class CameraConfig:
         _require_number(self.height_px, "camera.height_px", positive=True, integer=True)
         _require_number(self.focal_length_mm, "camera.focal_length_mm", positive=True)
         _require_number(self.pixel_size_mm, "camera.pixel_size_mm", positive=True)
-        if self.width_px < 8 or self.height_px < 8:
-            raise InputError("image must be at least 8x8 pixels", key="camera.width_px")
+        for key, side in (("camera.width_px", self.width_px), ("camera.height_px", self.height_px)):
+            if side < 8:
+                raise InputError(f"image must be at least 8x8 pixels, got {side}", key=key)
+            if side > MAX_SIDE_PX:
+                raise InputError(f"must be <= {MAX_SIDE_PX}, got {side}", key=key)
+        if not math.isfinite(self.f_px):
+            raise InputError(f"focal_length_mm / pixel_size_mm overflows "
+                             f"({self.focal_length_mm!r} / {self.pixel_size_mm!r})",
+                             key="camera.pixel_size_mm")
         if self.principal_point_px is not None:
             object.__setattr__(self, "principal_point_px",
                                _require_vector(self.principal_point_px, "camera.principal_point_px", 2))
@@ -102,6 +115,8 @@ class ScanConfig:
         _require_number(self.steps, "scan.steps", positive=True, integer=True)
         if self.steps < 2:
             raise InputError(f"must be >= 2, got {self.steps}", key="scan.steps")
+        if self.steps > MAX_STEPS:
+            raise InputError(f"must be <= {MAX_STEPS}, got {self.steps}", key="scan.steps")
         _require_number(self.start_angle_deg, "scan.start_angle_deg")
         object.__setattr__(self, "position_m", _require_vector(self.position_m, "scan.position_m", 3))
         _check_frame_pattern(self.frames)
@@ -115,9 +130,20 @@ def _check_frame_pattern(pattern: str) -> None:
     key = "scan.frames"
     if not isinstance(pattern, str) or not pattern:
         raise InputError(f"must be a non-empty string, got {pattern!r}", key=key)
+    if len(pattern) > 1024 or "\0" in pattern:
+        raise InputError("must be a file name pattern of at most 1024 characters, without NUL", key=key)
+    try:
+        parsed = list(string.Formatter().parse(pattern))
+    except ValueError as exc:
+        raise InputError(f"must be a format string using {{k}}, got {pattern!r} ({exc})", key=key) from None
+    for _, field, spec, conversion in parsed:
+        if field is None:
+            continue
+        if field != "k" or conversion is not None or not _FRAME_SPEC.fullmatch(spec or ""):
+            raise InputError(f"may only hold {{k}} or {{k:06d}}-like fields, got {pattern!r}", key=key)
     try:
         a, b = pattern.format(k=0), pattern.format(k=1)
-    except (KeyError, IndexError, ValueError) as exc:
+    except (KeyError, IndexError, ValueError, AttributeError, TypeError) as exc:
         raise InputError(f"must be a format string using {{k}}, got {pattern!r} ({exc})", key=key) from None
     if a == b:
         raise InputError(f"must contain {{k}} so each frame has its own file, got {pattern!r}", key=key)
@@ -202,6 +228,8 @@ def load_toml(path: str | Path) -> dict:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"bad TOML ({exc})", path=path) from None
+    except RecursionError:
+        raise InputError("bad TOML (nested too deeply)", path=path) from None
 
 
 def load_scanset_config(path: str | Path) -> ScanSetConfig:

@@ -15,7 +15,8 @@ from pathlib import Path
 from typing import Callable
 
 from lvlgpu.config import CloudSettings, LevelSettings
-from lvlgpu.io.atomic import atomic_dir, write_text_atomic
+from lvlgpu.errors import InputError
+from lvlgpu.io.atomic import atomic_dir, check_output_path, write_text_atomic
 
 OUTPUT_FILES = ("cloud.ply", "planes.json", "planes.ply", "planes.glb", "preview.png", "summary.json")
 
@@ -35,6 +36,10 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
 
     Returns:
         The summary (also written as OUT/summary.json).
+
+    Raises:
+        InputError: a bad scan set, or an output folder that cannot be written (checked before
+            any work, creating nothing).
     """
     from lvlgpu.io.clouds import write_cloud
     from lvlgpu.io.scanset import ScanSet
@@ -46,6 +51,9 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
                                                      device=cloud_settings.device)
     t_start = time.perf_counter()
     scan = ScanSet(scanset_dir)
+    out_dir = check_output_path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError("exists and is not a folder", path=out_dir)
     timings: dict[str, float] = {}
 
     t = time.perf_counter()

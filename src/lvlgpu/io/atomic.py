@@ -1,25 +1,95 @@
 """Atomic outputs: write to a temporary name in the same folder, then rename.
 
 A failing or interrupted write leaves no partial file and an earlier file at the same path
-intact (CONVENTIONS.md, exit status 2).
+intact (CONVENTIONS.md, exit status 2). Temporary names are ``.NAME.<host>-<pid>-<random>.tmp``
+beside NAME; one left by a process that was killed (SIGKILL, power loss) is removed by the next
+atomic write of the same NAME on the same machine, once that process is gone.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import hashlib
 import os
+import re
+import secrets
 import shutil
-import tempfile
+import socket
 from pathlib import Path
 from typing import Iterator
 
 from lvlgpu.errors import InputError
 
+_HOST = hashlib.sha1(socket.gethostname().encode("utf-8", "replace")).hexdigest()[:6]
+
+
+def _tmp_stem(path: Path) -> str:
+    return f".{path.name}.{_HOST}-{os.getpid()}-{secrets.token_hex(4)}"
+
 
 def _tmp_name(path: Path) -> Path:
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    return Path(name)
+    """Create an empty temporary file beside ``path``, with the umask's permissions (not 0600)."""
+    for _ in range(100):
+        name = path.parent / (_tmp_stem(path) + ".tmp")
+        try:
+            os.close(os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except FileExistsError:
+            continue
+        return name
+    raise FileExistsError(errno.EEXIST, "no free temporary name", str(path))
+
+
+def _tmp_dir(path: Path, suffix: str = ".tmp") -> Path:
+    for _ in range(100):
+        name = path.parent / (_tmp_stem(path) + suffix)
+        try:
+            os.mkdir(name, 0o777)
+        except FileExistsError:
+            continue
+        return name
+    raise FileExistsError(errno.EEXIST, "no free temporary name", str(path))
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # EPERM: alive, someone else's
+        return True
+    return True
+
+
+def sweep_stale(path: str | Path) -> list[Path]:
+    """Remove the temporaries of ``path`` left by dead processes of this machine.
+
+    A stale ``.old`` folder (a process killed between moving the earlier output aside and
+    renaming the new one in) is put back at ``path`` when nothing is there, else removed.
+
+    Returns:
+        The temporaries removed or restored.
+    """
+    path = Path(path)
+    pattern = re.compile(re.escape(f".{path.name}.{_HOST}-") + r"(\d+)-[0-9a-f]+\.(tmp|old)")
+    swept = []
+    try:
+        entries = list(path.parent.iterdir())
+    except OSError:
+        return swept
+    for entry in entries:
+        m = pattern.fullmatch(entry.name)
+        if m is None or int(m.group(1)) == os.getpid() or _pid_alive(int(m.group(1))):
+            continue
+        with contextlib.suppress(OSError):
+            if m.group(2) == "old" and not os.path.lexists(path):
+                os.replace(entry, path)
+            elif entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+            swept.append(entry)
+    return swept
 
 
 def check_writable_dir(path: str | Path, *, flag: str | None = None) -> Path:
@@ -35,15 +105,54 @@ def check_writable_dir(path: str | Path, *, flag: str | None = None) -> Path:
     return path
 
 
+def check_output_path(path: str | Path, *, flag: str | None = None) -> Path:
+    """Check that ``path`` can be written, creating nothing; InputError if not.
+
+    The nearest existing folder above ``path`` must be a folder this process can create entries
+    in (tried with a temporary folder, removed again). The missing folders between are made by
+    the atomic writers when the output is written, so a run that fails first leaves nothing.
+    Use it to refuse an unwritable output before a long computation.
+
+    Returns:
+        ``path`` as a Path.
+    """
+    path = Path(path)
+    parent = path.parent if path.parent != Path("") else Path(".")
+    ancestor = parent
+    while not os.path.lexists(ancestor) and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise InputError(f"cannot create folder ({ancestor} is not a folder)", path=parent, key=flag)
+    try:
+        os.rmdir(_tmp_dir(ancestor / ".lvlgpu-write-check"))
+    except OSError as exc:
+        what = "folder is not writable" if ancestor == parent else "cannot create folder"
+        raise InputError(f"{what} ({exc.strerror or exc})", path=parent, key=flag) from None
+    return path
+
+
+def _make_parent(path: Path) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create folder ({exc.strerror or exc})", path=path.parent) from None
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it over ``path`` when the block succeeds.
+
+    Raises:
+        InputError: the folder cannot be created or written, or the write failed (disk full,
+            permission denied: any OSError in the block); ``path`` is then left as it was.
 
     Example:
         with atomic_path("out/cloud.ply") as tmp:
             write_ply(tmp, ...)
     """
-    path = check_writable_dir(path)
+    path = Path(path)
+    _make_parent(path)
+    sweep_stale(path)
     try:
         tmp = _tmp_name(path)
     except OSError as exc:
@@ -51,9 +160,11 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     try:
         yield tmp
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             tmp.unlink()
+        if isinstance(exc, OSError):
+            raise InputError(f"cannot write ({exc.strerror or exc})", path=path) from None
         raise
 
 
@@ -74,20 +185,34 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     """Yield a temporary folder beside ``path``; it replaces ``path`` when the block succeeds.
 
     An earlier folder at ``path`` is kept until the new one is complete, then removed.
+
+    Raises:
+        InputError: as :func:`atomic_path`; the earlier folder is then left as it was.
     """
-    path = check_writable_dir(path)
-    parent = path.parent
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent))
+    path = Path(path)
+    _make_parent(path)
+    sweep_stale(path)
+    try:
+        tmp = _tmp_dir(path)
+    except OSError as exc:
+        raise InputError(f"cannot write ({exc.strerror or exc})", path=path) from None
     try:
         yield tmp
         old = None
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=parent))
+        if os.path.lexists(path):
+            old = _tmp_dir(path, ".old")
             os.rmdir(old)
             os.replace(path, old)
-        os.replace(tmp, path)
+        try:
+            os.replace(tmp, path)
+        except BaseException:
+            if old is not None:
+                os.replace(old, path)
+            raise
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OSError):
+            raise InputError(f"cannot write ({exc.strerror or exc})", path=path) from None
         raise
