@@ -367,3 +367,25 @@ def test_cli_config_outside_room_names_file(tmp_path, capsys):
     assert main(["simulate", str(tmp_path / "o"), "--config", str(cfg)]) == 2
     err = capsys.readouterr().err
     assert "scan.toml" in err and "scan.position_m" in err and len(err.strip().splitlines()) == 1
+
+
+def test_true_colours_are_what_the_next_frame_shows(sim, room):
+    """The truth colour of a point equals the ambient frame k+1 at the point's projection there."""
+    t = sim.truth
+    cam = sim.config.camera
+    P = np.asarray(sim.config.scan.position_m)
+    diffs = []
+    for k in range(0, K, 4):
+        k1 = (k + 1) % K
+        ok = t["visible"][k]
+        p = t["points"][k][ok] - P
+        d, r, z = frame_axes(float(t["angles_rad"][k1]))
+        depth = p @ d
+        u = cam.cx + cam.f_px * (p @ r) / depth
+        v = cam.cy - cam.f_px * (p @ z) / depth
+        inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & (depth > 0)
+        amb = ambient_frame(room, sim.config, float(t["angles_rad"][k1])).astype(float)
+        ui, vi = np.rint(u[inside]).astype(int), np.rint(v[inside]).astype(int)
+        diffs.append(np.abs(amb[vi, ui] - t["colors"][k][ok][inside]).max(axis=1))
+    diffs = np.concatenate(diffs)
+    assert len(diffs) > 300 and np.median(diffs) <= 3  # 1 DN measured; the wrong frame gives ~30
