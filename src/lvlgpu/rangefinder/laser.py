@@ -100,8 +100,9 @@ def _scores(frames, *, color, max_width, other_weight):
         raise InputError(f"must be >= 1, got {max_width}", key="max_width")
     li, oi = (1, (0, 2)) if color == "green" else (0, (1, 2))
     flat = frames.reshape(b * h, w, 3)  # rows of all frames stacked: a horizontal kernel never mixes rows
-    lum = np.ascontiguousarray(flat[..., li])
-    oth = cv2.max(np.ascontiguousarray(flat[..., oi[0]]), np.ascontiguousarray(flat[..., oi[1]]))
+    chans = cv2.split(np.ascontiguousarray(flat))
+    lum = chans[li]
+    oth = cv2.max(chans[oi[0]], chans[oi[1]])
     kernel = np.ones((1, 2 * max_width + 1), np.uint8)
     top_l = cv2.morphologyEx(lum, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
     top_o = cv2.morphologyEx(oth, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)

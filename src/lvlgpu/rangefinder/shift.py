@@ -185,14 +185,17 @@ def match_surfaces(templates, windows, *, method: str = "ncc"):
             rows.append(xp.stack(cols, axis=-1))
         return -xp.stack(rows, axis=1)
     n = float(th * tw)
+    if array_api_compat.is_numpy_namespace(xp) and method in ("ncc", "corr"):
+        return _opencv_surfaces(templates, windows, method=method, n=n)
     if method == "ncc":
         t = templates - xp.mean(templates, axis=(1, 2), keepdims=True)
         s = windows - xp.mean(windows, axis=(1, 2), keepdims=True)  # NCC ignores constant offsets
     else:
         t, s = templates, windows
-    ft = xp.fft.rfftn(t, s=(wh, ww), axes=(1, 2))
-    fs = xp.fft.rfftn(s, s=(wh, ww), axes=(1, 2))
-    num = xp.fft.irfftn(fs * xp.conj(ft), s=(wh, ww), axes=(1, 2))[:, :oh, :ow]
+    fh, fw = _fast_len(wh), _fast_len(ww)  # zero padding past wh x ww leaves the valid part exact
+    ft = xp.fft.rfftn(t, s=(fh, fw), axes=(1, 2))
+    fs = xp.fft.rfftn(s, s=(fh, fw), axes=(1, 2))
+    num = xp.fft.irfftn(fs * xp.conj(ft), s=(fh, fw), axes=(1, 2))[:, :oh, :ow]
     if method == "corr":
         return num / n
     s1 = _box_sums(xp, s, th, tw)
@@ -204,6 +207,33 @@ def match_surfaces(templates, windows, *, method: str = "ncc"):
     ok = (var_s > eps) & (var_t > eps)
     safe = xp.where(ok, den, xp.ones_like(den))
     return xp.where(ok, num / xp.sqrt(safe), xp.zeros_like(num))
+
+
+def _fast_len(n: int) -> int:
+    """Smallest 2^a 3^b 5^c >= n (FFT sizes that every backend transforms quickly)."""
+    best = 1 << max(n - 1, 0).bit_length()
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            m = p35
+            while m < n:
+                m *= 2
+            best = min(best, m)
+            p35 *= 3
+        p5 *= 5
+    return best
+
+
+def _opencv_surfaces(templates, windows, *, method, n):
+    """numpy fast path: OpenCV's matchTemplate (its DFT-based correlation), pair by pair."""
+    flag = cv2.TM_CCOEFF_NORMED if method == "ncc" else cv2.TM_CCORR
+    t = np.ascontiguousarray(templates, dtype=np.float32)
+    w = np.ascontiguousarray(windows, dtype=np.float32)
+    out = np.stack([cv2.matchTemplate(w[i], t[i], flag) for i in range(len(t))])
+    if method == "ncc":
+        return np.clip(out, -1.0, 1.0)
+    return out / np.float32(n)
 
 
 def _box_sums(xp, a, th, tw):
@@ -304,6 +334,16 @@ def texture_fraction(images, *, threshold: float = 3.0, window: int | None = Non
     if window is None:
         window = max(9, (w // 10) | 1)
     window = min(window, h, w)
+    if array_api_compat.is_numpy_namespace(xp):  # OpenCV box filters, the valid part only
+        r0, r1 = window // 2, window // 2 + h - window + 1
+        c0, c1 = window // 2, window // 2 + w - window + 1
+        fr = []
+        for img in np.asarray(images, np.float32):
+            a = img - img.mean()
+            m1 = cv2.blur(a, (window, window))[r0:r1, c0:c1]
+            m2 = cv2.blur(a * a, (window, window))[r0:r1, c0:c1]
+            fr.append(np.mean((m2 - m1 * m1) >= threshold * threshold))
+        return np.asarray(fr, np.float32)
     a = images - xp.mean(images, axis=(1, 2), keepdims=True)
     n = float(window * window)
     s1 = _box_sums(xp, a, window, window)
