@@ -278,8 +278,26 @@ def loadtxt_quiet(text: str, *, skiprows: int = 0, max_rows: int | None = None,
         max_rows = min(max_rows, text.count("\n") + 1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return np.loadtxt(io.StringIO(text), dtype=np.float64, comments=comments,
-                          skiprows=skiprows, max_rows=max_rows, ndmin=2)
+        try:
+            return np.loadtxt(io.StringIO(text), dtype=np.float64, comments=comments,
+                              skiprows=skiprows, max_rows=max_rows, ndmin=2)
+        except ValueError as exc:  # numpy's wording names its own arguments (usecols, float64)
+            raise ValueError(_loadtxt_reason(str(exc))) from None
+
+
+_COLUMNS_CHANGED = re.compile(r"the number of columns changed from (\d+) to (\d+) at row (\d+)")
+_NOT_A_NUMBER = re.compile(r"could not convert string (.{0,40}?) to float64 at row (\d+), column (\d+)")
+
+
+def _loadtxt_reason(message: str) -> str:
+    """np.loadtxt's ValueError message in the file's terms (row numbers count data rows from 1)."""
+    m = _COLUMNS_CHANGED.search(message)
+    if m:
+        return f"row {m.group(3)} has {m.group(2)} values, the rows before it {m.group(1)}"
+    m = _NOT_A_NUMBER.search(message)
+    if m:
+        return f"{m.group(1)} is not a number (row {int(m.group(2)) + 1}, column {m.group(3)})"
+    return message.splitlines()[0][:80] if message else "unreadable numbers"
 
 
 def valid_property_name(name: str) -> bool:
