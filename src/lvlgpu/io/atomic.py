@@ -215,4 +215,7 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(exc, OSError):
             raise InputError(f"cannot write ({exc.strerror or exc})", path=path) from None
+        if isinstance(exc, InputError) and exc.path is not None and exc.path.startswith(str(tmp)):
+            # name the file the user asked for, not its temporary folder
+            raise InputError(exc.reason, path=str(path) + exc.path[len(str(tmp)):], key=exc.key) from None
         raise
