@@ -100,3 +100,47 @@ def test_plane_fit_and_filter():
     assert np.allclose(e1.color, [10, 20, 30]) and np.allclose(e1.centroid_m, pts[in1].mean(0))
     assert [e.label for e in filter_elements([e1, e2], min_area_m2=0.1)] == [1]
     assert filter_elements([e1, e2], min_area_m2=0.0, max_rms_m=1e-4) == []
+
+
+# --- scan-line gaps and pin-holes (rotary-scanner clouds) -------------------------------------
+
+from lvlgpu.planes.elements import close_scan_gaps, fill_small_holes, scan_gap_px  # noqa: E402
+
+
+def _striped(h=40, w=30, every=3):
+    """A 40 x 30 surface scanned by lines every ``every`` rows (gaps of every-1 cells)."""
+    m = np.zeros((h + 10, w + 10), bool)
+    m[5:5 + h:every, 5:5 + w] = True
+    return m
+
+
+def test_scan_gaps_are_measured_and_filled_exactly():
+    m = _striped(every=3)
+    assert scan_gap_px(m, axis=0, max_gap_px=5) == 2
+    assert scan_gap_px(m, axis=1, max_gap_px=5) == 0
+    closed = close_scan_gaps(m, max_gap_px=5)
+    rows = np.nonzero(m.any(1))[0]
+    expect = np.zeros_like(m)
+    expect[rows[0]:rows[-1] + 1, 5:35] = True
+    np.testing.assert_array_equal(closed, expect)  # filled between lines, nothing grows outwards
+
+
+def test_dense_masks_windows_and_wide_gaps_are_left_alone():
+    dense = np.zeros((30, 30), bool)
+    dense[5:25, 5:25] = True
+    dense[10:16, 10:18] = False  # a window: 6 rows, 8 columns
+    np.testing.assert_array_equal(close_scan_gaps(dense, max_gap_px=5), dense)
+    wide = _striped(every=8)  # gaps of 7 > max 5: not scan lines at this cell size
+    np.testing.assert_array_equal(close_scan_gaps(wide, max_gap_px=5), wide)
+
+
+def test_small_holes_are_filled_large_kept():
+    m = np.zeros((30, 30), bool)
+    m[2:28, 2:28] = True
+    m[5, 5] = False                   # 1-cell pin-hole
+    m[10:13, 20:22] = False           # 6 cells
+    m[15:25, 5:15] = False            # 100 cells: a window
+    out = fill_small_holes(m, max_cells=6)
+    assert out[5, 5] and out[10:13, 20:22].all()
+    assert not out[15:25, 5:15].any()
+    np.testing.assert_array_equal(fill_small_holes(m, max_cells=0), m)

@@ -280,18 +280,27 @@ class CloudSettings:
 
 @dataclass(frozen=True)
 class LevelSettings:
-    """How a cloud becomes planes (``lvlgpu planes`` flags; the paper: qD 5 cm, area > 1 m^2)."""
+    """How a cloud becomes planes (``lvlgpu planes`` flags; the paper: qD 5 cm, area > 1 m^2).
+
+    ``max_gap_m`` is the widest gap between a rotary scanner's lines that a level image fills
+    before its elements are labelled (lines 2 deg apart are 9 cm apart at 2.5 m); 0 disables.
+    Holes of at most ``min_hole_m2`` (missing returns, not openings) are filled likewise.
+    """
 
     qd_m: float = 0.05
     min_area_m2: float = 1.0
     level_step_m: float = 0.02
     thickness_m: float | None = None
     polygons: str = "edges"
+    max_gap_m: float = 0.25
+    min_hole_m2: float = 0.05
     backend: str = "numpy"
     device: str = "cpu"
 
     def __post_init__(self):
         _require_number(self.qd_m, "--qd", positive=True)
+        _require_number(self.max_gap_m, "--max-gap", nonnegative=True)
+        _require_number(self.min_hole_m2, "--min-hole", nonnegative=True)
         _require_number(self.min_area_m2, "--min-area", nonnegative=True)
         _require_number(self.level_step_m, "--level-step", positive=True)
         if self.thickness_m is not None:

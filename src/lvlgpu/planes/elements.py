@@ -124,6 +124,68 @@ def coverage_mask(count, *, min_fraction: float = 0.5, window_px: int = 5, min_c
     return occ & ((c >= min_fraction * mean) | (mean < min_count) | ~eq7_boundary(occ))
 
 
+def scan_gap_px(mask, *, axis: int, max_gap_px: int, min_share: float = 0.2) -> int:
+    """The regular gap between scan lines along one image axis, in cells (0: none).
+
+    A rotary scanner samples a surface along lines a few centimetres apart; at a cell size below
+    that spacing its level image is striped: occupied cells, then a short run of empty ones,
+    repeatedly. Along ``axis`` this looks at every run of empty cells bounded by occupied cells
+    on both sides; when runs of 1..``max_gap_px`` cells are at least ``min_share`` of all the
+    steps between occupied cells, the gap is their 90th percentile. Dense clouds give 0, and
+    holes and notches (runs longer than ``max_gap_px``) never count.
+
+    Args:
+        mask: (H, W) bool occupancy.
+        axis: 0 measures down the columns (gaps between rows), 1 along the rows.
+        max_gap_px: the longest run taken for a gap between lines.
+        min_share: the share of short gaps among all steps that makes the image striped.
+
+    Returns:
+        The gap in cells, 0 <= gap <= max_gap_px.
+    """
+    occ = _check_mask(mask)
+    if max_gap_px < 1 or not occ.any():
+        return 0
+    lines = occ.T if axis == 0 else occ
+    line, pos = np.nonzero(lines)  # sorted by line, then position along it
+    same = line[1:] == line[:-1]
+    gaps = (pos[1:] - pos[:-1] - 1)[same]
+    gaps = gaps[gaps <= max_gap_px]
+    short = gaps[gaps >= 1]
+    if gaps.size == 0 or short.size < min_share * gaps.size:
+        return 0
+    return int(np.ceil(np.percentile(short, 90)))
+
+
+def close_scan_gaps(mask, *, max_gap_px: int) -> np.ndarray:
+    """Fill the gaps between the scan lines of a striped level image (see :func:`scan_gap_px`).
+
+    Each image axis is closed (dilation then erosion) with a 1-D kernel one cell longer than the
+    gap measured along it, so runs of up to that many empty cells between occupied cells fill and
+    nothing grows outwards; a dense image comes back unchanged.
+
+    Args:
+        mask: (H, W) bool occupancy.
+        max_gap_px: the longest gap to fill, cells (0 disables).
+
+    Returns:
+        (H, W) bool.
+    """
+    occ = _check_mask(mask)
+    out = occ.astype(np.uint8)
+    for axis in (0, 1):
+        gap = scan_gap_px(occ, axis=axis, max_gap_px=max_gap_px)
+        if gap == 0:
+            continue
+        shape = (1, gap + 1) if axis == 1 else (gap + 1, 1)  # cv2 kernels are (rows, cols)
+        kernel = np.ones(shape, np.uint8)
+        pad = gap + 1
+        padded = cv2.copyMakeBorder(out, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
+        closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, kernel)
+        out = closed[pad:-pad, pad:-pad]
+    return out.astype(bool)
+
+
 def hole_labels(mask) -> tuple[np.ndarray, int]:
     """Label the interior holes of a mask: 4-connected background not reaching the image border.
 
@@ -153,6 +215,24 @@ def fill_holes(mask) -> np.ndarray:
     """The mask with its interior holes filled, (H, W) bool."""
     mask = _check_mask(mask)
     return mask | (hole_labels(mask)[0] > 0)
+
+
+def fill_small_holes(mask, *, max_cells: int) -> np.ndarray:
+    """The mask with interior holes of at most ``max_cells`` cells filled, (H, W) bool.
+
+    Rows where a scan found no laser, or a few missing returns, leave pin-holes in an element
+    that are not openings of the surface; windows and the footprints of objects are far larger.
+    """
+    mask = _check_mask(mask)
+    if max_cells < 1:
+        return mask
+    labels, n = hole_labels(mask)
+    if n == 0:
+        return mask
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)
+    small = sizes <= max_cells
+    small[0] = False
+    return mask | small[labels]
 
 
 def cell_edge_count(mask) -> int:

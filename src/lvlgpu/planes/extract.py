@@ -30,7 +30,7 @@ import numpy as np
 
 from lvlgpu.config import LevelSettings
 from lvlgpu.errors import InputError
-from lvlgpu.planes.elements import (Element, coverage_mask, filter_elements, label_elements, measure_elements,
+from lvlgpu.planes.elements import (Element, close_scan_gaps, coverage_mask, fill_small_holes, filter_elements, label_elements, measure_elements,
                                     remove_thin_parts)
 from lvlgpu.planes.polygons import PlaneMesh, plane_mesh, to_space, triangle_areas_3d
 from lvlgpu.planes.trace import trace_cell_edges
@@ -133,7 +133,7 @@ def _overlap(a: "Plane", b: "Plane") -> float:
 
 
 def extract_planes(points, colors=None, *, settings: LevelSettings | None = None,
-                   progress: Callable[[str, int, int], None] | None = None,
+                   progress: Callable | None = None,
                    min_width_px: int = 2, max_tilt_deg: float = 10.0, strip_px: int = 1,
                    dedupe_m: float = 0.15, min_coverage: float = 0.5) -> PlanesResult:
     """Find the planes of a cloud.
@@ -142,7 +142,8 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         points: (N, 3) float points, metres (non-finite rows are skipped).
         colors: optional (N, 3) uint8 RGB.
         settings: qD, min area, level step, slab thickness, polygon method, backend, device.
-        progress: called as progress(stage, done, total) while the levels are processed.
+        progress: a tqdm-like factory, called as ``progress(total=L, desc="planes", unit="level")``
+            (the same contract as :func:`lvlgpu.rangefinder.scan_to_cloud`).
         min_width_px: parts of the level images narrower than this (cells) are removed first.
         max_tilt_deg: an element's fitted normal must lie within this of its scanning axis.
         strip_px: strip width nS of ``--polygons strips``.
@@ -178,9 +179,10 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     t_img = t_elem = 0.0
     candidates: list[tuple[object, Element]] = []
     axis_coord: dict[str, np.ndarray] = {}
-    for k, lv in enumerate(levels):
-        if progress is not None:
-            progress("levels", k, len(levels))
+    bar = progress(total=len(levels), desc="planes", unit="level") if progress is not None else None
+    for lv in levels:
+        if bar is not None:
+            bar.update(1)
         thickness = settings.thickness_m or max(lv.thickness_m + settings.level_step_m,
                                                 2 * settings.level_step_m)
         t = time.perf_counter()
@@ -191,8 +193,11 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         if img.points == 0:
             continue
         t = time.perf_counter()
-        mask = remove_thin_parts(coverage_mask(img.count, min_fraction=min_coverage),
-                                 min_width_px=min_width_px)
+        covered = coverage_mask(img.count, min_fraction=min_coverage)
+        # scan lines first: 1-cell lines with gaps between them would be removed as thin parts
+        covered = close_scan_gaps(covered, max_gap_px=int(settings.max_gap_m / settings.qd_m))
+        covered = fill_small_holes(covered, max_cells=int(settings.min_hole_m2 / settings.qd_m ** 2))
+        mask = remove_thin_parts(covered, min_width_px=min_width_px)
         labels, n = label_elements(mask)
         if n == 0:
             t_elem += time.perf_counter() - t
@@ -216,6 +221,8 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
             if tilt <= max_tilt_deg:
                 candidates.append((img, e))
         t_elem += time.perf_counter() - t
+    if bar is not None:
+        bar.close()
     timings["images_s"] = t_img
     timings["elements_s"] = t_elem
 
