@@ -1,7 +1,8 @@
 """Benchmark ``lvlgpu cloud`` against decoding alone and a plain per-frame numpy + OpenCV loop.
 
-Each measurement runs in a fresh Python process (so peak memory is its own), repeated; the
-median wall time is reported with the first (warm-up) run excluded. Writes JSON.
+Each measurement runs in a fresh Python process (so peak memory is its own), the three kinds
+interleaved, repeated; the median wall time is reported with the first (warm-up) round excluded.
+Writes JSON.
 
     python scripts/bench_cloud.py [--scanset DIR] [--repeats 3] [--json bench_cloud.json] [--paper]
 
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -92,16 +94,26 @@ def plain_loop(root: str, out: str) -> None:
     write_cloud(out, np.concatenate(pts_all), np.concatenate(col_all))
 
 
-def measure(mode: str, root: Path, out: Path, repeats: int) -> dict:
-    runs = []
+def _run(mode: str, root: Path, out: Path) -> dict:
+    res = subprocess.run([sys.executable, "-c", CHILD, mode, str(root), str(out), str(Path(__file__).parent)],
+                         check=True, capture_output=True, text=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def measure_all(modes, root: Path, out: Path, repeats: int) -> dict:
+    """Runs the modes interleaved (a, b, c, a, b, c, ...) so a busy machine slows all alike."""
+    runs = {m: [] for m in modes}
     for _ in range(repeats + 1):
-        res = subprocess.run([sys.executable, "-c", CHILD, mode, str(root), str(out), str(Path(__file__).parent)],
-                             check=True, capture_output=True, text=True)
-        runs.append(json.loads(res.stdout.strip().splitlines()[-1]))
-    timed = runs[1:]  # the first run warms the page cache and imports
-    return {"median_wall_s": statistics.median(r["wall_s"] for r in timed),
-            "walls_s": [round(r["wall_s"], 3) for r in timed],
-            "peak_rss_mib": max(r["peak_rss_mib"] for r in timed), "warmup_wall_s": runs[0]["wall_s"]}
+        for m in modes:
+            runs[m].append(_run(m, root, out))
+    report = {}
+    for m, rs in runs.items():
+        timed = rs[1:]  # the first round warms the page cache and imports
+        report[m] = {"median_wall_s": statistics.median(r["wall_s"] for r in timed),
+                     "walls_s": [round(r["wall_s"], 3) for r in timed],
+                     "peak_rss_mib": max(r["peak_rss_mib"] for r in timed),
+                     "warmup_wall_s": rs[0]["wall_s"]}
+    return report
 
 
 def main() -> int:
@@ -127,7 +139,7 @@ def main() -> int:
             scans["paper_2590x1942_K12"] = simulate_scanset(tmp / "paper", config=cfg, seed=0).root
         for name, root in scans.items():
             out = tmp / f"{name}.ply"
-            entry = {m: measure(m, root, out, args.repeats) for m in ("decode", "cloud", "loop")}
+            entry = measure_all(("decode", "cloud", "loop"), root, out, args.repeats)
             d, c, lp = (entry[m]["median_wall_s"] for m in ("decode", "cloud", "loop"))
             entry["cloud_over_decode"] = c / d
             entry["cloud_over_loop"] = c / lp
@@ -135,6 +147,7 @@ def main() -> int:
             print(f"{name}: decode {d:.2f} s, cloud {c:.2f} s ({c / d:.2f}x decode), plain loop "
                   f"{lp:.2f} s ({c / lp:.2f}x); cloud peak RSS {entry['cloud']['peak_rss_mib']:.0f} MiB")
     report["when"] = time.strftime("%Y-%m-%d %H:%M:%S")
+    report["load_average"] = list(os.getloadavg())
     args.json.write_text(json.dumps(report, indent=2))
     return 0
 
