@@ -169,8 +169,8 @@ def test_backend_parity(small_scan, name):
     if name not in available_backends():
         pytest.skip(f"{name} not installed")
     scan = small_scan.scanset()
-    ref = scan_to_cloud(scan, CloudSettings(points_per_frame=30))
-    got = scan_to_cloud(scan, CloudSettings(points_per_frame=30, backend=name))
+    ref = scan_to_cloud(scan, CloudSettings(points_per_frame=30, chunk_frames=30))
+    got = scan_to_cloud(scan, CloudSettings(points_per_frame=30, chunk_frames=30, backend=name))
     assert np.array_equal(ref.extra["frame"], got.extra["frame"])
     np.testing.assert_allclose(got.points, ref.points, atol=1e-4)
     assert np.abs(got.colors.astype(int) - ref.colors).max() <= 1
