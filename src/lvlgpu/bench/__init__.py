@@ -86,7 +86,7 @@ class BenchConfig:
     device: str = "cpu"
     repeat: int = 3
     scatter_points: int = 5_000_000
-    plane_points: int = 500_000
+    plane_points: int = 200_000
     seed: int = 0
     workdir: Path | None = field(default=None, compare=False)
 
@@ -187,7 +187,8 @@ def run_bench(config: BenchConfig | None = None) -> dict:
 
     Returns:
         The report document: "machine", "versions", "date", "config", "skipped_backends",
-        "rows" (one per stage, size, backend), "must_show".
+        "rows" (one per stage, size, backend), "errors" (stages that raised: the others still
+        run, so one broken kernel does not lose the whole run), "must_show".
 
     Raises:
         BackendUnavailable: a chosen backend cannot use the chosen device.
@@ -201,45 +202,57 @@ def run_bench(config: BenchConfig | None = None) -> dict:
     np_be = get_backend("numpy")
     rep = config.repeat
     rows: list[dict] = []
+    errors: list[dict] = []
     doc = {"bench": "lvlgpu", "date": report.now_iso(), "machine": report.machine_info(config.device),
            "versions": report.versions(),
            "config": {"sizes": [{"name": s.name, "width_px": s.width, "height_px": s.height,
                                  "frames": s.frames, "scan_steps": s.scan_steps} for s in config.sizes],
                       "backends": [b.name for b in chosen], "device": config.device, "repeat": rep,
                       "scatter_points": config.scatter_points, "plane_points": config.plane_points},
-           "skipped_backends": skipped, "rows": rows}
+           "skipped_backends": skipped, "rows": rows, "errors": errors}
     with tempfile.TemporaryDirectory(prefix="lvlgpu-bench-",
                                      dir=None if config.workdir is None else str(config.workdir)) as tmp:
         for spec in config.sizes:
             log.info("bench: preparing %s frames (%dx%d)", spec.name, spec.width, spec.height)
             fr = prepare_frames(spec, Path(tmp), seed=config.seed)
-            _frame_stages(fr, chosen, np_be, rows, rep)
+            _frame_stages(fr, chosen, np_be, rows, rep, errors)
     if config.scatter_points:
         log.info("bench: scatter-mean on %d points", config.scatter_points)
         inputs = stages.scatter_inputs(config.scatter_points)
         idx, depth, colors, size = inputs
-        base = measure(lambda: baselines.bincount_scatter_mean(idx, depth, colors, size),
-                              repeat=rep)
+        base = measure(lambda: baselines.bincount_scatter_mean(idx, depth, colors, size), repeat=rep)
         for be in chosen:
-            rows.append(stages.bench_scatter_mean(inputs, be, base, repeat=rep))
+            _guard(errors, rows, "scatter_mean", "points", be,
+                   lambda: stages.bench_scatter_mean(inputs, be, base, repeat=rep))
     if config.plane_points:
         log.info("bench: planes on %d points", config.plane_points)
         inputs = stages.planes_inputs(config.plane_points)
         base, note = stages.open3d_baseline(inputs[0], repeat=rep)
         for be in chosen:
-            rows.append(stages.bench_planes(inputs, be, base, note, repeat=rep))
+            _guard(errors, rows, "planes", "points", be,
+                   lambda: stages.bench_planes(inputs, be, base, note, repeat=rep))
     doc["must_show"] = stages.must_show(rows)
     return doc
 
 
-def _frame_stages(fr, chosen, np_be, rows: list, rep: int) -> None:
+def _guard(errors: list, rows: list, stage: str, size: str, be, fn) -> None:
+    """Append ``fn()``'s row; a stage that raises is recorded in ``errors`` and the bench goes on."""
+    try:
+        rows.append(fn())
+    except Exception as exc:  # noqa: BLE001 - a benchmark reports a failing stage and measures the rest
+        log.warning("bench: %s (%s, %s) failed: %s: %s", stage, size, be.name, type(exc).__name__, exc)
+        errors.append({"stage": stage, "size": size, "backend": be.name, "device": be.device,
+                       "error": f"{type(exc).__name__}: {exc}"})
+
+
+def _frame_stages(fr, chosen, np_be, rows: list, rep: int, errors: list) -> None:
     from lvlgpu.bench import stages
     from lvlgpu.config import CloudSettings
     from lvlgpu.rangefinder.shift import estimate_shifts
 
     settings = CloudSettings()
     log.info("bench %s: decode, laser", fr.size)
-    rows.append(stages.bench_decode(fr, repeat=rep, numpy_backend=np_be))
+    _guard(errors, rows, "decode", fr.size, np_be, lambda: stages.bench_decode(fr, repeat=rep, numpy_backend=np_be))
     rec, u = stages.bench_laser(fr, repeat=rep, settings=settings, numpy_backend=np_be)
     rows.append(rec)
 
@@ -247,26 +260,30 @@ def _frame_stages(fr, chosen, np_be, rows: list, rep: int) -> None:
     grey = stages.grey_frames(fr)
     base = stages.shift_baseline(fr, grey, repeat=rep)
     for be in chosen:
-        rows.append(stages.bench_shift(fr, be, grey, base, repeat=rep))
+        _guard(errors, rows, "shift", fr.size, be, lambda: stages.bench_shift(fr, be, grey, base, repeat=rep))
 
     log.info("bench %s: triangulate, colour", fr.size)
     base = stages.triangulate_baseline(fr, u, repeat=rep)
     for be in chosen:
-        rows.append(stages.bench_triangulate(fr, be, u, base, repeat=rep))
+        _guard(errors, rows, "triangulate", fr.size, be,
+               lambda: stages.bench_triangulate(fr, be, u, base, repeat=rep))
     lp = stages.laser_points(fr, u)
     shifts = estimate_shifts(grey, expected_dx=fr.expected_dx, cyclic=False, f_px=fr.config.camera.f_px)
     base = stages.colour_baseline(fr, lp, shifts.dx, repeat=rep)
     for be in chosen:
-        rows.append(stages.bench_colour(fr, be, lp, shifts, base, repeat=rep, settings=settings))
+        _guard(errors, rows, "colour", fr.size, be,
+               lambda: stages.bench_colour(fr, be, lp, shifts, base, repeat=rep, settings=settings))
 
     log.info("bench %s: cloud compute", fr.size)
     base = stages.cloud_loop_baseline(fr, repeat=rep)
     for be in chosen:
-        rows.append(stages.bench_cloud_compute(fr, be, base, repeat=rep,
-                                               settings=CloudSettings(backend=be.name, device=be.device)))
+        cs = CloudSettings(backend=be.name, device=be.device)
+        _guard(errors, rows, "cloud_compute", fr.size, be,
+               lambda: stages.bench_cloud_compute(fr, be, base, repeat=rep, settings=cs))
     if fr.scanset is not None:
         log.info("bench %s: cloud end to end", fr.size)
         loop, decode = stages.end_to_end_baselines(fr, repeat=rep)
         for be in chosen:
-            rows.append(stages.bench_cloud_end_to_end(
-                fr, be, loop, decode, repeat=rep, settings=CloudSettings(backend=be.name, device=be.device)))
+            cs = CloudSettings(backend=be.name, device=be.device)
+            _guard(errors, rows, "cloud", fr.size, be, lambda: stages.bench_cloud_end_to_end(
+                fr, be, loop, decode, repeat=rep, settings=cs))

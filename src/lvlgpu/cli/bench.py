@@ -49,6 +49,8 @@ def run(args) -> int:
     ms = format_must_show(doc["must_show"])
     if ms:
         print(ms)
+    for err in doc["errors"]:
+        log.error("bench: %s (%s, %s) failed: %s", err["stage"], err["size"], err["backend"], err["error"])
     if args.json:
         write_text_atomic(args.json, json.dumps(doc, indent=2) + "\n")
-    return 0
+    return 1 if doc["errors"] else 0
