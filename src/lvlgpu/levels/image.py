@@ -345,9 +345,42 @@ def _dev(bk, arr):
     return None
 
 
+def _float32_bounds(lo: float, hi: float) -> tuple[np.float32, np.float32]:
+    """float32 thresholds t_lo, t_hi with (c >= t_lo) == (c >= lo) and (c < t_hi) == (c < hi) for
+    every float32 c: the smallest float32 at or above each bound (so no float64 copy is needed)."""
+    out = []
+    with np.errstate(over="ignore"):
+        for bound in (lo, hi):
+            t = np.float32(bound)
+            if float(t) < bound:
+                t = np.nextafter(t, np.float32(np.inf))
+            out.append(t)
+    return out[0], out[1]
+
+
+def _levelled_column(xp, p, rmat: np.ndarray, k: int):
+    """Levelled coordinate q_k = R[k] . p of (N, 3) points in float64, one fixed formula (the
+    single-level path and :class:`LevelledCloud` give bit-identical values)."""
+    row = [float(v) for v in rmat[k]]
+    out = None
+    for j in range(3):
+        if row[j] == 0.0:
+            continue
+        term = xp.astype(p[:, j], xp.float64) * row[j]
+        out = term if out is None else out + term
+    if out is None:
+        return xp.astype(p[:, k], xp.float64) * 0.0
+    return out
+
+
 def level_image(points, colors=None, *, axis: str, level_m: float, thickness_m: float, qd_m: float,
                 rotation_deg=(0.0, 0.0), backend: str = "numpy", device: str = "cpu") -> LevelImage:
     """Rasterise one level of a cloud (eq. 1-6).
+
+    Only the slab's points are converted to float64: without a rotation the slab is cut from the
+    float32 (or float64) scanning coordinate itself, so a strided view of a file's records (the
+    binary PLY fast path of ``lvlgpu levels``) is never copied whole. For many levels of one
+    cloud use :class:`LevelledCloud`, which levels the points once.
 
     Args:
         points: (N, 3) points, metres, input cloud coordinates (non-finite rows never fall in a
@@ -366,46 +399,79 @@ def level_image(points, colors=None, *, axis: str, level_m: float, thickness_m: 
     Raises:
         InputError: bad shapes or option values (the message names the argument).
     """
+    axis, level_m, thickness_m, qd_m, rot = _check_level_args(axis, level_m, thickness_m, qd_m, rotation_deg)
+    pts = points if not isinstance(points, (list, tuple)) else np.asarray(points)
+    if len(pts.shape) != 2 or pts.shape[1] != 3:
+        raise InputError(f"must have shape (N, 3), got {tuple(pts.shape)}", key="points")
+    _check_colors(colors, pts.shape[0])
+    bk = get_backend(backend, device)
+    with _x64(bk):
+        keep, a, b, c = _select_slab(bk, pts, axis, level_m, thickness_m, rot)
+        return _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot)
+
+
+def _check_level_args(axis, level_m, thickness_m, qd_m, rotation_deg):
     axis = check_axis(axis)
     level_m = float(level_m)
     if not math.isfinite(level_m):
         raise InputError(f"must be finite, got {level_m!r}", key="level_m")
-    thickness_m = _positive(thickness_m, "thickness_m")
-    qd_m = _positive(qd_m, "qd_m")
-    h, v = _check_rotation(rotation_deg)
-    pts = points if not isinstance(points, (list, tuple)) else np.asarray(points)
-    if len(pts.shape) != 2 or pts.shape[1] != 3:
-        raise InputError(f"must have shape (N, 3), got {tuple(pts.shape)}", key="points")
-    if colors is not None:
-        if tuple(colors.shape) != (pts.shape[0], 3):
-            raise InputError(f"must have shape ({pts.shape[0]}, 3), got {tuple(colors.shape)}", key="colors")
-    bk = get_backend(backend, device)
-    if bk.name == "jax":
-        import jax
-
-        with jax.enable_x64(True):
-            return _level_image(bk, pts, colors, axis, level_m, thickness_m, qd_m, (h, v))
-    return _level_image(bk, pts, colors, axis, level_m, thickness_m, qd_m, (h, v))
+    return axis, level_m, _positive(thickness_m, "thickness_m"), _positive(qd_m, "qd_m"), \
+        _check_rotation(rotation_deg)
 
 
-def _level_image(bk, pts, colors, axis, level_m, thickness_m, qd_m, rot):
+def _check_colors(colors, n: int) -> None:
+    if colors is not None and tuple(colors.shape) != (n, 3):
+        raise InputError(f"must have shape ({n}, 3), got {tuple(colors.shape)}", key="colors")
+
+
+class _x64:
+    """Context: float64 enabled on jax (cell indices and sums are float64 on every backend)."""
+
+    def __init__(self, bk):
+        self._ctx = None
+        if bk.name == "jax":
+            import jax
+
+            self._ctx = jax.enable_x64(True)
+
+    def __enter__(self):
+        if self._ctx is not None:
+            self._ctx.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        if self._ctx is not None:
+            return self._ctx.__exit__(*exc)
+        return False
+
+
+def _select_slab(bk, pts, axis, level_m, thickness_m, rot):
+    """Indices (input order) and float64 image/scanning coordinates of the slab's points."""
     xp = bk.xp
     ia, ib = (AXIS_INDEX[a] for a in IMAGE_AXES[axis])
     ic = AXIS_INDEX[axis]
     p = bk.asarray(pts)
     lo, hi = level_m - thickness_m / 2.0, level_m + thickness_m / 2.0
     if rot != (0.0, 0.0):
-        r = bk.asarray(rotation_matrix(*rot), np.float64)
-        q = xp.astype(p, xp.float64) @ xp.permute_dims(r, (1, 0))
-        c = q[:, ic]
+        r = rotation_matrix(*rot)
+        c = _levelled_column(xp, p, r, ic)
         keep = _nonzero(bk, (c >= lo) & (c < hi))
-        a, b, c = xp.take(q[:, ia], keep), xp.take(q[:, ib], keep), xp.take(c, keep)
-    else:  # only the slab's points are converted to float64 along the image axes
-        c = xp.astype(p[:, ic], xp.float64)
-        keep = _nonzero(bk, (c >= lo) & (c < hi))
-        a = xp.astype(xp.take(p[:, ia], keep), xp.float64)
-        b = xp.astype(xp.take(p[:, ib], keep), xp.float64)
-        c = xp.take(c, keep)
+        sub = xp.take(p, keep, axis=0)
+        return keep, _levelled_column(xp, sub, r, ia), _levelled_column(xp, sub, r, ib), xp.take(c, keep)
+    col = p[:, ic]
+    if col.dtype == xp.float32:  # exact float32 thresholds: no float64 copy of the whole column
+        t_lo, t_hi = _float32_bounds(lo, hi)
+        keep = _nonzero(bk, (col >= bk.asarray(t_lo)) & (col < bk.asarray(t_hi)))
+    else:
+        c64 = xp.astype(col, xp.float64)
+        keep = _nonzero(bk, (c64 >= lo) & (c64 < hi))
+    take = (lambda k: xp.astype(xp.take(p[:, k], keep), xp.float64))
+    return keep, take(ia), take(ib), take(ic)
+
+
+def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot) -> LevelImage:
+    """Eq. 1-6 on the slab's points: origin, size, cell indices, fused scatter-mean, images."""
+    xp = bk.xp
     ok = xp.isfinite(a) & xp.isfinite(b)
     if not bool(xp.all(ok)):
         sub = _nonzero(bk, ok)
@@ -437,3 +503,77 @@ def _level_image(bk, pts, colors, axis, level_m, thickness_m, qd_m, rot):
     color[..., 3] = np.where(occ, 255, 0).astype(np.uint8)
     return LevelImage(depth, color, count.astype(np.int32), axis, image_axes, level_m, thickness_m, qd_m,
                       (ox, oy), rot, n)
+
+
+class LevelledCloud:
+    """A cloud levelled once by R(h, v), for rasterising many of its levels.
+
+    ``extract_planes`` rasterises 10-30 levels of one cloud; :func:`level_image` would level all
+    N points for each. This computes each levelled coordinate once (float64, on the backend,
+    lazily per axis) with the same formula as :func:`level_image`, so every image is identical
+    to the one :func:`level_image` gives. A slab is then one compare-and-select pass over the
+    cached coordinate (about 2 ns a point; cheaper than sorting each axis for fewer than ~50
+    levels per axis) and a gather of the slab's points only.
+
+    Args:
+        points: (N, 3) metres, input cloud coordinates.
+        colors: (N, 3) uint8 RGB, or None.
+        rotation_deg: (h, v) of R(h, v), degrees.
+        backend, device: where the coordinates live and the images are binned.
+    """
+
+    def __init__(self, points, colors=None, *, rotation_deg=(0.0, 0.0), backend: str = "numpy",
+                 device: str = "cpu"):
+        pts = points if not isinstance(points, (list, tuple)) else np.asarray(points)
+        if len(pts.shape) != 2 or pts.shape[1] != 3:
+            raise InputError(f"must have shape (N, 3), got {tuple(pts.shape)}", key="points")
+        _check_colors(colors, pts.shape[0])
+        self.rotation_deg = _check_rotation(rotation_deg)
+        self._bk = get_backend(backend, device)
+        with _x64(self._bk):
+            self._points = self._bk.asarray(pts)
+            self._colors = None if colors is None else self._bk.asarray(colors)
+        self._coords: dict[str, object] = {}
+
+    def __len__(self) -> int:
+        return int(self._points.shape[0])
+
+    def coordinate(self, axis: str):
+        """(N,) float64 levelled coordinate along ``axis`` (a backend array, cached)."""
+        axis = check_axis(axis)
+        if axis not in self._coords:
+            bk = self._bk
+            with _x64(bk):
+                if self.rotation_deg == (0.0, 0.0):
+                    col = bk.xp.astype(self._points[:, AXIS_INDEX[axis]], bk.xp.float64)
+                else:
+                    col = _levelled_column(bk.xp, self._points, rotation_matrix(*self.rotation_deg),
+                                           AXIS_INDEX[axis])
+            self._coords[axis] = col
+        return self._coords[axis]
+
+    def slab(self, axis: str, level_m: float, thickness_m: float):
+        """Indices (input order, backend int64) of the points with level_m - t/2 <= c < level_m + t/2."""
+        c = self.coordinate(axis)
+        lo, hi = float(level_m) - thickness_m / 2.0, float(level_m) + thickness_m / 2.0
+        with _x64(self._bk):
+            return _nonzero(self._bk, (c >= lo) & (c < hi))
+
+    def image(self, *, axis: str, level_m: float, thickness_m: float, qd_m: float, slab=None) -> LevelImage:
+        """The level image of one slab; identical to :func:`level_image` of the same cloud.
+
+        Args:
+            axis, level_m, thickness_m, qd_m: as for :func:`level_image`.
+            slab: the slab's indices from :meth:`slab` when the caller has them already.
+        """
+        axis, level_m, thickness_m, qd_m, _ = _check_level_args(axis, level_m, thickness_m, qd_m,
+                                                                self.rotation_deg)
+        bk, xp = self._bk, self._bk.xp
+        keep = self.slab(axis, level_m, thickness_m) if slab is None else slab
+        ia, ib = (a for a in IMAGE_AXES[axis])
+        with _x64(bk):
+            a = xp.take(self.coordinate(ia), keep)
+            b = xp.take(self.coordinate(ib), keep)
+            c = xp.take(self.coordinate(axis), keep)
+            return _rasterise(bk, keep, a, b, c, self._colors, axis, level_m, thickness_m, qd_m,
+                              self.rotation_deg)

@@ -154,7 +154,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     Returns:
         A :class:`PlanesResult`, planes sorted by area, largest first.
     """
-    from lvlgpu.levels import find_levels, find_rotation, level_image
+    from lvlgpu.levels import IMAGE_AXES, find_levels, find_rotation
 
     settings = LevelSettings() if settings is None else settings
     timings: dict[str, float] = {}
@@ -173,12 +173,22 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
                               backend=settings.backend, device=settings.device)
     timings["levels_s"] = time.perf_counter() - t
 
-    from lvlgpu.levels import rotation_matrix
+    from lvlgpu.backend import get_backend
+    from lvlgpu.levels import LevelledCloud, rotation_matrix
 
     rmat = rotation_matrix(*rotation)
+    bk = get_backend(settings.backend, settings.device)
+    # the levelled coordinates once (not per level), on the backend; their host copies once per axis
+    cloud = LevelledCloud(pts, cols, rotation_deg=rotation, backend=settings.backend, device=settings.device)
+    host_coord: dict[str, np.ndarray] = {}
+
+    def host(axis: str) -> np.ndarray:
+        if axis not in host_coord:
+            host_coord[axis] = bk.to_numpy(cloud.coordinate(axis))
+        return host_coord[axis]
+
     t_img = t_elem = 0.0
     candidates: list[tuple[object, Element]] = []
-    axis_coord: dict[str, np.ndarray] = {}
     bar = progress(total=len(levels), desc="planes", unit="level") if progress is not None else None
     for lv in levels:
         if bar is not None:
@@ -186,9 +196,8 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         thickness = settings.thickness_m or max(lv.thickness_m + settings.level_step_m,
                                                 2 * settings.level_step_m)
         t = time.perf_counter()
-        img = level_image(pts, cols, axis=lv.axis, level_m=lv.level_m, thickness_m=thickness,
-                          qd_m=settings.qd_m, rotation_deg=rotation, backend=settings.backend,
-                          device=settings.device)
+        keep = cloud.slab(lv.axis, lv.level_m, thickness)
+        img = cloud.image(axis=lv.axis, level_m=lv.level_m, thickness_m=thickness, qd_m=settings.qd_m, slab=keep)
         t_img += time.perf_counter() - t
         if img.points == 0:
             continue
@@ -207,12 +216,11 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         if not (counts[1:] * cell_area > settings.min_area_m2).any():
             t_elem += time.perf_counter() - t
             continue
-        if lv.axis not in axis_coord:  # the levelled coordinate, once per axis
-            axis_coord[lv.axis] = pts @ rmat[_AXIS[lv.axis]]
-        c = axis_coord[lv.axis]
-        sel = (c >= lv.level_m - thickness / 2) & (c < lv.level_m + thickness / 2)
+        sel = bk.to_numpy(keep)  # the slab's indices (input order), its points and cells on the host
         slab = pts[sel]
-        ci, ri = img.space_to_cell(slab)
+        ia, ib = IMAGE_AXES[lv.axis]
+        ci = np.floor((host(ia)[sel] - img.origin_m[0]) / img.qd_m).astype(np.int64)
+        ri = np.floor((host(ib)[sel] - img.origin_m[1]) / img.qd_m).astype(np.int64)
         elems = measure_elements(labels, qd_m=settings.qd_m, point_cells=np.stack([ri, ci], 1),
                                  points=slab, colors=None if cols is None else cols[sel])
         axis_dir = rmat[_AXIS[lv.axis]]
