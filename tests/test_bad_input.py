@@ -236,10 +236,6 @@ CASES: list[Case] = []
 for command, (argv, out, kind) in SCANSET_COMMANDS.items():
     for cid, setup, expect, doc in SCANSET_DEFECTS:
         marks = ()
-        if (command, cid) == ("shift", "no-folder"):
-            marks = (pytest.mark.xfail(strict=True, reason="cli/shift.py: a single path that does "
-                                       "not exist must raise InputError('no such scan set folder', "
-                                       "path=...), not 'give two or more images'"),)
         CASES.append(Case(f"{command}-{cid}", argv, expect, setup, out, kind,
                           subprocess=(command, cid) in SUBPROCESS_ROWS, doc=doc, marks=marks))
 
@@ -537,14 +533,10 @@ _flag_rows("acquire", ACQ[:5] + ACQ[7:], None, "dir", [
 ])
 
 # A failing run must not leave the output's missing parent folders behind either.
-_NEW_PARENT_XFAIL = ("cli/{}.py: check the output with lvlgpu.io.atomic.check_output_path (creates "
-                     "nothing) instead of check_writable_dir, which makes the folders before the input "
-                     "is read")
 CASES += [
     Case("cloud-bad-scan-new-out-folder", ("cloud", "{scan}", "-o", "{tmp}/new/sub/cloud.ply"),
          ("scan.toml", "scan.steps"), lambda w: w.edit_toml("steps = 36", "steps = 0"),
-         doc="bad scan set, -o in folders that do not exist yet",
-         marks=(pytest.mark.xfail(strict=True, reason=_NEW_PARENT_XFAIL.format("cloud")),)),
+         doc="bad scan set, -o in folders that do not exist yet"),
     Case("run-bad-scan-new-out-folder", ("run", "{scan}", "-o", "{tmp}/new/sub/run"),
          ("000007.png", "truncated PNG"), lambda w: w.frame(7).write_bytes(w.frame(7).read_bytes()[:300]),
          doc="bad frame, -o in folders that do not exist yet"),
@@ -553,8 +545,7 @@ CASES += [
          doc="empty cloud, -o in folders that do not exist yet"),
     Case("planes-bad-cloud-new-out-folder", CLOUD_COMMANDS["planes"][0], ("e.ply", "empty file"),
          lambda w: (w.bad_cloud("e.ply", b""), setattr(w, "out", w.tmp / "new" / "sub" / "planes")),
-         doc="empty cloud, -o in folders that do not exist yet",
-         marks=(pytest.mark.xfail(strict=True, reason=_NEW_PARENT_XFAIL.format("planes")),)),
+         doc="empty cloud, -o in folders that do not exist yet"),
 ]
 
 IDS = [c.id for c in CASES]
@@ -567,6 +558,7 @@ def _prepare(ws: Workspace, case: Case) -> list[str]:
         if case.out_kind == "dir":
             ws.out.mkdir(parents=True)
             (ws.out / "earlier.txt").write_bytes(EARLIER)
+            (ws.out / "summary.json").write_bytes(EARLIER)  # marks it as an earlier lvlgpu output
         else:
             ws.out.parent.mkdir(parents=True, exist_ok=True)
             ws.out.write_bytes(EARLIER)
@@ -621,6 +613,7 @@ def test_batch_reports_a_bad_scanset_and_keeps_its_earlier_output(defect, ws, ca
     root = ws.tmp / "out" / "root"
     (root / "scan").mkdir(parents=True)
     (root / "scan" / "earlier.txt").write_bytes(EARLIER)
+    (root / "scan" / "summary.json").write_bytes(EARLIER)  # an earlier lvlgpu output
     setup(ws)
     before = snapshot(ws.tmp)
     rc, _, err = run_cli(["batch", str(ws.scan), "-o", str(root)], capsys)

@@ -51,7 +51,9 @@ def ws(base, tmp_path):
     for name in ("run", "level", "planes"):
         (out / name).mkdir()
         (out / name / "earlier.txt").write_bytes(EARLIER)
-    (out / "planes" / "planes.json").write_bytes(EARLIER)
+    (out / "planes" / "planes.json").write_bytes(EARLIER)  # each marked as an earlier lvlgpu output
+    (out / "run" / "summary.json").write_bytes(EARLIER)
+    (out / "level" / "level.json").write_bytes(EARLIER)
     return tmp_path
 
 
@@ -148,16 +150,12 @@ INTERRUPTS = [
     ("levels-writing-png", "levels", "lvlgpu.io.images.write_image", _write_then_interrupt()),
     ("levels-stage", "levels", "lvlgpu.levels.level_image", _interrupt),
     ("planes-stage", "planes", "lvlgpu.planes.extract.extract_planes", _interrupt),
-    pytest.param("planes-writing-glb", "planes", "lvlgpu.io.meshes.write_glb", _interrupt,
-                 marks=pytest.mark.xfail(strict=True, reason=(
-                     "cli/planes.py writes planes.json, planes.ply, ... straight into OUT: build them in "
-                     "`with lvlgpu.io.atomic.atomic_dir(out) as tmp:` (write_planes_outputs(tmp, ...) and "
-                     "summary.json into tmp), as engine/job.py does, so an interrupt keeps the earlier OUT"))),
+    ("planes-writing-glb", "planes", "lvlgpu.io.meshes.write_glb", _interrupt),
 ]
 
 
 @pytest.mark.parametrize("case,command,target,fake", INTERRUPTS,
-                         ids=[c.values[0] if hasattr(c, "values") else c[0] for c in INTERRUPTS])
+                         ids=[c[0] for c in INTERRUPTS])
 def test_interrupt_leaves_no_partial_output(case, command, target, fake, ws, capsys, monkeypatch):
     before = snapshot(ws)
     monkeypatch.setattr(target, fake)

@@ -20,7 +20,7 @@ def run(args) -> int:
 
     from lvlgpu.cli.common import cloud_settings_from_args, progress
     from lvlgpu.errors import InputError
-    from lvlgpu.io.atomic import check_writable_dir
+    from lvlgpu.io.atomic import check_output_path
     from lvlgpu.io.clouds import write_cloud
     from lvlgpu.io.scanset import ScanSet
     from lvlgpu.rangefinder import scan_to_cloud
@@ -30,7 +30,7 @@ def run(args) -> int:
     if out.suffix.lower() not in (".ply", ".pcd"):
         raise InputError(f"must end in .ply or .pcd, got {out.name!r}", key="-o")
     settings = cloud_settings_from_args(args)
-    check_writable_dir(out, flag="-o")
+    check_output_path(out, flag="-o")
     scan = ScanSet(args.scanset)
     result = scan_to_cloud(scan, settings, progress=progress)
     if len(result.points) == 0:

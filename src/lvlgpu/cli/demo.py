@@ -28,14 +28,14 @@ def run(args) -> int:
     from lvlgpu.config import CloudSettings, LevelSettings
     from lvlgpu.engine.job import run_scanset
     from lvlgpu.errors import InputError
-    from lvlgpu.io.atomic import check_writable_dir
+    from lvlgpu.io.atomic import check_output_dir
     from lvlgpu.sim import simulate_scanset
 
     log = logging.getLogger("lvlgpu")
     for flag, value in (("--steps", args.steps), ("--width", args.width), ("--height", args.height)):
         if value < (4 if flag == "--steps" else 32):
             raise InputError(f"too small: {value}", key=flag)
-    out = check_writable_dir(Path(args.out), flag="--out")
+    out = check_output_dir(Path(args.out), flag="--out")
     with tempfile.TemporaryDirectory(prefix="lvlgpu-demo-") as tmp:
         t = time.perf_counter()
         scan_dir = Path(tmp) / "scanset"

@@ -39,7 +39,7 @@ def run(args) -> int:
 
     from lvlgpu.config import LevelSettings
     from lvlgpu.errors import InputError
-    from lvlgpu.io.atomic import check_writable_dir, write_text_atomic
+    from lvlgpu.io.atomic import atomic_dir, check_output_dir, write_text_atomic
     from lvlgpu.io.clouds import read_cloud
     from lvlgpu.planes.export import write_planes_outputs
     from lvlgpu.planes.extract import extract_planes
@@ -53,30 +53,31 @@ def run(args) -> int:
                              thickness_m=args.thickness, polygons=args.polygons, backend=args.backend,
                              device=args.device)
     out = Path(args.out)
-    check_writable_dir(out / "planes.json", flag="--out")
+    check_output_dir(out, flag="--out")
     t0 = time.perf_counter()
     cloud = read_cloud(args.cloud)
     t_read = time.perf_counter() - t0
     if cloud.skipped_nonfinite:
         log.info("%s: skipped %d non-finite points", args.cloud, cloud.skipped_nonfinite)
     result = extract_planes(cloud.points, cloud.colors, settings=settings, strip_px=args.strip)
-    t = time.perf_counter()
-    write_planes_outputs(out, result, cloud_points=cloud.points, cloud_colors=cloud.colors,
-                         texture=args.texture, preview=not args.no_preview)
-    t_write = time.perf_counter() - t
-    summary = {
-        "cloud": str(args.cloud), "points": len(cloud), "skipped_nonfinite": cloud.skipped_nonfinite,
-        "planes": len(result.planes), "levels_scanned": result.candidates,
-        "rotation_deg": list(result.rotation_deg),
-        "area_m2": sum(p.record["area_m2"] for p in result.planes),
-        "triangles": int(sum(len(p.triangles) for p in result.planes)),
-        "timings_s": dict(read_s=t_read, **result.timings_s, write_s=t_write),
-        "settings": {"qd_m": settings.qd_m, "min_area_m2": settings.min_area_m2,
-                     "level_step_m": settings.level_step_m, "thickness_m": settings.thickness_m,
-                     "polygons": settings.polygons, "strip_px": args.strip, "texture": args.texture,
-                     "backend": settings.backend, "device": settings.device},
-    }
-    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    with atomic_dir(out) as tmp:  # a failed or interrupted write keeps an earlier OUT intact
+        t = time.perf_counter()
+        write_planes_outputs(tmp, result, cloud_points=cloud.points, cloud_colors=cloud.colors,
+                             texture=args.texture, preview=not args.no_preview)
+        t_write = time.perf_counter() - t
+        summary = {
+            "cloud": str(args.cloud), "points": len(cloud), "skipped_nonfinite": cloud.skipped_nonfinite,
+            "planes": len(result.planes), "levels_scanned": result.candidates,
+            "rotation_deg": list(result.rotation_deg),
+            "area_m2": sum(p.record["area_m2"] for p in result.planes),
+            "triangles": int(sum(len(p.triangles) for p in result.planes)),
+            "timings_s": dict(read_s=t_read, **result.timings_s, write_s=t_write),
+            "settings": {"qd_m": settings.qd_m, "min_area_m2": settings.min_area_m2,
+                         "level_step_m": settings.level_step_m, "thickness_m": settings.thickness_m,
+                         "polygons": settings.polygons, "strip_px": args.strip, "texture": args.texture,
+                         "backend": settings.backend, "device": settings.device},
+        }
+        write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2) + "\n")
     log.info("%s: %d planes, %.1f m^2, %.2f s", out, len(result.planes), summary["area_m2"],
              time.perf_counter() - t0)
     return 0

@@ -48,6 +48,8 @@ def run(args) -> int:
         pairs = [(k, (k + 1) % k_total) for k in range(k_total)]
     else:
         if len(paths) < 2:
+            if not paths[0].exists():
+                raise InputError("no such scan set folder or image", path=paths[0])
             raise InputError("give two or more images, or one scan set folder", key="IMAGE")
         imgs = [read_image_rgb(p) for p in paths]
         shape = imgs[0].shape

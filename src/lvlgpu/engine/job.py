@@ -16,7 +16,7 @@ from typing import Callable
 
 from lvlgpu.config import CloudSettings, LevelSettings
 from lvlgpu.errors import InputError
-from lvlgpu.io.atomic import atomic_dir, check_output_path, write_text_atomic
+from lvlgpu.io.atomic import atomic_dir, check_output_dir, write_text_atomic
 
 OUTPUT_FILES = ("cloud.ply", "planes.json", "planes.ply", "planes.glb", "preview.png", "summary.json")
 
@@ -51,7 +51,7 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
                                                      device=cloud_settings.device)
     t_start = time.perf_counter()
     scan = ScanSet(scanset_dir)
-    out_dir = check_output_path(out_dir)
+    out_dir = check_output_dir(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError("exists and is not a folder", path=out_dir)
     timings: dict[str, float] = {}

@@ -180,6 +180,36 @@ def write_text_atomic(path: str | Path, text: str) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))
 
 
+# Names that mark a folder as an earlier lvlgpu output, which a new output may replace whole.
+OUTPUT_MARKERS = ("summary.json", "planes.json", "level.json", "batch.json", ".lvlgpu-done.json")
+
+
+def check_output_dir(path: str | Path, *, flag: str | None = None) -> Path:
+    """Check that the folder ``path`` may be written (and replaced whole), creating nothing.
+
+    An output folder is replaced as a unit, so it must be new, empty, or an earlier lvlgpu output
+    (holding one of :data:`OUTPUT_MARKERS`); never the current folder or one above it, and never
+    a regular file.
+
+    Raises:
+        InputError: naming the folder and ``flag``.
+    """
+    path = Path(path)
+    if os.path.lexists(path):
+        if not path.is_dir() or path.is_symlink():
+            raise InputError("exists and is not a folder", path=path, key=flag)
+        resolved, cwd = path.resolve(), Path.cwd().resolve()
+        if resolved == cwd or resolved in cwd.parents:
+            raise InputError("is the current folder or above it; give a new output folder",
+                             path=path, key=flag)
+        entries = os.listdir(path)
+        if entries and not any(m in entries for m in OUTPUT_MARKERS):
+            raise InputError("holds files that are not an lvlgpu output (it would be replaced "
+                             "whole); give a new or empty folder", path=path, key=flag)
+    check_output_path(path / "x", flag=flag)
+    return path
+
+
 @contextlib.contextmanager
 def atomic_dir(path: str | Path) -> Iterator[Path]:
     """Yield a temporary folder beside ``path``; it replaces ``path`` when the block succeeds.
@@ -189,7 +219,7 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     Raises:
         InputError: as :func:`atomic_path`; the earlier folder is then left as it was.
     """
-    path = Path(path)
+    path = check_output_dir(path)
     _make_parent(path)
     sweep_stale(path)
     try:
