@@ -59,3 +59,16 @@ def test_atomic_path_keeps_the_earlier_file(tmp_path):
             tmp.write_bytes(b"half")
             raise KeyboardInterrupt
     assert p.read_bytes() == b"earlier" and sorted(os.listdir(tmp_path)) == ["cloud.ply"]
+
+
+def test_interrupted_simulation_leaves_no_partial_scanset(tmp_path, monkeypatch):
+    import lvlgpu.sim.scan as scan_module
+    from lvlgpu.sim import simulate_scanset
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(scan_module, "write_scan_toml", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        simulate_scanset(tmp_path / "s", steps=4, width=64, height=48)
+    assert os.listdir(tmp_path) == []

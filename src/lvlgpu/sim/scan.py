@@ -16,7 +16,7 @@ import numpy as np
 
 from lvlgpu.config import CameraConfig, ScanSetConfig, load_scanset_config, preset_path
 from lvlgpu.errors import InputError
-from lvlgpu.io.atomic import write_bytes_atomic, write_text_atomic
+from lvlgpu.io.atomic import atomic_dir, write_bytes_atomic, write_text_atomic
 from lvlgpu.io.scanset import ScanSet, write_frame, write_scan_toml
 from lvlgpu.sim.render import ambient_frame, compose, frame_labels, laser_rows
 from lvlgpu.sim.room import Room, default_room
@@ -119,7 +119,7 @@ def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648,
         image, saturated = compose(ambient_frame(room, config, float(angles[k])), rows,
                                    laser_color=config.laser.color, rng=np.random.default_rng([seed, k]),
                                    noise_dn=noise_dn)
-        write_frame(root, config, k, image)
+        write_frame(building, config, k, image)
         sid, poster = frame_labels(room, config, float(angles[k]))
         rows["saturated"] = saturated
         rows["plain_fraction"] = float(np.mean(sid[win] == plain_id))
@@ -129,11 +129,13 @@ def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648,
         return rows
 
     workers = workers or min(8, os.cpu_count() or 1)
-    root.mkdir(parents=True, exist_ok=True)
     ambient_frame(room, config, float(angles[0]))  # build the shared panorama once, before threads
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        per_frame = list(pool.map(one, range(k_frames)))
-    write_scan_toml(root, config)
+    # the scan set is built under a temporary name and renamed when complete: an interrupted
+    # simulation leaves no partial scan set, and an earlier one at the same path intact
+    with atomic_dir(root) as building:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            per_frame = list(pool.map(one, range(k_frames)))
+        write_scan_toml(building, config)
 
     def stack(key):
         return np.stack([r[key] for r in per_frame])
@@ -173,9 +175,10 @@ def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648,
     }
     buf = io.BytesIO()
     np.savez_compressed(buf, **truth)
-    write_bytes_atomic(truth_dir / "truth.npz", buf.getvalue())
     planes = planes_document(room)
-    write_text_atomic(truth_dir / "planes.json", json.dumps(planes, indent=1) + "\n")
+    with atomic_dir(truth_dir) as building:
+        write_bytes_atomic(building / "truth.npz", buf.getvalue())
+        write_text_atomic(building / "planes.json", json.dumps(planes, indent=1) + "\n")
     truth["planes"] = planes["planes"]
     return SimResult(config=config, root=root, truth_dir=truth_dir, truth=truth, room=room)
 
