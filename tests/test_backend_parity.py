@@ -160,8 +160,8 @@ def test_scan_to_cloud(name, small_scan):
     from lvlgpu.rangefinder.pipeline import scan_to_cloud
 
     ss = small_scan.scanset()
-    ref = scan_to_cloud(ss, CloudSettings(chunk_frames=16))
-    got = scan_to_cloud(ss, CloudSettings(backend=name, chunk_frames=16))
+    ref = scan_to_cloud(ss, CloudSettings(chunk_frames=20))
+    got = scan_to_cloud(ss, CloudSettings(backend=name, chunk_frames=20))
     assert len(ref.points) > 1000
     np.testing.assert_array_equal(got.extra["frame"], ref.extra["frame"])
     np.testing.assert_array_equal(got.extra["row"], ref.extra["row"])

@@ -154,7 +154,11 @@ def test_cli_writes_table_and_json(doc, tmp_path, monkeypatch, capsys):
 @pytest.mark.parametrize("argv, flag", [(["--repeat", "0"], "--repeat"), (["--backends", "cupy"], "--backends"),
                                         (["--size", "huge"], "--size")])
 def test_cli_bad_flags_exit_2(argv, flag, capsys):
-    assert main(["bench", *argv]) == 2
+    try:
+        code = main(["bench", *argv])
+    except SystemExit as exc:  # argparse's own choices check exits from parse_args
+        code = exc.code
+    assert code == 2
     assert flag in capsys.readouterr().err
 
 
