@@ -20,11 +20,21 @@ reflected second stripe is never averaged in), the contiguous run above half tha
 (rejected when wider than ``max_width``), and a sub-pixel centre: a three-point Gaussian fit on
 unsaturated narrow peaks, the centre of mass of the above-half-maximum run on saturated plateaus
 and wide peaks.
+
+Backends: the same row analysis runs on the array namespace of ``frames`` (numpy, torch via
+array-api-compat, jax.numpy). Only the horizontal opening is a per-backend primitive: OpenCV's
+``morphologyEx`` on numpy (the rows of all frames as one tall image), ``kornia.morphology`` on
+torch, ``lax.reduce_window`` on jax. For a flat min / max, OpenCV's replicated border equals
+leaving the outside out (kornia's "geodesic" border, jax's identity padding), so all three agree
+exactly on the scores; the row analysis is float32 everywhere. On jax the whole detection is one
+jit-compiled function per (frame shape, options); it recompiles only for a new shape.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import functools
 
 import cv2
 import numpy as np
@@ -38,6 +48,8 @@ SATURATION_LEVEL = 250
 class LaserLine:
     """The laser's column in every row of a batch of frames.
 
+    Arrays are of the namespace of the frames they were found in (numpy, torch, jax).
+
     Attributes:
         u: (B, H) float32 sub-pixel column of the stripe centre, NaN where no laser was found.
         strength: (B, H) float32 peak score (0-255 scale), 0 where nothing was found.
@@ -45,15 +57,20 @@ class LaserLine:
         saturated: (B, H) bool, the peak reached the sensor's clipping level.
     """
 
-    u: np.ndarray
-    strength: np.ndarray
-    width: np.ndarray
-    saturated: np.ndarray
+    u: object
+    strength: object
+    width: object
+    saturated: object
 
     @property
-    def found(self) -> np.ndarray:
-        """(B, H) bool: a laser point was found in the row."""
-        return ~np.isnan(self.u)
+    def found(self):
+        """(B, H) bool: a laser point was found in the row (the namespace of ``u``)."""
+        return ~_namespace(self.u).isnan(self.u)
+
+    def to_numpy(self, to_numpy=np.asarray) -> "LaserLine":
+        """The same line with host (numpy) arrays, copied by ``to_numpy``."""
+        return LaserLine(*(np.asarray(to_numpy(a)) for a in (self.u, self.strength, self.width,
+                                                               self.saturated)))
 
 
 def default_max_width(width_px: int) -> int:
@@ -70,12 +87,12 @@ def sample_rows(height: int, n: int | None) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, height - 1, n)).astype(np.int64))
 
 
-def laser_score(frames: np.ndarray, *, color: str = "green", max_width: int | None = None,
-                other_weight: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+def laser_score(frames, *, color: str = "green", max_width: int | None = None,
+                other_weight: float = 0.5):
     """Per-pixel laser score of a batch of RGB frames.
 
     Args:
-        frames: (B, H, W, 3) uint8 RGB.
+        frames: (B, H, W, 3) uint8 RGB (numpy, torch or jax).
         color: "green" or "red", the laser's colour.
         max_width: widest stripe in pixels (default :func:`default_max_width`).
         other_weight: weight of the other channels' top-hat subtracted from the laser channel's.
@@ -84,43 +101,23 @@ def laser_score(frames: np.ndarray, *, color: str = "green", max_width: int | No
         score: (B, H, W) float32, 0-255 scale, large on the stripe.
         laser_channel: (B, H, W) uint8, the raw laser channel (for the saturation flag).
     """
-    score, lum, _ = _scores(frames, color=color, max_width=max_width, other_weight=other_weight)
-    return score, lum
-
-
-def _scores(frames, *, color, max_width, other_weight):
-    """laser_score's (score, laser channel) plus the laser channel's own top-hat (float32)."""
     frames = _check_frames(frames)
-    if color not in ("green", "red"):
-        raise InputError(f"must be green or red, got {color!r}", key="laser.color")
     b, h, w, _ = frames.shape
-    if max_width is None:
-        max_width = default_max_width(w)
-    if max_width < 1:
-        raise InputError(f"must be >= 1, got {max_width}", key="max_width")
-    li, oi = (1, (0, 2)) if color == "green" else (0, (1, 2))
-    flat = frames.reshape(b * h, w, 3)  # rows of all frames stacked: a horizontal kernel never mixes rows
-    chans = cv2.split(np.ascontiguousarray(flat))
-    lum = chans[li]
-    oth = cv2.max(chans[oi[0]], chans[oi[1]])
-    kernel = np.ones((1, 2 * max_width + 1), np.uint8)
-    top_l = cv2.morphologyEx(lum, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
-    top_o = cv2.morphologyEx(oth, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
-    score = cv2.addWeighted(top_l, 1.0, top_o, -float(other_weight), 0.0, dtype=cv2.CV_32F)
-    clipped = lum >= SATURATION_LEVEL  # a clipped laser channel: the other channels bleed up there
-    top_l = top_l.astype(np.float32)
-    score = np.where(clipped, top_l, score)
-    return score.reshape(b, h, w), lum.reshape(b, h, w), top_l.reshape(b, h, w)
+    max_width = _check_options(color, max_width, w)
+    xp = _namespace(frames)
+    score, lum, _ = _scores(frames, color=color, max_width=max_width, other_weight=other_weight)
+    return xp.reshape(score, (b, h, w)), xp.reshape(lum, (b, h, w))
 
 
-def detect_laser(frames: np.ndarray, *, color: str = "green", min_strength: float = 25.0,
+def detect_laser(frames, *, color: str = "green", min_strength: float = 25.0,
                  max_width: int | None = None, other_weight: float = 1.0,
                  min_width: int = 1, max_step: float = 0.35, rows: np.ndarray | None = None,
                  subpixel: str = "auto") -> LaserLine:
     """Find the laser stripe's sub-pixel column in each row of each frame.
 
     Args:
-        frames: (B, H, W, 3) uint8 RGB.
+        frames: (B, H, W, 3) uint8 RGB: numpy (OpenCV), torch (kornia) or jax (jit) array; the
+            result's arrays are of the same namespace and device.
         color: "green" or "red".
         min_strength: smallest peak score (0-255) that counts as laser.
         max_width: widest above-half-maximum run ever accepted, pixels (wider: a laser-coloured
@@ -136,36 +133,27 @@ def detect_laser(frames: np.ndarray, *, color: str = "green", min_strength: floa
             otherwise), "gauss" or "centroid".
 
     Returns:
-        LaserLine with (B, H) arrays.
+        LaserLine with (B, H) arrays. All-zero frames (the padding of a short last chunk) find
+        nothing and do not change the other frames' result.
     """
     frames = _check_frames(frames)
     if subpixel not in ("auto", "gauss", "centroid"):
         raise InputError(f"must be auto, gauss or centroid, got {subpixel!r}", key="subpixel")
     b, h, w, _ = frames.shape
-    if max_width is None:
-        max_width = default_max_width(w)
+    max_width = _check_options(color, max_width, w)
     if rows is not None:
         rows = np.asarray(rows, dtype=np.int64)
         if rows.ndim != 1 or (rows.size and (rows.min() < 0 or rows.max() >= h)):
             raise InputError(f"must be 1-D row indices in 0..{h - 1}", key="rows")
-        frames = frames[:, rows]
-    score, lum, profile = _scores(frames, color=color, max_width=max_width, other_weight=other_weight)
-    u, strength, width, saturated = _row_peaks(score, lum, profile, min_strength=min_strength,
-                                               max_width=max_width, subpixel=subpixel,
-                                               max_step=max_step)
-    limit = stripe_width_limit(width, strength, max_width=max_width, min_width=min_width)
-    bad = (width > limit) | (width < min_width)
-    u = np.where(bad, np.nan, u).astype(np.float32)
-    strength, width = np.where(bad, 0, strength), np.where(bad, 0, width)
-    saturated = saturated & ~bad
-    if rows is not None:
-        shape = (b, h)
-        out = [np.full(shape, np.nan, np.float32), np.zeros(shape, np.float32),
-               np.zeros(shape, np.float32), np.zeros(shape, bool)]
-        for full, part in zip(out, (u, strength, width, saturated)):
-            full[:, rows] = part
-        u, strength, width, saturated = out
-    return LaserLine(u=u, strength=strength, width=width, saturated=saturated)
+        rows = tuple(int(r) for r in rows)
+    opts = dict(color=color, min_strength=float(min_strength), max_width=int(max_width),
+                other_weight=float(other_weight), min_width=int(min_width),
+                max_step=float(max_step), rows=rows, subpixel=subpixel)
+    if _kind(frames) == "jax":
+        out = _jax_detect(tuple(sorted(opts.items())))(frames)
+    else:
+        out = _detect(frames, **opts)
+    return LaserLine(*out)
 
 
 def stripe_width_limit(width: np.ndarray, strength: np.ndarray, *, max_width: int,
@@ -176,96 +164,296 @@ def stripe_width_limit(width: np.ndarray, strength: np.ndarray, *, max_width: in
     optics give every row nearly the same profile, while texture blobs that pass the colour test
     are wider). Clamped to [min_width + 1, max_width]; ``max_width`` when nothing was found.
     """
-    found = (width >= min_width) & (width <= max_width) & (strength > 0)
-    if found.sum() < 8:
-        return float(max_width)
-    s = strength[found]
-    ref = float(np.median(width[found][s >= np.median(s)]))
-    return float(min(max_width, max(min_width + 1, 2.0 * ref + 1.0)))
+    width = np.asarray(width, np.float32)
+    strength = np.asarray(strength, np.float32)
+    return float(_width_limit(np, width, strength, max_width=max_width, min_width=min_width))
 
 
-def _check_frames(frames) -> np.ndarray:
-    frames = np.asarray(frames)
+# -- internals --------------------------------------------------------------------------------
+
+def _namespace(x):
+    import array_api_compat
+
+    return array_api_compat.array_namespace(x)
+
+
+def _kind(x) -> str:
+    if isinstance(x, np.ndarray):
+        return "numpy"
+    mod = type(x).__module__
+    if mod.startswith("torch"):
+        return "torch"
+    if mod.startswith("jax"):
+        return "jax"
+    raise InputError(f"must be a numpy, torch or jax array, got {type(x).__name__}", key="frames")
+
+
+def _check_frames(frames):
+    if isinstance(frames, (list, tuple)) or not hasattr(frames, "shape"):
+        frames = np.asarray(frames)
+    _kind(frames)
     if frames.ndim == 3:
         frames = frames[None]
     if frames.ndim != 4 or frames.shape[-1] != 3:
-        raise InputError(f"must be (B, H, W, 3) RGB, got shape {frames.shape}", key="frames")
-    if frames.dtype != np.uint8:
+        raise InputError(f"must be (B, H, W, 3) RGB, got shape {tuple(frames.shape)}", key="frames")
+    if not str(frames.dtype).endswith("uint8"):
         raise InputError(f"must be uint8, got {frames.dtype}", key="frames")
     return frames
 
 
-def _row_peaks(score: np.ndarray, lum: np.ndarray, profile: np.ndarray, *, min_strength: float,
-               max_width: int, subpixel: str, max_step: float):
-    """Strongest narrow peak per row: (u, strength, width, saturated), each (B, H).
+def _check_options(color, max_width, width_px) -> int:
+    if color not in ("green", "red"):
+        raise InputError(f"must be green or red, got {color!r}", key="laser.color")
+    if max_width is None:
+        max_width = default_max_width(width_px)
+    if max_width < 1:
+        raise InputError(f"must be >= 1, got {max_width}", key="max_width")
+    return int(max_width)
 
-    ``score`` finds the peak (colour-gated); ``profile`` (the laser channel's top-hat, with less
-    noise than the score) gives its half-maximum run and sub-pixel centre.
+
+def _index_dtype(xp):
+    import array_api_compat
+
+    return xp.int32 if array_api_compat.is_jax_namespace(xp) else xp.int64
+
+
+def _detect(frames, *, color, min_strength, max_width, other_weight, min_width, max_step, rows,
+            subpixel):
+    """detect_laser's body on any namespace: (u, strength, width, saturated), each (B, H)."""
+    xp = _namespace(frames)
+    b, h, w, _ = frames.shape
+    if rows is not None:
+        sel = xp.asarray(np.asarray(rows, np.int64), device=_device(frames))
+        frames = xp.take(frames, xp.astype(sel, _index_dtype(xp)), axis=1)
+    r = frames.shape[1]
+    score, lum, prof = _scores(frames, color=color, max_width=max_width, other_weight=other_weight)
+    u, strength, width, saturated = _row_peaks(xp, score, lum, prof, min_strength=min_strength,
+                                               max_width=max_width, subpixel=subpixel,
+                                               max_step=max_step)
+    limit = _width_limit(xp, width, strength, max_width=max_width, min_width=min_width)
+    bad = (width > limit) | (width < min_width)
+    out = [xp.where(bad, float("nan"), u), xp.where(bad, 0.0, strength), xp.where(bad, 0.0, width),
+           saturated & ~bad]
+    out = [xp.reshape(a, (b, r)) for a in out]
+    if rows is not None:
+        pos = np.full(h, -1, np.int64)
+        pos[np.asarray(rows)] = np.arange(r)
+        has = xp.asarray(pos >= 0, device=_device(u))[None, :]
+        back = xp.asarray(np.maximum(pos, 0), device=_device(u))
+        back = xp.astype(back, _index_dtype(xp))
+        fills = (float("nan"), 0.0, 0.0, False)
+        out = [xp.where(has, xp.take(a, back, axis=1), fill) for a, fill in zip(out, fills)]
+    return tuple(out)
+
+
+@functools.lru_cache(maxsize=32)
+def _jax_detect(opts: tuple):
+    """The jit-compiled detection for one set of options (jax caches one program per shape)."""
+    import jax
+
+    return jax.jit(functools.partial(_detect, **dict(opts)))
+
+
+def _device(x):
+    import array_api_compat
+
+    return array_api_compat.device(x)
+
+
+def _scores(frames, *, color, max_width, other_weight):
+    """(score (N, W) float32, laser channel (N, W) uint8, its top-hat (N, W)) over N = B H rows.
+
+    The top-hat is uint8 on numpy and float32 elsewhere (the same integer values).
     """
-    b, h, w = score.shape
-    s = score.reshape(b * h, w)
-    prof = profile.reshape(b * h, w)
-    n = s.shape[0]
-    c0 = np.argmax(s, axis=1)
-    ar = np.arange(n)
-    peak = s[ar, c0]
-    near = np.clip(c0[:, None] + np.arange(-2, 3)[None, :], 0, w - 1)  # the profile's own top nearby
-    c0 = np.take_along_axis(near, np.argmax(np.take_along_axis(prof, near, axis=1), axis=1)[:, None],
-                            axis=1)[:, 0]
+    xp = _namespace(frames)
+    b, h, w, _ = frames.shape
+    li, (o1, o2) = (1, (0, 2)) if color == "green" else (0, (1, 2))
+    kind = _kind(frames)
+    if kind == "numpy":  # rows of all frames stacked: a horizontal kernel never mixes rows
+        flat = np.ascontiguousarray(frames).reshape(b * h, w, 3)
+        lum = cv2.extractChannel(flat, li)
+        oth = cv2.max(cv2.extractChannel(flat, o1), cv2.extractChannel(flat, o2))
+        kernel = np.ones((1, 2 * max_width + 1), np.uint8)
+        top_l = cv2.morphologyEx(lum, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
+        top_o = cv2.morphologyEx(oth, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
+        # a clipped laser channel: the other channels bleed up there, so the score is top_l alone
+        top_o = cv2.bitwise_and(top_o, cv2.compare(lum, SATURATION_LEVEL, cv2.CMP_LT))
+        score = cv2.addWeighted(top_l, 1.0, top_o, -float(other_weight), 0.0, dtype=cv2.CV_32F)
+        return score, lum, top_l
+    flat = xp.reshape(frames, (b * h, w, 3))
+    lum = flat[..., li]
+    oth = xp.maximum(flat[..., o1], flat[..., o2])
+    if kind == "torch":
+        top_l, top_o = _tophat_torch(xp.stack([lum, oth]), max_width)
+    else:
+        top_l, top_o = _tophat_jax(xp.stack([lum, oth]), max_width)
+    clipped = lum >= SATURATION_LEVEL
+    score = xp.where(clipped, top_l, top_l - float(other_weight) * top_o)
+    return score, lum, top_l
+
+
+def _tophat_torch(imgs, r):
+    """(2, N, W) uint8 -> white top-hats (float32), window 2 r + 1, on torch.
+
+    kornia 0.9's ``morphology.top_hat`` (any engine) and ``max_pool2d`` take seconds per chunk
+    on CPU for a 1 x 33 window; the doubling opening of :func:`window_extreme` needs 6 min / max
+    passes per direction and equals kornia's geodesic top-hat exactly (tested).
+    """
+    xp = _namespace(imgs)
+    return _tophat_xp(xp, imgs, r)
+
+
+def _tophat_jax(imgs, r):
+    """(2, N, W) uint8 -> white top-hats (float32), window 2 r + 1, on jax.
+
+    Equal to the opening by ``lax.reduce_window`` (tested), which XLA's CPU backend runs as a
+    naive window loop (2 r + 1 comparisons a pixel); the doubling needs about log2(2 r + 1).
+    """
+    import jax.numpy as jnp
+
+    return _tophat_xp(jnp, imgs, r)
+
+
+def _tophat_xp(xp, imgs, r):
+    opened = window_extreme(window_extreme(imgs, 2 * r + 1, op="min"), 2 * r + 1, op="max")
+    top = xp.astype(imgs - opened, xp.float32)
+    return top[0], top[1]
+
+
+def window_extreme(x, n: int, *, op: str):
+    """Running min or max over a centred window of n (odd) along the last axis, any namespace.
+
+    Pixels outside the array are left out of the window (OpenCV's replicated border, kornia's
+    geodesic one). By doubling: m_1 = x, m_2j[i] = op(m_j[i], m_j[i + j]), then the window
+    [i - n//2, i + n//2] is op(m_p[i - n//2], m_p[i + n//2 - p + 1]) with p the largest power
+    of two <= n. No in-place updates (jax).
+
+    Args:
+        x: (..., W) uint8 or float array.
+        n: window length, odd, >= 1.
+        op: "min" or "max".
+
+    Returns:
+        (..., W) array of x's dtype.
+    """
+    if n < 1 or n % 2 != 1:
+        raise InputError(f"must be odd and >= 1, got {n}", key="n")
+    if op not in ("min", "max"):
+        raise InputError(f"must be min or max, got {op!r}", key="op")
+    xp = _namespace(x)
+    fn = xp.minimum if op == "min" else xp.maximum
+    if "int" in str(x.dtype):
+        info = xp.iinfo(x.dtype)
+        ident = info.max if op == "min" else info.min
+    else:
+        ident = float("inf") if op == "min" else -float("inf")
+    r = n // 2
+    p = 1 << (n.bit_length() - 1)
+    pad = xp.full(x.shape[:-1] + (r,), ident, dtype=x.dtype, device=_device(x))
+    m = xp.concat([pad, x, pad], axis=-1)  # (..., W + 2 r); m_j[i] covers [i, i + j)
+    j = 1
+    while j < p:  # each step drops the j entries whose window would leave the padded row
+        m = fn(m[..., :-j], m[..., j:])
+        j *= 2
+    w = x.shape[-1]
+    return fn(m[..., :w], m[..., n - p:n - p + w])
+
+
+def _take(xp, a, idx):
+    return xp.take_along_axis(a, idx, axis=1)
+
+
+def _width_limit(xp, width, strength, *, max_width: int, min_width: int):
+    """:func:`stripe_width_limit` on any namespace, as a 0-d float32 array."""
+    width = xp.reshape(width, (-1,))
+    strength = xp.reshape(strength, (-1,))
+    found = (width >= min_width) & (width <= max_width) & (strength > 0)
+    med_s = _masked_median(xp, strength, found)
+    ref = _masked_median(xp, width, found & (strength >= med_s))
+    lim = xp.minimum(xp.maximum(2.0 * ref + 1.0, float(min_width + 1)), float(max_width))
+    n = xp.sum(xp.astype(found, xp.int32))
+    return xp.where(n < 8, float(max_width), lim)
+
+
+def _masked_median(xp, values, mask):
+    """Median of ``values[mask]`` (mean of the two middle ones), inf when the mask is empty."""
+    idt = _index_dtype(xp)
+    n = xp.astype(xp.sum(xp.astype(mask, xp.int32)), idt)
+    srt = xp.sort(xp.where(mask, values, float("inf")))
+    last = values.shape[0] - 1
+    pick = xp.clip(xp.stack([(n - 1) // 2, n // 2]), 0, last)
+    two = xp.take(srt, xp.astype(pick, idt), axis=0)
+    return (two[0] + two[1]) / 2
+
+
+def _row_peaks(xp, s, lum, prof, *, min_strength: float, max_width: int, subpixel: str,
+               max_step: float):
+    """Strongest narrow peak per row: (u, strength, width, saturated), each (N,).
+
+    ``s`` (N, W) finds the peak (colour-gated); ``prof`` (the laser channel's top-hat, with less
+    noise than the score) gives its half-maximum run and sub-pixel centre. float32 throughout.
+    """
+    f32 = xp.float32
+    n, w = s.shape
+    idt = _index_dtype(xp)
+    dev = _device(s)
+    c0 = xp.astype(xp.argmax(s, axis=1), idt)
+    peak = _take(xp, s, c0[:, None])[:, 0]
+    near = xp.clip(c0[:, None] + xp.arange(-2, 3, dtype=idt, device=dev)[None, :], 0, w - 1)
+    j = xp.astype(xp.argmax(_take(xp, prof, near), axis=1), idt)  # the profile's own top nearby
+    c0 = _take(xp, near, j[:, None])[:, 0]
     m = max_width + 1  # a window of +-m around the peak; a run touching its ends is too wide
-    offs = np.arange(-m, m + 1)
-    idx = c0[:, None] + offs[None, :]
+    k = xp.arange(2 * m + 1, dtype=idt, device=dev)
+    idx = c0[:, None] + (k[None, :] - m)
     inside = (idx >= 0) & (idx < w)
-    idx_c = np.clip(idx, 0, w - 1)
-    win = np.where(inside, np.take_along_axis(prof, idx_c, axis=1), -np.inf)
-    lwin = np.where(inside, np.take_along_axis(lum.reshape(n, w), idx_c, axis=1), 0)
+    idx_c = xp.clip(idx, 0, w - 1)
+    win = xp.where(inside, xp.astype(_take(xp, prof, idx_c), f32), -float("inf"))
+    lwin = xp.where(inside, xp.astype(_take(xp, lum, idx_c), f32), 0.0)
     half = 0.5 * win[:, m]
     above = win >= half[:, None]
-    k = np.arange(2 * m + 1)
-    left = np.maximum.accumulate(np.where(~above, k, -1), axis=1)[:, m]  # last index below, left of peak
-    right = np.minimum.accumulate(np.where(~above, k, 2 * m + 1)[:, ::-1], axis=1)[:, ::-1][:, m]
+    below = ~above
+    left = xp.max(xp.where(below & (k <= m)[None, :], k[None, :], -1), axis=1)  # last below, left
+    right = xp.min(xp.where(below & (k >= m)[None, :], k[None, :], 2 * m + 1), axis=1)
     run = (k[None, :] > left[:, None]) & (k[None, :] < right[:, None])
-    width = (right - left - 1).astype(np.float32)
-    touches = (left < 0) | (right > 2 * m) | ~inside[ar, np.clip(left, 0, 2 * m)] \
-        | ~inside[ar, np.clip(right, 0, 2 * m)]
+    width = xp.astype(right - left - 1, f32)
+
+    def at(a, i):
+        return _take(xp, a, xp.clip(i, 0, 2 * m)[:, None])[:, 0]
+
+    touches = (left < 0) | (right > 2 * m) | ~at(inside, left) | ~at(inside, right)
     ok = (peak >= min_strength) & (width <= max_width) & ~touches
-    sat_run = (lwin >= SATURATION_LEVEL) & run
-    saturated = sat_run.any(axis=1)
+    saturated = xp.any((lwin >= SATURATION_LEVEL) & run, axis=1)
 
     # the scene under the stripe as a ramp between the run's outer flanks (one pixel beyond the
     # half-maximum crossings): a texture edge under the stripe would otherwise pull the centre
-    fa = np.clip(left - 1, 0, 2 * m)
-    fb = np.clip(right + 1, 0, 2 * m)
-    fa2, fb2 = np.clip(fa - 1, 0, 2 * m), np.clip(fb + 1, 0, 2 * m)
-    la = 0.5 * (lwin[ar, fa].astype(np.float32) + lwin[ar, fa2])  # two pixels each side: less noise
-    lb = 0.5 * (lwin[ar, fb].astype(np.float32) + lwin[ar, fb2])
-    fa, fb = fa - 0.5, fb + 0.5
-    span = np.maximum(fb - fa, 1).astype(np.float32)
-    ramp = la[:, None] + (lb - la)[:, None] * ((k[None, :] - fa[:, None]) / span[:, None])
-    flanks_ok = (left >= 2) & (right <= 2 * m - 2) & inside[ar, fa2] & inside[ar, fb2]
-    win = np.where(flanks_ok[:, None], lwin - ramp, win)
-    step = np.abs(la - lb) / np.maximum(win[:, m], 1.0)  # scene step across the stripe / amplitude
+    fa, fb = xp.clip(left - 1, 0, 2 * m), xp.clip(right + 1, 0, 2 * m)
+    fa2, fb2 = xp.clip(fa - 1, 0, 2 * m), xp.clip(fb + 1, 0, 2 * m)
+    la = 0.5 * (at(lwin, fa) + at(lwin, fa2))  # two pixels each side: less noise
+    lb = 0.5 * (at(lwin, fb) + at(lwin, fb2))
+    faf = xp.astype(fa, f32) - 0.5
+    span = xp.maximum(xp.astype(fb, f32) + 0.5 - faf, 1.0)
+    kf = xp.astype(k, f32)
+    ramp = la[:, None] + (lb - la)[:, None] * ((kf[None, :] - faf[:, None]) / span[:, None])
+    flanks_ok = (left >= 2) & (right <= 2 * m - 2) & at(inside, fa2) & at(inside, fb2)
+    win = xp.where(flanks_ok[:, None], lwin - ramp, win)
+    step = xp.abs(la - lb) / xp.maximum(win[:, m], 1.0)  # scene step across the stripe / amplitude
     half = 0.5 * win[:, m]
-    wts = np.where(run, np.maximum(win - half[:, None], 0.0), 0.0)
-    tot = wts.sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        centroid = (wts * offs[None, :]).sum(axis=1) / tot
-        a = np.log(np.maximum(win[:, m - 1], 1e-3))
-        c = np.log(np.maximum(win[:, m], 1e-3))
-        d = np.log(np.maximum(win[:, m + 1], 1e-3))
-        den = a - 2 * c + d
-        gauss = np.where(den < 0, 0.5 * (a - d) / den, 0.0)
-    gauss = np.clip(gauss, -0.5, 0.5)
+    wts = xp.where(run, xp.maximum(win - half[:, None], 0.0), 0.0)
+    tot = xp.sum(wts, axis=1)
+    centroid = xp.where(tot > 0, xp.sum(wts * (kf - m)[None, :], axis=1)
+                        / xp.where(tot > 0, tot, 1.0), float("nan"))
+    a = xp.log(xp.maximum(win[:, m - 1], 1e-3))
+    c = xp.log(xp.maximum(win[:, m], 1e-3))
+    d = xp.log(xp.maximum(win[:, m + 1], 1e-3))
+    den = a - 2 * c + d
+    gauss = xp.where(den < 0, 0.5 * (a - d) / xp.where(den < 0, den, -1.0), 0.0)
+    gauss = xp.clip(gauss, -0.5, 0.5)
     if subpixel == "gauss":
-        use_gauss = np.ones(n, bool)
+        off = gauss
     elif subpixel == "centroid":
-        use_gauss = np.zeros(n, bool)
+        off = centroid
     else:
-        use_gauss = ~saturated & (width <= 4)
-    off = np.where(use_gauss, gauss, centroid)
-    ok &= saturated | (step <= max_step)
-    u = np.where(ok, c0 + off, np.nan).astype(np.float32)
-    strength = np.where(ok, peak, 0.0).astype(np.float32)
-    width = np.where(ok, width, 0.0).astype(np.float32)
-    return (u.reshape(b, h), strength.reshape(b, h), width.reshape(b, h),
-            (saturated & ok).reshape(b, h))
+        off = xp.where(~saturated & (width <= 4), gauss, centroid)
+    ok = ok & (saturated | (step <= max_step))
+    u = xp.where(ok, xp.astype(c0, f32) + off, float("nan"))
+    return (u, xp.where(ok, peak, 0.0), xp.where(ok, width, 0.0), saturated & ok)
