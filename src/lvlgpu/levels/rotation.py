@@ -24,6 +24,7 @@ around the best, with finer bins, down to ``tolerance_deg``.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -125,13 +126,30 @@ class RotationResult:
         return (self.h_deg, self.v_deg)
 
 
+def _rotation_rows(hs_deg, vs_deg, axes) -> np.ndarray:
+    """(B, A, 3) float64 rows of R(h, v) = R_x(v) R_z(h) for the levelled ``axes``."""
+    h = np.radians(np.asarray(hs_deg, np.float64))
+    v = np.radians(np.asarray(vs_deg, np.float64))
+    ch, sh, cv, sv = np.cos(h), np.sin(h), np.cos(v), np.sin(v)
+    # rows of R = R_x(v) R_z(h): x' = (ch, -sh, 0); y' = cv (sh, ch, 0) - sv (0, 0, 1) ...
+    return np.stack([
+        np.stack([ch, -sh, np.zeros_like(h)], -1),
+        np.stack([cv * sh, cv * ch, -sv], -1),
+        np.stack([sv * sh, sv * ch, cv], -1),
+    ], 1)[:, list(axes), :]
+
+
 def _scores(bk, pts, hs_deg, vs_deg, *, bin_m: float, radius: float, axes=(0, 1, 2),
             chunk_elems: int = 6_000_000) -> np.ndarray:
     """Sharpness of the levelled histograms for each candidate rotation.
 
+    Each distinct row of R is scored once: x' = (cos h, -sin h, 0) does not depend on v, so on a
+    grid of (h, v) a third of the rows repeat. A row r is histogrammed as
+    floor(r p / bin + radius / bin + 1), in bins 1 .. 2 radius / bin + 1 (|r p| <= radius).
+
     Args:
         bk: backend.
-        pts: (M, 3) centred points on the backend, float32.
+        pts: (M, 3) centred points on the backend, float32 (:class:`_Sample`).
         hs_deg, vs_deg: (B,) candidate angles, degrees.
         bin_m: histogram bin, metres.
         radius: bound on |p| of the centred points (all rotations fit in [-radius, radius]).
@@ -140,34 +158,114 @@ def _scores(bk, pts, hs_deg, vs_deg, *, bin_m: float, radius: float, axes=(0, 1,
     Returns:
         (B, A) float64 scores: per axis of ``axes``, sum(counts^2) / M^2.
     """
-    xp = bk.xp
-    m = int(pts.shape[0])
+    rows = _rotation_rows(hs_deg, vs_deg, axes)  # (B, A, 3)
+    b, n_axes = rows.shape[0], rows.shape[1]
+    uniq, inverse = np.unique(rows.reshape(-1, 3), axis=0, return_inverse=True)
     n_bins = int(math.ceil(2.0 * radius / bin_m)) + 4
-    h = np.radians(np.asarray(hs_deg, np.float64))
-    v = np.radians(np.asarray(vs_deg, np.float64))
-    ch, sh, cv, sv = np.cos(h), np.sin(h), np.cos(v), np.sin(v)
-    # rows of R = R_x(v) R_z(h): x' = (ch, -sh, 0); y' = cv (sh, ch, 0) - sv (0, 0, 1) ...
-    rows = np.stack([
-        np.stack([ch, -sh, np.zeros_like(h)], -1),
-        np.stack([cv * sh, cv * ch, -sv], -1),
-        np.stack([sv * sh, sv * ch, cv], -1),
-    ], 1)[:, list(axes), :]  # (B, A, 3)
-    n_axes = len(axes)
-    per_chunk = max(1, chunk_elems // max(1, m * n_axes))
+    scaled = (uniq / bin_m).astype(np.float32)
+    shift = np.float32(radius / bin_m + 1.0)
+    if bk.name == "jax":
+        sums = _row_scores_jax(bk, scaled, shift, pts, n_bins)
+    else:
+        sums = _row_scores_xp(bk, scaled, shift, pts, n_bins, chunk_elems)
+    m = float(pts.n) if isinstance(pts, _Sample) else float(pts.shape[0])
+    return (sums / (m * m))[inverse.reshape(-1)].reshape(b, n_axes)
+
+
+def _row_scores_xp(bk, scaled, shift, pts, n_bins: int, chunk_elems: int) -> np.ndarray:
+    """sum(counts^2) per row on numpy / torch: chunks of rows x points, one bincount per chunk."""
+    xp = bk.xp
+    p_t = pts.points_t if isinstance(pts, _Sample) else xp.permute_dims(pts, (1, 0))  # (3, M)
+    m = int(p_t.shape[1])
+    per_chunk = max(1, chunk_elems // max(1, m))
     out = []
-    for start in range(0, len(h), per_chunk):  # chunks of rotations bound memory, not a point loop
-        r = bk.asarray(rows[start:start + per_chunk].astype(np.float32))
-        b = int(r.shape[0])
-        q = xp.reshape(r, (b * n_axes, 3)) @ xp.permute_dims(pts, (1, 0))  # (B*A, M)
-        # q + radius + bin_m > 0 (|q| <= radius), so truncation is floor; no clip is needed
-        itype = xp.int32 if bk.name == "jax" else xp.int64  # jax without x64 has no int64
-        idx = xp.astype((q + (radius + bin_m)) * (1.0 / bin_m), itype)
-        offs = xp.reshape(xp.arange(b * n_axes, dtype=itype) * n_bins, (b * n_axes, 1))
-        counts = bk.bincount(xp.reshape(idx + offs, (-1,)), b * n_axes * n_bins)
-        counts = xp.astype(counts, xp.float32) / m
-        counts = xp.reshape(counts, (b, n_axes, n_bins))
-        out.append(bk.to_numpy(xp.sum(counts * counts, axis=2)).astype(np.float64))
-    return np.concatenate(out)
+    for start in range(0, len(scaled), per_chunk):  # chunks of rotations bound memory, not a point loop
+        r = bk.asarray(scaled[start:start + per_chunk])
+        k = int(r.shape[0])
+        q = r @ p_t  # (k, M) float32, in bins
+        if bk.name == "numpy":
+            q += shift
+            idx = q.astype(np.intp)
+            idx += (np.arange(k, dtype=np.intp) * n_bins)[:, None]
+            counts = np.bincount(idx.reshape(-1), minlength=k * n_bins)
+            out.append((counts.reshape(k, n_bins).astype(np.float64) ** 2).sum(axis=1))
+            continue
+        idx = xp.astype(q + float(shift), xp.int64)
+        idx = idx + xp.reshape(xp.arange(k, dtype=xp.int64, device=idx.device) * n_bins, (k, 1))
+        counts = xp.astype(bk.bincount(xp.reshape(idx, (-1,)), k * n_bins), xp.float64)
+        counts = xp.reshape(counts, (k, n_bins))
+        out.append(bk.to_numpy(xp.sum(counts * counts, axis=1)))
+    return np.concatenate(out).astype(np.float64)
+
+
+def _bucket(n: int, minimum: int) -> int:
+    """The power of two at or above ``n`` (at least ``minimum``): padded sizes, few compiles."""
+    return max(minimum, 1 << max(0, int(n) - 1).bit_length())
+
+
+@functools.lru_cache(maxsize=None)
+def _jax_score_kernel(rows: int, n_bins: int):
+    """jit-compiled sum(counts^2) of ``rows`` rows over padded points (weight 0 = padding)."""
+    import jax
+    import jax.numpy as jnp
+
+    def kernel(scaled, shift, p_t, weight):
+        q = scaled @ p_t + shift  # (rows, M) in bins
+        idx = jnp.clip(q.astype(jnp.int32), 0, n_bins - 1) + (jnp.arange(rows, dtype=jnp.int32) * n_bins)[:, None]
+        w = jnp.broadcast_to(weight[None, :], q.shape)
+        counts = jnp.zeros((rows * n_bins,), jnp.float32).at[idx.reshape(-1)].add(w.reshape(-1))
+        counts = counts.reshape(rows, n_bins)
+        return jnp.sum(counts * counts, axis=1)
+
+    return jax.jit(kernel)
+
+
+def _row_scores_jax(bk, scaled, shift, pts, n_bins: int) -> np.ndarray:
+    """The jax path: fixed shapes (rows per call, padded points, bins rounded up to a power of
+    two), so one compiled kernel serves every cloud of a size class; counts are float32 sums of
+    0/1 weights, exact up to 2^24 points."""
+    sample = pts if isinstance(pts, _Sample) else _Sample.of(bk, pts)
+    m_pad = int(sample.points_t.shape[1])
+    rows = max(8, _bucket(max(1, 4_000_000 // m_pad), 8) // 2)
+    bins = _bucket(n_bins, 256)
+    kernel = _jax_score_kernel(rows, bins)
+    n = len(scaled)
+    padded = np.zeros((-(-n // rows) * rows, 3), np.float32)
+    padded[:n] = scaled
+    out = []
+    shift_dev = bk.asarray(np.float32(shift))
+    for start in range(0, len(padded), rows):  # chunks of rotations, all the same shape
+        out.append(kernel(bk.asarray(padded[start:start + rows]), shift_dev, sample.points_t, sample.weight))
+    return np.concatenate([np.asarray(o, np.float64) for o in out])[:n]
+
+
+@dataclass(frozen=True, eq=False)
+class _Sample:
+    """Centred points on the backend, transposed (3, M); on jax padded to a power of two with
+    weight 0 on the padding (fixed shapes for the compiled kernel)."""
+
+    points_t: object
+    weight: object
+    n: int
+
+    @classmethod
+    def of(cls, bk, pts_host: np.ndarray) -> "_Sample":
+        pts_host = np.asarray(pts_host, np.float32)
+        n = len(pts_host)
+        if bk.name != "jax":
+            return cls(bk.asarray(np.ascontiguousarray(pts_host.T)), None, n)
+        m_pad = _bucket(n, 1024)
+        p_t = np.zeros((3, m_pad), np.float32)
+        p_t[:, :n] = pts_host.T
+        w = np.zeros(m_pad, np.float32)
+        w[:n] = 1.0
+        return cls(bk.asarray(p_t), bk.asarray(w), n)
+
+    def head(self, bk, k: int, host: np.ndarray) -> "_Sample":
+        """The first ``k`` points (a fair subsample: the points are in random order)."""
+        if k >= self.n:
+            return self
+        return _Sample.of(bk, host[:k])
 
 
 def voxel_thin(points: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -186,7 +284,19 @@ def voxel_thin(points: np.ndarray, voxel_m: float) -> np.ndarray:
     keys = np.floor((points - points.min(axis=0)) / voxel_m).astype(np.int64)
     span = keys.max(axis=0) + 1
     flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    _, first = np.unique(flat, return_index=True)
+    n = len(flat)
+    if n and int(flat.max()) < (1 << 62) // n:
+        # one sort of (voxel, position) keys: the first of each voxel run is its first point
+        # (np.unique(return_index=True) does the same with a slower stable argsort)
+        order = np.arange(n, dtype=np.int64)
+        keyed = np.sort(flat * n + order)
+        vox = keyed // n
+        start = np.empty(n, bool)
+        start[0] = True
+        np.not_equal(vox[1:], vox[:-1], out=start[1:])
+        first = keyed[start] - vox[start] * n
+    else:
+        _, first = np.unique(flat, return_index=True)
     return points[np.sort(first)]
 
 
@@ -204,7 +314,8 @@ def _prepare(points, max_points: int, seed: int, bk, voxel_m: float | None):
     pts = pts.astype(np.float64)
     centred = pts - pts.mean(axis=0)
     radius = float(np.sqrt((centred ** 2).sum(axis=1).max())) + 1e-6
-    return bk.asarray(centred.astype(np.float32)), radius
+    host = centred.astype(np.float32)
+    return _Sample.of(bk, host), host, radius
 
 
 def _grid(centre: float, half: float, step: float) -> np.ndarray:
@@ -219,7 +330,7 @@ def _local_maxima_circular(s: np.ndarray) -> np.ndarray:
 
 def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_tilt_deg: float = 10.0,
                   coarse_step_deg: float = 1.0, tolerance_deg: float = 0.05, bin_m: float = 0.05,
-                  min_bin_m: float = 0.005, max_points: int = 50_000, coarse_points: int = 10_000,
+                  min_bin_m: float = 0.005, max_points: int = 50_000, coarse_points: int = 5_000,
                   family_ratio: float = 0.25, family_separation_deg: float = 5.0,
                   voxel_m: float | None = 0.05, seed: int = 0) -> RotationResult:
     """Find R(h, v) that makes the dominant planes perpendicular to the axes.
@@ -231,7 +342,9 @@ def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_ti
         coarse_step_deg: step of the first, full grid.
         tolerance_deg: the refinement stops when the grid step is at most this (<= 0.1).
         bin_m: histogram bin of the coarse grid; each refinement halves it down to ``min_bin_m``.
-        max_points: subsample size for the refinements; ``coarse_points`` for the coarse grid.
+        max_points: subsample size of the finest refinement; ``coarse_points`` for the coarse grid.
+            Coarse to fine on the points too: the h profile and refinement k use the first
+            ``coarse_points * 3**k`` points of the (random-order) subsample, at most ``max_points``.
         family_ratio: a secondary family of wall directions is kept when its sharpness above the
             median of the h profile is at least this fraction of the dominant family's.
         family_separation_deg: families closer than this in h are one family.
@@ -252,8 +365,16 @@ def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_ti
     if max_tilt_deg >= 45:
         raise InputError("must be below 45 degrees", key="max_tilt_deg")
     bk = get_backend(backend, device)
-    pts, radius = _prepare(points, max_points, seed, bk, voxel_m)
-    coarse = pts[:coarse_points] if int(pts.shape[0]) > coarse_points else pts
+    pts, host, radius = _prepare(points, max_points, seed, bk, voxel_m)
+    heads: dict[int, _Sample] = {}
+
+    def sample(k: int) -> _Sample:  # the first k points, on the backend once per size
+        k = min(k, pts.n)
+        if k not in heads:
+            heads[k] = pts.head(bk, k, host)
+        return heads[k]
+
+    coarse = sample(coarse_points)
 
     # coarse: the full grid of h in (-45, 45], v in [-max_tilt, max_tilt]
     # h over (-45, 45] plus a margin: near +-45 both quarter-turn twins compete, and only one
@@ -267,7 +388,7 @@ def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_ti
     # families: local maxima of the wall-only (x, y) h profile at the best v
     prof_step = min(coarse_step_deg, 0.5)
     hp = np.arange(-45.0 + prof_step, 45.0 + 1e-9, prof_step)
-    prof = _scores(bk, pts, hp, np.full_like(hp, v0), bin_m=min(bin_m, 0.02), radius=radius,
+    prof = _scores(bk, sample(4 * coarse_points), hp, np.full_like(hp, v0), bin_m=min(bin_m, 0.02), radius=radius,
                    axes=(0, 1)).sum(axis=1)
     peaks = _local_maxima_circular(prof)
     base = float(np.median(prof))
@@ -284,14 +405,14 @@ def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_ti
     families = []
     final_step = coarse_step_deg
     for k, hf in enumerate(fam_h):
-        h, v, score, final_step = _refine(bk, pts, hf, v0, coarse_step_deg, tolerance_deg, bin_m,
+        h, v, score, final_step = _refine(bk, sample, coarse_points, hf, v0, coarse_step_deg, tolerance_deg, bin_m,
                                           min_bin_m, radius, max_tilt_deg, refine_v=(k == 0))
         if wrap_h(h) != h and k == 0:  # the twin in range: its v is about another axis, find it again
             h = wrap_h(h)
             vs = _grid(0.0, max_tilt_deg, coarse_step_deg)
-            s = _scores(bk, pts, np.full_like(vs, h), vs, bin_m=bin_m, radius=radius)
+            s = _scores(bk, sample(pts.n), np.full_like(vs, h), vs, bin_m=bin_m, radius=radius)
             _, v, _ = _pick(np.full_like(vs, h), vs, s)
-            h, v, score, final_step = _refine(bk, pts, h, v, coarse_step_deg, tolerance_deg, bin_m,
+            h, v, score, final_step = _refine(bk, sample, coarse_points, h, v, coarse_step_deg, tolerance_deg, bin_m,
                                               min_bin_m, radius, max_tilt_deg, refine_v=True, refine_h=False)
         if k == 0:
             v0 = v
@@ -314,17 +435,20 @@ def _pick(hs: np.ndarray, vs: np.ndarray, s: np.ndarray) -> tuple[float, float, 
     return h, float(vs[k]), float(s[k].sum())
 
 
-def _refine(bk, pts, h, v, step, tol, bin_m, min_bin_m, radius, max_tilt, *, refine_v: bool,
+def _refine(bk, sample, n0, h, v, step, tol, bin_m, min_bin_m, radius, max_tilt, *, refine_v: bool,
             refine_h: bool = True):
-    """Coarse-to-fine grids around (h, v): each covers +-1 old step with a third of it; bins halve."""
+    """Coarse-to-fine grids around (h, v): each covers +-1 old step with a third of it; bins halve
+    and the points triple (``sample(n0 * 3**k)``) each time."""
+    k = 0
     while True:
+        k += 1
         step = step / 3.0
         bin_m = max(min_bin_m, bin_m / 2.0)
         hs = _grid(h, 3 * step, step) if refine_h else np.array([h])
         vs = _grid(v, 3 * step, step) if refine_v else np.array([v])
         vs = vs[np.abs(vs) <= max_tilt + 1e-9]
         hh, vv = np.meshgrid(hs, vs, indexing="ij")
-        s = _scores(bk, pts, hh.ravel(), vv.ravel(), bin_m=bin_m, radius=radius)
+        s = _scores(bk, sample(n0 * 3 ** k), hh.ravel(), vv.ravel(), bin_m=bin_m, radius=radius)
         h, v, score = _pick(hh.ravel(), vv.ravel(), s)
         if step <= tol:
             return h, v, score, step
