@@ -27,8 +27,21 @@ FRAME_STAGES = ("decode", "laser", "shift", "triangulate", "colour", "cloud_comp
 @pytest.fixture(scope="module")
 def doc(tmp_path_factory):
     cfg = BenchConfig(sizes=(TINY,), backends=BACKENDS, repeat=1, scatter_points=20_000, plane_points=20_000,
-                      workdir=tmp_path_factory.mktemp("bench"))
+                      batch_scansets=2, workdir=tmp_path_factory.mktemp("bench"))
     return run_bench(cfg)
+
+
+def test_batch_throughput_with_one_and_two_workers(doc):
+    from lvlgpu.bench.report import format_batch
+
+    batch = doc["batch"]
+    assert batch["scansets"] == 2 and batch["frames"] == 2 * 36
+    assert [r["workers"] for r in batch["runs"]] == [1, 2]
+    for r in batch["runs"]:
+        assert r["wall_s"] > 0
+        assert r["frames_per_s"] == pytest.approx(72 / r["wall_s"], rel=1e-2)
+    assert batch["runs"][0]["speedup"] == 1.0
+    assert "workers 2:" in format_batch(batch)
 
 
 def rows_of(doc, stage):

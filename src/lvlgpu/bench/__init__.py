@@ -78,6 +78,8 @@ class BenchConfig:
         repeat: timed calls per figure after the warm-up.
         scatter_points: points of the scatter-mean stage (0: skip).
         plane_points: points of the simulated room cloud for the planes stage (0: skip).
+        batch_scansets: small simulated scan sets for the batch throughput with 1 and 2 workers
+            (0: skip).
         seed: sensor-noise seed of the rendered frames.
     """
 
@@ -87,6 +89,7 @@ class BenchConfig:
     repeat: int = 3
     scatter_points: int = 5_000_000
     plane_points: int = 200_000
+    batch_scansets: int = 4
     seed: int = 0
     workdir: Path | None = field(default=None, compare=False)
 
@@ -121,7 +124,8 @@ def bench_config(*, size: str = "both", backends: str | tuple = ("numpy", "torch
         sizes = tuple(replace(s, frames=max(2, s.frames // 4),
                               scan_steps=None if s.scan_steps is None else 36) for s in sizes)
         return BenchConfig(sizes=sizes, backends=tuple(backends), device=device,
-                           repeat=repeat or 2, scatter_points=1_000_000, plane_points=100_000)
+                           repeat=repeat or 2, scatter_points=1_000_000, plane_points=100_000,
+                           batch_scansets=2)
     return BenchConfig(sizes=sizes, backends=tuple(backends), device=device, repeat=repeat or 3)
 
 
@@ -208,7 +212,8 @@ def run_bench(config: BenchConfig | None = None) -> dict:
            "config": {"sizes": [{"name": s.name, "width_px": s.width, "height_px": s.height,
                                  "frames": s.frames, "scan_steps": s.scan_steps} for s in config.sizes],
                       "backends": [b.name for b in chosen], "device": config.device, "repeat": rep,
-                      "scatter_points": config.scatter_points, "plane_points": config.plane_points},
+                      "scatter_points": config.scatter_points, "plane_points": config.plane_points,
+                      "batch_scansets": config.batch_scansets},
            "skipped_backends": skipped, "rows": rows, "errors": errors}
     with tempfile.TemporaryDirectory(prefix="lvlgpu-bench-",
                                      dir=None if config.workdir is None else str(config.workdir)) as tmp:
@@ -216,6 +221,13 @@ def run_bench(config: BenchConfig | None = None) -> dict:
             log.info("bench: preparing %s frames (%dx%d)", spec.name, spec.width, spec.height)
             fr = prepare_frames(spec, Path(tmp), seed=config.seed)
             _frame_stages(fr, chosen, np_be, rows, rep, errors)
+        if config.batch_scansets:
+            log.info("bench: batch of %d scan sets with 1 and 2 workers", config.batch_scansets)
+            try:
+                doc["batch"] = bench_batch(Path(tmp) / "batch", config.batch_scansets, seed=config.seed)
+            except Exception as exc:  # noqa: BLE001 - reported like a failing stage
+                errors.append({"stage": "batch", "size": "batch", "backend": "numpy", "device": "cpu",
+                               "error": f"{type(exc).__name__}: {exc}"})
     if config.scatter_points:
         log.info("bench: scatter-mean on %d points", config.scatter_points)
         inputs = stages.scatter_inputs(config.scatter_points)
@@ -233,6 +245,27 @@ def run_bench(config: BenchConfig | None = None) -> dict:
                    lambda: stages.bench_planes(inputs, be, base, note, repeat=rep))
     doc["must_show"] = stages.must_show(rows)
     return doc
+
+
+BATCH_SCAN = {"steps": 36, "width": 216, "height": 162}  # small scans: the figure is scheduling
+
+
+def bench_batch(folder: Path, n_scansets: int, *, seed: int = 0) -> dict:
+    """Batch throughput of ``n_scansets`` simulated scan sets with 1 and 2 local workers.
+
+    The single worker runs in-process, the baseline; two workers are a process pool (their start
+    is included, as in a user's batch). See :func:`lvlgpu.engine.batch.batch_throughput`.
+    """
+    from lvlgpu.config import LevelSettings
+    from lvlgpu.engine.batch import batch_throughput
+    from lvlgpu.sim import simulate_scanset
+
+    scans = [simulate_scanset(folder / f"scan-{i}", seed=seed + i, **BATCH_SCAN).root
+             for i in range(n_scansets)]
+    result = batch_throughput(scans, workers=(1, 2), root=folder / "runs",
+                              level_settings=LevelSettings(qd_m=0.1))
+    result["scan"] = dict(BATCH_SCAN)
+    return result
 
 
 def _guard(errors: list, rows: list, stage: str, size: str, be, fn) -> None:

@@ -125,3 +125,16 @@ def format_must_show(ms: dict) -> str:
         lines.append(f"2590x1942 compute per frame beyond decoding: {c['ours']:.1f} ms "
                      f"(target <= {c['target']:.0f} ms) -> {'PASS' if c['pass'] else 'MISS'}")
     return "\n".join(lines)
+
+
+def format_batch(batch: dict | None) -> str:
+    """One line per worker count of the batch throughput (the first count is the baseline)."""
+    if not batch:
+        return ""
+    lines = [f"batch: {batch['scansets']} scan sets, {batch['frames']} frames, "
+             f"{batch['cpu_count']} CPUs"]
+    for r in batch["runs"]:
+        lines.append(f"  workers {r['workers']}: {r['wall_s']:.2f} s, {r['scansets_per_hour']:.0f} "
+                     f"scan sets/h, {r['frames_per_s']:.1f} frames/s, x{r['speedup']:.2f} vs "
+                     f"{batch['runs'][0]['workers']} worker(s)")
+    return "\n".join(lines)

@@ -30,7 +30,7 @@ def run(args) -> int:
     import logging
 
     from lvlgpu.bench import bench_config, run_bench
-    from lvlgpu.bench.report import format_must_show, format_table
+    from lvlgpu.bench.report import format_batch, format_must_show, format_table
     from lvlgpu.errors import InputError
     from lvlgpu.io.atomic import check_writable_dir, write_text_atomic
 
@@ -46,9 +46,9 @@ def run(args) -> int:
     for name, why in doc["skipped_backends"].items():
         log.warning("bench: backend %s skipped (%s)", name, why)
     print(format_table(doc["rows"]))
-    ms = format_must_show(doc["must_show"])
-    if ms:
-        print(ms)
+    for text in (format_batch(doc.get("batch")), format_must_show(doc["must_show"])):
+        if text:
+            print(text)
     for err in doc["errors"]:
         log.error("bench: %s (%s, %s) failed: %s", err["stage"], err["size"], err["backend"], err["error"])
     if args.json:
