@@ -29,6 +29,7 @@ def run(args) -> int:
 
     from lvlgpu.errors import InputError
     from lvlgpu.io.clouds import read_cloud
+    from lvlgpu.io.ply import read_ply_views
     from lvlgpu.levels import level_image
 
     for flag, value in (("--at", args.at), ("--thickness", args.thickness), ("--qd", args.qd)):
@@ -39,10 +40,16 @@ def run(args) -> int:
             raise InputError(f"must be positive, got {value}", key=flag)
     if not all(math.isfinite(a) for a in args.rotation):
         raise InputError("angles must be finite", key="--rotation")
-    cloud = read_cloud(args.cloud)
-    if cloud.skipped_nonfinite:
-        log.info("%s: skipped %d non-finite points", args.cloud, cloud.skipped_nonfinite)
-    image = level_image(cloud.points, cloud.colors, axis=args.axis, level_m=args.at,
+    # a PLY's vertex block as views: level_image converts only the slab's points
+    views = read_ply_views(args.cloud) if str(args.cloud).lower().endswith(".ply") else None
+    if views is None:
+        cloud = read_cloud(args.cloud)
+        points, colors, skipped = cloud.points, cloud.colors, cloud.skipped_nonfinite
+    else:
+        points, colors, skipped = views.points, views.colors, views.nonfinite
+    if skipped:
+        log.info("%s: skipped %d non-finite points", args.cloud, skipped)
+    image = level_image(points, colors, axis=args.axis, level_m=args.at,
                         thickness_m=args.thickness, qd_m=args.qd, rotation_deg=tuple(args.rotation),
                         backend=args.backend, device=args.device)
     if image.points == 0:

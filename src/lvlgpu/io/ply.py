@@ -3,6 +3,7 @@
 Reading takes the ``vertex`` element in any property order with any scalar type; the other
 elements (faces, edges) are skipped. Binary bodies are read with one structured-dtype
 ``np.fromfile``; sizes are checked against the file before anything is allocated.
+:func:`read_ply_views` gives x y z and colours of such a body as zero-copy views.
 
 Writing gives ``x y z`` float32, then ``red green blue`` uchar, then the extra properties,
 in that order (CONVENTIONS.md).
@@ -200,6 +201,96 @@ def read_ply(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     if not dtype.isnative:
         arr = arr.astype(_scalar_dtype(vertex, "="))
     return arr, {"format": fmt}
+
+
+@dataclass(frozen=True, eq=False)
+class VertexViews:
+    """A binary PLY's vertex block read once, its coordinates and colours as zero-copy views.
+
+    Attributes:
+        points: (N, 3) float32 x, y, z, a strided view of the records (not contiguous).
+        colors: (N, 3) uint8 RGB view, or None when the file has no colour.
+        nonfinite: points with a NaN or infinite coordinate (left in place; a slab never
+            holds them).
+    """
+
+    points: np.ndarray
+    colors: np.ndarray | None
+    nonfinite: int
+
+
+def _adjacent_fields(dtype: np.dtype, names, code: str) -> int | None:
+    """Offset of ``names`` when they are consecutive native fields of type ``code``, else None."""
+    fields = dtype.fields
+    if not all(n in fields for n in names):
+        return None
+    first = fields[names[0]][1]
+    size = np.dtype(code).itemsize
+    for i, n in enumerate(names):
+        ft, off = fields[n][:2]
+        if ft != np.dtype(code) or not ft.isnative or off != first + i * size:
+            return None
+    return first
+
+
+def read_ply_views(path: str | os.PathLike) -> VertexViews | None:
+    """x y z and colours of a binary PLY as views of one read of its vertex block.
+
+    The fast path for commands that need only part of a cloud (``lvlgpu levels`` rasterises one
+    slab): no contiguous copy of all points, no float64 conversion. It applies when x, y, z are
+    adjacent float32 properties and the colours (if any) adjacent uint8 ones (ascii bodies are
+    parsed into such records too); anything else returns None and the caller reads the file with
+    :func:`lvlgpu.io.clouds.read_cloud`, which accepts every layout. Malformed files raise
+    exactly as ``read_cloud`` does.
+
+    Args:
+        path: a .ply file.
+
+    Returns:
+        :class:`VertexViews`, or None (another layout).
+
+    Raises:
+        InputError: unreadable, empty or malformed file, or every point non-finite; the message
+            names the file.
+    """
+    path = Path(path)
+    try:
+        if not path.exists():
+            raise InputError("no such file", path=path)
+        if not path.is_file():
+            raise InputError("not a file", path=path)
+        if path.stat().st_size == 0:
+            raise InputError("empty file", path=path)
+        records, _ = read_ply(path)
+    except OSError as exc:
+        raise InputError(f"cannot read ({exc.strerror or exc})", path=path) from None
+    except MemoryError:
+        raise InputError("not enough memory to read this cloud", path=path) from None
+    xyz = _adjacent_fields(records.dtype, ("x", "y", "z"), "f4")
+    if xyz is None:
+        return None
+    stride = records.dtype.itemsize
+    colors = None
+    names = set(records.dtype.names)
+    for triple in COLOR_NAMES:
+        if all(n in names for n in triple):
+            at = _adjacent_fields(records.dtype, triple, "u1")
+            if at is None:
+                return None  # colours read_cloud converts (16-bit, float, scattered)
+            colors = np.lib.stride_tricks.as_strided(records[triple[0]], shape=(len(records), 3),
+                                                     strides=(stride, 1), writeable=False)
+            break
+    points = np.lib.stride_tricks.as_strided(records["x"], shape=(len(records), 3), strides=(stride, 4),
+                                             writeable=False)
+    nonfinite = 0
+    with np.errstate(over="ignore", invalid="ignore"):
+        check = np.add.reduce(points, axis=None)  # one pass: finite unless some point is not (or overflow)
+    if not np.isfinite(check):
+        finite = np.isfinite(points)
+        nonfinite = int(len(points) - np.count_nonzero(finite[:, 0] & finite[:, 1] & finite[:, 2]))
+        if nonfinite == len(points):
+            raise InputError(f"no points (all {nonfinite} are NaN or infinite)", path=path)
+    return VertexViews(points, colors, nonfinite)
 
 
 def _read_ascii_vertices(fh, vertex: _Element, before: list[_Element], offset: int,

@@ -18,6 +18,7 @@ Float policy: cell indices and sums are computed in float64 on every backend (ja
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass
@@ -270,7 +271,8 @@ def scatter_mean(index, depth, colors=None, *, size: int, backend: str = "numpy"
     numpy: one np.bincount for the counts, one for the depth sums, and one for all colour
     channels packed exactly into one float64 weight (see ``_bincount_packed_colors``; two or
     three passes only if a cell holds more than 514 points). torch: a single ``index_add_`` of
-    (N, 1 + 1 + 3) float64 columns. jax: a single ``segment_sum`` of the same columns in x64.
+    (N, 1 + 1 + 3) float64 columns. jax: a single jit-compiled ``segment_sum`` of the same
+    columns in x64, on padded fixed shapes (:func:`_segment_sum_jax`).
 
     Args:
         index: (N,) int cell index of each point, 0 <= index < size (numpy or backend array).
@@ -321,9 +323,7 @@ def _scatter_mean_xp(bk, index, depth, colors, size):
         cols += [c[:, k] for k in range(c.shape[1])]
     values = xp.stack(cols, axis=1)
     if bk.name == "jax":
-        import jax
-
-        sums = jax.ops.segment_sum(values, xp.astype(idx, xp.int64), num_segments=size)
+        sums = _segment_sum_jax(bk, values, xp.astype(idx, xp.int64), size)
     else:
         sums = bk.scatter_add(idx, values, size)
     sums = bk.to_numpy(bk.block(sums)).astype(np.float64)
@@ -333,10 +333,43 @@ def _scatter_mean_xp(bk, index, depth, colors, size):
     return CellMeans(count, means[:, 0], None if colors is None else means[:, 1:])
 
 
+def _bucket(n: int, minimum: int = 1024) -> int:
+    """The power of two at or above ``n`` (at least ``minimum``)."""
+    return max(minimum, 1 << max(0, int(n) - 1).bit_length())
+
+
+@functools.lru_cache(maxsize=None)
+def _segment_sum_kernel(rows: int, segments: int):
+    import jax
+
+    return jax.jit(lambda values, index: jax.ops.segment_sum(values, index, num_segments=segments))
+
+
+def _segment_sum_jax(bk, values, index, size: int):
+    """jit-compiled segment sums with fixed shapes: the points padded to a power of two (zero
+    rows into a spare segment), the segments rounded up likewise, so images of any size share
+    a few compiled kernels instead of one per slab."""
+    xp = bk.xp
+    n = int(values.shape[0])
+    rows, segments = _bucket(n), _bucket(size + 1)
+    if rows > n:
+        values = xp.concatenate([values, xp.zeros((rows - n, values.shape[1]), dtype=values.dtype)])
+        index = xp.concatenate([index, xp.full((rows - n,), size, dtype=index.dtype)])
+    return _segment_sum_kernel(rows, segments)(values, index)[:size]
+
+
 def _nonzero(bk, mask):
     if bk.name == "numpy":
         return np.flatnonzero(mask)
     return bk.xp.nonzero(mask)[0]
+
+
+def _take(bk, arr, index):
+    """arr[index] along the first axis. numpy: fancy indexing, which reads a strided view in
+    place (np.take would first copy all of a non-contiguous input)."""
+    if bk.name == "numpy":
+        return arr[index]
+    return bk.xp.take(arr, index, axis=0)
 
 
 def _dev(bk, arr):
@@ -456,8 +489,8 @@ def _select_slab(bk, pts, axis, level_m, thickness_m, rot):
         r = rotation_matrix(*rot)
         c = _levelled_column(xp, p, r, ic)
         keep = _nonzero(bk, (c >= lo) & (c < hi))
-        sub = xp.take(p, keep, axis=0)
-        return keep, _levelled_column(xp, sub, r, ia), _levelled_column(xp, sub, r, ib), xp.take(c, keep)
+        sub = _take(bk, p, keep)
+        return keep, _levelled_column(xp, sub, r, ia), _levelled_column(xp, sub, r, ib), _take(bk, c, keep)
     col = p[:, ic]
     if col.dtype == xp.float32:  # exact float32 thresholds: no float64 copy of the whole column
         t_lo, t_hi = _float32_bounds(lo, hi)
@@ -465,8 +498,9 @@ def _select_slab(bk, pts, axis, level_m, thickness_m, rot):
     else:
         c64 = xp.astype(col, xp.float64)
         keep = _nonzero(bk, (c64 >= lo) & (c64 < hi))
-    take = (lambda k: xp.astype(xp.take(p[:, k], keep), xp.float64))
-    return keep, take(ia), take(ib), take(ic)
+    sub = _take(bk, p, keep)  # one gather of the slab's rows
+    return keep, xp.astype(sub[:, ia], xp.float64), xp.astype(sub[:, ib], xp.float64), \
+        xp.astype(sub[:, ic], xp.float64)
 
 
 def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot) -> LevelImage:
@@ -475,7 +509,7 @@ def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot)
     ok = xp.isfinite(a) & xp.isfinite(b)
     if not bool(xp.all(ok)):
         sub = _nonzero(bk, ok)
-        keep, a, b, c = xp.take(keep, sub), xp.take(a, sub), xp.take(b, sub), xp.take(c, sub)
+        keep, a, b, c = (_take(bk, x, sub) for x in (keep, a, b, c))
     n = int(keep.shape[0])
     image_axes = IMAGE_AXES[axis]
     if n == 0:
@@ -489,7 +523,7 @@ def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot)
     flat = row * width + col
     cols = None
     if colors is not None:
-        cols = xp.take(bk.asarray(colors), keep, axis=0)
+        cols = _take(bk, bk.asarray(colors), keep)
     means = scatter_mean(flat, c, cols, size=width * height, backend=bk.name, device=bk.device)
     count = means.count.reshape(height, width)
     depth = means.depth.reshape(height, width).astype(np.float32)
@@ -572,8 +606,8 @@ class LevelledCloud:
         keep = self.slab(axis, level_m, thickness_m) if slab is None else slab
         ia, ib = (a for a in IMAGE_AXES[axis])
         with _x64(bk):
-            a = xp.take(self.coordinate(ia), keep)
-            b = xp.take(self.coordinate(ib), keep)
-            c = xp.take(self.coordinate(axis), keep)
+            a = _take(bk, self.coordinate(ia), keep)
+            b = _take(bk, self.coordinate(ib), keep)
+            c = _take(bk, self.coordinate(axis), keep)
             return _rasterise(bk, keep, a, b, c, self._colors, axis, level_m, thickness_m, qd_m,
                               self.rotation_deg)
