@@ -6,11 +6,17 @@ A chunk holds ``chunk_frames`` frames plus the frame after its last (frame 0 for
 that frame gives the chunk's last shift pair and its last colours. At most two chunks of frames
 are alive at once, so memory does not grow with K.
 
-Stages per chunk (B frames, B pairs):
-1. laser line: :func:`lvlgpu.rangefinder.laser.detect_laser` (numpy + OpenCV),
-2. shift of each pair (k, k + 1): :func:`lvlgpu.rangefinder.shift.estimate_shifts` (backend),
-3. triangulation: :func:`lvlgpu.rangefinder.triangulate.triangulate` (backend, jit on jax),
-4. colour from frame k + 1: by reprojection or by shift (backend).
+Stages per chunk (B frames, B pairs), all on the chosen backend and device:
+1. laser line: :func:`lvlgpu.rangefinder.laser.detect_laser`,
+2. shift of each pair (k, k + 1): :func:`lvlgpu.rangefinder.shift.estimate_shifts` on the grey
+   match crop only (the template and its search window),
+3. triangulation: :func:`lvlgpu.rangefinder.triangulate.triangulate`,
+4. colour from frame k + 1: by reprojection or by shift, for every (frame, row) of the chunk.
+
+The frames go to the device once per chunk; what comes back is the (B, H) laser columns, the
+(B, H, 3) points and colours and the small match surfaces. On jax every stage is jit-compiled and
+the last chunk is padded with all-zero frames to the chunk size, so a scan set compiles one
+program per stage, whatever its K.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import concurrent.futures
 import functools
 import logging
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -31,7 +38,8 @@ from lvlgpu.errors import InputError
 from lvlgpu.io.scanset import ScanSet
 from lvlgpu.rangefinder.colour import colour_by_reprojection, colour_by_shift
 from lvlgpu.rangefinder.laser import detect_laser, sample_rows
-from lvlgpu.rangefinder.shift import ShiftResult, estimate_shifts, shift_grey, standard_shift
+from lvlgpu.rangefinder.shift import (ShiftResult, estimate_shifts, match_crop, match_geometry,
+                                      shift_grey, standard_shift)
 from lvlgpu.rangefinder.triangulate import triangulate
 
 log = logging.getLogger(__name__)
@@ -74,14 +82,19 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
         settings: geometry, shift method, colour mode, points per frame, gamma, backend, chunk.
         progress: a tqdm-like factory, called as ``progress(total=K, desc="cloud", unit="frame")``;
             the bar it returns gets ``update(n)`` after each chunk and ``close()`` at the end.
-        decode_threads: threads decoding frames ahead of processing.
+        decode_threads: threads decoding frames ahead of processing (>= 1).
 
     Returns:
-        CloudResult.
+        CloudResult. ``stats["timings"]`` holds the main thread's seconds per stage,
+        "decode_wait" (the main thread waiting for frames), "decode" (decoding seconds summed
+        over the decode threads) and "overlap" (the share of decoding hidden behind compute,
+        1 - decode_wait / decode).
     """
     from lvlgpu.backend import get_backend
 
     settings = settings or CloudSettings()
+    if not (isinstance(decode_threads, int) and decode_threads >= 1):
+        raise InputError(f"must be a whole number >= 1, got {decode_threads!r}", key="decode_threads")
     be = get_backend(settings.backend, settings.device)
     cfg = scanset.config
     cam, las, scan = cfg.camera, cfg.laser, cfg.scan
@@ -92,8 +105,15 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     angles = scanset.angles_rad()
     rows = sample_rows(h, settings.points_per_frame)
     chunk = chunk_size(settings, (h, w))
-    place = _placer(be, settings.geometry, f_px=f_px, cx=cx, cy=cy, baseline_m=las.baseline_m,
-                    position_m=scan.position_m)
+    fixed_shapes = be.name == "jax"  # pad the last chunk: one compiled program per scan shape
+    kw = dict(f_px=f_px, cx=cx, cy=cy, position_m=scan.position_m)
+    place = _placer(be, settings.geometry, baseline_m=las.baseline_m, **kw)
+    colour = _grid_colourer(be, settings, **kw)
+    crop = grey = None
+    if settings.shift != "fixed":
+        crop = match_crop(match_geometry((h, w), expected_dx=expected), (h, w))
+        grey = be.jit(functools.partial(shift_grey, laser_color=las.color, crop=crop))
+    row_sel = None if settings.points_per_frame is None else rows
     timings = collections.defaultdict(float)
     parts: list[dict] = []
     shift_parts: list[ShiftResult] = []
@@ -102,53 +122,69 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     with _FrameReader(scanset, threads=decode_threads, lookahead=2 * chunk + 1) as reader:
         for k0 in range(0, k_total, chunk):
             k1 = min(k0 + chunk, k_total)
+            n = k1 - k0
+            b = chunk if fixed_shapes else n
             t0 = time.perf_counter()
             frames = reader.get(list(range(k0, k1)) + [k1 % k_total])
             t1 = time.perf_counter()
             timings["decode_wait"] += t1 - t0
-            line = detect_laser(frames[:-1], color=las.color, rows=rows)
+            # layout: the chunk's n frames, b - n all-zero frames (find nothing), the next frame;
+            # frame k's pair and colours are in image nxt[k] (padding pairs with itself)
+            if b > n:
+                frames = np.concatenate([frames[:n], np.zeros((b - n,) + frames.shape[1:], np.uint8),
+                                         frames[n:]])
+            nxt = np.arange(1, b + 1)
+            nxt[n - 1] = b
+            nxt[n:] = np.arange(n, b)
+            ang = np.zeros(b)
+            ang[:n] = angles[k0:k1]
+            dev = be.asarray(frames)  # the frames' only trip to the device
+            line = detect_laser(dev[:b], color=las.color, rows=row_sel)
             t2 = time.perf_counter()
             timings["laser"] += t2 - t1
             if settings.shift == "fixed":
-                b = k1 - k0
                 sh = ShiftResult(dx=np.full(b, expected), dy=np.zeros(b), score=np.full(b, np.nan),
                                  reliable=np.zeros(b, bool), measured_dx=np.full(b, np.nan),
                                  psr=np.full(b, np.nan))
             else:
-                grey = be.asarray(shift_grey(frames, laser_color=las.color))
-                sh = estimate_shifts(grey, expected_dx=expected, method=settings.shift, cyclic=False,
-                                     f_px=f_px, to_numpy=be.to_numpy)
+                sh = estimate_shifts(grey(dev), expected_dx=expected, method=settings.shift,
+                                     pairs=(np.arange(b), nxt), frame_shape=(h, w), f_px=f_px,
+                                     to_numpy=be.to_numpy)
+            sh = ShiftResult(**{name: getattr(sh, name)[:n] for name in _SHIFT_FIELDS})
             shift_parts.append(sh)
             t3 = time.perf_counter()
             timings["shift"] += t3 - t2
-            found = line.found
-            fi, ri = np.nonzero(found)
-            u_pts = line.u[fi, ri]
-            pts = be.to_numpy(place(be.asarray(line.u), be.asarray(angles[k0:k1])))[fi, ri]
-            keep = np.all(np.isfinite(pts), axis=1)
-            fi, ri, u_pts, pts = fi[keep], ri[keep], u_pts[keep], pts[keep]
+            pts = place(line.u, be.asarray(ang.astype(np.float32)))
             t4 = time.perf_counter()
             timings["triangulate"] += t4 - t3
-            cols = _colour(be, settings, frames[1:], fi, ri, u_pts, pts, sh,
-                           angles[k0:k1], f_px=f_px, cx=cx, cy=cy, position_m=scan.position_m)
-            timings["colour"] += time.perf_counter() - t4
-            parts.append({"points": pts.astype(np.float32), "colors": cols,
+            dx = np.full(b, expected)
+            dx[:n] = sh.dx
+            cols = colour(dev, line.u, pts, nxt, dx, ang, b=b, h=h)
+            u_h = be.to_numpy(line.u)[:n]
+            pts_h, cols_h = be.to_numpy(pts)[:n], be.to_numpy(cols)[:n]
+            fi, ri = np.nonzero(np.isfinite(u_h) & np.all(np.isfinite(pts_h), axis=2))
+            parts.append({"points": pts_h[fi, ri].astype(np.float32), "colors": cols_h[fi, ri],
                           "frame": (fi + k0).astype(np.int32), "row": ri.astype(np.int32),
-                          "ppx": (u_pts - cx).astype(np.float32),
+                          "ppx": (u_h[fi, ri] - cx).astype(np.float32),
                           "reliable": sh.reliable[fi].astype(np.uint8)})
-            del frames
+            timings["colour"] += time.perf_counter() - t4
+            del frames, dev
             if bar is not None:
-                bar.update(k1 - k0)
+                bar.update(n)
+        timings["decode"] = reader.busy_s
     if bar is not None and hasattr(bar, "close"):
         bar.close()
     total = time.perf_counter() - t_start
     merged = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     shifts = ShiftResult(**{name: np.concatenate([getattr(s, name) for s in shift_parts])
-                            for name in ("dx", "dy", "score", "reliable", "measured_dx", "psr")})
+                            for name in _SHIFT_FIELDS})
     timings["total"] = total
+    timings["overlap"] = max(0.0, 1.0 - timings["decode_wait"] / timings["decode"]) \
+        if timings["decode"] > 0 else 0.0
     counts = {"frames": k_total, "rows_analysed": int(k_total * len(rows)),
               "points": int(len(merged["points"])), "pairs": int(len(shifts)),
-              "reliable_pairs": int(shifts.reliable.sum()), "chunk_frames": chunk}
+              "reliable_pairs": int(shifts.reliable.sum()), "chunk_frames": chunk,
+              "decode_threads": decode_threads}
     log.debug("cloud: %d points from %d frames in %.2f s", counts["points"], k_total, total)
     stats = {"timings": dict(timings), "counts": counts,
              "settings": {"geometry": settings.geometry, "shift": settings.shift,
@@ -157,6 +193,45 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
              "standard_shift_px": expected}
     return CloudResult(points=merged.pop("points"), colors=merged.pop("colors"), extra=merged,
                        stats=stats, shifts=shifts)
+
+
+_SHIFT_FIELDS = ("dx", "dy", "score", "reliable", "measured_dx", "psr")
+
+
+def _grid_colourer(be, settings, *, f_px, cx, cy, position_m):
+    """Colours of every (frame, row) of a chunk, computed on the device (jit on jax).
+
+    Returns ``fn(images, u, points, nxt, dx, angles, *, b, h) -> (b, h, 3) uint8``: images
+    (b + 1, H, W, 3) on the device; u (b, h) and points (b, h, 3) on the device (NaN where no
+    laser: those rows get a colour that the caller drops); nxt (b,) the image holding frame k's
+    next frame; dx (b,) the shift of each pair and angles (b,) the head angle of each frame, on
+    the host.
+    """
+    mode, gamma = settings.colour, settings.gamma
+
+    def grid(images, u, points, index, per_image, rows):
+        b, h = u.shape
+        xp = be.xp
+        if mode == "shift":
+            uu = xp.reshape(xp.where(xp.isnan(u), cx, u), (-1,))
+            out = colour_by_shift(images, index, uu, rows, dx=per_image, gamma=gamma)
+        else:
+            out = colour_by_reprojection(images, index, xp.reshape(points, (-1, 3)),
+                                         next_angles_rad=per_image, f_px=f_px, cx=cx, cy=cy,
+                                         position_m=position_m, gamma=gamma)
+        return xp.reshape(out, (b, h, 3))
+
+    compiled = be.jit(grid)
+
+    def run(images, u, points, nxt, dx, angles, *, b, h):
+        per_image = np.zeros(b + 1, np.float32)
+        # eq. 10 samples at u + dx; reprojection at the next frame's angle phi_k + atan(dx / f)
+        per_image[nxt] = dx if mode == "shift" else angles + np.arctan(dx / f_px)
+        index = np.repeat(nxt, h).astype(np.int32)
+        rows = np.tile(np.arange(h, dtype=np.float32), b)
+        return compiled(images, u, points, be.asarray(index), be.asarray(per_image), be.asarray(rows))
+
+    return run
 
 
 def _placer(be, geometry, **kw):
@@ -202,6 +277,8 @@ class _FrameReader:
         self.pending: dict[int, concurrent.futures.Future] = {}
         self.next_submit = 0
         self.first = None
+        self.busy_s = 0.0  # seconds spent decoding, summed over the threads
+        self._lock = threading.Lock()
 
     def __enter__(self):
         self._fill()
@@ -218,8 +295,16 @@ class _FrameReader:
         while self.next_submit < k_total and (len(self.pending) < self.lookahead
                                               or self.next_submit < limit):
             k = self.next_submit
-            self.pending[k] = self.pool.submit(self.scanset.read_frame, k)
+            self.pending[k] = self.pool.submit(self._read, k)
             self.next_submit += 1
+
+    def _read(self, k: int) -> np.ndarray:
+        t0 = time.perf_counter()
+        frame = self.scanset.read_frame(k)
+        dt = time.perf_counter() - t0
+        with self._lock:
+            self.busy_s += dt
+        return frame
 
     def get(self, indices: list[int]) -> np.ndarray:
         self._fill(max(indices))

@@ -67,35 +67,61 @@ class ShiftResult:
                  "reliable": bool(self.reliable[n])} for n, (i, j) in enumerate(pairs)]
 
 
-def shift_grey(frames: np.ndarray, *, laser_color: str | None = None) -> np.ndarray:
+def shift_grey(frames, *, laser_color: str | None = None, crop: tuple[int, int, int, int] | None = None):
     """Grey images for matching, leaving out the laser's channel.
 
     Args:
-        frames: (B, H, W, 3) uint8 RGB.
+        frames: (B, H, W, 3) uint8 RGB, numpy (OpenCV) or a torch / jax array.
         laser_color: "green" (grey = (R + B) / 2), "red" (grey = (G + B) / 2) or None
-            (OpenCV's luma), so the laser stripe, which does not move with the scene, does not
-            pull the match towards zero shift.
+            (OpenCV's luma, its fixed-point formula on every backend), so the laser stripe, which
+            does not move with the scene, does not pull the match towards zero shift.
+        crop: (row0, row1, col0, col1): only that part of the frames (:func:`match_crop`: the
+            template and the search window, about a third of the frame).
 
     Returns:
-        (B, H, W) float32 grey levels 0-255.
+        (B, H, W) float32 grey levels 0-255 (the crop's size with ``crop``), of the namespace of
+        ``frames``.
     """
-    frames = np.asarray(frames)
+    import array_api_compat
+
+    if isinstance(frames, (list, tuple)) or not hasattr(frames, "shape"):
+        frames = np.asarray(frames)
     if frames.ndim == 3:
         frames = frames[None]
     if frames.ndim != 4 or frames.shape[-1] != 3:
-        raise InputError(f"must be (B, H, W, 3) RGB, got shape {frames.shape}", key="frames")
-    b, h, w, _ = frames.shape
-    flat = frames.reshape(b * h, w, 3)
-    if laser_color is None:
-        grey = cv2.cvtColor(np.ascontiguousarray(flat), cv2.COLOR_RGB2GRAY)
-        return grey.reshape(b, h, w).astype(np.float32)
+        raise InputError(f"must be (B, H, W, 3) RGB, got shape {tuple(frames.shape)}", key="frames")
     pick = {"green": (0, 2), "red": (1, 2)}
-    if laser_color not in pick:
+    if laser_color is not None and laser_color not in pick:
         raise InputError(f"must be green, red or None, got {laser_color!r}", key="laser_color")
+    if crop is not None:
+        r0, r1, c0, c1 = crop
+        frames = frames[:, r0:r1, c0:c1]
+    b, h, w, _ = frames.shape
+    if isinstance(frames, np.ndarray):
+        flat = np.ascontiguousarray(frames).reshape(b * h, w, 3)
+        if laser_color is None:
+            grey = cv2.cvtColor(flat, cv2.COLOR_RGB2GRAY)
+            return grey.reshape(b, h, w).astype(np.float32)
+        i, j = pick[laser_color]
+        grey = cv2.addWeighted(cv2.extractChannel(flat, i), 0.5, cv2.extractChannel(flat, j), 0.5, 0.0,
+                               dtype=cv2.CV_32F)
+        return grey.reshape(b, h, w)
+    xp = array_api_compat.array_namespace(frames)
+    if laser_color is None:  # OpenCV's RGB2GRAY: (4899 R + 9617 G + 1868 B + 2^13) >> 14
+        c = xp.astype(frames, xp.int32)
+        y = (c[..., 0] * 4899 + c[..., 1] * 9617 + c[..., 2] * 1868 + 8192) // 16384
+        return xp.astype(y, xp.float32)
     i, j = pick[laser_color]
-    grey = cv2.addWeighted(np.ascontiguousarray(flat[..., i]), 0.5, np.ascontiguousarray(flat[..., j]),
-                           0.5, 0.0, dtype=cv2.CV_32F)
-    return grey.reshape(b, h, w)
+    return (xp.astype(frames[..., i], xp.float32) + xp.astype(frames[..., j], xp.float32)) * 0.5
+
+
+def match_crop(g: "MatchGeometry", shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """(row0, row1, col0, col1) of the frames that the template and the search window cover."""
+    h, w = shape
+    wy, wx, wh, ww = g.window
+    r0, r1 = max(0, min(g.ty, wy)), min(h, max(g.ty + g.th, wy + wh))
+    c0, c1 = max(0, min(g.tx, wx)), min(w, max(g.tx + g.tw, wx + ww))
+    return r0, r1, c0, c1
 
 
 def standard_shift(f_px: float, steps: int) -> float:
@@ -250,11 +276,13 @@ def estimate_shifts(grey, *, expected_dx: float, method: str = "ncc", cyclic: bo
                     template_size: tuple[int, int] | None = None, min_std: float = 6.0,
                     min_texture: float = 0.6, texture_std: float = 3.0, min_score: float = 0.5,
                     min_psr: float = 1.5, exclude: int = 3, f_px: float | None = None,
-                    to_numpy=None) -> ShiftResult:
+                    to_numpy=None, pairs=None, frame_shape: tuple[int, int] | None = None
+                    ) -> ShiftResult:
     """Shift of every consecutive pair of grey frames (batched).
 
     Args:
-        grey: (B, H, W) float32 grey frames (:func:`shift_grey`), numpy or any backend's array.
+        grey: (B, H, W) float32 grey frames (:func:`shift_grey`), numpy or any backend's array
+            (jit-compiled on jax, one program per shape).
         expected_dx: the expected shift (the standard shift), pixels.
         method: "ncc" (eq. 13), "sad" (eq. 11) or "corr" (eq. 12).
         cyclic: pair the last frame with the first (B pairs) or not (B - 1 pairs).
@@ -271,40 +299,101 @@ def estimate_shifts(grey, *, expected_dx: float, method: str = "ncc", cyclic: bo
             towards the edges, and a wide template measures about the mean of that over its
             columns (+0.3 px for a 324 px template at f = 909 px, alpha = 2 deg).
         to_numpy: function copying a backend array to numpy (default ``numpy.asarray``).
+        pairs: (a, b) two equal-length sequences of frame indices into ``grey``: match a[i] in
+            b[i] (overrides ``cyclic``).
+        frame_shape: (H, W) of the whole frames when ``grey`` is only their
+            :func:`match_crop` (``shift_grey(..., crop=match_crop(g, frame_shape))``).
 
     Returns:
         ShiftResult with one entry per pair (i, i + 1), and (B - 1, 0) last when cyclic.
     """
-    import array_api_compat
-
     if method not in METHODS:
         raise InputError(f"must be one of {', '.join(METHODS)}, got {method!r}", key="--shift")
     if grey.ndim != 3:
         raise InputError(f"must be (B, H, W) grey, got shape {tuple(grey.shape)}", key="grey")
-    b, h, w = grey.shape
+    b = grey.shape[0]
     if b < 2:
         raise InputError(f"need at least 2 frames, got {b}", key="frames")
-    xp = array_api_compat.array_namespace(grey)
     to_numpy = to_numpy or np.asarray
+    h, w = frame_shape if frame_shape is not None else tuple(grey.shape[1:])
     g = match_geometry((h, w), expected_dx=expected_dx, search_x=search_x, search_y=search_y,
                        template_size=template_size)
-    a_idx = list(range(b - 1)) + ([b - 1] if cyclic else [])
-    b_idx = list(range(1, b)) + ([0] if cyclic else [])
-    wy, wx, wh, ww = g.window
-    tmpl = grey[:, g.ty:g.ty + g.th, g.tx:g.tx + g.tw]
-    win = grey[:, wy:wy + wh, wx:wx + ww]
-    if cyclic:
-        templates = tmpl
-        windows = xp.concat([win[1:], win[:1]], axis=0)
+    if frame_shape is not None:
+        r0, r1, c0, c1 = match_crop(g, (h, w))
+        if tuple(grey.shape[1:]) != (r1 - r0, c1 - c0):
+            raise InputError(f"must be the match crop {r1 - r0}x{c1 - c0} of {h}x{w} frames, got "
+                             f"{tuple(grey.shape[1:])}", key="grey")
     else:
-        templates, windows = tmpl[:-1], win[1:]
-    surf = to_numpy(match_surfaces(templates, windows, method=method)).astype(np.float64)
-    t_std = to_numpy(xp.std(templates, axis=(1, 2))).astype(np.float64)
-    texture = to_numpy(texture_fraction(templates, threshold=texture_std)).astype(np.float64)
+        r0 = c0 = 0
+    if pairs is None:
+        a_idx = list(range(b - 1)) + ([b - 1] if cyclic else [])
+        b_idx = list(range(1, b)) + ([0] if cyclic else [])
+    else:
+        a_idx, b_idx = (np.asarray(p, np.int64).reshape(-1) for p in pairs)
+        if len(a_idx) != len(b_idx) or len(a_idx) == 0 or min(a_idx.min(), b_idx.min()) < 0 \
+                or max(a_idx.max(), b_idx.max()) >= b:
+            raise InputError(f"must be two equal, non-empty lists of indices in 0..{b - 1}", key="pairs")
+    stats = _stats_fn(grey, g, origin=(r0, c0), method=method, texture_std=texture_std)
+    idx = _as_index(grey, a_idx), _as_index(grey, b_idx)
+    surf, t_std, texture = (to_numpy(x).astype(np.float64) for x in stats(grey, *idx))
     t_std = np.where(texture >= min_texture, t_std, 0.0)  # too little texture counts as none
     bias = 0.0 if f_px is None else perspective_bias(g, width=w, f_px=f_px, expected_dx=expected_dx)
     return _analyse(surf, t_std, g, expected_dx=expected_dx, method=method, min_std=min_std,
                     min_score=min_score, min_psr=min_psr, exclude=exclude, bias=bias)
+
+
+def _as_index(like, idx):
+    """Integer indices on the namespace and device of ``like`` (int32 on jax)."""
+    import array_api_compat
+
+    idx = np.asarray(idx, np.int64)
+    if isinstance(like, np.ndarray):
+        return idx
+    xp = array_api_compat.array_namespace(like)
+    dt = xp.int32 if array_api_compat.is_jax_namespace(xp) else xp.int64
+    return xp.asarray(idx.astype(np.int32 if dt == xp.int32 else np.int64),
+                      device=array_api_compat.device(like))
+
+
+def _stats_fn(grey, g, *, origin, method, texture_std):
+    """The device part of :func:`estimate_shifts`: (surfaces, template std, texture fraction).
+
+    Called as ``fn(grey, a_idx, b_idx)``; jit-compiled on jax (cached per geometry and options).
+    """
+    key = (g, tuple(origin), method, float(texture_std))
+    if type(grey).__module__.startswith("jax"):
+        return _jax_stats(key)
+    import functools
+
+    return functools.partial(_pair_stats, g=g, origin=origin, method=method, texture_std=texture_std)
+
+
+def _jax_stats(key):
+    import jax
+
+    g, origin, method, texture_std = key
+    return _JAX_STATS.setdefault(key, jax.jit(lambda grey, a, b: _pair_stats(
+        grey, a, b, g=g, origin=origin, method=method, texture_std=texture_std)))
+
+
+_JAX_STATS: dict = {}
+
+
+def _pair_stats(grey, a_idx, b_idx, *, g, origin, method, texture_std):
+    import array_api_compat
+
+    xp = array_api_compat.array_namespace(grey)
+    r0, c0 = origin
+    wy, wx, wh, ww = g.window
+    ty, tx, wy, wx = g.ty - r0, g.tx - c0, wy - r0, wx - c0
+    tmpl = grey[:, ty:ty + g.th, tx:tx + g.tw]
+    win = grey[:, wy:wy + wh, wx:wx + ww]
+    if isinstance(grey, np.ndarray):
+        templates, windows = tmpl[a_idx], win[b_idx]
+    else:
+        templates, windows = xp.take(tmpl, a_idx, axis=0), xp.take(win, b_idx, axis=0)
+    surf = match_surfaces(templates, windows, method=method)
+    return surf, xp.std(templates, axis=(1, 2)), texture_fraction(templates, threshold=texture_std)
 
 
 def perspective_bias(g: MatchGeometry, *, width: int, f_px: float, expected_dx: float) -> float:
