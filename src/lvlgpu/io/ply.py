@@ -284,7 +284,7 @@ def read_ply_views(path: str | os.PathLike) -> VertexViews | None:
                                              writeable=False)
     nonfinite = 0
     with np.errstate(over="ignore", invalid="ignore"):
-        check = np.add.reduce(points, axis=None)  # one pass: finite unless some point is not (or overflow)
+        check = points[:, 0].sum() + points[:, 1].sum() + points[:, 2].sum()  # finite unless a point is not (or overflow)
     if not np.isfinite(check):
         finite = np.isfinite(points)
         nonfinite = int(len(points) - np.count_nonzero(finite[:, 0] & finite[:, 1] & finite[:, 2]))

@@ -254,9 +254,11 @@ def _bincount_packed_colors(flat: np.ndarray, colors: np.ndarray, size: int, max
     out = np.empty((size, n_ch), np.float64)
     for c0 in range(0, n_ch, per_pass):  # at most 3 passes over the channels, never over points
         chans = range(c0, min(n_ch, c0 + per_pass))
-        w = np.zeros(len(flat), np.float64)
-        for k, c in enumerate(chans):
-            w += colors[:, c] * float(1 << (bits * k)) if k else colors[:, c]
+        # Horner, in place: w = c0 + 2^b (c1 + 2^b c2), one float64 array and no temporaries
+        w = colors[:, chans[-1]].astype(np.float64)
+        for c in reversed(chans[:-1]):
+            w *= float(1 << bits)
+            w += colors[:, c]
         total = np.bincount(flat, weights=w, minlength=size).astype(np.int64)
         mask = (1 << bits) - 1
         for k, c in enumerate(chans):
