@@ -42,3 +42,18 @@ def test_usage_errors_exit_2(capsys):
         main(["no-such-command"])
     assert exc.value.code == 2
     assert main([]) == 2
+
+
+def test_numpy_runs_import_no_heavy_backend(small_scan, tmp_path):
+    """Start-up is part of every measured run: a numpy cloud + planes run loads no torch or jax."""
+    code = (
+        "import sys\n"
+        "from lvlgpu.cli.main import main\n"
+        f"assert main(['-q', 'cloud', {str(small_scan.root)!r}, '-o', {str(tmp_path / 'c.ply')!r}]) == 0\n"
+        f"assert main(['-q', 'planes', {str(tmp_path / 'c.ply')!r}, '-o', {str(tmp_path / 'p')!r}, "
+        "'--qd', '0.2']) == 0\n"
+        "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'jax', 'kornia', 'dask'})\n"
+        "print('HEAVY', heavy)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "HEAVY []" in out.stdout, out.stdout
