@@ -39,11 +39,13 @@ def main() -> None:
 
     pts, cols, truth = sample_room_cloud(args.points, yaw_deg=23.5, tilt_deg=3.2, noise_m=0.003, seed=7)
     report = {"points": len(pts), "repeats": args.repeats}
-    tmp = tempfile.mkdtemp()
+    root = tempfile.mkdtemp()
+    runs = iter(range(1_000_000))
 
     def ours(polygons="edges"):
         res = extract_planes(pts, cols, settings=LevelSettings(polygons=polygons))
-        write_planes_outputs(tmp, res, cloud_points=pts, cloud_colors=cols)
+        # a new folder per run: an output folder is replaced whole, never written into twice
+        write_planes_outputs(f"{root}/run-{next(runs)}", res, cloud_points=pts, cloud_colors=cols)
         return res
 
     med, times, res = _median_time(ours, args.repeats)
