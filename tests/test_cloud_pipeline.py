@@ -175,3 +175,25 @@ def test_backend_parity(small_scan, name):
     np.testing.assert_allclose(got.points, ref.points, atol=1e-4)
     assert np.abs(got.colors.astype(int) - ref.colors).max() <= 1
     np.testing.assert_array_equal(got.shifts.reliable, ref.shifts.reliable)
+
+
+def test_jax_second_scan_compiles_nothing(small_scan):
+    """Fixed chunk shapes: the padded last chunk and a second run reuse the compiled programs."""
+    from lvlgpu.backend import available_backends
+
+    if "jax" not in available_backends():
+        pytest.skip("jax not installed")
+    import jax
+
+    scan = small_scan.scanset()
+    settings = CloudSettings(backend="jax", chunk_frames=16, points_per_frame=30)  # 60 = 3 x 16 + 12
+    compiles = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, secs, **kw: compiles.append(event) if "backend_compile" in event else None)
+    first = scan_to_cloud(scan, settings)
+    n_first = len(compiles)
+    assert n_first > 0  # the listener sees compilations (these settings are new to this session)
+    again = scan_to_cloud(scan, settings)
+    assert len(compiles) == n_first
+    np.testing.assert_array_equal(again.points, first.points)
+    assert 0.0 <= first.stats["timings"]["overlap"] <= 1.0 and first.stats["timings"]["decode"] > 0

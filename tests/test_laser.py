@@ -141,3 +141,108 @@ def test_simulator_centre_accuracy_and_recall(sim_line):
     assert good[visible].mean() >= 0.95
     found = np.isfinite(u)
     assert (found & ~good).sum() / found.sum() <= 0.005
+
+
+# -- backends: the same detection on torch and jax, the opening against its references ----------
+
+LASER_TOL_PX = 1e-3  # laser centre, every backend vs numpy (float32 row analysis on each)
+
+
+def _backends():
+    from lvlgpu.backend import available_backends
+
+    return [b for b in available_backends() if b != "numpy"]
+
+
+def test_window_extreme_against_opencv_and_references():
+    import cv2
+
+    from lvlgpu.rangefinder.laser import window_extreme
+
+    rng = np.random.default_rng(5)
+    x = rng.integers(0, 256, (7, 53), dtype=np.uint8)
+    for n in (1, 3, 5, 9, 33, 61):
+        kernel = np.ones((1, n), np.uint8)
+        np.testing.assert_array_equal(window_extreme(x, n, op="min"),
+                                      cv2.erode(x, kernel, borderType=cv2.BORDER_REPLICATE))
+        np.testing.assert_array_equal(window_extreme(x, n, op="max"),
+                                      cv2.dilate(x, kernel, borderType=cv2.BORDER_REPLICATE))
+    # hand-checked: a window of 3 at the ends only sees the pixels inside
+    np.testing.assert_array_equal(window_extreme(np.array([[5, 1, 7, 3]], np.uint8), 3, op="max"),
+                                  [[5, 7, 7, 7]])
+    with pytest.raises(InputError, match="n"):
+        window_extreme(x, 4, op="min")
+    names = _backends()
+    if "torch" in names:  # kornia's geodesic top-hat is the torch reference
+        import kornia
+        import torch
+
+        from lvlgpu.rangefinder.laser import _tophat_torch
+
+        t = torch.as_tensor(np.stack([x, x[::-1]]))
+        got = _tophat_torch(t, 8)
+        ref = kornia.morphology.top_hat(t.float()[:, None], torch.ones(1, 17), border_type="geodesic")
+        np.testing.assert_array_equal(got[0].numpy(), ref[0, 0].numpy())
+        np.testing.assert_array_equal(got[1].numpy(), ref[1, 0].numpy())
+    if "jax" in names:  # lax.reduce_window is the jax reference
+        import jax.numpy as jnp
+        from jax import lax
+
+        from lvlgpu.rangefinder.laser import _tophat_jax
+
+        j = jnp.asarray(np.stack([x, x[::-1]]))
+        win, pad = (1, 1, 17), ((0, 0), (0, 0), (8, 8))
+        ero = lax.reduce_window(j, jnp.uint8(255), lax.min, win, (1, 1, 1), pad)
+        ref = j - lax.reduce_window(ero, jnp.uint8(0), lax.max, win, (1, 1, 1), pad)
+        got = _tophat_jax(j, 8)
+        np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(ref[0]))
+        np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(ref[1]))
+
+
+@pytest.fixture(scope="module")
+def small_frames(small_scan):
+    scan = small_scan.scanset()
+    return np.stack([scan.read_frame(k) for k in range(0, 24, 2)])
+
+
+@pytest.mark.parametrize("name", ["torch", "jax"])
+def test_backend_parity_laser(name, small_frames, centres):
+    from lvlgpu.backend import get_backend
+
+    if name not in _backends():
+        pytest.skip(f"{name} not installed")
+    be = get_backend(name)
+    stripes = _stripe_frames(centres, amp=600.0, sigma=2.0, noise=1.0)  # saturated plateaus too
+    for frames, rows in ((small_frames, None), (small_frames, sample_rows(162, 30)), (stripes, None)):
+        ref = detect_laser(frames, color="green", rows=rows)
+        got = detect_laser(be.asarray(frames), color="green", rows=rows).to_numpy(be.to_numpy)
+        n_rows = frames.shape[0] * (frames.shape[1] if rows is None else len(rows))
+        assert ref.found.sum() > 0.3 * n_rows  # the laser is there to compare
+        np.testing.assert_array_equal(got.found, ref.found)
+        np.testing.assert_allclose(got.u[ref.found], ref.u[ref.found], atol=LASER_TOL_PX, rtol=0)
+        np.testing.assert_array_equal(got.saturated, ref.saturated)
+        np.testing.assert_array_equal(got.width, ref.width)
+    score_ref, lum_ref = laser_score(small_frames[:2], color="green")
+    score, lum = laser_score(be.asarray(small_frames[:2]), color="green")
+    np.testing.assert_array_equal(be.to_numpy(score), score_ref)
+    np.testing.assert_array_equal(be.to_numpy(lum), lum_ref)
+
+
+def test_jax_compiles_once_per_shape(small_frames):
+    if "jax" not in _backends():
+        pytest.skip("jax not installed")
+    import jax.numpy as jnp
+
+    from lvlgpu.rangefinder.laser import _jax_detect
+
+    frames = jnp.asarray(small_frames[:4])
+    detect_laser(frames, color="green")
+    fn = _jax_detect.cache_info()
+    compiled = _jax_detect(tuple(sorted(dict(
+        color="green", min_strength=25.0, max_width=8, other_weight=1.0, min_width=1, max_step=0.35,
+        rows=None, subpixel="auto").items())))
+    before = compiled._cache_size()
+    for k in range(3):  # new frames of the same shape: no new program
+        detect_laser(jnp.asarray(small_frames[4 + 2 * k:8 + 2 * k]), color="green")
+    assert compiled._cache_size() == before
+    assert _jax_detect.cache_info().currsize == fn.currsize

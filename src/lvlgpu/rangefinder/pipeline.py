@@ -108,11 +108,12 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     fixed_shapes = be.name == "jax"  # pad the last chunk: one compiled program per scan shape
     kw = dict(f_px=f_px, cx=cx, cy=cy, position_m=scan.position_m)
     place = _placer(be, settings.geometry, baseline_m=las.baseline_m, **kw)
-    colour = _grid_colourer(be, settings, **kw)
+    colour = _grid_colourer(be, settings.colour, float(settings.gamma), f_px=f_px, cx=cx, cy=cy,
+                            position_m=_hashable(scan.position_m))
     crop = grey = None
     if settings.shift != "fixed":
         crop = match_crop(match_geometry((h, w), expected_dx=expected), (h, w))
-        grey = be.jit(functools.partial(shift_grey, laser_color=las.color, crop=crop))
+        grey = _grey_fn(be, las.color, crop)
     row_sel = None if settings.points_per_frame is None else rows
     timings = collections.defaultdict(float)
     parts: list[dict] = []
@@ -198,7 +199,8 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
 _SHIFT_FIELDS = ("dx", "dy", "score", "reliable", "measured_dx", "psr")
 
 
-def _grid_colourer(be, settings, *, f_px, cx, cy, position_m):
+@functools.lru_cache(maxsize=16)
+def _grid_colourer(be, mode, gamma, *, f_px, cx, cy, position_m):
     """Colours of every (frame, row) of a chunk, computed on the device (jit on jax).
 
     Returns ``fn(images, u, points, nxt, dx, angles, *, b, h) -> (b, h, 3) uint8``: images
@@ -207,8 +209,6 @@ def _grid_colourer(be, settings, *, f_px, cx, cy, position_m):
     next frame; dx (b,) the shift of each pair and angles (b,) the head angle of each frame, on
     the host.
     """
-    mode, gamma = settings.colour, settings.gamma
-
     def grid(images, u, points, index, per_image, rows):
         b, h = u.shape
         xp = be.xp
@@ -235,9 +235,25 @@ def _grid_colourer(be, settings, *, f_px, cx, cy, position_m):
 
 
 def _placer(be, geometry, **kw):
-    """triangulate() bound to the scan's camera, jit-compiled on jax."""
-    fn = functools.partial(_place_fn, geometry=geometry, **kw)
+    """triangulate() bound to the scan's camera, jit-compiled on jax (one program per camera)."""
+    return _placer_cached(be, geometry, tuple(sorted((k, _hashable(v)) for k, v in kw.items())))
+
+
+def _hashable(v):
+    return tuple(float(x) for x in v) if isinstance(v, (list, tuple, np.ndarray)) else v
+
+
+@functools.lru_cache(maxsize=16)
+def _placer_cached(be, geometry, items):
+    fn = functools.partial(_place_fn, geometry=geometry, **dict(items))
     return be.jit(fn)
+
+
+@functools.lru_cache(maxsize=16)
+def _grey_fn(be, color, crop):
+    """shift_grey of the match crop, jit-compiled on jax; kept across scan sets (a new jax.jit
+    wrapper would compile again)."""
+    return be.jit(functools.partial(shift_grey, laser_color=color, crop=crop))
 
 
 def _place_fn(u, angles, *, geometry, f_px, cx, cy, baseline_m, position_m):
