@@ -139,14 +139,17 @@ def render_preview(points=None, colors=None, planes=(), *, size=(960, 720), azim
         pts, cols = pts[low], cols[low]
     radius = 1 if w >= 600 else 0
 
-    def cloud_layer(fade: float):
+    def cloud_layer():
         img = np.full((h, w, 3), background, np.uint8)
         if pts is not None and len(pts):
             uv, depth = cam.project(pts)
-            c = cols.astype(np.float64)
-            c = (c * (1 - fade) + np.asarray(background, np.float64) * fade).astype(np.uint8)
-            _splat(img, uv, depth, c, radius)
+            _splat(img, uv, depth, cols, radius)
         return img
+
+    def faded(img, fade: float):
+        # every drawn pixel holds one point's colour, so fading the picture equals fading the points
+        bg = np.asarray(background, np.float32)
+        return (img.astype(np.float32) * (1 - fade) + bg * fade).astype(np.uint8)
 
     def planes_layer(img):
         order = []
@@ -155,25 +158,29 @@ def render_preview(points=None, colors=None, planes=(), *, size=(960, 720), azim
                 continue
             uv, depth = cam.project(np.concatenate(rings))
             order.append((float(depth.mean()), k))
-        out = img.astype(np.float64)
+        out = img.astype(np.float32)
         for _, k in sorted(order):  # far (small depth toward viewer) first
             rings, color = planes[k]
             polys = [np.rint(cam.project(r)[0] * 4).astype(np.int32) for r in rings]
             fill = np.zeros((h, w), np.uint8)
             cv2.fillPoly(fill, polys, 255, lineType=cv2.LINE_AA, shift=2)
-            above = cutaway < 1 and float(min((r @ up).min() for r in rings)) > cut
-            a = (fill.astype(np.float64) / 255.0 * (0.0 if above else alpha))[..., None]
-            out = out * (1 - a) + np.asarray(color, np.float64)[None, None, :] * a
             edge = np.zeros((h, w), np.uint8)
             cv2.polylines(edge, polys, True, 255, 2, lineType=cv2.LINE_AA, shift=2)
-            e = (edge.astype(np.float64) / 255.0)[..., None]
-            dark = np.asarray(color, np.float64) * 0.55
-            out = out * (1 - e) + dark[None, None, :] * e
+            rows, cols_ = np.nonzero(fill | edge)
+            if rows.size == 0:
+                continue
+            box = (slice(rows.min(), rows.max() + 1), slice(cols_.min(), cols_.max() + 1))  # blend there only
+            above = cutaway < 1 and float(min((r @ up).min() for r in rings)) > cut
+            a = (fill[box].astype(np.float32) / 255.0 * (0.0 if above else alpha))[..., None]
+            rgb = np.asarray(color, np.float32)[None, None, :]
+            part = out[box] * (1 - a) + rgb * a
+            e = (edge[box].astype(np.float32) / 255.0)[..., None]
+            out[box] = part * (1 - e) + rgb * 0.55 * e
         return np.clip(out, 0, 255).astype(np.uint8)
 
+    left = cloud_layer()
     if panels == 1:
-        return planes_layer(cloud_layer(0.0))
-    left = cloud_layer(0.0)
-    right = planes_layer(cloud_layer(0.75))
+        return planes_layer(left)
+    right = planes_layer(faded(left, 0.75))
     gap = np.full((h, 4, 3), 200, np.uint8)
     return np.concatenate([left, gap, right], axis=1)
