@@ -25,7 +25,6 @@ def test_panels_show_the_cloud_and_the_plane():
     assert (np.all(left == (200, 30, 30), axis=1)).sum() > 500     # the points, in their colour
     blueish = (right[:, 2] > right[:, 0] + 40).sum()
     assert blueish > 2000                                          # the plane fill on the right
-    assert not np.all(left == (200, 30, 30), axis=1).sum() == 0
 
 
 def test_one_panel_and_empty_scene():
