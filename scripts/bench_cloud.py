@@ -7,13 +7,22 @@ Writes JSON.
     python scripts/bench_cloud.py [--scanset DIR] [--repeats 3] [--json bench_cloud.json] [--paper]
 
 Without --scanset the simulator's default scan (648x486, 180 steps) is rendered to a temporary
-folder, plus a 90-step one to show that memory does not grow with K. --paper adds a short scan
-at the paper's resolution (2590x1942).
+folder, plus a 90-step one to show that memory does not grow with K. --paper adds a 12-frame scan
+at the paper's resolution (presets/paper-scanner.toml with steps = 12, 2590x1942).
+
+Besides the three wall times, each scan gets (in its own processes, medians of the rounds after
+the first): the engine's own figures ("engine": decoding seconds summed over the decode threads,
+the main thread's wait for frames, the share of decoding hidden behind compute), the compute
+per frame beyond decoding ("compute": scan_to_cloud on frames already decoded into memory,
+wall / K) and the shift per pair ("shift": estimate_shifts on the grey match crops of the
+pairs vs OpenCV's windowed matchTemplate + minMaxLoc per pair, the same pairs in the same
+process).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -40,9 +49,101 @@ elif mode == "loop":
     sys.path.insert(0, sys.argv[4])
     from bench_cloud import plain_loop
     plain_loop(root, out)
+extra = {}
+if mode in ("engine", "compute", "shift"):
+    sys.path.insert(0, sys.argv[4])
+    import bench_cloud
+    extra = getattr(bench_cloud, mode + "_figures")(root)
 wall = time.perf_counter() - t0
-print(json.dumps({"wall_s": wall, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+try:  # VmHWM starts afresh at exec; ru_maxrss would inherit the (large) parent's peak
+    with open("/proc/self/status") as fh:
+        peak = next(int(ln.split()[1]) for ln in fh if ln.startswith("VmHWM:")) / 1024
+except (OSError, StopIteration):
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps({"wall_s": wall, "peak_rss_mib": peak, **extra}))
 """
+
+
+def engine_figures(root: str) -> dict:
+    """scan_to_cloud's own stage timings: decode (thread seconds), decode_wait, overlap."""
+    from lvlgpu.io.scanset import ScanSet
+    from lvlgpu.rangefinder import scan_to_cloud
+
+    t = scan_to_cloud(ScanSet(root)).stats["timings"]
+    return {k: round(float(v), 4) for k, v in t.items()}
+
+
+def compute_figures(root: str) -> dict:
+    """Per-frame compute beyond decoding: scan_to_cloud on frames decoded into memory first."""
+    import numpy as np
+
+    from lvlgpu.io.scanset import ScanSet
+    from lvlgpu.rangefinder import scan_to_cloud
+
+    scan = ScanSet(root)
+    frames = [scan.read_frame(k) for k in range(len(scan))]
+
+    class InMemory(ScanSet):
+        def read_frame(self, k):
+            return frames[k]
+
+    mem = InMemory(root)
+    walls = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        res = scan_to_cloud(mem)
+        walls.append(time.perf_counter() - t0)
+    return {"compute_per_frame_ms": 1e3 * float(np.median(walls)) / len(scan),
+            "compute_walls_s": [round(w, 3) for w in walls], "points": int(len(res.points))}
+
+
+def shift_figures(root: str) -> dict:
+    """estimate_shifts per pair (grey match crops, as the pipeline) vs matchTemplate per pair."""
+    import cv2
+    import numpy as np
+
+    from lvlgpu.io.scanset import ScanSet
+    from lvlgpu.rangefinder.shift import (estimate_shifts, match_crop, match_geometry, shift_grey,
+                                          standard_shift)
+
+    scan = ScanSet(root)
+    n = min(len(scan), 12)
+    frames = np.stack([scan.read_frame(k) for k in range(n)])
+    cfg = scan.config
+    h, w = scan.shape
+    ex = standard_shift(cfg.camera.f_px, len(scan))
+    g = match_geometry((h, w), expected_dx=ex)
+    crop = match_crop(g, (h, w))
+    color = cfg.laser.color
+    full = shift_grey(frames, laser_color=color)
+    wy, wx, wh, ww = g.window
+
+    def ours():
+        grey = shift_grey(frames, laser_color=color, crop=crop)
+        return estimate_shifts(grey, expected_dx=ex, cyclic=False, frame_shape=(h, w), f_px=cfg.camera.f_px)
+
+    def opencv():
+        out = []
+        for k in range(n - 1):
+            surf = cv2.matchTemplate(full[k + 1, wy:wy + wh, wx:wx + ww],
+                                     full[k, g.ty:g.ty + g.th, g.tx:g.tx + g.tw], cv2.TM_CCOEFF_NORMED)
+            out.append(cv2.minMaxLoc(surf)[3][0] + g.ex - g.sx)
+        return np.array(out, float)
+
+    t_ours, t_cv = [], []
+    for _ in range(4):  # interleaved; the first is a warm-up
+        t0 = time.perf_counter()
+        sh = ours()
+        t1 = time.perf_counter()
+        base = opencv()
+        t2 = time.perf_counter()
+        t_ours.append(t1 - t0)
+        t_cv.append(t2 - t1)
+    pairs = n - 1
+    return {"shift_ms_per_pair": 1e3 * float(np.median(t_ours[1:])) / pairs,
+            "matchtemplate_ms_per_pair": 1e3 * float(np.median(t_cv[1:])) / pairs,
+            "pairs": pairs, "reliable": int(sh.reliable.sum()),
+            "max_abs_dx_diff_px": float(np.max(np.abs(np.round(sh.measured_dx) - base)))}
 
 
 def plain_loop(root: str, out: str) -> None:
@@ -94,9 +195,16 @@ def plain_loop(root: str, out: str) -> None:
     write_cloud(out, np.concatenate(pts_all), np.concatenate(col_all))
 
 
+BEFORE_SRC: Path | None = None  # --before: an older lvlgpu source tree, for "cloud_before"
+
+
 def _run(mode: str, root: Path, out: Path) -> dict:
+    env = None
+    if mode == "cloud_before":
+        env = {**os.environ, "PYTHONPATH": str(BEFORE_SRC)}
+        mode = "cloud"
     res = subprocess.run([sys.executable, "-c", CHILD, mode, str(root), str(out), str(Path(__file__).parent)],
-                         check=True, capture_output=True, text=True)
+                         check=True, capture_output=True, text=True, env=env)
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
@@ -113,6 +221,9 @@ def measure_all(modes, root: Path, out: Path, repeats: int) -> dict:
                      "walls_s": [round(r["wall_s"], 3) for r in timed],
                      "peak_rss_mib": max(r["peak_rss_mib"] for r in timed),
                      "warmup_wall_s": rs[0]["wall_s"]}
+        for key in timed[0]:
+            if key not in ("wall_s", "peak_rss_mib") and isinstance(timed[0][key], (int, float)):
+                report[m][key] = statistics.median(r[key] for r in timed)
     return report
 
 
@@ -122,31 +233,53 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path, default=Path("bench_cloud.json"))
     ap.add_argument("--paper", action="store_true", help="also a 12-frame scan at 2590x1942")
+    ap.add_argument("--no-default", action="store_true",
+                    help="without --scanset: skip the two 648x486 scans (with --paper)")
+    ap.add_argument("--before", type=Path, default=None, metavar="SRC",
+                    help="also time `lvlgpu cloud` from this older source tree (its src/ folder), "
+                         "e.g. `git archive COMMIT src | tar -x -C DIR`")
     args = ap.parse_args()
-    from lvlgpu.sim import sim_config, simulate_scanset
+    global BEFORE_SRC
+    BEFORE_SRC = args.before
+    from lvlgpu.config import load_scanset_config, preset_path
+    from lvlgpu.sim import simulate_scanset
 
-    report = {"machine": {"python": sys.version.split()[0]}, "scans": {}}
+    report = {"machine": {"python": sys.version.split()[0]}, "scans": {},
+              "load_average_start": list(os.getloadavg())}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         scans = {}
         if args.scanset is not None:
             scans["given"] = args.scanset
-        else:
+        elif not args.no_default:
             scans["default_648x486_K180"] = simulate_scanset(tmp / "default", seed=0).root
             scans["default_648x486_K90"] = simulate_scanset(tmp / "k90", steps=90, seed=0).root
         if args.paper:
-            cfg = sim_config(steps=12, width=2590, height=1942)
+            base = load_scanset_config(preset_path("paper-scanner"))
+            cfg = dataclasses.replace(base, scan=dataclasses.replace(base.scan, steps=12))
             scans["paper_2590x1942_K12"] = simulate_scanset(tmp / "paper", config=cfg, seed=0).root
         for name, root in scans.items():
             out = tmp / f"{name}.ply"
-            entry = measure_all(("decode", "cloud", "loop"), root, out, args.repeats)
+            modes = ("decode", "cloud", "loop", "engine", "compute", "shift") \
+                + (("cloud_before",) if BEFORE_SRC else ())
+            entry = measure_all(modes, root, out, args.repeats)
             d, c, lp = (entry[m]["median_wall_s"] for m in ("decode", "cloud", "loop"))
             entry["cloud_over_decode"] = c / d
             entry["cloud_over_loop"] = c / lp
             report["scans"][name] = entry
+            if BEFORE_SRC:
+                entry["cloud_before_over_decode"] = entry["cloud_before"]["median_wall_s"] / d
+                print(f"{name}: before: cloud {entry['cloud_before']['median_wall_s']:.2f} s "
+                      f"({entry['cloud_before_over_decode']:.2f}x decode)")
+            e, cp, sh = entry["engine"], entry["compute"], entry["shift"]
             print(f"{name}: decode {d:.2f} s, cloud {c:.2f} s ({c / d:.2f}x decode), plain loop "
-                  f"{lp:.2f} s ({c / lp:.2f}x); cloud peak RSS {entry['cloud']['peak_rss_mib']:.0f} MiB")
+                  f"{lp:.2f} s ({c / lp:.2f}x); cloud peak RSS {entry['cloud']['peak_rss_mib']:.0f} MiB; "
+                  f"decode hidden {100 * e['overlap']:.0f} % ({e['decode']:.2f} s on the decode threads, "
+                  f"{e['decode_wait']:.2f} s waited); compute {cp['compute_per_frame_ms']:.1f} ms/frame; "
+                  f"shift {sh['shift_ms_per_pair']:.1f} ms/pair vs matchTemplate "
+                  f"{sh['matchtemplate_ms_per_pair']:.1f}")
     report["when"] = time.strftime("%Y-%m-%d %H:%M:%S")
+    report["machine"]["cpus"] = os.cpu_count()
     report["load_average"] = list(os.getloadavg())
     args.json.write_text(json.dumps(report, indent=2))
     return 0
