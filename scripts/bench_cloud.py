@@ -16,7 +16,7 @@ the main thread's wait for frames, the share of decoding hidden behind compute),
 per frame beyond decoding ("compute": scan_to_cloud on frames already decoded into memory,
 wall / K) and the shift per pair ("shift": estimate_shifts on the grey match crops of the
 pairs vs OpenCV's windowed matchTemplate + minMaxLoc per pair, the same pairs in the same
-process).
+process; the grey images of both are made beforehand, the crop's time is given apart).
 """
 
 from __future__ import annotations
@@ -118,8 +118,9 @@ def shift_figures(root: str) -> dict:
     full = shift_grey(frames, laser_color=color)
     wy, wx, wh, ww = g.window
 
+    grey = shift_grey(frames, laser_color=color, crop=crop)  # both sides get their grey ready
+
     def ours():
-        grey = shift_grey(frames, laser_color=color, crop=crop)
         return estimate_shifts(grey, expected_dx=ex, cyclic=False, frame_shape=(h, w), f_px=cfg.camera.f_px)
 
     def opencv():
@@ -139,8 +140,13 @@ def shift_figures(root: str) -> dict:
         t2 = time.perf_counter()
         t_ours.append(t1 - t0)
         t_cv.append(t2 - t1)
+    t_grey = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        shift_grey(frames, laser_color=color, crop=crop)
+        t_grey.append(time.perf_counter() - t0)
     pairs = n - 1
-    return {"shift_ms_per_pair": 1e3 * float(np.median(t_ours[1:])) / pairs,
+    return {"grey_crop_ms_per_frame": 1e3 * float(np.median(t_grey)) / n,"shift_ms_per_pair": 1e3 * float(np.median(t_ours[1:])) / pairs,
             "matchtemplate_ms_per_pair": 1e3 * float(np.median(t_cv[1:])) / pairs,
             "pairs": pairs, "reliable": int(sh.reliable.sum()),
             "max_abs_dx_diff_px": float(np.max(np.abs(np.round(sh.measured_dx) - base)))}
