@@ -5,6 +5,7 @@ interleaved, repeated; the median wall time is reported with the first (warm-up)
 Writes JSON.
 
     python scripts/bench_cloud.py [--scanset DIR] [--repeats 3] [--json bench_cloud.json] [--paper]
+                                  [--before OLD/src] [--backends numpy,torch,jax]
 
 Without --scanset the simulator's default scan (648x486, 180 steps) is rendered to a temporary
 folder, plus a 90-step one to show that memory does not grow with K. --paper adds a 12-frame scan
@@ -62,6 +63,37 @@ except (OSError, StopIteration):
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print(json.dumps({"wall_s": wall, "peak_rss_mib": peak, **extra}))
 """
+
+
+def backend_figures(root: str, names: list[str], runs: int = 3) -> dict:
+    """scan_to_cloud on each backend in this process: first run (jax compiles there), later runs,
+    and the agreement with numpy (same frame/row of every point, max point and colour difference)."""
+    import numpy as np
+
+    from lvlgpu.config import CloudSettings
+    from lvlgpu.io.scanset import ScanSet
+    from lvlgpu.rangefinder import scan_to_cloud
+
+    scan = ScanSet(root)
+    ref = scan_to_cloud(scan)
+    out = {}
+    for name in names:
+        walls = []
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            res = scan_to_cloud(scan, CloudSettings(backend=name))
+            walls.append(time.perf_counter() - t0)
+        same = bool(np.array_equal(res.extra["frame"], ref.extra["frame"])
+                    and np.array_equal(res.extra["row"], ref.extra["row"]))
+        out[name] = {"first_s": walls[0], "later_s": walls[1:], "points": int(len(res.points)),
+                     "same_rows_as_numpy": same,
+                     "max_point_diff_m": float(np.abs(res.points - ref.points).max()) if same else None,
+                     "max_colour_diff": int(np.abs(res.colors.astype(int) - ref.colors).max()) if same else None,
+                     "reliable_pairs": int(res.shifts.reliable.sum()),
+                     "timings": {k: round(float(v), 3) for k, v in res.stats["timings"].items()}}
+        print(f"backend {name}: first {walls[0]:.2f} s, later {', '.join(f'{w:.2f}' for w in walls[1:])} s, "
+              f"same rows {same}")
+    return out
 
 
 def engine_figures(root: str) -> dict:
@@ -244,6 +276,9 @@ def main() -> int:
     ap.add_argument("--before", type=Path, default=None, metavar="SRC",
                     help="also time `lvlgpu cloud` from this older source tree (its src/ folder), "
                          "e.g. `git archive COMMIT src | tar -x -C DIR`")
+    ap.add_argument("--backends", default=None, metavar="B,B",
+                    help="also run scan_to_cloud on these backends (one process, 3 runs each) on "
+                         "the first scan and compare with numpy, e.g. numpy,torch,jax")
     args = ap.parse_args()
     global BEFORE_SRC
     BEFORE_SRC = args.before
@@ -284,6 +319,9 @@ def main() -> int:
                   f"{e['decode_wait']:.2f} s waited); compute {cp['compute_per_frame_ms']:.1f} ms/frame; "
                   f"shift {sh['shift_ms_per_pair']:.1f} ms/pair vs matchTemplate "
                   f"{sh['matchtemplate_ms_per_pair']:.1f}")
+        if args.backends:
+            first = next(iter(scans.values()))
+            report["backends"] = backend_figures(str(first), args.backends.split(","))
     report["when"] = time.strftime("%Y-%m-%d %H:%M:%S")
     report["machine"]["cpus"] = os.cpu_count()
     report["load_average"] = list(os.getloadavg())
