@@ -106,7 +106,7 @@ def laser_score(frames, *, color: str = "green", max_width: int | None = None,
     max_width = _check_options(color, max_width, w)
     xp = _namespace(frames)
     score, lum, _ = _scores(frames, color=color, max_width=max_width, other_weight=other_weight)
-    return xp.reshape(score, (b, h, w)), xp.reshape(lum, (b, h, w))
+    return xp.reshape(xp.astype(score, xp.float32), (b, h, w)), xp.reshape(lum, (b, h, w))
 
 
 def detect_laser(frames, *, color: str = "green", min_strength: float = 25.0,
@@ -261,9 +261,10 @@ def _device(x):
 
 
 def _scores(frames, *, color, max_width, other_weight):
-    """(score (N, W) float32, laser channel (N, W) uint8, its top-hat (N, W)) over N = B H rows.
+    """(score (N, W), laser channel (N, W) uint8, its top-hat (N, W)) over N = B H rows.
 
-    The top-hat is uint8 on numpy and float32 elsewhere (the same integer values).
+    On numpy the top-hat is uint8 and the score int16 when ``other_weight`` is 1 (float32
+    otherwise); elsewhere both are float32. The values are the same integers on every backend.
     """
     xp = _namespace(frames)
     b, h, w, _ = frames.shape
@@ -278,7 +279,10 @@ def _scores(frames, *, color, max_width, other_weight):
         top_o = cv2.morphologyEx(oth, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
         # a clipped laser channel: the other channels bleed up there, so the score is top_l alone
         top_o = cv2.bitwise_and(top_o, cv2.compare(lum, SATURATION_LEVEL, cv2.CMP_LT))
-        score = cv2.addWeighted(top_l, 1.0, top_o, -float(other_weight), 0.0, dtype=cv2.CV_32F)
+        if other_weight == 1.0:  # the default: exact in int16, half the bytes of float32
+            score = cv2.subtract(top_l, top_o, dtype=cv2.CV_16S)
+        else:
+            score = cv2.addWeighted(top_l, 1.0, top_o, -float(other_weight), 0.0, dtype=cv2.CV_32F)
         return score, lum, top_l
     flat = xp.reshape(frames, (b * h, w, 3))
     lum = flat[..., li]
@@ -398,7 +402,7 @@ def _row_peaks(xp, s, lum, prof, *, min_strength: float, max_width: int, subpixe
     idt = _index_dtype(xp)
     dev = _device(s)
     c0 = xp.astype(xp.argmax(s, axis=1), idt)
-    peak = _take(xp, s, c0[:, None])[:, 0]
+    peak = xp.astype(_take(xp, s, c0[:, None])[:, 0], f32)
     near = xp.clip(c0[:, None] + xp.arange(-2, 3, dtype=idt, device=dev)[None, :], 0, w - 1)
     j = xp.astype(xp.argmax(_take(xp, prof, near), axis=1), idt)  # the profile's own top nearby
     c0 = _take(xp, near, j[:, None])[:, 0]

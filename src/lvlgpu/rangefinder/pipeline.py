@@ -25,7 +25,6 @@ import collections
 import concurrent.futures
 import functools
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass, field
