@@ -78,6 +78,18 @@ def default_max_width(width_px: int) -> int:
     return max(8, int(round(width_px / 40)))
 
 
+def laser_columns(cx: float, width_px: int) -> int:
+    """First column worth analysing for the stripe: a little left of the principal point.
+
+    A point in front of the camera has D = h f / ppx > 0, so its stripe lies right of cx (the
+    laser sheet is offset towards +u); left of it only laser-coloured objects and reflections can
+    show, and they would triangulate behind the camera. Starting ``default_max_width`` pixels left
+    of cx keeps the top-hat's window whole for the farthest stripes (D > h f / max_width) and
+    halves the laser stage's work.
+    """
+    return max(0, min(width_px - 1, int(np.floor(cx)) + 1 - default_max_width(width_px)))
+
+
 def sample_rows(height: int, n: int | None) -> np.ndarray:
     """(n,) int64 evenly spaced rows (the paper's points per frame), or all rows when n is None."""
     if n is None or n >= height:

@@ -36,7 +36,7 @@ from lvlgpu.config import CloudSettings
 from lvlgpu.errors import InputError
 from lvlgpu.io.scanset import ScanSet
 from lvlgpu.rangefinder.colour import colour_by_reprojection, colour_by_shift
-from lvlgpu.rangefinder.laser import detect_laser, sample_rows
+from lvlgpu.rangefinder.laser import LaserLine, default_max_width, detect_laser, laser_columns, sample_rows
 from lvlgpu.rangefinder.shift import (ShiftResult, estimate_shifts, match_crop, match_geometry,
                                       shift_grey, standard_shift)
 from lvlgpu.rangefinder.triangulate import triangulate
@@ -114,6 +114,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
         crop = match_crop(match_geometry((h, w), expected_dx=expected), (h, w))
         grey = _grey_fn(be, las.color, crop)
     row_sel = None if settings.points_per_frame is None else rows
+    c0, max_width = laser_columns(cx, w), default_max_width(w)  # the stripe lies right of cx
     timings = collections.defaultdict(float)
     parts: list[dict] = []
     shift_parts: list[ShiftResult] = []
@@ -139,7 +140,8 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
             ang = np.zeros(b)
             ang[:n] = angles[k0:k1]
             dev = be.asarray(frames)  # the frames' only trip to the device
-            line = detect_laser(dev[:b], color=las.color, rows=row_sel)
+            found = detect_laser(dev[:b, :, c0:], color=las.color, rows=row_sel, max_width=max_width)
+            line = LaserLine(found.u + c0, found.strength, found.width, found.saturated)
             t2 = time.perf_counter()
             timings["laser"] += t2 - t1
             if settings.shift == "fixed":
