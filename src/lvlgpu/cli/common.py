@@ -47,6 +47,15 @@ def add_level_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--qd", type=float, default=0.05, metavar="M", help="cell size qD (default 0.05 m)")
     g.add_argument("--min-area", type=float, default=1.0, metavar="M2",
                    help="keep planes larger than this (default 1 m^2)")
+    g.add_argument("--level-step", type=float, default=0.02, metavar="M",
+                   help="level histogram step dL (default 0.02 m)")
+    g.add_argument("--thickness", type=float, default=None, metavar="M",
+                   help="slab thickness (default: from each level's peak)")
+    g.add_argument("--max-gap", type=float, default=0.25, metavar="M",
+                   help="fill gaps up to this wide between a rotary scanner's lines (default 0.25 m; "
+                        "0: off)")
+    g.add_argument("--min-hole", type=float, default=0.05, metavar="M2",
+                   help="fill holes up to this large: missing returns, not openings (default 0.05 m^2)")
     g.add_argument("--polygons", choices=("edges", "strips"), default="edges",
                    help="plane outlines along cell edges (default) or the paper's column strips")
 
@@ -62,5 +71,6 @@ def cloud_settings_from_args(args):
 def level_settings_from_args(args):
     from lvlgpu.config import LevelSettings
 
-    return LevelSettings(qd_m=args.qd, min_area_m2=args.min_area, polygons=args.polygons,
-                         backend=args.backend, device=args.device)
+    return LevelSettings(qd_m=args.qd, min_area_m2=args.min_area, level_step_m=args.level_step,
+                         thickness_m=args.thickness, max_gap_m=args.max_gap, min_hole_m2=args.min_hole,
+                         polygons=args.polygons, backend=args.backend, device=args.device)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from lvlgpu.cli.common import add_backend_arguments
+from lvlgpu.cli.common import add_backend_arguments, add_level_arguments, level_settings_from_args
 
 log = logging.getLogger("lvlgpu.cli.planes")
 
@@ -15,43 +15,29 @@ log = logging.getLogger("lvlgpu.cli.planes")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("cloud", metavar="CLOUD", help="point cloud (.ply .pcd .xyz .txt .npy .las .laz)")
     parser.add_argument("-o", "--out", metavar="DIR", required=True, help="output folder")
-    parser.add_argument("--qd", type=float, default=0.05, metavar="M", help="cell size qD, metres (default 0.05)")
-    parser.add_argument("--min-area", type=float, default=1.0, metavar="M2",
-                        help="keep elements larger than this, m^2 (default 1.0)")
-    parser.add_argument("--level-step", type=float, default=0.02, metavar="M",
-                        help="level histogram step dL, metres (default 0.02)")
-    parser.add_argument("--thickness", type=float, default=None, metavar="M",
-                        help="slab thickness, metres (default: from each level's peak)")
-    parser.add_argument("--polygons", choices=("edges", "strips"), default="edges",
-                        help="plane meshes from cell-edge rings (default) or the paper's column strips")
-    parser.add_argument("--strip", type=int, default=1, metavar="N", help="strip width nS in cells (strips)")
-    parser.add_argument("--texture", choices=("color", "levels", "none"), default="color",
-                        help="glTF plane colouring: colour level image, eq. 11 intensity levels, or flat")
-    parser.add_argument("--no-preview", action="store_true", help="do not render preview.png")
+    add_level_arguments(parser)
+    g = parser.add_argument_group("outputs")
+    g.add_argument("--strip", type=int, default=1, metavar="N", help="strip width nS in cells (strips)")
+    g.add_argument("--texture", choices=("color", "levels", "none"), default="color",
+                   help="glTF plane colouring: colour level image, eq. 11 intensity levels, or flat")
+    g.add_argument("--no-preview", action="store_true", help="do not render preview.png")
     add_backend_arguments(parser)
 
 
 def run(args) -> int:
     import json
-    import math
     import time
     from pathlib import Path
 
-    from lvlgpu.config import LevelSettings
     from lvlgpu.errors import InputError
     from lvlgpu.io.atomic import atomic_dir, check_output_dir, write_text_atomic
     from lvlgpu.io.clouds import read_cloud
     from lvlgpu.planes.export import write_planes_outputs
     from lvlgpu.planes.extract import extract_planes
 
-    for flag, value in (("--qd", args.qd), ("--min-area", args.min_area), ("--level-step", args.level_step)):
-        if not math.isfinite(value):
-            raise InputError(f"must be finite, got {value}", key=flag)
     if args.strip < 1:
         raise InputError(f"must be >= 1, got {args.strip}", key="--strip")
-    settings = LevelSettings(qd_m=args.qd, min_area_m2=args.min_area, level_step_m=args.level_step,
-                             thickness_m=args.thickness, polygons=args.polygons, backend=args.backend,
-                             device=args.device)
+    settings = level_settings_from_args(args)
     out = Path(args.out)
     check_output_dir(out, flag="--out")
     t0 = time.perf_counter()

@@ -604,7 +604,7 @@ class LevelledCloud:
         """
         axis, level_m, thickness_m, qd_m, _ = _check_level_args(axis, level_m, thickness_m, qd_m,
                                                                 self.rotation_deg)
-        bk, xp = self._bk, self._bk.xp
+        bk = self._bk
         keep = self.slab(axis, level_m, thickness_m) if slab is None else slab
         ia, ib = (a for a in IMAGE_AXES[axis])
         with _x64(bk):
