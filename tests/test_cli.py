@@ -57,3 +57,13 @@ def test_numpy_runs_import_no_heavy_backend(small_scan, tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "HEAVY []" in out.stdout, out.stdout
+
+
+def test_output_piped_into_head_is_not_an_error(small_scan):
+    """`lvlgpu shift SCANSET | head -0`: a closed pipe ends the command quietly, exit 0."""
+    proc = subprocess.Popen([sys.executable, "-m", "lvlgpu.cli.main", "shift", str(small_scan.root)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader goes away before the first line is written, as `head` may
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 0, err
+    assert "internal error" not in err and "Traceback" not in err

@@ -95,7 +95,10 @@ def test_cyclic_pairs_last_with_first(photo):
     res = estimate_shifts(frames, expected_dx=20.0, cyclic=True, search_x=50)
     assert len(res) == 3
     np.testing.assert_allclose(res.dx[:2], 20.0, atol=0.1)
-    assert res.measured_dx[2] == pytest.approx(-40.0, abs=0.1) or not res.reliable[2]
+    # the wrap pair (crop at 120 back to 160) is 40 px the other way, outside the +-50 px window
+    # around +20 only at its far edge: it must not be trusted, and falls back to the standard shift
+    assert not res.reliable[2]
+    assert res.dx[2] == pytest.approx(20.0)
 
 
 def test_standard_shift():

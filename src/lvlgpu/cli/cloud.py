@@ -7,7 +7,7 @@ def add_arguments(parser) -> None:
     from lvlgpu.cli.common import add_cloud_arguments
 
     parser.add_argument("scanset", metavar="SCANSET", help="scan set folder (scan.toml + frames)")
-    parser.add_argument("-o", "--output", required=True, metavar="CLOUD",
+    parser.add_argument("-o", "--out", "--output", dest="output", required=True, metavar="CLOUD",
                         help="output cloud, .ply or .pcd (written atomically)")
     parser.add_argument("--extra", action="store_true",
                         help="also store per-point frame, row, ppx and shift-reliable properties")

@@ -47,8 +47,8 @@ def run(args) -> int:
         points, colors, skipped = cloud.points, cloud.colors, cloud.skipped_nonfinite
     else:
         points, colors, skipped = views.points, views.colors, views.nonfinite
-    if skipped:
-        log.info("%s: skipped %d non-finite points", args.cloud, skipped)
+        if skipped:  # read_cloud logs its own count
+            log.info("%s: skipped %d non-finite points", args.cloud, skipped)
     image = level_image(points, colors, axis=args.axis, level_m=args.at,
                         thickness_m=args.thickness, qd_m=args.qd, rotation_deg=tuple(args.rotation),
                         backend=args.backend, device=args.device)

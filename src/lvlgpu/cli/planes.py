@@ -43,8 +43,6 @@ def run(args) -> int:
     t0 = time.perf_counter()
     cloud = read_cloud(args.cloud)
     t_read = time.perf_counter() - t0
-    if cloud.skipped_nonfinite:
-        log.info("%s: skipped %d non-finite points", args.cloud, cloud.skipped_nonfinite)
     result = extract_planes(cloud.points, cloud.colors, settings=settings, strip_px=args.strip)
     with atomic_dir(out) as tmp:  # a failed or interrupted write keeps an earlier OUT intact
         t = time.perf_counter()

@@ -88,10 +88,6 @@ class Surface:
         (a0, a1), (b0, b1) = self.bounds
         return (a1 - a0) * (b1 - b0)
 
-    def hole_is_interior(self, hole: Rect) -> bool:
-        """True for a hole that touches no side of the outline (a notch is not a hole)."""
-        return _sides_touched(self.bounds, hole) == 0
-
     def plane_truth(self) -> dict:
         """The plane record of planes.json (normal along +axis, offset = the coordinate)."""
         (a0, a1), (b0, b1) = self.bounds
@@ -176,9 +172,6 @@ class Room:
             if s.name == name:
                 return s
         raise KeyError(name)
-
-    def ids_of_kind(self, *kinds: str) -> list[int]:
-        return [s.id for s in self.surfaces if s.kind in kinds]
 
     def check_inside(self, position_m, *, key: str = "scan.position_m") -> None:
         """InputError unless the head position lies strictly inside the room and off every surface."""
