@@ -21,6 +21,7 @@ import numpy as np
 
 from lvlgpu.errors import InputError
 from lvlgpu.io.atomic import atomic_path
+from lvlgpu.io.files import reading_file
 from lvlgpu.io.pcd import read_pcd, write_pcd
 from lvlgpu.io.ply import COLOR_NAMES, loadtxt_quiet, read_ply, valid_property_name, write_ply
 
@@ -81,18 +82,8 @@ def read_cloud(path: str | os.PathLike, *, skip_nonfinite: bool = True) -> Cloud
     """
     path = Path(path)
     suffix = _suffix(path)
-    try:
-        if not path.exists():
-            raise InputError("no such file", path=path)
-        if not path.is_file():
-            raise InputError("not a file", path=path)
-        if path.stat().st_size == 0:
-            raise InputError("empty file", path=path)
+    with reading_file(path):
         columns = _READERS[suffix](path)
-    except OSError as exc:
-        raise InputError(f"cannot read ({exc.strerror or exc})", path=path) from None
-    except MemoryError:
-        raise InputError("not enough memory to read this cloud", path=path) from None
     return _make_cloud(columns, path, skip_nonfinite)
 
 

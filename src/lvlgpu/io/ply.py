@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from lvlgpu.errors import InputError
+from lvlgpu.io.files import reading_file
 
 # PLY type name -> numpy type code (both the classic and the sized names).
 PLY_TYPES = {
@@ -254,18 +255,8 @@ def read_ply_views(path: str | os.PathLike) -> VertexViews | None:
             names the file.
     """
     path = Path(path)
-    try:
-        if not path.exists():
-            raise InputError("no such file", path=path)
-        if not path.is_file():
-            raise InputError("not a file", path=path)
-        if path.stat().st_size == 0:
-            raise InputError("empty file", path=path)
+    with reading_file(path):
         records, _ = read_ply(path)
-    except OSError as exc:
-        raise InputError(f"cannot read ({exc.strerror or exc})", path=path) from None
-    except MemoryError:
-        raise InputError("not enough memory to read this cloud", path=path) from None
     xyz = _adjacent_fields(records.dtype, ("x", "y", "z"), "f4")
     if xyz is None:
         return None
