@@ -44,6 +44,7 @@ from lvlgpu.rangefinder.triangulate import triangulate
 log = logging.getLogger(__name__)
 
 PIXELS_PER_CHUNK = 16 * 648 * 486  # caps the chunk on large frames (the paper's 2590 x 1942: 1 frame)
+TAPER = 4  # the last chunk's frames are split into this many chunks (see chunk_bounds)
 
 
 @dataclass
@@ -70,6 +71,22 @@ def chunk_size(settings: CloudSettings, shape: tuple[int, int]) -> int:
     """Frames per chunk: ``settings.chunk_frames``, capped so a chunk stays near 5 Mpx."""
     h, w = shape
     return max(1, min(settings.chunk_frames, PIXELS_PER_CHUNK // (h * w)))
+
+
+def chunk_bounds(k_total: int, chunk: int, *, taper: bool = True) -> list[tuple[int, int]]:
+    """(k0, k1) frame ranges processed one after the other: ``chunk`` frames each.
+
+    With ``taper`` the last ``chunk`` frames are processed in ``TAPER`` smaller pieces: the
+    compute of the last piece runs after all decoding is done, on one core, so a small last
+    piece leaves the other cores idle for less time. Pieces never straddle a multiple of
+    ``chunk`` (the decode buffers hold whole chunks).
+    """
+    edges = set(range(0, k_total, chunk)) | {k_total}
+    if taper and chunk >= 2 * TAPER:
+        start = max(0, k_total - chunk)
+        edges |= {int(e) for e in np.linspace(start, k_total, TAPER + 1).round()}
+    edges = sorted(edges)
+    return list(zip(edges[:-1], edges[1:]))
 
 
 def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
@@ -120,13 +137,12 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     shift_parts: list[ShiftResult] = []
     bar = progress(total=k_total, desc="cloud", unit="frame") if progress is not None else None
     t_start = time.perf_counter()
-    with _FrameReader(scanset, threads=decode_threads, lookahead=2 * chunk + 1) as reader:
-        for k0 in range(0, k_total, chunk):
-            k1 = min(k0 + chunk, k_total)
+    with _FrameReader(scanset, threads=decode_threads, chunk=chunk) as reader:
+        for k0, k1 in chunk_bounds(k_total, chunk, taper=not fixed_shapes):
             n = k1 - k0
             b = chunk if fixed_shapes else n
             t0 = time.perf_counter()
-            frames = reader.get(list(range(k0, k1)) + [k1 % k_total])
+            frames = reader.get(k0, k1)
             t1 = time.perf_counter()
             timings["decode_wait"] += t1 - t0
             # layout: the chunk's n frames, b - n all-zero frames (find nothing), the next frame;
@@ -280,25 +296,34 @@ def _colour(be, settings, next_frames, fi, ri, u_pts, pts, sh, angles, *, f_px, 
 
 
 class _FrameReader:
-    """Decodes frames ahead in a thread pool; ``get`` returns them stacked, in order.
+    """Decodes frames ahead in a thread pool, straight into reused chunk buffers.
 
-    Frames are requested in increasing order (with frame 0 again at the very end); the reader
-    keeps up to ``lookahead`` decoded or pending frames and drops the ones already consumed.
+    Chunk c (frames ``c * chunk`` .. ``c * chunk + n - 1``) lives in buffer ``c % buffers``:
+    slots 0..n-1 hold its frames, slot n its next frame (the next chunk's first, or frame 0
+    for the last chunk). A decode thread copies each frame into its slot(s) itself, so the
+    main thread neither stacks frames nor touches freshly allocated memory. Chunk c's buffer
+    is refilled (with chunk c + buffers) only once the main thread asks for frames of chunk
+    c + 1, so up to ``buffers - 1`` chunks are decoded ahead and memory does not grow with K.
     """
 
-    def __init__(self, scanset: ScanSet, *, threads: int, lookahead: int):
+    def __init__(self, scanset: ScanSet, *, threads: int, chunk: int, buffers: int = 3):
         self.scanset = scanset
-        self.lookahead = lookahead
+        self.k_total = len(scanset)
+        self.chunk = chunk
+        self.n_chunks = -(-self.k_total // chunk)
+        self.buffers = [np.empty((chunk + 1,) + tuple(scanset.shape) + (3,), np.uint8)
+                        for _ in range(min(buffers, self.n_chunks))]
         self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, threads),
                                                           thread_name_prefix="lvlgpu-decode")
-        self.pending: dict[int, concurrent.futures.Future] = {}
-        self.next_submit = 0
-        self.first = None
+        self.pending: dict[int, concurrent.futures.Future] = {}  # frame -> its decoding
+        self.current = 0  # the chunk the main thread reads from
+        self.first = None  # frame 0, kept for the last chunk's pair
         self.busy_s = 0.0  # seconds spent decoding, summed over the threads
         self._lock = threading.Lock()
 
     def __enter__(self):
-        self._fill()
+        for c in range(len(self.buffers)):
+            self._submit(c)
         return self
 
     def __exit__(self, *exc):
@@ -306,39 +331,44 @@ class _FrameReader:
             fut.cancel()
         self.pool.shutdown(wait=True, cancel_futures=True)
 
-    def _fill(self, upto: int | None = None):
-        k_total = len(self.scanset)
-        limit = min(k_total, max(upto or 0, self.next_submit) + 1)
-        while self.next_submit < k_total and (len(self.pending) < self.lookahead
-                                              or self.next_submit < limit):
-            k = self.next_submit
-            self.pending[k] = self.pool.submit(self._read, k)
-            self.next_submit += 1
+    def _submit(self, c: int):
+        """Queue chunk c's frames; its first also goes to the previous chunk's last slot."""
+        if c >= self.n_chunks:
+            return
+        k0 = c * self.chunk
+        buf = self.buffers[c % len(self.buffers)]
+        for k in range(k0, min(k0 + self.chunk, self.k_total)):
+            dest = [buf[k - k0]]
+            if k == k0 and c > 0:
+                dest.append(self.buffers[(c - 1) % len(self.buffers)][self.chunk])
+            self.pending[k] = self.pool.submit(self._read, k, dest)
 
-    def _read(self, k: int) -> np.ndarray:
+    def _read(self, k: int, dest: list) -> None:
         t0 = time.perf_counter()
         frame = self.scanset.read_frame(k)
+        for slot in dest:
+            np.copyto(slot, frame)
+        if k == 0:
+            self.first = frame
         dt = time.perf_counter() - t0
         with self._lock:
             self.busy_s += dt
-        return frame
 
-    def get(self, indices: list[int]) -> np.ndarray:
-        self._fill(max(indices))
-        out = []
-        for i in indices:
-            if i == 0 and self.first is not None:
-                out.append(self.first)
-                continue
-            fut = self.pending.get(i)
-            if fut is None:
-                raise InputError(f"frame {i} was requested out of order", key="frames")
-            out.append(fut.result())
-            if i == 0:
-                self.first = out[-1]
-        # the chunk's own frames are done; its last (the next chunk's first) stays pending
-        for i in indices[:-1]:
-            if i != indices[-1]:
-                self.pending.pop(i, None)
-        self._fill()
-        return np.stack(out)
+    def get(self, k0: int, k1: int) -> np.ndarray:
+        """Frames k0..k1-1 and frame k1 (mod K) as (k1 - k0 + 1, H, W, 3), a view of a buffer
+        valid until frames of a later chunk are asked for. Requests go in increasing order and
+        lie within one chunk."""
+        c = k0 // self.chunk
+        if (k1 - 1) // self.chunk != c or c < self.current:
+            raise InputError(f"frames {k0}..{k1 - 1} were requested out of order", key="frames")
+        while self.current < c:  # chunk current is done with: its buffer takes a later chunk
+            self._submit(self.current + len(self.buffers))
+            self.current += 1
+        for k in range(k0, k1 + 1):
+            fut = self.pending.pop(k, None)
+            if fut is not None:
+                fut.result()
+        buf = self.buffers[c % len(self.buffers)]
+        if k1 == self.k_total:
+            buf[k1 - c * self.chunk] = self.first
+        return buf[k0 - c * self.chunk:k1 - c * self.chunk + 1]
