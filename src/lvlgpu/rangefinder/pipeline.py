@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import contextlib
 import functools
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -90,7 +92,7 @@ def chunk_bounds(k_total: int, chunk: int, *, taper: bool = True) -> list[tuple[
 
 
 def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
-                  progress: Callable | None = None, decode_threads: int = 2) -> CloudResult:
+                  progress: Callable | None = None, decode_threads: int | None = None) -> CloudResult:
     """Turn a scan set into a coloured point cloud.
 
     Args:
@@ -98,7 +100,8 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
         settings: geometry, shift method, colour mode, points per frame, gamma, backend, chunk.
         progress: a tqdm-like factory, called as ``progress(total=K, desc="cloud", unit="frame")``;
             the bar it returns gets ``update(n)`` after each chunk and ``close()`` at the end.
-        decode_threads: threads decoding frames ahead of processing (>= 1).
+        decode_threads: threads decoding frames ahead of processing (>= 1); default one per
+            usable CPU, at least 2 and at most 8 (decoding is most of the work).
 
     Returns:
         CloudResult. ``stats["timings"]`` holds the main thread's seconds per stage,
@@ -109,6 +112,8 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     from lvlgpu.backend import get_backend
 
     settings = settings or CloudSettings()
+    if decode_threads is None:
+        decode_threads = min(8, max(2, _usable_cpus()))
     if not (isinstance(decode_threads, int) and decode_threads >= 1):
         raise InputError(f"must be a whole number >= 1, got {decode_threads!r}", key="decode_threads")
     be = get_backend(settings.backend, settings.device)
@@ -137,7 +142,8 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     shift_parts: list[ShiftResult] = []
     bar = progress(total=k_total, desc="cloud", unit="frame") if progress is not None else None
     t_start = time.perf_counter()
-    with _FrameReader(scanset, threads=decode_threads, chunk=chunk) as reader:
+    with _opencv_single_threaded(), \
+            _FrameReader(scanset, threads=decode_threads, chunk=chunk) as reader:
         for k0, k1 in chunk_bounds(k_total, chunk, taper=not fixed_shapes):
             n = k1 - k0
             b = chunk if fixed_shapes else n
@@ -293,6 +299,42 @@ def _colour(be, settings, next_frames, fi, ri, u_pts, pts, sh, angles, *, f_px, 
                                      next_angles_rad=be.asarray(nxt.astype(np.float32)), f_px=f_px,
                                      cx=cx, cy=cy, position_m=position_m, gamma=settings.gamma)
     return be.to_numpy(out)
+
+
+def _usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+_CV_LOCK = threading.Lock()
+_cv_state = {"users": 0, "threads": None}
+
+
+@contextlib.contextmanager
+def _opencv_single_threaded():
+    """OpenCV's own thread pool off while the decode threads keep the cores busy.
+
+    With it on, each top-hat and matchTemplate of the main thread fans out over every core,
+    on top of the decode threads, and its workers spin-wait between calls: about 0.1 s of the
+    two cores' time lost per 648x486 scan of 180 frames. The previous setting comes back when
+    the last concurrent ``scan_to_cloud`` ends.
+    """
+    import cv2
+
+    with _CV_LOCK:
+        if _cv_state["users"] == 0:
+            _cv_state["threads"] = cv2.getNumThreads()
+            cv2.setNumThreads(1)
+        _cv_state["users"] += 1
+    try:
+        yield
+    finally:
+        with _CV_LOCK:
+            _cv_state["users"] -= 1
+            if _cv_state["users"] == 0:
+                cv2.setNumThreads(_cv_state["threads"])
 
 
 class _FrameReader:
