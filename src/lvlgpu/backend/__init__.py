@@ -146,6 +146,20 @@ def _torch_dtype(dtype):
             np.int64: torch.int64, np.uint8: torch.uint8, np.bool_: torch.bool}[np.dtype(dtype).type]
 
 
+def array_namespace(*arrays):
+    """The array namespace kernels use for ``arrays``.
+
+    numpy itself for numpy arrays (numpy >= 2.1 implements the array API, and importing
+    array-api-compat's numpy wrapper costs tens of milliseconds at every start); array-api-compat's
+    namespace for torch tensors and jax arrays.
+    """
+    if all(isinstance(a, (np.ndarray, np.generic)) for a in arrays):
+        return np
+    import array_api_compat
+
+    return array_api_compat.array_namespace(*arrays)
+
+
 def available_backends() -> list[str]:
     """Backends whose libraries are installed (imports nothing heavy)."""
     import importlib.util

@@ -10,6 +10,8 @@ import numpy as np
 from lvlgpu.errors import InputError
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# OpenCV >= 4.11 decodes straight to RGB, saving a full-frame conversion per frame
+_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
 
 
 def _looks_truncated(data: bytes) -> str | None:
@@ -48,13 +50,13 @@ def read_image_rgb(path: str | Path, *, expect_shape: tuple[int, int] | None = N
     why = _looks_truncated(data)
     if why:
         raise InputError(why, path=path)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if _IMREAD_RGB is None else _IMREAD_RGB)
     if img is None:
         raise InputError("not a readable PNG/JPEG image", path=path)
     if expect_shape is not None and img.shape[:2] != tuple(expect_shape):
         raise InputError(f"frame is {img.shape[1]}x{img.shape[0]} px, scan.toml says "
                          f"{expect_shape[1]}x{expect_shape[0]}", path=path)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if _IMREAD_RGB is None else img
 
 
 def encode_image(rgb_or_rgba: np.ndarray, suffix: str = ".png") -> bytes:

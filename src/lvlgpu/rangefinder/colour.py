@@ -18,15 +18,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from lvlgpu.backend import array_namespace
 from lvlgpu.errors import InputError
 
 MODES = ("reproject", "shift")
 
 
 def _xp(*arrays):
-    import array_api_compat
-
-    return array_api_compat.array_namespace(*arrays)
+    return array_namespace(*arrays)
 
 
 def bilinear_sample(images, index, x, y):

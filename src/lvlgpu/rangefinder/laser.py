@@ -39,6 +39,7 @@ import functools
 import cv2
 import numpy as np
 
+from lvlgpu.backend import array_namespace
 from lvlgpu.errors import InputError
 
 SATURATION_LEVEL = 250
@@ -184,9 +185,7 @@ def stripe_width_limit(width: np.ndarray, strength: np.ndarray, *, max_width: in
 # -- internals --------------------------------------------------------------------------------
 
 def _namespace(x):
-    import array_api_compat
-
-    return array_api_compat.array_namespace(x)
+    return array_namespace(x)
 
 
 def _kind(x) -> str:

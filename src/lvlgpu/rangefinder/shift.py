@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from lvlgpu.backend import array_namespace
 from lvlgpu.errors import InputError
 
 METHODS = ("ncc", "sad", "corr")
@@ -82,7 +83,6 @@ def shift_grey(frames, *, laser_color: str | None = None, crop: tuple[int, int, 
         (B, H, W) float32 grey levels 0-255 (the crop's size with ``crop``), of the namespace of
         ``frames``.
     """
-    import array_api_compat
 
     if isinstance(frames, (list, tuple)) or not hasattr(frames, "shape"):
         frames = np.asarray(frames)
@@ -106,7 +106,7 @@ def shift_grey(frames, *, laser_color: str | None = None, crop: tuple[int, int, 
         grey = cv2.addWeighted(cv2.extractChannel(flat, i), 0.5, cv2.extractChannel(flat, j), 0.5, 0.0,
                                dtype=cv2.CV_32F)
         return grey.reshape(b, h, w)
-    xp = array_api_compat.array_namespace(frames)
+    xp = array_namespace(frames)
     if laser_color is None:  # OpenCV's RGB2GRAY: (4899 R + 9617 G + 1868 B + 2^13) >> 14
         c = xp.astype(frames, xp.int32)
         y = (c[..., 0] * 4899 + c[..., 1] * 9617 + c[..., 2] * 1868 + 8192) // 16384
@@ -197,7 +197,7 @@ def match_surfaces(templates, windows, *, method: str = "ncc"):
 
     if method not in METHODS:
         raise InputError(f"must be one of {', '.join(METHODS)}, got {method!r}", key="--shift")
-    xp = array_api_compat.array_namespace(templates, windows)
+    xp = array_namespace(templates, windows)
     p, th, tw = templates.shape
     _, wh, ww = windows.shape
     oh, ow = wh - th + 1, ww - tw + 1
@@ -349,7 +349,7 @@ def _as_index(like, idx):
     idx = np.asarray(idx, np.int64)
     if isinstance(like, np.ndarray):
         return idx
-    xp = array_api_compat.array_namespace(like)
+    xp = array_namespace(like)
     dt = xp.int32 if array_api_compat.is_jax_namespace(xp) else xp.int64
     return xp.asarray(idx.astype(np.int32 if dt == xp.int32 else np.int64),
                       device=array_api_compat.device(like))
@@ -380,9 +380,8 @@ _JAX_STATS: dict = {}
 
 
 def _pair_stats(grey, a_idx, b_idx, *, g, origin, method, texture_std):
-    import array_api_compat
 
-    xp = array_api_compat.array_namespace(grey)
+    xp = array_namespace(grey)
     r0, c0 = origin
     wy, wx, wh, ww = g.window
     ty, tx, wy, wx = g.ty - r0, g.tx - c0, wy - r0, wx - c0
@@ -418,7 +417,7 @@ def texture_fraction(images, *, threshold: float = 3.0, window: int | None = Non
     """
     import array_api_compat
 
-    xp = array_api_compat.array_namespace(images)
+    xp = array_namespace(images)
     p, h, w = images.shape
     if window is None:
         window = max(9, (w // 10) | 1)

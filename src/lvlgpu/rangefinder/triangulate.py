@@ -18,15 +18,14 @@ import math
 
 import numpy as np
 
+from lvlgpu.backend import array_namespace
 from lvlgpu.errors import InputError
 
 GEOMETRIES = ("exact", "paper")
 
 
 def _namespace(x):
-    import array_api_compat
-
-    return array_api_compat.array_namespace(x)
+    return array_namespace(x)
 
 
 def triangulate(u, *, angles_rad, f_px: float, cx: float, cy: float, baseline_m: float,
