@@ -131,6 +131,16 @@ def check_output_path(path: str | Path, *, flag: str | None = None) -> Path:
     return path
 
 
+def _begin(path: Path, make_tmp) -> Path:
+    """Make ``path``'s folders, clear stale temporaries of it, and create its temporary twin."""
+    _make_parent(path)
+    sweep_stale(path)
+    try:
+        return make_tmp(path)
+    except OSError as exc:
+        raise InputError(f"cannot write ({exc.strerror or exc})", path=path) from None
+
+
 def _make_parent(path: Path) -> None:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -151,12 +161,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             write_ply(tmp, ...)
     """
     path = Path(path)
-    _make_parent(path)
-    sweep_stale(path)
-    try:
-        tmp = _tmp_name(path)
-    except OSError as exc:
-        raise InputError(f"cannot write ({exc.strerror or exc})", path=path) from None
+    tmp = _begin(path, _tmp_name)
     try:
         yield tmp
         os.replace(tmp, path)
@@ -221,12 +226,7 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
         InputError: as :func:`atomic_path`; the earlier folder is then left as it was.
     """
     path = check_output_dir(path)
-    _make_parent(path)
-    sweep_stale(path)
-    try:
-        tmp = _tmp_dir(path)
-    except OSError as exc:
-        raise InputError(f"cannot write ({exc.strerror or exc})", path=path) from None
+    tmp = _begin(path, _tmp_dir)
     try:
         yield tmp
         old = None
