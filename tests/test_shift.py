@@ -152,3 +152,106 @@ def test_cli_shift_json(small_scan, capsys):
     assert len(records) == len(small_scan.truth["angles_rad"])
     assert records[-1]["pair"] == [len(records) - 1, 0]
     assert set(records[0]) == {"pair", "dx", "dy", "score", "reliable"}
+
+
+# -- coarse-to-fine ------------------------------------------------------------------------------
+
+def test_coarse_factor_follows_the_template_width():
+    from lvlgpu.rangefinder.shift import coarse_factor
+
+    assert coarse_factor(match_geometry((486, 648), expected_dx=31.7)) == 2  # the test scanner
+    assert coarse_factor(match_geometry((1942, 2590), expected_dx=34.0)) == 8  # the paper's
+    assert coarse_factor(match_geometry((300, 400), expected_dx=21.0)) == 1  # 200 px template
+    # a search too narrow for the coarse surface to have an interior peak keeps a lower factor
+    assert coarse_factor(match_geometry((1942, 2590), expected_dx=34.0, search_x=8)) == 4
+
+
+@pytest.mark.parametrize("coarse", [2, 3])
+def test_coarse_to_fine_recovers_known_shifts(photo, coarse):
+    shifts = [20, 23, 17, 25, 21]
+    xs = [180]
+    for s in shifts:
+        xs.append(xs[-1] - s)
+    frames = _crops(photo, xs)
+    res = estimate_shifts(frames, expected_dx=21.0, cyclic=False, coarse=coarse)
+    single = estimate_shifts(frames, expected_dx=21.0, cyclic=False, coarse=1)
+    assert res.reliable.all()
+    np.testing.assert_allclose(res.dx, shifts, atol=0.1)
+    np.testing.assert_allclose(res.dy, 0.0, atol=0.1)
+    np.testing.assert_allclose(res.dx, single.dx, atol=0.1)
+
+
+@pytest.mark.parametrize("coarse", [2, 3])
+def test_coarse_to_fine_subpixel(photo, coarse):
+    h, w = photo.shape
+    for true in (20.3, 21.7, 19.5):
+        moved = cv2.warpAffine(photo, np.float32([[1, 0, true], [0, 1, 0]]), (w, h), flags=cv2.INTER_CUBIC)
+        frames = np.stack([photo[40:340, 100:500], moved[40:340, 100:500]])
+        res = estimate_shifts(frames, expected_dx=21.0, cyclic=False, coarse=coarse)
+        assert res.reliable[0]
+        assert abs(res.dx[0] - true) <= 0.15  # the refinement is at full resolution
+
+
+def test_coarse_to_fine_textureless_pair_is_unreliable():
+    rng = np.random.default_rng(0)
+    flat = 128 + rng.normal(0, 1.5, (2, 300, 400)).astype(np.float32)
+    res = estimate_shifts(flat, expected_dx=20.0, cyclic=False, coarse=2)
+    assert not res.reliable[0]
+    assert res.dx[0] == 20.0 and res.dy[0] == 0.0
+
+
+def test_plain_fine_block_keeps_the_coarse_estimate(photo):
+    from lvlgpu.rangefinder.shift import fine_block
+
+    frames = _crops(photo, [40, 18], y=10, h=380, w=560).copy()  # true shift 22 px
+    g = match_geometry(frames.shape[1:], expected_dx=21.0)
+    by, bx, bh, bw = fine_block(g)
+    # flatten the template's central block in frame a and the same scene part in frame b
+    frames[0, g.ty + by:g.ty + by + bh, g.tx + bx:g.tx + bx + bw] = 128.0
+    frames[1, g.ty + by:g.ty + by + bh, g.tx + bx + 22:g.tx + bx + bw + 22] = 128.0
+    res = estimate_shifts(frames, expected_dx=21.0, cyclic=False, coarse=2)
+    assert res.reliable[0]
+    assert abs(res.dx[0] - 22.0) <= 0.5  # the coarse level's estimate (2 x its parabola peak)
+
+
+def test_coarse_factor_must_fit():
+    frames = np.zeros((2, 300, 400), np.float32)
+    with pytest.raises(InputError, match="coarse"):
+        estimate_shifts(frames, expected_dx=21.0, coarse=0)
+    with pytest.raises(InputError, match="coarse"):
+        estimate_shifts(frames, expected_dx=21.0, coarse=20)
+
+
+def test_block_mean_is_the_mean_of_blocks():
+    from lvlgpu.rangefinder.shift import block_mean
+
+    a = np.arange(2 * 7 * 9, dtype=np.float32).reshape(2, 7, 9)
+    got = block_mean(a, 3)
+    ref = a[:, :6, :9].reshape(2, 2, 3, 3, 3).mean(axis=(2, 4))
+    np.testing.assert_allclose(got, ref, rtol=1e-6)
+    np.testing.assert_allclose(block_mean(a, 3, only=[1, 0]), ref[[1, 0]], rtol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["torch", "jax"])
+def test_coarse_to_fine_backend_parity(photo, name):
+    from lvlgpu.backend import available_backends, get_backend
+
+    if name not in available_backends():
+        pytest.skip(f"{name} not installed")
+    be = get_backend(name)
+    frames = _crops(photo, [180, 160, 137, 115])
+    kw = dict(expected_dx=21.0, cyclic=True, search_x=30, coarse=2, f_px=500.0)
+    ref = estimate_shifts(frames, **kw)
+    got = estimate_shifts(be.asarray(frames), to_numpy=be.to_numpy, **kw)
+    np.testing.assert_array_equal(got.reliable, ref.reliable)
+    np.testing.assert_allclose(got.dx, ref.dx, atol=1e-3)
+    np.testing.assert_allclose(got.psr, ref.psr, rtol=1e-3)
+    np.testing.assert_allclose(block_mean_of(be, frames), block_mean_of(None, frames), rtol=1e-5)
+
+
+def block_mean_of(be, frames):
+    from lvlgpu.rangefinder.shift import block_mean
+
+    if be is None:
+        return block_mean(frames, 4)
+    return be.to_numpy(block_mean(be.asarray(frames), 4))

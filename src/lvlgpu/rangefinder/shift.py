@@ -10,14 +10,21 @@ surfaces of shape (P, 2 search_y + 1, 2 search_x + 1):
 - "corr" (eq. 12): the plain correlation sum T S by FFT (no normalisation: biased to bright areas).
 - "sad" (eq. 11): minus the mean absolute difference (one vectorised pass per offset).
 
+The search is coarse to fine (``coarse``, default :func:`coarse_factor`: 2 for a 648 px wide
+frame, 8 at the paper's 2590 px, 1 below 320 px of template): the whole window is searched on
+s x s block means, where the reliability tests below run, and the peak is then refined at full
+resolution within +-2 px with the template's central block (:func:`fine_block`, at most
+128 x 160 px). The work per pair no longer grows with the template's area, so at 2590 x 1942 a
+pair costs a fraction of one full-resolution matchTemplate, and the sub-pixel shift is still
+measured at full resolution (within 0.15 px of the single-level search on the real photographs).
 The peak is refined to sub-pixel precision by a parabola through its neighbours in x and y.
 Reliability: a pair is reliable when the template has texture (grey-level std >= ``min_std``
 and at least ``min_texture`` of it textured: local std >= ``texture_std`` over windows of about
-W / 20 px, so a mostly plain wall with a textured corner is not trusted), the peak is inside the
-window (not on its edge), the peak stands out of the rest of the surface (peak-to-sidelobe ratio
->= ``min_psr``, sidelobe = the surface outside +-``exclude`` px of the peak) and, for NCC, the
-peak coefficient is >= ``min_score``. An unreliable pair gets the
-expected shift (dx = expected_dx, dy = 0), which is what eq. 10 falls back to.
+W / 20 px, both on every s-th pixel of the template, so a mostly plain wall with a textured
+corner is not trusted), the coarse peak is inside the window (not on its edge), it stands out
+of the rest of the coarse surface (peak-to-sidelobe ratio >= ``min_psr``, sidelobe = the
+surface outside +-``exclude`` px of the peak, ``exclude / s`` coarse px) and, for NCC, the peak
+coefficient is >= ``min_score``. An unreliable pair gets the expected shift (dx = expected_dx, dy = 0), which is what eq. 10 falls back to.
 
 The FFT part runs on any backend (``xp`` of the inputs); the small surfaces are analysed on the
 host.
@@ -25,6 +32,7 @@ host.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -276,8 +284,8 @@ def estimate_shifts(grey, *, expected_dx: float, method: str = "ncc", cyclic: bo
                     template_size: tuple[int, int] | None = None, min_std: float = 6.0,
                     min_texture: float = 0.6, texture_std: float = 3.0, min_score: float = 0.5,
                     min_psr: float = 1.5, exclude: int = 3, f_px: float | None = None,
-                    to_numpy=None, pairs=None, frame_shape: tuple[int, int] | None = None
-                    ) -> ShiftResult:
+                    to_numpy=None, pairs=None, frame_shape: tuple[int, int] | None = None,
+                    coarse: int | None = None) -> ShiftResult:
     """Shift of every consecutive pair of grey frames (batched).
 
     Args:
@@ -303,6 +311,11 @@ def estimate_shifts(grey, *, expected_dx: float, method: str = "ncc", cyclic: bo
             b[i] (overrides ``cyclic``).
         frame_shape: (H, W) of the whole frames when ``grey`` is only their
             :func:`match_crop` (``shift_grey(..., crop=match_crop(g, frame_shape))``).
+        coarse: decimation factor of the coarse-to-fine search (1: one full-resolution search;
+            default :func:`coarse_factor`, 2 at 648 px wide frames, 8 at 2590 px). The whole
+            window is searched on block-mean images ``coarse`` times smaller, where the
+            reliability tests run; the peak is then refined at full resolution on a 5 x 5
+            neighbourhood with a central block of the template (:func:`fine_block`).
 
     Returns:
         ShiftResult with one entry per pair (i, i + 1), and (B - 1, 0) last when cyclic.
@@ -333,13 +346,198 @@ def estimate_shifts(grey, *, expected_dx: float, method: str = "ncc", cyclic: bo
         if len(a_idx) != len(b_idx) or len(a_idx) == 0 or min(a_idx.min(), b_idx.min()) < 0 \
                 or max(a_idx.max(), b_idx.max()) >= b:
             raise InputError(f"must be two equal, non-empty lists of indices in 0..{b - 1}", key="pairs")
-    stats = _stats_fn(grey, g, origin=(r0, c0), method=method, texture_std=texture_std)
+    s = coarse_factor(g) if coarse is None else _check_coarse(coarse, g)
     idx = _as_index(grey, a_idx), _as_index(grey, b_idx)
+    stats = _stats_fn(grey, g, origin=(r0, c0), method=method, texture_std=texture_std, factor=s)
     surf, t_std, texture = (to_numpy(x).astype(np.float64) for x in stats(grey, *idx))
     t_std = np.where(texture >= min_texture, t_std, 0.0)  # too little texture counts as none
     bias = 0.0 if f_px is None else perspective_bias(g, width=w, f_px=f_px, expected_dx=expected_dx)
-    return _analyse(surf, t_std, g, expected_dx=expected_dx, method=method, min_std=min_std,
-                    min_score=min_score, min_psr=min_psr, exclude=exclude, bias=bias)
+    pk = _peaks(surf)
+    psr, n_far = _psr(surf, pk, exclude=max(1, round(exclude / s)))
+    reliable = (t_std >= min_std) & pk.interior & (psr >= min_psr) & (n_far > 0)
+    if method == "ncc":
+        reliable &= pk.value >= min_score
+    # window offsets (oy, ox): the template matches window[oy:oy + th, ox:ox + tw]
+    oy, ox, score = s * (pk.oy + pk.fy), s * (pk.ox + pk.fx), pk.value
+    if s > 1:
+        oy, ox, score, bias = _refine(grey, idx, g, (r0, c0), s, method=method, coarse_oy=oy,
+                                      coarse_ox=ox, coarse_score=score, bias=bias, width=w,
+                                      f_px=f_px, expected_dx=expected_dx, min_std=min_std,
+                                      to_numpy=to_numpy)
+    dx = g.ex - g.sx + ox - bias
+    dy = oy - g.sy
+    return ShiftResult(dx=np.where(reliable, dx, float(expected_dx)), dy=np.where(reliable, dy, 0.0),
+                       score=score, reliable=reliable, measured_dx=dx.astype(np.float64), psr=psr)
+
+
+COARSE_TEMPLATE_PX = 160  # template width at the coarse level of the default coarse-to-fine search
+FINE_BLOCK = (128, 160)  # largest template block (rows, cols) of the full-resolution refinement
+
+
+def coarse_factor(g: MatchGeometry) -> int:
+    """Default decimation of the coarse search: the template about 160 px wide at the coarse level.
+
+    1 (a single full-resolution search) for templates narrower than 320 px. The factor is kept
+    small enough that the coarse template stays >= 16 px a side and the coarse surface >= 5 px
+    a side where the full one is >= 3 (its peak must be interior, with a sidelobe around it).
+    """
+    s = max(1, g.tw // COARSE_TEMPLATE_PX)
+    while s > 1 and not _coarse_fits(g, s):
+        s -= 1
+    return s
+
+
+def _coarse_fits(g: MatchGeometry, s: int) -> bool:
+    wy, wx, wh, ww = g.window
+    oh, ow = wh // s - g.th // s + 1, ww // s - g.tw // s + 1
+    return g.th // s >= 16 and g.tw // s >= 16 and ow >= 5 and (oh >= 5 or 2 * g.sy + 1 < 3)
+
+
+def _check_coarse(coarse, g: MatchGeometry) -> int:
+    if not (isinstance(coarse, (int, np.integer)) and coarse >= 1):
+        raise InputError(f"must be a whole number >= 1, got {coarse!r}", key="coarse")
+    if coarse > 1 and not _coarse_fits(g, int(coarse)):
+        raise InputError(f"a {g.tw}x{g.th} px template searched +-{g.sx} x +-{g.sy} px is too small "
+                         f"to decimate by {coarse}", key="coarse")
+    return int(coarse)
+
+
+def fine_block(g: MatchGeometry) -> tuple[int, int, int, int]:
+    """(row0, col0, rows, cols) of the template block the full-resolution refinement matches.
+
+    The template's central ``FINE_BLOCK`` (the whole template when smaller): the coarse level
+    has already located the peak to about a pixel with the whole template, so the refinement
+    needs only enough texture for a sub-pixel parabola, and its cost no longer grows with the
+    frame size.
+    """
+    fh, fw = min(g.th, FINE_BLOCK[0]), min(g.tw, FINE_BLOCK[1])
+    return (g.th - fh) // 2, (g.tw - fw) // 2, fh, fw
+
+
+@dataclass(frozen=True)
+class _Peak:
+    oy: np.ndarray  # (P,) int, the surface's argmax
+    ox: np.ndarray
+    fy: np.ndarray  # (P,) sub-pixel parabola offsets in [-0.5, 0.5]
+    fx: np.ndarray
+    value: np.ndarray  # (P,) the surface at its argmax
+    interior: np.ndarray  # (P,) bool, the argmax is not on the surface's edge (in y only when oh > 1)
+
+
+def _peaks(surf: np.ndarray) -> _Peak:
+    """Argmax and parabola sub-pixel peak of each (oh, ow) surface."""
+    p, oh, ow = surf.shape
+    flat = surf.reshape(p, -1)
+    k = np.argmax(flat, axis=1)
+    oy, ox = np.divmod(k, ow)
+    ar = np.arange(p)
+    peak = flat[ar, k]
+    interior_x = (ox > 0) & (ox < ow - 1)
+    interior_y = (oy > 0) & (oy < oh - 1) if oh > 1 else np.ones(p, bool)
+
+    def parabola(lo, hi, inside):
+        den = lo - 2 * peak + hi
+        return np.clip(np.where(inside & (den < 0), 0.5 * (lo - hi) / np.where(den < 0, den, -1.0), 0.0),
+                       -0.5, 0.5)
+
+    fx = parabola(surf[ar, oy, np.clip(ox - 1, 0, ow - 1)], surf[ar, oy, np.clip(ox + 1, 0, ow - 1)],
+                  interior_x)
+    fy = parabola(surf[ar, np.clip(oy - 1, 0, oh - 1), ox], surf[ar, np.clip(oy + 1, 0, oh - 1), ox],
+                  interior_y) if oh > 1 else np.zeros(p)
+    return _Peak(oy=oy, ox=ox, fy=fy, fx=fx, value=peak, interior=interior_x & interior_y)
+
+
+def _psr(surf: np.ndarray, pk: _Peak, *, exclude: int) -> tuple[np.ndarray, np.ndarray]:
+    """(peak-to-sidelobe ratio, sidelobe size) of each surface: the sidelobe is the surface
+    outside +-exclude px of the peak."""
+    p, oh, ow = surf.shape
+    yy, xx = np.mgrid[0:oh, 0:ow]
+    far = (np.abs(yy[None] - pk.oy[:, None, None]) > exclude) | (np.abs(xx[None] - pk.ox[:, None, None]) > exclude)
+    n_far = far.sum(axis=(1, 2))
+    side_mean = np.where(far, surf, 0).sum(axis=(1, 2)) / np.maximum(n_far, 1)
+    side_var = np.where(far, (surf - side_mean[:, None, None]) ** 2, 0).sum(axis=(1, 2)) / np.maximum(n_far, 1)
+    side_std = np.sqrt(side_var)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        psr = np.where(side_std > 0, (pk.value - side_mean) / side_std, 0.0)
+    return psr, n_far
+
+
+FINE_REACH = 2  # the refinement searches +-2 px around the coarse peak (a 5 x 5 surface)
+
+
+def _refine(grey, idx, g, origin, s, *, method, coarse_oy, coarse_ox, coarse_score, bias, width,
+            f_px, expected_dx, min_std, to_numpy):
+    """Full-resolution refinement of the coarse peaks: (oy, ox, score, bias), each (P,).
+
+    The template's :func:`fine_block` is matched at full resolution within +-FINE_REACH px of
+    the coarse peak (a 5 x 5 surface); its argmax and parabola give the shift. Pairs whose block
+    is too plain (std < ``min_std``) or whose fine peak lies on the 5 x 5 surface's edge keep the
+    coarse estimate (and the whole template's perspective bias).
+    """
+    wy, wx, wh, ww = g.window
+    by, bx, bh, bw = fine_block(g)
+    n = 2 * FINE_REACH + bh, 2 * FINE_REACH + bw
+    # the fine window's top-left in window coordinates, kept inside the window
+    top = np.clip(np.rint(coarse_oy).astype(np.int64) - FINE_REACH + by, 0, wh - n[0])
+    left = np.clip(np.rint(coarse_ox).astype(np.int64) - FINE_REACH + bx, 0, ww - n[1])
+    r0, c0 = origin
+    rows = top + (wy - r0)  # in crop coordinates
+    cols = left + (wx - c0)
+    fine = _fine_fn(grey, g, origin, method, (by, bx, bh, bw))
+    surf, b_std = (to_numpy(x).astype(np.float64) for x in
+                   fine(grey, *idx, _as_index(grey, rows), _as_index(grey, cols)))
+    pk = _peaks(surf)
+    use = pk.interior & (b_std >= min_std)
+    oy = np.where(use, top - by + pk.oy + pk.fy, coarse_oy)
+    ox = np.where(use, left - bx + pk.ox + pk.fx, coarse_ox)
+    score = np.where(use, pk.value, coarse_score)
+    if f_px is not None:
+        fine_bias = perspective_bias(MatchGeometry(ty=g.ty + by, tx=g.tx + bx, th=bh, tw=bw, sy=g.sy,
+                                                   sx=g.sx, ex=g.ex), width=width, f_px=f_px,
+                                     expected_dx=expected_dx)
+        bias = np.where(use, fine_bias, bias)
+    return oy, ox, score, bias
+
+
+def _fine_fn(grey, g, origin, method, block):
+    """``fn(grey, a_idx, b_idx, rows, cols) -> (surfaces (P, 5, 5), block std (P,))``: the
+    template blocks of frames a against the fine windows of frames b whose top-left corners (in
+    ``grey``'s coordinates) are (rows, cols); jit-compiled on jax."""
+    key = (g, tuple(origin), method, tuple(block))
+    if type(grey).__module__.startswith("jax"):
+        import jax
+
+        return _JAX_FINE.setdefault(key, jax.jit(functools.partial(_fine_stats, g=g, origin=origin,
+                                                                   method=method, block=block)))
+    return functools.partial(_fine_stats, g=g, origin=origin, method=method, block=block)
+
+
+_JAX_FINE: dict = {}
+
+
+def _fine_stats(grey, a_idx, b_idx, rows, cols, *, g, origin, method, block):
+    r0, c0 = origin
+    by, bx, bh, bw = block
+    nh, nw = bh + 2 * FINE_REACH, bw + 2 * FINE_REACH
+    ty, tx = g.ty - r0 + by, g.tx - c0 + bx
+    if isinstance(grey, np.ndarray):  # views, no gather
+        templates = np.stack([grey[a, ty:ty + bh, tx:tx + bw] for a in a_idx])
+        windows = np.stack([grey[bb, r:r + nh, c:c + nw] for bb, r, c in zip(b_idx, rows, cols)])
+    else:
+        xp = array_namespace(grey)
+        templates = xp.take(grey[:, ty:ty + bh, tx:tx + bw], a_idx, axis=0)
+        dev = _device(grey)
+        rr = rows[:, None] + xp.arange(nh, dtype=rows.dtype, device=dev)[None, :]
+        cc = cols[:, None] + xp.arange(nw, dtype=cols.dtype, device=dev)[None, :]
+        windows = grey[b_idx[:, None, None], rr[:, :, None], cc[:, None, :]]
+    xp = array_namespace(templates)
+    return match_surfaces(templates, windows, method=method), xp.std(templates, axis=(1, 2))
+
+
+def _device(x):
+    import array_api_compat
+
+    return array_api_compat.device(x)
 
 
 def _as_index(like, idx):
@@ -355,31 +553,31 @@ def _as_index(like, idx):
                       device=array_api_compat.device(like))
 
 
-def _stats_fn(grey, g, *, origin, method, texture_std):
-    """The device part of :func:`estimate_shifts`: (surfaces, template std, texture fraction).
+def _stats_fn(grey, g, *, origin, method, texture_std, factor=1):
+    """The device part of :func:`estimate_shifts`: (surfaces, template std, texture fraction),
+    all on the coarse level when ``factor`` > 1.
 
     Called as ``fn(grey, a_idx, b_idx)``; jit-compiled on jax (cached per geometry and options).
     """
-    key = (g, tuple(origin), method, float(texture_std))
+    key = (g, tuple(origin), method, float(texture_std), int(factor))
     if type(grey).__module__.startswith("jax"):
         return _jax_stats(key)
-    import functools
-
-    return functools.partial(_pair_stats, g=g, origin=origin, method=method, texture_std=texture_std)
+    return functools.partial(_pair_stats, g=g, origin=origin, method=method, texture_std=texture_std,
+                             factor=factor)
 
 
 def _jax_stats(key):
     import jax
 
-    g, origin, method, texture_std = key
+    g, origin, method, texture_std, factor = key
     return _JAX_STATS.setdefault(key, jax.jit(lambda grey, a, b: _pair_stats(
-        grey, a, b, g=g, origin=origin, method=method, texture_std=texture_std)))
+        grey, a, b, g=g, origin=origin, method=method, texture_std=texture_std, factor=factor)))
 
 
 _JAX_STATS: dict = {}
 
 
-def _pair_stats(grey, a_idx, b_idx, *, g, origin, method, texture_std):
+def _pair_stats(grey, a_idx, b_idx, *, g, origin, method, texture_std, factor=1):
 
     xp = array_namespace(grey)
     r0, c0 = origin
@@ -387,12 +585,41 @@ def _pair_stats(grey, a_idx, b_idx, *, g, origin, method, texture_std):
     ty, tx, wy, wx = g.ty - r0, g.tx - c0, wy - r0, wx - c0
     tmpl = grey[:, ty:ty + g.th, tx:tx + g.tw]
     win = grey[:, wy:wy + wh, wx:wx + ww]
+    # texture is judged on every factor-th pixel, not on block means: sampling keeps the grey
+    # levels' local spread (sensor noise included) that the thresholds are set for
     if isinstance(grey, np.ndarray):
-        templates, windows = tmpl[a_idx], win[b_idx]
+        sampled = tmpl[a_idx, ::factor, ::factor]
+        if factor > 1:  # decimate each frame once (a frame is one pair's a, another's b)
+            templates = block_mean(tmpl, factor, only=a_idx)
+            windows = block_mean(win, factor, only=b_idx)
+        else:
+            templates, windows = tmpl[a_idx], win[b_idx]
     else:
         templates, windows = xp.take(tmpl, a_idx, axis=0), xp.take(win, b_idx, axis=0)
+        sampled = templates[:, ::factor, ::factor]
+        if factor > 1:
+            templates, windows = block_mean(templates, factor), block_mean(windows, factor)
     surf = match_surfaces(templates, windows, method=method)
-    return surf, xp.std(templates, axis=(1, 2)), texture_fraction(templates, threshold=texture_std)
+    return surf, xp.std(sampled, axis=(1, 2)), texture_fraction(sampled, threshold=texture_std)
+
+
+def block_mean(images, s: int, *, only=None):
+    """(P, h // s, w // s) means of s x s blocks (the images' bottom / right remainders dropped).
+
+    Args:
+        images: (B, h, w) float32, numpy or any backend's array.
+        s: block size, >= 1.
+        only: numpy only: the indices of the images wanted (default all), in that order.
+    """
+    p, h, w = images.shape
+    hs, ws = h // s, w // s
+    if isinstance(images, np.ndarray):  # OpenCV's area resize is the block mean for whole factors
+        pick = range(p) if only is None else only
+        return np.stack([cv2.resize(images[i, :hs * s, :ws * s], (ws, hs), interpolation=cv2.INTER_AREA)
+                         for i in pick])
+    xp = array_namespace(images)
+    blocks = xp.reshape(images[:, :hs * s, :ws * s], (p, hs, s, ws, s))
+    return xp.mean(blocks, axis=(2, 4))
 
 
 def perspective_bias(g: MatchGeometry, *, width: int, f_px: float, expected_dx: float) -> float:
@@ -438,42 +665,3 @@ def texture_fraction(images, *, threshold: float = 3.0, window: int | None = Non
     s2 = _box_sums(xp, a * a, window, window)
     var = (s2 - s1 * s1 / n) / n
     return xp.mean(xp.astype(var >= threshold * threshold, xp.float32), axis=(1, 2))
-
-
-def _analyse(surf: np.ndarray, t_std: np.ndarray, g: MatchGeometry, *, expected_dx, method,
-             min_std, min_score, min_psr, exclude, bias=0.0) -> ShiftResult:
-    p, oh, ow = surf.shape
-    flat = surf.reshape(p, -1)
-    k = np.argmax(flat, axis=1)
-    oy, ox = np.divmod(k, ow)
-    ar = np.arange(p)
-    peak = flat[ar, k]
-    interior_x = (ox > 0) & (ox < ow - 1)
-    interior_y = (oy > 0) & (oy < oh - 1) if oh > 1 else np.ones(p, bool)
-    l = surf[ar, oy, np.clip(ox - 1, 0, ow - 1)]
-    r = surf[ar, oy, np.clip(ox + 1, 0, ow - 1)]
-    den = l - 2 * peak + r
-    fx = np.where(interior_x & (den < 0), 0.5 * (l - r) / np.where(den < 0, den, -1.0), 0.0)
-    if oh > 1:
-        up = surf[ar, np.clip(oy - 1, 0, oh - 1), ox]
-        dn = surf[ar, np.clip(oy + 1, 0, oh - 1), ox]
-        deny = up - 2 * peak + dn
-        fy = np.where(interior_y & (deny < 0), 0.5 * (up - dn) / np.where(deny < 0, deny, -1.0), 0.0)
-    else:
-        fy = np.zeros(p)
-    fx, fy = np.clip(fx, -0.5, 0.5), np.clip(fy, -0.5, 0.5)
-    dx = g.ex - g.sx + ox + fx - bias
-    dy = oy - g.sy + fy
-    yy, xx = np.mgrid[0:oh, 0:ow]
-    far = (np.abs(yy[None] - oy[:, None, None]) > exclude) | (np.abs(xx[None] - ox[:, None, None]) > exclude)
-    n_far = far.sum(axis=(1, 2))
-    side_mean = np.where(far, surf, 0).sum(axis=(1, 2)) / np.maximum(n_far, 1)
-    side_var = np.where(far, (surf - side_mean[:, None, None]) ** 2, 0).sum(axis=(1, 2)) / np.maximum(n_far, 1)
-    side_std = np.sqrt(side_var)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        psr = np.where(side_std > 0, (peak - side_mean) / side_std, 0.0)
-    reliable = (t_std >= min_std) & interior_x & (interior_y | (oh == 1)) & (psr >= min_psr) & (n_far > 0)
-    if method == "ncc":
-        reliable &= peak >= min_score
-    return ShiftResult(dx=np.where(reliable, dx, float(expected_dx)), dy=np.where(reliable, dy, 0.0),
-                       score=peak, reliable=reliable, measured_dx=dx.astype(np.float64), psr=psr)
