@@ -92,7 +92,9 @@ def chunk_bounds(k_total: int, chunk: int, *, taper: bool = True) -> list[tuple[
 
 
 def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
-                  progress: Callable | None = None, decode_threads: int | None = None) -> CloudResult:
+                  progress: Callable | None = None, decode_threads: int | None = None,
+                  compute_threads: int | None = None, frames: tuple[int, int] | None = None
+                  ) -> CloudResult:
     """Turn a scan set into a coloured point cloud.
 
     Args:
@@ -102,99 +104,80 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
             the bar it returns gets ``update(n)`` after each chunk and ``close()`` at the end.
         decode_threads: threads decoding frames ahead of processing (>= 1); default one per
             usable CPU, at least 2 and at most 8 (decoding is most of the work).
+        compute_threads: chunks processed at once (>= 1). Default: one per usable CPU (at most
+            8) on the numpy backend, whose OpenCV and numpy kernels release the GIL, and 1 on
+            torch and jax (their own thread pools or the device do the parallel work).
+        frames: (first, stop): only frames first..stop-1 (stop <= K), a part of the turn; the
+            last pairs with frame stop (frame 0 when stop = K). Default the whole turn.
 
     Returns:
-        CloudResult. ``stats["timings"]`` holds the main thread's seconds per stage,
-        "decode_wait" (the main thread waiting for frames), "decode" (decoding seconds summed
-        over the decode threads) and "overlap" (the share of decoding hidden behind compute,
-        1 - decode_wait / decode).
+        CloudResult. ``stats["timings"]`` holds the seconds per stage summed over the compute
+        threads, "decode_wait" (the main thread waiting for frames), "decode" (decoding seconds
+        summed over the decode threads) and "overlap" (the share of decoding hidden behind
+        compute, 1 - decode_wait / decode).
     """
     from lvlgpu.backend import get_backend
 
     settings = settings or CloudSettings()
     if decode_threads is None:
         decode_threads = min(8, max(2, _usable_cpus()))
-    if not (isinstance(decode_threads, int) and decode_threads >= 1):
-        raise InputError(f"must be a whole number >= 1, got {decode_threads!r}", key="decode_threads")
+    _check_threads(decode_threads, "decode_threads")
     be = get_backend(settings.backend, settings.device)
-    cfg = scanset.config
-    cam, las, scan = cfg.camera, cfg.laser, cfg.scan
+    if compute_threads is None:
+        compute_threads = min(8, _usable_cpus()) if be.name == "numpy" else 1
+    _check_threads(compute_threads, "compute_threads")
     k_total = len(scanset)
-    h, w = scanset.shape
-    f_px, cx, cy = cam.f_px, cam.cx, cam.cy
-    expected = standard_shift(f_px, k_total)
-    angles = scanset.angles_rad()
-    rows = sample_rows(h, settings.points_per_frame)
-    chunk = chunk_size(settings, (h, w))
+    first, stop = _frame_range(frames, k_total)
+    n_frames = stop - first
+    chunk = chunk_size(settings, tuple(scanset.shape))
     fixed_shapes = be.name == "jax"  # pad the last chunk: one compiled program per scan shape
-    kw = dict(f_px=f_px, cx=cx, cy=cy, position_m=scan.position_m)
-    place = _placer(be, settings.geometry, baseline_m=las.baseline_m, **kw)
-    colour = _grid_colourer(be, settings.colour, float(settings.gamma), f_px=f_px, cx=cx, cy=cy,
-                            position_m=_hashable(scan.position_m))
-    crop = grey = None
-    if settings.shift != "fixed":
-        crop = match_crop(match_geometry((h, w), expected_dx=expected), (h, w))
-        grey = _grey_fn(be, las.color, crop)
-    row_sel = None if settings.points_per_frame is None else rows
-    c0, max_width = laser_columns(cx, w), default_max_width(w)  # the stripe lies right of cx
+    work = _ChunkWork(scanset, settings, be, chunk=chunk, first=first, fixed_shapes=fixed_shapes)
+    bounds = chunk_bounds(n_frames, chunk, taper=not fixed_shapes)
+    pieces_left = collections.Counter(k0 // chunk for k0, _ in bounds)
     timings = collections.defaultdict(float)
     parts: list[dict] = []
     shift_parts: list[ShiftResult] = []
-    bar = progress(total=k_total, desc="cloud", unit="frame") if progress is not None else None
+    bar = progress(total=n_frames, desc="cloud", unit="frame") if progress is not None else None
     t_start = time.perf_counter()
-    with _opencv_single_threaded(), \
-            _FrameReader(scanset, threads=decode_threads, chunk=chunk) as reader:
-        for k0, k1 in chunk_bounds(k_total, chunk, taper=not fixed_shapes):
-            n = k1 - k0
-            b = chunk if fixed_shapes else n
-            t0 = time.perf_counter()
-            frames = reader.get(k0, k1)
-            t1 = time.perf_counter()
-            timings["decode_wait"] += t1 - t0
-            # layout: the chunk's n frames, b - n all-zero frames (find nothing), the next frame;
-            # frame k's pair and colours are in image nxt[k] (padding pairs with itself)
-            if b > n:
-                frames = np.concatenate([frames[:n], np.zeros((b - n,) + frames.shape[1:], np.uint8),
-                                         frames[n:]])
-            nxt = np.arange(1, b + 1)
-            nxt[n - 1] = b
-            nxt[n:] = np.arange(n, b)
-            ang = np.zeros(b)
-            ang[:n] = angles[k0:k1]
-            dev = be.asarray(frames)  # the frames' only trip to the device
-            found = detect_laser(dev[:b, :, c0:], color=las.color, rows=row_sel, max_width=max_width)
-            line = LaserLine(found.u + c0, found.strength, found.width, found.saturated)
-            t2 = time.perf_counter()
-            timings["laser"] += t2 - t1
-            if settings.shift == "fixed":
-                sh = ShiftResult(dx=np.full(b, expected), dy=np.zeros(b), score=np.full(b, np.nan),
-                                 reliable=np.zeros(b, bool), measured_dx=np.full(b, np.nan),
-                                 psr=np.full(b, np.nan))
-            else:
-                sh = estimate_shifts(grey(dev), expected_dx=expected, method=settings.shift,
-                                     pairs=(np.arange(b), nxt), frame_shape=(h, w), f_px=f_px,
-                                     to_numpy=be.to_numpy)
-            sh = ShiftResult(**{name: getattr(sh, name)[:n] for name in _SHIFT_FIELDS})
+    pool = None if compute_threads == 1 else concurrent.futures.ThreadPoolExecutor(
+        max_workers=compute_threads, thread_name_prefix="lvlgpu-compute")
+    pending: collections.deque = collections.deque()
+
+    with _opencv_single_threaded(), contextlib.ExitStack() as stack, \
+            _FrameReader(scanset, threads=decode_threads, chunk=chunk, first=first, stop=stop,
+                         buffers=compute_threads + 2) as reader:
+        if pool is not None:
+            stack.callback(pool.shutdown, wait=True, cancel_futures=True)
+
+        def collect():
+            fut, c, n = pending.popleft()
+            part, sh, t = fut.result()
+            parts.append(part)
             shift_parts.append(sh)
-            t3 = time.perf_counter()
-            timings["shift"] += t3 - t2
-            pts = place(line.u, be.asarray(ang.astype(np.float32)))
-            t4 = time.perf_counter()
-            timings["triangulate"] += t4 - t3
-            dx = np.full(b, expected)
-            dx[:n] = sh.dx
-            cols = colour(dev, line.u, pts, nxt, dx, ang, b=b, h=h)
-            u_h = be.to_numpy(line.u)[:n]
-            pts_h, cols_h = be.to_numpy(pts)[:n], be.to_numpy(cols)[:n]
-            fi, ri = np.nonzero(np.isfinite(u_h) & np.all(np.isfinite(pts_h), axis=2))
-            parts.append({"points": pts_h[fi, ri].astype(np.float32), "colors": cols_h[fi, ri],
-                          "frame": (fi + k0).astype(np.int32), "row": ri.astype(np.int32),
-                          "ppx": (u_h[fi, ri] - cx).astype(np.float32),
-                          "reliable": sh.reliable[fi].astype(np.uint8)})
-            timings["colour"] += time.perf_counter() - t4
-            del frames, dev
+            for key, v in t.items():
+                timings[key] += v
+            pieces_left[c] -= 1
+            if pieces_left[c] == 0:
+                reader.release(c)  # its buffer takes a later chunk
             if bar is not None:
                 bar.update(n)
+
+        for k0, k1 in bounds:
+            while not reader.submitted(min(k1, n_frames - 1) // chunk):
+                collect()  # the frames wait for a buffer that an earlier chunk still holds
+            t0 = time.perf_counter()
+            fr = reader.get(k0, k1)
+            timings["decode_wait"] += time.perf_counter() - t0
+            if pool is None:
+                fut = concurrent.futures.Future()
+                fut.set_result(work(fr, k0, k1))
+            else:
+                fut = pool.submit(work, fr, k0, k1)
+            pending.append((fut, k0 // chunk, k1 - k0))
+            while len(pending) > (compute_threads if pool is not None else 0):
+                collect()
+        while pending:
+            collect()
         timings["decode"] = reader.busy_s
     if bar is not None and hasattr(bar, "close"):
         bar.close()
@@ -205,18 +188,118 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     timings["total"] = total
     timings["overlap"] = max(0.0, 1.0 - timings["decode_wait"] / timings["decode"]) \
         if timings["decode"] > 0 else 0.0
-    counts = {"frames": k_total, "rows_analysed": int(k_total * len(rows)),
+    counts = {"frames": n_frames, "rows_analysed": int(n_frames * len(work.rows)),
               "points": int(len(merged["points"])), "pairs": int(len(shifts)),
               "reliable_pairs": int(shifts.reliable.sum()), "chunk_frames": chunk,
-              "decode_threads": decode_threads}
-    log.debug("cloud: %d points from %d frames in %.2f s", counts["points"], k_total, total)
+              "decode_threads": decode_threads, "compute_threads": compute_threads}
+    log.debug("cloud: %d points from %d frames in %.2f s", counts["points"], n_frames, total)
     stats = {"timings": dict(timings), "counts": counts,
              "settings": {"geometry": settings.geometry, "shift": settings.shift,
                           "colour": settings.colour, "points_per_frame": settings.points_per_frame,
                           "gamma": settings.gamma, "backend": settings.backend, "device": settings.device},
-             "standard_shift_px": expected}
+             "standard_shift_px": work.expected}
     return CloudResult(points=merged.pop("points"), colors=merged.pop("colors"), extra=merged,
                        stats=stats, shifts=shifts)
+
+
+def _check_threads(n, key: str) -> None:
+    if not (isinstance(n, int) and not isinstance(n, bool) and n >= 1):
+        raise InputError(f"must be a whole number >= 1, got {n!r}", key=key)
+
+
+def _frame_range(frames, k_total: int) -> tuple[int, int]:
+    if frames is None:
+        return 0, k_total
+    try:
+        first, stop = (int(v) for v in frames)
+    except (TypeError, ValueError):
+        raise InputError(f"must be (first, stop), got {frames!r}", key="frames") from None
+    if not 0 <= first < stop <= k_total:
+        raise InputError(f"must satisfy 0 <= first < stop <= {k_total}, got ({first}, {stop})",
+                         key="frames")
+    return first, stop
+
+
+class _ChunkWork:
+    """The per-chunk compute of :func:`scan_to_cloud`, callable from any thread.
+
+    ``work(frames, k0, k1) -> (part, shifts, timings)`` for frames at positions k0..k1-1 of the
+    processed range (``frames`` holds them and the next frame): laser line, shift of each pair,
+    triangulation and colour, all on the backend; ``part`` holds the chunk's points, colours and
+    per-point extras, ``timings`` its seconds per stage.
+    """
+
+    def __init__(self, scanset, settings, be, *, chunk, first, fixed_shapes):
+        cfg = scanset.config
+        cam, las, scan = cfg.camera, cfg.laser, cfg.scan
+        h, w = scanset.shape
+        self.settings, self.be, self.chunk, self.first = settings, be, chunk, first
+        self.fixed_shapes, self.shape, self.laser_color = fixed_shapes, (h, w), las.color
+        self.f_px, self.cx = cam.f_px, cam.cx
+        self.expected = standard_shift(cam.f_px, len(scanset))
+        self.angles = scanset.angles_rad()
+        self.rows = sample_rows(h, settings.points_per_frame)
+        self.row_sel = None if settings.points_per_frame is None else self.rows
+        kw = dict(f_px=cam.f_px, cx=cam.cx, cy=cam.cy, position_m=scan.position_m)
+        self.place = _placer(be, settings.geometry, baseline_m=las.baseline_m, **kw)
+        self.colour = _grid_colourer(be, settings.colour, float(settings.gamma), f_px=cam.f_px,
+                                     cx=cam.cx, cy=cam.cy, position_m=_hashable(scan.position_m))
+        self.grey = None
+        if settings.shift != "fixed":
+            crop = match_crop(match_geometry((h, w), expected_dx=self.expected), (h, w))
+            self.grey = _grey_fn(be, las.color, crop)
+        self.c0, self.max_width = laser_columns(cam.cx, w), default_max_width(w)  # stripe right of cx
+
+    def __call__(self, frames: np.ndarray, k0: int, k1: int):
+        be, settings, expected = self.be, self.settings, self.expected
+        h, w = self.shape
+        n = k1 - k0
+        b = self.chunk if self.fixed_shapes else n
+        t = {}
+        t1 = time.perf_counter()
+        # layout: the chunk's n frames, b - n all-zero frames (find nothing), the next frame;
+        # frame k's pair and colours are in image nxt[k] (padding pairs with itself)
+        if b > n:
+            frames = np.concatenate([frames[:n], np.zeros((b - n,) + frames.shape[1:], np.uint8),
+                                     frames[n:]])
+        nxt = np.arange(1, b + 1)
+        nxt[n - 1] = b
+        nxt[n:] = np.arange(n, b)
+        ang = np.zeros(b)
+        ang[:n] = self.angles[self.first + k0:self.first + k1]
+        dev = be.asarray(frames)  # the frames' only trip to the device
+        c0 = self.c0
+        found = detect_laser(dev[:b, :, c0:], color=self.laser_color, rows=self.row_sel,
+                             max_width=self.max_width)
+        line = LaserLine(found.u + c0, found.strength, found.width, found.saturated)
+        t2 = time.perf_counter()
+        t["laser"] = t2 - t1
+        if settings.shift == "fixed":
+            sh = ShiftResult(dx=np.full(b, expected), dy=np.zeros(b), score=np.full(b, np.nan),
+                             reliable=np.zeros(b, bool), measured_dx=np.full(b, np.nan),
+                             psr=np.full(b, np.nan))
+        else:
+            sh = estimate_shifts(self.grey(dev), expected_dx=expected, method=settings.shift,
+                                 pairs=(np.arange(b), nxt), frame_shape=(h, w), f_px=self.f_px,
+                                 to_numpy=be.to_numpy)
+        sh = ShiftResult(**{name: getattr(sh, name)[:n] for name in _SHIFT_FIELDS})
+        t3 = time.perf_counter()
+        t["shift"] = t3 - t2
+        pts = self.place(line.u, be.asarray(ang.astype(np.float32)))
+        t4 = time.perf_counter()
+        t["triangulate"] = t4 - t3
+        dx = np.full(b, expected)
+        dx[:n] = sh.dx
+        cols = self.colour(dev, line.u, pts, nxt, dx, ang, b=b, h=h)
+        u_h = be.to_numpy(line.u)[:n]
+        pts_h, cols_h = be.to_numpy(pts)[:n], be.to_numpy(cols)[:n]
+        fi, ri = np.nonzero(np.isfinite(u_h) & np.all(np.isfinite(pts_h), axis=2))
+        part = {"points": pts_h[fi, ri].astype(np.float32), "colors": cols_h[fi, ri],
+                "frame": (fi + self.first + k0).astype(np.int32), "row": ri.astype(np.int32),
+                "ppx": (u_h[fi, ri] - self.cx).astype(np.float32),
+                "reliable": sh.reliable[fi].astype(np.uint8)}
+        t["colour"] = time.perf_counter() - t4
+        return part, sh, t
 
 
 _SHIFT_FIELDS = ("dx", "dy", "score", "reliable", "measured_dx", "psr")
@@ -340,32 +423,38 @@ def _opencv_single_threaded():
 class _FrameReader:
     """Decodes frames ahead in a thread pool, straight into reused chunk buffers.
 
-    Chunk c (frames ``c * chunk`` .. ``c * chunk + n - 1``) lives in buffer ``c % buffers``:
-    slots 0..n-1 hold its frames, slot n its next frame (the next chunk's first, or frame 0
-    for the last chunk). A decode thread copies each frame into its slot(s) itself, so the
-    main thread neither stacks frames nor touches freshly allocated memory. Chunk c's buffer
-    is refilled (with chunk c + buffers) only once the main thread asks for frames of chunk
-    c + 1, so up to ``buffers - 1`` chunks are decoded ahead and memory does not grow with K.
+    Positions p = 0..n-1 are frames first..stop-1. Chunk c (positions ``c * chunk`` ..
+    ``c * chunk + m - 1``) lives in buffer ``c % buffers``: slots 0..m-1 hold its frames, slot m
+    its next frame (the next chunk's first, or frame ``stop`` mod K for the last chunk: frame 0
+    of a whole turn, kept from the start). A decode thread copies each frame into its slot(s)
+    itself, so the main thread neither stacks frames nor touches freshly allocated memory. A
+    buffer takes chunk c + buffers only once chunk c is :meth:`release`-d, so memory is bounded
+    by the buffers, not by K.
     """
 
-    def __init__(self, scanset: ScanSet, *, threads: int, chunk: int, buffers: int = 3):
+    def __init__(self, scanset: ScanSet, *, threads: int, chunk: int, first: int = 0,
+                 stop: int | None = None, buffers: int = 3):
         self.scanset = scanset
         self.k_total = len(scanset)
+        self.first = first
+        self.n = (self.k_total if stop is None else stop) - first
+        self.tail = (first + self.n) % self.k_total  # the frame after the last
+        self.tail_is_first = self.tail == first
         self.chunk = chunk
-        self.n_chunks = -(-self.k_total // chunk)
+        self.n_chunks = -(-self.n // chunk)
         self.buffers = [np.empty((chunk + 1,) + tuple(scanset.shape) + (3,), np.uint8)
                         for _ in range(min(buffers, self.n_chunks))]
         self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, threads),
                                                           thread_name_prefix="lvlgpu-decode")
-        self.pending: dict[int, concurrent.futures.Future] = {}  # frame -> its decoding
-        self.current = 0  # the chunk the main thread reads from
-        self.first = None  # frame 0, kept for the last chunk's pair
+        self.pending: dict[int, concurrent.futures.Future] = {}  # position -> its decoding
+        self.next_chunk = 0  # the first chunk not yet queued
+        self.first_frame = None  # position 0, kept for the last chunk's pair
         self.busy_s = 0.0  # seconds spent decoding, summed over the threads
         self._lock = threading.Lock()
 
     def __enter__(self):
-        for c in range(len(self.buffers)):
-            self._submit(c)
+        for _ in range(len(self.buffers)):
+            self._submit_next()
         return self
 
     def __exit__(self, *exc):
@@ -373,44 +462,53 @@ class _FrameReader:
             fut.cancel()
         self.pool.shutdown(wait=True, cancel_futures=True)
 
-    def _submit(self, c: int):
-        """Queue chunk c's frames; its first also goes to the previous chunk's last slot."""
+    def submitted(self, c: int) -> bool:
+        """Chunk c's frames are queued (or decoded)."""
+        return c < self.next_chunk
+
+    def release(self, c: int) -> None:
+        """Chunk c is done with: its buffer takes the next chunk not yet queued."""
+        self._submit_next()
+
+    def _submit_next(self):
+        """Queue the next chunk's frames; its first also goes to the previous chunk's last slot."""
+        c = self.next_chunk
         if c >= self.n_chunks:
             return
-        k0 = c * self.chunk
+        self.next_chunk += 1
+        p0 = c * self.chunk
+        p1 = min(p0 + self.chunk, self.n)
         buf = self.buffers[c % len(self.buffers)]
-        for k in range(k0, min(k0 + self.chunk, self.k_total)):
-            dest = [buf[k - k0]]
-            if k == k0 and c > 0:
+        for p in range(p0, p1):
+            dest = [buf[p - p0]]
+            if p == p0 and c > 0:
                 dest.append(self.buffers[(c - 1) % len(self.buffers)][self.chunk])
-            self.pending[k] = self.pool.submit(self._read, k, dest)
+            self.pending[p] = self.pool.submit(self._read, self.first + p, dest, p == 0)
+        if p1 == self.n and not self.tail_is_first:
+            self.pending[self.n] = self.pool.submit(self._read, self.tail, [buf[p1 - p0]], False)
 
-    def _read(self, k: int, dest: list) -> None:
+    def _read(self, k: int, dest: list, keep: bool) -> None:
         t0 = time.perf_counter()
         frame = self.scanset.read_frame(k)
         for slot in dest:
             np.copyto(slot, frame)
-        if k == 0:
-            self.first = frame
+        if keep:
+            self.first_frame = frame
         dt = time.perf_counter() - t0
         with self._lock:
             self.busy_s += dt
 
     def get(self, k0: int, k1: int) -> np.ndarray:
-        """Frames k0..k1-1 and frame k1 (mod K) as (k1 - k0 + 1, H, W, 3), a view of a buffer
-        valid until frames of a later chunk are asked for. Requests go in increasing order and
-        lie within one chunk."""
+        """Positions k0..k1-1 and the next frame as (k1 - k0 + 1, H, W, 3), a view of a buffer
+        valid until its chunk is released. The positions lie within one queued chunk."""
         c = k0 // self.chunk
-        if (k1 - 1) // self.chunk != c or c < self.current:
+        if (k1 - 1) // self.chunk != c or not self.submitted(min(k1, self.n - 1) // self.chunk):
             raise InputError(f"frames {k0}..{k1 - 1} were requested out of order", key="frames")
-        while self.current < c:  # chunk current is done with: its buffer takes a later chunk
-            self._submit(self.current + len(self.buffers))
-            self.current += 1
-        for k in range(k0, k1 + 1):
-            fut = self.pending.pop(k, None)
+        for p in range(k0, k1 + 1):
+            fut = self.pending.pop(p, None)
             if fut is not None:
                 fut.result()
         buf = self.buffers[c % len(self.buffers)]
-        if k1 == self.k_total:
-            buf[k1 - c * self.chunk] = self.first
+        if k1 == self.n and self.tail_is_first:
+            buf[k1 - c * self.chunk] = self.first_frame
         return buf[k0 - c * self.chunk:k1 - c * self.chunk + 1]
