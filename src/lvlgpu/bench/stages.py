@@ -269,37 +269,38 @@ def bench_colour(fr: Frames, be, lp: _Points, shifts, base: Timing, *, repeat: i
 
 # -- the whole cloud stage ----------------------------------------------------------------------
 
+class _FramesScanSet:
+    """The bench's frames in memory as the first n + 1 frames of a scan set of K steps."""
+
+    def __init__(self, fr: Frames):
+        self.config = fr.config
+        self._fr = fr
+
+    def __len__(self) -> int:
+        return self.config.scan.steps
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self._fr.shape
+
+    def angles_rad(self) -> np.ndarray:
+        return np.deg2rad(np.asarray(self.config.scan.angles_deg(), np.float64))
+
+    def read_frame(self, k: int) -> np.ndarray:
+        return self._fr.rgb[k]
+
+
 def cloud_compute(fr: Frames, be, settings: CloudSettings):
-    """The pipeline's per-chunk compute on frames in memory: laser, shift, points, colour.
+    """The pipeline's compute beyond decoding: :func:`scan_to_cloud` on the frames in memory.
 
-    The same calls as :func:`lvlgpu.rangefinder.pipeline.scan_to_cloud` makes per chunk, chunked
-    as it chunks, without decoding. Returns (points (N, 3) float32, colors (N, 3) uint8).
+    Frames 0..n-1 of the turn (``scan_to_cloud(..., frames=(0, n))``), so the same chunks,
+    crops, threads and kernels run as on a scan set; "decoding" is a lookup. Returns
+    (points (N, 3) float32, colors (N, 3) uint8).
     """
-    from lvlgpu.rangefinder.laser import detect_laser
-    from lvlgpu.rangefinder.pipeline import _colour, _placer
-    from lvlgpu.rangefinder.shift import estimate_shifts, shift_grey
+    from lvlgpu.rangefinder import scan_to_cloud
 
-    kw = _scanner(fr)
-    color = fr.config.laser.color
-    place = _placer(be, settings.geometry, **kw)
-    pts_all, cols_all = [], []
-    for k0, k1 in _chunks(fr.n, chunk_frames(fr, settings)):
-        frames = fr.rgb[k0:k1 + 1]
-        angles = fr.angles[k0:k1]
-        line = detect_laser(frames[:-1], color=color)
-        grey = be.asarray(shift_grey(frames, laser_color=color))
-        sh = estimate_shifts(grey, expected_dx=fr.expected_dx, method=settings.shift, cyclic=False,
-                             f_px=kw["f_px"], to_numpy=be.to_numpy)
-        fi, ri = np.nonzero(line.found)
-        u_pts = line.u[fi, ri]
-        pts = be.to_numpy(place(be.asarray(line.u), be.asarray(angles)))[fi, ri]
-        keep = np.all(np.isfinite(pts), axis=1)
-        fi, ri, u_pts, pts = fi[keep], ri[keep], u_pts[keep], pts[keep]
-        cols = _colour(be, settings, frames[1:], fi, ri, u_pts, pts, sh, angles, f_px=kw["f_px"],
-                       cx=kw["cx"], cy=kw["cy"], position_m=kw["position_m"])
-        pts_all.append(pts.astype(np.float32))
-        cols_all.append(cols)
-    return np.concatenate(pts_all), np.concatenate(cols_all)
+    res = scan_to_cloud(_FramesScanSet(fr), settings, frames=(0, fr.n))
+    return res.points, res.colors
 
 
 def cloud_loop_baseline(fr: Frames, *, repeat: int) -> Timing:

@@ -237,7 +237,8 @@ def _detect(frames, *, color, min_strength, max_width, other_weight, min_width, 
         sel = xp.asarray(np.asarray(rows, np.int64), device=_device(frames))
         frames = xp.take(frames, xp.astype(sel, _index_dtype(xp)), axis=1)
     r = frames.shape[1]
-    score, lum, prof = _scores(frames, color=color, max_width=max_width, other_weight=other_weight)
+    score, lum, prof = _scores(frames, color=color, max_width=max_width, other_weight=other_weight,
+                               clamp=True)
     u, strength, width, saturated = _row_peaks(xp, score, lum, prof, min_strength=min_strength,
                                                max_width=max_width, subpixel=subpixel,
                                                max_step=max_step)
@@ -271,26 +272,28 @@ def _device(x):
     return array_api_compat.device(x)
 
 
-def _scores(frames, *, color, max_width, other_weight):
+def _scores(frames, *, color, max_width, other_weight, clamp=False):
     """(score (N, W), laser channel (N, W) uint8, its top-hat (N, W)) over N = B H rows.
 
     On numpy the top-hat is uint8 and the score int16 when ``other_weight`` is 1 (float32
     otherwise); elsewhere both are float32. The values are the same integers on every backend.
+    ``clamp`` (numpy, ``other_weight`` 1): the score as uint8, negative scores as 0. The row
+    analysis finds the same points either way: a row's peak must reach ``min_strength`` > 0.
     """
     xp = _namespace(frames)
     b, h, w, _ = frames.shape
     li, (o1, o2) = (1, (0, 2)) if color == "green" else (0, (1, 2))
     kind = _kind(frames)
     if kind == "numpy":  # rows of all frames stacked: a horizontal kernel never mixes rows
-        flat = np.ascontiguousarray(frames).reshape(b * h, w, 3)
+        flat = _rows_view(frames)
         lum = cv2.extractChannel(flat, li)
         oth = cv2.max(cv2.extractChannel(flat, o1), cv2.extractChannel(flat, o2))
-        kernel = np.ones((1, 2 * max_width + 1), np.uint8)
-        top_l = cv2.morphologyEx(lum, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
-        top_o = cv2.morphologyEx(oth, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
+        top_l, top_o = _tophat_rows_opencv(lum, max_width), _tophat_rows_opencv(oth, max_width)
         # a clipped laser channel: the other channels bleed up there, so the score is top_l alone
         top_o = cv2.bitwise_and(top_o, cv2.compare(lum, SATURATION_LEVEL, cv2.CMP_LT))
-        if other_weight == 1.0:  # the default: exact in int16, half the bytes of float32
+        if other_weight == 1.0 and clamp:  # detection: scores < 0 never make a point
+            score = cv2.subtract(top_l, top_o)  # uint8, saturating at 0
+        elif other_weight == 1.0:  # exact in int16, half the bytes of float32
             score = cv2.subtract(top_l, top_o, dtype=cv2.CV_16S)
         else:
             score = cv2.addWeighted(top_l, 1.0, top_o, -float(other_weight), 0.0, dtype=cv2.CV_32F)
@@ -305,6 +308,26 @@ def _scores(frames, *, color, max_width, other_weight):
     clipped = lum >= SATURATION_LEVEL
     score = xp.where(clipped, top_l, top_l - float(other_weight) * top_o)
     return score, lum, top_l
+
+
+def _rows_view(frames: np.ndarray) -> np.ndarray:
+    """(B, H, W, 3) -> (B H, W, 3) without a copy where the strides allow (a column crop of
+    whole frames does: OpenCV takes rows at any stride)."""
+    b, h, w, _ = frames.shape
+    if frames.strides[2:] == (3, 1) and frames.strides[0] == h * frames.strides[1]:
+        return np.lib.stride_tricks.as_strided(frames, (b * h, w, 3), (frames.strides[1], 3, 1))
+    return np.ascontiguousarray(frames).reshape(b * h, w, 3)
+
+
+def _tophat_rows_opencv(img: np.ndarray, r: int) -> np.ndarray:
+    """White top-hat of each row of (N, W) uint8 over a window of 2 r + 1, replicated border.
+
+    OpenCV's column filters vectorise across a whole row, its row filters only across the
+    window: on the transposed image the same top-hat is about 2.5x faster (transposes included).
+    """
+    kernel = np.ones((2 * r + 1, 1), np.uint8)
+    t = cv2.morphologyEx(cv2.transpose(img), cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
+    return cv2.transpose(t)
 
 
 def _tophat_torch(imgs, r):
@@ -375,6 +398,10 @@ def window_extreme(x, n: int, *, op: str):
 
 
 def _take(xp, a, idx):
+    """a[i, idx[i, j]] for every i, j."""
+    if isinstance(a, np.ndarray) and a.flags.c_contiguous:  # flat indexing: 2x take_along_axis
+        n, w = a.shape
+        return a.reshape(-1)[idx + (np.arange(n) * w)[:, None]]
     return xp.take_along_axis(a, idx, axis=1)
 
 
