@@ -88,7 +88,10 @@ def test_results_equal_the_baselines(doc):
     assert las["agreement"]["fraction_within_1px"] >= 0.95
     for r in rows_of(doc, "shift"):
         assert r["agreement"]["pairs_reliable"] == 3
-        assert r["agreement"]["max_abs_dx_diff_px"] <= 1e-3  # the same NCC peak as OpenCV
+        # both against the true shift at the image centre, both corrected for perspective
+        assert r["agreement"]["max_abs_err_px"] <= 0.3
+        assert r["agreement"]["baseline_max_abs_err_px"] <= 0.5
+        assert r["agreement"]["max_abs_dx_diff_px"] <= 0.5
     for r in rows_of(doc, "triangulate"):
         assert r["agreement"]["same_valid"] and r["agreement"]["max_abs_diff_m"] <= 1e-5
     for r in rows_of(doc, "colour"):

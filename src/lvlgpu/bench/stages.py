@@ -159,24 +159,33 @@ def shift_baseline(fr: Frames, grey: np.ndarray, *, repeat: int) -> Timing:
 
 
 def bench_shift(fr: Frames, be, grey: np.ndarray, base: Timing, *, repeat: int) -> dict:
-    """estimate_shifts (batched FFT NCC on the backend, grey frames resident) vs matchTemplate.
+    """estimate_shifts (coarse-to-fine NCC on the backend, grey frames resident) vs matchTemplate.
 
-    The perspective-bias correction (``f_px``) is left out here so both give the raw NCC peak;
-    it is a constant per scan and costs nothing.
+    Both are judged against the true shift at the image centre, f tan(phi_k+1 - phi_k) (the
+    frames are rendered at the nominal angles): ours with its perspective correction
+    (``f_px``), the baseline's full-template peak minus the same correction for its template.
     """
-    from lvlgpu.rangefinder.shift import estimate_shifts
+    from lvlgpu.rangefinder.shift import estimate_shifts, match_geometry, perspective_bias
 
+    f_px = fr.config.camera.f_px
     g_dev = be.asarray(grey)
-    ours = measure(lambda: estimate_shifts(g_dev, expected_dx=fr.expected_dx, cyclic=False,
+    ours = measure(lambda: estimate_shifts(g_dev, expected_dx=fr.expected_dx, cyclic=False, f_px=f_px,
                                            to_numpy=be.to_numpy), repeat=repeat, backend=be)
     sh = ours.result
-    diff = np.abs(sh.measured_dx - base.result)
+    g = match_geometry(fr.shape, expected_dx=fr.expected_dx)
+    baseline_dx = base.result - perspective_bias(g, width=fr.shape[1], f_px=f_px, expected_dx=fr.expected_dx)
+    truth = f_px * np.tan(np.diff(fr.angles[:fr.n + 1]))
     rel = sh.reliable
+
+    def worst(a):
+        return float(np.max(np.abs(a[rel]))) if rel.any() else None
+
     return record("shift", fr, be, unit="pairs", items=fr.n, ours=ours,
                   baseline="cv2.matchTemplate TM_CCOEFF_NORMED per pair (same window)", base=base,
                   agreement={"pairs_reliable": int(rel.sum()),
-                             "max_abs_dx_diff_px": float(diff[rel].max()) if rel.any() else None,
-                             "max_abs_dx_diff_all_px": float(np.nanmax(diff))})
+                             "max_abs_err_px": worst(sh.dx - truth),
+                             "baseline_max_abs_err_px": worst(baseline_dx - truth),
+                             "max_abs_dx_diff_px": worst(sh.dx - baseline_dx)})
 
 
 # -- triangulation and colour -------------------------------------------------------------------
