@@ -52,11 +52,26 @@ def test_numpy_runs_import_no_heavy_backend(small_scan, tmp_path):
         f"assert main(['-q', 'cloud', {str(small_scan.root)!r}, '-o', {str(tmp_path / 'c.ply')!r}]) == 0\n"
         f"assert main(['-q', 'planes', {str(tmp_path / 'c.ply')!r}, '-o', {str(tmp_path / 'p')!r}, "
         "'--qd', '0.2']) == 0\n"
-        "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'jax', 'kornia', 'dask'})\n"
+        "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'jax', 'kornia', 'dask', "
+        "'tqdm'})\n"
         "print('HEAVY', heavy)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    assert "HEAVY []" in out.stdout, out.stdout
+    assert "HEAVY []" in out.stdout, out.stdout  # -q: no progress bar, so tqdm is not imported
+
+
+def test_disabled_progress_bar_stands_in_for_tqdm():
+    from lvlgpu.cli.common import progress
+
+    bar = progress([1, 2, 3], total=3, disable=True)
+    assert list(bar) == [1, 2, 3]
+    bar.update(2)
+    bar.close()
+    with progress(total=5, disable=True) as b:
+        b.update()
+    on = progress(total=2, disable=False)
+    assert type(on).__module__.startswith("tqdm")
+    on.close()
 
 
 def test_output_piped_into_head_is_not_an_error(small_scan):

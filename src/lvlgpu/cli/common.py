@@ -12,15 +12,43 @@ def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def progress(iterable=None, *, total=None, desc=None, disable=None, unit="it"):
-    """A tqdm progress bar on stderr, off under -q or when stderr is not a terminal."""
+    """A tqdm progress bar on stderr, off under -q or when stderr is not a terminal.
+
+    Off, it is a stand-in with tqdm's iteration, ``update``, ``close`` and context manager, and
+    tqdm is not imported (its import, with importlib.metadata, costs about 30 ms of start-up).
+    """
     import logging
     import sys
 
-    from tqdm import tqdm
-
     if disable is None:
         disable = logging.getLogger("lvlgpu").level > logging.INFO or not sys.stderr.isatty()
-    return tqdm(iterable, total=total, desc=desc, disable=disable, unit=unit, leave=False)
+    if disable:
+        return _NoBar(iterable)
+    from tqdm import tqdm
+
+    return tqdm(iterable, total=total, desc=desc, disable=False, unit=unit, leave=False)
+
+
+class _NoBar:
+    """What a disabled tqdm bar does: iterate, and ignore updates."""
+
+    def __init__(self, iterable=None):
+        self.iterable = iterable
+
+    def __iter__(self):
+        return iter(self.iterable if self.iterable is not None else ())
+
+    def update(self, n=1):
+        return None
+
+    def close(self):
+        return None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
 
 
 def add_cloud_arguments(parser: argparse.ArgumentParser) -> None:
