@@ -14,7 +14,7 @@ The search is coarse to fine (``coarse``, default :func:`coarse_factor`: 2 for a
 frame, 8 at the paper's 2590 px, 1 below 320 px of template): the whole window is searched on
 s x s block means, where the reliability tests below run, and the peak is then refined at full
 resolution within +-2 px with the template's central block (:func:`fine_block`, at most
-128 x 160 px). The work per pair no longer grows with the template's area, so at 2590 x 1942 a
+96 x 128 px). The work per pair no longer grows with the template's area, so at 2590 x 1942 a
 pair costs a fraction of one full-resolution matchTemplate, and the sub-pixel shift is still
 measured at full resolution (within 0.15 px of the single-level search on the real photographs).
 The peak is refined to sub-pixel precision by a parabola through its neighbours in x and y.
@@ -106,14 +106,16 @@ def shift_grey(frames, *, laser_color: str | None = None, crop: tuple[int, int, 
         frames = frames[:, r0:r1, c0:c1]
     b, h, w, _ = frames.shape
     if isinstance(frames, np.ndarray):
-        flat = np.ascontiguousarray(frames).reshape(b * h, w, 3)
         if laser_color is None:
+            flat = np.ascontiguousarray(frames).reshape(b * h, w, 3)
             grey = cv2.cvtColor(flat, cv2.COLOR_RGB2GRAY)
             return grey.reshape(b, h, w).astype(np.float32)
         i, j = pick[laser_color]
-        grey = cv2.addWeighted(cv2.extractChannel(flat, i), 0.5, cv2.extractChannel(flat, j), 0.5, 0.0,
-                               dtype=cv2.CV_32F)
-        return grey.reshape(b, h, w)
+        out = np.empty((b, h, w), np.float32)
+        for f, dst in zip(frames, out):  # frame by frame: a crop's rows are views, not copied
+            cv2.addWeighted(cv2.extractChannel(f, i), 0.5, cv2.extractChannel(f, j), 0.5, 0.0,
+                            dst=dst, dtype=cv2.CV_32F)
+        return out
     xp = array_namespace(frames)
     if laser_color is None:  # OpenCV's RGB2GRAY: (4899 R + 9617 G + 1868 B + 2^13) >> 14
         c = xp.astype(frames, xp.int32)
@@ -371,7 +373,7 @@ def estimate_shifts(grey, *, expected_dx: float, method: str = "ncc", cyclic: bo
 
 
 COARSE_TEMPLATE_PX = 160  # template width at the coarse level of the default coarse-to-fine search
-FINE_BLOCK = (128, 160)  # largest template block (rows, cols) of the full-resolution refinement
+FINE_BLOCK = (96, 128)  # largest template block (rows, cols) of the full-resolution refinement
 
 
 def coarse_factor(g: MatchGeometry) -> int:
@@ -652,13 +654,13 @@ def texture_fraction(images, *, threshold: float = 3.0, window: int | None = Non
     if array_api_compat.is_numpy_namespace(xp):  # OpenCV box filters, the valid part only
         r0, r1 = window // 2, window // 2 + h - window + 1
         c0, c1 = window // 2, window // 2 + w - window + 1
-        fr = []
-        for img in np.asarray(images, np.float32):
-            a = img - img.mean()
-            m1 = cv2.blur(a, (window, window))[r0:r1, c0:c1]
-            m2 = cv2.blur(a * a, (window, window))[r0:r1, c0:c1]
-            fr.append(np.mean((m2 - m1 * m1) >= threshold * threshold))
-        return np.asarray(fr, np.float32)
+        # the images stacked into one tall image: one box filter each for all of them (the valid
+        # parts never reach across an image boundary)
+        imgs = np.asarray(images, np.float32)
+        a = (imgs - imgs.mean(axis=(1, 2), keepdims=True)).reshape(p * h, w)
+        m1 = cv2.blur(a, (window, window)).reshape(p, h, w)[:, r0:r1, c0:c1]
+        m2 = cv2.blur(a * a, (window, window)).reshape(p, h, w)[:, r0:r1, c0:c1]
+        return np.mean((m2 - m1 * m1) >= threshold * threshold, axis=(1, 2)).astype(np.float32)
     a = images - xp.mean(images, axis=(1, 2), keepdims=True)
     n = float(window * window)
     s1 = _box_sums(xp, a, window, window)
