@@ -5,7 +5,10 @@ the table gives, per method, the pairs it trusts, its error against the simulato
 shift on those pairs, how often it agrees with NCC within 0.5 px, and its time per pair (median
 of repeats, warm-up excluded), numpy backend.
 
-    python scripts/table1_shift.py [--scanset DIR] [--repeats 5] [--json table1.json]
+    python scripts/table1_shift.py [--scanset DIR] [--repeats 5] [--json table1.json] [--coarse N]
+
+``--coarse 1`` searches at full resolution only (the paper's search); the default is the
+coarse-to-fine search of ``estimate_shifts`` (``coarse_factor``: 2 at 648x486).
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ def main() -> int:
     ap.add_argument("--scanset", type=Path, default=None, help="a simulated scan set (default: render one)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--json", type=Path, default=Path("table1_shift.json"))
+    ap.add_argument("--coarse", type=int, default=None, metavar="N",
+                    help="decimation of the coarse search (1: full resolution only; default auto)")
     args = ap.parse_args()
 
     from lvlgpu.io.scanset import ScanSet
@@ -46,7 +51,7 @@ def main() -> int:
         times = []
         for _ in range(args.repeats + 1):
             t0 = time.perf_counter()
-            res = estimate_shifts(grey, expected_dx=expected, method=method, f_px=f_px)
+            res = estimate_shifts(grey, expected_dx=expected, method=method, f_px=f_px, coarse=args.coarse)
             times.append(time.perf_counter() - t0)
         results[method] = res
         per_pair_ms = 1000 * statistics.median(times[1:]) / len(res)
@@ -72,6 +77,7 @@ def main() -> int:
                      f"{100 * r['agrees_with_ncc_within_0.5px']:.0f} % | {r['ms_per_pair']:.2f} |")
     print("\n".join(table))
     report = {"scan": {"frames": len(scan), "size_px": list(scan.shape[::-1]), "standard_shift_px": expected},
+              "coarse": args.coarse,
               "rows": rows, "markdown": "\n".join(table)}
     args.json.write_text(json.dumps(report, indent=2))
     return 0
