@@ -197,3 +197,43 @@ def test_jax_second_scan_compiles_nothing(small_scan):
     assert len(compiles) == n_first
     np.testing.assert_array_equal(again.points, first.points)
     assert 0.0 <= first.stats["timings"]["overlap"] <= 1.0 and first.stats["timings"]["decode"] > 0
+
+
+def test_compute_threads_give_the_same_cloud(small_scan):
+    scan = small_scan.scanset()
+    one = scan_to_cloud(scan, CloudSettings(chunk_frames=8), compute_threads=1)
+    three = scan_to_cloud(scan, CloudSettings(chunk_frames=8), compute_threads=3, decode_threads=1)
+    np.testing.assert_array_equal(one.points, three.points)
+    np.testing.assert_array_equal(one.colors, three.colors)
+    for key in one.extra:
+        np.testing.assert_array_equal(one.extra[key], three.extra[key])
+    np.testing.assert_array_equal(one.shifts.dx, three.shifts.dx)
+    assert three.stats["counts"]["compute_threads"] == 3
+
+
+def test_part_of_a_turn(small_scan):
+    scan = small_scan.scanset()
+    full = scan_to_cloud(scan, CloudSettings(chunk_frames=8))
+    part = scan_to_cloud(scan, CloudSettings(chunk_frames=8), frames=(10, 27))
+    assert part.stats["counts"]["frames"] == 17 and len(part.shifts) == 17
+    assert part.extra["frame"].min() >= 10 and part.extra["frame"].max() <= 26
+    np.testing.assert_allclose(part.shifts.dx, full.shifts.dx[10:27], atol=1e-3)  # 26 pairs with 27
+    sel = (full.extra["frame"] >= 10) & (full.extra["frame"] < 27)
+    key_f = full.extra["frame"][sel].astype(np.int64) * 10000 + full.extra["row"][sel]
+    key_p = part.extra["frame"].astype(np.int64) * 10000 + part.extra["row"]
+    common, i_f, i_p = np.intersect1d(key_f, key_p, return_indices=True)
+    assert len(common) >= 0.99 * max(len(key_f), len(key_p))  # stripe-width limits are per chunk
+    np.testing.assert_allclose(part.points[i_p], full.points[sel][i_f], atol=1e-5)
+    # the end of the turn: the last frame pairs with frame 0, as in the whole run
+    tail = scan_to_cloud(scan, CloudSettings(chunk_frames=8), frames=(50, len(scan)))
+    np.testing.assert_allclose(tail.shifts.dx, full.shifts.dx[50:], atol=1e-3)
+
+
+@pytest.mark.parametrize("kw, key", [({"frames": (5, 5)}, "frames"), ({"frames": (0, 999)}, "frames"),
+                                     ({"frames": "ab"}, "frames"), ({"compute_threads": 0}, "compute_threads"),
+                                     ({"decode_threads": 1.5}, "decode_threads")])
+def test_bad_streaming_arguments(small_scan, kw, key):
+    from lvlgpu.errors import InputError
+
+    with pytest.raises(InputError, match=key):
+        scan_to_cloud(small_scan.scanset(), CloudSettings(), **kw)

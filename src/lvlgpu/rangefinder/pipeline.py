@@ -162,10 +162,23 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
             if bar is not None:
                 bar.update(n)
 
+        def drain():
+            # collect finished chunks at once (in order: buffers are reused in order), so their
+            # buffers take the next frames while the decode threads would otherwise idle
+            while pending and pending[0][0].done():
+                collect()
+
         for k0, k1 in bounds:
             while not reader.submitted(min(k1, n_frames - 1) // chunk):
                 collect()  # the frames wait for a buffer that an earlier chunk still holds
             t0 = time.perf_counter()
+            while True:
+                drain()
+                waiting = reader.waiting(k0, k1)
+                if not waiting:
+                    break
+                concurrent.futures.wait(waiting + ([pending[0][0]] if pending else []),
+                                        return_when=concurrent.futures.FIRST_COMPLETED)
             fr = reader.get(k0, k1)
             timings["decode_wait"] += time.perf_counter() - t0
             if pool is None:
@@ -176,6 +189,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
             pending.append((fut, k0 // chunk, k1 - k0))
             while len(pending) > (compute_threads if pool is not None else 0):
                 collect()
+            drain()
         while pending:
             collect()
         timings["decode"] = reader.busy_s
@@ -465,6 +479,10 @@ class _FrameReader:
     def submitted(self, c: int) -> bool:
         """Chunk c's frames are queued (or decoded)."""
         return c < self.next_chunk
+
+    def waiting(self, k0: int, k1: int) -> list:
+        """The decodings of positions k0..k1 (k1: the next frame) not finished yet."""
+        return [f for p in range(k0, k1 + 1) if (f := self.pending.get(p)) is not None and not f.done()]
 
     def release(self, c: int) -> None:
         """Chunk c is done with: its buffer takes the next chunk not yet queued."""
