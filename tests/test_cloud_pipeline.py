@@ -237,3 +237,15 @@ def test_bad_streaming_arguments(small_scan, kw, key):
 
     with pytest.raises(InputError, match=key):
         scan_to_cloud(small_scan.scanset(), CloudSettings(), **kw)
+
+
+def test_thread_budget_caps_the_defaults(small_scan):
+    from lvlgpu.rangefinder.pipeline import set_thread_budget
+
+    set_thread_budget(1)
+    try:
+        res = scan_to_cloud(small_scan.scanset(), CloudSettings(points_per_frame=10))
+    finally:
+        set_thread_budget(None)
+    assert res.stats["counts"]["compute_threads"] == 1
+    assert res.stats["counts"]["decode_threads"] == 2  # decoding keeps two threads ahead

@@ -398,11 +398,26 @@ def _colour(be, settings, next_frames, fi, ri, u_pts, pts, sh, angles, *, f_px, 
     return be.to_numpy(out)
 
 
+_THREAD_BUDGET: list = [None]  # set_thread_budget's cap on the default thread counts
+
+
+def set_thread_budget(n: int | None) -> None:
+    """Cap the default decode and compute threads of this process at ``n`` CPUs (None: no cap).
+
+    A batch worker process gets its share of the cores (``lvlgpu batch --workers``), so the
+    workers' threads together do not oversubscribe the machine.
+    """
+    if n is not None:
+        _check_threads(n, "threads")
+    _THREAD_BUDGET[0] = n
+
+
 def _usable_cpus() -> int:
     try:
-        return len(os.sched_getaffinity(0))
+        n = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
+        n = os.cpu_count() or 1
+    return n if _THREAD_BUDGET[0] is None else min(n, _THREAD_BUDGET[0])
 
 
 _CV_LOCK = threading.Lock()
