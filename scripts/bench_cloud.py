@@ -2,7 +2,8 @@
 
 Each measurement runs in a fresh Python process (so peak memory is its own), the three kinds
 interleaved, repeated; the median wall time is reported with the first (warm-up) round excluded.
-Writes JSON.
+The bytecode of lvlgpu (and of --before's tree) is compiled once before timing, as an install
+would have it (compile time apart). Writes JSON.
 
     python scripts/bench_cloud.py [--scanset DIR] [--repeats 3] [--json bench_cloud.json] [--paper]
                                   [--before OLD/src] [--backends numpy,torch,jax]
@@ -236,6 +237,20 @@ def plain_loop(root: str, out: str) -> None:
 BEFORE_SRC: Path | None = None  # --before: an older lvlgpu source tree, for "cloud_before"
 
 
+def compile_bytecode(folders) -> None:
+    """Write the bytecode of the timed source trees once, before any timing.
+
+    A pip install compiles it; an editable tree is compiled on first import, except where
+    PYTHONDONTWRITEBYTECODE is set (as on this project's machines), where every timed process
+    would compile every module of ours again (about 0.1 s of start-up). compileall writes the
+    cache files whatever that variable says, and imports read them.
+    """
+    import compileall
+
+    for folder in folders:
+        compileall.compile_dir(str(folder), quiet=1)
+
+
 def _run(mode: str, root: Path, out: Path) -> dict:
     env = None
     if mode == "cloud_before":
@@ -282,6 +297,7 @@ def main() -> int:
     args = ap.parse_args()
     global BEFORE_SRC
     BEFORE_SRC = args.before
+    compile_bytecode([Path(__import__("lvlgpu").__file__).parent] + ([BEFORE_SRC] if BEFORE_SRC else []))
     from lvlgpu.config import load_scanset_config, preset_path
     from lvlgpu.sim import simulate_scanset
 
