@@ -246,3 +246,27 @@ def test_jax_compiles_once_per_shape(small_frames):
         detect_laser(jnp.asarray(small_frames[4 + 2 * k:8 + 2 * k]), color="green")
     assert compiled._cache_size() == before
     assert _jax_detect.cache_info().currsize == fn.currsize
+
+
+def test_narrow_first_row_analysis_equals_the_whole_window(monkeypatch):
+    """numpy analyses rows within +-12 px first and redoes the rows whose run reaches that edge:
+    the result equals the whole-window analysis (the generic path of every other backend)."""
+    from lvlgpu.rangefinder import laser as L
+
+    rng = np.random.default_rng(3)
+    h, w = 200, 400
+    frames = rng.integers(0, 40, (2, h, w, 3)).astype(np.uint8)
+    cols = rng.uniform(40, 360, (2, h))
+    widths = rng.choice([1.5, 9.0, 10.0], (2, h))  # FWHM 3.5 or 21-24 px: past the +-12 px window
+    x = np.arange(w)
+    for b in range(2):
+        prof = 200 * np.exp(-0.5 * ((x[None, :] - cols[b][:, None]) / widths[b][:, None]) ** 2)
+        frames[b, :, :, 1] = np.clip(frames[b, :, :, 1] + prof, 0, 255).astype(np.uint8)
+    got = L.detect_laser(frames, max_width=30)
+    monkeypatch.setattr(L, "NARROW_HALF_WIDTH", 10_000)  # never narrower than the whole window
+    ref = L.detect_laser(frames, max_width=30)
+    assert np.isfinite(ref.u).sum() > 100 and (ref.width > 20).sum() > 50  # redone rows, kept
+    np.testing.assert_array_equal(np.isfinite(got.u), np.isfinite(ref.u))
+    np.testing.assert_allclose(got.u, ref.u, atol=1e-4)
+    np.testing.assert_array_equal(got.width, ref.width)
+    np.testing.assert_array_equal(got.saturated, ref.saturated)

@@ -428,12 +428,21 @@ def _masked_median(xp, values, mask):
     return (two[0] + two[1]) / 2
 
 
+NARROW_HALF_WIDTH = 12  # numpy: rows are first analysed within +-12 px of their peak
+
+
 def _row_peaks(xp, s, lum, prof, *, min_strength: float, max_width: int, subpixel: str,
                max_step: float):
     """Strongest narrow peak per row: (u, strength, width, saturated), each (N,).
 
     ``s`` (N, W) finds the peak (colour-gated); ``prof`` (the laser channel's top-hat, with less
     noise than the score) gives its half-maximum run and sub-pixel centre. float32 throughout.
+
+    The run analysis looks at +-(max_width + 1) px around the peak. On numpy, where rows can be
+    picked out, it first runs within +-NARROW_HALF_WIDTH px and again with the whole window only
+    for the rows whose run or flanks reach that narrow window's edge: the others see the very
+    same pixels either way (their centres agree to float32 rounding of the sums, < 1e-4 px). At
+    2590 px wide frames the whole window is 133 px, a stripe about 10: a third of the time.
     """
     f32 = xp.float32
     n, w = s.shape
@@ -444,7 +453,29 @@ def _row_peaks(xp, s, lum, prof, *, min_strength: float, max_width: int, subpixe
     near = xp.clip(c0[:, None] + xp.arange(-2, 3, dtype=idt, device=dev)[None, :], 0, w - 1)
     j = xp.astype(xp.argmax(_take(xp, prof, near), axis=1), idt)  # the profile's own top nearby
     c0 = _take(xp, near, j[:, None])[:, 0]
-    m = max_width + 1  # a window of +-m around the peak; a run touching its ends is too wide
+    kw = dict(min_strength=min_strength, max_width=max_width, subpixel=subpixel, max_step=max_step)
+    m = max_width + 1
+    if not isinstance(s, np.ndarray) or m <= NARROW_HALF_WIDTH + 2:
+        return _run_analysis(xp, lum, prof, c0, peak, m=m, **kw)[:4]
+    *out, edge = _run_analysis(xp, lum, prof, c0, peak, m=NARROW_HALF_WIDTH, **kw)
+    redo = np.flatnonzero(edge & (peak >= min_strength))
+    if redo.size:
+        full = _run_analysis(xp, lum[redo], prof[redo], c0[redo], peak[redo], m=m, **kw)[:4]
+        for a, b in zip(out, full):
+            a[redo] = b
+    return tuple(out)
+
+
+def _run_analysis(xp, lum, prof, c0, peak, *, m: int, min_strength: float, max_width: int,
+                  subpixel: str, max_step: float):
+    """The half-maximum run around each row's peak c0 within +-m px: (u, strength, width,
+    saturated, edge), each (N,); ``edge``: the run or its flanks reach the window's edge, so a
+    wider window could see more."""
+    f32 = xp.float32
+    n, w = prof.shape
+    idt = _index_dtype(xp)
+    dev = _device(prof)
+    # a window of +-m around the peak; a run touching its ends is too wide (at m = max_width + 1)
     k = xp.arange(2 * m + 1, dtype=idt, device=dev)
     idx = c0[:, None] + (k[None, :] - m)
     inside = (idx >= 0) & (idx < w)
@@ -498,4 +529,5 @@ def _row_peaks(xp, s, lum, prof, *, min_strength: float, max_width: int, subpixe
         off = xp.where(~saturated & (width <= 4), gauss, centroid)
     ok = ok & (saturated | (step <= max_step))
     u = xp.where(ok, xp.astype(c0, f32) + off, float("nan"))
-    return (u, xp.where(ok, peak, 0.0), xp.where(ok, width, 0.0), saturated & ok)
+    edge = (left < 2) | (right > 2 * m - 2)
+    return (u, xp.where(ok, peak, 0.0), xp.where(ok, width, 0.0), saturated & ok, edge)
