@@ -230,7 +230,8 @@ def test_part_of_a_turn(small_scan):
 
 
 @pytest.mark.parametrize("kw, key", [({"frames": (5, 5)}, "frames"), ({"frames": (0, 999)}, "frames"),
-                                     ({"frames": "ab"}, "frames"), ({"compute_threads": 0}, "compute_threads"),
+                                     ({"frames": "ab"}, "frames"), ({"frames": (0.5, 3)}, "frames"),
+                                     ({"compute_threads": 0}, "compute_threads"),
                                      ({"decode_threads": 1.5}, "decode_threads")])
 def test_bad_streaming_arguments(small_scan, kw, key):
     from lvlgpu.errors import InputError

@@ -164,6 +164,8 @@ def test_coarse_factor_follows_the_template_width():
     assert coarse_factor(match_geometry((300, 400), expected_dx=21.0)) == 1  # 200 px template
     # a search too narrow for the coarse surface to have an interior peak keeps a lower factor
     assert coarse_factor(match_geometry((1942, 2590), expected_dx=34.0, search_x=8)) == 4
+    # no vertical search: a single full-resolution level (the refinement searches +-2 rows)
+    assert coarse_factor(match_geometry((1942, 2590), expected_dx=34.0, search_y=0)) == 1
 
 
 @pytest.mark.parametrize("coarse", [2, 3])
@@ -200,6 +202,25 @@ def test_coarse_to_fine_textureless_pair_is_unreliable():
     assert res.dx[0] == 20.0 and res.dy[0] == 0.0
 
 
+def test_refinement_searches_again_around_an_edge_peak(photo, monkeypatch):
+    """A coarse estimate more than 2 px off puts the fine peak on the 5 x 5 surface's edge: a
+    second search centred there still finds the full-resolution shift."""
+    from lvlgpu.rangefinder import shift as S
+
+    frames = _crops(photo, [180, 157])  # true shift 23 px
+    ref = estimate_shifts(frames, expected_dx=21.0, cyclic=False, coarse=2)
+    real = S._refine
+
+    def off_by_three(*a, coarse_ox, **kw):
+        return real(*a, coarse_ox=coarse_ox + 3.0, **kw)
+
+    monkeypatch.setattr(S, "_refine", off_by_three)
+    got = estimate_shifts(frames, expected_dx=21.0, cyclic=False, coarse=2)
+    assert ref.reliable[0] and got.reliable[0]
+    assert abs(ref.dx[0] - 23.0) <= 0.1
+    assert got.dx[0] == pytest.approx(ref.dx[0], abs=1e-9)
+
+
 def test_plain_fine_block_keeps_the_coarse_estimate(photo):
     from lvlgpu.rangefinder.shift import fine_block
 
@@ -220,6 +241,8 @@ def test_coarse_factor_must_fit():
         estimate_shifts(frames, expected_dx=21.0, coarse=0)
     with pytest.raises(InputError, match="coarse"):
         estimate_shifts(frames, expected_dx=21.0, coarse=20)
+    with pytest.raises(InputError, match="coarse"):
+        estimate_shifts(frames, expected_dx=21.0, coarse=2, search_y=0)
 
 
 def test_block_mean_is_the_mean_of_blocks():

@@ -1,10 +1,11 @@
 """Scan set to coloured cloud, streamed chunk by chunk.
 
-Frames are decoded by a small thread pool ahead of the chunk being processed (OpenCV's decoder
-releases the GIL), so decoding overlaps laser detection, matching, triangulation and colouring.
-A chunk holds ``chunk_frames`` frames plus the frame after its last (frame 0 for the last chunk):
-that frame gives the chunk's last shift pair and its last colours. At most two chunks of frames
-are alive at once, so memory does not grow with K.
+Frames are decoded by a small thread pool ahead of the chunks being processed (OpenCV's decoder
+releases the GIL), so decoding overlaps laser detection, matching, triangulation and colouring;
+on numpy, several chunks are computed at once on a second pool. A chunk holds ``chunk_frames``
+frames plus the frame after its last (frame 0 for the last chunk): that frame gives the chunk's
+last shift pair and its last colours. At most ``compute_threads + 2`` chunk buffers are alive,
+so memory does not grow with K.
 
 Stages per chunk (B frames, B pairs), all on the chosen backend and device:
 1. laser line: :func:`lvlgpu.rangefinder.laser.detect_laser`,
@@ -225,9 +226,12 @@ def _frame_range(frames, k_total: int) -> tuple[int, int]:
     if frames is None:
         return 0, k_total
     try:
-        first, stop = (int(v) for v in frames)
+        first, stop = frames
     except (TypeError, ValueError):
         raise InputError(f"must be (first, stop), got {frames!r}", key="frames") from None
+    if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in (first, stop)):
+        raise InputError(f"must be two whole numbers, got {frames!r}", key="frames")
+    first, stop = int(first), int(stop)
     if not 0 <= first < stop <= k_total:
         raise InputError(f"must satisfy 0 <= first < stop <= {k_total}, got ({first}, {stop})",
                          key="frames")
@@ -477,6 +481,7 @@ class _FrameReader:
                                                           thread_name_prefix="lvlgpu-decode")
         self.pending: dict[int, concurrent.futures.Future] = {}  # position -> its decoding
         self.next_chunk = 0  # the first chunk not yet queued
+        self.released = 0  # chunks done with
         self.first_frame = None  # position 0, kept for the last chunk's pair
         self.busy_s = 0.0  # seconds spent decoding, summed over the threads
         self._lock = threading.Lock()
@@ -500,7 +505,11 @@ class _FrameReader:
         return [f for p in range(k0, k1 + 1) if (f := self.pending.get(p)) is not None and not f.done()]
 
     def release(self, c: int) -> None:
-        """Chunk c is done with: its buffer takes the next chunk not yet queued."""
+        """Chunk c is done with: its buffer takes the next chunk not yet queued. Chunks are
+        released in order (the next chunk goes into the buffer of the oldest one)."""
+        if c != self.released:
+            raise RuntimeError(f"chunk {c} released out of order (expected {self.released})")
+        self.released += 1
         self._submit_next()
 
     def _submit_next(self):

@@ -53,7 +53,9 @@ class ShiftResult:
         dx: (P,) float64 horizontal shift, pixels (the expected shift where unreliable).
         dy: (P,) float64 vertical shift, pixels (0 where unreliable).
         score: (P,) float64 peak score: NCC coefficient (ncc), correlation per pixel (corr) or
-            minus the mean absolute difference in grey levels (sad).
+            minus the mean absolute difference in grey levels (sad); of the full-resolution
+            refinement where it gave the shift, else of the coarse level (whose peak is what
+            ``min_score`` tests).
         reliable: (P,) bool, the match was trusted.
         measured_dx: (P,) float64 the peak's dx before the fallback (NaN where there was no peak).
         psr: (P,) float64 peak-to-sidelobe ratio.
@@ -381,7 +383,8 @@ def coarse_factor(g: MatchGeometry) -> int:
 
     1 (a single full-resolution search) for templates narrower than 320 px. The factor is kept
     small enough that the coarse template stays >= 16 px a side and the coarse surface >= 5 px
-    a side where the full one is >= 3 (its peak must be interior, with a sidelobe around it).
+    a side (its peak must be interior, with a sidelobe around it); a search of +-0 rows
+    (``search_y=0``) is never decimated.
     """
     s = max(1, g.tw // COARSE_TEMPLATE_PX)
     while s > 1 and not _coarse_fits(g, s):
@@ -392,7 +395,7 @@ def coarse_factor(g: MatchGeometry) -> int:
 def _coarse_fits(g: MatchGeometry, s: int) -> bool:
     wy, wx, wh, ww = g.window
     oh, ow = wh // s - g.th // s + 1, ww // s - g.tw // s + 1
-    return g.th // s >= 16 and g.tw // s >= 16 and ow >= 5 and (oh >= 5 or 2 * g.sy + 1 < 3)
+    return g.th // s >= 16 and g.tw // s >= 16 and ow >= 5 and oh >= 5
 
 
 def _check_coarse(coarse, g: MatchGeometry) -> int:
@@ -473,8 +476,9 @@ def _refine(grey, idx, g, origin, s, *, method, coarse_oy, coarse_ox, coarse_sco
 
     The template's :func:`fine_block` is matched at full resolution within +-FINE_REACH px of
     the coarse peak (a 5 x 5 surface); its argmax and parabola give the shift. Pairs whose block
-    is too plain (std < ``min_std``) or whose fine peak lies on the 5 x 5 surface's edge keep the
-    coarse estimate (and the whole template's perspective bias).
+    is too plain (std < ``min_std``) keep the coarse estimate (and the whole template's
+    perspective bias), as do those whose fine peak still lies on the 5 x 5 surface's edge after
+    a second search centred on it.
     """
     wy, wx, wh, ww = g.window
     by, bx, bh, bw = fine_block(g)
@@ -483,12 +487,24 @@ def _refine(grey, idx, g, origin, s, *, method, coarse_oy, coarse_ox, coarse_sco
     top = np.clip(np.rint(coarse_oy).astype(np.int64) - FINE_REACH + by, 0, wh - n[0])
     left = np.clip(np.rint(coarse_ox).astype(np.int64) - FINE_REACH + bx, 0, ww - n[1])
     r0, c0 = origin
-    rows = top + (wy - r0)  # in crop coordinates
-    cols = left + (wx - c0)
     fine = _fine_fn(grey, g, origin, method, (by, bx, bh, bw))
-    surf, b_std = (to_numpy(x).astype(np.float64) for x in
-                   fine(grey, *idx, _as_index(grey, rows), _as_index(grey, cols)))
-    pk = _peaks(surf)
+
+    def run(top, left):
+        rows, cols = top + (wy - r0), left + (wx - c0)  # in crop coordinates
+        surf, b_std = (to_numpy(x).astype(np.float64) for x in
+                       fine(grey, *idx, _as_index(grey, rows), _as_index(grey, cols)))
+        return _peaks(surf), b_std
+
+    pk, b_std = run(top, left)
+    # a peak on the 5 x 5 surface's edge: the coarse estimate was off by more than a pixel or
+    # so (likelier at large factors); search once more around that edge peak
+    again = ~pk.interior & (b_std >= min_std)
+    if again.any():
+        top2 = np.where(again, np.clip(top + pk.oy - FINE_REACH, 0, wh - n[0]), top)
+        left2 = np.where(again, np.clip(left + pk.ox - FINE_REACH, 0, ww - n[1]), left)
+        pk2, _ = run(top2, left2)
+        pk = _Peak(*(np.where(again, getattr(pk2, f), getattr(pk, f)) for f in _Peak.__dataclass_fields__))
+        top, left = top2, left2
     use = pk.interior & (b_std >= min_std)
     oy = np.where(use, top - by + pk.oy + pk.fy, coarse_oy)
     ox = np.where(use, left - bx + pk.ox + pk.fx, coarse_ox)
