@@ -238,7 +238,7 @@ def _detect(frames, *, color, min_strength, max_width, other_weight, min_width, 
         frames = xp.take(frames, xp.astype(sel, _index_dtype(xp)), axis=1)
     r = frames.shape[1]
     score, lum, prof = _scores(frames, color=color, max_width=max_width, other_weight=other_weight,
-                               clamp=True)
+                               clamp=min_strength > 0)  # a clamped score finds the same peaks
     u, strength, width, saturated = _row_peaks(xp, score, lum, prof, min_strength=min_strength,
                                                max_width=max_width, subpixel=subpixel,
                                                max_step=max_step)
