@@ -278,3 +278,25 @@ def block_mean_of(be, frames):
     if be is None:
         return block_mean(frames, 4)
     return be.to_numpy(block_mean(be.asarray(frames), 4))
+
+
+def test_cli_shift_coarse_flag(real_data, capsys, tmp_path):
+    """`lvlgpu shift --coarse 1` is the paper's single full-resolution search; both agree on a
+    real photograph cut into frames 22 px apart, and a factor that does not fit exits 2."""
+    from lvlgpu.cli.main import main
+    from lvlgpu.io.images import encode_image, read_image_rgb
+
+    rgb = read_image_rgb(real_data / "openpano" / "apartment-03.jpg")
+    paths = []
+    for i, x in enumerate((180, 158)):
+        p = tmp_path / f"{i}.png"
+        p.write_bytes(encode_image(np.ascontiguousarray(rgb[10:390, x:x + 400])))
+        paths.append(str(p))
+    got = {}
+    for c in ("1", "2"):
+        assert main(["shift", *paths, "--json", "--expected", "21", "--coarse", c]) == 0
+        got[c] = json.loads(capsys.readouterr().out)[0]
+    assert got["1"]["reliable"] and got["2"]["reliable"]
+    assert abs(got["1"]["dx"] - 22.0) <= 0.1 and abs(got["2"]["dx"] - 22.0) <= 0.1
+    assert main(["shift", *paths, "--expected", "21", "--coarse", "40"]) == 2
+    assert "coarse" in capsys.readouterr().err

@@ -19,6 +19,9 @@ def add_arguments(parser) -> None:
                              "shift; for images, 5%% of the width)")
     parser.add_argument("--search", type=int, default=None, metavar="PX",
                         help="search +-PX around the expected shift (default half of it, >= 8)")
+    parser.add_argument("--coarse", type=int, default=None, metavar="S",
+                        help="decimation of the coarse-to-fine search (1: one full-resolution "
+                             "search, as the paper; default: the template about 160 px wide)")
     parser.add_argument("--laser-color", choices=("green", "red", "none"), default=None,
                         help="channel to leave out of the grey image (default: the scan set's "
                              "laser; none for images)")
@@ -66,7 +69,7 @@ def run(args) -> int:
     laser = None if laser == "none" else laser
     grey = shift_grey(frames, laser_color=laser)
     result = estimate_shifts(grey, expected_dx=expected, method=args.method, cyclic=cyclic,
-                             search_x=args.search, f_px=f_px)
+                             search_x=args.search, f_px=f_px, coarse=args.coarse)
     records = result.to_records(pairs)
     if args.json:
         print(json.dumps(records))
