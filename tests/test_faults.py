@@ -268,19 +268,27 @@ def test_worker_killed_during_a_batch_then_the_batch_resumes(ws):
     status = {r["name"]: r["status"] for r in killed["scansets"]}
     errors = {r["name"]: r["error"] for r in killed["scansets"]}
     assert status["b"] == "failed" and "worker process failed" in errors["b"]
+    replaced = set()  # failed, but the work had swapped its new output in before the pool broke
     for name in "abc":  # the pool broke: each scan set either finished or kept its earlier output
         assert status[name] in ("ok", "failed")
-        if status[name] == "failed":
-            assert snapshot(root / name) == earlier[name], f"{name}'s earlier output was damaged"
-        else:
-            assert not (root / name / "earlier.txt").exists()
+        now = snapshot(root / name)
+        if status[name] == "failed" and now != earlier[name]:
+            # the worker was stopped after its folder was replaced (atomically: complete, as its
+            # summary shows) but before it reported; a rerun redoes or, with a record, skips it
+            assert "earlier.txt" not in now, f"{name}'s folder mixes earlier and new output"
+            assert json.loads(now["summary.json"])["frames"] == STEPS
+            replaced.add(name)
+        elif status[name] == "ok":
+            assert "earlier.txt" not in now
     assert json.loads((root / "batch.json").read_text())["interrupted"] is False
     assert [p for p in root.iterdir() if p.name.startswith(".b.")], "the killed worker left its temporary"
 
     # The rerun redoes what failed, skips what finished, and sweeps the dead worker's temporary.
     again = run_batch([campaign], root, work=killing_work, workers=2)
     final = {r["name"]: r["status"] for r in again["scansets"]}
-    assert final == {n: ("skipped" if status[n] == "ok" else "ok") for n in "abc"}
+    for n in "abc":
+        allowed = {"skipped"} if status[n] == "ok" else {"ok", "skipped"} if n in replaced else {"ok"}
+        assert final[n] in allowed, (n, final[n], status[n])
     for name in "abc":
         assert json.loads((root / name / "summary.json").read_text())["frames"] == STEPS
         assert not (root / name / "earlier.txt").exists()
