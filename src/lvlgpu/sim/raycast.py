@@ -34,7 +34,8 @@ def cast(room: Room, origin: np.ndarray, dirs: np.ndarray, *, t_min: float = 1e-
     best = np.full(n, np.inf, dtype=dirs.dtype)
     sid = np.full(n, -1, dtype=np.int32)
     edge = _EDGE.get(dirs.dtype, 1e-9)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    # a ray (nearly) parallel to a plane gives t = +-inf (or overflows in float32): no hit
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         for surf in room.surfaces:
             if surf.id in skip:
                 continue
