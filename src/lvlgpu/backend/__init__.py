@@ -146,6 +146,15 @@ def _torch_dtype(dtype):
             np.int64: torch.int64, np.uint8: torch.uint8, np.bool_: torch.bool}[np.dtype(dtype).type]
 
 
+def array_device(x):
+    """The device of array ``x`` ("cpu" for numpy), as array creation functions take it."""
+    if isinstance(x, (np.ndarray, np.generic)):
+        return "cpu"
+    import array_api_compat
+
+    return array_api_compat.device(x)
+
+
 def array_namespace(*arrays):
     """The array namespace kernels use for ``arrays``.
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lvlgpu.backend import array_namespace
+from lvlgpu.backend import array_device, array_namespace
 from lvlgpu.errors import InputError
 
 MODES = ("reproject", "shift")
@@ -112,7 +112,7 @@ def project(points, *, angles_rad, index, f_px: float, cx: float, cy: float, pos
     xp = _xp(points)
     phi = xp.take(xp.astype(angles_rad, points.dtype), xp.astype(index, xp.int32), axis=0)
     q = points - xp.asarray(np.asarray(position_m, dtype=np.float64), dtype=points.dtype,
-                            device=_device(points))
+                            device=array_device(points))
     cos, sin = xp.cos(phi), xp.sin(phi)
     zc = -q[:, 0] * cos - q[:, 1] * sin  # along d = (-cos, -sin, 0)
     xc = -q[:, 0] * sin + q[:, 1] * cos  # along r = (-sin, cos, 0)
@@ -120,12 +120,6 @@ def project(points, *, angles_rad, index, f_px: float, cx: float, cy: float, pos
     safe = xp.where(ok, zc, xp.ones_like(zc))
     nan = xp.full_like(zc, float("nan"))
     return (xp.where(ok, cx + f_px * xc / safe, nan), xp.where(ok, cy - f_px * q[:, 2] / safe, nan))
-
-
-def _device(x):
-    import array_api_compat
-
-    return array_api_compat.device(x)
 
 
 def colour_by_reprojection(next_frames, index, points, *, next_angles_rad, f_px: float, cx: float,

@@ -39,7 +39,7 @@ import functools
 import cv2
 import numpy as np
 
-from lvlgpu.backend import array_namespace
+from lvlgpu.backend import array_device, array_namespace
 from lvlgpu.errors import InputError
 
 SATURATION_LEVEL = 250
@@ -234,7 +234,7 @@ def _detect(frames, *, color, min_strength, max_width, other_weight, min_width, 
     xp = _namespace(frames)
     b, h, w, _ = frames.shape
     if rows is not None:
-        sel = xp.asarray(np.asarray(rows, np.int64), device=_device(frames))
+        sel = xp.asarray(np.asarray(rows, np.int64), device=array_device(frames))
         frames = xp.take(frames, xp.astype(sel, _index_dtype(xp)), axis=1)
     r = frames.shape[1]
     score, lum, prof = _scores(frames, color=color, max_width=max_width, other_weight=other_weight,
@@ -250,8 +250,8 @@ def _detect(frames, *, color, min_strength, max_width, other_weight, min_width, 
     if rows is not None:
         pos = np.full(h, -1, np.int64)
         pos[np.asarray(rows)] = np.arange(r)
-        has = xp.asarray(pos >= 0, device=_device(u))[None, :]
-        back = xp.asarray(np.maximum(pos, 0), device=_device(u))
+        has = xp.asarray(pos >= 0, device=array_device(u))[None, :]
+        back = xp.asarray(np.maximum(pos, 0), device=array_device(u))
         back = xp.astype(back, _index_dtype(xp))
         fills = (float("nan"), 0.0, 0.0, False)
         out = [xp.where(has, xp.take(a, back, axis=1), fill) for a, fill in zip(out, fills)]
@@ -264,12 +264,6 @@ def _jax_detect(opts: tuple):
     import jax
 
     return jax.jit(functools.partial(_detect, **dict(opts)))
-
-
-def _device(x):
-    import array_api_compat
-
-    return array_api_compat.device(x)
 
 
 def _scores(frames, *, color, max_width, other_weight, clamp=False):
@@ -387,7 +381,7 @@ def window_extreme(x, n: int, *, op: str):
         ident = float("inf") if op == "min" else -float("inf")
     r = n // 2
     p = 1 << (n.bit_length() - 1)
-    pad = xp.full(x.shape[:-1] + (r,), ident, dtype=x.dtype, device=_device(x))
+    pad = xp.full(x.shape[:-1] + (r,), ident, dtype=x.dtype, device=array_device(x))
     m = xp.concat([pad, x, pad], axis=-1)  # (..., W + 2 r); m_j[i] covers [i, i + j)
     j = 1
     while j < p:  # each step drops the j entries whose window would leave the padded row
@@ -447,7 +441,7 @@ def _row_peaks(xp, s, lum, prof, *, min_strength: float, max_width: int, subpixe
     f32 = xp.float32
     n, w = s.shape
     idt = _index_dtype(xp)
-    dev = _device(s)
+    dev = array_device(s)
     c0 = xp.astype(xp.argmax(s, axis=1), idt)
     peak = xp.astype(_take(xp, s, c0[:, None])[:, 0], f32)
     near = xp.clip(c0[:, None] + xp.arange(-2, 3, dtype=idt, device=dev)[None, :], 0, w - 1)
@@ -474,7 +468,7 @@ def _run_analysis(xp, lum, prof, c0, peak, *, m: int, min_strength: float, max_w
     f32 = xp.float32
     n, w = prof.shape
     idt = _index_dtype(xp)
-    dev = _device(prof)
+    dev = array_device(prof)
     # a window of +-m around the peak; a run touching its ends is too wide (at m = max_width + 1)
     k = xp.arange(2 * m + 1, dtype=idt, device=dev)
     idx = c0[:, None] + (k[None, :] - m)

@@ -142,6 +142,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     t_start = time.perf_counter()
     pool = None if compute_threads == 1 else concurrent.futures.ThreadPoolExecutor(
         max_workers=compute_threads, thread_name_prefix="lvlgpu-compute")
+    in_flight = 0 if pool is None else compute_threads  # chunks computing while the next is fetched
     pending: collections.deque = collections.deque()
 
     with _opencv_single_threaded(), contextlib.ExitStack() as stack, \
@@ -188,7 +189,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
             else:
                 fut = pool.submit(work, fr, k0, k1)
             pending.append((fut, k0 // chunk, k1 - k0))
-            while len(pending) > (compute_threads if pool is not None else 0):
+            while len(pending) > in_flight:
                 collect()
             drain()
         while pending:

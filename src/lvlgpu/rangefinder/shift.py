@@ -24,7 +24,8 @@ W / 20 px, both on every s-th pixel of the template, so a mostly plain wall with
 corner is not trusted), the coarse peak is inside the window (not on its edge), it stands out
 of the rest of the coarse surface (peak-to-sidelobe ratio >= ``min_psr``, sidelobe = the
 surface outside +-``exclude`` px of the peak, ``exclude / s`` coarse px) and, for NCC, the peak
-coefficient is >= ``min_score``. An unreliable pair gets the expected shift (dx = expected_dx, dy = 0), which is what eq. 10 falls back to.
+coefficient is >= ``min_score``. An unreliable pair gets the expected shift (dx = expected_dx,
+dy = 0), which is what eq. 10 falls back to.
 
 The FFT part runs on any backend (``xp`` of the inputs); the small surfaces are analysed on the
 host.
@@ -39,7 +40,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from lvlgpu.backend import array_namespace
+from lvlgpu.backend import array_device, array_namespace
 from lvlgpu.errors import InputError
 
 METHODS = ("ncc", "sad", "corr")
@@ -544,18 +545,12 @@ def _fine_stats(grey, a_idx, b_idx, rows, cols, *, g, origin, method, block):
     else:
         xp = array_namespace(grey)
         templates = xp.take(grey[:, ty:ty + bh, tx:tx + bw], a_idx, axis=0)
-        dev = _device(grey)
+        dev = array_device(grey)
         rr = rows[:, None] + xp.arange(nh, dtype=rows.dtype, device=dev)[None, :]
         cc = cols[:, None] + xp.arange(nw, dtype=cols.dtype, device=dev)[None, :]
         windows = grey[b_idx[:, None, None], rr[:, :, None], cc[:, None, :]]
     xp = array_namespace(templates)
     return match_surfaces(templates, windows, method=method), xp.std(templates, axis=(1, 2))
-
-
-def _device(x):
-    import array_api_compat
-
-    return array_api_compat.device(x)
 
 
 def _as_index(like, idx):
@@ -567,8 +562,7 @@ def _as_index(like, idx):
         return idx
     xp = array_namespace(like)
     dt = xp.int32 if array_api_compat.is_jax_namespace(xp) else xp.int64
-    return xp.asarray(idx.astype(np.int32 if dt == xp.int32 else np.int64),
-                      device=array_api_compat.device(like))
+    return xp.asarray(idx.astype(np.int32 if dt == xp.int32 else np.int64), device=array_device(like))
 
 
 def _stats_fn(grey, g, *, origin, method, texture_std, factor=1):

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from lvlgpu.backend import array_namespace
+from lvlgpu.backend import array_device, array_namespace
 from lvlgpu.errors import InputError
 
 GEOMETRIES = ("exact", "paper")
@@ -72,10 +72,8 @@ def triangulate(u, *, angles_rad, f_px: float, cx: float, cy: float, baseline_m:
 
 def _like(xp, x, ref):
     """``x`` (numbers, numpy or native array) as an array of ``ref``'s namespace, device, dtype."""
-    import array_api_compat
-
     if isinstance(x, (list, tuple)) or (isinstance(x, np.ndarray) and not isinstance(ref, np.ndarray)):
-        x = xp.asarray(np.asarray(x), device=array_api_compat.device(ref))
+        x = xp.asarray(np.asarray(x), device=array_device(ref))
     return xp.astype(x, ref.dtype)
 
 
