@@ -154,13 +154,122 @@ def _check_frame_pattern(pattern: str) -> None:
         raise InputError(f"frames must be .png or .jpg, got {pattern!r}", key=key)
 
 
+DISTORTION_LENGTHS = (4, 5, 8, 12, 14)   # OpenCV's distortion models
+UNIT_TOLERANCE = 1e-3                    # |n| of a unit vector typed with 4 decimals
+
+
+def _require_matrix(value: Any, key: str, rows: int, cols: int, *, path: str | None = None):
+    if (not isinstance(value, (list, tuple)) or len(value) != rows
+            or any(not isinstance(r, (list, tuple)) or len(r) != cols for r in value)):
+        raise InputError(f"must be a {rows}x{cols} matrix (a list of {rows} lists of {cols} numbers), "
+                         f"got {value!r}", path=path, key=key)
+    return tuple(tuple(float(_require_number(v, key, path=path)) for v in r) for r in value)
+
+
+def _require_unit(vector: tuple[float, ...], key: str) -> tuple[float, ...]:
+    norm = math.sqrt(sum(v * v for v in vector))
+    if abs(norm - 1.0) > UNIT_TOLERANCE:
+        raise InputError(f"must be a unit vector, got length {norm:.6g}", key=key)
+    return tuple(v / norm for v in vector)
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """A real head's calibration: the ``[calibration]`` table (CONVENTIONS.md, "Calibrated devices").
+
+    Vectors are in the camera frame (OpenCV's: x right, y down, z forward), metres. On load the
+    laser normal and the head axis are normalised (they are typed to a few decimals) and
+    ``head_center_m`` is moved along the axis to the point nearest the camera centre (any point
+    of the axis names the same line).
+    """
+
+    camera_matrix: tuple[tuple[float, float, float], ...]
+    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    laser_plane: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.2)
+    head_axis: tuple[float, float, float] = (0.0, -1.0, 0.0)
+    head_center_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        k = _require_matrix(self.camera_matrix, "calibration.camera_matrix", 3, 3)
+        if k[1][0] != 0 or k[2] != (0.0, 0.0, 1.0):
+            raise InputError("must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]",
+                             key="calibration.camera_matrix")
+        if k[0][1] != 0:
+            raise InputError(f"skew must be 0, got {k[0][1]!r}", key="calibration.camera_matrix")
+        if k[0][0] <= 0 or k[1][1] <= 0:
+            raise InputError("fx and fy must be > 0", key="calibration.camera_matrix")
+        object.__setattr__(self, "camera_matrix", k)
+        dist = self.distortion
+        if not isinstance(dist, (list, tuple)) or len(dist) not in DISTORTION_LENGTHS:
+            n = len(dist) if isinstance(dist, (list, tuple)) else dist
+            raise InputError(f"must hold {', '.join(map(str, DISTORTION_LENGTHS))} coefficients "
+                             f"(OpenCV's models), got {n!r}", key="calibration.distortion")
+        object.__setattr__(self, "distortion",
+                           tuple(float(_require_number(v, "calibration.distortion")) for v in dist))
+        plane = _require_vector(self.laser_plane, "calibration.laser_plane", 4)
+        normal = _require_unit(plane[:3], "calibration.laser_plane")
+        if plane[3] <= 0:
+            raise InputError(f"d must be > 0 (n . X = d, n pointing away from the camera), "
+                             f"got {plane[3]!r}", key="calibration.laser_plane")
+        object.__setattr__(self, "laser_plane", (*normal, plane[3]))
+        axis = _require_unit(_require_vector(self.head_axis, "calibration.head_axis", 3),
+                             "calibration.head_axis")
+        object.__setattr__(self, "head_axis", axis)
+        c = _require_vector(self.head_center_m, "calibration.head_center_m", 3)
+        along = sum(a * b for a, b in zip(c, axis))
+        object.__setattr__(self, "head_center_m", tuple(ci - along * ai for ci, ai in zip(c, axis)))
+
+    @property
+    def fx(self) -> float:
+        return self.camera_matrix[0][0]
+
+    @property
+    def fy(self) -> float:
+        return self.camera_matrix[1][1]
+
+    @property
+    def cx(self) -> float:
+        return self.camera_matrix[0][2]
+
+    @property
+    def cy(self) -> float:
+        return self.camera_matrix[1][2]
+
+    @classmethod
+    def ideal(cls, camera: CameraConfig, laser: LaserConfig) -> "CalibrationConfig":
+        """The model an uncalibrated scan.toml implies (CONVENTIONS.md)."""
+        f = camera.f_px
+        return cls(camera_matrix=((f, 0.0, camera.cx), (0.0, f, camera.cy), (0.0, 0.0, 1.0)),
+                   distortion=(0.0, 0.0, 0.0, 0.0, 0.0),
+                   laser_plane=(1.0, 0.0, 0.0, laser.baseline_m))
+
+    def to_dict(self) -> dict:
+        return {"camera_matrix": [list(r) for r in self.camera_matrix],
+                "distortion": list(self.distortion), "laser_plane": list(self.laser_plane),
+                "head_axis": list(self.head_axis), "head_center_m": list(self.head_center_m)}
+
+    def digest(self) -> str:
+        """A short hash of the values (summary.json records which calibration was used)."""
+        import hashlib
+        import json
+
+        text = json.dumps(self.to_dict(), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 @dataclass(frozen=True)
 class ScanSetConfig:
-    """Everything in ``scan.toml``."""
+    """Everything in ``scan.toml``; ``calibration`` is None for an uncalibrated (ideal) head."""
 
     camera: CameraConfig
     laser: LaserConfig
     scan: ScanConfig
+    calibration: CalibrationConfig | None = None
+
+    @property
+    def device(self) -> CalibrationConfig:
+        """The calibration in force: the table, or the ideal model scan.toml implies."""
+        return self.calibration or CalibrationConfig.ideal(self.camera, self.laser)
 
     @property
     def standard_shift_px(self) -> float:
@@ -174,10 +283,13 @@ class ScanSetConfig:
         else:
             d["camera"]["principal_point_px"] = list(d["camera"]["principal_point_px"])
         d["scan"]["position_m"] = list(d["scan"]["position_m"])
+        if self.calibration is not None:
+            d["calibration"] = self.calibration.to_dict()
         return d
 
 
 _SECTIONS = {"camera": CameraConfig, "laser": LaserConfig, "scan": ScanConfig}
+_OPTIONAL_SECTIONS = {"calibration": CalibrationConfig}
 
 
 def _build_section(cls, table: Any, section: str, path: str | None):
@@ -201,14 +313,29 @@ def _build_section(cls, table: Any, section: str, path: str | None):
 
 def scanset_config_from_dict(data: dict, *, path: str | None = None) -> ScanSetConfig:
     """Validate a parsed ``scan.toml`` and build the config; errors name the key."""
+    known = {**_SECTIONS, **_OPTIONAL_SECTIONS}
     for key in data:
-        if key not in _SECTIONS:
-            raise InputError(f"unknown section (known: {', '.join(_SECTIONS)})", path=path, key=key)
+        if key not in known:
+            raise InputError(f"unknown section (known: {', '.join(known)})", path=path, key=key)
     for section in _SECTIONS:
         if section not in data:
             raise InputError("missing required section", path=path, key=f"[{section}]")
-    built = {name: _build_section(cls, data[name], name, path) for name, cls in _SECTIONS.items()}
+    built = {name: _build_section(cls, data[name], name, path) for name, cls in known.items()
+             if name in data}
     return ScanSetConfig(**built)
+
+
+def calibration_from_dict(data: dict, *, path: str | None = None) -> CalibrationConfig:
+    """The ``[calibration]`` table of a parsed file (a scan.toml or a ``--calibration`` file)."""
+    if "calibration" not in data:
+        raise InputError("missing required section", path=path, key="[calibration]")
+    return _build_section(CalibrationConfig, data["calibration"], "calibration", path)
+
+
+def load_calibration(path: str | Path) -> CalibrationConfig:
+    """Load the ``[calibration]`` table of a ``--calibration FILE`` (other tables are ignored,
+    so a whole scan.toml of the calibrated head serves too)."""
+    return calibration_from_dict(load_toml(path), path=str(path))
 
 
 def load_toml(path: str | Path) -> dict:
