@@ -623,7 +623,7 @@ def test_batch_reports_a_bad_scanset_and_keeps_its_earlier_output(defect, ws, ca
     assert len(failed) == 1 and all(text in failed[0] for text in expect), err
     after = snapshot(ws.tmp)
     new = set(after) - set(before)
-    assert new == {"out/root/batch.json", "out/root/batch.csv"}, new
+    assert new == {"out/root/batch.json", "out/root/batch.csv", "out/root/report.html"}, new
     assert {k: v for k, v in after.items() if k not in new} == before
     summary = json.loads((root / "batch.json").read_text())
     assert [r["status"] for r in summary["scansets"]] == ["failed"]
@@ -679,5 +679,6 @@ def test_nonfinite_points_are_skipped_and_counted_planes(nan_clouds, tmp_path, c
     rc, _, err = run_cli(["planes", str(nan_clouds["clean"]), "-o", str(tmp_path / "clean"), *flags], capsys)
     assert rc == 0, err
     nan_out, clean_out = snapshot(tmp_path / "nan"), snapshot(tmp_path / "clean")
-    del nan_out["summary.json"], clean_out["summary.json"]  # paths and timings differ
+    for name in ("summary.json", "report.html"):  # paths and timings differ
+        del nan_out[name], clean_out[name]
     assert nan_out == clean_out

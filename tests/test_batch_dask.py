@@ -16,7 +16,7 @@ from lvlgpu.engine.batch import run_batch  # noqa: E402
 
 SIZE = {"steps": 48, "width": 128, "height": 96}
 FLAGS = ["--qd", "0.25"]  # coarse cells, so these small clouds give planes to compare
-VARYING = {"summary.json", ".lvlgpu-done.json"}  # hold timings
+VARYING = {"summary.json", ".lvlgpu-done.json", "report.html"}  # hold timings
 
 
 @pytest.fixture(scope="module")

@@ -1,12 +1,13 @@
 """Run many scan sets: each SCANSET (a scan set, a folder of scan sets, or a glob) becomes
 ROOT/<name>/ in the `lvlgpu run` layout; ROOT/batch.json and batch.csv summarise the batch.
+ROOT/report.html is the batch's index page, linking to each scan set's report.html.
 Finished scan sets are skipped on a rerun while their inputs and settings are unchanged.
 Exit status 0 when every scan set finished, 1 when some failed (the others still finish)."""
 
 from __future__ import annotations
 
-from lvlgpu.cli.common import (add_cloud_arguments, add_level_arguments, cloud_settings_from_args,
-                               level_settings_from_args, progress)
+from lvlgpu.cli.common import (add_cloud_arguments, add_level_arguments, add_report_argument,
+                               cloud_settings_from_args, level_settings_from_args, progress)
 
 
 def add_arguments(parser):
@@ -23,6 +24,7 @@ def add_arguments(parser):
                         help="decide what is finished by frame contents (SHA-256), not size + mtime")
     add_cloud_arguments(parser)
     add_level_arguments(parser)
+    add_report_argument(parser)
 
 
 def run(args) -> int:
@@ -45,7 +47,7 @@ def run(args) -> int:
     summary = run_batch(args.scansets, args.out, cloud_settings=cloud_settings_from_args(args),
                         level_settings=level_settings_from_args(args), workers=args.workers,
                         scheduler=args.scheduler, force=args.force, hash_frames=args.hash_frames,
-                        progress=progress, on_result=report)
+                        progress=progress, on_result=report, report=not args.no_report)
     t = summary["totals"]
     log.info("batch: %d ok, %d skipped, %d failed of %d in %.1f s (%s scan sets/h, %s frames/s) -> %s",
              t["ok"], t["skipped"], t["failed"], t["scansets"], t["wall_s"], t["scansets_per_hour"],

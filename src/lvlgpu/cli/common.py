@@ -51,6 +51,12 @@ class _NoBar:
         return False
 
 
+def add_report_argument(parser) -> None:
+    """``--no-report``: skip OUT/report.html (``run``, ``planes``, ``demo``, ``batch``)."""
+    parser.add_argument("--no-report", action="store_true",
+                        help="do not write report.html (the page with the 3-D view, planes and figures)")
+
+
 def add_cloud_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``lvlgpu cloud`` (also taken by ``run``, ``batch`` and ``demo``)."""
     g = parser.add_argument_group("cloud")

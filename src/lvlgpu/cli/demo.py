@@ -1,9 +1,10 @@
 """The whole job on the built-in simulated scan: simulate the default scan (648x486, 180 steps)
-in a temporary folder, then run it (cloud, planes, preview) into OUT (default ./lvlgpu-demo)."""
+in a temporary folder, then run it (cloud, planes, preview, report.html) into OUT (default
+./lvlgpu-demo)."""
 
 from __future__ import annotations
 
-from lvlgpu.cli.common import add_backend_arguments
+from lvlgpu.cli.common import add_backend_arguments, add_report_argument
 
 
 def add_arguments(parser):
@@ -16,6 +17,7 @@ def add_arguments(parser):
     parser.add_argument("--keep-scan", action="store_true",
                         help="also keep the simulated scan set (and its truth) under OUT/scanset")
     add_backend_arguments(parser)
+    add_report_argument(parser)
 
 
 def run(args) -> int:
@@ -44,13 +46,14 @@ def run(args) -> int:
         log.info("simulated in %.1f s; running cloud + planes ...", time.perf_counter() - t)
         summary = run_scanset(scan_dir, out,
                               cloud_settings=CloudSettings(backend=args.backend, device=args.device),
-                              level_settings=LevelSettings(backend=args.backend, device=args.device))
+                              level_settings=LevelSettings(backend=args.backend, device=args.device),
+                              report=not args.no_report)
         if args.keep_scan:
             shutil.copytree(scan_dir, out / "scanset")
             truth = scan_dir.parent / (scan_dir.name + ".truth")
             if truth.is_dir():
                 shutil.copytree(truth, out / "scanset.truth")
-    log.info("demo: %d points, %d planes -> %s (cloud.ply, planes.json, planes.glb, preview.png, ...)",
-             summary["points"], summary["planes"], out)
+    log.info("demo: %d points, %d planes -> %s (report.html, cloud.ply, planes.json, planes.glb, "
+             "preview.png, ...)", summary["points"], summary["planes"], out)
     print(out / "preview.png")
     return 0

@@ -1,13 +1,14 @@
 """Find the planes of a point cloud: level scanning along x, y and z after levelling R(h, v),
 elements of each level image, their polygons with holes and areas. Writes DIR/planes.json,
-planes.ply, planes.glb, levels/plane-NNN/, preview.png and summary.json."""
+planes.ply, planes.glb, levels/plane-NNN/, preview.png, summary.json and report.html."""
 
 from __future__ import annotations
 
 import argparse
 import logging
 
-from lvlgpu.cli.common import add_backend_arguments, add_level_arguments, level_settings_from_args
+from lvlgpu.cli.common import (add_backend_arguments, add_level_arguments, add_report_argument,
+                               level_settings_from_args)
 
 log = logging.getLogger("lvlgpu.cli.planes")
 
@@ -21,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--texture", choices=("color", "levels", "none"), default="color",
                    help="glTF plane colouring: colour level image, eq. 11 intensity levels, or flat")
     g.add_argument("--no-preview", action="store_true", help="do not render preview.png")
+    add_report_argument(g)
     add_backend_arguments(parser)
 
 
@@ -61,6 +63,12 @@ def run(args) -> int:
                          "polygons": settings.polygons, "strip_px": args.strip, "texture": args.texture,
                          "backend": settings.backend, "device": settings.device},
         }
+        if not args.no_report:
+            from lvlgpu.report import write_report
+
+            t = time.perf_counter()
+            write_report(tmp, summary, cloud=cloud, planes=result)
+            summary["timings_s"]["report_s"] = time.perf_counter() - t
         write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2) + "\n")
     log.info("%s: %d planes, %.1f m^2, %.2f s", out, len(result.planes), summary["area_m2"],
              time.perf_counter() - t0)

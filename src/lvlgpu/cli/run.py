@@ -1,10 +1,10 @@
 """Scan set to cloud, planes and preview: OUT/cloud.ply, planes.json, planes.ply, planes.glb,
-levels/plane-NNN/, preview.png, summary.json (CONVENTIONS.md)."""
+levels/plane-NNN/, preview.png, summary.json, report.html (CONVENTIONS.md)."""
 
 from __future__ import annotations
 
-from lvlgpu.cli.common import (add_cloud_arguments, add_level_arguments, cloud_settings_from_args,
-                               level_settings_from_args)
+from lvlgpu.cli.common import (add_cloud_arguments, add_level_arguments, add_report_argument,
+                               cloud_settings_from_args, level_settings_from_args)
 
 
 def add_arguments(parser):
@@ -12,6 +12,7 @@ def add_arguments(parser):
     parser.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder")
     add_cloud_arguments(parser)
     add_level_arguments(parser)
+    add_report_argument(parser)
 
 
 def run(args) -> int:
@@ -21,7 +22,7 @@ def run(args) -> int:
 
     log = logging.getLogger("lvlgpu")
     summary = run_scanset(args.scanset, args.out, cloud_settings=cloud_settings_from_args(args),
-                          level_settings=level_settings_from_args(args))
+                          level_settings=level_settings_from_args(args), report=not args.no_report)
     log.info("%s: %d frames -> %d points, %d planes in %.1f s -> %s", args.scanset, summary["frames"],
              summary["points"], summary["planes"], summary["timings"]["total_s"], args.out)
     return 0

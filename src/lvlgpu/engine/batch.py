@@ -7,7 +7,8 @@ Each scan set becomes ROOT/<name>/ in the ``lvlgpu run`` layout (the unit of wor
 - resumes: a finished scan set leaves a done record (:mod:`lvlgpu.engine.records`); a rerun skips
   it while its inputs, settings and outputs are unchanged, so an interrupted batch loses at most
   the scan sets in flight;
-- writes ROOT/batch.json and ROOT/batch.csv (atomically) with one entry per scan set and totals.
+- writes ROOT/batch.json and ROOT/batch.csv (atomically) with one entry per scan set and totals,
+  and ROOT/report.html, the index page linking to each scan set's report.html.
 
 Scheduling never changes the outputs: every scan set is computed by the same function from the
 same inputs whether it runs in-process, in a pool worker or on a Dask worker.
@@ -40,7 +41,7 @@ SUMMARY_JSON = "batch.json"
 SUMMARY_CSV = "batch.csv"
 STATUSES = ("ok", "failed", "skipped", "interrupted")
 DASK_CONNECT_TIMEOUT = "20s"
-_RESERVED = {SUMMARY_JSON, SUMMARY_CSV, "batch-state"}
+_RESERVED = {SUMMARY_JSON, SUMMARY_CSV, "batch-state", "report.html"}
 _CSV_FIELDS = ("name", "status", "error", "frames", "points", "planes", "backend", "wall_s",
                "scanset", "out", "worker")
 
@@ -199,9 +200,12 @@ def run_one(task: dict) -> dict:
     worker = f"{socket.gethostname()}:{os.getpid()}"
     backend = cloud_settings.backend
     t0 = time.perf_counter()
+    # only a batch without reports tells the work so: a work of its own need not know the flag
+    no_report = {} if task.get("report", True) else {"report": False}
     try:
         summary = task["work"](item.scanset, item.out_dir, cloud_settings=cloud_settings,
-                               level_settings=task["level_settings"], progress=task.get("progress"))
+                               level_settings=task["level_settings"], progress=task.get("progress"),
+                               **no_report)
         summary = summary if isinstance(summary, dict) else {}
         if not item.out_dir.is_dir() or not any(item.out_dir.iterdir()):
             raise LvlgpuError(f"{item.out_dir}: the scan set's work wrote no output")
@@ -343,8 +347,8 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
               workers: int = 1, scheduler: str | None = None, client=None,
               force: bool = False, hash_frames: bool = False, work: Work | None = None,
               progress: Callable | None = None, work_progress: Callable | None = None,
-              on_result: Callable[[dict], None] | None = None) -> dict:
-    """Run many scan sets; write ROOT/<name>/ for each and ROOT/batch.json, ROOT/batch.csv.
+              on_result: Callable[[dict], None] | None = None, report: bool = True) -> dict:
+    """Run many scan sets; write ROOT/<name>/ for each and ROOT/batch.json, batch.csv, report.html.
 
     Args:
         inputs: scan set folders, folders of scan sets, or globs (see :func:`find_scansets`).
@@ -364,6 +368,8 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
         work_progress: handed to the work as its ``progress`` when it runs in this process
             (``workers=1``; its form is the work's contract). Workers elsewhere get None.
         on_result: called with each scan set's result as it arrives (in completion order).
+        report: write ROOT/report.html (the index) and each scan set's report.html; False hands
+            the work ``report=False``.
 
     Returns:
         The summary written to ROOT/batch.json: ``{"root", "lvlgpu", "settings", "mode",
@@ -423,7 +429,8 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
                                    backend=cloud_settings.backend, done=done)
             if task is not None:
                 tasks.append({**task, "work": work, "cloud_settings": cloud_settings,
-                              "level_settings": level_settings, "progress": work_progress})
+                              "level_settings": level_settings, "progress": work_progress,
+                              "report": report})
         if distributed_run:
             mode, n_workers = "dask", _dask_worker_count(client)
             if tasks:
@@ -446,6 +453,10 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
                    "scheduler": scheduler if distributed_run else None, "interrupted": interrupted,
                    "scansets": ordered, "totals": _totals(ordered, time.perf_counter() - t_start)}
         write_summary(root, summary)
+        if report:
+            from lvlgpu.report import write_batch_report
+
+            write_batch_report(root, summary)
     return summary
 
 

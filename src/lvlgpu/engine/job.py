@@ -1,6 +1,7 @@
 """One scan set to the ``lvlgpu run`` layout (CONVENTIONS.md, "Outputs of lvlgpu run").
 
-OUT/cloud.ply, planes.json, planes.ply, planes.glb, levels/plane-NNN/, preview.png, summary.json.
+OUT/cloud.ply, planes.json, planes.ply, planes.glb, levels/plane-NNN/, preview.png, summary.json,
+report.html.
 The folder is built under a temporary name beside OUT and renamed when complete, so a failed or
 interrupted run leaves no partial output and an earlier OUT intact.
 """
@@ -24,7 +25,7 @@ OUTPUT_FILES = ("cloud.ply", "planes.json", "planes.ply", "planes.glb", "preview
 def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
                 cloud_settings: CloudSettings | None = None,
                 level_settings: LevelSettings | None = None,
-                progress: Callable | None = None) -> dict:
+                progress: Callable | None = None, report: bool = True) -> dict:
     """Scan set -> coloured cloud -> planes -> preview, written to ``out_dir``.
 
     Args:
@@ -33,6 +34,7 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
         cloud_settings: how frames become the cloud (defaults: CloudSettings()).
         level_settings: how the cloud becomes planes (defaults: the paper's qD 5 cm, > 1 m^2).
         progress: optional tqdm-like factory passed to the stages.
+        report: write OUT/report.html (its seconds are summary.json's ``timings.report_s``).
 
     Returns:
         The summary (also written as OUT/summary.json).
@@ -83,6 +85,12 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
             "settings": {"cloud": asdict(cloud_settings), "levels": asdict(level_settings)},
             "machine": {"python": platform.python_version(), "platform": platform.platform()},
         }
+        if report:
+            from lvlgpu.report import write_report
+
+            t = time.perf_counter()
+            write_report(tmp, summary, cloud=cloud, planes=planes)
+            summary["timings"]["report_s"] = round(time.perf_counter() - t, 4)
         write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2, default=_jsonable))
     return summary
 
