@@ -142,7 +142,7 @@ def _laser_step(views: _Views, board: BoardSpec, k, dist, color: str) -> tuple[P
             continue
         off = views.read(twin)
         rot, t, pnp_rms = board_pose(det, k, dist)
-        px = stripe_pixels(on, off, det.image_points, color=color)
+        px = stripe_pixels(on, off, _printed_outline(board, rot, t, k, dist), color=color)
         if len(px) < MIN_STRIPE_POINTS:
             views.skip(path, f"the laser stripe crosses the board in {len(px)} row(s) only")
             continue
@@ -156,6 +156,15 @@ def _laser_step(views: _Views, board: BoardSpec, k, dist, color: str) -> tuple[P
     fit = fit_plane(np.concatenate(pooled), where=where)
     views.drawings.extend(shown)
     return fit, used
+
+
+def _printed_outline(board: BoardSpec, rot, t, k, dist) -> np.ndarray:
+    """(4, 2) pixels of the printed squares' outer corners at the board's pose (the stripe is on
+    the board's plane anywhere inside them, beyond the outermost inner corners too)."""
+    x0, y0, x1, y1 = board.extent_m()
+    corners = np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
+    uv, _ = cv2.projectPoints(corners, cv2.Rodrigues(rot)[0], t, k, dist)
+    return uv.reshape(-1, 2)
 
 
 def _axis_step(views: _Views, board: BoardSpec, k, dist):
@@ -266,8 +275,11 @@ def board_spec_text(board: BoardSpec) -> str:
 
 
 def calibration_toml(calibration: CalibrationConfig, header: str = "") -> str:
-    """The ``[calibration]`` table as TOML text, with comment lines first."""
-    import tomli_w
+    """The ``[calibration]`` table as TOML text (one line per key, floats exact), comments first."""
+    def array(values) -> str:
+        return "[" + ", ".join(array(v) if isinstance(v, (list, tuple)) else repr(float(v))
+                               for v in values) + "]"
 
-    lines = "".join(f"# {line}\n" for line in header.splitlines())
-    return lines + tomli_w.dumps({"calibration": calibration.to_dict()})
+    lines = [f"# {line}" for line in header.splitlines()] + ["[calibration]"]
+    lines += [f"{key} = {array(value)}" for key, value in calibration.to_dict().items()]
+    return "\n".join(lines) + "\n"

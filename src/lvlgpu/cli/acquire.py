@@ -5,6 +5,12 @@ time, laser on, capture, write frame k atomically and log it (acquisition.jsonl)
 switched off at the end and on any error or Ctrl-C. --resume finishes an interrupted scan set.
 Ports: /dev/ttyUSB0, COM3, any pyserial URL, or sim:// (the simulated head). Cameras: an OpenCV
 index, /dev/videoN, replay:DIR or sim: (the simulator's view at the commanded angle).
+
+--calibrate camera|laser|axis takes calibration captures into OUT/camera, OUT/laser or OUT/axis
+(for `lvlgpu calibrate OUT`): board views with the laser off; laser-on/off pairs; or the head
+turned --step-deg between views of a fixed board. For camera and laser views you place the board
+and press Enter before each (not with replay: or sim:, where sim: renders --board through the
+config's [calibration] device). See docs/calibration.md.
 """
 
 from __future__ import annotations
@@ -34,6 +40,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--exposure", type=float, help="OpenCV camera exposure (driver units)")
     parser.add_argument("--discard", type=int, default=4, metavar="N",
                         help="buffered camera frames dropped after each move (default 4)")
+    g = parser.add_argument_group("calibration captures")
+    g.add_argument("--calibrate", choices=("camera", "laser", "axis"),
+                   help="take calibration captures into OUT/camera, OUT/laser or OUT/axis")
+    g.add_argument("--views", type=int, metavar="N",
+                   help="views to take (default 12 camera, 6 laser poses, 7 axis)")
+    g.add_argument("--step-deg", type=float, default=3.0, metavar="DEG",
+                   help="head turn between axis views (default 3)")
+    g.add_argument("--board", default="chessboard:9x6:0.025", metavar="SPEC",
+                   help="the board sim: renders (default chessboard:9x6:0.025)")
 
 
 def run(args) -> int:
@@ -57,6 +72,8 @@ def run(args) -> int:
     if args.timeout <= 0:
         raise InputError(f"must be > 0 seconds, got {args.timeout:g}", key="--timeout")
     commands = GrblCommands(move=args.move_cmd, laser_on=args.laser_on_cmd, laser_off=args.laser_off_cmd)
+    if args.calibrate is not None:
+        return _run_calibration(args, commands)
     config = None if args.config is None else load_scanset_config(args.config)
     # Everything is checked before the hardware is touched, and nothing is written until the
     # camera and the controller are both answering.
@@ -71,4 +88,56 @@ def run(args) -> int:
                              indices=todo, progress=bar)
     ScanSet(args.output)  # every frame is there and readable as a scan set
     log.info("%s: %d frames captured, %d already present", args.output, len(result.captured), result.skipped)
+    return 0
+
+
+def _run_calibration(args, commands) -> int:
+    """``--calibrate MODE``: one step's captures (hardware/acquire.acquire_calibration)."""
+    import logging
+    import sys
+
+    from lvlgpu.calibrate.board import parse_board
+    from lvlgpu.cli.common import progress
+    from lvlgpu.config import load_scanset_config
+    from lvlgpu.errors import InputError
+    from lvlgpu.hardware.acquire import (DEFAULT_VIEWS, acquire_calibration, captures_folder,
+                                         check_captures_folder)
+    from lvlgpu.hardware.camera import SimBoardCamera, open_camera, sim_seed
+    from lvlgpu.hardware.grbl import GrblHead
+
+    log = logging.getLogger("lvlgpu.acquire")
+    mode = args.calibrate
+    if args.resume:
+        raise InputError("calibration captures are taken in one go; drop --resume", key="--resume")
+    if args.config is None:
+        raise InputError("calibration captures need --config (the camera's image size)", key="--config")
+    views = DEFAULT_VIEWS[mode] if args.views is None else args.views
+    if views < 1:
+        raise InputError(f"must be >= 1, got {views}", key="--views")
+    if not (args.step_deg == args.step_deg and abs(args.step_deg) <= 90 and args.step_deg != 0):
+        raise InputError(f"must be a non-zero number of degrees up to 90, got {args.step_deg:g}",
+                         key="--step-deg")
+    config = load_scanset_config(args.config)
+    folder = check_captures_folder(captures_folder(args.output, mode))
+    spec = str(args.camera).strip()
+    wait = None
+    if spec.startswith("sim:"):
+        camera = SimBoardCamera(config, board=parse_board(args.board), mode=mode, views=views,
+                                step_deg=args.step_deg, seed=sim_seed(spec))
+    else:
+        camera = open_camera(spec, config=config, exposure=args.exposure, discard=args.discard)
+        if not spec.startswith("replay:") and mode != "axis":
+            def wait(i):  # noqa: E306 - the user places the board
+                print(f"view {i + 1}/{views}: place the board, then press Enter", file=sys.stderr)
+                sys.stdin.readline()
+    with camera:
+        with GrblHead(args.port, baudrate=args.baud, timeout=args.timeout, commands=commands) as head:
+            log.info("connected to Grbl %s at %s", head.version, args.port)
+            if isinstance(camera, SimBoardCamera):
+                camera.attach(head)
+            bar = lambda it: progress(it, total=views, desc=f"calibrate {mode}", unit="view")  # noqa: E731
+            written = acquire_calibration(head, camera, folder, mode, views=views, feed=args.feed,
+                                          step_deg=args.step_deg, settle_s=args.settle, wait=wait,
+                                          progress=bar)
+    log.info("%s: %d files written", folder, len(written))
     return 0

@@ -19,6 +19,7 @@ COMMANDS = {
     "run": "scan set to cloud, planes and preview",
     "batch": "run many scan sets, locally or on a Dask cluster",
     "acquire": "drive a rotary head over GRBL and capture a scan set",
+    "calibrate": "calibrate a real head from board captures (camera, laser plane, axis)",
     "bench": "measure throughput of every stage against baselines",
 }
 

@@ -177,3 +177,87 @@ def acquire(head, camera, root: str | Path, config: ScanSetConfig, *, feed: floa
         captured.append(k)
     head.laser(False)
     return AcquisitionResult(root=root, captured=tuple(captured), skipped=skipped)
+
+
+# ----------------------------------------------------------------------------------------------
+# Calibration captures (CONVENTIONS.md, "Calibration captures and `lvlgpu calibrate`")
+
+CALIBRATION_MODES = ("camera", "laser", "axis")
+DEFAULT_VIEWS = {"camera": 12, "laser": 6, "axis": 7}
+
+
+def captures_folder(out: str | Path, mode: str) -> Path:
+    """The folder a ``--calibrate MODE`` run writes: OUT/MODE, or OUT itself where it is named
+    after the mode already (``-o captures/laser``)."""
+    out = Path(out)
+    return out if out.name == mode else out / mode
+
+
+def check_captures_folder(folder: str | Path) -> Path:
+    """Refuse a capture folder that already holds files (a calibration mixes no two sessions)."""
+    folder = Path(folder)
+    if folder.exists():
+        if not folder.is_dir():
+            raise InputError("exists and is not a folder", path=folder, key="-o")
+        if any(folder.iterdir()):
+            raise InputError("folder is not empty; captures of one session go in a new folder",
+                             path=folder, key="-o")
+    return folder
+
+
+def acquire_calibration(head, camera, folder: str | Path, mode: str, *, views: int, feed: float,
+                        step_deg: float = 3.0, settle_s: float = 0.0,
+                        wait: Callable[[int], None] | None = None, progress: Callable | None = None,
+                        sleep: Callable[[float], None] = time.sleep) -> list[Path]:
+    """Take the images of one calibration step.
+
+    - ``camera``: ``views`` board views, laser off, the head still; NN.png.
+    - ``laser``: per pose NN-off.png (laser off) then NN.png (laser on), the head still.
+    - ``axis``: the head at phi_i = i step_deg, laser off, NN.png; axis.toml (step_deg) first.
+
+    Args:
+        head: an open GrblHead (``move_to``, ``laser``, ``laser_is_on``).
+        camera: a Camera.
+        folder: the step's folder (new or empty).
+        views: images (camera, axis) or poses (laser) to take.
+        wait: called with the view index before a camera or laser view (the user places the
+            board; the CLI waits for Enter); None: no wait.
+
+    Returns:
+        The files written, in order. The laser is off when it returns.
+    """
+    from lvlgpu.io.images import write_image
+
+    if mode not in CALIBRATION_MODES:
+        raise InputError(f"must be one of {', '.join(CALIBRATION_MODES)}, got {mode!r}", key="--calibrate")
+    if not (isinstance(views, int) and views >= 1):
+        raise InputError(f"must be >= 1, got {views!r}", key="--views")
+    if not (math.isfinite(step_deg) and step_deg != 0):
+        raise InputError(f"must be a non-zero number of degrees, got {step_deg!r}", key="--step-deg")
+    folder = Path(folder)
+    written = []
+    if mode == "axis":
+        from lvlgpu.io.atomic import write_text_atomic
+
+        write_text_atomic(folder / "axis.toml", f"step_deg = {float(step_deg)!r}\n")
+        written.append(folder / "axis.toml")
+    head.laser(False)
+    steps = range(views) if progress is None else progress(range(views))
+    for i in steps:
+        phi = i * float(step_deg) if mode == "axis" else 0.0
+        if mode == "axis":  # the head turns, the board stays
+            head.move_to(phi, feed=feed)
+            if settle_s:
+                sleep(settle_s)
+        elif wait is not None:  # the head stays, the user moves the board
+            wait(i)
+        shots = [(f"{i:02d}-off.png", False), (f"{i:02d}.png", True)] if mode == "laser" else \
+            [(f"{i:02d}.png", False)]
+        for name, laser_on in shots:
+            if head.laser_is_on != laser_on:
+                head.laser(laser_on)
+            path = folder / name
+            write_image(path, camera.capture(i, phi))
+            written.append(path)
+    head.laser(False)
+    return written

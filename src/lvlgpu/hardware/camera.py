@@ -6,7 +6,8 @@ the simulator renders the view at that angle; a real camera ignores both but dro
 buffered while the head was moving, so a frame never shows the previous angle).
 
 Specs for :func:`open_camera`: ``0`` (an OpenCV index), ``/dev/video0``, ``replay:DIR``, ``sim:``
-(or ``sim:seed=N``).
+(or ``sim:seed=N``). For calibration captures, ``sim:`` is a :class:`SimBoardCamera` (made by
+``lvlgpu acquire --calibrate``).
 """
 
 from __future__ import annotations
@@ -158,6 +159,68 @@ class SimCamera(Camera):
         return self._checked(np.asarray(rgb), "simulated frame")
 
 
+class SimBoardCamera(Camera):
+    """The simulator's calibration captures: a board through the device's real camera.
+
+    The device is the config's ``[calibration]`` table (the simulator's truth; the ideal head
+    without one). Capture k renders pose k of the mode's planned views
+    (lvlgpu.sim.captures): ``camera`` and ``laser`` views move the board, ``axis`` keeps it fixed
+    in the world and renders it at the commanded head angle. The laser is drawn while the head
+    says it is on (:meth:`attach`), so a laser-off twin is the same view without the stripe.
+
+    Args:
+        config: the scan set's settings (image size, laser colour, calibration truth).
+        board: the board to render.
+        mode: "camera", "laser" or "axis".
+        views: how many views are planned.
+        step_deg: the head's turn between axis views.
+        seed: poses and sensor noise (capture k, laser state s: generator (seed, k, s)).
+    """
+
+    def __init__(self, config: ScanSetConfig, *, board, mode: str, views: int, step_deg: float = 3.0,
+                 seed: int = 0):
+        super().__init__(width_px=config.camera.width_px, height_px=config.camera.height_px)
+        from lvlgpu.sim import captures
+
+        self._sim = captures
+        self.device = captures.device_from_config(config)
+        self.board, self.mode, self.seed = board, mode, int(seed)
+        plan = {"camera": captures.camera_poses, "laser": captures.laser_poses}
+        if mode == "axis":
+            self.poses = captures.axis_poses(self.device, board, views, step_deg=step_deg)
+        else:
+            self.poses = plan[mode](self.device, board, views, seed=self.seed)
+        self._head = None
+
+    def attach(self, head) -> None:
+        """The head whose ``laser_is_on`` says whether to draw the stripe."""
+        self._head = head
+
+    def capture(self, k: int, angle_deg: float) -> np.ndarray:
+        laser = bool(self._head is not None and self._head.laser_is_on)
+        if self.mode == "axis":  # the board stays put; where it appears follows the head's angle
+            rot, t = self._sim.turned_pose(self.device, self.poses[0], 0.0, math.radians(angle_deg))
+        else:
+            rot, t = self.poses[k]
+        rng = np.random.default_rng([self.seed, int(k), int(laser)])
+        rgb = self._sim.render_view(self.device, self.board, rot, t, kind=self.mode, laser=laser, rng=rng)
+        return self._checked(rgb, "simulated board view")
+
+
+def sim_seed(spec: str) -> int:
+    """The seed of a ``sim:`` or ``sim:seed=N`` camera spec."""
+    opts = spec[len("sim:"):]
+    if not opts:
+        return 0
+    key, sep, value = opts.partition("=")
+    if key != "seed" or not sep:
+        raise InputError(f"expected sim: or sim:seed=N, got {spec!r}", key="--camera")
+    try:
+        return int(value)
+    except ValueError:
+        raise InputError(f"seed must be a whole number, got {value!r}", key="--camera") from None
+
+
 def open_camera(spec: str, *, config: ScanSetConfig, exposure: float | None = None,
                 discard: int = 4) -> Camera:
     """Open the camera a ``--camera`` spec names.
@@ -177,17 +240,7 @@ def open_camera(spec: str, *, config: ScanSetConfig, exposure: float | None = No
     if spec.startswith("replay:"):
         return ReplayCamera(spec[len("replay:"):], **size)
     if spec.startswith("sim:"):
-        opts = spec[len("sim:"):]
-        seed = 0
-        if opts:
-            key, sep, value = opts.partition("=")
-            if key != "seed" or not sep:
-                raise InputError(f"expected sim: or sim:seed=N, got {spec!r}", key="--camera")
-            try:
-                seed = int(value)
-            except ValueError:
-                raise InputError(f"seed must be a whole number, got {value!r}", key="--camera") from None
-        return SimCamera(config, seed=seed)
+        return SimCamera(config, seed=sim_seed(spec))
     if spec.isdigit():
         return OpenCVCamera(int(spec), exposure=exposure, discard=discard, **size)
     if spec.startswith("/dev/") or Path(spec).exists():

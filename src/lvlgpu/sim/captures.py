@@ -314,27 +314,29 @@ def axis_poses(device: Device, board: BoardSpec, n: int = 7, *, step_deg: float 
 
     Image i is taken at phi_i = i step_deg. The board faces the camera squarely at the middle
     angle, centred, at ``distance_m`` (default: the nearest depth at which every view holds the
-    whole sheet). Poses follow from the head model: X_cam = M^T R_z(-phi) M (X_world' - c) + c.
+    whole sheet). See :func:`turned_pose`.
     """
-    from lvlgpu.rangefinder.device import head_rotation, rotation_z
-
-    cal = device.calibration
-    m = head_rotation(cal)
-    c = np.asarray(cal.head_center_m, np.float64)
-    phis = np.radians(step_deg * np.arange(n))
-    mid = phis.mean()
-    rot0 = np.eye(3)
+    mid = math.radians(step_deg * (n - 1) / 2.0)
     depths = [distance_m] if distance_m is not None else np.arange(0.3, 4.0, 0.02)
     for z in depths:
-        t0 = _pose_at(device, board, rot0, (device.width_px - 1) / 2, (device.height_px - 1) / 2, z)
-        poses = []
-        for phi in phis:
-            g = m.T @ rotation_z(mid - phi) @ m
-            poses.append((g @ rot0, g @ (t0 - c) + c))
+        t0 = _pose_at(device, board, np.eye(3), (device.width_px - 1) / 2, (device.height_px - 1) / 2, z)
+        poses = [turned_pose(device, (np.eye(3), t0), mid, math.radians(step_deg * i)) for i in range(n)]
         if all(fits_in_image(device, board, r, t) for r, t in poses):
             return poses
     raise InputError(f"the board does not stay in view over {n} turns of {step_deg:g} deg "
                      "(fewer views or a smaller step)", key="--step-deg")
+
+
+def turned_pose(device: Device, pose, phi0_rad: float, phi_rad: float):
+    """The pose of a board fixed in the world, seen at pose (R, t) with the head at phi0, once the
+    head is at phi (lvlgpu.rangefinder.device's model: X_cam = M^T R_z(-phi) (X_w - P) + c)."""
+    from lvlgpu.rangefinder.device import head_rotation, rotation_z
+
+    m = head_rotation(device.calibration)
+    c = np.asarray(device.calibration.head_center_m, np.float64)
+    g = m.T @ rotation_z(phi0_rad - phi_rad) @ m
+    rot, t = pose
+    return g @ rot, g @ (np.asarray(t) - c) + c
 
 
 # -- the captures folder ----------------------------------------------------------------------

@@ -1,0 +1,91 @@
+"""Calibrate a real head from its captures: camera intrinsics, laser plane and head axis.
+
+CAPTURES holds camera/*.png (board views, laser off), laser/NN.png with NN-off.png (laser on and
+off) and axis/*.png with axis.toml (board fixed, head turned step_deg between images); every step
+whose folder is there runs (camera always). Writes the [calibration] table to -o, and beside it
+calibration.json (true RMS reprojection error, per-view errors, laser-plane residual, axis
+residual and uncertainty, what was skipped and why) and calibration.png (detections drawn).
+Boards: chessboard:COLSxROWS:SQUARE_M (inner corners) or
+charuco:COLSxROWS:SQUARE_M:MARKER_M:DICT[:legacy] (squares). See docs/calibration.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("captures", metavar="CAPTURES", help="captures folder (camera/, laser/, axis/)")
+    parser.add_argument("--board", required=True, metavar="SPEC",
+                        help="chessboard:9x6:0.025 or charuco:7x5:0.04:0.03:DICT_4X4_50[:legacy]")
+    parser.add_argument("-o", "--out", "--output", dest="output", required=True, metavar="FILE",
+                        help="calibration.toml to write (.json and .png reports beside it)")
+    parser.add_argument("--axis-offset-m", metavar="X,Y,Z",
+                        help="head_center_m measured by hand (camera frame, metres), used where "
+                             "there are no axis captures, e.g. 0,0,-0.035")
+    parser.add_argument("--baseline-m", type=float, metavar="H",
+                        help="the ideal laser sheet's offset, used where there are no laser captures")
+    parser.add_argument("--laser-color", choices=("green", "red"), default="green",
+                        help="the laser's colour (default green)")
+
+
+def _vector(text: str, flag: str) -> tuple[float, float, float]:
+    import math
+
+    from lvlgpu.errors import InputError
+
+    parts = text.split(",")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise InputError(f"must be three numbers X,Y,Z in metres, got {text!r}", key=flag)
+    return values
+
+
+def run(args) -> int:
+    import json
+    import logging
+    from pathlib import Path
+
+    from lvlgpu.calibrate.board import parse_board
+    from lvlgpu.calibrate.captures import calibrate_folder, calibration_toml
+    from lvlgpu.errors import InputError
+    from lvlgpu.io.atomic import check_output_path, write_text_atomic
+    from lvlgpu.io.images import write_image
+
+    log = logging.getLogger("lvlgpu.calibrate")
+    board = parse_board(args.board)
+    offset = None if args.axis_offset_m is None else _vector(args.axis_offset_m, "--axis-offset-m")
+    if args.baseline_m is not None and not (args.baseline_m > 0 and args.baseline_m < 10):
+        raise InputError(f"must be > 0 and < 10 metres, got {args.baseline_m:g}", key="--baseline-m")
+    out = Path(args.output)
+    if out.suffix.lower() != ".toml":
+        raise InputError("must be a .toml file (the [calibration] table)", path=out, key="-o")
+    report_path, overlay_path = out.with_suffix(".json"), out.with_suffix(".png")
+    for path in (out, report_path, overlay_path):
+        check_output_path(path, flag="-o")
+    result = calibrate_folder(args.captures, board, axis_offset_m=offset, baseline_m=args.baseline_m,
+                              laser_color=args.laser_color)
+    report = dict(result.report, outputs={"calibration": out.name, "report": report_path.name,
+                                          "overlay": overlay_path.name})
+    write_image(overlay_path, result.overlay)
+    write_text_atomic(report_path, json.dumps(report, indent=2) + "\n")
+    header = (f"lvlgpu calibrate {args.captures} --board {args.board}\n"
+              f"camera RMS {report['camera']['rms_px']:.3f} px; laser: {report['laser']['source']}; "
+              f"axis: {report['axis']['source'].split(':')[0].split(' (')[0]}\nreport: {report_path.name}")
+    write_text_atomic(out, calibration_toml(result.calibration, header))
+    cam = report["camera"]
+    log.info("camera: %d views, RMS %.3f px (fx %.2f fy %.2f cx %.2f cy %.2f)", cam["views_used"],
+             cam["rms_px"], cam["fx"], cam["fy"], cam["cx"], cam["cy"])
+    las = report["laser"]
+    if "points" in las:
+        log.info("laser: %d poses, %d points, residual RMS %.3f mm", las["poses_used"], las["points"],
+                 las["residual_rms_mm"])
+    ax = report["axis"]
+    log.info("axis: %s; offset %.1f mm", ax["source"], ax["offset_mm"])
+    if report["skipped"]:
+        log.info("skipped %d view(s): see %s", len(report["skipped"]), report_path)
+    log.info("wrote %s (digest %s)", out, report["digest"])
+    return 0
