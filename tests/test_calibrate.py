@@ -26,7 +26,7 @@ from lvlgpu.config import load_calibration, load_scanset_config, preset_path
 from lvlgpu.errors import InputError
 from lvlgpu.hardware.acquire import acquire_calibration
 from lvlgpu.rangefinder.device import camera_to_world, world_to_camera
-from lvlgpu.sim.captures import (Device, axis_poses, camera_poses, device_from_config, project,
+from lvlgpu.sim.captures import (axis_poses, camera_poses, device_from_config, project,
                                  render_view, turned_pose)
 
 BOARD = "chessboard:9x6:0.025"
@@ -144,7 +144,7 @@ def test_axis_fit_from_exact_poses(truth):
     for rot, t in axis_poses(device, board, 7, step_deg=3.0):
         img = project(device, rot, t, board.object_points()) + rng.normal(0, 0.05, (54, 2))
         det = Detection(img, board.object_points())
-        ok, rv, tv = cv2.solvePnP(det.object_points, det.image_points, k, dist)
+        _, rv, tv = cv2.solvePnP(det.object_points, det.image_points, k, dist)
         dets.append(det)
         poses.append((cv2.Rodrigues(rv)[0], tv.reshape(3)))
     fit = fit_axis(dets, [3.0 * i for i in range(7)], poses, k, dist)
@@ -253,7 +253,7 @@ def test_acquire_calibration_sequences(tmp_path):
     acquire_calibration(head, cam, tmp_path / "laser", "laser", views=2, feed=100, wait=waited.append)
     assert cam.shots == [(0, 0.0, False), (0, 0.0, True), (1, 0.0, False), (1, 0.0, True)]
     assert waited == [0, 1] and not head.laser_is_on
-    head, cam = _FakeHead(), None
+    head = _FakeHead()
     cam = _FakeCamera(head)
     acquire_calibration(head, cam, tmp_path / "axis", "axis", views=3, feed=100, step_deg=4.0)
     assert [e for e in head.events if e[0] == "move"] == [("move", 0.0), ("move", 4.0), ("move", 8.0)]

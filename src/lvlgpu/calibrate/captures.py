@@ -241,6 +241,8 @@ def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, 
                           "residual_rms_px": ax.rms_px,
                           "center_std_mm": [float(v) * 1000.0 for v in ax.center_std_m],
                           "axis_std_deg": ax.axis_std_deg}
+        if axis_offset_m is not None:
+            report["axis"]["note"] = "--axis-offset-m not used: axis captures present"
     elif axis_offset_m is not None:
         axis, center = np.array(IDEAL_AXIS), np.asarray(axis_offset_m, np.float64)
         report["axis"] = {"source": "measured by hand (--axis-offset-m), ideal axis direction; "
