@@ -56,7 +56,8 @@ def captured(tmp_path_factory):
     caps = root / "captures"
     for mode in ("camera", "laser", "axis"):
         assert _acquire(caps, mode) == 0
-    assert main(["-q", "calibrate", str(caps), "--board", BOARD, "-o", str(root / "out" / "calibration.toml")]) == 0
+    out = root / "out" / "calibration.toml"
+    assert main(["-q", "calibrate", str(caps), "--board", BOARD, "-o", str(out)]) == 0
     return caps, root / "out"
 
 

@@ -9,9 +9,10 @@ board point X seen at pose (R_0, t_0) in the reference view is, in view i,
 Start: a from the relative rotations of the per-view PnP poses (their rotation vectors are
 -(phi_i - phi_0) a), c from the relative translations (t_i - G_i t_0 = (I - G_i) c, linear).
 Then all views at once: a Levenberg-Marquardt fit of (a, c, R_0, t_0) to every corner's
-reprojection error (scipy.optimize.least_squares), whose Jacobian gives the uncertainty of a and
-c (covariance (J^T J)^-1 times the residual variance). c is kept perpendicular to a (a point
-along the axis is not observable); it is the axis' point nearest the camera centre.
+reprojection error (:func:`levenberg_marquardt`, ten parameters, a numeric Jacobian), whose
+Jacobian gives the uncertainty of a and c (covariance (J^T J)^-1 times the residual variance).
+c is kept perpendicular to a (a point along the axis is not observable); it is the axis' point
+nearest the camera centre.
 """
 
 from __future__ import annotations
@@ -77,6 +78,53 @@ def initial_axis(poses: list[tuple[np.ndarray, np.ndarray]], dphi: np.ndarray):
     return a, c - (c @ a) * a
 
 
+def numeric_jacobian(fun, x: np.ndarray, f0: np.ndarray, step: float = 1e-7) -> np.ndarray:
+    """(M, P) central-difference Jacobian of ``fun`` at x (f0 = fun(x), unused but for shape)."""
+    jac = np.empty((f0.size, x.size))
+    for j in range(x.size):
+        h = step * max(1.0, abs(x[j]))
+        dx = np.zeros_like(x)
+        dx[j] = h
+        jac[:, j] = (fun(x + dx) - fun(x - dx)) / (2.0 * h)
+    return jac
+
+
+def levenberg_marquardt(fun, x0: np.ndarray, *, iterations: int = 100, tol: float = 1e-12):
+    """Minimise |fun(x)|^2 from x0: (x, residuals, Jacobian at x).
+
+    Marquardt's scaling (the damping is lambda times diag(J^T J)), so parameters of different
+    units (radians, metres) need no hand scaling; small problems only (a dense Jacobian).
+    """
+    x = np.asarray(x0, np.float64).copy()
+    f = fun(x)
+    cost = float(f @ f)
+    lam = 1e-3
+    jac = numeric_jacobian(fun, x, f)
+    for _ in range(iterations):
+        jtj, jtf = jac.T @ jac, jac.T @ f
+        diag = np.diag(np.maximum(np.diag(jtj), 1e-12))
+        try:
+            delta = -np.linalg.solve(jtj + lam * diag, jtf)
+        except np.linalg.LinAlgError:
+            lam *= 10.0
+            continue
+        f_new = fun(x + delta)
+        cost_new = float(f_new @ f_new)
+        if cost_new < cost:
+            done = (cost - cost_new <= tol * max(cost, 1e-30)
+                    and np.abs(delta).max() < 1e-12 + 1e-9 * np.abs(x).max())
+            x, f, cost = x + delta, f_new, cost_new
+            lam = max(lam / 10.0, 1e-12)
+            jac = numeric_jacobian(fun, x, f)
+            if done:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e12:
+                break
+    return x, f, jac
+
+
 def fit_axis(detections: list[Detection], angles_deg: list[float], poses, camera_matrix, distortion,
              *, where: str = "axis/") -> AxisFit:
     """Joint fit of the head axis over all views (module docstring).
@@ -90,8 +138,6 @@ def fit_axis(detections: list[Detection], angles_deg: list[float], poses, camera
     Raises:
         InputError: fewer than MIN_VIEWS views, or a turn too small to see the axis.
     """
-    from scipy.optimize import least_squares
-
     if len(detections) < MIN_VIEWS:
         raise InputError(f"only {len(detections)} usable axis view(s), at least {MIN_VIEWS} are "
                          "needed", path=where)
@@ -123,14 +169,13 @@ def fit_axis(detections: list[Detection], angles_deg: list[float], poses, camera
             out.append((proj.reshape(-1, 2) - det.image_points).reshape(-1))
         return np.concatenate(out)
 
-    sol = least_squares(residuals, x0, method="lm", x_scale="jac")
-    a, c, _, _ = unpack(sol.x)
+    x, res, jac = levenberg_marquardt(residuals, x0)
+    a, c, _, _ = unpack(x)
     c = c - (c @ a) * a
-    res = sol.fun
-    dof = max(1, res.size - sol.x.size)
+    dof = max(1, res.size - x.size)
     sigma2 = float(res @ res) / dof
     try:
-        cov = np.linalg.inv(sol.jac.T @ sol.jac) * sigma2
+        cov = np.linalg.inv(jac.T @ jac) * sigma2
     except np.linalg.LinAlgError:
         raise InputError("the axis views do not constrain the axis (the board must stay fixed while "
                          "the head turns)", path=where) from None

@@ -4,9 +4,10 @@ Per pose: the board's plane from its pose (solvePnP with the intrinsics just fou
 sub-pixel centre per row by lvlgpu's own laser detector (rangefinder/laser.py) on the difference
 of the laser-on image and its laser-off twin (the board's print cancels, only the stripe stays),
 kept only inside the board's outline, where the print under it is uniform (:func:`uniform_print`)
-and the stripe is bright (on black squares it is a tenth as strong, and its centre noisy); those pixels undistorted (the step Horus leaves out) to
-rays, and the rays cut with the board plane. All poses pooled, the plane is fitted robustly:
-RANSAC on three-point planes, then least squares (the smallest principal axis) on the inliers.
+and the stripe is bright (on black squares it is a tenth as strong, and its centre noisy); those
+pixels undistorted (the step Horus leaves out) to rays, and the rays cut with the board plane.
+All poses pooled, the plane is fitted robustly: RANSAC on three-point planes, then least squares
+(the smallest principal axis) on the inliers.
 """
 
 from __future__ import annotations

@@ -21,7 +21,8 @@ import argparse
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", required=True, help="serial port or URL: /dev/ttyUSB0, COM3, sim://")
     parser.add_argument("--camera", required=True, help="N, /dev/videoN, replay:DIR, sim: or sim:seed=S")
-    parser.add_argument("-o", "--out", "--output", dest="output", required=True, metavar="SCANSET", help="scan set folder to write")
+    parser.add_argument("-o", "--out", "--output", dest="output", required=True, metavar="SCANSET",
+                        help="scan set folder to write (--calibrate: the captures folder)")
     parser.add_argument("--config", metavar="FILE", help="scan.toml with the camera, laser and scan "
                         "settings (a new scan needs it; --resume reads the scan set's own)")
     parser.add_argument("--steps", type=int, metavar="K", help="frames per turn (overrides scan.steps)")

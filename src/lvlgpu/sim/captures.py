@@ -15,7 +15,8 @@ the image's corners; laser views put the board across the laser sheet at several
 and tilts; axis views keep the board fixed in the world while the head turns ``step_deg``, the
 camera pose taken from lvlgpu.rangefinder.device (``P + R_z(phi) M (X - head_center_m)``).
 
-:func:`write_captures` writes the folder ``lvlgpu calibrate`` reads (CONVENTIONS.md).
+``lvlgpu acquire --port sim:// --camera sim: --calibrate camera|laser|axis`` takes the captures
+folder ``lvlgpu calibrate`` reads with these views (hardware/camera.py, SimBoardCamera).
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -337,37 +337,3 @@ def turned_pose(device: Device, pose, phi0_rad: float, phi_rad: float):
     g = m.T @ rotation_z(phi0_rad - phi_rad) @ m
     rot, t = pose
     return g @ rot, g @ (np.asarray(t) - c) + c
-
-
-# -- the captures folder ----------------------------------------------------------------------
-
-def write_captures(root: str | Path, device: Device, board: BoardSpec, *, camera_views: int = 12,
-                   laser_views: int = 6, axis_views: int = 7, step_deg: float = 3.0, seed: int = 0,
-                   noise_dn: float = 1.5) -> Path:
-    """Render a whole captures folder (camera/, laser/, axis/ with axis.toml) of a device.
-
-    A count of 0 leaves that step's folder out. Returns the folder.
-    """
-    from lvlgpu.io.images import write_image
-
-    root = Path(root)
-    rng = np.random.default_rng(seed)
-    for i, (rot, t) in enumerate(camera_poses(device, board, camera_views, seed=seed) if camera_views else []):
-        write_image(root / "camera" / f"{i:02d}.png", render_view(device, board, rot, t, rng=rng,
-                                                                   noise_dn=noise_dn))
-    for i, (rot, t) in enumerate(laser_poses(device, board, laser_views, seed=seed + 1) if laser_views else []):
-        for name, on in ((f"{i:02d}.png", True), (f"{i:02d}-off.png", False)):
-            write_image(root / "laser" / name, render_view(device, board, rot, t, kind="laser", laser=on,
-                                                           rng=rng, noise_dn=noise_dn))
-    if axis_views:
-        for i, (rot, t) in enumerate(axis_poses(device, board, axis_views, step_deg=step_deg)):
-            write_image(root / "axis" / f"{i:02d}.png", render_view(device, board, rot, t, kind="axis",
-                                                                     rng=rng, noise_dn=noise_dn))
-        write_axis_toml(root / "axis", step_deg)
-    return root
-
-
-def write_axis_toml(folder: str | Path, step_deg: float) -> None:
-    from lvlgpu.io.atomic import write_text_atomic
-
-    write_text_atomic(Path(folder) / "axis.toml", f"step_deg = {float(step_deg)!r}\n")
