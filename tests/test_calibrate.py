@@ -95,6 +95,7 @@ def test_report_holds_the_fields(captured):
     r = json.loads((out / "calibration.json").read_text())
     cam = r["camera"]
     assert cam["views_used"] == len(cam["per_view"]) == 12 and cam["corners"] == 12 * 54
+    assert cam["views_skipped"] == 0
     # a true RMS: the per-view RMS values (54 corners each) pool to the overall one
     pooled = math.sqrt(sum(v["rms_px"] ** 2 for v in cam["per_view"]) / len(cam["per_view"]))
     assert math.isclose(pooled, cam["rms_px"], rel_tol=1e-9)
@@ -182,12 +183,15 @@ def test_hand_measured_offset_and_ideal_axis(captured, tmp_path, capsys):
     caps, _ = captured
     shutil.copytree(caps / "camera", tmp_path / "c" / "camera")
     shutil.copytree(caps / "laser", tmp_path / "c" / "laser")
+    cv2.imwrite(str(tmp_path / "c" / "camera" / "99-blank.png"), np.full((486, 648, 3), 90, np.uint8))
     out = tmp_path / "hand.toml"
     rc, _ = _cli(["calibrate", tmp_path / "c", "--board", BOARD, "-o", out, "--axis-offset-m",
                   "0,0,-0.035"], capsys)
     assert rc == 0
     r = json.loads(out.with_suffix(".json").read_text())
     assert "measured by hand" in r["axis"]["source"]
+    assert r["camera"]["views_skipped"] == 1 and r["camera"]["views_used"] == 12
+    assert {"view": "camera/99-blank.png", "reason": "board not found"} in r["skipped"]
     assert load_calibration(out).head_center_m == (0.0, 0.0, -0.035)
     rc, _ = _cli(["calibrate", tmp_path / "c", "--board", BOARD, "-o", tmp_path / "ideal.toml"], capsys)
     assert rc == 0

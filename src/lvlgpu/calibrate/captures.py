@@ -137,10 +137,10 @@ def _laser_step(views: _Views, board: BoardSpec, k, dist, color: str) -> tuple[P
         if twin is None:
             views.skip(path, f"no laser-off twin {path.stem}-off{path.suffix}")
             continue
-        on, det = views.detect(path, board)
+        off, det = views.detect(twin, board)  # the board's corners without the stripe across them
         if det is None:
             continue
-        off = views.read(twin)
+        on = views.read(path)
         rot, t, pnp_rms = board_pose(det, k, dist)
         px = stripe_pixels(on, off, _printed_outline(board, rot, t, k, dist), color=color)
         if len(px) < MIN_STRIPE_POINTS:
@@ -213,7 +213,9 @@ def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, 
     report: dict = {"captures": str(root), "board": board_spec_text(board),
                     "image_size": list(views.size)}
     report["camera"] = {
-        "views_used": len(cam_views), "rms_px": cam.rms_px, "corners": cam.corners,
+        "views_used": len(cam_views),
+        "views_skipped": sum(v["view"].startswith("camera/") for v in views.skipped),
+        "rms_px": cam.rms_px, "corners": cam.corners,
         "fx": float(k[0, 0]), "fy": float(k[1, 1]), "cx": float(k[0, 2]), "cy": float(k[1, 2]),
         "distortion": [float(v) for v in dist],
         "per_view": [{"view": n, "rms_px": e} for n, e in zip(cam_views, cam.view_rms_px)]}
