@@ -330,6 +330,18 @@ def test_board_spec_that_does_not_parse(captured, tmp_path, capsys, spec):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.parametrize("extra, flag", [
+    (["--axis-offset-m", "0,0"], "--axis-offset-m"), (["--axis-offset-m", "0,0,nan"], "--axis-offset-m"),
+    (["--baseline-m", "-0.2"], "--baseline-m"), (["-o", "{tmp}/calibration.txt"], "-o")])
+def test_bad_flags(captured, tmp_path, capsys, extra, flag):
+    caps, _ = captured
+    argv = ["calibrate", caps, "--board", BOARD, "-o", tmp_path / "out.toml"]
+    argv += [a.format(tmp=tmp_path) for a in extra]
+    rc, err = _cli(argv, capsys)
+    _refused(rc, err, flag)
+    assert not list(tmp_path.iterdir())
+
+
 BAD_TABLES = [
     ("laser_plane = [0.9, 0.0, 0.0, 0.2]", "calibration.laser_plane", "unit vector"),
     ("camera_matrix = [[922.7, 0.0], [0.0, 920.0], [0.0, 0.0]]", "calibration.camera_matrix", "3x3"),

@@ -9,6 +9,7 @@ more corners a board has.)
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import cv2
@@ -18,6 +19,9 @@ from lvlgpu.calibrate.board import Detection
 from lvlgpu.errors import InputError
 
 MIN_VIEWS = 5
+ADVISED_VIEWS = 10
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -62,6 +66,9 @@ def calibrate_camera(detections: list[Detection], image_size: tuple[int, int], *
     if len(detections) < MIN_VIEWS:
         raise InputError(f"only {len(detections)} usable board view(s), at least {MIN_VIEWS} are "
                          "needed (see the views named as skipped above)", path=where)
+    if len(detections) < ADVISED_VIEWS:
+        log.warning("%s: %d usable board views; %d or more, tilted and reaching the image corners, "
+                    "constrain the distortion better", where, len(detections), ADVISED_VIEWS)
     obj = [d.object_points.astype(np.float32) for d in detections]
     img = [d.image_points.astype(np.float32).reshape(-1, 1, 2) for d in detections]
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
