@@ -37,7 +37,7 @@ def test_cloud_shape_and_extra(default_cloud):
     n = len(default_cloud.points)
     assert default_cloud.points.dtype == np.float32 and default_cloud.points.shape == (n, 3)
     assert default_cloud.colors.dtype == np.uint8 and default_cloud.colors.shape == (n, 3)
-    assert set(default_cloud.extra) == {"frame", "row", "ppx", "reliable"}
+    assert set(default_cloud.extra) == {"frame", "row", "ppx", "reliable", "colour_source"}
     assert np.isfinite(default_cloud.points).all()
     assert (default_cloud.extra["ppx"] > 0).all()
     assert set(default_cloud.stats["timings"]) >= {"laser", "shift", "triangulate", "colour", "total"}

@@ -265,6 +265,7 @@ class CloudSettings:
     backend: str = "numpy"
     device: str = "cpu"
     chunk_frames: int = 16
+    drop_uncoloured: bool = False  # leave out points that land in neither neighbouring frame
 
     def __post_init__(self):
         for name, allowed in (("geometry", GEOMETRIES), ("shift", SHIFT_METHODS),
@@ -276,6 +277,8 @@ class CloudSettings:
             _require_number(self.points_per_frame, "--points-per-frame", positive=True, integer=True)
         _require_number(self.gamma, "--gamma", positive=True)
         _require_number(self.chunk_frames, "--chunk", positive=True, integer=True)
+        if not isinstance(self.drop_uncoloured, bool):
+            raise InputError(f"must be true or false, got {self.drop_uncoloured!r}", key="--drop-uncoloured")
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""Turn a scan set into a coloured point cloud (binary PLY, or PCD by suffix)."""
+"""Turn a scan set into a coloured point cloud (binary PLY, or PCD by suffix), with its counts,
+timings and settings in CLOUD's summary beside it (``room.ply`` -> ``room.summary.json``)."""
 
 from __future__ import annotations
 
@@ -18,9 +19,12 @@ def run(args) -> int:
     import logging
     from pathlib import Path
 
+    import json
+
     from lvlgpu.cli.common import cloud_settings_from_args, progress
+    from lvlgpu.engine.job import _jsonable
     from lvlgpu.errors import InputError
-    from lvlgpu.io.atomic import check_output_path
+    from lvlgpu.io.atomic import check_output_path, write_text_atomic
     from lvlgpu.io.clouds import write_cloud
     from lvlgpu.io.scanset import ScanSet
     from lvlgpu.rangefinder import scan_to_cloud
@@ -33,10 +37,36 @@ def run(args) -> int:
     check_output_path(out, flag="-o")
     scan = ScanSet(args.scanset)
     result = scan_to_cloud(scan, settings, progress=progress)
+    if len(result.points) == 0 and result.stats["counts"]["dropped_uncoloured_points"]:
+        raise InputError(f"all {result.stats['counts']['dropped_uncoloured_points']} points are seen in "
+                         "neither neighbouring frame (uncoloured); leave it out to keep them grey",
+                         key="--drop-uncoloured")
     if len(result.points) == 0:
         raise InputError("no laser points found in any frame (check [laser] color)", path=args.scanset)
     write_cloud(out, result.points, result.colors, extra=result.extra if args.extra else None)
+    write_text_atomic(summary_path(out), json.dumps(cloud_summary(args.scanset, scan, out, result),
+                                                    indent=2, default=_jsonable) + "\n")
     c = result.stats["counts"]
-    log.info("%s: %d points from %d frames, %d/%d pairs matched reliably, %.2f s", out,
-             c["points"], c["frames"], c["reliable_pairs"], c["pairs"], result.stats["timings"]["total"])
+    log.info("%s: %d points from %d frames, %d/%d pairs matched reliably, %d uncoloured, %.2f s", out,
+             c["points"], c["frames"], c["reliable_pairs"], c["pairs"], c["uncoloured_points"],
+             result.stats["timings"]["total"])
     return 0
+
+
+def summary_path(cloud):
+    """CLOUD's summary beside it: ``room.ply`` -> ``room.summary.json``."""
+    from pathlib import Path
+
+    cloud = Path(cloud)
+    return cloud.with_name(cloud.stem + ".summary.json")
+
+
+def cloud_summary(scanset_dir, scan, cloud_path, result) -> dict:
+    """What ``lvlgpu cloud`` did: the counts (points, pairs matched, pairs given the standard
+    shift, uncoloured points), timings and settings, as summary.json's ``cloud_stats`` holds them
+    for ``lvlgpu run``."""
+    stats = result.stats
+    return {"scanset": str(scanset_dir), "cloud": str(cloud_path), "frames": len(scan),
+            "frame_size_px": [scan.shape[1], scan.shape[0]], "points": int(len(result.points)),
+            "counts": stats["counts"], "standard_shift_px": stats["standard_shift_px"],
+            "timings": stats["timings"], "settings": stats["settings"]}

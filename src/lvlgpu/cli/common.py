@@ -66,6 +66,9 @@ def add_cloud_arguments(parser: argparse.ArgumentParser) -> None:
                    help="sample N evenly spaced rows per frame (the paper: 80); default every row")
     g.add_argument("--gamma", type=float, default=1.0, metavar="G", help="gamma for dark scans")
     g.add_argument("--chunk", type=int, default=16, metavar="N", help="frames per compute chunk")
+    g.add_argument("--drop-uncoloured", "--drop-uncolored", dest="drop_uncoloured", action="store_true",
+                   help="leave out points seen in neither the next nor the previous frame (kept "
+                        "by default, grey 128)")
     add_backend_arguments(parser)
 
 
@@ -93,7 +96,8 @@ def cloud_settings_from_args(args):
 
     return CloudSettings(geometry=args.geometry, shift=args.shift, colour=args.colour,
                          points_per_frame=args.points_per_frame, gamma=args.gamma,
-                         backend=args.backend, device=args.device, chunk_frames=args.chunk)
+                         backend=args.backend, device=args.device, chunk_frames=args.chunk,
+                         drop_uncoloured=args.drop_uncoloured)
 
 
 def level_settings_from_args(args):

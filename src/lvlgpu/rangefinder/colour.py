@@ -143,3 +143,45 @@ def colour_by_reprojection(next_frames, index, points, *, next_angles_rad, f_px:
     up = xp.where(xp.isnan(up), xp.full_like(up, cx), up)
     vp = xp.where(xp.isnan(vp), xp.full_like(vp, cy), vp)
     return apply_gamma(bilinear_sample(next_frames, index, up, vp), gamma=gamma)
+
+
+UNCOLOURED_RGB = (128, 128, 128)  # the colour of a point that lands in neither neighbouring frame
+SOURCE_NONE, SOURCE_NEXT, SOURCE_PREVIOUS = 0, 1, 2  # where a point's colour came from
+
+
+def inside_image(x, y, *, width: int, height: int):
+    """(N,) bool: (x, y) lies within the image's pixel centres (0..W-1, 0..H-1); False for NaN."""
+    return (x >= 0.0) & (x <= float(width - 1)) & (y >= 0.0) & (y <= float(height - 1))
+
+
+def colour_next_or_previous(images, *, next_index, next_xy, prev_index, prev_xy, gamma: float = 1.0):
+    """Colour each point from the next frame where it lands inside it, else from the previous one.
+
+    A point near the edge of its frame may leave the next frame altogether (a coarse scan's step
+    is close to the field of view); clamping would paint it with the edge's colour. Such a point
+    takes its colour from the previous frame, where it lands inside, and one in neither frame
+    gets ``UNCOLOURED_RGB``.
+
+    Args:
+        images: (B, H, W, 3) uint8.
+        next_index, prev_index: (N,) image of the point's next and previous frame.
+        next_xy, prev_xy: ((N,), (N,)) pixel (x, y) of the point in those images (NaN: not seen).
+        gamma: colour correction.
+
+    Returns:
+        (colors (N, 3) uint8, source (N,) uint8: SOURCE_NEXT, SOURCE_PREVIOUS or SOURCE_NONE).
+    """
+    xp = _xp(images, next_xy[0])
+    b, h, w, _ = images.shape
+    in_next = inside_image(*next_xy, width=w, height=h)
+    in_prev = inside_image(*prev_xy, width=w, height=h) & ~in_next
+    zero = xp.zeros_like(next_xy[0])
+    x = xp.where(in_next, next_xy[0], xp.where(in_prev, prev_xy[0], zero))
+    y = xp.where(in_next, next_xy[1], xp.where(in_prev, prev_xy[1], zero))
+    index = xp.where(in_next, xp.astype(next_index, xp.int32), xp.astype(prev_index, xp.int32))
+    sampled = apply_gamma(bilinear_sample(images, index, x, y), gamma=gamma)
+    seen = in_next | in_prev
+    grey = xp.asarray(np.asarray(UNCOLOURED_RGB, np.uint8), device=array_device(sampled))
+    colors = xp.where(seen[:, None], sampled, grey[None, :])
+    source = xp.astype(in_next, xp.uint8) * SOURCE_NEXT + xp.astype(in_prev, xp.uint8) * SOURCE_PREVIOUS
+    return colors, source

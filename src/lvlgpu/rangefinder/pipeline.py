@@ -38,10 +38,11 @@ import numpy as np
 from lvlgpu.config import CloudSettings
 from lvlgpu.errors import InputError
 from lvlgpu.io.scanset import ScanSet
-from lvlgpu.rangefinder.colour import colour_by_reprojection, colour_by_shift
+from lvlgpu.rangefinder.colour import (SOURCE_NONE, SOURCE_PREVIOUS, apply_gamma, bilinear_sample, colour_by_reprojection,
+                                      colour_by_shift, colour_next_or_previous, inside_image, project)
 from lvlgpu.rangefinder.laser import LaserLine, default_max_width, detect_laser, laser_columns, sample_rows
 from lvlgpu.rangefinder.shift import (ShiftResult, estimate_shifts, match_crop, match_geometry,
-                                      shift_grey, standard_shift)
+                                      searchable_geometry, shift_grey, standard_shift)
 from lvlgpu.rangefinder.triangulate import triangulate
 
 log = logging.getLogger(__name__)
@@ -133,6 +134,11 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     chunk = chunk_size(settings, tuple(scanset.shape))
     fixed_shapes = be.name == "jax"  # pad the last chunk: one compiled program per scan shape
     work = _ChunkWork(scanset, settings, be, chunk=chunk, first=first, fixed_shapes=fixed_shapes)
+    if work.unsearchable:  # once per scan, not per chunk
+        h, w = scanset.shape
+        log.warning("frames of %dx%d px are too small to search for the standard shift of %.1f px "
+                    "(%d steps): every pair uses the standard shift, as with --shift fixed",
+                    w, h, work.expected, k_total)
     bounds = chunk_bounds(n_frames, chunk, taper=not fixed_shapes)
     pieces_left = collections.Counter(k0 // chunk for k0, _ in bounds)
     timings = collections.defaultdict(float)
@@ -201,21 +207,73 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     merged = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     shifts = ShiftResult(**{name: np.concatenate([getattr(s, name) for s in shift_parts])
                             for name in _SHIFT_FIELDS})
-    timings["total"] = total
+    colour_counts = _finish_colours(scanset, work, merged, shifts, settings, first=first, stop=stop)
+    timings["total"] = time.perf_counter() - t_start
     timings["overlap"] = max(0.0, 1.0 - timings["decode_wait"] / timings["decode"]) \
         if timings["decode"] > 0 else 0.0
     counts = {"frames": n_frames, "rows_analysed": int(n_frames * len(work.rows)),
               "points": int(len(merged["points"])), "pairs": int(len(shifts)),
               "reliable_pairs": int(shifts.reliable.sum()), "chunk_frames": chunk,
-              "decode_threads": decode_threads, "compute_threads": compute_threads}
-    log.debug("cloud: %d points from %d frames in %.2f s", counts["points"], n_frames, total)
+              "decode_threads": decode_threads, "compute_threads": compute_threads,
+              "unsearchable_pairs": int(len(shifts)) if work.unsearchable else 0,
+              "standard_shift_pairs": int(len(shifts) - shifts.reliable.sum()), **colour_counts}
+    log.debug("cloud: %d points from %d frames in %.2f s", counts["points"], n_frames, timings["total"])
     stats = {"timings": dict(timings), "counts": counts,
              "settings": {"geometry": settings.geometry, "shift": settings.shift,
                           "colour": settings.colour, "points_per_frame": settings.points_per_frame,
-                          "gamma": settings.gamma, "backend": settings.backend, "device": settings.device},
+                          "gamma": settings.gamma, "backend": settings.backend, "device": settings.device,
+                          "drop_uncoloured": settings.drop_uncoloured},
              "standard_shift_px": work.expected}
     return CloudResult(points=merged.pop("points"), colors=merged.pop("colors"), extra=merged,
                        stats=stats, shifts=shifts)
+
+
+def _finish_colours(scanset, work, merged, shifts, settings, *, first, stop) -> dict:
+    """Colour the points that need a frame no chunk held, count the uncoloured, drop them if asked.
+
+    A chunk's first frame has no previous frame in its chunk: its points that leave their next
+    frame are coloured here from frame k - 1 (read once more; at most one frame per chunk, and only
+    where such points exist). Edits ``merged`` in place.
+
+    Returns:
+        {"colour_from_previous_points", "uncoloured_points", "dropped_uncoloured_points"}.
+    """
+    source = merged["colour_source"]
+    pending = np.flatnonzero(merged.pop("_no_previous") & (source == SOURCE_NONE))
+    k_total = len(scanset)
+    frames = merged["frame"][pending]
+    for k in np.unique(frames):
+        sel = pending[frames == k]
+        pos = int(k) - first
+        if pos >= 1:
+            dx_prev = float(shifts.dx[pos - 1])  # pair (k - 1, k)
+        elif (first, stop) == (0, k_total):
+            dx_prev = float(shifts.dx[-1])  # pair (K - 1, 0)
+        else:
+            dx_prev = work.expected  # pair (first - 1, first) was not measured
+        prev = scanset.read_frame((int(k) - 1) % k_total)[None]
+        if settings.colour == "shift":
+            x = (merged["ppx"][sel] + np.float32(work.cx)) - np.float32(dx_prev)
+            y = merged["row"][sel].astype(np.float32)
+        else:
+            angle = np.float32(work.angles[k] - np.arctan(dx_prev / work.f_px))
+            x, y = project(merged["points"][sel], angles_rad=np.array([angle]), index=np.zeros(len(sel), np.int32),
+                           f_px=work.f_px, cx=work.cx, cy=work.cy, position_m=work.position_m)
+        inside = inside_image(x, y, width=prev.shape[2], height=prev.shape[1])
+        if inside.any():
+            got = sel[inside]
+            merged["colors"][got] = apply_gamma(bilinear_sample(prev, np.zeros(len(got), np.int32), x[inside],
+                                                                y[inside]), gamma=float(settings.gamma))
+            source[got] = SOURCE_PREVIOUS
+    counts = {"colour_from_previous_points": int(np.count_nonzero(source == SOURCE_PREVIOUS)),
+              "uncoloured_points": int(np.count_nonzero(source == SOURCE_NONE)),
+              "dropped_uncoloured_points": 0}
+    if settings.drop_uncoloured and counts["uncoloured_points"]:
+        keep = source != SOURCE_NONE
+        for key in list(merged):
+            merged[key] = merged[key][keep]
+        counts["dropped_uncoloured_points"] = counts["uncoloured_points"]
+    return counts
 
 
 def _check_threads(n, key: str) -> None:
@@ -254,7 +312,7 @@ class _ChunkWork:
         h, w = scanset.shape
         self.settings, self.be, self.chunk, self.first = settings, be, chunk, first
         self.fixed_shapes, self.shape, self.laser_color = fixed_shapes, (h, w), las.color
-        self.f_px, self.cx = cam.f_px, cam.cx
+        self.f_px, self.cx, self.cy, self.position_m = cam.f_px, cam.cx, cam.cy, scan.position_m
         self.expected = standard_shift(cam.f_px, len(scanset))
         self.angles = scanset.angles_rad()
         self.rows = sample_rows(h, settings.points_per_frame)
@@ -264,7 +322,9 @@ class _ChunkWork:
         self.colour = _grid_colourer(be, settings.colour, float(settings.gamma), f_px=cam.f_px,
                                      cx=cam.cx, cy=cam.cy, position_m=_hashable(scan.position_m))
         self.grey = None
-        if settings.shift != "fixed":
+        # frames too small to be searched for the standard shift (a coarse scan) use it as given
+        self.unsearchable = settings.shift != "fixed" and searchable_geometry((h, w), self.expected) is None
+        if settings.shift != "fixed" and not self.unsearchable:
             crop = match_crop(match_geometry((h, w), expected_dx=self.expected), (h, w))
             self.grey = _grey_fn(be, las.color, crop)
         self.c0, self.max_width = laser_columns(cam.cx, w), default_max_width(w)  # stripe right of cx
@@ -293,7 +353,7 @@ class _ChunkWork:
         line = LaserLine(found.u + c0, found.strength, found.width, found.saturated)
         t2 = time.perf_counter()
         t["laser"] = t2 - t1
-        if settings.shift == "fixed":
+        if self.grey is None:  # --shift fixed, or frames that cannot be searched
             sh = ShiftResult(dx=np.full(b, expected), dy=np.zeros(b), score=np.full(b, np.nan),
                              reliable=np.zeros(b, bool), measured_dx=np.full(b, np.nan),
                              psr=np.full(b, np.nan))
@@ -309,14 +369,16 @@ class _ChunkWork:
         t["triangulate"] = t4 - t3
         dx = np.full(b, expected)
         dx[:n] = sh.dx
-        cols = self.colour(dev, line.u, pts, nxt, dx, ang, b=b, h=h)
+        cols, source = self.colour(dev, line.u, pts, nxt, dx, ang, b=b, h=h)
         u_h = be.to_numpy(line.u)[:n]
         pts_h, cols_h = be.to_numpy(pts)[:n], be.to_numpy(cols)[:n]
         fi, ri = np.nonzero(np.isfinite(u_h) & np.all(np.isfinite(pts_h), axis=2))
         part = {"points": pts_h[fi, ri].astype(np.float32), "colors": cols_h[fi, ri],
                 "frame": (fi + self.first + k0).astype(np.int32), "row": ri.astype(np.int32),
                 "ppx": (u_h[fi, ri] - self.cx).astype(np.float32),
-                "reliable": sh.reliable[fi].astype(np.uint8)}
+                "reliable": sh.reliable[fi].astype(np.uint8),
+                "colour_source": be.to_numpy(source)[:n][fi, ri].astype(np.uint8),
+                "_no_previous": fi == 0}  # the chunk's first frame: its previous one is read later
         t["colour"] = time.perf_counter() - t4
         return part, sh, t
 
@@ -328,23 +390,30 @@ _SHIFT_FIELDS = ("dx", "dy", "score", "reliable", "measured_dx", "psr")
 def _grid_colourer(be, mode, gamma, *, f_px, cx, cy, position_m):
     """Colours of every (frame, row) of a chunk, computed on the device (jit on jax).
 
-    Returns ``fn(images, u, points, nxt, dx, angles, *, b, h) -> (b, h, 3) uint8``: images
-    (b + 1, H, W, 3) on the device; u (b, h) and points (b, h, 3) on the device (NaN where no
-    laser: those rows get a colour that the caller drops); nxt (b,) the image holding frame k's
-    next frame; dx (b,) the shift of each pair and angles (b,) the head angle of each frame, on
-    the host.
+    Returns ``fn(images, u, points, nxt, dx, angles, *, b, h) -> ((b, h, 3) uint8, (b, h) uint8
+    colour source)``: images (b + 1, H, W, 3) on the device; u (b, h) and points (b, h, 3) on the
+    device (NaN where no laser: those rows get a colour that the caller drops); nxt (b,) the
+    image holding frame k's next frame; dx (b,) the shift of each pair and angles (b,) the head
+    angle of each frame, on the host. A point takes its colour from its next frame where it lands
+    inside it, else from its previous frame (image k - 1; the chunk's first frame has none here:
+    :func:`_colour_from_previous_frames` reads it), else none
+    (:func:`lvlgpu.rangefinder.colour.colour_next_or_previous`).
     """
-    def grid(images, u, points, index, per_image, rows):
+    def grid(images, u, points, index, per_image, prev_index, prev_per_image, rows):
         b, h = u.shape
         xp = be.xp
         if mode == "shift":
             uu = xp.reshape(xp.where(xp.isnan(u), cx, u), (-1,))
-            out = colour_by_shift(images, index, uu, rows, dx=per_image, gamma=gamma)
+            nxt_xy = uu + xp.take(per_image, index, axis=0), rows
+            prev_xy = uu - xp.take(prev_per_image, prev_index, axis=0), rows
         else:
-            out = colour_by_reprojection(images, index, xp.reshape(points, (-1, 3)),
-                                         next_angles_rad=per_image, f_px=f_px, cx=cx, cy=cy,
-                                         position_m=position_m, gamma=gamma)
-        return xp.reshape(out, (b, h, 3))
+            pts = xp.reshape(points, (-1, 3))
+            kw = dict(f_px=f_px, cx=cx, cy=cy, position_m=position_m)
+            nxt_xy = project(pts, angles_rad=per_image, index=index, **kw)
+            prev_xy = project(pts, angles_rad=prev_per_image, index=prev_index, **kw)
+        out, source = colour_next_or_previous(images, next_index=index, next_xy=nxt_xy,
+                                              prev_index=prev_index, prev_xy=prev_xy, gamma=gamma)
+        return xp.reshape(out, (b, h, 3)), xp.reshape(source, (b, h))
 
     compiled = be.jit(grid)
 
@@ -352,9 +421,15 @@ def _grid_colourer(be, mode, gamma, *, f_px, cx, cy, position_m):
         per_image = np.zeros(b + 1, np.float32)
         # eq. 10 samples at u + dx; reprojection at the next frame's angle phi_k + atan(dx / f)
         per_image[nxt] = dx if mode == "shift" else angles + np.arctan(dx / f_px)
+        # frame k's previous frame is image k - 1 (shifted by dx[k - 1]); frame 0's is not here
+        prev_per_image = np.full(b + 1, np.nan, np.float32)
+        prev_per_image[:b - 1] = dx[:-1] if mode == "shift" else angles[1:] - np.arctan(dx[:-1] / f_px)
+        prev = np.concatenate([[b], np.arange(b - 1)])
         index = np.repeat(nxt, h).astype(np.int32)
+        prev_index = np.repeat(prev, h).astype(np.int32)
         rows = np.tile(np.arange(h, dtype=np.float32), b)
-        return compiled(images, u, points, be.asarray(index), be.asarray(per_image), be.asarray(rows))
+        return compiled(images, u, points, be.asarray(index), be.asarray(per_image),
+                        be.asarray(prev_index), be.asarray(prev_per_image), be.asarray(rows))
 
     return run
 

@@ -194,6 +194,18 @@ def match_geometry(shape: tuple[int, int], *, expected_dx: float, search_x: int 
     return MatchGeometry(ty=ty, tx=tx, th=th, tw=tw, sy=sy, sx=sx, ex=ex)
 
 
+def searchable_geometry(shape: tuple[int, int], expected_dx: float) -> MatchGeometry | None:
+    """The default :func:`match_geometry` for (H, W) frames, or None where they are too small to be
+    searched for ``expected_dx`` (a coarse scan: 12 steps at 320 px wide give a standard shift of
+    259 px, more than the frame can hold a template and its window for)."""
+    try:
+        return match_geometry(shape, expected_dx=expected_dx)
+    except InputError as exc:
+        if exc.key != "expected_dx" or not math.isfinite(expected_dx):
+            raise
+        return None
+
+
 def match_surfaces(templates, windows, *, method: str = "ncc"):
     """Score surfaces of templates slid over windows (batched, any backend).
 
