@@ -300,3 +300,64 @@ def test_cli_shift_coarse_flag(real_data, capsys, tmp_path):
     assert abs(got["1"]["dx"] - 22.0) <= 0.1 and abs(got["2"]["dx"] - 22.0) <= 0.1
     assert main(["shift", *paths, "--expected", "21", "--coarse", "40"]) == 2
     assert "coarse" in capsys.readouterr().err
+
+
+def _crop_walk(rgb, rng, *, n=25, width=330):
+    """Crops of one photo, each ``width`` px wide, at columns moving 5-48 px either way between
+    crops: a point at column c of crop i is at c + (x_i - x_{i+1}) in crop i + 1."""
+    xs = [int(rng.integers(0, rgb.shape[1] - width + 1))]
+    while len(xs) < n:
+        d = int(rng.integers(5, 49)) * int(rng.choice([-1, 1]))
+        if 0 <= xs[-1] - d <= rgb.shape[1] - width:
+            xs.append(xs[-1] - d)
+    return [np.ascontiguousarray(rgb[10:390, x:x + width]) for x in xs], -np.diff(xs)
+
+
+def test_cli_shift_of_images_needs_no_expected_shift(real_data, tmp_path, capsys):
+    """Crops of the three openpano photos (MIT, ppwwyyxx/OpenPano; see the data README), 330 px
+    wide, moved 5-48 px either way: `lvlgpu shift IMAGE...` with no flags searches every shift
+    up to W/2 both ways and finds them (the old default, 5 % of the width +- half, found none)."""
+    from lvlgpu.cli.main import main
+    from lvlgpu.io.images import encode_image, read_image_rgb
+
+    rng = np.random.default_rng(15)
+    good = total = 0
+    for i in (1, 2, 3):
+        crops, truth = _crop_walk(read_image_rgb(real_data / "openpano" / f"apartment-0{i}.jpg"), rng)
+        paths = []
+        for k, crop in enumerate(crops):
+            paths.append(tmp_path / f"{i}-{k:02d}.png")
+            paths[-1].write_bytes(encode_image(crop))
+        assert main(["shift", *map(str, paths), "--json"]) == 0
+        records = json.loads(capsys.readouterr().out)
+        assert [r["pair"] for r in records] == [[k, k + 1] for k in range(len(truth))]
+        got = np.array([r["dx"] for r in records])
+        reliable = np.array([r["reliable"] for r in records])
+        good += int(np.count_nonzero(reliable & (np.abs(got - truth) <= 0.5)))
+        total += len(truth)
+    assert (truth < 0).any() and (truth > 0).any()  # both directions
+    assert good >= 0.95 * total, f"{good} of {total} pairs within 0.5 px and reliable"
+
+
+def test_wide_search_of_a_flat_sequence_is_unreliable():
+    rng = np.random.default_rng(0)
+    flat = 128 + rng.normal(0, 1.5, (4, 380, 330)).astype(np.float32)
+    res = estimate_shifts(flat, expected_dx=None, cyclic=False)
+    assert not res.reliable.any()
+    assert (res.dx == 0.0).all() and (res.dy == 0.0).all()
+
+
+@pytest.mark.parametrize("dx", [-160, -37, 0, 3, 41, 160])
+def test_wide_search_covers_half_the_width_both_ways(photo, dx):
+    x0 = max(0, dx) + (photo.shape[1] - 330 - abs(dx)) // 2
+    frames = _crops(photo, [x0, x0 - dx], y=40, h=300, w=330)
+    res = estimate_shifts(frames, expected_dx=None, cyclic=False)
+    assert res.reliable[0] and abs(res.dx[0] - dx) <= 0.2
+
+
+def test_wide_search_refuses_what_it_cannot_take():
+    frames = np.zeros((2, 100, 30), np.float32)
+    with pytest.raises(InputError, match="too small"):
+        estimate_shifts(frames, expected_dx=None, cyclic=False)
+    with pytest.raises(InputError, match="expected_dx"):
+        estimate_shifts(np.zeros((2, 100, 300), np.float32), expected_dx=None, search_x=20)

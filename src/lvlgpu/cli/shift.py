@@ -1,8 +1,9 @@
 """Measure the inter-frame shift of consecutive frames: dx, dy, score, reliable per pair.
 
 Given a scan set, pairs are (k, k + 1) with the last frame paired with the first and the
-expected shift f_px tan(360 deg / K); given images, pairs are consecutive in the order given
-(no wrap) and --expected sets the expected shift.
+expected shift f_px tan(360 deg / K), searched +- half of it; given images, pairs are consecutive
+in the order given (no wrap) and, without --expected, every shift from -W/2 to W/2 is searched,
+coarse to fine as for a scan set (an unreliable pair then reports dx 0).
 """
 
 from __future__ import annotations
@@ -15,10 +16,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--method", choices=("ncc", "sad", "corr"), default="ncc",
                         help="template matching score (default ncc)")
     parser.add_argument("--expected", type=float, default=None, metavar="PX",
-                        help="expected shift in pixels for images (default: a scan set's standard "
-                             "shift; for images, 5%% of the width)")
+                        help="expected shift in pixels (default: a scan set's standard shift; for "
+                             "images none: every shift up to half the width is searched, both ways)")
     parser.add_argument("--search", type=int, default=None, metavar="PX",
-                        help="search +-PX around the expected shift (default half of it, >= 8)")
+                        help="search +-PX around the expected shift (default half of it, >= 8; "
+                             "for images without --expected, +-PX around 0)")
     parser.add_argument("--coarse", type=int, default=None, metavar="S",
                         help="decimation of the coarse-to-fine search (1: one full-resolution "
                              "search, as the paper; default: the template about 160 px wide)")
@@ -62,7 +64,8 @@ def run(args) -> int:
                                  f"{shape[1]}x{shape[0]}", path=p)
         frames = np.stack(imgs)
         laser = None if args.laser_color in (None, "none") else args.laser_color
-        expected = 0.05 * shape[1] if args.expected is None else args.expected
+        # no expected shift: every shift up to half the width, both ways (--search alone: +-PX of 0)
+        expected = args.expected if args.expected is not None else (None if args.search is None else 0.0)
         cyclic = False
         f_px = None  # images: a plain translation, no rotation correction
         pairs = [(k, k + 1) for k in range(len(paths) - 1)]

@@ -346,15 +346,6 @@ def estimate_shifts(grey, *, expected_dx: float, method: str = "ncc", cyclic: bo
         raise InputError(f"need at least 2 frames, got {b}", key="frames")
     to_numpy = to_numpy or np.asarray
     h, w = frame_shape if frame_shape is not None else tuple(grey.shape[1:])
-    g = match_geometry((h, w), expected_dx=expected_dx, search_x=search_x, search_y=search_y,
-                       template_size=template_size)
-    if frame_shape is not None:
-        r0, r1, c0, c1 = match_crop(g, (h, w))
-        if tuple(grey.shape[1:]) != (r1 - r0, c1 - c0):
-            raise InputError(f"must be the match crop {r1 - r0}x{c1 - c0} of {h}x{w} frames, got "
-                             f"{tuple(grey.shape[1:])}", key="grey")
-    else:
-        r0 = c0 = 0
     if pairs is None:
         a_idx = list(range(b - 1)) + ([b - 1] if cyclic else [])
         b_idx = list(range(1, b)) + ([0] if cyclic else [])
@@ -363,6 +354,31 @@ def estimate_shifts(grey, *, expected_dx: float, method: str = "ncc", cyclic: bo
         if len(a_idx) != len(b_idx) or len(a_idx) == 0 or min(a_idx.min(), b_idx.min()) < 0 \
                 or max(a_idx.max(), b_idx.max()) >= b:
             raise InputError(f"must be two equal, non-empty lists of indices in 0..{b - 1}", key="pairs")
+    opts = dict(method=method, min_std=min_std, min_texture=min_texture, texture_std=texture_std,
+                min_score=min_score, min_psr=min_psr, exclude=exclude, to_numpy=to_numpy, coarse=coarse)
+    if expected_dx is None:  # no expected shift: every offset up to W / 2, both ways
+        if frame_shape is not None or search_x is not None:
+            raise InputError("a search without an expected shift takes whole frames and no search_x",
+                             key="expected_dx")
+        found = [_shifts_in(grey, g, (h, w), None, a_idx, b_idx, expected_dx=0.0, f_px=None, **opts)
+                 for g in wide_geometries((h, w), search_y=search_y, template_size=template_size)]
+        return _better_match(*found, fallback_dx=0.0)
+    g = match_geometry((h, w), expected_dx=expected_dx, search_x=search_x, search_y=search_y,
+                       template_size=template_size)
+    return _shifts_in(grey, g, (h, w), frame_shape, a_idx, b_idx, expected_dx=expected_dx, f_px=f_px, **opts)
+
+
+def _shifts_in(grey, g: MatchGeometry, shape, frame_shape, a_idx, b_idx, *, expected_dx, f_px, method,
+               min_std, min_texture, texture_std, min_score, min_psr, exclude, to_numpy, coarse) -> ShiftResult:
+    """:func:`estimate_shifts` with one template and window placement ``g``."""
+    h, w = shape
+    if frame_shape is not None:
+        r0, r1, c0, c1 = match_crop(g, (h, w))
+        if tuple(grey.shape[1:]) != (r1 - r0, c1 - c0):
+            raise InputError(f"must be the match crop {r1 - r0}x{c1 - c0} of {h}x{w} frames, got "
+                             f"{tuple(grey.shape[1:])}", key="grey")
+    else:
+        r0 = c0 = 0
     s = coarse_factor(g) if coarse is None else _check_coarse(coarse, g)
     idx = _as_index(grey, a_idx), _as_index(grey, b_idx)
     stats = _stats_fn(grey, g, origin=(r0, c0), method=method, texture_std=texture_std, factor=s)
@@ -385,6 +401,52 @@ def estimate_shifts(grey, *, expected_dx: float, method: str = "ncc", cyclic: bo
     dy = oy - g.sy
     return ShiftResult(dx=np.where(reliable, dx, float(expected_dx)), dy=np.where(reliable, dy, 0.0),
                        score=score, reliable=reliable, measured_dx=dx.astype(np.float64), psr=psr)
+
+
+def wide_geometries(shape: tuple[int, int], *, search_y: int | None = None,
+                    template_size: tuple[int, int] | None = None,
+                    overlap: int = 8) -> tuple[MatchGeometry, MatchGeometry]:
+    """Template and window placements that together search every shift -W/2..W/2.
+
+    No single template can: a template of frame a moved by up to W / 2 either way must leave the
+    frame. So the left part of frame a is searched for shifts -overlap..W/2 (the scene moved
+    right) and the right part for -W/2..overlap, each window the whole width of frame b; a shift
+    near 0 lies inside both searches, not on an edge of either.
+
+    Args:
+        shape: (H, W) of the frames.
+        search_y: half-height of the vertical search (default max(2, H / 50)).
+        template_size: (th, tw) (default H / 2 rows, and the width each search leaves).
+        overlap: px by which the two searches overlap around 0.
+
+    Raises:
+        InputError: frames too small (under about 40 px wide) to hold such a template.
+    """
+    h, w = shape
+    reach = w // 2
+    sx = -(-(reach + overlap) // 2)
+    ex = reach - sx  # offsets ex - sx .. ex + sx: about -overlap .. reach
+    sy = max(2, h // 50) if search_y is None else int(search_y)
+    tw = w - 2 * sx
+    th = h // 2
+    if template_size is not None:
+        th, tw = min(int(template_size[0]), th), min(int(template_size[1]), tw)
+    th = min(th, h - 2 * sy)
+    if tw < 8 or th < 8 or sy < 0:
+        raise InputError(f"frames of {w}x{h} px are too small to search shifts of up to {reach} px "
+                         "either way", key="expected_dx")
+    ty = (h - th) // 2
+    right = MatchGeometry(ty=ty, tx=sx - ex, th=th, tw=tw, sy=sy, sx=sx, ex=ex)
+    left = MatchGeometry(ty=ty, tx=w - tw - (sx - ex), th=th, tw=tw, sy=sy, sx=sx, ex=-ex)
+    return right, left
+
+
+def _better_match(a: ShiftResult, b: ShiftResult, *, fallback_dx: float) -> ShiftResult:
+    """Per pair, the reliable one of two searches (the higher score where both are)."""
+    take_b = (b.reliable & ~a.reliable) | (b.reliable == a.reliable) & (b.score > a.score)
+    out = ShiftResult(**{f: np.where(take_b, getattr(b, f), getattr(a, f)) for f in ShiftResult.__dataclass_fields__})
+    return ShiftResult(dx=np.where(out.reliable, out.dx, fallback_dx), dy=out.dy, score=out.score,
+                       reliable=out.reliable, measured_dx=out.measured_dx, psr=out.psr)
 
 
 COARSE_TEMPLATE_PX = 160  # template width at the coarse level of the default coarse-to-fine search
