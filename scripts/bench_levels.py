@@ -5,7 +5,7 @@
 2. ``lvlgpu levels`` on an N-point binary PLY whose one slab holds every point (qD 5 cm) vs the
    plain script a user would write: np.fromfile with a structured dtype, slab mask, np.floor
    indices, np.bincount mean depth and mean colour per cell, the TIFF and the PNG written. Both
-   run as subprocesses, interleaved; wall time and peak RSS (os.wait4) of each, and a check that
+   run as subprocesses of a small launcher, interleaved; wall time and peak RSS (os.wait4) of each, and a check that
    the two outputs are identical.
 
 Medians over --repeats after one warm-up run; JSON to --json (and stdout).
@@ -80,16 +80,26 @@ json.dump({"origin_m": [ox, oy], "width_px": w, "height_px": h, "points": int(le
 """
 
 
+LAUNCHER = r"""
+import json, os, subprocess, sys, time
+t = time.perf_counter()
+proc = subprocess.Popen(sys.argv[1:])
+_, status, usage = os.wait4(proc.pid, 0)
+print(json.dumps({"wall_s": time.perf_counter() - t, "status": os.waitstatus_to_exitcode(status),
+                  "peak_mib": usage.ru_maxrss / 1024.0}))
+"""
+
+
 def run_measured(cmd) -> tuple[float, float]:
-    """(wall seconds, peak RSS MiB) of one subprocess (os.wait4: that child's own peak)."""
-    t = time.perf_counter()
-    proc = subprocess.Popen(cmd)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode != 0:
-        raise SystemExit(f"{cmd[:4]} failed with status {proc.returncode}")
-    return wall, usage.ru_maxrss / 1024.0  # KiB on Linux
+    """(wall seconds, peak RSS MiB) of one command, started from a small launcher process: a
+    child's ru_maxrss counts the memory of the process it was forked from, so forking from this
+    one (hundreds of MiB of test data) would hide the command's own peak."""
+    out = subprocess.run([sys.executable, "-S", "-c", LAUNCHER, *cmd], check=True, capture_output=True,
+                         text=True)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    if got["status"] != 0:
+        raise SystemExit(f"{cmd[:4]} failed with status {got['status']}")
+    return got["wall_s"], got["peak_mib"]
 
 
 def compare_cli(n: int, repeats: int, rng) -> dict:

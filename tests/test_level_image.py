@@ -215,3 +215,64 @@ def test_cli_bad_input_exits_2_and_keeps_earlier_output(room_ply, tmp_path, caps
     assert main(["levels", str(tmp_path / "missing.ply"), "-o", str(tmp_path / "x"), "--axis", "z",
                  "--at", "1", "--thickness", "0.5", "--qd", "0.1"]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def bincount_oracle(points, colors, axis, level, thickness, qd):
+    """The plain script a user would write: whole-slab float64 columns, one np.bincount each."""
+    ia, ib = MAP[axis]
+    c = points[:, AX[axis]].astype(np.float64)
+    sel = (c >= level - thickness / 2) & (c < level + thickness / 2)
+    a, b, c = points[sel, ia].astype(np.float64), points[sel, ib].astype(np.float64), c[sel]
+    ok = np.isfinite(a) & np.isfinite(b)
+    a, b, c, cols = a[ok], b[ok], c[ok], colors[sel][ok]
+    ox, oy = a.min(), b.min()
+    w, h = int(np.floor((a.max() - ox) / qd)) + 1, int(np.floor((b.max() - oy) / qd)) + 1
+    idx = np.floor((b - oy) / qd).astype(np.int64) * w + np.floor((a - ox) / qd).astype(np.int64)
+    cnt = np.bincount(idx, minlength=w * h)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth = (np.bincount(idx, c, w * h) / cnt).astype(np.float32).reshape(h, w)
+        rgb = np.stack([np.rint(np.bincount(idx, cols[:, k], w * h) / cnt) for k in range(3)], axis=1)
+    color = np.zeros((h, w, 4), np.uint8)
+    color[..., :3] = np.nan_to_num(rgb).reshape(h, w, 3)
+    color[..., 3] = np.where(cnt.reshape(h, w) > 0, 255, 0)
+    return depth, color, (ox, oy), len(c)
+
+
+@pytest.mark.parametrize("axis,level,thickness", [("z", 1.5, 3.4), ("z", 0.0, 0.1), ("x", 3.0, 6.2),
+                                                  ("y", 4.0, 0.3)])
+def test_chunked_level_image_is_bit_identical_to_one_bincount(tmp_path, monkeypatch, axis, level, thickness):
+    """A binary PLY read as strided views, cut in many small chunks on three threads: the images
+    equal the whole-slab np.bincount oracle bit for bit (depth sums added in the same order)."""
+    from lvlgpu.io.clouds import write_cloud
+    from lvlgpu.io.ply import read_ply_views
+    from lvlgpu.levels import chunked
+
+    points, colors = box_room(60_000, seed=3)
+    points[::997, 1] = np.nan  # non-finite points are in no cell
+    write_cloud(tmp_path / "c.ply", points, colors)
+    views = read_ply_views(tmp_path / "c.ply")
+    assert not views.points.flags.c_contiguous
+    monkeypatch.setattr(chunked, "CHUNK_POINTS", 4096)
+    depth, color, origin, n = bincount_oracle(points, colors, axis, level, thickness, 0.05)
+    for threads in (1, 3):
+        img = chunked.level_image_chunked(views.points, views.colors, axis=axis, level_m=level,
+                                          thickness_m=thickness, qd_m=0.05, rotation_deg=(0.0, 0.0),
+                                          threads=threads)
+        assert img.points == n and img.origin_m == origin
+        np.testing.assert_array_equal(img.depth, depth)
+        np.testing.assert_array_equal(img.color, color)
+
+
+def test_chunked_rotated_level_equals_the_whole_array_path(monkeypatch):
+    """With R(h, v), chunks give the images of the whole-array path (LevelledCloud, one scatter-mean)."""
+    from lvlgpu.levels import LevelledCloud, chunked
+
+    points, colors = box_room(40_000, yaw=7.0, tilt=2.0, seed=5)
+    monkeypatch.setattr(chunked, "CHUNK_POINTS", 3000)
+    kw = dict(axis="x", level_m=6.0, thickness_m=0.2, qd_m=0.05)
+    got = level_image(points, colors, rotation_deg=(-7.0, -2.0), **kw)
+    want = LevelledCloud(points, colors, rotation_deg=(-7.0, -2.0)).image(**kw)
+    assert got.points == want.points > 1000 and got.origin_m == want.origin_m
+    np.testing.assert_array_equal(got.depth, want.depth)
+    np.testing.assert_array_equal(got.color, want.color)
+    np.testing.assert_array_equal(got.count, want.count)

@@ -440,6 +440,11 @@ def level_image(points, colors=None, *, axis: str, level_m: float, thickness_m: 
         raise InputError(f"must have shape (N, 3), got {tuple(pts.shape)}", key="points")
     _check_colors(colors, pts.shape[0])
     bk = get_backend(backend, device)
+    if bk.name == "numpy":  # in chunks on every core, never a copy of the whole cloud
+        from lvlgpu.levels.chunked import level_image_chunked
+
+        return level_image_chunked(pts, colors, axis=axis, level_m=level_m, thickness_m=thickness_m,
+                                   qd_m=qd_m, rotation_deg=rot)
     with _x64(bk):
         keep, a, b, c = _select_slab(bk, pts, axis, level_m, thickness_m, rot)
         return _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot)
@@ -527,6 +532,13 @@ def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot)
     if colors is not None:
         cols = _take(bk, bk.asarray(colors), keep)
     means = scatter_mean(flat, c, cols, size=width * height, backend=bk.name, device=bk.device)
+    return _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (ox, oy), rot, n)
+
+
+def _image_from_means(means: CellMeans, shape, axis, level_m, thickness_m, qd_m, origin, rot, n) -> LevelImage:
+    """The depth, colour and count images (eq. 4, 6) of a level's per-cell means."""
+    height, width = shape
+    image_axes = IMAGE_AXES[axis]
     count = means.count.reshape(height, width)
     depth = means.depth.reshape(height, width).astype(np.float32)
     color = np.zeros((height, width, 4), np.uint8)
@@ -538,7 +550,7 @@ def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot)
         color[..., :3] = np.where(occ[..., None], 128, 0).astype(np.uint8)
     color[..., 3] = np.where(occ, 255, 0).astype(np.uint8)
     return LevelImage(depth, color, count.astype(np.int32), axis, image_axes, level_m, thickness_m, qd_m,
-                      (ox, oy), rot, n)
+                      origin, rot, n)
 
 
 class LevelledCloud:

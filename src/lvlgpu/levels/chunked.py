@@ -1,0 +1,176 @@
+"""One level image of a large cloud on numpy: in chunks, on every core, bit-identical to the contract.
+
+:func:`lvlgpu.levels.image.level_image` on numpy comes here. The whole-cloud path converted and
+gathered every slab coordinate to float64 at once (three N-long float64 columns, N-long index
+arrays, the colours gathered): for a 10 M-point slab about 1.8 times the memory of a plain
+``np.fromfile`` + ``np.bincount`` script, and slower. Here the points are taken in chunks of
+``CHUNK_POINTS`` rows of the caller's arrays (strided views of a PLY's records stay views):
+
+1. per chunk, on a thread pool: the slab mask and the extent of the slab's image coordinates;
+2. the origin and size from those extents (eq. 1, 5);
+3. per chunk, on the pool: cell indices, point counts and exact integer colour sums (packed
+   bincounts), while the main thread adds each chunk's depths into the per-cell sums in chunk
+   order with ``np.add.at``, so every cell's float64 depth sum is the same sequence of additions
+   as one ``np.bincount`` over the whole slab: the images equal the single-pass oracle bit for bit.
+
+The numpy kernels (compare, floor, divide, cast) release the GIL, so two cores share the work;
+memory beyond the input is a few chunks' temporaries, whatever N.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import math
+import os
+
+import numpy as np
+
+from lvlgpu.levels.image import (AXIS_INDEX, IMAGE_AXES, CellMeans, LevelImage, _bincount_packed_colors,
+                                 _float32_bounds, _image_from_means, _levelled_column)
+from lvlgpu.levels.rotation import rotation_matrix
+
+CHUNK_POINTS = 1 << 20  # rows per chunk: 1 M points keep each temporary near 8 MB
+
+
+def level_image_chunked(points, colors, *, axis: str, level_m: float, thickness_m: float, qd_m: float,
+                        rotation_deg, threads: int | None = None) -> LevelImage:
+    """:func:`lvlgpu.levels.image.level_image` on numpy (arguments checked by the caller).
+
+    Args:
+        points: (N, 3) float array (any strides), input cloud coordinates.
+        colors: (N, 3) uint8 or None.
+        axis, level_m, thickness_m, qd_m: the level.
+        rotation_deg: (h, v) of R(h, v), degrees (the slab is cut from q = R p).
+        threads: worker threads (default: one per usable CPU, at most 4).
+    """
+    n = int(points.shape[0])
+    spans = [(i, min(i + CHUNK_POINTS, n)) for i in range(0, n, CHUNK_POINTS)]
+    cut = _SlabCut(points, axis, level_m, thickness_m, rotation_deg)
+    if threads is None:
+        threads = max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1))
+    with concurrent.futures.ThreadPoolExecutor(max_workers=threads, thread_name_prefix="lvlgpu-level") as pool:
+        extents = list(pool.map(cut.extent, spans))
+        total = sum(e.points for e in extents)
+        if total == 0:
+            return LevelImage(np.zeros((0, 0), np.float32), np.zeros((0, 0, 4), np.uint8),
+                              np.zeros((0, 0), np.int32), axis, IMAGE_AXES[axis], level_m, thickness_m,
+                              qd_m, (0.0, 0.0), tuple(rotation_deg), 0)
+        ox = min(e.a_min for e in extents if e.points)
+        oy = min(e.b_min for e in extents if e.points)
+        width = int(math.floor((max(e.a_max for e in extents if e.points) - ox) / qd_m)) + 1
+        height = int(math.floor((max(e.b_max for e in extents if e.points) - oy) / qd_m)) + 1
+        size = width * height
+        count = np.zeros(size, np.int64)
+        depth_sum = np.zeros(size, np.float64)
+        colour_sum = None if colors is None else np.zeros((size, 3), np.float64)
+
+        def cells(job):
+            span, extent = job
+            return cut.cells(span, extent.keep, colors, origin=(ox, oy), qd_m=qd_m, width=width, size=size)
+
+        jobs = [(s, e) for s, e in zip(spans, extents) if e.points]
+        for flat, depth, cnt, csum in _in_order(pool, cells, jobs, ahead=threads + 1):
+            np.add.at(depth_sum, flat, depth)  # in chunk order: the additions of one bincount
+            count += cnt
+            if colour_sum is not None:
+                colour_sum += csum
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = CellMeans(count, depth_sum / count, None if colour_sum is None else colour_sum / count[:, None])
+    return _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (ox, oy),
+                             tuple(rotation_deg), total)
+
+
+def _in_order(pool, fn, items, *, ahead: int):
+    """fn(item) for each item on ``pool``, yielded in order, at most ``ahead`` results pending
+    (a bounded pool.map: results the consumer has not taken yet are not all held at once)."""
+    pending: collections.deque = collections.deque()
+    it = iter(items)
+    for item in it:
+        pending.append(pool.submit(fn, item))
+        if len(pending) >= ahead:
+            break
+    while pending:
+        yield pending.popleft().result()
+        for item in it:
+            pending.append(pool.submit(fn, item))
+            break
+
+
+class _Extent:
+    __slots__ = ("keep", "points", "a_min", "a_max", "b_min", "b_max")
+
+    def __init__(self, keep, points, a=None, b=None):
+        self.keep, self.points = keep, points  # keep: slab rows of the chunk, None for all
+        if points:
+            self.a_min, self.a_max = float(a.min()), float(a.max())
+            self.b_min, self.b_max = float(b.min()), float(b.max())
+
+
+class _SlabCut:
+    """The slab test and the levelled coordinates of one level, chunk by chunk, with the formulas
+    of :func:`lvlgpu.levels.image.level_image` (so each point gets the same float64 values)."""
+
+    def __init__(self, points, axis, level_m, thickness_m, rotation_deg):
+        self.points = points
+        self.ia, self.ib = (AXIS_INDEX[a] for a in IMAGE_AXES[axis])
+        self.ic = AXIS_INDEX[axis]
+        self.lo, self.hi = level_m - thickness_m / 2.0, level_m + thickness_m / 2.0
+        self.rot = None if tuple(rotation_deg) == (0.0, 0.0) else rotation_matrix(*rotation_deg)
+
+    def _column(self, p, k):
+        """Coordinate k of rows p: levelled float64, or the column itself (exact in float64)."""
+        return p[:, k] if self.rot is None else _levelled_column(np, p, self.rot, k)
+
+    def _in_slab(self, p):
+        c = self._column(p, self.ic)
+        if self.rot is None and c.dtype == np.float32:  # exact float32 bounds, no float64 copy
+            t_lo, t_hi = _float32_bounds(self.lo, self.hi)
+            return (c >= t_lo) & (c < t_hi)
+        c = c.astype(np.float64, copy=False)
+        return (c >= self.lo) & (c < self.hi)
+
+    def extent(self, span) -> _Extent:
+        p = self.points[span[0]:span[1]]
+        mask = self._in_slab(p)
+        every = bool(mask.all())
+        sub = p if every else p[mask]
+        a, b = self._column(sub, self.ia), self._column(sub, self.ib)
+        finite = np.isfinite(a) & np.isfinite(b)  # a point off the image axes is in no cell
+        if not finite.all():
+            every = False
+            mask[np.flatnonzero(mask)[~finite]] = False
+            a, b = a[finite], b[finite]
+        keep = None if every else np.flatnonzero(mask)
+        return _Extent(keep, len(a), a, b)
+
+    def _cell(self, p, k, origin: float, qd_m: float):
+        """floor((coord - origin) / qD) as int64, in place on one float64 temporary."""
+        x = self._column(p, k).astype(np.float64, copy=self.rot is None)  # never the caller's column
+        x -= origin
+        x /= qd_m
+        np.floor(x, out=x)
+        return x.astype(np.int64)
+
+    def cells(self, span, keep, colors, *, origin, qd_m, width, size):
+        """(flat cell index, float64 depth, (size,) counts, (size, 3) colour sums or None) of one
+        chunk's slab points, in input order."""
+        p = self.points[span[0]:span[1]]
+        sub = p if keep is None else p[keep]
+        flat = self._cell(sub, self.ia, origin[0], qd_m)
+        row = self._cell(sub, self.ib, origin[1], qd_m)
+        row *= width
+        flat += row
+        del row
+        depth = self._column(sub, self.ic).astype(np.float64, copy=False)
+        cnt = np.bincount(flat, minlength=size)
+        csum = None
+        if colors is not None:
+            cols = colors[span[0]:span[1]]
+            cols = cols if keep is None else cols[keep]
+            if cols.dtype == np.uint8:
+                csum = _bincount_packed_colors(flat, cols, size, int(cnt.max()))
+            else:
+                csum = np.stack([np.bincount(flat, weights=cols[:, c].astype(np.float64), minlength=size)
+                                 for c in range(cols.shape[1])], axis=1)
+        return flat, depth, cnt, csum
