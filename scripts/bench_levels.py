@@ -10,6 +10,7 @@
 
 Medians over --repeats after one warm-up run; JSON to --json (and stdout).
     .venv/bin/python scripts/bench_levels.py --cli-only --json bench_levels.json
+    (--before-src DIR also times another source tree's ``lvlgpu levels`` in the same rounds)
 """
 
 from __future__ import annotations
@@ -90,19 +91,19 @@ print(json.dumps({"wall_s": time.perf_counter() - t, "status": os.waitstatus_to_
 """
 
 
-def run_measured(cmd) -> tuple[float, float]:
+def run_measured(cmd, env=None) -> tuple[float, float]:
     """(wall seconds, peak RSS MiB) of one command, started from a small launcher process: a
     child's ru_maxrss counts the memory of the process it was forked from, so forking from this
     one (hundreds of MiB of test data) would hide the command's own peak."""
     out = subprocess.run([sys.executable, "-S", "-c", LAUNCHER, *cmd], check=True, capture_output=True,
-                         text=True)
+                         text=True, env=env)
     got = json.loads(out.stdout.strip().splitlines()[-1])
     if got["status"] != 0:
         raise SystemExit(f"{cmd[:4]} failed with status {got['status']}")
     return got["wall_s"], got["peak_mib"]
 
 
-def compare_cli(n: int, repeats: int, rng) -> dict:
+def compare_cli(n: int, repeats: int, rng, before_src: str | None = None) -> dict:
     """``lvlgpu levels`` vs the plain script on an n-point binary PLY whose one slab (z 1.5 +- 1.6 m,
     qD 5 cm) holds every point: medians of wall time and of peak RSS, runs interleaved after one
     warm-up each; the two outputs must be identical."""
@@ -120,11 +121,16 @@ def compare_cli(n: int, repeats: int, rng) -> dict:
                str(tmp / "a"), "--axis", "z", "--at", at, "--thickness", thickness, "--qd", qd]
         plain = [sys.executable, "-c", PLAIN_SCRIPT, str(tmp / "cloud.ply"), str(tmp / "b"), at,
                  thickness, qd]
-        runs = {"lvlgpu": [], "plain": []}
-        run_measured(cli), run_measured(plain)  # warm-up: page cache, bytecode
+        commands = [("lvlgpu", cli, None), ("plain", plain, None)]
+        if before_src:  # another lvlgpu source tree (e.g. main's), timed in the same rounds
+            env = dict(os.environ, PYTHONPATH=str(Path(before_src).resolve()))
+            commands.append(("lvlgpu_before", [*cli[:7], str(tmp / "c"), *cli[8:]], env))
+        runs = {name: [] for name, _, _ in commands}
+        for name, cmd, env in commands:
+            run_measured(cmd, env)  # warm-up: page cache, bytecode
         for _ in range(repeats):
-            for name, cmd in (("lvlgpu", cli), ("plain", plain)):
-                runs[name].append(run_measured(cmd))
+            for name, cmd, env in commands:
+                runs[name].append(run_measured(cmd, env))
         a = json.loads((tmp / "a" / "level.json").read_text())
         b = json.loads((tmp / "b" / "level.json").read_text())
         same = (a["width_px"], a["height_px"], a["points"], a["origin_m"]) == \
@@ -137,10 +143,16 @@ def compare_cli(n: int, repeats: int, rng) -> dict:
     t_plain = statistics.median(r[0] for r in runs["plain"])
     m_cli = statistics.median(r[1] for r in runs["lvlgpu"])
     m_plain = statistics.median(r[1] for r in runs["plain"])
-    return {"points": n, "slab": f"z {at} +- {float(thickness) / 2} m (every point)", "qd_m": float(qd),
-            "lvlgpu_levels_s": t_cli, "plain_script_s": t_plain, "time_ratio": t_cli / t_plain,
-            "lvlgpu_peak_mib": m_cli, "plain_peak_mib": m_plain, "memory_ratio": m_cli / m_plain,
-            "identical_outputs": bool(same), "runs": runs}
+    out = {"points": n, "slab": f"z {at} +- {float(thickness) / 2} m (every point)", "qd_m": float(qd),
+           "lvlgpu_levels_s": t_cli, "plain_script_s": t_plain, "time_ratio": t_cli / t_plain,
+           "lvlgpu_peak_mib": m_cli, "plain_peak_mib": m_plain, "memory_ratio": m_cli / m_plain,
+           "identical_outputs": bool(same), "runs": runs}
+    if before_src:
+        t_b = statistics.median(r[0] for r in runs["lvlgpu_before"])
+        m_b = statistics.median(r[1] for r in runs["lvlgpu_before"])
+        out["before"] = {"src": str(before_src), "lvlgpu_levels_s": t_b, "time_ratio": t_b / t_plain,
+                         "lvlgpu_peak_mib": m_b, "memory_ratio": m_b / m_plain}
+    return out
 
 
 def scatter_part(args, rng, result) -> None:
@@ -172,6 +184,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--backends", default="numpy,torch,jax")
     ap.add_argument("--cli-only", action="store_true", help="only lvlgpu levels vs the plain script")
+    ap.add_argument("--before-src", default=None, metavar="DIR",
+                    help="also time lvlgpu levels from this source tree (PYTHONPATH), in the same rounds")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     import platform
@@ -182,7 +196,7 @@ def main(argv=None) -> int:
               "load_average": os.getloadavg()}}
     if not args.cli_only:
         scatter_part(args, rng, result)
-    result["levels_cli"] = compare_cli(args.cli_points or args.points, args.repeats, rng)
+    result["levels_cli"] = compare_cli(args.cli_points or args.points, args.repeats, rng, args.before_src)
     text = json.dumps(result, indent=2)
     if args.json:
         Path(args.json).write_text(text + "\n")
