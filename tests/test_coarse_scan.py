@@ -119,3 +119,14 @@ def test_drop_uncoloured(twenty_steps, tmp_path):
     assert dropped["counts"]["dropped_uncoloured_points"] == dropped["counts"]["uncoloured_points"] == n_unc > 0
     assert dropped["settings"]["drop_uncoloured"] is True
     assert len(read_cloud(tmp_path / "dropped.ply").points) == dropped["points"] == kept["points"] - n_unc
+
+
+def test_lvlgpu_shift_of_a_coarse_scan_reports_the_standard_shift(coarse, capsys):
+    _, scan, _ = coarse
+    assert main(["shift", str(scan), "--json"]) == 0
+    captured = capsys.readouterr()
+    records = json.loads(captured.out)
+    expected = 449.0 * math.tan(math.radians(30.0))
+    assert len(records) == K and not any(r["reliable"] for r in records)
+    assert all(abs(r["dx"] - expected) < 1.0 for r in records)
+    assert captured.err.count(WARNING) == 1

@@ -31,6 +31,7 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     import json
+    import logging
     from pathlib import Path
 
     import numpy as np
@@ -38,7 +39,8 @@ def run(args) -> int:
     from lvlgpu.errors import InputError
     from lvlgpu.io.images import read_image_rgb
     from lvlgpu.io.scanset import ScanSet
-    from lvlgpu.rangefinder.shift import estimate_shifts, shift_grey, standard_shift
+    from lvlgpu.rangefinder.shift import (ShiftResult, estimate_shifts, searchable_geometry, shift_grey,
+                                          standard_shift)
 
     paths = [Path(p) for p in args.inputs]
     if len(paths) == 1 and paths[0].is_dir():
@@ -70,9 +72,20 @@ def run(args) -> int:
         f_px = None  # images: a plain translation, no rotation correction
         pairs = [(k, k + 1) for k in range(len(paths) - 1)]
     laser = None if laser == "none" else laser
-    grey = shift_grey(frames, laser_color=laser)
-    result = estimate_shifts(grey, expected_dx=expected, method=args.method, cyclic=cyclic,
-                             search_x=args.search, f_px=f_px, coarse=args.coarse)
+    if cyclic and args.expected is None and args.search is None \
+            and searchable_geometry(frames.shape[1:3], expected) is None:
+        # a coarse scan: its frames cannot hold the search, so every pair has the standard shift,
+        # as in lvlgpu cloud
+        logging.getLogger("lvlgpu.shift").warning(
+            "frames of %dx%d px are too small to search for the standard shift of %.1f px: every "
+            "pair gets the standard shift", frames.shape[2], frames.shape[1], expected)
+        n = len(pairs)
+        result = ShiftResult(dx=np.full(n, expected), dy=np.zeros(n), score=np.zeros(n),
+                             reliable=np.zeros(n, bool), measured_dx=np.full(n, np.nan), psr=np.zeros(n))
+    else:
+        grey = shift_grey(frames, laser_color=laser)
+        result = estimate_shifts(grey, expected_dx=expected, method=args.method, cyclic=cyclic,
+                                 search_x=args.search, f_px=f_px, coarse=args.coarse)
     records = result.to_records(pairs)
     if args.json:
         print(json.dumps(records))
