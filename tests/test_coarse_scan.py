@@ -130,3 +130,28 @@ def test_lvlgpu_shift_of_a_coarse_scan_reports_the_standard_shift(coarse, capsys
     assert len(records) == K and not any(r["reliable"] for r in records)
     assert all(abs(r["dx"] - expected) < 1.0 for r in records)
     assert captured.err.count(WARNING) == 1
+
+
+def test_part_of_a_turn_reads_no_frame_before_it(twenty_steps):
+    """frames=(first, stop) reads frames first..stop only (the bench holds no others)."""
+    scan = twenty_steps.scanset()
+    read = []
+
+    class Recording:
+        config, shape = scan.config, scan.shape
+
+        def __len__(self):
+            return len(scan)
+
+        def angles_rad(self):
+            return scan.angles_rad()
+
+        def read_frame(self, k):
+            read.append(k)
+            return scan.read_frame(k)
+
+    part = scan_to_cloud(Recording(), CloudSettings(chunk_frames=3), frames=(5, 12))
+    assert min(read) == 5 and max(read) == 12
+    first = part.extra["frame"] == 5
+    assert (part.extra["colour_source"][first] != SOURCE_PREVIOUS).all()
+    assert (part.extra["colour_source"][~first] == SOURCE_PREVIOUS).any()

@@ -414,8 +414,10 @@ def level_image(points, colors=None, *, axis: str, level_m: float, thickness_m: 
 
     Only the slab's points are converted to float64: without a rotation the slab is cut from the
     float32 (or float64) scanning coordinate itself, so a strided view of a file's records (the
-    binary PLY fast path of ``lvlgpu levels``) is never copied whole. For many levels of one
-    cloud use :class:`LevelledCloud`, which levels the points once.
+    binary PLY fast path of ``lvlgpu levels``) is never copied whole. On numpy the points are
+    taken in chunks on a thread pool (:mod:`lvlgpu.levels.chunked`), with images bit-identical
+    to one whole-slab scatter-mean. For many levels of one cloud use :class:`LevelledCloud`,
+    which levels the points once.
 
     Args:
         points: (N, 3) points, metres, input cloud coordinates (non-finite rows never fall in a

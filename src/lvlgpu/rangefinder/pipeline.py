@@ -233,7 +233,9 @@ def _finish_colours(scanset, work, merged, shifts, settings, *, first, stop) -> 
 
     A chunk's first frame has no previous frame in its chunk: its points that leave their next
     frame are coloured here from frame k - 1 (read once more; at most one frame per chunk, and only
-    where such points exist). Edits ``merged`` in place.
+    where such points exist). Part of a turn (``frames=(first, stop)``) reads no frame before
+    ``first``: that frame's points stay uncoloured where they leave frame first + 1. Edits
+    ``merged`` in place.
 
     Returns:
         {"colour_from_previous_points", "uncoloured_points", "dropped_uncoloured_points"}.
@@ -245,12 +247,9 @@ def _finish_colours(scanset, work, merged, shifts, settings, *, first, stop) -> 
     for k in np.unique(frames):
         sel = pending[frames == k]
         pos = int(k) - first
-        if pos >= 1:
-            dx_prev = float(shifts.dx[pos - 1])  # pair (k - 1, k)
-        elif (first, stop) == (0, k_total):
-            dx_prev = float(shifts.dx[-1])  # pair (K - 1, 0)
-        else:
-            dx_prev = work.expected  # pair (first - 1, first) was not measured
+        if pos == 0 and (first, stop) != (0, k_total):
+            continue  # part of a turn: frames first..stop only are read, frame first - 1 is not
+        dx_prev = float(shifts.dx[pos - 1])  # pair (k - 1, k); pos - 1 = -1 is pair (K - 1, 0)
         prev = scanset.read_frame((int(k) - 1) % k_total)[None]
         if settings.colour == "shift":
             x = (merged["ppx"][sel] + np.float32(work.cx)) - np.float32(dx_prev)
