@@ -136,8 +136,12 @@ class _SlabCut:
         every = bool(mask.all())
         sub = p if every else p[mask]
         a, b = self._column(sub, self.ia), self._column(sub, self.ib)
-        finite = np.isfinite(a) & np.isfinite(b)  # a point off the image axes is in no cell
-        if not finite.all():
+        if len(a) == 0:
+            return _Extent(np.zeros(0, np.int64), 0)
+        # min and max propagate NaN: finite extremes mean every point is finite (no mask pass)
+        extremes = np.array([a.min(), a.max(), b.min(), b.max()], np.float64)
+        if not np.isfinite(extremes).all():
+            finite = np.isfinite(a) & np.isfinite(b)  # a point off the image axes is in no cell
             every = False
             mask[np.flatnonzero(mask)[~finite]] = False
             a, b = a[finite], b[finite]
