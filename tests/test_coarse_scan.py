@@ -155,3 +155,11 @@ def test_part_of_a_turn_reads_no_frame_before_it(twenty_steps):
     first = part.extra["frame"] == 5
     assert (part.extra["colour_source"][first] != SOURCE_PREVIOUS).all()
     assert (part.extra["colour_source"][~first] == SOURCE_PREVIOUS).any()
+
+
+def test_lvlgpu_run_summary_counts_the_fallback(coarse, capsys):
+    root, scan, _ = coarse
+    assert main(["run", str(scan), "-o", str(root / "run")]) == 0
+    assert capsys.readouterr().err.count(WARNING) == 1
+    counts = json.loads((root / "run" / "summary.json").read_text())["cloud_stats"]["counts"]
+    assert counts["unsearchable_pairs"] == K and counts["uncoloured_points"] == counts["points"] > 0
