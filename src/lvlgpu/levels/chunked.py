@@ -66,11 +66,11 @@ def level_image_chunked(points, colors, *, axis: str, level_m: float, thickness_
         colour_sum = None if colors is None else np.zeros((size, 3), np.float64)
 
         def cells(job):
-            span, extent = job
-            return cut.cells(span, extent.keep, colors, origin=(ox, oy), qd_m=qd_m, width=width, size=size)
+            return cut.cells(job, colors, origin=(ox, oy), qd_m=qd_m, width=width, size=size)
 
-        jobs = [(s, e) for s, e in zip(spans, extents) if e.points]
-        for flat, depth, cnt, csum in _in_order(pool, cells, jobs, ahead=threads + 1):
+        jobs = _jobs(spans, extents, min_points=max(CHUNK_POINTS, size))
+        ahead = threads + 1 if size <= CHUNK_POINTS else 2  # each job's partial sums are size long
+        for flat, depth, cnt, csum in _in_order(pool, cells, jobs, ahead=ahead):
             np.add.at(depth_sum, flat, depth)  # in chunk order: the additions of one bincount
             count += cnt
             if colour_sum is not None:
@@ -79,6 +79,24 @@ def level_image_chunked(points, colors, *, axis: str, level_m: float, thickness_
         means = CellMeans(count, depth_sum / count, None if colour_sum is None else colour_sum / count[:, None])
     return _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (ox, oy),
                              tuple(rotation_deg), total)
+
+
+def _jobs(spans, extents, *, min_points: int) -> list[list]:
+    """Consecutive chunks' (span, slab rows) grouped into jobs of at least ``min_points`` slab
+    points: a job's per-cell partial sums cost O(cells), so a job of fewer points than the image
+    has cells would spend more on its sums than on its points."""
+    jobs, current, n = [], [], 0
+    for span, extent in zip(spans, extents):
+        if not extent.points:
+            continue
+        current.append((span, extent.keep))
+        n += extent.points
+        if n >= min_points:
+            jobs.append(current)
+            current, n = [], 0
+    if current:
+        jobs.append(current)
+    return jobs
 
 
 def _in_order(pool, fn, items, *, ahead: int):
@@ -118,6 +136,11 @@ class _SlabCut:
         self.lo, self.hi = level_m - thickness_m / 2.0, level_m + thickness_m / 2.0
         self.rot = None if tuple(rotation_deg) == (0.0, 0.0) else rotation_matrix(*rotation_deg)
 
+    def _rows(self, span):
+        """The chunk's points with each coordinate contiguous (one copy of the chunk): every pass
+        over a column of a PLY's 15-byte records would otherwise read them strided."""
+        return np.asfortranarray(self.points[span[0]:span[1]])
+
     def _column(self, p, k):
         """Coordinate k of rows p: levelled float64, or the column itself (exact in float64)."""
         return p[:, k] if self.rot is None else _levelled_column(np, p, self.rot, k)
@@ -131,7 +154,7 @@ class _SlabCut:
         return (c >= self.lo) & (c < self.hi)
 
     def extent(self, span) -> _Extent:
-        p = self.points[span[0]:span[1]]
+        p = self._rows(span)
         mask = self._in_slab(p)
         every = bool(mask.all())
         sub = p if every else p[mask]
@@ -156,25 +179,31 @@ class _SlabCut:
         np.floor(x, out=x)
         return x.astype(np.int64)
 
-    def cells(self, span, keep, colors, *, origin, qd_m, width, size):
+    def cells(self, job, colors, *, origin, qd_m, width, size):
         """(flat cell index, float64 depth, (size,) counts, (size, 3) colour sums or None) of one
-        chunk's slab points, in input order."""
-        p = self.points[span[0]:span[1]]
-        sub = p if keep is None else p[keep]
-        flat = self._cell(sub, self.ia, origin[0], qd_m)
-        row = self._cell(sub, self.ib, origin[1], qd_m)
-        row *= width
-        flat += row
-        del row
-        depth = self._column(sub, self.ic).astype(np.float64, copy=False)
+        job's slab points (its chunks' (span, slab rows)), in input order."""
+        flats, depths, cols = [], [], []
+        for span, keep in job:
+            p = self._rows(span)
+            sub = p if keep is None else p[keep]
+            flat = self._cell(sub, self.ia, origin[0], qd_m)
+            row = self._cell(sub, self.ib, origin[1], qd_m)
+            row *= width
+            flat += row
+            flats.append(flat)
+            depths.append(self._column(sub, self.ic).astype(np.float64, copy=False))
+            if colors is not None:
+                c = np.asfortranarray(colors[span[0]:span[1]])  # each channel contiguous
+                cols.append(c if keep is None else c[keep])
+        flat = flats[0] if len(flats) == 1 else np.concatenate(flats)
+        depth = depths[0] if len(depths) == 1 else np.concatenate(depths)
         cnt = np.bincount(flat, minlength=size)
         csum = None
         if colors is not None:
-            cols = colors[span[0]:span[1]]
-            cols = cols if keep is None else cols[keep]
-            if cols.dtype == np.uint8:
-                csum = _bincount_packed_colors(flat, cols, size, int(cnt.max()))
+            c = cols[0] if len(cols) == 1 else np.concatenate(cols)
+            if c.dtype == np.uint8:
+                csum = _bincount_packed_colors(flat, c, size, int(cnt.max()))
             else:
-                csum = np.stack([np.bincount(flat, weights=cols[:, c].astype(np.float64), minlength=size)
-                                 for c in range(cols.shape[1])], axis=1)
+                csum = np.stack([np.bincount(flat, weights=c[:, k].astype(np.float64), minlength=size)
+                                 for k in range(c.shape[1])], axis=1)
         return flat, depth, cnt, csum
