@@ -382,7 +382,11 @@ BACKENDS = ("numpy", "torch", "jax")
 
 @dataclass(frozen=True)
 class CloudSettings:
-    """How frames become a cloud (``lvlgpu cloud`` flags)."""
+    """How frames become a cloud (``lvlgpu cloud`` flags).
+
+    ``calibration`` is the device's camera model from ``--calibration FILE``; without it the
+    scan set's own ``[calibration]`` table applies, and without that the ideal model.
+    """
 
     geometry: str = "exact"
     shift: str = "ncc"
@@ -392,8 +396,13 @@ class CloudSettings:
     backend: str = "numpy"
     device: str = "cpu"
     chunk_frames: int = 16
+    calibration: CalibrationConfig | None = None   # --calibration FILE (wins over scan.toml's)
+    calibration_source: str | None = None         # that file, recorded in summary.json
 
     def __post_init__(self):
+        if self.calibration is not None and not isinstance(self.calibration, CalibrationConfig):
+            raise InputError(f"must be a CalibrationConfig, got {type(self.calibration).__name__}",
+                             key="--calibration")
         for name, allowed in (("geometry", GEOMETRIES), ("shift", SHIFT_METHODS),
                               ("colour", COLOUR_MODES), ("backend", BACKENDS)):
             value = getattr(self, name)

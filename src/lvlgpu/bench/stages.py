@@ -210,7 +210,7 @@ def bench_triangulate(fr: Frames, be, u: np.ndarray, base: Timing, *, repeat: in
     place = _placer(be, geometry, **_scanner(fr))
     u_dev = be.asarray(u)
     a_dev = be.asarray(fr.angles[:fr.n])
-    ours = measure(lambda: be.block(place(u_dev, a_dev)), repeat=repeat, backend=be)
+    ours = measure(lambda: be.block(place(u_dev, a_dev)[0]), repeat=repeat, backend=be)
     got = be.to_numpy(ours.result).astype(np.float64)
     ref = base.result
     ok = np.isfinite(ref[..., 0]) & np.isfinite(got[..., 0])

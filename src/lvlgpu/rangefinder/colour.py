@@ -123,7 +123,7 @@ def project(points, *, angles_rad, index, f_px: float, cx: float, cy: float, pos
 
 
 def colour_by_reprojection(next_frames, index, points, *, next_angles_rad, f_px: float, cx: float,
-                           cy: float, position_m, gamma: float = 1.0):
+                           cy: float, position_m, gamma: float = 1.0, model=None):
     """Colour each 3D point from the frame after its own, by projecting it into that frame.
 
     Args:
@@ -133,13 +133,21 @@ def colour_by_reprojection(next_frames, index, points, *, next_angles_rad, f_px:
         next_angles_rad: (B,) head angle of each next frame, phi_k + atan(dx_k / f_px).
         f_px, cx, cy, position_m: camera and head (see :func:`project`).
         gamma: colour correction.
+        model: a :class:`lvlgpu.rangefinder.camera_model.CameraModel` (a calibrated head: lens
+            distortion, the camera off the axis); None projects with the ideal head's f_px, cx, cy.
 
     Returns:
         (N, 3) uint8 RGB (clamped to the image; points behind the camera sample its centre).
     """
     xp = _xp(next_frames, points)
-    up, vp = project(points, angles_rad=next_angles_rad, index=index, f_px=f_px, cx=cx, cy=cy,
-                     position_m=position_m)
+    if model is None:
+        up, vp = project(points, angles_rad=next_angles_rad, index=index, f_px=f_px, cx=cx, cy=cy,
+                         position_m=position_m)
+    else:
+        from lvlgpu.rangefinder.camera_model import world_to_pixels
+
+        phi = xp.take(xp.astype(next_angles_rad, points.dtype), xp.astype(index, xp.int32), axis=0)
+        up, vp = world_to_pixels(points, phi, model, tuple(float(p) for p in position_m))
     up = xp.where(xp.isnan(up), xp.full_like(up, cx), up)
     vp = xp.where(xp.isnan(vp), xp.full_like(vp, cy), vp)
     return apply_gamma(bilinear_sample(next_frames, index, up, vp), gamma=gamma)

@@ -35,9 +35,11 @@ from typing import Callable
 
 import numpy as np
 
-from lvlgpu.config import CloudSettings
+from lvlgpu.backend import array_device
+from lvlgpu.config import CalibrationConfig, CloudSettings
 from lvlgpu.errors import InputError
 from lvlgpu.io.scanset import ScanSet
+from lvlgpu.rangefinder.camera_model import CameraModel, pixels_to_world
 from lvlgpu.rangefinder.colour import colour_by_reprojection, colour_by_shift
 from lvlgpu.rangefinder.laser import LaserLine, default_max_width, detect_laser, laser_columns, sample_rows
 from lvlgpu.rangefinder.shift import (ShiftResult, estimate_shifts, match_crop, match_geometry,
@@ -207,13 +209,18 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     counts = {"frames": n_frames, "rows_analysed": int(n_frames * len(work.rows)),
               "points": int(len(merged["points"])), "pairs": int(len(shifts)),
               "reliable_pairs": int(shifts.reliable.sum()), "chunk_frames": chunk,
-              "decode_threads": decode_threads, "compute_threads": compute_threads}
+              "decode_threads": decode_threads, "compute_threads": compute_threads,
+              "undistort_failed": int(timings.pop("undistort_failed", 0))}
+    if counts["undistort_failed"]:
+        log.warning("cloud: %d laser pixels could not be undistorted (outside the lens model's "
+                    "range?) and were dropped", counts["undistort_failed"])
     log.debug("cloud: %d points from %d frames in %.2f s", counts["points"], n_frames, total)
     stats = {"timings": dict(timings), "counts": counts,
              "settings": {"geometry": settings.geometry, "shift": settings.shift,
                           "colour": settings.colour, "points_per_frame": settings.points_per_frame,
                           "gamma": settings.gamma, "backend": settings.backend, "device": settings.device},
-             "standard_shift_px": work.expected}
+             "standard_shift_px": work.expected,
+             "calibration": {"source": work.calibration_source, "digest": work.calibration.digest()}}
     return CloudResult(points=merged.pop("points"), colors=merged.pop("colors"), extra=merged,
                        stats=stats, shifts=shifts)
 
@@ -254,20 +261,26 @@ class _ChunkWork:
         h, w = scanset.shape
         self.settings, self.be, self.chunk, self.first = settings, be, chunk, first
         self.fixed_shapes, self.shape, self.laser_color = fixed_shapes, (h, w), las.color
-        self.f_px, self.cx = cam.f_px, cam.cx
+        self.calibration, self.calibration_source = calibration_in_force(scanset, settings)
+        model = CameraModel.from_calibration(self.calibration)
+        self.f_px, self.cx = model.fx, model.cx
         self.expected = standard_shift(cam.f_px, len(scanset))
         self.angles = scanset.angles_rad()
         self.rows = sample_rows(h, settings.points_per_frame)
         self.row_sel = None if settings.points_per_frame is None else self.rows
-        kw = dict(f_px=cam.f_px, cx=cam.cx, cy=cam.cy, position_m=scan.position_m)
-        self.place = _placer(be, settings.geometry, baseline_m=las.baseline_m, **kw)
-        self.colour = _grid_colourer(be, settings.colour, float(settings.gamma), f_px=cam.f_px,
-                                     cx=cam.cx, cy=cam.cy, position_m=_hashable(scan.position_m))
+        position = _hashable(scan.position_m)
+        if settings.geometry == "paper":  # the paper's formula with the nominal camera, as published
+            self.place = _placer(be, "paper", baseline_m=las.baseline_m, f_px=cam.f_px, cx=cam.cx,
+                                 cy=cam.cy, position_m=position)
+        else:
+            self.place = _model_placer(be, model, position, h)
+        self.colour = _grid_colourer(be, settings.colour, float(settings.gamma), f_px=model.fx,
+                                     cx=model.cx, cy=model.cy, position_m=position, model=model)
         self.grey = None
         if settings.shift != "fixed":
             crop = match_crop(match_geometry((h, w), expected_dx=self.expected), (h, w))
             self.grey = _grey_fn(be, las.color, crop)
-        self.c0, self.max_width = laser_columns(cam.cx, w), default_max_width(w)  # stripe right of cx
+        self.c0, self.max_width = laser_columns(model.cx, w), default_max_width(w)  # stripe right of cx
 
     def __call__(self, frames: np.ndarray, k0: int, k1: int):
         be, settings, expected = self.be, self.settings, self.expected
@@ -304,7 +317,7 @@ class _ChunkWork:
         sh = ShiftResult(**{name: getattr(sh, name)[:n] for name in _SHIFT_FIELDS})
         t3 = time.perf_counter()
         t["shift"] = t3 - t2
-        pts = self.place(line.u, be.asarray(ang.astype(np.float32)))
+        pts, failed = self.place(line.u, be.asarray(ang.astype(np.float32)))
         t4 = time.perf_counter()
         t["triangulate"] = t4 - t3
         dx = np.full(b, expected)
@@ -318,6 +331,8 @@ class _ChunkWork:
                 "ppx": (u_h[fi, ri] - self.cx).astype(np.float32),
                 "reliable": sh.reliable[fi].astype(np.uint8)}
         t["colour"] = time.perf_counter() - t4
+        # laser pixels the lens model could not invert (reported, never placed)
+        t["undistort_failed"] = 0 if failed is None else int(be.to_numpy(failed)[:n].sum())
         return part, sh, t
 
 
@@ -325,7 +340,7 @@ _SHIFT_FIELDS = ("dx", "dy", "score", "reliable", "measured_dx", "psr")
 
 
 @functools.lru_cache(maxsize=16)
-def _grid_colourer(be, mode, gamma, *, f_px, cx, cy, position_m):
+def _grid_colourer(be, mode, gamma, *, f_px, cx, cy, position_m, model=None):
     """Colours of every (frame, row) of a chunk, computed on the device (jit on jax).
 
     Returns ``fn(images, u, points, nxt, dx, angles, *, b, h) -> (b, h, 3) uint8``: images
@@ -343,7 +358,7 @@ def _grid_colourer(be, mode, gamma, *, f_px, cx, cy, position_m):
         else:
             out = colour_by_reprojection(images, index, xp.reshape(points, (-1, 3)),
                                          next_angles_rad=per_image, f_px=f_px, cx=cx, cy=cy,
-                                         position_m=position_m, gamma=gamma)
+                                         position_m=position_m, gamma=gamma, model=model)
         return xp.reshape(out, (b, h, 3))
 
     compiled = be.jit(grid)
@@ -383,7 +398,41 @@ def _grey_fn(be, color, crop):
 
 def _place_fn(u, angles, *, geometry, f_px, cx, cy, baseline_m, position_m):
     return triangulate(u, angles_rad=angles, f_px=f_px, cx=cx, cy=cy, baseline_m=baseline_m,
-                       position_m=position_m, geometry=geometry)
+                       position_m=position_m, geometry=geometry), None
+
+
+@functools.lru_cache(maxsize=16)
+def _model_placer(be, model, position_m, height):
+    """pixels_to_world bound to the scan's camera model and rows, jit-compiled on jax."""
+    rows = np.arange(height, dtype=np.float32)
+
+    def place(u, angles):
+        return pixels_to_world(u, be.xp.asarray(rows, device=array_device(u)), angles, model,
+                               position_m)
+
+    return be.jit(place)
+
+
+def calibration_in_force(scanset: ScanSet, settings: CloudSettings) -> tuple[CalibrationConfig, str]:
+    """The camera model a scan set is processed with, and where it came from: ``--calibration
+    FILE`` (the flag wins), the scan set's ``[calibration]`` table, or the ideal model ("ideal").
+
+    Raises:
+        InputError: the calibration's principal point lies outside the scan set's frames (a
+            calibration of another camera, or of another resolution).
+    """
+    cfg = scanset.config
+    if settings.calibration is not None:
+        cal, source = settings.calibration, settings.calibration_source or "--calibration"
+    elif cfg.calibration is not None:
+        cal, source = cfg.calibration, str(scanset.root / "scan.toml")
+    else:
+        return cfg.device, "ideal"
+    h, w = scanset.shape
+    if not (0 <= cal.cx < w and 0 <= cal.cy < h):
+        raise InputError(f"principal point ({cal.cx:g}, {cal.cy:g}) lies outside the {w}x{h} "
+                         f"frames of {scanset.root}", path=source, key="calibration.camera_matrix")
+    return cal, source
 
 
 def _colour(be, settings, next_frames, fi, ri, u_pts, pts, sh, angles, *, f_px, cx, cy, position_m):

@@ -175,7 +175,18 @@ def laser_rows(room: Room, config: ScanSetConfig, phi_rad: float) -> dict[str, n
     laser_u = np.where(visible, u, np.nan)
     depth = np.where(visible, depth, np.nan)
     points = np.where(visible[:, None], points, np.nan)
+    rows = row_truth(room, config, sid=sid, points=points, visible=visible, depth=depth,
+                     laser_u=laser_u, dirs=dirs)
+    rows["occluded"] = occluded
+    return rows
 
+
+def row_truth(room: Room, config: ScanSetConfig, *, sid, points, visible, depth, laser_u, dirs):
+    """The rest of :func:`laser_rows`' truth from the lit point of each row: colour, stripe
+    amplitude (reflectivity, incidence of the laser ray ``dirs``, distance), regions, reflection.
+    ``occluded`` is left to the caller."""
+    height = len(sid)
+    width = config.camera.width_px
     safe_pts = np.where(visible[:, None], points, 0.0)
     colors = surface_rgb(room, sid, safe_pts, laser_color=config.laser.color)
     refl = np.array([s.reflectivity for s in room.surfaces] + [0.0])[sid]
@@ -200,7 +211,7 @@ def laser_rows(room: Room, config: ScanSetConfig, phi_rad: float) -> dict[str, n
     reflection_u = np.where(right <= width - 1 - 3 * sigma, right, laser_u - offset)
     reflection_u = np.where(glossy, reflection_u, np.nan)
     return {"laser_u": laser_u, "depth": depth, "points": points, "surface_id": sid,
-            "visible": visible, "occluded": occluded, "amplitude": amplitude, "reflection_u": reflection_u,
+            "visible": visible, "amplitude": amplitude, "reflection_u": reflection_u,
             "laser_object": laser_object, "glossy": glossy, "colors": colors}
 
 

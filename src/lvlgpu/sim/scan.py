@@ -14,7 +14,8 @@ from typing import Callable
 
 import numpy as np
 
-from lvlgpu.config import CameraConfig, ScanSetConfig, load_scanset_config, preset_path
+from lvlgpu.config import (CalibrationConfig, CameraConfig, ScanSetConfig, load_scanset_config,
+                           preset_path)
 from lvlgpu.errors import InputError
 from lvlgpu.io.atomic import atomic_dir, write_bytes_atomic, write_text_atomic
 from lvlgpu.io.scanset import ScanSet, write_frame, write_scan_toml
@@ -22,6 +23,7 @@ from lvlgpu.sim.render import ambient_frame, compose, frame_labels, laser_rows
 from lvlgpu.sim.room import Room, default_room
 
 TRUTH_SUFFIX = ".truth"
+TRUTH_CALIBRATION = "calibration.toml"  # a calibrated device's true [calibration], in the truth folder
 PLAIN_PAIR_FRACTION = 0.5  # share of the central window that must be the plain wall, both frames
 
 
@@ -65,6 +67,7 @@ class SimResult:
     truth_dir: Path
     truth: dict
     room: Room
+    calibration: CalibrationConfig | None = None  # the rendered device's true calibration
 
     def scanset(self) -> ScanSet:
         return ScanSet(self.root)
@@ -114,14 +117,25 @@ def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648,
     win = (slice(height // 4, height - height // 4), slice(width // 4, width - width // 4))
     plain_id = room.surface(room.plain_wall).id
 
+    device = config.calibration  # a calibrated head is rendered through its camera model
+    nominal_config = dataclasses.replace(config, calibration=None)
+
     def one(k: int) -> dict:
-        rows = laser_rows(room, config, float(angles[k]))
-        image, saturated = compose(ambient_frame(room, config, float(angles[k])), rows,
-                                   laser_color=config.laser.color, rng=np.random.default_rng([seed, k]),
-                                   noise_dn=noise_dn)
-        write_frame(building, config, k, image)
-        sid, poster = frame_labels(room, config, float(angles[k]))
-        rows["saturated"] = saturated
+        if device is not None:
+            from lvlgpu.sim.calibrated import render_calibrated
+
+            image, rows, sid, poster = render_calibrated(
+                room, config, device, float(angles[k]), rng=np.random.default_rng([seed, k]),
+                noise_dn=noise_dn)
+            write_frame(building, config, k, image)
+        else:
+            rows = laser_rows(room, config, float(angles[k]))
+            image, saturated = compose(ambient_frame(room, config, float(angles[k])), rows,
+                                       laser_color=config.laser.color,
+                                       rng=np.random.default_rng([seed, k]), noise_dn=noise_dn)
+            write_frame(building, config, k, image)
+            sid, poster = frame_labels(room, config, float(angles[k]))
+            rows["saturated"] = saturated
         rows["plain_fraction"] = float(np.mean(sid[win] == plain_id))
         rows["laser_object_in_row"] = poster.any(axis=1)
         if progress is not None:
@@ -129,13 +143,14 @@ def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648,
         return rows
 
     workers = workers or min(8, os.cpu_count() or 1)
-    ambient_frame(room, config, float(angles[0]))  # build the shared panorama once, before threads
+    if device is None:
+        ambient_frame(room, config, float(angles[0]))  # build the shared panorama once, before threads
     # the scan set is built under a temporary name and renamed when complete: an interrupted
     # simulation leaves no partial scan set, and an earlier one at the same path intact
     with atomic_dir(root) as building:
         with ThreadPoolExecutor(max_workers=workers) as pool:
             per_frame = list(pool.map(one, range(k_frames)))
-        write_scan_toml(building, config)
+        write_scan_toml(building, nominal_config)  # a real head's scan set knows only the data sheet
 
     def stack(key):
         return np.stack([r[key] for r in per_frame])
@@ -179,8 +194,34 @@ def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648,
     with atomic_dir(truth_dir) as building:
         write_bytes_atomic(building / "truth.npz", buf.getvalue())
         write_text_atomic(building / "planes.json", json.dumps(planes, indent=1) + "\n")
+        if device is not None:  # the device's true calibration, for `--calibration` and checks
+            write_text_atomic(building / TRUTH_CALIBRATION, calibration_toml(device))
     truth["planes"] = planes["planes"]
-    return SimResult(config=config, root=root, truth_dir=truth_dir, truth=truth, room=room)
+    return SimResult(config=nominal_config, root=root, truth_dir=truth_dir, truth=truth, room=room,
+                     calibration=device)
+
+
+def calibration_toml(calibration: CalibrationConfig) -> str:
+    """A ``--calibration`` file: the ``[calibration]`` table alone."""
+    import tomli_w
+
+    return tomli_w.dumps({"calibration": calibration.to_dict()})
+
+
+def realistic_config(*, steps: int = 180, width: int = 648, height: int = 486) -> ScanSetConfig:
+    """The realistic device (presets/realistic-scanner.toml, its [calibration] the truth) at
+    another size and step count: the same lens and field of view, the principal point's offset
+    from the centre and the focal lengths scaled with the width (as :func:`sim_config` scales
+    the nominal camera)."""
+    base = load_scanset_config(preset_path("realistic-scanner"))
+    nominal = sim_config(steps=steps, width=width, height=height)
+    cal, cam = base.calibration, base.camera
+    scale = width / cam.width_px
+    k = cal.camera_matrix
+    cx = (k[0][2] - (cam.width_px - 1) / 2.0) * scale + (width - 1) / 2.0
+    cy = (k[1][2] - (cam.height_px - 1) / 2.0) * scale + (height - 1) / 2.0
+    matrix = ((k[0][0] * scale, 0.0, cx), (0.0, k[1][1] * scale, cy), (0.0, 0.0, 1.0))
+    return dataclasses.replace(nominal, calibration=dataclasses.replace(cal, camera_matrix=matrix))
 
 
 def planes_document(room: Room) -> dict:
