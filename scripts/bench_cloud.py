@@ -7,6 +7,7 @@ would have it (compile time apart). Writes JSON.
 
     python scripts/bench_cloud.py [--scanset DIR] [--repeats 3] [--json bench_cloud.json] [--paper]
                                   [--before OLD/src] [--backends numpy,torch,jax]
+    python scripts/bench_cloud.py --calibrated [--scanset REALISTIC_DIR] [--json FILE]
 
 Without --scanset the simulator's default scan (648x486, 180 steps) is rendered to a temporary
 folder, plus a 90-step one to show that memory does not grow with K. --paper adds a 12-frame scan
@@ -47,12 +48,16 @@ elif mode == "cloud":
     from lvlgpu.cli.main import main
     rc = main(["-q", "cloud", root, "-o", out])
     assert rc == 0, rc
+elif mode == "cloud_calibrated":
+    from lvlgpu.cli.main import main
+    rc = main(["-q", "cloud", root, "-o", out, "--calibration", root + ".truth/calibration.toml"])
+    assert rc == 0, rc
 elif mode == "loop":
     sys.path.insert(0, sys.argv[4])
     from bench_cloud import plain_loop
     plain_loop(root, out)
 extra = {}
-if mode in ("engine", "compute", "shift"):
+if mode in ("engine", "compute", "shift", "compute_calibrated"):
     sys.path.insert(0, sys.argv[4])
     import bench_cloud
     extra = getattr(bench_cloud, mode + "_figures")(root)
@@ -106,7 +111,16 @@ def engine_figures(root: str) -> dict:
     return {k: round(float(v), 4) for k, v in t.items()}
 
 
-def compute_figures(root: str) -> dict:
+def compute_calibrated_figures(root: str) -> dict:
+    """compute_figures through the scan set's true calibration (the truth folder's
+    calibration.toml of a simulated realistic device)."""
+    from lvlgpu.config import CloudSettings, load_calibration
+
+    cal = load_calibration(root + ".truth/calibration.toml")
+    return compute_figures(root, CloudSettings(calibration=cal))
+
+
+def compute_figures(root: str, settings=None) -> dict:
     """Per-frame compute beyond decoding: scan_to_cloud on frames decoded into memory first."""
     import numpy as np
 
@@ -124,7 +138,7 @@ def compute_figures(root: str) -> dict:
     walls = []
     for _ in range(3):
         t0 = time.perf_counter()
-        res = scan_to_cloud(mem)
+        res = scan_to_cloud(mem, settings)
         walls.append(time.perf_counter() - t0)
     return {"compute_per_frame_ms": 1e3 * float(np.median(walls)) / len(scan),
             "compute_walls_s": [round(w, 3) for w in walls], "points": int(len(res.points))}
@@ -294,7 +308,13 @@ def main() -> int:
     ap.add_argument("--backends", default=None, metavar="B,B",
                     help="also run scan_to_cloud on these backends (one process, 3 runs each) on "
                          "the first scan and compare with numpy, e.g. numpy,torch,jax")
+    ap.add_argument("--calibrated", action="store_true",
+                    help="only the calibrated pipeline vs the ideal one: a scan of the realistic "
+                         "device (648x486, 180 steps) processed with its true calibration "
+                         "(--calibration) and without (the ideal model), interleaved")
     args = ap.parse_args()
+    if args.calibrated:
+        return calibrated_main(args)
     global BEFORE_SRC
     BEFORE_SRC = args.before
     compile_bytecode([Path(__import__("lvlgpu").__file__).parent] + ([BEFORE_SRC] if BEFORE_SRC else []))
@@ -341,6 +361,34 @@ def main() -> int:
     report["when"] = time.strftime("%Y-%m-%d %H:%M:%S")
     report["machine"]["cpus"] = os.cpu_count()
     report["load_average"] = list(os.getloadavg())
+    args.json.write_text(json.dumps(report, indent=2))
+    return 0
+
+
+def calibrated_main(args) -> int:
+    """--calibrated: the camera model's cost. The same frames of the realistic device, processed
+    by `lvlgpu cloud` with --calibration (lens undistortion, plane cut, off-axis pose, colour
+    through the lens) and without (the ideal model), in fresh processes, interleaved; and the
+    compute beyond decoding of both (frames in memory)."""
+    compile_bytecode([Path(__import__("lvlgpu").__file__).parent])
+    from lvlgpu.sim.scan import realistic_config, simulate_scanset
+
+    report = {"machine": {"python": sys.version.split()[0], "cpus": os.cpu_count()},
+              "load_average_start": list(os.getloadavg())}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        root = args.scanset or simulate_scanset(tmp / "realistic", config=realistic_config(),
+                                                seed=0).root
+        modes = ("cloud", "cloud_calibrated", "compute", "compute_calibrated")
+        entry = measure_all(modes, Path(root), tmp / "out.ply", args.repeats)
+    wall = entry["cloud_calibrated"]["median_wall_s"] / entry["cloud"]["median_wall_s"]
+    comp = entry["compute_calibrated"]["compute_per_frame_ms"] / entry["compute"]["compute_per_frame_ms"]
+    report.update(entry=entry, calibrated_over_ideal_wall=wall, calibrated_over_ideal_compute=comp,
+                  when=time.strftime("%Y-%m-%d %H:%M:%S"), load_average=list(os.getloadavg()))
+    print(f"calibrated / ideal: cloud wall {wall:.3f}x ({entry['cloud_calibrated']['median_wall_s']:.2f} "
+          f"vs {entry['cloud']['median_wall_s']:.2f} s), compute per frame {comp:.3f}x "
+          f"({entry['compute_calibrated']['compute_per_frame_ms']:.1f} vs "
+          f"{entry['compute']['compute_per_frame_ms']:.1f} ms)")
     args.json.write_text(json.dumps(report, indent=2))
     return 0
 

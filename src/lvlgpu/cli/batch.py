@@ -5,8 +5,8 @@ Exit status 0 when every scan set finished, 1 when some failed (the others still
 
 from __future__ import annotations
 
-from lvlgpu.cli.common import (add_cloud_arguments, add_level_arguments, cloud_settings_from_args,
-                               level_settings_from_args, progress)
+from lvlgpu.cli.common import (add_calibration_argument, add_cloud_arguments, add_level_arguments,
+                               cloud_settings_from_args, level_settings_from_args, progress)
 
 
 def add_arguments(parser):
@@ -22,6 +22,7 @@ def add_arguments(parser):
     parser.add_argument("--hash-frames", action="store_true",
                         help="decide what is finished by frame contents (SHA-256), not size + mtime")
     add_cloud_arguments(parser)
+    add_calibration_argument(parser)
     add_level_arguments(parser)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def add_arguments(parser) -> None:
-    from lvlgpu.cli.common import add_cloud_arguments
+    from lvlgpu.cli.common import add_calibration_argument, add_cloud_arguments
 
     parser.add_argument("scanset", metavar="SCANSET", help="scan set folder (scan.toml + frames)")
     parser.add_argument("-o", "--out", "--output", dest="output", required=True, metavar="CLOUD",
@@ -12,6 +12,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--extra", action="store_true",
                         help="also store per-point frame, row, ppx and shift-reliable properties")
     add_cloud_arguments(parser)
+    add_calibration_argument(parser)
 
 
 def run(args) -> int:

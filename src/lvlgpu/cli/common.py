@@ -88,12 +88,22 @@ def add_level_arguments(parser: argparse.ArgumentParser) -> None:
                    help="plane outlines along cell edges (default) or the paper's column strips")
 
 
-def cloud_settings_from_args(args):
-    from lvlgpu.config import CloudSettings
+def add_calibration_argument(parser: argparse.ArgumentParser) -> None:
+    """``--calibration FILE`` (``cloud``, ``run``, ``batch``): the device's [calibration] table."""
+    parser.add_argument("--calibration", metavar="FILE",
+                        help="a TOML file with the device's [calibration] table (from lvlgpu "
+                             "calibrate); wins over a [calibration] table in scan.toml")
 
+
+def cloud_settings_from_args(args):
+    from lvlgpu.config import CloudSettings, load_calibration
+
+    path = getattr(args, "calibration", None)
+    calibration = None if path is None else load_calibration(path)
     return CloudSettings(geometry=args.geometry, shift=args.shift, colour=args.colour,
                          points_per_frame=args.points_per_frame, gamma=args.gamma,
-                         backend=args.backend, device=args.device, chunk_frames=args.chunk)
+                         backend=args.backend, device=args.device, chunk_frames=args.chunk,
+                         calibration=calibration, calibration_source=path)
 
 
 def level_settings_from_args(args):

@@ -3,14 +3,15 @@ levels/plane-NNN/, preview.png, summary.json (CONVENTIONS.md)."""
 
 from __future__ import annotations
 
-from lvlgpu.cli.common import (add_cloud_arguments, add_level_arguments, cloud_settings_from_args,
-                               level_settings_from_args)
+from lvlgpu.cli.common import (add_calibration_argument, add_cloud_arguments, add_level_arguments,
+                               cloud_settings_from_args, level_settings_from_args)
 
 
 def add_arguments(parser):
     parser.add_argument("scanset", metavar="SCANSET", help="scan set folder (scan.toml + frames)")
     parser.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder")
     add_cloud_arguments(parser)
+    add_calibration_argument(parser)
     add_level_arguments(parser)
 
 

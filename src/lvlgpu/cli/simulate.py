@@ -5,6 +5,9 @@ Examples:
   lvlgpu simulate myscan                         648x486, 180 steps, truth in myscan.truth/
   lvlgpu simulate myscan --steps 36 --width 160 --height 120 --seed 3
   lvlgpu simulate myscan --config scan.toml      camera, laser and scan from a scan.toml
+  lvlgpu simulate myscan --device realistic      a real head (lens distortion, toed-in laser,
+                                                 camera off the axis); its true calibration in
+                                                 myscan.truth/calibration.toml, scan.toml nominal
   lvlgpu simulate --cloud room.ply --points 1000000 --yaw 23.5 --tilt 3.2 --noise 0.003
 """
 
@@ -20,6 +23,10 @@ def add_arguments(parser):
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="noise / sampling seed (default 0)")
     parser.add_argument("--config", metavar="FILE",
                         help="a scan.toml to take camera, laser and scan from (overrides the size flags)")
+    parser.add_argument("--device", choices=("ideal", "realistic"), default="ideal",
+                        help="the head simulated at --width/--height/--steps: ideal (default) or "
+                             "realistic (presets/realistic-scanner.toml's calibration); a --config "
+                             "with a [calibration] table renders that device")
     parser.add_argument("--jitter", type=float, default=0.0, metavar="DEG",
                         help="stepper angle error per frame, standard deviation in degrees (default 0)")
     parser.add_argument("--noise-dn", type=float, default=2.0, metavar="DN",
@@ -90,6 +97,10 @@ def run(args) -> int:
             if value < (2 if flag == "--steps" else 8):
                 raise InputError(f"must be >= {2 if flag == '--steps' else 8}, got {value}", key=flag)
         config = sim_config(steps=args.steps, width=args.width, height=args.height)
+        if args.device == "realistic":
+            from lvlgpu.sim.scan import realistic_config
+
+            config = realistic_config(steps=args.steps, width=args.width, height=args.height)
     t = time.perf_counter()
     with progress(total=config.scan.steps, desc="frames", unit="frame") as bar:
         res = simulate_scanset(args.out, seed=args.seed, config=config, jitter_deg=args.jitter,

@@ -79,6 +79,7 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
             "timings": {**{k: round(v, 4) for k, v in timings.items()},
                         **{f"cloud.{k}": v for k, v in cloud.stats.get("timings", {}).items()},
                         **{f"planes.{k}": v for k, v in getattr(planes, "timings", {}).items()}},
+            "calibration": cloud.stats.get("calibration"),  # which camera model: source, digest
             "cloud_stats": {k: v for k, v in cloud.stats.items() if k != "timings"},
             "settings": {"cloud": asdict(cloud_settings), "levels": asdict(level_settings)},
             "machine": {"python": platform.python_version(), "platform": platform.platform()},

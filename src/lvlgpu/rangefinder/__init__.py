@@ -2,9 +2,13 @@
 
 - :mod:`.laser`: laser colour model and row-by-row stripe centres (``detect_laser``)
 - :mod:`.triangulate`: eq. 1-9, paper or exact geometry (``triangulate``)
+- :mod:`.camera_model`: a calibrated head's camera (OpenCV's lens model, laser plane, head pose):
+  undistortion, ray-plane cut and placement (``pixels_to_world``), projection (colour)
+- :mod:`.device`: the head pose as a float64 reference
 - :mod:`.shift`: NCC / SAD / correlation template matching of frame pairs (``estimate_shifts``)
 - :mod:`.colour`: eq. 10 by shift, or by reprojection into the next frame
-- :mod:`.pipeline`: the streamed scan set to cloud (``scan_to_cloud``)
+- :mod:`.pipeline`: the streamed scan set to cloud (``scan_to_cloud``), fed by the engine's
+  frame reader (:mod:`lvlgpu.engine.frames`)
 """
 
 from lvlgpu.rangefinder.laser import LaserLine, detect_laser, sample_rows

@@ -1,7 +1,8 @@
 """Scan set to coloured cloud, streamed chunk by chunk.
 
 Frames are decoded by a small thread pool ahead of the chunks being processed (OpenCV's decoder
-releases the GIL), so decoding overlaps laser detection, matching, triangulation and colouring;
+releases the GIL; the reader and its buffers are the engine's, :mod:`lvlgpu.engine.frames`), so
+decoding overlaps laser detection, matching, triangulation and colouring;
 on numpy, several chunks are computed at once on a second pool. A chunk holds ``chunk_frames``
 frames plus the frame after its last (frame 0 for the last chunk): that frame gives the chunk's
 last shift pair and its last colours. At most ``compute_threads + 2`` chunk buffers are alive,
@@ -11,8 +12,12 @@ Stages per chunk (B frames, B pairs), all on the chosen backend and device:
 1. laser line: :func:`lvlgpu.rangefinder.laser.detect_laser`,
 2. shift of each pair (k, k + 1): :func:`lvlgpu.rangefinder.shift.estimate_shifts` on the grey
    match crop only (the template and its search window),
-3. triangulation: :func:`lvlgpu.rangefinder.triangulate.triangulate`,
-4. colour from frame k + 1: by reprojection or by shift, for every (frame, row) of the chunk.
+3. triangulation: the laser pixel undistorted, its ray cut with the laser plane and placed by the
+   frame's head pose (:func:`lvlgpu.rangefinder.camera_model.pixels_to_world`; the camera model
+   of ``--calibration``, of scan.toml's [calibration] table, or the ideal one, which is
+   ``--geometry exact``); ``--geometry paper``: :func:`lvlgpu.rangefinder.triangulate.triangulate`,
+4. colour from frame k + 1: by reprojection through the same camera model, or by shift, for
+   every (frame, row) of the chunk.
 
 The frames go to the device once per chunk; what comes back is the (B, H) laser columns, the
 (B, H, 3) points and colours and the small match surfaces. On jax every stage is jit-compiled and
@@ -27,8 +32,6 @@ import concurrent.futures
 import contextlib
 import functools
 import logging
-import os
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -37,6 +40,11 @@ import numpy as np
 
 from lvlgpu.backend import array_device
 from lvlgpu.config import CalibrationConfig, CloudSettings
+from lvlgpu.engine.frames import (FrameReader, check_threads, opencv_single_threaded,
+                                  set_thread_budget, usable_cpus)
+
+__all__ = ["CloudResult", "calibration_in_force", "chunk_bounds", "chunk_size", "scan_to_cloud",
+           "set_thread_budget"]  # set_thread_budget lives in the engine; re-exported here
 from lvlgpu.errors import InputError
 from lvlgpu.io.scanset import ScanSet
 from lvlgpu.rangefinder.camera_model import CameraModel, pixels_to_world
@@ -123,12 +131,12 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
 
     settings = settings or CloudSettings()
     if decode_threads is None:
-        decode_threads = min(8, max(2, _usable_cpus()))
-    _check_threads(decode_threads, "decode_threads")
+        decode_threads = min(8, max(2, usable_cpus()))
+    check_threads(decode_threads, "decode_threads")
     be = get_backend(settings.backend, settings.device)
     if compute_threads is None:
-        compute_threads = min(8, _usable_cpus()) if be.name == "numpy" else 1
-    _check_threads(compute_threads, "compute_threads")
+        compute_threads = min(8, usable_cpus()) if be.name == "numpy" else 1
+    check_threads(compute_threads, "compute_threads")
     k_total = len(scanset)
     first, stop = _frame_range(frames, k_total)
     n_frames = stop - first
@@ -147,8 +155,8 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     in_flight = 0 if pool is None else compute_threads  # chunks computing while the next is fetched
     pending: collections.deque = collections.deque()
 
-    with _opencv_single_threaded(), contextlib.ExitStack() as stack, \
-            _FrameReader(scanset, threads=decode_threads, chunk=chunk, first=first, stop=stop,
+    with opencv_single_threaded(), contextlib.ExitStack() as stack, \
+            FrameReader(scanset, threads=decode_threads, chunk=chunk, first=first, stop=stop,
                          buffers=compute_threads + 2) as reader:
         if pool is not None:
             stack.callback(pool.shutdown, wait=True, cancel_futures=True)
@@ -225,9 +233,6 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
                        stats=stats, shifts=shifts)
 
 
-def _check_threads(n, key: str) -> None:
-    if not (isinstance(n, int) and not isinstance(n, bool) and n >= 1):
-        raise InputError(f"must be a whole number >= 1, got {n!r}", key=key)
 
 
 def _frame_range(frames, k_total: int) -> tuple[int, int]:
@@ -450,157 +455,3 @@ def _colour(be, settings, next_frames, fi, ri, u_pts, pts, sh, angles, *, f_px, 
                                      next_angles_rad=be.asarray(nxt.astype(np.float32)), f_px=f_px,
                                      cx=cx, cy=cy, position_m=position_m, gamma=settings.gamma)
     return be.to_numpy(out)
-
-
-_THREAD_BUDGET: list = [None]  # set_thread_budget's cap on the default thread counts
-
-
-def set_thread_budget(n: int | None) -> None:
-    """Cap the default decode and compute threads of this process at ``n`` CPUs (None: no cap).
-
-    A batch worker process gets its share of the cores (``lvlgpu batch --workers``), so the
-    workers' threads together do not oversubscribe the machine.
-    """
-    if n is not None:
-        _check_threads(n, "threads")
-    _THREAD_BUDGET[0] = n
-
-
-def _usable_cpus() -> int:
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        n = os.cpu_count() or 1
-    return n if _THREAD_BUDGET[0] is None else min(n, _THREAD_BUDGET[0])
-
-
-_CV_LOCK = threading.Lock()
-_cv_state = {"users": 0, "threads": None}
-
-
-@contextlib.contextmanager
-def _opencv_single_threaded():
-    """OpenCV's own thread pool off while the decode threads keep the cores busy.
-
-    With it on, each top-hat and matchTemplate of the main thread fans out over every core,
-    on top of the decode threads, and its workers spin-wait between calls: about 0.1 s of the
-    two cores' time lost per 648x486 scan of 180 frames. The previous setting comes back when
-    the last concurrent ``scan_to_cloud`` ends.
-    """
-    import cv2
-
-    with _CV_LOCK:
-        if _cv_state["users"] == 0:
-            _cv_state["threads"] = cv2.getNumThreads()
-            cv2.setNumThreads(1)
-        _cv_state["users"] += 1
-    try:
-        yield
-    finally:
-        with _CV_LOCK:
-            _cv_state["users"] -= 1
-            if _cv_state["users"] == 0:
-                cv2.setNumThreads(_cv_state["threads"])
-
-
-class _FrameReader:
-    """Decodes frames ahead in a thread pool, straight into reused chunk buffers.
-
-    Positions p = 0..n-1 are frames first..stop-1. Chunk c (positions ``c * chunk`` ..
-    ``c * chunk + m - 1``) lives in buffer ``c % buffers``: slots 0..m-1 hold its frames, slot m
-    its next frame (the next chunk's first, or frame ``stop`` mod K for the last chunk: frame 0
-    of a whole turn, kept from the start). A decode thread copies each frame into its slot(s)
-    itself, so the main thread neither stacks frames nor touches freshly allocated memory. A
-    buffer takes chunk c + buffers only once chunk c is :meth:`release`-d, so memory is bounded
-    by the buffers, not by K.
-    """
-
-    def __init__(self, scanset: ScanSet, *, threads: int, chunk: int, first: int = 0,
-                 stop: int | None = None, buffers: int = 3):
-        self.scanset = scanset
-        self.k_total = len(scanset)
-        self.first = first
-        self.n = (self.k_total if stop is None else stop) - first
-        self.tail = (first + self.n) % self.k_total  # the frame after the last
-        self.tail_is_first = self.tail == first
-        self.chunk = chunk
-        self.n_chunks = -(-self.n // chunk)
-        self.buffers = [np.empty((chunk + 1,) + tuple(scanset.shape) + (3,), np.uint8)
-                        for _ in range(min(buffers, self.n_chunks))]
-        self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, threads),
-                                                          thread_name_prefix="lvlgpu-decode")
-        self.pending: dict[int, concurrent.futures.Future] = {}  # position -> its decoding
-        self.next_chunk = 0  # the first chunk not yet queued
-        self.released = 0  # chunks done with
-        self.first_frame = None  # position 0, kept for the last chunk's pair
-        self.busy_s = 0.0  # seconds spent decoding, summed over the threads
-        self._lock = threading.Lock()
-
-    def __enter__(self):
-        for _ in range(len(self.buffers)):
-            self._submit_next()
-        return self
-
-    def __exit__(self, *exc):
-        for fut in self.pending.values():
-            fut.cancel()
-        self.pool.shutdown(wait=True, cancel_futures=True)
-
-    def submitted(self, c: int) -> bool:
-        """Chunk c's frames are queued (or decoded)."""
-        return c < self.next_chunk
-
-    def waiting(self, k0: int, k1: int) -> list:
-        """The decodings of positions k0..k1 (k1: the next frame) not finished yet."""
-        return [f for p in range(k0, k1 + 1) if (f := self.pending.get(p)) is not None and not f.done()]
-
-    def release(self, c: int) -> None:
-        """Chunk c is done with: its buffer takes the next chunk not yet queued. Chunks are
-        released in order (the next chunk goes into the buffer of the oldest one)."""
-        if c != self.released:
-            raise RuntimeError(f"chunk {c} released out of order (expected {self.released})")
-        self.released += 1
-        self._submit_next()
-
-    def _submit_next(self):
-        """Queue the next chunk's frames; its first also goes to the previous chunk's last slot."""
-        c = self.next_chunk
-        if c >= self.n_chunks:
-            return
-        self.next_chunk += 1
-        p0 = c * self.chunk
-        p1 = min(p0 + self.chunk, self.n)
-        buf = self.buffers[c % len(self.buffers)]
-        for p in range(p0, p1):
-            dest = [buf[p - p0]]
-            if p == p0 and c > 0:
-                dest.append(self.buffers[(c - 1) % len(self.buffers)][self.chunk])
-            self.pending[p] = self.pool.submit(self._read, self.first + p, dest, p == 0)
-        if p1 == self.n and not self.tail_is_first:
-            self.pending[self.n] = self.pool.submit(self._read, self.tail, [buf[p1 - p0]], False)
-
-    def _read(self, k: int, dest: list, keep: bool) -> None:
-        t0 = time.perf_counter()
-        frame = self.scanset.read_frame(k)
-        for slot in dest:
-            np.copyto(slot, frame)
-        if keep:
-            self.first_frame = frame
-        dt = time.perf_counter() - t0
-        with self._lock:
-            self.busy_s += dt
-
-    def get(self, k0: int, k1: int) -> np.ndarray:
-        """Positions k0..k1-1 and the next frame as (k1 - k0 + 1, H, W, 3), a view of a buffer
-        valid until its chunk is released. The positions lie within one queued chunk."""
-        c = k0 // self.chunk
-        if (k1 - 1) // self.chunk != c or not self.submitted(min(k1, self.n - 1) // self.chunk):
-            raise InputError(f"frames {k0}..{k1 - 1} were requested out of order", key="frames")
-        for p in range(k0, k1 + 1):
-            fut = self.pending.pop(p, None)
-            if fut is not None:
-                fut.result()
-        buf = self.buffers[c % len(self.buffers)]
-        if k1 == self.n and self.tail_is_first:
-            buf[k1 - c * self.chunk] = self.first_frame
-        return buf[k0 - c * self.chunk:k1 - c * self.chunk + 1]
