@@ -365,6 +365,40 @@ def main() -> int:
     return 0
 
 
+def one_thread_figures(root: str, repeats: int) -> dict:
+    """In this process, frames in memory, one decode and one compute thread, the two models
+    interleaved: the camera model's own cost (the stage timings of triangulate and colour)."""
+    import numpy as np
+
+    from lvlgpu.config import CloudSettings, load_calibration
+    from lvlgpu.io.scanset import ScanSet
+    from lvlgpu.rangefinder import scan_to_cloud
+
+    scan = ScanSet(root)
+    frames = [scan.read_frame(k) for k in range(len(scan))]
+
+    class InMemory(ScanSet):
+        def read_frame(self, k):
+            return frames[k]
+
+    mem = InMemory(root)
+    kinds = {"ideal": CloudSettings(),
+             "calibrated": CloudSettings(calibration=load_calibration(root + ".truth/calibration.toml"))}
+    runs = {k: [] for k in kinds}
+    for _ in range(repeats + 1):
+        for name, settings in kinds.items():
+            t0 = time.perf_counter()
+            res = scan_to_cloud(mem, settings, decode_threads=1, compute_threads=1)
+            t = res.stats["timings"]
+            runs[name].append((time.perf_counter() - t0, t["triangulate"], t["colour"]))
+    out = {}
+    for name, rs in runs.items():
+        med = np.median(np.array(rs[1:]), axis=0)
+        out[name] = {"wall_s": float(med[0]), "triangulate_s": float(med[1]), "colour_s": float(med[2])}
+    out["ratio"] = out["calibrated"]["wall_s"] / out["ideal"]["wall_s"]
+    return out
+
+
 def calibrated_main(args) -> int:
     """--calibrated: the camera model's cost. The same frames of the realistic device, processed
     by `lvlgpu cloud` with --calibration (lens undistortion, plane cut, off-axis pose, colour
@@ -381,14 +415,19 @@ def calibrated_main(args) -> int:
                                                 seed=0).root
         modes = ("cloud", "cloud_calibrated", "compute", "compute_calibrated")
         entry = measure_all(modes, Path(root), tmp / "out.ply", args.repeats)
+        one = one_thread_figures(str(root), args.repeats)
     wall = entry["cloud_calibrated"]["median_wall_s"] / entry["cloud"]["median_wall_s"]
     comp = entry["compute_calibrated"]["compute_per_frame_ms"] / entry["compute"]["compute_per_frame_ms"]
-    report.update(entry=entry, calibrated_over_ideal_wall=wall, calibrated_over_ideal_compute=comp,
+    report.update(entry=entry, one_thread=one, calibrated_over_ideal_wall=wall,
+                  calibrated_over_ideal_compute=comp,
                   when=time.strftime("%Y-%m-%d %H:%M:%S"), load_average=list(os.getloadavg()))
     print(f"calibrated / ideal: cloud wall {wall:.3f}x ({entry['cloud_calibrated']['median_wall_s']:.2f} "
           f"vs {entry['cloud']['median_wall_s']:.2f} s), compute per frame {comp:.3f}x "
           f"({entry['compute_calibrated']['compute_per_frame_ms']:.1f} vs "
-          f"{entry['compute']['compute_per_frame_ms']:.1f} ms)")
+          f"{entry['compute']['compute_per_frame_ms']:.1f} ms); one thread, in memory: "
+          f"{one['ratio']:.3f}x ({one['calibrated']['wall_s']:.3f} vs {one['ideal']['wall_s']:.3f} s; "
+          f"triangulate {one['calibrated']['triangulate_s']:.3f} vs {one['ideal']['triangulate_s']:.3f} s, "
+          f"colour {one['calibrated']['colour_s']:.3f} vs {one['ideal']['colour_s']:.3f} s)")
     args.json.write_text(json.dumps(report, indent=2))
     return 0
 

@@ -18,6 +18,7 @@ noise, reflections) is the ideal renderer's.
 from __future__ import annotations
 
 import functools
+import math
 
 import cv2
 import numpy as np
@@ -25,7 +26,7 @@ import numpy as np
 from lvlgpu.config import CalibrationConfig, ScanSetConfig
 from lvlgpu.rangefinder.device import head_rotation, rotation_z
 from lvlgpu.sim.raycast import cast
-from lvlgpu.sim.render import compose, row_truth
+from lvlgpu.sim.render import _panorama, compose, row_truth
 from lvlgpu.sim.room import Room
 from lvlgpu.sim.texture import region_mask, surface_rgb
 
@@ -75,8 +76,7 @@ def render_calibrated(room: Room, config: ScanSetConfig, calibration: Calibratio
     t, hit = cast(room, centre.astype(np.float32), dirs)
     t64 = np.where(np.isfinite(t), t, 0.0).astype(np.float64)
     pts = centre[None, :] + t64[:, None] * dirs.astype(np.float64)
-    rgb = surface_rgb(room, hit, pts, laser_color=config.laser.color)
-    ambient = np.rint(rgb).astype(np.uint8).reshape(height, width, 3)
+    ambient = _ambient(room, config, calibration, pts, hit)
     poster = np.zeros(len(hit), bool)
     for s in room.surfaces:
         if any(r.kind == "laser_object" for r in s.regions):
@@ -90,6 +90,40 @@ def render_calibrated(room: Room, config: ScanSetConfig, calibration: Calibratio
                                noise_dn=noise_dn, laser=laser)
     rows["saturated"] = saturated
     return image, rows, sid, poster.reshape(height, width)
+
+
+def _ambient(room: Room, config: ScanSetConfig, calibration: CalibrationConfig, pts, hit):
+    """The colour of each pixel's hit point, (H, W, 3) uint8 (``pts`` (H W, 3), ``hit`` (H W,)
+    row by row): looked up in the ideal renderer's
+    panorama around the axis point P (colours do not depend on the view point), exactly
+    (``surface_rgb``) where P does not see the same surface in that direction (the thin bands
+    at depth edges that the camera, off the axis, sees and P does not)."""
+    tau_lo, tau_hi = _elevation_range(calibration, config.camera.width_px, config.camera.height_px)
+    position = tuple(config.scan.position_m)
+    pano = _panorama(room, position, calibration.fx, tau_lo, tau_hi, config.laser.color)
+    wp = pano.rgb.shape[1] - 2
+    q = (pts - np.asarray(position)).astype(np.float32)
+    psi = np.mod(np.arctan2(q[:, 1], q[:, 0]), np.float32(2.0 * np.pi))
+    tau = q[:, 2] / np.maximum(np.hypot(q[:, 0], q[:, 1]), np.float32(1e-9))
+    shape = (config.camera.height_px, config.camera.width_px)
+    map_x = np.minimum(psi / np.float32(pano.dpsi), np.float32(wp + 0.999)).reshape(shape)
+    map_y = ((np.float32(pano.tau_top) - tau) / np.float32(pano.dtau)).reshape(shape)
+    rgb = cv2.remap(pano.rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    sid = cv2.remap(pano.sid, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+    fix = np.flatnonzero(sid.ravel() != hit)
+    if len(fix):
+        exact = surface_rgb(room, hit[fix], pts[fix], laser_color=config.laser.color)
+        rgb.reshape(-1, 3)[fix] = np.rint(exact).astype(np.uint8)
+    return rgb
+
+
+@functools.lru_cache(maxsize=4)
+def _elevation_range(calibration: CalibrationConfig, width: int, height: int) -> tuple[float, float]:
+    """tan(elevation) over the pixels' rays in the head frame, with a margin for the camera's
+    offset from the axis (rounded, so the panorama cache keys on stable values)."""
+    head = _pixel_rays(calibration, width, height) @ head_rotation(calibration).T
+    tau = head[:, 2] / np.hypot(head[:, 0], head[:, 1])
+    return math.floor(tau.min() * 100 - 5) / 100, math.ceil(tau.max() * 100 + 5) / 100
 
 
 def laser_rows_calibrated(room: Room, config: ScanSetConfig, calibration: CalibrationConfig,
