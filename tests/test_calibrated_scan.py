@@ -170,19 +170,15 @@ def test_without_the_calibration_the_cloud_is_off_by_centimetres(real_scan, real
 
 @pytest.mark.slow
 def test_calibrated_walls_are_flat(real_scan, real_clouds, tmp_path):
-    """`lvlgpu planes` finds every wall of the calibrated cloud, each fit RMS <= 5 mm.
-
-    --thickness 0.04 (two 2 cm levels, the slab the ideal scan's walls get by themselves): the
-    automatic slab grows to three levels where a wall sits off a level edge, and a 6 cm slab
-    takes in the neighbouring wall's points at the corners (the east wall's fit RMS is then
-    5.1 mm while its own points lie within 3.4 mm RMS).
-    """
+    """`lvlgpu planes` (default settings) finds every wall of the calibrated cloud, each fit RMS
+    <= 5 mm (the east wall's is the largest, 4.9 mm: its automatic slab is three 2 cm levels and
+    takes in the north wall's points at the corner; its own points lie within 3.1 mm RMS)."""
     from lvlgpu.io.clouds import write_cloud
 
     cloud = real_clouds["calibrated"]
     path = tmp_path / "cloud.ply"
     write_cloud(path, cloud.points, cloud.colors)
-    assert main(["-q", "planes", str(path), "-o", str(tmp_path / "planes"), "--thickness", "0.04"]) == 0
+    assert main(["-q", "planes", str(path), "-o", str(tmp_path / "planes")]) == 0
     found = json.loads((tmp_path / "planes" / "planes.json").read_text())["planes"]
     walls = [p for p in real_scan.truth["planes"] if p["kind"] == "wall"]
     assert len(walls) == 4
