@@ -20,6 +20,8 @@ from lvlgpu.rangefinder import scan_to_cloud
 from lvlgpu.rangefinder.device import world_to_camera
 from lvlgpu.sim.scan import TRUTH_CALIBRATION, realistic_config, simulate_scanset
 
+from conftest import installed_backends
+
 
 @pytest.fixture(scope="module")
 def small_real(tmp_path_factory):
@@ -96,6 +98,18 @@ def test_cli_calibration_flag_table_and_summary(small_real, tmp_path):
     c = scan_to_cloud(ScanSet(tabled), CloudSettings(calibration=ideal, calibration_source="x.toml"))
     assert c.stats["calibration"] == {"source": "x.toml", "digest": ideal.digest()}
     assert not np.array_equal(c.points, b.points)
+
+
+@pytest.mark.parametrize("name", [b for b in installed_backends() if b != "numpy"])
+def test_calibrated_pipeline_backend_parity(small_real, name):
+    """The calibrated pipeline (undistortion in a jitted while loop on jax) on every backend."""
+    settings = CloudSettings(calibration=small_real.calibration)
+    ref = scan_to_cloud(small_real.scanset(), settings)
+    got = scan_to_cloud(small_real.scanset(), dataclasses.replace(settings, backend=name))
+    assert np.array_equal(got.extra["frame"], ref.extra["frame"])
+    assert np.array_equal(got.extra["row"], ref.extra["row"])
+    np.testing.assert_allclose(got.points, ref.points, atol=1e-4)  # cloud_points_m of the parity table
+    assert np.abs(got.colors.astype(int) - ref.colors).max() <= 1
 
 
 @pytest.mark.parametrize("table, key", [
