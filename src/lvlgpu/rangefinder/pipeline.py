@@ -42,9 +42,6 @@ from lvlgpu.backend import array_device
 from lvlgpu.config import CalibrationConfig, CloudSettings
 from lvlgpu.engine.frames import (FrameReader, check_threads, opencv_single_threaded,
                                   set_thread_budget, usable_cpus)
-
-__all__ = ["CloudResult", "calibration_in_force", "chunk_bounds", "chunk_size", "scan_to_cloud",
-           "set_thread_budget"]  # set_thread_budget lives in the engine; re-exported here
 from lvlgpu.errors import InputError
 from lvlgpu.io.scanset import ScanSet
 from lvlgpu.rangefinder.camera_model import CameraModel, pixels_to_world
@@ -53,6 +50,9 @@ from lvlgpu.rangefinder.laser import LaserLine, default_max_width, detect_laser,
 from lvlgpu.rangefinder.shift import (ShiftResult, estimate_shifts, match_crop, match_geometry,
                                       shift_grey, standard_shift)
 from lvlgpu.rangefinder.triangulate import triangulate
+
+__all__ = ["CloudResult", "calibration_in_force", "chunk_bounds", "chunk_size", "scan_to_cloud",
+           "set_thread_budget"]  # set_thread_budget lives in the engine; re-exported here
 
 log = logging.getLogger(__name__)
 
@@ -231,8 +231,6 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
              "calibration": {"source": work.calibration_source, "digest": work.calibration.digest()}}
     return CloudResult(points=merged.pop("points"), colors=merged.pop("colors"), extra=merged,
                        stats=stats, shifts=shifts)
-
-
 
 
 def _frame_range(frames, k_total: int) -> tuple[int, int]:

@@ -5,7 +5,10 @@ which is right only while the camera centre lies on the rotation axis. A real he
 off the axis (``head_center_m``), so here every frame is ray-cast on its own, from where the
 camera centre is at that angle: pixel (u, v) -> undistorted ray (OpenCV's ``undistortPoints``,
 float64, converged tightly: the renderer uses OpenCV, not the pipeline's own kernel, so the two
-are checked against each other) -> world ray by the head pose ``R_z(phi) M`` -> first hit.
+are checked against each other) -> world ray by the head pose ``R_z(phi) M`` -> first hit. The
+hit point's colour is looked up in the ideal renderer's panorama around the axis point (colours
+do not depend on the view point), and computed exactly where the axis point sees another
+surface in that direction.
 
 The laser: a lit point lies on the laser plane ``n . X = d`` (camera frame) and on a surface. In
 each image row the stripe is where the signed distance ``n . X(u) - d`` of the surface seen at
@@ -54,6 +57,14 @@ def _pose(calibration: CalibrationConfig, position_m, phi_rad: float):
     rot = rotation_z(phi_rad) @ head_rotation(calibration)
     centre = np.asarray(position_m, np.float64) - rot @ np.asarray(calibration.head_center_m)
     return rot, centre
+
+
+def prepare_calibrated(room: Room, config: ScanSetConfig, calibration: CalibrationConfig) -> None:
+    """Build what every frame shares (the pixels' rays, the axis panorama) once, before threads."""
+    cam = config.camera
+    _pixel_rays(calibration, cam.width_px, cam.height_px)
+    tau_lo, tau_hi = _elevation_range(calibration, cam.width_px, cam.height_px)
+    _panorama(room, tuple(config.scan.position_m), calibration.fx, tau_lo, tau_hi, config.laser.color)
 
 
 def render_calibrated(room: Room, config: ScanSetConfig, calibration: CalibrationConfig,

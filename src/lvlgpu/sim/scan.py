@@ -19,6 +19,7 @@ from lvlgpu.config import (CalibrationConfig, CameraConfig, ScanSetConfig, load_
 from lvlgpu.errors import InputError
 from lvlgpu.io.atomic import atomic_dir, write_bytes_atomic, write_text_atomic
 from lvlgpu.io.scanset import ScanSet, write_frame, write_scan_toml
+from lvlgpu.sim.calibrated import prepare_calibrated, render_calibrated
 from lvlgpu.sim.render import ambient_frame, compose, frame_labels, laser_rows
 from lvlgpu.sim.room import Room, default_room
 
@@ -122,8 +123,6 @@ def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648,
 
     def one(k: int) -> dict:
         if device is not None:
-            from lvlgpu.sim.calibrated import render_calibrated
-
             image, rows, sid, poster = render_calibrated(
                 room, config, device, float(angles[k]), rng=np.random.default_rng([seed, k]),
                 noise_dn=noise_dn)
@@ -143,8 +142,11 @@ def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648,
         return rows
 
     workers = workers or min(8, os.cpu_count() or 1)
+    # build the shared panorama (and a calibrated head's pixel rays) once, before the threads
     if device is None:
-        ambient_frame(room, config, float(angles[0]))  # build the shared panorama once, before threads
+        ambient_frame(room, config, float(angles[0]))
+    else:
+        prepare_calibrated(room, config, device)
     # the scan set is built under a temporary name and renamed when complete: an interrupted
     # simulation leaves no partial scan set, and an earlier one at the same path intact
     with atomic_dir(root) as building:
