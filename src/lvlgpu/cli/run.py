@@ -3,7 +3,8 @@ levels/plane-NNN/, preview.png, summary.json, report.html (CONVENTIONS.md)."""
 
 from __future__ import annotations
 
-from lvlgpu.cli.common import (add_cloud_arguments, add_level_arguments, add_report_argument,
+from lvlgpu.cli.common import (add_calibration_argument, add_cloud_arguments, add_level_arguments,
+                               add_report_argument,
                                cloud_settings_from_args, level_settings_from_args)
 
 
@@ -11,6 +12,7 @@ def add_arguments(parser):
     parser.add_argument("scanset", metavar="SCANSET", help="scan set folder (scan.toml + frames)")
     parser.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder")
     add_cloud_arguments(parser)
+    add_calibration_argument(parser)
     add_level_arguments(parser)
     add_report_argument(parser)
 

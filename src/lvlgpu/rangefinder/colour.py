@@ -122,8 +122,25 @@ def project(points, *, angles_rad, index, f_px: float, cx: float, cy: float, pos
     return (xp.where(ok, cx + f_px * xc / safe, nan), xp.where(ok, cy - f_px * q[:, 2] / safe, nan))
 
 
+def project_points(points, *, angles_rad, index, f_px: float, cx: float, cy: float, position_m,
+                   model=None):
+    """:func:`project` on the ideal head (``model`` None), else through the calibrated model.
+
+    ``model`` is a :class:`lvlgpu.rangefinder.camera_model.CameraModel`: lens distortion, the
+    camera off the axis. Returns distorted pixels (u, v), NaN behind the camera.
+    """
+    if model is None:
+        return project(points, angles_rad=angles_rad, index=index, f_px=f_px, cx=cx, cy=cy,
+                       position_m=position_m)
+    from lvlgpu.rangefinder.camera_model import world_to_pixels
+
+    xp = _xp(points)
+    phi = xp.take(xp.astype(angles_rad, points.dtype), xp.astype(index, xp.int32), axis=0)
+    return world_to_pixels(points, phi, model, tuple(float(p) for p in position_m))
+
+
 def colour_by_reprojection(next_frames, index, points, *, next_angles_rad, f_px: float, cx: float,
-                           cy: float, position_m, gamma: float = 1.0):
+                           cy: float, position_m, gamma: float = 1.0, model=None):
     """Colour each 3D point from the frame after its own, by projecting it into that frame.
 
     Args:
@@ -133,13 +150,15 @@ def colour_by_reprojection(next_frames, index, points, *, next_angles_rad, f_px:
         next_angles_rad: (B,) head angle of each next frame, phi_k + atan(dx_k / f_px).
         f_px, cx, cy, position_m: camera and head (see :func:`project`).
         gamma: colour correction.
+        model: a :class:`lvlgpu.rangefinder.camera_model.CameraModel` (a calibrated head: lens
+            distortion, the camera off the axis); None projects with the ideal head's f_px, cx, cy.
 
     Returns:
         (N, 3) uint8 RGB (clamped to the image; points behind the camera sample its centre).
     """
     xp = _xp(next_frames, points)
-    up, vp = project(points, angles_rad=next_angles_rad, index=index, f_px=f_px, cx=cx, cy=cy,
-                     position_m=position_m)
+    up, vp = project_points(points, angles_rad=next_angles_rad, index=index, f_px=f_px, cx=cx, cy=cy,
+                            position_m=position_m, model=model)
     up = xp.where(xp.isnan(up), xp.full_like(up, cx), up)
     vp = xp.where(xp.isnan(vp), xp.full_like(vp, cy), vp)
     return apply_gamma(bilinear_sample(next_frames, index, up, vp), gamma=gamma)
