@@ -40,7 +40,7 @@ def run(args) -> int:
     out = check_output_dir(Path(args.out), flag="--out")
     with tempfile.TemporaryDirectory(prefix="lvlgpu-demo-") as tmp:
         t = time.perf_counter()
-        scan_dir = Path(tmp) / "scanset"
+        scan_dir = Path(tmp) / "simulated-room"  # the report heading names the scan set
         log.info("simulating %dx%d, %d frames ...", args.width, args.height, args.steps)
         simulate_scanset(scan_dir, steps=args.steps, width=args.width, height=args.height, seed=args.seed)
         log.info("simulated in %.1f s; running cloud + planes ...", time.perf_counter() - t)
