@@ -85,7 +85,7 @@ def test_result_json_contract(room_planes):
     doc = json.loads(json.dumps(result.to_json()))
     assert doc["qd_m"] == QD and doc["min_area_m2"] == 1.0
     keys = {"id", "normal", "offset_m", "area_m2", "total_area_m2", "perimeter_m", "holes", "points",
-            "rms_m", "color", "axis", "rotation_deg", "level_m", "boundary_m", "level_image"}
+            "rms_m", "color", "axis", "rotation_deg", "level_m", "family", "boundary_m", "level_image"}
     for i, p in enumerate(doc["planes"]):
         assert set(p) == keys and p["id"] == i
         assert p["level_image"] == f"levels/plane-{i:03d}/level.json"

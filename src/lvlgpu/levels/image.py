@@ -28,7 +28,7 @@ import numpy as np
 
 from lvlgpu.backend import get_backend
 from lvlgpu.errors import InputError
-from lvlgpu.levels.rotation import _check_rotation, rotation_matrix
+from lvlgpu.levels.rotation import _check_rotation, check_rotation_matrix, hv_of_matrix, level_points, rotation_matrix
 
 AXES = ("x", "y", "z")
 AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
@@ -65,8 +65,11 @@ class LevelImage:
         image_axes: (image x, image y) axis names.
         level_m, thickness_m, qd_m: the slab centre, its thickness and the cell size, metres.
         origin_m: (o_x, o_y) minimum of the slab along (image x, image y), levelled frame.
-        rotation_deg: (h, v) of R applied before levelling, degrees; (0, 0) when none.
+        rotation_deg: (h, v) of R applied before levelling, degrees; (0, 0) when none. With
+            ``matrix``, the nearest R(h, v) (for display; ``matrix`` is the levelling).
         points: number of points in the slab.
+        matrix: the (3, 3) levelling rotation where R(h, v) cannot express it (a cloud whose up
+            axis is not z, a plane in no wall family), else None.
     """
 
     depth: np.ndarray
@@ -80,6 +83,7 @@ class LevelImage:
     origin_m: tuple[float, float]
     rotation_deg: tuple[float, float]
     points: int
+    matrix: np.ndarray | None = None
 
     @property
     def height_px(self) -> int:
@@ -96,7 +100,9 @@ class LevelImage:
 
     @property
     def rotation(self) -> np.ndarray:
-        """(3, 3) float64 R(h, v) (q = R p)."""
+        """(3, 3) float64 levelling rotation (q = R p): ``matrix`` or R(h, v)."""
+        if self.matrix is not None:
+            return np.asarray(self.matrix, np.float64)
         return rotation_matrix(*self.rotation_deg)
 
     def _levelled_to_space(self, img_x, img_y, c) -> np.ndarray:
@@ -106,7 +112,7 @@ class LevelImage:
         q[..., AXIS_INDEX[self.image_axes[0]]] = img_x
         q[..., AXIS_INDEX[self.image_axes[1]]] = img_y
         q[..., AXIS_INDEX[self.axis]] = c
-        if tuple(self.rotation_deg) == (0.0, 0.0):
+        if self.matrix is None and tuple(self.rotation_deg) == (0.0, 0.0):
             return q
         return q @ self.rotation  # p = R^T q, row-wise
 
@@ -158,17 +164,15 @@ class LevelImage:
             cols, rows: (N,) int64 = floor((coord - origin) / qD) along (image x, image y); the
             caller checks 0 <= cols < width_px and 0 <= rows < height_px.
         """
-        from lvlgpu.levels.rotation import level_points
-
-        q = level_points(points, self.rotation_deg)
+        q = level_points(points, self.rotation_deg, rotation=self.matrix)
         a = q[:, AXIS_INDEX[self.image_axes[0]]]
         b = q[:, AXIS_INDEX[self.image_axes[1]]]
         return (np.floor((a - self.origin_m[0]) / self.qd_m).astype(np.int64),
                 np.floor((b - self.origin_m[1]) / self.qd_m).astype(np.int64))
 
     def to_json(self) -> dict:
-        """The level.json object (CONVENTIONS.md, exactly these keys)."""
-        return {
+        """The level.json object (CONVENTIONS.md; "rotation" only where ``matrix`` is set)."""
+        doc = {
             "axis": self.axis,
             "image_axes": list(self.image_axes),
             "level_m": float(self.level_m),
@@ -180,6 +184,9 @@ class LevelImage:
             "rotation_deg": [float(self.rotation_deg[0]), float(self.rotation_deg[1])],
             "points": int(self.points),
         }
+        if self.matrix is not None:
+            doc["rotation"] = [[float(v) for v in row] for row in np.asarray(self.matrix)]
+        return doc
 
     def save(self, directory: str | Path) -> Path:
         """Write DIR/level.tiff, DIR/color.png and DIR/level.json atomically (one folder swap)."""
@@ -223,7 +230,8 @@ class LevelImage:
                    axis=check_axis(meta["axis"]), image_axes=tuple(meta["image_axes"]),
                    level_m=float(meta["level_m"]), thickness_m=float(meta["thickness_m"]),
                    qd_m=float(meta["qd_m"]), origin_m=tuple(float(o) for o in meta["origin_m"]),
-                   rotation_deg=tuple(float(a) for a in meta["rotation_deg"]), points=int(meta["points"]))
+                   rotation_deg=tuple(float(a) for a in meta["rotation_deg"]), points=int(meta["points"]),
+                   matrix=None if meta.get("rotation") is None else check_rotation_matrix(meta["rotation"]))
 
 
 @dataclass(frozen=True)
@@ -409,7 +417,8 @@ def _levelled_column(xp, p, rmat: np.ndarray, k: int):
 
 
 def level_image(points, colors=None, *, axis: str, level_m: float, thickness_m: float, qd_m: float,
-                rotation_deg=(0.0, 0.0), backend: str = "numpy", device: str = "cpu") -> LevelImage:
+                rotation_deg=(0.0, 0.0), rotation=None, backend: str = "numpy",
+                device: str = "cpu") -> LevelImage:
     """Rasterise one level of a cloud (eq. 1-6).
 
     Only the slab's points are converted to float64: without a rotation the slab is cut from the
@@ -426,6 +435,7 @@ def level_image(points, colors=None, *, axis: str, level_m: float, thickness_m: 
         thickness_m: slab thickness t, metres.
         qd_m: cell size qD, metres.
         rotation_deg: (h, v), degrees: the slab is cut from q = R(h, v) p.
+        rotation: optional (3, 3) levelling rotation, q = R p (wins over ``rotation_deg``).
         backend, device: where the slab selection, binning and scatter-mean run.
 
     Returns:
@@ -434,15 +444,32 @@ def level_image(points, colors=None, *, axis: str, level_m: float, thickness_m: 
     Raises:
         InputError: bad shapes or option values (the message names the argument).
     """
-    axis, level_m, thickness_m, qd_m, rot = _check_level_args(axis, level_m, thickness_m, qd_m, rotation_deg)
+    axis, level_m, thickness_m, qd_m, _ = _check_level_args(axis, level_m, thickness_m, qd_m, rotation_deg)
+    frame = level_frame(rotation_deg, rotation)
     pts = points if not isinstance(points, (list, tuple)) else np.asarray(points)
     if len(pts.shape) != 2 or pts.shape[1] != 3:
         raise InputError(f"must have shape (N, 3), got {tuple(pts.shape)}", key="points")
     _check_colors(colors, pts.shape[0])
     bk = get_backend(backend, device)
     with _x64(bk):
-        keep, a, b, c = _select_slab(bk, pts, axis, level_m, thickness_m, rot)
-        return _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot)
+        keep, a, b, c = _select_slab(bk, pts, axis, level_m, thickness_m, frame[2])
+        return _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, frame)
+
+
+def level_frame(rotation_deg=(0.0, 0.0), rotation=None):
+    """The levelling of an image: ((h, v), matrix or None, R or None for the identity).
+
+    A 3x3 ``rotation`` that is exactly some R(h, v) is stored as (h, v) alone (level.json keeps
+    the paper's form); otherwise it is kept as ``matrix``, with the nearest (h, v) beside it.
+    """
+    if rotation is None:
+        rot = _check_rotation(rotation_deg)
+        return rot, None, (None if rot == (0.0, 0.0) else rotation_matrix(*rot))
+    r = check_rotation_matrix(rotation)
+    hv, err_deg = hv_of_matrix(r)
+    if err_deg < 1e-6:
+        return hv, None, rotation_matrix(*hv)
+    return hv, r, r
 
 
 def _check_level_args(axis, level_m, thickness_m, qd_m, rotation_deg):
@@ -480,15 +507,14 @@ class _x64:
         return False
 
 
-def _select_slab(bk, pts, axis, level_m, thickness_m, rot):
+def _select_slab(bk, pts, axis, level_m, thickness_m, r):
     """Indices (input order) and float64 image/scanning coordinates of the slab's points."""
     xp = bk.xp
     ia, ib = (AXIS_INDEX[a] for a in IMAGE_AXES[axis])
     ic = AXIS_INDEX[axis]
     p = bk.asarray(pts)
     lo, hi = level_m - thickness_m / 2.0, level_m + thickness_m / 2.0
-    if rot != (0.0, 0.0):
-        r = rotation_matrix(*rot)
+    if r is not None:
         c = _levelled_column(xp, p, r, ic)
         keep = _nonzero(bk, (c >= lo) & (c < hi))
         sub = _take(bk, p, keep)
@@ -505,9 +531,10 @@ def _select_slab(bk, pts, axis, level_m, thickness_m, rot):
         xp.astype(sub[:, ic], xp.float64)
 
 
-def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot) -> LevelImage:
+def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, frame) -> LevelImage:
     """Eq. 1-6 on the slab's points: origin, size, cell indices, fused scatter-mean, images."""
     xp = bk.xp
+    rot, matrix = frame[0], frame[1]
     ok = xp.isfinite(a) & xp.isfinite(b)
     if not bool(xp.all(ok)):
         sub = _nonzero(bk, ok)
@@ -516,7 +543,7 @@ def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot)
     image_axes = IMAGE_AXES[axis]
     if n == 0:
         return LevelImage(np.zeros((0, 0), np.float32), np.zeros((0, 0, 4), np.uint8), np.zeros((0, 0), np.int32),
-                          axis, image_axes, level_m, thickness_m, qd_m, (0.0, 0.0), rot, 0)
+                          axis, image_axes, level_m, thickness_m, qd_m, (0.0, 0.0), rot, 0, matrix)
     ox, oy = float(xp.min(a)), float(xp.min(b))
     width = int(math.floor((float(xp.max(a)) - ox) / qd_m)) + 1
     height = int(math.floor((float(xp.max(b)) - oy) / qd_m)) + 1
@@ -538,7 +565,7 @@ def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot)
         color[..., :3] = np.where(occ[..., None], 128, 0).astype(np.uint8)
     color[..., 3] = np.where(occ, 255, 0).astype(np.uint8)
     return LevelImage(depth, color, count.astype(np.int32), axis, image_axes, level_m, thickness_m, qd_m,
-                      (ox, oy), rot, n)
+                      (ox, oy), rot, n, matrix)
 
 
 class LevelledCloud:
@@ -555,16 +582,18 @@ class LevelledCloud:
         points: (N, 3) metres, input cloud coordinates.
         colors: (N, 3) uint8 RGB, or None.
         rotation_deg: (h, v) of R(h, v), degrees.
+        rotation: optional (3, 3) levelling rotation, q = R p (wins over ``rotation_deg``).
         backend, device: where the coordinates live and the images are binned.
     """
 
-    def __init__(self, points, colors=None, *, rotation_deg=(0.0, 0.0), backend: str = "numpy",
+    def __init__(self, points, colors=None, *, rotation_deg=(0.0, 0.0), rotation=None, backend: str = "numpy",
                  device: str = "cpu"):
         pts = points if not isinstance(points, (list, tuple)) else np.asarray(points)
         if len(pts.shape) != 2 or pts.shape[1] != 3:
             raise InputError(f"must have shape (N, 3), got {tuple(pts.shape)}", key="points")
         _check_colors(colors, pts.shape[0])
-        self.rotation_deg = _check_rotation(rotation_deg)
+        self._frame = level_frame(rotation_deg, rotation)
+        self.rotation_deg = self._frame[0]
         self._bk = get_backend(backend, device)
         with _x64(self._bk):
             self._points = self._bk.asarray(pts)
@@ -580,11 +609,10 @@ class LevelledCloud:
         if axis not in self._coords:
             bk = self._bk
             with _x64(bk):
-                if self.rotation_deg == (0.0, 0.0):
+                if self._frame[2] is None:
                     col = bk.xp.astype(self._points[:, AXIS_INDEX[axis]], bk.xp.float64)
                 else:
-                    col = _levelled_column(bk.xp, self._points, rotation_matrix(*self.rotation_deg),
-                                           AXIS_INDEX[axis])
+                    col = _levelled_column(bk.xp, self._points, self._frame[2], AXIS_INDEX[axis])
             self._coords[axis] = col
         return self._coords[axis]
 
@@ -611,5 +639,4 @@ class LevelledCloud:
             a = _take(bk, self.coordinate(ia), keep)
             b = _take(bk, self.coordinate(ib), keep)
             c = _take(bk, self.coordinate(axis), keep)
-            return _rasterise(bk, keep, a, b, c, self._colors, axis, level_m, thickness_m, qd_m,
-                              self.rotation_deg)
+            return _rasterise(bk, keep, a, b, c, self._colors, axis, level_m, thickness_m, qd_m, self._frame)

@@ -51,6 +51,57 @@ def rotation_matrix(h_deg: float, v_deg: float) -> np.ndarray:
     return rx @ rz
 
 
+def check_rotation_matrix(rotation, key: str = "rotation") -> np.ndarray:
+    """A (3, 3) proper rotation (q = R p) as float64, re-orthonormalised; InputError otherwise.
+
+    Args:
+        rotation: (3, 3) array-like; rows are the levelled axes in input coordinates.
+        key: the argument's name in the error message.
+    """
+    try:
+        r = np.asarray(rotation, np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"must be a 3x3 matrix of numbers, got {rotation!r}", key=key) from None
+    if r.shape != (3, 3) or not np.all(np.isfinite(r)):
+        raise InputError(f"must be a finite 3x3 matrix, got shape {r.shape}", key=key)
+    if np.abs(r @ r.T - np.eye(3)).max() > 1e-6 or np.linalg.det(r) < 0:
+        raise InputError("must be a rotation (orthonormal rows, determinant +1)", key=key)
+    u, _, vt = np.linalg.svd(r)  # the nearest rotation: rows exactly orthonormal in float64
+    return u @ vt
+
+
+def hv_of_matrix(rotation) -> tuple[tuple[float, float], float]:
+    """The nearest R(h, v) to a rotation and how far it is.
+
+    R(h, v) = R_x(v) R_z(h) has rows (ch, -sh, 0), (cv sh, cv ch, -sv), (sv sh, sv ch, cv), so
+    h = atan2(-R01, R00) and v = atan2(-R12, R22).
+
+    Returns:
+        ((h, v) in degrees, the angle of R(h, v) R^T in degrees).
+    """
+    r = np.asarray(rotation, np.float64)
+    h = math.degrees(math.atan2(-r[0, 1], r[0, 0]))
+    v = math.degrees(math.atan2(-r[1, 2], r[2, 2]))
+    return (h, v), rotation_angle_deg(rotation_matrix(h, v) @ r.T)
+
+
+def rotation_angle_deg(rotation) -> float:
+    """The angle of a rotation matrix, degrees (0 for the identity)."""
+    c = (float(np.trace(np.asarray(rotation, np.float64))) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def level_matrix(rotation_deg=(0.0, 0.0), rotation=None) -> np.ndarray | None:
+    """The levelling matrix: ``rotation`` (3x3) where given, else R(h, v); None for the identity
+    (no levelling: the input coordinates are used as they are)."""
+    if rotation is not None:
+        return check_rotation_matrix(rotation)
+    h, v = _check_rotation(rotation_deg)
+    if (h, v) == (0.0, 0.0):
+        return None
+    return rotation_matrix(h, v)
+
+
 def _check_points(points, name: str = "points") -> np.ndarray:
     arr = np.asarray(points)
     if arr.ndim != 2 or arr.shape[1] != 3:
@@ -58,21 +109,22 @@ def _check_points(points, name: str = "points") -> np.ndarray:
     return arr
 
 
-def level_points(points, rotation_deg=(0.0, 0.0)) -> np.ndarray:
-    """Levelled points q = R(h, v) p.
+def level_points(points, rotation_deg=(0.0, 0.0), *, rotation=None) -> np.ndarray:
+    """Levelled points q = R p, R = R(h, v) or the 3x3 ``rotation`` where given.
 
     Args:
         points: (N, 3) points in metres, input cloud coordinates.
         rotation_deg: (h, v) in degrees.
+        rotation: optional (3, 3) levelling matrix (wins over ``rotation_deg``).
 
     Returns:
-        (N, 3) float64 levelled points (the input itself, as float64, when (h, v) = (0, 0)).
+        (N, 3) float64 levelled points (the input itself, as float64, without a rotation).
     """
     pts = _check_points(points)
-    h, v = _check_rotation(rotation_deg)
-    if h == 0.0 and v == 0.0:
+    r = level_matrix(rotation_deg, rotation)
+    if r is None:
         return pts.astype(np.float64, copy=False)
-    return pts.astype(np.float64, copy=False) @ rotation_matrix(h, v).T
+    return pts.astype(np.float64, copy=False) @ r.T
 
 
 def _check_rotation(rotation_deg) -> tuple[float, float]:

@@ -17,7 +17,8 @@ import numpy as np
 from lvlgpu.backend import get_backend
 from lvlgpu.errors import InputError
 from lvlgpu.levels.image import AXIS_INDEX, _positive, check_axis
-from lvlgpu.levels.rotation import _check_rotation, rotation_matrix
+from lvlgpu.levels.image import level_frame
+from lvlgpu.levels.rotation import _check_rotation
 
 
 @dataclass(frozen=True)
@@ -29,7 +30,10 @@ class Level:
         level_m: mean coordinate of the peak's points along ``axis``, metres.
         thickness_m: extent of the peak's bins (a multiple of the step), metres.
         points: points in those bins.
-        rotation_deg: (h, v) of R(h, v) applied before levelling, degrees.
+        rotation_deg: (h, v) of R(h, v) applied before levelling, degrees (the nearest R(h, v)
+            where ``rotation`` is set).
+        rotation: the (3, 3) levelling rotation as a tuple of rows, where R(h, v) cannot express
+            it; None otherwise.
     """
 
     axis: str
@@ -37,19 +41,19 @@ class Level:
     thickness_m: float
     points: int
     rotation_deg: tuple[float, float] = (0.0, 0.0)
+    rotation: tuple | None = None
 
 
-def _axis_coords(bk, points, axis: str, rotation_deg):
+def _axis_coords(bk, points, axis: str, rmat):
     xp = bk.xp
-    h, v = _check_rotation(rotation_deg)
     pts = bk.asarray(points)
     if len(pts.shape) != 2 or pts.shape[1] != 3:
         raise InputError(f"must have shape (N, 3), got {tuple(pts.shape)}", key="points")
     k = AXIS_INDEX[axis]
-    if (h, v) == (0.0, 0.0):
+    if rmat is None:
         c = xp.astype(pts[:, k], xp.float64)
     else:
-        row = bk.asarray(rotation_matrix(h, v)[k], np.float64)
+        row = bk.asarray(rmat[k], np.float64)
         c = xp.astype(pts, xp.float64) @ row
     return xp.take(c, xp.nonzero(xp.isfinite(c))[0])
 
@@ -76,8 +80,8 @@ def _run(bk, fn, *args):
     return fn(*args)
 
 
-def level_histogram(points, *, axis: str, step_m: float, rotation_deg=(0.0, 0.0), backend: str = "numpy",
-                    device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
+def level_histogram(points, *, axis: str, step_m: float, rotation_deg=(0.0, 0.0), rotation=None,
+                    backend: str = "numpy", device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """Points per level along an axis (scatter-count).
 
     Args:
@@ -85,6 +89,7 @@ def level_histogram(points, *, axis: str, step_m: float, rotation_deg=(0.0, 0.0)
         axis: "x", "y" or "z" of the levelled frame.
         step_m: level size dL, metres; edges are integer multiples of it.
         rotation_deg: (h, v) applied before levelling, degrees.
+        rotation: optional (3, 3) levelling rotation, q = R p (wins over ``rotation_deg``).
         backend, device: where to count.
 
     Returns:
@@ -93,9 +98,10 @@ def level_histogram(points, *, axis: str, step_m: float, rotation_deg=(0.0, 0.0)
     axis = check_axis(axis)
     step_m = _positive(step_m, "step_m")
     bk = get_backend(backend, device)
+    rmat = level_frame(rotation_deg, rotation)[2]
 
     def go():
-        c = _axis_coords(bk, points, axis, rotation_deg)
+        c = _axis_coords(bk, points, axis, rmat)
         counts, edges, _ = _histogram(bk, c, step_m, False)
         return counts, edges
 
@@ -105,8 +111,8 @@ def level_histogram(points, *, axis: str, step_m: float, rotation_deg=(0.0, 0.0)
 def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | None = None,
                 min_fraction: float = 0.001, prominence: float = 1.2, significance: float = 6.0,
                 background_m: float = 0.5,
-                min_separation_m: float = 0.1, rotation_deg=(0.0, 0.0), backend: str = "numpy",
-                device: str = "cpu") -> list[Level]:
+                min_separation_m: float = 0.1, rotation_deg=(0.0, 0.0), rotation=None,
+                backend: str = "numpy", device: str = "cpu") -> list[Level]:
     """Peaks of the level histogram: plane candidates perpendicular to ``axis``.
 
     Peaks are sought in the counts of adjacent pairs of levels (a plane on a level edge splits
@@ -124,6 +130,7 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
         min_points, min_fraction, prominence, significance, background_m, min_separation_m:
             the peak criteria above.
         rotation_deg: (h, v) applied before levelling, degrees (recorded in each Level).
+        rotation: optional (3, 3) levelling rotation, q = R p (wins over ``rotation_deg``).
         backend, device: where to count.
 
     Returns:
@@ -135,11 +142,12 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
     significance = _positive(significance, "significance")
     background_m = _positive(background_m, "background_m")
     min_separation_m = _positive(min_separation_m, "min_separation_m")
-    h, v = _check_rotation(rotation_deg)
+    _check_rotation(rotation_deg)
+    (h, v), matrix, rmat = level_frame(rotation_deg, rotation)
     bk = get_backend(backend, device)
 
     def go():
-        c = _axis_coords(bk, points, axis, (h, v))
+        c = _axis_coords(bk, points, axis, rmat)
         return int(c.shape[0]), _histogram(bk, c, step_m, True)
 
     n, (counts, edges, sums) = _run(bk, go)
@@ -147,7 +155,8 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
         min_points = max(20, int(math.ceil(min_fraction * n)))
     return _peaks(counts, edges, sums, axis=axis, step_m=step_m, min_points=int(min_points),
                   prominence=prominence, significance=significance, bg_bins=max(2, int(round(background_m / step_m))),
-                  sep_bins=max(1, int(round(min_separation_m / step_m))), rotation=(h, v))
+                  sep_bins=max(1, int(round(min_separation_m / step_m))), rotation=(h, v),
+                  matrix=None if matrix is None else tuple(tuple(float(x) for x in row) for row in matrix))
 
 
 def _sliding(counts: np.ndarray, half: int, fn) -> np.ndarray:
@@ -157,7 +166,7 @@ def _sliding(counts: np.ndarray, half: int, fn) -> np.ndarray:
 
 
 def _peaks(counts, edges, sums, *, axis, step_m, min_points, prominence, significance, bg_bins, sep_bins,
-           rotation):
+           rotation, matrix=None):
     # a plane on a bin edge splits over two bins: detect peaks on the sums of adjacent pairs
     pair = counts[:-1] + counts[1:] if len(counts) > 1 else counts.copy()
     local_max = _sliding(pair, sep_bins, np.nanmax)
@@ -181,11 +190,13 @@ def _peaks(counts, edges, sums, *, axis, step_m, min_points, prominence, signifi
         taken[lo:hi + 1] = True
         pts = int(counts[lo:hi + 1].sum())
         levels.append(Level(axis, float(sums[lo:hi + 1].sum() / pts), float((hi - lo + 1) * step_m), pts,
-                            rotation))
+                            rotation, matrix))
     return sorted(levels, key=lambda lv: lv.level_m)
 
 
-def scan_levels(points, *, step_m: float = 0.02, rotation_deg=(0.0, 0.0), **options) -> dict[str, list[Level]]:
+def scan_levels(points, *, step_m: float = 0.02, rotation_deg=(0.0, 0.0), rotation=None,
+                **options) -> dict[str, list[Level]]:
     """:func:`find_levels` along x, y and z (the 3D level scanning); options as there."""
-    return {axis: find_levels(points, axis=axis, step_m=step_m, rotation_deg=rotation_deg, **options)
+    return {axis: find_levels(points, axis=axis, step_m=step_m, rotation_deg=rotation_deg, rotation=rotation,
+                              **options)
             for axis in ("x", "y", "z")}

@@ -1,16 +1,20 @@
 """The planes pipeline: a cloud to planes with polygons, areas and level images.
 
-Steps (the level-image paper's section 3, with the rotation search of the level path):
+Steps (the level-image paper's section 3, in every level frame of the cloud):
 
-1. find R(h, v) that levels the dominant planes (:func:`lvlgpu.levels.find_rotation`);
-2. scan levels along x, y and z of the levelled frame (histogram peaks = plane candidates);
+1. find the cloud's frame in 3-D (:func:`lvlgpu.levels.frame.find_frame`): the up direction, the
+   wall families (any number, at any angle) and the slanted planes' directions, and a level frame
+   (a 3x3 rotation; R(h, v) where it is one) for each group of them;
+2. in each level frame, scan levels along the axes its families lie on (histogram peaks = plane
+   candidates);
 3. rasterise each level into a level image (cell size qD);
 4. label its elements (8-connected) after removing 1-cell-wide parts (strips of perpendicular
    surfaces crossing the slab), measure them, keep those with area > min_area;
 5. fit a plane to each element's points (least squares, float64) in the input coordinates and
-   keep it when its normal is within ``max_tilt_deg`` of the scanning axis;
-6. drop duplicates (the same surface seen in two nearby slabs of one axis), keeping the element
-   with more points;
+   keep it when its normal is within ``max_tilt_deg`` of the scanning axis (the fitted normal is
+   reported: nothing is snapped to its frame or to a neighbour);
+6. drop duplicates (the same surface seen in two nearby slabs, or in two frames), keeping the
+   element with more points;
 7. trace the element's cell-edge rings and build its polygon mesh (edges or strips), mapped onto
    the fitted plane in space.
 
@@ -73,10 +77,12 @@ class PlanesResult:
 
     Attributes:
         planes: the planes, largest first; ``planes[i].record["id"] == i``.
-        rotation_deg: (h, v) of R(h, v), degrees.
+        rotation_deg: (h, v) of the dominant level frame's R(h, v), degrees (the nearest R(h, v)
+            where the frame is not one: see ``frame``).
         settings: the LevelSettings used.
         timings_s: seconds per stage.
         candidates: number of levels scanned.
+        frame: the :class:`lvlgpu.levels.frame.Frame` found (up, families, level frames).
     """
 
     planes: list[Plane]
@@ -84,15 +90,28 @@ class PlanesResult:
     settings: LevelSettings
     timings_s: dict = field(default_factory=dict)
     candidates: int = 0
+    frame: object = None
+
+    @property
+    def up(self) -> np.ndarray:
+        """(3,) the up direction in input coordinates."""
+        if self.frame is not None:
+            return np.asarray(self.frame.up, np.float64)
+        from lvlgpu.levels import rotation_matrix
+
+        return rotation_matrix(*self.rotation_deg)[2]
 
     @property
     def records(self) -> list[dict]:
         return [p.record for p in self.planes]
 
     def to_json(self) -> dict:
-        """The planes.json object."""
-        return {"qd_m": self.settings.qd_m, "min_area_m2": self.settings.min_area_m2,
-                "planes": self.records}
+        """The planes.json object (with "frame": the up vector and the families, where found)."""
+        doc = {"qd_m": self.settings.qd_m, "min_area_m2": self.settings.min_area_m2}
+        if self.frame is not None:
+            doc["frame"] = self.frame.to_json()
+        doc["planes"] = self.records
+        return doc
 
 
 def _check_cloud(points, colors):
@@ -135,7 +154,8 @@ def _overlap(a: "Plane", b: "Plane") -> float:
 def extract_planes(points, colors=None, *, settings: LevelSettings | None = None,
                    progress: Callable | None = None,
                    min_width_px: int = 2, max_tilt_deg: float = 10.0, strip_px: int = 1,
-                   dedupe_m: float = 0.15, min_coverage: float = 0.5) -> PlanesResult:
+                   dedupe_m: float = 0.15, min_coverage: float = 0.5, frame=None,
+                   max_rms_m: float | None = None, min_density: float = 0.5) -> PlanesResult:
     """Find the planes of a cloud.
 
     Args:
@@ -150,36 +170,74 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         dedupe_m: two planes of one axis closer than this that overlap are one plane.
         min_coverage: cells holding fewer than this fraction of their neighbours' points (cells
             the outline cuts) are left out of the elements (:func:`coverage_mask`); 0 keeps all.
+        frame: a :class:`lvlgpu.levels.frame.Frame` to use instead of searching for one.
+        max_rms_m: an element whose points lie farther than this (rms) from their fitted plane is
+            not a plane (default qD: a slab of scattered points at a grazing view).
+        min_density: an element needs at least this many points per cell on average (a few stray
+            scan lines joined by the gap closing are not a surface).
 
     Returns:
         A :class:`PlanesResult`, planes sorted by area, largest first.
     """
-    from lvlgpu.levels import IMAGE_AXES, find_levels, find_rotation
+    from lvlgpu.levels.frame import find_frame
 
     settings = LevelSettings() if settings is None else settings
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     pts, cols = _check_cloud(points, colors)
     t = time.perf_counter()
-    rot = find_rotation(pts, backend=settings.backend, device=settings.device)
-    rotation = (float(rot.h_deg), float(rot.v_deg))
-    timings["rotation_s"] = time.perf_counter() - t
-    log.debug("levelling rotation h %.3f v %.3f deg", *rotation)
+    if frame is None:
+        frame = find_frame(pts, min_area_m2=settings.min_area_m2, backend=settings.backend,
+                           device=settings.device)
+    timings["frame_s"] = time.perf_counter() - t
+    timings["rotation_s"] = timings["frame_s"]  # the name earlier summaries used
+    log.debug("up %s, %d families, %d level frames", np.round(frame.up, 4), len(frame.families), len(frame.frames))
 
+    totals = {"levels_s": 0.0, "images_s": 0.0, "elements_s": 0.0}
+    candidates: list[tuple[object, Element, int]] = []
+    n_levels = 0
+    for lf in frame.frames:
+        found, n = _frame_candidates(pts, cols, lf, settings=settings, progress=progress, totals=totals,
+                                     min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
+                                     min_coverage=min_coverage, max_rms_m=max_rms_m, min_density=min_density)
+        candidates += found
+        n_levels += n
+    timings.update(totals)
+
+    t = time.perf_counter()
+    planes = [_build_plane(img, e, settings=settings, strip_px=strip_px, family=fam) for img, e, fam in candidates]
+    timings["polygons_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    kept = _dedupe(planes, dedupe_m=dedupe_m, max_angle_deg=2.0 * max_tilt_deg)
+    final = []
+    for i, p in enumerate(kept):
+        rec = dict(p.record, id=i, level_image=f"levels/plane-{i:03d}/level.json")
+        final.append(Plane(rec, p.level, p.element, p.mesh, p.vertices_m, p.triangles, p.uv))
+    timings["dedupe_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t0
+    return PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings, n_levels, frame)
+
+
+def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px, max_tilt_deg, min_coverage,
+                      max_rms_m, min_density):
+    """Level scanning, level images and elements in one level frame: [(image, element, family)]."""
+    from lvlgpu.backend import get_backend
+    from lvlgpu.levels import IMAGE_AXES, LevelledCloud, find_levels
+
+    rot = dict(rotation_deg=lf.rotation_deg) if lf.rotation_deg is not None else dict(rotation=lf.matrix)
+    rmat = np.asarray(lf.matrix, np.float64)
     t = time.perf_counter()
     levels = []
     for axis in ("x", "y", "z"):
-        levels += find_levels(pts, axis=axis, step_m=settings.level_step_m, rotation_deg=rotation,
-                              backend=settings.backend, device=settings.device)
-    timings["levels_s"] = time.perf_counter() - t
+        if axis in lf.axes:
+            levels += find_levels(pts, axis=axis, step_m=settings.level_step_m, backend=settings.backend,
+                                  device=settings.device, **rot)
+    totals["levels_s"] += time.perf_counter() - t
 
-    from lvlgpu.backend import get_backend
-    from lvlgpu.levels import LevelledCloud, rotation_matrix
-
-    rmat = rotation_matrix(*rotation)
     bk = get_backend(settings.backend, settings.device)
     # the levelled coordinates once (not per level), on the backend; their host copies once per axis
-    cloud = LevelledCloud(pts, cols, rotation_deg=rotation, backend=settings.backend, device=settings.device)
+    cloud = LevelledCloud(pts, cols, backend=settings.backend, device=settings.device, **rot)
     host_coord: dict[str, np.ndarray] = {}
 
     def host(axis: str) -> np.ndarray:
@@ -188,7 +246,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         return host_coord[axis]
 
     t_img = t_elem = 0.0
-    candidates: list[tuple[object, Element]] = []
+    candidates = []
     bar = progress(total=len(levels), desc="planes", unit="level") if progress is not None else None
     for lv in levels:
         if bar is not None:
@@ -221,33 +279,72 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         ia, ib = IMAGE_AXES[lv.axis]
         ci = np.floor((host(ia)[sel] - img.origin_m[0]) / img.qd_m).astype(np.int64)
         ri = np.floor((host(ib)[sel] - img.origin_m[1]) / img.qd_m).astype(np.int64)
-        elems = measure_elements(labels, qd_m=settings.qd_m, point_cells=np.stack([ri, ci], 1),
-                                 points=slab, colors=None if cols is None else cols[sel])
+        point_cells = np.stack([ri, ci], 1)
+        slab_cols = None if cols is None else cols[sel]
         axis_dir = rmat[_AXIS[lv.axis]]
-        for e in filter_elements(elems, min_area_m2=settings.min_area_m2, min_points=3):
-            tilt = math.degrees(math.acos(min(1.0, abs(float(e.normal @ axis_dir)))))
-            if tilt <= max_tilt_deg:
-                candidates.append((img, e))
+
+        def level_elements(labels):
+            elems = measure_elements(labels, qd_m=settings.qd_m, point_cells=point_cells, points=slab,
+                                     colors=slab_cols)
+            return [e for e in filter_elements(elems, min_area_m2=settings.min_area_m2, min_points=3,
+                                               max_rms_m=settings.qd_m if max_rms_m is None else max_rms_m)
+                    if math.degrees(math.acos(min(1.0, abs(float(e.normal @ axis_dir))))) <= max_tilt_deg
+                    and e.points >= min_density * e.cells]
+
+        found = level_elements(labels)
+        if found:
+            # cells off the fitted planes (a neighbour crossing the slab at a shallow angle) out,
+            # then the elements again: their outlines and fits without the neighbour
+            on_plane = _on_plane_mask(img, found, min_width_px=min_width_px)
+            labels, _ = label_elements(on_plane)
+            found = level_elements(labels)
+        candidates += [(img, e, lf.axes[lv.axis]) for e in found]
         t_elem += time.perf_counter() - t
     if bar is not None:
         bar.close()
-    timings["images_s"] = t_img
-    timings["elements_s"] = t_elem
+    totals["images_s"] += t_img
+    totals["elements_s"] += t_elem
+    return candidates, len(levels)
 
-    t = time.perf_counter()
-    planes = [_build_plane(img, e, settings=settings, strip_px=strip_px) for img, e in candidates]
-    timings["polygons_s"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    planes.sort(key=lambda p: -p.element.points)
+def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float = 0.01, sigmas: float = 4.0) -> np.ndarray:
+    """The elements' cells whose mean point lies on the element's fitted plane, thin parts removed.
+
+    A cell is off its plane when its distance from it exceeds ``sigmas`` robust standard
+    deviations (1.4826 MAD) of the element's cell distances, and at least ``min_tol_m``. Where a
+    neighbouring surface meets a plane at a shallow angle (a 160-degree corner), it crosses the
+    slab over several cells, wide enough to pass the thin-part opening; its cells lie off the plane.
+    """
+    keep = np.zeros((img.height_px, img.width_px), bool)
+    for e in elements:
+        rows, cols = np.nonzero(e.mask)
+        rows, cols = rows + e.bbox[0], cols + e.bbox[1]
+        centres = img.cell_to_space(cols, rows, use_depth=True)
+        dist = np.abs(centres @ np.asarray(e.normal, np.float64) - e.offset_m)
+        mad = float(np.median(np.abs(dist - np.median(dist))))
+        ok = dist <= max(min_tol_m, sigmas * 1.4826 * mad)
+        keep[rows[ok], cols[ok]] = True
+    return remove_thin_parts(keep, min_width_px=min_width_px)
+
+
+def _dedupe(planes: list[Plane], *, dedupe_m: float, max_angle_deg: float) -> list[Plane]:
+    """One plane per surface, largest first: a plane is dropped when one with more points has a
+    normal within ``max_angle_deg``, each centroid within ``dedupe_m`` of the other's plane, and
+    more than a fifth of the smaller one's cells in common (the same surface seen in two nearby
+    slabs, or in two level frames). Distances to the planes, not offsets, so that a cloud far from
+    the origin dedupes as it does near it."""
+    cos_max = math.cos(math.radians(max_angle_deg))
+    planes = sorted(planes, key=lambda p: -p.element.points)
     kept: list[Plane] = []
     for p in planes:
+        n_p = np.asarray(p.record["normal"])
         dup = False
         for q in kept:
-            if p.level.axis != q.level.axis:
+            n_q = np.asarray(q.record["normal"])
+            if abs(float(n_p @ n_q)) < cos_max:
                 continue
-            if abs(p.record["offset_m"] - q.record["offset_m"] * float(
-                    np.sign(np.dot(p.record["normal"], q.record["normal"])))) > dedupe_m:
+            if abs(float(n_q @ p.element.centroid_m) - q.record["offset_m"]) > dedupe_m or \
+                    abs(float(n_p @ q.element.centroid_m) - p.record["offset_m"]) > dedupe_m:
                 continue
             if _overlap(q, p) > 0.2:
                 dup = True
@@ -255,16 +352,10 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         if not dup:
             kept.append(p)
     kept.sort(key=lambda p: -p.record["area_m2"])
-    final = []
-    for i, p in enumerate(kept):
-        rec = dict(p.record, id=i, level_image=f"levels/plane-{i:03d}/level.json")
-        final.append(Plane(rec, p.level, p.element, p.mesh, p.vertices_m, p.triangles, p.uv))
-    timings["dedupe_s"] = time.perf_counter() - t
-    timings["total_s"] = time.perf_counter() - t0
-    return PlanesResult(final, rotation, settings, timings, len(levels))
+    return kept
 
 
-def _build_plane(img, e: Element, *, settings: LevelSettings, strip_px: int) -> Plane:
+def _build_plane(img, e: Element, *, settings: LevelSettings, strip_px: int, family: int = 0) -> Plane:
     """Rings, mesh and the planes.json record of one element."""
     axis_dir = img.rotation[_AXIS[img.axis]]
     normal = np.asarray(e.normal, np.float64)
@@ -299,7 +390,10 @@ def _build_plane(img, e: Element, *, settings: LevelSettings, strip_px: int) -> 
         "axis": img.axis,
         "rotation_deg": [float(a) for a in img.rotation_deg],
         "level_m": float(img.level_m),
+        "family": int(family),
         "boundary_m": [[[float(v) for v in p] for p in ring] for ring in boundary],
         "level_image": "",
     }
+    if img.matrix is not None:
+        record["rotation"] = [[float(v) for v in row] for row in img.matrix]
     return Plane(record, img, e, mesh, verts, tri, uv)

@@ -1,0 +1,545 @@
+"""The cloud's frame in 3-D: the up direction and every family of plane directions (an Atlanta world).
+
+R(h, v) has two degrees of freedom and one family of walls; real clouds come in any frame (a
+Kinect's y is down, a registered scan sits in a site frame) and real rooms have walls at any angle,
+chamfers, ramps and slanted panels. This finds, from the cloud itself:
+
+* the **up** direction u (any direction, not only near z);
+* any number of horizontal **wall** directions (normals perpendicular to u), not necessarily at
+  right angles to each other;
+* **slanted** directions: planes in no family (a ramp, a panel, a sloped ceiling).
+
+Method (host numpy for the small steps, the backend for the scoring):
+
+1. normals: the points are binned into voxels (``normal_voxel_m``); each voxel's covariance
+   (sums by ``np.bincount``) gives a normal and a planarity; planar voxels vote, one vote each
+   (an even weight per area whatever the scanner's density);
+2. modes on the sphere of normals (axial: n and -n are one direction): votes are counted within
+   ``mode_radius_deg`` of a Fibonacci grid of directions; the best is refined by a mean shift
+   (principal axis of the votes near it), its votes removed, and so on while a mode holds enough
+   votes for a plane of ``min_area_m2``;
+3. up: the mode (or the cross product of two modes) that most votes are parallel or perpendicular to
+   (the input's z wins near-ties, so a z-up cloud keeps z);
+4. each direction is refined by the level-scanning sharpness of the points whose normals are near
+   it (sum of squared level-histogram counts; the same score as :func:`find_rotation`), coarse to
+   fine down to ``tolerance_deg``; wall directions are then made exactly perpendicular to up;
+5. level frames: a rotation q = R p per group of directions, rows (x', y', z') = (wall, up x wall,
+   up) for the walls (y' scanned where another wall family lies there) and z' = the normal for a
+   slanted direction. A frame within ``hv_tolerance_deg`` of some R(h, v) is that R(h, v): a
+   z-up cloud keeps the paper's rotation.
+
+No direction is snapped to another one: two families are merged only when they are within the
+search's own resolution (``merge_deg``), and the planes' normals are fitted to their points later.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lvlgpu.backend import get_backend
+from lvlgpu.errors import InputError
+from lvlgpu.levels.rotation import _row_scores_jax, _row_scores_xp, _Sample, hv_of_matrix, rotation_matrix
+
+
+@dataclass(frozen=True)
+class Family:
+    """One direction family: the planes whose normals are parallel to ``normal``.
+
+    Attributes:
+        id: index in :attr:`Frame.families` (planes.json's "family").
+        kind: "up" (floors, ceilings, table tops), "wall" (perpendicular to up) or "slanted".
+        normal: (3,) unit normal in input coordinates (for walls, exactly perpendicular to up).
+        votes: planar voxels that voted for it (a measure of its area).
+    """
+
+    id: int
+    kind: str
+    normal: tuple[float, float, float]
+    votes: int
+
+    def to_json(self) -> dict:
+        return {"id": self.id, "kind": self.kind, "normal": [float(v) for v in self.normal],
+                "votes": int(self.votes)}
+
+
+@dataclass(frozen=True)
+class LevelFrame:
+    """One levelled frame and the axes scanned in it.
+
+    Attributes:
+        matrix: (3, 3) float64 rotation, q = R p (rows: the levelled axes in input coordinates).
+        axes: {axis name: family id} of the axes to scan.
+        rotation_deg: (h, v) when the frame is exactly R(h, v); None otherwise.
+    """
+
+    matrix: np.ndarray
+    axes: dict
+    rotation_deg: tuple[float, float] | None
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """What :func:`find_frame` found.
+
+    Attributes:
+        up: (3,) unit up direction in input coordinates.
+        families: the up family first (id 0), then the walls (largest first), then slanted ones.
+        frames: the level frames, the dominant (up + largest wall family) first.
+        timings_s: seconds per step.
+    """
+
+    up: np.ndarray
+    families: list[Family]
+    frames: list[LevelFrame]
+    timings_s: dict = field(default_factory=dict)
+
+    @property
+    def rotation_deg(self) -> tuple[float, float]:
+        """The dominant frame's R(h, v) (degrees), or the nearest R(h, v) where it is not one."""
+        f = self.frames[0]
+        return f.rotation_deg if f.rotation_deg is not None else hv_of_matrix(f.matrix)[0]
+
+    def to_json(self) -> dict:
+        """planes.json's "frame": the up vector and the families."""
+        return {"up": [float(v) for v in self.up], "families": [f.to_json() for f in self.families]}
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. normals of voxels
+
+
+def voxel_normals(points: np.ndarray, voxel_m: float, *, min_points: int = 6,
+                  max_flatness: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Normals of the planar voxels of a cloud, from per-voxel covariances.
+
+    Args:
+        points: (N, 3) float64 metres.
+        voxel_m: voxel edge, metres.
+        min_points: voxels with fewer points give no normal.
+        max_flatness: a voxel is planar when its smallest covariance eigenvalue is at most this
+            fraction of the middle one (and the middle one is not tiny: a line is not a plane).
+
+    Returns:
+        normals (M, 3) float64 unit vectors of the planar voxels, and the voxel index (N,) int64
+        of every point into them (-1 for points of voxels that are not planar).
+    """
+    lo = points.min(axis=0)
+    keys = np.floor((points - lo) / voxel_m).astype(np.int64)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    uniq, inv = np.unique(flat, return_inverse=True)
+    m = len(uniq)
+    local = points - lo - keys * voxel_m  # small numbers: the covariance sums lose no precision
+    cnt = np.bincount(inv, minlength=m).astype(np.float64)
+    s = np.stack([np.bincount(inv, weights=local[:, a], minlength=m) for a in range(3)], 1)
+    ss = np.empty((m, 3, 3))
+    for a in range(3):  # six bincounts of products, not a loop over points
+        for b in range(a, 3):
+            ss[:, a, b] = ss[:, b, a] = np.bincount(inv, weights=local[:, a] * local[:, b], minlength=m)
+    ok = cnt >= min_points
+    mean = s[ok] / cnt[ok, None]
+    cov = ss[ok] / cnt[ok, None, None] - mean[:, :, None] * mean[:, None, :]
+    w, v = np.linalg.eigh(cov)
+    planar = (w[:, 0] <= max_flatness * w[:, 1]) & (w[:, 1] > (0.1 * voxel_m) ** 2)
+    normals = v[planar, :, 0]
+    index = np.full(m, -1, np.int64)
+    ids = np.flatnonzero(ok)[planar]
+    index[ids] = np.arange(len(ids))
+    return normals, index[inv]
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. modes on the sphere
+
+
+def fibonacci_hemisphere(n: int) -> np.ndarray:
+    """(n, 3) nearly uniform unit directions with z >= 0 (axial directions: one per +-pair)."""
+    k = np.arange(n, dtype=np.float64) + 0.5
+    z = 1.0 - k / n
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = k * math.pi * (3.0 - math.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+
+
+def _principal_axis(vectors: np.ndarray) -> np.ndarray:
+    w, v = np.linalg.eigh(vectors.T @ vectors)
+    return v[:, -1]
+
+
+def sphere_modes(normals: np.ndarray, *, min_votes: int, radius_deg: float = 4.0, grid: int = 3000,
+                 max_modes: int = 16, tail_deg: float = 10.0, tail_ratio: float = 0.1) -> list[tuple[np.ndarray, int]]:
+    """Directions that many normals share (axial: n and -n vote alike), largest first.
+
+    Greedy: the grid direction with most votes within ``radius_deg`` is refined by a mean shift
+    (the principal axis of the votes within the radius, until it moves less than 0.01 degrees or
+    20 steps), its votes (within 1.5 radius) are removed, and the next one is sought. A mode within
+    ``tail_deg`` of a mode with more than 1 / ``tail_ratio`` times its votes is that mode's tail
+    (voxels across edges and corners) and is dropped.
+
+    Returns:
+        [(unit direction (3,), votes)] with votes >= ``min_votes``.
+    """
+    if len(normals) == 0:
+        return []
+    dirs = fibonacci_hemisphere(grid).astype(np.float32)
+    n32 = normals.astype(np.float32)
+    cos_r = math.cos(math.radians(radius_deg))
+    near = np.abs(n32 @ dirs.T) >= cos_r  # (M, K) bool
+    votes = near.sum(axis=0).astype(np.int64)
+    alive = np.ones(len(normals), bool)
+    modes = []
+    while len(modes) < max_modes:
+        k = int(np.argmax(votes))
+        if votes[k] < min_votes // 2:  # a grid cell sees part of a mode: its mean shift gathers the rest
+            break
+        m = dirs[k].astype(np.float64)
+        for _ in range(20):  # mean shift on the axial votes; converges in a few steps
+            sel = alive & (np.abs(normals @ m) >= cos_r)
+            if not sel.any():
+                break
+            m_new = _principal_axis(normals[sel])
+            if m_new @ m < 0:
+                m_new = -m_new
+            moved = math.degrees(math.acos(min(1.0, float(m_new @ m))))
+            m = m_new
+            if moved < 0.01:
+                break
+        members = alive & (np.abs(normals @ m) >= math.cos(math.radians(1.5 * radius_deg)))
+        count = int(members.sum())
+        if count == 0:  # the grid's votes were taken already: drop that cell and go on
+            votes[k] = 0
+            continue
+        m = m / np.linalg.norm(m)
+        # the tail of a larger mode's votes (voxels across an edge) is not a direction of its own
+        tail = any(c * tail_ratio > count and _angle_deg(m, d) <= tail_deg for d, c in modes)
+        if count >= min_votes and not tail:
+            modes.append((m, count))
+        votes -= near[members].sum(axis=0)
+        alive &= ~members
+    return modes
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. up
+
+
+def choose_up(modes: list[tuple[np.ndarray, int]], *, parallel_deg: float = 3.0,
+              tie: float = 0.01) -> np.ndarray:
+    """The up direction: the candidate most votes are parallel or perpendicular to.
+
+    Candidates are the modes and the cross products of pairs of modes (walls without a floor).
+    A candidate within ``tie`` (fraction) of the best score and nearer the input's z wins: in a box
+    room every axis scores alike and the cloud's own z is the natural choice.
+    """
+    if not modes:
+        return np.array([0.0, 0.0, 1.0])
+    dirs = np.array([m for m, _ in modes])
+    w = np.array([c for _, c in modes], np.float64)
+    cands = [d for d in dirs]
+    for i in range(len(dirs)):
+        for j in range(i + 1, len(dirs)):
+            c = np.cross(dirs[i], dirs[j])
+            if np.linalg.norm(c) > 0.2:
+                cands.append(c / np.linalg.norm(c))
+    cands = np.array(cands)
+    dots = np.abs(cands @ dirs.T)
+    s_par, s_perp = math.cos(math.radians(parallel_deg)), math.sin(math.radians(parallel_deg))
+    score = ((dots >= s_par) | (dots <= s_perp)).astype(np.float64) @ w
+    best = float(score.max())
+    close = np.flatnonzero(score >= (1.0 - tie) * best)
+    k = int(close[np.argmax(np.abs(cands[close, 2]) + 1e-6 * score[close])])
+    up = cands[k]
+    # planes alone cannot tell up from down: +z where up is nearer z than x and y, else the
+    # largest component positive
+    return up if up[int(np.argmax(np.abs(up)))] > 0 else -up
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. refinement by level-scanning sharpness
+
+
+def _perp_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n, a)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(n, e1)
+
+
+def _direction_scores(bk, sample, dirs: np.ndarray, *, bin_m: float, radius: float) -> np.ndarray:
+    """sum(counts^2) / M^2 of the level histogram along each direction (B, 3)."""
+    n_bins = int(math.ceil(2.0 * radius / bin_m)) + 4
+    scaled = (dirs / bin_m).astype(np.float32)
+    shift = np.float32(radius / bin_m + 1.0)
+    if bk.name == "jax":
+        sums = _row_scores_jax(bk, scaled, shift, sample, n_bins)
+    else:
+        sums = _row_scores_xp(bk, scaled, shift, sample, n_bins, 6_000_000)
+    return sums / float(sample.n) ** 2
+
+
+def refine_direction(bk, points: np.ndarray, n0: np.ndarray, *, within: np.ndarray | None = None,
+                     start_deg: float = 2.0, tolerance_deg: float = 0.02, bin_m: float = 0.02,
+                     min_bin_m: float = 0.004) -> np.ndarray:
+    """The direction near ``n0`` along which the points' level histogram is sharpest.
+
+    Coarse to fine: a 9 x 9 grid of tilts of +-``start_deg`` about ``n0`` (one degree of freedom,
+    in the plane of n0 and ``within``, when ``within`` is given: a wall turned about up), then
+    grids of a third of the step about the best, the bin halving to ``min_bin_m``, until the step
+    is at most ``tolerance_deg``.
+
+    Args:
+        bk: backend.
+        points: (M, 3) float64 points (those whose normals are near n0).
+        n0: (3,) start direction.
+        within: optional (3,) axis the direction must stay perpendicular to.
+
+    Returns:
+        (3,) unit direction.
+    """
+    centred = points - points.mean(axis=0)
+    radius = float(np.sqrt((centred ** 2).sum(axis=1).max())) + 1e-6
+    sample = _Sample.of(bk, centred.astype(np.float32))
+    n = n0 / np.linalg.norm(n0)
+    if within is not None:
+        e1, e2 = np.cross(within, n), None
+        e1 /= np.linalg.norm(e1)
+    else:
+        e1, e2 = _perp_basis(n)
+    step = start_deg / 4.0
+    while True:
+        t = np.radians(step * np.arange(-4, 5))
+        if e2 is None:
+            a, b = t, np.zeros(1)
+        else:
+            a, b = t, t
+        aa, bb = np.meshgrid(np.tan(a), np.tan(b), indexing="ij")
+        cand = n[None] + aa.reshape(-1, 1) * e1[None] + (0.0 if e2 is None else bb.reshape(-1, 1) * e2[None])
+        cand /= np.linalg.norm(cand, axis=1, keepdims=True)
+        s = _direction_scores(bk, sample, cand, bin_m=bin_m, radius=radius)
+        best = cand[int(np.argmax(s))]
+        n = best
+        if e2 is None:
+            e1 = np.cross(within, n)
+            e1 /= np.linalg.norm(e1)
+        else:
+            e1, e2 = _perp_basis(n)
+        if step <= tolerance_deg:
+            return n
+        step /= 3.0
+        bin_m = max(min_bin_m, bin_m / 2.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. level frames
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle between two axial directions, degrees, in [0, 90]."""
+    return math.degrees(math.acos(min(1.0, abs(float(a @ b)))))
+
+
+def _as_hv(matrix: np.ndarray, tolerance_deg: float):
+    """R(h, v) in place of ``matrix`` where it is within ``tolerance_deg`` (with h in (-45, 45]
+    among the quarter turns about up that keep it so); else None."""
+    (h, v), err = hv_of_matrix(matrix)
+    if err > tolerance_deg:
+        return None
+    return (h, v)
+
+
+def _wall_frame(wall: np.ndarray, up: np.ndarray) -> np.ndarray:
+    x = wall - (wall @ up) * up
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(up, x), up])
+
+
+def level_frames(up: np.ndarray, families: list[Family], *, perpendicular_deg: float = 0.5,
+                 hv_tolerance_deg: float = 0.05) -> list[LevelFrame]:
+    """The level frames of the families: walls paired with a family at right angles to them.
+
+    The first frame holds the up family (z) and the largest wall family (x, and y where a family
+    lies there). A wall frame is tried in its four quarter turns about up; one within
+    ``hv_tolerance_deg`` of an R(h, v) with h in (-45, 45] is taken as that R(h, v).
+    """
+    walls = [f for f in families if f.kind == "wall"]
+    frames: list[LevelFrame] = []
+    used: set[int] = set()
+    for f in walls:
+        if f.id in used:
+            continue
+        x = np.asarray(f.normal)
+        mate = None
+        for g in walls:
+            if g.id != f.id and g.id not in used and _angle_deg(np.cross(up, x), np.asarray(g.normal)) <= perpendicular_deg:
+                mate = g
+                break
+        used.add(f.id)
+        axes = {"x": f.id}
+        if mate is not None:
+            used.add(mate.id)
+            axes["y"] = mate.id
+        if not frames:
+            axes["z"] = 0
+        frames.append(_choose_turn(_wall_frame(x, up), axes, hv_tolerance_deg))
+    if not frames:  # no walls: any horizontal x (the input's x, or y, made perpendicular to up)
+        ref = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        frames.append(_choose_turn(_wall_frame(ref, up), {"z": 0}, hv_tolerance_deg))
+    for f in families:
+        if f.kind != "slanted":
+            continue
+        z = np.asarray(f.normal)
+        x = np.cross(up, z)
+        x /= np.linalg.norm(x)
+        m = np.stack([x, np.cross(z, x), z])
+        frames.append(LevelFrame(m, {"z": f.id}, None))
+    return frames
+
+
+def _choose_turn(matrix: np.ndarray, axes: dict, tolerance_deg: float) -> LevelFrame:
+    """Of the frame's four quarter turns about z', the one that is an R(h, v) with h in (-45, 45]
+    (the paper's form), if any; else the frame as it is."""
+    x, y, z = matrix
+    # turn k: the new (x', y') rows, and the old axis each new one carries (x and y swap on odd k)
+    turns = (((x, y), False), ((y, -x), True), ((-x, -y), False), ((-y, x), True))
+    for (nx, ny), swap in turns:
+        m = np.stack([nx, ny, z])
+        hv = _as_hv(m, tolerance_deg)
+        if hv is None or not -45.0 < round(hv[0], 9) <= 45.0:
+            continue
+        turned = {({"x": "y", "y": "x"}.get(a, a) if swap else a): fid for a, fid in axes.items()}
+        return LevelFrame(rotation_matrix(*hv), turned, hv)
+    return LevelFrame(matrix, axes, None)
+
+
+# ---------------------------------------------------------------------------------------------
+# the search
+
+
+def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", device: str = "cpu",
+               max_points: int = 200_000, normal_voxel_m: float | None = None, mode_radius_deg: float = 4.0,
+               parallel_deg: float = 3.0, merge_deg: float = 1.0, refine_points: int = 30_000,
+               tolerance_deg: float = 0.02, hv_tolerance_deg: float = 0.05, seed: int = 0) -> Frame:
+    """Find the up direction, the wall families and the slanted planes' directions of a cloud.
+
+    Args:
+        points: (N, 3) metres, any frame (non-finite rows are ignored).
+        min_area_m2: a direction is kept when its planar voxels could hold a plane of this area.
+        backend, device: where the sharpness refinement scores.
+        max_points: random subsample for the normals and the refinement.
+        normal_voxel_m: voxel edge of the normals; default from the density (about 20 points a
+            voxel on a surface, 0.1 .. 0.4 m).
+        mode_radius_deg: the vote radius on the sphere of normals.
+        parallel_deg: a mode this close to up (or to perpendicular) is the up family (a wall).
+        merge_deg: refined directions closer than this are one family.
+        refine_points: points per direction for the sharpness refinement.
+        tolerance_deg: the refinement's final step.
+        hv_tolerance_deg: a frame this close to an R(h, v) is that R(h, v).
+        seed: seed of the subsample (the result is deterministic).
+
+    Returns:
+        A :class:`Frame`.
+
+    Raises:
+        InputError: bad shape or too few points.
+    """
+    t0 = time.perf_counter()
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"must have shape (N, 3), got {pts.shape}", key="points")
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) < 10:
+        raise InputError(f"need at least 10 finite points, got {len(pts)}", key="points")
+    rng = np.random.default_rng(seed)
+    if len(pts) > max_points:
+        pts = pts[rng.choice(len(pts), max_points, replace=False)]
+    pts = pts.astype(np.float64)
+    timings = {}
+    t = time.perf_counter()
+    voxel = _normal_voxel(pts) if normal_voxel_m is None else float(normal_voxel_m)
+    normals, vox = voxel_normals(pts, voxel)
+    timings["normals_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    min_votes = max(8, int(0.3 * min_area_m2 / voxel ** 2))
+    modes = sphere_modes(normals, min_votes=min_votes, radius_deg=mode_radius_deg)
+    up0 = choose_up(modes, parallel_deg=parallel_deg)
+    timings["modes_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    bk = get_backend(backend, device)
+    pn = np.zeros((len(pts), 3))
+    has = vox >= 0
+    pn[has] = normals[vox[has]]
+    cos_near = math.cos(math.radians(2.5 * mode_radius_deg))
+
+    def members(direction):
+        sel = np.flatnonzero(has & (np.abs(pn @ direction) >= cos_near))
+        if len(sel) > refine_points:
+            sel = sel[:: int(math.ceil(len(sel) / refine_points))]
+        return pts[sel]
+
+    # up first (its own planes where there are, else it stays the walls' common perpendicular)
+    par = [(m, c) for m, c in modes if _angle_deg(m, up0) <= parallel_deg]
+    up = up0
+    if par:
+        member = members(up0)
+        if len(member) >= 10:
+            up = refine_direction(bk, member, up0, tolerance_deg=tolerance_deg)
+    up = up if up @ up0 >= 0 else -up
+    up_votes = int(sum(c for _, c in par))
+    walls, slanted = [], []
+    for m, c in modes:
+        ang = _angle_deg(m, up)
+        if ang <= parallel_deg:
+            continue
+        member = members(m)
+        if len(member) < 10:
+            continue
+        if ang >= 90.0 - parallel_deg:
+            wall = m - (m @ up) * up
+            n = refine_direction(bk, member, wall / np.linalg.norm(wall), within=up, tolerance_deg=tolerance_deg)
+            _merge(walls, n, c, merge_deg)
+        else:
+            n = refine_direction(bk, member, m, tolerance_deg=tolerance_deg)
+            _merge(slanted, n, c, merge_deg)
+    timings["refine_s"] = time.perf_counter() - t
+    walls.sort(key=lambda nc: -nc[1])
+    slanted.sort(key=lambda nc: -nc[1])
+    families = [Family(0, "up", tuple(float(v) for v in up), up_votes)]
+    for kind, group in (("wall", walls), ("slanted", slanted)):
+        for n, c in group:
+            n = _canonical(n)
+            families.append(Family(len(families), kind, tuple(float(v) for v in n), int(c)))
+    frames = level_frames(up, families, hv_tolerance_deg=hv_tolerance_deg)
+    timings["total_s"] = time.perf_counter() - t0
+    return Frame(up, families, frames, timings)
+
+
+def _merge(group: list, n: np.ndarray, votes: int, merge_deg: float) -> None:
+    for i, (g, c) in enumerate(group):
+        if _angle_deg(g, n) <= merge_deg:
+            if votes > c:
+                group[i] = (n, c + votes)
+            else:
+                group[i] = (g, c + votes)
+            return
+    group.append((n, votes))
+
+
+def _canonical(n: np.ndarray) -> np.ndarray:
+    """The sign of an axial direction: its largest component positive."""
+    return n if n[int(np.argmax(np.abs(n)))] > 0 else -n
+
+
+def _normal_voxel(points: np.ndarray, target: int = 20) -> float:
+    """A voxel edge holding about ``target`` points on a surface: the surface density is estimated
+    on a 0.2 m grid (points per occupied voxel / 0.04 m^2), clipped to 0.1 .. 0.4 m."""
+    keys = np.floor((points - points.min(axis=0)) / 0.2).astype(np.int64)
+    span = keys.max(axis=0) + 1
+    _, counts = np.unique((keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2], return_counts=True)
+    density = float(np.median(counts)) / 0.04  # points per m^2 of surface
+    return float(np.clip(math.sqrt(target / max(density, 1e-9)), 0.1, 0.4))
