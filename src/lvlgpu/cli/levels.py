@@ -1,6 +1,8 @@
 """Rasterise one level of a cloud: DIR/level.tiff (float32 depth), DIR/color.png (RGBA) and
 DIR/level.json. The level is the slab AT - T/2 <= c < AT + T/2 of the scanning axis c of the
-levelled points q = R(h, v) p (--rotation H V, degrees; default none)."""
+levelled points q = R(h, v) p (--rotation H V, degrees; default none), or, with --normal NX,NY,NZ,
+of a level frame whose z is that normal: the levels of a plane at any angle (a wall of another
+family, a ramp), c = n . p / |n|."""
 
 from __future__ import annotations
 
@@ -15,7 +17,10 @@ log = logging.getLogger("lvlgpu.cli.levels")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("cloud", metavar="CLOUD", help="point cloud (.ply .pcd .xyz .txt .npy .las .laz)")
     parser.add_argument("-o", "--out", metavar="DIR", required=True, help="output folder (replaced atomically)")
-    parser.add_argument("--axis", choices=("x", "y", "z"), required=True, help="scanning axis")
+    g = parser.add_mutually_exclusive_group(required=True)
+    g.add_argument("--axis", choices=("x", "y", "z"), help="scanning axis")
+    g.add_argument("--normal", metavar="NX,NY,NZ",
+                   help="scan along this direction instead (any angle; level.json gets the 3x3 rotation)")
     parser.add_argument("--at", type=float, required=True, metavar="M", help="level centre, metres")
     parser.add_argument("--thickness", type=float, required=True, metavar="M", help="slab thickness, metres")
     parser.add_argument("--qd", type=float, required=True, metavar="M", help="cell size qD, metres")
@@ -40,6 +45,14 @@ def run(args) -> int:
             raise InputError(f"must be positive, got {value}", key=flag)
     if not all(math.isfinite(a) for a in args.rotation):
         raise InputError("angles must be finite", key="--rotation")
+    axis, rotation = args.axis, None
+    if args.normal is not None:
+        from lvlgpu.levels.frame import frame_of_normal
+
+        if tuple(args.rotation) != (0.0, 0.0):
+            raise InputError("give --normal or --rotation, not both", key="--normal")
+
+        axis, rotation = "z", frame_of_normal(_parse_normal(args.normal))
     # a PLY's vertex block as views: level_image converts only the slab's points
     views = read_ply_views(args.cloud) if str(args.cloud).lower().endswith(".ply") else None
     if views is None:
@@ -49,12 +62,31 @@ def run(args) -> int:
         points, colors, skipped = views.points, views.colors, views.nonfinite
         if skipped:  # read_cloud logs its own count
             log.info("%s: skipped %d non-finite points", args.cloud, skipped)
-    image = level_image(points, colors, axis=args.axis, level_m=args.at,
+    image = level_image(points, colors, axis=axis, level_m=args.at,
                         thickness_m=args.thickness, qd_m=args.qd, rotation_deg=tuple(args.rotation),
-                        backend=args.backend, device=args.device)
+                        rotation=rotation, backend=args.backend, device=args.device)
     if image.points == 0:
-        raise InputError(f"no points in the level {args.at} +- {args.thickness / 2} m along {args.axis}",
+        along = args.axis if args.normal is None else args.normal
+        raise InputError(f"no points in the level {args.at} +- {args.thickness / 2} m along {along}",
                          key="--at")
     image.save(args.out)
     log.info("%s: %dx%d px, %d points", args.out, image.width_px, image.height_px, image.points)
     return 0
+
+
+def _parse_normal(text: str):
+    """NX,NY,NZ to a unit vector (InputError naming --normal)."""
+    import math
+
+    from lvlgpu.errors import InputError
+
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+        raise InputError(f"must be three numbers NX,NY,NZ, got {text!r}", key="--normal")
+    norm = math.sqrt(sum(v * v for v in vals))
+    if norm < 1e-12:
+        raise InputError("must not be the zero vector", key="--normal")
+    return [v / norm for v in vals]

@@ -6,6 +6,7 @@ Examples:
   lvlgpu simulate myscan --steps 36 --width 160 --height 120 --seed 3
   lvlgpu simulate myscan --config scan.toml      camera, laser and scan from a scan.toml
   lvlgpu simulate --cloud room.ply --points 1000000 --yaw 23.5 --tilt 3.2 --noise 0.003
+  lvlgpu simulate --cloud atlanta.ply --room atlanta --noise 0.003 --move 0.3,-0.5,0.8,37,12,-3,1.5
 """
 
 from __future__ import annotations
@@ -33,6 +34,12 @@ def add_arguments(parser):
                         help="--cloud: rotation about x (p' = Rz(yaw) Rx(tilt) p, about the origin)")
     parser.add_argument("--noise", type=float, default=0.0, metavar="M",
                         help="--cloud: Gaussian noise per coordinate, metres (default 0)")
+    parser.add_argument("--room", choices=("default", "atlanta"), default="default",
+                        help="--cloud: the furnished box room, or the non-orthogonal one (walls at 90, 135 "
+                             "and 101.5 deg, a chamfer, a wing turned 30 deg, a panel 30 deg from vertical)")
+    parser.add_argument("--move", metavar="AX,AY,AZ,DEG,TX,TY,TZ",
+                        help="--cloud: then move the whole cloud rigidly: turn DEG about the axis (AX,AY,AZ) "
+                             "through the origin, then shift by (TX,TY,TZ) metres; the truth moves with it")
 
 
 def _cloud(args) -> int:
@@ -50,14 +57,31 @@ def _cloud(args) -> int:
 
         raise InputError("the room cloud is written as PLY; give a .ply name", path=out, key="--cloud")
     check_writable_dir(out, flag="--cloud")
+    move = None if args.move is None else parse_move(args.move)
     points, colors, truth = sample_room_cloud(args.points, yaw_deg=args.yaw, tilt_deg=args.tilt,
-                                              noise_m=args.noise, seed=args.seed)
+                                              noise_m=args.noise, seed=args.seed, room=args.room, move=move)
     truth = {k: v for k, v in truth.items() if k != "surface_id"}
     write_cloud(out, points, colors)
     truth_path = out.with_name(out.name[: -len(out.suffix)] + ".truth.json")
     write_text_atomic(truth_path, json.dumps(truth, indent=1) + "\n")
     logging.getLogger("lvlgpu").info("%d points -> %s (truth %s)", len(points), out, truth_path)
     return 0
+
+
+def parse_move(text: str):
+    """``AX,AY,AZ,DEG,TX,TY,TZ`` to the 4x4 rigid transform (InputError naming --move)."""
+    import math
+
+    from lvlgpu.errors import InputError
+    from lvlgpu.sim.atlanta import rigid_move
+
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 7 or not all(math.isfinite(v) for v in vals):
+        raise InputError(f"must be seven numbers AX,AY,AZ,DEG,TX,TY,TZ, got {text!r}", key="--move")
+    return rigid_move(vals[:3], vals[3], vals[4:])
 
 
 def run(args) -> int:

@@ -357,6 +357,24 @@ def _wall_frame(wall: np.ndarray, up: np.ndarray) -> np.ndarray:
     return np.stack([x, np.cross(up, x), up])
 
 
+def frame_of_normal(normal) -> np.ndarray:
+    """The level frame whose z' is ``normal`` (unit): x' horizontal (perpendicular to z and the
+    normal; the input's x where the normal is z itself), y' = z' x x'. Exactly R(h, v) where the
+    normal is perpendicular to some horizontal direction that R_z(h) can take to x (any normal:
+    z' = (sv sh, sv ch, cv)); so a z-up plane keeps the paper's form.
+
+    Returns:
+        (3, 3) float64 rotation, q = R p.
+    """
+    z = np.asarray(normal, np.float64)
+    z = z / np.linalg.norm(z)
+    x = np.cross([0.0, 0.0, 1.0], z)
+    if np.linalg.norm(x) < 1e-9:
+        return np.eye(3) if z[2] > 0 else np.diag([1.0, -1.0, -1.0])
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z])
+
+
 def level_frames(up: np.ndarray, families: list[Family], *, perpendicular_deg: float = 0.5,
                  hv_tolerance_deg: float = 0.05) -> list[LevelFrame]:
     """The level frames of the families: walls paired with a family at right angles to them.
