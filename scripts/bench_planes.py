@@ -1,8 +1,14 @@
 """Benchmark: `lvlgpu planes` on the simulator's 1 M-point rotated room vs Open3D's
 estimate_normals + detect_planar_patches on the same cloud, in the same run; also the edges vs
-strips polygon methods. Medians over repeats after one warm-up; JSON out.
+strips polygon methods, and the frame search's own time. Medians over repeats after one warm-up;
+JSON out.
 
     .venv/bin/python scripts/bench_planes.py --json bench_planes.json [--repeats 3] [--points 1000000]
+        [--room atlanta|default]
+
+--room atlanta (default): the non-orthogonal room (walls at 90, 135, 101.5 degrees, a 30-degree
+wing, a slanted panel) moved by a generic rigid transform (37 degrees about a skew axis, 12 m away);
+--room default: the box room at yaw 23.5, tilt 3.2 degrees (the earlier figure).
 """
 
 from __future__ import annotations
@@ -30,15 +36,23 @@ def main() -> None:
     ap.add_argument("--json", default="bench_planes.json")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--points", type=int, default=1_000_000)
+    ap.add_argument("--room", choices=("atlanta", "default"), default="atlanta")
     args = ap.parse_args()
 
     from lvlgpu.config import LevelSettings
-    from lvlgpu.planes.export import write_planes_outputs
+    from lvlgpu.io.planes import write_planes_outputs
     from lvlgpu.planes.extract import extract_planes
     from lvlgpu.sim import sample_room_cloud
 
-    pts, cols, truth = sample_room_cloud(args.points, yaw_deg=23.5, tilt_deg=3.2, noise_m=0.003, seed=7)
-    report = {"points": len(pts), "repeats": args.repeats}
+    if args.room == "atlanta":
+        from lvlgpu.sim.atlanta import rigid_move
+
+        move = rigid_move((0.3, -0.5, 0.8), 37.0, (12.0, -3.0, 1.5))
+        pts, cols, truth = sample_room_cloud(args.points, room="atlanta", noise_m=0.003, seed=3, move=move)
+    else:
+        pts, cols, truth = sample_room_cloud(args.points, yaw_deg=23.5, tilt_deg=3.2, noise_m=0.003, seed=7)
+    report = {"points": len(pts), "repeats": args.repeats, "room": args.room,
+              "true_planes": sum(1 for p in truth["planes"] if p["area_m2"] > 1.0)}
     root = tempfile.mkdtemp()
     runs = iter(range(1_000_000))
 
@@ -51,6 +65,11 @@ def main() -> None:
     med, times, res = _median_time(ours, args.repeats)
     report["lvlgpu_planes_s"] = {"median": med, "all": times, "stages": res.timings_s,
                                  "planes": len(res.planes)}
+    from lvlgpu.levels.frame import find_frame
+
+    med_f, times_f, frame = _median_time(lambda: find_frame(pts), args.repeats)
+    report["frame_search_s"] = {"median": med_f, "all": times_f, "steps": frame.timings_s,
+                                "families": len(frame.families)}
     for method in ("edges", "strips"):
         t = time.perf_counter()
         r = extract_planes(pts, cols, settings=LevelSettings(polygons=method))

@@ -398,6 +398,10 @@ _flag_rows("levels", LEVELS, "{tmp}/out/level", "dir", [
     ("empty-level", (["--at"], ["--at", "50"]), ("--at", "no points in the level"),
      "a level with no points"),
     ("rotation-inf", ([], ["--rotation", "inf", "0"]), ("--rotation", "finite"), "`--rotation inf 0`"),
+    ("normal-two", (["--axis"], ["--normal", "1,2"]), ("--normal", "three numbers"), "`--normal 1,2`"),
+    ("normal-zero", (["--axis"], ["--normal", "0,0,0"]), ("--normal", "zero vector"), "`--normal 0,0,0`"),
+    ("normal-and-rotation", (["--axis"], ["--normal", "0,0,1", "--rotation", "5", "0"]), ("--normal", "not both"),
+     "`--normal` with `--rotation`"),
     ("backend-unknown", ([], ["--backend", "cupy"]), ("--backend", "invalid choice"),
      "`--backend cupy`"),
 ])
@@ -519,6 +523,10 @@ _flag_rows("simulate", ("simulate",), None, "file", [
     ("cloud-suffix", ([], ["--cloud", "{tmp}/c.xyz", "--points", "100"]), ("c.xyz", "--cloud", ".ply"),
      "`--cloud c.xyz`"),
     ("no-output", ([], []), ("OUT",), "neither OUT nor --cloud"),
+    ("move-short", ([], ["--cloud", "{tmp}/c.ply", "--points", "100", "--move", "1,2,3"]),
+     ("--move", "seven numbers"), "`--move 1,2,3`"),
+    ("move-zero-axis", ([], ["--cloud", "{tmp}/c.ply", "--points", "100", "--move", "0,0,0,30,1,2,3"]),
+     ("--move", "axis must not be zero"), "`--move` about a zero axis"),
 ])
 ACQ = ("acquire", "--port", "sim://", "--camera", "sim:", "-o", "{out}", "--config", "{config}")
 _flag_rows("acquire", ACQ, "{tmp}/out/acq", "dir", [

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from lvlgpu.config import LevelSettings
-from lvlgpu.planes.export import intensity_level_colors, write_planes_outputs
+from lvlgpu.io.planes import write_planes_outputs
+from lvlgpu.planes.export import intensity_level_colors
 from lvlgpu.planes.extract import extract_planes
 
 

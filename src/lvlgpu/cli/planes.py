@@ -1,6 +1,7 @@
-"""Find the planes of a point cloud: level scanning along x, y and z after levelling R(h, v),
-elements of each level image, their polygons with holes and areas. Writes DIR/planes.json,
-planes.ply, planes.glb, levels/plane-NNN/, preview.png and summary.json."""
+"""Find the planes of a point cloud in any frame: the up direction and every wall family (at any
+angle) and slanted plane found in 3-D, level scanning in each one's levelled frame, elements of each
+level image, their polygons with holes and areas. Writes DIR/planes.json, planes.ply, planes.glb,
+levels/plane-NNN/, preview.png and summary.json."""
 
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ def run(args) -> int:
     from lvlgpu.errors import InputError
     from lvlgpu.io.atomic import atomic_dir, check_output_dir, write_text_atomic
     from lvlgpu.io.clouds import read_cloud
-    from lvlgpu.planes.export import write_planes_outputs
+    from lvlgpu.io.planes import write_planes_outputs
     from lvlgpu.planes.extract import extract_planes
 
     if args.strip < 1:
@@ -52,7 +53,8 @@ def run(args) -> int:
         summary = {
             "cloud": str(args.cloud), "points": len(cloud), "skipped_nonfinite": cloud.skipped_nonfinite,
             "planes": len(result.planes), "levels_scanned": result.candidates,
-            "rotation_deg": list(result.rotation_deg),
+            "rotation_deg": list(result.rotation_deg), "up": [float(v) for v in result.up],
+            "families": len(result.frame.families) if result.frame is not None else 0,
             "area_m2": sum(p.record["area_m2"] for p in result.planes),
             "triangles": int(sum(len(p.triangles) for p in result.planes)),
             "timings_s": dict(read_s=t_read, **result.timings_s, write_s=t_write),

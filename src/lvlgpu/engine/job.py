@@ -43,7 +43,8 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
     """
     from lvlgpu.io.clouds import write_cloud
     from lvlgpu.io.scanset import ScanSet
-    from lvlgpu.planes import extract_planes, write_planes_outputs
+    from lvlgpu.io.planes import write_planes_outputs
+    from lvlgpu.planes import extract_planes
     from lvlgpu.rangefinder import scan_to_cloud
 
     cloud_settings = cloud_settings or CloudSettings()

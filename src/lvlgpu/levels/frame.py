@@ -170,7 +170,7 @@ def _principal_axis(vectors: np.ndarray) -> np.ndarray:
     return v[:, -1]
 
 
-def sphere_modes(normals: np.ndarray, *, min_votes: int, radius_deg: float = 4.0, grid: int = 3000,
+def sphere_modes(normals: np.ndarray, *, min_votes: int, radius_deg: float = 4.0, grid: int = 2000,
                  max_modes: int = 16, tail_deg: float = 10.0, tail_ratio: float = 0.1) -> list[tuple[np.ndarray, int]]:
     """Directions that many normals share (axial: n and -n vote alike), largest first.
 
@@ -438,8 +438,9 @@ def _choose_turn(matrix: np.ndarray, axes: dict, tolerance_deg: float) -> LevelF
 
 
 def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", device: str = "cpu",
-               max_points: int = 200_000, normal_voxel_m: float | None = None, mode_radius_deg: float = 4.0,
-               parallel_deg: float = 3.0, merge_deg: float = 1.0, refine_points: int = 30_000,
+               max_points: int = 200_000, max_votes: int = 5_000, normal_voxel_m: float | None = None,
+               mode_radius_deg: float = 4.0,
+               parallel_deg: float = 3.0, merge_deg: float = 1.0, refine_points: int = 20_000,
                tolerance_deg: float = 0.02, hv_tolerance_deg: float = 0.05, seed: int = 0) -> Frame:
     """Find the up direction, the wall families and the slanted planes' directions of a cloud.
 
@@ -448,6 +449,7 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
         min_area_m2: a direction is kept when its planar voxels could hold a plane of this area.
         backend, device: where the sharpness refinement scores.
         max_points: random subsample for the normals and the refinement.
+        max_votes: planar voxels that vote for the modes on the sphere (a random share of them).
         normal_voxel_m: voxel edge of the normals; default from the density (about 20 points a
             voxel on a surface, 0.1 .. 0.4 m).
         mode_radius_deg: the vote radius on the sphere of normals.
@@ -483,7 +485,12 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
 
     t = time.perf_counter()
     min_votes = max(8, int(0.3 * min_area_m2 / voxel ** 2))
-    modes = sphere_modes(normals, min_votes=min_votes, radius_deg=mode_radius_deg)
+    # the modes from a random share of the votes (they are counts: a share finds the same modes),
+    # their vote counts scaled back
+    share = min(1.0, max_votes / max(1, len(normals)))
+    voters = normals if share == 1.0 else normals[rng.choice(len(normals), max_votes, replace=False)]
+    modes = sphere_modes(voters, min_votes=max(8, int(min_votes * share)), radius_deg=mode_radius_deg)
+    modes = [(m, int(round(c / share))) for m, c in modes]
     up0 = choose_up(modes, parallel_deg=parallel_deg)
     timings["modes_s"] = time.perf_counter() - t
 

@@ -19,7 +19,6 @@ Float policy: cell indices and sums are computed in float64 on every backend (ja
 from __future__ import annotations
 
 import functools
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,8 +32,6 @@ from lvlgpu.levels.rotation import _check_rotation, check_rotation_matrix, hv_of
 AXES = ("x", "y", "z")
 AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
 IMAGE_AXES = {"z": ("y", "x"), "x": ("z", "y"), "y": ("z", "x")}
-_JSON_KEYS = ("axis", "image_axes", "level_m", "thickness_m", "qd_m", "origin_m", "width_px",
-              "height_px", "rotation_deg", "points")
 
 
 def check_axis(axis) -> str:
@@ -189,49 +186,18 @@ class LevelImage:
         return doc
 
     def save(self, directory: str | Path) -> Path:
-        """Write DIR/level.tiff, DIR/color.png and DIR/level.json atomically (one folder swap)."""
-        from lvlgpu.io.atomic import atomic_dir
-        from lvlgpu.io.images import write_float_tiff, write_image
+        """Write DIR/level.tiff, DIR/color.png and DIR/level.json atomically
+        (:func:`lvlgpu.io.level_images.write_level_image`)."""
+        from lvlgpu.io.level_images import write_level_image
 
-        directory = Path(directory)
-        with atomic_dir(directory) as tmp:
-            write_float_tiff(tmp / "level.tiff", self.depth)
-            write_image(tmp / "color.png", self.color)
-            (tmp / "level.json").write_text(json.dumps(self.to_json(), indent=2) + "\n")
-        return directory
+        return write_level_image(directory, self)
 
     @classmethod
     def load(cls, directory: str | Path) -> "LevelImage":
-        """Read a folder written by :meth:`save` (count is 1 where occupied: files keep no counts)."""
-        import cv2
+        """Read a folder written by :meth:`save` (:func:`lvlgpu.io.level_images.read_level_image`)."""
+        from lvlgpu.io.level_images import read_level_image
 
-        from lvlgpu.io.images import read_float_tiff
-
-        directory = Path(directory)
-        path = directory / "level.json"
-        try:
-            meta = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError("missing level.json", path=path) from None
-        except (OSError, ValueError) as exc:
-            raise InputError(f"not a readable level.json ({exc})", path=path) from None
-        missing = [k for k in _JSON_KEYS if k not in meta]
-        if missing:
-            raise InputError(f"missing key {missing[0]!r}", path=path)
-        depth = read_float_tiff(directory / "level.tiff").astype(np.float32)
-        bgra = cv2.imread(str(directory / "color.png"), cv2.IMREAD_UNCHANGED)
-        if bgra is None or bgra.ndim != 3 or bgra.shape[2] != 4:
-            raise InputError("not an RGBA PNG", path=directory / "color.png")
-        color = cv2.cvtColor(bgra, cv2.COLOR_BGRA2RGBA)
-        shape = (int(meta["height_px"]), int(meta["width_px"]))
-        if depth.shape != shape or color.shape[:2] != shape:
-            raise InputError(f"images are not {shape[1]}x{shape[0]} px as level.json says", path=path)
-        return cls(depth=depth, color=color, count=np.isfinite(depth).astype(np.int32),
-                   axis=check_axis(meta["axis"]), image_axes=tuple(meta["image_axes"]),
-                   level_m=float(meta["level_m"]), thickness_m=float(meta["thickness_m"]),
-                   qd_m=float(meta["qd_m"]), origin_m=tuple(float(o) for o in meta["origin_m"]),
-                   rotation_deg=tuple(float(a) for a in meta["rotation_deg"]), points=int(meta["points"]),
-                   matrix=None if meta.get("rotation") is None else check_rotation_matrix(meta["rotation"]))
+        return read_level_image(directory)
 
 
 @dataclass(frozen=True)

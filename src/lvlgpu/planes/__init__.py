@@ -1,7 +1,8 @@
 """Planes from level images: elements, boundary tracing, polygons, the planes pipeline, exports.
 
-The pipeline (:func:`extract_planes`) and the writer (:func:`write_planes_outputs`) are imported
-lazily so that the 2-D kernels can be used without the level-image package.
+The pipeline (:func:`extract_planes`) is imported lazily so that the 2-D kernels can be used without
+the level-image package. The planes package returns meshes and rings; the files are written by
+:func:`lvlgpu.io.planes.write_planes_outputs` (also reachable here as ``write_planes_outputs``).
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ def __getattr__(name):
         from lvlgpu.planes import extract
 
         return getattr(extract, name)
-    if name == "write_planes_outputs":
-        from lvlgpu.planes.export import write_planes_outputs
+    if name == "write_planes_outputs":  # it lives in lvlgpu.io.planes; kept here for callers
+        from lvlgpu.io.planes import write_planes_outputs
 
         return write_planes_outputs
     raise AttributeError(name)

@@ -1,7 +1,7 @@
-"""Writing a :class:`PlanesResult`: planes.json, planes.ply, planes.glb, levels/, preview.png.
+"""What the planes outputs are made of: one mesh of all planes, each plane's texture and rings.
 
-Layout and formats are CONVENTIONS.md's "planes.json" and "Outputs". Every file is written
-atomically; levels/ is replaced as one folder.
+The files themselves (planes.json, planes.ply, planes.glb, levels/, preview.png) are written by
+:func:`lvlgpu.io.planes.write_planes_outputs` from these arrays.
 
 Plane colouring in the glTF (``texture``):
 
@@ -13,14 +13,10 @@ Plane colouring in the glTF (``texture``):
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import cv2
 import numpy as np
 
 from lvlgpu.errors import InputError
-from lvlgpu.io.atomic import atomic_dir, write_text_atomic
 
 TEXTURE_MODES = ("color", "levels", "none")
 
@@ -63,17 +59,27 @@ def intensity_level_colors(color, mask=None, *, levels: int = 8) -> np.ndarray:
     return out
 
 
-def _texture_png(plane, mode: str) -> bytes | None:
-    from lvlgpu.io.images import encode_image
-
+def texture_rgba(plane, mode: str) -> np.ndarray | None:
+    """The (H, W, 4) uint8 texture of a plane's mesh (None for ``"none"``): its colour level image
+    (``"color"``) or eq. 11's intensity levels (``"levels"``), opaque everywhere (the mesh decides
+    what is drawn; empty cells inside a plane stay visible). Texture rows run along image y = v,
+    as glTF's v does."""
+    if mode not in TEXTURE_MODES:
+        raise InputError(f"must be one of {', '.join(TEXTURE_MODES)}, got {mode!r}", key="--texture")
     if mode == "none":
         return None
     img = plane.level
     mask = plane.element.full_mask((img.height_px, img.width_px))
     tex = img.color.copy() if mode == "color" else intensity_level_colors(img.color, mask)
-    tex[..., 3] = 255  # the mesh decides what is drawn; empty cells inside a plane stay visible
-    # texture rows run along image y = v; glTF's v grows downwards in the image, as here
-    return encode_image(tex, ".png")
+    tex[..., 3] = 255
+    return tex
+
+
+def plane_rings(result) -> list[tuple[list[np.ndarray], tuple[int, int, int]]]:
+    """Each plane's boundary rings in space, with its display colour (for previews)."""
+    from lvlgpu.render.preview import plane_color
+
+    return [([np.asarray(r) for r in p.record["boundary_m"]], plane_color(i)) for i, p in enumerate(result.planes)]
 
 
 def planes_mesh_arrays(result):
@@ -92,56 +98,10 @@ def planes_mesh_arrays(result):
     return np.concatenate(verts), np.concatenate(tris), np.concatenate(cols)
 
 
-def write_planes_outputs(out_dir: str | Path, result, *, cloud_points=None, cloud_colors=None,
-                         texture: str = "color", preview: bool = True) -> dict[str, Path]:
-    """Write the planes outputs of one job.
+def __getattr__(name):
+    # the writer moved to lvlgpu.io.planes (the planes package returns meshes and rings; io writes)
+    if name == "write_planes_outputs":
+        from lvlgpu.io.planes import write_planes_outputs
 
-    Args:
-        out_dir: the output folder (created).
-        result: a :class:`lvlgpu.planes.extract.PlanesResult`.
-        cloud_points, cloud_colors: the cloud, drawn in preview.png (subsampled).
-        texture: glTF plane colouring, one of :data:`TEXTURE_MODES`.
-        preview: write preview.png.
-
-    Returns:
-        name -> path of each file or folder written: planes.json, planes.ply, planes.glb,
-        levels, preview.png.
-    """
-    from lvlgpu.io.images import write_image
-    from lvlgpu.io.meshes import MeshPart, write_glb, write_mesh_ply
-    from lvlgpu.render.preview import plane_color, render_preview
-
-    if texture not in TEXTURE_MODES:
-        raise InputError(f"must be one of {', '.join(TEXTURE_MODES)}, got {texture!r}", key="--texture")
-    out = Path(out_dir)
-    written: dict[str, Path] = {}
-    write_text_atomic(out / "planes.json", json.dumps(result.to_json(), indent=1) + "\n")
-    written["planes.json"] = out / "planes.json"
-
-    v, t, c = planes_mesh_arrays(result)
-    write_mesh_ply(out / "planes.ply", v, t, c)
-    written["planes.ply"] = out / "planes.ply"
-
-    parts = [MeshPart(name=f"plane-{i:03d}", vertices=p.vertices_m, triangles=p.triangles,
-                      color=plane_color(i), uv=p.uv, texture_png=_texture_png(p, texture))
-             for i, p in enumerate(result.planes)]
-    write_glb(out / "planes.glb", parts)
-    written["planes.glb"] = out / "planes.glb"
-
-    with atomic_dir(out / "levels") as tmp:
-        for i, p in enumerate(result.planes):
-            p.level.save(tmp / f"plane-{i:03d}")
-    written["levels"] = out / "levels"
-
-    if preview:
-        rings = [([np.asarray(r) for r in p.record["boundary_m"]], plane_color(i))
-                 for i, p in enumerate(result.planes)]
-        up = None
-        if result.planes:
-            from lvlgpu.levels import rotation_matrix
-
-            up = rotation_matrix(*result.rotation_deg)[2]  # levelled z in input coordinates
-        img = render_preview(cloud_points, cloud_colors, rings, up_vector=up)
-        write_image(out / "preview.png", img)
-        written["preview.png"] = out / "preview.png"
-    return written
+        return write_planes_outputs
+    raise AttributeError(name)

@@ -41,6 +41,7 @@ from lvlgpu.planes.trace import trace_cell_edges
 
 log = logging.getLogger(__name__)
 _AXIS = {"x": 0, "y": 1, "z": 2}
+_RELEVEL_ROUNDS = 6  # fit -> slab -> fit converges in 2-3 rounds; more is a plane that is not flat
 
 
 @dataclass(frozen=True, eq=False)
@@ -155,7 +156,8 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
                    progress: Callable | None = None,
                    min_width_px: int = 2, max_tilt_deg: float = 10.0, strip_px: int = 1,
                    dedupe_m: float = 0.15, min_coverage: float = 0.5, frame=None,
-                   max_rms_m: float | None = None, min_density: float = 0.5) -> PlanesResult:
+                   max_rms_m: float | None = None, min_density: float = 0.5,
+                   relevel_deg: float = 0.1) -> PlanesResult:
     """Find the planes of a cloud.
 
     Args:
@@ -175,6 +177,9 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
             not a plane (default qD: a slab of scattered points at a grazing view).
         min_density: an element needs at least this many points per cell on average (a few stray
             scan lines joined by the gap closing are not a surface).
+        relevel_deg: an element whose fitted normal is farther than this from its scanning axis is
+            found again in its own level frame (the axis turned onto its normal, the slab at its
+            fitted offset): its slab then follows the plane across the whole cloud.
 
     Returns:
         A :class:`PlanesResult`, planes sorted by area, largest first.
@@ -199,7 +204,8 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     for lf in frame.frames:
         found, n = _frame_candidates(pts, cols, lf, settings=settings, progress=progress, totals=totals,
                                      min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
-                                     min_coverage=min_coverage, max_rms_m=max_rms_m, min_density=min_density)
+                                     min_coverage=min_coverage, max_rms_m=max_rms_m, min_density=min_density,
+                                     relevel_deg=relevel_deg)
         candidates += found
         n_levels += n
     timings.update(totals)
@@ -220,7 +226,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
 
 
 def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px, max_tilt_deg, min_coverage,
-                      max_rms_m, min_density):
+                      max_rms_m, min_density, relevel_deg):
     """Level scanning, level images and elements in one level frame: [(image, element, family)]."""
     from lvlgpu.backend import get_backend
     from lvlgpu.levels import IMAGE_AXES, LevelledCloud, find_levels
@@ -247,6 +253,8 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
 
     t_img = t_elem = 0.0
     candidates = []
+    opts = dict(settings=settings, min_coverage=min_coverage, min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
+                max_rms_m=settings.qd_m if max_rms_m is None else max_rms_m, min_density=min_density)
     bar = progress(total=len(levels), desc="planes", unit="level") if progress is not None else None
     for lv in levels:
         if bar is not None:
@@ -260,51 +268,129 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
         if img.points == 0:
             continue
         t = time.perf_counter()
-        covered = coverage_mask(img.count, min_fraction=min_coverage)
-        # scan lines first: 1-cell lines with gaps between them would be removed as thin parts
-        covered = close_scan_gaps(covered, max_gap_px=int(settings.max_gap_m / settings.qd_m))
-        covered = fill_small_holes(covered, max_cells=int(settings.min_hole_m2 / settings.qd_m ** 2))
-        mask = remove_thin_parts(covered, min_width_px=min_width_px)
-        labels, n = label_elements(mask)
-        if n == 0:
-            t_elem += time.perf_counter() - t
-            continue
-        cell_area = settings.qd_m ** 2
-        counts = np.bincount(labels.ravel(), minlength=n + 1)
-        if not (counts[1:] * cell_area > settings.min_area_m2).any():
-            t_elem += time.perf_counter() - t
-            continue
-        sel = bk.to_numpy(keep)  # the slab's indices (input order), its points and cells on the host
-        slab = pts[sel]
-        ia, ib = IMAGE_AXES[lv.axis]
-        ci = np.floor((host(ia)[sel] - img.origin_m[0]) / img.qd_m).astype(np.int64)
-        ri = np.floor((host(ib)[sel] - img.origin_m[1]) / img.qd_m).astype(np.int64)
-        point_cells = np.stack([ri, ci], 1)
-        slab_cols = None if cols is None else cols[sel]
-        axis_dir = rmat[_AXIS[lv.axis]]
-
-        def level_elements(labels):
-            elems = measure_elements(labels, qd_m=settings.qd_m, point_cells=point_cells, points=slab,
-                                     colors=slab_cols)
-            return [e for e in filter_elements(elems, min_area_m2=settings.min_area_m2, min_points=3,
-                                               max_rms_m=settings.qd_m if max_rms_m is None else max_rms_m)
-                    if math.degrees(math.acos(min(1.0, abs(float(e.normal @ axis_dir))))) <= max_tilt_deg
-                    and e.points >= min_density * e.cells]
-
-        found = level_elements(labels)
-        if found:
-            # cells off the fitted planes (a neighbour crossing the slab at a shallow angle) out,
-            # then the elements again: their outlines and fits without the neighbour
-            on_plane = _on_plane_mask(img, found, min_width_px=min_width_px)
-            labels, _ = label_elements(on_plane)
-            found = level_elements(labels)
-        candidates += [(img, e, lf.axes[lv.axis]) for e in found]
+        sel = None
+        if _has_large_part(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px):
+            sel = bk.to_numpy(keep)  # the slab's indices (input order), its points and cells on the host
+            ia, ib = IMAGE_AXES[lv.axis]
+            cells = _cells(img, host(ia)[sel], host(ib)[sel])
+            axis_dir = rmat[_AXIS[lv.axis]]
+            for e in _image_elements(img, pts[sel], None if cols is None else cols[sel], cells, **opts):
+                img_e = img
+                for _ in range(_RELEVEL_ROUNDS):
+                    if _tilt_deg(e.normal, img_e.rotation[_AXIS[lv.axis]]) <= relevel_deg:
+                        break
+                    # the plane is not quite parallel to its family (a floor 1 degree off the
+                    # ceiling): its own level frame, so the slab follows it across the room; a fit
+                    # to a slab that cut the plane short leans towards the old axis: again
+                    img_e, e = _relevel(pts, cols, img_e, e, **opts)
+                candidates.append((img_e, e, lf.axes[lv.axis]))
         t_elem += time.perf_counter() - t
     if bar is not None:
         bar.close()
     totals["images_s"] += t_img
     totals["elements_s"] += t_elem
     return candidates, len(levels)
+
+
+def _tilt_deg(normal, axis_dir) -> float:
+    return math.degrees(math.acos(min(1.0, abs(float(np.asarray(normal, np.float64) @ axis_dir)))))
+
+
+def _cells(img, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 2) int64 (row, col) cells of points with image coordinates (a, b)."""
+    ci = np.floor((a - img.origin_m[0]) / img.qd_m).astype(np.int64)
+    ri = np.floor((b - img.origin_m[1]) / img.qd_m).astype(np.int64)
+    return np.stack([ri, ci], 1)
+
+
+def _element_mask(img, *, settings, min_coverage, min_width_px) -> np.ndarray:
+    """The level image's cells that can be part of an element (the paper's occupancy, cleaned)."""
+    covered = coverage_mask(img.count, min_fraction=min_coverage)
+    # scan lines first: 1-cell lines with gaps between them would be removed as thin parts
+    covered = close_scan_gaps(covered, max_gap_px=int(settings.max_gap_m / settings.qd_m))
+    covered = fill_small_holes(covered, max_cells=int(settings.min_hole_m2 / settings.qd_m ** 2))
+    return remove_thin_parts(covered, min_width_px=min_width_px)
+
+
+def _has_large_part(img, *, settings, min_coverage, min_width_px) -> bool:
+    """Whether any element of the image could exceed min_area (checked before the slab's points
+    are gathered on the host)."""
+    if img.points == 0:
+        return False
+    labels, n = label_elements(_element_mask(img, settings=settings, min_coverage=min_coverage,
+                                             min_width_px=min_width_px))
+    counts = np.bincount(labels.ravel(), minlength=n + 1)
+    return n > 0 and bool((counts[1:] * settings.qd_m ** 2 > settings.min_area_m2).any())
+
+
+def _image_elements(img, slab, slab_cols, cells, *, settings, min_coverage, min_width_px, max_tilt_deg,
+                    max_rms_m, min_density) -> list[Element]:
+    """The elements of one level image that are planes along its scanning axis.
+
+    Labelled (8-connected) on the cleaned occupancy, measured with the slab's points, kept when
+    larger than min_area, flat (rms), dense enough and within max_tilt_deg of the axis; then the
+    cells off each fitted plane are dropped and the elements measured again.
+    """
+    axis_dir = img.rotation[_AXIS[img.axis]]
+    mask = _element_mask(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px)
+
+    def planes_of(labels):
+        elems = measure_elements(labels, qd_m=settings.qd_m, point_cells=cells, points=slab, colors=slab_cols)
+        return [e for e in filter_elements(elems, min_area_m2=settings.min_area_m2, min_points=3, max_rms_m=max_rms_m)
+                if _tilt_deg(e.normal, axis_dir) <= max_tilt_deg and e.points >= min_density * e.cells]
+
+    found = planes_of(label_elements(mask)[0])
+    if not found:
+        return []
+    # cells off the fitted planes (a neighbour crossing the slab at a shallow angle) out, then the
+    # elements again: their outlines and fits without the neighbour
+    return planes_of(label_elements(_on_plane_mask(img, found, min_width_px=min_width_px))[0])
+
+
+def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector a to unit vector b (Rodrigues)."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if np.linalg.norm(v) < 1e-15:
+        return np.eye(3)
+    k = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + k + k @ k / (1.0 + c)
+
+
+def _relevel(pts, cols, img, e: Element, **opts):
+    """The element found again in its own level frame: the image's frame turned (the least turn)
+    so that its scanning axis is the element's fitted normal, the slab centred on the fitted plane.
+    Returns (image, element); the given ones where that finds no element at the same place."""
+    from lvlgpu.levels import IMAGE_AXES, level_image
+
+    k = _AXIS[img.axis]
+    r0 = img.rotation
+    n = np.asarray(e.normal, np.float64)
+    n = n if n @ r0[k] >= 0 else -n
+    rot = r0 @ _rotation_onto(r0[k], n).T  # rows r_i turned by the same rotation: row k is n
+    level = float(n @ e.centroid_m)
+    c = pts @ rot[k]
+    keep = np.flatnonzero((c >= level - img.thickness_m / 2.0) & (c < level + img.thickness_m / 2.0))
+    if len(keep) < 3:
+        return img, e
+    slab = pts[keep]
+    slab_cols = None if cols is None else cols[keep]
+    new = level_image(slab, slab_cols, axis=img.axis, level_m=level, thickness_m=img.thickness_m, qd_m=img.qd_m,
+                      rotation=rot)
+    if new.points == 0:
+        return img, e
+    ia, ib = (_AXIS[a] for a in IMAGE_AXES[img.axis])
+    q = slab @ rot.T
+    found = _image_elements(new, slab, slab_cols, _cells(new, q[:, ia], q[:, ib]), **opts)
+    # the element at the old one's centroid (its largest, where the centroid cell is empty)
+    col, row = new.space_to_cell(e.centroid_m[None])
+    at = [f for f in found if f.bbox[0] <= row[0] < f.bbox[2] and f.bbox[1] <= col[0] < f.bbox[3]
+          and f.mask[row[0] - f.bbox[0], col[0] - f.bbox[1]]]
+    near = [f for f in found if abs(float(n @ f.centroid_m) - level) < img.thickness_m]
+    best = at or sorted(near, key=lambda f: -f.points)
+    if not best:
+        return img, e
+    return new, best[0]
 
 
 def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float = 0.01, sigmas: float = 4.0) -> np.ndarray:

@@ -1,0 +1,260 @@
+"""Planes in any frame and at any angle (issue 14): the frame found in 3-D, every family and slanted
+plane levelled in its own frame, equivariance under rigid moves, on the simulator's non-orthogonal
+room and on the real clouds (../shared/data/real/pcl, PCL's test and tutorial data, BSD licences:
+see that folder's README.md)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings as hsettings, strategies as st
+
+from lvlgpu.config import LevelSettings
+from lvlgpu.planes.extract import extract_planes
+from lvlgpu.sim import sample_room_cloud
+from lvlgpu.sim.atlanta import rigid_move
+
+QD = 0.05
+SETTINGS = LevelSettings(qd_m=QD, min_area_m2=1.0)
+# a generic rigid move: 37 degrees about a skew axis, 12 m away (offsets far from the origin)
+MOVE = rigid_move((0.3, -0.5, 0.8), 37.0, (12.0, -3.0, 1.5))
+# three fixed moves for the real clouds: y down to z up (a Kinect's frame), a generic turn, a site frame
+REAL_MOVES = [rigid_move((1.0, 0.0, 0.0), 90.0, (0.0, 0.0, 0.0)),
+              rigid_move((0.2, 0.9, -0.4), 37.0, (3.0, -2.0, 0.5)),
+              rigid_move((-0.6, 0.1, 0.8), 151.0, (250.0, 40.0, -12.0))]
+
+
+def _angle_deg(a, b) -> float:
+    return math.degrees(math.acos(min(1.0, abs(float(np.dot(a, b))))))
+
+
+def _match(records, normal, offset, *, max_deg=1.0, max_m=0.02):
+    """The record on the plane (normal, offset) within max_deg, its outline's centroid within max_m
+    of that plane, or None. (At the outline, not at the origin: a cloud 30 m away turns 0.05
+    degrees of normal into 2.6 cm of offset.)"""
+    normal = np.asarray(normal, np.float64)
+    for p in records:
+        n = np.asarray(p["normal"])
+        centre = np.asarray(p["boundary_m"][0]).mean(axis=0) if "boundary_m" in p else n * p["offset_m"]
+        if _angle_deg(n, normal) <= max_deg and abs(float(normal @ centre) - offset) <= max_m:
+            return p
+    return None
+
+
+def _ring_area_3d(ring) -> float:
+    r = np.asarray(ring)
+    return 0.5 * float(np.linalg.norm(np.cross(r, np.roll(r, -1, axis=0)).sum(axis=0)))
+
+
+@pytest.fixture(scope="module", params=["z-up", "moved"])
+def atlanta(request):
+    """The non-orthogonal room, 1 M points, 3 mm noise (the issue's case), z up and moved."""
+    move = MOVE if request.param == "moved" else None
+    points, colors, truth = sample_room_cloud(1_000_000, room="atlanta", noise_m=0.003, seed=3, move=move)
+    return request.param, extract_planes(points, colors, settings=SETTINGS), truth
+
+
+def test_atlanta_every_true_plane_found_and_nothing_else(atlanta):
+    _, result, truth = atlanta
+    big = [t for t in truth["planes"] if t["area_m2"] > 1.0]
+    assert len(big) == 11
+    matched = []
+    for t in big:
+        p = _match(result.records, np.asarray(t["normal"]), t["offset_m"])
+        assert p is not None, f"{t['name']} not found"
+        matched.append(p["id"])
+        # area within 5 %, or the half-cell band round the outline (as for the box room)
+        band = 0.5 * QD * p["perimeter_m"] + QD ** 2
+        for key in ("area_m2", "total_area_m2"):
+            assert abs(p[key] - t[key]) <= max(0.05 * t[key], band), (t["name"], key, p[key], t[key])
+        assert p["holes"] == t["holes"], t["name"]
+    assert sorted(matched) == list(range(len(result.records)))  # nothing else reported
+
+
+def test_atlanta_rings_on_their_planes(atlanta):
+    _, result, _ = atlanta
+    for p in result.records:
+        n, d = np.asarray(p["normal"]), p["offset_m"]
+        rings = p["boundary_m"]
+        assert len(rings) == 1 + p["holes"]
+        for ring in rings:
+            assert np.abs(np.asarray(ring) @ n - d).max() < 1e-6
+        area = _ring_area_3d(rings[0]) - sum(_ring_area_3d(r) for r in rings[1:])
+        assert area == pytest.approx(p["area_m2"], rel=0.02)
+
+
+def test_atlanta_frame_found_in_3d(atlanta):
+    case, result, truth = atlanta
+    rot = np.asarray(truth["move_matrix"])[:3, :3] if case == "moved" else np.eye(3)
+    up = rot @ [0.0, 0.0, 1.0]
+    frame = result.frame
+    assert _angle_deg(frame.up, up) < 0.1
+    walls = [f for f in frame.families if f.kind == "wall"]
+    # the wall directions of the plan, not snapped to each other: 90, 0, 45, 30, 120 and 11.5 degrees
+    for deg in (90.0, 0.0, 45.0, 30.0, 120.0, 11.5):
+        n = rot @ [math.cos(math.radians(deg)), math.sin(math.radians(deg)), 0.0]
+        assert min(_angle_deg(f.normal, n) for f in walls) < 0.2, deg
+    assert len(walls) == 6
+    slanted = [f for f in frame.families if f.kind == "slanted"]
+    assert len(slanted) == 1 and _angle_deg(slanted[0].normal, rot @ [0.0, -0.866025, 0.5]) < 0.2
+    doc = json.loads(json.dumps(result.to_json()))
+    assert doc["frame"]["up"] == pytest.approx(list(frame.up))
+    ids = {f["id"] for f in doc["frame"]["families"]}
+    assert all(p["family"] in ids for p in doc["planes"])
+    for p in doc["planes"]:  # each plane lies in its family's direction
+        fam = doc["frame"]["families"][p["family"]]
+        assert _angle_deg(p["normal"], fam["normal"]) < 1.0
+
+
+def test_atlanta_rotation_kept_as_hv_when_z_is_up(atlanta):
+    case, result, _ = atlanta
+    dominant = result.frame.frames[0]
+    if case == "z-up":
+        # the paper's R(h, v) for every wall frame; only the slanted panel needs a 3x3 rotation
+        assert dominant.rotation_deg is not None
+        assert [("rotation" in p) for p in result.records] == [p["family"] == 7 for p in result.records]
+        assert abs(result.rotation_deg[1]) < 0.05
+    else:
+        assert dominant.rotation_deg is None and all("rotation" in p for p in result.records)
+        for p in result.planes:  # the 3x3 rotation is what levels the plane: its normal is the axis
+            axis = "xyz".index(p.record["axis"])
+            assert _angle_deg(np.asarray(p.record["rotation"])[axis], p.record["normal"]) < 1.0
+
+
+def _moved(records, matrix):
+    """(normal, offset) of records moved by a 4x4 rigid transform."""
+    r, t = matrix[:3, :3], matrix[:3, 3]
+    out = []
+    for p in records:
+        n = r @ np.asarray(p["normal"])
+        out.append((n, p["offset_m"] + float(n @ t), p))
+    return out
+
+
+def _same_planes(a_records, b_records, matrix, *, area_rel=0.05):
+    """Records b (found in the moved cloud) are records a moved: total area within area_rel, each
+    plane of either matched within 1 degree and 2 cm."""
+    total_a = sum(p["area_m2"] for p in a_records)
+    total_b = sum(p["area_m2"] for p in b_records)
+    assert total_b == pytest.approx(total_a, rel=area_rel)
+    for n, d, p in _moved(a_records, matrix):
+        assert _match(b_records, n, d) is not None, (p["normal"], p["offset_m"], p["area_m2"])
+    back = np.linalg.inv(matrix)
+    for n, d, p in _moved(b_records, back):
+        assert _match(a_records, n, d) is not None, (p["normal"], p["offset_m"], p["area_m2"])
+
+
+@pytest.fixture(scope="module")
+def small_atlanta():
+    # half the issue's density (0.5 M points, 9 a cell at qD 5 cm): at 0.3 M the sparsest cells of
+    # the south wall open a second, spurious hole in some frames
+    points, colors, truth = sample_room_cloud(500_000, room="atlanta", noise_m=0.003, seed=11)
+    return points, colors, extract_planes(points, colors, settings=SETTINGS)
+
+
+@hsettings(max_examples=3, deadline=None, derandomize=True, print_blob=False, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(axis=st.tuples(*[st.floats(-1.0, 1.0)] * 3).filter(lambda a: np.linalg.norm(a) > 0.2),
+       angle=st.floats(-180.0, 180.0), shift=st.tuples(*[st.floats(-50.0, 50.0)] * 3))
+def test_rigid_move_moves_the_planes_and_changes_nothing_else(small_atlanta, axis, angle, shift):
+    points, colors, base = small_atlanta
+    m = rigid_move(axis, angle, shift)
+    moved = extract_planes(points @ m[:3, :3].T + m[:3, 3], colors, settings=SETTINGS)
+    _same_planes(base.records, moved.records, m)
+    # areas, holes and level images do not move: compare plane by plane
+    for n, d, p in _moved(base.records, m):
+        q = _match(moved.records, n, d)
+        assert q["holes"] == p["holes"]
+        assert q["area_m2"] == pytest.approx(p["area_m2"], rel=0.05, abs=0.5 * QD * p["perimeter_m"])
+        assert q["points"] == pytest.approx(p["points"], rel=0.05)
+
+
+# ----------------------------------------------------------------------------------------------
+# real clouds
+
+
+def _read(real_data, name):
+    from lvlgpu.io.clouds import read_cloud
+
+    cloud = read_cloud(real_data / "pcl" / name)
+    return cloud.points.astype(np.float64), cloud.colors
+
+
+@pytest.fixture(scope="module")
+def real_planes(real_data):
+    out = {}
+    for name in ("room_scan1.pcd", "office1.pcd"):
+        pts, cols = _read(real_data, name)
+        out[name] = (pts, cols, extract_planes(pts, cols, settings=SETTINGS))
+    return out
+
+
+def _ransac_planes(points, *, count, threshold=0.03, iterations=400, seed=1):
+    """Sequential RANSAC (the oracle): the ``count`` largest planes, each refitted to its inliers
+    by least squares; (normal, offset, inlier fraction of the cloud)."""
+    from test_planes import _ransac
+
+    rest = points
+    out = []
+    for _ in range(count):
+        n, d, inl = _ransac(rest, threshold=threshold, iterations=iterations, seed=seed)
+        sel = rest[inl]
+        c = sel.mean(axis=0)
+        w, v = np.linalg.eigh((sel - c).T @ (sel - c))
+        n = v[:, 0]
+        out.append((n, float(n @ c), len(sel) / len(points)))
+        rest = rest[~inl]
+    return out
+
+
+def test_office1_back_wall_and_the_11_5_degree_wall(real_planes):
+    pts, _, result = real_planes["office1.pcd"]
+    sample = pts[np.random.default_rng(0).choice(len(pts), 40_000, replace=False)]
+    planes = _ransac_planes(sample, count=2)
+    assert all(frac > 0.1 for _, _, frac in planes)
+    # the two RANSAC planes are the back wall (normal near z, the depth axis) and the wall 11.5
+    # degrees off the x axis (in the plane z-x)
+    angles = sorted(_angle_deg(n, [1.0, 0.0, 0.0]) for n, _, _ in planes)
+    assert angles[0] == pytest.approx(78.5, abs=3.0) or angles[0] == pytest.approx(11.5, abs=3.0)
+    for n, d, _ in planes:
+        assert _match(result.records, n, d, max_deg=2.0, max_m=0.05) is not None, (n.round(3), d)
+
+
+def test_office1_planes_against_open3d_segment_plane(real_planes):
+    o3d = pytest.importorskip("open3d")
+    pts, _, result = real_planes["office1.pcd"]
+    sample = pts[np.random.default_rng(0).choice(len(pts), 40_000, replace=False)]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample))
+    for _ in range(2):
+        model, inliers = pc.segment_plane(distance_threshold=0.03, ransac_n=3, num_iterations=500)
+        a, b, c, d = model
+        n = np.array([a, b, c])
+        assert _match(result.records, n / np.linalg.norm(n), -d / np.linalg.norm(n), max_deg=2.0,
+                      max_m=0.05) is not None
+        pc = pc.select_by_index(inliers, invert=True)
+
+
+@pytest.mark.parametrize("name", ["room_scan1.pcd", "office1.pcd"])
+@pytest.mark.parametrize("k", range(len(REAL_MOVES)))
+def test_real_clouds_moved_give_the_same_large_planes(real_planes, name, k):
+    """Moved real clouds give the same large planes. Looser than the simulator's room (there: every
+    plane, 1 degree, 2 cm, 5 %): room_scan1's floor is 0.6 degrees off its ceiling and neither is
+    flat to 2 cm over 29 m, and office1's depth is quantised (1-8 cm layers along the camera's z),
+    so which slab of a surface is the plane depends on the frame by a degree or two."""
+    pts, cols, base = real_planes[name]
+    m = REAL_MOVES[k]
+    moved = extract_planes(pts @ m[:3, :3].T + m[:3, 3], cols, settings=SETTINGS)
+    total_a = sum(p["area_m2"] for p in base.records)
+    total_b = sum(p["area_m2"] for p in moved.records)
+    assert total_b == pytest.approx(total_a, rel=0.4)
+    large = [p for p in base.records if p["area_m2"] >= 3.0]
+    assert large
+    for n, d, p in _moved(large, m):
+        assert _match(moved.records, n, d, max_deg=3.0, max_m=0.1) is not None, (p["normal"], p["offset_m"], p["area_m2"])
+    if name == "office1.pcd":  # the two RANSAC planes, moved
+        sample = pts[np.random.default_rng(0).choice(len(pts), 40_000, replace=False)]
+        for n, d, _ in _ransac_planes(sample, count=2):
+            (n2, d2, _), = _moved([{"normal": n, "offset_m": d}], m)
+            assert _match(moved.records, n2, d2, max_deg=2.0, max_m=0.05) is not None
