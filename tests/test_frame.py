@@ -224,11 +224,12 @@ def test_office1_back_wall_and_the_11_5_degree_wall(real_planes):
 
 def test_office1_planes_against_open3d_segment_plane(real_planes):
     o3d = pytest.importorskip("open3d")
+    o3d.utility.random.seed(0)  # its RANSAC draws from a global generator
     pts, _, result = real_planes["office1.pcd"]
     sample = pts[np.random.default_rng(0).choice(len(pts), 40_000, replace=False)]
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample))
     for _ in range(2):
-        model, inliers = pc.segment_plane(distance_threshold=0.03, ransac_n=3, num_iterations=500)
+        model, inliers = pc.segment_plane(distance_threshold=0.03, ransac_n=3, num_iterations=1000)
         a, b, c, d = model
         n = np.array([a, b, c])
         assert _match(result.records, n / np.linalg.norm(n), -d / np.linalg.norm(n), max_deg=2.0,

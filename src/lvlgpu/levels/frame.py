@@ -286,8 +286,8 @@ def refine_direction(bk, points: np.ndarray, n0: np.ndarray, *, within: np.ndarr
                      min_bin_m: float = 0.004) -> np.ndarray:
     """The direction near ``n0`` along which the points' level histogram is sharpest.
 
-    Coarse to fine: a 9 x 9 grid of tilts of +-``start_deg`` about ``n0`` (one degree of freedom,
-    in the plane of n0 and ``within``, when ``within`` is given: a wall turned about up), then
+    Coarse to fine: a 7 x 7 grid of tilts of +-``start_deg`` about ``n0`` (9 turns, one degree of
+    freedom, in the plane of n0 and ``within``, when ``within`` is given: a wall turned about up), then
     grids of a third of the step about the best, the bin halving to ``min_bin_m``, until the step
     is at most ``tolerance_deg``.
 
@@ -309,9 +309,10 @@ def refine_direction(bk, points: np.ndarray, n0: np.ndarray, *, within: np.ndarr
         e1 /= np.linalg.norm(e1)
     else:
         e1, e2 = _perp_basis(n)
-    step = start_deg / 4.0
+    half = 4 if e2 is None else 3  # 9 turns about up; 7 x 7 tilts in two directions
+    step = start_deg / half
     while True:
-        t = np.radians(step * np.arange(-4, 5))
+        t = np.radians(step * np.arange(-half, half + 1))
         if e2 is None:
             a, b = t, np.zeros(1)
         else:

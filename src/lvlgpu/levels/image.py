@@ -375,7 +375,9 @@ def _levelled_column(xp, p, rmat: np.ndarray, k: int):
     for j in range(3):
         if row[j] == 0.0:
             continue
-        term = xp.astype(p[:, j], xp.float64) * row[j]
+        col = p[:, j]
+        # a float64 column is used as it is (astype would copy it; the product is the same)
+        term = (col if col.dtype == xp.float64 else xp.astype(col, xp.float64)) * row[j]
         out = term if out is None else out + term
     if out is None:
         return xp.astype(p[:, k], xp.float64) * 0.0
@@ -582,6 +584,17 @@ class LevelledCloud:
             self._coords[axis] = col
         return self._coords[axis]
 
+    def slab_coordinate(self, axis: str, index):
+        """The levelled coordinate along ``axis`` of the points ``index`` (backend int64): the
+        cached column where there is one, else computed for those rows only (same formula, same
+        values: a frame that scans one axis never levels all points along its image axes)."""
+        axis = check_axis(axis)
+        bk = self._bk
+        with _x64(bk):
+            if axis in self._coords or self._frame[2] is None:
+                return _take(bk, self.coordinate(axis), index)
+            return _levelled_column(bk.xp, _take(bk, self._points, index), self._frame[2], AXIS_INDEX[axis])
+
     def slab(self, axis: str, level_m: float, thickness_m: float):
         """Indices (input order, backend int64) of the points with level_m - t/2 <= c < level_m + t/2."""
         c = self.coordinate(axis)
@@ -602,7 +615,7 @@ class LevelledCloud:
         keep = self.slab(axis, level_m, thickness_m) if slab is None else slab
         ia, ib = (a for a in IMAGE_AXES[axis])
         with _x64(bk):
-            a = _take(bk, self.coordinate(ia), keep)
-            b = _take(bk, self.coordinate(ib), keep)
+            a = self.slab_coordinate(ia, keep)
+            b = self.slab_coordinate(ib, keep)
             c = _take(bk, self.coordinate(axis), keep)
             return _rasterise(bk, keep, a, b, c, self._colors, axis, level_m, thickness_m, qd_m, self._frame)

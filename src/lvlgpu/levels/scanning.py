@@ -54,7 +54,7 @@ def _axis_coords(bk, points, axis: str, rmat):
         c = xp.astype(pts[:, k], xp.float64)
     else:
         row = bk.asarray(rmat[k], np.float64)
-        c = xp.astype(pts, xp.float64) @ row
+        c = (pts if pts.dtype == xp.float64 else xp.astype(pts, xp.float64)) @ row
     return xp.take(c, xp.nonzero(xp.isfinite(c))[0])
 
 
@@ -112,7 +112,7 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
                 min_fraction: float = 0.001, prominence: float = 1.2, significance: float = 6.0,
                 background_m: float = 0.5,
                 min_separation_m: float = 0.1, rotation_deg=(0.0, 0.0), rotation=None,
-                backend: str = "numpy", device: str = "cpu") -> list[Level]:
+                backend: str = "numpy", device: str = "cpu", coordinate=None) -> list[Level]:
     """Peaks of the level histogram: plane candidates perpendicular to ``axis``.
 
     Peaks are sought in the counts of adjacent pairs of levels (a plane on a level edge splits
@@ -132,6 +132,8 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
         rotation_deg: (h, v) applied before levelling, degrees (recorded in each Level).
         rotation: optional (3, 3) levelling rotation, q = R p (wins over ``rotation_deg``).
         backend, device: where to count.
+        coordinate: optional (N,) float64 backend array, the points' levelled coordinate along
+            ``axis`` already computed (:meth:`LevelledCloud.coordinate`); ``points`` is then unused.
 
     Returns:
         Levels sorted by level_m.
@@ -147,7 +149,10 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
     bk = get_backend(backend, device)
 
     def go():
-        c = _axis_coords(bk, points, axis, rmat)
+        if coordinate is None:
+            c = _axis_coords(bk, points, axis, rmat)
+        else:  # the caller's levelled coordinate along this axis (no second pass over the points)
+            c = bk.xp.take(coordinate, bk.xp.nonzero(bk.xp.isfinite(coordinate))[0])
         return int(c.shape[0]), _histogram(bk, c, step_m, True)
 
     n, (counts, edges, sums) = _run(bk, go)

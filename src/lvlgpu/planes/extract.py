@@ -234,23 +234,16 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
     rot = dict(rotation_deg=lf.rotation_deg) if lf.rotation_deg is not None else dict(rotation=lf.matrix)
     rmat = np.asarray(lf.matrix, np.float64)
     t = time.perf_counter()
+    bk = get_backend(settings.backend, settings.device)
+    # the scanned axes' levelled coordinates once (not per level), on the backend; the image axes'
+    # for each slab's rows
+    cloud = LevelledCloud(pts, cols, backend=settings.backend, device=settings.device, **rot)
     levels = []
     for axis in ("x", "y", "z"):
         if axis in lf.axes:
             levels += find_levels(pts, axis=axis, step_m=settings.level_step_m, backend=settings.backend,
-                                  device=settings.device, **rot)
+                                  device=settings.device, coordinate=cloud.coordinate(axis), **rot)
     totals["levels_s"] += time.perf_counter() - t
-
-    bk = get_backend(settings.backend, settings.device)
-    # the levelled coordinates once (not per level), on the backend; their host copies once per axis
-    cloud = LevelledCloud(pts, cols, backend=settings.backend, device=settings.device, **rot)
-    host_coord: dict[str, np.ndarray] = {}
-
-    def host(axis: str) -> np.ndarray:
-        if axis not in host_coord:
-            host_coord[axis] = bk.to_numpy(cloud.coordinate(axis))
-        return host_coord[axis]
-
     t_img = t_elem = 0.0
     candidates = []
     opts = dict(settings=settings, min_coverage=min_coverage, min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
@@ -272,7 +265,7 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
         if _has_large_part(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px):
             sel = bk.to_numpy(keep)  # the slab's indices (input order), its points and cells on the host
             ia, ib = IMAGE_AXES[lv.axis]
-            cells = _cells(img, host(ia)[sel], host(ib)[sel])
+            cells = _cells(img, bk.to_numpy(cloud.slab_coordinate(ia, keep)), bk.to_numpy(cloud.slab_coordinate(ib, keep)))
             axis_dir = rmat[_AXIS[lv.axis]]
             for e in _image_elements(img, pts[sel], None if cols is None else cols[sel], cells, **opts):
                 img_e = img
@@ -335,6 +328,7 @@ def _image_elements(img, slab, slab_cols, cells, *, settings, min_coverage, min_
     mask = _element_mask(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px)
 
     def planes_of(labels):
+        labels = _large_labels(labels, min_cells=settings.min_area_m2 / settings.qd_m ** 2)
         elems = measure_elements(labels, qd_m=settings.qd_m, point_cells=cells, points=slab, colors=slab_cols)
         return [e for e in filter_elements(elems, min_area_m2=settings.min_area_m2, min_points=3, max_rms_m=max_rms_m)
                 if _tilt_deg(e.normal, axis_dir) <= max_tilt_deg and e.points >= min_density * e.cells]
@@ -345,6 +339,17 @@ def _image_elements(img, slab, slab_cols, cells, *, settings, min_coverage, min_
     # cells off the fitted planes (a neighbour crossing the slab at a shallow angle) out, then the
     # elements again: their outlines and fits without the neighbour
     return planes_of(label_elements(_on_plane_mask(img, found, min_width_px=min_width_px))[0])
+
+
+def _large_labels(labels: np.ndarray, *, min_cells: float) -> np.ndarray:
+    """The labels of more than ``min_cells`` cells, renumbered 1..n (the others background): only
+    they can become planes, and measuring the small ones is most of the measuring."""
+    counts = np.bincount(labels.ravel())
+    big = counts > min_cells
+    big[0] = False
+    lut = np.zeros(len(counts), np.int32)
+    lut[big] = np.arange(1, int(big.sum()) + 1, dtype=np.int32)
+    return lut[labels]
 
 
 def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
