@@ -337,8 +337,18 @@ def _image_elements(img, slab, slab_cols, cells, *, settings, min_coverage, min_
     if not found:
         return []
     # cells off the fitted planes (a neighbour crossing the slab at a shallow angle) out, then the
-    # elements again: their outlines and fits without the neighbour
-    return planes_of(label_elements(_on_plane_mask(img, found, min_width_px=min_width_px))[0])
+    # elements again: their outlines and fits without the neighbour (where any cell went)
+    on_plane = _on_plane_mask(img, found, min_width_px=min_width_px)
+    if np.array_equal(on_plane, _union(found, on_plane.shape)):
+        return found
+    return planes_of(label_elements(on_plane)[0])
+
+
+def _union(elements, shape) -> np.ndarray:
+    out = np.zeros(shape, bool)
+    for e in elements:
+        out[e.bbox[0]:e.bbox[2], e.bbox[1]:e.bbox[3]] |= e.mask
+    return out
 
 
 def _large_labels(labels: np.ndarray, *, min_cells: float) -> np.ndarray:
