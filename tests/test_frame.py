@@ -259,3 +259,58 @@ def test_real_clouds_moved_give_the_same_large_planes(real_planes, name, k):
         for n, d, _ in _ransac_planes(sample, count=2):
             (n2, d2, _), = _moved([{"normal": n, "offset_m": d}], m)
             assert _match(moved.records, n2, d2, max_deg=2.0, max_m=0.05) is not None
+
+
+# ----------------------------------------------------------------------------------------------
+# level frames as 3x3 rotations: level.json, io round trip, lvlgpu levels --normal
+
+
+def test_level_image_with_a_3x3_rotation_round_trips_and_maps_back(tmp_path):
+    from lvlgpu.io.level_images import read_level_image, write_level_image
+    from lvlgpu.levels import level_image, level_points
+
+    points, colors, truth = sample_room_cloud(100_000, room="atlanta", noise_m=0.0, seed=2, move=MOVE)
+    panel = next(t for t in truth["planes"] if t["name"] == "panel")
+    from lvlgpu.levels.frame import frame_of_normal
+
+    # a frame no R(h, v) is: the panel's normal as x, turned about it
+    z = frame_of_normal(panel["normal"])
+    rot = np.stack([z[2], z[0], z[1]])
+    img = level_image(points, colors, axis="x", level_m=panel["offset_m"], thickness_m=0.02, qd_m=QD, rotation=rot)
+    # noise-free: every panel point, and the few where the floor and a wall cross the panel's plane
+    assert img.matrix is not None and panel["points"] <= img.points < 1.25 * panel["points"]
+    doc = img.to_json()
+    assert np.allclose(doc["rotation"], rot)
+    write_level_image(tmp_path / "lv", img)
+    back = read_level_image(tmp_path / "lv")
+    assert np.allclose(back.matrix, rot) and back.to_json() == json.loads(json.dumps(doc))
+    # cell centres lie on the panel, in the input frame; points fall back in their cells
+    rows, cols = np.nonzero(img.occupancy)
+    centres = back.cell_to_space(cols, rows, use_depth=False)
+    assert np.abs(centres @ panel["normal"] - panel["offset_m"]).max() < 1e-6
+    on_depth = back.cell_to_space(cols, rows)  # the cells' mean points: inside the slab
+    assert np.abs(on_depth @ panel["normal"] - panel["offset_m"]).max() <= 0.01
+    sel = np.abs(level_points(points, rotation=rot)[:, 0] - panel["offset_m"]) < 0.01
+    c, r = back.space_to_cell(points[sel])
+    assert back.occupancy[r, c].all()
+
+
+def test_levels_cli_normal_gives_the_plane_level(tmp_path):
+    from lvlgpu.cli.main import main
+    from lvlgpu.io.clouds import write_cloud
+
+    points, colors, truth = sample_room_cloud(400_000, room="atlanta", noise_m=0.0, seed=2, move=MOVE)
+    write_cloud(tmp_path / "a.ply", points, colors)
+    wall = next(t for t in truth["planes"] if t["name"] == "wall_west")  # the 101.5-degree wall, moved
+    normal = ",".join(repr(v) for v in wall["normal"])
+    rc = main(["levels", str(tmp_path / "a.ply"), "-o", str(tmp_path / "lv"), f"--normal={normal}",
+               "--at", repr(wall["offset_m"]), "--thickness", "0.02", "--qd", str(QD)])
+    assert rc == 0
+    doc = json.loads((tmp_path / "lv" / "level.json").read_text())
+    assert doc["axis"] == "z" and doc["points"] >= wall["points"]  # its corners' neighbours too
+    assert doc["points"] < 1.05 * wall["points"]
+    # the cells cover the wall (7.6 points a cell): 9.55 m^2 at qD 5 cm, within the half-cell band
+    from lvlgpu.io.level_images import read_level_image
+
+    area = float(read_level_image(tmp_path / "lv").occupancy.sum()) * QD ** 2
+    assert area == pytest.approx(wall["area_m2"], rel=0.1)

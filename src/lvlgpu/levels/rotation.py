@@ -52,7 +52,8 @@ def rotation_matrix(h_deg: float, v_deg: float) -> np.ndarray:
 
 
 def check_rotation_matrix(rotation, key: str = "rotation") -> np.ndarray:
-    """A (3, 3) proper rotation (q = R p) as float64, re-orthonormalised; InputError otherwise.
+    """A (3, 3) proper rotation (q = R p) as float64, re-orthonormalised where it is off by more
+    than float64 rounding; InputError otherwise.
 
     Args:
         rotation: (3, 3) array-like; rows are the levelled axes in input coordinates.
@@ -66,7 +67,9 @@ def check_rotation_matrix(rotation, key: str = "rotation") -> np.ndarray:
         raise InputError(f"must be a finite 3x3 matrix, got shape {r.shape}", key=key)
     if np.abs(r @ r.T - np.eye(3)).max() > 1e-6 or np.linalg.det(r) < 0:
         raise InputError("must be a rotation (orthonormal rows, determinant +1)", key=key)
-    u, _, vt = np.linalg.svd(r)  # the nearest rotation: rows exactly orthonormal in float64
+    if np.abs(r @ r.T - np.eye(3)).max() <= 1e-12:
+        return r  # as given (a level.json read back is the matrix that was written)
+    u, _, vt = np.linalg.svd(r)  # the nearest rotation: rows orthonormal to float64 rounding
     return u @ vt
 
 
