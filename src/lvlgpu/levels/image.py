@@ -591,7 +591,9 @@ class LevelledCloud:
         axis = check_axis(axis)
         bk = self._bk
         with _x64(bk):
-            if axis in self._coords or self._frame[2] is None:
+            # jax compiles each eager op for each new shape: a slab's own rows would compile
+            # anew per slab, so there the whole column is levelled once and cached
+            if axis in self._coords or self._frame[2] is None or bk.name == "jax":
                 return _take(bk, self.coordinate(axis), index)
             return _levelled_column(bk.xp, _take(bk, self._points, index), self._frame[2], AXIS_INDEX[axis])
 
