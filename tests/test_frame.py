@@ -147,19 +147,20 @@ def _same_planes(a_records, b_records, matrix, *, area_rel=0.05):
         assert _match(a_records, n, d) is not None, (p["normal"], p["offset_m"], p["area_m2"])
 
 
-@pytest.fixture(scope="module")
-def small_atlanta():
-    # half the issue's density (0.5 M points, 9 a cell at qD 5 cm): at 0.3 M the sparsest cells of
-    # the south wall open a second, spurious hole in some frames
-    points, colors, truth = sample_room_cloud(500_000, room="atlanta", noise_m=0.003, seed=11)
+@pytest.fixture(scope="module", params=["atlanta", "default"])
+def small_room(request):
+    """The simulator's rooms at 0.5 M points: the non-orthogonal one at half the issue's density
+    (9 points a cell at qD 5 cm; at 0.3 M the sparsest cells of its south wall open a second,
+    spurious hole in some frames), and the furnished box room."""
+    points, colors, truth = sample_room_cloud(500_000, room=request.param, noise_m=0.003, seed=11)
     return points, colors, extract_planes(points, colors, settings=SETTINGS)
 
 
 @hsettings(max_examples=3, deadline=None, derandomize=True, print_blob=False, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(axis=st.tuples(*[st.floats(-1.0, 1.0)] * 3).filter(lambda a: np.linalg.norm(a) > 0.2),
        angle=st.floats(-180.0, 180.0), shift=st.tuples(*[st.floats(-50.0, 50.0)] * 3))
-def test_rigid_move_moves_the_planes_and_changes_nothing_else(small_atlanta, axis, angle, shift):
-    points, colors, base = small_atlanta
+def test_rigid_move_moves_the_planes_and_changes_nothing_else(small_room, axis, angle, shift):
+    points, colors, base = small_room
     m = rigid_move(axis, angle, shift)
     moved = extract_planes(points @ m[:3, :3].T + m[:3, 3], colors, settings=SETTINGS)
     _same_planes(base.records, moved.records, m)
@@ -314,3 +315,18 @@ def test_levels_cli_normal_gives_the_plane_level(tmp_path):
 
     area = float(read_level_image(tmp_path / "lv").occupancy.sum()) * QD ** 2
     assert area == pytest.approx(wall["area_m2"], rel=0.1)
+
+    # lvlgpu planes on the same moved cloud: the frame and families in planes.json, each plane's
+    # level.json with the 3x3 rotation that levels it
+    assert main(["planes", str(tmp_path / "a.ply"), "-o", str(tmp_path / "pl"), "--no-preview"]) == 0
+    doc = json.loads((tmp_path / "pl" / "planes.json").read_text())
+    up = MOVE[:3, :3] @ [0.0, 0.0, 1.0]
+    assert _angle_deg(doc["frame"]["up"], up) < 0.1
+    assert {f["kind"] for f in doc["frame"]["families"]} == {"up", "wall", "slanted"}
+    assert _match(doc["planes"], np.asarray(wall["normal"]), wall["offset_m"]) is not None
+    for p in doc["planes"]:
+        level = json.loads((tmp_path / "pl" / p["level_image"]).read_text())
+        assert np.allclose(level["rotation"], p["rotation"])
+        assert _angle_deg(np.asarray(level["rotation"])["xyz".index(level["axis"])], p["normal"]) < 1.0
+    summary = json.loads((tmp_path / "pl" / "summary.json").read_text())
+    assert summary["up"] == pytest.approx(doc["frame"]["up"])
