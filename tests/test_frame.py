@@ -156,7 +156,8 @@ def small_room(request):
     return points, colors, extract_planes(points, colors, settings=SETTINGS)
 
 
-@hsettings(max_examples=3, deadline=None, derandomize=True, print_blob=False, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@hsettings(max_examples=3, deadline=None, derandomize=True, print_blob=False,
+           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(axis=st.tuples(*[st.floats(-1.0, 1.0)] * 3).filter(lambda a: np.linalg.norm(a) > 0.2),
        angle=st.floats(-180.0, 180.0), shift=st.tuples(*[st.floats(-50.0, 50.0)] * 3))
 def test_rigid_move_moves_the_planes_and_changes_nothing_else(small_room, axis, angle, shift):
@@ -254,7 +255,8 @@ def test_real_clouds_moved_give_the_same_large_planes(real_planes, name, k):
     large = [p for p in base.records if p["area_m2"] >= 3.0]
     assert large
     for n, d, p in _moved(large, m):
-        assert _match(moved.records, n, d, max_deg=3.0, max_m=0.1) is not None, (p["normal"], p["offset_m"], p["area_m2"])
+        found = _match(moved.records, n, d, max_deg=3.0, max_m=0.1)
+        assert found is not None, (p["normal"], p["offset_m"], p["area_m2"])
     if name == "office1.pcd":  # the two RANSAC planes, moved
         sample = pts[np.random.default_rng(0).choice(len(pts), 40_000, replace=False)]
         for n, d, _ in _ransac_planes(sample, count=2):

@@ -20,7 +20,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_mutually_exclusive_group(required=True)
     g.add_argument("--axis", choices=("x", "y", "z"), help="scanning axis")
     g.add_argument("--normal", metavar="NX,NY,NZ",
-                   help="scan along this direction instead (any angle; the frame z = the normal, x horizontal, is an R(h, v): level.json gives its rotation_deg)")
+                   help="scan along this direction instead (any angle; the frame z = the normal, x horizontal, "
+                        "is an R(h, v): level.json gives its rotation_deg)")
     parser.add_argument("--at", type=float, required=True, metavar="M", help="level centre, metres")
     parser.add_argument("--thickness", type=float, required=True, metavar="M", help="slab thickness, metres")
     parser.add_argument("--qd", type=float, required=True, metavar="M", help="cell size qD, metres")

@@ -393,7 +393,8 @@ def level_frames(up: np.ndarray, families: list[Family], *, perpendicular_deg: f
         x = np.asarray(f.normal)
         mate = None
         for g in walls:
-            if g.id != f.id and g.id not in used and _angle_deg(np.cross(up, x), np.asarray(g.normal)) <= perpendicular_deg:
+            free = g.id != f.id and g.id not in used
+            if free and _angle_deg(np.cross(up, x), np.asarray(g.normal)) <= perpendicular_deg:
                 mate = g
                 break
         used.add(f.id)

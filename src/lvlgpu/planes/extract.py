@@ -265,7 +265,8 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
         if _has_large_part(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px):
             sel = bk.to_numpy(keep)  # the slab's indices (input order), its points and cells on the host
             ia, ib = IMAGE_AXES[lv.axis]
-            cells = _cells(img, bk.to_numpy(cloud.slab_coordinate(ia, keep)), bk.to_numpy(cloud.slab_coordinate(ib, keep)))
+            cells = _cells(img, bk.to_numpy(cloud.slab_coordinate(ia, keep)),
+                           bk.to_numpy(cloud.slab_coordinate(ib, keep)))
             axis_dir = rmat[_AXIS[lv.axis]]
             for e in _image_elements(img, pts[sel], None if cols is None else cols[sel], cells, **opts):
                 img_e = img
