@@ -77,7 +77,8 @@ def test_cli_calibration_flag_table_and_summary(small_real, tmp_path):
     assert main(["-q", "run", str(small_real.root), "-o", str(tmp_path / "a"),
                  "--calibration", str(cal_file)]) == 0
     s = json.loads((tmp_path / "a" / "summary.json").read_text())
-    assert s["calibration"] == {"source": str(cal_file), "digest": digest}
+    assert s["calibration"] == {"source": str(cal_file), "digest": digest,
+                                "values": json.loads(json.dumps(small_real.calibration.to_dict()))}
     # the same table inside scan.toml: the same cloud, recorded as scan.toml's
     import shutil
 
@@ -91,12 +92,13 @@ def test_cli_calibration_flag_table_and_summary(small_real, tmp_path):
     from lvlgpu.io.scanset import ScanSet
 
     b = scan_to_cloud(ScanSet(tabled))
-    assert b.stats["calibration"] == {"source": str(tabled / "scan.toml"), "digest": digest}
+    assert b.stats["calibration"] == {"source": str(tabled / "scan.toml"), "digest": digest,
+                                      "values": small_real.calibration.to_dict()}
     np.testing.assert_array_equal(a.points, b.points)
     # the flag wins over the table
     ideal = small_real.config.device
     c = scan_to_cloud(ScanSet(tabled), CloudSettings(calibration=ideal, calibration_source="x.toml"))
-    assert c.stats["calibration"] == {"source": "x.toml", "digest": ideal.digest()}
+    assert c.stats["calibration"] == {"source": "x.toml", "digest": ideal.digest(), "values": ideal.to_dict()}
     assert not np.array_equal(c.points, b.points)
 
 

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from lvlgpu.errors import InputError
 from lvlgpu.levels import LevelImage, level_image, scatter_mean
+from lvlgpu.levels.image import level_frame
 from lvlgpu.levels.rotation import rotation_matrix
 
 MAP = {"z": (1, 0), "x": (2, 1), "y": (2, 0)}  # image x, image y per scanning axis
@@ -256,7 +257,7 @@ def test_chunked_level_image_is_bit_identical_to_one_bincount(tmp_path, monkeypa
     depth, color, origin, n = bincount_oracle(points, colors, axis, level, thickness, 0.05)
     for threads in (1, 3):
         img = chunked.level_image_chunked(views.points, views.colors, axis=axis, level_m=level,
-                                          thickness_m=thickness, qd_m=0.05, rotation_deg=(0.0, 0.0),
+                                          thickness_m=thickness, qd_m=0.05, frame=level_frame(),
                                           threads=threads)
         assert img.points == n and img.origin_m == origin
         np.testing.assert_array_equal(img.depth, depth)

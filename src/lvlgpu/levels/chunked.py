@@ -28,25 +28,26 @@ import numpy as np
 
 from lvlgpu.levels.image import (AXIS_INDEX, IMAGE_AXES, CellMeans, LevelImage, _bincount_packed_colors,
                                  _float32_bounds, _image_from_means, _levelled_column)
-from lvlgpu.levels.rotation import rotation_matrix
 
 CHUNK_POINTS = 1 << 20  # rows per chunk: 1 M points keep each temporary near 8 MB
 
 
 def level_image_chunked(points, colors, *, axis: str, level_m: float, thickness_m: float, qd_m: float,
-                        rotation_deg, threads: int | None = None) -> LevelImage:
+                        frame, threads: int | None = None) -> LevelImage:
     """:func:`lvlgpu.levels.image.level_image` on numpy (arguments checked by the caller).
 
     Args:
         points: (N, 3) float array (any strides), input cloud coordinates.
         colors: (N, 3) uint8 or None.
         axis, level_m, thickness_m, qd_m: the level.
-        rotation_deg: (h, v) of R(h, v), degrees (the slab is cut from q = R p).
+        frame: the levelling, :func:`lvlgpu.levels.image.level_frame`'s ((h, v), matrix or None,
+            R or None for the identity); the slab is cut from q = R p.
         threads: worker threads (default: one per usable CPU, at most 4).
     """
     n = int(points.shape[0])
     spans = [(i, min(i + CHUNK_POINTS, n)) for i in range(0, n, CHUNK_POINTS)]
-    cut = _SlabCut(points, axis, level_m, thickness_m, rotation_deg)
+    rot, matrix = tuple(frame[0]), frame[1]
+    cut = _SlabCut(points, axis, level_m, thickness_m, frame[2])
     if threads is None:
         threads = max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1))
     with concurrent.futures.ThreadPoolExecutor(max_workers=threads, thread_name_prefix="lvlgpu-level") as pool:
@@ -55,7 +56,7 @@ def level_image_chunked(points, colors, *, axis: str, level_m: float, thickness_
         if total == 0:
             return LevelImage(np.zeros((0, 0), np.float32), np.zeros((0, 0, 4), np.uint8),
                               np.zeros((0, 0), np.int32), axis, IMAGE_AXES[axis], level_m, thickness_m,
-                              qd_m, (0.0, 0.0), tuple(rotation_deg), 0)
+                              qd_m, (0.0, 0.0), rot, 0, matrix)
         ox = min(e.a_min for e in extents if e.points)
         oy = min(e.b_min for e in extents if e.points)
         width = int(math.floor((max(e.a_max for e in extents if e.points) - ox) / qd_m)) + 1
@@ -78,7 +79,7 @@ def level_image_chunked(points, colors, *, axis: str, level_m: float, thickness_
     with np.errstate(invalid="ignore", divide="ignore"):
         means = CellMeans(count, depth_sum / count, None if colour_sum is None else colour_sum / count[:, None])
     return _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (ox, oy),
-                             tuple(rotation_deg), total)
+                             rot, total, matrix)
 
 
 def _jobs(spans, extents, *, min_points: int) -> list[list]:
@@ -129,12 +130,12 @@ class _SlabCut:
     """The slab test and the levelled coordinates of one level, chunk by chunk, with the formulas
     of :func:`lvlgpu.levels.image.level_image` (so each point gets the same float64 values)."""
 
-    def __init__(self, points, axis, level_m, thickness_m, rotation_deg):
+    def __init__(self, points, axis, level_m, thickness_m, rotation):
         self.points = points
         self.ia, self.ib = (AXIS_INDEX[a] for a in IMAGE_AXES[axis])
         self.ic = AXIS_INDEX[axis]
         self.lo, self.hi = level_m - thickness_m / 2.0, level_m + thickness_m / 2.0
-        self.rot = None if tuple(rotation_deg) == (0.0, 0.0) else rotation_matrix(*rotation_deg)
+        self.rot = rotation  # (3, 3) float64, or None for the identity
 
     def _rows(self, span):
         """The chunk's points with each coordinate contiguous (one copy of the chunk): every pass

@@ -19,7 +19,6 @@ Float policy: cell indices and sums are computed in float64 on every backend (ja
 from __future__ import annotations
 
 import functools
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,13 +27,11 @@ import numpy as np
 
 from lvlgpu.backend import get_backend
 from lvlgpu.errors import InputError
-from lvlgpu.levels.rotation import _check_rotation, rotation_matrix
+from lvlgpu.levels.rotation import _check_rotation, check_rotation_matrix, hv_of_matrix, level_points, rotation_matrix
 
 AXES = ("x", "y", "z")
 AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
 IMAGE_AXES = {"z": ("y", "x"), "x": ("z", "y"), "y": ("z", "x")}
-_JSON_KEYS = ("axis", "image_axes", "level_m", "thickness_m", "qd_m", "origin_m", "width_px",
-              "height_px", "rotation_deg", "points")
 
 
 def check_axis(axis) -> str:
@@ -65,8 +62,11 @@ class LevelImage:
         image_axes: (image x, image y) axis names.
         level_m, thickness_m, qd_m: the slab centre, its thickness and the cell size, metres.
         origin_m: (o_x, o_y) minimum of the slab along (image x, image y), levelled frame.
-        rotation_deg: (h, v) of R applied before levelling, degrees; (0, 0) when none.
+        rotation_deg: (h, v) of R applied before levelling, degrees; (0, 0) when none. With
+            ``matrix``, the nearest R(h, v) (for display; ``matrix`` is the levelling).
         points: number of points in the slab.
+        matrix: the (3, 3) levelling rotation where R(h, v) cannot express it (a cloud whose up
+            axis is not z, a plane in no wall family), else None.
     """
 
     depth: np.ndarray
@@ -80,6 +80,7 @@ class LevelImage:
     origin_m: tuple[float, float]
     rotation_deg: tuple[float, float]
     points: int
+    matrix: np.ndarray | None = None
 
     @property
     def height_px(self) -> int:
@@ -96,7 +97,9 @@ class LevelImage:
 
     @property
     def rotation(self) -> np.ndarray:
-        """(3, 3) float64 R(h, v) (q = R p)."""
+        """(3, 3) float64 levelling rotation (q = R p): ``matrix`` or R(h, v)."""
+        if self.matrix is not None:
+            return np.asarray(self.matrix, np.float64)
         return rotation_matrix(*self.rotation_deg)
 
     def _levelled_to_space(self, img_x, img_y, c) -> np.ndarray:
@@ -106,7 +109,7 @@ class LevelImage:
         q[..., AXIS_INDEX[self.image_axes[0]]] = img_x
         q[..., AXIS_INDEX[self.image_axes[1]]] = img_y
         q[..., AXIS_INDEX[self.axis]] = c
-        if tuple(self.rotation_deg) == (0.0, 0.0):
+        if self.matrix is None and tuple(self.rotation_deg) == (0.0, 0.0):
             return q
         return q @ self.rotation  # p = R^T q, row-wise
 
@@ -158,17 +161,15 @@ class LevelImage:
             cols, rows: (N,) int64 = floor((coord - origin) / qD) along (image x, image y); the
             caller checks 0 <= cols < width_px and 0 <= rows < height_px.
         """
-        from lvlgpu.levels.rotation import level_points
-
-        q = level_points(points, self.rotation_deg)
+        q = level_points(points, self.rotation_deg, rotation=self.matrix)
         a = q[:, AXIS_INDEX[self.image_axes[0]]]
         b = q[:, AXIS_INDEX[self.image_axes[1]]]
         return (np.floor((a - self.origin_m[0]) / self.qd_m).astype(np.int64),
                 np.floor((b - self.origin_m[1]) / self.qd_m).astype(np.int64))
 
     def to_json(self) -> dict:
-        """The level.json object (CONVENTIONS.md, exactly these keys)."""
-        return {
+        """The level.json object (CONVENTIONS.md; "rotation" only where ``matrix`` is set)."""
+        doc = {
             "axis": self.axis,
             "image_axes": list(self.image_axes),
             "level_m": float(self.level_m),
@@ -180,50 +181,23 @@ class LevelImage:
             "rotation_deg": [float(self.rotation_deg[0]), float(self.rotation_deg[1])],
             "points": int(self.points),
         }
+        if self.matrix is not None:
+            doc["rotation"] = [[float(v) for v in row] for row in np.asarray(self.matrix)]
+        return doc
 
     def save(self, directory: str | Path) -> Path:
-        """Write DIR/level.tiff, DIR/color.png and DIR/level.json atomically (one folder swap)."""
-        from lvlgpu.io.atomic import atomic_dir
-        from lvlgpu.io.images import write_float_tiff, write_image
+        """Write DIR/level.tiff, DIR/color.png and DIR/level.json atomically
+        (:func:`lvlgpu.io.level_images.write_level_image`)."""
+        from lvlgpu.io.level_images import write_level_image
 
-        directory = Path(directory)
-        with atomic_dir(directory) as tmp:
-            write_float_tiff(tmp / "level.tiff", self.depth)
-            write_image(tmp / "color.png", self.color)
-            (tmp / "level.json").write_text(json.dumps(self.to_json(), indent=2) + "\n")
-        return directory
+        return write_level_image(directory, self)
 
     @classmethod
     def load(cls, directory: str | Path) -> "LevelImage":
-        """Read a folder written by :meth:`save` (count is 1 where occupied: files keep no counts)."""
-        import cv2
+        """Read a folder written by :meth:`save` (:func:`lvlgpu.io.level_images.read_level_image`)."""
+        from lvlgpu.io.level_images import read_level_image
 
-        from lvlgpu.io.images import read_float_tiff
-
-        directory = Path(directory)
-        path = directory / "level.json"
-        try:
-            meta = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError("missing level.json", path=path) from None
-        except (OSError, ValueError) as exc:
-            raise InputError(f"not a readable level.json ({exc})", path=path) from None
-        missing = [k for k in _JSON_KEYS if k not in meta]
-        if missing:
-            raise InputError(f"missing key {missing[0]!r}", path=path)
-        depth = read_float_tiff(directory / "level.tiff").astype(np.float32)
-        bgra = cv2.imread(str(directory / "color.png"), cv2.IMREAD_UNCHANGED)
-        if bgra is None or bgra.ndim != 3 or bgra.shape[2] != 4:
-            raise InputError("not an RGBA PNG", path=directory / "color.png")
-        color = cv2.cvtColor(bgra, cv2.COLOR_BGRA2RGBA)
-        shape = (int(meta["height_px"]), int(meta["width_px"]))
-        if depth.shape != shape or color.shape[:2] != shape:
-            raise InputError(f"images are not {shape[1]}x{shape[0]} px as level.json says", path=path)
-        return cls(depth=depth, color=color, count=np.isfinite(depth).astype(np.int32),
-                   axis=check_axis(meta["axis"]), image_axes=tuple(meta["image_axes"]),
-                   level_m=float(meta["level_m"]), thickness_m=float(meta["thickness_m"]),
-                   qd_m=float(meta["qd_m"]), origin_m=tuple(float(o) for o in meta["origin_m"]),
-                   rotation_deg=tuple(float(a) for a in meta["rotation_deg"]), points=int(meta["points"]))
+        return read_level_image(directory)
 
 
 @dataclass(frozen=True)
@@ -401,7 +375,9 @@ def _levelled_column(xp, p, rmat: np.ndarray, k: int):
     for j in range(3):
         if row[j] == 0.0:
             continue
-        term = xp.astype(p[:, j], xp.float64) * row[j]
+        col = p[:, j]
+        # a float64 column is used as it is (astype would copy it; the product is the same)
+        term = (col if col.dtype == xp.float64 else xp.astype(col, xp.float64)) * row[j]
         out = term if out is None else out + term
     if out is None:
         return xp.astype(p[:, k], xp.float64) * 0.0
@@ -409,7 +385,8 @@ def _levelled_column(xp, p, rmat: np.ndarray, k: int):
 
 
 def level_image(points, colors=None, *, axis: str, level_m: float, thickness_m: float, qd_m: float,
-                rotation_deg=(0.0, 0.0), backend: str = "numpy", device: str = "cpu") -> LevelImage:
+                rotation_deg=(0.0, 0.0), rotation=None, backend: str = "numpy",
+                device: str = "cpu") -> LevelImage:
     """Rasterise one level of a cloud (eq. 1-6).
 
     Only the slab's points are converted to float64: without a rotation the slab is cut from the
@@ -428,6 +405,7 @@ def level_image(points, colors=None, *, axis: str, level_m: float, thickness_m: 
         thickness_m: slab thickness t, metres.
         qd_m: cell size qD, metres.
         rotation_deg: (h, v), degrees: the slab is cut from q = R(h, v) p.
+        rotation: optional (3, 3) levelling rotation, q = R p (wins over ``rotation_deg``).
         backend, device: where the slab selection, binning and scatter-mean run.
 
     Returns:
@@ -436,7 +414,8 @@ def level_image(points, colors=None, *, axis: str, level_m: float, thickness_m: 
     Raises:
         InputError: bad shapes or option values (the message names the argument).
     """
-    axis, level_m, thickness_m, qd_m, rot = _check_level_args(axis, level_m, thickness_m, qd_m, rotation_deg)
+    axis, level_m, thickness_m, qd_m, _ = _check_level_args(axis, level_m, thickness_m, qd_m, rotation_deg)
+    frame = level_frame(rotation_deg, rotation)
     pts = points if not isinstance(points, (list, tuple)) else np.asarray(points)
     if len(pts.shape) != 2 or pts.shape[1] != 3:
         raise InputError(f"must have shape (N, 3), got {tuple(pts.shape)}", key="points")
@@ -446,10 +425,26 @@ def level_image(points, colors=None, *, axis: str, level_m: float, thickness_m: 
         from lvlgpu.levels.chunked import level_image_chunked
 
         return level_image_chunked(pts, colors, axis=axis, level_m=level_m, thickness_m=thickness_m,
-                                   qd_m=qd_m, rotation_deg=rot)
+                                   qd_m=qd_m, frame=frame)
     with _x64(bk):
-        keep, a, b, c = _select_slab(bk, pts, axis, level_m, thickness_m, rot)
-        return _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot)
+        keep, a, b, c = _select_slab(bk, pts, axis, level_m, thickness_m, frame[2])
+        return _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, frame)
+
+
+def level_frame(rotation_deg=(0.0, 0.0), rotation=None):
+    """The levelling of an image: ((h, v), matrix or None, R or None for the identity).
+
+    A 3x3 ``rotation`` that is exactly some R(h, v) is stored as (h, v) alone (level.json keeps
+    the paper's form); otherwise it is kept as ``matrix``, with the nearest (h, v) beside it.
+    """
+    if rotation is None:
+        rot = _check_rotation(rotation_deg)
+        return rot, None, (None if rot == (0.0, 0.0) else rotation_matrix(*rot))
+    r = check_rotation_matrix(rotation)
+    hv, err_deg = hv_of_matrix(r)
+    if err_deg < 1e-6:
+        return hv, None, rotation_matrix(*hv)
+    return hv, r, r
 
 
 def _check_level_args(axis, level_m, thickness_m, qd_m, rotation_deg):
@@ -487,15 +482,14 @@ class _x64:
         return False
 
 
-def _select_slab(bk, pts, axis, level_m, thickness_m, rot):
+def _select_slab(bk, pts, axis, level_m, thickness_m, r):
     """Indices (input order) and float64 image/scanning coordinates of the slab's points."""
     xp = bk.xp
     ia, ib = (AXIS_INDEX[a] for a in IMAGE_AXES[axis])
     ic = AXIS_INDEX[axis]
     p = bk.asarray(pts)
     lo, hi = level_m - thickness_m / 2.0, level_m + thickness_m / 2.0
-    if rot != (0.0, 0.0):
-        r = rotation_matrix(*rot)
+    if r is not None:
         c = _levelled_column(xp, p, r, ic)
         keep = _nonzero(bk, (c >= lo) & (c < hi))
         sub = _take(bk, p, keep)
@@ -512,9 +506,10 @@ def _select_slab(bk, pts, axis, level_m, thickness_m, rot):
         xp.astype(sub[:, ic], xp.float64)
 
 
-def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot) -> LevelImage:
+def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, frame) -> LevelImage:
     """Eq. 1-6 on the slab's points: origin, size, cell indices, fused scatter-mean, images."""
     xp = bk.xp
+    rot, matrix = frame[0], frame[1]
     ok = xp.isfinite(a) & xp.isfinite(b)
     if not bool(xp.all(ok)):
         sub = _nonzero(bk, ok)
@@ -523,7 +518,7 @@ def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot)
     image_axes = IMAGE_AXES[axis]
     if n == 0:
         return LevelImage(np.zeros((0, 0), np.float32), np.zeros((0, 0, 4), np.uint8), np.zeros((0, 0), np.int32),
-                          axis, image_axes, level_m, thickness_m, qd_m, (0.0, 0.0), rot, 0)
+                          axis, image_axes, level_m, thickness_m, qd_m, (0.0, 0.0), rot, 0, matrix)
     ox, oy = float(xp.min(a)), float(xp.min(b))
     width = int(math.floor((float(xp.max(a)) - ox) / qd_m)) + 1
     height = int(math.floor((float(xp.max(b)) - oy) / qd_m)) + 1
@@ -534,10 +529,12 @@ def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, rot)
     if colors is not None:
         cols = _take(bk, bk.asarray(colors), keep)
     means = scatter_mean(flat, c, cols, size=width * height, backend=bk.name, device=bk.device)
-    return _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (ox, oy), rot, n)
+    return _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (ox, oy), rot, n,
+                             matrix)
 
 
-def _image_from_means(means: CellMeans, shape, axis, level_m, thickness_m, qd_m, origin, rot, n) -> LevelImage:
+def _image_from_means(means: CellMeans, shape, axis, level_m, thickness_m, qd_m, origin, rot, n,
+                      matrix=None) -> LevelImage:
     """The depth, colour and count images (eq. 4, 6) of a level's per-cell means."""
     height, width = shape
     image_axes = IMAGE_AXES[axis]
@@ -552,7 +549,7 @@ def _image_from_means(means: CellMeans, shape, axis, level_m, thickness_m, qd_m,
         color[..., :3] = np.where(occ[..., None], 128, 0).astype(np.uint8)
     color[..., 3] = np.where(occ, 255, 0).astype(np.uint8)
     return LevelImage(depth, color, count.astype(np.int32), axis, image_axes, level_m, thickness_m, qd_m,
-                      origin, rot, n)
+                      origin, rot, n, matrix)
 
 
 class LevelledCloud:
@@ -569,16 +566,18 @@ class LevelledCloud:
         points: (N, 3) metres, input cloud coordinates.
         colors: (N, 3) uint8 RGB, or None.
         rotation_deg: (h, v) of R(h, v), degrees.
+        rotation: optional (3, 3) levelling rotation, q = R p (wins over ``rotation_deg``).
         backend, device: where the coordinates live and the images are binned.
     """
 
-    def __init__(self, points, colors=None, *, rotation_deg=(0.0, 0.0), backend: str = "numpy",
+    def __init__(self, points, colors=None, *, rotation_deg=(0.0, 0.0), rotation=None, backend: str = "numpy",
                  device: str = "cpu"):
         pts = points if not isinstance(points, (list, tuple)) else np.asarray(points)
         if len(pts.shape) != 2 or pts.shape[1] != 3:
             raise InputError(f"must have shape (N, 3), got {tuple(pts.shape)}", key="points")
         _check_colors(colors, pts.shape[0])
-        self.rotation_deg = _check_rotation(rotation_deg)
+        self._frame = level_frame(rotation_deg, rotation)
+        self.rotation_deg = self._frame[0]
         self._bk = get_backend(backend, device)
         with _x64(self._bk):
             self._points = self._bk.asarray(pts)
@@ -594,13 +593,25 @@ class LevelledCloud:
         if axis not in self._coords:
             bk = self._bk
             with _x64(bk):
-                if self.rotation_deg == (0.0, 0.0):
+                if self._frame[2] is None:
                     col = bk.xp.astype(self._points[:, AXIS_INDEX[axis]], bk.xp.float64)
                 else:
-                    col = _levelled_column(bk.xp, self._points, rotation_matrix(*self.rotation_deg),
-                                           AXIS_INDEX[axis])
+                    col = _levelled_column(bk.xp, self._points, self._frame[2], AXIS_INDEX[axis])
             self._coords[axis] = col
         return self._coords[axis]
+
+    def slab_coordinate(self, axis: str, index):
+        """The levelled coordinate along ``axis`` of the points ``index`` (backend int64): the
+        cached column where there is one, else computed for those rows only (same formula, same
+        values: a frame that scans one axis never levels all points along its image axes)."""
+        axis = check_axis(axis)
+        bk = self._bk
+        with _x64(bk):
+            # jax compiles each eager op for each new shape: a slab's own rows would compile
+            # anew per slab, so there the whole column is levelled once and cached
+            if axis in self._coords or self._frame[2] is None or bk.name == "jax":
+                return _take(bk, self.coordinate(axis), index)
+            return _levelled_column(bk.xp, _take(bk, self._points, index), self._frame[2], AXIS_INDEX[axis])
 
     def slab(self, axis: str, level_m: float, thickness_m: float):
         """Indices (input order, backend int64) of the points with level_m - t/2 <= c < level_m + t/2."""
@@ -622,8 +633,7 @@ class LevelledCloud:
         keep = self.slab(axis, level_m, thickness_m) if slab is None else slab
         ia, ib = (a for a in IMAGE_AXES[axis])
         with _x64(bk):
-            a = _take(bk, self.coordinate(ia), keep)
-            b = _take(bk, self.coordinate(ib), keep)
+            a = self.slab_coordinate(ia, keep)
+            b = self.slab_coordinate(ib, keep)
             c = _take(bk, self.coordinate(axis), keep)
-            return _rasterise(bk, keep, a, b, c, self._colors, axis, level_m, thickness_m, qd_m,
-                              self.rotation_deg)
+            return _rasterise(bk, keep, a, b, c, self._colors, axis, level_m, thickness_m, qd_m, self._frame)

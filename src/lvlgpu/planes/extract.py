@@ -1,16 +1,20 @@
 """The planes pipeline: a cloud to planes with polygons, areas and level images.
 
-Steps (the level-image paper's section 3, with the rotation search of the level path):
+Steps (the level-image paper's section 3, in every level frame of the cloud):
 
-1. find R(h, v) that levels the dominant planes (:func:`lvlgpu.levels.find_rotation`);
-2. scan levels along x, y and z of the levelled frame (histogram peaks = plane candidates);
+1. find the cloud's frame in 3-D (:func:`lvlgpu.levels.frame.find_frame`): the up direction, the
+   wall families (any number, at any angle) and the slanted planes' directions, and a level frame
+   (a 3x3 rotation; R(h, v) where it is one) for each group of them;
+2. in each level frame, scan levels along the axes its families lie on (histogram peaks = plane
+   candidates);
 3. rasterise each level into a level image (cell size qD);
 4. label its elements (8-connected) after removing 1-cell-wide parts (strips of perpendicular
    surfaces crossing the slab), measure them, keep those with area > min_area;
 5. fit a plane to each element's points (least squares, float64) in the input coordinates and
-   keep it when its normal is within ``max_tilt_deg`` of the scanning axis;
-6. drop duplicates (the same surface seen in two nearby slabs of one axis), keeping the element
-   with more points;
+   keep it when its normal is within ``max_tilt_deg`` of the scanning axis (the fitted normal is
+   reported: nothing is snapped to its frame or to a neighbour);
+6. drop duplicates (the same surface seen in two nearby slabs, or in two frames), keeping the
+   element with more points;
 7. trace the element's cell-edge rings and build its polygon mesh (edges or strips), mapped onto
    the fitted plane in space.
 
@@ -37,6 +41,7 @@ from lvlgpu.planes.trace import trace_cell_edges
 
 log = logging.getLogger(__name__)
 _AXIS = {"x": 0, "y": 1, "z": 2}
+_RELEVEL_ROUNDS = 6  # fit -> slab -> fit converges in 2-3 rounds; more is a plane that is not flat
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,10 +78,12 @@ class PlanesResult:
 
     Attributes:
         planes: the planes, largest first; ``planes[i].record["id"] == i``.
-        rotation_deg: (h, v) of R(h, v), degrees.
+        rotation_deg: (h, v) of the dominant level frame's R(h, v), degrees (the nearest R(h, v)
+            where the frame is not one: see ``frame``).
         settings: the LevelSettings used.
         timings_s: seconds per stage.
         candidates: number of levels scanned.
+        frame: the :class:`lvlgpu.levels.frame.Frame` found (up, families, level frames).
     """
 
     planes: list[Plane]
@@ -84,15 +91,28 @@ class PlanesResult:
     settings: LevelSettings
     timings_s: dict = field(default_factory=dict)
     candidates: int = 0
+    frame: object = None
+
+    @property
+    def up(self) -> np.ndarray:
+        """(3,) the up direction in input coordinates."""
+        if self.frame is not None:
+            return np.asarray(self.frame.up, np.float64)
+        from lvlgpu.levels import rotation_matrix
+
+        return rotation_matrix(*self.rotation_deg)[2]
 
     @property
     def records(self) -> list[dict]:
         return [p.record for p in self.planes]
 
     def to_json(self) -> dict:
-        """The planes.json object."""
-        return {"qd_m": self.settings.qd_m, "min_area_m2": self.settings.min_area_m2,
-                "planes": self.records}
+        """The planes.json object (with "frame": the up vector and the families, where found)."""
+        doc = {"qd_m": self.settings.qd_m, "min_area_m2": self.settings.min_area_m2}
+        if self.frame is not None:
+            doc["frame"] = self.frame.to_json()
+        doc["planes"] = self.records
+        return doc
 
 
 def _check_cloud(points, colors):
@@ -135,7 +155,9 @@ def _overlap(a: "Plane", b: "Plane") -> float:
 def extract_planes(points, colors=None, *, settings: LevelSettings | None = None,
                    progress: Callable | None = None,
                    min_width_px: int = 2, max_tilt_deg: float = 10.0, strip_px: int = 1,
-                   dedupe_m: float = 0.15, min_coverage: float = 0.5) -> PlanesResult:
+                   dedupe_m: float = 0.15, min_coverage: float = 0.5, frame=None,
+                   max_rms_m: float | None = None, min_density: float = 0.5,
+                   relevel_deg: float = 0.1) -> PlanesResult:
     """Find the planes of a cloud.
 
     Args:
@@ -150,45 +172,82 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         dedupe_m: two planes of one axis closer than this that overlap are one plane.
         min_coverage: cells holding fewer than this fraction of their neighbours' points (cells
             the outline cuts) are left out of the elements (:func:`coverage_mask`); 0 keeps all.
+        frame: a :class:`lvlgpu.levels.frame.Frame` to use instead of searching for one.
+        max_rms_m: an element whose points lie farther than this (rms) from their fitted plane is
+            not a plane (default qD: a slab of scattered points at a grazing view).
+        min_density: an element needs at least this many points per cell on average (a few stray
+            scan lines joined by the gap closing are not a surface).
+        relevel_deg: an element whose fitted normal is farther than this from its scanning axis is
+            found again in its own level frame (the axis turned onto its normal, the slab at its
+            fitted offset): its slab then follows the plane across the whole cloud.
 
     Returns:
         A :class:`PlanesResult`, planes sorted by area, largest first.
     """
-    from lvlgpu.levels import IMAGE_AXES, find_levels, find_rotation
+    from lvlgpu.levels.frame import find_frame
 
     settings = LevelSettings() if settings is None else settings
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     pts, cols = _check_cloud(points, colors)
     t = time.perf_counter()
-    rot = find_rotation(pts, backend=settings.backend, device=settings.device)
-    rotation = (float(rot.h_deg), float(rot.v_deg))
-    timings["rotation_s"] = time.perf_counter() - t
-    log.debug("levelling rotation h %.3f v %.3f deg", *rotation)
+    if frame is None:
+        frame = find_frame(pts, min_area_m2=settings.min_area_m2, backend=settings.backend,
+                           device=settings.device)
+    timings["frame_s"] = time.perf_counter() - t
+    timings["rotation_s"] = timings["frame_s"]  # the name earlier summaries used
+    log.debug("up %s, %d families, %d level frames", np.round(frame.up, 4), len(frame.families), len(frame.frames))
+
+    totals = {"levels_s": 0.0, "images_s": 0.0, "elements_s": 0.0}
+    candidates: list[tuple[object, Element, int]] = []
+    n_levels = 0
+    for lf in frame.frames:
+        found, n = _frame_candidates(pts, cols, lf, settings=settings, progress=progress, totals=totals,
+                                     min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
+                                     min_coverage=min_coverage, max_rms_m=max_rms_m, min_density=min_density,
+                                     relevel_deg=relevel_deg)
+        candidates += found
+        n_levels += n
+    timings.update(totals)
 
     t = time.perf_counter()
+    planes = [_build_plane(img, e, settings=settings, strip_px=strip_px, family=fam) for img, e, fam in candidates]
+    timings["polygons_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    kept = _dedupe(planes, dedupe_m=dedupe_m, max_angle_deg=2.0 * max_tilt_deg)
+    final = []
+    for i, p in enumerate(kept):
+        rec = dict(p.record, id=i, level_image=f"levels/plane-{i:03d}/level.json")
+        final.append(Plane(rec, p.level, p.element, p.mesh, p.vertices_m, p.triangles, p.uv))
+    timings["dedupe_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t0
+    return PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings, n_levels, frame)
+
+
+def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px, max_tilt_deg, min_coverage,
+                      max_rms_m, min_density, relevel_deg):
+    """Level scanning, level images and elements in one level frame: [(image, element, family)]."""
+    from lvlgpu.backend import get_backend
+    from lvlgpu.levels import IMAGE_AXES, LevelledCloud, find_levels
+
+    rot = dict(rotation_deg=lf.rotation_deg) if lf.rotation_deg is not None else dict(rotation=lf.matrix)
+    rmat = np.asarray(lf.matrix, np.float64)
+    t = time.perf_counter()
+    bk = get_backend(settings.backend, settings.device)
+    # the scanned axes' levelled coordinates once (not per level), on the backend; the image axes'
+    # for each slab's rows
+    cloud = LevelledCloud(pts, cols, backend=settings.backend, device=settings.device, **rot)
     levels = []
     for axis in ("x", "y", "z"):
-        levels += find_levels(pts, axis=axis, step_m=settings.level_step_m, rotation_deg=rotation,
-                              backend=settings.backend, device=settings.device)
-    timings["levels_s"] = time.perf_counter() - t
-
-    from lvlgpu.backend import get_backend
-    from lvlgpu.levels import LevelledCloud, rotation_matrix
-
-    rmat = rotation_matrix(*rotation)
-    bk = get_backend(settings.backend, settings.device)
-    # the levelled coordinates once (not per level), on the backend; their host copies once per axis
-    cloud = LevelledCloud(pts, cols, rotation_deg=rotation, backend=settings.backend, device=settings.device)
-    host_coord: dict[str, np.ndarray] = {}
-
-    def host(axis: str) -> np.ndarray:
-        if axis not in host_coord:
-            host_coord[axis] = bk.to_numpy(cloud.coordinate(axis))
-        return host_coord[axis]
-
+        if axis in lf.axes:
+            levels += find_levels(pts, axis=axis, step_m=settings.level_step_m, backend=settings.backend,
+                                  device=settings.device, coordinate=cloud.coordinate(axis), **rot)
+    totals["levels_s"] += time.perf_counter() - t
     t_img = t_elem = 0.0
-    candidates: list[tuple[object, Element]] = []
+    candidates = []
+    opts = dict(settings=settings, min_coverage=min_coverage, min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
+                max_rms_m=settings.qd_m if max_rms_m is None else max_rms_m, min_density=min_density)
     bar = progress(total=len(levels), desc="planes", unit="level") if progress is not None else None
     for lv in levels:
         if bar is not None:
@@ -202,52 +261,192 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         if img.points == 0:
             continue
         t = time.perf_counter()
-        covered = coverage_mask(img.count, min_fraction=min_coverage)
-        # scan lines first: 1-cell lines with gaps between them would be removed as thin parts
-        covered = close_scan_gaps(covered, max_gap_px=int(settings.max_gap_m / settings.qd_m))
-        covered = fill_small_holes(covered, max_cells=int(settings.min_hole_m2 / settings.qd_m ** 2))
-        mask = remove_thin_parts(covered, min_width_px=min_width_px)
-        labels, n = label_elements(mask)
-        if n == 0:
-            t_elem += time.perf_counter() - t
-            continue
-        cell_area = settings.qd_m ** 2
-        counts = np.bincount(labels.ravel(), minlength=n + 1)
-        if not (counts[1:] * cell_area > settings.min_area_m2).any():
-            t_elem += time.perf_counter() - t
-            continue
-        sel = bk.to_numpy(keep)  # the slab's indices (input order), its points and cells on the host
-        slab = pts[sel]
-        ia, ib = IMAGE_AXES[lv.axis]
-        ci = np.floor((host(ia)[sel] - img.origin_m[0]) / img.qd_m).astype(np.int64)
-        ri = np.floor((host(ib)[sel] - img.origin_m[1]) / img.qd_m).astype(np.int64)
-        elems = measure_elements(labels, qd_m=settings.qd_m, point_cells=np.stack([ri, ci], 1),
-                                 points=slab, colors=None if cols is None else cols[sel])
-        axis_dir = rmat[_AXIS[lv.axis]]
-        for e in filter_elements(elems, min_area_m2=settings.min_area_m2, min_points=3):
-            tilt = math.degrees(math.acos(min(1.0, abs(float(e.normal @ axis_dir)))))
-            if tilt <= max_tilt_deg:
-                candidates.append((img, e))
+        sel = None
+        if _has_large_part(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px):
+            sel = bk.to_numpy(keep)  # the slab's indices (input order), its points and cells on the host
+            ia, ib = IMAGE_AXES[lv.axis]
+            cells = _cells(img, bk.to_numpy(cloud.slab_coordinate(ia, keep)),
+                           bk.to_numpy(cloud.slab_coordinate(ib, keep)))
+            axis_dir = rmat[_AXIS[lv.axis]]
+            for e in _image_elements(img, pts[sel], None if cols is None else cols[sel], cells, **opts):
+                img_e = img
+                for _ in range(_RELEVEL_ROUNDS):
+                    if _tilt_deg(e.normal, img_e.rotation[_AXIS[lv.axis]]) <= relevel_deg:
+                        break
+                    # the plane is not quite parallel to its family (a floor 1 degree off the
+                    # ceiling): its own level frame, so the slab follows it across the room; a fit
+                    # to a slab that cut the plane short leans towards the old axis: again
+                    img_e, e = _relevel(pts, cols, img_e, e, **opts)
+                candidates.append((img_e, e, lf.axes[lv.axis]))
         t_elem += time.perf_counter() - t
     if bar is not None:
         bar.close()
-    timings["images_s"] = t_img
-    timings["elements_s"] = t_elem
+    totals["images_s"] += t_img
+    totals["elements_s"] += t_elem
+    return candidates, len(levels)
 
-    t = time.perf_counter()
-    planes = [_build_plane(img, e, settings=settings, strip_px=strip_px) for img, e in candidates]
-    timings["polygons_s"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    planes.sort(key=lambda p: -p.element.points)
+def _tilt_deg(normal, axis_dir) -> float:
+    return math.degrees(math.acos(min(1.0, abs(float(np.asarray(normal, np.float64) @ axis_dir)))))
+
+
+def _cells(img, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 2) int64 (row, col) cells of points with image coordinates (a, b)."""
+    ci = np.floor((a - img.origin_m[0]) / img.qd_m).astype(np.int64)
+    ri = np.floor((b - img.origin_m[1]) / img.qd_m).astype(np.int64)
+    return np.stack([ri, ci], 1)
+
+
+def _element_mask(img, *, settings, min_coverage, min_width_px) -> np.ndarray:
+    """The level image's cells that can be part of an element (the paper's occupancy, cleaned)."""
+    covered = coverage_mask(img.count, min_fraction=min_coverage)
+    # scan lines first: 1-cell lines with gaps between them would be removed as thin parts
+    covered = close_scan_gaps(covered, max_gap_px=int(settings.max_gap_m / settings.qd_m))
+    covered = fill_small_holes(covered, max_cells=int(settings.min_hole_m2 / settings.qd_m ** 2))
+    return remove_thin_parts(covered, min_width_px=min_width_px)
+
+
+def _has_large_part(img, *, settings, min_coverage, min_width_px) -> bool:
+    """Whether any element of the image could exceed min_area (checked before the slab's points
+    are gathered on the host)."""
+    if img.points == 0:
+        return False
+    labels, n = label_elements(_element_mask(img, settings=settings, min_coverage=min_coverage,
+                                             min_width_px=min_width_px))
+    counts = np.bincount(labels.ravel(), minlength=n + 1)
+    return n > 0 and bool((counts[1:] * settings.qd_m ** 2 > settings.min_area_m2).any())
+
+
+def _image_elements(img, slab, slab_cols, cells, *, settings, min_coverage, min_width_px, max_tilt_deg,
+                    max_rms_m, min_density) -> list[Element]:
+    """The elements of one level image that are planes along its scanning axis.
+
+    Labelled (8-connected) on the cleaned occupancy, measured with the slab's points, kept when
+    larger than min_area, flat (rms), dense enough and within max_tilt_deg of the axis; then the
+    cells off each fitted plane are dropped and the elements measured again.
+    """
+    axis_dir = img.rotation[_AXIS[img.axis]]
+    mask = _element_mask(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px)
+
+    def planes_of(labels):
+        labels = _large_labels(labels, min_cells=settings.min_area_m2 / settings.qd_m ** 2)
+        elems = measure_elements(labels, qd_m=settings.qd_m, point_cells=cells, points=slab, colors=slab_cols)
+        return [e for e in filter_elements(elems, min_area_m2=settings.min_area_m2, min_points=3, max_rms_m=max_rms_m)
+                if _tilt_deg(e.normal, axis_dir) <= max_tilt_deg and e.points >= min_density * e.cells]
+
+    found = planes_of(label_elements(mask)[0])
+    if not found:
+        return []
+    # cells off the fitted planes (a neighbour crossing the slab at a shallow angle) out, then the
+    # elements again: their outlines and fits without the neighbour (where any cell went)
+    on_plane = _on_plane_mask(img, found, min_width_px=min_width_px)
+    if np.array_equal(on_plane, _union(found, on_plane.shape)):
+        return found
+    return planes_of(label_elements(on_plane)[0])
+
+
+def _union(elements, shape) -> np.ndarray:
+    out = np.zeros(shape, bool)
+    for e in elements:
+        out[e.bbox[0]:e.bbox[2], e.bbox[1]:e.bbox[3]] |= e.mask
+    return out
+
+
+def _large_labels(labels: np.ndarray, *, min_cells: float) -> np.ndarray:
+    """The labels of more than ``min_cells`` cells, renumbered 1..n (the others background): only
+    they can become planes, and measuring the small ones is most of the measuring."""
+    counts = np.bincount(labels.ravel())
+    big = counts > min_cells
+    big[0] = False
+    lut = np.zeros(len(counts), np.int32)
+    lut[big] = np.arange(1, int(big.sum()) + 1, dtype=np.int32)
+    return lut[labels]
+
+
+def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector a to unit vector b (Rodrigues)."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if np.linalg.norm(v) < 1e-15:
+        return np.eye(3)
+    k = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + k + k @ k / (1.0 + c)
+
+
+def _relevel(pts, cols, img, e: Element, **opts):
+    """The element found again in its own level frame: the image's frame turned (the least turn)
+    so that its scanning axis is the element's fitted normal, the slab centred on the fitted plane.
+    Returns (image, element); the given ones where that finds no element at the same place."""
+    from lvlgpu.levels import IMAGE_AXES, level_image
+
+    k = _AXIS[img.axis]
+    r0 = img.rotation
+    n = np.asarray(e.normal, np.float64)
+    n = n if n @ r0[k] >= 0 else -n
+    rot = r0 @ _rotation_onto(r0[k], n).T  # rows r_i turned by the same rotation: row k is n
+    level = float(n @ e.centroid_m)
+    c = pts @ rot[k]
+    keep = np.flatnonzero((c >= level - img.thickness_m / 2.0) & (c < level + img.thickness_m / 2.0))
+    if len(keep) < 3:
+        return img, e
+    slab = pts[keep]
+    slab_cols = None if cols is None else cols[keep]
+    new = level_image(slab, slab_cols, axis=img.axis, level_m=level, thickness_m=img.thickness_m, qd_m=img.qd_m,
+                      rotation=rot)
+    if new.points == 0:
+        return img, e
+    ia, ib = (_AXIS[a] for a in IMAGE_AXES[img.axis])
+    q = slab @ rot.T
+    found = _image_elements(new, slab, slab_cols, _cells(new, q[:, ia], q[:, ib]), **opts)
+    # the element at the old one's centroid (its largest, where the centroid cell is empty)
+    col, row = new.space_to_cell(e.centroid_m[None])
+    at = [f for f in found if f.bbox[0] <= row[0] < f.bbox[2] and f.bbox[1] <= col[0] < f.bbox[3]
+          and f.mask[row[0] - f.bbox[0], col[0] - f.bbox[1]]]
+    near = [f for f in found if abs(float(n @ f.centroid_m) - level) < img.thickness_m]
+    best = at or sorted(near, key=lambda f: -f.points)
+    if not best:
+        return img, e
+    return new, best[0]
+
+
+def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float = 0.01, sigmas: float = 4.0) -> np.ndarray:
+    """The elements' cells whose mean point lies on the element's fitted plane, thin parts removed.
+
+    A cell is off its plane when its distance from it exceeds ``sigmas`` robust standard
+    deviations (1.4826 MAD) of the element's cell distances, and at least ``min_tol_m``. Where a
+    neighbouring surface meets a plane at a shallow angle (a 160-degree corner), it crosses the
+    slab over several cells, wide enough to pass the thin-part opening; its cells lie off the plane.
+    """
+    keep = np.zeros((img.height_px, img.width_px), bool)
+    for e in elements:
+        rows, cols = np.nonzero(e.mask)
+        rows, cols = rows + e.bbox[0], cols + e.bbox[1]
+        centres = img.cell_to_space(cols, rows, use_depth=True)
+        dist = np.abs(centres @ np.asarray(e.normal, np.float64) - e.offset_m)
+        mad = float(np.median(np.abs(dist - np.median(dist))))
+        ok = dist <= max(min_tol_m, sigmas * 1.4826 * mad)
+        keep[rows[ok], cols[ok]] = True
+    return remove_thin_parts(keep, min_width_px=min_width_px)
+
+
+def _dedupe(planes: list[Plane], *, dedupe_m: float, max_angle_deg: float) -> list[Plane]:
+    """One plane per surface, largest first: a plane is dropped when one with more points has a
+    normal within ``max_angle_deg``, each centroid within ``dedupe_m`` of the other's plane, and
+    more than a fifth of the smaller one's cells in common (the same surface seen in two nearby
+    slabs, or in two level frames). Distances to the planes, not offsets, so that a cloud far from
+    the origin dedupes as it does near it."""
+    cos_max = math.cos(math.radians(max_angle_deg))
+    planes = sorted(planes, key=lambda p: -p.element.points)
     kept: list[Plane] = []
     for p in planes:
+        n_p = np.asarray(p.record["normal"])
         dup = False
         for q in kept:
-            if p.level.axis != q.level.axis:
+            n_q = np.asarray(q.record["normal"])
+            if abs(float(n_p @ n_q)) < cos_max:
                 continue
-            if abs(p.record["offset_m"] - q.record["offset_m"] * float(
-                    np.sign(np.dot(p.record["normal"], q.record["normal"])))) > dedupe_m:
+            if abs(float(n_q @ p.element.centroid_m) - q.record["offset_m"]) > dedupe_m or \
+                    abs(float(n_p @ q.element.centroid_m) - p.record["offset_m"]) > dedupe_m:
                 continue
             if _overlap(q, p) > 0.2:
                 dup = True
@@ -255,16 +454,10 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         if not dup:
             kept.append(p)
     kept.sort(key=lambda p: -p.record["area_m2"])
-    final = []
-    for i, p in enumerate(kept):
-        rec = dict(p.record, id=i, level_image=f"levels/plane-{i:03d}/level.json")
-        final.append(Plane(rec, p.level, p.element, p.mesh, p.vertices_m, p.triangles, p.uv))
-    timings["dedupe_s"] = time.perf_counter() - t
-    timings["total_s"] = time.perf_counter() - t0
-    return PlanesResult(final, rotation, settings, timings, len(levels))
+    return kept
 
 
-def _build_plane(img, e: Element, *, settings: LevelSettings, strip_px: int) -> Plane:
+def _build_plane(img, e: Element, *, settings: LevelSettings, strip_px: int, family: int = 0) -> Plane:
     """Rings, mesh and the planes.json record of one element."""
     axis_dir = img.rotation[_AXIS[img.axis]]
     normal = np.asarray(e.normal, np.float64)
@@ -299,7 +492,10 @@ def _build_plane(img, e: Element, *, settings: LevelSettings, strip_px: int) -> 
         "axis": img.axis,
         "rotation_deg": [float(a) for a in img.rotation_deg],
         "level_m": float(img.level_m),
+        "family": int(family),
         "boundary_m": [[[float(v) for v in p] for p in ring] for ring in boundary],
         "level_image": "",
     }
+    if img.matrix is not None:
+        record["rotation"] = [[float(v) for v in row] for row in img.matrix]
     return Plane(record, img, e, mesh, verts, tri, uv)

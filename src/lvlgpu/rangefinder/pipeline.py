@@ -238,7 +238,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
                           "gamma": settings.gamma, "backend": settings.backend, "device": settings.device,
                           "drop_uncoloured": settings.drop_uncoloured},
              "standard_shift_px": work.expected,
-             "calibration": {"source": work.calibration_source, "digest": work.calibration.digest()}}
+             "calibration": _calibration_record(work)}
     return CloudResult(points=merged.pop("points"), colors=merged.pop("colors"), extra=merged,
                        stats=stats, shifts=shifts)
 
@@ -289,6 +289,15 @@ def _finish_colours(scanset, work, merged, shifts, settings, *, first, stop) -> 
             merged[key] = merged[key][keep]
         counts["dropped_uncoloured_points"] = counts["uncoloured_points"]
     return counts
+
+
+def _calibration_record(work) -> dict:
+    """summary.json's record of the camera model used: its source and digest, and its values
+    where it is not the ideal head."""
+    record = {"source": work.calibration_source, "digest": work.calibration.digest()}
+    if work.calibration_source != "ideal":
+        record["values"] = work.calibration.to_dict()
+    return record
 
 
 def _frame_range(frames, k_total: int) -> tuple[int, int]:

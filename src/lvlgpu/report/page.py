@@ -285,7 +285,7 @@ def _calibration(summary: dict, cloud) -> str:
     stats = getattr(cloud, "stats", None) or {}
     cal = summary.get("calibration", stats.get("calibration"))
     head = "<h3>Calibration</h3>"
-    if cal is None:
+    if cal is None or (isinstance(cal, dict) and cal.get("source") == "ideal"):
         return head + ("<p>None: the ideal head of scan.toml (no <code>[calibration]</code> table; "
                        "CONVENTIONS.md, \"Calibrated devices\").</p>")
     if isinstance(cal, dict):
