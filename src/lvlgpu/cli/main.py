@@ -19,6 +19,7 @@ COMMANDS = {
     "run": "scan set to cloud, planes and preview",
     "batch": "run many scan sets, locally or on a Dask cluster",
     "acquire": "drive a rotary head over GRBL and capture a scan set",
+    "register": "several scan positions (scan sets or clouds) of one place into one frame",
     "bench": "measure throughput of every stage against baselines",
 }
 

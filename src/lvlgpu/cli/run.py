@@ -1,5 +1,8 @@
 """Scan set to cloud, planes and preview: OUT/cloud.ply, planes.json, planes.ply, planes.glb,
-levels/plane-NNN/, preview.png, summary.json (CONVENTIONS.md)."""
+levels/plane-NNN/, preview.png, summary.json (CONVENTIONS.md).
+
+Several scan sets of one place (``lvlgpu run A B ... -o DIR``) are registered first
+(DIR/registration.json, DIR/merged.ply, DIR/clouds/) and the planes are those of the merged cloud."""
 
 from __future__ import annotations
 
@@ -8,14 +11,24 @@ from lvlgpu.cli.common import (add_cloud_arguments, add_level_arguments, cloud_s
 
 
 def add_arguments(parser):
-    parser.add_argument("scanset", metavar="SCANSET", help="scan set folder (scan.toml + frames)")
+    parser.add_argument("scanset", metavar="SCANSET", nargs="+",
+                        help="scan set folder (scan.toml + frames); several: positions of one place")
     parser.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder")
     add_cloud_arguments(parser)
     add_level_arguments(parser)
+    from lvlgpu.cli.register import add_register_arguments
+
+    add_register_arguments(parser)
 
 
 def run(args) -> int:
     import logging
+
+    if len(args.scanset) > 1:
+        from lvlgpu.cli.register import run_several
+
+        return run_several(args)
+    args.scanset = args.scanset[0]
 
     from lvlgpu.engine.job import run_scanset
 

@@ -5,6 +5,8 @@ Examples:
   lvlgpu simulate myscan                         648x486, 180 steps, truth in myscan.truth/
   lvlgpu simulate myscan --steps 36 --width 160 --height 120 --seed 3
   lvlgpu simulate myscan --config scan.toml      camera, laser and scan from a scan.toml
+  lvlgpu simulate pos2 --position 3.4,2.2,1.2 --start-angle 0 --true-position 3.5,2.3,1.2 \
+                  --true-start-angle 7.5           scan.toml says one pose, the frames show another
   lvlgpu simulate --cloud room.ply --points 1000000 --yaw 23.5 --tilt 3.2 --noise 0.003
 """
 
@@ -24,6 +26,15 @@ def add_arguments(parser):
                         help="stepper angle error per frame, standard deviation in degrees (default 0)")
     parser.add_argument("--noise-dn", type=float, default=2.0, metavar="DN",
                         help="sensor noise standard deviation, DN (default 2)")
+    g = parser.add_argument_group("head pose (several positions of one room, with known truth)")
+    g.add_argument("--position", metavar="X,Y,Z", help="the head position written to scan.toml, m "
+                   "(default: the preset's or --config's)")
+    g.add_argument("--start-angle", type=float, default=None, metavar="DEG",
+                   help="the start angle written to scan.toml (default: the preset's or --config's)")
+    g.add_argument("--true-position", metavar="X,Y,Z",
+                   help="where the head really is when rendering (default: --position); in the truth")
+    g.add_argument("--true-start-angle", type=float, default=None, metavar="DEG",
+                   help="the real start angle when rendering (default: --start-angle); in the truth")
     parser.add_argument("--cloud", metavar="OUT.ply",
                         help="write the room as a point cloud instead (truth beside it: OUT.truth.json)")
     parser.add_argument("--points", type=int, default=1_000_000, metavar="N",
@@ -90,12 +101,60 @@ def run(args) -> int:
             if value < (2 if flag == "--steps" else 8):
                 raise InputError(f"must be >= {2 if flag == '--steps' else 8}, got {value}", key=flag)
         config = sim_config(steps=args.steps, width=args.width, height=args.height)
+    config, true_position, true_angle = _poses(args, config)
     t = time.perf_counter()
     with progress(total=config.scan.steps, desc="frames", unit="frame") as bar:
         res = simulate_scanset(args.out, seed=args.seed, config=config, jitter_deg=args.jitter,
-                               noise_dn=args.noise_dn, progress=bar.update)
+                               noise_dn=args.noise_dn, progress=bar.update, true_position_m=true_position,
+                               true_start_angle_deg=true_angle)
     cam = config.camera
     logging.getLogger("lvlgpu").info("%d frames %dx%d in %.1f s -> %s (truth %s)", config.scan.steps,
                                      cam.width_px, cam.height_px, time.perf_counter() - t, res.root,
                                      res.truth_dir)
     return 0
+
+
+def _vector(text: str | None, flag: str):
+    import math
+
+    from lvlgpu.errors import InputError
+
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise InputError(f"must be three numbers X,Y,Z, got {text!r}", key=flag)
+    return values
+
+
+def _poses(args, config):
+    """The nominal config (--position, --start-angle) and the true pose (--true-*), checked."""
+    import dataclasses
+    import math
+
+    from lvlgpu.errors import InputError
+    from lvlgpu.sim import default_room
+
+    for flag, value in (("--start-angle", args.start_angle), ("--true-start-angle", args.true_start_angle)):
+        if value is not None and not math.isfinite(value):
+            raise InputError(f"must be a finite number, got {value}", key=flag)
+    changes = {}
+    position = _vector(args.position, "--position")
+    if position is not None:
+        changes["position_m"] = position
+    if args.start_angle is not None:
+        changes["start_angle_deg"] = args.start_angle
+    if changes:
+        config = dataclasses.replace(config, scan=dataclasses.replace(config.scan, **changes))
+    room = default_room()
+    for flag, pos in (("--position", config.scan.position_m),
+                      ("--true-position", _vector(args.true_position, "--true-position"))):
+        if pos is not None:
+            try:
+                room.check_inside(pos)
+            except InputError as exc:
+                raise InputError(exc.reason, key=flag) from None
+    return config, _vector(args.true_position, "--true-position"), args.true_start_angle

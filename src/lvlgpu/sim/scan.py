@@ -73,7 +73,8 @@ class SimResult:
 def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648, height: int = 486,
                      seed: int = 0, config: ScanSetConfig | None = None, room: Room | None = None,
                      jitter_deg: float = 0.0, noise_dn: float = 2.0, workers: int | None = None,
-                     progress: Callable[[int], None] | None = None) -> SimResult:
+                     progress: Callable[[int], None] | None = None,
+                     true_position_m=None, true_start_angle_deg: float | None = None) -> SimResult:
     """Render a scan set of the room into ``out_dir`` and its truth into ``<out_dir>.truth/``.
 
     Args:
@@ -89,6 +90,9 @@ def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648,
         noise_dn: sensor noise standard deviation, DN.
         workers: threads rendering frames (default: the CPU count, at most 8).
         progress: called with 1 after each frame is written.
+        true_position_m, true_start_angle_deg: where the head really is (default: as in the
+            config). The frames are rendered from this true pose; scan.toml keeps the config's
+            (nominal, as measured with a tape) pose. The truth records both.
 
     Returns:
         A :class:`SimResult`.
@@ -96,6 +100,8 @@ def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648,
     if config is None:
         config = sim_config(steps=steps, width=width, height=height)
     room = default_room() if room is None else room
+    nominal_config = config
+    config = _true_config(config, true_position_m, true_start_angle_deg)
     room.check_inside(config.scan.position_m)
     for name, value in (("jitter_deg", jitter_deg), ("noise_dn", noise_dn)):
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
@@ -135,7 +141,7 @@ def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648,
     with atomic_dir(root) as building:
         with ThreadPoolExecutor(max_workers=workers) as pool:
             per_frame = list(pool.map(one, range(k_frames)))
-        write_scan_toml(building, config)
+        write_scan_toml(building, nominal_config)
 
     def stack(key):
         return np.stack([r[key] for r in per_frame])
@@ -167,6 +173,9 @@ def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648,
         "cy": np.float64(cam.cy),
         "baseline_m": np.float64(config.laser.baseline_m),
         "position_m": np.asarray(config.scan.position_m, np.float64),
+        "start_angle_deg": np.float64(config.scan.start_angle_deg),
+        "nominal_position_m": np.asarray(nominal_config.scan.position_m, np.float64),
+        "nominal_start_angle_deg": np.float64(nominal_config.scan.start_angle_deg),
         "surface_names": np.array([s.name for s in room.surfaces]),
         "surface_kinds": np.array([s.kind for s in room.surfaces]),
         "seed": np.int64(seed),
@@ -180,7 +189,19 @@ def simulate_scanset(out_dir: str | Path, *, steps: int = 180, width: int = 648,
         write_bytes_atomic(building / "truth.npz", buf.getvalue())
         write_text_atomic(building / "planes.json", json.dumps(planes, indent=1) + "\n")
     truth["planes"] = planes["planes"]
-    return SimResult(config=config, root=root, truth_dir=truth_dir, truth=truth, room=room)
+    return SimResult(config=nominal_config, root=root, truth_dir=truth_dir, truth=truth, room=room)
+
+
+def _true_config(config: ScanSetConfig, position_m, start_angle_deg) -> ScanSetConfig:
+    """The config with the head where it really is (the frames are rendered from there)."""
+    changes = {}
+    if position_m is not None:
+        changes["position_m"] = position_m
+    if start_angle_deg is not None:
+        changes["start_angle_deg"] = start_angle_deg
+    if not changes:
+        return config
+    return dataclasses.replace(config, scan=dataclasses.replace(config.scan, **changes))
 
 
 def planes_document(room: Room) -> dict:

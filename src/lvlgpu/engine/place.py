@@ -1,0 +1,160 @@
+"""Several scan positions of one place: their clouds, the registration, the merged cloud, planes.
+
+``register_inputs`` is ``lvlgpu register`` (DIR/registration.json, DIR/merged.ply);
+``run_place`` is ``lvlgpu run A B ...`` (that, plus each input's cloud and the planes of the
+merged cloud in the ``lvlgpu run`` layout). Output folders are built under a temporary name and
+renamed when complete.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lvlgpu.config import CloudSettings, LevelSettings
+from lvlgpu.errors import InputError
+from lvlgpu.io.atomic import atomic_dir, check_output_dir, write_text_atomic
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class PlaceInput:
+    """One position: its name (the path given), kind ("scanset" or "cloud"), points, colours."""
+
+    path: str
+    kind: str
+    points: np.ndarray
+    colors: np.ndarray | None
+
+    @property
+    def has_pose(self) -> bool:
+        return self.kind == "scanset"
+
+
+def load_inputs(paths: list[str], *, cloud_settings: CloudSettings | None = None,
+                progress=None) -> list[PlaceInput]:
+    """Scan set folders become clouds placed by their scan.toml; cloud files are read as they are."""
+    from lvlgpu.io.clouds import read_cloud
+    from lvlgpu.io.scanset import ScanSet
+
+    if len(paths) < 2:
+        raise InputError(f"needs at least two inputs, got {len(paths)}", key="INPUT")
+    out = []
+    for p in paths:
+        if Path(p).is_dir():
+            from lvlgpu.rangefinder import scan_to_cloud
+
+            cloud = scan_to_cloud(ScanSet(p), cloud_settings or CloudSettings(), progress=progress)
+            out.append(PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors))
+        else:
+            cloud = read_cloud(p)
+            out.append(PlaceInput(str(p), "cloud", np.asarray(cloud.points), cloud.colors))
+    return out
+
+
+def registration_document(inputs: list[PlaceInput], reg) -> dict:
+    """registration.json (CONVENTIONS.md): each input's matrix into the reference input's frame."""
+
+    def num(v):
+        return None if v is None or not np.isfinite(v) else float(v)
+
+    return {
+        "reference": int(reg.reference),
+        "inputs": [{"path": inp.path, "kind": inp.kind, "points": int(len(inp.points)),
+                    "matrix": None if pose is None else [[float(v) for v in row] for row in pose],
+                    "rmse_m": num(rmse), "overlap": float(ov), "merged": pose is not None}
+                   for inp, pose, rmse, ov in zip(inputs, reg.poses, reg.rmse_m, reg.overlap)],
+        "pairs": [{"inputs": [e.i, e.j], "matrix": [[float(v) for v in row] for row in e.pose],
+                   "rmse_m": float(e.rmse_m), "overlap": float(e.overlap)} for e in reg.edges],
+        "warnings": list(reg.warnings),
+        "timings_s": {k: round(v, 4) for k, v in reg.timings_s.items()},
+    }
+
+
+def _write_registration(folder: Path, inputs: list[PlaceInput], reg) -> tuple[np.ndarray, np.ndarray | None]:
+    from lvlgpu.io.clouds import write_cloud
+    from lvlgpu.register import merge_clouds
+
+    pts, cols, src = merge_clouds([i.points for i in inputs], reg.poses, [i.colors for i in inputs])
+    write_cloud(folder / "merged.ply", pts.astype(np.float32), cols, extra={"source": src})
+    doc = registration_document(inputs, reg)
+    write_text_atomic(folder / "registration.json", json.dumps(doc, indent=1) + "\n")
+    return pts, cols
+
+
+def _report_failed(inputs: list[PlaceInput], reg) -> None:
+    for k in reg.failed:
+        log.error("%s: overlaps no other input; left out of the merged cloud", inputs[k].path)
+
+
+def register_inputs(paths: list[str], out_dir: str | Path, *, settings=None,
+                    cloud_settings: CloudSettings | None = None, progress=None):
+    """``lvlgpu register``: returns the Registration (``failed`` lists inputs left out)."""
+    from lvlgpu.register import register_clouds
+
+    out_dir = check_output_dir(out_dir)
+    inputs = load_inputs(paths, cloud_settings=cloud_settings, progress=progress)
+    reg = register_clouds([i.points for i in inputs], has_pose=[i.has_pose for i in inputs],
+                          names=[i.path for i in inputs], settings=settings)
+    with atomic_dir(out_dir) as tmp:
+        _write_registration(tmp, inputs, reg)
+    _report_failed(inputs, reg)
+    return reg
+
+
+def _safe_name(k: int, path: str) -> str:
+    stem = re.sub(r"[^A-Za-z0-9._-]+", "_", Path(path).name) or "input"
+    return f"{k:02d}-{stem}.ply"
+
+
+def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
+              cloud_settings: CloudSettings | None = None, level_settings: LevelSettings | None = None,
+              progress=None) -> dict:
+    """``lvlgpu run A B ...``: clouds, registration, merged cloud, and the planes of the merged cloud.
+
+    OUT/clouds/NN-name.ply (each input's own cloud), OUT/registration.json, OUT/merged.ply,
+    OUT/cloud.ply (the merged cloud) and the planes outputs of ``lvlgpu run``; a wall seen from
+    two positions is one plane, its area what both saw together.
+    """
+    from lvlgpu.io.clouds import write_cloud
+    from lvlgpu.planes import extract_planes, write_planes_outputs
+    from lvlgpu.register import register_clouds
+
+    cloud_settings = cloud_settings or CloudSettings()
+    level_settings = level_settings or LevelSettings(backend=cloud_settings.backend, device=cloud_settings.device)
+    t0 = time.perf_counter()
+    out_dir = check_output_dir(out_dir)
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    inputs = load_inputs(paths, cloud_settings=cloud_settings, progress=progress)
+    timings["clouds_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    reg = register_clouds([i.points for i in inputs], has_pose=[i.has_pose for i in inputs],
+                          names=[i.path for i in inputs], settings=settings)
+    timings["register_s"] = time.perf_counter() - t
+    with atomic_dir(out_dir) as tmp:
+        (tmp / "clouds").mkdir()
+        for k, inp in enumerate(inputs):
+            write_cloud(tmp / "clouds" / _safe_name(k, inp.path), inp.points, inp.colors)
+        pts, cols = _write_registration(tmp, inputs, reg)
+        t = time.perf_counter()
+        planes = extract_planes(pts, cols, settings=level_settings, progress=progress)
+        timings["planes_s"] = time.perf_counter() - t
+        write_cloud(tmp / "cloud.ply", pts.astype(np.float32), cols)
+        write_planes_outputs(tmp, planes, cloud_points=pts, cloud_colors=cols)
+        timings["total_s"] = time.perf_counter() - t0
+        summary = {"inputs": [i.path for i in inputs], "reference": reg.reference,
+                   "failed": [inputs[k].path for k in reg.failed], "points": int(len(pts)),
+                   "planes": len(planes.planes), "timings": {k: round(v, 4) for k, v in timings.items()},
+                   "settings": {"cloud": asdict(cloud_settings), "levels": asdict(level_settings),
+                                "register": asdict(settings) if settings is not None else None}}
+        write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2, default=str))
+    _report_failed(inputs, reg)
+    return summary
