@@ -307,3 +307,26 @@ def test_settings_validation():
         RegisterSettings(min_overlap=2.0)
     with pytest.raises(ValueError, match="voxel_m"):
         RegisterSettings(voxel_m=0.0)
+
+
+@pytest.mark.slow
+def test_batch_groups_register_each_place(campaign, tmp_path):
+    place = tmp_path / "places" / "room"
+    place.mkdir(parents=True)
+    for k in (0, 1):
+        (place / f"pos{k}").symlink_to(campaign[k], target_is_directory=True)
+    (tmp_path / "places" / "lonely").mkdir()
+    (tmp_path / "places" / "lonely" / "pos0").symlink_to(campaign[0], target_is_directory=True)
+    out = tmp_path / "out"
+    # a folder with one scan set is not a place: bad input, nothing run
+    assert main(["-q", "batch", "--groups", str(tmp_path / "places" / "lonely"), "-o", str(out)]) == 2
+    assert main(["-q", "batch", "--groups", str(place), "-o", str(out)]) == 0
+    batch = json.loads((out / "batch.json").read_text())
+    assert [r["status"] for r in batch["scansets"]] == ["ok"]
+    doc = json.loads((out / "room" / "registration.json").read_text())
+    rot, shift = pose_error(np.array(doc["inputs"][1]["matrix"]), true_matrix(1))
+    assert rot <= 0.1 and shift <= 0.01
+    assert (out / "room" / "planes.json").is_file()
+    # unchanged inputs and settings: skipped on a rerun
+    assert main(["-q", "batch", "--groups", str(place), "-o", str(out)]) == 0
+    assert json.loads((out / "batch.json").read_text())["scansets"][0]["status"] == "skipped"

@@ -1,7 +1,9 @@
 """Run many scan sets: each SCANSET (a scan set, a folder of scan sets, or a glob) becomes
 ROOT/<name>/ in the `lvlgpu run` layout; ROOT/batch.json and batch.csv summarise the batch.
 Finished scan sets are skipped on a rerun while their inputs and settings are unchanged.
-Exit status 0 when every scan set finished, 1 when some failed (the others still finish)."""
+Exit status 0 when every scan set finished, 1 when some failed (the others still finish).
+With --groups each SCANSET is a place (a folder of several scan sets of one place): its scan sets
+are registered and merged into ROOT/<place>/ in the `lvlgpu run A B ...` layout."""
 
 from __future__ import annotations
 
@@ -19,6 +21,8 @@ def add_arguments(parser):
                         help="submit the scan sets to this Dask scheduler instead (its workers "
                              "need lvlgpu installed and must see the same paths)")
     parser.add_argument("--force", action="store_true", help="redo finished scan sets too")
+    parser.add_argument("--groups", action="store_true",
+                        help="each argument is a place holding several scan sets: register and merge them")
     parser.add_argument("--hash-frames", action="store_true",
                         help="decide what is finished by frame contents (SHA-256), not size + mtime")
     add_cloud_arguments(parser)
@@ -45,7 +49,7 @@ def run(args) -> int:
     summary = run_batch(args.scansets, args.out, cloud_settings=cloud_settings_from_args(args),
                         level_settings=level_settings_from_args(args), workers=args.workers,
                         scheduler=args.scheduler, force=args.force, hash_frames=args.hash_frames,
-                        progress=progress, on_result=report)
+                        progress=progress, on_result=report, groups=args.groups)
     t = summary["totals"]
     log.info("batch: %d ok, %d skipped, %d failed of %d in %.1f s (%s scan sets/h, %s frames/s) -> %s",
              t["ok"], t["skipped"], t["failed"], t["scansets"], t["wall_s"], t["scansets_per_hour"],

@@ -142,11 +142,47 @@ def unique_names(scansets: Sequence[str | Path]) -> list[str]:
     return names
 
 
-def plan_batch(inputs: Sequence[str | Path], root: str | Path) -> list[BatchItem]:
-    """The scan sets of ``inputs`` (see :func:`find_scansets`) and their folders under ``root``."""
-    scansets = find_scansets(inputs)
+def plan_batch(inputs: Sequence[str | Path], root: str | Path, *, groups: bool = False) -> list[BatchItem]:
+    """The scan sets of ``inputs`` (see :func:`find_scansets`) and their folders under ``root``.
+
+    With ``groups`` each input is a place: a folder of scan sets of one place, registered together
+    (:func:`lvlgpu.engine.place.run_group`); the item's ``scanset`` is then that folder.
+    """
     root = Path(root).resolve()
+    if groups:
+        places = find_groups(inputs)
+        return [BatchItem(name, p, root / name) for name, p in zip(unique_names(places), places)]
+    scansets = find_scansets(inputs)
     return [BatchItem(name, s, root / name) for name, s in zip(unique_names(scansets), scansets)]
+
+
+def group_scansets(place: Path) -> list[Path]:
+    """The scan sets directly inside a place folder, sorted."""
+    return sorted(c for c in Path(place).iterdir() if _is_scanset(c))
+
+
+def find_groups(inputs: Sequence[str | Path]) -> list[Path]:
+    """Place folders (each holding two or more scan sets) from folders or globs, deduplicated."""
+    if not inputs:
+        raise InputError("no places given", key="SCANSET")
+    found: list[Path] = []
+    for arg in inputs:
+        text = str(arg)
+        if glob.has_magic(text) and not Path(text).exists():
+            matches = [Path(m) for m in sorted(glob.glob(text)) if Path(m).is_dir()]
+        else:
+            matches = [Path(text)]
+        for m in matches:
+            if not m.is_dir():
+                raise InputError("no such place folder", path=m)
+            if len(group_scansets(m)) < 2:
+                raise InputError(f"a place needs two or more scan sets in it (found "
+                                 f"{len(group_scansets(m))})", path=m)
+            if m.resolve() not in found:
+                found.append(m.resolve())
+    if not found:
+        raise InputError("matches no place folder", path=str(inputs[0]))
+    return found
 
 
 # ----------------------------------------------------------------------------------------------
@@ -225,11 +261,17 @@ def run_one(task: dict) -> dict:
                        traceback=traceback.format_exc())
 
 
+def _fingerprint(item: BatchItem, *, content: bool, groups: bool) -> dict:
+    if not groups:
+        return input_fingerprint(item.scanset, content=content)
+    return {"scansets": {s.name: input_fingerprint(s, content=content) for s in group_scansets(item.scanset)}}
+
+
 def _task_or_result(item: BatchItem, *, settings: dict, force: bool, hash_frames: bool, backend: str,
-                    done: Callable[[dict], None]) -> dict | None:
+                    done: Callable[[dict], None], groups: bool = False) -> dict | None:
     """The task for ``item``, or None after reporting it as failed (unreadable) or skipped (done)."""
     try:
-        fingerprint = input_fingerprint(item.scanset, content=hash_frames)
+        fingerprint = _fingerprint(item, content=hash_frames, groups=groups)
     except LvlgpuError as exc:  # a bad scan.toml or a missing frame: this scan set only
         done(_result(item, "failed", error=str(exc), backend=backend))
         return None
@@ -343,7 +385,7 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
               workers: int = 1, scheduler: str | None = None, client=None,
               force: bool = False, hash_frames: bool = False, work: Work | None = None,
               progress: Callable | None = None, work_progress: Callable | None = None,
-              on_result: Callable[[dict], None] | None = None) -> dict:
+              on_result: Callable[[dict], None] | None = None, groups: bool = False) -> dict:
     """Run many scan sets; write ROOT/<name>/ for each and ROOT/batch.json, ROOT/batch.csv.
 
     Args:
@@ -364,6 +406,9 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
         work_progress: handed to the work as its ``progress`` when it runs in this process
             (``workers=1``; its form is the work's contract). Workers elsewhere get None.
         on_result: called with each scan set's result as it arrives (in completion order).
+        groups: each input is a place (a folder of several scan sets of one place): its scan sets
+            are registered and merged into ROOT/<place>/ (:func:`lvlgpu.engine.place.run_group`,
+            the default work then).
 
     Returns:
         The summary written to ROOT/batch.json: ``{"root", "lvlgpu", "settings", "mode",
@@ -384,9 +429,13 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
     cloud_settings = cloud_settings or CloudSettings()
     level_settings = level_settings or LevelSettings(backend=cloud_settings.backend,
                                                      device=cloud_settings.device)
+    if work is None and groups:
+        from lvlgpu.engine.place import run_group
+
+        work = run_group
     work = work or _default_work()
     root = Path(root)
-    items = plan_batch(inputs, root)
+    items = plan_batch(inputs, root, groups=groups)
     distributed_run = scheduler is not None or client is not None
     if not distributed_run:
         from lvlgpu.backend import get_backend
@@ -420,7 +469,7 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
         tasks = []
         for item in items:
             task = _task_or_result(item, settings=settings, force=force, hash_frames=hash_frames,
-                                   backend=cloud_settings.backend, done=done)
+                                   backend=cloud_settings.backend, done=done, groups=groups)
             if task is not None:
                 tasks.append({**task, "work": work, "cloud_settings": cloud_settings,
                               "level_settings": level_settings, "progress": work_progress})

@@ -26,12 +26,13 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, eq=False)
 class PlaceInput:
-    """One position: its name (the path given), kind ("scanset" or "cloud"), points, colours."""
+    """One position: its name (the path given), kind ("scanset" or "cloud"), points, colours, frames."""
 
     path: str
     kind: str
     points: np.ndarray
     colors: np.ndarray | None
+    frames: int = 0
 
     @property
     def has_pose(self) -> bool:
@@ -51,8 +52,9 @@ def load_inputs(paths: list[str], *, cloud_settings: CloudSettings | None = None
         if Path(p).is_dir():
             from lvlgpu.rangefinder import scan_to_cloud
 
-            cloud = scan_to_cloud(ScanSet(p), cloud_settings or CloudSettings(), progress=progress)
-            out.append(PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors))
+            scan = ScanSet(p)
+            cloud = scan_to_cloud(scan, cloud_settings or CloudSettings(), progress=progress)
+            out.append(PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan)))
         else:
             cloud = read_cloud(p)
             out.append(PlaceInput(str(p), "cloud", np.asarray(cloud.points), cloud.colors))
@@ -152,9 +154,32 @@ def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
         timings["total_s"] = time.perf_counter() - t0
         summary = {"inputs": [i.path for i in inputs], "reference": reg.reference,
                    "failed": [inputs[k].path for k in reg.failed], "points": int(len(pts)),
+                   "frames": int(sum(i.frames for i in inputs)),
                    "planes": len(planes.planes), "timings": {k: round(v, 4) for k, v in timings.items()},
                    "settings": {"cloud": asdict(cloud_settings), "levels": asdict(level_settings),
                                 "register": asdict(settings) if settings is not None else None}}
         write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2, default=str))
     _report_failed(inputs, reg)
+    return summary
+
+
+def run_group(place_dir: str | Path, out_dir: str | Path, *, cloud_settings: CloudSettings | None = None,
+              level_settings: LevelSettings | None = None, progress=None) -> dict:
+    """One place of ``lvlgpu batch --groups``: its scan sets through :func:`run_place`.
+
+    Raises:
+        LvlgpuError: when a scan set overlaps no other (after the others are written), so the
+            batch counts the place as failed and names it.
+    """
+    from lvlgpu.engine.batch import group_scansets
+    from lvlgpu.errors import LvlgpuError
+
+    scansets = group_scansets(Path(place_dir))
+    if len(scansets) < 2:
+        raise InputError(f"a place needs two or more scan sets in it (found {len(scansets)})", path=place_dir)
+    summary = run_place([str(s) for s in scansets], out_dir, cloud_settings=cloud_settings,
+                        level_settings=level_settings, progress=progress)
+    if summary["failed"]:
+        raise LvlgpuError(f"{place_dir}: {', '.join(summary['failed'])} overlap(s) no other scan set of the "
+                          f"place (left out; the others are merged in {out_dir})")
     return summary

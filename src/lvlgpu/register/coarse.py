@@ -282,7 +282,15 @@ def coarse_candidates(src_planes: PlaneSet, tgt_planes: PlaneSet, src_sample: np
     stack = stack[keep]
     scores = _two_way(stack, src_scorer, tgt_scorer, src_sample, tgt_sample)
     order = np.argsort(-scores)
+    # the best pose of each distinct rotation first: in a near-symmetric room the turned solution
+    # scores close to the true one, and both must reach the ICP stage
     picked: list[tuple[np.ndarray, float]] = []
+    for k in order:
+        if len(picked) >= top:
+            break
+        pose = stack[k]
+        if all(rotation_angle_deg(pose[:3, :3].T @ p[:3, :3]) > 2.0 for p, _ in picked):
+            picked.append((pose, float(scores[k])))
     for k in order:
         if len(picked) >= top:
             break

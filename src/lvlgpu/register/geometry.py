@@ -102,9 +102,9 @@ def voxel_downsample(points: np.ndarray, size_m: float) -> np.ndarray:
 def estimate_normals(points: np.ndarray, tree, k: int = 16) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals by PCA of each point's k nearest neighbours, and their planarity in [0, 1].
 
-    Planarity is ``1 - 3 lambda_min / (sum lambda)``: 1 on a plane, 0 for an isotropic blob; a
-    point whose neighbours lie on one line (a single scan line) gets a poorly defined normal, which
-    the caller can leave out.
+    Planarity is ``1 - 3 lambda_min / (sum lambda)``: 1 on a plane, 0 for an isotropic blob, lower
+    than a plane's at edges and corners; NaN for a point whose neighbours lie on one line (a single
+    scan line), whose normal is not defined.
     """
     k = int(min(k, len(points)))
     _, idx = tree.query(points, k=k, workers=-1)
@@ -115,9 +115,10 @@ def estimate_normals(points: np.ndarray, tree, k: int = 16) -> tuple[np.ndarray,
     normals = evecs[:, :, 0]
     total = np.maximum(evals.sum(axis=1), 1e-30)
     planarity = 1.0 - 3.0 * evals[:, 0] / total
-    # a line: two eigenvalues near zero; the normal is then any direction across the line
+    # a line: two eigenvalues near zero; the normal is then any direction across the line, and
+    # whether the surface is flat there is unknown (NaN)
     line_like = evals[:, 1] < 0.05 * evals[:, 2]
-    planarity[line_like] = 0.0
+    planarity[line_like] = np.nan
     return normals, planarity
 
 

@@ -22,11 +22,14 @@ ICP_METHODS = ("auto", "numpy", "small_gicp")
 
 @dataclass(frozen=True, eq=False)
 class Target:
-    """A fixed cloud prepared for ICP: points, their KD-tree, unit normals."""
+    """A fixed cloud prepared for ICP: points, their KD-tree, unit normals; and the coarse grid the
+    normals came from, with its planarity (NaN where only one scan line is seen)."""
 
     points: np.ndarray
     tree: object
     normals: np.ndarray
+    coarse: np.ndarray | None = None
+    coarse_planarity: np.ndarray | None = None
 
     @classmethod
     def build(cls, points: np.ndarray, *, normal_voxel_m: float, k: int = 16) -> "Target":
@@ -41,15 +44,15 @@ class Target:
         pts = np.ascontiguousarray(points, np.float64)
         coarse = voxel_downsample(pts, normal_voxel_m)
         coarse_tree = cKDTree(coarse)
-        normals, planarity = estimate_normals(coarse, coarse_tree, k=k)
+        coarse_normals, coarse_planarity = estimate_normals(coarse, coarse_tree, k=k)
         _, nearest = coarse_tree.query(pts, workers=-1)
-        normals, planarity = normals[nearest], planarity[nearest]
+        normals, planarity = coarse_normals[nearest], coarse_planarity[nearest]
         tree = cKDTree(pts)
         keep = planarity > 0.3  # points on a line or in a blob give no trustworthy normal
         if keep.sum() >= 3 and not keep.all():
             pts, normals = pts[keep], normals[keep]
             tree = cKDTree(pts)
-        return cls(pts, tree, normals)
+        return cls(pts, tree, normals, coarse, coarse_planarity)
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,7 +70,8 @@ class IcpResult:
 
 
 def _correspond(target: Target, moved: np.ndarray, max_dist: float):
-    dist, idx = target.tree.query(moved, distance_upper_bound=max_dist, workers=-1)
+    # threads pay off only for large queries (each call starts its own)
+    dist, idx = target.tree.query(moved, distance_upper_bound=max_dist, workers=-1 if len(moved) > 20000 else 1)
     ok = np.isfinite(dist)
     return ok, idx[ok]
 
@@ -84,7 +88,7 @@ def _system(target: Target, moved: np.ndarray, ok, idx, huber_m: float):
 
 
 def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_m, inlier_m: float,
-              iterations: int = 30, tol: float = 1e-7) -> IcpResult:
+              iterations: int = 30, tol: float = 1e-6) -> IcpResult:
     """Point-to-plane ICP of ``source`` onto ``target`` from ``init``.
 
     Args:

@@ -15,11 +15,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lvlgpu.errors import InputError
+from lvlgpu.errors import BackendUnavailable, InputError
 from lvlgpu.register.coarse import PlaneSet, coarse_candidates
 from lvlgpu.register.geometry import apply_pose, cloud_diagonal, invert_pose, voxel_downsample
 from lvlgpu.register.icp import ICP_METHODS, Target, evaluate, point_to_plane_icp
-from lvlgpu.register.posegraph import Edge, connected_component, optimise_poses, spanning_tree_poses
+from lvlgpu.register.posegraph import (Edge, connected_component, consistent_edges, optimise_poses,
+                                      spanning_tree_poses)
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +37,7 @@ class RegisterSettings:
         icp: "auto", "numpy" or "small_gicp" (docs/registration.md).
         max_rotation_deg, max_shift_m: how far from a scan.toml pose the coarse search looks.
         sample: points per cloud in the coarse overlap score.
+        icp_points: source points (a random subset of the sampled cloud) in the fine ICP.
         refine: coarse candidates refined by a quick ICP before the best is chosen.
         seed: the sampling seed.
     """
@@ -47,6 +49,7 @@ class RegisterSettings:
     max_rotation_deg: float = 20.0
     max_shift_m: float = 1.0
     sample: int = 3000
+    icp_points: int = 30_000
     refine: int = 5
     seed: int = 0
 
@@ -63,13 +66,17 @@ class RegisterSettings:
 
 @dataclass(frozen=True, eq=False)
 class Prepared:
-    """One input ready to register: its sampled points, ICP target, planes, overlap sample."""
+    """One input ready to register: its sampled points, ICP target, planes, overlap sample, and the
+    random subset of the points that the fine ICP moves."""
 
     points: np.ndarray
     target: Target
     planes: PlaneSet
     sample: np.ndarray
     has_pose: bool
+    icp_points: np.ndarray
+    edges: np.ndarray
+    edge_tree: object
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,6 +104,14 @@ class Registration:
     timings_s: dict = field(default_factory=dict)
 
 
+def require_scipy() -> None:
+    """Registration's nearest neighbours are scipy's cKDTree (the ``register`` extra)."""
+    try:
+        import scipy.spatial  # noqa: F401
+    except ImportError:
+        raise BackendUnavailable("registration needs scipy: pip install 'lvlgpu[register]'") from None
+
+
 def _planes_of(points: np.ndarray, voxel: float) -> PlaneSet:
     from lvlgpu.config import LevelSettings
     from lvlgpu.planes import extract_planes
@@ -105,21 +120,50 @@ def _planes_of(points: np.ndarray, voxel: float) -> PlaneSet:
     settings = LevelSettings(qd_m=qd, min_area_m2=max(0.5, 200.0 * qd * qd),
                              level_step_m=max(0.02, qd / 2.5), max_gap_m=max(0.25, 5 * qd))
     try:
-        result = extract_planes(points, settings=settings)
+        # one point per cell is enough for the level images, and the rotation search is 4x faster
+        result = extract_planes(voxel_downsample(points, qd), settings=settings)
     except InputError:
         return PlaneSet(np.empty((0, 3)), np.empty(0), np.empty(0))
     return PlaneSet.from_records(result.records)
 
 
 def prepare(points: np.ndarray, *, has_pose: bool, voxel_m: float, cell_m: float, sample: int,
-            seed: int) -> Prepared:
+            seed: int, icp_points: int = 30_000) -> Prepared:
     """Sample a cloud, find its planes, build its ICP target."""
     ds = voxel_downsample(points, voxel_m)
     if len(ds) < 10:
         raise InputError(f"has only {len(ds)} distinct points at {voxel_m:.3g} m", key="points")
     rng = np.random.default_rng(seed)
-    pick = rng.choice(len(ds), size=min(sample, len(ds)), replace=False)
-    return Prepared(ds, Target.build(ds, normal_voxel_m=cell_m), _planes_of(ds, voxel_m), ds[pick], has_pose)
+    from scipy.spatial import cKDTree
+
+    order = rng.permutation(len(ds))
+    target = Target.build(ds, normal_voxel_m=cell_m)
+    edges = edge_points(target)
+    return Prepared(ds, target, _planes_of(ds, voxel_m), ds[order[:sample]],
+                    has_pose, ds[order[:icp_points]], edges, cKDTree(edges) if len(edges) else None)
+
+
+EDGE_PLANARITY = 0.85  # below this a neighbourhood is bent: an edge, a corner, a frame, furniture
+
+
+def edge_points(target: Target) -> np.ndarray:
+    """The points of the target's coarse grid where the surface bends: what tells a room from its
+    mirror.
+
+    In a box-like room a wrong turn can put walls on walls as well as the right pose does; the
+    edges of the furniture, the window and door frames only meet under the right one.
+    """
+    if target.coarse is None:
+        return np.empty((0, 3))
+    return target.coarse[target.coarse_planarity < EDGE_PLANARITY]
+
+
+def edge_overlap(src: Prepared, tgt: Prepared, pose: np.ndarray, dist_m: float) -> float:
+    """Share of src's edge points that ``pose`` puts within ``dist_m`` of tgt's edge points."""
+    if tgt.edge_tree is None or len(src.edges) < 20 or len(tgt.edges) < 20:
+        return 0.0
+    d, _ = tgt.edge_tree.query(apply_pose(pose, src.edges), distance_upper_bound=dist_m, workers=-1)
+    return float(np.isfinite(d).mean())
 
 
 def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float,
@@ -136,18 +180,25 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
         how = "kept from the initial pose" if init is not None else "searched by overlap"
         warnings.append(f"{label}: the planes do not constrain direction [{f}] (only parallel planes "
                         f"across it); that component is {how} and ICP refines it from there")
+    from_planes = [True] * len(cands)
     if init is not None and not any(np.allclose(p, init) for p, _ in cands):
         cands.append((init, 0.0))
+        from_planes.append(False)
     if not cands:
         return None, warnings + [f"{label}: no plane pairs to align and no initial pose"]
     inlier = 2 * voxel_m
-    quick = [(point_to_plane_icp(src.sample, tgt.target, pose, max_dist_m=[2 * cell_m, cell_m], inlier_m=inlier,
-                                 iterations=15, method=settings.icp)) for pose, _ in cands]
-    scores = [evaluate(src.sample, tgt.target, q.pose, cell_m, inlier).overlap for q in quick]
+    # a pose from plane pairs is within about a cell; the scan.toml pose alone may be 10 deg off.
+    # Wide correspondence distances on a close pose let it slide onto the wrong surface.
+    near, far = [cell_m, cell_m / 2], [3 * cell_m, 1.5 * cell_m, cell_m, cell_m / 2]
+    quick = [point_to_plane_icp(src.sample, tgt.target, pose, max_dist_m=near if planes else far, inlier_m=inlier,
+                                iterations=10, method=settings.icp) for (pose, _), planes in zip(cands, from_planes)]
+    # the overlap of all points, plus that of the edge points (see edge_points)
+    scores = [evaluate(src.sample, tgt.target, q.pose, cell_m, inlier).overlap
+              + edge_overlap(src, tgt, q.pose, cell_m) for q in quick]
     best = quick[int(np.argmax(scores))]
-    fine = point_to_plane_icp(src.points, tgt.target, best.pose, max_dist_m=[cell_m, cell_m / 2], inlier_m=inlier,
-                              iterations=30, method=settings.icp)
-    final = evaluate(src.points, tgt.target, fine.pose, cell_m / 2, inlier)
+    fine = point_to_plane_icp(src.icp_points, tgt.target, best.pose, max_dist_m=[cell_m, cell_m / 2],
+                              inlier_m=inlier, iterations=30, method=settings.icp)
+    final = evaluate(src.icp_points, tgt.target, fine.pose, cell_m / 2, inlier)
     log.debug("%s: %d candidates, coarse score %.3f, overlap %.3f, rmse %.4f m", label, len(cands),
               cands[0][1], final.overlap, final.rmse_m)
     if final.overlap < settings.min_overlap:
@@ -170,6 +221,7 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
         A :class:`Registration`: the pose of each input in the reference input's frame.
     """
     settings = settings or RegisterSettings()
+    require_scipy()
     n = len(clouds)
     if n < 2:
         raise InputError(f"needs at least two inputs, got {n}", key="INPUT")
@@ -181,7 +233,8 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
     voxel = settings.voxel_m or diag / 350.0
     cell = settings.cell_m or diag / 70.0
     prepared = [prepare(np.asarray(c, np.float64), has_pose=p, voxel_m=voxel, cell_m=cell, sample=settings.sample,
-                        seed=settings.seed + k) for k, (c, p) in enumerate(zip(clouds, has_pose))]
+                        seed=settings.seed + k, icp_points=settings.icp_points)
+                for k, (c, p) in enumerate(zip(clouds, has_pose))]
     timings["prepare_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -203,6 +256,12 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
     failed = [k for k in range(n) if k not in group]
     poses = spanning_tree_poses(n, [e for e in edges if e.i in group], reference)
     if len(edges) > len(group) - 1:
+        # a loop: keep the edges that agree with the tree of best overlaps, then solve them all
+        edges, dropped = consistent_edges(poses, edges, {k: p.sample for k, p in enumerate(prepared)},
+                                          max_rotation_deg=1.0, max_shift_m=max(5 * voxel, 0.05))
+        for e in dropped:
+            warnings.append(f"{names[e.j]} -> {names[e.i]}: disagrees with the other pairs (a wrong "
+                            f"match, overlap {e.overlap:.2f}); left out of the pose graph")
         poses = optimise_poses(poses, edges, reference)
     timings["graph_s"] = time.perf_counter() - t
 
@@ -216,7 +275,7 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
                 continue
             other = e.j if e.i == k else e.i
             rel = invert_pose(poses[other]) @ poses[k]
-            res = evaluate(prepared[k].points, prepared[other].target, rel, cell / 2, 2 * voxel)
+            res = evaluate(prepared[k].icp_points, prepared[other].target, rel, cell / 2, 2 * voxel)
             if best is None or res.overlap > best.overlap:
                 best = res
         rmse[k], overlap[k] = best.rmse_m, best.overlap

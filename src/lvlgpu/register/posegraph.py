@@ -104,3 +104,29 @@ def optimise_poses(poses: dict[int, np.ndarray], edges: list[Edge], reference: i
         if np.abs(step).max() < tol:
             break
     return current
+
+
+def consistent_edges(poses: dict[int, np.ndarray], edges: list[Edge], points: dict[int, np.ndarray], *,
+                     max_rotation_deg: float, max_shift_m: float) -> tuple[list[Edge], list[Edge]]:
+    """Split the edges into those that agree with the spanning-tree poses and those that do not.
+
+    An edge agrees when the pose it gives and the pose the tree gives for the same pair differ by
+    at most ``max_rotation_deg`` and move the j-th cloud's centroid (``points[j]``) by at most
+    ``max_shift_m``. A pair that locked onto the wrong wall agrees with nothing and would pull the
+    whole graph; tree edges agree by construction.
+    """
+    from lvlgpu.register.geometry import rotation_angle_deg
+
+    good, bad = [], []
+    for e in edges:
+        if e.i not in poses or e.j not in poses:
+            continue
+        tree = invert_pose(poses[e.i]) @ poses[e.j]
+        diff = invert_pose(tree) @ e.pose
+        c = points[e.j].mean(axis=0)
+        moved = diff[:3, :3] @ c + diff[:3, 3] - c
+        if rotation_angle_deg(diff[:3, :3]) <= max_rotation_deg and np.linalg.norm(moved) <= max_shift_m:
+            good.append(e)
+        else:
+            bad.append(e)
+    return good, bad
