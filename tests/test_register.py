@@ -330,3 +330,22 @@ def test_batch_groups_register_each_place(campaign, tmp_path):
     # unchanged inputs and settings: skipped on a rerun
     assert main(["-q", "batch", "--groups", str(place), "-o", str(out)]) == 0
     assert json.loads((out / "batch.json").read_text())["scansets"][0]["status"] == "skipped"
+
+
+@pytest.mark.parametrize("method", ["numpy", "small_gicp"])
+def test_icp_methods_recover_a_small_offset(method):
+    from lvlgpu.register.geometry import voxel_downsample
+    from lvlgpu.register.icp import Target, point_to_plane_icp
+    from lvlgpu.sim import sample_room_cloud
+
+    if method == "small_gicp":
+        pytest.importorskip("small_gicp")
+    a, _, _ = sample_room_cloud(60000, noise_m=0.002, seed=4)
+    b, _, _ = sample_room_cloud(60000, noise_m=0.002, seed=5)
+    truth = make_pose(rotation_from_vector([0.004, -0.006, 0.02]), [0.04, -0.03, 0.02])
+    src = voxel_downsample(apply_pose(invert_pose(truth), b), 0.02)
+    target = Target.build(voxel_downsample(a, 0.02), normal_voxel_m=0.1)
+    res = point_to_plane_icp(src, target, np.eye(4), max_dist_m=[0.2, 0.1, 0.05], inlier_m=0.04, method=method)
+    rot, shift = pose_error(res.pose, truth)
+    assert rot < 0.05 and shift < 0.003, (rot, shift)
+    assert res.overlap > 0.9 and res.rmse_m < 0.005
