@@ -20,6 +20,7 @@ COMMANDS = {
     "batch": "run many scan sets, locally or on a Dask cluster",
     "acquire": "drive a rotary head over GRBL and capture a scan set",
     "calibrate": "calibrate a real head from board captures (camera, laser plane, axis)",
+    "register": "several scan positions (scan sets or clouds) of one place into one frame",
     "bench": "measure throughput of every stage against baselines",
 }
 
