@@ -37,6 +37,72 @@ def small_scan(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def realistic_scan(tmp_path_factory):
+    """The realistic device (configs/realistic-scanner.toml) at full size: 648x486, 90 steps
+    (lines 4 deg apart), seed 0; scan.toml nominal, the true calibration in its truth folder."""
+    from lvlgpu.sim.scan import realistic_config, simulate_scanset
+
+    return simulate_scanset(tmp_path_factory.mktemp("real") / "full", seed=0,
+                            config=realistic_config(steps=90))
+
+
+CALIBRATION_BOARD = "chessboard:9x6:0.025"
+
+
+@pytest.fixture(scope="session")
+def realistic_captures(tmp_path_factory):
+    """The realistic device's calibration captures, taken through `lvlgpu acquire --port sim://
+    --camera sim: --calibrate camera|laser|axis`, and `lvlgpu calibrate` on them: (CAPTURES, OUT)
+    with OUT/calibration.toml, .json and .png."""
+    from lvlgpu.cli.main import main
+    from lvlgpu.config import preset_path
+
+    root = tmp_path_factory.mktemp("cal")
+    caps = root / "captures"
+    for mode in ("camera", "laser", "axis"):
+        assert main(["-q", "acquire", "--port", "sim://", "--camera", "sim:", "--calibrate", mode,
+                     "--config", str(preset_path("realistic-scanner")), "--settle", "0",
+                     "-o", str(caps)]) == 0
+    out = root / "out" / "calibration.toml"
+    assert main(["-q", "calibrate", str(caps), "--board", CALIBRATION_BOARD, "-o", str(out)]) == 0
+    return caps, root / "out"
+
+
+def calibrated_accuracy(cloud, truth, room, cx):
+    """Point-to-surface distances (m) of a cloud's true laser points, the share of visible rows
+    giving one, and the colour errors, against the simulator's truth. ``cloud`` has points,
+    colors and extra frame, row, ppx (a CloudResult, or a `cloud --extra` file read back);
+    ``cx`` is the principal point the cloud was made with (ppx = u - cx)."""
+    import numpy as np
+
+    f, r = cloud.extra["frame"].astype(np.int64), cloud.extra["row"].astype(np.int64)
+    u = cloud.extra["ppx"] + cx
+    true_point = np.abs(u - truth["laser_u"][f, r]) <= 2
+    sid = truth["surface_id"][f, r]
+    ok = true_point & (sid >= 0)
+    axis = np.array([s.axis for s in room.surfaces])
+    offset = np.array([s.offset_m for s in room.surfaces])
+    dist = np.abs(cloud.points[ok, axis[sid[ok]]].astype(np.float64) - offset[sid[ok]])
+    found = np.zeros_like(truth["visible"])
+    found[f[true_point], r[true_point]] = True
+    colour = np.abs(cloud.colors[true_point].astype(int) - truth["colors"][f, r][true_point].astype(int))
+    return dist, float(found[truth["visible"]].mean()), colour
+
+
+def walls_found(planes, truth_planes):
+    """Each true wall -> the planes.json records that match it (normal within 1e-3, offset
+    within 2 cm)."""
+    import numpy as np
+
+    out = {}
+    for wall in (p for p in truth_planes if p["kind"] == "wall"):
+        n = np.asarray(wall["normal"])
+        out[wall["name"]] = [p for p in planes if abs(abs(np.dot(p["normal"], n)) - 1) < 1e-3
+                             and abs(np.sign(np.dot(p["normal"], n)) * p["offset_m"] - wall["offset_m"]) < 0.02]
+    return out
+
+
+@pytest.fixture(scope="session")
 def rotated_room_cloud():
     """The simulator's room as a 1 M-point cloud, yaw 23.5 deg, tilt 3.2 deg, 3 mm noise."""
     from lvlgpu.sim import sample_room_cloud

@@ -456,6 +456,20 @@ _flag_rows("cloud", CLOUD, "{tmp}/out/cloud.ply", "file", [
     ("out-suffix", (["-o"], ["-o", "{tmp}/out/cloud.xyz"]), ("-o", "must end in .ply or .pcd"),
      "`-o cloud.xyz`"),
 ])
+# --calibration FILE with a bad [calibration] table (the frames are 128x96)
+_K = "camera_matrix = [[150.0, 0.0, 64.0], [0.0, 150.0, 48.0], [0.0, 0.0, 1.0]]\n"
+CALIBRATION_DEFECTS = [
+    ("calibration-normal-not-unit", _K + "laser_plane = [0.9, 0.0, 0.0, 0.2]\n", "calibration.laser_plane",
+     "`--calibration` file: a laser-plane normal of length 0.9"),
+    ("calibration-matrix-3x2", "camera_matrix = [[150.0, 0.0, 64.0], [0.0, 150.0, 48.0]]\n",
+     "calibration.camera_matrix", "`--calibration` file: a 3x2 camera matrix"),
+    ("calibration-distortion-6", _K + "distortion = [0.1, 0.0, 0.0, 0.0, 0.0, 0.0]\n",
+     "calibration.distortion", "`--calibration` file: 6 distortion values"),
+]
+for cid, table, key, doc in CALIBRATION_DEFECTS:
+    CASES.append(Case(f"cloud-{cid}", CLOUD + ("--calibration", "{tmp}/bad.toml"), ("bad.toml", key),
+                      lambda w, t=table: (w.tmp / "bad.toml").write_text("[calibration]\n" + t),
+                      "{tmp}/out/cloud.ply", "file", subprocess=cid == "calibration-matrix-3x2", doc=doc))
 _flag_rows("shift", ("shift",), None, "file", [
     ("one-image", ([], ["{scan}/frames/000000.png"]), ("give two or more images",), "a single image"),
     ("missing-image", ([], ["{scan}/frames/000000.png", "{tmp}/nope.png"]), ("nope.png", "missing"),

@@ -29,7 +29,9 @@ from lvlgpu.rangefinder.device import camera_to_world, world_to_camera
 from lvlgpu.sim.captures import (axis_poses, camera_poses, device_from_config, project,
                                  render_view, turned_pose)
 
-BOARD = "chessboard:9x6:0.025"
+from conftest import CALIBRATION_BOARD
+
+BOARD = CALIBRATION_BOARD
 REALISTIC = preset_path("realistic-scanner")
 
 
@@ -50,15 +52,10 @@ def _acquire(out, mode, *extra, config=REALISTIC):
 
 
 @pytest.fixture(scope="module")
-def captured(tmp_path_factory):
-    """The realistic device's captures, taken through `lvlgpu acquire --calibrate`, and calibrated."""
-    root = tmp_path_factory.mktemp("cal")
-    caps = root / "captures"
-    for mode in ("camera", "laser", "axis"):
-        assert _acquire(caps, mode) == 0
-    out = root / "out" / "calibration.toml"
-    assert main(["-q", "calibrate", str(caps), "--board", BOARD, "-o", str(out)]) == 0
-    return caps, root / "out"
+def captured(realistic_captures):
+    """The realistic device's captures, taken through `lvlgpu acquire --calibrate`, and calibrated
+    (conftest; tests/test_calibrated_end_to_end.py shares them)."""
+    return realistic_captures
 
 
 def test_captures_follow_the_layout(captured):

@@ -20,7 +20,7 @@ from lvlgpu.rangefinder import scan_to_cloud
 from lvlgpu.rangefinder.device import world_to_camera
 from lvlgpu.sim.scan import TRUTH_CALIBRATION, realistic_config, simulate_scanset
 
-from conftest import installed_backends
+from conftest import calibrated_accuracy, installed_backends, walls_found
 
 
 @pytest.fixture(scope="module")
@@ -31,10 +31,9 @@ def small_real(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def real_scan(tmp_path_factory):
-    """The realistic device at full size (648x486; 90 steps, lines 4 deg apart)."""
-    return simulate_scanset(tmp_path_factory.mktemp("real") / "full", seed=0,
-                            config=realistic_config(steps=90))
+def real_scan(realistic_scan):
+    """The realistic device at full size (conftest; tests/test_calibrated_end_to_end.py shares it)."""
+    return realistic_scan
 
 
 def test_scan_toml_is_nominal_and_the_truth_holds_the_device(small_real):
@@ -133,22 +132,6 @@ def test_bad_calibration_file_exits_2_naming_file_and_key(small_real, tmp_path, 
 
 # -- the must-show figures on the full-size realistic scan ---------------------------------------
 
-def _accuracy(cloud, truth, room, cx):
-    """Point-to-surface distances of the true laser points, rows giving one, colour errors."""
-    f, r = cloud.extra["frame"], cloud.extra["row"]
-    u = cloud.extra["ppx"] + cx
-    true_point = np.abs(u - truth["laser_u"][f, r]) <= 2
-    sid = truth["surface_id"][f, r]
-    ok = true_point & (sid >= 0)
-    axis = np.array([s.axis for s in room.surfaces])
-    offset = np.array([s.offset_m for s in room.surfaces])
-    dist = np.abs(cloud.points[ok, axis[sid[ok]]].astype(np.float64) - offset[sid[ok]])
-    found = np.zeros_like(truth["visible"])
-    found[f[true_point], r[true_point]] = True
-    colour = np.abs(cloud.colors[true_point].astype(int) - truth["colors"][f, r][true_point].astype(int))
-    return dist, float(found[truth["visible"]].mean()), colour
-
-
 @pytest.fixture(scope="module")
 def real_clouds(real_scan):
     cal = real_scan.calibration
@@ -161,7 +144,7 @@ def real_clouds(real_scan):
 
 @pytest.mark.slow
 def test_calibrated_cloud_is_accurate(real_scan, real_clouds):
-    dist, rows, colour = _accuracy(real_clouds["calibrated"], real_scan.truth, real_scan.room,
+    dist, rows, colour = calibrated_accuracy(real_clouds["calibrated"], real_scan.truth, real_scan.room,
                                    real_scan.calibration.cx)
     assert np.median(dist) <= 0.004
     assert np.percentile(dist, 95) <= 0.012
@@ -172,11 +155,11 @@ def test_calibrated_cloud_is_accurate(real_scan, real_clouds):
 
 @pytest.mark.slow
 def test_without_the_calibration_the_cloud_is_off_by_centimetres(real_scan, real_clouds):
-    cal_d, _, _ = _accuracy(real_clouds["calibrated"], real_scan.truth, real_scan.room,
+    cal_d, _, _ = calibrated_accuracy(real_clouds["calibrated"], real_scan.truth, real_scan.room,
                             real_scan.calibration.cx)
-    nominal, _, _ = _accuracy(real_clouds["nominal"], real_scan.truth, real_scan.room,
+    nominal, _, _ = calibrated_accuracy(real_clouds["nominal"], real_scan.truth, real_scan.room,
                               real_scan.config.camera.cx)
-    horus, _, _ = _accuracy(real_clouds["horus"], real_scan.truth, real_scan.room,
+    horus, _, _ = calibrated_accuracy(real_clouds["horus"], real_scan.truth, real_scan.room,
                             real_scan.calibration.cx)
     assert np.median(nominal) >= 0.02
     assert np.median(horus) >= 2 * np.median(cal_d) and np.percentile(horus, 95) >= 0.015
@@ -185,8 +168,7 @@ def test_without_the_calibration_the_cloud_is_off_by_centimetres(real_scan, real
 @pytest.mark.slow
 def test_calibrated_walls_are_flat(real_scan, real_clouds, tmp_path):
     """`lvlgpu planes` (default settings) finds every wall of the calibrated cloud, each fit RMS
-    <= 5 mm (the east wall's is the largest, 4.9 mm: its automatic slab is three 2 cm levels and
-    takes in the north wall's points at the corner; its own points lie within 3.1 mm RMS)."""
+    <= 5 mm (the east wall's is the largest, 3.1 mm; docs/rangefinder.md)."""
     from lvlgpu.io.clouds import write_cloud
 
     cloud = real_clouds["calibrated"]
@@ -194,11 +176,8 @@ def test_calibrated_walls_are_flat(real_scan, real_clouds, tmp_path):
     write_cloud(path, cloud.points, cloud.colors)
     assert main(["-q", "planes", str(path), "-o", str(tmp_path / "planes")]) == 0
     found = json.loads((tmp_path / "planes" / "planes.json").read_text())["planes"]
-    walls = [p for p in real_scan.truth["planes"] if p["kind"] == "wall"]
+    walls = walls_found(found, real_scan.truth["planes"])
     assert len(walls) == 4
-    for wall in walls:
-        n = np.asarray(wall["normal"])
-        match = [p for p in found if abs(abs(np.dot(p["normal"], n)) - 1) < 1e-3
-                 and abs(np.sign(np.dot(p["normal"], n)) * p["offset_m"] - wall["offset_m"]) < 0.02]
-        assert len(match) == 1, wall["name"]
-        assert match[0]["rms_m"] <= 0.005, (wall["name"], match[0]["rms_m"])
+    for name, match in walls.items():
+        assert len(match) == 1, name
+        assert match[0]["rms_m"] <= 0.005, (name, match[0]["rms_m"])

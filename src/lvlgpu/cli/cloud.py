@@ -64,10 +64,11 @@ def summary_path(cloud):
 
 def cloud_summary(scanset_dir, scan, cloud_path, result) -> dict:
     """What ``lvlgpu cloud`` did: the counts (points, pairs matched, pairs given the standard
-    shift, uncoloured points), timings and settings, as summary.json's ``cloud_stats`` holds them
-    for ``lvlgpu run``."""
+    shift, uncoloured points), timings, settings and the calibration used (its source and
+    digest), as summary.json's ``cloud_stats`` holds them for ``lvlgpu run``."""
     stats = result.stats
     return {"scanset": str(scanset_dir), "cloud": str(cloud_path), "frames": len(scan),
             "frame_size_px": [scan.shape[1], scan.shape[0]], "points": int(len(result.points)),
             "counts": stats["counts"], "standard_shift_px": stats["standard_shift_px"],
-            "timings": stats["timings"], "settings": stats["settings"]}
+            "timings": stats["timings"], "settings": stats["settings"],
+            "calibration": stats["calibration"]}

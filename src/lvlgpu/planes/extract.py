@@ -193,8 +193,12 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     for lv in levels:
         if bar is not None:
             bar.update(1)
-        thickness = settings.thickness_m or max(lv.thickness_m + settings.level_step_m,
-                                                2 * settings.level_step_m)
+        # the automatic slab is the peak's own bins (at least two levels, which cover a plane's
+        # noise either side of one level edge): no extra level on top, since a plane that
+        # straddles an edge already spans two bins, and a margin beyond them only takes in the
+        # points of the perpendicular surfaces at its outline (a wall's corner, a floor's foot),
+        # which the element's cells share and its least-squares fit then counts as residual
+        thickness = settings.thickness_m or max(lv.thickness_m, 2 * settings.level_step_m)
         t = time.perf_counter()
         keep = cloud.slab(lv.axis, lv.level_m, thickness)
         img = cloud.image(axis=lv.axis, level_m=lv.level_m, thickness_m=thickness, qd_m=settings.qd_m, slab=keep)
