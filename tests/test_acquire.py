@@ -253,3 +253,33 @@ def test_lvlgpu_cloud_accepts_acquired_scansets(sim_acquired, tmp_path):
         points = read_cloud(ply).points
         dist, _ = tree.query(points)
         assert len(points) > 500 and np.median(dist) < 0.05
+
+
+def test_sim_camera_renders_the_calibrated_head_of_the_config(tmp_path):
+    """A --config with a [calibration] table is a real head: `acquire --camera sim:` renders it
+    through its camera model, frame for frame the simulator's realistic scan (whose renderer is
+    checked against OpenCV's projection in tests/test_calibrated_scan.py), not the ideal head."""
+    import dataclasses
+
+    from lvlgpu.sim import default_room, simulate_scanset
+    from lvlgpu.sim.render import laser_rows
+    from lvlgpu.sim.scan import realistic_config
+
+    config = realistic_config(steps=6, width=216, height=162)
+    assert config.calibration is not None
+    toml = tmp_path / "real.toml"
+    toml.write_text(dumps_scanset_config(config))
+    out = tmp_path / "acquired"
+    assert main(["-q", "acquire", "--port", "sim://?move_time=0.01", "--camera", "sim:seed=3", "-o", str(out),
+                 "--config", str(toml), "--settle", "0", "--timeout", "1"]) == 0
+    got = ScanSet(out)
+    assert got.config.calibration == config.calibration  # scan.toml keeps the device's table
+    reference = simulate_scanset(tmp_path / "reference", config=config, seed=3, workers=1)
+    for k in range(len(reference.scanset())):
+        np.testing.assert_array_equal(got.read_frame(k), reference.scanset().read_frame(k))
+    # and that is not the ideal head: its stripe lies pixels away from the ideal head's
+    ideal = dataclasses.replace(config, calibration=None)
+    for k, angle in enumerate(config.scan.angles_deg()):
+        u_ideal = laser_rows(default_room(), ideal, np.deg2rad(angle))["laser_u"]
+        both = np.isfinite(u_ideal) & np.isfinite(reference.truth["laser_u"][k])
+        assert both.sum() > 50 and np.median(np.abs(u_ideal - reference.truth["laser_u"][k])[both]) > 1

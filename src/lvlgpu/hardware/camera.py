@@ -135,10 +135,15 @@ class ReplayCamera(Camera):
 
 
 class SimCamera(Camera):
-    """The simulator's view of its room at the commanded angle (lvlgpu.sim.render_frame).
+    """The simulator's view of its room at the commanded angle.
+
+    A config with a ``[calibration]`` table is a real head: its frames are rendered through that
+    camera model (lens distortion, laser plane, camera off the axis; lvlgpu.sim.calibrated, as
+    ``lvlgpu simulate --device realistic`` renders them); without one the ideal head
+    (lvlgpu.sim.render_frame).
 
     Args:
-        config: the scan set's settings (camera, laser, head position).
+        config: the scan set's settings (camera, laser, head position, calibration).
         room: the simulator's room; its default room when None.
         seed: seed of the sensor noise; frame k uses a generator seeded with (seed, k), so a
             resumed scan renders the same frames as an uninterrupted one.
@@ -152,10 +157,17 @@ class SimCamera(Camera):
         self.config = config
         self.room = room if room is not None else sim.default_room()
         self.seed = int(seed)
+        self.device = config.calibration
 
     def capture(self, k: int, angle_deg: float) -> np.ndarray:
         rng = np.random.default_rng([self.seed, int(k)])
-        rgb = self._sim.render_frame(self.room, self.config, math.radians(angle_deg), rng=rng, laser=True)
+        phi = math.radians(angle_deg)
+        if self.device is not None:
+            from lvlgpu.sim.calibrated import render_calibrated
+
+            rgb, _, _, _ = render_calibrated(self.room, self.config, self.device, phi, rng=rng)
+        else:
+            rgb = self._sim.render_frame(self.room, self.config, phi, rng=rng, laser=True)
         return self._checked(np.asarray(rgb), "simulated frame")
 
 
