@@ -39,7 +39,7 @@ def write_report(out_dir: str | Path, summary: dict, *, cloud=None, planes=None,
         summary: the job's summary.json object (timings, settings, counts; "calibration" where
             the run used one).
         cloud: the cloud: anything with ``points`` (N, 3) and ``colors`` (N, 3) uint8 or None; a
-            :class:`~lvlgpu.rangefinder.pipeline.CloudResult` also gives the rangefinder figures.
+            :class:`~lvlgpu.engine.cloud.CloudResult` also gives the rangefinder figures.
         planes: the :class:`~lvlgpu.planes.extract.PlanesResult`, or None.
         title: the page's heading (default: the input's file name).
         point_budget: points drawn at most.
@@ -285,9 +285,11 @@ def _calibration(summary: dict, cloud) -> str:
     stats = getattr(cloud, "stats", None) or {}
     cal = summary.get("calibration", stats.get("calibration"))
     head = "<h3>Calibration</h3>"
-    if cal is None:
+    if cal is None or (isinstance(cal, dict) and cal.get("source") == "ideal"):
+        # the pipeline records the ideal model as source "ideal" with its digest
         return head + ("<p>None: the ideal head of scan.toml (no <code>[calibration]</code> table; "
-                       "CONVENTIONS.md, \"Calibrated devices\").</p>")
+                       "CONVENTIONS.md, \"Calibrated devices\").</p>"
+                       + (key_values(flatten(cal)) if cal is not None else ""))
     if isinstance(cal, dict):
         return head + key_values(flatten(cal))
     return head + f'<p class="mono">{esc(cal)}</p>'
