@@ -107,7 +107,7 @@ def _chunks(n: int, size: int):
 
 def chunk_frames(fr: Frames, settings: CloudSettings) -> int:
     """Frames per compute chunk, as the pipeline picks it for this frame size."""
-    from lvlgpu.rangefinder.pipeline import chunk_size
+    from lvlgpu.engine.cloud import chunk_size
 
     return chunk_size(settings, fr.shape)
 
@@ -205,7 +205,7 @@ def triangulate_baseline(fr: Frames, u: np.ndarray, *, repeat: int) -> Timing:
 def bench_triangulate(fr: Frames, be, u: np.ndarray, base: Timing, *, repeat: int,
                       geometry: str = "exact") -> dict:
     """triangulate (jit on jax, inputs resident) vs the per-frame numpy formula."""
-    from lvlgpu.rangefinder.pipeline import _placer
+    from lvlgpu.rangefinder.chunk import _placer
 
     place = _placer(be, geometry, **_scanner(fr))
     u_dev = be.asarray(u)
@@ -255,7 +255,7 @@ def colour_baseline(fr: Frames, lp: _Points, dx: np.ndarray, *, repeat: int) -> 
 def bench_colour(fr: Frames, be, lp: _Points, shifts, base: Timing, *, repeat: int,
                  settings: CloudSettings) -> dict:
     """The pipeline's colour step (reprojection by default; host in, host out) vs cv2.remap."""
-    from lvlgpu.rangefinder.pipeline import _colour
+    from lvlgpu.rangefinder.chunk import _colour
 
     kw = _scanner(fr)
     nxt = fr.rgb[1:]
@@ -306,7 +306,7 @@ def cloud_compute(fr: Frames, be, settings: CloudSettings):
     crops, threads and kernels run as on a scan set; "decoding" is a lookup. Returns
     (points (N, 3) float32, colors (N, 3) uint8).
     """
-    from lvlgpu.rangefinder import scan_to_cloud
+    from lvlgpu.engine.cloud import scan_to_cloud
 
     res = scan_to_cloud(_FramesScanSet(fr), settings, frames=(0, fr.n))
     return res.points, res.colors
@@ -338,7 +338,7 @@ def bench_cloud_end_to_end(fr: Frames, be, base: Timing, decode: Timing, *, repe
                            settings: CloudSettings) -> dict:
     """scan_to_cloud on the whole scan set on disk vs the plain loop decoding as it goes."""
     from lvlgpu.io.scanset import ScanSet
-    from lvlgpu.rangefinder.pipeline import scan_to_cloud
+    from lvlgpu.engine.cloud import scan_to_cloud
 
     scanset = ScanSet(fr.scanset)
     k = len(scanset)

@@ -28,7 +28,7 @@ def run(args) -> int:
     from lvlgpu.io.atomic import check_output_path, write_text_atomic
     from lvlgpu.io.clouds import write_cloud
     from lvlgpu.io.scanset import ScanSet
-    from lvlgpu.rangefinder import scan_to_cloud
+    from lvlgpu.engine.cloud import scan_to_cloud
 
     log = logging.getLogger("lvlgpu")
     out = Path(args.output)

@@ -255,7 +255,7 @@ def _init_pool_worker(backend: str, device: str, threads: int) -> None:
     """Pool worker start: share the cores between workers and load the backend once."""
     import cv2
 
-    from lvlgpu.rangefinder.pipeline import set_thread_budget
+    from lvlgpu.engine.frames import set_thread_budget
 
     cv2.setNumThreads(threads)
     set_thread_budget(threads)  # the cloud's decode and compute threads share the cores too

@@ -1,7 +1,7 @@
 """The engine's frame feed for the rangefinder kernels: frames decoded ahead on a thread pool,
 straight into reused chunk buffers, and the thread budget shared with the compute threads.
 
-:func:`lvlgpu.rangefinder.pipeline.scan_to_cloud` takes chunks of frames from a
+:func:`lvlgpu.engine.cloud.scan_to_cloud` takes chunks of frames from a
 :class:`FrameReader` and hands them, as arrays, to the kernels in :mod:`lvlgpu.rangefinder`
 (laser line, shift, triangulation through the camera model, colour).
 """

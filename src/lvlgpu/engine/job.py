@@ -46,7 +46,7 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
     from lvlgpu.io.clouds import write_cloud
     from lvlgpu.io.scanset import ScanSet
     from lvlgpu.planes import extract_planes, write_planes_outputs
-    from lvlgpu.rangefinder import scan_to_cloud
+    from lvlgpu.engine.cloud import scan_to_cloud
 
     cloud_settings = cloud_settings or CloudSettings()
     level_settings = level_settings or LevelSettings(backend=cloud_settings.backend,

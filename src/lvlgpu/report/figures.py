@@ -22,7 +22,7 @@ def rangefinder_figures(cloud, *, steps: int | None = None) -> dict | None:
     """Per-frame and per-pair figures of a scan's cloud, or None for a cloud read from a file.
 
     Args:
-        cloud: a :class:`lvlgpu.rangefinder.pipeline.CloudResult` (its ``extra["frame"]``,
+        cloud: a :class:`lvlgpu.engine.cloud.CloudResult` (its ``extra["frame"]``,
             ``shifts`` and ``stats``); anything without ``shifts`` gives None.
         steps: the scan's K, to name the last frame's partner (frame 0) in a whole turn.
 

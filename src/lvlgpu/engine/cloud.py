@@ -1,0 +1,302 @@
+"""Scan set to coloured cloud, streamed chunk by chunk: the engine side of the rangefinder.
+
+This module opens nothing on its own and computes nothing per pixel: it takes frames from the
+engine's reader (:mod:`lvlgpu.engine.frames`: decode threads ahead of the compute, chunk
+buffers), hands each chunk to the rangefinder's per-chunk kernels
+(:class:`lvlgpu.rangefinder.chunk.ChunkWork`: laser line, shifts, triangulation through the camera
+model, colour), runs several chunks at once on numpy (OpenCV and numpy release the GIL), merges
+what comes back, and reads the one frame per chunk that the colours of a chunk's first frame
+need. A chunk holds ``chunk_frames`` frames plus the frame after its last (frame 0 for the last
+chunk): that frame gives the chunk's last shift pair and its last colours. At most
+``compute_threads + 2`` chunk buffers are alive, so memory does not grow with K.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import contextlib
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from lvlgpu.config import CalibrationConfig, CloudSettings
+from lvlgpu.engine.frames import (FrameReader, check_threads, opencv_single_threaded,
+                                  set_thread_budget, usable_cpus)
+from lvlgpu.errors import InputError
+from lvlgpu.io.scanset import ScanSet
+from lvlgpu.rangefinder.chunk import SHIFT_FIELDS, ChunkWork
+from lvlgpu.rangefinder.colour import SOURCE_NONE, SOURCE_PREVIOUS
+from lvlgpu.rangefinder.shift import ShiftResult
+
+__all__ = ["CloudResult", "calibration_in_force", "chunk_bounds", "chunk_size", "scan_to_cloud",
+           "set_thread_budget"]
+
+log = logging.getLogger(__name__)
+
+PIXELS_PER_CHUNK = 16 * 648 * 486  # caps the chunk on large frames (the paper's 2590 x 1942: 1 frame)
+TAPER = 4  # the last chunk's frames are split into this many chunks (see chunk_bounds)
+
+
+@dataclass
+class CloudResult:
+    """A coloured cloud made from a scan set.
+
+    Attributes:
+        points: (N, 3) float32 metres.
+        colors: (N, 3) uint8 RGB.
+        extra: per-point (N,) arrays: "frame" int32, "row" int32, "ppx" float32 (u - cx),
+            "reliable" uint8 (1 where the shift of the point's pair was measured reliably).
+        stats: "timings" per stage in seconds, "counts" (frames, rows, points, reliable pairs), settings.
+        shifts: the shift of every pair (k, k + 1 mod K).
+    """
+
+    points: np.ndarray
+    colors: np.ndarray
+    extra: dict = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)
+    shifts: ShiftResult | None = None
+
+
+def chunk_size(settings: CloudSettings, shape: tuple[int, int]) -> int:
+    """Frames per chunk: ``settings.chunk_frames``, capped so a chunk stays near 5 Mpx."""
+    h, w = shape
+    return max(1, min(settings.chunk_frames, PIXELS_PER_CHUNK // (h * w)))
+
+
+def chunk_bounds(k_total: int, chunk: int, *, taper: bool = True) -> list[tuple[int, int]]:
+    """(k0, k1) frame ranges processed one after the other: ``chunk`` frames each.
+
+    With ``taper`` the last ``chunk`` frames are processed in ``TAPER`` smaller pieces: the
+    compute of the last piece runs after all decoding is done, on one core, so a small last
+    piece leaves the other cores idle for less time. Pieces never straddle a multiple of
+    ``chunk`` (the decode buffers hold whole chunks).
+    """
+    edges = set(range(0, k_total, chunk)) | {k_total}
+    if taper and chunk >= 2 * TAPER:
+        start = max(0, k_total - chunk)
+        edges |= {int(e) for e in np.linspace(start, k_total, TAPER + 1).round()}
+    edges = sorted(edges)
+    return list(zip(edges[:-1], edges[1:]))
+
+
+def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
+                  progress: Callable | None = None, decode_threads: int | None = None,
+                  compute_threads: int | None = None, frames: tuple[int, int] | None = None
+                  ) -> CloudResult:
+    """Turn a scan set into a coloured point cloud.
+
+    Args:
+        scanset: the scan set (frames are read lazily).
+        settings: geometry, shift method, colour mode, points per frame, gamma, backend, chunk.
+        progress: a tqdm-like factory, called as ``progress(total=K, desc="cloud", unit="frame")``;
+            the bar it returns gets ``update(n)`` after each chunk and ``close()`` at the end.
+        decode_threads: threads decoding frames ahead of processing (>= 1); default one per
+            usable CPU, at least 2 and at most 8 (decoding is most of the work).
+        compute_threads: chunks processed at once (>= 1). Default: one per usable CPU (at most
+            8) on the numpy backend, whose OpenCV and numpy kernels release the GIL, and 1 on
+            torch and jax (their own thread pools or the device do the parallel work).
+        frames: (first, stop): only frames first..stop-1 (stop <= K), a part of the turn; the
+            last pairs with frame stop (frame 0 when stop = K). Default the whole turn.
+
+    Returns:
+        CloudResult. ``stats["timings"]`` holds the seconds per stage summed over the compute
+        threads, "decode_wait" (the main thread waiting for frames), "decode" (decoding seconds
+        summed over the decode threads) and "overlap" (the share of decoding hidden behind
+        compute, 1 - decode_wait / decode).
+    """
+    from lvlgpu.backend import get_backend
+
+    settings = settings or CloudSettings()
+    if decode_threads is None:
+        decode_threads = min(8, max(2, usable_cpus()))
+    check_threads(decode_threads, "decode_threads")
+    be = get_backend(settings.backend, settings.device)
+    if compute_threads is None:
+        compute_threads = min(8, usable_cpus()) if be.name == "numpy" else 1
+    check_threads(compute_threads, "compute_threads")
+    k_total = len(scanset)
+    first, stop = _frame_range(frames, k_total)
+    n_frames = stop - first
+    chunk = chunk_size(settings, tuple(scanset.shape))
+    fixed_shapes = be.name == "jax"  # pad the last chunk: one compiled program per scan shape
+    calibration, calibration_source = calibration_in_force(scanset, settings)
+    work = ChunkWork(scanset.config, calibration, settings, be, shape=tuple(scanset.shape),
+                     angles_rad=scanset.angles_rad(), chunk=chunk, first=first,
+                     fixed_shapes=fixed_shapes)
+    if work.unsearchable:  # once per scan, not per chunk
+        h, w = scanset.shape
+        log.warning("frames of %dx%d px are too small to search for the standard shift of %.1f px "
+                    "(%d steps): every pair uses the standard shift, as with --shift fixed",
+                    w, h, work.expected, k_total)
+    bounds = chunk_bounds(n_frames, chunk, taper=not fixed_shapes)
+    pieces_left = collections.Counter(k0 // chunk for k0, _ in bounds)
+    timings = collections.defaultdict(float)
+    parts: list[dict] = []
+    shift_parts: list[ShiftResult] = []
+    bar = progress(total=n_frames, desc="cloud", unit="frame") if progress is not None else None
+    t_start = time.perf_counter()
+    pool = None if compute_threads == 1 else concurrent.futures.ThreadPoolExecutor(
+        max_workers=compute_threads, thread_name_prefix="lvlgpu-compute")
+    in_flight = 0 if pool is None else compute_threads  # chunks computing while the next is fetched
+    pending: collections.deque = collections.deque()
+
+    with opencv_single_threaded(), contextlib.ExitStack() as stack, \
+            FrameReader(scanset, threads=decode_threads, chunk=chunk, first=first, stop=stop,
+                         buffers=compute_threads + 2) as reader:
+        if pool is not None:
+            stack.callback(pool.shutdown, wait=True, cancel_futures=True)
+
+        def collect():
+            fut, c, n = pending.popleft()
+            part, sh, t = fut.result()
+            parts.append(part)
+            shift_parts.append(sh)
+            for key, v in t.items():
+                timings[key] += v
+            pieces_left[c] -= 1
+            if pieces_left[c] == 0:
+                reader.release(c)  # its buffer takes a later chunk
+            if bar is not None:
+                bar.update(n)
+
+        def drain():
+            # collect finished chunks at once (in order: buffers are reused in order), so their
+            # buffers take the next frames while the decode threads would otherwise idle
+            while pending and pending[0][0].done():
+                collect()
+
+        for k0, k1 in bounds:
+            while not reader.submitted(min(k1, n_frames - 1) // chunk):
+                collect()  # the frames wait for a buffer that an earlier chunk still holds
+            t0 = time.perf_counter()
+            while True:
+                drain()
+                waiting = reader.waiting(k0, k1)
+                if not waiting:
+                    break
+                concurrent.futures.wait(waiting + ([pending[0][0]] if pending else []),
+                                        return_when=concurrent.futures.FIRST_COMPLETED)
+            fr = reader.get(k0, k1)
+            timings["decode_wait"] += time.perf_counter() - t0
+            if pool is None:
+                fut = concurrent.futures.Future()
+                fut.set_result(work(fr, k0, k1))
+            else:
+                fut = pool.submit(work, fr, k0, k1)
+            pending.append((fut, k0 // chunk, k1 - k0))
+            while len(pending) > in_flight:
+                collect()
+            drain()
+        while pending:
+            collect()
+        timings["decode"] = reader.busy_s
+    if bar is not None and hasattr(bar, "close"):
+        bar.close()
+    merged = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    shifts = ShiftResult(**{name: np.concatenate([getattr(s, name) for s in shift_parts])
+                            for name in SHIFT_FIELDS})
+    colour_counts = _finish_colours(scanset, work, merged, shifts, settings, first=first, stop=stop)
+    timings["total"] = time.perf_counter() - t_start
+    timings["overlap"] = max(0.0, 1.0 - timings["decode_wait"] / timings["decode"]) \
+        if timings["decode"] > 0 else 0.0
+    counts = {"frames": n_frames, "rows_analysed": int(n_frames * len(work.rows)),
+              "points": int(len(merged["points"])), "pairs": int(len(shifts)),
+              "reliable_pairs": int(shifts.reliable.sum()), "chunk_frames": chunk,
+              "decode_threads": decode_threads, "compute_threads": compute_threads,
+              "unsearchable_pairs": int(len(shifts)) if work.unsearchable else 0,
+              "standard_shift_pairs": int(len(shifts) - shifts.reliable.sum()), **colour_counts,
+              "undistort_failed": int(timings.pop("undistort_failed", 0))}
+    if counts["undistort_failed"]:
+        log.warning("cloud: %d laser pixels could not be undistorted (outside the lens model's "
+                    "range?) and were dropped", counts["undistort_failed"])
+    log.debug("cloud: %d points from %d frames in %.2f s", counts["points"], n_frames, timings["total"])
+    stats = {"timings": dict(timings), "counts": counts,
+             "settings": {"geometry": settings.geometry, "shift": settings.shift,
+                          "colour": settings.colour, "points_per_frame": settings.points_per_frame,
+                          "gamma": settings.gamma, "backend": settings.backend, "device": settings.device,
+                          "drop_uncoloured": settings.drop_uncoloured},
+             "standard_shift_px": work.expected,
+             "calibration": {"source": calibration_source, "digest": calibration.digest()}}
+    return CloudResult(points=merged.pop("points"), colors=merged.pop("colors"), extra=merged,
+                       stats=stats, shifts=shifts)
+
+
+def _finish_colours(scanset, work, merged, shifts, settings, *, first, stop) -> dict:
+    """Colour the points that need a frame no chunk held, count the uncoloured, drop them if asked.
+
+    A chunk's first frame has no previous frame in its chunk: its points that leave their next
+    frame are coloured here from frame k - 1 (read once more; at most one frame per chunk, and only
+    where such points exist). Part of a turn (``frames=(first, stop)``) reads no frame before
+    ``first``: that frame's points stay uncoloured where they leave frame first + 1. Edits
+    ``merged`` in place.
+
+    Returns:
+        {"colour_from_previous_points", "uncoloured_points", "dropped_uncoloured_points"}.
+    """
+    source = merged["colour_source"]
+    pending = np.flatnonzero(merged.pop("_no_previous") & (source == SOURCE_NONE))
+    k_total = len(scanset)
+    frames = merged["frame"][pending]
+    for k in np.unique(frames):
+        sel = pending[frames == k]
+        pos = int(k) - first
+        if pos == 0 and (first, stop) != (0, k_total):
+            continue  # part of a turn: frames first..stop only are read, frame first - 1 is not
+        dx_prev = float(shifts.dx[pos - 1])  # pair (k - 1, k); pos - 1 = -1 is pair (K - 1, 0)
+        prev = scanset.read_frame((int(k) - 1) % k_total)[None]
+        colors, inside = work.colour_from_previous(prev, merged["points"][sel], merged["ppx"][sel],
+                                                   merged["row"][sel], k=int(k), dx_prev=dx_prev)
+        got = sel[inside]
+        merged["colors"][got] = colors[inside]
+        source[got] = SOURCE_PREVIOUS
+    counts = {"colour_from_previous_points": int(np.count_nonzero(source == SOURCE_PREVIOUS)),
+              "uncoloured_points": int(np.count_nonzero(source == SOURCE_NONE)),
+              "dropped_uncoloured_points": 0}
+    if settings.drop_uncoloured and counts["uncoloured_points"]:
+        keep = source != SOURCE_NONE
+        for key in list(merged):
+            merged[key] = merged[key][keep]
+        counts["dropped_uncoloured_points"] = counts["uncoloured_points"]
+    return counts
+
+
+def _frame_range(frames, k_total: int) -> tuple[int, int]:
+    if frames is None:
+        return 0, k_total
+    try:
+        first, stop = frames
+    except (TypeError, ValueError):
+        raise InputError(f"must be (first, stop), got {frames!r}", key="frames") from None
+    if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in (first, stop)):
+        raise InputError(f"must be two whole numbers, got {frames!r}", key="frames")
+    first, stop = int(first), int(stop)
+    if not 0 <= first < stop <= k_total:
+        raise InputError(f"must satisfy 0 <= first < stop <= {k_total}, got ({first}, {stop})",
+                         key="frames")
+    return first, stop
+
+
+def calibration_in_force(scanset: ScanSet, settings: CloudSettings) -> tuple[CalibrationConfig, str]:
+    """The camera model a scan set is processed with, and where it came from: ``--calibration
+    FILE`` (the flag wins), the scan set's ``[calibration]`` table, or the ideal model ("ideal").
+
+    Raises:
+        InputError: the calibration's principal point lies outside the scan set's frames (a
+            calibration of another camera, or of another resolution).
+    """
+    cfg = scanset.config
+    if settings.calibration is not None:
+        cal, source = settings.calibration, settings.calibration_source or "--calibration"
+    elif cfg.calibration is not None:
+        cal, source = cfg.calibration, str(scanset.root / "scan.toml")
+    else:
+        return cfg.device, "ideal"
+    h, w = scanset.shape
+    if not (0 <= cal.cx < w and 0 <= cal.cy < h):
+        raise InputError(f"principal point ({cal.cx:g}, {cal.cy:g}) lies outside the {w}x{h} "
+                         f"frames of {scanset.root}", path=source, key="calibration.camera_matrix")
+    return cal, source
