@@ -17,21 +17,14 @@ from pathlib import Path
 
 import numpy as np
 
+from lvlgpu.sim.scan import cloud_error
+
 
 def accuracy(cloud, truth, room, cx) -> dict:
     """Point-to-surface distance of the true laser points, rows giving a point, colour error."""
-    f, r = cloud.extra["frame"], cloud.extra["row"]
-    true_point = np.abs(cloud.extra["ppx"] + cx - truth["laser_u"][f, r]) <= 2
-    sid = truth["surface_id"][f, r]
-    ok = true_point & (sid >= 0)
-    axis = np.array([s.axis for s in room.surfaces])
-    offset = np.array([s.offset_m for s in room.surfaces])
-    dist = np.abs(cloud.points[ok, axis[sid[ok]]].astype(np.float64) - offset[sid[ok]])
-    found = np.zeros_like(truth["visible"])
-    found[f[true_point], r[true_point]] = True
-    colour = np.abs(cloud.colors[true_point].astype(int) - truth["colors"][f, r][true_point].astype(int))
+    dist, rows, colour = cloud_error(cloud, truth, room, cx)
     return {"median_m": float(np.median(dist)), "p95_m": float(np.percentile(dist, 95)),
-            "rows_giving_a_point": float(found[truth["visible"]].mean()),
+            "rows_giving_a_point": rows,
             "colour_median": float(np.median(colour)), "colour_mean": float(colour.mean()),
             "points": int(len(cloud.points))}
 

@@ -73,20 +73,9 @@ def calibrated_accuracy(cloud, truth, room, cx):
     giving one, and the colour errors, against the simulator's truth. ``cloud`` has points,
     colors and extra frame, row, ppx (a CloudResult, or a `cloud --extra` file read back);
     ``cx`` is the principal point the cloud was made with (ppx = u - cx)."""
-    import numpy as np
+    from lvlgpu.sim.scan import cloud_error
 
-    f, r = cloud.extra["frame"].astype(np.int64), cloud.extra["row"].astype(np.int64)
-    u = cloud.extra["ppx"] + cx
-    true_point = np.abs(u - truth["laser_u"][f, r]) <= 2
-    sid = truth["surface_id"][f, r]
-    ok = true_point & (sid >= 0)
-    axis = np.array([s.axis for s in room.surfaces])
-    offset = np.array([s.offset_m for s in room.surfaces])
-    dist = np.abs(cloud.points[ok, axis[sid[ok]]].astype(np.float64) - offset[sid[ok]])
-    found = np.zeros_like(truth["visible"])
-    found[f[true_point], r[true_point]] = True
-    colour = np.abs(cloud.colors[true_point].astype(int) - truth["colors"][f, r][true_point].astype(int))
-    return dist, float(found[truth["visible"]].mean()), colour
+    return cloud_error(cloud, truth, room, cx)
 
 
 def walls_found(planes, truth_planes):

@@ -248,6 +248,31 @@ def _true_config(config: ScanSetConfig, position_m, start_angle_deg) -> ScanSetC
     return dataclasses.replace(config, scan=dataclasses.replace(config.scan, **changes))
 
 
+def cloud_error(cloud, truth: dict, room: Room, cx: float):
+    """A cloud against the simulator's truth: point-to-surface distances (m) of its true laser
+    points, the share of visible rows giving one, and the colour errors (0-255).
+
+    ``cloud`` has points, colors and extra frame, row, ppx (a CloudResult, or a ``cloud --extra``
+    file read back); ``cx`` is the principal point the cloud was made with (ppx = u - cx). A point
+    is a true laser point when its column is within 2 px of the rendered stripe.
+
+    Returns:
+        (distances (M,) float64, rows share float, colour errors (M', 3) int).
+    """
+    f, r = cloud.extra["frame"].astype(np.int64), cloud.extra["row"].astype(np.int64)
+    u = cloud.extra["ppx"] + cx
+    true_point = np.abs(u - truth["laser_u"][f, r]) <= 2
+    sid = truth["surface_id"][f, r]
+    ok = true_point & (sid >= 0)
+    axis = np.array([s.axis for s in room.surfaces])
+    offset = np.array([s.offset_m for s in room.surfaces])
+    dist = np.abs(cloud.points[ok, axis[sid[ok]]].astype(np.float64) - offset[sid[ok]])
+    found = np.zeros_like(truth["visible"])
+    found[f[true_point], r[true_point]] = True
+    colour = np.abs(cloud.colors[true_point].astype(int) - truth["colors"][f, r][true_point].astype(int))
+    return dist, float(found[truth["visible"]].mean()), colour
+
+
 def planes_document(room: Room) -> dict:
     """planes.json of the truth: the room's planes, and every surface's id, name and kind."""
     return {"planes": room.planes(),
