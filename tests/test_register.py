@@ -130,9 +130,12 @@ def test_run_pair_gives_each_true_plane_once(campaign, tmp_path):
     out, single = tmp_path / "run", tmp_path / "single"
     assert main(["-q", "run", str(campaign[0]), str(campaign[1]), "-o", str(out)]) == 0
     assert main(["-q", "run", str(campaign[0]), "-o", str(single)]) == 0
-    for name in ("registration.json", "merged.ply", "cloud.ply", "planes.json", "summary.json"):
+    for name in ("registration.json", "merged.ply", "cloud.ply", "planes.json", "summary.json",
+                 "preview.png", "report.html"):
         assert (out / name).is_file()
     planes = json.loads((out / "planes.json").read_text())["planes"]
+    page = (out / "report.html").read_text("utf-8")
+    assert "2 positions: pos0, pos1" in page and page.count('class="plane-row"') == len(planes)
     hits = _match(planes, truth)
     assert -1 not in hits
     assert len(hits) == len(set(hits)), "a true plane was reported twice"

@@ -68,7 +68,8 @@ def run_several(args) -> int:
 
     summary = run_place(args.scanset, args.out, settings=register_settings_from_args(args),
                         cloud_settings=cloud_settings_from_args(args),
-                        level_settings=level_settings_from_args(args), progress=progress)
+                        level_settings=level_settings_from_args(args), progress=progress,
+                        report=not getattr(args, "no_report", False))
     logging.getLogger("lvlgpu").info("%d scan sets -> %d points, %d planes in %.1f s -> %s",
                                      len(args.scanset), summary["points"], summary["planes"],
                                      summary["timings"]["total_s"], args.out)

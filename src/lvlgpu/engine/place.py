@@ -118,12 +118,13 @@ def _safe_name(k: int, path: str) -> str:
 
 def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
               cloud_settings: CloudSettings | None = None, level_settings: LevelSettings | None = None,
-              progress=None) -> dict:
+              progress=None, report: bool = True) -> dict:
     """``lvlgpu run A B ...``: clouds, registration, merged cloud, and the planes of the merged cloud.
 
     OUT/clouds/NN-name.ply (each input's own cloud), OUT/registration.json, OUT/merged.ply,
-    OUT/cloud.ply (the merged cloud) and the planes outputs of ``lvlgpu run``; a wall seen from
-    two positions is one plane, its area what both saw together.
+    OUT/cloud.ply (the merged cloud), the planes outputs of ``lvlgpu run`` and (``report``)
+    OUT/report.html of the merged cloud and its planes; a wall seen from two positions is one
+    plane, its area what both saw together.
     """
     from lvlgpu.io.clouds import write_cloud
     from lvlgpu.planes import extract_planes, write_planes_outputs
@@ -158,13 +159,23 @@ def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
                    "planes": len(planes.planes), "timings": {k: round(v, 4) for k, v in timings.items()},
                    "settings": {"cloud": asdict(cloud_settings), "levels": asdict(level_settings),
                                 "register": asdict(settings) if settings is not None else None}}
+        if report:
+            from types import SimpleNamespace
+
+            from lvlgpu.report import write_report
+
+            t = time.perf_counter()
+            names = ", ".join(Path(i.path).name for i in inputs)
+            write_report(tmp, summary, cloud=SimpleNamespace(points=pts, colors=cols), planes=planes,
+                         title=f"{len(inputs)} positions: {names}")
+            summary["timings"]["report_s"] = round(time.perf_counter() - t, 4)
         write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2, default=str))
     _report_failed(inputs, reg)
     return summary
 
 
 def run_group(place_dir: str | Path, out_dir: str | Path, *, cloud_settings: CloudSettings | None = None,
-              level_settings: LevelSettings | None = None, progress=None) -> dict:
+              level_settings: LevelSettings | None = None, progress=None, report: bool = True) -> dict:
     """One place of ``lvlgpu batch --groups``: its scan sets through :func:`run_place`.
 
     Raises:
@@ -178,7 +189,7 @@ def run_group(place_dir: str | Path, out_dir: str | Path, *, cloud_settings: Clo
     if len(scansets) < 2:
         raise InputError(f"a place needs two or more scan sets in it (found {len(scansets)})", path=place_dir)
     summary = run_place([str(s) for s in scansets], out_dir, cloud_settings=cloud_settings,
-                        level_settings=level_settings, progress=progress)
+                        level_settings=level_settings, progress=progress, report=report)
     if summary["failed"]:
         raise LvlgpuError(f"{place_dir}: {', '.join(summary['failed'])} overlap(s) no other scan set of the "
                           f"place (left out; the others are merged in {out_dir})")
