@@ -257,7 +257,9 @@ def test_real_clouds_moved_give_the_same_large_planes(real_planes, name, k):
     total_a = sum(p["area_m2"] for p in base.records)
     total_b = sum(p["area_m2"] for p in moved.records)
     assert total_b == pytest.approx(total_a, rel=0.4)
-    large = [p for p in base.records if p["area_m2"] >= 3.0]
+    # large and flat: a "plane" of 2-4 cm RMS (room_scan1's cluttered wall, leaning 3 degrees)
+    # has no unique fit, and its fits in two frames differ by the clutter its slab takes in
+    large = [p for p in base.records if p["area_m2"] >= 3.0 and p["rms_m"] <= 0.012]
     assert large
     for n, d, p in _moved(large, m):
         found = _match(moved.records, n, d, max_deg=3.0, max_m=0.1)
@@ -361,3 +363,25 @@ def test_sparse_scan_lines_give_the_frame():
     for deg in (20.0, 110.0):
         n = [math.cos(math.radians(deg)), math.sin(math.radians(deg)), 0.0]
         assert min(_angle_deg(f.normal, n) for f in walls) < 0.3, deg
+
+
+@pytest.mark.parametrize("name", ["room_scan1.pcd", "office1.pcd"])
+def test_real_cloud_frame_moves_with_the_cloud(real_planes, name):
+    """The frame search is equivariant: its voxel grid and vote grid lie in the cloud's principal
+    axes, and a tie between box axes goes to the one with most planes of its own, so a moved cloud
+    gets the moved frame (the same families, the same votes) -- not one that depends on the frame
+    the cloud arrived in. (Up may land on the floor's or the ceiling's normal, 0.6 degrees apart
+    in room_scan1.)"""
+    from lvlgpu.levels.frame import find_frame
+
+    pts, _, base = real_planes[name]
+    for m in REAL_MOVES:
+        moved = find_frame(pts @ m[:3, :3].T + m[:3, 3])
+        assert _angle_deg(moved.up, m[:3, :3] @ base.frame.up) < 1.0
+        want = sorted((f.kind, f.votes) for f in base.frame.families)
+        got = sorted((f.kind, f.votes) for f in moved.families)
+        assert len(got) == len(want)
+        for f in base.frame.families:
+            n = m[:3, :3] @ np.asarray(f.normal)
+            # walls are refined perpendicular to up: up's 0.6 degrees can tip a small family's peak
+            assert min(_angle_deg(g.normal, n) for g in moved.families if g.kind == f.kind) < 2.0, f

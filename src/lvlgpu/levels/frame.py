@@ -233,9 +233,8 @@ def choose_up(modes: list[tuple[np.ndarray, int]], *, parallel_deg: float = 3.0,
 
     Candidates are the modes, the cross products of pairs of modes (walls without a floor) and the
     input's own z (a scan that sees one wall family and no floor: every wall is perpendicular to
-    z and to each other wall's normal alike). A candidate within ``tie`` (fraction) of the best
-    score and nearer the input's z wins: in a box room every axis scores alike and the cloud's own
-    z is the natural choice.
+    z and to each other wall's normal alike). Candidates within ``tie`` (fraction) of the best
+    score are a tie: see below.
     """
     if not modes:
         return np.array([0.0, 0.0, 1.0])
@@ -253,7 +252,15 @@ def choose_up(modes: list[tuple[np.ndarray, int]], *, parallel_deg: float = 3.0,
     score = ((dots >= s_par) | (dots <= s_perp)).astype(np.float64) @ w
     best = float(score.max())
     close = np.flatnonzero(score >= (1.0 - tie) * best)
-    k = int(close[np.argmax(np.abs(cands[close, 2]) + 1e-6 * score[close])])
+    # a tie (a box room: every axis scores alike): the input's z where a candidate is within 1
+    # degree of it (a z-up cloud keeps z), else the candidate with the most planes of its own (the
+    # floor and ceiling of a room) -- a rule that moves with the cloud
+    near_z = close[np.abs(cands[close, 2]) >= math.cos(math.radians(1.0))]
+    if len(near_z):
+        k = int(near_z[np.argmax(np.abs(cands[near_z, 2]))])
+    else:
+        own = np.array([w[np.abs(dirs @ c) >= s_par].sum() for c in cands[close]])
+        k = int(close[np.argmax(own + 1e-6 * score[close])])
     up = cands[k]
     # planes alone cannot tell up from down: +z where up is nearer z than x and y, else the
     # largest component positive
@@ -483,11 +490,16 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
     pts = pts.astype(np.float64)
     timings = {}
     t = time.perf_counter()
+    # the voxel grid and the sphere's vote grid are laid in the cloud's own principal axes, so a
+    # rigidly moved cloud gets the same voxels, normals and modes (equivariance), not a grid
+    # that depends on the frame the cloud arrived in
+    canon = canonical_axes(pts)
+    local = (pts - pts.mean(axis=0)) @ canon.T
     if normal_voxel_m is None:
-        voxel, normals, vox = _planar_voxels(pts)
+        voxel, normals, vox = _planar_voxels(local)
     else:
         voxel = float(normal_voxel_m)
-        normals, vox = voxel_normals(pts, voxel)
+        normals, vox = voxel_normals(local, voxel)
     timings["normals_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -497,7 +509,8 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
     share = min(1.0, max_votes / max(1, len(normals)))
     voters = normals if share == 1.0 else normals[rng.choice(len(normals), max_votes, replace=False)]
     modes = sphere_modes(voters, min_votes=max(8, int(min_votes * share)), radius_deg=mode_radius_deg)
-    modes = [(m, int(round(c / share))) for m, c in modes]
+    modes = [(m @ canon, int(round(c / share))) for m, c in modes]  # back to the input's frame
+    normals = normals @ canon
     up0 = choose_up(modes, parallel_deg=parallel_deg)
     timings["modes_s"] = time.perf_counter() - t
 
@@ -569,6 +582,20 @@ def _canonical(n: np.ndarray) -> np.ndarray:
 
 PLANAR_SHARE = 0.15  # points in planar voxels that make a voxel edge good enough
 MAX_NORMAL_VOXEL_M = 0.6
+
+
+def canonical_axes(points: np.ndarray) -> np.ndarray:
+    """(3, 3) rows: the principal axes of a cloud, largest variance first, each signed so the
+    points' third moment along it is >= 0. They move with the cloud: for q = R p + t the axes
+    are those of p turned by R (up to a sign where a third moment is zero)."""
+    centred = points - points.mean(axis=0)
+    _, vectors = np.linalg.eigh(centred.T @ centred)
+    axes = vectors[:, ::-1].T.copy()
+    for k in range(2):
+        if np.sum((centred @ axes[k]) ** 3) < 0:
+            axes[k] = -axes[k]
+    axes[2] = np.cross(axes[0], axes[1])  # right-handed
+    return axes
 
 
 def _planar_voxels(points: np.ndarray):
