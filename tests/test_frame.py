@@ -247,13 +247,16 @@ def test_office1_planes_against_open3d_segment_plane(real_planes):
 @pytest.mark.parametrize("name", ["room_scan1.pcd", "office1.pcd"])
 @pytest.mark.parametrize("k", range(len(REAL_MOVES)))
 def test_real_clouds_moved_give_the_same_large_planes(real_planes, name, k):
-    """Moved real clouds give the same large planes. Looser than the simulator's room (there: every
-    plane, 1 degree, 2 cm, 5 %): room_scan1's floor is 0.6 degrees off its ceiling and neither is
-    flat to 2 cm over 29 m, and office1's depth is quantised (1-8 cm layers along the camera's z),
-    so which slab of a surface is the plane depends on the frame by a degree or two."""
+    """Moved real clouds give the same large planes: office1 to the issue's criteria (every plane
+    within 1 degree and 2 cm, total area within 5 %); room_scan1 looser (the large flat planes
+    within 3 degrees and 10 cm, total area within 40 %): its floor is 0.6 degrees off its
+    ceiling, neither is flat to 2 cm over 29 m, and its planes near 1 m^2 come and go between
+    frames; the 151-degree move still changes its total area by about 20 %."""
     pts, cols, base = real_planes[name]
     m = REAL_MOVES[k]
     moved = extract_planes(pts @ m[:3, :3].T + m[:3, 3], cols, settings=SETTINGS)
+    if name == "office1.pcd":  # the issue's criteria: total area within 5 %, every plane 1 deg, 2 cm
+        _same_planes(base.records, moved.records, m)
     total_a = sum(p["area_m2"] for p in base.records)
     total_b = sum(p["area_m2"] for p in moved.records)
     assert total_b == pytest.approx(total_a, rel=0.4)

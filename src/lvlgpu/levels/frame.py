@@ -271,8 +271,11 @@ def choose_up(modes: list[tuple[np.ndarray, int]], *, parallel_deg: float = 3.0,
 # 4. refinement by level-scanning sharpness
 
 
-def _perp_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+def _perp_basis(n: np.ndarray, axes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors perpendicular to n, built from ``axes`` (rows; default the input's x, y, z:
+    give the cloud's principal axes for a basis, so a search grid, that moves with the cloud)."""
+    ref = np.eye(3) if axes is None else np.asarray(axes, np.float64)
+    a = ref[0] if abs(float(n @ ref[0])) < 0.9 else ref[1]
     e1 = np.cross(n, a)
     e1 /= np.linalg.norm(e1)
     return e1, np.cross(n, e1)
@@ -292,7 +295,7 @@ def _direction_scores(bk, sample, dirs: np.ndarray, *, bin_m: float, radius: flo
 
 def refine_direction(bk, points: np.ndarray, n0: np.ndarray, *, within: np.ndarray | None = None,
                      start_deg: float = 2.0, tolerance_deg: float = 0.02, bin_m: float = 0.02,
-                     min_bin_m: float = 0.004) -> np.ndarray:
+                     min_bin_m: float = 0.004, axes: np.ndarray | None = None) -> np.ndarray:
     """The direction near ``n0`` along which the points' level histogram is sharpest.
 
     Coarse to fine: a 7 x 7 grid of tilts of +-``start_deg`` about ``n0`` (9 turns, one degree of
@@ -305,6 +308,8 @@ def refine_direction(bk, points: np.ndarray, n0: np.ndarray, *, within: np.ndarr
         points: (M, 3) float64 points (those whose normals are near n0).
         n0: (3,) start direction.
         within: optional (3,) axis the direction must stay perpendicular to.
+        axes: optional (3, 3) rows the tilt grid is laid along (the cloud's principal axes, so
+            the search moves with the cloud); default the input's axes.
 
     Returns:
         (3,) unit direction.
@@ -313,11 +318,16 @@ def refine_direction(bk, points: np.ndarray, n0: np.ndarray, *, within: np.ndarr
     radius = float(np.sqrt((centred ** 2).sum(axis=1).max())) + 1e-6
     sample = _Sample.of(bk, centred.astype(np.float32))
     n = n0 / np.linalg.norm(n0)
+    # n and -n are one direction, but not one search grid (its basis mirrors): search from the
+    # sign the cloud's own axes choose, hand back n0's
+    sign = 1.0
+    if axes is not None and float(n @ (np.asarray(axes).T @ np.array([1.0, 0.1, 0.01]))) < 0:
+        sign, n = -1.0, -n
     if within is not None:
         e1, e2 = np.cross(within, n), None
         e1 /= np.linalg.norm(e1)
     else:
-        e1, e2 = _perp_basis(n)
+        e1, e2 = _perp_basis(n, axes)
     half = 4 if e2 is None else 3  # 9 turns about up; 7 x 7 tilts in two directions
     step = start_deg / half
     while True:
@@ -336,9 +346,9 @@ def refine_direction(bk, points: np.ndarray, n0: np.ndarray, *, within: np.ndarr
             e1 = np.cross(within, n)
             e1 /= np.linalg.norm(e1)
         else:
-            e1, e2 = _perp_basis(n)
+            e1, e2 = _perp_basis(n, axes)
         if step <= tolerance_deg:
-            return n
+            return sign * n
         step /= 3.0
         bin_m = max(min_bin_m, bin_m / 2.0)
 
@@ -533,7 +543,7 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
     if par:
         member = members(up0)
         if len(member) >= 10:
-            up = refine_direction(bk, member, up0, tolerance_deg=tolerance_deg)
+            up = refine_direction(bk, member, up0, tolerance_deg=tolerance_deg, axes=canon)
     up = up if up @ up0 >= 0 else -up
     up_votes = int(sum(c for _, c in par))
     walls, slanted = [], []
@@ -549,7 +559,7 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
             n = refine_direction(bk, member, wall / np.linalg.norm(wall), within=up, tolerance_deg=tolerance_deg)
             _merge(walls, n, c, merge_deg)
         else:
-            n = refine_direction(bk, member, m, tolerance_deg=tolerance_deg)
+            n = refine_direction(bk, member, m, tolerance_deg=tolerance_deg, axes=canon)
             _merge(slanted, n, c, merge_deg)
     timings["refine_s"] = time.perf_counter() - t
     walls.sort(key=lambda nc: -nc[1])

@@ -58,16 +58,20 @@ def _axis_coords(bk, points, axis: str, rmat):
     return xp.take(c, xp.nonzero(xp.isfinite(c))[0])
 
 
-def _histogram(bk, c, step_m: float, with_sums: bool):
+def _histogram(bk, c, step_m: float, with_sums: bool, *, from_minimum: bool = False):
+    """Counts (and coordinate sums) per level; edges at integer multiples of step_m, or (with
+    ``from_minimum``) at the minimum coordinate plus multiples of it."""
     xp = bk.xp
     if int(c.shape[0]) == 0:
         raise InputError("no finite points", key="points")
-    first = math.floor(float(xp.min(c)) / step_m)
-    n_bins = int(math.floor(float(xp.max(c)) / step_m)) - first + 1
-    idx = xp.clip(xp.astype(xp.floor(c / step_m), xp.int64) - first, 0, n_bins - 1)
+    lo = float(xp.min(c))
+    anchor = lo if from_minimum else 0.0
+    first = 0 if from_minimum else math.floor(lo / step_m)
+    n_bins = int(math.floor((float(xp.max(c)) - anchor) / step_m)) - first + 1
+    idx = xp.clip(xp.astype(xp.floor((c - anchor) / step_m), xp.int64) - first, 0, n_bins - 1)
     counts = bk.to_numpy(bk.bincount(idx, n_bins)).astype(np.int64)
     sums = bk.to_numpy(bk.scatter_add(idx, c, n_bins)).astype(np.float64) if with_sums else None
-    edges = (first + np.arange(n_bins + 1)) * step_m
+    edges = anchor + (first + np.arange(n_bins + 1)) * step_m
     return counts, edges, sums
 
 
@@ -153,7 +157,9 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
             c = _axis_coords(bk, points, axis, rmat)
         else:  # the caller's levelled coordinate along this axis (no second pass over the points)
             c = bk.xp.take(coordinate, bk.xp.nonzero(bk.xp.isfinite(coordinate))[0])
-        return int(c.shape[0]), _histogram(bk, c, step_m, True)
+        # levels from the cloud's lowest point, not from the frame's origin: a moved cloud gets
+        # the same levels (a plane's slab does not depend on where the origin happens to be)
+        return int(c.shape[0]), _histogram(bk, c, step_m, True, from_minimum=True)
 
     n, (counts, edges, sums) = _run(bk, go)
     if min_points is None:
