@@ -120,12 +120,10 @@ def compute_calibrated_figures(root: str) -> dict:
     return compute_figures(root, CloudSettings(calibration=cal))
 
 
-def compute_figures(root: str, settings=None) -> dict:
-    """Per-frame compute beyond decoding: scan_to_cloud on frames decoded into memory first."""
-    import numpy as np
-
+def in_memory_scanset(root: str):
+    """The scan set with every frame decoded once, up front: timed runs then measure compute,
+    not PNG decoding."""
     from lvlgpu.io.scanset import ScanSet
-    from lvlgpu.rangefinder import scan_to_cloud
 
     scan = ScanSet(root)
     frames = [scan.read_frame(k) for k in range(len(scan))]
@@ -134,13 +132,22 @@ def compute_figures(root: str, settings=None) -> dict:
         def read_frame(self, k):
             return frames[k]
 
-    mem = InMemory(root)
+    return InMemory(root)
+
+
+def compute_figures(root: str, settings=None) -> dict:
+    """Per-frame compute beyond decoding: scan_to_cloud on frames decoded into memory first."""
+    import numpy as np
+
+    from lvlgpu.rangefinder import scan_to_cloud
+
+    mem = in_memory_scanset(root)
     walls = []
     for _ in range(3):
         t0 = time.perf_counter()
         res = scan_to_cloud(mem, settings)
         walls.append(time.perf_counter() - t0)
-    return {"compute_per_frame_ms": 1e3 * float(np.median(walls)) / len(scan),
+    return {"compute_per_frame_ms": 1e3 * float(np.median(walls)) / len(mem),
             "compute_walls_s": [round(w, 3) for w in walls], "points": int(len(res.points))}
 
 
@@ -371,17 +378,9 @@ def one_thread_figures(root: str, repeats: int) -> dict:
     import numpy as np
 
     from lvlgpu.config import CloudSettings, load_calibration
-    from lvlgpu.io.scanset import ScanSet
     from lvlgpu.rangefinder import scan_to_cloud
 
-    scan = ScanSet(root)
-    frames = [scan.read_frame(k) for k in range(len(scan))]
-
-    class InMemory(ScanSet):
-        def read_frame(self, k):
-            return frames[k]
-
-    mem = InMemory(root)
+    mem = in_memory_scanset(root)
     kinds = {"ideal": CloudSettings(),
              "calibrated": CloudSettings(calibration=load_calibration(root + ".truth/calibration.toml"))}
     runs = {k: [] for k in kinds}

@@ -42,7 +42,7 @@ import numpy as np
 
 from lvlgpu.backend import get_backend
 from lvlgpu.errors import InputError
-from lvlgpu.levels.rotation import _row_scores_jax, _row_scores_xp, _Sample, hv_of_matrix, rotation_matrix
+from lvlgpu.levels.rotation import _Sample, direction_scores, hv_of_matrix, rotation_matrix
 
 
 @dataclass(frozen=True)
@@ -259,7 +259,7 @@ def choose_up(modes: list[tuple[np.ndarray, int]], *, parallel_deg: float = 3.0,
     if len(near_z):
         k = int(near_z[np.argmax(np.abs(cands[near_z, 2]))])
     else:
-        own = np.array([w[np.abs(dirs @ c) >= s_par].sum() for c in cands[close]])
+        own = (dots[close] >= s_par).astype(np.float64) @ w  # the votes parallel to each
         k = int(close[np.argmax(own + 1e-6 * score[close])])
     up = cands[k]
     # planes alone cannot tell up from down: +z where up is nearer z than x and y, else the
@@ -279,18 +279,6 @@ def _perp_basis(n: np.ndarray, axes: np.ndarray | None = None) -> tuple[np.ndarr
     e1 = np.cross(n, a)
     e1 /= np.linalg.norm(e1)
     return e1, np.cross(n, e1)
-
-
-def _direction_scores(bk, sample, dirs: np.ndarray, *, bin_m: float, radius: float) -> np.ndarray:
-    """sum(counts^2) / M^2 of the level histogram along each direction (B, 3)."""
-    n_bins = int(math.ceil(2.0 * radius / bin_m)) + 4
-    scaled = (dirs / bin_m).astype(np.float32)
-    shift = np.float32(radius / bin_m + 1.0)
-    if bk.name == "jax":
-        sums = _row_scores_jax(bk, scaled, shift, sample, n_bins)
-    else:
-        sums = _row_scores_xp(bk, scaled, shift, sample, n_bins, 6_000_000)
-    return sums / float(sample.n) ** 2
 
 
 def refine_direction(bk, points: np.ndarray, n0: np.ndarray, *, within: np.ndarray | None = None,
@@ -339,7 +327,7 @@ def refine_direction(bk, points: np.ndarray, n0: np.ndarray, *, within: np.ndarr
         aa, bb = np.meshgrid(np.tan(a), np.tan(b), indexing="ij")
         cand = n[None] + aa.reshape(-1, 1) * e1[None] + (0.0 if e2 is None else bb.reshape(-1, 1) * e2[None])
         cand /= np.linalg.norm(cand, axis=1, keepdims=True)
-        s = _direction_scores(bk, sample, cand, bin_m=bin_m, radius=radius)
+        s = direction_scores(bk, sample, cand, bin_m=bin_m, radius=radius)
         best = cand[int(np.argmax(s))]
         n = best
         if e2 is None:

@@ -216,15 +216,23 @@ def _scores(bk, pts, hs_deg, vs_deg, *, bin_m: float, radius: float, axes=(0, 1,
     rows = _rotation_rows(hs_deg, vs_deg, axes)  # (B, A, 3)
     b, n_axes = rows.shape[0], rows.shape[1]
     uniq, inverse = np.unique(rows.reshape(-1, 3), axis=0, return_inverse=True)
+    scores = direction_scores(bk, pts, uniq, bin_m=bin_m, radius=radius, chunk_elems=chunk_elems)
+    return scores[inverse.reshape(-1)].reshape(b, n_axes)
+
+
+def direction_scores(bk, pts, dirs: np.ndarray, *, bin_m: float, radius: float,
+                     chunk_elems: int = 6_000_000) -> np.ndarray:
+    """Sharpness sum(counts^2) / M^2 of the level histogram of centred points along each
+    direction (B, 3) (see :func:`_scores` for the binning); (B,) float64."""
     n_bins = int(math.ceil(2.0 * radius / bin_m)) + 4
-    scaled = (uniq / bin_m).astype(np.float32)
+    scaled = (np.asarray(dirs) / bin_m).astype(np.float32)
     shift = np.float32(radius / bin_m + 1.0)
     if bk.name == "jax":
         sums = _row_scores_jax(bk, scaled, shift, pts, n_bins)
     else:
         sums = _row_scores_xp(bk, scaled, shift, pts, n_bins, chunk_elems)
     m = float(pts.n) if isinstance(pts, _Sample) else float(pts.shape[0])
-    return (sums / (m * m))[inverse.reshape(-1)].reshape(b, n_axes)
+    return sums / (m * m)
 
 
 def _row_scores_xp(bk, scaled, shift, pts, n_bins: int, chunk_elems: int) -> np.ndarray:

@@ -232,7 +232,6 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
     from lvlgpu.levels import IMAGE_AXES, LevelledCloud, find_levels
 
     rot = dict(rotation_deg=lf.rotation_deg) if lf.rotation_deg is not None else dict(rotation=lf.matrix)
-    rmat = np.asarray(lf.matrix, np.float64)
     t = time.perf_counter()
     bk = get_backend(settings.backend, settings.device)
     # the scanned axes' levelled coordinates once (not per level), on the backend; the image axes'
@@ -271,7 +270,6 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
             ia, ib = IMAGE_AXES[lv.axis]
             cells = _cells(img, bk.to_numpy(cloud.slab_coordinate(ia, keep)),
                            bk.to_numpy(cloud.slab_coordinate(ib, keep)))
-            axis_dir = rmat[_AXIS[lv.axis]]
             for e in _image_elements(img, pts[sel], None if cols is None else cols[sel], cells, **opts):
                 img_e = img
                 for _ in range(_RELEVEL_ROUNDS):
