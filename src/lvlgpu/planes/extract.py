@@ -271,15 +271,17 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
             cells = _cells(img, bk.to_numpy(cloud.slab_coordinate(ia, keep)),
                            bk.to_numpy(cloud.slab_coordinate(ib, keep)))
             for e in _image_elements(img, pts[sel], None if cols is None else cols[sel], cells, **opts):
-                img_e = img
+                img_e, others = img, []
                 for _ in range(_RELEVEL_ROUNDS):
                     if _tilt_deg(e.normal, img_e.rotation[_AXIS[lv.axis]]) <= relevel_deg:
                         break
                     # the plane is not quite parallel to its family (a floor 1 degree off the
                     # ceiling): its own level frame, so the slab follows it across the room; a fit
                     # to a slab that cut the plane short leans towards the old axis: again
-                    img_e, e = _relevel(pts, cols, img_e, e, **opts)
-                candidates.append((img_e, e, lf.axes[lv.axis]))
+                    img_e, e, others = _relevel(pts, cols, img_e, e, **opts)
+                # the plane's own frame can show it in parts (a floor split where furniture
+                # narrows it): each part is a candidate, not only the one the search followed
+                candidates += [(img_e, f, lf.axes[lv.axis]) for f in [e] + others]
         t_elem += time.perf_counter() - t
     if bar is not None:
         bar.close()
@@ -378,7 +380,8 @@ def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _relevel(pts, cols, img, e: Element, **opts):
     """The element found again in its own level frame: the image's frame turned (the least turn)
     so that its scanning axis is the element's fitted normal, the slab centred on the fitted plane.
-    Returns (image, element); the given ones where that finds no element at the same place."""
+    Returns (image, element, the image's other elements on the plane); the given ones (and no
+    others) where that finds no element at the same place."""
     from lvlgpu.levels import IMAGE_AXES, level_image
 
     k = _AXIS[img.axis]
@@ -390,13 +393,13 @@ def _relevel(pts, cols, img, e: Element, **opts):
     c = pts @ rot[k]
     keep = np.flatnonzero((c >= level - img.thickness_m / 2.0) & (c < level + img.thickness_m / 2.0))
     if len(keep) < 3:
-        return img, e
+        return img, e, []
     slab = pts[keep]
     slab_cols = None if cols is None else cols[keep]
     new = level_image(slab, slab_cols, axis=img.axis, level_m=level, thickness_m=img.thickness_m, qd_m=img.qd_m,
                       rotation=rot)
     if new.points == 0:
-        return img, e
+        return img, e, []
     ia, ib = (_AXIS[a] for a in IMAGE_AXES[img.axis])
     q = slab @ rot.T
     found = _image_elements(new, slab, slab_cols, _cells(new, q[:, ia], q[:, ib]), **opts)
@@ -407,8 +410,8 @@ def _relevel(pts, cols, img, e: Element, **opts):
     near = [f for f in found if abs(float(n @ f.centroid_m) - level) < img.thickness_m]
     best = at or sorted(near, key=lambda f: -f.points)
     if not best:
-        return img, e
-    return new, best[0]
+        return img, e, []
+    return new, best[0], [f for f in near if f is not best[0]]
 
 
 def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float = 0.01, sigmas: float = 4.0) -> np.ndarray:
