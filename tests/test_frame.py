@@ -246,32 +246,57 @@ def test_office1_planes_against_open3d_segment_plane(real_planes):
 
 @pytest.mark.parametrize("name", ["room_scan1.pcd", "office1.pcd"])
 @pytest.mark.parametrize("k", range(len(REAL_MOVES)))
-def test_real_clouds_moved_give_the_same_large_planes(real_planes, name, k):
-    """Moved real clouds give the same large planes: office1 to the issue's criteria (every plane
-    within 1 degree and 2 cm, total area within 5 %); room_scan1 looser (the large flat planes
-    within 3 degrees and 10 cm, total area within 40 %): its floor is 0.6 degrees off its
-    ceiling, neither is flat to 2 cm over 29 m, and its planes near 1 m^2 come and go between
-    frames; the 151-degree move still changes its total area by about 20 %."""
+def test_real_clouds_moved_give_the_same_planes(real_planes, name, k):
+    """Moved real clouds give the same planes, to the issue's criteria: total area within 5 %, every
+    plane of either matched within 1 degree and 2 cm; and plane by plane the same area and holes
+    (the frame moves with the cloud, signs included, so its level images do too)."""
     pts, cols, base = real_planes[name]
     m = REAL_MOVES[k]
     moved = extract_planes(pts @ m[:3, :3].T + m[:3, 3], cols, settings=SETTINGS)
-    if name == "office1.pcd":  # the issue's criteria: total area within 5 %, every plane 1 deg, 2 cm
-        _same_planes(base.records, moved.records, m)
-    total_a = sum(p["area_m2"] for p in base.records)
-    total_b = sum(p["area_m2"] for p in moved.records)
-    assert total_b == pytest.approx(total_a, rel=0.4)
-    # large and flat: a "plane" of 2-4 cm RMS (room_scan1's cluttered wall, leaning 3 degrees)
-    # has no unique fit, and its fits in two frames differ by the clutter its slab takes in
-    large = [p for p in base.records if p["area_m2"] >= 3.0 and p["rms_m"] <= 0.012]
-    assert large
-    for n, d, p in _moved(large, m):
-        found = _match(moved.records, n, d, max_deg=3.0, max_m=0.1)
-        assert found is not None, (p["normal"], p["offset_m"], p["area_m2"])
+    _same_planes(base.records, moved.records, m)
+    for n, d, p in _moved(base.records, m):
+        q = _match(moved.records, n, d)
+        # a point within float rounding of a cell edge (the moved points are rounded anew) can
+        # open or close one of a ragged wall's dozens of holes
+        assert abs(q["holes"] - p["holes"]) <= (1 if p["holes"] > 10 else 0)
+        assert q["area_m2"] == pytest.approx(p["area_m2"], rel=0.05, abs=0.5 * QD * p["perimeter_m"])
     if name == "office1.pcd":  # the two RANSAC planes, moved
         sample = pts[np.random.default_rng(0).choice(len(pts), 40_000, replace=False)]
         for n, d, _ in _ransac_planes(sample, count=2):
             (n2, d2, _), = _moved([{"normal": n, "offset_m": d}], m)
             assert _match(moved.records, n2, d2, max_deg=2.0, max_m=0.05) is not None
+
+
+def test_real_clouds_up_points_up(real_planes):
+    """Up's sign comes from the cloud (the median sits below the middle of a room's range): z
+    for the two LiDAR rooms, -y for office1 (a Kinect view, y down), whatever frame they come in."""
+    truth = {"room_scan1.pcd": [0.0, 0.0, 1.0], "office1.pcd": [0.0, -1.0, 0.0]}
+    for name, want in truth.items():
+        pts, _, result = real_planes[name]
+        assert float(result.frame.up @ want) > math.cos(math.radians(3.0)), name
+        m = REAL_MOVES[2]
+        from lvlgpu.levels.frame import find_frame
+
+        moved = find_frame(pts @ m[:3, :3].T + m[:3, 3])
+        assert float(moved.up @ (m[:3, :3] @ want)) > math.cos(math.radians(3.0)), name
+
+
+def test_orientation_moves_with_the_points():
+    """lean() and the signs it picks are unchanged by a rigid move (the direction moved too), and
+    flip with the direction."""
+    from lvlgpu.levels.frame import _orient, lean
+
+    rng = np.random.default_rng(4)
+    # a floor of many points, a ceiling of few, 2.5 m apart: the median is low along +z
+    pts = np.concatenate([rng.uniform([0, 0, 0], [4, 3, 0.01], (3000, 3)),
+                          rng.uniform([0, 0, 2.5], [4, 3, 2.51], (1000, 3))])
+    assert lean(pts, np.array([0.0, 0.0, 1.0])) == pytest.approx(0.5, abs=0.01)
+    assert lean(pts, np.array([0.0, 0.0, -1.0])) == pytest.approx(-0.5, abs=0.01)
+    assert np.allclose(_orient(np.array([0.0, 0.0, -1.0]), pts, up=True), [0.0, 0.0, 1.0])
+    m = MOVE
+    moved = pts @ m[:3, :3].T + m[:3, 3]
+    for n in (np.array([0.0, 0.0, -1.0]), np.array([0.6, 0.8, 0.0])):
+        assert np.allclose(_orient(m[:3, :3] @ n, moved), m[:3, :3] @ _orient(n, pts))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -371,16 +396,16 @@ def test_sparse_scan_lines_give_the_frame():
 @pytest.mark.parametrize("name", ["room_scan1.pcd", "office1.pcd"])
 def test_real_cloud_frame_moves_with_the_cloud(real_planes, name):
     """The frame search is equivariant: its voxel grid and vote grid lie in the cloud's principal
-    axes, and a tie between box axes goes to the one with most planes of its own, so a moved cloud
-    gets the moved frame (the same families, the same votes) -- not one that depends on the frame
-    the cloud arrived in. (Up may land on the floor's or the ceiling's normal, 0.6 degrees apart
-    in room_scan1.)"""
+    axes, a tie between box axes goes to the one with most planes of its own, up without a floor
+    is the walls' common perpendicular and every sign is the cloud's (lean), so a moved cloud gets
+    the moved frame (the same families, the same votes, the same signs) -- not one that depends
+    on the frame the cloud arrived in."""
     from lvlgpu.levels.frame import find_frame
 
     pts, _, base = real_planes[name]
     for m in REAL_MOVES:
         moved = find_frame(pts @ m[:3, :3].T + m[:3, 3])
-        assert _angle_deg(moved.up, m[:3, :3] @ base.frame.up) < 1.0
+        assert float(moved.up @ (m[:3, :3] @ base.frame.up)) > math.cos(math.radians(0.1))  # signed
         want = sorted((f.kind, f.votes) for f in base.frame.families)
         got = sorted((f.kind, f.votes) for f in moved.families)
         assert len(got) == len(want)
@@ -388,3 +413,5 @@ def test_real_cloud_frame_moves_with_the_cloud(real_planes, name):
             n = m[:3, :3] @ np.asarray(f.normal)
             # walls are refined perpendicular to up: up's 0.6 degrees can tip a small family's peak
             assert min(_angle_deg(g.normal, n) for g in moved.families if g.kind == f.kind) < 2.0, f
+            # and signed: the level frames built from them move with the cloud, not mirrored
+            assert max(float(np.dot(g.normal, n)) for g in moved.families if g.kind == f.kind) > 0.99, f

@@ -142,11 +142,14 @@ def test_run_pair_gives_each_true_plane_once(campaign, tmp_path):
     names = {truth[k]["name"] if "name" in truth[k] else k for k in hits}
     walls = {k for k, s in enumerate(default_room().surfaces) if s.kind == "wall" and s.in_room}
     assert walls <= set(hits)
-    # a wall seen from both positions: its area is what both saw, at least what one saw
+    # a wall seen from both positions: its area is what both saw, at least what one saw (less a
+    # half-cell band: the merged cloud's grids start elsewhere, and on the gap-closed images of a
+    # sparse rotary scan that moves an outline by up to half a cell)
     one = json.loads((single / "planes.json").read_text())["planes"]
     area_one = dict(zip(_match(one, truth), (p["area_m2"] for p in one)))
     area_two = dict(zip(hits, (p["area_m2"] for p in planes)))
-    assert all(area_two[k] >= area_one[k] - 0.05 for k in walls if k in area_one)
+    perimeter = dict(zip(_match(one, truth), (p["perimeter_m"] for p in one)))
+    assert all(area_two[k] >= area_one[k] - 0.5 * 0.05 * perimeter[k] for k in walls if k in area_one)
     assert sum(area_two[k] for k in walls) > sum(area_one.get(k, 0.0) for k in walls) + 1.0
     assert names
 

@@ -19,7 +19,9 @@ Method (host numpy for the small steps, the backend for the scoring):
    (principal axis of the votes near it), its votes removed, and so on while a mode holds enough
    votes for a plane of ``min_area_m2``;
 3. up: the mode (or the cross product of two modes) that most votes are parallel or perpendicular to
-   (the input's z wins near-ties, so a z-up cloud keeps z);
+   (the input's z wins near-ties within 1 degree, so a z-up cloud keeps z; a cloud with no floor
+   takes the walls' common perpendicular); every direction's sign is the cloud's own
+   (:func:`lean`: a room's median sits low along up), so the frame moves with the cloud;
 4. each direction is refined by the level-scanning sharpness of the points whose normals are near
    it (sum of squared level-histogram counts; the same score as :func:`find_rotation`), coarse to
    fine down to ``tolerance_deg``; wall directions are then made exactly perpendicular to up;
@@ -262,8 +264,8 @@ def choose_up(modes: list[tuple[np.ndarray, int]], *, parallel_deg: float = 3.0,
         own = (dots[close] >= s_par).astype(np.float64) @ w  # the votes parallel to each
         k = int(close[np.argmax(own + 1e-6 * score[close])])
     up = cands[k]
-    # planes alone cannot tell up from down: +z where up is nearer z than x and y, else the
-    # largest component positive
+    # a start sign only (+z where up is nearer z than x and y, else the largest component
+    # positive): find_frame gives up the cloud's own sign (_orient)
     return up if up[int(np.argmax(np.abs(up)))] > 0 else -up
 
 
@@ -426,10 +428,20 @@ def level_frames(up: np.ndarray, families: list[Family], *, perpendicular_deg: f
     return frames
 
 
+HV_UP_DEG = 10.0  # a level frame whose z' is this close to the input's z may be an R(h, v)
+
+
 def _choose_turn(matrix: np.ndarray, axes: dict, tolerance_deg: float) -> LevelFrame:
     """Of the frame's four quarter turns about z', the one that is an R(h, v) with h in (-45, 45]
-    (the paper's form), if any; else the frame as it is."""
+    (the paper's form), if any, where z' is within HV_UP_DEG of the input's +z; else the frame as
+    it is.
+
+    The quarter turn is chosen against the input's x, so it does not move with the cloud: it is
+    kept for the paper's case (a z-up cloud, a small tilt v) and not taken for a cloud whose up is
+    elsewhere (office1.pcd's -y), whose frame then moves with it."""
     x, y, z = matrix
+    if z[2] < math.cos(math.radians(HV_UP_DEG)):
+        return LevelFrame(matrix, axes, None)
     # turn k: the new (x', y') rows, and the old axis each new one carries (x and y swap on odd k)
     turns = (((x, y), False), ((y, -x), True), ((-x, -y), False), ((-y, x), True))
     for (nx, ny), swap in turns:
@@ -532,7 +544,15 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
         member = members(up0)
         if len(member) >= 10:
             up = refine_direction(bk, member, up0, tolerance_deg=tolerance_deg, axes=canon)
-    up = up if up @ up0 >= 0 else -up
+    else:
+        # no floor or ceiling: the walls' common perpendicular, from the walls refined on their own
+        sharp = []
+        for m, c in modes:
+            member = members(m)
+            if _angle_deg(m, up0) >= 90.0 - parallel_deg and len(member) >= 10:
+                sharp.append((refine_direction(bk, member, m, tolerance_deg=tolerance_deg, axes=canon), c))
+        up = _common_perpendicular(sharp, up0, parallel_deg)
+    up = _orient(up, pts, up=True)
     up_votes = int(sum(c for _, c in par))
     walls, slanted = [], []
     for m, c in modes:
@@ -555,11 +575,26 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
     families = [Family(0, "up", tuple(float(v) for v in up), up_votes)]
     for kind, group in (("wall", walls), ("slanted", slanted)):
         for n, c in group:
-            n = _canonical(n)
+            n = _orient(n, pts)
             families.append(Family(len(families), kind, tuple(float(v) for v in n), int(c)))
     frames = level_frames(up, families, hv_tolerance_deg=hv_tolerance_deg)
     timings["total_s"] = time.perf_counter() - t0
     return Frame(up, families, frames, timings)
+
+
+def _common_perpendicular(modes: list, up0: np.ndarray, parallel_deg: float) -> np.ndarray:
+    """Up for a cloud with no floor or ceiling: the direction the wall modes (those within
+    ``parallel_deg`` of perpendicular to ``up0``) are most nearly perpendicular to, weighted by
+    their votes. up0 may be the input's z, which a tie favours; this moves with the cloud."""
+    walls = [(m, c) for m, c in modes if _angle_deg(m, up0) >= 90.0 - parallel_deg]
+    if len(walls) < 2:
+        return up0
+    scatter = sum(c * np.outer(m, m) for m, c in walls)
+    w, v = np.linalg.eigh(scatter)
+    if w[1] < 1e-3 * w[2]:  # one wall direction only: its perpendicular is not unique
+        return up0
+    up = v[:, 0]
+    return up if up @ up0 >= 0 else -up
 
 
 def _merge(group: list, n: np.ndarray, votes: int, merge_deg: float) -> None:
@@ -576,6 +611,45 @@ def _merge(group: list, n: np.ndarray, votes: int, merge_deg: float) -> None:
 def _canonical(n: np.ndarray) -> np.ndarray:
     """The sign of an axial direction: its largest component positive."""
     return n if n[int(np.argmax(np.abs(n)))] > 0 else -n
+
+
+UP_LEAN = 0.02  # the median this far (share of the range) below the middle tells up from down
+
+
+def lean(points: np.ndarray, n: np.ndarray) -> float:
+    """How far the points' median along n lies below the middle of their range (the 1st to 99th
+    percentile), as a share of that range: > 0 where most of the cloud sits at the low end.
+
+    It moves with the cloud (a rigid move changes neither the points' order along n nor their
+    spacing), so a sign chosen by it does too. A room's content sits low (floors, furniture,
+    the scanner's own view down): the median lies below the middle along up (5-8 % of the range in
+    room_scan1, room_scan2 and office1 alike; a third moment picks the wrong sign in two of them).
+    """
+    t = points @ n
+    lo, mid, hi = np.percentile(t, [1.0, 50.0, 99.0])
+    return float(((lo + hi) / 2.0 - mid) / max(hi - lo, 1e-12))
+
+
+def _orient(n: np.ndarray, points: np.ndarray, *, up: bool = False) -> np.ndarray:
+    """The sign of an axial direction, chosen by the cloud so that it moves with the cloud.
+
+    The median's lean (:func:`lean`) where it is clear; else, for up, +z where up is within 45
+    degrees of the input's z (a simulated room's floor and ceiling alike: the input's frame
+    decides); else the sign of the third moment; else the largest component positive. Every level
+    frame is built from these signs (its rows and their grids), so a moved cloud gets the moved
+    frame and the same level images, not mirrored ones.
+    """
+    n = np.asarray(n, np.float64)
+    s = lean(points, n)
+    if abs(s) >= (UP_LEAN if up else 1e-3):
+        return n if s > 0 else -n
+    if up and abs(n[2]) >= math.cos(math.radians(45.0)):
+        return n if n[2] > 0 else -n
+    t = (points - points.mean(axis=0)) @ n
+    m3 = float(np.mean(t ** 3))
+    if abs(m3) > 1e-6 * float(np.mean(t ** 2)) ** 1.5:
+        return n if m3 > 0 else -n
+    return _canonical(n)
 
 
 PLANAR_SHARE = 0.15  # points in planar voxels that make a voxel edge good enough
