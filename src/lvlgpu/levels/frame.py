@@ -613,6 +613,7 @@ def _canonical(n: np.ndarray) -> np.ndarray:
     return n if n[int(np.argmax(np.abs(n)))] > 0 else -n
 
 
+ORIENT_POINTS = 50_000
 UP_LEAN = 0.02  # the median this far (share of the range) below the middle tells up from down
 
 
@@ -640,6 +641,9 @@ def _orient(n: np.ndarray, points: np.ndarray, *, up: bool = False) -> np.ndarra
     frame and the same level images, not mirrored ones.
     """
     n = np.asarray(n, np.float64)
+    # a fixed share of the (already random) subsample: the same points whatever the frame, and
+    # percentiles of 50 k points tell a 2 % lean as well as 200 k do
+    points = points[:: max(1, len(points) // ORIENT_POINTS)]
     s = lean(points, n)
     if abs(s) >= (UP_LEAN if up else 1e-3):
         return n if s > 0 else -n
