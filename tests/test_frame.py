@@ -62,17 +62,10 @@ def test_atlanta_every_true_plane_found_and_nothing_else(atlanta):
     _, result, truth = atlanta
     big = [t for t in truth["planes"] if t["area_m2"] > 1.0]
     assert len(big) == 11
-    matched = []
-    for t in big:
-        p = _match(result.records, np.asarray(t["normal"]), t["offset_m"])
-        assert p is not None, f"{t['name']} not found"
-        matched.append(p["id"])
-        # area within 5 %, or the half-cell band round the outline (as for the box room)
-        band = 0.5 * QD * p["perimeter_m"] + QD ** 2
-        for key in ("area_m2", "total_area_m2"):
-            assert abs(p[key] - t[key]) <= max(0.05 * t[key], band), (t["name"], key, p[key], t[key])
-        assert p["holes"] == t["holes"], t["name"]
-    assert sorted(matched) == list(range(len(result.records)))  # nothing else reported
+    from test_planes import assert_true_planes_found
+
+    assert_true_planes_found(result.records, big,
+                             lambda t: _match(result.records, np.asarray(t["normal"]), t["offset_m"]))
 
 
 def test_atlanta_rings_on_their_planes(atlanta):

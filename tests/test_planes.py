@@ -38,22 +38,27 @@ def _ring_area_3d(ring):
     return 0.5 * np.linalg.norm(np.cross(r, np.roll(r, -1, axis=0)).sum(axis=0))
 
 
-def test_every_true_plane_found_and_nothing_else(room_planes):
-    result, truth = room_planes
-    found = result.records
-    big = [t for t in truth["planes"] if t["area_m2"] > 1.0]
-    assert len(big) == 7
+def assert_true_planes_found(found, big, match):
+    """Every true plane in ``big`` is the record ``match(t)`` (area within 5 % or the half-cell
+    band round the outline, with its corner squares; holes right), and nothing else is reported."""
     matched = []
     for t in big:
-        p = _match(found, t)
+        p = match(t)
         assert p is not None, f"{t['name']} not found"
         matched.append(p["id"])
-        # area within 5 %, or the half-cell band round the outline (with its corner squares)
         band = 0.5 * QD * p["perimeter_m"] + QD ** 2
         for key in ("area_m2", "total_area_m2"):
             assert abs(p[key] - t[key]) <= max(0.05 * t[key], band), (t["name"], key, p[key], t[key])
         assert p["holes"] == t["holes"], t["name"]
     assert sorted(matched) == list(range(len(found)))  # nothing else reported
+
+
+def test_every_true_plane_found_and_nothing_else(room_planes):
+    result, truth = room_planes
+    found = result.records
+    big = [t for t in truth["planes"] if t["area_m2"] > 1.0]
+    assert len(big) == 7
+    assert_true_planes_found(found, big, lambda t: _match(found, t))
 
 
 def test_hole_counts_window_door_box(room_planes):

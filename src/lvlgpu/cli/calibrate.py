@@ -30,18 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _vector(text: str, flag: str) -> tuple[float, float, float]:
-    import math
+    from lvlgpu.cli.common import parse_numbers
 
-    from lvlgpu.errors import InputError
-
-    parts = text.split(",")
-    try:
-        values = tuple(float(p) for p in parts)
-    except ValueError:
-        values = ()
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise InputError(f"must be three numbers X,Y,Z in metres, got {text!r}", key=flag)
-    return values
+    return parse_numbers(text, 3, key=flag, form="X,Y,Z in metres")
 
 
 def run(args) -> int:

@@ -5,6 +5,25 @@ from __future__ import annotations
 import argparse
 
 
+_COUNT_WORDS = {3: "three", 7: "seven"}
+
+
+def parse_numbers(text: str, count: int, *, key: str, form: str) -> tuple[float, ...]:
+    """``count`` finite comma-separated numbers, or an InputError naming ``key`` ("must be three
+    numbers <form>, got ...")."""
+    import math
+
+    from lvlgpu.errors import InputError
+
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != count or not all(math.isfinite(v) for v in values):
+        raise InputError(f"must be {_COUNT_WORDS.get(count, count)} numbers {form}, got {text!r}", key=key)
+    return values
+
+
 def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=("numpy", "torch", "jax"), default="numpy",
                         help="array backend (default numpy; torch and jax are extras)")

@@ -79,14 +79,10 @@ def _parse_normal(text: str):
     """NX,NY,NZ to a unit vector (InputError naming --normal)."""
     import math
 
+    from lvlgpu.cli.common import parse_numbers
     from lvlgpu.errors import InputError
 
-    try:
-        vals = [float(v) for v in text.split(",")]
-    except ValueError:
-        vals = []
-    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
-        raise InputError(f"must be three numbers NX,NY,NZ, got {text!r}", key="--normal")
+    vals = parse_numbers(text, 3, key="--normal", form="NX,NY,NZ")
     norm = math.sqrt(sum(v * v for v in vals))
     if norm < 1e-12:
         raise InputError("must not be the zero vector", key="--normal")

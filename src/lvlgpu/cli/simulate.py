@@ -88,17 +88,10 @@ def _cloud(args) -> int:
 
 def parse_move(text: str):
     """``AX,AY,AZ,DEG,TX,TY,TZ`` to the 4x4 rigid transform (InputError naming --move)."""
-    import math
-
-    from lvlgpu.errors import InputError
+    from lvlgpu.cli.common import parse_numbers
     from lvlgpu.sim.atlanta import rigid_move
 
-    try:
-        vals = [float(v) for v in text.split(",")]
-    except ValueError:
-        vals = []
-    if len(vals) != 7 or not all(math.isfinite(v) for v in vals):
-        raise InputError(f"must be seven numbers AX,AY,AZ,DEG,TX,TY,TZ, got {text!r}", key="--move")
+    vals = parse_numbers(text, 7, key="--move", form="AX,AY,AZ,DEG,TX,TY,TZ")
     return rigid_move(vals[:3], vals[3], vals[4:])
 
 
@@ -150,19 +143,9 @@ def run(args) -> int:
 
 
 def _vector(text: str | None, flag: str):
-    import math
+    from lvlgpu.cli.common import parse_numbers
 
-    from lvlgpu.errors import InputError
-
-    if text is None:
-        return None
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise InputError(f"must be three numbers X,Y,Z, got {text!r}", key=flag)
-    return values
+    return None if text is None else parse_numbers(text, 3, key=flag, form="X,Y,Z")
 
 
 def _poses(args, config):
