@@ -33,6 +33,7 @@ from lvlgpu.config import CalibrationConfig
 from lvlgpu.errors import InputError
 
 SUPERSAMPLE = 3
+TABLE_SUPERSAMPLE = 2                     # the turntable's views: many, and markers need less
 BLUR_SIGMA_PX = 0.5
 BACKGROUND_DN = 95.0                      # the wall behind the board
 REFLECTANCE = (0.1, 0.85)                 # printed black and white
@@ -70,9 +71,9 @@ def device_from_config(config) -> Device:
 # -- rendering --------------------------------------------------------------------------------
 
 @functools.lru_cache(maxsize=4)
-def _subpixel_rays(calibration: CalibrationConfig, width: int, height: int) -> np.ndarray:
+def _subpixel_rays(calibration: CalibrationConfig, width: int, height: int,
+                   s: int = SUPERSAMPLE) -> np.ndarray:
     """(H s, W s, 2) float64 normalised ray (x, y) of every sub-pixel centre (z = 1)."""
-    s = SUPERSAMPLE
     u = (np.arange(width * s) + 0.5) / s - 0.5
     v = (np.arange(height * s) + 0.5) / s - 0.5
     uu, vv = np.meshgrid(u, v)
@@ -89,9 +90,9 @@ def _board_texture(board: BoardSpec):
     return img.astype(np.float32) / 255.0, ppm, origin
 
 
-def _board_coords(device: Device, rot: np.ndarray, t: np.ndarray):
+def _board_coords(device: Device, rot: np.ndarray, t: np.ndarray, s: int = SUPERSAMPLE):
     """Board-frame (x, y) of every sub-pixel's ray hit, and where the ray hits in front."""
-    rays = _subpixel_rays(device.calibration, device.width_px, device.height_px)
+    rays = _subpixel_rays(device.calibration, device.width_px, device.height_px, s)
     normal = rot[:, 2]
     denom = rays[..., 0] * normal[0] + rays[..., 1] * normal[1] + normal[2]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -105,7 +106,13 @@ def _board_coords(device: Device, rot: np.ndarray, t: np.ndarray):
 
 def _reflectance(board: BoardSpec, bx, by, hit) -> np.ndarray:
     """Sub-pixel reflectance of the board (background: NaN), (H s, W s) float32."""
-    tex, ppm, (x0, y0) = _board_texture(board)
+    return _sample_texture(_board_texture(board), bx, by, hit)
+
+
+def _sample_texture(texture, bx, by, hit) -> np.ndarray:
+    """Sub-pixel reflectance of a texture (image in [0, 1], negative: not there; pixels per metre;
+    plane (x, y) of its top-left corner) at plane coordinates (bx, by); NaN off it."""
+    tex, ppm, (x0, y0) = texture
     mx = np.where(hit, (bx - x0) * ppm - 0.5, -10.0).astype(np.float32)
     my = np.where(hit, (by - y0) * ppm - 0.5, -10.0).astype(np.float32)
     val = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
@@ -113,15 +120,17 @@ def _reflectance(board: BoardSpec, bx, by, hit) -> np.ndarray:
     return np.where(val < 0, np.nan, lo + (hi - lo) * val).astype(np.float32)
 
 
-def _downsample(a: np.ndarray) -> np.ndarray:
-    return cv2.resize(a, None, fx=1.0 / SUPERSAMPLE, fy=1.0 / SUPERSAMPLE, interpolation=cv2.INTER_AREA)
+def _downsample(a: np.ndarray, s: int = SUPERSAMPLE) -> np.ndarray:
+    return cv2.resize(a, None, fx=1.0 / s, fy=1.0 / s, interpolation=cv2.INTER_AREA)
 
 
-def stripe_centres(device: Device, board: BoardSpec, rot: np.ndarray, t: np.ndarray) -> np.ndarray:
+def stripe_centres(device: Device, board: BoardSpec, rot: np.ndarray, t: np.ndarray, *,
+                   margin_m: float | None = None) -> np.ndarray:
     """(H,) float64 column of the laser stripe on the board in each row; NaN where none.
 
-    The line where the laser plane cuts the board's plane is sampled across the board, projected
-    through the distorted camera, and its column interpolated at every row it crosses.
+    The line where the laser plane cuts the board's plane is sampled across the board (the
+    printed squares and a white margin of ``margin_m``, default one square), projected through
+    the distorted camera, and its column interpolated at every row it crosses.
     """
     plane = np.asarray(device.calibration.laser_plane, np.float64)
     n, d = plane[:3], plane[3]
@@ -129,7 +138,8 @@ def stripe_centres(device: Device, board: BoardSpec, rot: np.ndarray, t: np.ndar
     a, b = n @ rot[:, 0], n @ rot[:, 1]
     c = d - n @ t
     x0, y0, x1, y1 = board.extent_m()
-    x0, y0, x1, y1 = x0 - board.square_m, y0 - board.square_m, x1 + board.square_m, y1 + board.square_m
+    m = board.square_m if margin_m is None else float(margin_m)
+    x0, y0, x1, y1 = x0 - m, y0 - m, x1 + m, y1 + m
     if abs(a) < 1e-9:
         return np.full(device.height_px, np.nan)
     ys = np.linspace(y0, y1, 4000)
@@ -337,3 +347,321 @@ def turned_pose(device: Device, pose, phi0_rad: float, phi_rad: float):
     g = m.T @ rotation_z(phi0_rad - phi_rad) @ m
     rot, t = pose
     return g @ rot, g @ (np.asarray(t) - c) + c
+
+
+# -- do-it-yourself captures: hand-held boards, saturated stripes, a turntable with loose markers -----
+
+@dataclass(frozen=True)
+class LaserStyle:
+    """How a real stripe looks (issue 22's measurements): bright enough to clip, with a white core
+    where the other channels clip too, a glow (bloom) around it, and almost nothing on black print.
+
+    Attributes:
+        peak_dn: the stripe's peak on white paper before clipping.
+        sigma_px: its Gaussian width across u at 648 px wide.
+        spill: the other channels' response to the laser, of the laser channel's (the white core).
+        bloom: the glow's peak, of ``peak_dn``; ``bloom_sigma_px`` its width.
+        print_power: the stripe scales with (reflectance / white) ** this (2: black squares
+            swallow it).
+        light_dn: white paper's level under room light.
+        wall_m: camera-frame depth of the wall behind, where the stripe shows too; None: none.
+    """
+
+    peak_dn: float = 520.0
+    sigma_px: float = 0.8
+    spill: float = 0.45
+    bloom: float = 0.08
+    bloom_sigma_px: float = 3.0
+    print_power: float = 2.0
+    light_dn: float = 175.0
+    wall_m: float | None = 0.7
+
+
+@dataclass(frozen=True)
+class Turntable:
+    """A turntable in front of the camera (the simulator's truth), camera frame, metres.
+
+    Attributes:
+        axis: (3,) unit, the table's axis pointing up (right-handed turn).
+        center_m: (3,) where the axis meets the table top.
+        radius_m: the table's radius.
+        step_deg: the angle the table really turns per commanded step.
+        markers: loose markers on it: ((id, x, y, yaw_rad), ...) in the table frame at phi = 0
+            (CONVENTIONS.md "Turntables": x towards the camera, z up).
+        marker_side_m: their printed side; each is on a white square 1.4 times that.
+        dictionary: their ArUco dictionary.
+    """
+
+    axis: tuple[float, float, float]
+    center_m: tuple[float, float, float]
+    radius_m: float
+    step_deg: float
+    markers: tuple[tuple[int, float, float, float], ...]
+    marker_side_m: float = 0.025
+    dictionary: str = "DICT_4X4_50"
+
+    def frame(self) -> np.ndarray:
+        """(3, 3) columns: the table frame's x, y, z in the camera frame at phi = 0."""
+        z = np.asarray(self.axis, np.float64)
+        optical = np.array([0.0, 0.0, 1.0])
+        x = -(optical - (optical @ z) * z)
+        x /= np.linalg.norm(x)
+        return np.column_stack([x, np.cross(z, x), z])
+
+    def pose(self, phi_rad: float) -> tuple[np.ndarray, np.ndarray]:
+        """The table top's pose (X_cam = R p_table + t) once it has turned phi."""
+        from lvlgpu.calibrate.turntable import rotations
+
+        g = rotations(np.asarray(self.axis, np.float64), np.array([phi_rad]))[0]
+        return g @ self.frame(), np.asarray(self.center_m, np.float64)
+
+
+def diy_device(width_px: int = 640, height_px: int = 480, *, elevation_deg: float = 25.0,
+               distance_m: float = 0.33, laser_angle_deg: float = 30.0,
+               step_deg: float = 360.0 / 320.0) -> tuple[Device, Turntable]:
+    """A home-made turntable scanner like issue 22's (a 640x480 webcam, a fixed green line laser,
+    a 320-step table carrying four loose markers), and its truth.
+
+    The camera looks down ``elevation_deg`` at the table's axis ``distance_m`` away; the laser
+    sheet holds the axis (toed in 0.4 deg) and meets the camera's view of it at
+    ``laser_angle_deg``.
+    """
+    scale = width_px / 640.0
+    e = math.radians(elevation_deg)
+    up = np.array([0.0, -math.cos(e), -math.sin(e)])
+    centre = np.array([0.0, 0.035, distance_m])
+    n0 = np.cross(up, centre)
+    n0 /= np.linalg.norm(n0)
+    from lvlgpu.calibrate.turntable import rotations
+
+    n = rotations(up, np.array([math.radians(laser_angle_deg)]))[0] @ n0
+    n = rotations(np.cross(n, up) / np.linalg.norm(np.cross(n, up)), np.array([math.radians(0.4)]))[0] @ n
+    d = float(n @ centre) + 0.0015
+    if d < 0:
+        n, d = -n, -d
+    cal = CalibrationConfig(
+        camera_matrix=((561.3 * scale, 0.0, 322.4 * scale), (0.0, 560.2 * scale, 236.1 * scale),
+                       (0.0, 0.0, 1.0)),
+        distortion=(-0.09, 0.11, 0.0007, -0.0005, 0.0),
+        laser_plane=(*map(float, n), d))
+    table = Turntable(axis=tuple(map(float, up)), center_m=tuple(map(float, centre)), radius_m=0.11,
+                      step_deg=step_deg,
+                      markers=((3, 0.075, 0.02, 0.4), (7, -0.03, 0.078, 1.9), (11, -0.07, -0.04, -0.7),
+                               (19, 0.02, -0.082, 2.8)))
+    return Device(cal, width_px, height_px, "green"), table
+
+
+def _sheet_texture(board: BoardSpec, margin_m: float, px_per_square: int = 48):
+    """The printed board on a sheet with a white margin of margin_m: as BoardSpec.texture."""
+    img, ppm, (ox, oy) = board.texture(px_per_square)
+    p = int(px_per_square)
+    extra = int(round(margin_m * ppm)) - p
+    if extra > 0:
+        img = cv2.copyMakeBorder(img, extra, extra, extra, extra, cv2.BORDER_CONSTANT, value=255)
+    elif extra < 0:
+        img = img[-extra:extra, -extra:extra]
+    return img.astype(np.float32) / 255.0, ppm, (ox - extra / ppm, oy - extra / ppm)
+
+
+@functools.lru_cache(maxsize=2)
+def _table_texture(table: Turntable, ppm: float = 4000.0):
+    """The table top: a dark disc with the markers on white squares; -1 off the disc."""
+    r = table.radius_m
+    size = int(math.ceil(2 * r * ppm))
+    c = (np.arange(size) + 0.5) / ppm - r
+    xx, yy = np.meshgrid(c, c)
+    tex = np.where(xx ** 2 + yy ** 2 <= r * r, 0.12 / REFLECTANCE[1], -1.0).astype(np.float32)
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, table.dictionary))
+    side = table.marker_side_m
+    cells = dictionary.markerSize + 2
+    px = cells * 40
+    marker = cv2.aruco.generateImageMarker(dictionary, 0, px, borderBits=1)
+    for mid, mx, my, yaw in table.markers:
+        # seen from above (+z) the texture's rows run along +y, up the view: flip the print
+        img = np.flipud(cv2.aruco.generateImageMarker(dictionary, int(mid), px, borderBits=1)).astype(np.float32)
+        img = img / 255.0
+        paper = 1.4
+        # a table point (x, y) -> marker-image pixel: rotate by -yaw about the marker's centre
+        cy_, sy_ = math.cos(yaw), math.sin(yaw)
+        lx = (xx - mx) * cy_ + (yy - my) * sy_
+        ly = -(xx - mx) * sy_ + (yy - my) * cy_
+        on_paper = (np.abs(lx) <= side * paper / 2) & (np.abs(ly) <= side * paper / 2)
+        mapx = ((lx / side + 0.5) * px - 0.5).astype(np.float32)
+        mapy = ((ly / side + 0.5) * px - 0.5).astype(np.float32)
+        val = cv2.remap(img, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
+        tex = np.where(on_paper, val, tex)
+    del marker
+    # texture values are reflectance / white (as a print's 0..1); the disc's 0.12 is dark grey
+    return tex.astype(np.float32), ppm, (-r, -r)
+
+
+def render_table_view(device: Device, table: Turntable, phi_rad: float, *,
+                      rng: np.random.Generator | None = None, light_dn: float = 200.0,
+                      noise_dn: float = 1.5) -> np.ndarray:
+    """The empty table with its markers once it has turned phi, laser off, (H, W, 3) uint8 RGB."""
+    rot, t = table.pose(phi_rad)
+    bx, by, hit = _board_coords(device, rot, t, TABLE_SUPERSAMPLE)
+    tex = _sample_texture(_table_texture(table), bx, by, hit)
+    lo, hi = REFLECTANCE
+    refl = _downsample(np.where(np.isfinite(tex), tex * hi, BACKGROUND_DN / LIGHT_DN["camera"]).astype(np.float32),
+                       TABLE_SUPERSAMPLE)
+    img = np.repeat((light_dn * refl)[..., None], 3, axis=2).astype(np.float32)
+    img = cv2.GaussianBlur(img, (0, 0), BLUR_SIGMA_PX)
+    if rng is not None and noise_dn > 0:
+        img += rng.normal(0.0, noise_dn, img.shape).astype(np.float32)
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+
+def _plane_line_columns(device: Device, normal: np.ndarray, offset: float) -> np.ndarray:
+    """(H,) column of the laser on a plane n . X = offset (camera frame) in each row; NaN where none."""
+    lp = np.asarray(device.calibration.laser_plane, np.float64)
+    direction = np.cross(lp[:3], normal)
+    if np.linalg.norm(direction) < 1e-9:
+        return np.full(device.height_px, np.nan)
+    direction /= np.linalg.norm(direction)
+    a = np.vstack([lp[:3], normal, direction])
+    base = np.linalg.solve(a, np.array([lp[3], offset, 0.0]))
+    pts = base + np.linspace(-3.0, 3.0, 6000)[:, None] * direction
+    pts = pts[pts[:, 2] > 0.05]
+    uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), device.camera_matrix, device.distortion)
+    uv = uv.reshape(-1, 2)
+    ok = (uv[:, 1] > -5) & (uv[:, 1] < device.height_px + 5) & (uv[:, 0] > -5) & (uv[:, 0] < device.width_px + 5)
+    uv = uv[ok]
+    if len(uv) < 2:
+        return np.full(device.height_px, np.nan)
+    order = np.argsort(uv[:, 1])
+    u, v = uv[order, 0], uv[order, 1]
+    rows = np.arange(device.height_px, dtype=np.float64)
+    return np.where((rows >= v[0]) & (rows <= v[-1]), np.interp(rows, v, u), np.nan)
+
+
+def render_diy_laser_view(device: Device, board: BoardSpec, rot, t, *, margin_m: float,
+                          style: LaserStyle = LaserStyle(), rng: np.random.Generator | None = None,
+                          noise_dn: float = 1.5) -> np.ndarray:
+    """A hand-held board on a sheet with a ``margin_m`` white margin, the laser on (no twin): the
+    stripe saturates on white paper into a white core with bloom, all but vanishes on black
+    squares, and goes on across the wall behind. (H, W, 3) uint8 RGB."""
+    rot = np.asarray(rot, np.float64)
+    t = np.asarray(t, np.float64).reshape(3)
+    bx, by, hit = _board_coords(device, rot, t)
+    refl = _downsample(_sample_texture(_sheet_texture(board, margin_m), bx, by, hit))
+    lo, hi = REFLECTANCE
+    refl = np.where(np.isfinite(refl), lo + (hi - lo) * np.nan_to_num(refl), np.nan)
+    on_board = np.isfinite(refl)
+    wall = 0.5
+    grey = np.where(on_board, style.light_dn * np.nan_to_num(refl), style.light_dn * wall)
+    scale = device.width_px / 648.0
+    cols = np.arange(device.width_px, dtype=np.float64)
+    centre = stripe_centres(device, board, rot, t, margin_m=margin_m)
+    gain = np.where(on_board, (np.nan_to_num(refl) / hi) ** style.print_power, 0.0)
+    if style.wall_m is not None:
+        wall_c = _plane_line_columns(device, np.array([0.0, 0.0, 1.0]), style.wall_m)
+        centre_w = np.where(np.isfinite(wall_c), wall_c, np.nan)
+    light = np.zeros(grey.shape, np.float64)
+    for c, g in ((centre, gain), (centre_w if style.wall_m is not None else None, None)):
+        if c is None:
+            continue
+        if g is None:
+            g = np.where(on_board, 0.0, wall ** style.print_power)
+        d = cols[None, :] - c[:, None]
+        core = np.exp(-0.5 * (d / (style.sigma_px * scale)) ** 2)
+        glow = style.bloom * np.exp(-0.5 * (d / (style.bloom_sigma_px * scale)) ** 2)
+        light += style.peak_dn * np.nan_to_num(core + glow) * g
+    tint = np.asarray(LASER_RGB[device.laser_color], np.float64)
+    tint = np.where(tint >= 1.0, 1.0, style.spill)
+    img = grey[..., None] + light[..., None] * tint
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), BLUR_SIGMA_PX)
+    if rng is not None and noise_dn > 0:
+        img += rng.normal(0.0, noise_dn, img.shape).astype(np.float32)
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+
+def sheet_outline(board: BoardSpec, margin_m: float) -> np.ndarray:
+    """(4, 3) board-frame corners of the sheet: the printed squares and a margin of margin_m."""
+    x0, y0, x1, y1 = board.extent_m()
+    m = margin_m
+    return np.array([[x0 - m, y0 - m, 0], [x1 + m, y0 - m, 0], [x1 + m, y1 + m, 0], [x0 - m, y1 + m, 0]])
+
+
+def _sheet_in_image(device: Device, outline: np.ndarray, rot, t) -> bool:
+    edges = np.concatenate([a + (b - a) * np.linspace(0, 1, 12)[:, None]
+                            for a, b in zip(outline, np.roll(outline, -1, axis=0))])
+    cam = edges @ np.asarray(rot).T + np.asarray(t).reshape(3)
+    if (cam[:, 2] < 0.1).any():
+        return False
+    uv = project(device, rot, t, edges)
+    m = EDGE_MARGIN_PX
+    return bool((uv[:, 0] >= m).all() and (uv[:, 0] <= device.width_px - 1 - m).all()
+                and (uv[:, 1] >= m).all() and (uv[:, 1] <= device.height_px - 1 - m).all())
+
+
+def diy_laser_poses(device: Device, board: BoardSpec, n: int = 8, *, margin_m: float, seed: int = 1,
+                    depth_m: tuple[float, float] = (0.24, 0.42), margin_only: int = 2):
+    """n hand-held board poses across the laser sheet: near to far, tilted every way, the stripe
+    crossing the sheet anywhere from one margin to the other; the last ``margin_only`` of them
+    put the stripe on the white margin past the outer squares only."""
+    rng = np.random.default_rng(seed)
+    cal = device.calibration
+    n_vec, d = np.asarray(cal.laser_plane[:3]), cal.laser_plane[3]
+    x0, y0, x1, y1 = board.extent_m()
+    outline = sheet_outline(board, margin_m)
+    depths = np.linspace(depth_m[0], depth_m[1], max(n, 2))
+    poses, tries = [], 0
+    while len(poses) < n:
+        tries += 1
+        if tries > 20000:
+            raise InputError(f"cannot place {n} hand-held laser views", key="--board")
+        i = len(poses)
+        rot = _rotation(rng.uniform(-0.55, 0.55), rng.uniform(-0.6, 0.6), rng.uniform(-0.35, 0.35))
+        if i >= n - margin_only:
+            side = rng.choice([-1.0, 1.0])
+            sx = (x1 + margin_m * 0.55) if side > 0 else (x0 - margin_m * 0.55)
+            rot = _rotation(rng.uniform(-0.3, 0.3), rng.uniform(-0.4, 0.4), rng.uniform(-0.06, 0.06))
+        else:
+            sx = rng.uniform(x0 - 0.5 * margin_m, x1 + 0.5 * margin_m)
+        sy = (y0 + y1) / 2 + rng.uniform(-0.2, 0.2) * (y1 - y0)
+        z = depths[i] + rng.uniform(-0.02, 0.02)
+        vrow = (0.5 + rng.uniform(-0.15, 0.15)) * (device.height_px - 1)
+        y = (vrow - cal.cy) / cal.fy * z
+        x = (d - n_vec[1] * y - n_vec[2] * z) / n_vec[0]
+        t = np.array([x, y, z]) - rot @ np.array([sx, sy, 0.0])
+        stripe = stripe_centres(device, board, rot, t, margin_m=margin_m)
+        if _sheet_in_image(device, outline, rot, t) and np.isfinite(stripe).sum() > device.height_px / 6:
+            poses.append((rot, t))
+    return poses
+
+
+def diy_captures(root, device: Device, table: Turntable, board: BoardSpec, *, margin_m: float = 0.02,
+                 camera_views: int = 12, laser_views: int = 8, axis_views: int = 40,
+                 axis_every: int = 8, nominal_step_deg: float | None = None,
+                 style: LaserStyle = LaserStyle(), seed: int = 0):
+    """Write a captures folder as an owner of a home-made turntable takes it (issue 22):
+    camera/ (board views), laser/ (hand-held, laser on only: no twins; saturated stripes, some on
+    the margin only), axis/ (the empty table with its loose markers, one image every
+    ``axis_every`` table steps; axis.toml says mount = "turntable" and step_deg =
+    axis_every x ``nominal_step_deg``, default the table's true step).
+
+    Returns the root (a Path).
+    """
+    from pathlib import Path
+
+    from lvlgpu.io.images import write_image
+
+    root = Path(root)
+    for i, (rot, t) in enumerate(camera_poses(device, board, camera_views, seed=seed)):
+        write_image(root / "camera" / f"{i:02d}.png",
+                    render_view(device, board, rot, t, rng=np.random.default_rng([seed, 0, i])))
+    for i, (rot, t) in enumerate(diy_laser_poses(device, board, laser_views, margin_m=margin_m,
+                                                 seed=seed + 1)):
+        write_image(root / "laser" / f"{i:02d}.png",
+                    render_diy_laser_view(device, board, rot, t, margin_m=margin_m, style=style,
+                                          rng=np.random.default_rng([seed, 1, i])))
+    nominal = table.step_deg if nominal_step_deg is None else nominal_step_deg
+    (root / "axis").mkdir(parents=True, exist_ok=True)
+    (root / "axis" / "axis.toml").write_text(
+        f'step_deg = {axis_every * nominal!r}\nmount = "turntable"\n')
+    for i in range(axis_views):
+        phi = math.radians(i * axis_every * table.step_deg)
+        write_image(root / "axis" / f"{i:03d}.png",
+                    render_table_view(device, table, phi, rng=np.random.default_rng([seed, 2, i])))
+    return root

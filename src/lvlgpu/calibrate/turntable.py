@@ -1,0 +1,295 @@
+"""A rotation axis and its step from rigid objects tracked through views of a turn.
+
+The objects are a board, or loose ArUco markers each tracked on its own (one object per id); the
+views were taken ``step_deg`` apart. On a turntable the objects turn with the table, right-handed
+about the axis a (through the point c) by phi_i = i s; on a head the objects stay and the camera
+turns, so in the camera frame they turn by -phi_i. Object m's point q is, in view i,
+
+    X = c + G_i (R_m q + t_m - c),    G_i = Rot(a, sign phi_i),    sign = +1 table, -1 head,
+
+with (R_m, t_m) the object's pose in view 0 (where it may be unseen). Unlike the head's board fit
+(:mod:`lvlgpu.calibrate.axis`), the step s is measured, not assumed: a turntable's gearing (a
+16-tooth pulley on a 200-step motor ...) is what the owner believes it is, not always what it is.
+
+Start (closed form): each object's centre in each view from its PnP pose; the axis direction as
+the direction in which the objects' centred trajectories spread least (they are circles about
+the axis), oriented so that they turn the way step_deg says; the point from Kasa circle fits of
+the trajectories in the plane across the axis; the step from the unwrapped angles. Each object's
+pose in view 0 is the candidate (every view's pose, both IPPE solutions, turned back) that
+reprojects best over all its views. Then one Levenberg-Marquardt fit of everything to every
+corner's reprojection error (a, c across a, s, each object's pose: 5 + 6 M parameters); its
+Jacobian gives the uncertainties. Observations (an object in one view) whose error stays far
+above the rest (a marker's corners misread) are left out and the fit is run again.
+
+The point reported: on a turntable, where the axis meets the table top (the lowest of the
+objects' footprints along the axis: markers lie on the table, a board stands or lies on it); on
+a head, the axis' point nearest the camera centre (CONVENTIONS.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from lvlgpu.calibrate.axis import _perpendicular_basis, levenberg_marquardt
+from lvlgpu.errors import InputError
+
+MIN_VIEWS = 3
+OUTLIER_PX = 1.0           # an observation is an outlier above max(this, OUTLIER_FACTOR x median)
+OUTLIER_FACTOR = 6.0
+REACH_MARGIN = 1.10        # the working radius: the objects' reach x this + REACH_PAD_M
+REACH_PAD_M = 0.005
+
+
+@dataclass
+class Track:
+    """One rigid object through the views.
+
+    Attributes:
+        name: e.g. "board" or "marker 7".
+        object_points: (N, 3) its own frame, metres.
+        footprint: (K, 3) its own frame: the points that may touch the table (markers: the
+            centre; a board: its sheet's corners).
+        extent: (K, 3) its own frame: its outermost points (the working radius' reach).
+        image_points: {view index: (N, 2) pixels} (all N points, in object_points' order).
+        poses: {view index: [(R, t), ...]} PnP candidates (IPPE's two for a marker).
+    """
+
+    name: str
+    object_points: np.ndarray
+    footprint: np.ndarray
+    extent: np.ndarray
+    image_points: dict = field(default_factory=dict)
+    poses: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RotationFit:
+    """The axis found.
+
+    Attributes:
+        axis: (3,) unit, camera frame; phi increases right-handed about it.
+        center_m: (3,) turntable: the axis on the table top; head: nearest the camera centre.
+        step_deg: the measured step (the sign of step_deg given).
+        step_std_deg, axis_std_deg: one-sigma uncertainties, degrees.
+        center_std_m: (3,) one sigma of center_m across the axis, metres.
+        rms_px: RMS reprojection error over the corners used, pixels.
+        reach_radius_m: the farthest the objects reached from the axis, metres.
+        views_used: view indices with at least one observation used.
+        observations: [(track name, view index, rms px, used)].
+        points: corners used.
+    """
+
+    axis: np.ndarray
+    center_m: np.ndarray
+    step_deg: float
+    step_std_deg: float
+    axis_std_deg: float
+    center_std_m: np.ndarray
+    rms_px: float
+    reach_radius_m: float
+    views_used: tuple[int, ...]
+    observations: tuple[tuple[str, int, float, bool], ...]
+    points: int
+
+    @property
+    def working_radius_m(self) -> float:
+        return self.reach_radius_m * REACH_MARGIN + REACH_PAD_M
+
+
+def rotations(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) rotations by ``angles`` (rad) about one unit axis (Rodrigues, vectorised)."""
+    a = np.asarray(axis, np.float64)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    s, c = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
+    return np.eye(3) + s * k + (1 - c) * (k @ k)
+
+
+def _circle_2d(xy: np.ndarray) -> np.ndarray | None:
+    """Kasa's algebraic circle fit: the centre (2,), None where the points are on a line."""
+    a = np.column_stack([2 * xy, np.ones(len(xy))])
+    b = (xy ** 2).sum(axis=1)
+    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    if not np.isfinite(sol).all() or np.linalg.cond(a) > 1e8:
+        return None
+    return sol[:2]
+
+
+def _centres(track: Track) -> tuple[np.ndarray, np.ndarray]:
+    """(views, (V, 3) camera-frame centres) of a track's best poses."""
+    q = track.object_points.mean(axis=0)
+    views = np.array(sorted(track.poses))
+    return views, np.array([track.poses[v][0][0] @ q + track.poses[v][0][1] for v in views])
+
+
+def initial_rotation(tracks: list[Track], step_rad: float, sign: int):
+    """Closed-form (axis, point, step rad) from the tracks' centres (module docstring)."""
+    pooled = []
+    for tr in tracks:
+        _, cen = _centres(tr)
+        pooled.append(cen - cen.mean(axis=0))
+    _, sv, vt = np.linalg.svd(np.concatenate(pooled), full_matrices=False)
+    n = vt[2]
+    e1, e2 = _perpendicular_basis(n)
+    centres, weights, slopes = [], [], []
+    for tr in tracks:
+        views, cen = _centres(tr)
+        xy = np.column_stack([cen @ e1, cen @ e2])
+        c2 = _circle_2d(xy)
+        if c2 is None:
+            continue
+        centres.append(c2[0] * e1 + c2[1] * e2)
+        weights.append(len(views))
+        ang = np.arctan2(xy[:, 1] - c2[1], xy[:, 0] - c2[0])
+        d = np.angle(np.exp(1j * np.diff(ang))) / np.diff(views)   # per step, wrapped
+        slopes.extend(d.tolist())
+    if not centres:
+        raise InputError("the axis views do not show a turn (the objects' centres lie on a line)")
+    c = np.average(np.array(centres), axis=0, weights=weights)
+    slope = float(np.median(slopes))
+    # phi grows right-handed about a; on a head the objects turn the other way in the camera frame
+    a = n * np.sign(slope) * sign * np.sign(step_rad)
+    return a, c, abs(slope) * np.sign(step_rad)
+
+
+class _Problem:
+    """All observations flattened, for a vectorised residual."""
+
+    def __init__(self, tracks: list[Track], keep: set, k, dist, sign: int):
+        self.tracks, self.k, self.dist, self.sign = tracks, k, dist, sign
+        q, uv, ti, vi, oi, self.obs = [], [], [], [], [], []
+        for m, tr in enumerate(tracks):
+            for v in sorted(tr.image_points):
+                if (m, v) not in keep:
+                    continue
+                q.append(tr.object_points)
+                uv.append(tr.image_points[v])
+                n = len(tr.object_points)
+                ti.append(np.full(n, m))
+                vi.append(np.full(n, v))
+                oi.append(np.full(n, len(self.obs)))
+                self.obs.append((m, v))
+        self.q, self.uv = np.concatenate(q), np.concatenate(uv)
+        self.track_of, self.view_of, self.obs_of = np.concatenate(ti), np.concatenate(vi), np.concatenate(oi)
+
+    def project(self, a, c, step, poses) -> np.ndarray:
+        rot = np.array([cv2.Rodrigues(r)[0] for r, _ in poses])
+        t = np.array([tt for _, tt in poses])
+        xm = np.einsum("nij,nj->ni", rot[self.track_of], self.q) + t[self.track_of]
+        g = rotations(a, self.sign * step * self.view_of.astype(np.float64))
+        x = c + np.einsum("nij,nj->ni", g, xm - c)
+        uv, _ = cv2.projectPoints(x.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.k, self.dist)
+        return uv.reshape(-1, 2)
+
+    def obs_rms(self, residual: np.ndarray) -> np.ndarray:
+        sq = np.bincount(self.obs_of, weights=(residual.reshape(-1, 2) ** 2).sum(axis=1),
+                         minlength=len(self.obs))
+        return np.sqrt(sq / np.bincount(self.obs_of, minlength=len(self.obs)))
+
+
+def _best_start_pose(problem: _Problem, m: int, a, c, step):
+    """Track m's pose in view 0: the candidate that reprojects best over its views."""
+    tr = problem.tracks[m]
+    views = sorted(tr.poses)
+    pick = views if len(views) <= 12 else [views[i] for i in np.linspace(0, len(views) - 1, 12).astype(int)]
+    mask = problem.track_of == m
+    best, best_err = None, np.inf
+    for v in pick:
+        g = rotations(a, np.array([problem.sign * step * v]))[0]
+        for rot, t in tr.poses[v]:
+            r0, t0 = g.T @ rot, g.T @ (t - c) + c
+            poses = [(np.zeros(3), np.zeros(3))] * len(problem.tracks)
+            poses[m] = (cv2.Rodrigues(r0)[0].reshape(3), t0)
+            err = np.sum((problem.project(a, c, step, poses)[mask] - problem.uv[mask]) ** 2)
+            if err < best_err:
+                best, best_err = poses[m], err
+    return best
+
+
+def fit_rotation(tracks: list[Track], step_deg: float, camera_matrix, distortion, *, mount: str,
+                 where: str = "axis/") -> RotationFit:
+    """The axis, its point and the step from tracked objects (module docstring).
+
+    Raises:
+        InputError: fewer than MIN_VIEWS views with an object, or no turn to see.
+    """
+    sign = 1 if mount == "turntable" else -1
+    tracks = [t for t in tracks if len(t.poses) >= MIN_VIEWS]
+    seen = sorted({v for t in tracks for v in t.poses})
+    if len(seen) < MIN_VIEWS:
+        raise InputError(f"only {len(seen)} axis view(s) show a marker or the board (each object in "
+                         f"{MIN_VIEWS} or more views), at least {MIN_VIEWS} are needed", path=where)
+    k = np.asarray(camera_matrix, np.float64)
+    dist = np.asarray(distortion, np.float64)
+    try:
+        a0, c0, s0 = initial_rotation(tracks, math.radians(step_deg), sign)
+    except InputError as exc:
+        raise InputError(exc.reason, path=where) from None
+    keep = {(m, v) for m, t in enumerate(tracks) for v in t.image_points if v in t.poses}
+    for _ in range(3):
+        problem = _Problem(tracks, keep, k, dist, sign)
+        x, res, jac, e1, e2 = _solve(problem, a0, c0, s0)
+        rms = problem.obs_rms(res)
+        limit = max(OUTLIER_PX, OUTLIER_FACTOR * float(np.median(rms)))
+        bad = {problem.obs[i] for i in np.flatnonzero(rms > limit)}
+        if not bad:
+            break
+        keep -= bad
+        a0, c0, s0 = _unpack(x, a0, c0, e1, e2)[:3]
+    a, c, step, poses = _unpack(x, a0, c0, e1, e2)
+    used_views = sorted({v for _, v in problem.obs})
+    if len(used_views) < MIN_VIEWS:
+        raise InputError(f"only {len(used_views)} axis view(s) agree on one rotation", path=where)
+    dof = max(1, res.size - x.size)
+    cov = np.linalg.pinv(jac.T @ jac) * float(res @ res) / dof
+    cov_c = np.outer(e1, e1) * cov[2, 2] + np.outer(e2, e2) * cov[3, 3] + \
+        (np.outer(e1, e2) + np.outer(e2, e1)) * cov[2, 3]
+    c = c - (c @ a) * a
+    world = [(cv2.Rodrigues(r)[0], t) for r, t in poses]
+    reach = max(_radius(tr.extent @ rot.T + t, a, c).max() for tr, (rot, t) in zip(tracks, world))
+    if mount == "turntable":
+        c = c + a * min(float(((tr.footprint @ rot.T + t - c) @ a).min()) for tr, (rot, t) in zip(tracks, world))
+    rms_all = problem.obs_rms(res)
+    observations = []
+    for m, tr in enumerate(tracks):
+        for v in sorted(tr.image_points):
+            if (m, v) in keep:
+                observations.append((tr.name, v, float(rms_all[problem.obs.index((m, v))]), True))
+            elif v in tr.poses:
+                observations.append((tr.name, v, float("nan"), False))
+    return RotationFit(
+        axis=a, center_m=c, step_deg=math.degrees(step), step_std_deg=math.degrees(math.sqrt(max(cov[4, 4], 0))),
+        axis_std_deg=math.degrees(math.sqrt(max(cov[0, 0] + cov[1, 1], 0.0))),
+        center_std_m=np.sqrt(np.clip(np.diag(cov_c), 0.0, None)),
+        rms_px=float(np.sqrt(np.mean(np.sum(res.reshape(-1, 2) ** 2, axis=1)))),
+        reach_radius_m=float(reach), views_used=tuple(used_views), observations=tuple(observations),
+        points=int(res.size // 2))
+
+
+def _radius(points: np.ndarray, a: np.ndarray, c: np.ndarray) -> np.ndarray:
+    d = points - c
+    return np.linalg.norm(d - np.outer(d @ a, a), axis=1)
+
+
+def _unpack(x, a0, c0, e1, e2):
+    a = a0 + x[0] * e1 + x[1] * e2
+    a = a / np.linalg.norm(a)
+    c = c0 + x[2] * e1 + x[3] * e2
+    poses = [(x[5 + 6 * m: 8 + 6 * m], x[8 + 6 * m: 11 + 6 * m]) for m in range((x.size - 5) // 6)]
+    return a, c, x[4], poses
+
+
+def _solve(problem: _Problem, a0, c0, s0):
+    e1, e2 = _perpendicular_basis(a0)
+    starts = [_best_start_pose(problem, m, a0, c0, s0) for m in range(len(problem.tracks))]
+    x0 = np.concatenate([[0.0, 0.0, 0.0, 0.0, s0]] + [np.concatenate(p) for p in starts])
+
+    def residuals(x):
+        a, c, step, poses = _unpack(x, a0, c0, e1, e2)
+        return (problem.project(a, c, step, poses) - problem.uv).reshape(-1)
+
+    x, res, jac = levenberg_marquardt(residuals, x0)
+    return x, res, jac, e1, e2
