@@ -178,13 +178,14 @@ def detect_board(gray: np.ndarray, board: BoardSpec, *, min_corners: int = 6) ->
     """
     gray = np.ascontiguousarray(gray)
     if board.kind == "chessboard":
-        found, corners = cv2.findChessboardCornersSB(
-            gray, (board.cols, board.rows), flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
-        if not found:
+        corners = _find_chessboard(gray, (board.cols, board.rows))
+        if corners is None:
             return None
         pts = refine_corners(gray, corners.reshape(-1, 2), board.cols, board.rows)
         if pts[0].sum() > pts[-1].sum():
             pts = pts[::-1].copy()
+        if not grid_is_plausible(pts, board):
+            return None
         return Detection(pts, board.object_points())
     cb = board.charuco_board()
     corners, ids, _, _ = cv2.aruco.CharucoDetector(cb).detectBoard(gray)
@@ -195,6 +196,109 @@ def detect_board(gray: np.ndarray, board: BoardSpec, *, min_corners: int = 6) ->
         return None
     obj = board.object_points()[ids]
     return Detection(corners.reshape(-1, 2).astype(np.float64), obj)
+
+
+def _find_chessboard(gray: np.ndarray, size: tuple[int, int]) -> np.ndarray | None:
+    """findChessboardCornersSB's corners, or None.
+
+    The plain call first; where it fails, the exhaustive search on a contrast-equalised image
+    (CLAHE): a dim laser view (the room dark so that the stripe does not clip; the Ciclop's real
+    pattern views are 20 DN on black paper, 50 on white) is found only so. The exhaustive search
+    is slow (seconds on 1280x960), so it runs only on a miss and, on large images, at half size
+    (the corners are refined at full size afterwards).
+    """
+    found, corners = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if found:
+        return corners
+    if gray.std() < 2.0:  # nothing in the view at all
+        return None
+    half = max(gray.shape) > 1000
+    small = cv2.resize(gray, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA) if half else gray
+    boosted = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(small)
+    for extra in (cv2.CALIB_CB_ACCURACY, 0):  # the detector is fickle on dim views: both
+        found, corners = cv2.findChessboardCornersSB(
+            boosted, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | extra)
+        if found:
+            return corners * 2.0 + 0.5 if half else corners
+    return None
+
+
+def board_images(rgb: np.ndarray, *, laser_color: str | None = None) -> list[np.ndarray]:
+    """The grey images to look for the board in, best first: the grey view; its brightest
+    channel (a dim view lit by a red laser's glow shows the board only in red); with the laser
+    on (``laser_color``), each again with the stripe painted out (cv2.inpaint over the pixels
+    where the laser's channel stands out), so that a stripe across the corners does not break
+    the detection."""
+    rgb = np.ascontiguousarray(rgb)
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    channel = rgb[..., int(np.argmax(rgb.reshape(-1, 3).mean(axis=0)))]
+    out = [grey] if channel.mean() < 1.5 * max(grey.mean(), 1.0) else [grey, np.ascontiguousarray(channel)]
+    if laser_color is None:
+        return out
+    mask = stripe_mask(rgb, laser_color)
+    if not mask.any():
+        return out
+    return [cv2.inpaint(g, mask, 3, cv2.INPAINT_TELEA) for g in out] + out
+
+
+def clear_of_stripe(det: Detection, mask: np.ndarray, *, clearance_px: int = 4,
+                    keep_at_least: float = 0.5) -> Detection:
+    """The detection less its corners within ``clearance_px`` of the stripe mask: the stripe's
+    light (and the paint-out under it) moves a corner's refinement by up to a pixel. All corners
+    stay where fewer than ``keep_at_least`` of them would."""
+    if not mask.any():
+        return det
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * clearance_px + 1, 2 * clearance_px + 1))
+    near = cv2.dilate(mask, kernel) > 0
+    h, w = near.shape
+    uv = np.clip(np.rint(det.image_points).astype(np.int64), 0, [w - 1, h - 1])
+    keep = ~near[uv[:, 1], uv[:, 0]]
+    if keep.sum() < max(6, keep_at_least * len(keep)):
+        return det
+    return Detection(det.image_points[keep], det.object_points[keep])
+
+
+def stripe_mask(rgb: np.ndarray, laser_color: str, *, excess: float = 20.0, grow_px: int = 4) -> np.ndarray:
+    """(H, W) uint8 mask (255) of the laser stripe and its glow, grown by ``grow_px``.
+
+    The stripe is narrow: per row, the laser channel's white top-hat (the channel minus its
+    horizontal opening, wider than the stripe) less the other channels' stands out by
+    ``excess`` (a red-lit board is red all over, the stripe only where it is narrow); the
+    clipped white core next to it counts too.
+    """
+    rgb = np.ascontiguousarray(rgb)
+    li = {"red": 0, "green": 1}[laser_color]
+    others = [c for c in range(3) if c != li]
+    width = max(7, rgb.shape[1] // 40) | 1
+    kernel_row = cv2.getStructuringElement(cv2.MORPH_RECT, (width, 1))
+    def tophat(x):
+        return cv2.morphologyEx(np.ascontiguousarray(x), cv2.MORPH_TOPHAT, kernel_row).astype(np.int16)
+    score = tophat(rgb[..., li]) - tophat(np.maximum(rgb[..., others[0]], rgb[..., others[1]]))
+    # the stripe is each row's strongest narrow structure; print edges and noise are weaker
+    colour = (score > excess) & (score >= 0.4 * score.max(axis=1, keepdims=True))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow_px + 1, 2 * grow_px + 1))
+    near = cv2.dilate(colour.astype(np.uint8), kernel) > 0
+    clipped = (rgb[..., li] >= 250) & near
+    return cv2.dilate(((colour | clipped) * 255).astype(np.uint8), kernel)
+
+
+def grid_is_plausible(image_points: np.ndarray, board: BoardSpec, *, tolerance: float = 0.25) -> bool:
+    """The corners are one perspective view of the board: no corner lies farther than
+    ``tolerance`` of the grid's smallest corner spacing from the homography through all of them.
+
+    The exhaustive search can lock onto a wrong grid on dim views (a row of corners taken from the
+    white margin's edge: corners 60 px off on the Ciclop's real views); lens distortion moves a
+    corner off the homography by a few pixels only.
+    """
+    obj = board.object_points()[:, :2]
+    h, _ = cv2.findHomography(obj, image_points, 0)
+    if h is None:
+        return False
+    fit = cv2.perspectiveTransform(obj[None], h)[0]
+    grid = image_points.reshape(board.rows, board.cols, 2)
+    spacing = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
+                  np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
+    return bool(np.linalg.norm(fit - image_points, axis=1).max() <= tolerance * spacing)
 
 
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-4)

@@ -14,6 +14,7 @@ calibration, the report and the overlay image, and the CLI writes them (atomical
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -23,9 +24,14 @@ import cv2
 import numpy as np
 
 from lvlgpu.calibrate.axis import fit_axis
-from lvlgpu.calibrate.board import BoardSpec, Detection, detect_board
+from lvlgpu.calibrate.board import (BoardSpec, Detection, board_images, clear_of_stripe, detect_board,
+                                    stripe_mask)
 from lvlgpu.calibrate.camera import CameraCalibration, board_pose, calibrate_camera
-from lvlgpu.calibrate.laser import PlaneFit, fit_plane, lift_to_board, stripe_pixels, undistort_rays
+from lvlgpu.calibrate.laser import (RANSAC_THRESHOLD_M, PlaneFit, board_plane, fit_plane, lift_to_board,
+                                    on_white_print, one_plane_only, panel_mask, stripe_on_panel,
+                                    stripe_pixels, undistort_rays)
+from lvlgpu.calibrate.markers import MarkerSpec, detect_markers, marker_poses
+from lvlgpu.calibrate.turntable import Track, fit_rotation
 from lvlgpu.config import CalibrationConfig, load_toml
 from lvlgpu.errors import InputError
 
@@ -34,6 +40,7 @@ log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 MIN_STRIPE_POINTS = 10
 IDEAL_AXIS = (0.0, -1.0, 0.0)
+STEP_WARN_PCT = 1.0          # warn where the measured step differs from step_deg by more
 
 
 @dataclass(frozen=True)
@@ -79,6 +86,18 @@ class _Views:
     def skip(self, path: Path, reason: str) -> None:
         log.warning("%s: skipped (%s)", self.name(path), reason)
         self.skipped.append({"view": self.name(path), "reason": reason})
+
+    def reason(self, path: Path) -> str | None:
+        name = self.name(path)
+        return next((s["reason"] for s in self.skipped if s["view"] == name), None)
+
+    def find_board(self, rgb: np.ndarray, board: BoardSpec, *, laser_color: str | None = None):
+        """The board in a view, looked for in each of board_images' greys in turn."""
+        for grey in board_images(rgb, laser_color=laser_color):
+            det = detect_board(grey, board)
+            if det is not None:
+                return det if laser_color is None else clear_of_stripe(det, stripe_mask(rgb, laser_color))
+        return None
 
     def detect(self, path: Path, board: BoardSpec) -> tuple[np.ndarray, Detection | None]:
         rgb = self.read(path)
@@ -129,68 +148,224 @@ def _camera_step(views: _Views, board: BoardSpec) -> tuple[CameraCalibration, li
     return cam, names, found
 
 
-def _laser_step(views: _Views, board: BoardSpec, k, dist, color: str) -> tuple[PlaneFit, list[dict]]:
+def _laser_step(views: _Views, board: BoardSpec, k, dist, color: str,
+                margin_m: float) -> tuple[PlaneFit, list[dict]]:
+    """The laser plane from laser/NN.png (with NN-off.png where it exists); module docstring."""
     paths = [p for p in views.images("laser") if not p.stem.endswith("-off")]
-    pooled, used, shown = [], [], []
+    twins = {p.stem[:-4]: p for p in views.images("laser") if p.stem.endswith("-off")}
+    texture = _print_texture(board)
+    pooled, used, planes, shown = [], [], [], []
     for path in paths:
-        twin = next((p for p in views.images("laser") if p.stem == f"{path.stem}-off"), None)
-        if twin is None:
-            views.skip(path, f"no laser-off twin {path.stem}-off{path.suffix}")
-            continue
-        off, det = views.detect(twin, board)  # the board's corners without the stripe across them
-        if det is None:
-            continue
+        twin = twins.get(path.stem)
         on = views.read(path)
+        off = views.read(twin) if twin is not None else None
+        det, found_in = None, None
+        if off is not None:  # the board's corners without the stripe across them
+            det, found_in = views.find_board(off, board), "laser-off twin"
+        if det is None:
+            det, found_in = views.find_board(on, board, laser_color=color), "laser-on view"
+        if det is None:
+            views.skip(path, "board not found" + (" (nor in its laser-off twin)" if off is not None else
+                                                  " in the laser-on view (no laser-off twin)"))
+            continue
         rot, t, pnp_rms = board_pose(det, k, dist)
-        px = stripe_pixels(on, off, _printed_outline(board, rot, t, k, dist), color=color)
+        outline = _sheet_outline(board, margin_m, rot, t, k, dist)
+        entry = {"view": views.name(path), "used": True,
+                 "twin": views.name(twin) if twin is not None else None, "board_found_in": found_in}
+        if off is not None:
+            px = stripe_pixels(on, off, outline, color=color)
+        else:
+            px, counts = stripe_on_panel(on, panel_mask(views.size, outline), color=color)
+            white = on_white_print(px, texture, rot, t, k, dist)
+            counts["on_black_or_edge"] = int((~white).sum())
+            px = px[white]
+            entry["rows"] = counts
         if len(px) < MIN_STRIPE_POINTS:
-            views.skip(path, f"the laser stripe crosses the board in {len(px)} row(s) only")
+            views.skip(path, f"the laser stripe crosses the board in {len(px)} usable row(s) only")
             continue
         pooled.append(lift_to_board(undistort_rays(px, k, dist), rot, t))
-        used.append({"view": views.name(path), "points": int(len(px)), "board_rms_px": pnp_rms})
+        planes.append(board_plane(rot, t))
+        entry.update({"points": int(len(px)), "board_rms_px": pnp_rms})
+        used.append(entry)
         if len(shown) < 3:
             shown.append(_draw(on, det, px, views.name(path)))
     where = str(views.root / "laser")
     if len(used) < 2:
-        raise InputError(f"only {len(used)} usable laser pose(s), at least 2 are needed", path=where)
+        raise InputError(f"only {len(used)} usable laser pose(s), at least 2 are needed (see the "
+                         "views named as skipped above)", path=where)
+    if one_plane_only(planes):
+        raise InputError(f"the {len(used)} usable laser views show the board on one plane only; "
+                         "move and tilt the board between laser views", path=where)
     fit = fit_plane(np.concatenate(pooled), where=where)
+    for entry, pts in zip(used, pooled):  # what the robust fit kept of each view
+        dist_m = np.abs(pts @ fit.plane[:3] - fit.plane[3])
+        entry["inliers"] = int((dist_m < RANSAC_THRESHOLD_M).sum())
+        entry["residual_rms_mm"] = float(np.sqrt(np.mean(np.minimum(dist_m, RANSAC_THRESHOLD_M) ** 2)) * 1000)
     views.drawings.extend(shown)
     return fit, used
 
 
-def _printed_outline(board: BoardSpec, rot, t, k, dist) -> np.ndarray:
-    """(4, 2) pixels of the printed squares' outer corners at the board's pose (the stripe is on
-    the board's plane anywhere inside them, beyond the outermost inner corners too)."""
+@functools.lru_cache(maxsize=4)
+def _print_texture(board: BoardSpec):
+    img, ppm, origin = board.texture()
+    return img.astype(np.float32) / 255.0, ppm, origin
+
+
+def _sheet_outline(board: BoardSpec, margin_m: float, rot, t, k, dist) -> np.ndarray:
+    """(4, 2) pixels of the board's flat panel at its pose: the printed squares and a white
+    margin of ``margin_m`` past them (the stripe is on the board's plane anywhere there)."""
     x0, y0, x1, y1 = board.extent_m()
-    corners = np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
+    m = float(margin_m)
+    corners = np.array([[x0 - m, y0 - m, 0.0], [x1 + m, y0 - m, 0.0], [x1 + m, y1 + m, 0.0],
+                        [x0 - m, y1 + m, 0.0]])
     uv, _ = cv2.projectPoints(corners, cv2.Rodrigues(rot)[0], t, k, dist)
     return uv.reshape(-1, 2)
 
 
-def _axis_step(views: _Views, board: BoardSpec, k, dist):
-    folder = views.root / "axis"
+AXIS_KEYS = ("step_deg", "mount")
+
+
+def _axis_settings(folder: Path) -> tuple[float, str]:
     settings = load_toml(folder / "axis.toml")
-    unknown = set(settings) - {"step_deg"}
+    unknown = set(settings) - set(AXIS_KEYS)
     if unknown:
-        raise InputError("unknown key (known: step_deg)", path=folder / "axis.toml", key=sorted(unknown)[0])
+        raise InputError(f"unknown key (known: {', '.join(AXIS_KEYS)})", path=folder / "axis.toml",
+                         key=sorted(unknown)[0])
     step = settings.get("step_deg")
     if isinstance(step, bool) or not isinstance(step, (int, float)) or not math.isfinite(step) or step == 0:
         raise InputError(f"must be a non-zero number of degrees, got {step!r}", path=folder / "axis.toml",
                          key="step_deg")
-    dets, angles, poses = [], [], []
-    for i, path in enumerate(views.images("axis")):
-        _, det = views.detect(path, board)
+    mount = settings.get("mount", "head")
+    if mount not in ("head", "turntable"):
+        raise InputError(f'must be "head" or "turntable", got {mount!r}', path=folder / "axis.toml",
+                         key="mount")
+    return float(step), mount
+
+
+def _axis_step(views: _Views, board: BoardSpec, k, dist, *, markers: MarkerSpec | None,
+               margin_m: float) -> tuple[dict, np.ndarray, np.ndarray, float | None]:
+    """The axis from axis/: (report, axis, centre, working radius or None)."""
+    folder = views.root / "axis"
+    step, mount = _axis_settings(folder)
+    paths = views.images("axis")
+    if mount == "head" and markers is None:  # the head's board-based fit, the step as given
+        dets, angles, poses, names = [], [], [], []
+        for i, path in enumerate(paths):
+            _, det = views.detect(path, board)
+            if det is None:
+                continue
+            rot, t, _ = board_pose(det, k, dist)
+            dets.append(det)
+            angles.append(i * step)
+            poses.append((rot, t))
+            names.append(views.name(path))
+        ax = fit_axis(dets, angles, poses, k, dist, where=str(folder))
+        report = {"source": "captures", "mount": mount, "target": "board", "step_deg": step,
+                  "views_used": ax.views, "residual_rms_px": ax.rms_px,
+                  "center_std_mm": [float(v) * 1000.0 for v in ax.center_std_m],
+                  "axis_std_deg": ax.axis_std_deg,
+                  "views": [{"view": n, "used": True} for n in names] + _skipped_in(views, "axis/")}
+        return report, ax.axis, ax.center_m, None
+    tracks = _track_objects(views, paths, board, k, dist, markers=markers, margin_m=margin_m)
+    fit = fit_rotation(list(tracks.values()), step, k, dist, mount=mount, where=str(folder))
+    error_pct = (fit.step_deg / step - 1.0) * 100.0
+    if abs(error_pct) > STEP_WARN_PCT:
+        log.warning("%s: the table turned %.4f deg a view (+-%.4f), not the %.4f deg axis.toml says "
+                    "(%+.2f %%); check the steps per degree (the measured step is reported, the scan "
+                    "uses its own step count)", folder, fit.step_deg, fit.step_std_deg, step, error_pct)
+    by_view: dict[int, list] = {}
+    for name, v, rms, ok in fit.observations:
+        by_view.setdefault(v, []).append((name, rms, ok))
+    per_view = []
+    for i, path in enumerate(paths):
+        seen = by_view.get(i, [])
+        used_objs = [n for n, _, ok in seen if ok]
+        entry = {"view": views.name(path), "used": bool(used_objs)}
+        if used_objs:
+            entry["objects"] = used_objs
+        dropped = [f"{n} (reprojection {r:.2f} px over the rest, left out)" if np.isfinite(r) else
+                   f"{n} (left out: its error stayed far above the rest)" for n, r, ok in seen if not ok]
+        if dropped:
+            entry["left_out"] = dropped
+        if not seen:
+            entry["reason"] = views.reason(path) or "no marker or board tracked in it"
+        per_view.append(entry)
+    report = {"source": "captures", "mount": mount,
+              "target": markers.text() if markers is not None else "board",
+              "step_deg": step, "step_measured_deg": fit.step_deg, "step_std_deg": fit.step_std_deg,
+              "step_error_pct": error_pct, "views_used": len(fit.views_used),
+              "objects": sorted({n for n, _, _, ok in fit.observations if ok}),
+              "residual_rms_px": fit.rms_px, "corners": fit.points,
+              "center_std_mm": [float(v) * 1000.0 for v in fit.center_std_m],
+              "axis_std_deg": fit.axis_std_deg, "reach_radius_m": fit.reach_radius_m,
+              "views": per_view}
+    radius = None
+    if mount == "turntable":
+        radius = fit.working_radius_m
+        report["working_radius_m"] = radius
+        if float(fit.axis @ -fit.center_m) <= 0:
+            log.warning("%s: the table's axis, right-handed for phi increasing, points away from the "
+                        "camera's side of the table top: the table turns the other way than "
+                        "step_deg says (give step_deg = %g)", folder, -step)
+    return report, fit.axis, fit.center_m, radius
+
+
+def _skipped_in(views: _Views, prefix: str) -> list[dict]:
+    return [{"view": s["view"], "used": False, "reason": s["reason"]} for s in views.skipped
+            if s["view"].startswith(prefix)]
+
+
+def _track_objects(views: _Views, paths, board: BoardSpec, k, dist, *, markers: MarkerSpec | None,
+                   margin_m: float) -> dict:
+    """Each marker (by id), or the board, through the axis views: {name: Track}."""
+    tracks: dict = {}
+    for i, path in enumerate(paths):
+        rgb = views.read(path)
+        grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        if markers is not None:
+            found = detect_markers(grey, markers)
+            if not found:
+                views.skip(path, f"no {markers.dictionary} marker found")
+            for mid, corners in found.items():
+                name = f"marker {mid}"
+                tr = tracks.get(name)
+                if tr is None:
+                    obj = markers.object_points()
+                    tr = tracks[name] = Track(name, obj, np.zeros((1, 3)), obj)
+                tr.image_points[i] = corners
+                tr.poses[i] = [(r, t) for r, t, _ in marker_poses(corners, markers, k, dist)]
+            continue
+        det = views.find_board(rgb, board)
         if det is None:
+            views.skip(path, "board not found")
+            continue
+        tr = tracks.get("board")
+        if tr is None:
+            sheet = _sheet_corners(board, margin_m)
+            tr = tracks["board"] = Track("board", det.object_points, sheet, sheet)
+        if len(det.object_points) != len(tr.object_points):
+            views.skip(path, "board partly found (a ChArUco board must be whole in axis views)")
             continue
         rot, t, _ = board_pose(det, k, dist)
-        dets.append(det)
-        angles.append(i * float(step))
-        poses.append((rot, t))
-    return fit_axis(dets, angles, poses, k, dist, where=str(folder)), float(step)
+        tr.image_points[i] = det.image_points
+        tr.poses[i] = [(rot, t)]
+    for name, tr in list(tracks.items()):
+        if len(tr.poses) < 3:
+            log.warning("%s: %s seen in %d view(s) only, not tracked", views.root / "axis", name,
+                        len(tr.poses))
+    return tracks
+
+
+def _sheet_corners(board: BoardSpec, margin_m: float) -> np.ndarray:
+    x0, y0, x1, y1 = board.extent_m()
+    m = float(margin_m)
+    return np.array([[x0 - m, y0 - m, 0.0], [x1 + m, y0 - m, 0.0], [x1 + m, y1 + m, 0.0],
+                     [x0 - m, y1 + m, 0.0]])
 
 
 def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, baseline_m=None,
-                     laser_color: str = "green") -> CalibrationResult:
+                     laser_color: str = "green", board_margin_m: float | None = None,
+                     markers: MarkerSpec | None = None) -> CalibrationResult:
     """Calibrate from a captures folder (module docstring); writes nothing.
 
     Args:
@@ -200,6 +375,9 @@ def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, 
             no axis captures (the axis direction is then the ideal one).
         baseline_m: the ideal laser sheet's offset, used where there are no laser captures.
         laser_color: the laser's colour.
+        board_margin_m: the white margin of the board's flat panel past its printed squares
+            (default: one square).
+        markers: loose ArUco markers tracked in the axis views instead of the board.
 
     Raises:
         InputError: naming the file, folder or flag at fault.
@@ -207,10 +385,11 @@ def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, 
     root = Path(root)
     if not root.is_dir():
         raise InputError("no such captures folder", path=root)
+    margin = board.square_m if board_margin_m is None else float(board_margin_m)
     views = _Views(root)
     cam, cam_views, _ = _camera_step(views, board)
     k, dist = cam.camera_matrix, cam.distortion
-    report: dict = {"captures": str(root), "board": board_spec_text(board),
+    report: dict = {"captures": str(root), "board": board_spec_text(board), "board_margin_m": margin,
                     "image_size": list(views.size)}
     report["camera"] = {
         "views_used": len(cam_views),
@@ -218,14 +397,16 @@ def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, 
         "rms_px": cam.rms_px, "corners": cam.corners,
         "fx": float(k[0, 0]), "fy": float(k[1, 1]), "cx": float(k[0, 2]), "cy": float(k[1, 2]),
         "distortion": [float(v) for v in dist],
-        "per_view": [{"view": n, "rms_px": e} for n, e in zip(cam_views, cam.view_rms_px)]}
+        "per_view": [{"view": n, "rms_px": e} for n, e in zip(cam_views, cam.view_rms_px)],
+        "views": [{"view": n, "used": True} for n in cam_views] + _skipped_in(views, "camera/")}
 
     if views.images("laser"):
-        fit, used = _laser_step(views, board, k, dist, laser_color)
+        fit, used = _laser_step(views, board, k, dist, laser_color, margin)
         plane = fit.plane
         report["laser"] = {"source": "captures", "poses_used": len(used), "points": fit.points,
                            "outliers": fit.outliers, "residual_rms_mm": fit.rms_m * 1000.0,
-                           "plane": [float(v) for v in plane], "per_pose": used}
+                           "plane": [float(v) for v in plane], "per_pose": used,
+                           "views": used + _skipped_in(views, "laser/")}
     elif baseline_m is not None:
         plane = np.array([1.0, 0.0, 0.0, float(baseline_m)])
         report["laser"] = {"source": "ideal sheet from --baseline-m (no laser captures)",
@@ -234,17 +415,18 @@ def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, 
         raise InputError("no laser captures (laser/NN.png, NN-off.png); give --baseline-m for the "
                          "ideal laser sheet", path=root / "laser")
 
+    mount, radius = "head", None
     if views.images("axis"):
         if axis_offset_m is not None:
             log.warning("axis captures present: --axis-offset-m is not used")
-        ax, step = _axis_step(views, board, k, dist)
-        axis, center = ax.axis, ax.center_m
-        report["axis"] = {"source": "captures", "step_deg": step, "views_used": ax.views,
-                          "residual_rms_px": ax.rms_px,
-                          "center_std_mm": [float(v) * 1000.0 for v in ax.center_std_m],
-                          "axis_std_deg": ax.axis_std_deg}
+        report["axis"], axis, center, radius = _axis_step(views, board, k, dist, markers=markers,
+                                                          margin_m=margin)
+        mount = report["axis"]["mount"]
         if axis_offset_m is not None:
             report["axis"]["note"] = "--axis-offset-m not used: axis captures present"
+    elif markers is not None:
+        raise InputError("no axis captures (axis/*.png, axis.toml) to track the markers in",
+                         path=root / "axis", key="--markers")
     elif axis_offset_m is not None:
         axis, center = np.array(IDEAL_AXIS), np.asarray(axis_offset_m, np.float64)
         report["axis"] = {"source": "measured by hand (--axis-offset-m), ideal axis direction; "
@@ -258,7 +440,8 @@ def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, 
         camera_matrix=tuple(tuple(float(v) for v in row) for row in
                             ((k[0, 0], 0.0, k[0, 2]), (0.0, k[1, 1], k[1, 2]), (0.0, 0.0, 1.0))),
         distortion=tuple(float(v) for v in dist), laser_plane=tuple(float(v) for v in plane),
-        head_axis=tuple(float(v) for v in axis), head_center_m=tuple(float(v) for v in center))
+        head_axis=tuple(float(v) for v in axis), head_center_m=tuple(float(v) for v in center),
+        mount=mount, working_radius_m=radius)
     report["axis"].update({"head_axis": list(calibration.head_axis),
                            "head_center_m": list(calibration.head_center_m),
                            "offset_mm": float(np.linalg.norm(calibration.head_center_m)) * 1000.0})
@@ -284,6 +467,11 @@ def calibration_toml(calibration: CalibrationConfig, header: str = "") -> str:
         return "[" + ", ".join(array(v) if isinstance(v, (list, tuple)) else repr(float(v))
                                for v in values) + "]"
 
+    def value(v) -> str:
+        if isinstance(v, str):
+            return f'"{v}"'
+        return array(v) if isinstance(v, (list, tuple)) else repr(float(v))
+
     lines = [f"# {line}" for line in header.splitlines()] + ["[calibration]"]
-    lines += [f"{key} = {array(value)}" for key, value in calibration.to_dict().items()]
+    lines += [f"{key} = {value(v)}" for key, v in calibration.to_dict().items()]
     return "\n".join(lines) + "\n"

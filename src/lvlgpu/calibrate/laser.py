@@ -150,3 +150,123 @@ def fit_plane(points: np.ndarray, *, threshold_m: float = RANSAC_THRESHOLD_M, it
     resid = points[inliers] @ n - d
     return PlaneFit(np.array([*n, d]), float(np.sqrt(np.mean(resid ** 2))), int(inliers.sum()),
                     int((~inliers).sum()))
+
+
+# -- laser-on views without a twin -----------------------------------------------------------------
+
+MIN_CONTRAST_DN = 20.0       # the stripe's peak over the panel's level in its row
+MIN_COLOUR_DN = 12.0         # the laser's channel over the others somewhere across the stripe
+PRINT_WINDOW_PX = 4          # the print under the stripe must be white this far either side
+
+
+def stripe_on_panel(on_rgb: np.ndarray, panel: np.ndarray, *, color: str = "green",
+                    max_width_px: int | None = None) -> tuple[np.ndarray, dict]:
+    """(N, 2) float64 sub-pixel stripe centres (u, v), one per row, found on the board's flat
+    panel in a laser-on view alone (no laser-off twin), and counts of the rows left out.
+
+    A real stripe on white paper clips: its core is white (every channel at 255, so a colour
+    excess is negative exactly where the laser is strongest) inside a glow. So the stripe is
+    looked for in the laser's own channel, as the row's brightest narrow peak on the panel: the
+    run of pixels above half-way between the row's level (its median on the panel) and the peak,
+    at most ``max_width_px`` wide, wholly on the panel, ``MIN_CONTRAST_DN`` above the level, with
+    the laser's colour standing out (``MIN_COLOUR_DN``) somewhere across it or in its glow (the
+    rim of a white core is coloured). The centre is the run's centre of mass above half-way: the
+    middle of a clipped plateau, the peak of an unclipped one.
+
+    Args:
+        panel: (H, W) bool, the board's flat panel (print and margin) in the image.
+    """
+    rgb = np.ascontiguousarray(on_rgb)
+    h, w = panel.shape
+    li = {"red": 0, "green": 1}[color]
+    lum = rgb[..., li].astype(np.float32)
+    other = np.maximum(rgb[..., (li + 1) % 3], rgb[..., (li + 2) % 3]).astype(np.float32)
+    max_w = int(max_width_px or max(8, w // 50))
+    inner = cv2.erode(panel.astype(np.uint8), np.ones((1, 3), np.uint8)) > 0
+    masked = np.where(inner, lum, np.nan)
+    rows = np.flatnonzero(inner.any(axis=1))
+    counts = {"rows_on_panel": int(len(rows)), "no_stripe": 0, "too_wide": 0, "off_panel_edge": 0}
+    if not len(rows):
+        return np.zeros((0, 2)), counts
+    level = np.nanmedian(masked[rows], axis=1)
+    out = []
+    for r, lvl in zip(rows, level):
+        row = masked[r]
+        c = int(np.nanargmax(row))
+        peak = row[c]
+        if not peak - lvl >= MIN_CONTRAST_DN:
+            counts["no_stripe"] += 1
+            continue
+        half = (peak + lvl) / 2.0
+        above = np.nan_to_num(row, nan=-1.0) >= half
+        left = c
+        while left > 0 and above[left - 1]:
+            left -= 1
+        right = c
+        while right < w - 1 and above[right + 1]:
+            right += 1
+        if right - left + 1 > max_w:
+            counts["too_wide"] += 1
+            continue
+        if not (inner[r, max(left - 1, 0)] and inner[r, min(right + 1, w - 1)]):
+            counts["off_panel_edge"] += 1  # cut by the panel's edge: the profile is lopsided
+            continue
+        lo, hi = max(left - 3, 0), min(right + 4, w)
+        if not (lum[r, lo:hi] - other[r, lo:hi]).max() >= MIN_COLOUR_DN:
+            counts["no_stripe"] += 1      # bright but not the laser's colour: a glint
+            continue
+        cols = np.arange(left, right + 1)
+        wgt = row[left:right + 1] - half
+        out.append((float((cols * wgt).sum() / wgt.sum()) if wgt.sum() > 0 else float(c), float(r)))
+    return (np.array(out, np.float64) if out else np.zeros((0, 2))), counts
+
+
+def on_white_print(pixels: np.ndarray, texture, rot, t, camera_matrix, distortion, *,
+                   half_px: int = PRINT_WINDOW_PX) -> np.ndarray:
+    """(N,) bool: the board's print is white under the stripe pixel and ``half_px`` either side
+    along its row, by the board's own layout at its pose (no laser-off twin needed).
+
+    On black squares a real stripe all but vanishes, and where a black-white edge runs through
+    it its profile is lopsided (the centre moves by up to 2 px); those rows are left out.
+
+    Args:
+        texture: (image (H, W) float in [0, 1], pixels per metre, board-frame (x, y) of its
+            top-left corner), the print; points outside it (the margin beyond) count as white.
+    """
+    if not len(pixels):
+        return np.zeros(0, bool)
+    img, ppm, (x0, y0) = texture
+    offs = np.arange(-half_px, half_px + 1, dtype=np.float64)
+    around = np.repeat(pixels, len(offs), axis=0)
+    around[:, 0] += np.tile(offs, len(pixels))
+    pts = lift_to_board(undistort_rays(around, camera_matrix, distortion), rot, t)
+    board_xy = (pts - np.asarray(t)) @ np.asarray(rot)[:, :2]
+    col = np.floor((board_xy[:, 0] - x0) * ppm).astype(np.int64)
+    row = np.floor((board_xy[:, 1] - y0) * ppm).astype(np.int64)
+    inside = (col >= 0) & (col < img.shape[1]) & (row >= 0) & (row < img.shape[0])
+    white = np.ones(len(around), bool)
+    white[inside] = img[row[inside], col[inside]] > 0.5
+    return white.reshape(len(pixels), len(offs)).all(axis=1)
+
+
+def panel_mask(size: tuple[int, int], outline_px: np.ndarray) -> np.ndarray:
+    """(H, W) bool: inside the polygon ``outline_px`` (the board's sheet, projected)."""
+    w, h = size
+    mask = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(mask, [np.round(np.asarray(outline_px) * 16).astype(np.int32)], 1, cv2.LINE_8, shift=4)
+    return mask > 0
+
+
+def board_plane(rot, t) -> np.ndarray:
+    """[n, d] of the board's plane at a pose (n . X = d, d >= 0), camera frame."""
+    n = np.asarray(rot)[:, 2]
+    d = float(n @ np.asarray(t))
+    return np.array([*(-n if d < 0 else n), abs(d)])
+
+
+def one_plane_only(planes: list[np.ndarray], *, angle_deg: float = 2.0, offset_m: float = 0.005) -> bool:
+    """The boards of all laser views lie on one plane (within the tolerances): the stripe points
+    then lie on one line and do not constrain the laser plane."""
+    p0 = planes[0]
+    return all(np.degrees(np.arccos(min(1.0, abs(float(p[:3] @ p0[:3]))))) < angle_deg
+               and abs(p[3] - p0[3]) < offset_m for p in planes[1:])

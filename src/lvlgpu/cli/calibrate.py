@@ -27,6 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the ideal laser sheet's offset, used where there are no laser captures")
     parser.add_argument("--laser-color", choices=("green", "red"), default="green",
                         help="the laser's colour (default green)")
+    parser.add_argument("--board-margin-m", type=float, metavar="M",
+                        help="the board's white margin past its printed squares, metres: laser "
+                             "stripe points there count (default: one square)")
+    parser.add_argument("--markers", metavar="DICT:SIDE_M",
+                        help="loose ArUco markers tracked in the axis views instead of the board, "
+                             "e.g. DICT_4X4_50:0.03")
 
 
 def _vector(text: str, flag: str) -> tuple[float, float, float]:
@@ -51,6 +57,13 @@ def run(args) -> int:
     offset = None if args.axis_offset_m is None else _vector(args.axis_offset_m, "--axis-offset-m")
     if args.baseline_m is not None and not (args.baseline_m > 0 and args.baseline_m < 10):
         raise InputError(f"must be > 0 and < 10 metres, got {args.baseline_m:g}", key="--baseline-m")
+    if args.board_margin_m is not None and not (0 <= args.board_margin_m < 1):
+        raise InputError(f"must be >= 0 and < 1 metre, got {args.board_margin_m:g}", key="--board-margin-m")
+    markers = None
+    if args.markers is not None:
+        from lvlgpu.calibrate.markers import parse_markers
+
+        markers = parse_markers(args.markers)
     out = Path(args.output)
     if out.suffix.lower() != ".toml":
         raise InputError("must be a .toml file (the [calibration] table)", path=out, key="-o")
@@ -58,7 +71,8 @@ def run(args) -> int:
     for path in (out, report_path, overlay_path):
         check_output_path(path, flag="-o")
     result = calibrate_folder(args.captures, board, axis_offset_m=offset, baseline_m=args.baseline_m,
-                              laser_color=args.laser_color)
+                              laser_color=args.laser_color, board_margin_m=args.board_margin_m,
+                              markers=markers)
     report = dict(result.report, outputs={"calibration": out.name, "report": report_path.name,
                                           "overlay": overlay_path.name})
     write_image(overlay_path, result.overlay)
@@ -76,6 +90,11 @@ def run(args) -> int:
                  las["residual_rms_mm"])
     ax = report["axis"]
     log.info("axis: %s; offset %.1f mm", ax["source"], ax["offset_mm"])
+    if "step_measured_deg" in ax:
+        log.info("axis (%s, %s): step %.4f deg measured (+-%.4f; axis.toml %.4f), axis +-%.3f deg, "
+                 "residual %.3f px, working radius %s", ax["mount"], ax["target"], ax["step_measured_deg"],
+                 ax["step_std_deg"], ax["step_deg"], ax["axis_std_deg"], ax["residual_rms_px"],
+                 f"{ax['working_radius_m']:.3f} m" if "working_radius_m" in ax else "-")
     if report["skipped"]:
         log.info("skipped %d view(s): see %s", len(report["skipped"]), report_path)
     log.info("wrote %s (digest %s)", out, report["digest"])
