@@ -194,8 +194,9 @@ def _laser_step(views: _Views, board: BoardSpec, k, dist, color: str,
         raise InputError(f"only {len(used)} usable laser pose(s), at least 2 are needed (see the "
                          "views named as skipped above)", path=where)
     if one_plane_only(planes):
-        raise InputError(f"the {len(used)} usable laser views show the board on one plane only; "
-                         "move and tilt the board between laser views", path=where)
+        raise InputError(f"the laser poses are all alike: the {len(used)} usable laser views show "
+                         "the board on one plane only; move and tilt the board between laser views",
+                         path=where)
     fit = fit_plane(np.concatenate(pooled), where=where)
     for entry, pts in zip(used, pooled):  # what the robust fit kept of each view
         dist_m = np.abs(pts @ fit.plane[:3] - fit.plane[3])
