@@ -453,6 +453,17 @@ def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, 
     return CalibrationResult(calibration, report, overlay)
 
 
+def calibrate_laser(root: str | Path, board: BoardSpec, camera_matrix, distortion, *,
+                    laser_color: str = "green", board_margin_m: float | None = None):
+    """The laser step alone, with intrinsics known (a camera calibrated before): the plane from
+    ROOT/laser/ as :func:`calibrate_folder` finds it. Returns (PlaneFit, per-view list, skipped)."""
+    views = _Views(Path(root))
+    margin = board.square_m if board_margin_m is None else float(board_margin_m)
+    fit, used = _laser_step(views, board, np.asarray(camera_matrix, np.float64),
+                            np.asarray(distortion, np.float64), laser_color, margin)
+    return fit, used, views.skipped
+
+
 def board_spec_text(board: BoardSpec) -> str:
     """The ``--board`` spec of a board (the inverse of parse_board)."""
     size = f"{board.cols}x{board.rows}"

@@ -24,7 +24,7 @@ MIN_STRENGTH = 12.0          # the difference image has no ambient: a weak strip
 RANSAC_THRESHOLD_M = 0.002   # inlier distance from a candidate plane
 BRIGHT_FRACTION = 0.5        # of the view's bright stripe (90th percentile of the rows' peaks)
 UNIFORM_STEP = 0.25          # the print's grey range under a usable stripe, of its maximum
-MIN_SPREAD_M = 0.01          # the points must span a plane, not a line: RMS off their best line
+MIN_SPREAD_M = 0.005         # the points must span a plane, not a line: RMS off their best line
 
 
 @dataclass(frozen=True)

@@ -217,11 +217,14 @@ def fit_rotation(tracks: list[Track], step_deg: float, camera_matrix, distortion
         InputError: fewer than MIN_VIEWS views with an object, or no turn to see.
     """
     sign = 1 if mount == "turntable" else -1
-    tracks = [t for t in tracks if len(t.poses) >= MIN_VIEWS]
-    seen = sorted({v for t in tracks for v in t.poses})
+    seen = {v for t in tracks for v in t.poses}
     if len(seen) < MIN_VIEWS:
-        raise InputError(f"only {len(seen)} axis view(s) show a marker or the board (each object in "
-                         f"{MIN_VIEWS} or more views), at least {MIN_VIEWS} are needed", path=where)
+        raise InputError(f"only {len(seen)} axis view(s) show a marker or the board, at least "
+                         f"{MIN_VIEWS} are needed", path=where)
+    tracks = [t for t in tracks if len(t.poses) >= MIN_VIEWS]
+    if not tracks:
+        raise InputError(f"no marker (or board) is seen in {MIN_VIEWS} or more axis views; turn the "
+                         "table by smaller steps or keep the markers in view", path=where)
     k = np.asarray(camera_matrix, np.float64)
     dist = np.asarray(distortion, np.float64)
     try:

@@ -500,6 +500,15 @@ def render_table_view(device: Device, table: Turntable, phi_rad: float, *,
                       noise_dn: float = 1.5) -> np.ndarray:
     """The empty table with its markers once it has turned phi, laser off, (H, W, 3) uint8 RGB."""
     rot, t = table.pose(phi_rad)
+    return render_plate(device, table, rot, t, rng=rng, light_dn=light_dn, noise_dn=noise_dn)
+
+
+def render_plate(device: Device, table: Turntable, rot, t, *, rng: np.random.Generator | None = None,
+                 light_dn: float = 200.0, noise_dn: float = 1.5) -> np.ndarray:
+    """The table's top (its disc and markers) at any pose X_cam = R p + t: a marker plate fixed
+    in front of a turning head, say. (H, W, 3) uint8 RGB."""
+    rot = np.asarray(rot, np.float64)
+    t = np.asarray(t, np.float64).reshape(3)
     bx, by, hit = _board_coords(device, rot, t, TABLE_SUPERSAMPLE)
     tex = _sample_texture(_table_texture(table), bx, by, hit)
     lo, hi = REFLECTANCE
