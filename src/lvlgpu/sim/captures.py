@@ -93,15 +93,18 @@ def _board_texture(board: BoardSpec):
 def _board_coords(device: Device, rot: np.ndarray, t: np.ndarray, s: int = SUPERSAMPLE):
     """Board-frame (x, y) of every sub-pixel's ray hit, and where the ray hits in front."""
     rays = _subpixel_rays(device.calibration, device.width_px, device.height_px, s)
+    rx, ry = rays[..., 0], rays[..., 1]
     normal = rot[:, 2]
-    denom = rays[..., 0] * normal[0] + rays[..., 1] * normal[1] + normal[2]
+    denom = rx * normal[0] + ry * normal[1] + normal[2]
     with np.errstate(divide="ignore", invalid="ignore"):
         s = (normal @ t) / denom
     hit = np.isfinite(s) & (s > 0)
     s = np.where(hit, s, 0.0)
-    q = np.stack([rays[..., 0] * s - t[0], rays[..., 1] * s - t[1], s - t[2]], -1)
-    xy = q @ rot[:, :2]               # R^T (X - t), first two rows
-    return xy[..., 0], xy[..., 1], hit
+    # R^T (s ray - t), first two rows, without a (H s, W s, 3) temporary: s (R^T ray) - R^T t
+    rt = rot[:, :2].T @ t
+    bx = s * (rx * rot[0, 0] + ry * rot[1, 0] + rot[2, 0]) - rt[0]
+    by = s * (rx * rot[0, 1] + ry * rot[1, 1] + rot[2, 1]) - rt[1]
+    return bx, by, hit
 
 
 def _reflectance(board: BoardSpec, bx, by, hit) -> np.ndarray:
