@@ -2,14 +2,18 @@
 
 The folder (CONVENTIONS.md, "Calibration captures and `lvlgpu calibrate`")::
 
-    camera/*.png              board views, laser off (5 or more usable; 10 or more advised)
-    laser/NN.png, NN-off.png  laser on, and the same view laser off
-    axis/*.png, axis.toml     board fixed, head turned step_deg between images; laser off
+    camera/*.png                board views, laser off (5 or more usable; 10 or more advised)
+    laser/NN.png[, NN-off.png]  laser on, and where it exists the same view laser off (a twin);
+                                without one the board is found in the laser-on view itself
+    axis/*.png, axis.toml       the board or loose markers (--markers), fixed in front of a head or
+                                on a turntable, turned step_deg between images; laser off
 
 The camera step always runs; laser and axis where their folders exist. A view whose board is not
-found (or whose laser twin is missing, or whose stripe misses the board) is skipped, named in the
-log and in the report. Nothing is written here: :func:`calibrate_folder` returns the
-calibration, the report and the overlay image, and the CLI writes them (atomically).
+found (or whose stripe misses the board) is skipped, named in the log and in the report, per step
+(``views``: used or not, and why). The laser plane: calibrate/laser.py; the axis on a head from a
+board: calibrate/axis.py (the step as given); on a turntable, or from markers:
+calibrate/turntable.py (the step measured). Nothing is written here: :func:`calibrate_folder`
+returns the calibration, the report and the overlay image, and the CLI writes them (atomically).
 """
 
 from __future__ import annotations

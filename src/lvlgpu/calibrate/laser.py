@@ -1,13 +1,18 @@
-"""The laser plane from board views with the laser on and off.
+"""The laser plane from board views with the laser on (and off, where a twin exists).
 
-Per pose: the board's plane from its pose (solvePnP with the intrinsics just found); the stripe's
-sub-pixel centre per row by lvlgpu's own laser detector (rangefinder/laser.py) on the difference
-of the laser-on image and its laser-off twin (the board's print cancels, only the stripe stays),
-kept only inside the board's outline, where the print under it is uniform (:func:`uniform_print`)
-and the stripe is bright (on black squares it is a tenth as strong, and its centre noisy); those
-pixels undistorted (the step Horus leaves out) to rays, and the rays cut with the board plane.
-All poses pooled, the plane is fitted robustly: RANSAC on three-point planes, then least squares
-(the smallest principal axis) on the inliers.
+Per view: the board's plane from its pose (solvePnP with the intrinsics just found). The stripe's
+sub-pixel centre per row, on the board's flat panel (its print and a white margin past it):
+
+- with a laser-off twin, by lvlgpu's own laser detector (rangefinder/laser.py) on the difference
+  of the two (the board's print cancels), kept where the print under it is uniform
+  (:func:`uniform_print`) and the stripe bright (on black squares it is a tenth as strong);
+- without one, in the laser-on view alone (:func:`stripe_on_panel`: a saturated stripe's white
+  core, its coloured rim), kept where the print under it is white by the board's own layout at
+  its pose (:func:`on_white_print`).
+
+Those pixels undistorted (the step Horus leaves out) to rays, and the rays cut with the board
+plane. All views pooled, the plane is fitted robustly: RANSAC on three-point planes, then least
+squares (the smallest principal axis) on the inliers; what is off the sheet is rejected.
 """
 
 from __future__ import annotations

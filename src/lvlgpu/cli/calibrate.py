@@ -1,11 +1,13 @@
-"""Calibrate a real head from its captures: camera intrinsics, laser plane and head axis.
+"""Calibrate a real head or turntable from its captures: camera intrinsics, laser plane and axis.
 
-CAPTURES holds camera/*.png (board views, laser off), laser/NN.png with NN-off.png (laser on and
-off) and axis/*.png with axis.toml (board fixed, head turned step_deg between images); every step
-whose folder is there runs (camera always). Writes the [calibration] table to -o, and beside it
-calibration.json (true RMS reprojection error, per-view errors, laser-plane residual, axis
-residual and uncertainty, what was skipped and why) and calibration.png (detections drawn).
-Boards: chessboard:COLSxROWS:SQUARE_M (inner corners) or
+CAPTURES holds camera/*.png (board views, laser off), laser/NN.png (laser on; with NN-off.png, the
+same view laser off, where the owner took one) and axis/*.png with axis.toml (step_deg, mount =
+"head" or "turntable": the board or loose ArUco markers, --markers DICT:SIDE_M, turned step_deg
+between images); every step whose folder is there runs (camera always). Writes the [calibration]
+table to -o (with mount and working_radius_m on a turntable), and beside it calibration.json
+(true RMS reprojection error, per-view errors, laser-plane residual, axis residual and
+uncertainty, the measured step, per step which views were used and which skipped and why) and
+calibration.png (detections drawn). Boards: chessboard:COLSxROWS:SQUARE_M (inner corners) or
 charuco:COLSxROWS:SQUARE_M:MARKER_M:DICT[:legacy] (squares). See docs/calibration.md.
 """
 
