@@ -292,3 +292,26 @@ def test_axis_toml_mount_must_be_known(owner, tmp_path, capsys):
     rc, err = _cli(["calibrate", tmp_path / "c", "--board", BOARD, "--baseline-m", "0.15", "-o",
                     tmp_path / "o.toml"], capsys)
     _refused(rc, err, "axis.toml", "mount")
+
+
+def test_realistic_head_without_twins(realistic_captures, tmp_path, capsys):
+    """The realistic head's laser views (unsaturated stripes) with their twins deleted: the board
+    found in the laser-on views, the plane within the same targets as with the twins."""
+    from lvlgpu.config import load_scanset_config, preset_path
+
+    caps, with_twins = realistic_captures
+    shutil.copytree(caps / "camera", tmp_path / "c" / "camera")
+    (tmp_path / "c" / "laser").mkdir()
+    for p in (caps / "laser").glob("??.png"):
+        shutil.copy(p, tmp_path / "c" / "laser" / p.name)
+    out = tmp_path / "cal.toml"
+    rc, err = _cli(["calibrate", tmp_path / "c", "--board", "chessboard:9x6:0.025", "-o", out], capsys)
+    assert rc == 0, err
+    got = load_calibration(out)
+    tr = load_scanset_config(preset_path("realistic-scanner")).calibration
+    twin = load_calibration(with_twins / "calibration.toml")
+    assert _angle_deg(got.laser_plane[:3], tr.laser_plane[:3]) < 0.1
+    assert abs(got.laser_plane[3] - tr.laser_plane[3]) < 0.0005
+    assert _angle_deg(got.laser_plane[:3], twin.laser_plane[:3]) < 0.1
+    laser = json.loads(out.with_suffix(".json").read_text())["laser"]
+    assert all(v["board_found_in"] == "laser-on view" for v in laser["per_pose"])
