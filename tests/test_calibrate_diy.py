@@ -61,7 +61,8 @@ def owner(tmp_path_factory):
 
 def test_captures_are_like_the_owners(owner):
     """No laser-off twins; the stripe clips to a white core on white paper; two views put it on
-    the white margin only; the axis views are the empty table turning, mount = turntable."""
+    the white margin only; a hand holds the sheet in some; the axis views are the empty table
+    turning, mount = turntable."""
     device, table, caps, _ = owner
     names = sorted(p.name for p in (caps / "laser").iterdir())
     assert names == [f"{i:02d}.png" for i in range(6)]
@@ -108,8 +109,12 @@ def test_report_says_what_each_step_used(owner):
                                             for v in laser["per_pose"])
     for v in laser["per_pose"]:
         rows = v["rows"]
-        assert v["points"] >= 40 and v["inliers"] >= 0.9 * v["points"]
+        assert v["points"] >= 40 and v["inliers"] >= 0.7 * v["points"]
         assert set(rows) == {"rows_on_panel", "no_stripe", "too_wide", "off_panel_edge", "on_black_or_edge"}
+    # the stripe across a hand on the sheet's edge (12 mm in front of it) is on the panel and white,
+    # so it is lifted; the robust fit rejects it
+    off_sheet = sum(v["points"] - v["inliers"] for v in laser["per_pose"])
+    assert off_sheet >= 20 and laser["outliers"] >= 20
     # the stripe vanishes on black squares and is lopsided on edges: those rows are counted
     assert sum(v["rows"]["on_black_or_edge"] + v["rows"]["no_stripe"] for v in laser["per_pose"]) > 300
     # the last two views hold the stripe on the white margin only: used all the same

@@ -547,12 +547,19 @@ def _plane_line_columns(device: Device, normal: np.ndarray, offset: float) -> np
     return np.where((rows >= v[0]) & (rows <= v[-1]), np.interp(rows, v, u), np.nan)
 
 
+HAND_OFFSET_M = 0.012          # a thumb on the sheet's edge stands this far in front of it
+HAND_AXES_M = (0.018, 0.03)     # the hand's half-width across and along the edge, an ellipse
+SKIN_RGB = (0.78, 0.58, 0.48)
+
+
 def render_diy_laser_view(device: Device, board: BoardSpec, rot, t, *, margin_m: float,
                           style: LaserStyle = LaserStyle(), rng: np.random.Generator | None = None,
-                          noise_dn: float = 1.5) -> np.ndarray:
+                          noise_dn: float = 1.5, hand: bool = False) -> np.ndarray:
     """A hand-held board on a sheet with a ``margin_m`` white margin, the laser on (no twin): the
     stripe saturates on white paper into a white core with bloom, all but vanishes on black
-    squares, and goes on across the wall behind. (H, W, 3) uint8 RGB."""
+    squares, and goes on across the wall behind. With ``hand``, a hand holds the sheet where the
+    stripe crosses its bottom edge, ``HAND_OFFSET_M`` in front of it, and the stripe runs over it
+    (points the calibration must reject: they are not on the sheet). (H, W, 3) uint8 RGB."""
     rot = np.asarray(rot, np.float64)
     t = np.asarray(t, np.float64).reshape(3)
     bx, by, hit = _board_coords(device, rot, t)
@@ -582,10 +589,37 @@ def render_diy_laser_view(device: Device, board: BoardSpec, rot, t, *, margin_m:
     tint = np.asarray(LASER_RGB[device.laser_color], np.float64)
     tint = np.where(tint >= 1.0, 1.0, style.spill)
     img = grey[..., None] + light[..., None] * tint
+    if hand:
+        img = _draw_hand(img, device, board, rot, t, margin_m, style, tint, cols)
     img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), BLUR_SIGMA_PX)
     if rng is not None and noise_dn > 0:
         img += rng.normal(0.0, noise_dn, img.shape).astype(np.float32)
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+
+def _draw_hand(img, device: Device, board: BoardSpec, rot, t, margin_m: float, style: LaserStyle,
+               tint, cols) -> np.ndarray:
+    """A hand (an ellipse of skin on a plane HAND_OFFSET_M in front of the sheet) over the sheet's
+    bottom edge where the stripe crosses it, the stripe drawn across it."""
+    n = np.asarray(device.calibration.laser_plane, np.float64)
+    a, b = n[:3] @ rot[:, 0], n[:3] @ rot[:, 1]
+    if abs(a) < 1e-6:
+        return img
+    y_edge = board.extent_m()[3] + margin_m
+    x_edge = (n[3] - n[:3] @ t - b * y_edge) / a       # the stripe's line on the sheet at the edge
+    t_hand = t - rot[:, 2] * HAND_OFFSET_M               # board z points away from the camera
+    bx, by, hit = _board_coords(device, rot, t_hand)
+    inside = hit & (((bx - x_edge) / HAND_AXES_M[0]) ** 2 + ((by - y_edge) / HAND_AXES_M[1]) ** 2 <= 1)
+    alpha = _downsample(inside.astype(np.float32))[..., None].astype(np.float64)
+    if not alpha.any():
+        return img
+    skin = np.asarray(SKIN_RGB) * style.light_dn
+    normal = rot[:, 2]
+    centre = _plane_line_columns(device, normal, float(normal @ t_hand))
+    d = cols[None, :] - centre[:, None]
+    profile = np.exp(-0.5 * (d / (style.sigma_px * device.width_px / 648.0)) ** 2)
+    light = style.peak_dn * 0.5 * np.nan_to_num(profile)
+    return img * (1 - alpha) + alpha * (skin + light[..., None] * tint)
 
 
 def sheet_outline(board: BoardSpec, margin_m: float) -> np.ndarray:
@@ -646,10 +680,11 @@ def diy_laser_poses(device: Device, board: BoardSpec, n: int = 8, *, margin_m: f
 def diy_captures(root, device: Device, table: Turntable, board: BoardSpec, *, margin_m: float = 0.02,
                  camera_views: int = 12, laser_views: int = 8, axis_views: int = 40,
                  axis_every: int = 8, nominal_step_deg: float | None = None,
-                 style: LaserStyle = LaserStyle(), seed: int = 0):
+                 style: LaserStyle = LaserStyle(), hands: bool = True, seed: int = 0):
     """Write a captures folder as an owner of a home-made turntable takes it (issue 22):
     camera/ (board views), laser/ (hand-held, laser on only: no twins; saturated stripes, some on
-    the margin only), axis/ (the empty table with its loose markers, one image every
+    the margin only; with ``hands``, a hand over the sheet's edge in the stripe's way in every
+    other view), axis/ (the empty table with its loose markers, one image every
     ``axis_every`` table steps; axis.toml says mount = "turntable" and step_deg =
     axis_every x ``nominal_step_deg``, default the table's true step).
 
@@ -667,7 +702,8 @@ def diy_captures(root, device: Device, table: Turntable, board: BoardSpec, *, ma
                                                  seed=seed + 1)):
         write_image(root / "laser" / f"{i:02d}.png",
                     render_diy_laser_view(device, board, rot, t, margin_m=margin_m, style=style,
-                                          rng=np.random.default_rng([seed, 1, i])))
+                                          rng=np.random.default_rng([seed, 1, i]),
+                                          hand=hands and i % 2 == 0 and i < laser_views - 2))
     nominal = table.step_deg if nominal_step_deg is None else nominal_step_deg
     (root / "axis").mkdir(parents=True, exist_ok=True)
     (root / "axis" / "axis.toml").write_text(
