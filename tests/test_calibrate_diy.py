@@ -320,3 +320,31 @@ def test_realistic_head_without_twins(realistic_captures, tmp_path, capsys):
     assert _angle_deg(got.laser_plane[:3], twin.laser_plane[:3]) < 0.1
     laser = json.loads(out.with_suffix(".json").read_text())["laser"]
     assert all(v["board_found_in"] == "laser-on view" for v in laser["per_pose"])
+
+
+def test_turntable_axis_from_a_board_lying_on_it(owner, tmp_path, capsys):
+    """The board lying on the table instead of markers (12 views of 30 deg, a whole turn: the
+    chessboard's 180-degree symmetry flips its corner numbering, which the tracking undoes): the
+    axis, its point on the table top (the board's plane) and the step."""
+    from lvlgpu.io.images import write_image
+    from lvlgpu.sim.captures import board_on_table_pose, render_view
+
+    device, table, caps, _ = owner
+    board = parse_board(BOARD)
+    shutil.copytree(caps / "camera", tmp_path / "c" / "camera")
+    axis = tmp_path / "c" / "axis"
+    axis.mkdir()
+    (axis / "axis.toml").write_text('step_deg = 30.0\nmount = "turntable"\n')
+    for i in range(12):
+        rot, t = board_on_table_pose(table, board, math.radians(30.0 * i))
+        write_image(axis / f"{i:02d}.png", render_view(device, board, rot, t, rng=np.random.default_rng(i)))
+    out = tmp_path / "cal.toml"
+    rc, err = _cli(["calibrate", tmp_path / "c", "--board", BOARD, "--baseline-m", "0.15", "-o", out], capsys)
+    assert rc == 0, err
+    got = load_calibration(out)
+    ax = json.loads(out.with_suffix(".json").read_text())["axis"]
+    assert ax["target"] == "board" and ax["views_used"] == 12
+    assert got.mount == "turntable"
+    assert float(np.dot(got.head_axis, table.axis)) > math.cos(math.radians(0.2))
+    assert np.linalg.norm(np.subtract(got.head_center_m, table.center_m)) < 0.001
+    assert abs(ax["step_measured_deg"] / 30.0 - 1) < 0.005

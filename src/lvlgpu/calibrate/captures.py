@@ -354,11 +354,30 @@ def _track_objects(views: _Views, paths, board: BoardSpec, k, dist, *, markers: 
         rot, t, _ = board_pose(det, k, dist)
         tr.image_points[i] = det.image_points
         tr.poses[i] = [(rot, t)]
+    if "board" in tracks and board.kind == "chessboard":
+        _unflip_chessboard(tracks["board"], k, dist)
     for name, tr in list(tracks.items()):
         if len(tr.poses) < 3:
             log.warning("%s: %s seen in %d view(s) only, not tracked", views.root / "axis", name,
                         len(tr.poses))
     return tracks
+
+
+def _unflip_chessboard(track: Track, k, dist) -> None:
+    """A chessboard looks the same turned by 180 degrees, and detect_board numbers its corners
+    from the one nearer the image's top-left: on a table turning a whole turn the numbering flips
+    between views. Each view's numbering is kept or reversed (the board turned by 180 degrees
+    about its centre) so that it turns by less than 90 degrees from the view before."""
+    prev = None
+    for v in sorted(track.poses):
+        rot = track.poses[v][0][0]
+        if prev is not None and np.degrees(np.linalg.norm(cv2.Rodrigues(rot @ prev.T)[0])) > 90:
+            flipped = Detection(track.image_points[v][::-1].copy(), track.object_points)
+            r2, t2, _ = board_pose(flipped, k, dist)
+            track.image_points[v] = flipped.image_points
+            track.poses[v] = [(r2, t2)]
+            rot = r2
+        prev = rot
 
 
 def _sheet_corners(board: BoardSpec, margin_m: float) -> np.ndarray:

@@ -524,6 +524,16 @@ def render_plate(device: Device, table: Turntable, rot, t, *, rng: np.random.Gen
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
 
 
+def board_on_table_pose(table: Turntable, board: BoardSpec, phi_rad: float, *,
+                        offset_m=(0.01, 0.005)) -> tuple[np.ndarray, np.ndarray]:
+    """The pose (X_cam = R X_board + t) of a board lying face up on the table, its centre
+    ``offset_m`` (table x, y) off the axis, once the table has turned phi."""
+    flat = np.diag([1.0, -1.0, -1.0])  # board x along the table's x, its z into the table
+    centre = -flat @ board_centre(board) + np.array([offset_m[0], offset_m[1], 0.0])
+    rot, t = table.pose(phi_rad)
+    return rot @ flat, t + rot @ centre
+
+
 def _plane_line_columns(device: Device, normal: np.ndarray, offset: float) -> np.ndarray:
     """(H,) column of the laser on a plane n . X = offset (camera frame) in each row; NaN where none."""
     lp = np.asarray(device.calibration.laser_plane, np.float64)
