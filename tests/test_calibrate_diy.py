@@ -348,3 +348,42 @@ def test_turntable_axis_from_a_board_lying_on_it(owner, tmp_path, capsys):
     assert float(np.dot(got.head_axis, table.axis)) > math.cos(math.radians(0.2))
     assert np.linalg.norm(np.subtract(got.head_center_m, table.center_m)) < 0.001
     assert abs(ax["step_measured_deg"] / 30.0 - 1) < 0.005
+
+
+def _turntable_toml(device, table, path: Path) -> Path:
+    """A scan.toml of the owner's rig whose [calibration] table (mount = "turntable") is the
+    simulator's truth, for `lvlgpu acquire --camera sim: --calibrate`."""
+    from lvlgpu.calibrate.captures import calibration_toml
+    from lvlgpu.config import CalibrationConfig
+
+    cal = device.calibration
+    truth = CalibrationConfig(camera_matrix=cal.camera_matrix, distortion=cal.distortion,
+                              laser_plane=cal.laser_plane, head_axis=table.axis,
+                              head_center_m=table.center_m, mount="turntable")
+    path.write_text("[camera]\nwidth_px = 640\nheight_px = 480\nfocal_length_mm = 3.143\n"
+                    "pixel_size_mm = 0.0056\n\n[laser]\nbaseline_m = 0.15\ncolor = \"green\"\n\n"
+                    "[scan]\nsteps = 320\n\n" + calibration_toml(truth))
+    return path
+
+
+def test_acquire_calibrate_axis_on_a_simulated_turntable(owner, tmp_path, capsys):
+    """`lvlgpu acquire --port sim:// --camera sim: --calibrate axis` on a turntable's config: the
+    table turns, carrying the loose markers; axis.toml says mount = "turntable"; calibrate finds
+    the table's axis from those views."""
+    device, table, caps, _ = owner
+    config = _turntable_toml(device, table, tmp_path / "scan.toml")
+    assert main(["-q", "acquire", "--port", "sim://", "--camera", "sim:", "--calibrate", "axis",
+                 "--config", str(config), "--settle", "0", "--views", "12", "--step-deg", "30",
+                 "-o", str(tmp_path / "c")]) == 0
+    assert (tmp_path / "c" / "axis" / "axis.toml").read_text() == 'step_deg = 30.0\nmount = "turntable"\n'
+    grey = cv2.imread(str(tmp_path / "c" / "axis" / "00.png"), cv2.IMREAD_GRAYSCALE)
+    assert sorted(detect_markers(grey, parse_markers(MARKERS))) == [3, 7, 11, 19]
+    shutil.copytree(caps / "camera", tmp_path / "c" / "camera")
+    out = tmp_path / "cal.toml"
+    rc, err = _cli(["calibrate", tmp_path / "c", "--board", BOARD, "--markers", MARKERS, "--baseline-m",
+                    "0.15", "-o", out], capsys)
+    assert rc == 0, err
+    got = load_calibration(out)
+    assert got.mount == "turntable"
+    assert float(np.dot(got.head_axis, table.axis)) > math.cos(math.radians(0.2))
+    assert np.linalg.norm(np.subtract(got.head_center_m, table.center_m)) < 0.001

@@ -139,6 +139,6 @@ def _run_calibration(args, commands) -> int:
             bar = lambda it: progress(it, total=views, desc=f"calibrate {mode}", unit="view")  # noqa: E731
             written = acquire_calibration(head, camera, folder, mode, views=views, feed=args.feed,
                                           step_deg=args.step_deg, settle_s=args.settle, wait=wait,
-                                          progress=bar)
+                                          progress=bar, mount=config.device.mount)
     log.info("%s: %d files written", folder, len(written))
     return 0

@@ -208,12 +208,13 @@ def check_captures_folder(folder: str | Path) -> Path:
 def acquire_calibration(head, camera, folder: str | Path, mode: str, *, views: int, feed: float,
                         step_deg: float = 3.0, settle_s: float = 0.0,
                         wait: Callable[[int], None] | None = None, progress: Callable | None = None,
-                        sleep: Callable[[float], None] = time.sleep) -> list[Path]:
+                        sleep: Callable[[float], None] = time.sleep, mount: str = "head") -> list[Path]:
     """Take the images of one calibration step.
 
     - ``camera``: ``views`` board views, laser off, the head still; NN.png.
     - ``laser``: per pose NN-off.png (laser off) then NN.png (laser on), the head still.
-    - ``axis``: the head at phi_i = i step_deg, laser off, NN.png; axis.toml (step_deg) first.
+    - ``axis``: the head (or the turntable, ``mount``) at phi_i = i step_deg, laser off, NN.png;
+      axis.toml (step_deg, and mount where it is a turntable) first.
 
     Args:
         head: an open GrblHead (``move_to``, ``laser``, ``laser_is_on``).
@@ -239,7 +240,8 @@ def acquire_calibration(head, camera, folder: str | Path, mode: str, *, views: i
     if mode == "axis":
         from lvlgpu.io.atomic import write_text_atomic
 
-        write_text_atomic(folder / "axis.toml", f"step_deg = {float(step_deg)!r}\n")
+        text = f"step_deg = {float(step_deg)!r}\n" + ("" if mount == "head" else f'mount = "{mount}"\n')
+        write_text_atomic(folder / "axis.toml", text)
         written.append(folder / "axis.toml")
     head.laser(False)
     steps = range(views) if progress is None else progress(range(views))

@@ -175,7 +175,9 @@ class SimBoardCamera(Camera):
     """The simulator's calibration captures: a board through the device's real camera.
 
     The device is the config's ``[calibration]`` table (the simulator's truth; the ideal head
-    without one). Capture k renders pose k of the mode's planned views
+    without one). A turntable's table (``mount = "turntable"``) places the table: its axis views
+    show it carrying loose markers (lvlgpu.sim.captures.turntable_of: DICT_4X4_50, 25 mm), turned
+    to the commanded angle, and its laser views hold the board by hand across the nearby sheet. Capture k renders pose k of the mode's planned views
     (lvlgpu.sim.captures): ``camera`` and ``laser`` views move the board, ``axis`` keeps it fixed
     in the world and renders it at the commanded head angle. The laser is drawn while the head
     says it is on (:meth:`attach`), so a laser-off twin is the same view without the stripe.
@@ -197,10 +199,18 @@ class SimBoardCamera(Camera):
         self._sim = captures
         self.device = captures.device_from_config(config)
         self.board, self.mode, self.seed = board, mode, int(seed)
-        plan = {"camera": captures.camera_poses, "laser": captures.laser_poses}
-        if mode == "axis":
-            self.poses = captures.axis_poses(self.device, board, views, step_deg=step_deg)
+        self.table = None
+        if self.device.calibration.mount == "turntable":  # the owner's rig: board held by hand,
+            # the laser sheet close by; the axis views show the table carrying loose markers
+            self.table = captures.turntable_of(self.device.calibration)
+            plan = {"camera": captures.camera_poses,
+                    "laser": lambda d, b, n, seed: captures.diy_laser_poses(d, b, n, margin_m=b.square_m,
+                                                                            seed=seed)}
         else:
+            plan = {"camera": captures.camera_poses, "laser": captures.laser_poses}
+        if mode == "axis" and self.table is None:
+            self.poses = captures.axis_poses(self.device, board, views, step_deg=step_deg)
+        elif mode != "axis":
             self.poses = plan[mode](self.device, board, views, seed=self.seed)
         self._head = None
 
@@ -210,6 +220,10 @@ class SimBoardCamera(Camera):
 
     def capture(self, k: int, angle_deg: float) -> np.ndarray:
         laser = bool(self._head is not None and self._head.laser_is_on)
+        if self.mode == "axis" and self.table is not None:  # the table turned to the angle
+            rgb = self._sim.render_table_view(self.device, self.table, math.radians(angle_deg),
+                                              rng=np.random.default_rng([self.seed, int(k), 0]))
+            return self._checked(rgb, "simulated turntable view")
         if self.mode == "axis":  # the board stays put; where it appears follows the head's angle
             rot, t = self._sim.turned_pose(self.device, self.poses[0], 0.0, math.radians(angle_deg))
         else:

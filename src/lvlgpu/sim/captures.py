@@ -419,6 +419,17 @@ class Turntable:
         return g @ self.frame(), np.asarray(self.center_m, np.float64)
 
 
+DEFAULT_MARKERS = ((3, 0.075, 0.02, 0.4), (7, -0.03, 0.078, 1.9), (11, -0.07, -0.04, -0.7),
+                   (19, 0.02, -0.082, 2.8))
+
+
+def turntable_of(calibration: CalibrationConfig, *, step_deg: float = 360.0 / 320.0) -> Turntable:
+    """The table a turntable's [calibration] places (its axis and table-top point), with the
+    default four loose markers (DICT_4X4_50, 25 mm)."""
+    return Turntable(axis=tuple(calibration.head_axis), center_m=tuple(calibration.head_center_m),
+                     radius_m=0.11, step_deg=step_deg, markers=DEFAULT_MARKERS)
+
+
 def diy_device(width_px: int = 640, height_px: int = 480, *, elevation_deg: float = 25.0,
                distance_m: float = 0.33, laser_angle_deg: float = 30.0,
                step_deg: float = 360.0 / 320.0) -> tuple[Device, Turntable]:
@@ -448,9 +459,7 @@ def diy_device(width_px: int = 640, height_px: int = 480, *, elevation_deg: floa
         distortion=(-0.09, 0.11, 0.0007, -0.0005, 0.0),
         laser_plane=(*map(float, n), d))
     table = Turntable(axis=tuple(map(float, up)), center_m=tuple(map(float, centre)), radius_m=0.11,
-                      step_deg=step_deg,
-                      markers=((3, 0.075, 0.02, 0.4), (7, -0.03, 0.078, 1.9), (11, -0.07, -0.04, -0.7),
-                               (19, 0.02, -0.082, 2.8)))
+                      step_deg=step_deg, markers=DEFAULT_MARKERS)
     return Device(cal, width_px, height_px, "green"), table
 
 
@@ -666,7 +675,8 @@ def diy_laser_poses(device: Device, board: BoardSpec, n: int = 8, *, margin_m: f
     while len(poses) < n:
         tries += 1
         if tries > 20000:
-            raise InputError(f"cannot place {n} hand-held laser views", key="--board")
+            raise InputError(f"cannot place {n} hand-held laser views (the board does not fit the "
+                             "image where the laser sheet crosses it; a smaller board?)", key="--board")
         i = len(poses)
         rot = _rotation(rng.uniform(-0.55, 0.55), rng.uniform(-0.6, 0.6), rng.uniform(-0.35, 0.35))
         if i >= n - margin_only:
