@@ -387,3 +387,70 @@ def test_acquire_calibrate_axis_on_a_simulated_turntable(owner, tmp_path, capsys
     assert got.mount == "turntable"
     assert float(np.dot(got.head_axis, table.axis)) > math.cos(math.radians(0.2))
     assert np.linalg.norm(np.subtract(got.head_center_m, table.center_m)) < 0.001
+
+
+def _true_marker_corners(device, table, mid: int, phi: float) -> np.ndarray:
+    """(4, 2) pixels of marker mid's outer corners, projected from the simulator's table."""
+    from lvlgpu.sim.captures import project
+
+    _, mx, my, yaw = next(m for m in table.markers if m[0] == mid)
+    h = table.marker_side_m / 2
+    local = [(-h, -h), (h, -h), (h, h), (-h, h)]
+    pts = np.array([[mx + lx * math.cos(yaw) - ly * math.sin(yaw), my + lx * math.sin(yaw) + ly * math.cos(yaw), 0.0]
+                    for lx, ly in local])
+    return project(device, *table.pose(phi), pts)
+
+
+def test_marker_corners_against_the_projected_truth():
+    """Our border-line corners against cv2.projectPoints of the true corners: unbiased (the
+    markers' mean size right to 0.2 %) and 0.2 px RMS, where OpenCV's CORNER_REFINE_SUBPIX puts
+    them about 1 % inside (the depth error it would give is what the fit then inherits)."""
+    from lvlgpu.sim.captures import render_table_view
+
+    device, table = diy_device()
+    spec = parse_markers(MARKERS)
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    subpix = cv2.aruco.ArucoDetector(spec.aruco_dictionary(), params)
+    errs, scale, scale_cv = [], [], []
+    for i, phi in enumerate(np.radians([0.0, 100.0, 230.0])):
+        grey = cv2.cvtColor(render_table_view(device, table, phi, rng=np.random.default_rng(i)), cv2.COLOR_RGB2GRAY)
+        ours = detect_markers(grey, spec)
+        assert sorted(ours) == [3, 7, 11, 19]
+        cv_corners, cv_ids, _ = subpix.detectMarkers(grey)
+        theirs = {int(m): c.reshape(4, 2) for m, c in zip(cv_ids.ravel(), cv_corners)}
+        for mid, corners in ours.items():
+            truth = _true_marker_corners(device, table, mid, phi)
+            centre = truth.mean(axis=0)
+            match = truth[np.linalg.norm(corners[:, None] - truth[None], axis=2).argmin(axis=1)]
+            errs.append(corners - match)
+            size = np.linalg.norm(match - centre, axis=1).mean()
+            scale.append(np.linalg.norm(corners - centre, axis=1).mean() / size - 1)
+            scale_cv.append(np.linalg.norm(theirs[mid] - centre, axis=1).mean() / size - 1)
+    e = np.concatenate(errs)
+    assert np.sqrt(np.mean(np.sum(e ** 2, axis=1))) < 0.2
+    assert abs(np.mean(scale)) < 0.002 and np.mean(scale_cv) < -0.005
+
+
+def test_saturated_stripe_centres_against_the_truth():
+    """stripe_on_panel on a saturated, twin-free view (white core, bloom) against the simulator's
+    stripe line, on the white print where the calibration keeps it: median error below 0.1 px."""
+    from lvlgpu.calibrate.captures import _print_texture, _sheet_outline
+    from lvlgpu.calibrate.laser import on_white_print, panel_mask, stripe_on_panel
+    from lvlgpu.sim.captures import diy_laser_poses, render_diy_laser_view, stripe_centres
+
+    device, _ = diy_device()
+    board = parse_board(BOARD)
+    k, dist = device.camera_matrix, device.distortion
+    errs = []
+    for rot, t in diy_laser_poses(device, board, 3, margin_m=MARGIN_M, seed=4, margin_only=0):
+        rgb = render_diy_laser_view(device, board, rot, t, margin_m=MARGIN_M, rng=np.random.default_rng(0))
+        outline = _sheet_outline(board, MARGIN_M, rot, t, k, dist)
+        px, _ = stripe_on_panel(rgb, panel_mask((640, 480), outline), color="green")
+        px = px[on_white_print(px, _print_texture(board), rot, t, k, dist)]
+        truth = stripe_centres(device, board, rot, t, margin_m=MARGIN_M)[px[:, 1].astype(int)]
+        ok = np.isfinite(truth)
+        assert ok.mean() > 0.95 and ok.sum() > 60
+        errs.append(px[ok, 0] - truth[ok])
+    e = np.abs(np.concatenate(errs))
+    assert np.median(e) < 0.1 and np.percentile(e, 95) < 0.4
