@@ -152,8 +152,10 @@ def test_head_mount_tracks_markers_too():
     facing = np.diag([1.0, -1.0, -1.0])  # the plate's top towards the camera
     tracks: dict = {}
     for i in range(7):
-        rot, t = turned_pose(device, (facing, np.array([0.0, 0.0, 0.5])), math.radians(9.0), math.radians(3.0 * i))
-        grey = cv2.cvtColor(render_plate(device, plate, rot, t, rng=np.random.default_rng(i)), cv2.COLOR_RGB2GRAY)
+        rot, t = turned_pose(device, (facing, np.array([0.0, 0.0, 0.5])), math.radians(9.0),
+                             math.radians(3.0 * i))
+        rgb = render_plate(device, plate, rot, t, rng=np.random.default_rng(i))
+        grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         for mid, corners in detect_markers(grey, spec).items():
             tr = tracks.setdefault(mid, Track(f"marker {mid}", spec.object_points(), np.zeros((1, 3)),
                                               spec.object_points()))
@@ -246,7 +248,8 @@ def _listing(root: Path):
                                   "DICT_4X4_50:abc", "DICT_4X4_50:-0.03", ":0.03"])
 def test_bad_markers_spec(owner, tmp_path, capsys, spec):
     _, _, caps, _ = owner
-    rc, err = _cli(["calibrate", caps, "--board", BOARD, "--markers", spec, "-o", tmp_path / "o.toml"], capsys)
+    rc, err = _cli(["calibrate", caps, "--board", BOARD, "--markers", spec, "-o", tmp_path / "o.toml"],
+                   capsys)
     _refused(rc, err, "--markers")
     assert not list(tmp_path.iterdir())
 
@@ -396,8 +399,8 @@ def _true_marker_corners(device, table, mid: int, phi: float) -> np.ndarray:
     _, mx, my, yaw = next(m for m in table.markers if m[0] == mid)
     h = table.marker_side_m / 2
     local = [(-h, -h), (h, -h), (h, h), (-h, h)]
-    pts = np.array([[mx + lx * math.cos(yaw) - ly * math.sin(yaw), my + lx * math.sin(yaw) + ly * math.cos(yaw), 0.0]
-                    for lx, ly in local])
+    c, s = math.cos(yaw), math.sin(yaw)
+    pts = np.array([[mx + lx * c - ly * s, my + lx * s + ly * c, 0.0] for lx, ly in local])
     return project(device, *table.pose(phi), pts)
 
 
@@ -414,7 +417,8 @@ def test_marker_corners_against_the_projected_truth():
     subpix = cv2.aruco.ArucoDetector(spec.aruco_dictionary(), params)
     errs, scale, scale_cv = [], [], []
     for i, phi in enumerate(np.radians([0.0, 100.0, 230.0])):
-        grey = cv2.cvtColor(render_table_view(device, table, phi, rng=np.random.default_rng(i)), cv2.COLOR_RGB2GRAY)
+        rgb = render_table_view(device, table, phi, rng=np.random.default_rng(i))
+        grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         ours = detect_markers(grey, spec)
         assert sorted(ours) == [3, 7, 11, 19]
         cv_corners, cv_ids, _ = subpix.detectMarkers(grey)

@@ -254,7 +254,8 @@ def fit_rotation(tracks: list[Track], step_deg: float, camera_matrix, distortion
     world = [(cv2.Rodrigues(r)[0], t) for r, t in poses]
     reach = max(_radius(tr.extent @ rot.T + t, a, c).max() for tr, (rot, t) in zip(tracks, world))
     if mount == "turntable":
-        c = c + a * min(float(((tr.footprint @ rot.T + t - c) @ a).min()) for tr, (rot, t) in zip(tracks, world))
+        c = c + a * min(float(((tr.footprint @ rot.T + t - c) @ a).min())
+                        for tr, (rot, t) in zip(tracks, world))
     rms_all = problem.obs_rms(res)
     observations = []
     for m, tr in enumerate(tracks):
@@ -264,7 +265,8 @@ def fit_rotation(tracks: list[Track], step_deg: float, camera_matrix, distortion
             elif v in tr.poses:
                 observations.append((tr.name, v, float("nan"), False))
     return RotationFit(
-        axis=a, center_m=c, step_deg=math.degrees(step), step_std_deg=math.degrees(math.sqrt(max(cov[4, 4], 0))),
+        axis=a, center_m=c, step_deg=math.degrees(step),
+        step_std_deg=math.degrees(math.sqrt(max(cov[4, 4], 0.0))),
         axis_std_deg=math.degrees(math.sqrt(max(cov[0, 0] + cov[1, 1], 0.0))),
         center_std_m=np.sqrt(np.clip(np.diag(cov_c), 0.0, None)),
         rms_px=float(np.sqrt(np.mean(np.sum(res.reshape(-1, 2) ** 2, axis=1)))),

@@ -177,7 +177,8 @@ class SimBoardCamera(Camera):
     The device is the config's ``[calibration]`` table (the simulator's truth; the ideal head
     without one). A turntable's table (``mount = "turntable"``) places the table: its axis views
     show it carrying loose markers (lvlgpu.sim.captures.turntable_of: DICT_4X4_50, 25 mm), turned
-    to the commanded angle, and its laser views hold the board by hand across the nearby sheet. Capture k renders pose k of the mode's planned views
+    to the commanded angle, and its laser views hold the board by hand across the nearby sheet.
+    Capture k renders pose k of the mode's planned views
     (lvlgpu.sim.captures): ``camera`` and ``laser`` views move the board, ``axis`` keeps it fixed
     in the world and renders it at the commanded head angle. The laser is drawn while the head
     says it is on (:meth:`attach`), so a laser-off twin is the same view without the stripe.

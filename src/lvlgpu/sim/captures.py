@@ -487,11 +487,10 @@ def _table_texture(table: Turntable, ppm: float = 4000.0):
     side = table.marker_side_m
     cells = dictionary.markerSize + 2
     px = cells * 40
-    marker = cv2.aruco.generateImageMarker(dictionary, 0, px, borderBits=1)
     for mid, mx, my, yaw in table.markers:
         # seen from above (+z) the texture's rows run along +y, up the view: flip the print
-        img = np.flipud(cv2.aruco.generateImageMarker(dictionary, int(mid), px, borderBits=1)).astype(np.float32)
-        img = img / 255.0
+        img = np.flipud(cv2.aruco.generateImageMarker(dictionary, int(mid), px, borderBits=1))
+        img = img.astype(np.float32) / 255.0
         paper = 1.4
         # a table point (x, y) -> marker-image pixel: rotate by -yaw about the marker's centre
         cy_, sy_ = math.cos(yaw), math.sin(yaw)
@@ -502,7 +501,6 @@ def _table_texture(table: Turntable, ppm: float = 4000.0):
         mapy = ((ly / side + 0.5) * px - 0.5).astype(np.float32)
         val = cv2.remap(img, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
         tex = np.where(on_paper, val, tex)
-    del marker
     # texture values are reflectance / white (as a print's 0..1); the disc's 0.12 is dark grey
     return tex.astype(np.float32), ppm, (-r, -r)
 
@@ -523,9 +521,9 @@ def render_plate(device: Device, table: Turntable, rot, t, *, rng: np.random.Gen
     t = np.asarray(t, np.float64).reshape(3)
     bx, by, hit = _board_coords(device, rot, t, TABLE_SUPERSAMPLE)
     tex = _sample_texture(_table_texture(table), bx, by, hit)
-    lo, hi = REFLECTANCE
-    refl = _downsample(np.where(np.isfinite(tex), tex * hi, BACKGROUND_DN / LIGHT_DN["camera"]).astype(np.float32),
-                       TABLE_SUPERSAMPLE)
+    hi = REFLECTANCE[1]
+    wall = BACKGROUND_DN / LIGHT_DN["camera"]
+    refl = _downsample(np.where(np.isfinite(tex), tex * hi, wall).astype(np.float32), TABLE_SUPERSAMPLE)
     img = np.repeat((light_dn * refl)[..., None], 3, axis=2).astype(np.float32)
     img = cv2.GaussianBlur(img, (0, 0), BLUR_SIGMA_PX)
     if rng is not None and noise_dn > 0:
@@ -556,7 +554,8 @@ def _plane_line_columns(device: Device, normal: np.ndarray, offset: float) -> np
     pts = pts[pts[:, 2] > 0.05]
     uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), device.camera_matrix, device.distortion)
     uv = uv.reshape(-1, 2)
-    ok = (uv[:, 1] > -5) & (uv[:, 1] < device.height_px + 5) & (uv[:, 0] > -5) & (uv[:, 0] < device.width_px + 5)
+    ok = ((uv[:, 1] > -5) & (uv[:, 1] < device.height_px + 5)
+          & (uv[:, 0] > -5) & (uv[:, 0] < device.width_px + 5))
     uv = uv[ok]
     if len(uv) < 2:
         return np.full(device.height_px, np.nan)
