@@ -12,6 +12,9 @@ Examples:
                   --true-start-angle 7.5           scan.toml says one pose, the frames show another
   lvlgpu simulate --cloud room.ply --points 1000000 --yaw 23.5 --tilt 3.2 --noise 0.003
   lvlgpu simulate --cloud atlanta.ply --room atlanta --noise 0.003 --move 0.3,-0.5,0.8,37,12,-3,1.5
+  lvlgpu simulate --building site --positions 30 --seed 1
+                                                 a building campaign: site/pos-NN/{scan.toml,cloud.ply}
+                                                 (scan.toml off by up to 15 cm and 8 deg), site/truth.json
 """
 
 from __future__ import annotations
@@ -20,7 +23,8 @@ from __future__ import annotations
 def add_arguments(parser):
     parser.add_argument("out", metavar="OUT", nargs="?",
                         help="scan set folder to write (truth goes to OUT.truth/)")
-    parser.add_argument("--steps", type=int, default=180, metavar="K", help="frames per turn (default 180)")
+    parser.add_argument("--steps", type=int, default=None, metavar="K",
+                        help="frames per turn (default 180; --building: 720)")
     parser.add_argument("--width", type=int, default=648, metavar="W", help="frame width, px (default 648)")
     parser.add_argument("--height", type=int, default=486, metavar="H", help="frame height, px (default 486)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="noise / sampling seed (default 0)")
@@ -50,14 +54,27 @@ def add_arguments(parser):
     parser.add_argument("--yaw", type=float, default=0.0, metavar="DEG", help="--cloud: rotation about z")
     parser.add_argument("--tilt", type=float, default=0.0, metavar="DEG",
                         help="--cloud: rotation about x (p' = Rz(yaw) Rx(tilt) p, about the origin)")
-    parser.add_argument("--noise", type=float, default=0.0, metavar="M",
-                        help="--cloud: Gaussian noise per coordinate, metres (default 0)")
+    parser.add_argument("--noise", type=float, default=None, metavar="M",
+                        help="--cloud: Gaussian noise per coordinate, metres (default 0); --building: range noise (default 0.002)")
     parser.add_argument("--room", choices=("default", "atlanta"), default="default",
                         help="--cloud: the furnished box room, or the non-orthogonal one (walls at 90, 135 "
                              "and 101.5 deg, a chamfer, a wing turned 30 deg, a panel 30 deg from vertical)")
     parser.add_argument("--move", metavar="AX,AY,AZ,DEG,TX,TY,TZ",
                         help="--cloud: then move the whole cloud rigidly: turn DEG about the axis (AX,AY,AZ) "
                              "through the origin, then shift by (TX,TY,TZ) metres; the truth moves with it")
+    b = parser.add_argument_group("building campaign (--building)")
+    b.add_argument("--building", metavar="OUT",
+                   help="simulate a campaign through a building (4 rooms, a corridor, doors, a slanted wall, a "
+                        "loop): OUT/pos-NN/scan.toml (the nominal pose), OUT/pos-NN/cloud.ply (that position's "
+                        "cloud as its scan.toml places it), OUT/truth.json (true poses, walls, rooms, doors)")
+    b.add_argument("--positions", type=int, default=30, metavar="N", help="--building: tripod positions, 12..40 "
+                   "(default 30)")
+    b.add_argument("--rows", type=int, default=125, metavar="R",
+                   help="--building: points per frame (default 125; with 720 steps ~90 k points a position)")
+    b.add_argument("--position-error-m", type=float, default=0.15, metavar="M",
+                   help="--building: largest horizontal error of a scan.toml position (default 0.15)")
+    b.add_argument("--heading-error-deg", type=float, default=8.0, metavar="DEG",
+                   help="--building: largest heading error of a scan.toml pose (default 8)")
 
 
 def _cloud(args) -> int:
@@ -77,12 +94,39 @@ def _cloud(args) -> int:
     check_writable_dir(out, flag="--cloud")
     move = None if args.move is None else parse_move(args.move)
     points, colors, truth = sample_room_cloud(args.points, yaw_deg=args.yaw, tilt_deg=args.tilt,
-                                              noise_m=args.noise, seed=args.seed, room=args.room, move=move)
+                                              noise_m=0.0 if args.noise is None else args.noise, seed=args.seed, room=args.room, move=move)
     truth = {k: v for k, v in truth.items() if k != "surface_id"}
     write_cloud(out, points, colors)
     truth_path = out.with_name(out.name[: -len(out.suffix)] + ".truth.json")
     write_text_atomic(truth_path, json.dumps(truth, indent=1) + "\n")
     logging.getLogger("lvlgpu").info("%d points -> %s (truth %s)", len(points), out, truth_path)
+    return 0
+
+
+def _building(args) -> int:
+    import logging
+    import math
+    import time
+
+    from lvlgpu.errors import InputError
+    from lvlgpu.io.atomic import check_output_dir
+    from lvlgpu.sim.building import simulate_campaign, write_campaign
+
+    check_output_dir(args.building, flag="--building")
+    noise = 0.002 if args.noise is None else args.noise
+    for flag, value in (("--noise", noise), ("--position-error-m", args.position_error_m),
+                        ("--heading-error-deg", args.heading_error_deg)):
+        if not (math.isfinite(value) and value >= 0):
+            raise InputError(f"must be a number >= 0, got {value}", key=flag)
+    t = time.perf_counter()
+    campaign = simulate_campaign(args.positions, seed=args.seed, steps=720 if args.steps is None else args.steps,
+                                 rows=args.rows, position_error_m=args.position_error_m,
+                                 heading_error_deg=args.heading_error_deg,
+                                 noise_m=noise)
+    write_campaign(campaign, args.building)
+    logging.getLogger("lvlgpu").info("%d positions, %d points in %.1f s -> %s (truth %s/truth.json)",
+                                     len(campaign.positions), sum(len(p.points) for p in campaign.positions),
+                                     time.perf_counter() - t, args.building, args.building)
     return 0
 
 
@@ -101,6 +145,12 @@ def run(args) -> int:
 
     from lvlgpu.errors import InputError
 
+    if args.building is not None:
+        if args.out is not None or args.cloud is not None:
+            raise InputError("give one of OUT, --cloud OUT.ply or --building OUT", key="--building")
+        return _building(args)
+    if args.steps is None:
+        args.steps = 180
     if args.cloud is not None:
         if args.out is not None:
             raise InputError("give either OUT or --cloud OUT.ply, not both", key="--cloud")

@@ -187,7 +187,7 @@ def write_text_atomic(path: str | Path, text: str) -> None:
 
 # Names that mark a folder as an earlier lvlgpu output, which a new output may replace whole.
 OUTPUT_MARKERS = ("summary.json", "planes.json", "level.json", "batch.json", ".lvlgpu-done.json",
-                  "scan.toml", "truth.npz", "registration.json")
+                  "scan.toml", "truth.npz", "registration.json", "truth.json")
 
 
 def check_output_dir(path: str | Path, *, flag: str | None = None) -> Path:
