@@ -49,15 +49,17 @@ def write_report(out_dir: str | Path, summary: dict, *, cloud=None, planes=None,
     """
     out_dir = Path(out_dir)
     html = report_html(summary, cloud=cloud, planes=planes, title=title, point_budget=point_budget,
-                       level_images=_level_images(out_dir, planes))
+                       level_images=_level_images(out_dir, planes), floor_plan=_floor_plan(out_dir))
     path = out_dir / REPORT_NAME
     write_text_atomic(path, html)
     return path
 
 
 def report_html(summary: dict, *, cloud=None, planes=None, title: str | None = None,
-                point_budget: int = POINT_BUDGET, level_images: dict[int, bytes] | None = None) -> str:
-    """The page's text (see :func:`write_report`); ``level_images``: plane id -> PNG bytes."""
+                point_budget: int = POINT_BUDGET, level_images: dict[int, bytes] | None = None,
+                floor_plan: tuple[bytes, dict] | None = None) -> str:
+    """The page's text (see :func:`write_report`); ``level_images``: plane id -> PNG bytes;
+    ``floor_plan``: floor-plan.svg's bytes and floor-plan.json's object, where written."""
     from lvlgpu import __version__
 
     records = [p.record for p in planes.planes] if planes is not None else []
@@ -69,6 +71,7 @@ def report_html(summary: dict, *, cloud=None, planes=None, title: str | None = N
         _header(title, source, summary, __version__, view),
         _view_section(view),
         _planes_section(records, level_images or {}),
+        _floor_plan_section(floor_plan),
         _rangefinder_section(figs, summary, cloud),
         _timings_section(summary),
         _settings_section(summary),
@@ -184,6 +187,17 @@ def _level_images(out_dir: Path, planes) -> dict[int, bytes]:
     return images
 
 
+def _floor_plan(out_dir: Path) -> tuple[bytes, dict] | None:
+    """floor-plan.svg and floor-plan.json of the job, where it wrote them."""
+    import json
+
+    try:
+        return ((out_dir / "floor-plan.svg").read_bytes(),
+                json.loads((out_dir / "floor-plan.json").read_text("utf-8")))
+    except (OSError, ValueError):
+        return None
+
+
 # ----------------------------------------------------------------------------------------------
 # Sections
 
@@ -252,6 +266,26 @@ def _planes_section(records: list[dict], images: dict[int, bytes]) -> str:
             "holes filled; holes are interior holes only.</p>"
             + table(header, rows, numeric={2, 3, 4, 6, 7, 8}, attrs='id="planes-table"', row_attrs=attrs)
             + "</section>")
+
+
+def _floor_plan_section(floor_plan: tuple[bytes, dict] | None) -> str:
+    """The plan (floor-plan.svg as an image: it carries no script) and its rooms and openings."""
+    if floor_plan is None:
+        return ""
+    svg, doc = floor_plan
+    rooms = [[fmt_num(k), fmt_num(float(r["area_m2"]), 2)] for k, r in enumerate(doc.get("rooms", []))]
+    openings = [[fmt_num(int(o["wall"])), fmt_num(float(o["width_m"]), 3)] for o in doc.get("openings", [])]
+    walls = doc.get("walls", [])
+    two = sum(1 for w in walls if w.get("faces") == 2)
+    return ('<section id="floor-plan-section"><h2>Floor plan</h2>'
+            f'<p class="note">Cut {fmt_num(float(doc.get("cut_height_m", 0)), 2)} m above the floor found '
+            f'({fmt_num(float(doc.get("floor_m", 0)), 3)} m along up): {len(walls)} walls ({two} with both faces '
+            f'seen, drawn at their thickness), {len(openings)} openings (dashed), {len(rooms)} rooms, the scan '
+            "positions (blue). floor-plan.svg, floor-plan.dxf and floor-plan.json hold the same plan.</p>"
+            f'<img class="floor-plan" alt="floor plan" style="max-width:100%" '
+            f'src="data:image/svg+xml;base64,{b64(svg)}">'
+            '<div class="figures">' + table(["room", "area (m²)"], rooms, numeric={0, 1})
+            + table(["wall", "opening width (m)"], openings, numeric={0, 1}) + "</div></section>")
 
 
 def _rangefinder_section(figs: dict | None, summary: dict, cloud) -> str:

@@ -1,0 +1,230 @@
+"""Floor plans of the simulated building, against its truth: walls (offset, angle, thickness), rooms
+(areas), doors (widths), nothing that is not there; the files; the CLI; bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("shapely")
+pytest.importorskip("ezdxf")
+
+from lvlgpu.cli.main import main  # noqa: E402
+from lvlgpu.errors import InputError  # noqa: E402
+from lvlgpu.planes import extract_planes  # noqa: E402
+from lvlgpu.planes.floorplan import FloorPlanSettings, floor_plan  # noqa: E402
+from lvlgpu.sim.atlanta import rigid_move  # noqa: E402
+from lvlgpu.sim.building import merged_true_cloud, simulate_campaign  # noqa: E402
+
+WALL_OFFSET_M, WALL_ANGLE_DEG, AREA_REL, DOOR_WIDTH_M, STRAY_M = 0.02, 0.5, 0.015, 0.05, 0.05
+
+
+@pytest.fixture(scope="module")
+def campaign():
+    return simulate_campaign(16, seed=1, steps=480, rows=40)
+
+
+@pytest.fixture(scope="module")
+def merged(campaign):
+    pts, cols = merged_true_cloud(campaign)
+    return pts, cols, extract_planes(pts, cols)
+
+
+@pytest.fixture(scope="module")
+def plan(campaign, merged):
+    pts, _, planes = merged
+    return floor_plan(pts, planes, positions=[p.true_position_m for p in campaign.positions])
+
+
+def _seg_distance(p, a, b) -> float:
+    a, b, p = np.asarray(a), np.asarray(b), np.asarray(p)
+    t = np.clip((p - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+    return float(np.linalg.norm(p - (a + t * (b - a))))
+
+
+def _line_distance(p, a, b) -> float:
+    a, b, p = np.asarray(a), np.asarray(b), np.asarray(p)
+    d = (b - a) / np.linalg.norm(b - a)
+    r = p - a
+    return float(abs(r[0] * d[1] - r[1] * d[0]))
+
+
+def _angle_deg(a0, a1, b0, b1) -> float:
+    da = np.subtract(a1, a0)
+    db = np.subtract(b1, b0)
+    c = abs(da @ db) / np.linalg.norm(da) / np.linalg.norm(db)
+    return math.degrees(math.acos(min(1.0, c)))
+
+
+def _transform_truth(truth: dict, m: np.ndarray | None) -> dict:
+    """The building's truth moved by a 4x4 rigid transform about z (plan coordinates)."""
+    if m is None:
+        return truth
+    r, t = m[:2, :2], m[:2, 3]
+
+    def f(p):
+        return list(r @ np.asarray(p) + t)
+
+    out = json.loads(json.dumps(truth))
+    for w in out["plan_walls"]:
+        w["p0"], w["p1"] = f(w["p0"]), f(w["p1"])
+    for d in out["doors"]:
+        d["p0"], d["p1"] = f(d["p0"]), f(d["p1"])
+    for room in out["rooms"]:
+        room["polygon"] = [f(p) for p in room["polygon"]]
+    return out
+
+
+def check_plan_against_truth(doc: dict, truth: dict) -> None:
+    """The issue's four floor-plan assertions (doc: floor-plan.json; truth: truth.json's building)."""
+    walls = doc["walls"]
+    # every true wall: a found wall of as many faces, within 2 cm (offset at both true ends) and 0.5 deg
+    for tw in truth["plan_walls"]:
+        match = [w for w in walls if w["faces"] == tw["faces"]
+                 and _angle_deg(w["p0"], w["p1"], tw["p0"], tw["p1"]) <= WALL_ANGLE_DEG
+                 and max(_line_distance(tw["p0"], w["p0"], w["p1"]),
+                         _line_distance(tw["p1"], w["p0"], w["p1"])) <= WALL_OFFSET_M]
+        assert match, f"no wall found for {tw['name']}"
+        w = max(match, key=lambda w: math.dist(w["p0"], w["p1"]))
+        # it spans the true wall (its ends are joined onto the walls it meets, a few cm further)
+        true_len = math.dist(tw["p0"], tw["p1"])
+        assert math.dist(w["p0"], w["p1"]) >= 0.95 * true_len, tw["name"]
+        if tw["faces"] == 2:
+            assert abs(w["thickness_m"] - tw["thickness_m"]) <= WALL_OFFSET_M, tw["name"]
+    # nothing that is not there: every point of every found wall within 5 cm of a true wall
+    for w in walls:
+        for f in np.linspace(0.0, 1.0, 41):
+            p = (1 - f) * np.asarray(w["p0"]) + f * np.asarray(w["p1"])
+            d = min(_seg_distance(p, tw["p0"], tw["p1"]) for tw in truth["plan_walls"])
+            assert d <= STRAY_M, f"wall {w} strays {d:.3f} m from every true wall"
+    # every door: an opening of its wall, within 5 cm of its width; and no opening that is not a door
+    openings = doc["openings"]
+    assert len(openings) == len(truth["doors"])
+    for door in truth["doors"]:
+        mid = (np.asarray(door["p0"]) + np.asarray(door["p1"])) / 2
+        near = [o for o in openings if math.dist(mid, (np.asarray(o["p0"]) + np.asarray(o["p1"])) / 2) < 0.2]
+        assert len(near) == 1, door["name"]
+        assert abs(near[0]["width_m"] - door["width_m"]) <= DOOR_WIDTH_M, (door["name"], near[0]["width_m"])
+    # every room: one found room holding its centre, its area within 1.5 %; and no other room
+    from shapely.geometry import Point, Polygon
+
+    found = [Polygon(r["polygon"]) for r in doc["rooms"]]
+    assert len(found) == len(truth["rooms"])
+    for room in truth["rooms"]:
+        centre = Polygon(room["polygon"]).representative_point()
+        hold = [k for k, f in enumerate(found) if f.contains(Point(centre))]
+        assert len(hold) == 1, room["name"]
+        area = doc["rooms"][hold[0]]["area_m2"]
+        assert abs(area - room["area_m2"]) <= AREA_REL * room["area_m2"], (room["name"], area, room["area_m2"])
+        assert Polygon(doc["rooms"][hold[0]]["polygon"]).exterior.is_ccw
+
+
+def test_floor_plan_of_the_building_matches_its_truth(plan, campaign):
+    doc = plan.to_json()
+    assert doc["floor_m"] == pytest.approx(0.0, abs=0.01) and doc["cut_height_m"] == 1.0
+    check_plan_against_truth(doc, campaign.building.to_json())
+    assert len(doc["positions"]) == len(campaign.positions)
+
+
+def test_areas_are_what_the_polygons_enclose(plan):
+    """The reported area is the room polygon's (shoelace, by hand) within simplification."""
+    for ring, area in zip(plan.rooms, plan.room_areas_m2):
+        r = np.asarray(ring)
+        shoelace = 0.5 * float(np.sum(r[:, 0] * np.roll(r[:, 1], -1) - np.roll(r[:, 0], -1) * r[:, 1]))
+        assert shoelace == pytest.approx(area, rel=1e-3)
+
+
+@pytest.mark.slow
+def test_floor_plan_moves_with_the_cloud(campaign):
+    """Turned 23 deg about z and shifted: the same plan in the moved frame (no axis is assumed)."""
+    m = rigid_move((0.0, 0.0, 1.0), 23.0, (3.0, -2.0, 0.4))
+    pts, cols = merged_true_cloud(campaign)
+    moved = pts @ m[:3, :3].T + m[:3, 3]
+    planes = extract_planes(moved, cols)
+    doc = floor_plan(moved, planes).to_json()
+    assert doc["floor_m"] == pytest.approx(0.4, abs=0.01)
+    check_plan_against_truth(doc, _transform_truth(campaign.building.to_json(), m))
+
+
+def test_the_cut_height_is_a_setting(merged):
+    pts, _, planes = merged
+    # low: the table (0.75 m high) in R2 stands in the cut, its sides seen from R2 are walls there
+    doc = floor_plan(pts, planes, cut_height_m=0.5).to_json()
+    assert doc["cut_height_m"] == 0.5
+    table = [w for w in doc["walls"] if 9.4 < (w["p0"][0] + w["p1"][0]) / 2 < 11.1
+             and 0.7 < (w["p0"][1] + w["p1"][1]) / 2 < 1.7]
+    assert len(table) >= 2
+    for w in table:  # on the table's sides x 9.5 .. 11.0, y 0.8 .. 1.6
+        on_x = all(abs(p[0] - 9.5) < WALL_OFFSET_M or abs(p[0] - 11.0) < WALL_OFFSET_M for p in (w["p0"], w["p1"]))
+        on_y = all(abs(p[1] - 0.8) < WALL_OFFSET_M or abs(p[1] - 1.6) < WALL_OFFSET_M for p in (w["p0"], w["p1"]))
+        assert on_x or on_y, w
+    # high, above every door and the passage (2.3 m): the walls stay, no opening is left
+    doc = floor_plan(pts, planes, cut_height_m=2.35).to_json()
+    assert len(doc["openings"]) == 0 and len(doc["walls"]) == 8
+    with pytest.raises(InputError, match="floor-plan-height"):
+        FloorPlanSettings(cut_height_m=-1.0)
+    with pytest.raises(InputError, match="floor-plan-height"):
+        floor_plan(pts, planes, cut_height_m=5.0)  # above the ceiling: nothing to cut
+
+
+def test_floor_plan_files(tmp_path, plan):
+    import ezdxf
+
+    from lvlgpu.io.floorplan import write_floor_plan
+
+    paths = write_floor_plan(tmp_path, plan)
+    doc = json.loads(paths["json"].read_text())
+    assert set(doc) >= {"up", "x_axis", "floor_m", "cut_height_m", "walls", "openings", "rooms", "positions"}
+    svg = paths["svg"].read_text()
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(svg)
+    ns = "{http://www.w3.org/2000/svg}"
+    assert len(root.findall(f".//{ns}g[@class='rooms']/{ns}path")) == len(plan.rooms)
+    assert len(root.findall(f".//{ns}g[@class='openings']/{ns}line")) == len(doc["openings"])
+    assert len(root.findall(f".//{ns}g[@class='positions']/{ns}circle")) == len(plan.positions)
+    assert root.find(f".//{ns}g[@class='scale-bar']") is not None
+    dxf = ezdxf.readfile(paths["dxf"])
+    assert dxf.units == ezdxf.units.M
+    msp = dxf.modelspace()
+    rooms = [e for e in msp.query("LWPOLYLINE") if e.dxf.layer == "ROOMS"]
+    assert len(rooms) == len(plan.rooms)
+    # the DXF's room outlines enclose the areas floor-plan.json states
+    from shapely.geometry import Polygon
+
+    got = sorted(Polygon([(x, y) for x, y, *_ in e.get_points()]).area for e in rooms)
+    assert got == pytest.approx(sorted(r["area_m2"] for r in doc["rooms"]), rel=1e-3)
+    assert len(msp.query("LINE[layer=='OPENINGS']")) == len(doc["openings"])
+    assert len(msp.query("CIRCLE")) == len(plan.positions)
+
+
+def test_planes_cli_writes_the_floor_plan(tmp_path, merged):
+    from lvlgpu.io.clouds import write_cloud
+
+    pts, cols, _ = merged
+    cloud = tmp_path / "building.ply"
+    write_cloud(cloud, pts.astype(np.float32), cols)
+    out = tmp_path / "out"
+    assert main(["-q", "planes", str(cloud), "-o", str(out), "--floor-plan"]) == 0
+    for name in ("floor-plan.json", "floor-plan.svg", "floor-plan.dxf", "planes.json"):
+        assert (out / name).is_file(), name
+    doc = json.loads((out / "floor-plan.json").read_text())
+    assert len(doc["rooms"]) == 5
+    html = (out / "report.html").read_text()
+    assert 'id="floor-plan-section"' in html and "data:image/svg+xml;base64," in html
+
+
+def test_planes_cli_floor_plan_bad_height(tmp_path, merged, capsys):
+    from lvlgpu.io.clouds import write_cloud
+
+    pts, cols, _ = merged
+    cloud = tmp_path / "b.ply"
+    write_cloud(cloud, pts[::4].astype(np.float32), cols[::4])
+    out = tmp_path / "out"
+    assert main(["-q", "planes", str(cloud), "-o", str(out), "--floor-plan", "--floor-plan-height-m", "-2"]) == 2
+    err = capsys.readouterr().err
+    assert "--floor-plan-height-m" in err and "Traceback" not in err
+    assert not out.exists()
