@@ -228,3 +228,21 @@ def test_planes_cli_floor_plan_bad_height(tmp_path, merged, capsys):
     err = capsys.readouterr().err
     assert "--floor-plan-height-m" in err and "Traceback" not in err
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_floor_plan_of_a_cloud_registered_a_few_mm_off(campaign):
+    """Each position off its true pose by 5 mm and 0.05 deg (1 sigma, about its head; a good
+    registration's error): a face is then seen as several lines a few mm apart, and the plan holds."""
+    rng = np.random.default_rng(7)
+    pts = []
+    for p in campaign.positions:
+        m = np.eye(4) if p.name == "pos-00" else rigid_move((0.0, 0.0, 1.0), rng.normal(0.0, 0.05),
+                                                             rng.normal(0.0, 0.005, 3))
+        world = p.points @ p.world_from_scan[:3, :3].T + p.world_from_scan[:3, 3]
+        head = np.asarray(p.true_position_m)
+        pts.append((world - head) @ m[:3, :3].T + head + m[:3, 3])
+    pts = np.concatenate(pts)
+    cols = np.concatenate([p.colors for p in campaign.positions])
+    doc = floor_plan(pts, extract_planes(pts, cols), positions=[p.true_position_m for p in campaign.positions]).to_json()
+    check_plan_against_truth(doc, campaign.building.to_json())

@@ -48,7 +48,9 @@ class FloorPlanSettings:
         cut_height_m: the cut above the floor found (``--floor-plan-height-m``).
         slab_m: thickness of the slab of points around the cut. A rotary head's rows are far apart
             at range (125 rows over 90 deg: 13 cm at 8 m), so a thin slab misses far walls.
-        face_band_m: points within this of a face line belong to it.
+        face_band_m: points within this of a face line belong to it (wide enough for the spread of a
+            face seen from positions registered a centimetre or two apart); faces, walls and pieces
+            within it of each other are one.
         min_opening_m: gaps along a wall at least this wide are openings (doors, passages).
         max_opening_m: wider gaps separate two walls.
         min_thickness_m, max_thickness_m: two parallel faces this far apart are one wall.
@@ -60,7 +62,7 @@ class FloorPlanSettings:
 
     cut_height_m: float = 1.0
     slab_m: float = 0.30
-    face_band_m: float = 0.025
+    face_band_m: float = 0.04
     min_opening_m: float = 0.6
     max_opening_m: float = 3.0
     min_thickness_m: float = 0.04
@@ -355,6 +357,13 @@ def _face_runs(xy: np.ndarray, directions, settings: FloorPlanSettings) -> list[
             if sel.sum() < settings.min_density * settings.min_wall_m:
                 continue
             idx = np.flatnonzero(sel)
+            line = _line_runs(xy, idx, free, settings, pids, m)
+            if line:  # one line through the peak, its pieces along it
+                for run in line:
+                    runs.append(run)
+                    free[run.idx] = False
+                continue
+            # else the peak holds faces of several lines (a few cm apart, slightly turned): one at a time
             s = xy[idx] @ t
             order = np.argsort(s)
             idx, s = idx[order], s[order]
@@ -366,6 +375,40 @@ def _face_runs(xy: np.ndarray, directions, settings: FloorPlanSettings) -> list[
                     runs.append(run)
                     free[run.idx] = False
     return runs
+
+
+def _line_runs(xy, idx, free, settings, pids, family) -> list[_Run]:
+    """The pieces of one face line through a peak's points: the line fitted to all of them (trimmed),
+    its band's points split at gaps of min_opening_m, each piece long, dense and straight enough.
+    A sparse stretch (a far end seen at a grazing angle) is kept on the line the rest of it gives.
+    Empty when the line is off its family's direction (the peak is not one line)."""
+    if len(idx) < 3:
+        return []
+    c, t = _tls_line(xy[idx])
+    if abs(t @ family) > math.sin(math.radians(settings.direction_tol_deg)):
+        return []
+    n = np.array([-t[1], t[0]])
+    near = np.flatnonzero(free & (np.abs((xy - c) @ n) <= settings.face_band_m))
+    c, t = _tls_line(xy[near])
+    if abs(t @ family) > math.sin(math.radians(settings.direction_tol_deg)):
+        return []
+    if t @ np.array([1.0, 1e-9]) < 0:  # a fixed sense for each direction, so pieces line up
+        t = -t
+    n = np.array([-t[1], t[0]])
+    near = np.flatnonzero(free & (np.abs((xy - c) @ n) <= settings.face_band_m))
+    s = (xy[near] - c) @ t
+    order = np.argsort(s)
+    near, s = near[order], s[order]
+    out = []
+    for a, b in _split(s, settings.min_opening_m):
+        length = float(s[b - 1] - s[a])
+        if length < settings.min_wall_m or b - a < settings.min_density * max(length, settings.min_wall_m):
+            continue
+        if not _straight_everywhere(xy[near[a:b]], c, t):
+            continue
+        out.append(_Run(c=c, t=t, n=n, s0=float(s[a]), s1=float(s[b - 1]), idx=near[a:b], plane_ids=list(pids),
+                        occupied=s[a:b].copy()))
+    return out
 
 
 def _fit_run(xy, idx, free, settings, pids, family) -> _Run | None:
@@ -396,12 +439,32 @@ def _fit_run(xy, idx, free, settings, pids, family) -> _Run | None:
     if t @ np.array([1.0, 1e-9]) < 0:  # a fixed sense for each direction, so pieces line up
         t = -t
     n = np.array([-t[1], t[0]])
-    # a face is sharp: most of its points lie near the line. A wall of another direction crossing the
-    # band fills it evenly (and its fitted line is the band's own direction, so it passes the check above)
-    if np.mean(np.abs((xy[idx] - c) @ n) <= 0.4 * settings.face_band_m) < 0.7:
+    if not _straight_everywhere(xy[idx], c, t):
         return None
     s = np.sort((xy[idx] - c) @ t)
     return _Run(c=c, t=t, n=n, s0=float(s[0]), s1=float(s[-1]), idx=idx, plane_ids=list(pids), occupied=s)
+
+
+def _straight_everywhere(p: np.ndarray, c: np.ndarray, t: np.ndarray, *, chunk_m: float = 0.4,
+                         max_deg: float = 5.0) -> bool:
+    """Every stretch of a face runs along it: the points in most chunk_m stretches lie along t (within
+    max_deg). A wall of another direction crossing a face's band leaves short streaks at its own angle,
+    which a fit of all of them together would hide (they fill the band evenly, along it); a face seen
+    twice a centimetre apart (two registered positions) stays two lines along t."""
+    s = (p - c) @ t
+    k = np.floor((s - s.min()) / chunk_m).astype(np.int64)
+    good = total = 0
+    for j in np.unique(k):
+        q = p[k == j]
+        # a few columns of a far face (a rotary head's points stand in vertical lines, one spot in
+        # plan each) tell no direction
+        if len(q) < 8 or np.ptp((q - c) @ t) < 0.25 * chunk_m:
+            continue
+        q = q - q.mean(axis=0)
+        _, sv, vt = np.linalg.svd(q, full_matrices=False)
+        total += 1
+        good += abs(vt[0] @ np.array([-t[1], t[0]])) <= math.sin(math.radians(max_deg))
+    return total == 0 or good >= 0.6 * total
 
 
 def _overlap(a: _Run, b: _Run) -> float:
@@ -506,7 +569,7 @@ def _adopt_faces(pieces, settings) -> None:
             if abs(p["t"] @ q["t"]) < math.cos(math.radians(1.0)):
                 continue
             d = (p["c"] - q["c"]) @ q["n"]
-            if abs(abs(d) - q["thickness"] / 2) > 0.02:
+            if abs(abs(d) - q["thickness"] / 2) > settings.face_band_m:
                 continue
             p["c"] = p["c"] - np.sign(d) * (q["thickness"] / 2) * q["n"]
             if p["t"] @ q["t"] < 0:  # the same line walked the other way
@@ -525,9 +588,9 @@ def _merge_collinear(pieces, xy, settings) -> list[Wall]:
         for g in groups:
             q = g[0]
             if (p["faces"] == q["faces"] and abs(p["t"] @ q["t"]) > math.cos(math.radians(1.0))
-                    and abs((p["c"] - q["c"]) @ q["n"]) < 0.03
+                    and abs((p["c"] - q["c"]) @ q["n"]) < settings.face_band_m
                     and (p["faces"] == 1 and p["outward"] @ q["outward"] > 0
-                         or p["faces"] == 2 and abs(p["thickness"] - q["thickness"]) < 0.03)):
+                         or p["faces"] == 2 and abs(p["thickness"] - q["thickness"]) < settings.face_band_m)):
                 g.append(p)
                 break
         else:
