@@ -191,3 +191,45 @@ def test_write_campaign_refuses_a_foreign_folder(tmp_path, campaign):
     with pytest.raises(InputError):
         write_campaign(campaign, tmp_path)
     assert (tmp_path / "mine.txt").read_text() == "keep"
+
+
+def test_frames_of_a_position_make_a_cloud_on_the_building(tmp_path, building, campaign):
+    """A position's rendered frames (the test scanner, 96 x 72 px) through the rangefinder pipeline give
+    a cloud on the building's surfaces once moved by the truth's world_from_scan."""
+    import dataclasses
+
+    from lvlgpu.config import CloudSettings, ScanSetConfig
+    from lvlgpu.io.scanset import write_scanset
+    from lvlgpu.rangefinder import scan_to_cloud
+    from lvlgpu.sim.building import render_building_frame
+    from lvlgpu.sim.scan import sim_config
+
+    p = campaign.positions[2]
+    base = sim_config(steps=24, width=96, height=72)
+    true = dataclasses.replace(base, scan=dataclasses.replace(base.scan, position_m=p.true_position_m,
+                                                               start_angle_deg=p.true_start_angle_deg))
+    nominal = dataclasses.replace(base, scan=dataclasses.replace(base.scan, position_m=p.position_m,
+                                                                  start_angle_deg=p.start_angle_deg))
+    frames = [render_building_frame(building, true, float(phi), rng=np.random.default_rng(k))
+              for k, phi in enumerate(np.deg2rad(true.scan.angles_deg()))]
+    scan = write_scanset(tmp_path / "pos", ScanSetConfig(camera=nominal.camera, laser=nominal.laser,
+                                                         scan=nominal.scan), frames)
+    cloud = scan_to_cloud(scan, CloudSettings())
+    world = np.asarray(cloud.points, np.float64) @ p.world_from_scan[:3, :3].T + p.world_from_scan[:3, 3]
+    assert len(world) > 500
+    dist = np.minimum(np.abs(world[:, 2]), np.abs(world[:, 2] - building.height_m))
+    for w in building.walls:
+        dist = np.minimum(dist, _box_surface_distance(building, world, np.full(len(world), w.id)))
+    # 96 px wide: a pixel of laser column is ~0.9 m of depth at 5 m, so far points scatter
+    assert np.median(dist) < 0.02 and np.mean(dist < 0.1) > 0.8
+
+
+def test_simulate_building_cli_frames(tmp_path):
+    from lvlgpu.io.scanset import ScanSet
+
+    out = tmp_path / "site"
+    assert main(["-q", "simulate", "--building", str(out), "--positions", "12", "--steps", "60", "--rows", "8",
+                 "--frames", "3,16,12"]) == 0
+    scan = ScanSet(out / "pos-05")
+    assert len(scan) == 3 and (out / "pos-05" / "frames" / "000002.png").is_file()
+    assert main(["-q", "simulate", "--building", str(tmp_path / "x"), "--frames", "1,16,12"]) == 2

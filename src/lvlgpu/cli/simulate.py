@@ -73,6 +73,10 @@ def add_arguments(parser):
                    help="--building: points per frame (default 125; with 720 steps ~90 k points a position)")
     b.add_argument("--position-error-m", type=float, default=0.15, metavar="M",
                    help="--building: largest horizontal error of a scan.toml position (default 0.15)")
+    b.add_argument("--frames", metavar="K,W,H",
+                   help="--building: also render each position's frames, K steps of W x H px (the test scanner "
+                        "from its true pose), so each pos-NN is a scan set `lvlgpu cloud` reads; small sizes only "
+                        "(every pixel is ray-cast: 36,96,72 takes ~0.1 s a frame)")
     b.add_argument("--heading-error-deg", type=float, default=8.0, metavar="DEG",
                    help="--building: largest heading error of a scan.toml pose (default 8)")
 
@@ -123,7 +127,17 @@ def _building(args) -> int:
                                  rows=args.rows, position_error_m=args.position_error_m,
                                  heading_error_deg=args.heading_error_deg,
                                  noise_m=noise)
-    write_campaign(campaign, args.building)
+    frames = None
+    if args.frames is not None:
+        from lvlgpu.cli.common import parse_numbers
+
+        vals = parse_numbers(args.frames, 3, key="--frames", form="K,W,H")
+        if any(v != int(v) for v in vals):
+            raise InputError(f"must be three whole numbers K,W,H, got {args.frames}", key="--frames")
+        frames = tuple(int(v) for v in vals)
+        if frames[0] < 2 or frames[1] < 8 or frames[2] < 8:
+            raise InputError(f"K must be >= 2, W and H >= 8, got {args.frames}", key="--frames")
+    write_campaign(campaign, args.building, frames=frames, seed=args.seed)
     logging.getLogger("lvlgpu").info("%d positions, %d points in %.1f s -> %s (truth %s/truth.json)",
                                      len(campaign.positions), sum(len(p.points) for p in campaign.positions),
                                      time.perf_counter() - t, args.building, args.building)

@@ -529,8 +529,6 @@ def simulate_campaign(n_positions: int = 30, *, seed: int = 0, steps: int = 720,
     Raises:
         InputError: a count or size out of range (key names the argument).
     """
-    from lvlgpu.sim.texture import texture_rgb
-
     for key, value, lo, hi in (("--positions", n_positions, MIN_POSITIONS, MAX_POSITIONS),
                                ("--steps", steps, 8, 20000), ("--rows", rows, 2, 20000)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not lo <= value <= hi:
@@ -542,8 +540,7 @@ def simulate_campaign(n_positions: int = 30, *, seed: int = 0, steps: int = 720,
     building = default_building() if building is None else building
     rng = np.random.default_rng([seed, 24])
     xy = _route_points(building.route, int(n_positions))
-    textures = {w.id: w.texture for w in building.walls} | {f.id: f.texture for f in building.furniture}
-    textures[FLOOR_ID], textures[CEILING_ID] = building.floor_texture, building.ceiling_texture
+    textures = _textures(building)
     reference_from_world = None
     positions = []
     for k in range(int(n_positions)):
@@ -564,10 +561,7 @@ def simulate_campaign(n_positions: int = 30, *, seed: int = 0, steps: int = 720,
         t, sid, st = cast_building(building, origins, dirs)
         keep = np.isfinite(t)
         t, sid, st, origins, dirs = t[keep], sid[keep], st[keep], origins[keep], dirs[keep]
-        rgb = np.zeros((len(t), 3), np.float32)
-        for s in np.unique(sid):
-            m = sid == s
-            rgb[m] = texture_rgb(textures[int(s)], st[m, 0], st[m, 1])
+        rgb = _colours(textures, sid, st)
         if noise_m > 0:
             t = t + rng.normal(0.0, noise_m, len(t))
         world = origins + t[:, None] * dirs
@@ -590,15 +584,79 @@ def simulate_campaign(n_positions: int = 30, *, seed: int = 0, steps: int = 720,
     return Campaign(building=building, positions=tuple(positions), settings=settings)
 
 
+def _textures(building: Building) -> dict:
+    textures = {w.id: w.texture for w in building.walls} | {f.id: f.texture for f in building.furniture}
+    textures[FLOOR_ID], textures[CEILING_ID] = building.floor_texture, building.ceiling_texture
+    return textures
+
+
+def _colours(textures: dict, sid: np.ndarray, st: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 RGB of hits (surface ids, in-surface coordinates); black where nothing was hit."""
+    from lvlgpu.sim.texture import texture_rgb
+
+    rgb = np.zeros((len(sid), 3), np.float32)
+    for k in np.unique(sid):
+        if int(k) in textures:
+            m = sid == k
+            rgb[m] = texture_rgb(textures[int(k)], st[m, 0], st[m, 1])
+    return rgb
+
+
+def render_building_frame(building: Building, config, phi_rad: float, *, rng=None, noise_dn: float = 2.0,
+                          textures: dict | None = None) -> np.ndarray:
+    """One frame of the ideal rotary head (CONVENTIONS.md) in the building: (H, W, 3) uint8 RGB.
+
+    The ambient image is cast per pixel from the camera centre P; the laser per row along the sheet
+    (from P + h r), drawn where the camera sees the lit point, as the room's renderer draws it
+    (:func:`lvlgpu.sim.render.compose`: a Gaussian stripe, sensor noise). The stripe's strength
+    falls with distance; incidence and reflectivity are left out (every surface returns 0.8).
+    """
+    from lvlgpu.sim.render import LASER_PEAK_DN, compose, frame_axes
+
+    cam = config.camera
+    width, height, f, cx, cy = cam.width_px, cam.height_px, cam.f_px, cam.cx, cam.cy
+    textures = _textures(building) if textures is None else textures
+    pos = np.asarray(config.scan.position_m, np.float64)
+    d, r, z = frame_axes(phi_rad)
+    uu, vv = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    dirs = (d[None] + ((uu.ravel() - cx) / f)[:, None] * r[None] + ((cy - vv.ravel()) / f)[:, None] * z[None])
+    _, sid, st = cast_building(building, np.broadcast_to(pos, dirs.shape), dirs)
+    ambient = np.clip(np.rint(_colours(textures, sid, st) * np.float32(0.9)), 0, 255).astype(np.uint8)
+    ambient = ambient.reshape(height, width, 3)
+    b = (cy - np.arange(height, dtype=np.float64)) / f
+    origin = pos + config.laser.baseline_m * r
+    sheet = d[None] + b[:, None] * z[None]
+    depth, _, _ = cast_building(building, np.broadcast_to(origin, sheet.shape), sheet)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = cx + config.laser.baseline_m * f / depth
+    in_image = np.isfinite(depth) & (u <= width - 0.5)
+    points = origin[None] + np.where(in_image, depth, 0.0)[:, None] * sheet
+    # the camera must see the lit point: nothing between P and it
+    t_cam, _, _ = cast_building(building, np.broadcast_to(pos, sheet.shape),
+                                np.where(in_image[:, None], points - pos, d[None]))
+    visible = in_image & (t_cam >= 1.0 - 1e-7)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        gain = np.clip(2.0 / depth, 0.35, 1.6)
+    rows = {"laser_u": np.where(visible, u, np.nan), "reflection_u": np.full(height, np.nan),
+            "amplitude": np.where(visible, LASER_PEAK_DN * 0.8 * gain, 0.0)}
+    image, _ = compose(ambient, rows, laser_color=config.laser.color, rng=rng, noise_dn=noise_dn)
+    return image
+
+
 def merged_true_cloud(campaign: Campaign) -> tuple[np.ndarray, np.ndarray]:
     """Every position's cloud at its TRUE pose, in the building's frame: (N, 3) float64, (N, 3) uint8."""
     pts = [p.points @ p.world_from_scan[:3, :3].T + p.world_from_scan[:3, 3] for p in campaign.positions]
     return np.concatenate(pts), np.concatenate([p.colors for p in campaign.positions])
 
 
-def write_campaign(campaign: Campaign, out_dir) -> None:
+def write_campaign(campaign: Campaign, out_dir, *, frames: tuple[int, int, int] | None = None,
+                   seed: int = 0) -> None:
     """OUT/pos-NN/scan.toml (nominal pose), OUT/pos-NN/cloud.ply (the cloud as scan.toml places it)
-    and OUT/truth.json; built under a temporary name and renamed when complete."""
+    and OUT/truth.json; built under a temporary name and renamed when complete.
+
+    ``frames`` = (steps, width, height): also render each position's frames (the test scanner at that
+    size, from its true pose; scan.toml then has that many steps) -- a scan set ``lvlgpu cloud`` reads.
+    Small sizes only: every pixel is ray-cast (96 x 72 px, 36 steps: about 0.1 s a frame)."""
     import dataclasses
     import json
     from pathlib import Path
@@ -606,15 +664,31 @@ def write_campaign(campaign: Campaign, out_dir) -> None:
     from lvlgpu.config import ScanSetConfig
     from lvlgpu.io.atomic import atomic_dir, write_text_atomic
     from lvlgpu.io.clouds import write_cloud
-    from lvlgpu.io.scanset import write_scan_toml
+    from lvlgpu.io.scanset import write_frame, write_scan_toml
     from lvlgpu.sim.scan import sim_config
 
-    base = sim_config(steps=int(campaign.settings.get("steps", 180)))
+    if frames is None:
+        base = sim_config(steps=int(campaign.settings.get("steps", 180)))
+    else:
+        steps, width, height = (int(v) for v in frames)
+        for key, value, lo in (("--steps", steps, 2), ("--width", width, 8), ("--height", height, 8)):
+            if value < lo:
+                raise InputError(f"must be >= {lo}, got {value}", key=key)
+        base = sim_config(steps=steps, width=width, height=height)
+    textures = _textures(campaign.building)
     with atomic_dir(Path(out_dir)) as tmp:
-        for p in campaign.positions:
+        for k, p in enumerate(campaign.positions):
             folder = tmp / p.name
             folder.mkdir()
             scan = dataclasses.replace(base.scan, position_m=p.position_m, start_angle_deg=p.start_angle_deg)
-            write_scan_toml(folder, ScanSetConfig(camera=base.camera, laser=base.laser, scan=scan))
+            nominal = ScanSetConfig(camera=base.camera, laser=base.laser, scan=scan)
+            if frames is not None:
+                true = ScanSetConfig(camera=base.camera, laser=base.laser, scan=dataclasses.replace(
+                    base.scan, position_m=p.true_position_m, start_angle_deg=p.true_start_angle_deg))
+                for j, phi in enumerate(np.deg2rad(true.scan.angles_deg())):
+                    image = render_building_frame(campaign.building, true, float(phi), textures=textures,
+                                                  rng=np.random.default_rng([seed, k, j]))
+                    write_frame(folder, nominal, j, image)
+            write_scan_toml(folder, nominal)
             write_cloud(folder / "cloud.ply", p.points.astype(np.float32), p.colors)
         write_text_atomic(tmp / "truth.json", json.dumps(campaign.truth, indent=1) + "\n")
