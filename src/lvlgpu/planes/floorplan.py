@@ -351,13 +351,18 @@ def _face_runs(xy: np.ndarray, directions, settings: FloorPlanSettings) -> list[
         is_peak = (smooth >= near_l) & (smooth > near_r) & (smooth >= left) & (smooth > right)
         is_peak &= smooth >= settings.min_density * settings.min_wall_m
         peaks = np.flatnonzero(is_peak)[np.argsort(-smooth[is_peak])]
+        by_offset = np.argsort(off)
+        sorted_off = off[by_offset]
         for i in peaks:
             centre = lo + (i + 0.5) * 0.01
-            sel = free & (np.abs(off - centre) <= band)
-            if sel.sum() < settings.min_density * settings.min_wall_m:
+            # the points a line within 1 degree of this direction can reach (a 12 m wall: 21 cm)
+            a, b = np.searchsorted(sorted_off, [centre - band - 0.25, centre + band + 0.25])
+            window = by_offset[a:b]
+            window = window[free[window]]
+            idx = window[np.abs(off[window] - centre) <= band]
+            if len(idx) < settings.min_density * settings.min_wall_m:
                 continue
-            idx = np.flatnonzero(sel)
-            line = _line_runs(xy, idx, free, settings, pids, m)
+            line = _line_runs(xy, idx, window, settings, pids, m)
             if line:  # one line through the peak, its pieces along it
                 for run in line:
                     runs.append(run)
@@ -377,25 +382,26 @@ def _face_runs(xy: np.ndarray, directions, settings: FloorPlanSettings) -> list[
     return runs
 
 
-def _line_runs(xy, idx, free, settings, pids, family) -> list[_Run]:
+def _line_runs(xy, idx, window, settings, pids, family) -> list[_Run]:
     """The pieces of one face line through a peak's points: the line fitted to all of them (trimmed),
     its band's points split at gaps of min_opening_m, each piece long, dense and straight enough.
     A sparse stretch (a far end seen at a grazing angle) is kept on the line the rest of it gives.
-    Empty when the line is off its family's direction (the peak is not one line)."""
+    ``window``: the free points the line may take. Empty when the line is off its family's direction
+    (the peak is not one line)."""
     if len(idx) < 3:
         return []
     c, t = _tls_line(xy[idx])
     if abs(t @ family) > math.sin(math.radians(settings.direction_tol_deg)):
         return []
     n = np.array([-t[1], t[0]])
-    near = np.flatnonzero(free & (np.abs((xy - c) @ n) <= settings.face_band_m))
+    near = window[np.abs((xy[window] - c) @ n) <= settings.face_band_m]
     c, t = _tls_line(xy[near])
     if abs(t @ family) > math.sin(math.radians(settings.direction_tol_deg)):
         return []
     if t @ np.array([1.0, 1e-9]) < 0:  # a fixed sense for each direction, so pieces line up
         t = -t
     n = np.array([-t[1], t[0]])
-    near = np.flatnonzero(free & (np.abs((xy - c) @ n) <= settings.face_band_m))
+    near = window[np.abs((xy[window] - c) @ n) <= settings.face_band_m]
     s = (xy[near] - c) @ t
     order = np.argsort(s)
     near, s = near[order], s[order]
