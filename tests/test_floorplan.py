@@ -122,11 +122,15 @@ def check_plan_against_truth(doc: dict, truth: dict) -> None:
         assert Polygon(doc["rooms"][hold[0]]["polygon"]).exterior.is_ccw
 
 
-def test_floor_plan_of_the_building_matches_its_truth(plan, campaign):
+def test_floor_plan_of_the_building_matches_its_truth(plan, campaign, merged):
     doc = plan.to_json()
     assert doc["floor_m"] == pytest.approx(0.0, abs=0.01) and doc["cut_height_m"] == 1.0
     check_plan_against_truth(doc, campaign.building.to_json())
     assert len(doc["positions"]) == len(campaign.positions)
+    # each wall names the vertical planes on its faces (planes.json ids)
+    _, _, planes = merged
+    vertical = {r["id"] for r in planes.records if abs(r["normal"][2]) < 0.1}
+    assert all(w["plane_ids"] and set(w["plane_ids"]) <= vertical for w in doc["walls"])
 
 
 def test_areas_are_what_the_polygons_enclose(plan):

@@ -261,11 +261,31 @@ def floor_plan(points, planes, *, up=None, positions=None, settings: FloorPlanSe
     runs = _face_runs(xy, directions, settings)
     walls = _walls(runs, xy, settings, pos_xy)
     _join_ends(walls, settings)
+    _name_planes(walls, records, u, ex, ey, settings)
     rooms, areas = _rooms(walls)
     log.info("floor plan at %.2f m (floor %.3f m): %d walls, %d openings, %d rooms", cut, floor_m, len(walls),
              sum(len(w.openings) for w in walls), len(rooms))
     return FloorPlan(up=u, x_axis=ex, floor_m=floor_m, cut_height_m=settings.cut_height_m, walls=walls,
                      rooms=rooms, room_areas_m2=areas, positions=pos, warnings=warnings)
+
+
+def _name_planes(walls, records, u, ex, ey, settings) -> None:
+    """Each wall's plane_ids: the vertical planes (planes.json ids) lying on one of its faces."""
+    planes = []
+    for r in records:
+        n = np.asarray(r["normal"], np.float64)
+        m = np.array([n @ ex, n @ ey])
+        if abs(n @ u) > math.sin(math.radians(10.0)) or np.linalg.norm(m) < 1e-9:
+            continue
+        # n . x = d with x = a ex + b ey + h u: in plan m . (a, b) = d - h (n . u), h ~ the cut
+        planes.append((int(r.get("id", len(planes))), m / np.linalg.norm(m), float(r["offset_m"]) / np.linalg.norm(m)))
+    for w in walls:
+        t = w.direction
+        nn = np.array([-t[1], t[0]])
+        mid = (w.p0 + w.p1) / 2
+        faces = [mid + nn * w.thickness_m / 2, mid - nn * w.thickness_m / 2] if w.faces == 2 else [mid]
+        w.plane_ids = sorted({pid for pid, m, d in planes for f in faces
+                              if abs(m @ nn) > math.cos(math.radians(2.0)) and abs(m @ f - d) <= settings.face_band_m})
 
 
 def _floor_height(records, u, height, warnings) -> float:
