@@ -250,3 +250,15 @@ def test_floor_plan_of_a_cloud_registered_a_few_mm_off(campaign):
     cols = np.concatenate([p.colors for p in campaign.positions])
     doc = floor_plan(pts, extract_planes(pts, cols), positions=[p.true_position_m for p in campaign.positions]).to_json()
     check_plan_against_truth(doc, campaign.building.to_json())
+
+
+def test_a_cloud_without_walls_is_bad_input():
+    rng = np.random.default_rng(0)
+    floor = np.column_stack([rng.uniform(0, 5, 20000), rng.uniform(0, 4, 20000), rng.normal(0, 0.002, 20000)])
+    records = [{"id": 0, "normal": [0.0, 0.0, 1.0], "offset_m": 0.0, "area_m2": 20.0, "points": 20000}]
+    with pytest.raises(InputError, match="floor-plan-height"):
+        floor_plan(floor, records)  # nothing at 1 m
+    box = np.concatenate([floor, floor + [0.0, 0.0, 1.0]])  # a second floor at the cut height, no wall
+    with pytest.raises(InputError) as exc:
+        floor_plan(box, records)
+    assert exc.value.key == "planes"

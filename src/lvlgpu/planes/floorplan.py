@@ -7,17 +7,19 @@ Method (up known; plan coordinates: CONVENTIONS.md, floor-plan.json):
 2. wall directions: the vertical planes' normals seen along up, grouped within
    ``direction_tol_deg`` (weighted by their points);
 3. faces: per direction, a 1-D level histogram of the slab's points along the normal (1 cm bins,
-   the level-image idea in plan); every peak is a face candidate, its points (within
-   ``face_band_m``) split along the line where they leave a gap of ``min_opening_m`` or more; each
-   run is refitted (total least squares) and kept when long and dense enough. The extractor's planes
-   give the directions; the histogram finds both faces of a thin wall, which the 3-D extractor
-   takes for one surface seen twice;
+   the level-image idea in plan); each local maximum is a face candidate: one trimmed
+   total-least-squares line through its points (within ``face_band_m``), its band's points split
+   where they leave a gap of ``min_opening_m`` or more, each piece kept when long, dense and straight
+   everywhere (a wall of another direction crossing the band is not). The extractor's planes give
+   the directions; the histogram finds both faces of a thin wall, which the 3-D extractor takes for
+   one surface seen twice;
 4. walls: two parallel runs ``min_thickness_m``..``max_thickness_m`` apart, overlapping along the
    line with no points between them, are the two faces of one wall (its centre line and thickness);
    a run alone is a wall seen from one side (the line on its face). Collinear pieces of one wall
    with a gap of ``min_opening_m``..``max_opening_m`` between them, through which the slab is seen
    on both sides, are one wall with an opening (a door, a passage);
 5. ends: a wall end within ``join_m`` of another wall's line is extended to it (a corner, a T);
+   each wall names the vertical planes on its faces (``plane_ids``);
 6. rooms: the free floor left by the walls (openings closed) within the plan's box, as shapely
    polygons: every piece not touching the box is a room, counter-clockwise, with its area.
 
