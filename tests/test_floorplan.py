@@ -262,3 +262,26 @@ def test_a_cloud_without_walls_is_bad_input():
     with pytest.raises(InputError) as exc:
         floor_plan(box, records)
     assert exc.value.key == "planes"
+
+
+def test_floor_plan_of_the_non_orthogonal_room():
+    """The Atlanta room (walls at 90, 135, 101.5 deg, a wing at 30 deg; two of them meet at 18.5 deg):
+    every wall of its 8-sided plan, joined at the corners, and its area."""
+    from shapely.geometry import Polygon
+
+    from lvlgpu.sim.atlanta import FLOOR_PLAN, _west_corner
+    from lvlgpu.sim.cloud import sample_room_cloud
+
+    pts, cols, _ = sample_room_cloud(300_000, room="atlanta", noise_m=0.002, seed=2)
+    doc = floor_plan(pts, extract_planes(pts, cols)).to_json()
+    plan = FLOOR_PLAN + (_west_corner(),)
+    for a, b in zip(plan, plan[1:] + plan[:1]):
+        match = [w for w in doc["walls"] if _angle_deg(w["p0"], w["p1"], a, b) <= WALL_ANGLE_DEG
+                 and max(_line_distance(a, w["p0"], w["p1"]), _line_distance(b, w["p0"], w["p1"])) <= WALL_OFFSET_M]
+        assert match, (a, b)
+        # joined at the corners: its ends at the plan's vertices
+        w = match[0]
+        assert min(math.dist(w["p0"], a) + math.dist(w["p1"], b), math.dist(w["p0"], b) + math.dist(w["p1"], a)) < 0.05
+    assert len(doc["rooms"]) == 1
+    # the 2 x 1.5 m panel (30 deg from vertical) crosses the cut and stands in the room as thin walls
+    assert doc["rooms"][0]["area_m2"] == pytest.approx(Polygon(plan).area, rel=AREA_REL)

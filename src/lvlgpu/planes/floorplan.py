@@ -40,6 +40,7 @@ from lvlgpu.errors import InputError
 log = logging.getLogger(__name__)
 
 ONE_FACE_BAND_M = 0.10  # how thick a wall seen from one side is drawn (outwards from its face)
+ROOM_BAND_M = 0.01      # ... and how thick it counts for the rooms (a free-standing face takes no floor)
 
 
 @dataclass(frozen=True)
@@ -105,9 +106,9 @@ class Wall:
     def length_m(self) -> float:
         return float(np.linalg.norm(self.p1 - self.p0))
 
-    def band(self, *, with_caps: bool = True):
+    def band(self, *, with_caps: bool = True, one_face_m: float = ONE_FACE_BAND_M):
         """The wall's footprint (shapely Polygon): ±thickness/2 about a two-face wall's line, a
-        one-face wall's ONE_FACE_BAND_M outwards from its face."""
+        one-face wall's ``one_face_m`` outwards from its face."""
         from shapely.geometry import Polygon
 
         t = self.direction
@@ -116,7 +117,7 @@ class Wall:
             lo, hi = -self.thickness_m / 2, self.thickness_m / 2
         else:
             sign = 1.0 if self.outward @ n > 0 else -1.0
-            lo, hi = sorted((0.0, sign * ONE_FACE_BAND_M))
+            lo, hi = sorted((0.0, sign * one_face_m))
         c0, c1 = (self.caps if with_caps else (0.0, 0.0))
         a = self.p0 - c0 * t
         b = self.p1 + c1 * t
@@ -716,7 +717,8 @@ def _join_ends(walls: list[Wall], settings: FloorPlanSettings) -> None:
             end = w.p0 if k == 0 else w.p1
             out = -w.direction if k == 0 else w.direction
             for j, v in enumerate(walls):
-                if j == i or abs(w.direction @ v.direction) > math.cos(math.radians(20.0)):
+                # any wall that is not (nearly) parallel: two walls at 18.5 deg meet too
+                if j == i or abs(w.direction @ v.direction) > math.cos(math.radians(5.0)):
                     continue
                 vn = np.array([-v.direction[1], v.direction[0]])
                 # onto v's line: its centre line (two faces) or its face (one face)
@@ -756,7 +758,7 @@ def _rooms(walls: list[Wall]) -> tuple[list[np.ndarray], list[float]]:
 
     if not walls:
         return [], []
-    solid = shapely.union_all([w.band() for w in walls])
+    solid = shapely.union_all([w.band(one_face_m=ROOM_BAND_M) for w in walls])
     x0, y0, x1, y1 = solid.bounds
     frame = box(x0 - 1.0, y0 - 1.0, x1 + 1.0, y1 + 1.0)
     free = frame.difference(solid)
