@@ -730,7 +730,9 @@ def _join_ends(walls: list[Wall], settings: FloorPlanSettings) -> None:
                 if not -settings.join_m <= sv <= v.length_m + settings.join_m:
                     continue
                 # how far its band must run past the joint to overlap v's band
-                cap = ONE_FACE_BAND_M if v.faces == 1 else 0.0
+                # (a face meeting a face closes the outer corner square; a thick wall meeting a face
+                # goes half way into its band, so a slanted one does not stick out beyond it)
+                cap = 0.0 if v.faces == 2 else ONE_FACE_BAND_M if w.faces == 1 else ONE_FACE_BAND_M / 2
                 if best is None or abs(along) < abs(best[0]):
                     best = (along, hit, cap)
             ends.append((i, k, best))

@@ -70,8 +70,8 @@ def report_html(summary: dict, *, cloud=None, planes=None, title: str | None = N
     body = [
         _header(title, source, summary, __version__, view),
         _view_section(view),
-        _planes_section(records, level_images or {}),
         _floor_plan_section(floor_plan),
+        _planes_section(records, level_images or {}),
         _rangefinder_section(figs, summary, cloud),
         _timings_section(summary),
         _settings_section(summary),
@@ -280,8 +280,9 @@ def _floor_plan_section(floor_plan: tuple[bytes, dict] | None) -> str:
     return ('<section id="floor-plan-section"><h2>Floor plan</h2>'
             f'<p class="note">Cut {fmt_num(float(doc.get("cut_height_m", 0)), 2)} m above the floor found '
             f'({fmt_num(float(doc.get("floor_m", 0)), 3)} m along up): {len(walls)} walls ({two} with both faces '
-            f'seen, drawn at their thickness), {len(openings)} openings (dashed), {len(rooms)} rooms, the scan '
-            "positions (blue). floor-plan.svg, floor-plan.dxf and floor-plan.json hold the same plan.</p>"
+            f'seen, drawn at their thickness), {len(openings)} openings (dashed), {len(rooms)} rooms'
+            + (f', {len(doc["positions"])} scan positions (blue)' if doc.get("positions") else "")
+            + ". floor-plan.svg, floor-plan.dxf and floor-plan.json hold the same plan.</p>"
             f'<img class="floor-plan" alt="floor plan" style="max-width:100%" '
             f'src="data:image/svg+xml;base64,{b64(svg)}">'
             '<div class="figures">' + table(["room", "area (m²)"], rooms, numeric={0, 1})
