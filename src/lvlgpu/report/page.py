@@ -70,8 +70,8 @@ def report_html(summary: dict, *, cloud=None, planes=None, title: str | None = N
     body = [
         _header(title, source, summary, __version__, view),
         _view_section(view),
-        _floor_plan_section(floor_plan),
         _planes_section(records, level_images or {}),
+        _floor_plan_section(floor_plan),
         _rangefinder_section(figs, summary, cloud),
         _timings_section(summary),
         _settings_section(summary),
