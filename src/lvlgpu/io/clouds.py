@@ -1,12 +1,13 @@
 """Point-cloud files, the front door: ``read_cloud`` and ``write_cloud``, format by suffix.
 
 Formats: PLY (ascii, binary little/big endian; io/ply.py), PCD (ascii, binary,
-binary_compressed; io/pcd.py), XYZ/TXT (text columns), NPY, LAS/LAZ (laspy, the ``las`` extra).
+binary_compressed; io/pcd.py), XYZ/TXT (text columns), NPY, LAS/LAZ (laspy, the ``las`` extra),
+E57 (pye57, the ``e57`` extra; io/e57.py: every scan with its pose, parsed in a child process).
 See docs/formats.md for what each reader accepts and what each writer produces.
 
 Float policy: ``Cloud.points`` is float32 when the file stores x, y, z as float32 (PLY
 ``float``, PCD ``F 4``, a float32 NPY) and float64 otherwise (double or integer coordinates,
-XYZ text, LAS). Every malformed file raises InputError naming the file.
+XYZ text, LAS, E57). Every malformed file raises InputError naming the file.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from lvlgpu.io.ply import COLOR_NAMES, loadtxt_quiet, read_ply, valid_property_n
 
 log = logging.getLogger(__name__)
 
-SUFFIXES = (".ply", ".pcd", ".xyz", ".txt", ".npy", ".las", ".laz")
+SUFFIXES = (".ply", ".pcd", ".xyz", ".txt", ".npy", ".las", ".laz", ".e57")
 LAS_EXTRA_HINT = "reading or writing LAS/LAZ needs laspy: pip install 'lvlgpu[las]'"
 _RESERVED = {"x", "y", "z", "red", "green", "blue", "rgb", "rgba"}
 # LAS stores integers times a scale: a power of two keeps the scaling exact in float64.
@@ -45,6 +46,8 @@ class Cloud:
             give (N, COUNT)), in file order, in the file's dtype.
         skipped_nonfinite: points dropped because a coordinate was NaN or infinite.
         path: the file read.
+        skipped_invalid: points dropped because the scanner flagged them invalid (E57's
+            invalid states; a non-finite E57 point is counted here too).
     """
 
     points: np.ndarray
@@ -52,6 +55,7 @@ class Cloud:
     extra: dict[str, np.ndarray] = field(default_factory=dict)
     skipped_nonfinite: int = 0
     path: Path | None = None
+    skipped_invalid: int = 0
 
     def __len__(self) -> int:
         return len(self.points)
@@ -69,7 +73,7 @@ def read_cloud(path: str | os.PathLike, *, skip_nonfinite: bool = True) -> Cloud
     """Read a point cloud; the format comes from the suffix.
 
     Args:
-        path: a .ply, .pcd, .xyz, .txt, .npy, .las or .laz file.
+        path: a .ply, .pcd, .xyz, .txt, .npy, .las, .laz or .e57 file.
         skip_nonfinite: drop points with a NaN or infinite coordinate (counted in
             ``skipped_nonfinite``); False keeps them.
 
@@ -82,6 +86,10 @@ def read_cloud(path: str | os.PathLike, *, skip_nonfinite: bool = True) -> Cloud
     """
     path = Path(path)
     suffix = _suffix(path)
+    if suffix == ".e57":  # its own reader: a child process parses it (io/e57.py)
+        from lvlgpu.io.e57 import read_e57
+
+        return read_e57(path)
     with reading_file(path):
         columns = _READERS[suffix](path)
     return _make_cloud(columns, path, skip_nonfinite)
@@ -320,10 +328,12 @@ def write_cloud(path: str | os.PathLike, points, colors=None, *,
     """Write a point cloud atomically (temporary name, then rename); format by suffix.
 
     Args:
-        path: a .ply, .pcd, .xyz, .txt, .npy, .las or .laz file.
+        path: a .ply, .pcd, .xyz, .txt, .npy, .las, .laz or .e57 file.
         points: (N, 3) x, y, z in metres, N >= 1. PLY and PCD store float32 (PCD float64 when
             given float64); NPY keeps float32/float64; XYZ writes 9 (float32) or 17 significant
-            digits; LAS stores integers of 2**-13 m (coarser only for clouds over 262 km).
+            digits; LAS stores integers of 2**-13 m (coarser only for clouds over 262 km); E57
+            stores doubles, one scan with an identity pose (io/e57.py writes several), and
+            of ``extra`` only ``intensity``.
         colors: (N, 3) RGB, uint8 or integers in 0..255, or None.
         extra: name -> (N,) array of further per-point properties (e.g. frame int32, row int32,
             ppx float32, reliable uchar), written after the colour, in the given order.
@@ -339,6 +349,10 @@ def write_cloud(path: str | os.PathLike, points, colors=None, *,
     points, colors, extra = _check_write_args(points, colors, extra)
     if suffix in (".las", ".laz"):
         _laspy()
+    if suffix == ".e57":
+        from lvlgpu.io.e57 import _pye57
+
+        _pye57()
     try:
         with atomic_path(path) as tmp:
             if suffix == ".ply":
@@ -352,6 +366,8 @@ def write_cloud(path: str | os.PathLike, points, colors=None, *,
                 _write_xyz(tmp, points, colors, extra)
             elif suffix == ".npy":
                 _write_npy(tmp, points, colors, extra)
+            elif suffix == ".e57":
+                _write_e57(tmp, points, colors, extra)
             else:
                 _write_las(tmp, points, colors, extra, compress=suffix == ".laz")
     except OSError as exc:
@@ -459,3 +475,11 @@ def _write_las(tmp: Path, points, colors, extra, *, compress: bool) -> None:
     for name, arr in extra.items():
         las[name] = arr
     las.write(str(tmp), do_compress=compress)
+
+
+def _write_e57(tmp: Path, points, colors, extra) -> None:
+    """One scan, identity pose; an ``intensity`` extra becomes the scan's intensity."""
+    from lvlgpu.io.e57 import E57Scan, write_e57_file
+
+    intensity = extra.get("intensity")
+    write_e57_file(tmp, [E57Scan(points, colors, intensity)])

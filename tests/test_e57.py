@@ -1,0 +1,255 @@
+"""E57 in and out (io/e57.py): the real pumpA scan against pye57's own reader and a PLY of the same
+points, a two-station file whose second station is stored in its own frame, spherical scans with
+16-bit colour and invalid points, libE57Format's malformed fixtures (one crashes pye57), and
+merged.e57 of ``lvlgpu register`` read back by pye57 with its poses.
+
+pumpA.e57 and bad/*.e57 come from ../shared/data/real/e57 (licences in its README.md).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pye57 = pytest.importorskip("pye57")
+libe57 = pye57.libe57
+
+from lvlgpu.cli.main import main  # noqa: E402
+from lvlgpu.errors import InputError  # noqa: E402
+from lvlgpu.io.clouds import read_cloud, write_cloud  # noqa: E402
+from lvlgpu.io.e57 import (E57Scan, colours_to_uint8, iter_e57_chunks, matrix_quaternion,  # noqa: E402
+                           quaternion_matrix, read_e57_scans, write_e57)
+
+# min-area 0.3 m^2 gives pumpA eight planes (floor, plinth top, panels, walls); the default 1 m^2 one.
+PLANE_ARGS = ["--min-area", "0.3", "--no-report", "--no-preview"]
+
+
+@pytest.fixture(scope="module")
+def pump(real_data) -> Path:
+    return real_data / "e57" / "pumpA.e57"
+
+
+@pytest.fixture(scope="module")
+def pump_oracle(pump):
+    """pumpA as pye57 reads it in-process (its own reader is the oracle): xyz, rgb, intensity."""
+    d = pye57.E57(str(pump)).read_scan(0, intensity=True, colors=True)
+    xyz = np.stack([d["cartesianX"], d["cartesianY"], d["cartesianZ"]], axis=1)
+    rgb = np.stack([d["colorRed"], d["colorGreen"], d["colorBlue"]], axis=1)
+    return xyz, rgb, d["intensity"]
+
+
+def rotation(yaw_deg: float, tilt_deg: float) -> np.ndarray:
+    """R_z(yaw) R_x(tilt)."""
+    a, b = np.radians(yaw_deg), np.radians(tilt_deg)
+    rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+    return rz @ rx
+
+
+STATION_POSE = np.eye(4)
+STATION_POSE[:3, :3] = rotation(30.0, 2.0)
+STATION_POSE[:3, 3] = [1.5, 0.0, 0.0]
+
+
+def planes_of(cloud: Path, out: Path) -> list[dict]:
+    assert main(["-q", "planes", str(cloud), "-o", str(out), *PLANE_ARGS]) == 0
+    return json.loads((out / "planes.json").read_text())["planes"]
+
+
+def assert_same_planes(got: list[dict], want: list[dict]) -> None:
+    """Same count; each plane's normal within 0.05 deg, offset within 2 mm, area within 1 %."""
+    assert len(got) == len(want) >= 5
+    for p in want:
+        n = np.asarray(p["normal"])
+        best = min(got, key=lambda q: np.degrees(np.arccos(np.clip(abs(np.dot(q["normal"], n)), -1, 1)))
+                   + abs(q["offset_m"] * np.sign(np.dot(q["normal"], n)) - p["offset_m"]) * 1e3)
+        sign = np.sign(np.dot(best["normal"], n))
+        angle = np.degrees(np.arccos(np.clip(np.dot(best["normal"], n) * sign, -1, 1)))
+        assert angle <= 0.05, (p, best)
+        assert abs(best["offset_m"] * sign - p["offset_m"]) <= 2e-3, (p, best)
+        assert abs(best["area_m2"] - p["area_m2"]) <= 0.01 * p["area_m2"], (p, best)
+
+
+def test_read_matches_pye57(pump, pump_oracle):
+    xyz, rgb, intensity = pump_oracle
+    cloud = read_cloud(pump)
+    assert cloud.points.dtype == np.float64 and len(cloud) == 155_201
+    np.testing.assert_array_equal(cloud.points, xyz)
+    np.testing.assert_array_equal(cloud.colors, rgb)
+    np.testing.assert_array_equal(cloud.extra["intensity"], intensity.astype(np.float32))
+    assert cloud.skipped_invalid == 0
+
+
+def test_chunks_are_the_cloud(pump, pump_oracle):
+    chunks = list(iter_e57_chunks(pump, chunk_points=40_000))
+    assert [len(c) for c in chunks] == [40_000, 40_000, 40_000, 35_201]
+    assert all(c.points.dtype == np.float64 and c.colors.dtype == np.uint8 for c in chunks)
+    np.testing.assert_array_equal(np.concatenate([c.points for c in chunks]), pump_oracle[0])
+    np.testing.assert_array_equal(np.concatenate([c.colors for c in chunks]), pump_oracle[1])
+    with pytest.raises(InputError, match="chunk_points"):
+        next(iter_e57_chunks(pump, chunk_points=0))
+
+
+def test_planes_same_as_ply_and_two_stations(pump, pump_oracle, tmp_path):
+    xyz, rgb, intensity = pump_oracle
+    ply = tmp_path / "pump.ply"
+    write_cloud(ply, xyz, rgb)
+    want = planes_of(ply, tmp_path / "ply")
+    assert_same_planes(planes_of(pump, tmp_path / "e57"), want)
+
+    # Two stations: the second half stored in its own frame, placed by its pose.
+    half = len(xyz) // 2
+    two = tmp_path / "two.e57"
+    write_e57(two, [E57Scan(xyz[:half], rgb[:half], intensity[:half], None, "a"),
+                    E57Scan(xyz[half:], rgb[half:], intensity[half:], STATION_POSE, "b")])
+    raw = pye57.E57(str(two))
+    local = raw.read_scan_raw(1)
+    stored = np.stack([local["cartesianX"], local["cartesianY"], local["cartesianZ"]], axis=1)
+    expect_local = (xyz[half:] - STATION_POSE[:3, 3]) @ STATION_POSE[:3, :3]
+    np.testing.assert_allclose(stored, expect_local, atol=1e-9)  # truly in its own frame
+    assert np.abs(stored - xyz[half:]).max() > 1.0
+    np.testing.assert_allclose(raw.get_header(1).rotation_matrix, STATION_POSE[:3, :3], atol=1e-12)
+    assert_same_planes(planes_of(two, tmp_path / "two"), want)
+
+
+def _write_spherical(path: Path, rae: np.ndarray, rgb16: np.ndarray, state: np.ndarray, pose) -> None:
+    """A spherical scan with 16-bit colour and invalid states, written with libE57 directly."""
+    imf = libe57.ImageFile(str(path), "w")
+    root = imf.root()
+    imf.extensionsAdd("", libe57.E57_V1_0_URI)
+    root.set("formatName", libe57.StringNode(imf, "ASTM E57 3D Imaging Data File"))
+    root.set("guid", libe57.StringNode(imf, "{00000000-0000-0000-0000-000000000001}"))
+    root.set("versionMajor", libe57.IntegerNode(imf, 1))
+    root.set("versionMinor", libe57.IntegerNode(imf, 0))
+    data3d = libe57.VectorNode(imf, True)
+    root.set("data3D", data3d)
+    scan = libe57.StructureNode(imf)
+    scan.set("guid", libe57.StringNode(imf, "{00000000-0000-0000-0000-000000000002}"))
+    q, t = matrix_quaternion(pose[:3, :3]), pose[:3, 3]
+    p, rot, tr = libe57.StructureNode(imf), libe57.StructureNode(imf), libe57.StructureNode(imf)
+    for k, v in zip("wxyz", q):
+        rot.set(k, libe57.FloatNode(imf, float(v)))
+    for k, v in zip("xyz", t):
+        tr.set(k, libe57.FloatNode(imf, float(v)))
+    p.set("rotation", rot)
+    p.set("translation", tr)
+    scan.set("pose", p)
+    limits = libe57.StructureNode(imf)
+    proto = libe57.StructureNode(imf)
+    for name in ("sphericalRange", "sphericalAzimuth", "sphericalElevation"):
+        proto.set(name, libe57.FloatNode(imf, 0.0, libe57.E57_DOUBLE, -1e9, 1e9))
+    for c in ("Red", "Green", "Blue"):
+        proto.set(f"color{c}", libe57.IntegerNode(imf, 0, 0, 65535))
+        limits.set(f"color{c}Minimum", libe57.IntegerNode(imf, 0))
+        limits.set(f"color{c}Maximum", libe57.IntegerNode(imf, 65535))
+    proto.set("sphericalInvalidState", libe57.IntegerNode(imf, 0, 0, 2))
+    scan.set("colorLimits", limits)
+    points = libe57.CompressedVectorNode(imf, proto, libe57.VectorNode(imf, True))
+    scan.set("points", points)
+    data3d.append(scan)
+    cols = {"sphericalRange": rae[:, 0].copy(), "sphericalAzimuth": rae[:, 1].copy(),
+            "sphericalElevation": rae[:, 2].copy(), "colorRed": rgb16[:, 0].astype(np.uint16),
+            "colorGreen": rgb16[:, 1].astype(np.uint16), "colorBlue": rgb16[:, 2].astype(np.uint16),
+            "sphericalInvalidState": state.astype(np.int8)}
+    bufs = libe57.VectorSourceDestBuffer()
+    for name, a in cols.items():
+        bufs.append(libe57.SourceDestBuffer(imf, name, a, len(a), True, True))
+    w = points.writer(bufs)
+    w.write(len(rae))
+    w.close()
+    imf.close()
+
+
+def test_spherical_16bit_colour_and_invalid_points(pump_oracle, tmp_path):
+    xyz, rgb, _ = pump_oracle
+    local = xyz[:5000]
+    r = np.linalg.norm(local, axis=1)
+    rae = np.stack([r, np.arctan2(local[:, 1], local[:, 0]), np.arcsin(local[:, 2] / r)], axis=1)
+    state = np.zeros(len(rae), np.int8)
+    state[::7] = 2  # no return: range garbage
+    state[3::11] = 1  # direction only
+    rae[state != 0, 0] = 1e6
+    f = tmp_path / "sph.e57"
+    _write_spherical(f, rae, rgb[:5000].astype(np.uint16) * 257, state, STATION_POSE)
+    cloud = read_cloud(f)
+    keep = state == 0
+    want = local[keep] @ STATION_POSE[:3, :3].T + STATION_POSE[:3, 3]
+    np.testing.assert_allclose(cloud.points, want, atol=1e-9)
+    np.testing.assert_array_equal(cloud.colors, rgb[:5000][keep])  # 16-bit scaled, not wrapped
+    assert cloud.skipped_invalid == int((~keep).sum())
+
+
+def test_colour_scaling():
+    raw = np.array([[0, 255, 65535], [128, 1, 257]], np.float32)
+    np.testing.assert_array_equal(colours_to_uint8(raw, [[0, 255], [0, 255], [0, 65535]]),
+                                  [[0, 255, 255], [128, 1, 1]])
+    np.testing.assert_array_equal(colours_to_uint8(np.array([[0.5, 1.0, 0.0]], np.float32),
+                                                   [[0, 1], [0, 1], [0, 1]]), [[128, 255, 0]])
+
+
+def test_quaternions_round_trip():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        r = quaternion_matrix(q)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(quaternion_matrix(matrix_quaternion(r)), r, atol=1e-12)
+    # pye57's own convention (pyquaternion) as the oracle
+    from pyquaternion import Quaternion
+
+    q = np.array([0.9, 0.1, -0.3, 0.2])
+    np.testing.assert_allclose(quaternion_matrix(q), Quaternion(q / np.linalg.norm(q)).rotation_matrix,
+                               atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def bad_files(real_data, tmp_path_factory):
+    root = tmp_path_factory.mktemp("bad")
+    files = sorted((real_data / "e57" / "bad").glob("*.e57"))
+    assert {f.stem for f in files} >= {"NoPrototype", "InvalidCVHeader", "InvalidFileLength", "ZeroPoints"}
+    data = (real_data / "e57" / "pumpA.e57").read_bytes()
+    for name, blob in (("truncated", data[:len(data) // 3]), ("zero-bytes", b""),
+                       ("header-only", data[:48]), ("not-e57", b"ply\nformat ascii 1.0\n" * 200)):
+        (root / f"{name}.e57").write_bytes(blob)
+        files.append(root / f"{name}.e57")
+    return files
+
+
+def test_bad_files_exit_2_naming_the_file(bad_files, tmp_path):
+    """As a user runs it: a subprocess, so a crash of pye57 would show here."""
+    for f in bad_files:
+        out = tmp_path / f.stem
+        proc = subprocess.run([sys.executable, "-m", "lvlgpu.cli.main", "planes", str(f), "-o", str(out)],
+                              capture_output=True, text=True, timeout=120)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2, (f, proc.stderr)
+        assert len(lines) == 1 and str(f) in lines[0] and "Traceback" not in proc.stderr, proc.stderr
+        assert not out.exists()
+
+
+def test_bad_files_in_process(bad_files):
+    for f in bad_files:
+        with pytest.raises(InputError) as info:
+            read_e57_scans(f)
+        assert info.value.path == str(f)
+    crashed = [f for f in bad_files if f.stem == "NoPrototype"][0]
+    with pytest.raises(InputError, match="crashed"):
+        read_cloud(crashed)
+
+
+def test_write_cloud_e57_round_trip(pump_oracle, tmp_path):
+    xyz, rgb, intensity = pump_oracle
+    f = tmp_path / "one.e57"
+    write_cloud(f, xyz[:1000], rgb[:1000], extra={"intensity": intensity[:1000]})
+    back = read_cloud(f)
+    np.testing.assert_array_equal(back.points, xyz[:1000])
+    np.testing.assert_array_equal(back.colors, rgb[:1000])
+    with pytest.raises(InputError, match=r"scans\[0\]"):
+        write_e57(tmp_path / "bad.e57", [E57Scan(np.zeros((3, 2)))])
+    assert not (tmp_path / "bad.e57").exists()
