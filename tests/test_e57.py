@@ -22,8 +22,8 @@ libe57 = pye57.libe57
 from lvlgpu.cli.main import main  # noqa: E402
 from lvlgpu.errors import InputError  # noqa: E402
 from lvlgpu.io.clouds import read_cloud, write_cloud  # noqa: E402
-from lvlgpu.io.e57 import (E57Scan, colours_to_uint8, iter_e57_chunks, matrix_quaternion,  # noqa: E402
-                           quaternion_matrix, read_e57_scans, write_e57)
+from lvlgpu.io.e57 import (E57Scan, colours_to_uint8, e57_count, iter_e57_chunks,  # noqa: E402
+                           matrix_quaternion, quaternion_matrix, read_e57_scans, write_e57)
 
 # min-area 0.3 m^2 gives pumpA eight planes (floor, plinth top, panels, walls); the default 1 m^2 one.
 PLANE_ARGS = ["--min-area", "0.3", "--no-report", "--no-preview"]
@@ -88,13 +88,25 @@ def test_read_matches_pye57(pump, pump_oracle):
 def test_chunks_are_the_cloud(pump, pump_oracle):
     chunks = list(iter_e57_chunks(pump, chunk_points=40_000))
     assert [len(c) for c in chunks] == [40_000, 40_000, 40_000, 35_201]
+    assert [c.start for c in chunks] == [0, 40_000, 80_000, 120_000]
     assert all(c.points.dtype == np.float64 and c.colors.dtype == np.uint8 for c in chunks)
     np.testing.assert_array_equal(np.concatenate([c.points for c in chunks]), pump_oracle[0])
     np.testing.assert_array_equal(np.concatenate([c.colors for c in chunks]), pump_oracle[1])
+    assert e57_count(pump) == 155_201
     with pytest.raises(InputError, match="chunk_points"):
         next(iter_e57_chunks(pump, chunk_points=0))
 
 
+def assert_rows(path: Path, cloud, start: int, stop: int | None) -> None:
+    """Rows [start, stop) by chunks: contiguous, and (no invalid points here) the cloud's rows."""
+    chunks = list(iter_e57_chunks(path, chunk_points=30_000, start=start, stop=stop))
+    stop = e57_count(path) if stop is None else stop
+    assert chunks[0].start == start and sum(c.rows for c in chunks) == stop - start
+    assert all(a.start + a.rows == b.start for a, b in zip(chunks, chunks[1:]))
+    np.testing.assert_array_equal(np.concatenate([c.points for c in chunks]), cloud.points[start:stop])
+
+
+@pytest.mark.slow
 def test_planes_same_as_ply_and_two_stations(pump, pump_oracle, tmp_path):
     xyz, rgb, intensity = pump_oracle
     ply = tmp_path / "pump.ply"
@@ -114,6 +126,10 @@ def test_planes_same_as_ply_and_two_stations(pump, pump_oracle, tmp_path):
     np.testing.assert_allclose(stored, expect_local, atol=1e-9)  # truly in its own frame
     assert np.abs(stored - xyz[half:]).max() > 1.0
     np.testing.assert_allclose(raw.get_header(1).rotation_matrix, STATION_POSE[:3, :3], atol=1e-12)
+    cloud = read_cloud(two)
+    np.testing.assert_array_equal(cloud.extra["scan"], np.repeat([0, 1], [half, len(xyz) - half]))
+    for start, stop in ((0, None), (50_000, 120_000), (half - 5, half + 5), (half + 1, None)):
+        assert_rows(two, cloud, start, stop)
     assert_same_planes(planes_of(two, tmp_path / "two"), want)
 
 
@@ -182,6 +198,9 @@ def test_spherical_16bit_colour_and_invalid_points(pump_oracle, tmp_path):
     np.testing.assert_allclose(cloud.points, want, atol=1e-9)
     np.testing.assert_array_equal(cloud.colors, rgb[:5000][keep])  # 16-bit scaled, not wrapped
     assert cloud.skipped_invalid == int((~keep).sum())
+    chunks = list(iter_e57_chunks(f, chunk_points=999))
+    assert sum(c.rows for c in chunks) == len(rae) and sum(c.skipped_nonfinite for c in chunks) == (~keep).sum()
+    np.testing.assert_array_equal(np.concatenate([c.points for c in chunks]), cloud.points)
 
 
 def test_colour_scaling():
@@ -253,3 +272,34 @@ def test_write_cloud_e57_round_trip(pump_oracle, tmp_path):
     with pytest.raises(InputError, match=r"scans\[0\]"):
         write_e57(tmp_path / "bad.e57", [E57Scan(np.zeros((3, 2)))])
     assert not (tmp_path / "bad.e57").exists()
+
+
+def test_register_e57_scans_and_merged_e57(pump_oracle, tmp_path):
+    """Each scan of an E57 is one position, its pose the prior; merged.e57 holds one scan per
+    position, in its own frame with its pose, and pye57 reads it back in the reference frame."""
+    xyz, rgb, _ = pump_oracle
+    two = tmp_path / "stations.e57"
+    a, b = slice(0, None, 2), slice(1, None, 2)  # interleaved: the two stations overlap fully
+    write_e57(two, [E57Scan(xyz[a], rgb[a], None, None, "a"), E57Scan(xyz[b], rgb[b], None, STATION_POSE, "b")])
+    out = tmp_path / "reg"
+    assert main(["-q", "register", str(two), "-o", str(out)]) == 0
+    doc = json.loads((out / "registration.json").read_text())
+    assert [i["path"] for i in doc["inputs"]] == [f"{two}#0", f"{two}#1"]
+    m = np.asarray(doc["inputs"][1]["matrix"])  # the prior was right: the correction is tiny
+    assert np.degrees(np.arccos(np.clip((np.trace(m[:3, :3]) - 1) / 2, -1, 1))) < 0.1
+    assert np.linalg.norm(m[:3, 3]) < 5e-3
+
+    merged = pye57.E57(str(out / "merged.e57"))
+    assert merged.scan_count == 2
+    header = merged.get_header(1)
+    own = m @ STATION_POSE  # the scan keeps its own frame; its pose now goes to the reference
+    np.testing.assert_allclose(header.rotation_matrix, own[:3, :3], atol=1e-9)
+    np.testing.assert_allclose(header.translation, own[:3, 3], atol=1e-9)
+    raw = merged.read_scan_raw(1)
+    stored = np.stack([raw["cartesianX"], raw["cartesianY"], raw["cartesianZ"]], axis=1)
+    np.testing.assert_allclose(stored, (xyz[b] - STATION_POSE[:3, 3]) @ STATION_POSE[:3, :3], atol=1e-9)
+    placed = merged.read_scan(1, colors=True)  # pye57 applies the pose itself
+    got = np.stack([placed["cartesianX"], placed["cartesianY"], placed["cartesianZ"]], axis=1)
+    np.testing.assert_allclose(got, xyz[b] @ m[:3, :3].T + m[:3, 3], atol=1e-9)
+    np.testing.assert_array_equal(placed["colorGreen"], rgb[b][:, 1])
+    assert np.abs(got - xyz[b]).max() < 1e-2

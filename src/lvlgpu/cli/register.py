@@ -1,12 +1,15 @@
-"""Several scan positions of one place into one frame: DIR/registration.json and DIR/merged.ply.
+"""Several scan positions of one place into one frame: DIR/registration.json, DIR/merged.ply and
+DIR/merged.e57 (one scan per position with its pose, where pye57 is installed).
 
-INPUT is a scan set folder (its cloud placed by scan.toml, the initial pose) or a cloud file (no
-initial pose). The first input is the reference frame. Exit 1 when an input overlaps no other
-(it is named; the others are still merged).
+INPUT is a scan set folder (its cloud placed by scan.toml, the initial pose), a cloud file (no
+initial pose) or an E57 file (each scan one position, its pose the initial pose). The first
+position is the reference frame. Exit 1 when a position overlaps no other (it is named; the others
+are still merged).
 
 Examples:
   lvlgpu register pos1 pos2 pos3 -o place
   lvlgpu register room_scan1.pcd room_scan2.pcd -o pair
+  lvlgpu register stations.e57 -o site
 """
 
 from __future__ import annotations
@@ -37,14 +40,16 @@ def register_settings_from_args(args):
 
 
 def add_arguments(parser):
-    parser.add_argument("inputs", metavar="INPUT", nargs="+", help="scan set folders and/or cloud files")
+    parser.add_argument("inputs", metavar="INPUT", nargs="+", help="scan set folders, cloud files and/or E57 files")
     parser.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder")
     add_register_arguments(parser)
     add_cloud_arguments(parser)
 
 
 def run(args) -> int:
+    import json
     import logging
+    from pathlib import Path
 
     from lvlgpu.cli.common import cloud_settings_from_args, progress
     from lvlgpu.engine.place import register_inputs
@@ -52,10 +57,13 @@ def run(args) -> int:
     reg = register_inputs(args.inputs, args.out, settings=register_settings_from_args(args),
                           cloud_settings=cloud_settings_from_args(args), progress=progress)
     log = logging.getLogger("lvlgpu")
-    for k, path in enumerate(args.inputs):
+    # The positions as registered (an E57 file gives one per scan), named as registration.json does.
+    doc = json.loads((Path(args.out) / "registration.json").read_text())
+    names = [inp["path"] for inp in doc["inputs"]]
+    for k, path in enumerate(names):
         if reg.poses[k] is not None:
             log.info("%s: overlap %.2f, rmse %.4f m", path, reg.overlap[k], reg.rmse_m[k])
-    log.info("%d of %d inputs merged -> %s", len(args.inputs) - len(reg.failed), len(args.inputs), args.out)
+    log.info("%d of %d inputs merged -> %s", len(names) - len(reg.failed), len(names), args.out)
     return 1 if reg.failed else 0
 
 

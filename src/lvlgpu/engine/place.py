@@ -26,26 +26,30 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, eq=False)
 class PlaceInput:
-    """One position: its name (the path given), kind ("scanset" or "cloud"), points, colours, frames."""
+    """One position: its name (the path given; ``FILE.e57#K`` for scan K of an E57), kind
+    ("scanset", "cloud" or "e57"), points, colours, frames, and for an E57 scan its pose (the scan's
+    own frame -> the file's common frame, in which ``points`` are; None when the file gives none)."""
 
     path: str
     kind: str
     points: np.ndarray
     colors: np.ndarray | None
     frames: int = 0
+    pose: np.ndarray | None = None
 
     @property
     def has_pose(self) -> bool:
-        return self.kind == "scanset"
+        return self.kind == "scanset" or self.pose is not None
 
 
 def load_inputs(paths: list[str], *, cloud_settings: CloudSettings | None = None,
                 progress=None) -> list[PlaceInput]:
-    """Scan set folders become clouds placed by their scan.toml; cloud files are read as they are."""
+    """Scan set folders become clouds placed by their scan.toml; cloud files are read as they are;
+    each scan of an E57 file is one position placed by its pose (the prior)."""
     from lvlgpu.io.clouds import read_cloud
     from lvlgpu.io.scanset import ScanSet
 
-    if len(paths) < 2:
+    if len(paths) < 2 and not any(Path(p).suffix.lower() == ".e57" for p in paths):
         raise InputError(f"needs at least two inputs, got {len(paths)}", key="INPUT")
     out = []
     for p in paths:
@@ -55,10 +59,22 @@ def load_inputs(paths: list[str], *, cloud_settings: CloudSettings | None = None
             scan = ScanSet(p)
             cloud = scan_to_cloud(scan, cloud_settings or CloudSettings(), progress=progress)
             out.append(PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan)))
+        elif Path(p).suffix.lower() == ".e57":
+            out.extend(_e57_inputs(p))
         else:
             cloud = read_cloud(p)
             out.append(PlaceInput(str(p), "cloud", np.asarray(cloud.points), cloud.colors))
+    if len(out) < 2:
+        raise InputError(f"needs at least two positions, got {len(out)}", key="INPUT")
     return out
+
+
+def _e57_inputs(path: str) -> list[PlaceInput]:
+    """One position per scan of an E57 file, in its common frame (the scan's pose applied)."""
+    from lvlgpu.io.e57 import read_e57_scans
+
+    return [PlaceInput(f"{path}#{k}", "e57", scan.points, scan.colors, pose=scan.pose)
+            for k, scan in enumerate(read_e57_scans(path))]
 
 
 def registration_document(inputs: list[PlaceInput], reg) -> dict:
@@ -86,9 +102,30 @@ def _write_registration(folder: Path, inputs: list[PlaceInput], reg) -> tuple[np
 
     pts, cols, src = merge_clouds([i.points for i in inputs], reg.poses, [i.colors for i in inputs])
     write_cloud(folder / "merged.ply", pts.astype(np.float32), cols, extra={"source": src})
+    _write_merged_e57(folder / "merged.e57", inputs, reg.poses)
     doc = registration_document(inputs, reg)
     write_text_atomic(folder / "registration.json", json.dumps(doc, indent=1) + "\n")
     return pts, cols
+
+
+def _write_merged_e57(path: Path, inputs: list[PlaceInput], poses: list) -> None:
+    """merged.e57 (where pye57 is installed): one scan per merged position, stored in its own
+    frame with its pose into the reference frame (an E57 scan keeps its own frame: its pose is
+    the registration's after the file's), and its colour."""
+    from lvlgpu.io.e57 import E57Scan, have_pye57, write_e57
+
+    if not have_pye57():
+        log.info("merged.e57 not written: pye57 is not installed (pip install 'lvlgpu[e57]')")
+        return
+    scans = []
+    for inp, m in zip(inputs, poses):
+        if m is None:
+            continue
+        m = np.asarray(m, np.float64)
+        own = m if inp.pose is None else m @ inp.pose
+        placed = inp.points @ m[:3, :3].T + m[:3, 3]
+        scans.append(E57Scan(placed, inp.colors, None, own, Path(inp.path).name))
+    write_e57(path, scans)
 
 
 def _report_failed(inputs: list[PlaceInput], reg) -> None:

@@ -27,7 +27,7 @@ import subprocess
 import sys
 import tempfile
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -43,26 +43,41 @@ _CHILD = Path(__file__).with_name("e57_child.py")
 _HEADER_LIMIT = 1 << 26  # a metadata message larger than 64 MiB is not one the child sends
 
 
+try:  # the chunk type of the out-of-core readers (io/chunks.py, issue 25 part B)
+    from lvlgpu.io.chunks import CloudChunk
+except ImportError:  # pragma: no cover - the same fields, where io/chunks.py is not there
+    @dataclass(frozen=True, eq=False)
+    class CloudChunk:
+        """One chunk of a cloud read piece by piece.
+
+        Attributes:
+            points: (n, 3) x, y, z in metres (float64 for E57, in the common frame), all finite.
+            colors: (n, 3) uint8 RGB, or None when the file has no colour.
+            start: the file row of the chunk's first row (rows count every point, kept or not).
+            rows: rows of the file the chunk covers (n + skipped_nonfinite).
+            skipped_nonfinite: rows dropped (E57: flagged invalid or not finite).
+        """
+
+        points: np.ndarray
+        colors: np.ndarray | None
+        start: int
+        rows: int
+        skipped_nonfinite: int
+
+        def __len__(self) -> int:
+            return len(self.points)
+
+
 @dataclass(frozen=True, eq=False)
-class CloudChunk:
-    """One block of a cloud read piece by piece (here: one block of one E57 scan).
+class _Block:
+    """One block of one scan, in the common frame (the reader's unit)."""
 
-    Attributes:
-        points: (n, 3) float64 x, y, z in metres, in the file's common frame, all finite.
-        colors: (n, 3) uint8 RGB, or None when the scan has no colour.
-        extra: further per-point properties; ``"intensity"``: (n,) float32 where the scan has it.
-        skipped: points of this block dropped (flagged invalid or non-finite).
-        scan: the index of the scan the block belongs to.
-    """
-
+    scan: int
+    start: int
+    rows: int
     points: np.ndarray
     colors: np.ndarray | None
-    extra: dict[str, np.ndarray] = field(default_factory=dict)
-    skipped: int = 0
-    scan: int = 0
-
-    def __len__(self) -> int:
-        return len(self.points)
+    intensity: np.ndarray | None
 
 
 @dataclass(frozen=True, eq=False)
@@ -191,11 +206,12 @@ def _child_env() -> dict:
 class _Child:
     """The parsing child of one E57 file and its message stream."""
 
-    def __init__(self, path: Path, chunk_points: int):
+    def __init__(self, path: Path, chunk_points: int, start: int, stop: int):
         self.path = path
         self.stderr = tempfile.TemporaryFile()
         # -P: the script's folder (io/) must not shadow modules numpy imports.
-        self.proc = subprocess.Popen([sys.executable, "-P", str(_CHILD), str(path), str(chunk_points)],
+        self.proc = subprocess.Popen([sys.executable, "-P", str(_CHILD), str(path), str(chunk_points),
+                                      str(start), str(stop)],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=self.stderr, env=_child_env())
         self.stream = self.proc.stdout
@@ -256,8 +272,8 @@ class _Child:
 
 
 @contextlib.contextmanager
-def _open_child(path: Path, chunk_points: int):
-    child = _Child(path, chunk_points)
+def _open_child(path: Path, chunk_points: int, start: int, stop: int):
+    child = _Child(path, chunk_points, start, stop)
     try:
         yield child
     finally:
@@ -275,8 +291,8 @@ def _check_path(path: Path) -> None:
         raise InputError("empty file (0 bytes)", path=path)
 
 
-def _block_chunk(scan: dict, pose, arrays: dict[str, np.ndarray], index: int) -> CloudChunk:
-    """One block as sent by the child -> a CloudChunk in the common frame."""
+def _block(scan: dict, pose, arrays: dict[str, np.ndarray], index: int, start: int) -> _Block:
+    """One block as sent by the child -> the block in the common frame, invalid points dropped."""
     if scan["coords"] == "cartesian":
         xyz = np.stack([arrays["cartesianX"], arrays["cartesianY"], arrays["cartesianZ"]], axis=1)
         state = arrays.get("cartesianInvalidState")
@@ -290,16 +306,16 @@ def _block_chunk(scan: dict, pose, arrays: dict[str, np.ndarray], index: int) ->
     xyz = apply_pose(xyz, pose)
     keep &= np.isfinite(xyz).all(axis=1)
     all_kept = bool(keep.all())
-    pick = (lambda a: a) if all_kept else (lambda a: a[keep])
+
+    def pick(a):
+        return a if all_kept else a[keep]
+
     colors = None
     if all(c in arrays for c in ("colorRed", "colorGreen", "colorBlue")):
         raw = np.stack([arrays["colorRed"], arrays["colorGreen"], arrays["colorBlue"]], axis=1)
         colors = colours_to_uint8(pick(raw), scan["colour_limits"])
-    extra = {}
-    if "intensity" in arrays:
-        extra["intensity"] = np.ascontiguousarray(pick(arrays["intensity"]))
-    return CloudChunk(np.ascontiguousarray(pick(xyz)), colors, extra, int(n - np.count_nonzero(keep)),
-                      index)
+    intensity = np.ascontiguousarray(pick(arrays["intensity"])) if "intensity" in arrays else None
+    return _Block(index, start, n, np.ascontiguousarray(pick(xyz)), colors, intensity)
 
 
 def _scan_pose(scan: dict, path: Path) -> np.ndarray | None:
@@ -315,12 +331,21 @@ def _scan_pose(scan: dict, path: Path) -> np.ndarray | None:
         raise InputError(f"scan {scan['name']!r}: bad pose ({exc.reason})", path=path) from None
 
 
-def _stream(path: Path, chunk_points: int) -> Iterator[tuple[list[dict], CloudChunk | None]]:
-    """(scans metadata, chunk) pairs: first (scans, None), then one per non-empty block."""
+def _check_range(chunk_points, start, stop) -> None:
     if not isinstance(chunk_points, (int, np.integer)) or chunk_points < 1:
         raise InputError(f"must be an integer >= 1, got {chunk_points!r}", key="chunk_points")
+    if not isinstance(start, (int, np.integer)) or start < 0:
+        raise InputError(f"must be an integer >= 0, got {start!r}", key="start")
+    if stop is not None and (not isinstance(stop, (int, np.integer)) or stop < start):
+        raise InputError(f"must be an integer >= start, got {stop!r}", key="stop")
+
+
+def _stream(path: Path, chunk_points: int, start: int = 0, stop: int | None = None
+            ) -> Iterator[tuple[list[dict], _Block | None]]:
+    """(scans metadata, block) pairs: first (scans, None), then one per block of rows in range."""
+    _check_range(chunk_points, start, stop)
     _check_path(path)
-    with _open_child(path, int(chunk_points)) as child:
+    with _open_child(path, int(chunk_points), int(start), -1 if stop is None else int(stop)) as child:
         scans = poses = None
         for header, arrays in child.messages():
             kind = header.get("kind")
@@ -332,12 +357,12 @@ def _stream(path: Path, chunk_points: int) -> Iterator[tuple[list[dict], CloudCh
                         raise InputError(f"scan {s['name']!r} has neither cartesian nor spherical "
                                          "coordinates", path=path)
                 if not sum(s["points"] for s in scans):
-                    raise InputError(f"no points ({len(scans)} scan{'' if len(scans) == 1 else 's'}, 0 points)", path=path)
+                    plural = "" if len(scans) == 1 else "s"
+                    raise InputError(f"no points ({len(scans)} scan{plural}, 0 points)", path=path)
                 yield scans, None
             elif kind == "block" and scans is not None:
                 i = int(header["scan"])
-                chunk = _block_chunk(scans[i], poses[i], arrays, i)
-                yield scans, chunk
+                yield scans, _block(scans[i], poses[i], arrays, i, int(header["row"]))
             elif kind == "end":
                 return
             else:
@@ -345,28 +370,47 @@ def _stream(path: Path, chunk_points: int) -> Iterator[tuple[list[dict], CloudCh
         raise InputError("cannot read E57 (the reader ended without finishing)", path=path)
 
 
-def iter_e57_chunks(path: str | os.PathLike, *, chunk_points: int = DEFAULT_CHUNK_POINTS
-                    ) -> Iterator[CloudChunk]:
+def iter_e57_chunks(path: str | os.PathLike, *, chunk_points: int = DEFAULT_CHUNK_POINTS,
+                    start: int = 0, stop: int | None = None) -> Iterator[CloudChunk]:
     """Stream an E57 file scan by scan, block by block, in the file's common frame.
 
-    Memory stays bounded by ``chunk_points`` (a block of every field in the child, one in
-    flight in the pipe, one here), not by the file. Blocks whose points are all invalid are
-    not yielded (their count is lost to the caller; :func:`read_e57_scans` counts them).
+    Rows count every scan's points in file order (as :func:`e57_count` does); a chunk never spans
+    two scans. Memory stays bounded by ``chunk_points`` (a block of every field in the child,
+    one in flight in the pipe, one here), not by the file. libE57 cannot seek, so rows before
+    ``start`` are decoded and dropped (whole scans before it are skipped unread).
 
     Args:
         path: the .e57 file.
-        chunk_points: the most points per chunk (libE57 reads blocks of this many).
+        chunk_points: the most rows per chunk (libE57 reads blocks of this many).
+        start, stop: the rows [start, stop) of the file (stop None: to the end).
 
     Yields:
-        :class:`CloudChunk`, scan by scan in file order.
+        CloudChunk (io/chunks.py's protocol): points float64, colours uint8 or None,
+        ``skipped_nonfinite`` the rows flagged invalid or not finite (a chunk may hold 0 points).
+        Concatenated, the chunks' points are ``read_cloud(path).points``.
 
     Raises:
         InputError: unreadable, malformed or empty file, or a crash of the library; the
             message names the file.
     """
-    for _, chunk in _stream(Path(path), chunk_points):
-        if chunk is not None and len(chunk):
-            yield chunk
+    path = Path(path)
+    has_colour = None
+    for scans, block in _stream(path, chunk_points, start, stop):
+        if block is None:
+            # read_cloud keeps colour only when every scan has it; so do the chunks
+            has_colour = all(s["colour_limits"] is not None for s in scans if s["points"])
+            continue
+        yield CloudChunk(points=block.points, colors=block.colors if has_colour else None,
+                         start=block.start, rows=block.rows,
+                         skipped_nonfinite=block.rows - len(block.points))
+
+
+def e57_count(path: str | os.PathLike) -> int:
+    """Rows (points, valid or not) of every scan of an E57 file, from its metadata alone."""
+    path = Path(path)
+    for scans, _ in _stream(path, 1, 0, 0):
+        return int(sum(s["points"] for s in scans))
+    raise InputError("cannot read E57 (no metadata)", path=path)
 
 
 def read_e57_scans(path: str | os.PathLike, *, chunk_points: int = DEFAULT_CHUNK_POINTS) -> list[E57Scan]:
@@ -380,29 +424,30 @@ def read_e57_scans(path: str | os.PathLike, *, chunk_points: int = DEFAULT_CHUNK
         InputError: as :func:`iter_e57_chunks`, and when no scan has a valid point.
     """
     path = Path(path)
-    parts: dict[int, list[CloudChunk]] = {}
+    parts: dict[int, list[_Block]] = {}
     scans: list[dict] = []
     poses: list = []
-    for scans, chunk in _stream(path, chunk_points):
-        if chunk is None:
+    for scans, block in _stream(path, chunk_points):
+        if block is None:
             poses = [_scan_pose(s, path) for s in scans]
-            continue
-        parts.setdefault(chunk.scan, []).append(chunk)
+        else:
+            parts.setdefault(block.scan, []).append(block)
     out = []
     for i, meta in enumerate(scans):
-        chunks = [c for c in parts.get(i, ()) if len(c)]
-        skipped = sum(c.skipped for c in parts.get(i, ()))
+        blocks = [b for b in parts.get(i, ()) if len(b.points)]
+        skipped = sum(b.rows - len(b.points) for b in parts.get(i, ()))
         if skipped:
             log.info("%s: scan %r: skipped %d invalid or non-finite points of %d", path, meta["name"],
                      skipped, meta["points"])
-        if not chunks:
+        if not blocks:
             continue
-        colors = (np.concatenate([c.colors for c in chunks])
-                  if all(c.colors is not None for c in chunks) else None)
-        intensity = (np.concatenate([c.extra["intensity"] for c in chunks])
-                     if all("intensity" in c.extra for c in chunks) else None)
-        out.append(E57Scan(np.concatenate([c.points for c in chunks]), colors, intensity, poses[i],
-                           meta["name"], skipped))
+
+        def joined(arrays):
+            return None if any(a is None for a in arrays) else (
+                arrays[0] if len(arrays) == 1 else np.concatenate(arrays))
+
+        out.append(E57Scan(joined([b.points for b in blocks]), joined([b.colors for b in blocks]),
+                           joined([b.intensity for b in blocks]), poses[i], meta["name"], skipped))
     if not out:
         total = sum(s["points"] for s in scans)
         raise InputError(f"no points (all {total} are flagged invalid or are not finite)", path=path)
@@ -435,6 +480,13 @@ def read_e57(path: str | os.PathLike):
 
 
 # --- writing ------------------------------------------------------------------------------
+
+def have_pye57() -> bool:
+    """Whether pye57 (the ``e57`` extra) is installed, without importing it."""
+    import importlib.util
+
+    return importlib.util.find_spec("pye57") is not None
+
 
 def _pye57():
     try:
@@ -529,6 +581,9 @@ def _write_scan(e, imf, data3d, scan: E57Scan) -> None:
         # Doubles: the points round-trip exactly.
         proto.set(f"cartesian{axis}", e.FloatNode(imf, float(lo[i]), e.E57_DOUBLE, float(lo[i]), float(hi[i])))
         columns[f"cartesian{axis}"] = np.ascontiguousarray(local[:, i])
+    # Every point valid; the field is there because readers (pye57's read_scan) expect it.
+    proto.set("cartesianInvalidState", e.IntegerNode(imf, 0, 0, 2))
+    columns["cartesianInvalidState"] = np.zeros(len(local), np.int8)
     if scan.colors is not None:
         limits = e.StructureNode(imf)
         for i, c in enumerate(("Red", "Green", "Blue")):

@@ -1,11 +1,12 @@
-"""The E57 parsing child: ``python -P e57_child.py PATH CHUNK_POINTS``.
+"""The E57 parsing child: ``python -P e57_child.py PATH CHUNK_POINTS START STOP``.
 
 libE57 (through pye57) can crash its process on a malformed file (a segmentation fault on
 libE57Format's NoPrototype fixture), so lvlgpu never parses an untrusted E57 in its own process:
 :mod:`lvlgpu.io.e57` starts this script and reads what it sends. It needs only numpy and pye57
 (it is run by path, not as part of the package), reads each scan's points block by block with
 libE57's CompressedVectorReader and sends the raw fields; the parent applies poses, validity and
-colour scaling.
+colour scaling. Only the file's rows [START, STOP) are sent (rows count every scan's points in
+file order; STOP -1: to the end; STOP 0: the metadata alone).
 
 Protocol (this process's stdout, binary): messages, each an 8-byte little-endian length, a UTF-8
 JSON header of that length, then the raw bytes of the arrays the header lists
@@ -150,7 +151,10 @@ def _describe(libe57, imf):
     return scans
 
 
-def _read_blocks(libe57, imf, out, index, scan, chunk_points):
+def _read_blocks(libe57, imf, out, index, scan, chunk_points, first, start, stop):
+    """Send scan ``index``'s rows that fall in [start, stop) of the file (the scan's first row is
+    row ``first`` of the file) in blocks; blocks before ``start`` are read and dropped (libE57's
+    reader cannot seek)."""
     data3d = libe57.VectorNode(imf.root().get("data3D"))
     points = libe57.CompressedVectorNode(libe57.StructureNode(data3d.get(index)).get("points"))
     arrays = {f: np.empty(chunk_points, DTYPES[f]) for f in scan["fields"]}
@@ -158,13 +162,17 @@ def _read_blocks(libe57, imf, out, index, scan, chunk_points):
     for f, a in arrays.items():
         buffers.append(libe57.SourceDestBuffer(imf, f, a, chunk_points, True, True))
     reader = points.reader(buffers)
+    row = first
     try:
-        while True:
+        while row < stop:
             k = reader.read()
             if k == 0:
                 break
-            out.send({"kind": "block", "scan": index, "n": int(k)},
-                     [(f, a[:k]) for f, a in arrays.items()])
+            lo, hi = max(start - row, 0), min(stop - row, k)
+            if hi > lo:
+                out.send({"kind": "block", "scan": index, "row": row + lo, "n": int(hi - lo)},
+                         [(f, a[lo:hi]) for f, a in arrays.items()])
+            row += k
     finally:
         reader.close()
 
@@ -174,7 +182,7 @@ def main(argv) -> int:
     out = _Out(os.dup(1))
     os.dup2(2, 1)
     sys.stdout = sys.stderr
-    path, chunk_points = argv[1], int(argv[2])
+    path, chunk_points, start, stop = argv[1], int(argv[2]), int(argv[3]), int(argv[4])
     try:
         from pye57 import libe57
     except ImportError:
@@ -185,9 +193,13 @@ def main(argv) -> int:
         try:
             scans = _describe(libe57, imf)
             out.send({"kind": "file", "scans": scans})
+            first = 0
+            stop = sum(s["points"] for s in scans) if stop < 0 else stop
             for i, scan in enumerate(scans):
-                if scan["coords"] is not None and scan["points"] > 0:
-                    _read_blocks(libe57, imf, out, i, scan, chunk_points)
+                n = scan["points"]
+                if scan["coords"] is not None and n > 0 and first < stop and first + n > start:
+                    _read_blocks(libe57, imf, out, i, scan, chunk_points, first, start, stop)
+                first += n
         finally:
             imf.close()
     except Exception as exc:  # libE57's E57Exception and anything else: a bad file
