@@ -15,7 +15,7 @@ log = logging.getLogger("lvlgpu.cli.levels")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("cloud", metavar="CLOUD", help="point cloud (.ply .pcd .xyz .txt .npy .las .laz)")
+    parser.add_argument("cloud", metavar="CLOUD", help="point cloud (.ply .pcd .xyz .txt .npy .las .laz .e57)")
     parser.add_argument("-o", "--out", metavar="DIR", required=True, help="output folder (replaced atomically)")
     g = parser.add_mutually_exclusive_group(required=True)
     g.add_argument("--axis", choices=("x", "y", "z"), help="scanning axis")

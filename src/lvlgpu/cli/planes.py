@@ -15,7 +15,7 @@ log = logging.getLogger("lvlgpu.cli.planes")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("cloud", metavar="CLOUD", help="point cloud (.ply .pcd .xyz .txt .npy .las .laz)")
+    parser.add_argument("cloud", metavar="CLOUD", help="point cloud (.ply .pcd .xyz .txt .npy .las .laz .e57)")
     parser.add_argument("-o", "--out", metavar="DIR", required=True, help="output folder")
     add_level_arguments(parser)
     g = parser.add_argument_group("outputs")

@@ -44,29 +44,33 @@ class PlaceInput:
 
 def load_inputs(paths: list[str], *, cloud_settings: CloudSettings | None = None,
                 progress=None) -> list[PlaceInput]:
-    """Scan set folders become clouds placed by their scan.toml; cloud files are read as they are;
-    each scan of an E57 file is one position placed by its pose (the prior)."""
-    from lvlgpu.io.clouds import read_cloud
-    from lvlgpu.io.scanset import ScanSet
-
+    """Every path's positions (:func:`load_input`), two or more in all."""
     if len(paths) < 2 and not any(Path(p).suffix.lower() == ".e57" for p in paths):
         raise InputError(f"needs at least two inputs, got {len(paths)}", key="INPUT")
     out = []
     for p in paths:
-        if Path(p).is_dir():
-            from lvlgpu.rangefinder import scan_to_cloud
-
-            scan = ScanSet(p)
-            cloud = scan_to_cloud(scan, cloud_settings or CloudSettings(), progress=progress)
-            out.append(PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan)))
-        elif Path(p).suffix.lower() == ".e57":
-            out.extend(_e57_inputs(p))
-        else:
-            cloud = read_cloud(p)
-            out.append(PlaceInput(str(p), "cloud", np.asarray(cloud.points), cloud.colors))
+        out.extend(load_input(p, cloud_settings=cloud_settings, progress=progress))
     if len(out) < 2:
         raise InputError(f"needs at least two positions, got {len(out)}", key="INPUT")
     return out
+
+
+def load_input(p: str, *, cloud_settings: CloudSettings | None = None, progress=None) -> list[PlaceInput]:
+    """A scan set folder becomes its cloud placed by its scan.toml; a cloud file is read as it is;
+    each scan of an E57 file is one position placed by its pose (the prior)."""
+    from lvlgpu.io.clouds import read_cloud
+    from lvlgpu.io.scanset import ScanSet
+
+    if Path(p).is_dir():
+        from lvlgpu.rangefinder import scan_to_cloud
+
+        scan = ScanSet(p)
+        cloud = scan_to_cloud(scan, cloud_settings or CloudSettings(), progress=progress)
+        return [PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan))]
+    if Path(p).suffix.lower() == ".e57":
+        return _e57_inputs(p)
+    cloud = read_cloud(p)
+    return [PlaceInput(str(p), "cloud", np.asarray(cloud.points), cloud.colors)]
 
 
 def _e57_inputs(path: str) -> list[PlaceInput]:

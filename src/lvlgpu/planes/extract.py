@@ -67,6 +67,26 @@ class Plane:
     uv: np.ndarray
 
     @property
+    def normal(self) -> np.ndarray:
+        """(3,) float64 unit normal, in the input cloud's coordinates."""
+        return np.asarray(self.record["normal"], np.float64)
+
+    @property
+    def offset_m(self) -> float:
+        """The plane is normal . x = offset_m."""
+        return float(self.record["offset_m"])
+
+    @property
+    def area_m2(self) -> float:
+        """The element's area (holes excluded), m^2."""
+        return float(self.record["area_m2"])
+
+    @property
+    def boundary_m(self) -> list[np.ndarray]:
+        """The outer ring, then one ring per hole: (K, 3) float64 points on the plane each."""
+        return [np.asarray(ring, np.float64) for ring in self.record["boundary_m"]]
+
+    @property
     def mesh_area_m2(self) -> float:
         """Total area of the mesh's triangles in space, m^2."""
         return float(triangle_areas_3d(self.vertices_m, self.triangles).sum())
