@@ -55,6 +55,19 @@ def test_readme_python_example_runs_as_written(tmp_path, monkeypatch, capsys):
     assert len(merged) == 400_000
 
 
+@pytest.mark.slow
+def test_docs_python_example_runs(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("pye57")
+    code = re.search(r"```python\n(.*?)```", (REPO / "docs" / "python.md").read_text(), re.S).group(1)
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    exec(compile(code, "docs/python.md", "exec"), namespace)  # noqa: S102
+    out = capsys.readouterr().out
+    assert f"{len(namespace['planes'].planes)} planes from the E57 file, " in out
+    assert len(namespace["same"].planes) == len(namespace["planes"].planes) >= 6
+    assert (tmp_path / "merged.ply").exists()
+
+
 def test_import_is_light_and_names_resolve():
     code = ("import sys, lvlgpu\n"
             "names = [n for n in lvlgpu.__all__ if getattr(lvlgpu, n) is None]\n"
