@@ -303,3 +303,29 @@ def test_register_e57_scans_and_merged_e57(pump_oracle, tmp_path):
     np.testing.assert_allclose(got, xyz[b] @ m[:3, :3].T + m[:3, 3], atol=1e-9)
     np.testing.assert_array_equal(placed["colorGreen"], rgb[b][:, 1])
     assert np.abs(got - xyz[b]).max() < 1e-2
+
+
+def test_damaged_files_never_escape_as_anything_but_input_error(pump, tmp_path):
+    """Flipped bytes, a zeroed page, a damaged XML section: the read succeeds (the damage hit the
+    embedded JPEG, which is not read) or raises InputError naming the file; never a crash or a hang."""
+    data = pump.read_bytes()
+    rng = np.random.default_rng(7)
+    refused = 0
+    for i in range(6):
+        d = bytearray(data)
+        if i % 3 == 0:
+            for p in rng.integers(0, len(d), 20):
+                d[p] ^= 0xFF
+        elif i % 3 == 1:
+            p = int(rng.integers(0, len(d) - 4096))
+            d[p:p + 4096] = bytes(4096)
+        else:
+            d[len(d) - int(rng.integers(1, 60_000))] ^= 0x55
+        f = tmp_path / f"damaged-{i}.e57"
+        f.write_bytes(bytes(d))
+        try:
+            assert len(read_cloud(f)) == 155_201
+        except InputError as exc:
+            assert exc.path == str(f)
+            refused += 1
+    assert refused >= 1
