@@ -122,6 +122,21 @@ def _match(planes, truth_planes, *, deg=3.0, dist=0.05):
     return out
 
 
+def _assert_merged_e57(out) -> None:
+    """merged.e57 (with pye57): one scan per merged position, its pose that position's matrix."""
+    pye57 = pytest.importorskip("pye57")
+    doc = json.loads((out / "registration.json").read_text())
+    merged = [i for i in doc["inputs"] if i["matrix"] is not None]
+    e57 = pye57.E57(str(out / "merged.e57"))
+    assert e57.scan_count == len(merged)
+    for k, inp in enumerate(merged):
+        header = e57.get_header(k)
+        m = np.asarray(inp["matrix"])
+        np.testing.assert_allclose(header.rotation_matrix, m[:3, :3], atol=1e-9)
+        np.testing.assert_allclose(header.translation, m[:3, 3], atol=1e-9)
+        assert header.point_count == inp["points"]
+
+
 @pytest.mark.slow
 def test_run_pair_gives_each_true_plane_once(campaign, tmp_path):
     from lvlgpu.sim import default_room
@@ -133,6 +148,7 @@ def test_run_pair_gives_each_true_plane_once(campaign, tmp_path):
     for name in ("registration.json", "merged.ply", "cloud.ply", "planes.json", "summary.json",
                  "preview.png", "report.html"):
         assert (out / name).is_file()
+    _assert_merged_e57(out)
     planes = json.loads((out / "planes.json").read_text())["planes"]
     page = (out / "report.html").read_text("utf-8")
     assert "2 positions: pos0, pos1" in page and page.count('class="plane-row"') == len(planes)
