@@ -329,3 +329,19 @@ def test_damaged_files_never_escape_as_anything_but_input_error(pump, tmp_path):
             assert exc.path == str(f)
             refused += 1
     assert refused >= 1
+
+
+def test_without_pye57_the_extra_is_named(pump, tmp_path, monkeypatch):
+    import os
+
+    fake = tmp_path / "site" / "pye57"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("raise ImportError('pye57 is not installed here')\n")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(fake.parent), os.environ.get("PYTHONPATH", "")]))
+    with pytest.raises(InputError, match=r"lvlgpu\[e57\]") as info:
+        read_cloud(pump)  # the child cannot import pye57
+    assert info.value.path == str(pump)
+    monkeypatch.setitem(sys.modules, "pye57", None)
+    with pytest.raises(InputError, match=r"lvlgpu\[e57\]"):
+        write_cloud(tmp_path / "x.e57", np.zeros((3, 3)))
+    assert not (tmp_path / "x.e57").exists()
