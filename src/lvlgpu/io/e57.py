@@ -168,11 +168,20 @@ def spherical_to_cartesian(r: np.ndarray, azimuth: np.ndarray, elevation: np.nda
 
 
 def apply_pose(points: np.ndarray, pose: np.ndarray | None) -> np.ndarray:
-    """(n, 3) points, (4, 4) pose or None -> (n, 3) float64 pose applied (R p + t)."""
+    """(n, 3) points, (4, 4) pose or None -> (n, 3) float64 pose applied (R p + t).
+
+    Element by element, in a fixed order, not through a matrix product: BLAS may round a row
+    differently with the block it falls in, and a chunked read must give the bits of a whole one.
+    """
     points = np.asarray(points, np.float64)
     if pose is None:
         return points
-    return points @ pose[:3, :3].T + pose[:3, 3]
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    out = np.empty_like(points)
+    for i in range(3):
+        r = pose[i]
+        out[:, i] = ((r[0] * x + r[1] * y) + r[2] * z) + r[3]
+    return out
 
 
 def colours_to_uint8(raw: np.ndarray, limits) -> np.ndarray:
