@@ -209,7 +209,8 @@ def colours_to_uint8(raw: np.ndarray, limits) -> np.ndarray:
 # --- the child process --------------------------------------------------------------------
 
 def _child_env() -> dict:
-    return dict(os.environ, PYTHONFAULTHANDLER="", PYTHONUNBUFFERED="1")
+    # No faulthandler dump: a crash is reported by its signal, in one line.
+    return dict(os.environ, PYTHONFAULTHANDLER="")
 
 
 class _Child:
@@ -217,7 +218,8 @@ class _Child:
 
     def __init__(self, path: Path, chunk_points: int, start: int, stop: int):
         self.path = path
-        self.stderr = tempfile.TemporaryFile()
+        self.max_count = chunk_points
+        self.stderr = tempfile.TemporaryFile()  # a file, not a pipe: a chatty child cannot block
         # -P: the script's folder (io/) must not shadow modules numpy imports.
         self.proc = subprocess.Popen([sys.executable, "-P", str(_CHILD), str(path), str(chunk_points),
                                       str(start), str(stop)],
@@ -261,6 +263,9 @@ class _Child:
             header = json.loads(self._exact(size).decode("utf-8"))
             arrays = {}
             for name, dtype, count in header.get("arrays", ()):
+                if np.dtype(dtype).kind not in "fiu" or not 0 <= int(count) <= self.max_count:
+                    # a broken child must not choose our buffers
+                    raise InputError("cannot read E57 (the reader sent garbage)", path=self.path)
                 a = np.empty(int(count), np.dtype(dtype))
                 view = memoryview(a).cast("B")
                 got = 0
