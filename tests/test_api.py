@@ -168,3 +168,18 @@ def test_laspy_round_trip(tmp_path):
     again = lvlgpu.from_laspy(laspy.read(str(tmp_path / "c.las")))
     np.testing.assert_array_equal(again.points, back.points)
     np.testing.assert_array_equal(again.colors, cloud.colors)
+
+
+def test_docs_links_resolve():
+    """Every relative link of README.md and docs/*.md names a file in the repository (a clone
+    has the benchmark figures the README cites: docs/figures/*.json are committed)."""
+    dead = []
+    for md in [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]:
+        for m in re.finditer(r"\]\(([^)\s]+)\)", md.read_text("utf-8")):
+            target = m.group(1).split("#")[0]
+            if target and not re.match(r"[a-z]+:", target) and not (md.parent / target).exists():
+                dead.append(f"{md.name}: {target}")
+    assert not dead, dead
+    tracked = subprocess.run(["git", "-C", str(REPO), "ls-files", "docs/figures"], capture_output=True, text=True)
+    if tracked.returncode == 0 and tracked.stdout:  # in a git checkout: the figures are tracked, not ignored
+        assert {"docs/figures/bench_planes.json", "docs/figures/bench_register.json"} <= set(tracked.stdout.split())

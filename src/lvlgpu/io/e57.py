@@ -174,7 +174,7 @@ def apply_pose(points: np.ndarray, pose: np.ndarray | None) -> np.ndarray:
     differently with the block it falls in, and a chunked read must give the bits of a whole one.
     """
     points = np.asarray(points, np.float64)
-    if pose is None:
+    if pose is None or np.array_equal(pose, np.eye(4)):
         return points
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
     out = np.empty_like(points)
@@ -185,7 +185,7 @@ def apply_pose(points: np.ndarray, pose: np.ndarray | None) -> np.ndarray:
 
 
 def colours_to_uint8(raw: np.ndarray, limits) -> np.ndarray:
-    """(n, 3) colour as stored (float32 of integer or float values) -> (n, 3) uint8.
+    """(n, 3) colour as stored (uint16, or float32 of integer or float values) -> (n, 3) uint8.
 
     Each channel is mapped from its [minimum, maximum] (the file's colorLimits, else the field's
     declared range) onto 0..255 and rounded: 0..255 stays as it is, 0..65535 is divided by 257,
@@ -194,6 +194,9 @@ def colours_to_uint8(raw: np.ndarray, limits) -> np.ndarray:
     out = np.empty(raw.shape, np.uint8)
     for c in range(3):
         lo, hi = limits[c] if limits is not None else (None, None)
+        if lo == 0.0 and hi == 255.0 and raw.dtype.kind in "iu":  # 8-bit colour: as it is
+            out[:, c] = np.minimum(raw[:, c], 255)
+            continue
         v = raw[:, c].astype(np.float64)
         if lo is None or hi is None or not hi > lo:  # no usable limits: guess from the values
             top = float(v.max(initial=0.0))
@@ -427,6 +430,34 @@ def e57_count(path: str | os.PathLike) -> int:
     raise InputError("cannot read E57 (no metadata)", path=path)
 
 
+def _collect(path: Path, chunk_points: int) -> tuple[list[dict], list, dict[int, list[_Block]]]:
+    """Every block of the file: (scans metadata, poses, scan index -> its blocks in order)."""
+    parts: dict[int, list[_Block]] = {}
+    scans: list[dict] = []
+    poses: list = []
+    for scans, block in _stream(path, chunk_points):
+        if block is None:
+            poses = [_scan_pose(s, path) for s in scans]
+        else:
+            parts.setdefault(block.scan, []).append(block)
+    for i, meta in enumerate(scans):
+        skipped = sum(b.rows - len(b.points) for b in parts.get(i, ()))
+        if skipped:
+            log.info("%s: scan %r: skipped %d invalid or non-finite points of %d", path, meta["name"],
+                     skipped, meta["points"])
+    if not any(len(b.points) for blocks in parts.values() for b in blocks):
+        total = sum(s["points"] for s in scans)
+        raise InputError(f"no points (all {total} are flagged invalid or are not finite)", path=path)
+    return scans, poses, parts
+
+
+def _joined(arrays: list):
+    """One array of the blocks' arrays (None when a block has none)."""
+    if any(a is None for a in arrays):
+        return None
+    return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
+
+
 def read_e57_scans(path: str | os.PathLike, *, chunk_points: int = DEFAULT_CHUNK_POINTS) -> list[E57Scan]:
     """Read every scan of an E57 file, each on its own (the positions of ``lvlgpu register``).
 
@@ -438,33 +469,14 @@ def read_e57_scans(path: str | os.PathLike, *, chunk_points: int = DEFAULT_CHUNK
         InputError: as :func:`iter_e57_chunks`, and when no scan has a valid point.
     """
     path = Path(path)
-    parts: dict[int, list[_Block]] = {}
-    scans: list[dict] = []
-    poses: list = []
-    for scans, block in _stream(path, chunk_points):
-        if block is None:
-            poses = [_scan_pose(s, path) for s in scans]
-        else:
-            parts.setdefault(block.scan, []).append(block)
+    scans, poses, parts = _collect(path, chunk_points)
     out = []
     for i, meta in enumerate(scans):
         blocks = [b for b in parts.get(i, ()) if len(b.points)]
-        skipped = sum(b.rows - len(b.points) for b in parts.get(i, ()))
-        if skipped:
-            log.info("%s: scan %r: skipped %d invalid or non-finite points of %d", path, meta["name"],
-                     skipped, meta["points"])
-        if not blocks:
-            continue
-
-        def joined(arrays):
-            return None if any(a is None for a in arrays) else (
-                arrays[0] if len(arrays) == 1 else np.concatenate(arrays))
-
-        out.append(E57Scan(joined([b.points for b in blocks]), joined([b.colors for b in blocks]),
-                           joined([b.intensity for b in blocks]), poses[i], meta["name"], skipped))
-    if not out:
-        total = sum(s["points"] for s in scans)
-        raise InputError(f"no points (all {total} are flagged invalid or are not finite)", path=path)
+        if blocks:
+            out.append(E57Scan(_joined([b.points for b in blocks]), _joined([b.colors for b in blocks]),
+                               _joined([b.intensity for b in blocks]), poses[i], meta["name"],
+                               sum(b.rows - len(b.points) for b in parts[i])))
     return out
 
 
@@ -472,25 +484,25 @@ def read_e57(path: str | os.PathLike):
     """Every scan of an E57 file as one :class:`~lvlgpu.io.clouds.Cloud` in the common frame.
 
     ``extra`` holds ``intensity`` (float32, where every scan has it) and ``scan`` (uint16, the
-    index of each point's scan among the scans read) when the file has several scans.
+    index of each point's scan in the file) when the file has several scans.
     ``skipped_invalid`` counts the points dropped (flagged invalid or non-finite).
     """
     from lvlgpu.io.clouds import Cloud
 
     path = Path(path)
-    scans = read_e57_scans(path)
-    points = np.concatenate([s.points for s in scans]) if len(scans) > 1 else scans[0].points
-    colors = None
-    if all(s.colors is not None for s in scans):
-        colors = np.concatenate([s.colors for s in scans]) if len(scans) > 1 else scans[0].colors
-    elif any(s.colors is not None for s in scans):
+    scans, _, parts = _collect(path, DEFAULT_CHUNK_POINTS)
+    blocks = [b for i in sorted(parts) for b in parts[i] if len(b.points)]
+    colors = _joined([b.colors for b in blocks])
+    if colors is None and any(b.colors is not None for b in blocks):
         log.warning("%s: some scans have no colour; the cloud is read without colour", path)
     extra = {}
-    if all(s.intensity is not None for s in scans):
-        extra["intensity"] = np.concatenate([s.intensity for s in scans])
+    intensity = _joined([b.intensity for b in blocks])
+    if intensity is not None:
+        extra["intensity"] = intensity
     if len(scans) > 1:
-        extra["scan"] = np.repeat(np.arange(len(scans), dtype=np.uint16), [len(s) for s in scans])
-    return Cloud(points, colors, extra, 0, path, skipped_invalid=sum(s.skipped for s in scans))
+        extra["scan"] = np.concatenate([np.full(len(b.points), b.scan, np.uint16) for b in blocks])
+    skipped = sum(b.rows - len(b.points) for bl in parts.values() for b in bl)
+    return Cloud(_joined([b.points for b in blocks]), colors, extra, 0, path, skipped_invalid=skipped)
 
 
 # --- writing ------------------------------------------------------------------------------

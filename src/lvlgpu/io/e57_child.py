@@ -27,7 +27,8 @@ CARTESIAN = ("cartesianX", "cartesianY", "cartesianZ")
 SPHERICAL = ("sphericalRange", "sphericalAzimuth", "sphericalElevation")
 COLOURS = ("colorRed", "colorGreen", "colorBlue")
 # Buffer dtype per field: coordinates as doubles (libE57 converts scaled integers and floats),
-# colour as float32 (exact for every integer colour up to 16 bits and for float colour),
+# colour as float32 (exact for every integer colour up to 16 bits and for float colour; uint16
+# where the field is an integer of up to 16 bits),
 # intensity as float32, the validity flags as int8.
 DTYPES = {**{f: "<f8" for f in CARTESIAN + SPHERICAL}, **{f: "<f4" for f in COLOURS},
           "intensity": "<f4", "cartesianInvalidState": "i1", "sphericalInvalidState": "i1",
@@ -140,11 +141,18 @@ def _describe(libe57, imf):
         colour = all(c in names for c in COLOURS)
         if colour:
             fields += list(COLOURS)
+        # Integer colour of up to 16 bits travels as uint16 (half the bytes, no conversion).
+        dtypes = {f: DTYPES[f] for f in fields}
+        for c in COLOURS if colour else ():
+            bounds = _bounds(libe57, proto.get(c))
+            if (proto.get(c).type() == libe57.NodeType.E57_INTEGER and bounds is not None
+                    and bounds[0] >= 0 and bounds[1] <= 65535):
+                dtypes[c] = "<u2"
         name = _child(libe57, scan, "name")
         scans.append({
             "name": libe57.StringNode(name).value() if name is not None
             and name.type() == libe57.NodeType.E57_STRING else f"scan {i}",
-            "points": int(points.childCount()), "coords": coords, "fields": fields,
+            "points": int(points.childCount()), "coords": coords, "fields": dtypes,
             "pose": _pose(libe57, scan),
             "colour_limits": _colour_limits(libe57, scan, proto) if colour else None,
         })
@@ -157,7 +165,7 @@ def _read_blocks(libe57, imf, out, index, scan, chunk_points, first, start, stop
     reader cannot seek)."""
     data3d = libe57.VectorNode(imf.root().get("data3D"))
     points = libe57.CompressedVectorNode(libe57.StructureNode(data3d.get(index)).get("points"))
-    arrays = {f: np.empty(chunk_points, DTYPES[f]) for f in scan["fields"]}
+    arrays = {f: np.empty(chunk_points, dtype) for f, dtype in scan["fields"].items()}
     buffers = libe57.VectorSourceDestBuffer()
     for f, a in arrays.items():
         buffers.append(libe57.SourceDestBuffer(imf, f, a, chunk_points, True, True))
