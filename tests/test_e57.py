@@ -271,7 +271,17 @@ def test_write_cloud_e57_round_trip(pump_oracle, tmp_path):
     np.testing.assert_array_equal(back.colors, rgb[:1000])
     with pytest.raises(InputError, match=r"scans\[0\]"):
         write_e57(tmp_path / "bad.e57", [E57Scan(np.zeros((3, 2)))])
+    with pytest.raises(InputError, match=r"scans\[1\].*rigid"):
+        write_e57(tmp_path / "bad.e57", [E57Scan(xyz[:5]), E57Scan(xyz[:5], pose=np.diag([2.0, 1, 1, 1]))])
     assert not (tmp_path / "bad.e57").exists()
+    # a scan without colour beside one with: the cloud has none, and neither have its chunks
+    mixed = tmp_path / "mixed.e57"
+    write_e57(mixed, [E57Scan(xyz[:100], rgb[:100]), E57Scan(xyz[100:300], None, None, STATION_POSE)])
+    cloud = read_cloud(mixed)
+    assert cloud.colors is None and len(cloud) == 300
+    np.testing.assert_allclose(cloud.points, xyz[:300], atol=1e-9)
+    assert all(c.colors is None for c in iter_e57_chunks(mixed))
+    assert [s.colors is not None for s in read_e57_scans(mixed)] == [True, False]
 
 
 def test_register_e57_scans_and_merged_e57(pump_oracle, tmp_path):
