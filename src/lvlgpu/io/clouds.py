@@ -75,7 +75,8 @@ def read_cloud(path: str | os.PathLike, *, skip_nonfinite: bool = True) -> Cloud
     Args:
         path: a .ply, .pcd, .xyz, .txt, .npy, .las, .laz or .e57 file.
         skip_nonfinite: drop points with a NaN or infinite coordinate (counted in
-            ``skipped_nonfinite``); False keeps them.
+            ``skipped_nonfinite``); False keeps them. E57 points flagged invalid or not finite
+            are always dropped (counted in ``skipped_invalid``).
 
     Returns:
         The Cloud.
