@@ -180,8 +180,10 @@ def test_cells_map_to_space_and_back(room):
 
 def test_save_and_load_round_trip(room, tmp_path):
     im = level_image(*room, axis="z", level_m=1.5, thickness_m=0.5, qd_m=0.1, rotation_deg=(3.0, 1.0))
-    im.save(tmp_path / "lv")
-    back = LevelImage.load(tmp_path / "lv")
+    from lvlgpu.io.level_images import read_level_image, write_level_image
+
+    write_level_image(tmp_path / "lv", im)
+    back = read_level_image(tmp_path / "lv")
     assert back.to_json() == im.to_json()
     np.testing.assert_array_equal(back.color, im.color)
     np.testing.assert_array_equal(back.occupancy, im.occupancy)

@@ -35,6 +35,7 @@ def run(args) -> int:
 
     from lvlgpu.errors import InputError
     from lvlgpu.io.clouds import read_cloud
+    from lvlgpu.io.level_images import write_level_image
     from lvlgpu.io.ply import read_ply_views
     from lvlgpu.levels import level_image
 
@@ -70,7 +71,7 @@ def run(args) -> int:
         along = args.axis if args.normal is None else args.normal
         raise InputError(f"no points in the level {args.at} +- {args.thickness / 2} m along {along}",
                          key="--at")
-    image.save(args.out)
+    write_level_image(args.out, image)
     log.info("%s: %dx%d px, %d points", args.out, image.width_px, image.height_px, image.points)
     return 0
 

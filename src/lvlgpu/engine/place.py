@@ -127,7 +127,8 @@ def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
     plane, its area what both saw together.
     """
     from lvlgpu.io.clouds import write_cloud
-    from lvlgpu.planes import extract_planes, write_planes_outputs
+    from lvlgpu.io.planes import write_planes_outputs
+    from lvlgpu.planes import extract_planes
     from lvlgpu.register import register_clouds
 
     cloud_settings = cloud_settings or CloudSettings()

@@ -8,10 +8,10 @@ arrays, the colours gathered): for a 10 M-point slab about 1.8 times the memory 
 
 1. per chunk, on a thread pool: the slab mask and the extent of the slab's image coordinates;
 2. the origin and size from those extents (eq. 1, 5);
-3. per chunk, on the pool: cell indices, point counts and exact integer colour sums (packed
-   bincounts), while the main thread adds each chunk's depths into the per-cell sums in chunk
-   order with ``np.add.at``, so every cell's float64 depth sum is the same sequence of additions
-   as one ``np.bincount`` over the whole slab: the images equal the single-pass oracle bit for bit.
+3. per chunk, on the pool: cell indices, point counts, exact integer depth sums (the fixed-point
+   depths of :func:`lvlgpu.levels.image.quantise_depth`) and exact integer colour sums (packed
+   bincounts); the main thread adds them up. Every sum is exact, so the images equal the
+   whole-slab path (:func:`lvlgpu.levels.image._rasterise`) bit for bit, in any chunking.
 
 The numpy kernels (compare, floor, divide, cast) release the GIL, so two cores share the work;
 memory beyond the input is a few chunks' temporaries, whatever N.
@@ -27,7 +27,8 @@ import os
 import numpy as np
 
 from lvlgpu.levels.image import (AXIS_INDEX, IMAGE_AXES, CellMeans, LevelImage, _bincount_packed_colors,
-                                 _float32_bounds, _image_from_means, _levelled_column)
+                                 _float32_bounds, _image_from_means, _levelled_column, depth_bits,
+                                 depth_of_sums, quantise_depth)
 
 CHUNK_POINTS = 1 << 20  # rows per chunk: 1 M points keep each temporary near 8 MB
 
@@ -66,18 +67,22 @@ def level_image_chunked(points, colors, *, axis: str, level_m: float, thickness_
         depth_sum = np.zeros(size, np.float64)
         colour_sum = None if colors is None else np.zeros((size, 3), np.float64)
 
+        bits = depth_bits(thickness_m)
+
         def cells(job):
-            return cut.cells(job, colors, origin=(ox, oy), qd_m=qd_m, width=width, size=size)
+            return cut.cells(job, colors, origin=(ox, oy), qd_m=qd_m, width=width, size=size,
+                             level_m=level_m, bits=bits)
 
         jobs = _jobs(spans, extents, min_points=max(CHUNK_POINTS, size))
         ahead = threads + 1 if size <= CHUNK_POINTS else 2  # each job's partial sums are size long
-        for flat, depth, cnt, csum in _in_order(pool, cells, jobs, ahead=ahead):
-            np.add.at(depth_sum, flat, depth)  # in chunk order: the additions of one bincount
+        for dsum, cnt, csum in _in_order(pool, cells, jobs, ahead=ahead):
+            depth_sum += dsum  # exact integer sums: any order gives the same bits
             count += cnt
             if colour_sum is not None:
                 colour_sum += csum
     with np.errstate(invalid="ignore", divide="ignore"):
-        means = CellMeans(count, depth_sum / count, None if colour_sum is None else colour_sum / count[:, None])
+        means = CellMeans(count, depth_of_sums(level_m, depth_sum, count, bits),
+                          None if colour_sum is None else colour_sum / count[:, None])
     return _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (ox, oy),
                              rot, total, matrix)
 
@@ -180,9 +185,9 @@ class _SlabCut:
         np.floor(x, out=x)
         return x.astype(np.int64)
 
-    def cells(self, job, colors, *, origin, qd_m, width, size):
-        """(flat cell index, float64 depth, (size,) counts, (size, 3) colour sums or None) of one
-        job's slab points (its chunks' (span, slab rows)), in input order."""
+    def cells(self, job, colors, *, origin, qd_m, width, size, level_m, bits):
+        """((size,) exact depth sums, (size,) counts, (size, 3) colour sums or None) of one job's
+        slab points (its chunks' (span, slab rows))."""
         flats, depths, cols = [], [], []
         for span, keep in job:
             p = self._rows(span)
@@ -199,6 +204,7 @@ class _SlabCut:
         flat = flats[0] if len(flats) == 1 else np.concatenate(flats)
         depth = depths[0] if len(depths) == 1 else np.concatenate(depths)
         cnt = np.bincount(flat, minlength=size)
+        dsum = np.bincount(flat, weights=quantise_depth(np, depth, level_m, bits), minlength=size)
         csum = None
         if colors is not None:
             c = cols[0] if len(cols) == 1 else np.concatenate(cols)
@@ -207,4 +213,4 @@ class _SlabCut:
             else:
                 csum = np.stack([np.bincount(flat, weights=c[:, k].astype(np.float64), minlength=size)
                                  for k in range(c.shape[1])], axis=1)
-        return flat, depth, cnt, csum
+        return dsum, cnt, csum

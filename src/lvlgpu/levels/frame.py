@@ -462,7 +462,8 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
                max_points: int = 200_000, max_votes: int = 5_000, normal_voxel_m: float | None = None,
                mode_radius_deg: float = 4.0,
                parallel_deg: float = 3.0, merge_deg: float = 1.0, refine_points: int = 20_000,
-               tolerance_deg: float = 0.02, hv_tolerance_deg: float = 0.05, seed: int = 0) -> Frame:
+               tolerance_deg: float = 0.02, hv_tolerance_deg: float = 0.05, seed: int = 0,
+               rng: np.random.Generator | None = None) -> Frame:
     """Find the up direction, the wall families and the slanted planes' directions of a cloud.
 
     Args:
@@ -480,6 +481,8 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
         tolerance_deg: the refinement's final step.
         hv_tolerance_deg: a frame this close to an R(h, v) is that R(h, v).
         seed: seed of the subsample (the result is deterministic).
+        rng: the generator of :func:`frame_sample` when ``points`` is that sample, drawn already
+            (out of core, while streaming): the search then goes on exactly as on the whole cloud.
 
     Returns:
         A :class:`Frame`.
@@ -494,9 +497,10 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if len(pts) < 10:
         raise InputError(f"need at least 10 finite points, got {len(pts)}", key="points")
-    rng = np.random.default_rng(seed)
-    if len(pts) > max_points:
-        pts = pts[rng.choice(len(pts), max_points, replace=False)]
+    if rng is None:
+        pick, rng = frame_sample(len(pts), max_points=max_points, seed=seed)
+        if pick is not None:
+            pts = pts[pick]
     pts = pts.astype(np.float64)
     timings = {}
     t = time.perf_counter()
@@ -580,6 +584,15 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
     frames = level_frames(up, families, hv_tolerance_deg=hv_tolerance_deg)
     timings["total_s"] = time.perf_counter() - t0
     return Frame(up, families, frames, timings)
+
+
+def frame_sample(n: int, *, max_points: int = 200_000, seed: int = 0):
+    """The subsample :func:`find_frame` searches: (indices into the n finite points, or None for
+    all of them; the generator, to hand to ``find_frame(sample, rng=...)``)."""
+    rng = np.random.default_rng(seed)
+    if n > max_points:
+        return rng.choice(n, max_points, replace=False), rng
+    return None, rng
 
 
 def _common_perpendicular(modes: list, up0: np.ndarray, parallel_deg: float) -> np.ndarray:

@@ -14,6 +14,13 @@ rounded half to even (alpha 0 where empty, 255 elsewhere).
 
 Float policy: cell indices and sums are computed in float64 on every backend (jax inside
 ``jax.enable_x64``), so every backend puts each point in the same cell; images are float32.
+
+Exact sums: a cell's depth is summed as integers, so that the sum does not depend on the order of
+the additions (chunks, threads, a Dask cluster's reduction tree, a GPU's atomics all give the same
+bits). Each point's scanning coordinate c is taken as ``q = round((c - level_m) * 2**bits)``, an
+integer of at most 2**21 in magnitude (:func:`depth_bits`: 2**-bits is 2**-21 of the half
+thickness, 10 nm for a 4 cm slab), so the float64 sum of up to 2**31 of them is exact; the depth is
+``level_m + (sum q / count) * 2**-bits``. Colour sums are integers already (uint8).
 """
 
 from __future__ import annotations
@@ -21,7 +28,6 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -185,19 +191,25 @@ class LevelImage:
             doc["rotation"] = [[float(v) for v in row] for row in np.asarray(self.matrix)]
         return doc
 
-    def save(self, directory: str | Path) -> Path:
-        """Write DIR/level.tiff, DIR/color.png and DIR/level.json atomically
-        (:func:`lvlgpu.io.level_images.write_level_image`)."""
-        from lvlgpu.io.level_images import write_level_image
 
-        return write_level_image(directory, self)
+DEPTH_SUM_BITS = 21  # |q| <= 2**21: float64 sums of 2**31 such integers are exact
 
-    @classmethod
-    def load(cls, directory: str | Path) -> "LevelImage":
-        """Read a folder written by :meth:`save` (:func:`lvlgpu.io.level_images.read_level_image`)."""
-        from lvlgpu.io.level_images import read_level_image
 
-        return read_level_image(directory)
+def depth_bits(thickness_m: float) -> int:
+    """Fixed-point bits of a slab's depth sums: (c - level_m) * 2**bits is at most 2**21 in
+    magnitude for every c in the slab (|c - level_m| <= thickness_m / 2)."""
+    return int(min(60, DEPTH_SUM_BITS - math.ceil(math.log2(thickness_m / 2.0))))
+
+
+def quantise_depth(xp, c, level_m: float, bits: int):
+    """The integers (as float64) whose sums give a slab's depth exactly, in any order."""
+    return xp.round((c - level_m) * (2.0 ** bits))
+
+
+def depth_of_sums(level_m: float, sum_q, count, bits: int) -> np.ndarray:
+    """(count,) mean depth from the exact sums of :func:`quantise_depth`; NaN where empty."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return level_m + (np.asarray(sum_q, np.float64) / count) * (2.0 ** -bits)
 
 
 @dataclass(frozen=True)
@@ -528,7 +540,11 @@ def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, fram
     cols = None
     if colors is not None:
         cols = _take(bk, bk.asarray(colors), keep)
-    means = scatter_mean(flat, c, cols, size=width * height, backend=bk.name, device=bk.device)
+    bits = depth_bits(thickness_m)
+    means = scatter_mean(flat, quantise_depth(xp, c, level_m, bits), cols, size=width * height,
+                         backend=bk.name, device=bk.device)
+    # the mean of exact integer sums: the same bits whatever the order the points were added in
+    means = CellMeans(means.count, level_m + means.depth * (2.0 ** -bits), means.color)
     return _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (ox, oy), rot, n,
                              matrix)
 

@@ -58,6 +58,47 @@ def _axis_coords(bk, points, axis: str, rmat):
     return xp.take(c, xp.nonzero(xp.isfinite(c))[0])
 
 
+SUM_BITS = 21  # a point's offset from its bin's edge in fixed point: |q| <= 2**21
+
+
+def histogram_bins(lo: float, hi: float, step_m: float, *, from_minimum: bool = False):
+    """(anchor, first, n_bins, edges, bits) of the level histogram of coordinates in [lo, hi]:
+    edges at integer multiples of step_m, or (``from_minimum``) at lo plus multiples of it; bits
+    of the exact bin sums (:func:`bin_sums`)."""
+    anchor = lo if from_minimum else 0.0
+    first = 0 if from_minimum else math.floor(lo / step_m)
+    n_bins = int(math.floor((hi - anchor) / step_m)) - first + 1
+    edges = anchor + (first + np.arange(n_bins + 1)) * step_m
+    bits = int(min(60, SUM_BITS - math.ceil(math.log2(2.0 * step_m))))
+    return anchor, first, n_bins, edges, bits
+
+
+def bin_sums(bk, c, anchor: float, first: int, n_bins: int, step_m: float, edges: np.ndarray, bits: int):
+    """Counts and exact coordinate sums per level of coordinates ``c`` (a backend array).
+
+    A point's offset from its level's lower edge is taken in fixed point, q = round((c - edge)
+    * 2**bits), |q| <= 2**21 (the offset is under two steps), so float64 sums of up to 2**31 of
+    them are exact integers: the sums, and the levels' means, do not depend on the order of the
+    additions (chunks, a cluster's reduction, a GPU). The coordinate sum of level k is
+    ``counts[k] * edges[k] + sums_q[k] * 2**-bits`` (:func:`level_sums`).
+
+    Returns:
+        counts (L,) int64 and sums_q (L,) float64 (integers), host numpy.
+    """
+    xp = bk.xp
+    idx = xp.clip(xp.astype(xp.floor((c - anchor) / step_m), xp.int64) - first, 0, n_bins - 1)
+    counts = bk.to_numpy(bk.bincount(idx, n_bins)).astype(np.int64)
+    e = xp.take(bk.asarray(edges, np.float64), idx)
+    q = xp.round((c - e) * (2.0 ** bits))
+    sums_q = bk.to_numpy(bk.scatter_add(idx, q, n_bins)).astype(np.float64)
+    return counts, sums_q
+
+
+def level_sums(counts: np.ndarray, sums_q: np.ndarray, edges: np.ndarray, bits: int) -> np.ndarray:
+    """(L,) coordinate sum of each level from :func:`bin_sums`' exact parts."""
+    return counts * edges[:-1] + sums_q * (2.0 ** -bits)
+
+
 def _histogram(bk, c, step_m: float, with_sums: bool, *, from_minimum: bool = False):
     """Counts (and coordinate sums) per level; edges at integer multiples of step_m, or (with
     ``from_minimum``) at the minimum coordinate plus multiples of it."""
@@ -65,14 +106,12 @@ def _histogram(bk, c, step_m: float, with_sums: bool, *, from_minimum: bool = Fa
     if int(c.shape[0]) == 0:
         raise InputError("no finite points", key="points")
     lo = float(xp.min(c))
-    anchor = lo if from_minimum else 0.0
-    first = 0 if from_minimum else math.floor(lo / step_m)
-    n_bins = int(math.floor((float(xp.max(c)) - anchor) / step_m)) - first + 1
-    idx = xp.clip(xp.astype(xp.floor((c - anchor) / step_m), xp.int64) - first, 0, n_bins - 1)
-    counts = bk.to_numpy(bk.bincount(idx, n_bins)).astype(np.int64)
-    sums = bk.to_numpy(bk.scatter_add(idx, c, n_bins)).astype(np.float64) if with_sums else None
-    edges = anchor + (first + np.arange(n_bins + 1)) * step_m
-    return counts, edges, sums
+    anchor, first, n_bins, edges, bits = histogram_bins(lo, float(xp.max(c)), step_m, from_minimum=from_minimum)
+    if not with_sums:
+        idx = xp.clip(xp.astype(xp.floor((c - anchor) / step_m), xp.int64) - first, 0, n_bins - 1)
+        return bk.to_numpy(bk.bincount(idx, n_bins)).astype(np.int64), edges, None
+    counts, sums_q = bin_sums(bk, c, anchor, first, n_bins, step_m, edges, bits)
+    return counts, edges, level_sums(counts, sums_q, edges, bits)
 
 
 def _run(bk, fn, *args):
@@ -144,12 +183,8 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
     """
     axis = check_axis(axis)
     step_m = _positive(step_m, "step_m")
-    prominence = _positive(prominence, "prominence")
-    significance = _positive(significance, "significance")
-    background_m = _positive(background_m, "background_m")
-    min_separation_m = _positive(min_separation_m, "min_separation_m")
     _check_rotation(rotation_deg)
-    (h, v), matrix, rmat = level_frame(rotation_deg, rotation)
+    rmat = level_frame(rotation_deg, rotation)[2]
     bk = get_backend(backend, device)
 
     def go():
@@ -162,8 +197,33 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
         return int(c.shape[0]), _histogram(bk, c, step_m, True, from_minimum=True)
 
     n, (counts, edges, sums) = _run(bk, go)
+    return levels_of_histogram(counts, edges, sums, points=n, axis=axis, step_m=step_m, min_points=min_points,
+                               min_fraction=min_fraction, prominence=prominence, significance=significance,
+                               background_m=background_m, min_separation_m=min_separation_m,
+                               rotation_deg=rotation_deg, rotation=rotation)
+
+
+def levels_of_histogram(counts, edges, sums, *, points: int, axis: str, step_m: float, min_points: int | None = None,
+                        min_fraction: float = 0.001, prominence: float = 1.2, significance: float = 6.0,
+                        background_m: float = 0.5, min_separation_m: float = 0.1, rotation_deg=(0.0, 0.0),
+                        rotation=None) -> list[Level]:
+    """:func:`find_levels`' peaks of a histogram already counted (out of core: summed over chunks).
+
+    Args:
+        counts, edges, sums: (L,) counts, (L + 1,) edges and (L,) coordinate sums per level
+            (:func:`histogram_bins`, :func:`bin_sums`, :func:`level_sums`).
+        points: the finite points counted.
+        the others: as for :func:`find_levels`.
+    """
+    axis = check_axis(axis)
+    step_m = _positive(step_m, "step_m")
+    prominence = _positive(prominence, "prominence")
+    significance = _positive(significance, "significance")
+    background_m = _positive(background_m, "background_m")
+    min_separation_m = _positive(min_separation_m, "min_separation_m")
+    (h, v), matrix, _ = level_frame(rotation_deg, rotation)
     if min_points is None:
-        min_points = max(20, int(math.ceil(min_fraction * n)))
+        min_points = max(20, int(math.ceil(min_fraction * points)))
     return _peaks(counts, edges, sums, axis=axis, step_m=step_m, min_points=int(min_points),
                   prominence=prominence, significance=significance, bg_bins=max(2, int(round(background_m / step_m))),
                   sep_bins=max(1, int(round(min_separation_m / step_m))), rotation=(h, v),

@@ -2,12 +2,12 @@
 
 The pipeline (:func:`extract_planes`) is imported lazily so that the 2-D kernels can be used without
 the level-image package. The planes package returns meshes and rings; the files are written by
-:func:`lvlgpu.io.planes.write_planes_outputs` (also reachable here as ``write_planes_outputs``).
+:func:`lvlgpu.io.planes.write_planes_outputs` (kernels take arrays; io/ writes files).
 """
 
 from __future__ import annotations
 
-__all__ = ["extract_planes", "write_planes_outputs", "PlanesResult"]
+__all__ = ["extract_planes", "PlanesResult"]
 
 
 def __getattr__(name):
@@ -15,8 +15,4 @@ def __getattr__(name):
         from lvlgpu.planes import extract
 
         return getattr(extract, name)
-    if name == "write_planes_outputs":  # it lives in lvlgpu.io.planes; kept here for callers
-        from lvlgpu.io.planes import write_planes_outputs
-
-        return write_planes_outputs
     raise AttributeError(name)

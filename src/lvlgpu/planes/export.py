@@ -97,11 +97,3 @@ def planes_mesh_arrays(result):
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8)
     return np.concatenate(verts), np.concatenate(tris), np.concatenate(cols)
 
-
-def __getattr__(name):
-    # the writer moved to lvlgpu.io.planes (the planes package returns meshes and rings; io writes)
-    if name == "write_planes_outputs":
-        from lvlgpu.io.planes import write_planes_outputs
-
-        return write_planes_outputs
-    raise AttributeError(name)

@@ -248,6 +248,7 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
     opts = dict(settings=settings, min_coverage=min_coverage, min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
                 max_rms_m=settings.qd_m if max_rms_m is None else max_rms_m, min_density=min_density)
     bar = progress(total=len(levels), desc="planes", unit="level") if progress is not None else None
+    select = array_slab_select(pts, cols)
     for lv in levels:
         if bar is not None:
             bar.update(1)
@@ -270,24 +271,48 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
             ia, ib = IMAGE_AXES[lv.axis]
             cells = _cells(img, bk.to_numpy(cloud.slab_coordinate(ia, keep)),
                            bk.to_numpy(cloud.slab_coordinate(ib, keep)))
-            for e in _image_elements(img, pts[sel], None if cols is None else cols[sel], cells, **opts):
-                img_e, others = img, []
-                for _ in range(_RELEVEL_ROUNDS):
-                    if _tilt_deg(e.normal, img_e.rotation[_AXIS[lv.axis]]) <= relevel_deg:
-                        break
-                    # the plane is not quite parallel to its family (a floor 1 degree off the
-                    # ceiling): its own level frame, so the slab follows it across the room; a fit
-                    # to a slab that cut the plane short leans towards the old axis: again
-                    img_e, e, others = _relevel(pts, cols, img_e, e, **opts)
-                # the plane's own frame can show it in parts (a floor split where furniture
-                # narrows it): each part is a candidate, not only the one the search followed
-                candidates += [(img_e, f, lf.axes[lv.axis]) for f in [e] + others]
+            candidates += level_candidates(img, pts[sel], None if cols is None else cols[sel], cells,
+                                           family=lf.axes[lv.axis], select=select, relevel_deg=relevel_deg, **opts)
         t_elem += time.perf_counter() - t
     if bar is not None:
         bar.close()
     totals["images_s"] += t_img
     totals["elements_s"] += t_elem
     return candidates, len(levels)
+
+
+def level_candidates(img, slab, slab_cols, cells, *, family: int, select, relevel_deg: float, **opts):
+    """[(image, element, family)] of one level image's planes, each relevelled where its fit
+    leans off the axis (``select(rot, k, lo, hi)`` gives the points of a slab of another frame:
+    :func:`array_slab_select` in memory; out of core, a pass over the file)."""
+    out = []
+    for e in _image_elements(img, slab, slab_cols, cells, **opts):
+        img_e, others = img, []
+        for _ in range(_RELEVEL_ROUNDS):
+            if _tilt_deg(e.normal, img_e.rotation[_AXIS[img.axis]]) <= relevel_deg:
+                break
+            # the plane is not quite parallel to its family (a floor 1 degree off the
+            # ceiling): its own level frame, so the slab follows it across the room; a fit
+            # to a slab that cut the plane short leans towards the old axis: again
+            img_e, e, others = _relevel(select, img_e, e, **opts)
+        # the plane's own frame can show it in parts (a floor split where furniture
+        # narrows it): each part is a candidate, not only the one the search followed
+        out += [(img_e, f, family) for f in [e] + others]
+    return out
+
+
+def array_slab_select(pts, cols):
+    """``select(rot, k, lo, hi)``: the points (and colours) with lo <= (rot p)_k < hi, in input
+    order. The levelled coordinate is :func:`lvlgpu.levels.image._levelled_column`'s formula, one
+    point at a time, so a pass over a file's chunks selects exactly the same points."""
+    from lvlgpu.levels.image import _levelled_column
+
+    def select(rot, k, lo, hi):
+        c = _levelled_column(np, pts, np.asarray(rot, np.float64), k)
+        keep = np.flatnonzero((c >= lo) & (c < hi))
+        return pts[keep], None if cols is None else cols[keep]
+
+    return select
 
 
 def _tilt_deg(normal, axis_dir) -> float:
@@ -377,7 +402,7 @@ def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + k + k @ k / (1.0 + c)
 
 
-def _relevel(pts, cols, img, e: Element, **opts):
+def _relevel(select, img, e: Element, **opts):
     """The element found again in its own level frame: the image's frame turned (the least turn)
     so that its scanning axis is the element's fitted normal, the slab centred on the fitted plane.
     Returns (image, element, the image's other elements on the plane); the given ones (and no
@@ -390,12 +415,9 @@ def _relevel(pts, cols, img, e: Element, **opts):
     n = n if n @ r0[k] >= 0 else -n
     rot = r0 @ _rotation_onto(r0[k], n).T  # rows r_i turned by the same rotation: row k is n
     level = float(n @ e.centroid_m)
-    c = pts @ rot[k]
-    keep = np.flatnonzero((c >= level - img.thickness_m / 2.0) & (c < level + img.thickness_m / 2.0))
-    if len(keep) < 3:
+    slab, slab_cols = select(rot, k, level - img.thickness_m / 2.0, level + img.thickness_m / 2.0)
+    if len(slab) < 3:
         return img, e, []
-    slab = pts[keep]
-    slab_cols = None if cols is None else cols[keep]
     new = level_image(slab, slab_cols, axis=img.axis, level_m=level, thickness_m=img.thickness_m, qd_m=img.qd_m,
                       rotation=rot)
     if new.points == 0:

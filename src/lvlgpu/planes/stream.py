@@ -1,0 +1,559 @@
+"""The planes of a cloud too large for memory: :func:`extract_planes` in passes over a file's chunks.
+
+The same steps as :func:`lvlgpu.planes.extract.extract_planes`, each a pass over the rows of the
+file (:mod:`lvlgpu.io.chunks`), keeping only what the step needs:
+
+1. the frame search's subsample (:func:`lvlgpu.levels.frame.frame_sample`: the same indices the
+   in-memory search draws) is gathered while streaming, with the finite points counted;
+2. the range of each scanned axis' levelled coordinate (min and max);
+3. the level histograms, counts and exact fixed-point sums per level
+   (:func:`lvlgpu.levels.scanning.bin_sums`), summed over chunks;
+4. each level's extent (the image origin and size, eq. 1, 5);
+5. each level's cell sums: counts, exact fixed-point depth sums, colour sums
+   (:func:`lvlgpu.levels.image.quantise_depth`), accumulated chunk by chunk;
+6. the points of the slabs whose image holds a part larger than min_area (only those slabs, in
+   batches of at most ``gather_points`` points), for the elements' fits; a plane relevelled into its
+   own frame takes one more pass for its new slab.
+
+Every sum is exact (integers, or integer-valued float64 below 2**53), so the result does not depend on
+the chunking or on the order partial sums are added in: it is bit-identical to ``extract_planes``
+on the same points in memory, and to a run whose passes are spread over a Dask cluster
+(``client``): the file is split into row ranges, each worker reads its own, and only the images,
+histograms and the gathered slabs travel.
+
+Memory: one chunk (``chunk_points`` rows and a few float64 columns of them), the frame sample,
+the images of the levels of one pass (40 bytes a cell), and a batch of gathered slab points;
+docs/planes.md gives the formula.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from lvlgpu.config import LevelSettings
+from lvlgpu.errors import InputError
+from lvlgpu.io.chunks import CHUNK_POINTS, ArrayCloud, open_cloud
+from lvlgpu.levels.image import (AXIS_INDEX, IMAGE_AXES, CellMeans, LevelImage, _bincount_packed_colors,
+                                 _image_from_means, _levelled_column, depth_bits, depth_of_sums, level_frame,
+                                 quantise_depth)
+from lvlgpu.levels.scanning import bin_sums, histogram_bins, level_sums, levels_of_histogram
+
+log = logging.getLogger(__name__)
+
+GATHER_POINTS = 8_000_000  # slab points gathered in one pass (about 30 bytes each with their cells)
+IMAGE_CELLS = 8_000_000  # level-image cells accumulated in one pass (40 bytes each)
+
+
+@dataclass(frozen=True, eq=False)
+class CloudSample:
+    """What a streamed run keeps of the cloud: the frame search's subsample (for previews).
+
+    Attributes:
+        points: (M, 3) float the subsample, in the order it was drawn.
+        colors: (M, 3) uint8 or None.
+        count: finite points in the cloud.
+        skipped_nonfinite: rows dropped (NaN or infinite coordinates).
+    """
+
+    points: np.ndarray
+    colors: np.ndarray | None
+    count: int
+    skipped_nonfinite: int
+
+
+@dataclass(frozen=True)
+class _Slab:
+    """A slab of a level frame: lo <= (r p)_k < hi, with image axes ia, ib (r None: identity)."""
+
+    r: np.ndarray | None
+    k: int
+    lo: float
+    hi: float
+    ia: int
+    ib: int
+
+
+def _coord(p: np.ndarray, r, k: int) -> np.ndarray:
+    """The levelled coordinate k of rows p in float64, with the in-memory path's formula."""
+    return p[:, k].astype(np.float64) if r is None else _levelled_column(np, p, r, k)
+
+
+class _Coords:
+    """Per chunk: each (frame, axis) levelled coordinate computed once, for every level using it."""
+
+    def __init__(self, p):
+        self.p = p
+        self._cache = {}
+
+    def get(self, r, k):
+        key = (None if r is None else id(r), k)
+        if key not in self._cache:
+            self._cache[key] = _coord(self.p, r, k)
+        return self._cache[key]
+
+
+# --- the passes: (source, (start, stop), args, chunk_points) -> exact partial results ---------
+
+def _pass_sample(source, span, args, chunk_points):
+    """(finite points, skipped rows, wanted indices found, their rows, their colours). ``args``:
+    (sorted finite-numbered indices, the finite number of the span's first finite point)."""
+    want, first = args
+    n_fin, skipped, got_i, got_p, got_c = first, 0, [], [], []
+    for ch in source.chunks(*span, chunk_points=chunk_points):
+        lo, hi = np.searchsorted(want, [n_fin, n_fin + len(ch)])
+        if hi > lo:
+            local = want[lo:hi] - n_fin
+            got_i.append(want[lo:hi])
+            got_p.append(ch.points[local])
+            if ch.colors is not None:
+                got_c.append(ch.colors[local])
+        n_fin += len(ch)
+        skipped += ch.skipped_nonfinite
+    cat = (lambda xs, shape, dt: np.concatenate(xs) if xs else np.zeros(shape, dt))
+    pts = cat(got_p, (0, 3), np.float64)
+    return (n_fin - first, skipped, cat(got_i, (0,), np.int64), pts,
+            (cat(got_c, (0, 3), np.uint8) if got_c else None))
+
+
+def _pass_ranges(source, span, axes, chunk_points):
+    """[(min, max)] of each (r, k) in ``axes`` over the span's points (inf, -inf where none)."""
+    out = [[math.inf, -math.inf] for _ in axes]
+    for ch in source.chunks(*span, chunk_points=chunk_points):
+        if not len(ch):
+            continue
+        co = _Coords(ch.points)
+        for o, (r, k) in zip(out, axes):
+            c = co.get(r, k)
+            o[0], o[1] = min(o[0], float(c.min())), max(o[1], float(c.max()))
+    return out
+
+
+def _pass_histograms(source, span, hists, chunk_points):
+    """[(counts, exact sums_q)] of each histogram spec (r, k, anchor, first, n_bins, step, edges, bits)."""
+    from lvlgpu.backend import get_backend
+
+    bk = get_backend("numpy")
+    out = [(np.zeros(h[4], np.int64), np.zeros(h[4], np.float64)) for h in hists]
+    for ch in source.chunks(*span, chunk_points=chunk_points):
+        if not len(ch):
+            continue
+        co = _Coords(ch.points)
+        for (cnt, sq), (r, k, anchor, first, n_bins, step, edges, bits) in zip(out, hists):
+            c_, s_ = bin_sums(bk, co.get(r, k), anchor, first, n_bins, step, edges, bits)
+            cnt += c_
+            sq += s_
+    return out
+
+
+def _slab_rows(co: _Coords, slab: _Slab):
+    c = co.get(slab.r, slab.k)
+    keep = np.flatnonzero((c >= slab.lo) & (c < slab.hi))
+    return keep, c
+
+
+def _pass_extents(source, span, slabs, chunk_points):
+    """[(points, a_min, a_max, b_min, b_max)] of each slab's image coordinates."""
+    out = [[0, math.inf, -math.inf, math.inf, -math.inf] for _ in slabs]
+    for ch in source.chunks(*span, chunk_points=chunk_points):
+        if not len(ch):
+            continue
+        co = _Coords(ch.points)
+        for o, slab in zip(out, slabs):
+            keep, _ = _slab_rows(co, slab)
+            if not len(keep):
+                continue
+            sub = ch.points[keep]
+            a, b = _coord(sub, slab.r, slab.ia), _coord(sub, slab.r, slab.ib)
+            o[0] += len(keep)
+            o[1], o[2] = min(o[1], float(a.min())), max(o[2], float(a.max()))
+            o[3], o[4] = min(o[3], float(b.min())), max(o[4], float(b.max()))
+    return out
+
+
+def _pass_cells(source, span, jobs, chunk_points):
+    """[(counts, exact depth sums, colour sums or None)] per (slab, origin, qd, width, size,
+    level_m, bits, with colours) job: the level images' cell sums."""
+    out = []
+    for slab, origin, qd, width, size, level_m, bits, colored in jobs:
+        out.append([np.zeros(size, np.int64), np.zeros(size, np.float64),
+                    np.zeros((size, 3), np.float64) if colored else None])
+    for ch in source.chunks(*span, chunk_points=chunk_points):
+        if not len(ch):
+            continue
+        co = _Coords(ch.points)
+        for acc, (slab, origin, qd, width, size, level_m, bits, colored) in zip(out, jobs):
+            keep, c = _slab_rows(co, slab)
+            if not len(keep):
+                continue
+            sub = ch.points[keep]
+            col = _cell_index(_coord(sub, slab.r, slab.ia), origin[0], qd)
+            row = _cell_index(_coord(sub, slab.r, slab.ib), origin[1], qd)
+            flat = row * width + col
+            cnt = np.bincount(flat, minlength=size)
+            acc[0] += cnt
+            acc[1] += np.bincount(flat, weights=quantise_depth(np, c[keep], level_m, bits), minlength=size)
+            if acc[2] is not None and ch.colors is not None:
+                acc[2] += _bincount_packed_colors(flat, ch.colors[keep], size, int(cnt.max()))
+    return out
+
+
+def _cell_index(x: np.ndarray, origin: float, qd: float) -> np.ndarray:
+    """floor((x - origin) / qD) as int64: the ops of the in-memory rasteriser, in that order."""
+    x = x - origin
+    x /= qd
+    np.floor(x, out=x)
+    return x.astype(np.int64)
+
+
+def _pass_gather(source, span, slabs, chunk_points):
+    """[(points, colours or None)] of each slab, in file order."""
+    got = [([], []) for _ in slabs]
+    for ch in source.chunks(*span, chunk_points=chunk_points):
+        if not len(ch):
+            continue
+        co = _Coords(ch.points)
+        for (ps, cs), slab in zip(got, slabs):
+            keep, _ = _slab_rows(co, slab)
+            if len(keep):
+                ps.append(ch.points[keep])
+                if ch.colors is not None:
+                    cs.append(ch.colors[keep])
+    return [(np.concatenate(ps) if ps else np.zeros((0, 3)), np.concatenate(cs) if cs else None) for ps, cs in got]
+
+
+# --- combining partial results (exact: any order gives the same) ------------------------------
+
+def _add_sample(a, b):
+    return (a[0] + b[0], a[1] + b[1], np.concatenate([a[2], b[2]]), np.concatenate([a[3], b[3]]),
+            None if a[4] is None else np.concatenate([a[4], b[4]]))
+
+
+def _add_ranges(a, b):
+    return [[min(x[0], y[0]), max(x[1], y[1])] for x, y in zip(a, b)]
+
+
+def _add_histograms(a, b):
+    return [(x[0] + y[0], x[1] + y[1]) for x, y in zip(a, b)]
+
+
+def _add_extents(a, b):
+    return [[x[0] + y[0], min(x[1], y[1]), max(x[2], y[2]), min(x[3], y[3]), max(x[4], y[4])] for x, y in zip(a, b)]
+
+
+def _add_cells(a, b):
+    return [[x[0] + y[0], x[1] + y[1], None if x[2] is None else x[2] + y[2]] for x, y in zip(a, b)]
+
+
+def _add_gather(a, b):
+    out = []
+    for (pa, ca), (pb, cb) in zip(a, b):
+        out.append((np.concatenate([pa, pb]) if len(pb) else pa,
+                    None if ca is None and cb is None else np.concatenate([x for x in (ca, cb) if x is not None])))
+    return out
+
+
+class _Runner:
+    """Runs a pass over the source: locally over the whole file (one running partial), or on a
+    Dask cluster, one task per row range, the partial results combined on the cluster in a tree
+    (only the combined result comes back)."""
+
+    def __init__(self, source, *, chunk_points: int, client=None, parts_per_worker: int = 2):
+        self.source = source
+        self.chunk_points = chunk_points
+        self.client = client
+        n = source.count
+        if client is None:
+            self.parts = [(0, n)]
+        else:
+            workers = max(1, len(client.scheduler_info().get("workers", {})) or 1)
+            per = max(chunk_points, -(-n // (workers * parts_per_worker)))
+            per = -(-per // chunk_points) * chunk_points  # whole chunks: the same chunks as a local run
+            self.parts = [(i, min(n, i + per)) for i in range(0, n, per)]
+        self.passes = 0
+
+    def run(self, fn, args, combine, *, per_part_args=None):
+        self.passes += 1
+        arglist = per_part_args if per_part_args is not None else [args] * len(self.parts)
+        if self.client is None:
+            acc = None
+            for part, a in zip(self.parts, arglist):
+                r = fn(self.source, part, a, self.chunk_points)
+                acc = r if acc is None else combine(acc, r)
+            return acc
+        c = self.client
+        futures = [c.submit(fn, self.source, part, a, self.chunk_points, pure=False)
+                   for part, a in zip(self.parts, arglist)]
+        while len(futures) > 1:  # pairwise, in order (the gathers are concatenated in file order)
+            nxt = [c.submit(combine, futures[i], futures[i + 1], pure=False) for i in range(0, len(futures) - 1, 2)]
+            if len(futures) % 2:
+                nxt.append(futures[-1])
+            futures = nxt
+        return futures[0].result()
+
+
+# --- the pipeline ---------------------------------------------------------------------------
+
+def open_source(cloud, *, client=None):
+    """A chunk source for ``cloud``: a path (:func:`lvlgpu.io.chunks.open_cloud`; a format read
+    whole is read here), an :class:`ArrayCloud`, or (points, colors) arrays."""
+    if isinstance(cloud, ArrayCloud) or hasattr(cloud, "chunks"):
+        return cloud
+    if isinstance(cloud, tuple):
+        return ArrayCloud(np.asarray(cloud[0]), None if cloud[1] is None else np.asarray(cloud[1]))
+    source = open_cloud(cloud)
+    if source.layout == "whole":  # ascii and compressed formats: in memory, read once
+        from lvlgpu.io.clouds import read_cloud
+
+        c = read_cloud(source.path)
+        if client is not None:
+            log.warning("%s: this format is read whole; its passes run here, not on the cluster", source.path)
+        return ArrayCloud(c.points, c.colors, source.path)
+    return source
+
+
+def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_points: int = CHUNK_POINTS,
+                        client=None, gather_points: int = GATHER_POINTS, image_cells: int = IMAGE_CELLS,
+                        min_width_px: int = 2, max_tilt_deg: float = 10.0, strip_px: int = 1,
+                        dedupe_m: float = 0.15, min_coverage: float = 0.5, max_rms_m: float | None = None,
+                        min_density: float = 0.5, relevel_deg: float = 0.1, progress=None):
+    """The planes of a cloud file, out of core: bit-identical to
+    :func:`lvlgpu.planes.extract.extract_planes` on the same points in memory.
+
+    Args:
+        cloud: a cloud file's path (any format :func:`lvlgpu.io.clouds.read_cloud` reads; the
+            binary PLY and PCD, LAS/LAZ and E57 ones in chunks), an :class:`ArrayCloud`, or a
+            (points, colors) pair.
+        settings: as for ``extract_planes``.
+        chunk_points: rows per chunk.
+        client: a ``distributed.Client``: the passes run on its workers (each reads its own rows
+            of the file, so the path must be the same on every worker: a shared folder).
+        gather_points: slab points gathered in one pass for the elements' fits.
+        image_cells: level-image cells accumulated in one pass.
+        the others: as for ``extract_planes``.
+
+    Returns:
+        (PlanesResult, CloudSample): the planes, and the frame search's subsample of the cloud
+        (for previews and reports).
+
+    Raises:
+        InputError: an unreadable or malformed file (naming it), fewer than 10 finite points.
+    """
+    from lvlgpu.levels.frame import find_frame, frame_sample
+    from lvlgpu.planes.extract import PlanesResult, Plane, _build_plane, _dedupe
+
+    settings = LevelSettings() if settings is None else settings
+    t0 = time.perf_counter()
+    source = open_source(cloud, client=client)
+    run = _Runner(source, chunk_points=chunk_points, client=client)
+    timings: dict[str, float] = {}
+
+    t = time.perf_counter()
+    sample = _draw_sample(run)
+    timings["sample_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    frame = find_frame(sample.points_for_frame, min_area_m2=settings.min_area_m2, backend=settings.backend,
+                       device=settings.device, rng=sample.rng)
+    timings["frame_s"] = time.perf_counter() - t
+    timings["rotation_s"] = timings["frame_s"]
+
+    t = time.perf_counter()
+    scans = _scan_levels(run, frame, settings, n_points=sample.cloud.count)
+    timings["levels_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    images = _level_images(run, scans, settings, colored=sample.cloud.colors is not None, image_cells=image_cells)
+    timings["images_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    opts = dict(settings=settings, min_coverage=min_coverage, min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
+                max_rms_m=settings.qd_m if max_rms_m is None else max_rms_m, min_density=min_density)
+    candidates = _candidates(run, scans, images, opts, relevel_deg=relevel_deg, gather_points=gather_points,
+                             progress=progress)
+    timings["elements_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    planes = [_build_plane(img, e, settings=settings, strip_px=strip_px, family=fam) for img, e, fam in candidates]
+    timings["polygons_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    kept = _dedupe(planes, dedupe_m=dedupe_m, max_angle_deg=2.0 * max_tilt_deg)
+    final = []
+    for i, p in enumerate(kept):
+        rec = dict(p.record, id=i, level_image=f"levels/plane-{i:03d}/level.json")
+        final.append(Plane(rec, p.level, p.element, p.mesh, p.vertices_m, p.triangles, p.uv))
+    timings["dedupe_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t0
+    timings["passes"] = run.passes
+    result = PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings,
+                          sum(len(s[2]) for s in scans), frame)
+    return result, sample.cloud
+
+
+@dataclass(frozen=True, eq=False)
+class _Sample:
+    cloud: CloudSample
+    points_for_frame: np.ndarray
+    rng: np.random.Generator
+
+
+def _draw_sample(run: _Runner, *, max_points: int = 200_000, seed: int = 0) -> _Sample:
+    """The frame search's subsample, drawn as :func:`find_frame` draws it from the finite points.
+
+    The indices count finite points. The first pass takes every row for finite (so the indices
+    are rows, and each row range starts at its first row) and counts them; where some were not,
+    each range's finite count is taken and the subsample drawn again from the true count."""
+    from lvlgpu.levels.frame import frame_sample
+
+    path = getattr(run.source, "path", None)
+    n = run.source.count
+    firsts = [p[0] for p in run.parts]
+    for _ in range(2):
+        pick, rng = frame_sample(n, max_points=max_points, seed=seed)
+        want = np.arange(n, dtype=np.int64) if pick is None else np.sort(pick)
+        n_fin, skipped, got, pts, cols = run.run(_pass_sample, None, _add_sample,
+                                                 per_part_args=[(want, f) for f in firsts])
+        if n_fin == n or n_fin < 10:
+            break
+        counts = run.run(_pass_count, None, lambda a, b: a + b) if len(run.parts) > 1 else [n_fin]
+        firsts = [int(v) for v in np.concatenate([[0], np.cumsum(counts)[:-1]])]
+        n = n_fin
+    if n_fin < 10:
+        raise InputError(f"need at least 10 finite points, got {n_fin}", path=path)
+    if skipped:
+        log.info("%s: skipped %d non-finite points of %d", path or "cloud", skipped, n_fin + skipped)
+    if pick is not None:  # rows back in the order drawn (got is sorted)
+        pos = np.searchsorted(got, pick)
+        pts, cols = pts[pos], None if cols is None else cols[pos]
+    return _Sample(CloudSample(pts, cols, n_fin, skipped), pts, rng)
+
+
+def _pass_count(source, span, args, chunk_points):
+    return [sum(len(ch) for ch in source.chunks(*span, chunk_points=chunk_points))]
+
+
+def _scan_levels(run, frame, settings, *, n_points):
+    """[(level frame, rotation kwargs, levels, r)] per level frame: the levels along its scanned axes."""
+    plan = []
+    axes = []
+    for lf in frame.frames:
+        rot = dict(rotation_deg=lf.rotation_deg) if lf.rotation_deg is not None else dict(rotation=lf.matrix)
+        r = level_frame(**rot)[2]
+        names = [a for a in ("x", "y", "z") if a in lf.axes]
+        plan.append((lf, rot, r, names))
+        axes += [(r, AXIS_INDEX[a]) for a in names]
+    ranges = run.run(_pass_ranges, axes, _add_ranges)
+    hists = []
+    for (r, k), (lo, hi) in zip(axes, ranges):
+        anchor, first, n_bins, edges, bits = histogram_bins(lo, hi, settings.level_step_m, from_minimum=True)
+        hists.append((r, k, anchor, first, n_bins, settings.level_step_m, edges, bits))
+    sums = run.run(_pass_histograms, hists, _add_histograms)
+    out, i = [], 0
+    for lf, rot, r, names in plan:
+        levels = []
+        for a in names:
+            cnt, sq = sums[i]
+            edges, bits = hists[i][6], hists[i][7]
+            levels += levels_of_histogram(cnt, edges, level_sums(cnt, sq, edges, bits), points=n_points, axis=a,
+                                          step_m=settings.level_step_m, **rot)
+            i += 1
+        out.append((lf, rot, levels, r))
+    return out
+
+
+def _level_images(run, scans, settings, *, colored: bool, image_cells: int):
+    """{(frame index, level index): LevelImage} of every level, in passes of at most image_cells cells."""
+    specs = []
+    for fi, (lf, rot, levels, r) in enumerate(scans):
+        frame3 = level_frame(**rot)
+        for li, lv in enumerate(levels):
+            thickness = settings.thickness_m or max(lv.thickness_m, 2 * settings.level_step_m)
+            ia, ib = (AXIS_INDEX[a] for a in IMAGE_AXES[lv.axis])
+            slab = _Slab(r, AXIS_INDEX[lv.axis], lv.level_m - thickness / 2.0, lv.level_m + thickness / 2.0, ia, ib)
+            specs.append(((fi, li), slab, lv, thickness, frame3))
+    extents = run.run(_pass_extents, [s[1] for s in specs], _add_extents) if specs else []
+    images, jobs = {}, []
+    for (key, slab, lv, thickness, frame3), (n, a0, a1, b0, b1) in zip(specs, extents):
+        if n == 0:
+            images[key] = _empty_image(lv.axis, lv.level_m, thickness, settings.qd_m, frame3)
+            continue
+        width = int(math.floor((a1 - a0) / settings.qd_m)) + 1
+        height = int(math.floor((b1 - b0) / settings.qd_m)) + 1
+        jobs.append((key, (slab, (a0, b0), settings.qd_m, width, width * height, lv.level_m, depth_bits(thickness),
+                           colored), (height, width), lv, thickness, frame3, n))
+    for group in _groups(jobs, lambda j: j[1][4], image_cells):
+        sums = run.run(_pass_cells, [j[1] for j in group], _add_cells)
+        for (key, job, shape, lv, thickness, frame3, n), (cnt, dsum, csum) in zip(group, sums):
+            bits = job[6]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                means = CellMeans(cnt, depth_of_sums(lv.level_m, dsum, cnt, bits),
+                                  None if csum is None else csum / cnt[:, None])
+            images[key] = _image_from_means(means, shape, lv.axis, lv.level_m, thickness, settings.qd_m, job[1],
+                                            frame3[0], n, frame3[1])
+    return images
+
+
+def _empty_image(axis, level_m, thickness, qd_m, frame3) -> LevelImage:
+    return LevelImage(np.zeros((0, 0), np.float32), np.zeros((0, 0, 4), np.uint8), np.zeros((0, 0), np.int32), axis,
+                      IMAGE_AXES[axis], level_m, thickness, qd_m, (0.0, 0.0), frame3[0], 0, frame3[1])
+
+
+def _groups(items, weight, budget):
+    """Consecutive items in groups whose weights add up to at most ``budget`` (at least one each)."""
+    out, cur, total = [], [], 0
+    for it in items:
+        w = weight(it)
+        if cur and total + w > budget:
+            out.append(cur)
+            cur, total = [], 0
+        cur.append(it)
+        total += w
+    if cur:
+        out.append(cur)
+    return out
+
+
+def _candidates(run, scans, images, opts, *, relevel_deg, gather_points, progress):
+    """The (image, element, family) candidates of every level, in the in-memory path's order."""
+    from lvlgpu.planes.extract import _cells, _has_large_part, level_candidates
+
+    settings = opts["settings"]
+    todo = []
+    for fi, (lf, rot, levels, r) in enumerate(scans):
+        for li, lv in enumerate(levels):
+            img = images[(fi, li)]
+            if img.points and _has_large_part(img, settings=settings, min_coverage=opts["min_coverage"],
+                                              min_width_px=opts["min_width_px"]):
+                t = img.thickness_m
+                todo.append(((fi, li), _Slab(r, AXIS_INDEX[lv.axis], lv.level_m - t / 2.0, lv.level_m + t / 2.0,
+                                             *(AXIS_INDEX[a] for a in IMAGE_AXES[lv.axis])), img.points))
+    slabs = {}
+    bar = progress(total=len(todo), desc="planes", unit="slab") if progress is not None else None
+
+    def select(rot, k, lo, hi):  # a relevelled plane's slab: one more pass
+        rot = np.asarray(rot, np.float64)
+        return run.run(_pass_gather, [_Slab(rot, k, lo, hi, 0, 1)], _add_gather)[0]
+
+    out = []
+    batches = _groups(todo, lambda t: t[2], gather_points)
+    for batch in batches:
+        got = run.run(_pass_gather, [t[1] for t in batch], _add_gather)
+        slabs = {t[0]: g for t, g in zip(batch, got)}
+        for key, slab, _ in batch:
+            fi, li = key
+            lf, rot, levels, r = scans[fi]
+            img = images[key]
+            pts, cols = slabs.pop(key)
+            a, b = _coord(pts, slab.r, slab.ia), _coord(pts, slab.r, slab.ib)
+            out.append((key, level_candidates(img, pts, cols, _cells(img, a, b), family=lf.axes[levels[li].axis],
+                                              select=select, relevel_deg=relevel_deg, **opts)))
+            del pts, cols, a, b
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    out.sort(key=lambda kc: kc[0])  # batches follow the levels' order already; keep it explicit
+    return [c for _, cands in out for c in cands]
