@@ -232,8 +232,16 @@ def bincount_oracle(points, colors, axis, level, thickness, qd):
     w, h = int(np.floor((a.max() - ox) / qd)) + 1, int(np.floor((b.max() - oy) / qd)) + 1
     idx = np.floor((b - oy) / qd).astype(np.int64) * w + np.floor((a - ox) / qd).astype(np.int64)
     cnt = np.bincount(idx, minlength=w * h)
+    # the contract's exact depth sums: fixed point, 2**-bits = 2**-21 of the half thickness
+    bits = 21 - int(np.ceil(np.log2(thickness / 2)))
+    q = np.round((c - level) * 2.0 ** bits)
+    assert np.abs(q).max() <= 2 ** 21
     with np.errstate(invalid="ignore", divide="ignore"):
-        depth = (np.bincount(idx, c, w * h) / cnt).astype(np.float32).reshape(h, w)
+        plain = np.bincount(idx, c, w * h) / cnt
+        exact = level + (np.bincount(idx, q, w * h) / cnt) * 2.0 ** -bits
+        # the fixed point is a rounding of each point's depth far below a float32 depth's step
+        np.testing.assert_allclose(exact, plain, rtol=0, atol=thickness * 2.0 ** -21)
+        depth = exact.astype(np.float32).reshape(h, w)
         rgb = np.stack([np.rint(np.bincount(idx, cols[:, k], w * h) / cnt) for k in range(3)], axis=1)
     color = np.zeros((h, w, 4), np.uint8)
     color[..., :3] = np.nan_to_num(rgb).reshape(h, w, 3)
@@ -245,7 +253,7 @@ def bincount_oracle(points, colors, axis, level, thickness, qd):
                                                   ("y", 4.0, 0.3)])
 def test_chunked_level_image_is_bit_identical_to_one_bincount(tmp_path, monkeypatch, axis, level, thickness):
     """A binary PLY read as strided views, cut in many small chunks on three threads: the images
-    equal the whole-slab np.bincount oracle bit for bit (depth sums added in the same order)."""
+    equal the whole-slab np.bincount oracle bit for bit (exact fixed-point depth sums)."""
     from lvlgpu.io.clouds import write_cloud
     from lvlgpu.io.ply import read_ply_views
     from lvlgpu.levels import chunked

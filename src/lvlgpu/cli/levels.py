@@ -28,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rotation", type=float, nargs=2, metavar=("H", "V"), default=(0.0, 0.0),
                         help="levelling rotation R(h, v) = R_x(v) R_z(h) in degrees, applied first")
     add_backend_arguments(parser)
+    from lvlgpu.cli.planes import add_stream_arguments
+
+    add_stream_arguments(parser)
 
 
 def run(args) -> int:
@@ -55,18 +58,34 @@ def run(args) -> int:
             raise InputError("give --normal or --rotation, not both", key="--normal")
 
         axis, rotation = "z", frame_of_normal(_parse_normal(args.normal))
-    # a PLY's vertex block as views: level_image converts only the slab's points
-    views = read_ply_views(args.cloud) if str(args.cloud).lower().endswith(".ply") else None
-    if views is None:
-        cloud = read_cloud(args.cloud)
-        points, colors, skipped = cloud.points, cloud.colors, cloud.skipped_nonfinite
+    from lvlgpu.cli.planes import stream_client
+
+    client, close = stream_client(args)
+    if args.backend == "numpy":
+        from lvlgpu.planes.stream import level_image_file
+
+        # two passes over the file's chunks (on the cluster with --scheduler): the image of
+        # level_image on the whole cloud, bit for bit, in memory bounded by a chunk and the image
+        try:
+            image = level_image_file(args.cloud, axis=axis, level_m=args.at, thickness_m=args.thickness,
+                                     qd_m=args.qd, rotation_deg=tuple(args.rotation), rotation=rotation,
+                                     chunk_points=args.chunk_points, client=client)
+        finally:
+            close()
     else:
-        points, colors, skipped = views.points, views.colors, views.nonfinite
-        if skipped:  # read_cloud logs its own count
-            log.info("%s: skipped %d non-finite points", args.cloud, skipped)
-    image = level_image(points, colors, axis=axis, level_m=args.at,
-                        thickness_m=args.thickness, qd_m=args.qd, rotation_deg=tuple(args.rotation),
-                        rotation=rotation, backend=args.backend, device=args.device)
+        close()
+        # a PLY's vertex block as views: level_image converts only the slab's points
+        views = read_ply_views(args.cloud) if str(args.cloud).lower().endswith(".ply") else None
+        if views is None:
+            cloud = read_cloud(args.cloud)
+            points, colors = cloud.points, cloud.colors
+        else:
+            points, colors, skipped = views.points, views.colors, views.nonfinite
+            if skipped:  # read_cloud logs its own count
+                log.info("%s: skipped %d non-finite points", args.cloud, skipped)
+        image = level_image(points, colors, axis=axis, level_m=args.at,
+                            thickness_m=args.thickness, qd_m=args.qd, rotation_deg=tuple(args.rotation),
+                            rotation=rotation, backend=args.backend, device=args.device)
     if image.points == 0:
         along = args.axis if args.normal is None else args.normal
         raise InputError(f"no points in the level {args.at} +- {args.thickness / 2} m along {along}",

@@ -25,6 +25,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--no-preview", action="store_true", help="do not render preview.png")
     add_report_argument(g)
     add_backend_arguments(parser)
+    add_stream_arguments(parser)
+
+
+def add_stream_arguments(parser: argparse.ArgumentParser) -> None:
+    """--chunk-points and --scheduler: the cloud is read in chunks, on this machine or a cluster."""
+    g = parser.add_argument_group("large clouds")
+    g.add_argument("--chunk-points", type=int, default=1 << 20, metavar="N",
+                   help="points read at a time (memory is a few chunks plus the level images; default 1048576)")
+    g.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run the passes over the cloud on this Dask scheduler's workers (each reads its own "
+                        "rows of the file: the path must be the same on every worker, a shared folder)")
+
+
+def stream_client(args):
+    """(client or None, close): a Dask client for --scheduler, checked --chunk-points."""
+    from lvlgpu.errors import InputError
+
+    if args.chunk_points < 1:
+        raise InputError(f"must be >= 1, got {args.chunk_points}", key="--chunk-points")
+    if not args.scheduler:
+        return None, lambda: None
+    from lvlgpu.engine.batch import _connect
+
+    client = _connect(args.scheduler)
+    return client, client.close
 
 
 def run(args) -> int:
@@ -34,26 +59,33 @@ def run(args) -> int:
 
     from lvlgpu.errors import InputError
     from lvlgpu.io.atomic import atomic_dir, check_output_dir, write_text_atomic
-    from lvlgpu.io.clouds import read_cloud
+    from lvlgpu.io.clouds import Cloud
     from lvlgpu.io.planes import write_planes_outputs
-    from lvlgpu.planes.extract import extract_planes
+    from lvlgpu.planes.stream import extract_planes_file
 
     if args.strip < 1:
         raise InputError(f"must be >= 1, got {args.strip}", key="--strip")
     settings = level_settings_from_args(args)
     out = Path(args.out)
     check_output_dir(out, flag="--out")
+    client, close = stream_client(args)
     t0 = time.perf_counter()
-    cloud = read_cloud(args.cloud)
-    t_read = time.perf_counter() - t0
-    result = extract_planes(cloud.points, cloud.colors, settings=settings, strip_px=args.strip)
+    try:
+        # in passes over the file's chunks: the planes of extract_planes on the whole cloud, bit for
+        # bit, in memory bounded by the chunks and the level images (docs/planes.md)
+        result, sample = extract_planes_file(args.cloud, settings=settings, strip_px=args.strip,
+                                             chunk_points=args.chunk_points, client=client)
+    finally:
+        close()
+    t_read = result.timings_s.get("sample_s", 0.0)
+    cloud = Cloud(sample.points, sample.colors, path=Path(args.cloud))  # the frame's subsample: previews
     with atomic_dir(out) as tmp:  # a failed or interrupted write keeps an earlier OUT intact
         t = time.perf_counter()
         write_planes_outputs(tmp, result, cloud_points=cloud.points, cloud_colors=cloud.colors,
                              texture=args.texture, preview=not args.no_preview)
         t_write = time.perf_counter() - t
         summary = {
-            "cloud": str(args.cloud), "points": len(cloud), "skipped_nonfinite": cloud.skipped_nonfinite,
+            "cloud": str(args.cloud), "points": sample.count, "skipped_nonfinite": sample.skipped_nonfinite,
             "planes": len(result.planes), "levels_scanned": result.candidates,
             "rotation_deg": list(result.rotation_deg), "up": [float(v) for v in result.up],
             "families": len(result.frame.families) if result.frame is not None else 0,
@@ -63,7 +95,8 @@ def run(args) -> int:
             "settings": {"qd_m": settings.qd_m, "min_area_m2": settings.min_area_m2,
                          "level_step_m": settings.level_step_m, "thickness_m": settings.thickness_m,
                          "polygons": settings.polygons, "strip_px": args.strip, "texture": args.texture,
-                         "backend": settings.backend, "device": settings.device},
+                         "backend": settings.backend, "device": settings.device,
+                         "chunk_points": args.chunk_points, "scheduler": args.scheduler},
         }
         if not args.no_report:
             from lvlgpu.report import write_report

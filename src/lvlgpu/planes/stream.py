@@ -557,3 +557,46 @@ def _candidates(run, scans, images, opts, *, relevel_deg, gather_points, progres
         bar.close()
     out.sort(key=lambda kc: kc[0])  # batches follow the levels' order already; keep it explicit
     return [c for _, cands in out for c in cands]
+
+
+def level_image_file(cloud, *, axis: str, level_m: float, thickness_m: float, qd_m: float, rotation_deg=(0.0, 0.0),
+                     rotation=None, chunk_points: int = CHUNK_POINTS, client=None) -> LevelImage:
+    """One level image of a cloud file, out of core (two passes: the extent, then the cell sums):
+    bit-identical to :func:`lvlgpu.levels.image.level_image` of the same points in memory.
+
+    Args:
+        cloud: a path, an :class:`ArrayCloud` or (points, colors).
+        axis, level_m, thickness_m, qd_m, rotation_deg, rotation: as for ``level_image``.
+        chunk_points: rows per chunk.
+        client: a ``distributed.Client`` to run the passes on.
+    """
+    from lvlgpu.levels.image import _check_level_args
+
+    axis, level_m, thickness_m, qd_m, _ = _check_level_args(axis, level_m, thickness_m, qd_m, rotation_deg)
+    frame3 = level_frame(rotation_deg, rotation)
+    source = open_source(cloud, client=client)
+    run = _Runner(source, chunk_points=chunk_points, client=client)
+    ia, ib = (AXIS_INDEX[a] for a in IMAGE_AXES[axis])
+    slab = _Slab(frame3[2], AXIS_INDEX[axis], level_m - thickness_m / 2.0, level_m + thickness_m / 2.0, ia, ib)
+    (n, a0, a1, b0, b1), = run.run(_pass_extents, [slab], _add_extents)
+    if n == 0:
+        return _empty_image(axis, level_m, thickness_m, qd_m, frame3)
+    width = int(math.floor((a1 - a0) / qd_m)) + 1
+    height = int(math.floor((b1 - b0) / qd_m)) + 1
+    bits = depth_bits(thickness_m)
+    colored = _has_colors(source)
+    (cnt, dsum, csum), = run.run(_pass_cells, [(slab, (a0, b0), qd_m, width, width * height, level_m, bits, colored)],
+                                 _add_cells)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = CellMeans(cnt, depth_of_sums(level_m, dsum, cnt, bits), None if csum is None else csum / cnt[:, None])
+    return _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (a0, b0), frame3[0], n,
+                             frame3[1])
+
+
+def _has_colors(source) -> bool:
+    if isinstance(source, ArrayCloud):
+        return source.colors is not None
+    if source.layout in ("records", "las"):
+        return source.rgb is not None or source.packed is not None
+    first = next(iter(source.chunks(0, chunk_points=1)), None)
+    return first is not None and first.colors is not None
