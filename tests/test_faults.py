@@ -148,8 +148,10 @@ INTERRUPTS = [
     ("run-writing-glb", "run", "lvlgpu.io.meshes.write_glb", _write_then_interrupt()),
     ("run-writing-summary", "run", "lvlgpu.engine.job.write_text_atomic", _write_then_interrupt()),
     ("levels-writing-png", "levels", "lvlgpu.io.images.write_image", _write_then_interrupt()),
-    ("levels-stage", "levels", "lvlgpu.levels.level_image", _interrupt),
-    ("planes-stage", "planes", "lvlgpu.planes.extract.extract_planes", _interrupt),
+    ("levels-stage", "levels", "lvlgpu.planes.stream.level_image_file", _interrupt),
+    ("levels-streaming", "levels", "lvlgpu.planes.stream._pass_cells", _interrupt),
+    ("planes-stage", "planes", "lvlgpu.planes.stream.extract_planes_file", _interrupt),
+    ("planes-streaming", "planes", "lvlgpu.planes.stream._pass_gather", _interrupt),
     ("planes-writing-glb", "planes", "lvlgpu.io.meshes.write_glb", _interrupt),
 ]
 

@@ -387,7 +387,9 @@ def _whole_chunks(cf: CloudFile, start: int, stop: int, chunk_points: int) -> It
     for i in range(start, stop, chunk_points):
         j = min(stop, i + chunk_points)
         cols = None if cloud.colors is None else cloud.colors[i:j]
-        yield CloudChunk(np.ascontiguousarray(cloud.points[i:j]), cols, i, j - i, 0)
+        # the rows read_cloud dropped are counted once, with the first chunk
+        skipped = cloud.skipped_nonfinite if i == 0 else 0
+        yield CloudChunk(np.ascontiguousarray(cloud.points[i:j]), cols, i, j - i + skipped, skipped)
 
 
 @dataclass(frozen=True, eq=False)
