@@ -151,7 +151,7 @@ INTERRUPTS = [
     ("levels-stage", "levels", "lvlgpu.planes.stream.level_image_file", _interrupt),
     ("levels-streaming", "levels", "lvlgpu.planes.stream._pass_cells", _interrupt),
     ("planes-stage", "planes", "lvlgpu.planes.stream.extract_planes_file", _interrupt),
-    ("planes-streaming", "planes", "lvlgpu.planes.stream._pass_gather", _interrupt),
+    ("planes-streaming", "planes", "lvlgpu.planes.stream._pass_histograms", _interrupt),
     ("planes-writing-glb", "planes", "lvlgpu.io.meshes.write_glb", _interrupt),
 ]
 

@@ -129,11 +129,11 @@ def in_memory(moved_room):
 
 
 def test_streamed_planes_are_bit_identical_to_in_memory(moved_room, in_memory):
-    """Many chunks, slabs gathered in several batches, images accumulated in several passes:
+    """Many chunks, images and cell moments accumulated in several passes:
     planes.json, every level image and every mesh vertex equal the in-memory run's bits."""
     path, _ = moved_room
     want, truth = in_memory
-    got, sample = extract_planes_file(path, chunk_points=30_000, gather_points=60_000, image_cells=20_000)
+    got, sample = extract_planes_file(path, chunk_points=30_000, image_cells=20_000)
     _same(want, got)
     assert got.timings_s["passes"] > 6  # the small budgets did split the passes
     assert sample.skipped_nonfinite == 31 and len(sample.points) == 200_000
@@ -173,7 +173,7 @@ def test_streamed_level_image_is_bit_identical(moved_room, kw):
 def test_streaming_memory_does_not_grow_with_the_cloud(tmp_path):
     """Python-level allocations (numpy's are traced) while streaming: the same room at 4x the points
     peaks at about the same memory (the frame search's fixed subsample, a chunk, the level images,
-    a bounded batch of slab points), while the cloud's own arrays grow 4x."""
+    the cell moments of the plane slabs), while the cloud's own arrays grow 4x."""
     from lvlgpu.sim import sample_room_cloud
 
     peaks = []
@@ -184,7 +184,7 @@ def test_streaming_memory_does_not_grow_with_the_cloud(tmp_path):
         del pts, cols
         tracemalloc.start()
         try:
-            result, _ = extract_planes_file(path, chunk_points=65_536, gather_points=200_000)
+            result, _ = extract_planes_file(path, chunk_points=65_536)
             peaks.append(tracemalloc.get_traced_memory()[1])
         finally:
             tracemalloc.stop()

@@ -12,6 +12,7 @@ into a hole and no strip adds area. Measurements use float64 (sums over many poi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -419,3 +420,105 @@ def filter_elements(elements, *, min_area_m2: float = 1.0, max_rms_m: float | No
             continue
         kept.append(e)
     return kept
+
+
+# ---------------------------------------------------------------------------------------------
+# elements measured from per-cell moments (exact, so any chunking or reduction gives the same bits)
+
+_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+_PAIR_NAMES = ("xx", "xy", "xz", "yy", "yz", "zz")
+
+
+@dataclass(frozen=True, eq=False)
+class CellMoments:
+    """Per-cell sums of a level image's points, for fitting its elements' planes.
+
+    Each point p of cell s is taken relative to the cell's reference point ``centres[s]`` in fixed
+    point, u = round((p - centres[s]) * 2**bits) (integers of at most 2**k, :func:`moment_bits`), so
+    the sums of u and of the products u_a u_b are exact in float64: they do not depend on the order
+    the points are added in (chunks, a cluster's reduction).
+
+    Attributes:
+        count: (S,) int64 points per cell (S = H x W, raster order).
+        s1: (S, 3) float64 sums of u.
+        s2: (S, 6) float64 sums of u_a u_b (xx, xy, xz, yy, yz, zz).
+        color: (S, 3) float64 sums of RGB, or None.
+        centres: (S, 3) float64 the cells' reference points in space (their centres on the level).
+        bits: the fixed point's bits.
+    """
+
+    count: np.ndarray
+    s1: np.ndarray
+    s2: np.ndarray
+    color: np.ndarray | None
+    centres: np.ndarray
+    bits: int
+
+
+def moment_bits(points: int, bound_m: float) -> int:
+    """Fixed-point bits for moments of ``points`` points each within ``bound_m`` of its cell's
+    reference: |u| <= 2**k with points * 2**(2k) <= 2**53, so every sum of products is exact."""
+    k = (53 - int(math.ceil(math.log2(int(points) + 1)))) // 2
+    return int(k - math.ceil(math.log2(bound_m)))
+
+
+def cell_moment_sums(points, flat, centres, bits: int, size: int):
+    """(s1 (size, 3), s2 (size, 6)) exact moment sums of points (n, 3) in cells ``flat``."""
+    u = np.asarray(points, np.float64) - centres[flat]
+    u *= 2.0 ** bits
+    np.round(u, out=u)
+    s1 = np.stack([np.bincount(flat, weights=u[:, a], minlength=size) for a in range(3)], 1)
+    s2 = np.stack([np.bincount(flat, weights=u[:, a] * u[:, b], minlength=size) for a, b in _PAIRS], 1)
+    return s1, s2
+
+
+def measure_elements_moments(labels, *, qd_m: float, moments: CellMoments) -> list[Element]:
+    """:func:`measure_elements` with each element's points given by its cells' moments.
+
+    The element's centroid, least-squares plane and rms follow from the sums over its cells
+    (about the element's centroid, in float64, cells in raster order), the colour from the colour
+    sums.
+
+    Args:
+        labels: (H, W) int32 label image.
+        qd_m: cell size.
+        moments: the image's :class:`CellMoments` (S = H x W cells).
+    """
+    elements = measure_elements(labels, qd_m=qd_m)
+    if not elements:
+        return elements
+    labels = np.asarray(labels)
+    n = int(labels.max())
+    lab = labels.ravel()
+    sel = np.flatnonzero((lab > 0) & (moments.count > 0))
+    lab = lab[sel]
+    cnt = moments.count[sel].astype(np.float64)
+    scale = 2.0 ** -moments.bits
+    m1 = moments.s1[sel] * scale  # exact: a power of two
+    c = moments.centres[sel]
+    np_ = np.bincount(lab, weights=cnt, minlength=n + 1).astype(np.int64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ref = np.stack([np.bincount(lab, weights=cnt * c[:, a] + m1[:, a], minlength=n + 1) for a in range(3)], 1)
+        ref = ref / np.maximum(np_, 1)[:, None]
+    dc = c - ref[lab]  # each cell's reference from its element's centroid
+    sums = {}
+    for a, name in enumerate("xyz"):
+        sums[name] = np.bincount(lab, weights=m1[:, a] + cnt * dc[:, a], minlength=n + 1)
+    for (a, b), name, k in zip(_PAIRS, _PAIR_NAMES, range(6)):
+        w = moments.s2[sel, k] * scale * scale + m1[:, a] * dc[:, b] + dc[:, a] * m1[:, b] + cnt * dc[:, a] * dc[:, b]
+        sums[name] = np.bincount(lab, weights=w, minlength=n + 1)
+    cent, normal, offset, rms = _plane_fits(sums, np_)
+    cent = cent + ref
+    offset = offset + np.einsum("ij,ij->i", normal, ref)
+    col = np.full((n + 1, 3), np.nan)
+    if moments.color is not None:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            col = np.stack([np.bincount(lab, weights=moments.color[sel, i], minlength=n + 1) for i in range(3)], 1)
+            col = col / np_[:, None]
+    out = []
+    for e in elements:
+        k = e.label
+        out.append(Element(e.label, e.bbox, e.mask, e.cells, e.area_m2, e.total_area_m2, e.perimeter_m, e.holes,
+                           points=int(np_[k]), centroid_m=cent[k], color=col[k], normal=normal[k],
+                           offset_m=float(offset[k]), rms_m=float(rms[k])))
+    return out

@@ -34,7 +34,8 @@ import numpy as np
 
 from lvlgpu.config import LevelSettings
 from lvlgpu.errors import InputError
-from lvlgpu.planes.elements import (Element, close_scan_gaps, coverage_mask, fill_small_holes, filter_elements, label_elements, measure_elements,
+from lvlgpu.planes.elements import (CellMoments, Element, cell_moment_sums, close_scan_gaps, coverage_mask, fill_small_holes,
+                                    filter_elements, label_elements, measure_elements_moments, moment_bits,
                                     remove_thin_parts)
 from lvlgpu.planes.polygons import PlaneMesh, plane_mesh, to_space, triangle_areas_3d
 from lvlgpu.planes.trace import trace_cell_edges
@@ -269,10 +270,11 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
         if _has_large_part(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px):
             sel = bk.to_numpy(keep)  # the slab's indices (input order), its points and cells on the host
             ia, ib = IMAGE_AXES[lv.axis]
-            cells = _cells(img, bk.to_numpy(cloud.slab_coordinate(ia, keep)),
-                           bk.to_numpy(cloud.slab_coordinate(ib, keep)))
-            candidates += level_candidates(img, pts[sel], None if cols is None else cols[sel], cells,
-                                           family=lf.axes[lv.axis], select=select, relevel_deg=relevel_deg, **opts)
+            moments = image_moments(img, pts[sel], None if cols is None else cols[sel],
+                                    bk.to_numpy(cloud.slab_coordinate(ia, keep)),
+                                    bk.to_numpy(cloud.slab_coordinate(ib, keep)))
+            candidates += level_candidates(img, moments, family=lf.axes[lv.axis], select=select,
+                                           relevel_deg=relevel_deg, **opts)
         t_elem += time.perf_counter() - t
     if bar is not None:
         bar.close()
@@ -281,12 +283,13 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
     return candidates, len(levels)
 
 
-def level_candidates(img, slab, slab_cols, cells, *, family: int, select, relevel_deg: float, **opts):
-    """[(image, element, family)] of one level image's planes, each relevelled where its fit
-    leans off the axis (``select(rot, k, lo, hi)`` gives the points of a slab of another frame:
-    :func:`array_slab_select` in memory; out of core, a pass over the file)."""
+def level_candidates(img, moments, *, family: int, select, relevel_deg: float, **opts):
+    """[(image, element, family)] of one level image's planes (its points' :class:`CellMoments`),
+    each relevelled where its fit leans off the axis: ``select(rot, axis, level_m, thickness_m,
+    qd_m)`` gives the (image, moments) of a slab of another frame (:func:`array_slab_select` in
+    memory; out of core, passes over the file)."""
     out = []
-    for e in _image_elements(img, slab, slab_cols, cells, **opts):
+    for e in _image_elements(img, moments, **opts):
         img_e, others = img, []
         for _ in range(_RELEVEL_ROUNDS):
             if _tilt_deg(e.normal, img_e.rotation[_AXIS[img.axis]]) <= relevel_deg:
@@ -302,17 +305,55 @@ def level_candidates(img, slab, slab_cols, cells, *, family: int, select, releve
 
 
 def array_slab_select(pts, cols):
-    """``select(rot, k, lo, hi)``: the points (and colours) with lo <= (rot p)_k < hi, in input
-    order. The levelled coordinate is :func:`lvlgpu.levels.image._levelled_column`'s formula, one
-    point at a time, so a pass over a file's chunks selects exactly the same points."""
-    from lvlgpu.levels.image import _levelled_column
+    """``select(rot, axis, level_m, thickness_m, qd_m)``: the level image of the cloud in frame
+    ``rot`` and its cell moments, by the out-of-core code on the arrays (so that a file's chunks
+    give exactly the same)."""
+    from lvlgpu.io.chunks import ArrayCloud
+    from lvlgpu.planes.stream import slab_image_moments
 
-    def select(rot, k, lo, hi):
-        c = _levelled_column(np, pts, np.asarray(rot, np.float64), k)
-        keep = np.flatnonzero((c >= lo) & (c < hi))
-        return pts[keep], None if cols is None else cols[keep]
+    cloud = ArrayCloud(pts, cols)
+
+    def select(rot, axis, level_m, thickness_m, qd_m):
+        return slab_image_moments(cloud, rot, axis=axis, level_m=level_m, thickness_m=thickness_m, qd_m=qd_m)
 
     return select
+
+
+def cell_centres(img) -> np.ndarray:
+    """(H x W, 3) float64 the cells' centres on the level, in space, raster order."""
+    rows, cols = np.divmod(np.arange(img.height_px * img.width_px), img.width_px)
+    return img.cell_to_space(cols, rows, use_depth=False)
+
+
+def moment_bounds(img) -> tuple[int, float]:
+    """(points, bound) for :func:`moment_bits`: a point lies within qD + t of its cell's centre."""
+    return img.points, img.qd_m + img.thickness_m
+
+
+def image_moments(img, slab, slab_cols, a: np.ndarray, b: np.ndarray) -> CellMoments:
+    """The :class:`CellMoments` of a level image's own points (image coordinates a, b)."""
+    from lvlgpu.levels.image import _bincount_packed_colors
+
+    size = img.height_px * img.width_px
+    col = _cell_index(a, img.origin_m[0], img.qd_m)
+    row = _cell_index(b, img.origin_m[1], img.qd_m)
+    flat = row * img.width_px + col
+    centres = cell_centres(img)
+    bits = moment_bits(*moment_bounds(img))
+    s1, s2 = cell_moment_sums(slab, flat, centres, bits, size)
+    count = np.bincount(flat, minlength=size)
+    color = None
+    if slab_cols is not None:
+        color = _bincount_packed_colors(flat, np.asarray(slab_cols, np.uint8), size, int(count.max()))
+    return CellMoments(count.astype(np.int64), s1, s2, color, centres, bits)
+
+
+def _cell_index(x: np.ndarray, origin: float, qd: float) -> np.ndarray:
+    """floor((x - origin) / qD) as int64: the rasteriser's ops, in its order."""
+    x = np.asarray(x, np.float64) - origin
+    x /= qd
+    np.floor(x, out=x)
+    return x.astype(np.int64)
 
 
 def _tilt_deg(normal, axis_dir) -> float:
@@ -346,7 +387,7 @@ def _has_large_part(img, *, settings, min_coverage, min_width_px) -> bool:
     return n > 0 and bool((counts[1:] * settings.qd_m ** 2 > settings.min_area_m2).any())
 
 
-def _image_elements(img, slab, slab_cols, cells, *, settings, min_coverage, min_width_px, max_tilt_deg,
+def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_tilt_deg,
                     max_rms_m, min_density) -> list[Element]:
     """The elements of one level image that are planes along its scanning axis.
 
@@ -359,7 +400,7 @@ def _image_elements(img, slab, slab_cols, cells, *, settings, min_coverage, min_
 
     def planes_of(labels):
         labels = _large_labels(labels, min_cells=settings.min_area_m2 / settings.qd_m ** 2)
-        elems = measure_elements(labels, qd_m=settings.qd_m, point_cells=cells, points=slab, colors=slab_cols)
+        elems = measure_elements_moments(labels, qd_m=settings.qd_m, moments=moments)
         return [e for e in filter_elements(elems, min_area_m2=settings.min_area_m2, min_points=3, max_rms_m=max_rms_m)
                 if _tilt_deg(e.normal, axis_dir) <= max_tilt_deg and e.points >= min_density * e.cells]
 
@@ -407,24 +448,17 @@ def _relevel(select, img, e: Element, **opts):
     so that its scanning axis is the element's fitted normal, the slab centred on the fitted plane.
     Returns (image, element, the image's other elements on the plane); the given ones (and no
     others) where that finds no element at the same place."""
-    from lvlgpu.levels import IMAGE_AXES, level_image
-
     k = _AXIS[img.axis]
     r0 = img.rotation
     n = np.asarray(e.normal, np.float64)
     n = n if n @ r0[k] >= 0 else -n
     rot = r0 @ _rotation_onto(r0[k], n).T  # rows r_i turned by the same rotation: row k is n
     level = float(n @ e.centroid_m)
-    slab, slab_cols = select(rot, k, level - img.thickness_m / 2.0, level + img.thickness_m / 2.0)
-    if len(slab) < 3:
+    got = select(rot, img.axis, level, img.thickness_m, img.qd_m)
+    if got is None or got[0].points < 3:
         return img, e, []
-    new = level_image(slab, slab_cols, axis=img.axis, level_m=level, thickness_m=img.thickness_m, qd_m=img.qd_m,
-                      rotation=rot)
-    if new.points == 0:
-        return img, e, []
-    ia, ib = (_AXIS[a] for a in IMAGE_AXES[img.axis])
-    q = slab @ rot.T
-    found = _image_elements(new, slab, slab_cols, _cells(new, q[:, ia], q[:, ib]), **opts)
+    new, moments = got
+    found = _image_elements(new, moments, **opts)
     # the element at the old one's centroid (its largest, where the centroid cell is empty)
     col, row = new.space_to_cell(e.centroid_m[None])
     at = [f for f in found if f.bbox[0] <= row[0] < f.bbox[2] and f.bbox[1] <= col[0] < f.bbox[3]

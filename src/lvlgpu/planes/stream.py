@@ -11,19 +11,20 @@ file (:mod:`lvlgpu.io.chunks`), keeping only what the step needs:
 4. each level's extent (the image origin and size, eq. 1, 5);
 5. each level's cell sums: counts, exact fixed-point depth sums, colour sums
    (:func:`lvlgpu.levels.image.quantise_depth`), accumulated chunk by chunk;
-6. the points of the slabs whose image holds a part larger than min_area (only those slabs, in
-   batches of at most ``gather_points`` points), for the elements' fits; a plane relevelled into its
-   own frame takes one more pass for its new slab.
+6. the cell moments (:class:`lvlgpu.planes.elements.CellMoments`: exact fixed-point sums of each
+   cell's points and their products) of the slabs whose image holds a part larger than min_area,
+   only those, for the elements' plane fits; a plane relevelled into its own frame takes two more
+   passes for its new slab (extent, then cell sums and moments).
 
 Every sum is exact (integers, or integer-valued float64 below 2**53), so the result does not depend on
 the chunking or on the order partial sums are added in: it is bit-identical to ``extract_planes``
 on the same points in memory, and to a run whose passes are spread over a Dask cluster
 (``client``): the file is split into row ranges, each worker reads its own, and only the images,
-histograms and the gathered slabs travel.
+histograms and the images' cell sums and moments travel.
 
 Memory: one chunk (``chunk_points`` rows and a few float64 columns of them), the frame sample,
-the images of the levels of one pass (40 bytes a cell), and a batch of gathered slab points;
-docs/planes.md gives the formula.
+the images of the levels of one pass (40 bytes a cell; 136 with moments); docs/planes.md gives
+the formula.
 """
 
 from __future__ import annotations
@@ -45,7 +46,6 @@ from lvlgpu.levels.scanning import bin_sums, histogram_bins, level_sums, levels_
 
 log = logging.getLogger(__name__)
 
-GATHER_POINTS = 8_000_000  # slab points gathered in one pass (about 30 bytes each with their cells)
 IMAGE_CELLS = 8_000_000  # level-image cells accumulated in one pass (40 bytes each)
 
 
@@ -176,17 +176,22 @@ def _pass_extents(source, span, slabs, chunk_points):
 
 
 def _pass_cells(source, span, jobs, chunk_points):
-    """[(counts, exact depth sums, colour sums or None)] per (slab, origin, qd, width, size,
-    level_m, bits, with colours) job: the level images' cell sums."""
+    """[(counts, exact depth sums, colour sums or None, moment sums s1, s2 or None)] per job
+    (slab, origin, qd, width, size, level_m, bits, with colours, cell centres or None, moment
+    bits): the level images' cell sums, and the cell moments of the elements' fits."""
+    from lvlgpu.planes.elements import cell_moment_sums
+
     out = []
-    for slab, origin, qd, width, size, level_m, bits, colored in jobs:
+    for slab, origin, qd, width, size, level_m, bits, colored, centres, mbits in jobs:
         out.append([np.zeros(size, np.int64), np.zeros(size, np.float64),
-                    np.zeros((size, 3), np.float64) if colored else None])
+                    np.zeros((size, 3), np.float64) if colored else None,
+                    None if centres is None else np.zeros((size, 3), np.float64),
+                    None if centres is None else np.zeros((size, 6), np.float64)])
     for ch in source.chunks(*span, chunk_points=chunk_points):
         if not len(ch):
             continue
         co = _Coords(ch.points)
-        for acc, (slab, origin, qd, width, size, level_m, bits, colored) in zip(out, jobs):
+        for acc, (slab, origin, qd, width, size, level_m, bits, colored, centres, mbits) in zip(out, jobs):
             keep, c = _slab_rows(co, slab)
             if not len(keep):
                 continue
@@ -199,6 +204,10 @@ def _pass_cells(source, span, jobs, chunk_points):
             acc[1] += np.bincount(flat, weights=quantise_depth(np, c[keep], level_m, bits), minlength=size)
             if acc[2] is not None and ch.colors is not None:
                 acc[2] += _bincount_packed_colors(flat, ch.colors[keep], size, int(cnt.max()))
+            if centres is not None:
+                s1, s2 = cell_moment_sums(sub, flat, centres, mbits, size)
+                acc[3] += s1
+                acc[4] += s2
     return out
 
 
@@ -208,22 +217,6 @@ def _cell_index(x: np.ndarray, origin: float, qd: float) -> np.ndarray:
     x /= qd
     np.floor(x, out=x)
     return x.astype(np.int64)
-
-
-def _pass_gather(source, span, slabs, chunk_points):
-    """[(points, colours or None)] of each slab, in file order."""
-    got = [([], []) for _ in slabs]
-    for ch in source.chunks(*span, chunk_points=chunk_points):
-        if not len(ch):
-            continue
-        co = _Coords(ch.points)
-        for (ps, cs), slab in zip(got, slabs):
-            keep, _ = _slab_rows(co, slab)
-            if len(keep):
-                ps.append(ch.points[keep])
-                if ch.colors is not None:
-                    cs.append(ch.colors[keep])
-    return [(np.concatenate(ps) if ps else np.zeros((0, 3)), np.concatenate(cs) if cs else None) for ps, cs in got]
 
 
 # --- combining partial results (exact: any order gives the same) ------------------------------
@@ -246,15 +239,7 @@ def _add_extents(a, b):
 
 
 def _add_cells(a, b):
-    return [[x[0] + y[0], x[1] + y[1], None if x[2] is None else x[2] + y[2]] for x, y in zip(a, b)]
-
-
-def _add_gather(a, b):
-    out = []
-    for (pa, ca), (pb, cb) in zip(a, b):
-        out.append((np.concatenate([pa, pb]) if len(pb) else pa,
-                    None if ca is None and cb is None else np.concatenate([x for x in (ca, cb) if x is not None])))
-    return out
+    return [[None if u is None else u + v for u, v in zip(x, y)] for x, y in zip(a, b)]
 
 
 class _Runner:
@@ -317,7 +302,7 @@ def open_source(cloud, *, client=None):
 
 
 def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_points: int = CHUNK_POINTS,
-                        client=None, gather_points: int = GATHER_POINTS, image_cells: int = IMAGE_CELLS,
+                        client=None, image_cells: int = IMAGE_CELLS,
                         min_width_px: int = 2, max_tilt_deg: float = 10.0, strip_px: int = 1,
                         dedupe_m: float = 0.15, min_coverage: float = 0.5, max_rms_m: float | None = None,
                         min_density: float = 0.5, relevel_deg: float = 0.1, progress=None):
@@ -332,7 +317,6 @@ def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_p
         chunk_points: rows per chunk.
         client: a ``distributed.Client``: the passes run on its workers (each reads its own rows
             of the file, so the path must be the same on every worker: a shared folder).
-        gather_points: slab points gathered in one pass for the elements' fits.
         image_cells: level-image cells accumulated in one pass.
         the others: as for ``extract_planes``.
 
@@ -372,8 +356,8 @@ def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_p
     t = time.perf_counter()
     opts = dict(settings=settings, min_coverage=min_coverage, min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
                 max_rms_m=settings.qd_m if max_rms_m is None else max_rms_m, min_density=min_density)
-    candidates = _candidates(run, scans, images, opts, relevel_deg=relevel_deg, gather_points=gather_points,
-                             progress=progress)
+    candidates = _candidates(run, scans, images, opts, relevel_deg=relevel_deg, image_cells=image_cells,
+                             progress=progress, colored=sample.cloud.colors is not None)
     timings["elements_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -483,10 +467,10 @@ def _level_images(run, scans, settings, *, colored: bool, image_cells: int):
         width = int(math.floor((a1 - a0) / settings.qd_m)) + 1
         height = int(math.floor((b1 - b0) / settings.qd_m)) + 1
         jobs.append((key, (slab, (a0, b0), settings.qd_m, width, width * height, lv.level_m, depth_bits(thickness),
-                           colored), (height, width), lv, thickness, frame3, n))
+                           colored, None, 0), (height, width), lv, thickness, frame3, n))
     for group in _groups(jobs, lambda j: j[1][4], image_cells):
         sums = run.run(_pass_cells, [j[1] for j in group], _add_cells)
-        for (key, job, shape, lv, thickness, frame3, n), (cnt, dsum, csum) in zip(group, sums):
+        for (key, job, shape, lv, thickness, frame3, n), (cnt, dsum, csum, _, _) in zip(group, sums):
             bits = job[6]
             with np.errstate(invalid="ignore", divide="ignore"):
                 means = CellMeans(cnt, depth_of_sums(lv.level_m, dsum, cnt, bits),
@@ -516,9 +500,11 @@ def _groups(items, weight, budget):
     return out
 
 
-def _candidates(run, scans, images, opts, *, relevel_deg, gather_points, progress):
-    """The (image, element, family) candidates of every level, in the in-memory path's order."""
-    from lvlgpu.planes.extract import _cells, _has_large_part, level_candidates
+def _candidates(run, scans, images, opts, *, relevel_deg, image_cells, progress, colored):
+    """The (image, element, family) candidates of every level, in the in-memory path's order: one
+    more pass, over the slabs whose images hold a part larger than min_area only, gives their
+    cells' moments (the elements' fits)."""
+    from lvlgpu.planes.extract import _has_large_part, level_candidates
 
     settings = opts["settings"]
     todo = []
@@ -529,74 +515,68 @@ def _candidates(run, scans, images, opts, *, relevel_deg, gather_points, progres
                                               min_width_px=opts["min_width_px"]):
                 t = img.thickness_m
                 todo.append(((fi, li), _Slab(r, AXIS_INDEX[lv.axis], lv.level_m - t / 2.0, lv.level_m + t / 2.0,
-                                             *(AXIS_INDEX[a] for a in IMAGE_AXES[lv.axis])), img.points))
-    slabs = {}
+                                             *(AXIS_INDEX[a] for a in IMAGE_AXES[lv.axis])), img))
+
+    def select(rot, axis, level_m, thickness_m, qd_m):  # a relevelled plane's slab: two more passes
+        return slab_image_moments(run, rot, axis=axis, level_m=level_m, thickness_m=thickness_m, qd_m=qd_m)
+
     bar = progress(total=len(todo), desc="planes", unit="slab") if progress is not None else None
-
-    def select(rot, k, lo, hi):  # a relevelled plane's slab: one more pass
-        rot = np.asarray(rot, np.float64)
-        return run.run(_pass_gather, [_Slab(rot, k, lo, hi, 0, 1)], _add_gather)[0]
-
     out = []
-    batches = _groups(todo, lambda t: t[2], gather_points)
-    for batch in batches:
-        got = run.run(_pass_gather, [t[1] for t in batch], _add_gather)
-        slabs = {t[0]: g for t, g in zip(batch, got)}
-        for key, slab, _ in batch:
-            fi, li = key
-            lf, rot, levels, r = scans[fi]
-            img = images[key]
-            pts, cols = slabs.pop(key)
-            a, b = _coord(pts, slab.r, slab.ia), _coord(pts, slab.r, slab.ib)
-            out.append((key, level_candidates(img, pts, cols, _cells(img, a, b), family=lf.axes[levels[li].axis],
-                                              select=select, relevel_deg=relevel_deg, **opts)))
-            del pts, cols, a, b
+    for batch in _groups(todo, lambda t: t[2].height_px * t[2].width_px, image_cells // 3):
+        moments = run.run(_pass_cells, [_moments_job(slab, img, colored) for _, slab, img in batch], _add_cells)
+        for (key, slab, img), acc in zip(batch, moments):
+            lf, rot, levels, r = scans[key[0]]
+            out += level_candidates(img, _cell_moments(img, acc), family=lf.axes[levels[key[1]].axis],
+                                    select=select, relevel_deg=relevel_deg, **opts)
             if bar is not None:
                 bar.update(1)
     if bar is not None:
         bar.close()
-    out.sort(key=lambda kc: kc[0])  # batches follow the levels' order already; keep it explicit
-    return [c for _, cands in out for c in cands]
+    return out
 
 
-def level_image_file(cloud, *, axis: str, level_m: float, thickness_m: float, qd_m: float, rotation_deg=(0.0, 0.0),
-                     rotation=None, chunk_points: int = CHUNK_POINTS, client=None) -> LevelImage:
-    """One level image of a cloud file, out of core (two passes: the extent, then the cell sums):
-    bit-identical to :func:`lvlgpu.levels.image.level_image` of the same points in memory.
+def _moments_job(slab: _Slab, img: LevelImage, colored: bool):
+    """The cells-pass job of an image whose cell moments are wanted."""
+    from lvlgpu.planes.elements import moment_bits
+    from lvlgpu.planes.extract import cell_centres, moment_bounds
 
-    Args:
-        cloud: a path, an :class:`ArrayCloud` or (points, colors).
-        axis, level_m, thickness_m, qd_m, rotation_deg, rotation: as for ``level_image``.
-        chunk_points: rows per chunk.
-        client: a ``distributed.Client`` to run the passes on.
-    """
-    from lvlgpu.levels.image import _check_level_args
+    return (slab, img.origin_m, img.qd_m, img.width_px, img.width_px * img.height_px, img.level_m,
+            depth_bits(img.thickness_m), colored, cell_centres(img), moment_bits(*moment_bounds(img)))
 
-    axis, level_m, thickness_m, qd_m, _ = _check_level_args(axis, level_m, thickness_m, qd_m, rotation_deg)
-    frame3 = level_frame(rotation_deg, rotation)
-    source = open_source(cloud, client=client)
-    run = _Runner(source, chunk_points=chunk_points, client=client)
+
+def _cell_moments(img: LevelImage, acc):
+    from lvlgpu.planes.elements import CellMoments, moment_bits
+    from lvlgpu.planes.extract import cell_centres, moment_bounds
+
+    cnt, _, csum, s1, s2 = acc
+    return CellMoments(cnt, s1, s2, csum, cell_centres(img), moment_bits(*moment_bounds(img)))
+
+
+def slab_image_moments(cloud, rot, *, axis: str, level_m: float, thickness_m: float, qd_m: float,
+                       chunk_points: int = CHUNK_POINTS):
+    """(LevelImage, CellMoments) of a level of ``cloud`` in the frame ``rot`` (q = rot p), or None
+    where the slab holds no point: two passes (extent; cell sums and moments)."""
+    from lvlgpu.planes.elements import CellMoments, moment_bits
+    from lvlgpu.planes.extract import cell_centres, moment_bounds
+
+    run = cloud if isinstance(cloud, _Runner) else _Runner(open_source(cloud), chunk_points=chunk_points)
+    frame3 = level_frame(rotation=rot)
     ia, ib = (AXIS_INDEX[a] for a in IMAGE_AXES[axis])
     slab = _Slab(frame3[2], AXIS_INDEX[axis], level_m - thickness_m / 2.0, level_m + thickness_m / 2.0, ia, ib)
     (n, a0, a1, b0, b1), = run.run(_pass_extents, [slab], _add_extents)
     if n == 0:
-        return _empty_image(axis, level_m, thickness_m, qd_m, frame3)
+        return None
     width = int(math.floor((a1 - a0) / qd_m)) + 1
     height = int(math.floor((b1 - b0) / qd_m)) + 1
-    bits = depth_bits(thickness_m)
-    colored = _has_colors(source)
-    (cnt, dsum, csum), = run.run(_pass_cells, [(slab, (a0, b0), qd_m, width, width * height, level_m, bits, colored)],
-                                 _add_cells)
+    geometry = LevelImage(np.zeros((height, width), np.float32), np.zeros((height, width, 4), np.uint8),
+                          np.zeros((height, width), np.int32), axis, IMAGE_AXES[axis], level_m, thickness_m, qd_m,
+                          (a0, b0), frame3[0], n, frame3[1])
+    centres = cell_centres(geometry)
+    bits, mbits = depth_bits(thickness_m), moment_bits(*moment_bounds(geometry))
+    colored = _has_colors(run.source)
+    (cnt, dsum, csum, s1, s2), = run.run(_pass_cells, [(slab, (a0, b0), qd_m, width, width * height, level_m, bits,
+                                                        colored, centres, mbits)], _add_cells)
     with np.errstate(invalid="ignore", divide="ignore"):
         means = CellMeans(cnt, depth_of_sums(level_m, dsum, cnt, bits), None if csum is None else csum / cnt[:, None])
-    return _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (a0, b0), frame3[0], n,
-                             frame3[1])
-
-
-def _has_colors(source) -> bool:
-    if isinstance(source, ArrayCloud):
-        return source.colors is not None
-    if source.layout in ("records", "las"):
-        return source.rgb is not None or source.packed is not None
-    first = next(iter(source.chunks(0, chunk_points=1)), None)
-    return first is not None and first.colors is not None
+    img = _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (a0, b0), frame3[0], n, frame3[1])
+    return img, CellMoments(cnt, s1, s2, csum, centres, mbits)
