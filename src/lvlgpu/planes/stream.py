@@ -405,6 +405,8 @@ def _draw_sample(run: _Runner, *, max_points: int = 200_000, seed: int = 0) -> _
         counts = run.run(_pass_count, None, lambda a, b: a + b) if len(run.parts) > 1 else [n_fin]
         firsts = [int(v) for v in np.concatenate([[0], np.cumsum(counts)[:-1]])]
         n = n_fin
+    if n_fin == 0 and skipped:  # read_cloud's words for it
+        raise InputError(f"no points (all {skipped} are NaN or infinite)", path=path)
     if n_fin < 10:
         raise InputError(f"need at least 10 finite points, got {n_fin}", path=path)
     if skipped:
@@ -580,3 +582,61 @@ def slab_image_moments(cloud, rot, *, axis: str, level_m: float, thickness_m: fl
         means = CellMeans(cnt, depth_of_sums(level_m, dsum, cnt, bits), None if csum is None else csum / cnt[:, None])
     img = _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (a0, b0), frame3[0], n, frame3[1])
     return img, CellMoments(cnt, s1, s2, csum, centres, mbits)
+
+
+def level_image_file(cloud, *, axis: str, level_m: float, thickness_m: float, qd_m: float, rotation_deg=(0.0, 0.0),
+                     rotation=None, chunk_points: int = CHUNK_POINTS, client=None) -> LevelImage:
+    """One level image of a cloud file, out of core (two passes: the extent, then the cell sums):
+    bit-identical to :func:`lvlgpu.levels.image.level_image` of the same points in memory.
+
+    Args:
+        cloud: a path, an :class:`ArrayCloud` or (points, colors).
+        axis, level_m, thickness_m, qd_m, rotation_deg, rotation: as for ``level_image``.
+        chunk_points: rows per chunk.
+        client: a ``distributed.Client`` to run the passes on.
+
+    Raises:
+        InputError: an unreadable or malformed file, or one whose every point is NaN (naming it).
+    """
+    from lvlgpu.levels.image import _check_level_args
+
+    axis, level_m, thickness_m, qd_m, _ = _check_level_args(axis, level_m, thickness_m, qd_m, rotation_deg)
+    frame3 = level_frame(rotation_deg, rotation)
+    source = open_source(cloud, client=client)
+    run = _Runner(source, chunk_points=chunk_points, client=client)
+    ia, ib = (AXIS_INDEX[a] for a in IMAGE_AXES[axis])
+    slab = _Slab(frame3[2], AXIS_INDEX[axis], level_m - thickness_m / 2.0, level_m + thickness_m / 2.0, ia, ib)
+    (n, a0, a1, b0, b1), = run.run(_pass_extents, [slab], _add_extents)
+    if n == 0:
+        finite, skipped = run.run(_pass_census, None, lambda a, b: (a[0] + b[0], a[1] + b[1]))
+        if finite == 0:  # read_cloud's words for it
+            raise InputError(f"no points (all {skipped} are NaN or infinite)", path=getattr(source, "path", None))
+        return _empty_image(axis, level_m, thickness_m, qd_m, frame3)
+    width = int(math.floor((a1 - a0) / qd_m)) + 1
+    height = int(math.floor((b1 - b0) / qd_m)) + 1
+    bits = depth_bits(thickness_m)
+    colored = _has_colors(source)
+    (cnt, dsum, csum, _, _), = run.run(_pass_cells, [(slab, (a0, b0), qd_m, width, width * height, level_m, bits,
+                                                      colored, None, 0)], _add_cells)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = CellMeans(cnt, depth_of_sums(level_m, dsum, cnt, bits), None if csum is None else csum / cnt[:, None])
+    return _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (a0, b0), frame3[0], n,
+                             frame3[1])
+
+
+def _pass_census(source, span, args, chunk_points):
+    """(finite points, non-finite rows) of the span."""
+    finite = skipped = 0
+    for ch in source.chunks(*span, chunk_points=chunk_points):
+        finite += len(ch)
+        skipped += ch.skipped_nonfinite
+    return finite, skipped
+
+
+def _has_colors(source) -> bool:
+    if isinstance(source, ArrayCloud):
+        return source.colors is not None
+    if source.layout in ("records", "las"):
+        return source.rgb is not None or source.packed is not None
+    first = next(iter(source.chunks(0, chunk_points=1)), None)
+    return first is not None and first.colors is not None
