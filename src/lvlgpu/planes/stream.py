@@ -157,9 +157,11 @@ def _slab_rows(co: _Coords, slab: _Slab):
 
 
 def _pass_extents(source, span, slabs, chunk_points):
-    """[(points, a_min, a_max, b_min, b_max)] of each slab's image coordinates."""
+    """([(points, a_min, a_max, b_min, b_max)] of each slab's image coordinates, non-finite rows)."""
     out = [[0, math.inf, -math.inf, math.inf, -math.inf] for _ in slabs]
+    skipped = 0
     for ch in source.chunks(*span, chunk_points=chunk_points):
+        skipped += ch.skipped_nonfinite
         if not len(ch):
             continue
         co = _Coords(ch.points)
@@ -172,7 +174,7 @@ def _pass_extents(source, span, slabs, chunk_points):
             o[0] += len(keep)
             o[1], o[2] = min(o[1], float(a.min())), max(o[2], float(a.max()))
             o[3], o[4] = min(o[3], float(b.min())), max(o[4], float(b.max()))
-    return out
+    return out, skipped
 
 
 def _pass_cells(source, span, jobs, chunk_points):
@@ -235,7 +237,8 @@ def _add_histograms(a, b):
 
 
 def _add_extents(a, b):
-    return [[x[0] + y[0], min(x[1], y[1]), max(x[2], y[2]), min(x[3], y[3]), max(x[4], y[4])] for x, y in zip(a, b)]
+    return ([[x[0] + y[0], min(x[1], y[1]), max(x[2], y[2]), min(x[3], y[3]), max(x[4], y[4])]
+             for x, y in zip(a[0], b[0])], a[1] + b[1])
 
 
 def _add_cells(a, b):
@@ -460,7 +463,7 @@ def _level_images(run, scans, settings, *, colored: bool, image_cells: int):
             ia, ib = (AXIS_INDEX[a] for a in IMAGE_AXES[lv.axis])
             slab = _Slab(r, AXIS_INDEX[lv.axis], lv.level_m - thickness / 2.0, lv.level_m + thickness / 2.0, ia, ib)
             specs.append(((fi, li), slab, lv, thickness, frame3))
-    extents = run.run(_pass_extents, [s[1] for s in specs], _add_extents) if specs else []
+    extents = run.run(_pass_extents, [s[1] for s in specs], _add_extents)[0] if specs else []
     images, jobs = {}, []
     for (key, slab, lv, thickness, frame3), (n, a0, a1, b0, b1) in zip(specs, extents):
         if n == 0:
@@ -565,7 +568,7 @@ def slab_image_moments(cloud, rot, *, axis: str, level_m: float, thickness_m: fl
     frame3 = level_frame(rotation=rot)
     ia, ib = (AXIS_INDEX[a] for a in IMAGE_AXES[axis])
     slab = _Slab(frame3[2], AXIS_INDEX[axis], level_m - thickness_m / 2.0, level_m + thickness_m / 2.0, ia, ib)
-    (n, a0, a1, b0, b1), = run.run(_pass_extents, [slab], _add_extents)
+    ((n, a0, a1, b0, b1),), _ = run.run(_pass_extents, [slab], _add_extents)
     if n == 0:
         return None
     width = int(math.floor((a1 - a0) / qd_m)) + 1
@@ -606,7 +609,9 @@ def level_image_file(cloud, *, axis: str, level_m: float, thickness_m: float, qd
     run = _Runner(source, chunk_points=chunk_points, client=client)
     ia, ib = (AXIS_INDEX[a] for a in IMAGE_AXES[axis])
     slab = _Slab(frame3[2], AXIS_INDEX[axis], level_m - thickness_m / 2.0, level_m + thickness_m / 2.0, ia, ib)
-    (n, a0, a1, b0, b1), = run.run(_pass_extents, [slab], _add_extents)
+    ((n, a0, a1, b0, b1),), skipped = run.run(_pass_extents, [slab], _add_extents)
+    if skipped:
+        log.info("%s: skipped %d non-finite points", getattr(source, "path", None) or "cloud", skipped)
     if n == 0:
         finite, skipped = run.run(_pass_census, None, lambda a, b: (a[0] + b[0], a[1] + b[1]))
         if finite == 0:  # read_cloud's words for it
