@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass
 
@@ -250,28 +251,41 @@ class _Runner:
     Dask cluster, one task per row range, the partial results combined on the cluster in a tree
     (only the combined result comes back)."""
 
-    def __init__(self, source, *, chunk_points: int, client=None, parts_per_worker: int = 2):
+    def __init__(self, source, *, chunk_points: int, client=None, parts_per_worker: int = 2,
+                 threads: int | None = None):
         self.source = source
         self.chunk_points = chunk_points
         self.client = client
         n = source.count
-        if client is None:
-            self.parts = [(0, n)]
+        if client is None:  # one row range per thread (numpy's kernels release the GIL)
+            if threads is None:
+                threads = min(2, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+            ranges = max(1, min(int(threads), -(-n // chunk_points)))
+            self.threads = ranges
         else:
             workers = max(1, len(client.scheduler_info().get("workers", {})) or 1)
-            per = max(chunk_points, -(-n // (workers * parts_per_worker)))
-            per = -(-per // chunk_points) * chunk_points  # whole chunks: the same chunks as a local run
-            self.parts = [(i, min(n, i + per)) for i in range(0, n, per)]
+            ranges = workers * parts_per_worker
+            self.threads = 1
+        per = max(chunk_points, -(-n // ranges))
+        per = -(-per // chunk_points) * chunk_points  # whole chunks: the same chunks as a local run
+        self.parts = [(i, min(n, i + per)) for i in range(0, n, per)] or [(0, 0)]
         self.passes = 0
 
     def run(self, fn, args, combine, *, per_part_args=None):
         self.passes += 1
         arglist = per_part_args if per_part_args is not None else [args] * len(self.parts)
         if self.client is None:
-            acc = None
-            for part, a in zip(self.parts, arglist):
-                r = fn(self.source, part, a, self.chunk_points)
-                acc = r if acc is None else combine(acc, r)
+            if self.threads > 1 and len(self.parts) > 1:
+                import concurrent.futures
+
+                with concurrent.futures.ThreadPoolExecutor(self.threads, thread_name_prefix="lvlgpu-pass") as pool:
+                    results = list(pool.map(lambda pa: fn(self.source, pa[0], pa[1], self.chunk_points),
+                                            zip(self.parts, arglist)))
+            else:
+                results = [fn(self.source, part, a, self.chunk_points) for part, a in zip(self.parts, arglist)]
+            acc = results[0]
+            for r in results[1:]:  # in file order (the samples' rows are concatenated)
+                acc = combine(acc, r)
             return acc
         c = self.client
         futures = [c.submit(fn, self.source, part, a, self.chunk_points, pure=False)
