@@ -216,3 +216,11 @@ def test_dask_local_cluster_gives_the_same_planes_json(moved_room, tmp_path):
     assert len(json.loads(local)["planes"]) >= 6
     for name in ("level.json", "level.tiff", "color.png"):
         assert (tmp_path / "lv" / name).read_bytes() == (tmp_path / "lv-dask" / name).read_bytes()
+
+
+def test_streamed_on_torch_equals_numpy_in_memory(moved_room, in_memory):
+    """The chunks' scatter-adds on torch (index_add_) give the numpy run's bits: every sum is exact."""
+    pytest.importorskip("torch")
+    path, _ = moved_room
+    got, _ = extract_planes_file(path, chunk_points=100_000, settings=LevelSettings(backend="torch"))
+    _same(in_memory[0], got)

@@ -134,21 +134,28 @@ def _pass_ranges(source, span, axes, chunk_points):
     return out
 
 
-def _pass_histograms(source, span, hists, chunk_points):
-    """[(counts, exact sums_q)] of each histogram spec (r, k, anchor, first, n_bins, step, edges, bits)."""
+def _pass_histograms(source, span, args, chunk_points):
+    """[(counts, exact sums_q)] of each histogram spec (r, k, anchor, first, n_bins, step, edges, bits),
+    counted on the backend (:func:`lvlgpu.levels.scanning.bin_sums`, as in memory)."""
     from lvlgpu.backend import get_backend
+    from lvlgpu.levels.image import _x64
 
-    bk = get_backend("numpy")
+    (backend, device), hists = args
+    bk = get_backend(backend, device)
     out = [(np.zeros(h[4], np.int64), np.zeros(h[4], np.float64)) for h in hists]
     for ch in source.chunks(*span, chunk_points=chunk_points):
         if not len(ch):
             continue
         co = _Coords(ch.points)
         for (cnt, sq), (r, k, anchor, first, n_bins, step, edges, bits) in zip(out, hists):
-            c_, s_ = bin_sums(bk, co.get(r, k), anchor, first, n_bins, step, edges, bits)
+            with _x64(bk):
+                c_, s_ = bin_sums(bk, bk.asarray(co.get(r, k)), anchor, first, n_bins, step, edges, bits)
             cnt += c_
             sq += s_
     return out
+
+
+_pass_histograms.backend_args = True
 
 
 def _slab_rows(co: _Coords, slab: _Slab):
@@ -178,12 +185,31 @@ def _pass_extents(source, span, slabs, chunk_points):
     return out, skipped
 
 
-def _pass_cells(source, span, jobs, chunk_points):
+def _scatter_columns(bk, flat, columns, size: int) -> list:
+    """Per-cell sums of (n,) float64 columns on the backend's scatter-add (every value an integer
+    below 2**53 in magnitude, so any backend's order of additions gives the same sums)."""
+    if bk.name == "numpy":
+        return [np.bincount(flat, weights=c, minlength=size) for c in columns]
+    from lvlgpu.levels.image import _segment_sum_jax, _x64
+
+    with _x64(bk):
+        values = bk.asarray(np.stack(columns, 1), np.float64)
+        index = bk.asarray(flat)
+        sums = (_segment_sum_jax(bk, values, index, size) if bk.name == "jax"
+                else bk.scatter_add(index, values, size))
+        out = bk.to_numpy(bk.block(sums)).astype(np.float64)
+    return [out[:, i] for i in range(out.shape[1])]
+
+
+def _pass_cells(source, span, args, chunk_points):
     """[(counts, exact depth sums, colour sums or None, moment sums s1, s2 or None)] per job
     (slab, origin, qd, width, size, level_m, bits, with colours, cell centres or None, moment
     bits): the level images' cell sums, and the cell moments of the elements' fits."""
-    from lvlgpu.planes.elements import cell_moment_sums
+    from lvlgpu.backend import get_backend
+    from lvlgpu.planes.elements import _PAIRS, cell_moment_sums
 
+    (backend, device), jobs = args
+    bk = get_backend(backend, device)
     out = []
     for slab, origin, qd, width, size, level_m, bits, colored, centres, mbits in jobs:
         out.append([np.zeros(size, np.int64), np.zeros(size, np.float64),
@@ -202,16 +228,39 @@ def _pass_cells(source, span, jobs, chunk_points):
             col = _cell_index(_coord(sub, slab.r, slab.ia), origin[0], qd)
             row = _cell_index(_coord(sub, slab.r, slab.ib), origin[1], qd)
             flat = row * width + col
-            cnt = np.bincount(flat, minlength=size)
-            acc[0] += cnt
-            acc[1] += np.bincount(flat, weights=quantise_depth(np, c[keep], level_m, bits), minlength=size)
+            dq = quantise_depth(np, c[keep], level_m, bits)
+            if bk.name == "numpy":  # bincounts; the colours packed into one exact weight
+                cnt = np.bincount(flat, minlength=size)
+                acc[0] += cnt
+                acc[1] += np.bincount(flat, weights=dq, minlength=size)
+                if acc[2] is not None and ch.colors is not None:
+                    acc[2] += _bincount_packed_colors(flat, ch.colors[keep], size, int(cnt.max()))
+                if centres is not None:
+                    s1, s2 = cell_moment_sums(sub, flat, centres, mbits, size)
+                    acc[3] += s1
+                    acc[4] += s2
+                continue
+            # other backends: every column in one scatter-add (the same integer sums)
+            cols = [np.ones(len(flat)), dq]
             if acc[2] is not None and ch.colors is not None:
-                acc[2] += _bincount_packed_colors(flat, ch.colors[keep], size, int(cnt.max()))
+                cols += [ch.colors[keep, i].astype(np.float64) for i in range(3)]
             if centres is not None:
-                s1, s2 = cell_moment_sums(sub, flat, centres, mbits, size)
-                acc[3] += s1
-                acc[4] += s2
+                u = np.round((sub.astype(np.float64) - centres[flat]) * (2.0 ** mbits))
+                cols += [u[:, a] for a in range(3)] + [u[:, a] * u[:, b] for a, b in _PAIRS]
+            sums = _scatter_columns(bk, flat, cols, size)
+            acc[0] += sums[0].astype(np.int64)
+            acc[1] += sums[1]
+            at = 2
+            if acc[2] is not None and ch.colors is not None:
+                acc[2] += np.stack(sums[2:5], 1)
+                at = 5
+            if centres is not None:
+                acc[3] += np.stack(sums[at:at + 3], 1)
+                acc[4] += np.stack(sums[at + 3:at + 9], 1)
     return out
+
+
+_pass_cells.backend_args = True
 
 
 def _cell_index(x: np.ndarray, origin: float, qd: float) -> np.ndarray:
@@ -252,8 +301,9 @@ class _Runner:
     (only the combined result comes back)."""
 
     def __init__(self, source, *, chunk_points: int, client=None, parts_per_worker: int = 2,
-                 threads: int | None = None):
+                 threads: int | None = None, backend: str = "numpy", device: str = "cpu"):
         self.source = source
+        self.backend = (backend, device)
         self.chunk_points = chunk_points
         self.client = client
         n = source.count
@@ -274,6 +324,8 @@ class _Runner:
     def run(self, fn, args, combine, *, per_part_args=None):
         self.passes += 1
         arglist = per_part_args if per_part_args is not None else [args] * len(self.parts)
+        if getattr(fn, "backend_args", False):  # the scatter-adds run on the chosen backend
+            arglist = [(self.backend, a) for a in arglist]
         if self.client is None:
             if self.threads > 1 and len(self.parts) > 1:
                 import concurrent.futures
@@ -350,7 +402,8 @@ def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_p
     settings = LevelSettings() if settings is None else settings
     t0 = time.perf_counter()
     source = open_source(cloud, client=client)
-    run = _Runner(source, chunk_points=chunk_points, client=client)
+    run = _Runner(source, chunk_points=chunk_points, client=client, backend=settings.backend, device=settings.device,
+                  threads=1 if settings.backend != "numpy" else None)
     timings: dict[str, float] = {}
 
     t = time.perf_counter()
