@@ -224,3 +224,18 @@ def test_streamed_on_torch_equals_numpy_in_memory(moved_room, in_memory):
     path, _ = moved_room
     got, _ = extract_planes_file(path, chunk_points=100_000, settings=LevelSettings(backend="torch"))
     _same(in_memory[0], got)
+
+
+def test_docs_streaming_example_runs_as_written(moved_room, tmp_path, monkeypatch, capsys):
+    """docs/python.md's out-of-core example, on the moved room copied to room.ply."""
+    import re
+    import shutil
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "python.md").read_text()
+    code = next(b for b in re.findall(r"```python\n(.*?)```", text, re.S) if "find_planes_file" in b)
+    shutil.copy(moved_room[0], tmp_path / "room.ply")
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "docs/python.md", "exec"), {"__name__": "__main__"})  # noqa: S102
+    out = capsys.readouterr().out
+    assert out.strip() == "239969 points, 7 planes", out  # 31 NaN rows dropped

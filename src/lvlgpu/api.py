@@ -75,6 +75,27 @@ def find_planes(cloud: Cloud | np.ndarray, colors: np.ndarray | None = None, *,
     return extract_planes(points, colors, settings=settings, **options)
 
 
+def find_planes_file(path: PathLike, *, qd_m: float = 0.05, min_area_m2: float = 1.0, chunk_points: int = 1 << 20,
+                     client=None, backend: str = "numpy", device: str = "cpu", settings=None,
+                     **options: Any) -> PlanesResult:
+    """:func:`find_planes` of a cloud file too large for memory: read in chunks, pass after pass
+    (:func:`lvlgpu.planes.stream.extract_planes_file`); the same planes, bit for bit.
+
+    Args:
+        path: a cloud file (binary PLY/PCD, LAS/LAZ and E57 stream; other formats are read whole).
+        qd_m, min_area_m2, backend, device, settings, **options: as for :func:`find_planes`.
+        chunk_points: points read at a time.
+        client: a ``distributed.Client``: the passes run on its workers (the file at the same path
+            on every worker).
+    """
+    from lvlgpu.config import LevelSettings
+    from lvlgpu.planes.stream import extract_planes_file
+
+    if settings is None:
+        settings = LevelSettings(qd_m=qd_m, min_area_m2=min_area_m2, backend=backend, device=device)
+    return extract_planes_file(path, settings=settings, chunk_points=chunk_points, client=client, **options)[0]
+
+
 def scan_to_cloud(scanset: PathLike | Any, *, settings=None, **options: Any) -> CloudResult:
     """A scan set (folder with scan.toml and frames, or a :class:`~lvlgpu.io.scanset.ScanSet`)
     -> its coloured cloud (what ``lvlgpu cloud`` computes).
