@@ -92,8 +92,9 @@ class CloudFile:
         return np.dtype([tuple(d) for d in self.descr])
 
     def chunks(self, start: int = 0, stop: int | None = None, *,
-               chunk_points: int = CHUNK_POINTS) -> Iterator[CloudChunk]:
-        """The rows [start, stop) of the file in order, ``chunk_points`` rows a chunk.
+               chunk_points: int = CHUNK_POINTS, colors: bool = True) -> Iterator[CloudChunk]:
+        """The rows [start, stop) of the file in order, ``chunk_points`` rows a chunk (``colors``
+        False: a binary file's colours are not copied out, for a pass that needs none).
 
         Raises:
             InputError: the file changed or cannot be read (naming it and, for a body that ends
@@ -107,7 +108,7 @@ class CloudFile:
         if start >= stop:
             return iter(())
         if self.layout == "records":
-            return _record_chunks(self, start, stop, chunk_points)
+            return _record_chunks(self, start, stop, chunk_points, colors)
         if self.layout == "las":
             return _las_chunks(self, start, stop, chunk_points)
         if self.layout == "e57":
@@ -243,7 +244,8 @@ def _descr(dtype: np.dtype) -> list:
     return out
 
 
-def _record_chunks(cf: CloudFile, start: int, stop: int, chunk_points: int) -> Iterator[CloudChunk]:
+def _record_chunks(cf: CloudFile, start: int, stop: int, chunk_points: int,
+                   colors: bool = True) -> Iterator[CloudChunk]:
     dtype = cf.dtype
     item = dtype.itemsize
     with reading_file(cf.path):
@@ -257,7 +259,7 @@ def _record_chunks(cf: CloudFile, start: int, stop: int, chunk_points: int) -> I
             j = min(stop, i + chunk_points)
             lo = cf.offset + i * item
             recs = np.frombuffer(mm, dtype=dtype, count=j - i, offset=lo)
-            chunk = _chunk_of_records(cf, recs, i)
+            chunk = _chunk_of_records(cf, recs, i, colors)
             del recs
             _release(mm, lo, (j - i) * item)
             yield chunk
@@ -284,7 +286,7 @@ def _release(mm: mmap.mmap, lo: int, length: int) -> None:
         pass
 
 
-def _chunk_of_records(cf: CloudFile, recs: np.ndarray, start: int) -> CloudChunk:
+def _chunk_of_records(cf: CloudFile, recs: np.ndarray, start: int, want_colors: bool = True) -> CloudChunk:
     from lvlgpu.io.clouds import _gather
 
     native = recs.dtype.isnative
@@ -295,7 +297,9 @@ def _chunk_of_records(cf: CloudFile, recs: np.ndarray, start: int) -> CloudChunk
         ftype = np.float32 if all(c.dtype == np.float32 for c in cols) else np.float64
     points = _gather(cols, ftype)
     colors = None
-    if cf.packed is not None:
+    if not want_colors:
+        pass
+    elif cf.packed is not None:
         name, is_float = cf.packed
         col = recs[name]
         packed = (col.astype(col.dtype.newbyteorder("=")).view(np.uint32) if is_float
@@ -412,7 +416,7 @@ class ArrayCloud:
         return int(self.points.shape[0])
 
     def chunks(self, start: int = 0, stop: int | None = None, *,
-               chunk_points: int = CHUNK_POINTS) -> Iterator[CloudChunk]:
+               chunk_points: int = CHUNK_POINTS, colors: bool = True) -> Iterator[CloudChunk]:
         stop = self.count if stop is None else min(int(stop), self.count)
         for i in range(max(0, int(start)), stop, max(1, int(chunk_points))):
             j = min(stop, i + chunk_points)

@@ -124,7 +124,7 @@ def _pass_sample(source, span, args, chunk_points):
 def _pass_ranges(source, span, axes, chunk_points):
     """[(min, max)] of each (r, k) in ``axes`` over the span's points (inf, -inf where none)."""
     out = [[math.inf, -math.inf] for _ in axes]
-    for ch in source.chunks(*span, chunk_points=chunk_points):
+    for ch in source.chunks(*span, chunk_points=chunk_points, colors=False):
         if not len(ch):
             continue
         co = _Coords(ch.points)
@@ -143,7 +143,7 @@ def _pass_histograms(source, span, args, chunk_points):
     (backend, device), hists = args
     bk = get_backend(backend, device)
     out = [(np.zeros(h[4], np.int64), np.zeros(h[4], np.float64)) for h in hists]
-    for ch in source.chunks(*span, chunk_points=chunk_points):
+    for ch in source.chunks(*span, chunk_points=chunk_points, colors=False):
         if not len(ch):
             continue
         co = _Coords(ch.points)
@@ -159,27 +159,30 @@ _pass_histograms.backend_args = True
 
 
 def _slab_rows(co: _Coords, slab: _Slab):
+    """(rows of the chunk in the slab: indices, or a slice when it is every row; their count; the
+    chunk's coordinate along the slab's axis)."""
     c = co.get(slab.r, slab.k)
-    keep = np.flatnonzero((c >= slab.lo) & (c < slab.hi))
-    return keep, c
+    inside = (c >= slab.lo) & (c < slab.hi)
+    n = int(np.count_nonzero(inside))
+    return (slice(None) if n == len(c) else np.flatnonzero(inside)), n, c
 
 
 def _pass_extents(source, span, slabs, chunk_points):
     """([(points, a_min, a_max, b_min, b_max)] of each slab's image coordinates, non-finite rows)."""
     out = [[0, math.inf, -math.inf, math.inf, -math.inf] for _ in slabs]
     skipped = 0
-    for ch in source.chunks(*span, chunk_points=chunk_points):
+    for ch in source.chunks(*span, chunk_points=chunk_points, colors=False):
         skipped += ch.skipped_nonfinite
         if not len(ch):
             continue
         co = _Coords(ch.points)
         for o, slab in zip(out, slabs):
-            keep, _ = _slab_rows(co, slab)
-            if not len(keep):
+            keep, n, _ = _slab_rows(co, slab)
+            if not n:
                 continue
             sub = ch.points[keep]
             a, b = _coord(sub, slab.r, slab.ia), _coord(sub, slab.r, slab.ib)
-            o[0] += len(keep)
+            o[0] += n
             o[1], o[2] = min(o[1], float(a.min())), max(o[2], float(a.max()))
             o[3], o[4] = min(o[3], float(b.min())), max(o[4], float(b.max()))
     return out, skipped
@@ -221,8 +224,8 @@ def _pass_cells(source, span, args, chunk_points):
             continue
         co = _Coords(ch.points)
         for acc, (slab, origin, qd, width, size, level_m, bits, colored, centres, mbits) in zip(out, jobs):
-            keep, c = _slab_rows(co, slab)
-            if not len(keep):
+            keep, n, c = _slab_rows(co, slab)
+            if not n:
                 continue
             sub = ch.points[keep]
             col = _cell_index(_coord(sub, slab.r, slab.ia), origin[0], qd)
@@ -488,7 +491,7 @@ def _draw_sample(run: _Runner, *, max_points: int = 200_000, seed: int = 0) -> _
 
 
 def _pass_count(source, span, args, chunk_points):
-    return [sum(len(ch) for ch in source.chunks(*span, chunk_points=chunk_points))]
+    return [sum(len(ch) for ch in source.chunks(*span, chunk_points=chunk_points, colors=False))]
 
 
 def _scan_levels(run, frame, settings, *, n_points):
@@ -699,7 +702,7 @@ def level_image_file(cloud, *, axis: str, level_m: float, thickness_m: float, qd
 def _pass_census(source, span, args, chunk_points):
     """(finite points, non-finite rows) of the span."""
     finite = skipped = 0
-    for ch in source.chunks(*span, chunk_points=chunk_points):
+    for ch in source.chunks(*span, chunk_points=chunk_points, colors=False):
         finite += len(ch)
         skipped += ch.skipped_nonfinite
     return finite, skipped
