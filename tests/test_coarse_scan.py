@@ -157,6 +157,37 @@ def test_part_of_a_turn_reads_no_frame_before_it(twenty_steps):
     assert (part.extra["colour_source"][~first] == SOURCE_PREVIOUS).any()
 
 
+@pytest.mark.parametrize("chunk, frames", [(3, None), (20, None), (4, (5, 12))])
+def test_every_frame_is_decoded_once_and_none_on_the_main_thread(twenty_steps, chunk, frames):
+    """The colour fallback of a piece's first frame takes frame k - 1 from the reader (kept from
+    its one decoding), never reading it again after the decode threads are done."""
+    import threading
+
+    scan = twenty_steps.scanset()
+    read = []
+
+    class Recording:
+        config, shape = scan.config, scan.shape
+
+        def __len__(self):
+            return len(scan)
+
+        def angles_rad(self):
+            return scan.angles_rad()
+
+        def read_frame(self, k):
+            read.append((k, threading.current_thread() is threading.main_thread()))
+            return scan.read_frame(k)
+
+    res = scan_to_cloud(Recording(), CloudSettings(chunk_frames=chunk), frames=frames)
+    first, stop = frames or (0, len(scan))
+    assert sorted(k for k, _ in read) == sorted(set(range(first, stop + 1)) if frames else range(len(scan)))
+    assert not any(main for _, main in read)
+    ref = scan_to_cloud(scan, CloudSettings(chunk_frames=20 if frames is None else chunk), frames=frames)
+    np.testing.assert_array_equal(res.colors, ref.colors)
+    assert res.stats["counts"]["colour_from_previous_points"] > 0
+
+
 def test_lvlgpu_run_summary_counts_the_fallback(coarse, capsys):
     root, scan, _ = coarse
     assert main(["run", str(scan), "-o", str(root / "run")]) == 0

@@ -5,8 +5,9 @@ engine's reader (:mod:`lvlgpu.engine.frames`: decode threads ahead of the comput
 buffers), hands each chunk to the rangefinder's per-chunk kernels
 (:class:`lvlgpu.rangefinder.chunk.ChunkWork`: laser line, shifts, triangulation through the camera
 model, colour), runs several chunks at once on numpy (OpenCV and numpy release the GIL), merges
-what comes back, and reads the one frame per chunk that the colours of a chunk's first frame
-need. A chunk holds ``chunk_frames`` frames plus the frame after its last (frame 0 for the last
+what comes back, and colours the points of a piece's first frame that leave their next frame
+from the frame before it, which the reader kept (no frame is decoded twice, none on the main
+thread). A chunk holds ``chunk_frames`` frames plus the frame after its last (frame 0 for the last
 chunk): that frame gives the chunk's last shift pair and its last colours. At most
 ``compute_threads + 2`` chunk buffers are alive, so memory does not grow with K.
 """
@@ -151,8 +152,12 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
             stack.callback(pool.shutdown, wait=True, cancel_futures=True)
 
         def collect():
-            fut, c, n = pending.popleft()
+            fut, c, k0, n = pending.popleft()
             part, sh, t = fut.result()
+            if k0 > 0:  # before the chunk's release (its buffer may hold frame k0 - 1); pair
+                # (k0 - 1, k0) is the last of the piece before. Position 0 waits for the turn's end.
+                _colour_from_previous(work, part, reader.frame_before(k0), k=first + k0,
+                                      dx_prev=float(shift_parts[-1].dx[-1]))
             parts.append(part)
             shift_parts.append(sh)
             for key, v in t.items():
@@ -187,19 +192,22 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
                 fut.set_result(work(fr, k0, k1))
             else:
                 fut = pool.submit(work, fr, k0, k1)
-            pending.append((fut, k0 // chunk, k1 - k0))
+            pending.append((fut, k0 // chunk, k0, k1 - k0))
             while len(pending) > in_flight:
                 collect()
             drain()
         while pending:
             collect()
+        # position 0's previous frame is the turn's last (decoded last; None for a part of a turn)
+        _colour_from_previous(work, parts[0], reader.frame_before(0), k=first,
+                              dx_prev=float(shift_parts[-1].dx[-1]))
         timings["decode"] = reader.busy_s
     if bar is not None and hasattr(bar, "close"):
         bar.close()
     merged = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     shifts = ShiftResult(**{name: np.concatenate([getattr(s, name) for s in shift_parts])
                             for name in SHIFT_FIELDS})
-    colour_counts = _finish_colours(scanset, work, merged, shifts, settings, first=first, stop=stop)
+    colour_counts = _finish_colours(merged, settings)
     timings["total"] = time.perf_counter() - t_start
     timings["overlap"] = max(0.0, 1.0 - timings["decode_wait"] / timings["decode"]) \
         if timings["decode"] > 0 else 0.0
@@ -225,34 +233,32 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
                        stats=stats, shifts=shifts)
 
 
-def _finish_colours(scanset, work, merged, shifts, settings, *, first, stop) -> dict:
-    """Colour the points that need a frame no chunk held, count the uncoloured, drop them if asked.
+def _colour_from_previous(work: ChunkWork, part: dict, prev, *, k: int, dx_prev: float) -> None:
+    """Colour the points of a piece's first frame k that leave frame k + 1 from frame k - 1
+    (``prev``, (1, H, W, 3); None: not read, they stay uncoloured). A piece's kernels saw no
+    frame before its first. ``dx_prev``: the shift of the pair (k - 1, k). Edits ``part``."""
+    no_previous = part.pop("_no_previous", None)
+    if prev is None or no_previous is None:
+        return
+    source = part["colour_source"]
+    sel = np.flatnonzero(no_previous & (source == SOURCE_NONE))
+    if len(sel) == 0:
+        return
+    colors, inside = work.colour_from_previous(prev, part["points"][sel], part["ppx"][sel],
+                                               part["row"][sel], k=k, dx_prev=dx_prev)
+    got = sel[inside]
+    part["colors"][got] = colors[inside]
+    source[got] = SOURCE_PREVIOUS
 
-    A chunk's first frame has no previous frame in its chunk: its points that leave their next
-    frame are coloured here from frame k - 1 (read once more; at most one frame per chunk, and only
-    where such points exist). Part of a turn (``frames=(first, stop)``) reads no frame before
-    ``first``: that frame's points stay uncoloured where they leave frame first + 1. Edits
-    ``merged`` in place.
+
+def _finish_colours(merged: dict, settings: CloudSettings) -> dict:
+    """Count the points coloured from their previous frame and the uncoloured; drop these if asked.
+    Edits ``merged`` in place.
 
     Returns:
         {"colour_from_previous_points", "uncoloured_points", "dropped_uncoloured_points"}.
     """
     source = merged["colour_source"]
-    pending = np.flatnonzero(merged.pop("_no_previous") & (source == SOURCE_NONE))
-    k_total = len(scanset)
-    frames = merged["frame"][pending]
-    for k in np.unique(frames):
-        sel = pending[frames == k]
-        pos = int(k) - first
-        if pos == 0 and (first, stop) != (0, k_total):
-            continue  # part of a turn: frames first..stop only are read, frame first - 1 is not
-        dx_prev = float(shifts.dx[pos - 1])  # pair (k - 1, k); pos - 1 = -1 is pair (K - 1, 0)
-        prev = scanset.read_frame((int(k) - 1) % k_total)[None]
-        colors, inside = work.colour_from_previous(prev, merged["points"][sel], merged["ppx"][sel],
-                                                   merged["row"][sel], k=int(k), dx_prev=dx_prev)
-        got = sel[inside]
-        merged["colors"][got] = colors[inside]
-        source[got] = SOURCE_PREVIOUS
     counts = {"colour_from_previous_points": int(np.count_nonzero(source == SOURCE_PREVIOUS)),
               "uncoloured_points": int(np.count_nonzero(source == SOURCE_NONE)),
               "dropped_uncoloured_points": 0}

@@ -87,6 +87,11 @@ class FrameReader:
     itself, so the main thread neither stacks frames nor touches freshly allocated memory. A
     buffer takes chunk c + buffers only once chunk c is :meth:`release`-d, so memory is bounded
     by the buffers, not by K.
+
+    The last frame of every chunk (and of a whole turn) is also kept as decoded until
+    :meth:`frame_before` hands it on: the colours of the next chunk's first frame fall back on it,
+    and decoding it once more on the main thread cost a scan of 180 frames 15 decodes after
+    the decode threads had finished.
     """
 
     def __init__(self, scanset: ScanSet, *, threads: int, chunk: int, first: int = 0,
@@ -107,6 +112,7 @@ class FrameReader:
         self.next_chunk = 0  # the first chunk not yet queued
         self.released = 0  # chunks done with
         self.first_frame = None  # position 0, kept for the last chunk's pair
+        self._kept: dict[int, np.ndarray] = {}  # position -> a chunk's last frame (frame_before)
         self.busy_s = 0.0  # seconds spent decoding, summed over the threads
         self._lock = threading.Lock()
 
@@ -149,20 +155,44 @@ class FrameReader:
             dest = [buf[p - p0]]
             if p == p0 and c > 0:
                 dest.append(self.buffers[(c - 1) % len(self.buffers)][self.chunk])
-            self.pending[p] = self.pool.submit(self._read, self.first + p, dest, p == 0)
+            self.pending[p] = self.pool.submit(self._read, self.first + p, dest, p)
         if p1 == self.n and not self.tail_is_first:
-            self.pending[self.n] = self.pool.submit(self._read, self.tail, [buf[p1 - p0]], False)
+            self.pending[self.n] = self.pool.submit(self._read, self.tail, [buf[p1 - p0]], None)
 
-    def _read(self, k: int, dest: list, keep: bool) -> None:
+    def _kept_for_next(self, p: int) -> bool:
+        """Position p is the frame before a chunk's first: a chunk's last, or the turn's last
+        (the frame before position 0 of a whole turn)."""
+        return ((p + 1) % self.chunk == 0 and p + 1 < self.n) or (p == self.n - 1 and self.tail_is_first)
+
+    def _read(self, k: int, dest: list, p: int | None) -> None:
         t0 = time.perf_counter()
         frame = self.scanset.read_frame(k)
         for slot in dest:
             np.copyto(slot, frame)
-        if keep:
+        if p == 0:
             self.first_frame = frame
+        if p is not None and self._kept_for_next(p):
+            self._kept[p] = frame  # dict assignment is atomic; frame_before pops it
         dt = time.perf_counter() - t0
         with self._lock:
             self.busy_s += dt
+
+    def frame_before(self, p: int) -> np.ndarray | None:
+        """The frame before position p as (1, H, W, 3), for the colours of position p's points
+        that leave their next frame. Call it once per processed piece starting at p, before p's
+        chunk is released: a frame kept for it is handed on once and then let go.
+
+        Returns None where that frame is not read: the frame before a part of a turn, or (for
+        p = 0 of a whole turn) the turn's last frame before it is decoded.
+        """
+        c = p // self.chunk
+        if p % self.chunk:  # inside p's chunk: its buffer holds it
+            return self.buffers[c % len(self.buffers)][p - 1 - c * self.chunk][None]
+        before = (p - 1) % self.n
+        if p == 0 and not self.tail_is_first:
+            return None
+        frame = self._kept.pop(before, None)
+        return None if frame is None else frame[None]
 
     def get(self, k0: int, k1: int) -> np.ndarray:
         """Positions k0..k1-1 and the next frame as (k1 - k0 + 1, H, W, 3), a view of a buffer

@@ -13,7 +13,7 @@ merges what comes back):
    ``--geometry exact``); ``--geometry paper``: :func:`lvlgpu.rangefinder.triangulate.triangulate`,
 4. colour from frame k + 1: by reprojection through the same camera model, or by shift, for
    every (frame, row) of the chunk; :meth:`ChunkWork.colour_from_previous` colours the points of
-   a chunk's first frame from the frame before it, which the engine reads once more.
+   a piece's first frame from the frame before it, which the engine's reader kept.
 
 The frames go to the device once per chunk; what comes back is the (B, H) laser columns, the
 (B, H, 3) points and colours and the small match surfaces. On jax every stage is jit-compiled and
@@ -137,7 +137,7 @@ class ChunkWork:
                 "ppx": (u_h[fi, ri] - self.cx).astype(np.float32),
                 "reliable": sh.reliable[fi].astype(np.uint8),
                 "colour_source": be.to_numpy(source)[:n][fi, ri].astype(np.uint8),
-                "_no_previous": fi == 0}  # the chunk's first frame: its previous one is read later
+                "_no_previous": fi == 0}  # the first frame: the engine has its previous frame
         t["colour"] = time.perf_counter() - t4
         # laser pixels the lens model could not invert (reported, never placed)
         t["undistort_failed"] = 0 if failed is None else int(be.to_numpy(failed)[:n].sum())
@@ -146,7 +146,7 @@ class ChunkWork:
 
     def colour_from_previous(self, prev: np.ndarray, points, ppx, rows, *, k: int, dx_prev: float):
         """Colours of frame k's points from frame k - 1, for the points that leave frame k + 1
-        and whose chunk did not hold frame k - 1.
+        and whose piece did not hold frame k - 1.
 
         Args:
             prev: (1, H, W, 3) uint8, frame k - 1.
@@ -186,7 +186,7 @@ def _grid_colourer(be, mode, gamma, *, f_px, cx, cy, position_m, model=None):
     image holding frame k's next frame; dx (b,) the shift of each pair and angles (b,) the head
     angle of each frame, on the host. A point takes its colour from its next frame where it lands
     inside it, else from its previous frame (image k - 1; the chunk's first frame has none here:
-    the engine reads it for :meth:`ChunkWork.colour_from_previous`), else none
+    the engine keeps it for :meth:`ChunkWork.colour_from_previous`), else none
     (:func:`lvlgpu.rangefinder.colour.colour_next_or_previous`).
     """
     def grid(images, u, points, index, per_image, prev_index, prev_per_image, rows):
