@@ -6,8 +6,16 @@ The bytecode of lvlgpu (and of --before's tree) is compiled once before timing, 
 would have it (compile time apart). Writes JSON.
 
     python scripts/bench_cloud.py [--scanset DIR] [--repeats 3] [--json bench_cloud.json] [--paper]
-                                  [--before OLD/src] [--backends numpy,torch,jax]
+                                  [--compare REV | --before OLD/src] [--walls-only]
+                                  [--backends numpy,torch,jax]
     python scripts/bench_cloud.py --calibrated [--scanset REALISTIC_DIR] [--json FILE]
+
+--compare REV times `lvlgpu cloud` of another revision in the same run: REV is checked out with
+`git worktree add` under the temporary folder and run by the same interpreter and environment
+(only PYTHONPATH differs), interleaved with ours; the JSON gets the per-round ratios
+ours / REV (median and range), both trees' start-up (`lvlgpu --version`) and the lvlgpu modules
+each imports. --walls-only skips the plain loop, the engine, compute and shift figures and the
+90-step scan (decode, cloud and the compared cloud only: the quick regression check).
 
 Without --scanset the simulator's default scan (648x486, 180 steps) is rendered to a temporary
 folder, plus a 90-step one to show that memory does not grow with K. --paper adds a 12-frame scan
@@ -25,6 +33,7 @@ process; the grey images of both are made beforehand, the crop's time is given a
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -52,6 +61,10 @@ elif mode == "cloud_calibrated":
     from lvlgpu.cli.main import main
     rc = main(["-q", "cloud", root, "-o", out, "--calibration", root + ".truth/calibration.toml"])
     assert rc == 0, rc
+elif mode == "modules":  # what `lvlgpu cloud` imports, in a process of its own
+    from lvlgpu.cli.main import main
+    rc = main(["-q", "cloud", root, "-o", out])
+    assert rc == 0, rc
 elif mode == "loop":
     sys.path.insert(0, sys.argv[4])
     from bench_cloud import plain_loop
@@ -67,6 +80,9 @@ try:  # VmHWM starts afresh at exec; ru_maxrss would inherit the (large) parent'
         peak = next(int(ln.split()[1]) for ln in fh if ln.startswith("VmHWM:")) / 1024
 except (OSError, StopIteration):
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+mods = sorted(m for m in sys.modules if m == "lvlgpu" or m.startswith("lvlgpu."))
+extra["lvlgpu_modules"] = len(mods)
+extra["modules"] = len(sys.modules)
 print(json.dumps({"wall_s": wall, "peak_rss_mib": peak, **extra}))
 """
 
@@ -255,7 +271,7 @@ def plain_loop(root: str, out: str) -> None:
     write_cloud(out, np.concatenate(pts_all), np.concatenate(col_all))
 
 
-BEFORE_SRC: Path | None = None  # --before: an older lvlgpu source tree, for "cloud_before"
+COMPARE_SRC: Path | None = None  # --compare / --before: another lvlgpu source tree, "cloud_compare"
 
 
 def compile_bytecode(folders) -> None:
@@ -273,9 +289,11 @@ def compile_bytecode(folders) -> None:
 
 
 def _run(mode: str, root: Path, out: Path) -> dict:
-    env = None
-    if mode == "cloud_before":
-        env = {**os.environ, "PYTHONPATH": str(BEFORE_SRC)}
+    from bench_compare import child_env
+
+    env = child_env(None)  # our tree, explicitly: the same way as the compared one
+    if mode == "cloud_compare":
+        env = child_env(COMPARE_SRC)
         mode = "cloud"
     res = subprocess.run([sys.executable, "-c", CHILD, mode, str(root), str(out), str(Path(__file__).parent)],
                          check=True, capture_output=True, text=True, env=env)
@@ -283,10 +301,11 @@ def _run(mode: str, root: Path, out: Path) -> dict:
 
 
 def measure_all(modes, root: Path, out: Path, repeats: int) -> dict:
-    """Runs the modes interleaved (a, b, c, a, b, c, ...) so a busy machine slows all alike."""
+    """Runs the modes interleaved, in ABBA order (a, b, c, c, b, a, a, b, c, ...), so a busy
+    machine slows all alike and a drift in its load favours none."""
     runs = {m: [] for m in modes}
-    for _ in range(repeats + 1):
-        for m in modes:
+    for r in range(repeats + 1):
+        for m in (modes if r % 2 == 0 else modes[::-1]):
             runs[m].append(_run(m, root, out))
     report = {}
     for m, rs in runs.items():
@@ -298,7 +317,15 @@ def measure_all(modes, root: Path, out: Path, repeats: int) -> dict:
         for key in timed[0]:
             if key not in ("wall_s", "peak_rss_mib") and isinstance(timed[0][key], (int, float)):
                 report[m][key] = statistics.median(r[key] for r in timed)
+        report[m]["_walls"] = [r["wall_s"] for r in timed]  # per round, for the ratios
     return report
+
+
+def round_ratios(entry: dict, a: str, b: str) -> dict:
+    """Per-round wall ratios a / b of two interleaved modes (see bench_compare.ratios)."""
+    from bench_compare import ratios
+
+    return ratios(entry[a]["_walls"], entry[b]["_walls"])
 
 
 def main() -> int:
@@ -309,9 +336,14 @@ def main() -> int:
     ap.add_argument("--paper", action="store_true", help="also a 12-frame scan at 2590x1942")
     ap.add_argument("--no-default", action="store_true",
                     help="without --scanset: skip the two 648x486 scans (with --paper)")
+    ap.add_argument("--compare", default=None, metavar="REV",
+                    help="also time `lvlgpu cloud` of this git revision (checked out in a temporary "
+                         "worktree, same environment), interleaved; ratios in the JSON")
     ap.add_argument("--before", type=Path, default=None, metavar="SRC",
-                    help="also time `lvlgpu cloud` from this older source tree (its src/ folder), "
-                         "e.g. `git archive COMMIT src | tar -x -C DIR`")
+                    help="as --compare, from a source tree (its src/ folder), e.g. "
+                         "`git archive COMMIT src | tar -x -C DIR`")
+    ap.add_argument("--walls-only", action="store_true",
+                    help="decode, cloud (and the compared cloud) only, on the 180-step scan")
     ap.add_argument("--backends", default=None, metavar="B,B",
                     help="also run scan_to_cloud on these backends (one process, 3 runs each) on "
                          "the first scan and compare with numpy, e.g. numpy,torch,jax")
@@ -322,52 +354,86 @@ def main() -> int:
     args = ap.parse_args()
     if args.calibrated:
         return calibrated_main(args)
-    global BEFORE_SRC
-    BEFORE_SRC = args.before
-    compile_bytecode([Path(__import__("lvlgpu").__file__).parent] + ([BEFORE_SRC] if BEFORE_SRC else []))
+    if args.compare and args.before:
+        ap.error("--compare and --before: give one")
+    with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
+        return cloud_main(args, Path(tmp), stack)
+
+
+def cloud_main(args, tmp: Path, stack) -> int:
+    """The default benchmark (see the module's docstring), in ``tmp``; ``stack`` holds the
+    compared worktree until the end."""
+    global COMPARE_SRC
+    from bench_compare import compare_tree, head_commit, load, our_src, startup
+
+    report = {"machine": {"python": sys.version.split()[0]}, "scans": {},
+              "load_average_start": list(os.getloadavg()),
+              "ours": {"commit": head_commit(), "src": str(our_src())}}
+    if args.compare:
+        COMPARE_SRC, commit = stack.enter_context(compare_tree(args.compare, tmp))
+        report["compare"] = {"rev": args.compare, "commit": commit}
+    elif args.before:
+        COMPARE_SRC = args.before
+        report["compare"] = {"src": str(args.before)}
+    compile_bytecode([our_src() / "lvlgpu"] + ([COMPARE_SRC] if COMPARE_SRC else []))
     from lvlgpu.config import load_scanset_config, preset_path
     from lvlgpu.sim import simulate_scanset
 
-    report = {"machine": {"python": sys.version.split()[0]}, "scans": {},
-              "load_average_start": list(os.getloadavg())}
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        scans = {}
-        if args.scanset is not None:
-            scans["given"] = args.scanset
-        elif not args.no_default:
-            scans["default_648x486_K180"] = simulate_scanset(tmp / "default", seed=0).root
+    trees = {"ours": None, **({"compare": COMPARE_SRC} if COMPARE_SRC else {})}
+    report["startup_version"] = startup(trees, max(args.repeats, 4))
+    scans = {}
+    if args.scanset is not None:
+        scans["given"] = args.scanset
+    elif not args.no_default:
+        scans["default_648x486_K180"] = simulate_scanset(tmp / "default", seed=0).root
+        if not args.walls_only:
             scans["default_648x486_K90"] = simulate_scanset(tmp / "k90", steps=90, seed=0).root
-        if args.paper:
-            base = load_scanset_config(preset_path("paper-scanner"))
-            cfg = dataclasses.replace(base, scan=dataclasses.replace(base.scan, steps=12))
-            scans["paper_2590x1942_K12"] = simulate_scanset(tmp / "paper", config=cfg, seed=0).root
-        for name, root in scans.items():
-            out = tmp / f"{name}.ply"
-            modes = ("decode", "cloud", "loop", "engine", "compute", "shift") \
-                + (("cloud_before",) if BEFORE_SRC else ())
-            entry = measure_all(modes, root, out, args.repeats)
-            d, c, lp = (entry[m]["median_wall_s"] for m in ("decode", "cloud", "loop"))
-            entry["cloud_over_decode"] = c / d
-            entry["cloud_over_loop"] = c / lp
-            report["scans"][name] = entry
-            if BEFORE_SRC:
-                entry["cloud_before_over_decode"] = entry["cloud_before"]["median_wall_s"] / d
-                print(f"{name}: before: cloud {entry['cloud_before']['median_wall_s']:.2f} s "
-                      f"({entry['cloud_before_over_decode']:.2f}x decode)")
-            e, cp, sh = entry["engine"], entry["compute"], entry["shift"]
-            print(f"{name}: decode {d:.2f} s, cloud {c:.2f} s ({c / d:.2f}x decode), plain loop "
-                  f"{lp:.2f} s ({c / lp:.2f}x); cloud peak RSS {entry['cloud']['peak_rss_mib']:.0f} MiB; "
-                  f"decode hidden {100 * e['overlap']:.0f} % ({e['decode']:.2f} s on the decode threads, "
-                  f"{e['decode_wait']:.2f} s waited); compute {cp['compute_per_frame_ms']:.1f} ms/frame; "
-                  f"shift {sh['shift_ms_per_pair']:.1f} ms/pair vs matchTemplate "
-                  f"{sh['matchtemplate_ms_per_pair']:.1f}")
-        if args.backends:
-            first = next(iter(scans.values()))
-            report["backends"] = backend_figures(str(first), args.backends.split(","))
+    if args.paper:
+        base = load_scanset_config(preset_path("paper-scanner"))
+        cfg = dataclasses.replace(base, scan=dataclasses.replace(base.scan, steps=12))
+        scans["paper_2590x1942_K12"] = simulate_scanset(tmp / "paper", config=cfg, seed=0).root
+    for name, root in scans.items():
+        out = tmp / f"{name}.ply"
+        modes = ("decode", "cloud") + (("cloud_compare",) if COMPARE_SRC else ()) \
+            + (() if args.walls_only else ("loop", "engine", "compute", "shift"))
+        entry = measure_all(modes, root, out, args.repeats)
+        d, c = (entry[m]["median_wall_s"] for m in ("decode", "cloud"))
+        entry["cloud_over_decode"] = c / d
+        entry["cloud_over_decode_per_round"] = round_ratios(entry, "cloud", "decode")
+        report["scans"][name] = entry
+        if COMPARE_SRC:
+            cc = entry["cloud_compare"]["median_wall_s"]
+            entry["cloud_compare_over_decode"] = cc / d
+            entry["cloud_over_compare"] = round_ratios(entry, "cloud", "cloud_compare")
+            r = entry["cloud_over_compare"]
+            print(f"{name}: cloud {c:.2f} s, {report.get('compare', {}).get('rev', 'compared tree')} "
+                  f"{cc:.2f} s: ours / theirs {r['median']:.3f} per round (range {r['min']:.3f}-"
+                  f"{r['max']:.3f}); decode {d:.2f} s: {c / d:.2f}x and {cc / d:.2f}x decode")
+        for m in modes:
+            entry[m].pop("_walls")
+        if args.walls_only:
+            print(f"{name}: decode {d:.2f} s, cloud {c:.2f} s ({c / d:.2f}x decode)")
+            continue
+        lp = entry["loop"]["median_wall_s"]
+        entry["cloud_over_loop"] = c / lp
+        e, cp, sh = entry["engine"], entry["compute"], entry["shift"]
+        print(f"{name}: decode {d:.2f} s, cloud {c:.2f} s ({c / d:.2f}x decode), plain loop "
+              f"{lp:.2f} s ({c / lp:.2f}x); cloud peak RSS {entry['cloud']['peak_rss_mib']:.0f} MiB; "
+              f"decode hidden {100 * e['overlap']:.0f} % ({e['decode']:.2f} s on the decode threads, "
+              f"{e['decode_wait']:.2f} s waited); compute {cp['compute_per_frame_ms']:.1f} ms/frame; "
+              f"shift {sh['shift_ms_per_pair']:.1f} ms/pair vs matchTemplate "
+              f"{sh['matchtemplate_ms_per_pair']:.1f}")
+    if args.backends:
+        first = next(iter(scans.values()))
+        report["backends"] = backend_figures(str(first), args.backends.split(","))
+    su = report["startup_version"]
+    print("start-up (lvlgpu --version): " + ", ".join(
+        f"{k} {v['median_s']:.3f} s" for k, v in su.items() if k != "ratio")
+        + (f"; ours / theirs {su['ratio']['median']:.3f}" if "ratio" in su else ""))
     report["when"] = time.strftime("%Y-%m-%d %H:%M:%S")
     report["machine"]["cpus"] = os.cpu_count()
     report["load_average"] = list(os.getloadavg())
+    report["machine_load_end"] = load()
     args.json.write_text(json.dumps(report, indent=2))
     return 0
 

@@ -4,20 +4,55 @@ strips polygon methods, and the frame search's own time. Medians over repeats af
 JSON out.
 
     .venv/bin/python scripts/bench_planes.py --json bench_planes.json [--repeats 3] [--points 1000000]
-        [--room atlanta|default]
+        [--room atlanta|default|box]
+    .venv/bin/python scripts/bench_planes.py --cli [--compare REV] --room box [--repeats 4]
 
 --room atlanta (default): the non-orthogonal room (walls at 90, 135, 101.5 degrees, a 30-degree
 wing, a slanted panel) moved by a generic rigid transform (37 degrees about a skew axis, 12 m away);
---room default: the box room at yaw 23.5, tilt 3.2 degrees (the earlier figure).
+--room default: the box room at yaw 23.5, tilt 3.2 degrees (the earlier figure);
+--room box: the furnished box room as `lvlgpu simulate --cloud FILE --points N --yaw 23 --tilt 4`
+writes it (no noise).
+
+--cli times the whole `lvlgpu planes CLOUD -o DIR` (a fresh process: start-up, read, frame search,
+levels, elements, writes, report.html) against Open3D's estimate_normals + detect_planar_patches
+on the same cloud (a fresh process too, warmed up on a small cloud first; reading the file is not
+timed), interleaved in ABBA order, the first round a warm-up; the stage timings of each run's
+summary.json are kept (their medians in the JSON). --compare REV (implies --cli) also runs the
+CLI of another revision (a temporary `git worktree add`, the same environment, only PYTHONPATH
+differs) in the same rounds: the JSON gets the per-round ratios ours / REV (median, range) and
+both trees' start-up (`lvlgpu --version`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
+from pathlib import Path
+
+OPEN3D_CHILD = r"""
+import json, sys, time
+import numpy as np
+import open3d as o3d
+from lvlgpu.io.clouds import read_cloud
+
+def patches(pts):
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30))
+    return pc.detect_planar_patches()
+
+pts = read_cloud(sys.argv[1]).points.astype(np.float64)
+patches(pts[:: max(1, len(pts) // 20000)])  # warm-up: Open3D's first call sets up its pools
+t0 = time.perf_counter()
+found = patches(pts)
+print(json.dumps({"wall_s": time.perf_counter() - t0, "patches": len(found)}))
+"""
 
 
 def _median_time(fn, repeats: int):
@@ -31,13 +66,19 @@ def _median_time(fn, repeats: int):
     return statistics.median(times), times, out
 
 
-def main() -> None:
+def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--json", default="bench_planes.json")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--points", type=int, default=1_000_000)
-    ap.add_argument("--room", choices=("atlanta", "default"), default="atlanta")
+    ap.add_argument("--room", choices=("atlanta", "default", "box"), default="atlanta")
+    ap.add_argument("--cli", action="store_true",
+                    help="time the whole `lvlgpu planes` CLI against Open3D, in fresh processes")
+    ap.add_argument("--compare", default=None, metavar="REV",
+                    help="with --cli: also the CLI of this git revision, interleaved; ratios in the JSON")
     args = ap.parse_args()
+    if args.cli or args.compare:
+        return cli_main(args)
 
     from lvlgpu.config import LevelSettings
     from lvlgpu.io.planes import write_planes_outputs
@@ -49,6 +90,8 @@ def main() -> None:
 
         move = rigid_move((0.3, -0.5, 0.8), 37.0, (12.0, -3.0, 1.5))
         pts, cols, truth = sample_room_cloud(args.points, room="atlanta", noise_m=0.003, seed=3, move=move)
+    elif args.room == "box":
+        pts, cols, truth = box_room(args.points)
     else:
         pts, cols, truth = sample_room_cloud(args.points, yaw_deg=23.5, tilt_deg=3.2, noise_m=0.003, seed=7)
     report = {"points": len(pts), "repeats": args.repeats, "room": args.room,
@@ -96,7 +139,119 @@ def main() -> None:
     with open(args.json, "w") as fh:
         json.dump(report, fh, indent=2)
     print(json.dumps(report, indent=2))
+    return 0
+
+
+def box_room(n: int):
+    """The furnished box room as `lvlgpu simulate --cloud F --points N --yaw 23 --tilt 4` writes it."""
+    from lvlgpu.sim import sample_room_cloud
+
+    return sample_room_cloud(n, yaw_deg=23.0, tilt_deg=4.0, noise_m=0.0, seed=0)
+
+
+def _planes_cli(src, cloud: Path, out: Path) -> dict:
+    """One `lvlgpu planes` in a fresh process of the tree ``src`` (None: ours): its wall time as
+    seen from here (start-up included) and its summary.json's stage timings."""
+    from bench_compare import child_env
+
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "lvlgpu.cli.main", "-q", "planes", str(cloud), "-o", str(out)],
+                   check=True, capture_output=True, env=child_env(src))
+    wall = time.perf_counter() - t0
+    summary = json.loads((out / "summary.json").read_text())
+    return {"wall_s": wall, "stages": summary.get("timings_s", {}), "planes": summary.get("planes")}
+
+
+def _open3d(cloud: Path) -> dict:
+    from bench_compare import child_env
+
+    res = subprocess.run([sys.executable, "-c", OPEN3D_CHILD, str(cloud)], check=True,
+                         capture_output=True, text=True, env=child_env(None))
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _summarise(runs: list) -> dict:
+    walls = [r["wall_s"] for r in runs]
+    out = {"median_s": statistics.median(walls), "walls_s": [round(w, 3) for w in walls]}
+    if "stages" in runs[0]:
+        keys = sorted({k for r in runs for k, v in r["stages"].items() if isinstance(v, (int, float))})
+        out["stages_median_s"] = {k: round(statistics.median(r["stages"].get(k, 0.0) for r in runs), 4)
+                                  for k in keys}
+        out["planes"] = runs[0]["planes"]
+    else:
+        out["patches"] = runs[0].get("patches")
+    return out
+
+
+def cli_main(args) -> int:
+    """--cli / --compare: see the module's docstring."""
+    from bench_compare import compare_tree, head_commit, load, our_src, ratios, startup
+
+    from lvlgpu.io.clouds import write_cloud
+
+    report = {"points": args.points, "room": args.room, "repeats": args.repeats, "machine_start": load(),
+              "trees": {"ours": {"commit": head_commit(), "src": str(our_src())}}}
+    with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
+        tmp = Path(tmp)
+        trees = {"ours": None}
+        if args.compare:
+            src, commit = stack.enter_context(compare_tree(args.compare, tmp))
+            trees["compare"] = src
+            report["trees"]["compare"] = {"rev": args.compare, "commit": commit}
+        import compileall  # bytecode written once, as an install has it (see bench_cloud.compile_bytecode)
+
+        for src in [our_src() / "lvlgpu"] + [s for s in trees.values() if s is not None]:
+            compileall.compile_dir(str(src), quiet=1)
+        if args.room == "box":
+            pts, cols, _ = box_room(args.points)
+        elif args.room == "atlanta":
+            from lvlgpu.sim import sample_room_cloud
+            from lvlgpu.sim.atlanta import rigid_move
+
+            move = rigid_move((0.3, -0.5, 0.8), 37.0, (12.0, -3.0, 1.5))
+            pts, cols, _ = sample_room_cloud(args.points, room="atlanta", noise_m=0.003, seed=3, move=move)
+        else:
+            from lvlgpu.sim import sample_room_cloud
+
+            pts, cols, _ = sample_room_cloud(args.points, yaw_deg=23.5, tilt_deg=3.2, noise_m=0.003, seed=7)
+        cloud = tmp / "room.ply"
+        write_cloud(cloud, pts, cols)
+        del pts, cols
+        report["startup_version"] = startup(trees, max(args.repeats, 4))
+        kinds = list(trees) + ["open3d"]
+        runs = {k: [] for k in kinds}
+        n = 0
+        for r in range(args.repeats + 1):
+            for kind in (kinds if r % 2 == 0 else kinds[::-1]):
+                n += 1
+                res = _open3d(cloud) if kind == "open3d" else _planes_cli(trees[kind], cloud, tmp / f"out-{n}")
+                runs[kind].append(res)
+                print(f"round {r} {kind}: {res['wall_s']:.2f} s", flush=True)
+    timed = {k: v[1:] for k, v in runs.items()}  # the first round warms the page cache
+    for kind in kinds:
+        report[kind] = {**_summarise(timed[kind]), "warmup_wall_s": runs[kind][0]["wall_s"]}
+    ours = [r["wall_s"] for r in timed["ours"]]
+    o3d_walls = [r["wall_s"] for r in timed["open3d"]]
+    report["ours_over_open3d"] = ratios(ours, o3d_walls)
+    stages = report["ours"].get("stages_median_s", {})
+    if "report_s" in stages:
+        report["report_share_of_ours"] = stages["report_s"] / report["ours"]["median_s"]
+    line = (f"lvlgpu planes {report['ours']['median_s']:.2f} s, Open3D normals + patches "
+            f"{report['open3d']['median_s']:.2f} s: {report['ours_over_open3d']['median']:.3f}x per round "
+            f"({report['ours_over_open3d']['min']:.3f}-{report['ours_over_open3d']['max']:.3f})")
+    if args.compare:
+        report["ours_over_compare"] = ratios(ours, [r["wall_s"] for r in timed["compare"]])
+        rc = report["ours_over_compare"]
+        line += (f"; {args.compare} {report['compare']['median_s']:.2f} s: ours / theirs {rc['median']:.3f} "
+                 f"per round ({rc['min']:.3f}-{rc['max']:.3f})")
+    print(line)
+    print("stages (ours, medians): " + ", ".join(f"{k} {v:.3f}" for k, v in stages.items()))
+    report["machine_end"] = load()
+    report["when"] = time.strftime("%Y-%m-%d %H:%M:%S")
+    with open(args.json, "w") as fh:
+        json.dump(report, fh, indent=2)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
