@@ -62,3 +62,38 @@ def test_eq11_intensity_levels():
     out = intensity_level_colors(c, levels=4)
     assert np.all(out[:, :2, :3] == [11, 21, 31])  # one region, its mean colour
     assert np.all(out[:, 2:, :3] == 200) and np.all(out[..., 3] == 255)
+
+
+def test_glb_reads_back_in_pygltflib(outputs):
+    """planes.glb (written without a glTF library) against pygltflib's reader: a valid GLB whose
+    accessors hold each plane's vertices and triangles, textures where the planes have them."""
+    g = pytest.importorskip("pygltflib")
+    out, result = outputs
+    data = (out / "planes.glb").read_bytes()
+    doc = g.GLTF2.load_from_bytes(data)
+    blob = doc.binary_blob()
+    assert len(doc.meshes) == len(doc.nodes) == len(result.planes)
+    assert doc.scenes[doc.scene].nodes == list(range(len(result.planes)))
+
+    def array(index, dtype, width):
+        acc = doc.accessors[index]
+        view = doc.bufferViews[acc.bufferView]
+        assert view.byteOffset % 4 == 0
+        raw = blob[view.byteOffset:view.byteOffset + view.byteLength]
+        return np.frombuffer(raw, dtype).reshape(acc.count, width) if width > 1 else np.frombuffer(raw, dtype)
+
+    for mesh, plane in zip(doc.meshes, result.planes):
+        prim = mesh.primitives[0]
+        v = array(prim.attributes.POSITION, "<f4", 3)
+        np.testing.assert_array_equal(v, np.asarray(plane.vertices_m, np.float32))
+        acc = doc.accessors[prim.attributes.POSITION]
+        np.testing.assert_allclose(acc.min, v.min(0)) and np.testing.assert_allclose(acc.max, v.max(0))
+        np.testing.assert_array_equal(array(prim.indices, "<u4", 1).reshape(-1, 3), plane.triangles)
+        material = doc.materials[prim.material]
+        assert material.doubleSided
+        tex = material.pbrMetallicRoughness.baseColorTexture
+        if plane.uv is not None:
+            image = doc.images[doc.textures[tex.index].source]
+            png = blob[doc.bufferViews[image.bufferView].byteOffset:][:doc.bufferViews[image.bufferView].byteLength]
+            assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(data) % 4 == 0 and int.from_bytes(data[8:12], "little") == len(data)

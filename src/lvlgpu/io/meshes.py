@@ -67,13 +67,31 @@ def write_mesh_ply(path: str | Path, vertices, triangles, colors) -> None:
     write_bytes_atomic(path, header.encode("ascii") + vrec.tobytes() + frec.tobytes())
 
 
+# glTF 2.0 constants (the specification's numbers; written here so that writing planes.glb
+# imports no glTF library: pygltflib and its dataclasses-json / marshmallow cost a fifth of a
+# second of start-up in every `lvlgpu planes`)
+_FLOAT, _UNSIGNED_INT = 5126, 5125
+_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+_NEAREST = 9728
+_GLB_MAGIC, _GLB_VERSION = 0x46546C67, 2  # b"glTF"
+_CHUNK_JSON, _CHUNK_BIN = 0x4E4F534A, 0x004E4942  # b"JSON", b"BIN\0"
+
+
 def write_glb(path: str | Path, parts: list[MeshPart]) -> None:
     """Write a glTF 2.0 binary scene: one node and mesh per part, vertex colours, optional textures.
 
     Textured parts get a material whose base colour texture is the part's PNG (the plane's colour
     level image), sampled with nearest filtering; the others a plain material of their colour.
     """
-    import pygltflib as g
+    write_bytes_atomic(path, glb_bytes(parts))
+
+
+def glb_bytes(parts: list[MeshPart]) -> bytes:
+    """The .glb file of :func:`write_glb`: the 12-byte header, the JSON chunk (padded with
+    spaces) and the binary chunk (padded with zeros), each 4-byte aligned (glTF 2.0, "GLB File
+    Format Specification")."""
+    import json
+    import struct
 
     blob = bytearray()
     views, accessors, meshes, nodes, materials, images, textures = [], [], [], [], [], [], []
@@ -81,16 +99,19 @@ def write_glb(path: str | Path, parts: list[MeshPart]) -> None:
     def add_view(data: bytes, target=None) -> int:
         while len(blob) % 4:
             blob.append(0)
-        views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data), target=target))
+        view = {"buffer": 0, "byteOffset": len(blob), "byteLength": len(data)}
+        if target is not None:
+            view["target"] = target
+        views.append(view)
         blob.extend(data)
         return len(views) - 1
 
-    def add_accessor(arr: np.ndarray, ctype, atype, target, minmax=False) -> int:
-        view = add_view(arr.tobytes(), target)
-        acc = g.Accessor(bufferView=view, componentType=ctype, count=int(arr.shape[0]), type=atype)
+    def add_accessor(arr: np.ndarray, ctype: int, atype: str, target: int, minmax: bool = False) -> int:
+        acc = {"bufferView": add_view(arr.tobytes(), target), "componentType": ctype,
+               "count": int(arr.shape[0]), "type": atype}
         if minmax:
-            acc.min = [float(x) for x in arr.min(axis=0)]
-            acc.max = [float(x) for x in arr.max(axis=0)]
+            acc["min"] = [float(x) for x in arr.min(axis=0)]
+            acc["max"] = [float(x) for x in arr.max(axis=0)]
         accessors.append(acc)
         return len(accessors) - 1
 
@@ -99,29 +120,38 @@ def write_glb(path: str | Path, parts: list[MeshPart]) -> None:
         if len(t) == 0:
             continue
         rgb = np.asarray(part.color, np.float32).reshape(3) / 255.0
-        attrs = {"POSITION": add_accessor(np.ascontiguousarray(v), g.FLOAT, g.VEC3, g.ARRAY_BUFFER, True),
-                 "COLOR_0": add_accessor(np.tile(rgb, (len(v), 1)).astype(np.float32), g.FLOAT, g.VEC3,
-                                         g.ARRAY_BUFFER)}
-        pbr = g.PbrMetallicRoughness(baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=0.0,
-                                     roughnessFactor=1.0)
+        attrs = {"POSITION": add_accessor(np.ascontiguousarray(v, "<f4"), _FLOAT, "VEC3", _ARRAY_BUFFER, True),
+                 "COLOR_0": add_accessor(np.tile(rgb, (len(v), 1)).astype("<f4"), _FLOAT, "VEC3",
+                                         _ARRAY_BUFFER)}
+        pbr = {"baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0}
         if part.uv is not None and part.texture_png is not None:
-            attrs["TEXCOORD_0"] = add_accessor(np.asarray(part.uv, np.float32).reshape(-1, 2), g.FLOAT,
-                                               g.VEC2, g.ARRAY_BUFFER)
-            images.append(g.Image(bufferView=add_view(part.texture_png), mimeType="image/png"))
-            textures.append(g.Texture(source=len(images) - 1, sampler=0))
-            pbr.baseColorTexture = g.TextureInfo(index=len(textures) - 1)
-        materials.append(g.Material(name=part.name, pbrMetallicRoughness=pbr, doubleSided=True))
-        idx = add_accessor(np.ascontiguousarray(t.astype(np.uint32).ravel()), g.UNSIGNED_INT, g.SCALAR,
-                           g.ELEMENT_ARRAY_BUFFER)
-        prim = g.Primitive(attributes=g.Attributes(**attrs), indices=idx, material=len(materials) - 1)
-        meshes.append(g.Mesh(name=part.name, primitives=[prim]))
-        nodes.append(g.Node(name=part.name, mesh=len(meshes) - 1))
-    gltf = g.GLTF2(asset=g.Asset(generator="lvlgpu", version="2.0"), scene=0,
-                   scenes=[g.Scene(nodes=list(range(len(nodes))))], nodes=nodes, meshes=meshes,
-                   materials=materials, accessors=accessors, bufferViews=views,
-                   buffers=[g.Buffer(byteLength=len(blob))] if blob else [],
-                   images=images, textures=textures,
-                   samplers=[g.Sampler(magFilter=g.NEAREST, minFilter=g.NEAREST)] if textures else [])
+            attrs["TEXCOORD_0"] = add_accessor(np.asarray(part.uv, "<f4").reshape(-1, 2), _FLOAT,
+                                               "VEC2", _ARRAY_BUFFER)
+            images.append({"bufferView": add_view(part.texture_png), "mimeType": "image/png"})
+            textures.append({"sampler": 0, "source": len(images) - 1})
+            pbr["baseColorTexture"] = {"index": len(textures) - 1}
+        materials.append({"name": part.name, "pbrMetallicRoughness": pbr, "doubleSided": True})
+        idx = add_accessor(np.ascontiguousarray(t.astype("<u4").ravel()), _UNSIGNED_INT, "SCALAR",
+                           _ELEMENT_ARRAY_BUFFER)
+        meshes.append({"name": part.name, "primitives": [{"attributes": attrs, "indices": idx,
+                                                          "material": len(materials) - 1}]})
+        nodes.append({"name": part.name, "mesh": len(meshes) - 1})
+    doc = {"asset": {"generator": "lvlgpu", "version": "2.0"}, "scene": 0,
+           "scenes": [{"nodes": list(range(len(nodes)))}]}
+    for key, items in (("nodes", nodes), ("meshes", meshes), ("materials", materials),
+                       ("accessors", accessors), ("bufferViews", views), ("images", images),
+                       ("textures", textures)):
+        if items:  # glTF forbids empty arrays
+            doc[key] = items
+    if textures:
+        doc["samplers"] = [{"magFilter": _NEAREST, "minFilter": _NEAREST}]
+    while len(blob) % 4:
+        blob.append(0)
     if blob:
-        gltf.set_binary_blob(bytes(blob))
-    write_bytes_atomic(path, b"".join(gltf.save_to_bytes()))
+        doc["buffers"] = [{"byteLength": len(blob)}]
+    text = json.dumps(doc, separators=(",", ":")).encode("utf-8")
+    text += b" " * (-len(text) % 4)
+    chunks = struct.pack("<II", len(text), _CHUNK_JSON) + text
+    if blob:
+        chunks += struct.pack("<II", len(blob), _CHUNK_BIN) + bytes(blob)
+    return struct.pack("<III", _GLB_MAGIC, _GLB_VERSION, 12 + len(chunks)) + chunks

@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lvlgpu.backend import get_backend
+from lvlgpu.backend import finite_rows, get_backend
 from lvlgpu.errors import InputError
 from lvlgpu.levels.rotation import _Sample, direction_scores, hv_of_matrix, rotation_matrix
 
@@ -491,7 +491,9 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InputError(f"must have shape (N, 3), got {pts.shape}", key="points")
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    finite = finite_rows(pts)
+    if not finite.all():  # a cloud from a reader is finite already: no copy of it
+        pts = pts[finite]
     if len(pts) < 10:
         raise InputError(f"need at least 10 finite points, got {len(pts)}", key="points")
     rng = np.random.default_rng(seed)

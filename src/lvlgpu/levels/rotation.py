@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lvlgpu.backend import get_backend
+from lvlgpu.backend import finite_rows, get_backend
 from lvlgpu.errors import InputError
 
 
@@ -365,7 +365,7 @@ def voxel_thin(points: np.ndarray, voxel_m: float) -> np.ndarray:
 
 def _prepare(points, max_points: int, seed: int, bk, voxel_m: float | None):
     pts = _check_points(points)
-    finite = np.isfinite(pts).all(axis=1)
+    finite = finite_rows(pts)
     if not finite.all():
         pts = pts[finite]
     if len(pts) < 10:

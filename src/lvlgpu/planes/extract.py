@@ -32,6 +32,7 @@ from typing import Callable
 
 import numpy as np
 
+from lvlgpu.backend import finite_rows
 from lvlgpu.config import LevelSettings
 from lvlgpu.errors import InputError
 from lvlgpu.planes.elements import (Element, close_scan_gaps, coverage_mask, fill_small_holes, filter_elements, label_elements, measure_elements,
@@ -119,7 +120,7 @@ def _check_cloud(points, colors):
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InputError(f"must have shape (N, 3), got {pts.shape}", key="points")
-    keep = np.all(np.isfinite(pts), axis=1)
+    keep = finite_rows(pts)
     cols = None
     if colors is not None:
         cols = np.asarray(colors)

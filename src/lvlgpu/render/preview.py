@@ -12,6 +12,7 @@ import math
 import cv2
 import numpy as np
 
+from lvlgpu.backend import finite_rows
 from lvlgpu.errors import InputError
 
 #: distinct plane colours (RGB), cycled.
@@ -112,14 +113,16 @@ def render_preview(points=None, colors=None, planes=(), *, size=(960, 720), azim
     if panels not in (1, 2):
         raise InputError(f"must be 1 or 2, got {panels!r}", key="panels")
     w, h = int(size[0]), int(size[1])
-    pts = None if points is None else np.asarray(points, np.float64).reshape(-1, 3)
+    pts = None if points is None else np.asarray(points).reshape(-1, 3)
     if pts is not None:
-        ok = np.all(np.isfinite(pts), axis=1)
+        ok = finite_rows(pts)
         cols = (np.full((len(pts), 3), 110, np.uint8) if colors is None else np.asarray(colors, np.uint8))
-        pts, cols = pts[ok], cols[ok]
+        if not ok.all():
+            pts, cols = pts[ok], cols[ok]
         if len(pts) > max_points:
             sel = np.random.default_rng(seed).choice(len(pts), max_points, replace=False)
             pts, cols = pts[sel], cols[sel]
+        pts = pts.astype(np.float64)  # the drawn subsample only, not the whole cloud
     ring_pts = [np.concatenate(r) for r, _ in planes if len(r)]
     allp = [a for a in ([pts] if pts is not None and len(pts) else []) + ring_pts]
     if not allp:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lvlgpu.backend import finite_rows
 from lvlgpu.io.atomic import write_text_atomic
 from lvlgpu.report.figures import coverage_svg, points_per_frame_svg, rangefinder_figures, shift_svg
 from lvlgpu.report.html import (asset_text, b64, esc, flatten, fmt_num, import_map, key_values, page,
@@ -139,7 +140,7 @@ def _finite_subsample(cloud, budget: int, seed: int) -> tuple[np.ndarray, np.nda
         return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), 0
     pts = np.asarray(cloud.points).reshape(-1, 3)
     cols = getattr(cloud, "colors", None)
-    ok = np.all(np.isfinite(pts), axis=1)
+    ok = finite_rows(pts)
     if not ok.all():
         pts, cols = pts[ok], None if cols is None else np.asarray(cols)[ok]
     sel = subsample(len(pts), budget, seed)
