@@ -153,6 +153,16 @@ def test_planes_report_of_a_cloud_file_escapes_its_name(run_out, tmp_path):
     assert len([r for r in page.rows if r.get("class") == "plane-row"]) == \
         len(json.loads((out / "planes.json").read_text())["planes"])
     assert "no rangefinder figures" in "".join(page.text)
+    # summary.json times every stage: read, frame search (its steps), levels, elements, each
+    # write, the report; the stages lie within the whole run
+    summary = json.loads((out / "summary.json").read_text())
+    t = summary["timings_s"]
+    stages = ("read_s", "frame_s", "levels_s", "images_s", "elements_s", "polygons_s", "write_s", "report_s")
+    assert all(t[k] >= 0 for k in stages) and sum(t[k] for k in stages) <= t["run_s"]
+    assert set(summary["writes_s"]) == {"planes.json", "planes.ply", "planes.glb", "levels", "preview.png"}
+    assert sum(summary["writes_s"].values()) <= t["write_s"]
+    assert {"normals_s", "modes_s", "refine_s"} <= set(summary["frame_steps_s"])
+    assert summary["frame_steps_s"]["total_s"] <= t["frame_s"]
     assert main(["-q", "planes", str(cloud), "-o", str(tmp_path / "p2"), "--no-report"]) == 0
     assert not (tmp_path / "p2" / REPORT_NAME).exists()
 

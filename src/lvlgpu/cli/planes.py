@@ -49,8 +49,9 @@ def run(args) -> int:
     result = extract_planes(cloud.points, cloud.colors, settings=settings, strip_px=args.strip)
     with atomic_dir(out) as tmp:  # a failed or interrupted write keeps an earlier OUT intact
         t = time.perf_counter()
+        writes: dict[str, float] = {}
         write_planes_outputs(tmp, result, cloud_points=cloud.points, cloud_colors=cloud.colors,
-                             texture=args.texture, preview=not args.no_preview)
+                             texture=args.texture, preview=not args.no_preview, timings=writes)
         t_write = time.perf_counter() - t
         summary = {
             "cloud": str(args.cloud), "points": len(cloud), "skipped_nonfinite": cloud.skipped_nonfinite,
@@ -59,7 +60,11 @@ def run(args) -> int:
             "families": len(result.frame.families) if result.frame is not None else 0,
             "area_m2": sum(p.record["area_m2"] for p in result.planes),
             "triangles": int(sum(len(p.triangles) for p in result.planes)),
+            # the stages: read, frame search (its steps apart), levels, images, elements,
+            # polygons, the writes (each output apart) and, below, the report
             "timings_s": dict(read_s=t_read, **result.timings_s, write_s=t_write),
+            "frame_steps_s": dict(result.frame.timings_s) if result.frame is not None else {},
+            "writes_s": writes,
             "settings": {"qd_m": settings.qd_m, "min_area_m2": settings.min_area_m2,
                          "level_step_m": settings.level_step_m, "thickness_m": settings.thickness_m,
                          "polygons": settings.polygons, "strip_px": args.strip, "texture": args.texture,
@@ -71,6 +76,7 @@ def run(args) -> int:
             t = time.perf_counter()
             write_report(tmp, summary, cloud=cloud, planes=result)
             summary["timings_s"]["report_s"] = time.perf_counter() - t
+        summary["timings_s"]["run_s"] = time.perf_counter() - t0  # read to report, in all
         write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2) + "\n")
     log.info("%s: %d planes, %.1f m^2, %.2f s", out, len(result.planes), summary["area_m2"],
              time.perf_counter() - t0)

@@ -9,6 +9,7 @@ atomically; levels/ is replaced as one folder. The meshes, textures and rings co
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 from lvlgpu.errors import InputError
@@ -16,7 +17,8 @@ from lvlgpu.io.atomic import atomic_dir, write_text_atomic
 
 
 def write_planes_outputs(out_dir: str | Path, result, *, cloud_points=None, cloud_colors=None,
-                         texture: str = "color", preview: bool = True) -> dict[str, Path]:
+                         texture: str = "color", preview: bool = True,
+                         timings: dict | None = None) -> dict[str, Path]:
     """Write the planes outputs of one job.
 
     Args:
@@ -25,6 +27,7 @@ def write_planes_outputs(out_dir: str | Path, result, *, cloud_points=None, clou
         cloud_points, cloud_colors: the cloud, drawn in preview.png (subsampled).
         texture: glTF plane colouring, one of :data:`lvlgpu.planes.export.TEXTURE_MODES`.
         preview: write preview.png.
+        timings: a dict that gets the seconds of each output (its name -> seconds), where given.
 
     Returns:
         name -> path of each file or folder written: planes.json, planes.ply, planes.glb,
@@ -40,12 +43,21 @@ def write_planes_outputs(out_dir: str | Path, result, *, cloud_points=None, clou
         raise InputError(f"must be one of {', '.join(TEXTURE_MODES)}, got {texture!r}", key="--texture")
     out = Path(out_dir)
     written: dict[str, Path] = {}
+    clock = [time.perf_counter()]
+
+    def done(name: str) -> None:
+        written[name] = out / name
+        now = time.perf_counter()
+        if timings is not None:
+            timings[name] = now - clock[0]
+        clock[0] = now
+
     write_text_atomic(out / "planes.json", json.dumps(result.to_json(), indent=1) + "\n")
-    written["planes.json"] = out / "planes.json"
+    done("planes.json")
 
     v, t, c = planes_mesh_arrays(result)
     write_mesh_ply(out / "planes.ply", v, t, c)
-    written["planes.ply"] = out / "planes.ply"
+    done("planes.ply")
 
     parts = []
     for i, p in enumerate(result.planes):
@@ -54,16 +66,16 @@ def write_planes_outputs(out_dir: str | Path, result, *, cloud_points=None, clou
                               color=plane_color(i), uv=p.uv,
                               texture_png=None if tex is None else encode_image(tex, ".png")))
     write_glb(out / "planes.glb", parts)
-    written["planes.glb"] = out / "planes.glb"
+    done("planes.glb")
 
     with atomic_dir(out / "levels") as tmp:
         for i, p in enumerate(result.planes):
             write_level_image(tmp / f"plane-{i:03d}", p.level)
-    written["levels"] = out / "levels"
+    done("levels")
 
     if preview:
         up = result.up if result.planes else None  # the frame's up, in input coordinates
         img = render_preview(cloud_points, cloud_colors, plane_rings(result), up_vector=up)
         write_image(out / "preview.png", img)
-        written["preview.png"] = out / "preview.png"
+        done("preview.png")
     return written
