@@ -60,6 +60,30 @@ def test_numpy_runs_import_no_heavy_backend(small_scan, tmp_path):
     assert "HEAVY []" in out.stdout, out.stdout  # -q: no progress bar, so tqdm is not imported
 
 
+def test_cloud_imports_only_what_it_runs(small_scan, tmp_path):
+    """Start-up of `lvlgpu cloud` (issue 23: 31 lvlgpu modules grew to 39, 0.2 s of a 1.3 s run):
+    only its own command module, nothing of the level / plane path, the batch job or the report,
+    and not numpy.ma (which np.unique imports on first use in numpy 2.4, 18 ms); `--version`
+    imports the entry point alone."""
+    code = (
+        "import sys\n"
+        "from lvlgpu.cli.main import main\n"
+        "try:\n    main(['--version'])\nexcept SystemExit:\n    pass\n"
+        "print('VERSION', sorted(m for m in sys.modules if m.startswith('lvlgpu')))\n"
+        f"assert main(['-q', 'cloud', {str(small_scan.root)!r}, '-o', {str(tmp_path / 'c.ply')!r}]) == 0\n"
+        "print('CLOUD', sorted(m for m in sys.modules if m.startswith('lvlgpu') or m == 'numpy.ma'))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    lines = dict(line.split(" ", 1) for line in out.stdout.splitlines() if " " in line)
+    assert eval(lines["VERSION"]) == ["lvlgpu", "lvlgpu.cli", "lvlgpu.cli.main", "lvlgpu.errors"]
+    cloud = eval(lines["CLOUD"])
+    assert [m for m in cloud if m.startswith("lvlgpu.cli.")] == ["lvlgpu.cli.cloud", "lvlgpu.cli.common",
+                                                                  "lvlgpu.cli.main"]
+    assert not [m for m in cloud if m.split(".")[1:2] in (["levels"], ["planes"], ["report"], ["register"],
+                                                           ["sim"], ["calibrate"], ["hardware"])]
+    assert "lvlgpu.engine.job" not in cloud and "numpy.ma" not in cloud
+
+
 def test_disabled_progress_bar_stands_in_for_tqdm():
     from lvlgpu.cli.common import progress
 

@@ -17,15 +17,13 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    import json
     import logging
     from pathlib import Path
 
-    import json
-
     from lvlgpu.cli.common import cloud_settings_from_args, progress
-    from lvlgpu.engine.job import _jsonable
     from lvlgpu.errors import InputError
-    from lvlgpu.io.atomic import check_output_path, write_text_atomic
+    from lvlgpu.io.atomic import check_output_path, json_default, write_text_atomic
     from lvlgpu.io.clouds import write_cloud
     from lvlgpu.io.scanset import ScanSet
     from lvlgpu.engine.cloud import scan_to_cloud
@@ -46,7 +44,7 @@ def run(args) -> int:
         raise InputError("no laser points found in any frame (check [laser] color)", path=args.scanset)
     write_cloud(out, result.points, result.colors, extra=result.extra if args.extra else None)
     write_text_atomic(summary_path(out), json.dumps(cloud_summary(args.scanset, scan, out, result),
-                                                    indent=2, default=_jsonable) + "\n")
+                                                    indent=2, default=json_default) + "\n")
     c = result.stats["counts"]
     log.info("%s: %d points from %d frames, %d/%d pairs matched reliably, %d uncoloured, %.2f s", out,
              c["points"], c["frames"], c["reliable_pairs"], c["pairs"], c["uncoloured_points"],

@@ -34,7 +34,13 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; only the command that ``argv`` names (if any) gets its module and arguments.
+
+    Every command is listed with its help line, but importing all the command modules (and what
+    their arguments pull in) cost every run the start-up of thirteen commands it does not run.
+    Without ``argv`` every command is built in full.
+    """
     parser = _Parser(prog="lvlgpu", description="Rotary laser rangefinder frames to coloured point "
                      "clouds, and point clouds to planes (level images).")
     from lvlgpu import __version__
@@ -44,7 +50,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", action="store_true", help="errors only, no progress bars")
     parser.add_argument("--debug", action="store_true", help="show tracebacks of unexpected errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    wanted = None if argv is None else _command_named(argv)
     for name, help_text in COMMANDS.items():
+        if argv is not None and name != wanted:
+            sub.add_parser(name, help=help_text)  # listed in the help, never parsed
+            continue
         if importlib.util.find_spec(f"lvlgpu.cli.{name}") is None:  # tests check that none is missing
             continue
         module = importlib.import_module(f"lvlgpu.cli.{name}")
@@ -52,6 +62,15 @@ def build_parser() -> argparse.ArgumentParser:
         module.add_arguments(p)
         p.set_defaults(_module=module)
     return parser
+
+
+def _command_named(argv: list[str]) -> str | None:
+    """The command of a command line: its first word that is not an option (the top-level
+    options take no values), where it is one of COMMANDS."""
+    for word in argv:
+        if not word.startswith("-"):
+            return word if word in COMMANDS else None
+    return None
 
 
 def _configure_logging(args) -> None:
@@ -64,7 +83,8 @@ def _configure_logging(args) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

@@ -18,6 +18,7 @@ from typing import Callable
 from lvlgpu.config import CloudSettings, LevelSettings
 from lvlgpu.errors import InputError
 from lvlgpu.io.atomic import atomic_dir, check_output_dir, write_text_atomic
+from lvlgpu.io.atomic import json_default as _jsonable
 
 OUTPUT_FILES = ("cloud.ply", "planes.json", "planes.ply", "planes.glb", "preview.png", "summary.json")
 
@@ -95,16 +96,3 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
             summary["timings"]["report_s"] = round(time.perf_counter() - t, 4)
         write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2, default=_jsonable))
     return summary
-
-
-def _jsonable(value):
-    try:
-        import numpy as np
-
-        if isinstance(value, np.generic):
-            return value.item()
-        if isinstance(value, np.ndarray):
-            return value.tolist()
-    except ImportError:
-        pass
-    return str(value)

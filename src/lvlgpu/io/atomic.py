@@ -24,6 +24,21 @@ from lvlgpu.errors import InputError
 _HOST = hashlib.sha1(socket.gethostname().encode("utf-8", "replace")).hexdigest()[:6]
 
 
+def json_default(value):
+    """``json.dumps(..., default=json_default)``: numpy scalars and arrays as numbers and lists,
+    anything else as its text (a summary.json never fails on a value)."""
+    try:
+        import numpy as np
+
+        if isinstance(value, np.generic):
+            return value.item()
+        if isinstance(value, np.ndarray):
+            return value.tolist()
+    except ImportError:
+        pass
+    return str(value)
+
+
 def _tmp_stem(path: Path) -> str:
     return f".{path.name}.{_HOST}-{os.getpid()}-{secrets.token_hex(4)}"
 
