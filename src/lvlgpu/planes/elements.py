@@ -351,31 +351,35 @@ def measure_elements(labels, *, qd_m: float, point_cells=None, points=None, colo
     per_point = None
     if point_cells is not None and points is not None:
         pc = np.asarray(point_cells)
-        pts = np.asarray(points, np.float64)
+        pts = np.asarray(points)
         if pc.ndim != 2 or pc.shape[1] != 2 or pts.shape != (pc.shape[0], 3):
             raise InputError(f"point_cells (N, 2) and points (N, 3) must match, got {pc.shape} and "
                              f"{pts.shape}", key="points")
-        inside = (pc[:, 0] >= 0) & (pc[:, 0] < labels.shape[0]) & (pc[:, 1] >= 0) & (pc[:, 1] < labels.shape[1])
-        pl = np.zeros(pc.shape[0], np.int64)
-        pl[inside] = labels[pc[inside, 0], pc[inside, 1]]
-        sel = pl > 0
-        pl, pts = pl[sel], pts[sel]
+        rows_, cols_ = pc[:, 0], pc[:, 1]
+        inside = (rows_ >= 0) & (rows_ < labels.shape[0]) & (cols_ >= 0) & (cols_ < labels.shape[1])
+        if inside.all():  # the slab's own image holds every point: no masked gather
+            pl = labels[rows_, cols_].astype(np.int64)
+        else:
+            pl = np.zeros(pc.shape[0], np.int64)
+            pl[inside] = labels[rows_[inside], cols_[inside]]
+        sel = np.flatnonzero(pl > 0)
+        # the points of labelled cells only, then float64 (the same values as converting first)
+        pl, pts = pl[sel], pts[sel].astype(np.float64)
         np_ = np.bincount(pl, minlength=n + 1).astype(np.int64)
         # moments about a reference point keep float64 sums well-conditioned
         ref = pts.mean(axis=0) if pts.size else np.zeros(3)
-        q = pts - ref
+        q = [np.ascontiguousarray(pts[:, i]) - ref[i] for i in range(3)]  # contiguous columns
         sums = {}
         for i, a in enumerate("xyz"):
-            sums[a] = np.bincount(pl, weights=q[:, i], minlength=n + 1)
+            sums[a] = np.bincount(pl, weights=q[i], minlength=n + 1)
         for a, b in (("x", "x"), ("x", "y"), ("x", "z"), ("y", "y"), ("y", "z"), ("z", "z")):
-            sums[a + b] = np.bincount(pl, weights=q[:, "xyz".index(a)] * q[:, "xyz".index(b)],
-                                      minlength=n + 1)
+            sums[a + b] = np.bincount(pl, weights=q["xyz".index(a)] * q["xyz".index(b)], minlength=n + 1)
         cent, normal, offset, rms = _plane_fits(sums, np_)
         cent = cent + ref
         offset = offset + normal @ ref
         col = np.full((n + 1, 3), np.nan)
         if colors is not None:
-            cl = np.asarray(colors)[sel].astype(np.float64)
+            cl = np.asarray(colors)[sel]  # bincount takes the weights as float64 itself
             with np.errstate(invalid="ignore", divide="ignore"):
                 col = np.stack([np.bincount(pl, weights=cl[:, i], minlength=n + 1) for i in range(3)], 1)
                 col = col / np_[:, None]
