@@ -84,6 +84,21 @@ def test_cloud_imports_only_what_it_runs(small_scan, tmp_path):
     assert "lvlgpu.engine.job" not in cloud and "numpy.ma" not in cloud
 
 
+def test_the_command_line_keeps_host_blas_to_one_thread_unless_told():
+    """Set before numpy loads (which reads it once); a user's own setting wins."""
+    import os
+
+    code = ("import os, sys\n"
+            "import lvlgpu.cli.main\n"
+            "print('NUMPY', 'numpy' in sys.modules, os.environ.get('OPENBLAS_NUM_THREADS'))\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert "NUMPY False 1" in out.stdout, out.stdout
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**env, "OPENBLAS_NUM_THREADS": "2"})
+    assert "NUMPY False 2" in out.stdout, out.stdout
+
+
 def test_disabled_progress_bar_stands_in_for_tqdm():
     from lvlgpu.cli.common import progress
 

@@ -6,7 +6,15 @@ import argparse
 import importlib
 import importlib.util
 import logging
+import os
 import sys
+
+# The host BLAS single-threaded unless the user chose (before numpy loads, which reads it once):
+# lvlgpu's matrix products are (N, 3) x (3, k) and small eigen-problems, where OpenBLAS's threads
+# add nothing, while their spin-waits compete with the decode and compute threads and, on a busy
+# machine, make a 200 k x 3 product 300 ms instead of 1.5 ms (the frame search halved).
+if not any(k in os.environ for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")):
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
 
 # name -> one-line help; the module lvlgpu.cli.<name> holds add_arguments and run.
 COMMANDS = {
