@@ -45,7 +45,7 @@ import time
 from pathlib import Path
 
 CHILD = r"""
-import json, resource, sys, time
+import json, os, resource, sys, time
 mode, root, out = sys.argv[1], sys.argv[2], sys.argv[3]
 t0 = time.perf_counter()
 if mode == "decode":
@@ -83,6 +83,7 @@ except (OSError, StopIteration):
 mods = sorted(m for m in sys.modules if m == "lvlgpu" or m.startswith("lvlgpu."))
 extra["lvlgpu_modules"] = len(mods)
 extra["modules"] = len(sys.modules)
+extra["cpu_s"] = sum(os.times()[:2])  # user + system of all threads: the work, whatever the load
 print(json.dumps({"wall_s": wall, "peak_rss_mib": peak, **extra}))
 """
 
@@ -318,14 +319,16 @@ def measure_all(modes, root: Path, out: Path, repeats: int) -> dict:
             if key not in ("wall_s", "peak_rss_mib") and isinstance(timed[0][key], (int, float)):
                 report[m][key] = statistics.median(r[key] for r in timed)
         report[m]["_walls"] = [r["wall_s"] for r in timed]  # per round, for the ratios
+        report[m]["_cpu"] = [r["cpu_s"] for r in timed]
     return report
 
 
-def round_ratios(entry: dict, a: str, b: str) -> dict:
-    """Per-round wall ratios a / b of two interleaved modes (see bench_compare.ratios)."""
+def round_ratios(entry: dict, a: str, b: str, key: str = "_walls") -> dict:
+    """Per-round ratios a / b of two interleaved modes' wall (or "_cpu": CPU) seconds (see
+    bench_compare.ratios)."""
     from bench_compare import ratios
 
-    return ratios(entry[a]["_walls"], entry[b]["_walls"])
+    return ratios(entry[a][key], entry[b][key])
 
 
 def main() -> int:
@@ -405,12 +408,18 @@ def cloud_main(args, tmp: Path, stack) -> int:
             cc = entry["cloud_compare"]["median_wall_s"]
             entry["cloud_compare_over_decode"] = cc / d
             entry["cloud_over_compare"] = round_ratios(entry, "cloud", "cloud_compare")
+            # CPU seconds (all threads): the work done, steadier than wall time on a busy machine
+            entry["cloud_over_compare_cpu"] = round_ratios(entry, "cloud", "cloud_compare", "_cpu")
             r = entry["cloud_over_compare"]
             print(f"{name}: cloud {c:.2f} s, {report.get('compare', {}).get('rev', 'compared tree')} "
                   f"{cc:.2f} s: ours / theirs {r['median']:.3f} per round (range {r['min']:.3f}-"
                   f"{r['max']:.3f}); decode {d:.2f} s: {c / d:.2f}x and {cc / d:.2f}x decode")
+            rc = entry["cloud_over_compare_cpu"]
+            print(f"{name}: CPU seconds ours / theirs {rc['median']:.3f} per round (range "
+                  f"{rc['min']:.3f}-{rc['max']:.3f})")
         for m in modes:
             entry[m].pop("_walls")
+            entry[m].pop("_cpu")
         if args.walls_only:
             print(f"{name}: decode {d:.2f} s, cloud {c:.2f} s ({c / d:.2f}x decode)")
             continue

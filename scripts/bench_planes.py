@@ -152,14 +152,20 @@ def box_room(n: int):
 def _planes_cli(src, cloud: Path, out: Path) -> dict:
     """One `lvlgpu planes` in a fresh process of the tree ``src`` (None: ours): its wall time as
     seen from here (start-up included) and its summary.json's stage timings."""
+    import resource
+
     from bench_compare import child_env
 
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "lvlgpu.cli.main", "-q", "planes", str(cloud), "-o", str(out)],
                    check=True, capture_output=True, env=child_env(src))
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     summary = json.loads((out / "summary.json").read_text())
-    return {"wall_s": wall, "stages": summary.get("timings_s", {}), "planes": summary.get("planes")}
+    return {"wall_s": wall, "cpu_s": cpu, "stages": summary.get("timings_s", {}),
+            "planes": summary.get("planes")}
 
 
 def _open3d(cloud: Path) -> dict:
@@ -173,6 +179,8 @@ def _open3d(cloud: Path) -> dict:
 def _summarise(runs: list) -> dict:
     walls = [r["wall_s"] for r in runs]
     out = {"median_s": statistics.median(walls), "walls_s": [round(w, 3) for w in walls]}
+    if "cpu_s" in runs[0]:
+        out["cpu_median_s"] = statistics.median(r["cpu_s"] for r in runs)
     if "stages" in runs[0]:
         keys = sorted({k for r in runs for k, v in r["stages"].items() if isinstance(v, (int, float))})
         out["stages_median_s"] = {k: round(statistics.median(r["stages"].get(k, 0.0) for r in runs), 4)
@@ -241,10 +249,16 @@ def cli_main(args) -> int:
             f"({report['ours_over_open3d']['min']:.3f}-{report['ours_over_open3d']['max']:.3f})")
     if args.compare:
         report["ours_over_compare"] = ratios(ours, [r["wall_s"] for r in timed["compare"]])
+        # CPU seconds of the whole process (all threads): the work, steadier on a busy machine
+        report["ours_over_compare_cpu"] = ratios([r["cpu_s"] for r in timed["ours"]],
+                                                 [r["cpu_s"] for r in timed["compare"]])
         rc = report["ours_over_compare"]
         line += (f"; {args.compare} {report['compare']['median_s']:.2f} s: ours / theirs {rc['median']:.3f} "
                  f"per round ({rc['min']:.3f}-{rc['max']:.3f})")
     print(line)
+    if args.compare:
+        rc = report["ours_over_compare_cpu"]
+        print(f"CPU seconds ours / theirs {rc['median']:.3f} per round ({rc['min']:.3f}-{rc['max']:.3f})")
     print("stages (ours, medians): " + ", ".join(f"{k} {v:.3f}" for k, v in stages.items()))
     report["machine_end"] = load()
     report["when"] = time.strftime("%Y-%m-%d %H:%M:%S")
