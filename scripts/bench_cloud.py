@@ -492,8 +492,13 @@ def calibrated_main(args) -> int:
         one = one_thread_figures(str(root), args.repeats)
     wall = entry["cloud_calibrated"]["median_wall_s"] / entry["cloud"]["median_wall_s"]
     comp = entry["compute_calibrated"]["compute_per_frame_ms"] / entry["compute"]["compute_per_frame_ms"]
+    per_round = {"wall": round_ratios(entry, "cloud_calibrated", "cloud"),
+                 "cpu": round_ratios(entry, "cloud_calibrated", "cloud", "_cpu")}
+    for m in modes:
+        entry[m].pop("_walls")
+        entry[m].pop("_cpu")
     report.update(entry=entry, one_thread=one, calibrated_over_ideal_wall=wall,
-                  calibrated_over_ideal_compute=comp,
+                  calibrated_over_ideal_compute=comp, calibrated_over_ideal_per_round=per_round,
                   when=time.strftime("%Y-%m-%d %H:%M:%S"), load_average=list(os.getloadavg()))
     print(f"calibrated / ideal: cloud wall {wall:.3f}x ({entry['cloud_calibrated']['median_wall_s']:.2f} "
           f"vs {entry['cloud']['median_wall_s']:.2f} s), compute per frame {comp:.3f}x "
@@ -501,7 +506,9 @@ def calibrated_main(args) -> int:
           f"{entry['compute']['compute_per_frame_ms']:.1f} ms); one thread, in memory: "
           f"{one['ratio']:.3f}x ({one['calibrated']['wall_s']:.3f} vs {one['ideal']['wall_s']:.3f} s; "
           f"triangulate {one['calibrated']['triangulate_s']:.3f} vs {one['ideal']['triangulate_s']:.3f} s, "
-          f"colour {one['calibrated']['colour_s']:.3f} vs {one['ideal']['colour_s']:.3f} s)")
+          f"colour {one['calibrated']['colour_s']:.3f} vs {one['ideal']['colour_s']:.3f} s); per round: "
+          f"wall {per_round['wall']['median']:.3f} ({per_round['wall']['min']:.3f}-{per_round['wall']['max']:.3f}), "
+          f"CPU {per_round['cpu']['median']:.3f} ({per_round['cpu']['min']:.3f}-{per_round['cpu']['max']:.3f})")
     args.json.write_text(json.dumps(report, indent=2))
     return 0
 
