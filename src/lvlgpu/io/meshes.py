@@ -137,7 +137,7 @@ def glb_bytes(parts: list[MeshPart]) -> bytes:
                                                           "material": len(materials) - 1}]})
         nodes.append({"name": part.name, "mesh": len(meshes) - 1})
     doc = {"asset": {"generator": "lvlgpu", "version": "2.0"}, "scene": 0,
-           "scenes": [{"nodes": list(range(len(nodes)))}]}
+           "scenes": [{"nodes": list(range(len(nodes)))} if nodes else {}]}
     for key, items in (("nodes", nodes), ("meshes", meshes), ("materials", materials),
                        ("accessors", accessors), ("bufferViews", views), ("images", images),
                        ("textures", textures)):
