@@ -11,7 +11,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("-o", "--out", "--output", dest="output", required=True, metavar="CLOUD",
                         help="output cloud, .ply or .pcd (written atomically)")
     parser.add_argument("--extra", action="store_true",
-                        help="also store per-point frame, row, ppx and shift-reliable properties")
+                        help="also store per-point ppx and shift-reliable properties (frame and row "
+                             "are always stored: `lvlgpu planes` takes its normals from them)")
     add_cloud_arguments(parser)
     add_calibration_argument(parser)
 
@@ -44,7 +45,10 @@ def run(args) -> int:
                          key="--drop-uncoloured")
     if len(result.points) == 0:
         raise InputError("no laser points found in any frame (check [laser] color)", path=args.scanset)
-    write_cloud(out, result.points, result.colors, extra=result.extra if args.extra else None)
+    # frame and row always: the scan's organisation, from which `planes` finds true surface normals
+    # where a voxel holds one sparse scan line (a plain cloud loses that)
+    extra = result.extra if args.extra else {k: result.extra[k] for k in ("frame", "row") if k in result.extra}
+    write_cloud(out, result.points, result.colors, extra=extra or None)
     write_text_atomic(summary_path(out), json.dumps(cloud_summary(args.scanset, scan, out, result),
                                                     indent=2, default=_jsonable) + "\n")
     c = result.stats["counts"]

@@ -36,7 +36,7 @@ def run(args) -> int:
     from lvlgpu.io.atomic import atomic_dir, check_output_dir, write_text_atomic
     from lvlgpu.io.clouds import read_cloud
     from lvlgpu.io.planes import write_planes_outputs
-    from lvlgpu.planes.extract import extract_planes
+    from lvlgpu.planes.extract import extract_planes, scan_of
 
     if args.strip < 1:
         raise InputError(f"must be >= 1, got {args.strip}", key="--strip")
@@ -46,7 +46,9 @@ def run(args) -> int:
     t0 = time.perf_counter()
     cloud = read_cloud(args.cloud)
     t_read = time.perf_counter() - t0
-    result = extract_planes(cloud.points, cloud.colors, settings=settings, strip_px=args.strip)
+    # a scan set's cloud keeps its frame and row columns: the frame search's normals from them
+    result = extract_planes(cloud.points, cloud.colors, settings=settings, strip_px=args.strip,
+                            scan=scan_of(cloud.extra))
     with atomic_dir(out) as tmp:  # a failed or interrupted write keeps an earlier OUT intact
         t = time.perf_counter()
         write_planes_outputs(tmp, result, cloud_points=cloud.points, cloud_colors=cloud.colors,

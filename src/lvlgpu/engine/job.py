@@ -48,6 +48,7 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
     from lvlgpu.engine.cloud import scan_to_cloud
     from lvlgpu.io.planes import write_planes_outputs
     from lvlgpu.planes import extract_planes
+    from lvlgpu.planes.extract import scan_of
 
     cloud_settings = cloud_settings or CloudSettings()
     level_settings = level_settings or LevelSettings(backend=cloud_settings.backend,
@@ -64,7 +65,8 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
     timings["cloud_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    planes = extract_planes(cloud.points, cloud.colors, settings=level_settings, progress=progress)
+    planes = extract_planes(cloud.points, cloud.colors, settings=level_settings, progress=progress,
+                            scan=scan_of(cloud.extra))
     timings["planes_s"] = time.perf_counter() - t
 
     with atomic_dir(out_dir) as tmp:

@@ -33,6 +33,7 @@ class PlaceInput:
     points: np.ndarray
     colors: np.ndarray | None
     frames: int = 0
+    scan: tuple | None = None  # (frame, row) of a scan set's cloud (or a cloud file with them)
 
     @property
     def has_pose(self) -> bool:
@@ -44,6 +45,7 @@ def load_inputs(paths: list[str], *, cloud_settings: CloudSettings | None = None
     """Scan set folders become clouds placed by their scan.toml; cloud files are read as they are."""
     from lvlgpu.io.clouds import read_cloud
     from lvlgpu.io.scanset import ScanSet
+    from lvlgpu.planes.extract import scan_of
 
     if len(paths) < 2:
         raise InputError(f"needs at least two inputs, got {len(paths)}", key="INPUT")
@@ -54,10 +56,11 @@ def load_inputs(paths: list[str], *, cloud_settings: CloudSettings | None = None
 
             scan = ScanSet(p)
             cloud = scan_to_cloud(scan, cloud_settings or CloudSettings(), progress=progress)
-            out.append(PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan)))
+            out.append(PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan),
+                                  scan_of(cloud.extra)))
         else:
             cloud = read_cloud(p)
-            out.append(PlaceInput(str(p), "cloud", np.asarray(cloud.points), cloud.colors))
+            out.append(PlaceInput(str(p), "cloud", np.asarray(cloud.points), cloud.colors, scan=scan_of(cloud.extra)))
     return out
 
 
@@ -89,6 +92,22 @@ def _write_registration(folder: Path, inputs: list[PlaceInput], reg) -> tuple[np
     doc = registration_document(inputs, reg)
     write_text_atomic(folder / "registration.json", json.dumps(doc, indent=1) + "\n")
     return pts, cols
+
+
+def merged_scan(inputs: list[PlaceInput], reg) -> tuple | None:
+    """The merged cloud's (frame, row) (merge_clouds' order: the placed inputs), each input's
+    frames numbered apart so no scan line has a neighbour from another position; None where a
+    placed input has no scan organisation."""
+    keep = [k for k, p in enumerate(reg.poses) if p is not None]
+    if not keep or any(inputs[k].scan is None for k in keep):
+        return None
+    frames, rows, base = [], [], 0
+    for k in keep:
+        f, r = (np.asarray(a, np.int64) for a in inputs[k].scan)
+        frames.append(f - f.min() + base)
+        rows.append(r)
+        base = int(frames[-1].max()) + 3  # a gap of two frames: no neighbours across it
+    return np.concatenate(frames), np.concatenate(rows)
 
 
 def _report_failed(inputs: list[PlaceInput], reg) -> None:
@@ -148,7 +167,8 @@ def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
             write_cloud(tmp / "clouds" / _safe_name(k, inp.path), inp.points, inp.colors)
         pts, cols = _write_registration(tmp, inputs, reg)
         t = time.perf_counter()
-        planes = extract_planes(pts, cols, settings=level_settings, progress=progress)
+        planes = extract_planes(pts, cols, settings=level_settings, progress=progress,
+                                scan=merged_scan(inputs, reg))
         timings["planes_s"] = time.perf_counter() - t
         write_cloud(tmp / "cloud.ply", pts.astype(np.float32), cols)
         write_planes_outputs(tmp, planes, cloud_points=pts, cloud_colors=cols)

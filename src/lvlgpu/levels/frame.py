@@ -154,8 +154,122 @@ def voxel_normals(points: np.ndarray, voxel_m: float, *, min_points: int = 6,
     return normals, index[inv]
 
 
+SCAN_ALONG_M = 0.03  # the along-line baseline of a scan normal (rows a few mm apart: noise)
+SCAN_ACROSS_MAX_M = 0.6  # next-frame neighbours farther than this are across a depth edge
+SCAN_COPLANAR = 0.05  # the three lines' misfit, as a share of their spacing, that is still a plane
+
+
+def scan_normals(points: np.ndarray, frame: np.ndarray, row: np.ndarray) -> np.ndarray:
+    """Surface normals of a rotary scan's cloud from its organisation (frame k, image row r).
+
+    A rotary scan is sparse lines: one per frame, its points a few mm apart along the line, the
+    lines 2-4 degrees apart (10-25 cm on a wall 3 m away). A voxel holding one line has no
+    plane's covariance, but the point's neighbours in the frames before and after (the same
+    row) do span the surface: the normal is (along the line) x (from the previous line to the
+    next one). The three lines must lie on one plane (misfit within ``SCAN_COPLANAR`` of their
+    spacing): at a corner or a depth edge the neighbours lie on another surface and the point gets
+    no normal.
+
+    Args:
+        points: (N, 3) float64.
+        frame, row: (N,) ints, each point's frame and image row (``cloud --extra``'s columns; a
+            scan set's cloud carries them in ``CloudResult.extra``).
+
+    Returns:
+        (N, 3) float64 unit normals (axial, sign arbitrary); NaN rows where there is none.
+    """
+    n_pts = len(points)
+    out = np.full((n_pts, 3), np.nan)
+    if n_pts < 3:
+        return out
+    f = np.asarray(frame, np.int64)
+    r = np.asarray(row, np.int64)
+    span = int(r.max()) + 2
+    key = f * span + r
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+
+    def at(k_frame, k_row, slack):
+        """Index (into points) of the point at (frame, row), or the nearest row within slack; -1."""
+        want = k_frame * span + k_row
+        pos = np.searchsorted(skey, want)
+        best = np.full(len(want), -1, np.int64)
+        gap = np.full(len(want), slack + 1, np.int64)
+        for cand in (pos - 1, pos):
+            ok = (cand >= 0) & (cand < len(skey))
+            c = np.clip(cand, 0, len(skey) - 1)
+            d = np.abs(skey[c] - want)
+            ok &= (skey[c] // span == k_frame) & (d <= slack) & (d < gap)
+            best[ok], gap[ok] = order[c[ok]], d[ok]
+        return best
+
+    # the along-line baseline in rows: about SCAN_ALONG_M at the cloud's own row spacing
+    nxt = at(f, r + 1, 0)
+    has = nxt >= 0
+    if not has.any():
+        return out
+    step = float(np.median(np.linalg.norm(points[nxt[has]] - points[has], axis=1)))
+    s = int(np.clip(round(SCAN_ALONG_M / max(step, 1e-6)), 1, 64))
+    up_i, dn_i = at(f, r + s, s // 2), at(f, r - s, s // 2)
+    prev_i, next_i = at(f - 1, r, 1), at(f + 1, r, 1)
+    ok = (up_i >= 0) & (dn_i >= 0) & (prev_i >= 0) & (next_i >= 0)
+    idx = np.flatnonzero(ok)
+    p = points[idx]
+    along = points[up_i[idx]] - points[dn_i[idx]]
+    to_prev, to_next = points[prev_i[idx]] - p, points[next_i[idx]] - p
+    across = to_next - to_prev
+    n = np.cross(along, across)
+    norm = np.linalg.norm(n, axis=1)
+    la, lc = np.linalg.norm(along, axis=1), np.linalg.norm(across, axis=1)
+    good = (norm > 0.3 * la * lc) & (np.linalg.norm(to_prev, axis=1) <= SCAN_ACROSS_MAX_M) \
+        & (np.linalg.norm(to_next, axis=1) <= SCAN_ACROSS_MAX_M)
+    n = n / np.maximum(norm, 1e-300)[:, None]
+    # the point itself on the plane of its two neighbours' lines (a corner puts it off)
+    misfit = np.abs(np.einsum("ij,ij->i", n, to_next)) + np.abs(np.einsum("ij,ij->i", n, to_prev))
+    good &= misfit <= SCAN_COPLANAR * lc + 0.004
+    out[idx[good]] = n[good]
+    return out
+
+
+def scan_voxel_normals(points: np.ndarray, point_normals: np.ndarray, voxel_m: float, *, min_points: int = 4,
+                       min_coherence: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """One normal per voxel from the points' own normals (:func:`scan_normals`): the principal
+    axis of their axial scatter, where they agree (its eigenvalue at least ``min_coherence`` of
+    their count). The same contract as :func:`voxel_normals`: one vote per planar voxel.
+
+    Returns:
+        normals (M, 3) float64 of the planar voxels, and every point's voxel index into them (-1).
+    """
+    valid = np.all(np.isfinite(point_normals), axis=1)
+    index = np.full(len(points), -1, np.int64)
+    if not valid.any():
+        return np.zeros((0, 3)), index
+    pts, nrm = points[valid], point_normals[valid]
+    keys = np.floor((pts - pts.min(axis=0)) / voxel_m).astype(np.int64)
+    spn = keys.max(axis=0) + 1
+    uniq, inv = np.unique((keys[:, 0] * spn[1] + keys[:, 1]) * spn[2] + keys[:, 2], return_inverse=True)
+    m = len(uniq)
+    cnt = np.bincount(inv, minlength=m).astype(np.float64)
+    ss = np.empty((m, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            ss[:, a, b] = ss[:, b, a] = np.bincount(inv, weights=nrm[:, a] * nrm[:, b], minlength=m)
+    ok = cnt >= min_points
+    w, v = np.linalg.eigh(ss[ok])
+    planar = w[:, 2] >= min_coherence * cnt[ok]
+    normals = v[planar, :, 2]
+    vox = np.full(m, -1, np.int64)
+    ids = np.flatnonzero(ok)[planar]
+    vox[ids] = np.arange(len(ids))
+    index[valid] = vox[inv]
+    return normals, index
+
+
 # ---------------------------------------------------------------------------------------------
 # 2. modes on the sphere
+
+
+LARGE_FAMILY_SHARE = 0.05  # a direction with this share of the votes is a family, however few
 
 
 def fibonacci_hemisphere(n: int) -> np.ndarray:
@@ -173,20 +287,24 @@ def _principal_axis(vectors: np.ndarray) -> np.ndarray:
 
 
 def sphere_modes(normals: np.ndarray, *, min_votes: int, radius_deg: float = 4.0, grid: int = 2000,
-                 max_modes: int = 16, tail_deg: float = 10.0, tail_ratio: float = 0.1) -> list[tuple[np.ndarray, int]]:
+                 max_modes: int = 16, tail_deg: float = 10.0, tail_ratio: float = 0.1,
+                 large_share: float = LARGE_FAMILY_SHARE) -> list[tuple[np.ndarray, int]]:
     """Directions that many normals share (axial: n and -n vote alike), largest first.
 
     Greedy: the grid direction with most votes within ``radius_deg`` is refined by a mean shift
     (the principal axis of the votes within the radius, until it moves less than 0.01 degrees or
     20 steps), its votes (within 1.5 radius) are removed, and the next one is sought. A mode within
     ``tail_deg`` of a mode with more than 1 / ``tail_ratio`` times its votes is that mode's tail
-    (voxels across edges and corners) and is dropped.
+    (voxels across edges and corners) and is dropped. A mode holding ``large_share`` of all the
+    votes is kept whatever ``min_votes`` asks (an area threshold must not lose a family that is a
+    large part of the cloud: a sparse scan's far walls give few votes).
 
     Returns:
-        [(unit direction (3,), votes)] with votes >= ``min_votes``.
+        [(unit direction (3,), votes)] with votes >= ``min_votes`` (or that share).
     """
     if len(normals) == 0:
         return []
+    min_votes = min(int(min_votes), max(3, int(math.ceil(large_share * len(normals)))))
     dirs = fibonacci_hemisphere(grid).astype(np.float32)
     n32 = normals.astype(np.float32)
     cos_r = math.cos(math.radians(radius_deg))
@@ -462,7 +580,8 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
                max_points: int = 200_000, max_votes: int = 5_000, normal_voxel_m: float | None = None,
                mode_radius_deg: float = 4.0,
                parallel_deg: float = 3.0, merge_deg: float = 1.0, refine_points: int = 20_000,
-               tolerance_deg: float = 0.02, hv_tolerance_deg: float = 0.05, seed: int = 0) -> Frame:
+               tolerance_deg: float = 0.02, hv_tolerance_deg: float = 0.05, seed: int = 0,
+               scan=None) -> Frame:
     """Find the up direction, the wall families and the slanted planes' directions of a cloud.
 
     Args:
@@ -480,6 +599,9 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
         tolerance_deg: the refinement's final step.
         hv_tolerance_deg: a frame this close to an R(h, v) is that R(h, v).
         seed: seed of the subsample (the result is deterministic).
+        scan: optional (frame, row) arrays, (N,) each: a rotary scan's organisation. The normals
+            then come from each point's neighbours in the frames before and after
+            (:func:`scan_normals`), which span the surface where a voxel holds one scan line.
 
     Returns:
         A :class:`Frame`.
@@ -491,23 +613,36 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InputError(f"must have shape (N, 3), got {pts.shape}", key="points")
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    finite = np.all(np.isfinite(pts), axis=1)
+    pts = pts[finite]
     if len(pts) < 10:
         raise InputError(f"need at least 10 finite points, got {len(pts)}", key="points")
-    rng = np.random.default_rng(seed)
-    if len(pts) > max_points:
-        pts = pts[rng.choice(len(pts), max_points, replace=False)]
-    pts = pts.astype(np.float64)
     timings = {}
     t = time.perf_counter()
+    point_normals = None
+    if scan is not None:  # before the subsample: a point's neighbours are the scan's, all of them
+        frame_ids, rows = (np.asarray(a)[finite] for a in scan)
+        point_normals = scan_normals(pts.astype(np.float64), frame_ids, rows)
+    rng = np.random.default_rng(seed)
+    if len(pts) > max_points:
+        pick = rng.choice(len(pts), max_points, replace=False)
+        pts = pts[pick]
+        point_normals = None if point_normals is None else point_normals[pick]
+    pts = pts.astype(np.float64)
     # the voxel grid and the sphere's vote grid are laid in the cloud's own principal axes, so a
     # rigidly moved cloud gets the same voxels, normals and modes (equivariance), not a grid
     # that depends on the frame the cloud arrived in
     canon = canonical_axes(pts)
     local = (pts - pts.mean(axis=0)) @ canon.T
-    if normal_voxel_m is None:
+    normals = None
+    if point_normals is not None:
+        voxel = _normal_voxel(local) if normal_voxel_m is None else float(normal_voxel_m)
+        normals, vox = scan_voxel_normals(local, point_normals @ canon.T, voxel)
+        if np.count_nonzero(vox >= 0) < PLANAR_SHARE * len(local):
+            normals = None  # too few scan normals (a cloud of another organisation): the voxels'
+    if normals is None and normal_voxel_m is None:
         voxel, normals, vox = _planar_voxels(local)
-    else:
+    elif normals is None:
         voxel = float(normal_voxel_m)
         normals, vox = voxel_normals(local, voxel)
     timings["normals_s"] = time.perf_counter() - t
@@ -577,9 +712,30 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
         for n, c in group:
             n = _orient(n, pts)
             families.append(Family(len(families), kind, tuple(float(v) for v in n), int(c)))
+    _add_manhattan_mate(families, up, pts)
     frames = level_frames(up, families, hv_tolerance_deg=hv_tolerance_deg)
     timings["total_s"] = time.perf_counter() - t0
     return Frame(up, families, frames, timings)
+
+
+def _add_manhattan_mate(families: list[Family], up: np.ndarray, points: np.ndarray,
+                        perpendicular_deg: float = 0.5) -> None:
+    """The paper's Manhattan pair for the dominant wall family: where no family lies at right
+    angles to it (about up), its perpendicular joins as a wall family with 0 votes, so the
+    dominant level frame scans both horizontal axes as R(h, v) does. A sparse scan's far walls can
+    give too few normals to be a family of their own; their levels are found all the same."""
+    walls = [f for f in families if f.kind == "wall"]
+    if not walls:
+        return
+    mate = np.cross(up, np.asarray(walls[0].normal))
+    mate /= np.linalg.norm(mate)
+    if any(_angle_deg(mate, np.asarray(f.normal)) <= perpendicular_deg for f in walls):
+        return
+    n = _orient(mate, points)
+    families.insert(len(walls) + 1, Family(len(walls) + 1, "wall", tuple(float(v) for v in n), 0))
+    for i, f in enumerate(families):  # ids stay the indices (planes.json's "family")
+        if f.id != i:
+            families[i] = Family(i, f.kind, f.normal, f.votes)
 
 
 def _common_perpendicular(modes: list, up0: np.ndarray, parallel_deg: float) -> np.ndarray:

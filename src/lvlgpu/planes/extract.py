@@ -135,6 +135,27 @@ def _check_cloud(points, colors):
     return pts, cols
 
 
+def _check_scan(scan, points, n_kept: int):
+    """The (frame, row) arrays of the finite points (those _check_cloud keeps), or None."""
+    if scan is None:
+        return None
+    frame, row = (np.asarray(a) for a in scan)
+    n = len(points)
+    if frame.shape != (n,) or row.shape != (n,):
+        raise InputError(f"frame and row must have shape ({n},), got {frame.shape} and {row.shape}", key="scan")
+    if n_kept != n:
+        keep = np.all(np.isfinite(np.asarray(points)), axis=1)
+        frame, row = frame[keep], row[keep]
+    return frame, row
+
+
+def scan_of(extra) -> tuple | None:
+    """A cloud's (frame, row) columns where it has both (a scan set's cloud), else None."""
+    if extra and "frame" in extra and "row" in extra:
+        return extra["frame"], extra["row"]
+    return None
+
+
 def _overlap(a: "Plane", b: "Plane") -> float:
     """Fraction of the smaller plane's cells that the other covers, in a's image frame."""
     la, lb = a.level, b.level
@@ -157,7 +178,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
                    min_width_px: int = 2, max_tilt_deg: float = 10.0, strip_px: int = 1,
                    dedupe_m: float = 0.15, min_coverage: float = 0.5, frame=None,
                    max_rms_m: float | None = None, min_density: float = 0.5,
-                   relevel_deg: float = 0.1) -> PlanesResult:
+                   relevel_deg: float = 0.1, scan=None) -> PlanesResult:
     """Find the planes of a cloud.
 
     Args:
@@ -180,6 +201,9 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         relevel_deg: an element whose fitted normal is farther than this from its scanning axis is
             found again in its own level frame (the axis turned onto its normal, the slab at its
             fitted offset): its slab then follows the plane across the whole cloud.
+        scan: optional (frame, row) arrays, (N,) each, of a rotary scan's cloud (``CloudResult.extra``,
+            ``cloud``'s PLY columns): the frame search's normals then come from the neighbouring
+            scan lines (:func:`lvlgpu.levels.frame.scan_normals`).
 
     Returns:
         A :class:`PlanesResult`, planes sorted by area, largest first.
@@ -193,7 +217,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     t = time.perf_counter()
     if frame is None:
         frame = find_frame(pts, min_area_m2=settings.min_area_m2, backend=settings.backend,
-                           device=settings.device)
+                           device=settings.device, scan=_check_scan(scan, points, len(pts)))
     timings["frame_s"] = time.perf_counter() - t
     timings["rotation_s"] = timings["frame_s"]  # the name earlier summaries used
     log.debug("up %s, %d families, %d level frames", np.round(frame.up, 4), len(frame.families), len(frame.frames))

@@ -256,3 +256,27 @@ def default_room() -> Room:
     ]
     surfaces = tuple(Surface(id=i, **spec) for i, spec in enumerate(specs))
     return Room(surfaces=surfaces, extent_m=((0.0, 5.0), (0.0, 4.0), (0.0, 2.6)))
+
+
+def box_room(size_m: tuple[float, float, float] = (6.0, 4.0, 2.7)) -> Room:
+    """A plain box room (floor, ceiling, four walls; no openings, no furniture), x in [0, sx],
+    y in [0, sy], z in [0, sz]: the seed papers' simplest case, for tests across head positions."""
+    sx, sy, sz = (float(v) for v in size_m)
+    if not all(v > 0.5 for v in (sx, sy, sz)):
+        raise InputError(f"room sides must exceed 0.5 m, got {size_m}", key="size_m")
+    specs = [
+        dict(name="floor", kind="floor", axis=2, offset_m=0.0, bounds=((0.0, sx), (0.0, sy)), shade=0.9,
+             texture=Texture("tiles", (150, 128, 105), (88, 76, 66), 0.5, 1)),
+        dict(name="ceiling", kind="ceiling", axis=2, offset_m=sz, bounds=((0.0, sx), (0.0, sy)), shade=0.85,
+             texture=Texture("noise", (170, 170, 160), (120, 118, 112), 0.6, 2)),
+        dict(name="wall_west", kind="wall", axis=0, offset_m=0.0, bounds=((0.0, sy), (0.0, sz)),
+             texture=Texture("tiles", (95, 120, 150), (70, 70, 72), 0.2, 3)),
+        dict(name="wall_east", kind="wall", axis=0, offset_m=sx, bounds=((0.0, sy), (0.0, sz)),
+             texture=Texture("stripes", (165, 110, 95), (95, 125, 150), 0.12, 4)),
+        dict(name="wall_south", kind="wall", axis=1, offset_m=0.0, bounds=((0.0, sx), (0.0, sz)),
+             texture=Texture("noise", (175, 150, 95), (80, 105, 125), 0.35, 5)),
+        dict(name="wall_north", kind="wall", axis=1, offset_m=sy, bounds=((0.0, sx), (0.0, sz)),
+             reflectivity=1.0, texture=Texture("plain", (158, 150, 140), (158, 150, 140), 0.004, 6)),
+    ]
+    surfaces = tuple(Surface(id=i, **spec) for i, spec in enumerate(specs))
+    return Room(surfaces=surfaces, extent_m=((0.0, sx), (0.0, sy), (0.0, sz)))

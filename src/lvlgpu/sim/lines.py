@@ -1,0 +1,93 @@
+"""A rotary scan's cloud straight from the laser's truth: one line of points per frame, each
+point's frame and row kept, without rendering or triangulating images.
+
+The scan lines are where the laser sheet meets the room (:func:`lvlgpu.sim.render.laser_rows`), so
+the cloud has exactly the structure the rangefinder gives (sparse vertical lines 360/K degrees
+apart, dense along each line), and the depth noise a camera's sub-pixel error gives
+(D = h f / u: a stripe found ``noise_px`` off moves the point along its ray by D^2 / (h f) per
+pixel). Tests sweep head positions with it at a fraction of a rendered scan's cost; the rendered
+path (:func:`lvlgpu.sim.simulate_scanset`, then ``lvlgpu cloud``) is tested at a few of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lvlgpu.config import ScanSetConfig
+from lvlgpu.sim.raycast import cast
+from lvlgpu.sim.room import PLANE_AXES, Room
+
+
+@dataclass(frozen=True)
+class ScanLines:
+    """A scan-line cloud: (N, 3) points, (N,) frame and row, (N,) true surface id."""
+
+    points: np.ndarray
+    frame: np.ndarray
+    row: np.ndarray
+    surface_id: np.ndarray
+
+
+def scan_lines(room: Room, config: ScanSetConfig, *, noise_px: float = 0.1, f_px: float | None = None,
+               seed: int = 0) -> ScanLines:
+    """The scan's laser points, frame by frame, with depth noise.
+
+    Args:
+        room: the scene.
+        config: camera, laser, head position and start angle, steps (the nominal angles).
+        noise_px: standard deviation of the stripe's sub-pixel position error.
+        f_px: the focal length (px) the noise is scaled with (default the config's camera; give
+            a full-size camera's to keep its depth precision with fewer rows).
+        seed: seeds the noise.
+    """
+    rng = np.random.default_rng([seed, 0x11AE])
+    cam = config.camera
+    h = config.laser.baseline_m
+    f = cam.f_px if f_px is None else float(f_px)
+    pos = np.asarray(config.scan.position_m, np.float64)
+    phi = np.radians(np.asarray(config.scan.angles_deg(), np.float64))
+    k_n, rows_n = len(phi), cam.height_px
+    # every frame's rows at once (laser_rows' geometry: the sheet through the laser at P + h r,
+    # spanned by the view direction d and z; a row's ray is d + b z)
+    d = np.stack([-np.cos(phi), -np.sin(phi), np.zeros(k_n)], 1)
+    r = np.stack([-np.sin(phi), np.cos(phi), np.zeros(k_n)], 1)
+    b = (cam.cy - np.arange(rows_n, dtype=np.float64)) / cam.f_px
+    origin = np.repeat(pos + h * r, rows_n, axis=0)
+    dirs = (d[:, None, :] + b[None, :, None] * np.array([0.0, 0.0, 1.0])).reshape(-1, 3)
+    t, sid = cast(room, origin, dirs)
+    returns = np.array([x.laser_return for x in room.surfaces] + [False])
+    hit = np.isfinite(t) & returns[sid]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        hit &= cam.cx + h * cam.f_px / t <= cam.width_px - 0.5  # the stripe inside the image
+    idx = np.flatnonzero(hit)
+    pts = origin[idx] + t[idx, None] * dirs[idx]
+    t_cam, _ = cast(room, pos, pts - pos)  # the camera sees the point: nothing nearer on its ray
+    seen = t_cam >= 1.0 - 1e-7
+    idx, depth = idx[seen], t[idx[seen]]
+    noisy = h * f / (h * f / depth + noise_px * rng.standard_normal(len(idx)))
+    return ScanLines(origin[idx] + noisy[:, None] * dirs[idx], (idx // rows_n).astype(np.int32),
+                     (idx % rows_n).astype(np.int32), sid[idx].astype(np.int32))
+
+
+def covered_band_m2(lines: ScanLines, room: Room, surface_id: int, *, max_gap_m: float = 0.25) -> float:
+    """The area of a wall the scan lines cover: between each two neighbouring lines on it (their
+    horizontal positions at most ``max_gap_m`` apart, the widest gap a level image fills), the
+    band both lines span (a trapezoid of their mean height). Walls only (vertical surfaces)."""
+    s = room.surfaces[surface_id]
+    along = [a for a in PLANE_AXES[s.axis] if a != 2][0]
+    segs = []
+    for k in np.unique(lines.frame[lines.surface_id == surface_id]):
+        m = (lines.frame == k) & (lines.surface_id == surface_id)
+        if np.count_nonzero(m) < 2:
+            continue
+        p = lines.points[m]
+        segs.append((float(np.median(p[:, along])), float(p[:, 2].min()), float(p[:, 2].max())))
+    segs.sort()
+    area = 0.0
+    for a, b in zip(segs, segs[1:]):
+        gap = b[0] - a[0]
+        if gap <= max_gap_m:
+            area += gap * 0.5 * ((a[2] - a[1]) + (b[2] - b[1]))
+    return area
