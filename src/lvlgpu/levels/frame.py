@@ -718,18 +718,23 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
     return Frame(up, families, frames, timings)
 
 
+MANHATTAN_FREE_DEG = 15.0  # the Manhattan mate joins where no wall family is this near it
+
+
 def _add_manhattan_mate(families: list[Family], up: np.ndarray, points: np.ndarray,
-                        perpendicular_deg: float = 0.5) -> None:
-    """The paper's Manhattan pair for the dominant wall family: where no family lies at right
-    angles to it (about up), its perpendicular joins as a wall family with 0 votes, so the
-    dominant level frame scans both horizontal axes as R(h, v) does. A sparse scan's far walls can
-    give too few normals to be a family of their own; their levels are found all the same."""
+                        free_deg: float = MANHATTAN_FREE_DEG) -> None:
+    """The paper's Manhattan pair for the dominant wall family: where no wall family lies
+    within ``free_deg`` of its perpendicular (about up), that perpendicular joins as a wall family
+    with 0 votes, so the dominant level frame scans both horizontal axes as R(h, v) does. A sparse
+    scan's far walls can give too few normals to be a family of their own; their levels are found
+    all the same. (A family near the perpendicular, office1's walls 2 and 11 degrees off it, is
+    scanned in its own frame; a mate beside it would only slab across them.)"""
     walls = [f for f in families if f.kind == "wall"]
     if not walls:
         return
     mate = np.cross(up, np.asarray(walls[0].normal))
     mate /= np.linalg.norm(mate)
-    if any(_angle_deg(mate, np.asarray(f.normal)) <= perpendicular_deg for f in walls):
+    if any(_angle_deg(mate, np.asarray(f.normal)) <= free_deg for f in walls):
         return
     n = _orient(mate, points)
     families.insert(len(walls) + 1, Family(len(walls) + 1, "wall", tuple(float(v) for v in n), 0))

@@ -160,9 +160,17 @@ def scan_gap_px(mask, *, axis: int, max_gap_px: int, min_share: float = 0.2) -> 
 def close_scan_gaps(mask, *, max_gap_px: int) -> np.ndarray:
     """Fill the gaps between the scan lines of a striped level image (see :func:`scan_gap_px`).
 
-    Each image axis is closed (dilation then erosion) with a 1-D kernel one cell longer than the
-    gap measured along it, so runs of up to that many empty cells between occupied cells fill and
-    nothing grows outwards; a dense image comes back unchanged.
+    Along each image axis that is striped, every run of empty cells between two occupied cells
+    fills when it is at most ``max_gap_px`` long; a run up to twice that keeps a hole in its
+    middle, each side filling half of ``max_gap_px`` (rounded up). Nothing grows outwards and a
+    dense image comes back unchanged.
+
+    Why not the gap measured (its 90th percentile): the lines' spacing on a wall grows towards
+    its grazing end, and which runs reach the measured gap depends on where the lines fall in
+    the grid -- the head moved 1 cm or turned half a degree changed a sparse wall's area by up
+    to 20 %. Filling by the length of each run, with no step where a run passes the limit (the
+    half-filled runs: a run one cell longer fills at most a cell less), makes the area follow
+    the lines, not the grid's phase.
 
     Args:
         mask: (H, W) bool occupancy.
@@ -172,18 +180,30 @@ def close_scan_gaps(mask, *, max_gap_px: int) -> np.ndarray:
         (H, W) bool.
     """
     occ = _check_mask(mask)
-    out = occ.astype(np.uint8)
+    out = occ.copy()
+    if max_gap_px < 1 or not occ.any():
+        return out
+    half = (max_gap_px + 1) // 2
     for axis in (0, 1):
-        gap = scan_gap_px(occ, axis=axis, max_gap_px=max_gap_px)
-        if gap == 0:
+        if scan_gap_px(occ, axis=axis, max_gap_px=max_gap_px) == 0:
             continue
-        shape = (1, gap + 1) if axis == 1 else (gap + 1, 1)  # cv2 kernels are (rows, cols)
-        kernel = np.ones(shape, np.uint8)
-        pad = gap + 1
-        padded = cv2.copyMakeBorder(out, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
-        closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, kernel)
-        out = closed[pad:-pad, pad:-pad]
-    return out.astype(bool)
+        lines = out.T if axis == 0 else out  # a view: fills along the rows of `lines`
+        before, after = _run_distances(lines)
+        run = before + after - 1  # the empty run a cell lies in (cells), bounded both sides
+        fill = ~lines & ((run <= max_gap_px) | ((run <= 2 * max_gap_px) & (np.minimum(before, after) <= half)))
+        lines |= fill
+    return out
+
+
+def _run_distances(lines: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For every cell, the distance (cells) along its row to the nearest occupied cell before it
+    and after it (a huge number where there is none on that side)."""
+    big = np.int64(1) << 40
+    n = lines.shape[1]
+    idx = np.arange(n, dtype=np.int64)[None, :]
+    last = np.maximum.accumulate(np.where(lines, idx, -big), axis=1)
+    nxt = np.minimum.accumulate(np.where(lines, idx, n + big)[:, ::-1], axis=1)[:, ::-1]
+    return idx - last, nxt - idx
 
 
 def hole_labels(mask) -> tuple[np.ndarray, int]:
