@@ -161,16 +161,16 @@ def close_scan_gaps(mask, *, max_gap_px: int) -> np.ndarray:
     """Fill the gaps between the scan lines of a striped level image (see :func:`scan_gap_px`).
 
     Along each image axis that is striped, every run of empty cells between two occupied cells
-    fills when it is at most ``max_gap_px`` long; a run up to twice that keeps a hole in its
-    middle, each side filling half of ``max_gap_px`` (rounded up). Nothing grows outwards and a
-    dense image comes back unchanged.
+    fills when it is at most ``max_gap_px`` long. Nothing grows outwards and a dense image comes
+    back unchanged.
 
     Why not the gap measured (its 90th percentile): the lines' spacing on a wall grows towards
     its grazing end, and which runs reach the measured gap depends on where the lines fall in
     the grid -- the head moved 1 cm or turned half a degree changed a sparse wall's area by up
-    to 20 %. Filling by the length of each run, with no step where a run passes the limit (the
-    half-filled runs: a run one cell longer fills at most a cell less), makes the area follow
-    the lines, not the grid's phase.
+    to 20 %. Filling every run up to the limit makes the area follow the lines, not the grid's
+    phase, except where the lines' spacing crosses the limit (a wall's grazing end: one band
+    of the limit's width comes or goes; a fill that tapers off instead would cut the element
+    in two there, and an element is one 8-connected part).
 
     Args:
         mask: (H, W) bool occupancy.
@@ -183,15 +183,13 @@ def close_scan_gaps(mask, *, max_gap_px: int) -> np.ndarray:
     out = occ.copy()
     if max_gap_px < 1 or not occ.any():
         return out
-    half = (max_gap_px + 1) // 2
     for axis in (0, 1):
         if scan_gap_px(occ, axis=axis, max_gap_px=max_gap_px) == 0:
             continue
         lines = out.T if axis == 0 else out  # a view: fills along the rows of `lines`
         before, after = _run_distances(lines)
         run = before + after - 1  # the empty run a cell lies in (cells), bounded both sides
-        fill = ~lines & ((run <= max_gap_px) | ((run <= 2 * max_gap_px) & (np.minimum(before, after) <= half)))
-        lines |= fill
+        lines |= ~lines & (run <= max_gap_px)
     return out
 
 

@@ -71,23 +71,19 @@ def scan_lines(room: Room, config: ScanSetConfig, *, noise_px: float = 0.1, f_px
                      (idx % rows_n).astype(np.int32), sid[idx].astype(np.int32))
 
 
-def covered_band_m2(lines: ScanLines, room: Room, surface_id: int, *, max_gap_m: float = 0.25) -> float:
-    """The area of a wall the scan lines cover: between each two neighbouring lines on it (their
-    horizontal positions at most ``max_gap_m`` apart, the widest gap a level image fills), the
-    band both lines span (a trapezoid of their mean height). Walls only (vertical surfaces)."""
+def covered_band_m2(lines: ScanLines, room: Room, surface_id: int, *, max_gap_m: float = 0.3) -> float:
+    """The area of a wall the scan lines cover, as the level images' gap closing reads it
+    (:func:`lvlgpu.planes.elements.close_scan_gaps`): between each two neighbouring lines on the
+    wall at most ``max_gap_m`` apart (the closing's limit and a cell: 0.25 + 0.05 m at the
+    defaults), the band both lines span (a trapezoid of their heights). Walls only."""
     s = room.surfaces[surface_id]
     along = [a for a in PLANE_AXES[s.axis] if a != 2][0]
+    on = lines.surface_id == surface_id
     segs = []
-    for k in np.unique(lines.frame[lines.surface_id == surface_id]):
-        m = (lines.frame == k) & (lines.surface_id == surface_id)
-        if np.count_nonzero(m) < 2:
-            continue
-        p = lines.points[m]
-        segs.append((float(np.median(p[:, along])), float(p[:, 2].min()), float(p[:, 2].max())))
+    for k in np.unique(lines.frame[on]):
+        p = lines.points[on & (lines.frame == k)]
+        if len(p) >= 2:
+            segs.append((float(np.median(p[:, along])), float(p[:, 2].max() - p[:, 2].min())))
     segs.sort()
-    area = 0.0
-    for a, b in zip(segs, segs[1:]):
-        gap = b[0] - a[0]
-        if gap <= max_gap_m:
-            area += gap * 0.5 * ((a[2] - a[1]) + (b[2] - b[1]))
-    return area
+    return float(sum((s1 - s0) * 0.5 * (h0 + h1) for (s0, h0), (s1, h1) in zip(segs, segs[1:])
+                     if s1 - s0 <= max_gap_m))
