@@ -154,7 +154,7 @@ def voxel_normals(points: np.ndarray, voxel_m: float, *, min_points: int = 6,
     return normals, index[inv]
 
 
-SCAN_ALONG_M = 0.03  # the along-line baseline of a scan normal (rows a few mm apart: noise)
+SCAN_ALONG_M = 0.08  # the along-line baseline of a scan normal (rows a few mm apart: their noise)
 SCAN_ACROSS_MAX_M = 0.6  # next-frame neighbours farther than this are across a depth edge
 SCAN_COPLANAR = 0.05  # the three lines' misfit, as a share of their spacing, that is still a plane
 

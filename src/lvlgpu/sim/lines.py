@@ -71,19 +71,34 @@ def scan_lines(room: Room, config: ScanSetConfig, *, noise_px: float = 0.1, f_px
                      (idx % rows_n).astype(np.int32), sid[idx].astype(np.int32))
 
 
-def covered_band_m2(lines: ScanLines, room: Room, surface_id: int, *, max_gap_m: float = 0.3) -> float:
-    """The area of a wall the scan lines cover, as the level images' gap closing reads it
+def covered_bands_m2(lines: ScanLines, room: Room, surface_id: int, *, max_gap_m: float = 0.35) -> list[float]:
+    """The areas of a wall the scan lines cover, as the level images' gap closing reads them
     (:func:`lvlgpu.planes.elements.close_scan_gaps`): between each two neighbouring lines on the
-    wall at most ``max_gap_m`` apart (the closing's limit and a cell: 0.25 + 0.05 m at the
-    defaults), the band both lines span (a trapezoid of their heights). Walls only."""
+    wall at most ``max_gap_m`` apart (the closing's limit of 0.25 m of empty cells and the two
+    cells a noisy line can take, at the defaults), the band both lines span (a trapezoid of their heights). One area per band
+    (lines farther apart, a door or a window between them, start another), largest first.
+    Walls only (vertical surfaces)."""
     s = room.surfaces[surface_id]
     along = [a for a in PLANE_AXES[s.axis] if a != 2][0]
     on = lines.surface_id == surface_id
     segs = []
     for k in np.unique(lines.frame[on]):
-        p = lines.points[on & (lines.frame == k)]
-        if len(p) >= 2:
-            segs.append((float(np.median(p[:, along])), float(p[:, 2].max() - p[:, 2].min())))
+        sel = on & (lines.frame == k)
+        p, row = lines.points[sel], lines.row[sel]
+        if len(p) < 2:
+            continue
+        # the line's height on the wall: its runs of consecutive rows (a window splits it)
+        cut = np.flatnonzero(np.diff(row) > 1) + 1
+        height = sum(float(np.ptp(z)) for z in np.split(p[:, 2], cut))
+        segs.append((float(np.median(p[:, along])), height))
     segs.sort()
-    return float(sum((s1 - s0) * 0.5 * (h0 + h1) for (s0, h0), (s1, h1) in zip(segs, segs[1:])
-                     if s1 - s0 <= max_gap_m))
+    bands, area = [], 0.0
+    for (s0, h0), (s1, h1) in zip(segs, segs[1:]):
+        if s1 - s0 <= max_gap_m:
+            area += (s1 - s0) * 0.5 * (h0 + h1)
+        elif area > 0.0:
+            bands.append(area)
+            area = 0.0
+    if area > 0.0:
+        bands.append(area)
+    return sorted(bands, reverse=True)

@@ -1,0 +1,202 @@
+"""Rotary scans across head positions (issue 21): every wall the scan lines cover is found, at
+every position, with its area; nothing large lies off the room's surfaces.
+
+The sweeps use the laser's truth as the cloud (:func:`lvlgpu.sim.lines.scan_lines`: the test
+scanner's 648 x 486 rows, lines 2 degrees apart, each point's frame and row, depth noise of a
+0.1 px stripe error), which has the structure the rangefinder gives at a fraction of a rendered
+scan's cost; the rendered path (frames, ``lvlgpu cloud``, ``lvlgpu planes``) runs at the issue's
+own failing position. A turntable mount (another issue) joins here as one more device: give
+``_sweep`` its config (see ``DEVICES``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from conftest import installed_backends
+from lvlgpu.config import LevelSettings
+from lvlgpu.planes.extract import extract_planes
+from lvlgpu.sim.lines import covered_bands_m2, scan_lines
+from lvlgpu.sim.room import box_room, default_room
+from lvlgpu.sim.scan import realistic_config, sim_config
+
+WALL_MARGIN_M = 0.7  # a tripod's head stands at least this far from a wall
+MIN_COVERED_M2 = 2.0
+AREA_TOLERANCE = 0.30
+OFF_SURFACE_M2 = 1.0
+# the scanners a sweep runs for: name -> (config factory, the level images' max gap, m). Lines 4
+# degrees apart are 0.3-0.35 m apart on a wall 4.5-5 m away, past the default 0.25 m (set for
+# 2 degrees): the realistic device is run with --max-gap 0.45. A turntable mount joins here.
+DEVICES = {"test": (lambda: sim_config(), 0.25), "realistic": (lambda: realistic_config(steps=90), 0.45)}
+LINE_CELLS_M = 0.1  # a noisy line takes up to two cells: lines this much past the max gap still close
+
+
+def _positions(room, n: int, seed: int):
+    """n random head positions (WALL_MARGIN_M from the walls, 1.0-1.5 m high, not in the box)
+    and start angles."""
+    rng = np.random.default_rng(seed)
+    (x0, x1), (y0, y1), _ = room.extent_m
+    out = []
+    while len(out) < n:
+        pos = (float(rng.uniform(x0 + WALL_MARGIN_M, x1 - WALL_MARGIN_M)),
+               float(rng.uniform(y0 + WALL_MARGIN_M, y1 - WALL_MARGIN_M)), float(rng.uniform(1.0, 1.5)))
+        angle = float(rng.uniform(0.0, 360.0))
+        try:
+            room.check_inside(pos)
+        except Exception:
+            continue
+        out.append((pos, angle))
+    return out
+
+
+def _at(config, pos, angle):
+    return dataclasses.replace(config, scan=dataclasses.replace(config.scan, position_m=pos, start_angle_deg=angle))
+
+
+def _on(record, surface, max_m: float = 0.05) -> bool:
+    n = np.zeros(3)
+    n[surface.axis] = 1.0
+    return (abs(abs(float(np.dot(record["normal"], n))) - 1.0) < 2e-3
+            and abs(math.copysign(1.0, float(np.dot(record["normal"], n))) * record["offset_m"] - surface.offset_m) < max_m)
+
+
+def _problems(room, lines, records, max_gap_m: float = 0.25) -> list[str]:
+    """What the issue's criteria find wrong with one position's planes (empty: none)."""
+    bad = []
+    for s in room.surfaces:
+        if s.kind != "wall":
+            continue
+        # the bands a plane can be: those of at least min_area (a door or window splits a wall)
+        bands = covered_bands_m2(lines, room, s.id, max_gap_m=max_gap_m + LINE_CELLS_M)
+        covered = sum(a for a in bands if a > 1.0)
+        found = [p for p in records if _on(p, s)]
+        area = sum(p["area_m2"] for p in found)
+        if covered >= MIN_COVERED_M2 and (not found or abs(area - covered) > AREA_TOLERANCE * covered):
+            bad.append(f"{s.name}: {covered:.2f} m^2 covered, found {[round(p['area_m2'], 2) for p in found]}")
+    for p in records:
+        if p["area_m2"] < OFF_SURFACE_M2:
+            continue
+        centre = np.asarray(p["boundary_m"][0]).mean(axis=0)
+        if not any(abs(p["normal"][s.axis]) > math.cos(math.radians(2.0)) and abs(centre[s.axis] - s.offset_m) < 0.05
+                   for s in room.surfaces):
+            bad.append(f"{p['area_m2']:.2f} m^2 off every surface: normal {np.round(p['normal'], 3).tolist()}, "
+                       f"offset {p['offset_m']:.2f}")
+    return bad
+
+
+def _sweep(room, positions, *, device: str = "test", backend: str = "numpy") -> dict:
+    make, max_gap = DEVICES[device]
+    config, settings = make(), LevelSettings(backend=backend, max_gap_m=max_gap)
+    failures = {}
+    for k, (pos, angle) in enumerate(positions):
+        lines = scan_lines(room, _at(config, pos, angle), seed=k)
+        result = extract_planes(lines.points, settings=settings, scan=(lines.frame, lines.row))
+        bad = _problems(room, lines, result.records, max_gap)
+        if bad:
+            failures[f"head {np.round(pos, 2).tolist()} start {angle:.1f}"] = bad
+    return failures
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["box", "furnished"])
+def test_every_covered_wall_found_across_20_positions(name):
+    room = box_room() if name == "box" else default_room()
+    failures = _sweep(room, _positions(room, 20, seed=21))
+    assert not failures, failures
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", [b for b in ("torch", "jax") if b in installed_backends()])
+def test_positions_on_other_backends(backend):
+    """The issue's failing position of the box room and one of the furnished room (jax compiles
+    per array shape, and every position's slabs have their own: a few positions only)."""
+    cases = [(box_room(), [((3.0, 2.0, 1.2), 61.0)]), (default_room(), _positions(default_room(), 1, seed=6))]
+    for room, positions in cases:
+        failures = _sweep(room, positions, backend=backend)
+        assert not failures, failures
+
+
+def test_realistic_device_across_positions():
+    """The realistic device's scan: 90 steps (lines 4 degrees apart, 20-35 cm on a far wall)."""
+    for room, seed in ((box_room(), 7), (default_room(), 8)):
+        failures = _sweep(room, _positions(room, 3, seed=seed), device="realistic")
+        assert not failures, failures
+
+
+def test_one_wall_family_still_levels_its_perpendicular():
+    """A z-up cloud whose normals show one wall family: the frame search keeps the paper's
+    Manhattan pair (the perpendicular joins with 0 votes) and its walls are found."""
+    from lvlgpu.levels.frame import find_frame
+
+    room = box_room()
+    lines = scan_lines(room, _at(sim_config(), (3.0, 2.0, 1.2), 61.0))
+    frame = find_frame(lines.points)  # the voxels' normals alone: the x walls give no votes here
+    walls = [f for f in frame.families if f.kind == "wall"]
+    assert len(walls) == 2 and abs(float(np.dot(walls[0].normal, walls[1].normal))) < 1e-6
+    assert set(frame.frames[0].axes) == {"x", "y", "z"}
+    records = extract_planes(lines.points, settings=LevelSettings()).records
+    for name in ("wall_west", "wall_east"):
+        assert any(_on(p, room.surface(name)) for p in records), name
+
+
+def test_scan_normals_give_every_wall_family_votes():
+    """At the issue's failing position the voxels hold one scan line on the x walls (10 cm
+    apart at 3 m) and gave that family no votes; the scan's neighbours give it most of its own."""
+    from lvlgpu.levels.frame import find_frame, scan_normals
+
+    lines = scan_lines(box_room(), _at(sim_config(), (3.0, 2.0, 1.2), 61.0))
+    normals = scan_normals(lines.points, lines.frame, lines.row)
+    ok = np.isfinite(normals[:, 0])
+    assert ok.mean() > 0.7
+    on_x = lines.surface_id[ok] == box_room().surface("wall_west").id
+    assert np.mean(np.abs(normals[ok][on_x, 0]) > math.cos(math.radians(8.0))) > 0.9  # 3 deg median
+    frame = find_frame(lines.points, scan=(lines.frame, lines.row))
+    votes = {int(np.argmax(np.abs(f.normal))): f.votes for f in frame.families if f.kind == "wall"}
+    assert set(votes) == {0, 1} and min(votes.values()) > 0.3 * max(votes.values())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("pos", [(2.5, 1.8, 1.2), (3.0, 2.0, 1.2)])
+def test_areas_follow_the_lines_not_the_grid(pos):
+    """The head moved 1 cm or turned 0.5 degrees: each wall's area moves by at most 8 % (the old
+    gap closing, up to its measured 90th-percentile gap: 20-21 % at these positions). The
+    issue's 2 % is not reached: the covered band itself moves by up to 5 % here, lines coming and
+    going at the walls' ends (see docs/planes.md)."""
+    room = box_room()
+
+    def areas(p, angle):
+        lines = scan_lines(room, _at(sim_config(), p, angle), seed=0)
+        records = extract_planes(lines.points, settings=LevelSettings(), scan=(lines.frame, lines.row)).records
+        return {s.name: sum(r["area_m2"] for r in records if _on(r, s)) for s in room.surfaces if s.kind == "wall"}
+
+    ref = areas(pos, 0.0)
+    for dx, dy, turn in ((0.01, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.5), (0.0, 0.0, -0.5)):
+        got = areas((pos[0] + dx, pos[1] + dy, pos[2]), turn)
+        for name, area in ref.items():
+            assert area > 2.0 and abs(got[name] - area) <= 0.08 * area, (name, dx, dy, turn, area, got[name])
+
+
+@pytest.mark.slow
+def test_rendered_scan_at_the_issues_position_gives_all_four_walls(tmp_path):
+    """The issue's case end to end: the box room rendered from (3.0, 2.0, 1.2), start 61 deg, at
+    the test scanner's full size, then `lvlgpu cloud` and `lvlgpu planes` (frame and row travel
+    in the cloud's PLY). Before: the two y walls only, one wall family with 151 votes."""
+    from lvlgpu.cli.main import main
+    from lvlgpu.sim.scan import simulate_scanset
+
+    room = box_room()
+    sim = simulate_scanset(tmp_path / "scan", config=_at(sim_config(), (3.0, 2.0, 1.2), 61.0), room=room)
+    assert main(["-q", "cloud", str(sim.root), "-o", str(tmp_path / "c.ply")]) == 0
+    assert main(["-q", "planes", str(tmp_path / "c.ply"), "-o", str(tmp_path / "pl"), "--no-report",
+                 "--no-preview"]) == 0
+    doc = json.loads((tmp_path / "pl" / "planes.json").read_text())
+    walls = [f for f in doc["frame"]["families"] if f["kind"] == "wall"]
+    assert len(walls) == 2 and min(f["votes"] for f in walls) > 100
+    for s in room.surfaces:
+        if s.kind == "wall":
+            found = [p for p in doc["planes"] if _on(p, s)]
+            assert found and sum(p["area_m2"] for p in found) > 5.0, s.name
