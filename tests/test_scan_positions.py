@@ -70,9 +70,10 @@ def _problems(room, lines, records, max_gap_m: float = 0.25) -> list[str]:
     for s in room.surfaces:
         if s.kind != "wall":
             continue
-        # the bands a plane can be: those of at least min_area (a door or window splits a wall)
+        # the bands a plane can be: those that exceed min_area (1 m^2) still at the tolerance's
+        # low end (a door or window splits a wall into bands; one of 1.05 m^2 may measure 0.98)
         bands = covered_bands_m2(lines, room, s.id, max_gap_m=max_gap_m + LINE_CELLS_M)
-        covered = sum(a for a in bands if a > 1.0)
+        covered = sum(a for a in bands if a * (1.0 - AREA_TOLERANCE) > 1.0)
         found = [p for p in records if _on(p, s)]
         area = sum(p["area_m2"] for p in found)
         if covered >= MIN_COVERED_M2 and (not found or abs(area - covered) > AREA_TOLERANCE * covered):

@@ -156,6 +156,7 @@ def voxel_normals(points: np.ndarray, voxel_m: float, *, min_points: int = 6,
 
 SCAN_ALONG_M = 0.08  # the along-line baseline of a scan normal (rows a few mm apart: their noise)
 SCAN_ACROSS_MAX_M = 0.6  # next-frame neighbours farther than this are across a depth edge
+SCAN_NORMAL_POINTS = 50_000  # points given a scan normal (a share of a larger cloud)
 SCAN_COPLANAR = 0.05  # the three lines' misfit, as a share of their spacing, that is still a plane
 
 
@@ -176,7 +177,8 @@ def scan_normals(points: np.ndarray, frame: np.ndarray, row: np.ndarray) -> np.n
             scan set's cloud carries them in ``CloudResult.extra``).
 
     Returns:
-        (N, 3) float64 unit normals (axial, sign arbitrary); NaN rows where there is none.
+        (N, 3) float64 unit normals (axial, sign arbitrary); NaN rows where there is none (and
+        for all but every k-th point of a cloud over SCAN_NORMAL_POINTS: a share is enough).
     """
     n_pts = len(points)
     out = np.full((n_pts, 3), np.nan)
@@ -204,19 +206,24 @@ def scan_normals(points: np.ndarray, frame: np.ndarray, row: np.ndarray) -> np.n
         return best
 
     # the along-line baseline in rows: about SCAN_ALONG_M at the cloud's own row spacing
-    nxt = at(f, r + 1, 0)
+    probe = np.arange(0, n_pts, max(1, n_pts // 5000))
+    nxt = at(f[probe], r[probe] + 1, 0)
     has = nxt >= 0
     if not has.any():
         return out
-    step = float(np.median(np.linalg.norm(points[nxt[has]] - points[has], axis=1)))
+    step = float(np.median(np.linalg.norm(points[nxt[has]] - points[probe[has]], axis=1)))
     s = int(np.clip(round(SCAN_ALONG_M / max(step, 1e-6)), 1, 64))
-    up_i, dn_i = at(f, r + s, s // 2), at(f, r - s, s // 2)
-    prev_i, next_i = at(f - 1, r, 1), at(f + 1, r, 1)
+    # every point of a small cloud, a share of a large one (a voxel's vote needs a few normals)
+    q = np.arange(0, n_pts, max(1, n_pts // SCAN_NORMAL_POINTS))
+    fq, rq = f[q], r[q]
+    up_i, dn_i = at(fq, rq + s, s // 2), at(fq, rq - s, s // 2)
+    prev_i, next_i = at(fq - 1, rq, 1), at(fq + 1, rq, 1)
     ok = (up_i >= 0) & (dn_i >= 0) & (prev_i >= 0) & (next_i >= 0)
-    idx = np.flatnonzero(ok)
+    up_i, dn_i, prev_i, next_i = up_i[ok], dn_i[ok], prev_i[ok], next_i[ok]
+    idx = q[ok]
     p = points[idx]
-    along = points[up_i[idx]] - points[dn_i[idx]]
-    to_prev, to_next = points[prev_i[idx]] - p, points[next_i[idx]] - p
+    along = points[up_i] - points[dn_i]
+    to_prev, to_next = points[prev_i] - p, points[next_i] - p
     across = to_next - to_prev
     n = np.cross(along, across)
     norm = np.linalg.norm(n, axis=1)

@@ -71,13 +71,15 @@ def scan_lines(room: Room, config: ScanSetConfig, *, noise_px: float = 0.1, f_px
                      (idx % rows_n).astype(np.int32), sid[idx].astype(np.int32))
 
 
-def covered_bands_m2(lines: ScanLines, room: Room, surface_id: int, *, max_gap_m: float = 0.35) -> list[float]:
+def covered_bands_m2(lines: ScanLines, room: Room, surface_id: int, *, max_gap_m: float = 0.35,
+                     min_height_m: float = 0.1) -> list[float]:
     """The areas of a wall the scan lines cover, as the level images' gap closing reads them
     (:func:`lvlgpu.planes.elements.close_scan_gaps`): between each two neighbouring lines on the
     wall at most ``max_gap_m`` apart (the closing's limit of 0.25 m of empty cells and the two
-    cells a noisy line can take, at the defaults), the band both lines span (a trapezoid of their heights). One area per band
-    (lines farther apart, a door or a window between them, start another), largest first.
-    Walls only (vertical surfaces)."""
+    cells a noisy line can take, at the defaults), the band both lines span (a trapezoid of
+    their heights). One area per band (lines farther apart, a door between them, or lines
+    shorter than ``min_height_m`` on the wall -- slivers beside a window, which a level image
+    removes as thin parts -- start another), largest first. Walls only (vertical surfaces)."""
     s = room.surfaces[surface_id]
     along = [a for a in PLANE_AXES[s.axis] if a != 2][0]
     on = lines.surface_id == surface_id
@@ -94,7 +96,7 @@ def covered_bands_m2(lines: ScanLines, room: Room, surface_id: int, *, max_gap_m
     segs.sort()
     bands, area = [], 0.0
     for (s0, h0), (s1, h1) in zip(segs, segs[1:]):
-        if s1 - s0 <= max_gap_m:
+        if s1 - s0 <= max_gap_m and min(h0, h1) >= min_height_m:
             area += (s1 - s0) * 0.5 * (h0 + h1)
         elif area > 0.0:
             bands.append(area)
