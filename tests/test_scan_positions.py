@@ -113,9 +113,12 @@ def test_every_covered_wall_found_across_20_positions(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", [b for b in ("torch", "jax") if b in installed_backends()])
 def test_positions_on_other_backends(backend):
-    """The issue's failing position of the box room and one of the furnished room (jax compiles
-    per array shape, and every position's slabs have their own: a few positions only)."""
-    cases = [(box_room(), [((3.0, 2.0, 1.2), 61.0)]), (default_room(), _positions(default_room(), 1, seed=6))]
+    """The issue's failing position of the box room, and on torch one of the furnished room (jax
+    compiles per array shape and every position's slabs have their own: 140 s for the first
+    position on a loaded 2-core machine, 5 s for it again)."""
+    cases = [(box_room(), [((3.0, 2.0, 1.2), 61.0)])]
+    if backend == "torch":
+        cases.append((default_room(), _positions(default_room(), 1, seed=6)))
     for room, positions in cases:
         failures = _sweep(room, positions, backend=backend)
         assert not failures, failures
