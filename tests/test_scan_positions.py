@@ -204,3 +204,18 @@ def test_rendered_scan_at_the_issues_position_gives_all_four_walls(tmp_path):
         if s.kind == "wall":
             found = [p for p in doc["planes"] if _on(p, s)]
             assert found and sum(p["area_m2"] for p in found) > 5.0, s.name
+
+
+def test_gap_closing_by_run_length():
+    """Lines whose spacing grows (a wall's grazing end): the measured gap (90th percentile) fills
+    the common runs only; by run length every run up to max_gap_px fills, longer ones never."""
+    from lvlgpu.planes.elements import close_scan_gaps
+
+    m = np.zeros((60, 12), bool)
+    rows = [2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30, 33, 37, 42, 50]  # runs 1 .. 7
+    m[rows, 2:10] = True
+    by_gap = close_scan_gaps(m, max_gap_px=5)
+    by_run = close_scan_gaps(m, max_gap_px=5, every_run=True)
+    assert not by_gap[39:42, 2:10].all()  # a run of 4 > the measured gap (3): left open
+    assert by_run[2:43, 2:10].all() and not by_run[43:50, 2:10].any()  # runs <= 5 filled, 7 not
+    assert not by_run[:, :2].any() and not by_run[:, 10:].any() and not by_run[51:].any()  # no growth

@@ -157,40 +157,49 @@ def scan_gap_px(mask, *, axis: int, max_gap_px: int, min_share: float = 0.2) -> 
     return int(np.ceil(np.percentile(short, 90)))
 
 
-def close_scan_gaps(mask, *, max_gap_px: int) -> np.ndarray:
+def close_scan_gaps(mask, *, max_gap_px: int, every_run: bool = False) -> np.ndarray:
     """Fill the gaps between the scan lines of a striped level image (see :func:`scan_gap_px`).
 
-    Along each image axis that is striped, every run of empty cells between two occupied cells
-    fills when it is at most ``max_gap_px`` long. Nothing grows outwards and a dense image comes
-    back unchanged.
+    Each image axis is closed (dilation then erosion) with a 1-D kernel one cell longer than the
+    gap measured along it, so runs of up to that many empty cells between occupied cells fill and
+    nothing grows outwards; a dense image comes back unchanged.
 
-    Why not the gap measured (its 90th percentile): the lines' spacing on a wall grows towards
-    its grazing end, and which runs reach the measured gap depends on where the lines fall in
-    the grid -- the head moved 1 cm or turned half a degree changed a sparse wall's area by up
-    to 20 %. Filling every run up to the limit makes the area follow the lines, not the grid's
-    phase, except where the lines' spacing crosses the limit (a wall's grazing end: one band
-    of the limit's width comes or goes; a fill that tapers off instead would cut the element
-    in two there, and an element is one 8-connected part).
+    ``every_run`` (a cloud known to be a rotary scan's, whose frames and rows say its stripes are
+    scan lines): along a striped axis every run of empty cells between two occupied cells fills
+    when it is at most ``max_gap_px`` long, whatever the measured gap. The measured gap (a 90th
+    percentile) depends on where the lines fall in the grid, and the lines' spacing grows towards
+    a wall's grazing end: the head moved 1 cm or turned 0.5 degrees changed such a wall's area by
+    up to 21 %; by run length, up to 8 % (a line coming or going at a wall's end, or where the
+    spacing crosses the limit, still moves it). It is not the default: on a striped cloud of
+    unknown organisation (room_scan1.pcd's rings) it fills more than the lines' own gap, and a
+    hole a rounding flip opens or closes then changes with the cloud's frame.
 
     Args:
         mask: (H, W) bool occupancy.
         max_gap_px: the longest gap to fill, cells (0 disables).
+        every_run: fill by each run's length (above), not up to the measured gap.
 
     Returns:
         (H, W) bool.
     """
     occ = _check_mask(mask)
-    out = occ.copy()
-    if max_gap_px < 1 or not occ.any():
-        return out
+    out = occ.astype(np.uint8)
     for axis in (0, 1):
-        if scan_gap_px(occ, axis=axis, max_gap_px=max_gap_px) == 0:
+        gap = scan_gap_px(occ, axis=axis, max_gap_px=max_gap_px)
+        if gap == 0:
             continue
-        lines = out.T if axis == 0 else out  # a view: fills along the rows of `lines`
-        before, after = _run_distances(lines)
-        run = before + after - 1  # the empty run a cell lies in (cells), bounded both sides
-        lines |= ~lines & (run <= max_gap_px)
-    return out
+        if every_run:
+            lines = out.T if axis == 0 else out  # a view: fills along the rows of `lines`
+            before, after = _run_distances(lines.astype(bool))
+            lines[(lines == 0) & (before + after - 1 <= max_gap_px)] = 1  # the run a cell lies in
+            continue
+        shape = (1, gap + 1) if axis == 1 else (gap + 1, 1)  # cv2 kernels are (rows, cols)
+        kernel = np.ones(shape, np.uint8)
+        pad = gap + 1
+        padded = cv2.copyMakeBorder(out, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
+        closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, kernel)
+        out = closed[pad:-pad, pad:-pad]
+    return out.astype(bool)
 
 
 def _run_distances(lines: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -203,7 +203,8 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
             fitted offset): its slab then follows the plane across the whole cloud.
         scan: optional (frame, row) arrays, (N,) each, of a rotary scan's cloud (``CloudResult.extra``,
             ``cloud``'s PLY columns): the frame search's normals then come from the neighbouring
-            scan lines (:func:`lvlgpu.levels.frame.scan_normals`).
+            scan lines (:func:`lvlgpu.levels.frame.scan_normals`), and the level images' gaps
+            between scan lines fill by each run's length (``close_scan_gaps(every_run=True)``).
 
     Returns:
         A :class:`PlanesResult`, planes sorted by area, largest first.
@@ -229,7 +230,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         found, n = _frame_candidates(pts, cols, lf, settings=settings, progress=progress, totals=totals,
                                      min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
                                      min_coverage=min_coverage, max_rms_m=max_rms_m, min_density=min_density,
-                                     relevel_deg=relevel_deg)
+                                     relevel_deg=relevel_deg, every_run=scan is not None)
         candidates += found
         n_levels += n
     timings.update(totals)
@@ -250,7 +251,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
 
 
 def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px, max_tilt_deg, min_coverage,
-                      max_rms_m, min_density, relevel_deg):
+                      max_rms_m, min_density, relevel_deg, every_run=False):
     """Level scanning, level images and elements in one level frame: [(image, element, family)]."""
     from lvlgpu.backend import get_backend
     from lvlgpu.levels import IMAGE_AXES, LevelledCloud, find_levels
@@ -270,6 +271,7 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
     t_img = t_elem = 0.0
     candidates = []
     opts = dict(settings=settings, min_coverage=min_coverage, min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
+                every_run=every_run,
                 max_rms_m=settings.qd_m if max_rms_m is None else max_rms_m, min_density=min_density)
     bar = progress(total=len(levels), desc="planes", unit="level") if progress is not None else None
     for lv in levels:
@@ -289,7 +291,8 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
             continue
         t = time.perf_counter()
         sel = None
-        if _has_large_part(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px):
+        if _has_large_part(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px,
+                           every_run=every_run):
             sel = bk.to_numpy(keep)  # the slab's indices (input order), its points and cells on the host
             ia, ib = IMAGE_AXES[lv.axis]
             cells = _cells(img, bk.to_numpy(cloud.slab_coordinate(ia, keep)),
@@ -325,28 +328,28 @@ def _cells(img, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([ri, ci], 1)
 
 
-def _element_mask(img, *, settings, min_coverage, min_width_px) -> np.ndarray:
+def _element_mask(img, *, settings, min_coverage, min_width_px, every_run=False) -> np.ndarray:
     """The level image's cells that can be part of an element (the paper's occupancy, cleaned)."""
     covered = coverage_mask(img.count, min_fraction=min_coverage)
     # scan lines first: 1-cell lines with gaps between them would be removed as thin parts
-    covered = close_scan_gaps(covered, max_gap_px=int(settings.max_gap_m / settings.qd_m))
+    covered = close_scan_gaps(covered, max_gap_px=int(settings.max_gap_m / settings.qd_m), every_run=every_run)
     covered = fill_small_holes(covered, max_cells=int(settings.min_hole_m2 / settings.qd_m ** 2))
     return remove_thin_parts(covered, min_width_px=min_width_px)
 
 
-def _has_large_part(img, *, settings, min_coverage, min_width_px) -> bool:
+def _has_large_part(img, *, settings, min_coverage, min_width_px, every_run=False) -> bool:
     """Whether any element of the image could exceed min_area (checked before the slab's points
     are gathered on the host)."""
     if img.points == 0:
         return False
     labels, n = label_elements(_element_mask(img, settings=settings, min_coverage=min_coverage,
-                                             min_width_px=min_width_px))
+                                             min_width_px=min_width_px, every_run=every_run))
     counts = np.bincount(labels.ravel(), minlength=n + 1)
     return n > 0 and bool((counts[1:] * settings.qd_m ** 2 > settings.min_area_m2).any())
 
 
 def _image_elements(img, slab, slab_cols, cells, *, settings, min_coverage, min_width_px, max_tilt_deg,
-                    max_rms_m, min_density) -> list[Element]:
+                    max_rms_m, min_density, every_run=False) -> list[Element]:
     """The elements of one level image that are planes along its scanning axis.
 
     Labelled (8-connected) on the cleaned occupancy, measured with the slab's points, kept when
@@ -354,7 +357,8 @@ def _image_elements(img, slab, slab_cols, cells, *, settings, min_coverage, min_
     cells off each fitted plane are dropped and the elements measured again.
     """
     axis_dir = img.rotation[_AXIS[img.axis]]
-    mask = _element_mask(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px)
+    mask = _element_mask(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px,
+                         every_run=every_run)
 
     def planes_of(labels):
         labels = _large_labels(labels, min_cells=settings.min_area_m2 / settings.qd_m ** 2)
