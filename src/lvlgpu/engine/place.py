@@ -36,6 +36,7 @@ class PlaceInput:
     colors: np.ndarray | None
     frames: int = 0
     pose: np.ndarray | None = None
+    scan: tuple | None = None  # (frame, row) of a scan set's cloud (or a cloud file with them)
 
     @property
     def has_pose(self) -> bool:
@@ -60,17 +61,19 @@ def load_input(p: str, *, cloud_settings: CloudSettings | None = None, progress=
     each scan of an E57 file is one position placed by its pose (the prior)."""
     from lvlgpu.io.clouds import read_cloud
     from lvlgpu.io.scanset import ScanSet
+    from lvlgpu.planes.extract import scan_of
 
     if Path(p).is_dir():
         from lvlgpu.rangefinder import scan_to_cloud
 
         scan = ScanSet(p)
         cloud = scan_to_cloud(scan, cloud_settings or CloudSettings(), progress=progress)
-        return [PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan))]
+        return [PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan),
+                           scan=scan_of(cloud.extra))]
     if Path(p).suffix.lower() == ".e57":
         return _e57_inputs(p)
     cloud = read_cloud(p)
-    return [PlaceInput(str(p), "cloud", np.asarray(cloud.points), cloud.colors)]
+    return [PlaceInput(str(p), "cloud", np.asarray(cloud.points), cloud.colors, scan=scan_of(cloud.extra))]
 
 
 def _e57_inputs(path: str) -> list[PlaceInput]:
@@ -132,6 +135,22 @@ def _write_merged_e57(path: Path, inputs: list[PlaceInput], poses: list) -> None
     write_e57(path, scans)
 
 
+def merged_scan(inputs: list[PlaceInput], reg) -> tuple | None:
+    """The merged cloud's (frame, row) (merge_clouds' order: the placed inputs), each input's
+    frames numbered apart so no scan line has a neighbour from another position; None where a
+    placed input has no scan organisation."""
+    keep = [k for k, p in enumerate(reg.poses) if p is not None]
+    if not keep or any(inputs[k].scan is None for k in keep):
+        return None
+    frames, rows, base = [], [], 0
+    for k in keep:
+        f, r = (np.asarray(a, np.int64) for a in inputs[k].scan)
+        frames.append(f - f.min() + base)
+        rows.append(r)
+        base = int(frames[-1].max()) + 3  # a gap of two frames: no neighbours across it
+    return np.concatenate(frames), np.concatenate(rows)
+
+
 def _report_failed(inputs: list[PlaceInput], reg) -> None:
     for k in reg.failed:
         log.error("%s: overlaps no other input; left out of the merged cloud", inputs[k].path)
@@ -190,7 +209,8 @@ def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
             write_cloud(tmp / "clouds" / _safe_name(k, inp.path), inp.points, inp.colors)
         pts, cols = _write_registration(tmp, inputs, reg)
         t = time.perf_counter()
-        planes = extract_planes(pts, cols, settings=level_settings, progress=progress)
+        planes = extract_planes(pts, cols, settings=level_settings, progress=progress,
+                                scan=merged_scan(inputs, reg))
         timings["planes_s"] = time.perf_counter() - t
         write_cloud(tmp / "cloud.ply", pts.astype(np.float32), cols)
         write_planes_outputs(tmp, planes, cloud_points=pts, cloud_colors=cols)

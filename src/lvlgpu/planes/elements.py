@@ -158,16 +158,27 @@ def scan_gap_px(mask, *, axis: int, max_gap_px: int, min_share: float = 0.2) -> 
     return int(np.ceil(np.percentile(short, 90)))
 
 
-def close_scan_gaps(mask, *, max_gap_px: int) -> np.ndarray:
+def close_scan_gaps(mask, *, max_gap_px: int, every_run: bool = False) -> np.ndarray:
     """Fill the gaps between the scan lines of a striped level image (see :func:`scan_gap_px`).
 
     Each image axis is closed (dilation then erosion) with a 1-D kernel one cell longer than the
     gap measured along it, so runs of up to that many empty cells between occupied cells fill and
     nothing grows outwards; a dense image comes back unchanged.
 
+    ``every_run`` (a cloud known to be a rotary scan's, whose frames and rows say its stripes are
+    scan lines): along a striped axis every run of empty cells between two occupied cells fills
+    when it is at most ``max_gap_px`` long, whatever the measured gap. The measured gap (a 90th
+    percentile) depends on where the lines fall in the grid, and the lines' spacing grows towards
+    a wall's grazing end: the head moved 1 cm or turned 0.5 degrees changed such a wall's area by
+    up to 21 %; by run length, up to 8 % (a line coming or going at a wall's end, or where the
+    spacing crosses the limit, still moves it). It is not the default: on a striped cloud of
+    unknown organisation (room_scan1.pcd's rings) it fills more than the lines' own gap, and a
+    hole a rounding flip opens or closes then changes with the cloud's frame.
+
     Args:
         mask: (H, W) bool occupancy.
         max_gap_px: the longest gap to fill, cells (0 disables).
+        every_run: fill by each run's length (above), not up to the measured gap.
 
     Returns:
         (H, W) bool.
@@ -178,6 +189,11 @@ def close_scan_gaps(mask, *, max_gap_px: int) -> np.ndarray:
         gap = scan_gap_px(occ, axis=axis, max_gap_px=max_gap_px)
         if gap == 0:
             continue
+        if every_run:
+            lines = out.T if axis == 0 else out  # a view: fills along the rows of `lines`
+            before, after = _run_distances(lines.astype(bool))
+            lines[(lines == 0) & (before + after - 1 <= max_gap_px)] = 1  # the run a cell lies in
+            continue
         shape = (1, gap + 1) if axis == 1 else (gap + 1, 1)  # cv2 kernels are (rows, cols)
         kernel = np.ones(shape, np.uint8)
         pad = gap + 1
@@ -185,6 +201,17 @@ def close_scan_gaps(mask, *, max_gap_px: int) -> np.ndarray:
         closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, kernel)
         out = closed[pad:-pad, pad:-pad]
     return out.astype(bool)
+
+
+def _run_distances(lines: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For every cell, the distance (cells) along its row to the nearest occupied cell before it
+    and after it (a huge number where there is none on that side)."""
+    big = np.int64(1) << 40
+    n = lines.shape[1]
+    idx = np.arange(n, dtype=np.int64)[None, :]
+    last = np.maximum.accumulate(np.where(lines, idx, -big), axis=1)
+    nxt = np.minimum.accumulate(np.where(lines, idx, n + big)[:, ::-1], axis=1)[:, ::-1]
+    return idx - last, nxt - idx
 
 
 def hole_labels(mask) -> tuple[np.ndarray, int]:

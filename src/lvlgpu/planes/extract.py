@@ -157,6 +157,27 @@ def _check_cloud(points, colors):
     return pts, cols
 
 
+def _check_scan(scan, points, n_kept: int):
+    """The (frame, row) arrays of the finite points (those _check_cloud keeps), or None."""
+    if scan is None:
+        return None
+    frame, row = (np.asarray(a) for a in scan)
+    n = len(points)
+    if frame.shape != (n,) or row.shape != (n,):
+        raise InputError(f"frame and row must have shape ({n},), got {frame.shape} and {row.shape}", key="scan")
+    if n_kept != n:
+        keep = np.all(np.isfinite(np.asarray(points)), axis=1)
+        frame, row = frame[keep], row[keep]
+    return frame, row
+
+
+def scan_of(extra) -> tuple | None:
+    """A cloud's (frame, row) columns where it has both (a scan set's cloud), else None."""
+    if extra and "frame" in extra and "row" in extra:
+        return extra["frame"], extra["row"]
+    return None
+
+
 def _overlap(a: "Plane", b: "Plane") -> float:
     """Fraction of the smaller plane's cells that the other covers, in a's image frame."""
     la, lb = a.level, b.level
@@ -179,7 +200,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
                    min_width_px: int = 2, max_tilt_deg: float = 10.0, strip_px: int = 1,
                    dedupe_m: float = 0.15, min_coverage: float = 0.5, frame=None,
                    max_rms_m: float | None = None, min_density: float = 0.5,
-                   relevel_deg: float = 0.1) -> PlanesResult:
+                   relevel_deg: float = 0.1, scan=None) -> PlanesResult:
     """Find the planes of a cloud.
 
     Args:
@@ -202,6 +223,10 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         relevel_deg: an element whose fitted normal is farther than this from its scanning axis is
             found again in its own level frame (the axis turned onto its normal, the slab at its
             fitted offset): its slab then follows the plane across the whole cloud.
+        scan: optional (frame, row) arrays, (N,) each, of a rotary scan's cloud (``CloudResult.extra``,
+            ``cloud``'s PLY columns): the frame search's normals then come from the neighbouring
+            scan lines (:func:`lvlgpu.levels.frame.scan_normals`), and the level images' gaps
+            between scan lines fill by each run's length (``close_scan_gaps(every_run=True)``).
 
     Returns:
         A :class:`PlanesResult`, planes sorted by area, largest first.
@@ -215,7 +240,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     t = time.perf_counter()
     if frame is None:
         frame = find_frame(pts, min_area_m2=settings.min_area_m2, backend=settings.backend,
-                           device=settings.device)
+                           device=settings.device, scan=_check_scan(scan, points, len(pts)))
     timings["frame_s"] = time.perf_counter() - t
     timings["rotation_s"] = timings["frame_s"]  # the name earlier summaries used
     log.debug("up %s, %d families, %d level frames", np.round(frame.up, 4), len(frame.families), len(frame.frames))
@@ -227,7 +252,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         found, n = _frame_candidates(pts, cols, lf, settings=settings, progress=progress, totals=totals,
                                      min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
                                      min_coverage=min_coverage, max_rms_m=max_rms_m, min_density=min_density,
-                                     relevel_deg=relevel_deg)
+                                     relevel_deg=relevel_deg, every_run=scan is not None)
         candidates += found
         n_levels += n
     timings.update(totals)
@@ -248,7 +273,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
 
 
 def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px, max_tilt_deg, min_coverage,
-                      max_rms_m, min_density, relevel_deg):
+                      max_rms_m, min_density, relevel_deg, every_run=False):
     """Level scanning, level images and elements in one level frame: [(image, element, family)]."""
     from lvlgpu.backend import get_backend
     from lvlgpu.levels import IMAGE_AXES, LevelledCloud, find_levels
@@ -268,6 +293,7 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
     t_img = t_elem = 0.0
     candidates = []
     opts = dict(settings=settings, min_coverage=min_coverage, min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
+                every_run=every_run,
                 max_rms_m=settings.qd_m if max_rms_m is None else max_rms_m, min_density=min_density)
     bar = progress(total=len(levels), desc="planes", unit="level") if progress is not None else None
     select = array_slab_select(pts, cols)
@@ -288,7 +314,8 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
             continue
         t = time.perf_counter()
         sel = None
-        if _has_large_part(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px):
+        if _has_large_part(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px,
+                           every_run=every_run):
             sel = bk.to_numpy(keep)  # the slab's indices (input order), its points and cells on the host
             ia, ib = IMAGE_AXES[lv.axis]
             moments = image_moments(img, pts[sel], None if cols is None else cols[sel],
@@ -388,28 +415,28 @@ def _cells(img, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([ri, ci], 1)
 
 
-def _element_mask(img, *, settings, min_coverage, min_width_px) -> np.ndarray:
+def _element_mask(img, *, settings, min_coverage, min_width_px, every_run=False) -> np.ndarray:
     """The level image's cells that can be part of an element (the paper's occupancy, cleaned)."""
     covered = coverage_mask(img.count, min_fraction=min_coverage)
     # scan lines first: 1-cell lines with gaps between them would be removed as thin parts
-    covered = close_scan_gaps(covered, max_gap_px=int(settings.max_gap_m / settings.qd_m))
+    covered = close_scan_gaps(covered, max_gap_px=int(settings.max_gap_m / settings.qd_m), every_run=every_run)
     covered = fill_small_holes(covered, max_cells=int(settings.min_hole_m2 / settings.qd_m ** 2))
     return remove_thin_parts(covered, min_width_px=min_width_px)
 
 
-def _has_large_part(img, *, settings, min_coverage, min_width_px) -> bool:
+def _has_large_part(img, *, settings, min_coverage, min_width_px, every_run=False) -> bool:
     """Whether any element of the image could exceed min_area (checked before the slab's points
     are gathered on the host)."""
     if img.points == 0:
         return False
     labels, n = label_elements(_element_mask(img, settings=settings, min_coverage=min_coverage,
-                                             min_width_px=min_width_px))
+                                             min_width_px=min_width_px, every_run=every_run))
     counts = np.bincount(labels.ravel(), minlength=n + 1)
     return n > 0 and bool((counts[1:] * settings.qd_m ** 2 > settings.min_area_m2).any())
 
 
 def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_tilt_deg,
-                    max_rms_m, min_density) -> list[Element]:
+                    max_rms_m, min_density, every_run=False) -> list[Element]:
     """The elements of one level image that are planes along its scanning axis.
 
     Labelled (8-connected) on the cleaned occupancy, measured with the slab's points, kept when
@@ -417,7 +444,8 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
     cells off each fitted plane are dropped and the elements measured again.
     """
     axis_dir = img.rotation[_AXIS[img.axis]]
-    mask = _element_mask(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px)
+    mask = _element_mask(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px,
+                         every_run=every_run)
 
     def planes_of(labels):
         labels = _large_labels(labels, min_cells=settings.min_area_m2 / settings.qd_m ** 2)

@@ -399,11 +399,21 @@ def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_p
     Raises:
         InputError: an unreadable or malformed file (naming it), fewer than 10 finite points.
     """
-    from lvlgpu.levels.frame import find_frame, frame_sample
-    from lvlgpu.planes.extract import PlanesResult, Plane, _build_plane, _dedupe
+    from lvlgpu.levels.frame import find_frame
+    from lvlgpu.planes.extract import PlanesResult, Plane, _build_plane, _dedupe, scan_of
 
     settings = LevelSettings() if settings is None else settings
     t0 = time.perf_counter()
+    whole = read_whole(cloud)
+    if whole is not None and scan_of(whole.extra) is None:
+        if client is not None:
+            log.warning("%s: this format is read whole; its passes run here, not on the cluster", whole.path)
+        cloud = ArrayCloud(whole.points, whole.colors, whole.path)
+    elif whole is not None:
+        return _extract_scan_cloud(whole, settings=settings, min_width_px=min_width_px,
+                                   max_tilt_deg=max_tilt_deg, strip_px=strip_px, dedupe_m=dedupe_m,
+                                   min_coverage=min_coverage, max_rms_m=max_rms_m, min_density=min_density,
+                                   relevel_deg=relevel_deg, progress=progress)
     source = open_source(cloud, client=client)
     run = _Runner(source, chunk_points=chunk_points, client=client, backend=settings.backend, device=settings.device,
                   threads=1 if settings.backend != "numpy" else None)
@@ -448,6 +458,36 @@ def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_p
     result = PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings,
                           sum(len(s[2]) for s in scans), frame)
     return result, sample.cloud
+
+
+def read_whole(cloud):
+    """The whole cloud (a :class:`lvlgpu.io.clouds.Cloud`) where ``cloud`` is a file that is read
+    whole anyway (ascii and compressed formats) or that keeps a rotary scan's frame and row columns
+    (``lvlgpu cloud`` writes them); else None (the file streams).
+
+    A scan's cloud is read whole, not streamed: its frame search takes each point's normal from its
+    neighbours in the frames before and after (:func:`lvlgpu.levels.frame.scan_normals`), which a
+    subsample drawn while streaming does not hold. A scan set's cloud has at most K x H points (a
+    few million), so it fits; a huge cloud of no such organisation streams."""
+    if isinstance(cloud, ArrayCloud) or hasattr(cloud, "chunks") or isinstance(cloud, tuple):
+        return None
+    from lvlgpu.io.clouds import read_cloud
+
+    source = open_cloud(cloud)
+    if source.layout == "whole" or (source.layout == "records"
+                                    and {"frame", "row"} <= set(source.dtype.names or ())):
+        return read_cloud(source.path)
+    return None
+
+
+def _extract_scan_cloud(c, *, settings, progress, **opts):
+    """:func:`extract_planes` on a rotary scan's whole cloud, with its (frame, row)."""
+    from lvlgpu.planes.extract import extract_planes, scan_of
+
+    t = time.perf_counter()
+    result = extract_planes(c.points, c.colors, settings=settings, progress=progress, scan=scan_of(c.extra), **opts)
+    result.timings_s.setdefault("total_s", time.perf_counter() - t)
+    return result, CloudSample(np.asarray(c.points), c.colors, len(c), c.skipped_nonfinite)
 
 
 @dataclass(frozen=True, eq=False)
