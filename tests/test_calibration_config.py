@@ -97,3 +97,22 @@ def test_realistic_preset_pose_round_trips():
     centre = camera_to_world(np.zeros((1, 3)), phi_rad=0.0, calibration=cal, position_m=(0, 0, 0))[0]
     assert math.hypot(centre[0], centre[1]) == pytest.approx(0.035, abs=2e-3) and centre[0] < 0
     assert cal.digest() != CalibrationConfig.ideal(cfg.camera, cfg.laser).digest()
+
+
+def test_turntable_calibration_keeps_its_table_top_point():
+    """On a turntable head_center_m is where the axis meets the table top: not moved along the axis."""
+    from lvlgpu.config import CalibrationConfig
+
+    k = ((600.0, 0.0, 320.0), (0.0, 600.0, 240.0), (0.0, 0.0, 1.0))
+    typed = (0.01, 0.05, 0.4)
+    head = CalibrationConfig(camera_matrix=k, head_axis=(0.0, -1.0, 0.0), head_center_m=typed)
+    table = CalibrationConfig(camera_matrix=k, head_axis=(0.0, -1.0, 0.0), head_center_m=typed,
+                              mount="turntable", working_radius_m=0.15)
+    assert head.head_center_m == pytest.approx((0.01, 0.0, 0.4))
+    assert table.head_center_m == pytest.approx(typed)
+    assert table.to_dict()["mount"] == "turntable" and table.to_dict()["working_radius_m"] == 0.15
+    assert "mount" not in head.to_dict() and "working_radius_m" not in head.to_dict()
+    with pytest.raises(InputError, match="calibration.mount"):
+        CalibrationConfig(camera_matrix=k, mount="gantry")
+    with pytest.raises(InputError, match="calibration.working_radius_m"):
+        CalibrationConfig(camera_matrix=k, working_radius_m=-1.0)

@@ -19,6 +19,7 @@ from typing import Any
 from lvlgpu.errors import InputError
 
 LASER_COLORS = ("green", "red")
+MOUNTS = ("head", "turntable")   # the seed paper's rotary head; a turntable under a fixed camera
 MAX_SIDE_PX = 65536        # frame width and height: larger is a typo, not a camera
 MAX_STEPS = 1_000_000      # frames per turn (0.00036 deg a step)
 # A frame pattern's {k} format spec: fill/align, sign, 0, a width of at most two digits, integer type.
@@ -178,9 +179,12 @@ class CalibrationConfig:
     """A real head's calibration: the ``[calibration]`` table (CONVENTIONS.md, "Calibrated devices").
 
     Vectors are in the camera frame (OpenCV's: x right, y down, z forward), metres. On load the
-    laser normal and the head axis are normalised (they are typed to a few decimals) and
-    ``head_center_m`` is moved along the axis to the point nearest the camera centre (any point
-    of the axis names the same line).
+    laser normal and the head axis are normalised (they are typed to a few decimals) and, on a
+    head, ``head_center_m`` is moved along the axis to the point nearest the camera centre (any
+    point of the axis names the same line). On a turntable (``mount = "turntable"``) it stays
+    where it is typed: there it is the point where the axis meets the table top, the origin of
+    the cloud. ``working_radius_m`` is the radius the axis captures reached (with a margin), the
+    default working volume of a turntable scan.
     """
 
     camera_matrix: tuple[tuple[float, float, float], ...]
@@ -188,8 +192,15 @@ class CalibrationConfig:
     laser_plane: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.2)
     head_axis: tuple[float, float, float] = (0.0, -1.0, 0.0)
     head_center_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    mount: str = "head"
+    working_radius_m: float | None = None
 
     def __post_init__(self):
+        if self.mount not in MOUNTS:
+            raise InputError(f"must be one of {', '.join(MOUNTS)}, got {self.mount!r}",
+                             key="calibration.mount")
+        if self.working_radius_m is not None:
+            _require_number(self.working_radius_m, "calibration.working_radius_m", positive=True)
         k = _require_matrix(self.camera_matrix, "calibration.camera_matrix", 3, 3)
         if k[1][0] != 0 or k[2] != (0.0, 0.0, 1.0):
             raise InputError("must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]",
@@ -216,7 +227,7 @@ class CalibrationConfig:
                              "calibration.head_axis")
         object.__setattr__(self, "head_axis", axis)
         c = _require_vector(self.head_center_m, "calibration.head_center_m", 3)
-        along = sum(a * b for a, b in zip(c, axis))
+        along = 0.0 if self.mount == "turntable" else sum(a * b for a, b in zip(c, axis))
         object.__setattr__(self, "head_center_m", tuple(ci - along * ai for ci, ai in zip(c, axis)))
 
     @property
@@ -244,9 +255,14 @@ class CalibrationConfig:
                    laser_plane=(1.0, 0.0, 0.0, laser.baseline_m))
 
     def to_dict(self) -> dict:
-        return {"camera_matrix": [list(r) for r in self.camera_matrix],
-                "distortion": list(self.distortion), "laser_plane": list(self.laser_plane),
-                "head_axis": list(self.head_axis), "head_center_m": list(self.head_center_m)}
+        d = {"camera_matrix": [list(r) for r in self.camera_matrix],
+             "distortion": list(self.distortion), "laser_plane": list(self.laser_plane),
+             "head_axis": list(self.head_axis), "head_center_m": list(self.head_center_m)}
+        if self.mount != "head":  # written only when set: a head's table (and digest) is unchanged
+            d["mount"] = self.mount
+        if self.working_radius_m is not None:
+            d["working_radius_m"] = float(self.working_radius_m)
+        return d
 
     def digest(self) -> str:
         """A short hash of the values (summary.json records which calibration was used)."""
