@@ -105,14 +105,28 @@ class LaserConfig:
 
 @dataclass(frozen=True)
 class ScanConfig:
-    """The head's motion: K steps over a full turn, starting angle, head position P."""
+    """The motion: K steps over a full turn, starting angle, head position P.
+
+    ``mount``: "head" (the seed paper's rotary head, the default) or "turntable" (the camera and
+    laser stay, the object turns: CONVENTIONS.md, "Turntables"; position_m is ignored there).
+    ``working_radius_m`` / ``working_height_m``: the turntable's working volume, a cylinder on the
+    table top; None takes the calibration's radius (see :func:`working_volume`).
+    """
 
     steps: int
     start_angle_deg: float = 0.0
     position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     frames: str = "frames/{k:06d}.png"
+    mount: str = "head"
+    working_radius_m: float | None = None
+    working_height_m: float | None = None
 
     def __post_init__(self):
+        if self.mount not in MOUNTS:
+            raise InputError(f"must be one of {', '.join(MOUNTS)}, got {self.mount!r}", key="scan.mount")
+        for name in ("working_radius_m", "working_height_m"):
+            if getattr(self, name) is not None:
+                _require_number(getattr(self, name), f"scan.{name}", positive=True)
         _require_number(self.steps, "scan.steps", positive=True, integer=True)
         if self.steps < 2:
             raise InputError(f"must be >= 2, got {self.steps}", key="scan.steps")
@@ -299,6 +313,9 @@ class ScanSetConfig:
         else:
             d["camera"]["principal_point_px"] = list(d["camera"]["principal_point_px"])
         d["scan"]["position_m"] = list(d["scan"]["position_m"])
+        for key, default in (("mount", "head"), ("working_radius_m", None), ("working_height_m", None)):
+            if d["scan"][key] == default:  # a head's scan.toml stays as it was
+                del d["scan"][key]
         if self.calibration is not None:
             d["calibration"] = self.calibration.to_dict()
         return d
@@ -336,9 +353,43 @@ def scanset_config_from_dict(data: dict, *, path: str | None = None) -> ScanSetC
     for section in _SECTIONS:
         if section not in data:
             raise InputError("missing required section", path=path, key=f"[{section}]")
+    data = _turntable_calibration(data, path)
     built = {name: _build_section(cls, data[name], name, path) for name, cls in known.items()
              if name in data}
     return ScanSetConfig(**built)
+
+
+def _turntable_calibration(data: dict, path: str | None) -> dict:
+    """A turntable's [calibration] table: it must place the table (head_axis, head_center_m), and
+    it is read as a turntable's (its head_center_m is the table-top point, kept as typed)."""
+    scan, cal = data.get("scan"), data.get("calibration")
+    if not (isinstance(scan, dict) and scan.get("mount") == "turntable" and isinstance(cal, dict)):
+        return data  # no table here: --calibration or the check in the engine names what is missing
+    for key in ("head_axis", "head_center_m"):
+        if key not in cal:
+            raise InputError("missing required key: a turntable needs the table's axis and its "
+                             "point on the table top", path=path, key=f"calibration.{key}")
+    if "mount" not in cal:
+        data = {**data, "calibration": {**cal, "mount": "turntable"}}
+    elif cal["mount"] != "turntable":
+        raise InputError(f"is {cal['mount']!r} but scan.mount is 'turntable'", path=path,
+                         key="calibration.mount")
+    return data
+
+
+def working_volume(scan: ScanConfig, calibration: CalibrationConfig) -> tuple[float, float]:
+    """(radius, height) of a turntable's working volume, metres.
+
+    The radius: ``[scan] working_radius_m``, else the calibration's (the radius the axis captures
+    reached, with a margin), else half the distance from the camera centre to the table's centre
+    (a table the camera sees whole is no wider). The height: ``[scan] working_height_m``, else
+    twice the radius (a tall object on a small table still fits).
+    """
+    radius = scan.working_radius_m or calibration.working_radius_m
+    if radius is None:
+        radius = 0.5 * math.sqrt(sum(c * c for c in calibration.head_center_m))
+    height = scan.working_height_m or 2.0 * radius
+    return float(radius), float(height)
 
 
 def calibration_from_dict(data: dict, *, path: str | None = None) -> CalibrationConfig:

@@ -23,13 +23,13 @@ from typing import Callable
 
 import numpy as np
 
-from lvlgpu.config import CalibrationConfig, CloudSettings
+from lvlgpu.config import CalibrationConfig, CloudSettings, working_volume
 from lvlgpu.engine.frames import (FrameReader, check_threads, opencv_single_threaded,
                                   set_thread_budget, usable_cpus)
 from lvlgpu.errors import InputError
 from lvlgpu.io.scanset import ScanSet
 from lvlgpu.rangefinder.chunk import SHIFT_FIELDS, ChunkWork
-from lvlgpu.rangefinder.colour import SOURCE_NONE, SOURCE_PREVIOUS
+from lvlgpu.rangefinder.colour import SOURCE_NAMES, SOURCE_NONE, SOURCE_PREVIOUS
 from lvlgpu.rangefinder.shift import ShiftResult
 
 __all__ = ["CloudResult", "calibration_in_force", "chunk_bounds", "chunk_size", "scan_to_cloud",
@@ -136,6 +136,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     pieces_left = collections.Counter(k0 // chunk for k0, _ in bounds)
     timings = collections.defaultdict(float)
     parts: list[dict] = []
+    clearances: list[float] = []
     shift_parts: list[ShiftResult] = []
     bar = progress(total=n_frames, desc="cloud", unit="frame") if progress is not None else None
     t_start = time.perf_counter()
@@ -156,7 +157,10 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
             parts.append(part)
             shift_parts.append(sh)
             for key, v in t.items():
-                timings[key] += v
+                if key == "clearance_px":
+                    clearances.extend(v)
+                else:
+                    timings[key] += v
             pieces_left[c] -= 1
             if pieces_left[c] == 0:
                 reader.release(c)  # its buffer takes a later chunk
@@ -200,6 +204,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     shifts = ShiftResult(**{name: np.concatenate([getattr(s, name) for s in shift_parts])
                             for name in SHIFT_FIELDS})
     colour_counts = _finish_colours(scanset, work, merged, shifts, settings, first=first, stop=stop)
+    volume_counts = _working_volume(scanset, calibration, merged)
     timings["total"] = time.perf_counter() - t_start
     timings["overlap"] = max(0.0, 1.0 - timings["decode_wait"] / timings["decode"]) \
         if timings["decode"] > 0 else 0.0
@@ -209,6 +214,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
               "decode_threads": decode_threads, "compute_threads": compute_threads,
               "unsearchable_pairs": int(len(shifts)) if work.unsearchable else 0,
               "standard_shift_pairs": int(len(shifts) - shifts.reliable.sum()), **colour_counts,
+              **volume_counts, "stripe_clearance_px": _median_or_none(clearances),
               "undistort_failed": int(timings.pop("undistort_failed", 0))}
     if counts["undistort_failed"]:
         log.warning("cloud: %d laser pixels could not be undistorted (outside the lens model's "
@@ -219,7 +225,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
                           "colour": settings.colour, "points_per_frame": settings.points_per_frame,
                           "gamma": settings.gamma, "backend": settings.backend, "device": settings.device,
                           "drop_uncoloured": settings.drop_uncoloured},
-             "standard_shift_px": work.expected,
+             "standard_shift_px": work.expected, "mount": scanset.config.scan.mount,
              "calibration": calibration_record(calibration, calibration_source)}
     return CloudResult(points=merged.pop("points"), colors=merged.pop("colors"), extra=merged,
                        stats=stats, shifts=shifts)
@@ -255,13 +261,51 @@ def _finish_colours(scanset, work, merged, shifts, settings, *, first, stop) -> 
         source[got] = SOURCE_PREVIOUS
     counts = {"colour_from_previous_points": int(np.count_nonzero(source == SOURCE_PREVIOUS)),
               "uncoloured_points": int(np.count_nonzero(source == SOURCE_NONE)),
-              "dropped_uncoloured_points": 0}
+              "dropped_uncoloured_points": 0,
+              "colour_sources": {name: int(np.count_nonzero(source == code))
+                                 for code, name in SOURCE_NAMES.items()}}
     if settings.drop_uncoloured and counts["uncoloured_points"]:
         keep = source != SOURCE_NONE
         for key in list(merged):
             merged[key] = merged[key][keep]
         counts["dropped_uncoloured_points"] = counts["uncoloured_points"]
     return counts
+
+
+WORKING_FLOOR_M = 0.005  # the table top's points may lie this far below it (noise, a tilted table)
+
+
+def _working_volume(scanset, calibration, merged) -> dict:
+    """Drop a turntable scan's points outside its working volume (the wall, the floor); count them.
+
+    The volume is the cylinder of ``working_volume`` on the table top, from ``WORKING_FLOOR_M``
+    below it. Edits ``merged`` in place.
+
+    Raises:
+        InputError: no point lies inside (the volume's keys are named: a radius or a height
+            that does not hold the object, or a calibration of another table).
+    """
+    scan = scanset.config.scan
+    if scan.mount != "turntable":
+        return {}
+    radius, height = working_volume(scan, calibration)
+    p = merged["points"]
+    r2 = p[:, 0].astype(np.float64) ** 2 + p[:, 1].astype(np.float64) ** 2
+    keep = (r2 <= radius * radius) & (p[:, 2] >= -WORKING_FLOOR_M) & (p[:, 2] <= height)
+    n_in = int(np.count_nonzero(keep))
+    if n_in == 0 and len(p):
+        raise InputError(f"the working volume (radius {radius:g} m, height {height:g} m) holds none "
+                         f"of the {len(p)} points", path=scanset.root / "scan.toml",
+                         key="scan.working_radius_m")
+    for key in list(merged):
+        merged[key] = merged[key][keep]
+    return {"background_points_dropped": int(len(p) - n_in),
+            "working_volume": {"radius_m": radius, "height_m": height}}
+
+
+def _median_or_none(values) -> float | None:
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.median(finite)) if finite else None
 
 
 def _frame_range(frames, k_total: int) -> tuple[int, int]:
@@ -289,10 +333,25 @@ def calibration_in_force(scanset: ScanSet, settings: CloudSettings) -> tuple[Cal
             calibration of another camera, or of another resolution).
     """
     cfg = scanset.config
+    turntable = cfg.scan.mount == "turntable"
     if settings.calibration is not None:
         cal, source = settings.calibration, settings.calibration_source or "--calibration"
+        if turntable and cal.mount != "turntable" and settings.calibration_source:
+            # a hand-written table without `mount`: read again as a turntable's (its
+            # head_center_m is the table-top point, not moved along the axis)
+            from lvlgpu.config import calibration_from_dict, load_toml
+
+            data = load_toml(source)
+            table = data.get("calibration")
+            if isinstance(table, dict) and "mount" not in table:
+                cal = calibration_from_dict({"calibration": {**table, "mount": "turntable"}},
+                                            path=source)
     elif cfg.calibration is not None:
         cal, source = cfg.calibration, str(scanset.root / "scan.toml")
+    elif turntable:
+        raise InputError("a turntable scan needs the table's axis: a [calibration] table with "
+                         "head_axis and head_center_m, or --calibration FILE",
+                         path=scanset.root / "scan.toml", key="calibration.head_axis")
     else:
         return cfg.device, "ideal"
     h, w = scanset.shape

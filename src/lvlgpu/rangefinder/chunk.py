@@ -30,9 +30,11 @@ import numpy as np
 
 from lvlgpu.backend import array_device
 from lvlgpu.rangefinder.camera_model import CameraModel, pixels_to_world
+from lvlgpu.rangefinder.clear import clear_colours, stripe_clearance
 from lvlgpu.rangefinder.colour import (apply_gamma, bilinear_sample, colour_by_reprojection,
                                       colour_by_shift, colour_next_or_previous, inside_image,
-                                      project_points)
+                                      project_points, SOURCE_GLOW, SOURCE_NEXT, SOURCE_NONE,
+                                      SOURCE_PREVIOUS)
 from lvlgpu.rangefinder.laser import LaserLine, default_max_width, detect_laser, laser_columns, sample_rows
 from lvlgpu.rangefinder.shift import (ShiftResult, estimate_shifts, match_crop, match_geometry,
                                       searchable_geometry, shift_grey, standard_shift)
@@ -67,12 +69,16 @@ class ChunkWork:
         self.calibration = calibration
         model = CameraModel.from_calibration(calibration)
         self.model = model
-        self.f_px, self.cx, self.cy, self.position_m = model.fx, model.cx, model.cy, scan.position_m
-        self.angles = np.asarray(angles_rad)
+        # a turntable is the head seen from the object (CONVENTIONS.md, "Turntables"): the table
+        # frame's point is R_z(-phi) M (X - head_center_m), the head's pose at -phi with P = 0
+        self.turntable = scan.mount == "turntable"
+        position_m = (0.0, 0.0, 0.0) if self.turntable else scan.position_m
+        self.f_px, self.cx, self.cy, self.position_m = model.fx, model.cx, model.cy, position_m
+        self.angles = -np.asarray(angles_rad) if self.turntable else np.asarray(angles_rad)
         self.expected = standard_shift(cam.f_px, len(self.angles))
         self.rows = sample_rows(h, settings.points_per_frame)
         self.row_sel = None if settings.points_per_frame is None else self.rows
-        position = _hashable(scan.position_m)
+        position = _hashable(position_m)
         if settings.geometry == "paper":  # the paper's formula with the nominal camera, as published
             self.place = _placer(be, "paper", baseline_m=las.baseline_m, f_px=cam.f_px, cx=cam.cx,
                                  cy=cam.cy, position_m=position)
@@ -82,11 +88,16 @@ class ChunkWork:
                                      cx=model.cx, cy=model.cy, position_m=position, model=model)
         self.grey = None
         # frames too small to be searched for the standard shift (a coarse scan) use it as given
-        self.unsearchable = settings.shift != "fixed" and searchable_geometry((h, w), self.expected) is None
-        if settings.shift != "fixed" and not self.unsearchable:
+        self.unsearchable = (settings.shift != "fixed" and not self.turntable
+                             and searchable_geometry((h, w), self.expected) is None)
+        # a turntable's turn is the stepper's: the image shift of a still wall says nothing of it
+        if settings.shift != "fixed" and not self.unsearchable and not self.turntable:
             crop = match_crop(match_geometry((h, w), expected_dx=self.expected), (h, w))
             self.grey = _grey_fn(be, las.color, crop)
-        self.c0, self.max_width = laser_columns(model.cx, w), default_max_width(w)  # stripe right of cx
+        self.max_width = default_max_width(w)
+        # a head's stripe lies right of cx; a turntable's laser crosses the optical axis at the
+        # table, so its stripe shows on both sides
+        self.c0 = 0 if self.turntable else laser_columns(model.cx, w)
 
     def __call__(self, frames: np.ndarray, k0: int, k1: int):
         be, settings, expected = self.be, self.settings, self.expected
@@ -97,6 +108,7 @@ class ChunkWork:
         t1 = time.perf_counter()
         # layout: the chunk's n frames, b - n all-zero frames (find nothing), the next frame;
         # frame k's pair and colours are in image nxt[k] (padding pairs with itself)
+        host = frames  # the chunk's n frames and the next one, for the clear-frame colours
         if b > n:
             frames = np.concatenate([frames[:n], np.zeros((b - n,) + frames.shape[1:], np.uint8),
                                      frames[n:]])
@@ -126,23 +138,58 @@ class ChunkWork:
         pts, failed = self.place(line.u, be.asarray(ang.astype(np.float32)))
         t4 = time.perf_counter()
         t["triangulate"] = t4 - t3
-        dx = np.full(b, expected)
-        dx[:n] = sh.dx
+        dx = np.full(b, self.colour_dx(expected))
+        dx[:n] = self.colour_dx(sh.dx)
         cols, source = self.colour(dev, line.u, pts, nxt, dx, ang, b=b, h=h)
         u_h = be.to_numpy(line.u)[:n]
         pts_h, cols_h = be.to_numpy(pts)[:n], be.to_numpy(cols)[:n]
         fi, ri = np.nonzero(np.isfinite(u_h) & np.all(np.isfinite(pts_h), axis=2))
-        part = {"points": pts_h[fi, ri].astype(np.float32), "colors": cols_h[fi, ri],
+        points, colors = pts_h[fi, ri].astype(np.float32), cols_h[fi, ri]
+        src = be.to_numpy(source)[:n][fi, ri].astype(np.uint8)
+        clearance = np.nan
+        if settings.colour == "reproject" and len(fi):
+            clearance = stripe_clearance(host[:n], u_h)
+            colors, src = self._clear_colours(host, u_h, points, fi, colors, src, ang[:n], dx[:n],
+                                              clearance)
+        part = {"points": points, "colors": colors,
                 "frame": (fi + self.first + k0).astype(np.int32), "row": ri.astype(np.int32),
                 "ppx": (u_h[fi, ri] - self.cx).astype(np.float32),
                 "reliable": sh.reliable[fi].astype(np.uint8),
-                "colour_source": be.to_numpy(source)[:n][fi, ri].astype(np.uint8),
+                "colour_source": src,
                 "_no_previous": fi == 0}  # the chunk's first frame: its previous one is read later
+        t["clearance_px"] = [clearance]
         t["colour"] = time.perf_counter() - t4
         # laser pixels the lens model could not invert (reported, never placed)
         t["undistort_failed"] = 0 if failed is None else int(be.to_numpy(failed)[:n].sum())
         return part, sh, t
 
+
+    def colour_dx(self, dx):
+        """The shift the colour kernels step by: the measured one on a head; on a turntable the
+        table's nominal turn, which moves the pose angle -360/K (phi_k + atan(dx / f) = -phi_k+1)."""
+        return -np.abs(np.full_like(np.asarray(dx, np.float64), self.expected)) if self.turntable \
+            else dx
+
+    def _clear_colours(self, host, u_h, points, fi, colors, src, ang, dx, clearance):
+        """Recolour the chunk's points from the nearest frame where they lie clear of the stripe
+        (:mod:`lvlgpu.rangefinder.clear`); where none is, they keep the next/previous frame's
+        colour, counted as under the glow."""
+        n = len(ang)
+        # the images' angles relative to each other, by the same steps as the next-frame rule
+        steps = np.arctan(np.asarray(dx, np.float64) / self.f_px)
+        image_phi = np.concatenate([[0.0], np.cumsum(steps)])  # (n + 1,): the next frame last
+        nxt = detect_laser(host[n:n + 1, :, self.c0:], color=self.laser_color, rows=self.row_sel,
+                           max_width=self.max_width)  # the next frame's own stripe
+        stripes = np.concatenate([u_h, np.asarray(nxt.u) + self.c0])
+        got, got_src, _ = clear_colours(host[:n + 1], stripes, points, fi, image_phi,
+                                        model=self.model, position_m=self.position_m,
+                                        clearance=clearance, gamma=float(self.settings.gamma),
+                                        phi_shift=(ang - image_phi[:n])[fi])
+        found = got_src != SOURCE_NONE
+        colors = np.where(found[:, None], got, colors)
+        glow = ~found & ((src == SOURCE_NEXT) | (src == SOURCE_PREVIOUS))
+        src = np.where(found, got_src, np.where(glow, np.uint8(SOURCE_GLOW), src)).astype(np.uint8)
+        return colors, src
 
     def colour_from_previous(self, prev: np.ndarray, points, ppx, rows, *, k: int, dx_prev: float):
         """Colours of frame k's points from frame k - 1, for the points that leave frame k + 1
@@ -157,6 +204,7 @@ class ChunkWork:
             (n, 3) uint8 colours and (n,) bool, True where the point lands inside frame k - 1
             (the others keep their colour).
         """
+        dx_prev = float(self.colour_dx(dx_prev))
         if self.settings.colour == "shift":
             x = (ppx + np.float32(self.cx)) - np.float32(dx_prev)
             y = rows.astype(np.float32)

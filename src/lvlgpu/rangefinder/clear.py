@@ -1,0 +1,131 @@
+"""True colours: each point from the nearest frame where it lies clear of the stripe and its glow.
+
+The seed paper colours a point from the next frame, where the head has turned 2 deg and the
+stripe has moved some 30 px away. On a turntable of 320 steps the next frame is 1.125 deg later
+and a point near the axis has moved a pixel or two: it still lies under the stripe and its
+bloom, and takes the laser's colour. So every point is projected (through the calibrated camera
+model) into the frames around its own, nearest first, the next frame first of all (the paper's
+rule stays wherever that frame is clear): +1, -1, +2, -2, ... The first frame in which the point
+lands inside the image and at least ``clearance`` pixels from that frame's stripe in its row
+gives the colour.
+
+The clearance is measured, not assumed (:func:`stripe_clearance`): the profile of the frames
+across their stripes (every channel, relative to the scene a little farther out; per distance
+the dimmer of the two sides, the median over rows, so texture cancels and glow does not), and
+the distance beyond which it stays under ``GLOW_DN``, plus a pixel for the bilinear sample's
+footprint.
+A saturated white core with bloom measures wider than a thin dim stripe.
+
+Host-side numpy over one chunk's frames (the frames a chunk holds are the frames searched).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lvlgpu.rangefinder.camera_model import world_to_pixels
+from lvlgpu.rangefinder.colour import (SOURCE_CLEAR, SOURCE_NEXT, SOURCE_PREVIOUS, apply_gamma,
+                                      bilinear_sample, inside_image)
+
+GLOW_DN = 2.0          # the stripe's light below this (mean, any channel) no longer colours a point
+REACH_PX = 40          # the widest glow measured, pixels each side of the centre
+MAX_PROFILE_ROWS = 3000  # rows sampled for the profile
+MIN_PROFILE_ROWS = 20    # fewer detections: the profile is noise, the reach is used
+MAX_OFFSET = 24          # frames searched each side
+
+
+def stripe_clearance(frames: np.ndarray, u: np.ndarray, *, reach: int = REACH_PX,
+                     glow_dn: float = GLOW_DN) -> float:
+    """Pixels from the stripe centre beyond which the laser no longer lights the scene.
+
+    Args:
+        frames: (B, H, W, 3) uint8 frames with the stripe.
+        u: (B, H) float stripe centre per row, NaN where none.
+        reach: the farthest distance measured (the baseline is taken just beyond it).
+        glow_dn: the light (DN) that still counts as glow.
+
+    Returns:
+        The clearance in pixels (>= 1), ``reach + 1`` where the glow reaches farther or too few
+        rows were found.
+    """
+    b, h, w, _ = frames.shape
+    fi, ri = np.nonzero(np.isfinite(u))
+    if len(fi) == 0:
+        return float(reach + 1)
+    c = np.round(u[fi, ri]).astype(np.int64)
+    far = reach + 4
+    ok = (c - far >= 0) & (c + far < w)
+    fi, ri, c = fi[ok], ri[ok], c[ok]
+    if len(fi) < MIN_PROFILE_ROWS:
+        return float(reach + 1)
+    if len(fi) > MAX_PROFILE_ROWS:  # evenly spread over the chunk: deterministic
+        pick = np.linspace(0, len(fi) - 1, MAX_PROFILE_ROWS).round().astype(np.int64)
+        fi, ri, c = fi[pick], ri[pick], c[pick]
+    d = np.arange(-far, far + 1)
+    prof = frames[fi[:, None], ri[:, None], c[:, None] + d[None, :]].astype(np.float32)  # (n, D, 3)
+    base = np.median(prof[:, np.abs(d) > reach], axis=1, keepdims=True)  # the scene beyond
+    # glow lights both sides of the centre alike, texture does not: the dimmer side of each
+    # distance, the median over rows, the worst channel (a white core lights all three)
+    both = np.minimum(prof[:, far:far + reach + 1], prof[:, far::-1][:, :reach + 1])
+    excess = np.median(both - base, axis=0).max(axis=1)  # (reach + 1,) at distances 0..reach
+    lit = np.flatnonzero(excess > glow_dn)
+    clearance = (lit.max() + 1 if lit.size else 0) + 1  # + 1: the bilinear sample's footprint
+    return float(max(clearance, 1))
+
+
+def offsets(max_offset: int = MAX_OFFSET) -> list[int]:
+    """The frames searched, nearest first and the next before the previous: +1, -1, +2, -2, ..."""
+    return [s * o for o in range(1, max_offset + 1) for s in (1, -1)]
+
+
+def clear_colours(images: np.ndarray, stripes: np.ndarray, points: np.ndarray, frame: np.ndarray,
+                  image_phi: np.ndarray, *, model, position_m, clearance: float, gamma: float,
+                  phi_shift: np.ndarray | None = None, max_offset: int = MAX_OFFSET):
+    """Colour points from the nearest image where they lie clear of the stripe.
+
+    Args:
+        images: (I, H, W, 3) uint8, the chunk's frames in order (the point's own among them).
+        stripes: (I, H) float, the stripe centre of each image and row (NaN: none found there;
+            a row without a stripe is clear).
+        points: (N, 3) float points; frame: (N,) int the image each was found in.
+        image_phi: (I,) the pose angle of each image (the camera model's phi).
+        phi_shift: (N,) added to image_phi for each point (the point's own frame's angle less its
+            image's: the images' angles are measured relative to each other); default 0.
+        model, position_m: the camera model and the pose's position.
+        clearance: pixels (:func:`stripe_clearance`).
+        gamma: colour correction.
+
+    Returns:
+        colors (N, 3) uint8, source (N,) uint8 (SOURCE_NEXT for +1, SOURCE_PREVIOUS for -1,
+        SOURCE_CLEAR for a farther frame, 0 where no image is clear: keep what the caller has),
+        and offset (N,) int8 (0 where none).
+    """
+    n_img, h, w, _ = images.shape
+    n = len(points)
+    colors = np.zeros((n, 3), np.uint8)
+    source = np.zeros(n, np.uint8)
+    offset = np.zeros(n, np.int8)
+    todo = np.arange(n)
+    pts = np.asarray(points, np.float32)
+    for o in offsets(max_offset):
+        if todo.size == 0:
+            break
+        j = frame[todo] + o
+        has = (j >= 0) & (j < n_img)
+        cand, j = todo[has], j[has]
+        if cand.size == 0:
+            continue
+        phi = image_phi[j] if phi_shift is None else image_phi[j] + phi_shift[cand]
+        x, y = world_to_pixels(pts[cand], phi.astype(np.float32), model, position_m)
+        inside = inside_image(x, y, width=w, height=h)
+        row = np.clip(np.round(np.nan_to_num(y)), 0, h - 1).astype(np.int64)
+        stripe = stripes[j, row]
+        clear = inside & (np.isnan(stripe) | (np.abs(x - stripe) > clearance))
+        got, jj = cand[clear], j[clear]
+        if got.size:
+            colors[got] = apply_gamma(bilinear_sample(images, jj.astype(np.int32), x[clear], y[clear]),
+                                      gamma=gamma)
+            source[got] = SOURCE_NEXT if o == 1 else (SOURCE_PREVIOUS if o == -1 else SOURCE_CLEAR)
+            offset[got] = o
+            todo = np.setdiff1d(todo, got, assume_unique=True)
+    return colors, source, offset
