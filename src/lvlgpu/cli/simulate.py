@@ -5,6 +5,8 @@ Examples:
   lvlgpu simulate myscan                         648x486, 180 steps, truth in myscan.truth/
   lvlgpu simulate myscan --steps 36 --width 160 --height 120 --seed 3
   lvlgpu simulate myscan --config scan.toml      camera, laser and scan from a scan.toml
+  lvlgpu simulate mytable --device turntable     a hobby turntable scanner: 640x480, 320 steps,
+                                                 objects on a table, its true calibration in scan.toml
   lvlgpu simulate myscan --device realistic      a real head (lens distortion, toed-in laser,
                                                  camera off the axis); its true calibration in
                                                  myscan.truth/calibration.toml, scan.toml nominal
@@ -20,16 +22,21 @@ from __future__ import annotations
 def add_arguments(parser):
     parser.add_argument("out", metavar="OUT", nargs="?",
                         help="scan set folder to write (truth goes to OUT.truth/)")
-    parser.add_argument("--steps", type=int, default=180, metavar="K", help="frames per turn (default 180)")
-    parser.add_argument("--width", type=int, default=648, metavar="W", help="frame width, px (default 648)")
-    parser.add_argument("--height", type=int, default=486, metavar="H", help="frame height, px (default 486)")
+    parser.add_argument("--steps", type=int, default=None, metavar="K",
+                        help="frames per turn (default 180; the turntable's 320)")
+    parser.add_argument("--width", type=int, default=None, metavar="W",
+                        help="frame width, px (default 648; the turntable's 640)")
+    parser.add_argument("--height", type=int, default=None, metavar="H",
+                        help="frame height, px (default 486; the turntable's 480)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="noise / sampling seed (default 0)")
     parser.add_argument("--config", metavar="FILE",
                         help="a scan.toml to take camera, laser and scan from (overrides the size flags)")
-    parser.add_argument("--device", choices=("ideal", "realistic"), default="ideal",
+    parser.add_argument("--device", choices=("ideal", "realistic", "turntable"), default="ideal",
                         help="the head simulated at --width/--height/--steps: ideal (default) or "
                              "realistic (presets/realistic-scanner.toml's calibration); a --config "
-                             "with a [calibration] table renders that device")
+                             "with a [calibration] table renders that device; turntable: the "
+                             "hobby turntable scanner (presets/turntable-scanner.toml), a cylinder "
+                             "and a sphere on a table with ArUco markers, a wall behind")
     parser.add_argument("--jitter", type=float, default=0.0, metavar="DEG",
                         help="stepper angle error per frame, standard deviation in degrees (default 0)")
     parser.add_argument("--noise-dn", type=float, default=2.0, metavar="DN",
@@ -112,6 +119,13 @@ def run(args) -> int:
     from lvlgpu.config import load_scanset_config
     from lvlgpu.sim import sim_config, simulate_scanset
 
+    turntable = args.device == "turntable"
+    defaults = (320, 640, 480) if turntable else (180, 648, 486)
+    for name, default in zip(("steps", "width", "height"), defaults):
+        if getattr(args, name) is None:
+            setattr(args, name, default)
+    if turntable:
+        return _turntable(args)
     if args.config is not None:
         from lvlgpu.sim import default_room
 
@@ -139,6 +153,28 @@ def run(args) -> int:
     logging.getLogger("lvlgpu").info("%d frames %dx%d in %.1f s -> %s (truth %s)", config.scan.steps,
                                      cam.width_px, cam.height_px, time.perf_counter() - t, res.root,
                                      res.truth_dir)
+    return 0
+
+
+def _turntable(args) -> int:
+    import logging
+    import time
+
+    from lvlgpu.errors import InputError
+    from lvlgpu.sim.turntable import simulate_turntable, turntable_config
+
+    for flag in ("--config", "--position", "--true-position", "--start-angle", "--true-start-angle"):
+        if getattr(args, flag[2:].replace("-", "_")) is not None:
+            raise InputError("is not used with --device turntable", key=flag)
+    for flag, value in (("--steps", args.steps), ("--width", args.width), ("--height", args.height)):
+        if value < (2 if flag == "--steps" else 8):
+            raise InputError(f"must be >= {2 if flag == '--steps' else 8}, got {value}", key=flag)
+    config = turntable_config(steps=args.steps, width=args.width, height=args.height)
+    t = time.perf_counter()
+    res = simulate_turntable(args.out, config=config, seed=args.seed, noise_dn=args.noise_dn)
+    logging.getLogger("lvlgpu").info("%d turntable frames %dx%d in %.1f s -> %s", config.scan.steps,
+                                     config.camera.width_px, config.camera.height_px,
+                                     time.perf_counter() - t, res.root)
     return 0
 
 

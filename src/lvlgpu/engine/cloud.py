@@ -61,10 +61,19 @@ class CloudResult:
     shifts: ShiftResult | None = None
 
 
-def chunk_size(settings: CloudSettings, shape: tuple[int, int]) -> int:
-    """Frames per chunk: ``settings.chunk_frames``, capped so a chunk stays near 5 Mpx."""
+TURNTABLE_CHUNK_SCALE = 2  # a turntable's chunks hold twice the frames (see chunk_size)
+
+
+def chunk_size(settings: CloudSettings, shape: tuple[int, int], *, mount: str = "head") -> int:
+    """Frames per chunk: ``settings.chunk_frames``, capped so a chunk stays near 5 Mpx.
+
+    A turntable's chunk is ``TURNTABLE_CHUNK_SCALE`` times larger (and its cap too): a point near
+    the table's axis moves a fraction of a pixel per step, and the frames where it lies clear of
+    the stripe's glow, which give its colour, are searched among the chunk's frames.
+    """
     h, w = shape
-    return max(1, min(settings.chunk_frames, PIXELS_PER_CHUNK // (h * w)))
+    scale = TURNTABLE_CHUNK_SCALE if mount == "turntable" else 1
+    return max(1, min(settings.chunk_frames * scale, scale * PIXELS_PER_CHUNK // (h * w)))
 
 
 def chunk_bounds(k_total: int, chunk: int, *, taper: bool = True) -> list[tuple[int, int]]:
@@ -121,7 +130,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     k_total = len(scanset)
     first, stop = _frame_range(frames, k_total)
     n_frames = stop - first
-    chunk = chunk_size(settings, tuple(scanset.shape))
+    chunk = chunk_size(settings, tuple(scanset.shape), mount=scanset.config.scan.mount)
     fixed_shapes = be.name == "jax"  # pad the last chunk: one compiled program per scan shape
     calibration, calibration_source = calibration_in_force(scanset, settings)
     work = ChunkWork(scanset.config, calibration, settings, be, shape=tuple(scanset.shape),
@@ -203,8 +212,8 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     merged = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     shifts = ShiftResult(**{name: np.concatenate([getattr(s, name) for s in shift_parts])
                             for name in SHIFT_FIELDS})
+    volume_counts = _working_volume(scanset, calibration, merged)  # before colours: fewer to finish
     colour_counts = _finish_colours(scanset, work, merged, shifts, settings, first=first, stop=stop)
-    volume_counts = _working_volume(scanset, calibration, merged)
     timings["total"] = time.perf_counter() - t_start
     timings["overlap"] = max(0.0, 1.0 - timings["decode_wait"] / timings["decode"]) \
         if timings["decode"] > 0 else 0.0

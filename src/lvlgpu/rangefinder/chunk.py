@@ -30,7 +30,7 @@ import numpy as np
 
 from lvlgpu.backend import array_device
 from lvlgpu.rangefinder.camera_model import CameraModel, pixels_to_world
-from lvlgpu.rangefinder.clear import clear_colours, stripe_clearance
+from lvlgpu.rangefinder.clear import FILL_ROWS, clear_colours, fill_rows, stripe_clearance
 from lvlgpu.rangefinder.colour import (apply_gamma, bilinear_sample, colour_by_reprojection,
                                       colour_by_shift, colour_next_or_previous, inside_image,
                                       project_points, SOURCE_GLOW, SOURCE_NEXT, SOURCE_NONE,
@@ -180,7 +180,9 @@ class ChunkWork:
         image_phi = np.concatenate([[0.0], np.cumsum(steps)])  # (n + 1,): the next frame last
         nxt = detect_laser(host[n:n + 1, :, self.c0:], color=self.laser_color, rows=self.row_sel,
                            max_width=self.max_width)  # the next frame's own stripe
-        stripes = np.concatenate([u_h, np.asarray(nxt.u) + self.c0])
+        # a row where the stripe vanished (a black square, a marker) still has it nearby: the
+        # nearest row's stripe stands in for it in the clearance test, never for a point
+        stripes = fill_rows(np.concatenate([u_h, np.asarray(nxt.u) + self.c0]), FILL_ROWS)
         got, got_src, _ = clear_colours(host[:n + 1], stripes, points, fi, image_phi,
                                         model=self.model, position_m=self.position_m,
                                         clearance=clearance, gamma=float(self.settings.gamma),

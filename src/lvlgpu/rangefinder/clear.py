@@ -31,7 +31,26 @@ GLOW_DN = 2.0          # the stripe's light below this (mean, any channel) no lo
 REACH_PX = 40          # the widest glow measured, pixels each side of the centre
 MAX_PROFILE_ROWS = 3000  # rows sampled for the profile
 MIN_PROFILE_ROWS = 20    # fewer detections: the profile is noise, the reach is used
-MAX_OFFSET = 24          # frames searched each side
+MAX_OFFSET = 32          # frames searched each side
+FILL_ROWS = 12           # a row without a stripe takes the nearest row's within this many rows
+
+
+def fill_rows(u: np.ndarray, reach: int) -> np.ndarray:
+    """(B, H) stripe columns with each NaN row replaced by the nearest found row's within
+    ``reach`` rows (the upper one on a tie); NaN where none is that near."""
+    b, h = u.shape
+    found = np.isfinite(u)
+    idx = np.where(found, np.arange(h)[None, :], -1)
+    above = np.maximum.accumulate(idx, axis=1)                    # the last found row at or above
+    idx2 = np.where(found, np.arange(h)[None, :], h)
+    below = np.minimum.accumulate(idx2[:, ::-1], axis=1)[:, ::-1]  # the first found row at or below
+    rows = np.arange(h)[None, :]
+    d_up = np.where(above >= 0, rows - above, h + 1)
+    d_dn = np.where(below < h, below - rows, h + 1)
+    pick = np.where(d_up <= d_dn, above, below)
+    near = np.minimum(d_up, d_dn) <= reach
+    out = np.take_along_axis(u, np.clip(pick, 0, h - 1), axis=1)
+    return np.where(near, out, np.nan)
 
 
 def stripe_clearance(frames: np.ndarray, u: np.ndarray, *, reach: int = REACH_PX,

@@ -1,0 +1,181 @@
+"""Issue 22: the turntable mount, against the simulated hobby turntable scanner's truth.
+
+The scan of configs/turntable-scanner.toml (640x480, 320 steps of 1.125 deg, the object 0.3-0.5 m
+from the camera): a cylinder and a sphere on a table with ArUco markers, a wall behind and the
+floor below. The cloud, in the table's frame, is checked against the analytic surfaces.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from lvlgpu.config import CloudSettings, load_scanset_config
+from lvlgpu.engine.cloud import scan_to_cloud
+from lvlgpu.rangefinder.colour import SOURCE_CLEAR, SOURCE_GLOW
+from lvlgpu.sim.turntable import (BACKGROUND, TABLE, TurntableScene, nearest_surface_point,
+                                  simulate_turntable, surface_distance, true_rgb, turntable_config)
+
+from lvlgpu.cli.main import main
+
+ON_SURFACE_M = 0.005  # farther from every surface of the table and its objects: background
+
+
+@pytest.fixture(scope="module")
+def turntable_scan(tmp_path_factory):
+    """The preset's scan at full size: 640x480, 320 steps."""
+    return simulate_turntable(tmp_path_factory.mktemp("tt") / "table", seed=0)
+
+
+@pytest.fixture(scope="module")
+def turntable_cloud(turntable_scan):
+    return scan_to_cloud(turntable_scan.scanset(), CloudSettings())
+
+
+@pytest.fixture(scope="module")
+def small_turntable(tmp_path_factory):
+    """A small scan of the same rig (160x120, 80 steps) for the fast checks."""
+    return simulate_turntable(tmp_path_factory.mktemp("tts") / "small",
+                              config=turntable_config(steps=80, width=160, height=120), seed=1)
+
+
+@pytest.mark.slow
+def test_turntable_surface_and_background(turntable_scan, turntable_cloud):
+    """Must show: surface error median <= 0.3 mm, p95 <= 1 mm; <= 0.5 % background left."""
+    cloud, scene = turntable_cloud, turntable_scan.scene
+    counts = cloud.stats["counts"]
+    d, _ = surface_distance(scene, cloud.points.astype(np.float64))
+    on = d <= ON_SURFACE_M
+    assert np.median(d[on]) <= 0.3e-3
+    assert np.percentile(d[on], 95) <= 1e-3
+    assert (~on).mean() <= 0.005
+    # the wall and the floor were in the frames (the check can fail): most of what was found
+    assert counts["background_points_dropped"] >= 0.5 * len(cloud.points)
+    # the object is really there: both objects and the table carry points
+    _, sid = surface_distance(scene, cloud.points[on].astype(np.float64))
+    for code in np.unique(sid):
+        assert (sid == code).sum() >= 100
+
+
+@pytest.mark.slow
+def test_turntable_table_top_flat(turntable_scan, turntable_cloud):
+    """Must show: the table top flat to <= 0.3 mm RMS, and level in the table's frame (z = 0)."""
+    p = turntable_cloud.points.astype(np.float64)
+    d, sid = surface_distance(turntable_scan.scene, p)
+    top = (sid == TABLE) & (d <= ON_SURFACE_M) & (np.hypot(p[:, 0], p[:, 1]) < 0.105)
+    assert top.sum() >= 2000
+    a = np.c_[p[top, :2], np.ones(top.sum())]
+    coef, *_ = np.linalg.lstsq(a, p[top, 2], rcond=None)
+    rms = np.sqrt(np.mean((p[top, 2] - a @ coef) ** 2))
+    assert rms <= 0.3e-3
+    assert np.degrees(np.arctan(np.hypot(*coef[:2]))) <= 0.05 and abs(coef[2]) <= 0.2e-3
+
+
+@pytest.mark.slow
+def test_turntable_true_colours(turntable_scan, turntable_cloud):
+    """Must show: colour median |dRGB| <= 6 against the surfaces' true colours; the frames that gave
+    them are counted, and most lie beyond the next frame (the next one is under the glow)."""
+    cloud, scene = turntable_cloud, turntable_scan.scene
+    p = cloud.points.astype(np.float64)
+    d, sid = surface_distance(scene, p)
+    on = d <= ON_SURFACE_M
+    truth = true_rgb(scene, sid[on], nearest_surface_point(scene, p[on], sid[on]))
+    err = np.abs(cloud.colors[on].astype(float) - truth)
+    assert np.median(err) <= 6
+    sources = cloud.stats["counts"]["colour_sources"]
+    assert sum(sources.values()) == len(cloud.points)
+    assert sources["nearest_clear"] >= 0.5 * len(cloud.points)
+    # the paper's next-frame rule alone would be far off here: the glow lies on the points
+    glow = cloud.extra["colour_source"][on] == SOURCE_GLOW
+    clear = cloud.extra["colour_source"][on] == SOURCE_CLEAR
+    assert np.median(err[glow]) > 3 * np.median(err[clear])
+    assert cloud.stats["counts"]["stripe_clearance_px"] >= 3
+
+
+def test_turntable_config_keys(tmp_path):
+    cfg = turntable_config()
+    assert cfg.scan.mount == "turntable" and cfg.calibration.mount == "turntable"
+    assert cfg.calibration.working_radius_m == pytest.approx(0.125)
+    # the table-top point stays as typed (not moved to the axis point nearest the camera)
+    assert cfg.calibration.head_center_m == pytest.approx((0.0, 0.044536, 0.390406))
+
+
+def test_small_turntable_in_table_frame(small_turntable):
+    """A coarse scan still lands on the objects, in the table's frame (no shift search)."""
+    cloud = scan_to_cloud(small_turntable.scanset(), CloudSettings())
+    d, _ = surface_distance(small_turntable.scene, cloud.points.astype(np.float64))
+    assert len(cloud.points) >= 1000
+    assert np.median(d) <= 1e-3
+    assert cloud.stats["mount"] == "turntable"
+    assert cloud.stats["counts"]["reliable_pairs"] == 0  # the turn is the stepper's, never measured
+
+
+def _cli(capsys, *argv):
+    """(exit status, stderr) of ``lvlgpu ARGV`` run in this process."""
+    try:
+        rc = main(list(argv))
+    except SystemExit as exc:
+        rc = exc.code
+    return rc, capsys.readouterr().err
+
+
+def _refused(rc, err, key):
+    assert rc == 2 and key in err and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
+
+
+def _copy(scan, tmp_path, edit):
+    """The scan set copied, its scan.toml edited as a dict by ``edit``."""
+    import tomllib
+
+    import tomli_w
+
+    root = tmp_path / "scan"
+    shutil.copytree(scan.root, root)
+    path = root / "scan.toml"
+    data = tomllib.loads(path.read_text())
+    edit(data)
+    path.write_text(tomli_w.dumps(data))
+    return root
+
+
+@pytest.mark.parametrize("key", ["head_axis", "head_center_m"])
+def test_turntable_without_axis_is_bad_input(small_turntable, tmp_path, capsys, key):
+    root = _copy(small_turntable, tmp_path, lambda d: d["calibration"].pop(key))
+    out = tmp_path / "c.ply"
+    _refused(*_cli(capsys, "cloud", str(root), "-o", str(out)), f"calibration.{key}")
+    assert not out.exists()
+
+
+def test_turntable_without_calibration_is_bad_input(small_turntable, tmp_path, capsys):
+    root = _copy(small_turntable, tmp_path, lambda d: d.pop("calibration"))
+    _refused(*_cli(capsys, "cloud", str(root), "-o", str(tmp_path / "c.ply")), "calibration.head_axis")
+
+
+def test_empty_working_volume_is_bad_input(small_turntable, tmp_path, capsys):
+    root = _copy(small_turntable, tmp_path, lambda d: d["scan"].update(working_radius_m=0.0001))
+    assert load_scanset_config(root / "scan.toml").scan.working_radius_m == 0.0001
+    out = tmp_path / "c.ply"
+    _refused(*_cli(capsys, "cloud", str(root), "-o", str(out)), "scan.working_radius_m")
+    assert not out.exists()
+
+
+def test_unknown_mount_is_bad_input(small_turntable, tmp_path, capsys):
+    root = _copy(small_turntable, tmp_path, lambda d: d["scan"].update(mount="gantry"))
+    _refused(*_cli(capsys, "cloud", str(root), "-o", str(tmp_path / "c.ply")), "scan.mount")
+
+
+def test_working_volume_keys_narrow_the_cloud(small_turntable, tmp_path):
+    """A lower working height drops the tops of the objects and counts them."""
+    wide = scan_to_cloud(small_turntable.scanset(), CloudSettings())
+    root = _copy(small_turntable, tmp_path, lambda d: d["scan"].update(working_height_m=0.04))
+    from lvlgpu.io.scanset import ScanSet
+
+    low = scan_to_cloud(ScanSet(root), CloudSettings())
+    assert low.points[:, 2].max() <= 0.04
+    assert wide.points[:, 2].max() > 0.06
+    assert low.stats["counts"]["background_points_dropped"] > wide.stats["counts"]["background_points_dropped"]
+    assert low.stats["counts"]["working_volume"]["height_m"] == 0.04
