@@ -8,6 +8,12 @@ would have it (compile time apart). Writes JSON.
     python scripts/bench_cloud.py [--scanset DIR] [--repeats 3] [--json bench_cloud.json] [--paper]
                                   [--before OLD/src] [--backends numpy,torch,jax]
     python scripts/bench_cloud.py --calibrated [--scanset REALISTIC_DIR] [--json FILE]
+    python scripts/bench_cloud.py --turntable [--scanset TURNTABLE_DIR] [--json FILE]
+
+--turntable: the simulated hobby turntable (presets/turntable-scanner.toml, 640x480, 320 steps)
+through `lvlgpu cloud` as a turntable and, on the very same frames, as a head (the table's axis
+passed as a head axis: the workaround before the turntable mount), fresh processes interleaved;
+plus lvlgpu.bench.turntable's in-process figures (frames from disk and in memory).
 
 Without --scanset the simulator's default scan (648x486, 180 steps) is rendered to a temporary
 folder, plus a 90-step one to show that memory does not grow with K. --paper adds a 12-frame scan
@@ -51,6 +57,10 @@ elif mode == "cloud":
 elif mode == "cloud_calibrated":
     from lvlgpu.cli.main import main
     rc = main(["-q", "cloud", root, "-o", out, "--calibration", root + ".truth/calibration.toml"])
+    assert rc == 0, rc
+elif mode == "cloud_head_twin":  # the turntable's frames as a head scan (bench_cloud --turntable)
+    from lvlgpu.cli.main import main
+    rc = main(["-q", "cloud", root + "-head", "-o", out])
     assert rc == 0, rc
 elif mode == "loop":
     sys.path.insert(0, sys.argv[4])
@@ -319,9 +329,13 @@ def main() -> int:
                     help="only the calibrated pipeline vs the ideal one: a scan of the realistic "
                          "device (648x486, 180 steps) processed with its true calibration "
                          "(--calibration) and without (the ideal model), interleaved")
+    ap.add_argument("--turntable", action="store_true",
+                    help="only the turntable vs the head path on the same frames (see above)")
     args = ap.parse_args()
     if args.calibrated:
         return calibrated_main(args)
+    if args.turntable:
+        return turntable_main(args)
     global BEFORE_SRC
     BEFORE_SRC = args.before
     compile_bytecode([Path(__import__("lvlgpu").__file__).parent] + ([BEFORE_SRC] if BEFORE_SRC else []))
@@ -427,6 +441,32 @@ def calibrated_main(args) -> int:
           f"{one['ratio']:.3f}x ({one['calibrated']['wall_s']:.3f} vs {one['ideal']['wall_s']:.3f} s; "
           f"triangulate {one['calibrated']['triangulate_s']:.3f} vs {one['ideal']['triangulate_s']:.3f} s, "
           f"colour {one['calibrated']['colour_s']:.3f} vs {one['ideal']['colour_s']:.3f} s)")
+    args.json.write_text(json.dumps(report, indent=2))
+    return 0
+
+
+def turntable_main(args) -> int:
+    """--turntable: `lvlgpu cloud` on a turntable scan and on its head twin, interleaved."""
+    compile_bytecode([Path(__import__("lvlgpu").__file__).parent])
+    from lvlgpu.bench.turntable import TARGET_RATIO, TARGET_S, bench_turntable, write_head_twin
+    from lvlgpu.sim.turntable import simulate_turntable
+
+    report = {"machine": {"python": sys.version.split()[0], "cpus": os.cpu_count()},
+              "load_average_start": list(os.getloadavg())}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        root = args.scanset or simulate_turntable(tmp / "table", seed=0).root
+        write_head_twin(Path(root), Path(str(root) + "-head"))
+        entry = measure_all(("cloud", "cloud_head_twin"), Path(root), tmp / "out.ply", args.repeats)
+        inproc = bench_turntable(tmp / "inproc", root=Path(root), repeat=args.repeats)
+    t, h = entry["cloud"]["median_wall_s"], entry["cloud_head_twin"]["median_wall_s"]
+    report.update(entry=entry, in_process=inproc, turntable_over_head_wall=t / h,
+                  targets={"ratio_at_most": TARGET_RATIO, "turntable_s_at_most": TARGET_S},
+                  when=time.strftime("%Y-%m-%d %H:%M:%S"), load_average=list(os.getloadavg()))
+    print(f"turntable / head on the same frames: `lvlgpu cloud` {t:.2f} vs {h:.2f} s ({t / h:.3f}x, "
+          f"target <= {TARGET_RATIO}x); in process from disk {inproc['disk']['turntable_s']:.2f} s "
+          f"(target <= {TARGET_S:g} s), {inproc['disk']['ratio']:.3f}x; in memory "
+          f"{inproc['compute']['ratio']:.3f}x; load average {os.getloadavg()[0]:.1f}")
     args.json.write_text(json.dumps(report, indent=2))
     return 0
 

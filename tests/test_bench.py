@@ -27,8 +27,22 @@ FRAME_STAGES = ("decode", "laser", "shift", "triangulate", "colour", "cloud_comp
 @pytest.fixture(scope="module")
 def doc(tmp_path_factory):
     cfg = BenchConfig(sizes=(TINY,), backends=BACKENDS, repeat=1, scatter_points=20_000, plane_points=20_000,
-                      batch_scansets=2, workdir=tmp_path_factory.mktemp("bench"))
+                      batch_scansets=2, turntable=(24, 160, 120), workdir=tmp_path_factory.mktemp("bench"))
     return run_bench(cfg)
+
+
+def test_turntable_beside_the_head_path(doc):
+    """The turntable is timed against the head path on the same frames, from disk and in memory."""
+    from lvlgpu.bench.turntable import format_turntable
+
+    tt = doc["turntable"]
+    assert tt["scan"] == {"steps": 24, "width_px": 160, "height_px": 120}
+    for kind in ("disk", "compute"):
+        assert tt[kind]["turntable_s"] > 0 and tt[kind]["head_s"] > 0
+        assert tt[kind]["ratio"] == pytest.approx(tt[kind]["turntable_s"] / tt[kind]["head_s"])
+    assert tt["points"]["turntable"] > 0 and tt["points"]["head"] > 0
+    assert set(tt["targets"]) >= {"ratio_met", "time_met"}
+    assert "turntable 160x120, 24 frames" in format_turntable(tt)
 
 
 def test_batch_throughput_with_one_and_two_workers(doc):

@@ -179,3 +179,26 @@ def test_working_volume_keys_narrow_the_cloud(small_turntable, tmp_path):
     assert wide.points[:, 2].max() > 0.06
     assert low.stats["counts"]["background_points_dropped"] > wide.stats["counts"]["background_points_dropped"]
     assert low.stats["counts"]["working_volume"]["height_m"] == 0.04
+
+
+def test_acquire_turns_a_turntable_on_grbl(tmp_path):
+    """`lvlgpu acquire` turns the table through GRBL's X axis as it turns a head: the simulated
+    controller and camera give the simulator's own turntable scan, frame for frame."""
+    from lvlgpu.config import dumps_scanset_config
+    from lvlgpu.hardware.acquire import LOG_NAME
+    from lvlgpu.io.scanset import ScanSet
+
+    config = turntable_config(steps=12, width=96, height=72)
+    toml = tmp_path / "scan.toml"
+    toml.write_text(dumps_scanset_config(config))
+    out = tmp_path / "acquired"
+    rc = main(["-q", "acquire", "--port", "sim://?move_time=0.01", "--camera", "sim:seed=3", "-o", str(out),
+               "--config", str(toml), "--settle", "0", "--timeout", "1"])
+    assert rc == 0
+    reference = simulate_turntable(tmp_path / "reference", config=config, seed=3, workers=1)
+    got, want = ScanSet(out), reference.scanset()
+    assert got.config == want.config and got.config.scan.mount == "turntable"
+    for k in range(len(want)):
+        np.testing.assert_array_equal(got.read_frame(k), want.read_frame(k))
+    log = [json.loads(line) for line in (out / LOG_NAME).read_text().splitlines()]
+    assert [round(r["commanded_deg"], 6) for r in log] == [round(30.0 * k, 6) for k in range(12)]

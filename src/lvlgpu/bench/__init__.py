@@ -80,6 +80,8 @@ class BenchConfig:
         plane_points: points of the simulated room cloud for the planes stage (0: skip).
         batch_scansets: small simulated scan sets for the batch throughput with 1 and 2 workers
             (0: skip).
+        turntable: (steps, width, height) of the simulated turntable scan timed against the
+            head path on the same frames (:mod:`lvlgpu.bench.turntable`), or None (skip).
         seed: sensor-noise seed of the rendered frames.
     """
 
@@ -90,6 +92,7 @@ class BenchConfig:
     scatter_points: int = 5_000_000
     plane_points: int = 200_000
     batch_scansets: int = 4
+    turntable: tuple[int, int, int] | None = (320, 640, 480)
     seed: int = 0
     workdir: Path | None = field(default=None, compare=False)
 
@@ -125,7 +128,7 @@ def bench_config(*, size: str = "both", backends: str | tuple = ("numpy", "torch
                               scan_steps=None if s.scan_steps is None else 36) for s in sizes)
         return BenchConfig(sizes=sizes, backends=tuple(backends), device=device,
                            repeat=repeat or 2, scatter_points=1_000_000, plane_points=100_000,
-                           batch_scansets=2)
+                           batch_scansets=2, turntable=(80, 320, 240))
     return BenchConfig(sizes=sizes, backends=tuple(backends), device=device, repeat=repeat or 3)
 
 
@@ -213,7 +216,7 @@ def run_bench(config: BenchConfig | None = None) -> dict:
                                  "frames": s.frames, "scan_steps": s.scan_steps} for s in config.sizes],
                       "backends": [b.name for b in chosen], "device": config.device, "repeat": rep,
                       "scatter_points": config.scatter_points, "plane_points": config.plane_points,
-                      "batch_scansets": config.batch_scansets},
+                      "batch_scansets": config.batch_scansets, "turntable": config.turntable},
            "skipped_backends": skipped, "rows": rows, "errors": errors}
     with tempfile.TemporaryDirectory(prefix="lvlgpu-bench-",
                                      dir=None if config.workdir is None else str(config.workdir)) as tmp:
@@ -228,6 +231,17 @@ def run_bench(config: BenchConfig | None = None) -> dict:
             except Exception as exc:  # noqa: BLE001 - reported like a failing stage
                 errors.append({"stage": "batch", "size": "batch", "backend": "numpy", "device": "cpu",
                                "error": f"{type(exc).__name__}: {exc}"})
+        if config.turntable:
+            from lvlgpu.bench.turntable import bench_turntable
+
+            steps, width, height = config.turntable
+            log.info("bench: turntable %dx%d, %d steps, beside the head path", width, height, steps)
+            try:
+                doc["turntable"] = bench_turntable(Path(tmp) / "turntable", steps=steps, width=width,
+                                                   height=height, repeat=rep, seed=config.seed)
+            except Exception as exc:  # noqa: BLE001 - reported like a failing stage
+                errors.append({"stage": "turntable", "size": f"{width}x{height}", "backend": "numpy",
+                               "device": "cpu", "error": f"{type(exc).__name__}: {exc}"})
     if config.scatter_points:
         log.info("bench: scatter-mean on %d points", config.scatter_points)
         inputs = stages.scatter_inputs(config.scatter_points)

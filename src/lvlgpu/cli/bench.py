@@ -46,7 +46,10 @@ def run(args) -> int:
     for name, why in doc["skipped_backends"].items():
         log.warning("bench: backend %s skipped (%s)", name, why)
     print(format_table(doc["rows"]))
-    for text in (format_batch(doc.get("batch")), format_must_show(doc["must_show"])):
+    from lvlgpu.bench.turntable import format_turntable
+
+    for text in (format_batch(doc.get("batch")), format_turntable(doc.get("turntable")),
+                 format_must_show(doc["must_show"])):
         if text:
             print(text)
     for err in doc["errors"]:

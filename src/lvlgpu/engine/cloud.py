@@ -141,6 +141,10 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
         log.warning("frames of %dx%d px are too small to search for the standard shift of %.1f px "
                     "(%d steps): every pair uses the standard shift, as with --shift fixed",
                     w, h, work.expected, k_total)
+    if settings.colour == "reproject":  # the stripe's glow, measured once for the whole scan
+        from lvlgpu.rangefinder.clear import sample_frames
+
+        work.measure_clearance(np.stack([scanset.read_frame(int(k)) for k in sample_frames(first, stop)]))
     bounds = chunk_bounds(n_frames, chunk, taper=not fixed_shapes)
     pieces_left = collections.Counter(k0 // chunk for k0, _ in bounds)
     timings = collections.defaultdict(float)
@@ -224,6 +228,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
               "unsearchable_pairs": int(len(shifts)) if work.unsearchable else 0,
               "standard_shift_pairs": int(len(shifts) - shifts.reliable.sum()), **colour_counts,
               **volume_counts, "stripe_clearance_px": _median_or_none(clearances),
+              "stripe_gap_rows": int(timings.pop("stripe_gap_rows", 0)),
               "undistort_failed": int(timings.pop("undistort_failed", 0))}
     if counts["undistort_failed"]:
         log.warning("cloud: %d laser pixels could not be undistorted (outside the lens model's "

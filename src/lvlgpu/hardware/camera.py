@@ -140,7 +140,9 @@ class SimCamera(Camera):
     A config with a ``[calibration]`` table is a real head: its frames are rendered through that
     camera model (lens distortion, laser plane, camera off the axis; lvlgpu.sim.calibrated, as
     ``lvlgpu simulate --device realistic`` renders them); without one the ideal head
-    (lvlgpu.sim.render_frame).
+    (lvlgpu.sim.render_frame). A turntable (``[scan] mount = "turntable"``, its calibration
+    placing the table) shows the simulator's table and objects turned to the commanded angle
+    (lvlgpu.sim.turntable, as ``lvlgpu simulate --device turntable``).
 
     Args:
         config: the scan set's settings (camera, laser, head position, calibration).
@@ -162,7 +164,11 @@ class SimCamera(Camera):
     def capture(self, k: int, angle_deg: float) -> np.ndarray:
         rng = np.random.default_rng([self.seed, int(k)])
         phi = math.radians(angle_deg)
-        if self.device is not None:
+        if self.config.scan.mount == "turntable":  # the table turned to phi under the still camera
+            from lvlgpu.sim.turntable import TurntableScene, render_turntable_frame
+
+            rgb, _ = render_turntable_frame(self.config, TurntableScene(), phi, rng=rng)
+        elif self.device is not None:
             from lvlgpu.sim.calibrated import render_calibrated
 
             rgb, _, _, _ = render_calibrated(self.room, self.config, self.device, phi, rng=rng)

@@ -95,6 +95,7 @@ class ChunkWork:
             crop = match_crop(match_geometry((h, w), expected_dx=self.expected), (h, w))
             self.grey = _grey_fn(be, las.color, crop)
         self.max_width = default_max_width(w)
+        self.clearance = None  # px, the scan's (measure_clearance); None: each chunk measures its own
         # a head's stripe lies right of cx; a turntable's laser crosses the optical axis at the
         # table, so its stripe shows on both sides
         self.c0 = 0 if self.turntable else laser_columns(model.cx, w)
@@ -148,7 +149,7 @@ class ChunkWork:
         src = be.to_numpy(source)[:n][fi, ri].astype(np.uint8)
         clearance = np.nan
         if settings.colour == "reproject" and len(fi):
-            clearance = stripe_clearance(host[:n], u_h)
+            clearance = self.clearance if self.clearance is not None else stripe_clearance(host[:n], u_h)
             colors, src = self._clear_colours(host, u_h, points, fi, colors, src, ang[:n], dx[:n],
                                               clearance)
         part = {"points": points, "colors": colors,
@@ -158,11 +159,20 @@ class ChunkWork:
                 "colour_source": src,
                 "_no_previous": fi == 0}  # the chunk's first frame: its previous one is read later
         t["clearance_px"] = [clearance]
+        t["stripe_gap_rows"] = stripe_gap_rows(u_h[:, self.rows])
         t["colour"] = time.perf_counter() - t4
         # laser pixels the lens model could not invert (reported, never placed)
         t["undistort_failed"] = 0 if failed is None else int(be.to_numpy(failed)[:n].sum())
         return part, sh, t
 
+
+    def measure_clearance(self, frames: np.ndarray) -> float:
+        """The stripe's clearance (:func:`lvlgpu.rangefinder.clear.stripe_clearance`) on a sample
+        of the scan's frames (N, H, W, 3), kept for every chunk: the same whatever the chunks."""
+        found = detect_laser(frames[:, :, self.c0:], color=self.laser_color, rows=self.row_sel,
+                             max_width=self.max_width)
+        self.clearance = stripe_clearance(frames, np.asarray(found.u) + self.c0)
+        return self.clearance
 
     def colour_dx(self, dx):
         """The shift the colour kernels step by: the measured one on a head; on a turntable the
@@ -224,6 +234,19 @@ class ChunkWork:
 
 
 SHIFT_FIELDS = ("dx", "dy", "score", "reliable", "measured_dx", "psr")
+
+
+def stripe_gap_rows(u: np.ndarray) -> int:
+    """Rows without a stripe between a frame's first and last stripe rows (the stripe vanished
+    there: black squares, markers, a dark surface): counted, never filled in. u: (B, R)."""
+    found = np.isfinite(u)
+    has = found.any(axis=1)
+    if not has.any():
+        return 0
+    r = found.shape[1]
+    first = np.argmax(found, axis=1)
+    last = r - 1 - np.argmax(found[:, ::-1], axis=1)
+    return int(((last - first + 1) - found.sum(axis=1))[has].sum())
 
 
 @functools.lru_cache(maxsize=16)

@@ -5,14 +5,14 @@ stripe has moved some 30 px away. On a turntable of 320 steps the next frame is 
 and a point near the axis has moved a pixel or two: it still lies under the stripe and its
 bloom, and takes the laser's colour. So every point is projected (through the calibrated camera
 model) into the frames around its own, nearest first, the next frame first of all (the paper's
-rule stays wherever that frame is clear): +1, -1, +2, -2, ... The first frame in which the point
+rule stays wherever that frame is clear): +1, -1, +2, -2, ... (:func:`offsets`). The first frame in which the point
 lands inside the image and at least ``clearance`` pixels from that frame's stripe in its row
 gives the colour.
 
 The clearance is measured, not assumed (:func:`stripe_clearance`): the profile of the frames
-across their stripes (every channel, relative to the scene a little farther out; per distance
-the dimmer of the two sides, the median over rows, so texture cancels and glow does not), and
-the distance beyond which it stays under ``GLOW_DN``, plus a pixel for the bilinear sample's
+across their stripes, each side on its own (every channel, relative to the scene a little
+farther out, the median over rows, so texture cancels and glow does not), and the distance at
+which the brighter side first falls to ``GLOW_DN``, plus a pixel for the bilinear sample's
 footprint.
 A saturated white core with bloom measures wider than a thin dim stripe.
 
@@ -21,16 +21,19 @@ Host-side numpy over one chunk's frames (the frames a chunk holds are the frames
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from lvlgpu.rangefinder.camera_model import world_to_pixels
 from lvlgpu.rangefinder.colour import (SOURCE_CLEAR, SOURCE_NEXT, SOURCE_PREVIOUS, apply_gamma,
                                       bilinear_sample, inside_image)
 
-GLOW_DN = 2.0          # the stripe's light below this (mean, any channel) no longer colours a point
-REACH_PX = 40          # the widest glow measured, pixels each side of the centre
-MAX_PROFILE_ROWS = 3000  # rows sampled for the profile
+GLOW_DN = 3.0          # the stripe's light below this (mean, any channel) no longer colours a point
+MIN_REACH_PX = 8       # the glow is measured at least this far (the frame's W / 16 otherwise)
+MAX_PROFILE_ROWS = 1000  # rows sampled for the profile
 MIN_PROFILE_ROWS = 20    # fewer detections: the profile is noise, the reach is used
+CLEARANCE_FRAMES = 8     # frames of the scan measured (the same whatever the chunks)
 MAX_OFFSET = 32          # frames searched each side
 FILL_ROWS = 12           # a row without a stripe takes the nearest row's within this many rows
 
@@ -53,14 +56,26 @@ def fill_rows(u: np.ndarray, reach: int) -> np.ndarray:
     return np.where(near, out, np.nan)
 
 
-def stripe_clearance(frames: np.ndarray, u: np.ndarray, *, reach: int = REACH_PX,
+def default_reach(width_px: int) -> int:
+    """How far from the stripe its glow is measured: W / 16 (40 px at 640, 60 at 960: a lens's
+    haze scales with the image), at least ``MIN_REACH_PX``."""
+    return max(MIN_REACH_PX, width_px // 16)
+
+
+def sample_frames(first: int, stop: int, n: int = CLEARANCE_FRAMES) -> np.ndarray:
+    """The frames the scan's clearance is measured on: ``n`` spread evenly over first..stop-1."""
+    return np.unique(np.linspace(first, stop - 1, min(n, stop - first)).round().astype(np.int64))
+
+
+def stripe_clearance(frames: np.ndarray, u: np.ndarray, *, reach: int | None = None,
                      glow_dn: float = GLOW_DN) -> float:
     """Pixels from the stripe centre beyond which the laser no longer lights the scene.
 
     Args:
         frames: (B, H, W, 3) uint8 frames with the stripe.
         u: (B, H) float stripe centre per row, NaN where none.
-        reach: the farthest distance measured (the baseline is taken just beyond it).
+        reach: the farthest distance measured (the baseline is taken just beyond it); default
+            :func:`default_reach`.
         glow_dn: the light (DN) that still counts as glow.
 
     Returns:
@@ -68,6 +83,7 @@ def stripe_clearance(frames: np.ndarray, u: np.ndarray, *, reach: int = REACH_PX
         rows were found.
     """
     b, h, w, _ = frames.shape
+    reach = default_reach(w) if reach is None else int(reach)
     fi, ri = np.nonzero(np.isfinite(u))
     if len(fi) == 0:
         return float(reach + 1)
@@ -81,20 +97,28 @@ def stripe_clearance(frames: np.ndarray, u: np.ndarray, *, reach: int = REACH_PX
         pick = np.linspace(0, len(fi) - 1, MAX_PROFILE_ROWS).round().astype(np.int64)
         fi, ri, c = fi[pick], ri[pick], c[pick]
     d = np.arange(-far, far + 1)
-    prof = frames[fi[:, None], ri[:, None], c[:, None] + d[None, :]].astype(np.float32)  # (n, D, 3)
+    prof = frames[fi[:, None], ri[:, None], c[:, None] + d[None, :]].astype(np.int16)  # (n, D, 3)
     base = np.median(prof[:, np.abs(d) > reach], axis=1, keepdims=True)  # the scene beyond
-    # glow lights both sides of the centre alike, texture does not: the dimmer side of each
-    # distance, the median over rows, the worst channel (a white core lights all three)
-    both = np.minimum(prof[:, far:far + reach + 1], prof[:, far::-1][:, :reach + 1])
-    excess = np.median(both - base, axis=0).max(axis=1)  # (reach + 1,) at distances 0..reach
-    lit = np.flatnonzero(excess > glow_dn)
-    clearance = (lit.max() + 1 if lit.size else 0) + 1  # + 1: the bilinear sample's footprint
+    clear_at = []
+    for side in (prof[:, far:far + reach + 1], prof[:, far::-1][:, :reach + 1]):
+        # the median over rows (texture cancels, glow does not), the worst channel (a white core
+        # lights all three); the glow ends where it first falls to glow_dn, walking outwards
+        excess = np.median(side - base, axis=0).max(axis=1)  # (reach + 1,) at 0..reach px
+        dim = np.flatnonzero(excess <= glow_dn)
+        clear_at.append(int(dim[0]) if dim.size else reach + 1)
+    clearance = max(clear_at) + 1  # + 1: the bilinear sample's footprint
     return float(max(clearance, 1))
 
 
 def offsets(max_offset: int = MAX_OFFSET) -> list[int]:
-    """The frames searched, nearest first and the next before the previous: +1, -1, +2, -2, ..."""
-    return [s * o for o in range(1, max_offset + 1) for s in (1, -1)]
+    """The frames searched, nearest first and the next before the previous: +1, -1, +2, -2, ...
+    every offset up to 4, then a quarter farther each time (a point leaves the glow steadily:
+    the frame found is within a quarter of the nearest clear one, at a fifth of the work)."""
+    steps, o = [], 1
+    while o <= max_offset:
+        steps.append(o)
+        o = o + 1 if o < 4 else int(math.ceil(o * 1.25))
+    return [s * o for o in steps for s in (1, -1)]
 
 
 def clear_colours(images: np.ndarray, stripes: np.ndarray, points: np.ndarray, frame: np.ndarray,
