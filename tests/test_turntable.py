@@ -202,3 +202,55 @@ def test_acquire_turns_a_turntable_on_grbl(tmp_path):
         np.testing.assert_array_equal(got.read_frame(k), want.read_frame(k))
     log = [json.loads(line) for line in (out / LOG_NAME).read_text().splitlines()]
     assert [round(r["commanded_deg"], 6) for r in log] == [round(30.0 * k, 6) for k in range(12)]
+
+
+@pytest.mark.slow
+def test_planes_of_a_turntable_cloud(turntable_scan, turntable_cloud):
+    """The planes stage on a turntable's cloud (issue 21's planes check, for the turntable): the table
+    top is found level in the table's frame at its true height, and nothing off the true surfaces
+    (the cylinder's cap, seen nearly edge-on from 1 cm above it, may or may not make the area)."""
+    from lvlgpu.config import LevelSettings
+    from lvlgpu.planes.extract import extract_planes
+
+    scene = turntable_scan.scene
+    settings = LevelSettings(qd_m=0.004, min_area_m2=0.003, level_step_m=0.002, max_gap_m=0.02,
+                             min_hole_m2=0.0005)
+    res = extract_planes(turntable_cloud.points, turntable_cloud.colors, settings=settings)
+    records = [p.record for p in res.planes]
+    heights = [r["offset_m"] * np.sign(r["normal"][2]) for r in records]
+    assert records, "no plane found"
+    for rec, z in zip(records, heights):
+        assert abs(rec["normal"][2]) >= np.cos(np.radians(0.1))
+        assert min(abs(z), abs(z - scene.cylinder_height_m)) <= 0.3e-3, heights
+    table = [r for r, z in zip(records, heights) if abs(z) <= 0.3e-3]
+    assert len(table) == 1
+    top_area = np.pi * scene.table_radius_m ** 2
+    assert 0.6 * top_area <= table[0]["area_m2"] <= top_area
+
+
+@pytest.mark.slow
+def test_stripe_on_the_still_wall_repeats(turntable_scan):
+    """The stripe on the still wall behind the table (saturated cores with bloom, 2 DN noise) repeats
+    within 0.05 px across the 320 frames (the real webcam's figure), in rows it crosses in every frame."""
+    from lvlgpu.rangefinder.laser import detect_laser
+
+    scan = turntable_scan.scanset()
+    rows = slice(0, 170)  # above the objects: the wall alone
+    u = np.concatenate([np.asarray(detect_laser(np.stack([scan.read_frame(k)[rows] for k in range(k0, k0 + 32)])).u)
+                        for k0 in range(0, len(scan), 32)])
+    always = np.isfinite(u).all(axis=0)
+    assert always.sum() >= 100
+    assert np.median(np.std(u[:, always], axis=0)) <= 0.05
+
+
+def test_run_on_a_turntable_reports_the_mount(small_turntable, tmp_path, capsys):
+    """`lvlgpu run` follows the mount: summary.json counts the background dropped and the colour
+    sources, and report.html says so."""
+    out = tmp_path / "out"
+    rc, err = _cli(capsys, "-q", "run", str(small_turntable.root), "-o", str(out))
+    assert rc == 0, err
+    counts = json.loads((out / "summary.json").read_text())["cloud_stats"]["counts"]
+    assert counts["background_points_dropped"] > 0
+    assert sum(counts["colour_sources"].values()) == counts["points"]
+    html = (out / "report.html").read_text()
+    assert "Mount: turntable" in html and "background points outside the working volume" in html

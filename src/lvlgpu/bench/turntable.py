@@ -28,15 +28,22 @@ def head_twin_config(config):
 
 
 def write_head_twin(root: Path, out: Path) -> Path:
-    """A scan set folder ``out`` with the head twin's scan.toml and ``root``'s frames (a link)."""
+    """A scan set folder ``out`` with the head twin's scan.toml and ``root``'s frames (hard links
+    where the file system allows, copies elsewhere; a scan set refuses links out of it)."""
+    import shutil
+
     from lvlgpu.io.scanset import ScanSet, write_scan_toml
 
     scan = ScanSet(root)
-    out.mkdir(parents=True, exist_ok=True)
-    frames_dir = Path(scan.config.scan.frames.format(k=0)).parts[0]
-    link = out / frames_dir
-    if not link.exists():
-        link.symlink_to((Path(root) / frames_dir).resolve(), target_is_directory=True)
+    for k in range(len(scan)):
+        src = scan.frame_path(k)
+        dst = Path(out) / src.relative_to(Path(root))
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if not dst.exists():
+            try:
+                os.link(src, dst)
+            except OSError:
+                shutil.copyfile(src, dst)
     write_scan_toml(out, head_twin_config(scan.config))
     return out
 

@@ -278,7 +278,35 @@ def _rangefinder_section(figs: dict | None, summary: dict, cloud) -> str:
     ]
     body = "".join(f'<figure class="figure" id="figure-{name.replace(" ", "-")}">{svg}'
                    f"<figcaption>{esc(caption)}</figcaption></figure>" for name, svg, caption in figures)
-    return head + f'<div class="figures">{body}</div>' + _calibration(summary, cloud) + "</section>"
+    return (head + f'<div class="figures">{body}</div>' + _mount_and_colours(cloud)
+            + _calibration(summary, cloud) + "</section>")
+
+
+def _mount_and_colours(cloud) -> str:
+    """The mount, the working volume's drop and where the colours came from (issue 22)."""
+    stats = getattr(cloud, "stats", None) or {}
+    counts = stats.get("counts", {})
+    sources = counts.get("colour_sources")
+    if not sources:
+        return ""
+    mount = stats.get("mount", "head")
+    parts = [f"Mount: {mount}" + (" (the table turns under the still camera; the cloud is in the "
+                                  "table's frame, the turn is the stepper's)." if mount == "turntable" else ".")]
+    if "background_points_dropped" in counts:
+        vol = counts.get("working_volume", {})
+        parts.append(f"{counts['background_points_dropped']:,} background points outside the working volume "
+                     f"(radius {vol.get('radius_m', 0):g} m, height {vol.get('height_m', 0):g} m) dropped.")
+    names = {"next": "the next frame", "previous": "the previous frame",
+             "nearest_clear": "the nearest frame clear of the stripe", "under_glow": "under the stripe's glow",
+             "none": "uncoloured"}
+    parts.append("Colours: " + ", ".join(f"{sources.get(k, 0):,} {v}" for k, v in names.items()
+                                         if sources.get(k)) + ".")
+    if counts.get("stripe_clearance_px") is not None:
+        parts.append(f"Stripe clearance measured: {counts['stripe_clearance_px']:g} px.")
+    if counts.get("stripe_gap_rows"):
+        parts.append(f"{counts['stripe_gap_rows']:,} rows where the stripe vanished (dark surfaces), "
+                     "counted, not filled in.")
+    return '<p id="mount-and-colours">' + esc(" ".join(parts)) + "</p>"
 
 
 def _calibration(summary: dict, cloud) -> str:

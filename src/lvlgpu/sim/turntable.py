@@ -171,22 +171,20 @@ def _hit_objects(scene: TurntableScene, o, d):
         best = np.where(better, t, best)
         sid[better] = code
 
-    def at(t):
-        return o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
+    def at(t, axis):  # one coordinate of the hit (a whole (N, 3) array each time costs)
+        return o[..., axis] + np.where(np.isfinite(t), t, 0.0) * d[:, axis]
 
     t = _plane(o, d, 2, 0.0)
-    p = at(t)
-    take(t, TABLE, p[:, 0] ** 2 + p[:, 1] ** 2 <= scene.table_radius_m ** 2)
+    take(t, TABLE, at(t, 0) ** 2 + at(t, 1) ** 2 <= scene.table_radius_m ** 2)
     t = _vertical_cylinder(o, d, 0.0, 0.0, scene.table_radius_m)
-    z = at(t)[:, 2]
+    z = at(t, 2)
     take(t, RIM, (z <= 0.0) & (z >= -scene.rim_depth_m))
     cx, cy = scene.cylinder_xy_m
     t = _vertical_cylinder(o, d, cx, cy, scene.cylinder_radius_m)
-    z = at(t)[:, 2]
+    z = at(t, 2)
     take(t, CYLINDER, (z >= 0.0) & (z <= scene.cylinder_height_m))
     t = _plane(o, d, 2, scene.cylinder_height_m)
-    p = at(t)
-    take(t, CAP, (p[:, 0] - cx) ** 2 + (p[:, 1] - cy) ** 2 <= scene.cylinder_radius_m ** 2)
+    take(t, CAP, (at(t, 0) - cx) ** 2 + (at(t, 1) - cy) ** 2 <= scene.cylinder_radius_m ** 2)
     take(_sphere(o, d, scene.sphere_center_m, scene.sphere_radius_m), SPHERE, np.ones(len(d), bool))
     return best, sid
 
