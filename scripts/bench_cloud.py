@@ -457,14 +457,15 @@ def turntable_main(args) -> int:
         tmp = Path(tmp)
         root = args.scanset or simulate_turntable(tmp / "table", seed=0).root
         write_head_twin(Path(root), Path(str(root) + "-head"))
-        entry = measure_all(("cloud", "cloud_head_twin"), Path(root), tmp / "out.ply", args.repeats)
+        entry = measure_all(("decode", "cloud", "cloud_head_twin"), Path(root), tmp / "out.ply", args.repeats)
         inproc = bench_turntable(tmp / "inproc", root=Path(root), repeat=args.repeats)
     t, h = entry["cloud"]["median_wall_s"], entry["cloud_head_twin"]["median_wall_s"]
-    report.update(entry=entry, in_process=inproc, turntable_over_head_wall=t / h,
+    d = entry["decode"]["median_wall_s"]
+    report.update(entry=entry, in_process=inproc, turntable_over_head_wall=t / h, turntable_over_decode=t / d,
                   targets={"ratio_at_most": TARGET_RATIO, "turntable_s_at_most": TARGET_S},
                   when=time.strftime("%Y-%m-%d %H:%M:%S"), load_average=list(os.getloadavg()))
     print(f"turntable / head on the same frames: `lvlgpu cloud` {t:.2f} vs {h:.2f} s ({t / h:.3f}x, "
-          f"target <= {TARGET_RATIO}x); in process from disk {inproc['disk']['turntable_s']:.2f} s "
+          f"target <= {TARGET_RATIO}x); decoding the frames alone {d:.2f} s ({t / d:.2f}x); in process from disk {inproc['disk']['turntable_s']:.2f} s "
           f"(target <= {TARGET_S:g} s), {inproc['disk']['ratio']:.3f}x; in memory "
           f"{inproc['compute']['ratio']:.3f}x; load average {os.getloadavg()[0]:.1f}")
     args.json.write_text(json.dumps(report, indent=2))

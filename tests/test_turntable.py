@@ -254,3 +254,9 @@ def test_run_on_a_turntable_reports_the_mount(small_turntable, tmp_path, capsys)
     assert sum(counts["colour_sources"].values()) == counts["points"]
     html = (out / "report.html").read_text()
     assert "Mount: turntable" in html and "background points outside the working volume" in html
+
+
+def test_shift_colours_on_a_turntable_are_bad_input(small_turntable, tmp_path, capsys):
+    out = tmp_path / "c.ply"
+    _refused(*_cli(capsys, "cloud", str(small_turntable.root), "-o", str(out), "--colour", "shift"), "--colour")
+    assert not out.exists()

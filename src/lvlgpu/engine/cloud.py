@@ -133,6 +133,13 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     chunk = chunk_size(settings, tuple(scanset.shape), mount=scanset.config.scan.mount)
     fixed_shapes = be.name == "jax"  # pad the last chunk: one compiled program per scan shape
     calibration, calibration_source = calibration_in_force(scanset, settings)
+    if scanset.config.scan.mount == "turntable":
+        if settings.colour == "shift":  # eq. 10's one shift per pair is a head's: the object turns here
+            raise InputError("a turntable's colours are reprojected (one image shift per pair "
+                             "describes a turning head, not a turning object)", key="--colour")
+        if settings.shift != "fixed":
+            log.debug("turntable: the turn is the stepper's, no image shift is searched (--shift %s)",
+                      settings.shift)
     work = ChunkWork(scanset.config, calibration, settings, be, shape=tuple(scanset.shape),
                      angles_rad=scanset.angles_rad(), chunk=chunk, first=first,
                      fixed_shapes=fixed_shapes)
