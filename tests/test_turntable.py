@@ -76,8 +76,12 @@ def test_turntable_table_top_flat(turntable_scan, turntable_cloud):
 
 @pytest.mark.slow
 def test_turntable_true_colours(turntable_scan, turntable_cloud):
-    """Must show: colour median |dRGB| <= 6 against the surfaces' true colours; the frames that gave
-    them are counted, and most lie beyond the next frame (the next one is under the glow)."""
+    """Must show: colour median |dRGB| <= 6 against the surfaces' true colours; the sources are
+    counted, most points take a farther frame, and the paper's next frame alone would be far off
+    here (1.125 deg later the point still lies under the stripe's glow)."""
+    from lvlgpu.rangefinder.camera_model import CameraModel, world_to_pixels
+    from lvlgpu.rangefinder.colour import bilinear_sample
+
     cloud, scene = turntable_cloud, turntable_scan.scene
     p = cloud.points.astype(np.float64)
     d, sid = surface_distance(scene, p)
@@ -85,14 +89,30 @@ def test_turntable_true_colours(turntable_scan, turntable_cloud):
     truth = true_rgb(scene, sid[on], nearest_surface_point(scene, p[on], sid[on]))
     err = np.abs(cloud.colors[on].astype(float) - truth)
     assert np.median(err) <= 6
-    sources = cloud.stats["counts"]["colour_sources"]
+    counts = cloud.stats["counts"]
+    sources = counts["colour_sources"]
     assert sum(sources.values()) == len(cloud.points)
     assert sources["nearest_clear"] >= 0.5 * len(cloud.points)
-    # the paper's next-frame rule alone would be far off here: the glow lies on the points
-    glow = cloud.extra["colour_source"][on] == SOURCE_GLOW
-    clear = cloud.extra["colour_source"][on] == SOURCE_CLEAR
-    assert np.median(err[glow]) > 3 * np.median(err[clear])
-    assert cloud.stats["counts"]["stripe_clearance_px"] >= 3
+    src = cloud.extra["colour_source"][on]
+    assert np.median(err[src == SOURCE_CLEAR]) <= 3 and np.median(err[src == SOURCE_GLOW]) <= 6
+    assert counts["stripe_clearance_px"] >= 3
+    # the next frame's colour of every point, through the true model: the laser's, not the surface's
+    scan = turntable_scan.scanset()
+    cal = scan.config.calibration
+    model, k_total = CameraModel.from_calibration(cal), len(scan)
+    frame = cloud.extra["frame"][on].astype(np.int64)
+    nxt = np.zeros_like(truth)
+    for k in range(0, k_total, 40):  # every 40th frame: enough points, few frames read
+        sel = np.flatnonzero(frame == k)
+        if not sel.size:
+            continue
+        phi = -np.radians(scan.config.scan.angles_deg()[(k + 1) % k_total]) * np.ones(sel.size)
+        x, y = world_to_pixels(p[on][sel], phi, model, (0.0, 0.0, 0.0))
+        img = scan.read_frame((k + 1) % k_total)[None]
+        nxt[sel] = bilinear_sample(img, np.zeros(sel.size, np.int32), x, y)
+    sampled = np.isin(frame, np.arange(0, k_total, 40))
+    next_err = np.abs(nxt[sampled] - truth[sampled])
+    assert np.median(next_err) >= 3 * max(np.median(err[sampled]), 1.0)
 
 
 def test_turntable_config_keys(tmp_path):
@@ -260,3 +280,25 @@ def test_shift_colours_on_a_turntable_are_bad_input(small_turntable, tmp_path, c
     out = tmp_path / "c.ply"
     _refused(*_cli(capsys, "cloud", str(small_turntable.root), "-o", str(out), "--colour", "shift"), "--colour")
     assert not out.exists()
+
+
+def test_calibration_file_without_mount_on_a_turntable(small_turntable, tmp_path):
+    """A hand-written --calibration table without `mount`, used on a turntable scan, keeps its
+    table-top point (it is read as a turntable's): the same cloud as the scan.toml's own table."""
+    import tomllib
+
+    import tomli_w
+
+    from lvlgpu.config import load_calibration
+    from lvlgpu.io.scanset import ScanSet
+
+    table = tomllib.loads((small_turntable.root / "scan.toml").read_text())["calibration"]
+    table.pop("mount")
+    cal_file = tmp_path / "calibration.toml"
+    cal_file.write_text(tomli_w.dumps({"calibration": table}))
+    root = _copy(small_turntable, tmp_path, lambda d: d.pop("calibration"))
+    ref = scan_to_cloud(small_turntable.scanset(), CloudSettings())
+    got = scan_to_cloud(ScanSet(root), CloudSettings(calibration=load_calibration(cal_file),
+                                                     calibration_source=str(cal_file)))
+    assert load_calibration(cal_file).head_center_m != pytest.approx(table["head_center_m"])  # as a head's
+    np.testing.assert_allclose(got.points, ref.points, atol=1e-6)

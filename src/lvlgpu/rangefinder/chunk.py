@@ -182,8 +182,8 @@ class ChunkWork:
 
     def _clear_colours(self, host, u_h, points, fi, colors, src, ang, dx, clearance):
         """Recolour the chunk's points from the nearest frame where they lie clear of the stripe
-        (:mod:`lvlgpu.rangefinder.clear`); where none is, they keep the next/previous frame's
-        colour, counted as under the glow."""
+        (:mod:`lvlgpu.rangefinder.clear`); where none is, from the frame where they lay farthest
+        from it, counted as under the glow."""
         n = len(ang)
         # the images' angles relative to each other, by the same steps as the next-frame rule
         steps = np.arctan(np.asarray(dx, np.float64) / self.f_px)
@@ -197,10 +197,9 @@ class ChunkWork:
                                         model=self.model, position_m=self.position_m,
                                         clearance=clearance, gamma=float(self.settings.gamma),
                                         phi_shift=(ang - image_phi[:n])[fi])
-        found = got_src != SOURCE_NONE
+        found = got_src != SOURCE_NONE  # clear, or the least glowing frame (SOURCE_GLOW)
         colors = np.where(found[:, None], got, colors)
-        glow = ~found & ((src == SOURCE_NEXT) | (src == SOURCE_PREVIOUS))
-        src = np.where(found, got_src, np.where(glow, np.uint8(SOURCE_GLOW), src)).astype(np.uint8)
+        src = np.where(found, got_src, src).astype(np.uint8)
         return colors, src
 
     def colour_from_previous(self, prev: np.ndarray, points, ppx, rows, *, k: int, dx_prev: float):

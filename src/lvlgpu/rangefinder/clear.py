@@ -7,7 +7,7 @@ bloom, and takes the laser's colour. So every point is projected (through the ca
 model) into the frames around its own, nearest first, the next frame first of all (the paper's
 rule stays wherever that frame is clear): +1, -1, +2, -2, ... (:func:`offsets`). The first frame in which the point
 lands inside the image and at least ``clearance`` pixels from that frame's stripe in its row
-gives the colour.
+gives the colour; where none is clear, the one where it lay farthest from the stripe does.
 
 The clearance is measured, not assumed (:func:`stripe_clearance`): the profile of the frames
 across their stripes, each side on its own (every channel, relative to the scene a little
@@ -26,8 +26,8 @@ import math
 import numpy as np
 
 from lvlgpu.rangefinder.camera_model import world_to_pixels
-from lvlgpu.rangefinder.colour import (SOURCE_CLEAR, SOURCE_NEXT, SOURCE_PREVIOUS, apply_gamma,
-                                      bilinear_sample, inside_image)
+from lvlgpu.rangefinder.colour import (SOURCE_CLEAR, SOURCE_GLOW, SOURCE_NEXT, SOURCE_PREVIOUS,
+                                      apply_gamma, bilinear_sample, inside_image)
 
 GLOW_DN = 3.0          # the stripe's light below this (mean, any channel) no longer colours a point
 MIN_REACH_PX = 8       # the glow is measured at least this far (the frame's W / 16 otherwise)
@@ -140,8 +140,9 @@ def clear_colours(images: np.ndarray, stripes: np.ndarray, points: np.ndarray, f
 
     Returns:
         colors (N, 3) uint8, source (N,) uint8 (SOURCE_NEXT for +1, SOURCE_PREVIOUS for -1,
-        SOURCE_CLEAR for a farther frame, 0 where no image is clear: keep what the caller has),
-        and offset (N,) int8 (0 where none).
+        SOURCE_CLEAR for a farther frame; SOURCE_GLOW where no image is clear: the colour of the
+        image where the point lay farthest from the stripe, the least glow; 0 where the point
+        landed in no image: keep what the caller has), and offset (N,) int8 (0 where none).
     """
     n_img, h, w, _ = images.shape
     n = len(points)
@@ -150,6 +151,9 @@ def clear_colours(images: np.ndarray, stripes: np.ndarray, points: np.ndarray, f
     offset = np.zeros(n, np.int8)
     todo = np.arange(n)
     pts = np.asarray(points, np.float32)
+    # the least glowing image seen so far of every point: its distance from the stripe, where
+    best_d = np.full(n, -1.0, np.float32)
+    best = np.zeros((n, 3), np.float32)  # image, x, y
     for o in offsets(max_offset):
         if todo.size == 0:
             break
@@ -163,7 +167,13 @@ def clear_colours(images: np.ndarray, stripes: np.ndarray, points: np.ndarray, f
         inside = inside_image(x, y, width=w, height=h)
         row = np.clip(np.round(np.nan_to_num(y)), 0, h - 1).astype(np.int64)
         stripe = stripes[j, row]
-        clear = inside & (np.isnan(stripe) | (np.abs(x - stripe) > clearance))
+        dist = np.where(np.isnan(stripe), np.inf, np.abs(x - stripe))
+        clear = inside & (dist > clearance)
+        better = inside & (dist > best_d[cand])
+        if better.any():
+            b = cand[better]
+            best_d[b] = dist[better]
+            best[b] = np.stack([j[better], x[better], y[better]], axis=1)
         got, jj = cand[clear], j[clear]
         if got.size:
             colors[got] = apply_gamma(bilinear_sample(images, jj.astype(np.int32), x[clear], y[clear]),
@@ -171,4 +181,9 @@ def clear_colours(images: np.ndarray, stripes: np.ndarray, points: np.ndarray, f
             source[got] = SOURCE_NEXT if o == 1 else (SOURCE_PREVIOUS if o == -1 else SOURCE_CLEAR)
             offset[got] = o
             todo = np.setdiff1d(todo, got, assume_unique=True)
+    glow = todo[best_d[todo] >= 0]
+    if glow.size:
+        colors[glow] = apply_gamma(bilinear_sample(images, best[glow, 0].astype(np.int32), best[glow, 1],
+                                                   best[glow, 2]), gamma=gamma)
+        source[glow] = SOURCE_GLOW
     return colors, source, offset
