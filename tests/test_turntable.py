@@ -16,7 +16,7 @@ import pytest
 from lvlgpu.config import CloudSettings, load_scanset_config
 from lvlgpu.engine.cloud import scan_to_cloud
 from lvlgpu.rangefinder.colour import SOURCE_CLEAR, SOURCE_GLOW
-from lvlgpu.sim.turntable import (BACKGROUND, TABLE, TurntableScene, nearest_surface_point,
+from lvlgpu.sim.turntable import (TABLE, nearest_surface_point,
                                   simulate_turntable, surface_distance, true_rgb, turntable_config)
 
 from lvlgpu.cli.main import main

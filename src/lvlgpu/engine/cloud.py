@@ -156,7 +156,6 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     pieces_left = collections.Counter(k0 // chunk for k0, _ in bounds)
     timings = collections.defaultdict(float)
     parts: list[dict] = []
-    clearances: list[float] = []
     shift_parts: list[ShiftResult] = []
     bar = progress(total=n_frames, desc="cloud", unit="frame") if progress is not None else None
     t_start = time.perf_counter()
@@ -177,10 +176,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
             parts.append(part)
             shift_parts.append(sh)
             for key, v in t.items():
-                if key == "clearance_px":
-                    clearances.extend(v)
-                else:
-                    timings[key] += v
+                timings[key] += v
             pieces_left[c] -= 1
             if pieces_left[c] == 0:
                 reader.release(c)  # its buffer takes a later chunk
@@ -234,7 +230,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
               "decode_threads": decode_threads, "compute_threads": compute_threads,
               "unsearchable_pairs": int(len(shifts)) if work.unsearchable else 0,
               "standard_shift_pairs": int(len(shifts) - shifts.reliable.sum()), **colour_counts,
-              **volume_counts, "stripe_clearance_px": _median_or_none(clearances),
+              **volume_counts, "stripe_clearance_px": work.clearance,
               "stripe_gap_rows": int(timings.pop("stripe_gap_rows", 0)),
               "undistort_failed": int(timings.pop("undistort_failed", 0))}
     if counts["undistort_failed"]:
@@ -322,11 +318,6 @@ def _working_volume(scanset, calibration, merged) -> dict:
         merged[key] = merged[key][keep]
     return {"background_points_dropped": int(len(p) - n_in),
             "working_volume": {"radius_m": radius, "height_m": height}}
-
-
-def _median_or_none(values) -> float | None:
-    finite = [v for v in values if np.isfinite(v)]
-    return float(np.median(finite)) if finite else None
 
 
 def _frame_range(frames, k_total: int) -> tuple[int, int]:

@@ -31,10 +31,9 @@ import numpy as np
 from lvlgpu.backend import array_device
 from lvlgpu.rangefinder.camera_model import CameraModel, pixels_to_world
 from lvlgpu.rangefinder.clear import FILL_ROWS, clear_colours, fill_rows, stripe_clearance
-from lvlgpu.rangefinder.colour import (apply_gamma, bilinear_sample, colour_by_reprojection,
-                                      colour_by_shift, colour_next_or_previous, inside_image,
-                                      project_points, SOURCE_GLOW, SOURCE_NEXT, SOURCE_NONE,
-                                      SOURCE_PREVIOUS)
+from lvlgpu.rangefinder.colour import (SOURCE_NONE, apply_gamma, bilinear_sample,
+                                      colour_by_reprojection, colour_by_shift,
+                                      colour_next_or_previous, inside_image, project_points)
 from lvlgpu.rangefinder.laser import LaserLine, default_max_width, detect_laser, laser_columns, sample_rows
 from lvlgpu.rangefinder.shift import (ShiftResult, estimate_shifts, match_crop, match_geometry,
                                       searchable_geometry, shift_grey, standard_shift)
@@ -147,7 +146,6 @@ class ChunkWork:
         fi, ri = np.nonzero(np.isfinite(u_h) & np.all(np.isfinite(pts_h), axis=2))
         points, colors = pts_h[fi, ri].astype(np.float32), cols_h[fi, ri]
         src = be.to_numpy(source)[:n][fi, ri].astype(np.uint8)
-        clearance = np.nan
         if settings.colour == "reproject" and len(fi):
             clearance = self.clearance if self.clearance is not None else stripe_clearance(host[:n], u_h)
             colors, src = self._clear_colours(host, u_h, points, fi, colors, src, ang[:n], dx[:n],
@@ -158,13 +156,11 @@ class ChunkWork:
                 "reliable": sh.reliable[fi].astype(np.uint8),
                 "colour_source": src,
                 "_no_previous": fi == 0}  # the chunk's first frame: its previous one is read later
-        t["clearance_px"] = [clearance]
         t["stripe_gap_rows"] = stripe_gap_rows(u_h[:, self.rows])
         t["colour"] = time.perf_counter() - t4
         # laser pixels the lens model could not invert (reported, never placed)
         t["undistort_failed"] = 0 if failed is None else int(be.to_numpy(failed)[:n].sum())
         return part, sh, t
-
 
     def measure_clearance(self, frames: np.ndarray) -> float:
         """The stripe's clearance (:func:`lvlgpu.rangefinder.clear.stripe_clearance`) on a sample

@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from lvlgpu.config import CalibrationConfig, ScanSetConfig, load_scanset_config, preset_path
-from lvlgpu.io.atomic import atomic_dir, write_text_atomic
+from lvlgpu.io.atomic import atomic_dir
 from lvlgpu.io.scanset import ScanSet, write_frame, write_scan_toml
 from lvlgpu.sim.render import gaussian_noise
 
@@ -378,7 +378,7 @@ class _Rig:
         table = rotate_z(rest, -phi)
         return t, sid, rest, table
 
-    def lit(self, rest, table, sid, phi):
+    def lit(self, rest, table, phi):
         """(N,) bool: the emitter sees the point (no object of the table between)."""
         to = self.emitter[None, :] - rest
         dist = np.linalg.norm(to, axis=1)
@@ -413,7 +413,7 @@ class _Rig:
                 if on.size:
                     pts = np.where(np.isin(ss[on], BACKGROUND)[:, None], rs[on], tb[on])
                     refl = _reflectance(true_rgb(self.scene, ss[on], pts))
-                    seen = self.lit(rs[on], tb[on], ss[on], phi)
+                    seen = self.lit(rs[on], tb[on], phi)
                     acc[on] += np.where(seen, sheet[on] * refl, 0.0)
             light[near] = LASER_DN * acc / len(SUBCOLUMNS)
         light = light.reshape(h, w).astype(np.float32)
@@ -483,7 +483,10 @@ def simulate_turntable(out_dir: str | Path, *, config: ScanSetConfig | None = No
     rig = _rig(config, scene)
     k_total = config.scan.steps
     angles = np.radians(config.scan.angles_deg())
-    workers = workers or min(8, max(1, len(__import__("os").sched_getaffinity(0))))
+    if workers is None:
+        from lvlgpu.engine.frames import usable_cpus
+
+        workers = min(8, max(1, usable_cpus()))
 
     def one(k):
         rng = np.random.default_rng([seed, k])
