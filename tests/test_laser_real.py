@@ -95,3 +95,31 @@ def test_stripe_on_black_squares_is_counted_not_guessed():
     gaps = stripe_gap_rows(u[None])
     lost = (~found & np.isfinite(truth)).sum()
     assert gaps >= lost * 0.5 and gaps > 0  # counted in the summary as stripe_gap_rows
+
+
+def test_white_core_as_measured_on_the_real_webcam():
+    """Issue 22's real stripe: in the core all three channels clip (blue 255, green 253, red 188), so
+    green's excess over red and blue is negative where the laser is strongest; with bloom around it
+    and texture under it. The centre is still found in every row, unbiased to 0.05 px."""
+    rng = np.random.default_rng(5)
+    h, w = 64, 240
+    cols = np.arange(w, dtype=np.float64)
+    centres = 100.0 + 0.37 * np.arange(h)  # a slanted stripe: every sub-pixel phase
+    frame = np.zeros((h, w, 3))
+    texture = 90 + 40 * np.sin(cols / 7.0)[None, :] + 20 * np.cos(np.arange(h) / 5.0)[:, None]
+    for r, u0 in enumerate(centres):
+        light = 320 * np.exp(-0.5 * ((cols - u0) / 1.1) ** 2)      # the core
+        light += 40 * np.exp(-0.5 * ((cols - u0) / 5.0) ** 2)      # the bloom
+        frame[r, :, 0] = texture[r] * 0.5 + 0.3 * light
+        frame[r, :, 1] = texture[r] + light
+        frame[r, :, 2] = texture[r] * 0.9 + 1.0 * light
+    frame += rng.normal(0, 1.5, frame.shape)
+    frame = np.minimum(frame, np.array([255.0, 253.0, 255.0]))     # green's plateau at 253
+    frame = np.clip(frame, 0, 255).round().astype(np.uint8)
+    core = frame[np.arange(h), np.round(centres).astype(int)]
+    assert (core[:, 1].astype(int) < core[:, 2]).all() and (core[:, 0] < 200).all()  # green not the top
+    line = detect_laser(frame[None], color="green")
+    u = np.asarray(line.u)[0]
+    assert np.isfinite(u).all() and np.asarray(line.saturated)[0].all()
+    err = u - centres
+    assert np.sqrt(np.mean(err ** 2)) <= 0.2 and abs(np.mean(err)) <= 0.05  # README: saturated rows <= 0.2 px RMS
