@@ -62,7 +62,8 @@ def test_turntable_surface_and_background(turntable_scan, turntable_cloud):
 
 @pytest.mark.slow
 def test_turntable_table_top_flat(turntable_scan, turntable_cloud):
-    """Must show: the table top flat to <= 0.3 mm RMS, and level in the table's frame (z = 0)."""
+    """Must show: the table top flat to <= 0.3 mm RMS, level in the table's frame (z = 0), and
+    covered in >= 80 % of its free 5 mm cells."""
     p = turntable_cloud.points.astype(np.float64)
     d, sid = surface_distance(turntable_scan.scene, p)
     top = (sid == TABLE) & (d <= ON_SURFACE_M) & (np.hypot(p[:, 0], p[:, 1]) < 0.105)
@@ -72,6 +73,18 @@ def test_turntable_table_top_flat(turntable_scan, turntable_cloud):
     rms = np.sqrt(np.mean((p[top, 2] - a @ coef) ** 2))
     assert rms <= 0.3e-3
     assert np.degrees(np.arctan(np.hypot(*coef[:2]))) <= 0.05 and abs(coef[2]) <= 0.2e-3
+    # the real target's coverage: >= 80 % of the table top's 5 mm cells that the objects leave free
+    scene, q = turntable_scan.scene, 0.005
+    centres = np.arange(-scene.table_radius_m, scene.table_radius_m, q) + q / 2
+    cx, cy = np.meshgrid(centres, centres)
+    cells = np.c_[cx.ravel(), cy.ravel()]
+    free = (np.hypot(*cells.T) <= scene.table_radius_m - q) \
+        & (np.hypot(*(cells - scene.cylinder_xy_m).T) > scene.cylinder_radius_m + q) \
+        & (np.hypot(*(cells - scene.sphere_center_m[:2]).T) > 0.012 + q)  # the sphere's foot
+    ij = np.floor((p[top, :2] + scene.table_radius_m) / q).astype(int)
+    covered = np.zeros((len(centres), len(centres)), bool)
+    covered[ij[:, 1], ij[:, 0]] = True
+    assert covered.ravel()[free].mean() >= 0.8
 
 
 @pytest.mark.slow
