@@ -149,9 +149,11 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
                     "(%d steps): every pair uses the standard shift, as with --shift fixed",
                     w, h, work.expected, k_total)
     if settings.colour == "reproject":  # the stripe's glow, measured once for the whole scan
-        from lvlgpu.rangefinder.clear import sample_frames
+        from lvlgpu.rangefinder.clear import CLEARANCE_FRAMES, sample_frames
 
-        work.measure_clearance(np.stack([scanset.read_frame(int(k)) for k in sample_frames(first, stop)]))
+        n_sample = CLEARANCE_FRAMES if work.turntable else 2  # a head's: enough to rule the search out
+        work.measure_clearance(np.stack([scanset.read_frame(int(k))
+                                         for k in sample_frames(first, stop, n_sample)]))
     bounds = chunk_bounds(n_frames, chunk, taper=not fixed_shapes)
     pieces_left = collections.Counter(k0 // chunk for k0, _ in bounds)
     timings = collections.defaultdict(float)

@@ -95,6 +95,7 @@ class ChunkWork:
             self.grey = _grey_fn(be, las.color, crop)
         self.max_width = default_max_width(w)
         self.clearance = None  # px, the scan's (measure_clearance); None: each chunk measures its own
+        self.clear_search = True  # search frames clear of the stripe (off: the next frame is, always)
         # a head's stripe lies right of cx; a turntable's laser crosses the optical axis at the
         # table, so its stripe shows on both sides
         self.c0 = 0 if self.turntable else laser_columns(model.cx, w)
@@ -146,7 +147,7 @@ class ChunkWork:
         fi, ri = np.nonzero(np.isfinite(u_h) & np.all(np.isfinite(pts_h), axis=2))
         points, colors = pts_h[fi, ri].astype(np.float32), cols_h[fi, ri]
         src = be.to_numpy(source)[:n][fi, ri].astype(np.uint8)
-        if settings.colour == "reproject" and len(fi):
+        if settings.colour == "reproject" and len(fi) and self.clear_search:
             clearance = self.clearance if self.clearance is not None else stripe_clearance(host[:n], u_h)
             colors, src = self._clear_colours(host, u_h, points, fi, colors, src, ang[:n], dx[:n],
                                               clearance)
@@ -168,6 +169,9 @@ class ChunkWork:
         found = detect_laser(frames[:, :, self.c0:], color=self.laser_color, rows=self.row_sel,
                              max_width=self.max_width)
         self.clearance = stripe_clearance(frames, np.asarray(found.u) + self.c0)
+        # a head that turns the scene by more than twice the glow a step leaves every point clear
+        # in the next frame: the paper's rule as it is, no search (the 2-degree head: 32 px a step)
+        self.clear_search = self.turntable or self.expected <= 2 * self.clearance + 2
         return self.clearance
 
     def colour_dx(self, dx):
