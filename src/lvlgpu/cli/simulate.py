@@ -166,6 +166,8 @@ def _turntable(args) -> int:
     for flag in ("--config", "--position", "--true-position", "--start-angle", "--true-start-angle"):
         if getattr(args, flag[2:].replace("-", "_")) is not None:
             raise InputError("is not used with --device turntable", key=flag)
+    if args.jitter:
+        raise InputError("is not used with --device turntable (the table turns exactly)", key="--jitter")
     for flag, value in (("--steps", args.steps), ("--width", args.width), ("--height", args.height)):
         if value < (2 if flag == "--steps" else 8):
             raise InputError(f"must be >= {2 if flag == '--steps' else 8}, got {value}", key=flag)
