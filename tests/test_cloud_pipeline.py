@@ -7,7 +7,6 @@ import pytest
 
 from lvlgpu.config import CloudSettings
 from lvlgpu.rangefinder import scan_to_cloud
-from lvlgpu.rangefinder.colour import SOURCE_CLEAR, SOURCE_GLOW
 from lvlgpu.rangefinder.triangulate import triangulate
 
 
@@ -111,13 +110,7 @@ def test_streaming_chunks_agree(small_scan):
     common, ia, ib = np.intersect1d(key_a, key_b, return_indices=True)
     assert len(common) >= 0.99 * max(len(key_a), len(key_b))
     np.testing.assert_allclose(a.points[ia], b.points[ib], atol=1e-5)
-    # colours agree, but for the few points whose nearest clear frame lies outside the smaller
-    # chunk (the frames searched are the chunk's): those keep the glowing next frame's colour
-    differ = np.abs(a.colors[ia].astype(int) - b.colors[ib]).max(axis=1) > 1
-    assert differ.mean() <= 0.001
-    far = np.isin(a.extra["colour_source"][ia], (SOURCE_CLEAR, SOURCE_GLOW)) \
-        | np.isin(b.extra["colour_source"][ib], (SOURCE_CLEAR, SOURCE_GLOW))
-    assert far[differ].all()
+    assert np.abs(a.colors[ia].astype(int) - b.colors[ib]).max() <= 1
     np.testing.assert_allclose(a.shifts.dx, b.shifts.dx, atol=1e-3)
 
 
