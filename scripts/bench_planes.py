@@ -154,7 +154,6 @@ def _true_planes_found(planes: list[dict], truth: dict) -> tuple[int, int]:
 
 
 def huge(args) -> None:
-    import os
     import shutil
 
     root = tempfile.mkdtemp(prefix="lvlgpu-huge-", dir="/tmp")

@@ -24,13 +24,13 @@ from typing import Callable
 
 import numpy as np
 
-from lvlgpu.config import CalibrationConfig, CloudSettings
+from lvlgpu.config import CalibrationConfig, CloudSettings, working_volume
 from lvlgpu.engine.frames import (FrameReader, check_threads, opencv_single_threaded,
                                   set_thread_budget, usable_cpus)
 from lvlgpu.errors import InputError
 from lvlgpu.io.scanset import ScanSet
 from lvlgpu.rangefinder.chunk import SHIFT_FIELDS, ChunkWork
-from lvlgpu.rangefinder.colour import SOURCE_NONE, SOURCE_PREVIOUS
+from lvlgpu.rangefinder.colour import SOURCE_NAMES, SOURCE_NONE, SOURCE_PREVIOUS
 from lvlgpu.rangefinder.shift import ShiftResult
 
 __all__ = ["CloudResult", "calibration_in_force", "chunk_bounds", "chunk_size", "scan_to_cloud",
@@ -62,10 +62,19 @@ class CloudResult:
     shifts: ShiftResult | None = None
 
 
-def chunk_size(settings: CloudSettings, shape: tuple[int, int]) -> int:
-    """Frames per chunk: ``settings.chunk_frames``, capped so a chunk stays near 5 Mpx."""
+TURNTABLE_CHUNK_SCALE = 2  # a turntable's chunks hold twice the frames (see chunk_size)
+
+
+def chunk_size(settings: CloudSettings, shape: tuple[int, int], *, mount: str = "head") -> int:
+    """Frames per chunk: ``settings.chunk_frames``, capped so a chunk stays near 5 Mpx.
+
+    A turntable's chunk is ``TURNTABLE_CHUNK_SCALE`` times larger (and its cap too): a point near
+    the table's axis moves a fraction of a pixel per step, and the frames where it lies clear of
+    the stripe's glow, which give its colour, are searched among the chunk's frames.
+    """
     h, w = shape
-    return max(1, min(settings.chunk_frames, PIXELS_PER_CHUNK // (h * w)))
+    scale = TURNTABLE_CHUNK_SCALE if mount == "turntable" else 1
+    return max(1, min(settings.chunk_frames * scale, scale * PIXELS_PER_CHUNK // (h * w)))
 
 
 def chunk_bounds(k_total: int, chunk: int, *, taper: bool = True) -> list[tuple[int, int]]:
@@ -122,9 +131,16 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     k_total = len(scanset)
     first, stop = _frame_range(frames, k_total)
     n_frames = stop - first
-    chunk = chunk_size(settings, tuple(scanset.shape))
+    chunk = chunk_size(settings, tuple(scanset.shape), mount=scanset.config.scan.mount)
     fixed_shapes = be.name == "jax"  # pad the last chunk: one compiled program per scan shape
     calibration, calibration_source = calibration_in_force(scanset, settings)
+    if scanset.config.scan.mount == "turntable":
+        if settings.colour == "shift":  # eq. 10's one shift per pair is a head's: the object turns here
+            raise InputError("a turntable's colours are reprojected (one image shift per pair "
+                             "describes a turning head, not a turning object)", key="--colour")
+        if settings.shift != "fixed":
+            log.debug("turntable: the turn is the stepper's, no image shift is searched (--shift %s)",
+                      settings.shift)
     work = ChunkWork(scanset.config, calibration, settings, be, shape=tuple(scanset.shape),
                      angles_rad=scanset.angles_rad(), chunk=chunk, first=first,
                      fixed_shapes=fixed_shapes)
@@ -133,6 +149,12 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
         log.warning("frames of %dx%d px are too small to search for the standard shift of %.1f px "
                     "(%d steps): every pair uses the standard shift, as with --shift fixed",
                     w, h, work.expected, k_total)
+    if settings.colour == "reproject":  # the stripe's glow, measured once for the whole scan
+        from lvlgpu.rangefinder.clear import CLEARANCE_FRAMES, sample_frames
+
+        n_sample = CLEARANCE_FRAMES if work.turntable else 2  # a head's: enough to rule the search out
+        work.measure_clearance(np.stack([scanset.read_frame(int(k))
+                                         for k in sample_frames(first, stop, n_sample)]))
     bounds = chunk_bounds(n_frames, chunk, taper=not fixed_shapes)
     pieces_left = collections.Counter(k0 // chunk for k0, _ in bounds)
     timings = collections.defaultdict(float)
@@ -207,6 +229,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     merged = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     shifts = ShiftResult(**{name: np.concatenate([getattr(s, name) for s in shift_parts])
                             for name in SHIFT_FIELDS})
+    volume_counts = _working_volume(scanset, calibration, merged)  # before colours: fewer to finish
     colour_counts = _finish_colours(merged, settings)
     timings["total"] = time.perf_counter() - t_start
     timings["overlap"] = max(0.0, 1.0 - timings["decode_wait"] / timings["decode"]) \
@@ -217,6 +240,8 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
               "decode_threads": decode_threads, "compute_threads": compute_threads,
               "unsearchable_pairs": int(len(shifts)) if work.unsearchable else 0,
               "standard_shift_pairs": int(len(shifts) - shifts.reliable.sum()), **colour_counts,
+              **volume_counts, "stripe_clearance_px": work.clearance,
+              "stripe_gap_rows": int(timings.pop("stripe_gap_rows", 0)),
               "undistort_failed": int(timings.pop("undistort_failed", 0))}
     if counts["undistort_failed"]:
         log.warning("cloud: %d laser pixels could not be undistorted (outside the lens model's "
@@ -227,7 +252,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
                           "colour": settings.colour, "points_per_frame": settings.points_per_frame,
                           "gamma": settings.gamma, "backend": settings.backend, "device": settings.device,
                           "drop_uncoloured": settings.drop_uncoloured},
-             "standard_shift_px": work.expected,
+             "standard_shift_px": work.expected, "mount": scanset.config.scan.mount,
              "calibration": calibration_record(calibration, calibration_source)}
     return CloudResult(points=merged.pop("points"), colors=merged.pop("colors"), extra=merged,
                        stats=stats, shifts=shifts)
@@ -261,13 +286,46 @@ def _finish_colours(merged: dict, settings: CloudSettings) -> dict:
     source = merged["colour_source"]
     counts = {"colour_from_previous_points": int(np.count_nonzero(source == SOURCE_PREVIOUS)),
               "uncoloured_points": int(np.count_nonzero(source == SOURCE_NONE)),
-              "dropped_uncoloured_points": 0}
+              "dropped_uncoloured_points": 0,
+              "colour_sources": {name: int(np.count_nonzero(source == code))
+                                 for code, name in SOURCE_NAMES.items()}}
     if settings.drop_uncoloured and counts["uncoloured_points"]:
         keep = source != SOURCE_NONE
         for key in list(merged):
             merged[key] = merged[key][keep]
         counts["dropped_uncoloured_points"] = counts["uncoloured_points"]
     return counts
+
+
+WORKING_FLOOR_M = 0.005  # the table top's points may lie this far below it (noise, a tilted table)
+
+
+def _working_volume(scanset, calibration, merged) -> dict:
+    """Drop a turntable scan's points outside its working volume (the wall, the floor); count them.
+
+    The volume is the cylinder of ``working_volume`` on the table top, from ``WORKING_FLOOR_M``
+    below it. Edits ``merged`` in place.
+
+    Raises:
+        InputError: no point lies inside (the volume's keys are named: a radius or a height
+            that does not hold the object, or a calibration of another table).
+    """
+    scan = scanset.config.scan
+    if scan.mount != "turntable":
+        return {}
+    radius, height = working_volume(scan, calibration)
+    p = merged["points"]
+    r2 = p[:, 0].astype(np.float64) ** 2 + p[:, 1].astype(np.float64) ** 2
+    keep = (r2 <= radius * radius) & (p[:, 2] >= -WORKING_FLOOR_M) & (p[:, 2] <= height)
+    n_in = int(np.count_nonzero(keep))
+    if n_in == 0 and len(p):
+        raise InputError(f"the working volume (radius {radius:g} m, height {height:g} m) holds none "
+                         f"of the {len(p)} points", path=scanset.root / "scan.toml",
+                         key="scan.working_radius_m")
+    for key in list(merged):
+        merged[key] = merged[key][keep]
+    return {"background_points_dropped": int(len(p) - n_in),
+            "working_volume": {"radius_m": radius, "height_m": height}}
 
 
 def _frame_range(frames, k_total: int) -> tuple[int, int]:
@@ -295,10 +353,25 @@ def calibration_in_force(scanset: ScanSet, settings: CloudSettings) -> tuple[Cal
             calibration of another camera, or of another resolution).
     """
     cfg = scanset.config
+    turntable = cfg.scan.mount == "turntable"
     if settings.calibration is not None:
         cal, source = settings.calibration, settings.calibration_source or "--calibration"
+        if turntable and cal.mount != "turntable" and settings.calibration_source:
+            # a hand-written table without `mount`: read again as a turntable's (its
+            # head_center_m is the table-top point, not moved along the axis)
+            from lvlgpu.config import calibration_from_dict, load_toml
+
+            data = load_toml(source)
+            table = data.get("calibration")
+            if isinstance(table, dict) and "mount" not in table:
+                cal = calibration_from_dict({"calibration": {**table, "mount": "turntable"}},
+                                            path=source)
     elif cfg.calibration is not None:
         cal, source = cfg.calibration, str(scanset.root / "scan.toml")
+    elif turntable:
+        raise InputError("a turntable scan needs the table's axis: a [calibration] table with "
+                         "head_axis and head_center_m, or --calibration FILE",
+                         path=scanset.root / "scan.toml", key="calibration.head_axis")
     else:
         return cfg.device, "ideal"
     h, w = scanset.shape
