@@ -149,12 +149,16 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
         log.warning("frames of %dx%d px are too small to search for the standard shift of %.1f px "
                     "(%d steps): every pair uses the standard shift, as with --shift fixed",
                     w, h, work.expected, k_total)
-    if settings.colour == "reproject":  # the stripe's glow, measured once for the whole scan
+    # the stripe's glow, measured once for the whole scan. A turntable's on frames spread over the
+    # turn (read here); a head's only rules the clear-frame search out (its step is several glows
+    # wide), so it takes the first two frames from the reader's first chunk, decoded once, off the
+    # main thread (issue 23: no frame decoded twice)
+    clearance_from_reader = settings.colour == "reproject" and not work.turntable
+    if settings.colour == "reproject" and work.turntable:
         from lvlgpu.rangefinder.clear import CLEARANCE_FRAMES, sample_frames
 
-        n_sample = CLEARANCE_FRAMES if work.turntable else 2  # a head's: enough to rule the search out
         work.measure_clearance(np.stack([scanset.read_frame(int(k))
-                                         for k in sample_frames(first, stop, n_sample)]))
+                                         for k in sample_frames(first, stop, CLEARANCE_FRAMES)]))
     bounds = chunk_bounds(n_frames, chunk, taper=not fixed_shapes)
     pieces_left = collections.Counter(k0 // chunk for k0, _ in bounds)
     timings = collections.defaultdict(float)
@@ -209,6 +213,9 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
                                         return_when=concurrent.futures.FIRST_COMPLETED)
             fr = reader.get(k0, k1)
             timings["decode_wait"] += time.perf_counter() - t0
+            if clearance_from_reader:  # frames first and first + 1 (the chunk's next frame at the least)
+                work.measure_clearance(fr[:2])
+                clearance_from_reader = False
             if pool is None:
                 fut = concurrent.futures.Future()
                 fut.set_result(work(fr, k0, k1))
