@@ -67,6 +67,17 @@ def sample_frames(first: int, stop: int, n: int = CLEARANCE_FRAMES) -> np.ndarra
     return np.unique(np.linspace(first, stop - 1, min(n, stop - first)).round().astype(np.int64))
 
 
+def _median(a: np.ndarray, *, axis: int, keepdims: bool = False) -> np.ndarray:
+    """np.median of finite values by sorting: np.median's NaN check imports numpy.ma (18 ms of
+    every `lvlgpu cloud`'s start, issue 23), and these profiles are never NaN."""
+    s = np.sort(a, axis=axis)
+    n = s.shape[axis]
+    lo = np.take(s, [(n - 1) // 2], axis=axis).astype(np.float64)
+    hi = np.take(s, [n // 2], axis=axis).astype(np.float64)
+    m = (lo + hi) / 2.0
+    return m if keepdims else np.squeeze(m, axis=axis)
+
+
 def stripe_clearance(frames: np.ndarray, u: np.ndarray, *, reach: int | None = None,
                      glow_dn: float = GLOW_DN) -> float:
     """Pixels from the stripe centre beyond which the laser no longer lights the scene.
@@ -98,12 +109,12 @@ def stripe_clearance(frames: np.ndarray, u: np.ndarray, *, reach: int | None = N
         fi, ri, c = fi[pick], ri[pick], c[pick]
     d = np.arange(-far, far + 1)
     prof = frames[fi[:, None], ri[:, None], c[:, None] + d[None, :]].astype(np.int16)  # (n, D, 3)
-    base = np.median(prof[:, np.abs(d) > reach], axis=1, keepdims=True)  # the scene beyond
+    base = _median(prof[:, np.abs(d) > reach], axis=1, keepdims=True)  # the scene beyond
     clear_at = []
     for side in (prof[:, far:far + reach + 1], prof[:, far::-1][:, :reach + 1]):
         # the median over rows (texture cancels, glow does not), the worst channel (a white core
         # lights all three); the glow ends where it first falls to glow_dn, walking outwards
-        excess = np.median(side - base, axis=0).max(axis=1)  # (reach + 1,) at 0..reach px
+        excess = _median(side - base, axis=0).max(axis=1)  # (reach + 1,) at 0..reach px
         dim = np.flatnonzero(excess <= glow_dn)
         clear_at.append(int(dim[0]) if dim.size else reach + 1)
     clearance = max(clear_at) + 1  # + 1: the bilinear sample's footprint
