@@ -260,8 +260,10 @@ def test_degenerate_corridor_warns_and_keeps_the_free_direction(caplog):
     b = apply_pose(invert_pose(shift), _corridor(1))  # b's own frame; truth: shift takes it to a
     with caplog.at_level("WARNING", logger="lvlgpu"):
         reg = register_clouds([a, b], has_pose=[True, True], names=["a", "b"])
-    assert any("do not constrain direction [1.00, 0.00, 0.00]" in w for w in reg.warnings), reg.warnings
-    assert any("do not constrain" in r.message for r in caplog.records)
+    assert reg.warnings == ["b: position along x not constrained by the overlap: kept from scan.toml"], reg.warnings
+    assert any("position along x not constrained" in r.message for r in caplog.records)
+    assert reg.unconstrained == [[], ["x"]]
+    assert reg.links[0]["edge"].free == ("x",)
     pose = reg.poses[1]
     rot, _ = pose_error(pose, shift)
     assert rot < 0.1

@@ -1,11 +1,15 @@
 """Several scan positions of one place into one frame: DIR/registration.json and DIR/merged.ply.
 
-INPUT is a scan set folder (its cloud placed by scan.toml, the initial pose) or a cloud file (no
-initial pose). The first input is the reference frame. Exit 1 when an input overlaps no other
-(it is named; the others are still merged).
+INPUT is a scan set folder (its cloud placed by scan.toml: the prior, known to [scan]
+position_sigma_m and heading_sigma_deg) or a cloud file (no prior). The reference input's frame is
+the site frame. Only pairs whose priors overlap are registered; along a direction no overlap
+constrains, scan.toml's pose holds. Exit 1 when an input overlaps no other (it is named; the others
+are still merged) or when the positions fall into parts (each is registered and named).
 
 Examples:
   lvlgpu register pos1 pos2 pos3 -o place
+  lvlgpu register building/pos* -o site --workers 2 --merge-voxel-m 0.01
+  lvlgpu register building/pos* -o site --scheduler tcp://10.0.0.5:8786
   lvlgpu register room_scan1.pcd room_scan2.pcd -o pair
 """
 
@@ -23,6 +27,16 @@ def add_register_arguments(parser) -> None:
                    help="a pair sharing less than this fraction of points is not registered (default 0.3)")
     g.add_argument("--icp", choices=("auto", "numpy", "small_gicp"), default="auto",
                    help="point-to-plane ICP: ours (numpy, the default under auto) or small_gicp")
+    g.add_argument("--graph", choices=("numpy", "gtsam"), default="numpy",
+                   help="pose-graph solver: ours (default) or GTSAM (docs/registration.md)")
+    g.add_argument("--candidates", type=int, default=3, metavar="K",
+                   help="partners per position picked by the scan.toml overlap test (default 3)")
+    g.add_argument("--merge-voxel-m", type=float, default=None, metavar="M",
+                   help="thin merged.ply where positions overlap: one position's points per M voxel")
+    g.add_argument("--register-workers", type=int, default=2, metavar="N",
+                   help="threads for the clouds and pairs of the registration (default 2)")
+    g.add_argument("--register-scheduler", metavar="tcp://HOST:PORT",
+                   help="run the registration's pairs on this Dask scheduler")
 
 
 def register_settings_from_args(args):
@@ -33,12 +47,34 @@ def register_settings_from_args(args):
         raise InputError(f"must be > 0, got {args.voxel}", key="--voxel")
     if not 0.0 <= args.min_overlap <= 1.0:
         raise InputError(f"must be in [0, 1], got {args.min_overlap}", key="--min-overlap")
-    return RegisterSettings(voxel_m=args.voxel, min_overlap=args.min_overlap, icp=args.icp)
+    if args.candidates < 1:
+        raise InputError(f"must be >= 1, got {args.candidates}", key="--candidates")
+    if args.merge_voxel_m is not None and not args.merge_voxel_m > 0:
+        raise InputError(f"must be > 0, got {args.merge_voxel_m}", key="--merge-voxel-m")
+    if args.register_workers < 1:
+        raise InputError(f"must be >= 1, got {args.register_workers}", key="--register-workers")
+    return RegisterSettings(voxel_m=args.voxel, min_overlap=args.min_overlap, icp=args.icp, graph=args.graph,
+                            candidates=args.candidates)
+
+
+def execution_from_args(args, scheduler_flag: str = "--register-scheduler"):
+    """(workers, client or None, merge_voxel_m) of the registration flags; the caller closes the client."""
+    scheduler = getattr(args, "register_scheduler", None)
+    client = None
+    if scheduler:
+        from lvlgpu.engine.batch import connect_scheduler
+
+        client = connect_scheduler(scheduler, flag=scheduler_flag)
+    return args.register_workers, client, args.merge_voxel_m
 
 
 def add_arguments(parser):
     parser.add_argument("inputs", metavar="INPUT", nargs="+", help="scan set folders and/or cloud files")
     parser.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="threads for the clouds and pairs (default 2; same as --register-workers)")
+    parser.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                        help="run the pairs on this Dask scheduler (its workers need lvlgpu)")
     add_register_arguments(parser)
     add_cloud_arguments(parser)
 
@@ -47,16 +83,27 @@ def run(args) -> int:
     import logging
 
     from lvlgpu.cli.common import cloud_settings_from_args, progress
-    from lvlgpu.engine.place import register_inputs
+    from lvlgpu.engine.place import register_inputs, registration_failed
 
-    reg = register_inputs(args.inputs, args.out, settings=register_settings_from_args(args),
-                          cloud_settings=cloud_settings_from_args(args), progress=progress)
+    if args.workers is not None:
+        args.register_workers = args.workers
+    if args.scheduler:
+        args.register_scheduler = args.scheduler
+    settings = register_settings_from_args(args)
+    workers, client, merge_voxel = execution_from_args(args, "--scheduler" if args.scheduler else "--register-scheduler")
+    try:
+        reg = register_inputs(args.inputs, args.out, settings=settings, cloud_settings=cloud_settings_from_args(args),
+                              progress=progress, workers=workers, client=client, merge_voxel_m=merge_voxel)
+    finally:
+        if client is not None:
+            client.close()
     log = logging.getLogger("lvlgpu")
     for k, path in enumerate(args.inputs):
         if reg.poses[k] is not None:
             log.info("%s: overlap %.2f, rmse %.4f m", path, reg.overlap[k], reg.rmse_m[k])
-    log.info("%d of %d inputs merged -> %s", len(args.inputs) - len(reg.failed), len(args.inputs), args.out)
-    return 1 if reg.failed else 0
+    log.info("%d of %d inputs merged (%d pairs tried) -> %s", len(args.inputs) - len(reg.failed), len(args.inputs),
+             reg.candidates, args.out)
+    return 1 if registration_failed(reg) else 0
 
 
 def run_several(args) -> int:
@@ -66,11 +113,18 @@ def run_several(args) -> int:
     from lvlgpu.cli.common import cloud_settings_from_args, level_settings_from_args, progress
     from lvlgpu.engine.place import run_place
 
-    summary = run_place(args.scanset, args.out, settings=register_settings_from_args(args),
-                        cloud_settings=cloud_settings_from_args(args),
-                        level_settings=level_settings_from_args(args), progress=progress,
-                        report=not getattr(args, "no_report", False))
+    settings = register_settings_from_args(args)
+    workers, client, merge_voxel = execution_from_args(args)
+    try:
+        summary = run_place(args.scanset, args.out, settings=settings,
+                            cloud_settings=cloud_settings_from_args(args),
+                            level_settings=level_settings_from_args(args), progress=progress,
+                            report=not getattr(args, "no_report", False), workers=workers, client=client,
+                            merge_voxel_m=merge_voxel)
+    finally:
+        if client is not None:
+            client.close()
     logging.getLogger("lvlgpu").info("%d scan sets -> %d points, %d planes in %.1f s -> %s",
                                      len(args.scanset), summary["points"], summary["planes"],
                                      summary["timings"]["total_s"], args.out)
-    return 1 if summary["failed"] else 0
+    return 1 if summary["failed"] or len([p for p in summary["parts"] if len(p) > 1]) > 1 else 0

@@ -32,11 +32,11 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from lvlgpu.config import CloudSettings, LevelSettings
+from lvlgpu.engine.layout import SCAN_TOML, group_scansets, is_scanset
 from lvlgpu.engine.records import finished_record, input_fingerprint, record_key, write_record
 from lvlgpu.errors import InputError, LvlgpuError
 from lvlgpu.io.atomic import check_writable_dir, write_text_atomic
 
-SCAN_TOML = "scan.toml"
 SUMMARY_JSON = "batch.json"
 SUMMARY_CSV = "batch.csv"
 STATUSES = ("ok", "failed", "skipped", "interrupted")
@@ -59,10 +59,6 @@ class BatchItem:
 
 # ----------------------------------------------------------------------------------------------
 # Planning: which scan sets, under which names
-
-
-def _is_scanset(path: Path) -> bool:
-    return path.is_dir() and (path / SCAN_TOML).is_file()
 
 
 def find_scansets(inputs: Sequence[str | Path]) -> list[Path]:
@@ -91,15 +87,15 @@ def find_scansets(inputs: Sequence[str | Path]) -> list[Path]:
         if glob.has_magic(text) and not path.exists():
             candidates = [Path(m) for m in sorted(glob.glob(text))]
             candidates = [c.parent if c.name == SCAN_TOML and c.is_file() else c for c in candidates]
-            matches = [c for c in candidates if _is_scanset(c)]
+            matches = [c for c in candidates if is_scanset(c)]
             if not matches:
                 raise InputError("matches no scan set folder", path=text)
         elif path.is_file() and path.name == SCAN_TOML:
             matches = [path.parent]
-        elif _is_scanset(path):
+        elif is_scanset(path):
             matches = [path]
         elif path.is_dir():
-            matches = sorted(c for c in path.iterdir() if _is_scanset(c))
+            matches = sorted(c for c in path.iterdir() if is_scanset(c))
             if not matches:
                 raise InputError(f"neither a scan set nor a folder of scan sets (no {SCAN_TOML} "
                                  "in it or in its sub-folders)", path=path)
@@ -155,11 +151,6 @@ def plan_batch(inputs: Sequence[str | Path], root: str | Path, *, groups: bool =
         return [BatchItem(name, p, root / name) for name, p in zip(unique_names(places), places)]
     scansets = find_scansets(inputs)
     return [BatchItem(name, s, root / name) for name, s in zip(unique_names(scansets), scansets)]
-
-
-def group_scansets(place: Path) -> list[Path]:
-    """The scan sets directly inside a place folder, sorted."""
-    return sorted(c for c in Path(place).iterdir() if _is_scanset(c))
 
 
 def find_groups(inputs: Sequence[str | Path]) -> list[Path]:
@@ -348,16 +339,17 @@ def _run_pool(tasks, workers: int, cloud_settings: CloudSettings, done: Callable
     pool.shutdown(wait=True)
 
 
-def _connect(scheduler: str):
+def connect_scheduler(scheduler: str, *, flag: str = "--scheduler"):
+    """A ``distributed.Client`` of ``scheduler``; InputError naming ``flag`` when it cannot be had."""
     try:
         from distributed import Client
     except ImportError:
-        raise InputError("needs dask.distributed (pip install 'lvlgpu[dask]')", key="--scheduler") from None
+        raise InputError("needs dask.distributed (pip install 'lvlgpu[dask]')", key=flag) from None
     try:
         return Client(scheduler, timeout=DASK_CONNECT_TIMEOUT, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
-        raise InputError(f"cannot reach the Dask scheduler {scheduler!r} ({exc})",
-                         key="--scheduler") from None
+        raise InputError(f"cannot reach the Dask scheduler {scheduler!r} ({exc})", key=flag) from None
+
 
 
 def _run_dask(tasks, client, backend: str, done: Callable[[dict], None]) -> None:
@@ -453,7 +445,7 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
     settings = {"lvlgpu": __version__, "work": _work_name(work),
                 "cloud": asdict(cloud_settings), "levels": asdict(level_settings)}
 
-    own_client = _connect(scheduler) if distributed_run and client is None else None
+    own_client = connect_scheduler(scheduler) if distributed_run and client is None else None
     try:
         check_writable_dir(root / SUMMARY_JSON, flag="-o")
     except BaseException:

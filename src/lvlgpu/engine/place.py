@@ -26,13 +26,15 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, eq=False)
 class PlaceInput:
-    """One position: its name (the path given), kind ("scanset" or "cloud"), points, colours, frames."""
+    """One position: its name (the path given), kind ("scanset" or "cloud"), points, colours, frames,
+    and its prior (a scan set's scan.toml pose and sigmas; None for a cloud file)."""
 
     path: str
     kind: str
     points: np.ndarray
     colors: np.ndarray | None
     frames: int = 0
+    prior: object = None
 
     @property
     def has_pose(self) -> bool:
@@ -52,40 +54,88 @@ def load_inputs(paths: list[str], *, cloud_settings: CloudSettings | None = None
         if Path(p).is_dir():
             from lvlgpu.rangefinder import scan_to_cloud
 
+            from lvlgpu.register.posegraph import Prior
+
             scan = ScanSet(p)
             cloud = scan_to_cloud(scan, cloud_settings or CloudSettings(), progress=progress)
-            out.append(PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan)))
+            sc = scan.config.scan
+            prior = Prior(tuple(sc.position_m), sc.position_sigma_m, sc.heading_sigma_deg)
+            out.append(PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan), prior))
         else:
             cloud = read_cloud(p)
             out.append(PlaceInput(str(p), "cloud", np.asarray(cloud.points), cloud.colors))
     return out
 
 
+def _num(v):
+    return None if v is None or not np.isfinite(v) else float(v)
+
+
+def _matrix(pose):
+    return None if pose is None else [[float(v) for v in row] for row in pose]
+
+
+def link_records(reg) -> list[dict]:
+    """registration.json's links: every candidate pair tried, kept or not, and why."""
+    out = []
+    for link in reg.links:
+        e = link.get("edge")
+        rec = {"inputs": list(link["inputs"]), "kept": bool(link["kept"]), "reason": link.get("reason"),
+               "matrix": _matrix(e.pose) if e is not None else None,
+               "rmse_m": _num(link.get("rmse_m")), "overlap": _num(link.get("overlap")),
+               "prior_overlap": _num(link.get("prior_overlap")),
+               "strength": _num(e.strength) if e is not None else None,
+               "free": list(e.free) if e is not None else [],
+               "residual_m": _num(link.get("residual_m")), "residual_deg": _num(link.get("residual_deg"))}
+        out.append(rec)
+    return out
+
+
 def registration_document(inputs: list[PlaceInput], reg) -> dict:
-    """registration.json (CONVENTIONS.md): each input's matrix into the reference input's frame."""
-
-    def num(v):
-        return None if v is None or not np.isfinite(v) else float(v)
-
+    """registration.json (CONVENTIONS.md): each input's matrix into the reference input's frame,
+    its 1-sigma and the axes left to its prior; the pairs used and every link tried."""
+    part_of = {k: p for p, part in enumerate(reg.parts) for k in part}
+    n = len(inputs)
+    sigma_m = reg.sigma_m or [None] * n
+    sigma_deg = reg.sigma_deg or [None] * n
+    free = reg.unconstrained or [[] for _ in range(n)]
     return {
         "reference": int(reg.reference),
-        "inputs": [{"path": inp.path, "kind": inp.kind, "points": int(len(inp.points)),
-                    "matrix": None if pose is None else [[float(v) for v in row] for row in pose],
-                    "rmse_m": num(rmse), "overlap": float(ov), "merged": pose is not None}
-                   for inp, pose, rmse, ov in zip(inputs, reg.poses, reg.rmse_m, reg.overlap)],
-        "pairs": [{"inputs": [e.i, e.j], "matrix": [[float(v) for v in row] for row in e.pose],
+        "inputs": [{"path": inp.path, "kind": inp.kind, "points": int(len(inp.points)), "matrix": _matrix(pose),
+                    "rmse_m": _num(rmse), "overlap": float(ov), "merged": pose is not None,
+                    "sigma_m": None if sm is None else [_num(v) for v in sm],
+                    "sigma_deg": None if sd is None else [_num(v) for v in sd],
+                    "unconstrained": list(fr), "part": part_of.get(k)}
+                   for k, (inp, pose, rmse, ov, sm, sd, fr) in enumerate(zip(inputs, reg.poses, reg.rmse_m,
+                                                                         reg.overlap, sigma_m, sigma_deg, free))],
+        "pairs": [{"inputs": [e.i, e.j], "matrix": _matrix(e.pose),
                    "rmse_m": float(e.rmse_m), "overlap": float(e.overlap)} for e in reg.edges],
+        "links": link_records(reg),
+        "parts": [[int(k) for k in part] for part in reg.parts],
+        "candidates": int(reg.candidates),
+        "variance_factor": list(reg.variance_factor),
+        "contradictions": list(reg.contradictions),
         "warnings": list(reg.warnings),
         "timings_s": {k: round(v, 4) for k, v in reg.timings_s.items()},
     }
 
 
-def _write_registration(folder: Path, inputs: list[PlaceInput], reg) -> tuple[np.ndarray, np.ndarray | None]:
+def _write_registration(folder: Path, inputs: list[PlaceInput], reg, *, merge_voxel_m: float | None = None,
+                        clouds: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """merged.ply (thinned where positions overlap with ``merge_voxel_m``), registration.json, and
+    (``clouds``) clouds/NN-name.ply: each placed input's cloud in the site frame."""
     from lvlgpu.io.clouds import write_cloud
-    from lvlgpu.register import merge_clouds
+    from lvlgpu.register import apply_pose, merge_clouds
 
-    pts, cols, src = merge_clouds([i.points for i in inputs], reg.poses, [i.colors for i in inputs])
+    pts, cols, src = merge_clouds([i.points for i in inputs], reg.poses, [i.colors for i in inputs],
+                                  voxel_m=merge_voxel_m)
     write_cloud(folder / "merged.ply", pts.astype(np.float32), cols, extra={"source": src})
+    if clouds:
+        (folder / "clouds").mkdir(exist_ok=True)
+        for k, (inp, pose) in enumerate(zip(inputs, reg.poses)):
+            if pose is not None:
+                write_cloud(folder / "clouds" / _safe_name(k, inp.path), apply_pose(pose, inp.points).astype(np.float32),
+                            inp.colors)
     doc = registration_document(inputs, reg)
     write_text_atomic(folder / "registration.json", json.dumps(doc, indent=1) + "\n")
     return pts, cols
@@ -94,19 +144,39 @@ def _write_registration(folder: Path, inputs: list[PlaceInput], reg) -> tuple[np
 def _report_failed(inputs: list[PlaceInput], reg) -> None:
     for k in reg.failed:
         log.error("%s: overlaps no other input; left out of the merged cloud", inputs[k].path)
+    if len([p for p in reg.parts if len(p) > 1]) > 1:
+        for p, part in enumerate(reg.parts):
+            if len(part) > 1:
+                log.error("part %d: %s", p + 1, ", ".join(inputs[k].path for k in part))
+        log.error("the positions fall into %d parts that share no overlap; each part is registered on its own",
+                  len(reg.parts))
+
+
+def registration_failed(reg) -> bool:
+    """Exit 1: an input overlaps nothing, or the graph falls into parts."""
+    return bool(reg.failed) or len(reg.parts) > 1
+
+
+def _register(inputs: list[PlaceInput], settings, workers: int, client):
+    from lvlgpu.register import register_clouds
+
+    return register_clouds([i.points for i in inputs], has_pose=[i.has_pose for i in inputs],
+                           priors=[i.prior for i in inputs], names=[i.path for i in inputs], settings=settings,
+                           workers=workers, client=client)
 
 
 def register_inputs(paths: list[str], out_dir: str | Path, *, settings=None,
-                    cloud_settings: CloudSettings | None = None, progress=None):
-    """``lvlgpu register``: returns the Registration (``failed`` lists inputs left out)."""
-    from lvlgpu.register import register_clouds
+                    cloud_settings: CloudSettings | None = None, progress=None, workers: int = 1,
+                    client=None, merge_voxel_m: float | None = None):
+    """``lvlgpu register``: returns the Registration (``failed`` lists inputs left out).
 
+    Writes OUT/registration.json, OUT/merged.ply and OUT/clouds/ (each position in the site frame).
+    """
     out_dir = check_output_dir(out_dir)
     inputs = load_inputs(paths, cloud_settings=cloud_settings, progress=progress)
-    reg = register_clouds([i.points for i in inputs], has_pose=[i.has_pose for i in inputs],
-                          names=[i.path for i in inputs], settings=settings)
+    reg = _register(inputs, settings, workers, client)
     with atomic_dir(out_dir) as tmp:
-        _write_registration(tmp, inputs, reg)
+        _write_registration(tmp, inputs, reg, merge_voxel_m=merge_voxel_m, clouds=True)
     _report_failed(inputs, reg)
     return reg
 
@@ -118,17 +188,17 @@ def _safe_name(k: int, path: str) -> str:
 
 def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
               cloud_settings: CloudSettings | None = None, level_settings: LevelSettings | None = None,
-              progress=None, report: bool = True) -> dict:
+              progress=None, report: bool = True, workers: int = 1, client=None,
+              merge_voxel_m: float | None = None) -> dict:
     """``lvlgpu run A B ...``: clouds, registration, merged cloud, and the planes of the merged cloud.
 
-    OUT/clouds/NN-name.ply (each input's own cloud), OUT/registration.json, OUT/merged.ply,
+    OUT/clouds/NN-name.ply (each input's cloud in the site frame), OUT/registration.json, OUT/merged.ply,
     OUT/cloud.ply (the merged cloud), the planes outputs of ``lvlgpu run`` and (``report``)
     OUT/report.html of the merged cloud and its planes; a wall seen from two positions is one
     plane, its area what both saw together.
     """
     from lvlgpu.io.clouds import write_cloud
     from lvlgpu.planes import extract_planes, write_planes_outputs
-    from lvlgpu.register import register_clouds
 
     cloud_settings = cloud_settings or CloudSettings()
     level_settings = level_settings or LevelSettings(backend=cloud_settings.backend, device=cloud_settings.device)
@@ -139,14 +209,10 @@ def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
     inputs = load_inputs(paths, cloud_settings=cloud_settings, progress=progress)
     timings["clouds_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    reg = register_clouds([i.points for i in inputs], has_pose=[i.has_pose for i in inputs],
-                          names=[i.path for i in inputs], settings=settings)
+    reg = _register(inputs, settings, workers, client)
     timings["register_s"] = time.perf_counter() - t
     with atomic_dir(out_dir) as tmp:
-        (tmp / "clouds").mkdir()
-        for k, inp in enumerate(inputs):
-            write_cloud(tmp / "clouds" / _safe_name(k, inp.path), inp.points, inp.colors)
-        pts, cols = _write_registration(tmp, inputs, reg)
+        pts, cols = _write_registration(tmp, inputs, reg, merge_voxel_m=merge_voxel_m, clouds=True)
         t = time.perf_counter()
         planes = extract_planes(pts, cols, settings=level_settings, progress=progress)
         timings["planes_s"] = time.perf_counter() - t
@@ -154,7 +220,8 @@ def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
         write_planes_outputs(tmp, planes, cloud_points=pts, cloud_colors=cols)
         timings["total_s"] = time.perf_counter() - t0
         summary = {"inputs": [i.path for i in inputs], "reference": reg.reference,
-                   "failed": [inputs[k].path for k in reg.failed], "points": int(len(pts)),
+                   "failed": [inputs[k].path for k in reg.failed],
+                   "parts": [[inputs[k].path for k in part] for part in reg.parts], "points": int(len(pts)),
                    "frames": int(sum(i.frames for i in inputs)),
                    "planes": len(planes.planes), "timings": {k: round(v, 4) for k, v in timings.items()},
                    "settings": {"cloud": asdict(cloud_settings), "levels": asdict(level_settings),
@@ -182,7 +249,7 @@ def run_group(place_dir: str | Path, out_dir: str | Path, *, cloud_settings: Clo
         LvlgpuError: when a scan set overlaps no other (after the others are written), so the
             batch counts the place as failed and names it.
     """
-    from lvlgpu.engine.batch import group_scansets
+    from lvlgpu.engine.layout import group_scansets
     from lvlgpu.errors import LvlgpuError
 
     scansets = group_scansets(Path(place_dir))
@@ -190,6 +257,11 @@ def run_group(place_dir: str | Path, out_dir: str | Path, *, cloud_settings: Clo
         raise InputError(f"a place needs two or more scan sets in it (found {len(scansets)})", path=place_dir)
     summary = run_place([str(s) for s in scansets], out_dir, cloud_settings=cloud_settings,
                         level_settings=level_settings, progress=progress, report=report)
+    split = [p for p in summary["parts"] if len(p) > 1]
+    if len(split) > 1 and not summary["failed"]:
+        raise LvlgpuError(f"{place_dir}: the scan sets fall into {len(split)} parts that share no overlap ("
+                          + "; ".join(", ".join(Path(x).name for x in p) for p in split)
+                          + f"); each is registered on its own in {out_dir}")
     if summary["failed"]:
         raise LvlgpuError(f"{place_dir}: {', '.join(summary['failed'])} overlap(s) no other scan set of the "
                           f"place (left out; the others are merged in {out_dir})")

@@ -67,6 +67,7 @@ class IcpResult:
     inliers: int
     information: np.ndarray
     iterations: int
+    mask: np.ndarray | None = None  # (N,) bool: the source points that are inliers
 
 
 def _correspond(target: Target, moved: np.ndarray, max_dist: float):
@@ -88,7 +89,7 @@ def _system(target: Target, moved: np.ndarray, ok, idx, huber_m: float):
 
 
 def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_m, inlier_m: float,
-              iterations: int = 30, tol: float = 1e-6) -> IcpResult:
+              iterations: int = 30, tol: float = 1e-6, subspace: bool = False) -> IcpResult:
     """Point-to-plane ICP of ``source`` onto ``target`` from ``init``.
 
     Args:
@@ -101,7 +102,12 @@ def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_
             inliers in the result.
         iterations: the most steps per stage.
         tol: stop a stage when the step's rotation (rad) and translation (m) are below this.
+        subspace: move only along the directions the correspondences constrain
+            (:mod:`lvlgpu.register.degeneracy`); along the others the pose stays where ``init``
+            put it, so ICP cannot slide along a wall (the prior holds there).
     """
+    from lvlgpu.register.degeneracy import analyse, spread
+
     src = np.asarray(source, np.float64)
     pose = np.array(init, np.float64)
     stages = np.atleast_1d(np.asarray(max_dist_m, np.float64))
@@ -114,9 +120,13 @@ def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_
             if ok.sum() < 6:
                 break
             h, g, _ = _system(target, moved, ok, idx, huber)
-            # a little damping keeps a direction the planes do not constrain where it started
-            damp = 1e-6 * np.trace(h) / 6.0
-            dx = -np.linalg.solve(h + damp * np.eye(6), g)
+            if subspace:
+                centre, scale = spread(moved[ok])
+                dx = analyse(h, int(ok.sum()), centre, scale).solve(h, g)
+            else:
+                # a little damping keeps a direction the planes do not constrain where it started
+                damp = 1e-6 * np.trace(h) / 6.0
+                dx = -np.linalg.solve(h + damp * np.eye(6), g)
             step = make_pose(rotation_from_vector(dx[:3]), dx[3:])
             pose = step @ pose
             steps += 1
@@ -143,7 +153,7 @@ def evaluate(source: np.ndarray, target: Target, pose: np.ndarray, max_dist_m: f
         return IcpResult(pose, float("inf"), float(ok.mean()) if len(ok) else 0.0, int(ok.sum()),
                          np.zeros((6, 6)), iterations)
     h, _, r = _system(target, moved, ok, idx, inlier_m)
-    return IcpResult(pose, float(np.sqrt(np.mean(r * r))), float(ok.mean()), int(ok.sum()), h, iterations)
+    return IcpResult(pose, float(np.sqrt(np.mean(r * r))), float(ok.mean()), int(ok.sum()), h, iterations, ok)
 
 
 def small_gicp_available() -> bool:
@@ -176,8 +186,11 @@ def icp_small_gicp(source: np.ndarray, target: Target, init: np.ndarray, *, max_
 
 
 def point_to_plane_icp(source, target: Target, init, *, max_dist_m, inlier_m: float, iterations: int = 30,
-                       method: str = "auto") -> IcpResult:
-    """Dispatch: ``numpy`` (ours), ``small_gicp``, or ``auto`` (numpy: see docs/registration.md)."""
+                       method: str = "auto", subspace: bool = False) -> IcpResult:
+    """Dispatch: ``numpy`` (ours), ``small_gicp``, or ``auto`` (numpy: see docs/registration.md).
+
+    ``subspace`` (numpy only; small_gicp has no such option) keeps unconstrained directions fixed.
+    """
     if method not in ICP_METHODS:
         from lvlgpu.errors import InputError
 
@@ -189,4 +202,5 @@ def point_to_plane_icp(source, target: Target, init, *, max_dist_m, inlier_m: fl
             raise InputError("small_gicp is not installed: pip install 'lvlgpu[register]'", key="--icp")
         return icp_small_gicp(source, target, init, max_dist_m=max_dist_m, inlier_m=inlier_m,
                               iterations=iterations)
-    return icp_numpy(source, target, init, max_dist_m=max_dist_m, inlier_m=inlier_m, iterations=iterations)
+    return icp_numpy(source, target, init, max_dist_m=max_dist_m, inlier_m=inlier_m, iterations=iterations,
+                     subspace=subspace)

@@ -1,10 +1,22 @@
-"""Several clouds of one place into one frame: planes, coarse pose, ICP, pose graph.
+"""Several clouds of one place, or a whole building, into one frame: planes, coarse pose, ICP, pose graph.
 
-``register_clouds`` takes clouds and, for each, whether it comes with a pose (a scan set's cloud
-is placed by its scan.toml, so two posed clouds start from the identity between them; a bare cloud
-file starts with none). Every pair is aligned (:mod:`lvlgpu.register.coarse`, then ICP); pairs
-that overlap enough become edges of a pose graph, which gives each input one pose in the reference
-input's frame.
+``register_clouds`` takes clouds and, for each, its prior: a scan set's cloud is placed by its
+scan.toml, whose pose is known to ``position_sigma_m`` and ``heading_sigma_deg``; a bare cloud file
+has none. The steps:
+
+1. **Prepare** each cloud (sampling, normals, planes), in parallel.
+2. **Candidates**: two posed clouds are a candidate pair when their clouds, as the priors place
+   them, share occupied cells (a cheap overlap test, :func:`candidate_pairs`); each position keeps
+   its best few partners, so a building of n positions has about 3n pairs, not n^2 / 2. A pair
+   with a bare cloud is always a candidate.
+3. **Pairs** (in parallel, on local threads or a Dask cluster): coarse candidates from planes,
+   then point-to-plane ICP that moves only along the directions the overlap constrains
+   (:mod:`lvlgpu.register.degeneracy`); a pair that overlaps enough is an edge carrying its
+   information (zero along the free directions).
+4. **Graph** per connected part: edges and priors (:mod:`lvlgpu.register.posegraph`); an edge
+   that disagrees with the rest after the solve is dropped and reported, and so is a prior that
+   the overlap contradicts. The solution's covariance gives each input its 1-sigma, and the
+   directions where it is still the prior's are "left to the prior".
 """
 
 from __future__ import annotations
@@ -17,12 +29,14 @@ import numpy as np
 
 from lvlgpu.errors import BackendUnavailable, InputError
 from lvlgpu.register.coarse import PlaneSet, coarse_candidates
-from lvlgpu.register.geometry import apply_pose, cloud_diagonal, invert_pose, voxel_downsample
+from lvlgpu.register.geometry import apply_pose, cloud_diagonal, invert_pose, voxel_downsample, voxel_keys
 from lvlgpu.register.icp import ICP_METHODS, Target, evaluate, point_to_plane_icp
-from lvlgpu.register.posegraph import (Edge, connected_component, consistent_edges, optimise_poses,
+from lvlgpu.register.degeneracy import AXES, analyse, describe_free, spread
+from lvlgpu.register.posegraph import (Edge, Prior, components, edge_residual, head_sigmas, solve_graph,
                                       spanning_tree_poses)
 
 log = logging.getLogger(__name__)
+GRAPH_SOLVERS = ("numpy", "gtsam")
 
 
 @dataclass(frozen=True)
@@ -40,6 +54,13 @@ class RegisterSettings:
         icp_points: source points (a random subset of the sampled cloud) in the fine ICP.
         refine: coarse candidates refined by a quick ICP before the best is chosen.
         seed: the sampling seed.
+        candidates: partners per position kept by the prior overlap test (posed inputs).
+        candidate_min: the least prior overlap (two-way share of occupied cells) of a candidate.
+        max_edge_deg, max_edge_m: an edge whose residual after the solve exceeds either (the
+            motion of its overlap's centre; default max(5 voxels, 5 cm)) is dropped.
+        max_prior_sigmas: a prior the solution puts farther than this many sigmas from scan.toml
+            is contradicted by the overlap: dropped and reported.
+        graph: the pose-graph solver: "numpy" (ours) or "gtsam" (docs/registration.md).
     """
 
     voxel_m: float | None = None
@@ -52,6 +73,12 @@ class RegisterSettings:
     icp_points: int = 30_000
     refine: int = 5
     seed: int = 0
+    candidates: int = 3
+    candidate_min: float = 0.05
+    max_edge_deg: float = 1.0
+    max_edge_m: float | None = None
+    max_prior_sigmas: float = 5.0
+    graph: str = "numpy"
 
     def __post_init__(self):
         for key in ("voxel_m", "cell_m"):
@@ -62,6 +89,10 @@ class RegisterSettings:
             raise InputError(f"must be in [0, 1], got {self.min_overlap!r}", key="min_overlap")
         if self.icp not in ICP_METHODS:
             raise InputError(f"must be one of {', '.join(ICP_METHODS)}, got {self.icp!r}", key="icp")
+        if self.graph not in GRAPH_SOLVERS:
+            raise InputError(f"must be one of {', '.join(GRAPH_SOLVERS)}, got {self.graph!r}", key="graph")
+        if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 1:
+            raise InputError(f"must be a whole number >= 1, got {self.candidates!r}", key="candidates")
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,13 +116,23 @@ class Registration:
 
     Attributes:
         reference: index of the input whose frame the poses are in.
-        poses: one 4x4 per input (None for an input that overlaps no other).
+        poses: one 4x4 per input (None for an input left out).
         rmse_m, overlap: per input, against its best partner under the final poses (NaN / 0 for an
             input left out).
-        edges: the pairs used.
+        edges: the pairs used in the graph.
         failed: indices of inputs that overlap no other.
-        warnings: what the user should know (an unconstrained direction, a weak pair).
+        warnings: what the user should know (a direction left to the prior, a dropped pair).
         timings_s: seconds per step.
+        sigma_m, sigma_deg: per input, the 1-sigma of the head position (x, y, z, m) and of the
+            rotation (about x, y, z, deg); None where unknown (an input left out).
+        unconstrained: per input, the axes (``x y z rx ry rz``) left to the prior.
+        links: every candidate pair tried: inputs, kept, reason, matrix, rmse, overlap, strength,
+            free axes, residual after the solve.
+        parts: the graph's connected parts (input indices), largest first.
+        candidates: how many pairs were tried.
+        variance_factor: per part, chi^2 / redundancy of the solve.
+        contradictions: priors the overlap contradicts, and positions whose priors put them at one
+            spot while their scans do not overlap.
     """
 
     reference: int
@@ -102,6 +143,14 @@ class Registration:
     failed: list[int]
     warnings: list[str] = field(default_factory=list)
     timings_s: dict = field(default_factory=dict)
+    sigma_m: list = field(default_factory=list)
+    sigma_deg: list = field(default_factory=list)
+    unconstrained: list = field(default_factory=list)
+    links: list = field(default_factory=list)
+    parts: list = field(default_factory=list)
+    candidates: int = 0
+    variance_factor: list = field(default_factory=list)
+    contradictions: list = field(default_factory=list)
 
 
 def require_scipy() -> None:
@@ -169,56 +218,172 @@ def edge_overlap(src: Prepared, tgt: Prepared, pose: np.ndarray, dist_m: float) 
     return float(np.isfinite(d).mean())
 
 
+
+def _hold_free(pose: np.ndarray, init: np.ndarray, constraint) -> np.ndarray:
+    """``pose`` with its motion from ``init`` removed along the free directions (for an ICP that
+    cannot solve in a subspace itself)."""
+    from lvlgpu.register.posegraph import exp6, vec
+
+    delta = vec(pose @ invert_pose(init))
+    a = constraint.scaling
+    scaled = np.linalg.solve(a, delta)
+    free = constraint.free_vectors
+    scaled = scaled - free @ (free.T @ scaled)
+    return exp6(a @ scaled) @ init
+
+
+def edge_information(res, points: np.ndarray, *, patch_m: float) -> tuple[np.ndarray, object]:
+    """The information an ICP result gives the pose graph, and its constraint analysis.
+
+    The normal matrix counts every correspondence as an independent measurement with the
+    residuals' spread; neighbouring points share their errors (the triangulation's bias varies
+    slowly over a wall), so the count is that of ``patch_m`` cells holding inliers, not of points.
+    Free directions get no information (:meth:`Constraint.project_information`).
+    """
+    inliers = points[res.mask] if res.mask is not None else points
+    centre, scale = spread(apply_pose(res.pose, inliers))
+    constraint = analyse(res.information, res.inliers, centre, scale)
+    patches = len(np.unique(voxel_keys(inliers, patch_m))) if len(inliers) else 1
+    per_patch = max(1.0, res.inliers / max(patches, 1))
+    sigma2 = max(res.rmse_m, 1e-4) ** 2 * per_patch
+    return constraint.project_information(res.information) / sigma2, constraint
+
+
 def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float,
-                  settings: RegisterSettings, label: str = "") -> tuple[Edge | None, list[str]]:
-    """src -> tgt: coarse candidates, quick ICP of each, full ICP of the best. None: no overlap."""
-    warnings: list[str] = []
+                  settings: RegisterSettings, label: str = "") -> tuple[Edge | None, dict]:
+    """src -> tgt: coarse candidates, quick ICP of each, full ICP of the best. None: no overlap.
+
+    Returns:
+        (edge or None, what was found: overlap, rmse_m, reason when no edge).
+    """
     init = np.eye(4) if (src.has_pose and tgt.has_pose) else None
-    cands, free = coarse_candidates(src.planes, tgt.planes, src.sample, tgt.sample, cell_m=cell_m, init=init,
-                                    max_rotation_deg=settings.max_rotation_deg,
-                                    max_shift_m=settings.max_shift_m, top=settings.refine)
-    if free is not None:
-        free = free * np.sign(free[np.argmax(np.abs(free))])  # one sign: the largest component > 0
-        f = ", ".join(f"{v + 0.0:.2f}".replace("-0.00", "0.00") for v in free)
-        how = "kept from the initial pose" if init is not None else "searched by overlap"
-        warnings.append(f"{label}: the planes do not constrain direction [{f}] (only parallel planes "
-                        f"across it); that component is {how} and ICP refines it from there")
+    cands, _ = coarse_candidates(src.planes, tgt.planes, src.sample, tgt.sample, cell_m=cell_m, init=init,
+                                 max_rotation_deg=settings.max_rotation_deg,
+                                 max_shift_m=settings.max_shift_m, top=settings.refine)
     from_planes = [True] * len(cands)
     if init is not None and not any(np.allclose(p, init) for p, _ in cands):
         cands.append((init, 0.0))
         from_planes.append(False)
     if not cands:
-        return None, warnings + [f"{label}: no plane pairs to align and no initial pose"]
+        return None, {"reason": "no plane pairs to align and no initial pose", "overlap": 0.0}
     inlier = 2 * voxel_m
+    subspace = settings.icp != "small_gicp"
     # a pose from plane pairs is within about a cell; the scan.toml pose alone may be 10 deg off.
     # Wide correspondence distances on a close pose let it slide onto the wrong surface.
     near, far = [cell_m, cell_m / 2], [3 * cell_m, 1.5 * cell_m, cell_m, cell_m / 2]
     quick = [point_to_plane_icp(src.sample, tgt.target, pose, max_dist_m=near if planes else far, inlier_m=inlier,
-                                iterations=10, method=settings.icp) for (pose, _), planes in zip(cands, from_planes)]
+                                iterations=10, method=settings.icp, subspace=subspace)
+             for (pose, _), planes in zip(cands, from_planes)]
     # the overlap of all points, plus that of the edge points (see edge_points)
     scores = [evaluate(src.sample, tgt.target, q.pose, cell_m, inlier).overlap
               + edge_overlap(src, tgt, q.pose, cell_m) for q in quick]
     best = quick[int(np.argmax(scores))]
     fine = point_to_plane_icp(src.icp_points, tgt.target, best.pose, max_dist_m=[cell_m, cell_m / 2],
-                              inlier_m=inlier, iterations=30, method=settings.icp)
+                              inlier_m=inlier, iterations=30, method=settings.icp, subspace=subspace)
     final = evaluate(src.icp_points, tgt.target, fine.pose, cell_m / 2, inlier)
     log.debug("%s: %d candidates, coarse score %.3f, overlap %.3f, rmse %.4f m", label, len(cands),
               cands[0][1], final.overlap, final.rmse_m)
+    found = {"overlap": float(final.overlap), "rmse_m": float(final.rmse_m)}
     if final.overlap < settings.min_overlap:
-        return None, warnings
-    return Edge(-1, -1, fine.pose, final.information, final.overlap, final.rmse_m), warnings
+        found["reason"] = f"overlap {final.overlap:.2f} below {settings.min_overlap:.2f}"
+        return None, found
+    info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m)
+    if init is not None and not constraint.constrained.all():
+        # the coarse pose moved the free directions too (a triad of slightly tilted planes): put
+        # them back where the prior has them and let ICP settle the constrained ones again
+        held = _hold_free(final.pose, init, constraint)
+        if subspace:
+            held = point_to_plane_icp(src.icp_points, tgt.target, held, max_dist_m=[cell_m / 2], inlier_m=inlier,
+                                      iterations=30, method=settings.icp, subspace=True).pose
+        final = evaluate(src.icp_points, tgt.target, held, cell_m / 2, inlier)
+        info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m)
+    centre = constraint.centre
+    return Edge(-1, -1, final.pose, info, final.overlap, final.rmse_m, tuple(constraint.free_axes()),
+                constraint.strength, centre), found
+
+
+def prior_overlap(a: Prepared, b: Prepared, *, cell_m: float) -> float:
+    """Two-way share of occupied ``cell_m`` cells two posed clouds share where their priors place them."""
+    from lvlgpu.register.coarse import OccupancyScorer, _two_way
+
+    lo = np.maximum(a.sample.min(axis=0), b.sample.min(axis=0)) - cell_m
+    hi = np.minimum(a.sample.max(axis=0), b.sample.max(axis=0)) + cell_m
+    if np.any(lo > hi):  # boxes apart: nothing shared
+        return 0.0
+    eye = np.eye(4)[None]
+    return float(_two_way(eye, OccupancyScorer(a.sample, cell_m), OccupancyScorer(b.sample, cell_m),
+                          a.sample, b.sample)[0])
+
+
+def candidate_pairs(prepared: list[Prepared], *, cell_m: float, keep: int, minimum: float
+                    ) -> tuple[list[tuple[int, int]], dict]:
+    """The pairs worth registering: every pair with a bare cloud; posed pairs by prior overlap.
+
+    Each posed position keeps its ``keep`` best partners whose prior overlap is at least
+    ``minimum``; the union of those is the candidate set (about ``keep`` n pairs, not n^2 / 2).
+
+    Returns:
+        (sorted (i, j) pairs with i < j, {(i, j): prior overlap} of the posed pairs scored).
+    """
+    n = len(prepared)
+    scores: dict[tuple[int, int], float] = {}
+    pairs: set[tuple[int, int]] = set()
+    for i in range(n):
+        for j in range(i + 1, n):
+            if prepared[i].has_pose and prepared[j].has_pose:
+                scores[(i, j)] = prior_overlap(prepared[i], prepared[j], cell_m=cell_m)
+            else:
+                pairs.add((i, j))
+    for k in range(n):
+        mine = sorted(((s, p) for p, s in scores.items() if k in p and s >= minimum), reverse=True)
+        pairs.update(p for _, p in mine[:keep])
+    return sorted(pairs), scores
+
+
+def _map(fn, items: list, *, workers: int = 1, client=None) -> list:
+    """fn over items: in order, on ``workers`` local threads (the KD-tree queries and numpy's
+    kernels release the GIL) or on a Dask cluster."""
+    if client is not None:
+        futures = client.map(fn, items, pure=False)
+        return client.gather(futures)
+    if workers > 1 and len(items) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            return list(pool.map(fn, items))
+    return [fn(x) for x in items]
+
+
+def _prepare_task(args) -> Prepared:
+    points, kw = args
+    return prepare(points, **kw)
+
+
+def _pair_task(args):
+    tgt, src, kw = args
+    return register_pair(tgt, src, **kw)
+
+
+def _prior_scale(prior: Prior) -> np.ndarray:
+    """The prior's 1-sigma per axis (AXES order: rx, ry, rz in deg; x, y, z in m)."""
+    return np.array([prior.sigma_deg] * 3 + [prior.sigma_m] * 3)
 
 
 def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = None,
-                    names: list[str] | None = None, settings: RegisterSettings | None = None) -> Registration:
-    """Register several clouds of one place.
+                    priors: list[Prior | None] | None = None, names: list[str] | None = None,
+                    settings: RegisterSettings | None = None, workers: int = 1, client=None) -> Registration:
+    """Register several clouds of one place, or of a building.
 
     Args:
         clouds: (N_k, 3) points of each input, metres.
         has_pose: per input, whether its cloud is already placed (scan.toml); two placed clouds
-            start from the identity between them. Default: none placed.
+            start from the identity between them. Default: those with a prior.
+        priors: per input, its scan.toml prior (:class:`~lvlgpu.register.posegraph.Prior`) or
+            None. A placed input without one gets the default sigmas at its cloud's centroid.
         names: per input, the name used in warnings.
         settings: :class:`RegisterSettings`.
+        workers: local threads for the clouds and the pairs.
+        client: a ``distributed.Client`` to run them on instead.
 
     Returns:
         A :class:`Registration`: the pose of each input in the reference input's frame.
@@ -228,68 +393,226 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
     n = len(clouds)
     if n < 2:
         raise InputError(f"needs at least two inputs, got {n}", key="INPUT")
-    has_pose = [False] * n if has_pose is None else list(has_pose)
+    priors = [None] * n if priors is None else list(priors)
+    if has_pose is None:
+        has_pose = [p is not None for p in priors]
+    has_pose = list(has_pose)
+    for k in range(n):
+        if has_pose[k] and priors[k] is None:
+            priors[k] = Prior(tuple(float(v) for v in np.asarray(clouds[k], np.float64).mean(axis=0)))
+        if not has_pose[k]:
+            priors[k] = None
     names = [str(k) for k in range(n)] if names is None else list(names)
     timings: dict[str, float] = {}
     t = time.perf_counter()
     diag = cloud_diagonal(clouds[0])
     voxel = settings.voxel_m or diag / 350.0
     cell = settings.cell_m or diag / 70.0
-    prepared = [prepare(np.asarray(c, np.float64), has_pose=p, voxel_m=voxel, cell_m=cell, sample=settings.sample,
-                        seed=settings.seed + k, icp_points=settings.icp_points)
-                for k, (c, p) in enumerate(zip(clouds, has_pose))]
+    tasks = [(np.asarray(c, np.float64), {"has_pose": p, "voxel_m": voxel, "cell_m": cell, "sample": settings.sample,
+                                          "seed": settings.seed + k, "icp_points": settings.icp_points})
+             for k, (c, p) in enumerate(zip(clouds, has_pose))]
+    prepared = _map(_prepare_task, tasks, workers=workers, client=client)
     timings["prepare_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    edges: list[Edge] = []
-    warnings: list[str] = []
-    for i in range(n):
-        for j in range(i + 1, n):
-            edge, warn = register_pair(prepared[i], prepared[j], voxel_m=voxel, cell_m=cell, settings=settings,
-                                       label=f"{names[j]} -> {names[i]}")
-            warnings += warn
-            if edge is not None:
-                edges.append(Edge(i, j, edge.pose, edge.information, edge.overlap, edge.rmse_m))
+    pairs, prior_scores = candidate_pairs(prepared, cell_m=max(3 * cell, 0.3), keep=settings.candidates,
+                                          minimum=settings.candidate_min)
+    timings["candidates_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    kw = {"voxel_m": voxel, "cell_m": cell, "settings": settings}
+    if client is not None:
+        remote = client.scatter(prepared, broadcast=False)
+        items = [(remote[i], remote[j], {**kw, "label": f"{names[j]} -> {names[i]}"}) for i, j in pairs]
+    else:
+        items = [(prepared[i], prepared[j], {**kw, "label": f"{names[j]} -> {names[i]}"}) for i, j in pairs]
+    results = _map(_pair_task, items, workers=workers, client=client)
     timings["pairs_s"] = time.perf_counter() - t
 
+    edges: list[Edge] = []
+    links: list[dict] = []
+    for (i, j), (edge, found) in zip(pairs, results):
+        link = {"inputs": [i, j], "kept": edge is not None, "reason": found.get("reason"),
+                "overlap": found.get("overlap", 0.0), "rmse_m": found.get("rmse_m"),
+                "prior_overlap": prior_scores.get((i, j))}
+        if edge is not None:
+            edge = Edge(i, j, edge.pose, edge.information, edge.overlap, edge.rmse_m, edge.free, edge.strength,
+                        edge.centre)
+            edges.append(edge)
+            link.update(edge=edge)
+        links.append(link)
+
     t = time.perf_counter()
-    components = sorted((connected_component(n, edges, k) for k in range(n)), key=lambda c: (-len(c), min(c)))
-    group = components[0]
-    reference = min(group)
-    failed = [k for k in range(n) if k not in group]
-    poses = spanning_tree_poses(n, [e for e in edges if e.i in group], reference)
-    if len(edges) > len(group) - 1:
-        # a loop: keep the edges that agree with the tree of best overlaps, then solve them all
-        edges, dropped = consistent_edges(poses, edges, {k: p.sample for k, p in enumerate(prepared)},
-                                          max_rotation_deg=1.0, max_shift_m=max(5 * voxel, 0.05))
-        for e in dropped:
-            warnings.append(f"{names[e.j]} -> {names[e.i]}: disagrees with the other pairs (a wrong "
-                            f"match, overlap {e.overlap:.2f}); left out of the pose graph")
-        poses = optimise_poses(poses, edges, reference)
+    graph = solve_parts(n, edges, priors, names, settings=settings, voxel_m=voxel, links=links)
     timings["graph_s"] = time.perf_counter() - t
+    poses, covariance, warnings = graph["poses"], graph["covariance"], graph["warnings"]
+    kept_edges = graph["edges"]
 
     rmse, overlap = [float("nan")] * n, [0.0] * n
-    for k in group:
-        if len(group) == 1:
-            break
-        best = None
-        for e in edges:
-            if k not in (e.i, e.j):
-                continue
-            other = e.j if e.i == k else e.i
-            rel = invert_pose(poses[other]) @ poses[k]
-            res = evaluate(prepared[k].icp_points, prepared[other].target, rel, cell / 2, 2 * voxel)
-            if best is None or res.overlap > best.overlap:
-                best = res
-        rmse[k], overlap[k] = best.rmse_m, best.overlap
+    for k in range(n):
+        if poses.get(k) is None:
+            continue
+        mine = [e for e in kept_edges if k in (e.i, e.j)]
+        if not mine:
+            continue
+        e = max(mine, key=lambda e: e.overlap)
+        other = e.j if e.i == k else e.i
+        rel = invert_pose(poses[other]) @ poses[k]
+        res = evaluate(prepared[k].icp_points, prepared[other].target, rel, cell / 2, 2 * voxel)
+        rmse[k], overlap[k] = res.rmse_m, res.overlap
+
+    sigma_m, sigma_deg, unconstrained = [], [], []
+    for k in range(n):
+        if poses.get(k) is None:
+            sigma_m.append(None), sigma_deg.append(None), unconstrained.append([])
+            continue
+        head = priors[k].position_m if priors[k] is not None else np.asarray(clouds[k], np.float64).mean(axis=0)
+        sm, sd = head_sigmas(covariance[k], head)
+        free = graph["free"].get(k, [])
+        sigma = np.concatenate([sd, sm])
+        sigma_m.append([None if a in free and priors[k] is None else float(v) for a, v in zip(AXES[3:], sm)])
+        sigma_deg.append([None if a in free and priors[k] is None else float(v) for a, v in zip(AXES[:3], sd)])
+        del sigma
+        unconstrained.append(free)
     for w in warnings:
         log.warning("%s", w)
-    return Registration(reference, [poses.get(k) for k in range(n)], rmse, overlap, edges, failed,
-                        warnings, timings)
+    return Registration(graph["reference"], [poses.get(k) for k in range(n)], rmse, overlap, kept_edges,
+                        graph["failed"], warnings, timings, sigma_m, sigma_deg, unconstrained, links,
+                        graph["parts"], len(pairs), graph["variance_factor"], graph["contradictions"])
 
 
-def merge_clouds(clouds: list[np.ndarray], poses: list, colors: list | None = None):
-    """Every point of every placed input once, in the reference frame.
+def _solver(settings: RegisterSettings):
+    if settings.graph == "gtsam":
+        from lvlgpu.register.gtsam_graph import gtsam_available, solve_graph_gtsam
+
+        if not gtsam_available():
+            raise BackendUnavailable("--graph gtsam needs GTSAM: pip install 'lvlgpu[gtsam]'")
+        return solve_graph_gtsam
+    return solve_graph
+
+
+def solve_parts(n: int, edges: list[Edge], priors: list, names: list[str], *, settings: RegisterSettings,
+                voxel_m: float, links: list[dict]) -> dict:
+    """Solve each connected part of the graph; drop disagreeing edges and contradicted priors.
+
+    The reference is the lowest input of the largest part. A part without the reference is
+    placed by its priors; a part with neither (bare clouds) cannot be placed in the reference
+    frame and is left out, as is a single input that overlaps nothing.
+    """
+    solve = _solver(settings)
+    max_edge_m = settings.max_edge_m or max(5 * voxel_m, 0.05)
+    parts = components(n, edges)
+    reference = parts[0][0]
+    poses: dict[int, np.ndarray] = {}
+    covariance: dict[int, np.ndarray] = {}
+    failed, warnings, contradictions, factors = [], [], [], []
+    free: dict[int, list[str]] = {}
+    kept: list[Edge] = []
+    link_of = {(lk["inputs"][0], lk["inputs"][1]): lk for lk in links}
+    for part in parts:
+        fixed = reference if reference in part else None
+        part_priors = {k: priors[k] for k in part if priors[k] is not None}
+        if len(part) == 1 and fixed is None:
+            failed.append(part[0])
+            continue
+        if fixed is None and not part_priors:
+            failed.extend(part)
+            continue
+        part_edges = [e for e in edges if e.i in part]
+        start = {k: np.eye(4) for k in part_priors}
+        if fixed is not None:
+            start[fixed] = np.eye(4)
+        init = spanning_tree_poses(n, part_edges, fixed if fixed is not None else min(part_priors), start=start)
+        while True:
+            sol = solve(init, part_edges, part_priors, fixed=fixed)
+            worst, worst_score = None, 1.0
+            for e in part_edges:
+                rot, shift = edge_residual(e, sol.poses[e.i], sol.poses[e.j])
+                score = max(rot / settings.max_edge_deg, shift / max_edge_m)
+                if score > worst_score:
+                    worst, worst_score = e, score
+            if worst is None:
+                break
+            part_edges = [e for e in part_edges if e is not worst]
+            link = link_of[(worst.i, worst.j)]
+            link["kept"], link["reason"] = False, "disagrees with the other pairs and the priors (a wrong match)"
+            warnings.append(f"{names[worst.j]} -> {names[worst.i]}: disagrees with the other pairs (a wrong "
+                            f"match, overlap {worst.overlap:.2f}); left out of the pose graph")
+            if not any(worst.i in (e.i, e.j) for e in part_edges) or not any(worst.j in (e.i, e.j) for e in part_edges):
+                break  # the part falls apart: solve it as it is; the next call to the caller splits it
+        # a prior the overlap puts far from scan.toml: the scan.toml pose is wrong, not the data
+        bad = [k for k, r in sol.prior_residuals.items() if np.linalg.norm(r) > settings.max_prior_sigmas
+               and (fixed is not None or len(part_priors) > 1) and len(part) > 1]
+        if bad:
+            for k in bad:
+                del part_priors[k]
+                pos = np.asarray(priors[k].position_m)
+                moved = sol.poses[k][:3, :3] @ pos + sol.poses[k][:3, 3]
+                msg = (f"{names[k]}: the overlap puts it {np.linalg.norm(moved - pos):.2f} m and "
+                       f"{np.degrees(np.linalg.norm(sol.prior_residuals[k][:3]) * np.radians(priors[k].sigma_deg)):.1f}"
+                       f" deg from its scan.toml pose (more than {settings.max_prior_sigmas:g} sigma): scan.toml "
+                       "is wrong there; its pose is taken from the overlap alone")
+                warnings.append(msg)
+                contradictions.append({"inputs": [k], "message": msg})
+            sol = solve(sol.poses, part_edges, part_priors, fixed=fixed)
+        factors.append({"inputs": part, "variance_factor": round(float(sol.variance_factor), 4),
+                        "redundancy": int(sol.redundancy)})
+        kept += part_edges
+        for k in part:
+            poses[k] = sol.poses[k]
+            covariance[k] = sol.covariance[k]
+            free[k] = _free_axes(k, sol, priors[k], part_edges, fixed)
+        for e in part_edges:
+            rot, shift = edge_residual(e, sol.poses[e.i], sol.poses[e.j])
+            link_of[(e.i, e.j)].update(residual_deg=rot, residual_m=shift)
+        if fixed is None:
+            warnings.append(f"{', '.join(names[k] for k in part)}: overlap(s) none of the reference part; "
+                            "placed by scan.toml alone relative to it")
+    for k in sorted(free):
+        if free[k]:
+            how = "kept from scan.toml" if priors[k] is not None else "searched by overlap (no scan.toml pose)"
+            warnings.append(f"{names[k]}: {describe_free(free[k])} not constrained by the overlap: {how}")
+    contradictions += _spot_contradictions(priors, names, link_of, warnings)
+    return {"poses": poses, "covariance": covariance, "failed": sorted(failed), "warnings": warnings,
+            "edges": kept, "free": free, "parts": parts, "reference": reference,
+            "variance_factor": factors, "contradictions": contradictions}
+
+
+def _free_axes(k: int, sol, prior: Prior | None, edges: list[Edge], fixed: int | None) -> list[str]:
+    """The axes of input k left to its prior: where the solution's 1-sigma is still over 70 % of
+    the prior's (the data narrowed it by less than that); for a bare cloud, the axes every one of
+    its edges leaves free."""
+    if k == fixed:
+        return []
+    if prior is None:
+        mine = [set(e.free) for e in edges if k in (e.i, e.j)]
+        return sorted(set.intersection(*mine), key=AXES.index) if mine else []
+    sm, sd = head_sigmas(sol.covariance[k], prior.position_m)
+    ratio = np.concatenate([sd, sm]) / _prior_scale(prior)
+    return [a for a, r in zip(AXES, ratio) if r > 0.7]
+
+
+def _spot_contradictions(priors: list, names: list[str], link_of: dict, warnings: list[str]) -> list[dict]:
+    """Two positions whose scan.toml puts them at one spot (heads within 3 sigma) should see the
+    same surfaces; where their pair gave no overlap, one of the priors is wrong. Reported, and
+    nothing is averaged: the two are not joined."""
+    out = []
+    for (i, j), link in sorted(link_of.items()):
+        if link["kept"] or priors[i] is None or priors[j] is None or link.get("edge") is not None:
+            continue
+        d = float(np.linalg.norm(np.subtract(priors[i].position_m, priors[j].position_m)))
+        if d <= 3 * np.hypot(priors[i].sigma_m, priors[j].sigma_m):
+            msg = (f"{names[i]} and {names[j]}: scan.toml puts them {d:.2f} m apart, but their scans do not "
+                   "overlap: one of the two scan.toml poses is wrong (not averaged)")
+            warnings.append(msg)
+            out.append({"inputs": [i, j], "prior_distance_m": d, "message": msg})
+    return out
+def merge_clouds(clouds: list[np.ndarray], poses: list, colors: list | None = None, *,
+                 voxel_m: float | None = None):
+    """Every point of every placed input, in the reference frame; thinned where positions overlap.
+
+    With ``voxel_m`` a voxel that points of several inputs fall into keeps the points of one of
+    them only (the one with the most points there: the closest, densest view), so a wall seen from
+    five positions is not five times as dense; a voxel only one input sees is left whole.
 
     Returns:
         (points float64, colors uint8 or None, source int32): ``source`` is the input index.
@@ -300,4 +623,22 @@ def merge_clouds(clouds: list[np.ndarray], poses: list, colors: list | None = No
     cols = None
     if colors is not None and all(colors[k] is not None for k in keep):
         cols = np.concatenate([np.asarray(colors[k], np.uint8) for k in keep])
+    if voxel_m is not None and len(pts):
+        mask = thin_overlaps(pts, src, voxel_m)
+        pts, src = pts[mask], src[mask]
+        cols = None if cols is None else cols[mask]
     return pts, cols, src
+
+
+def thin_overlaps(points: np.ndarray, source: np.ndarray, voxel_m: float) -> np.ndarray:
+    """(N,) bool: in each voxel, the points of the source with the most points there."""
+    cells = voxel_keys(points, voxel_m)
+    # count points per (cell, source); the winner of each cell is the source with the largest count
+    pair_keys, pair_inverse, pair_counts = np.unique(np.stack([cells, source.astype(np.int64)], 1), axis=0,
+                                                     return_inverse=True, return_counts=True)
+    order = np.lexsort((-pair_counts, pair_keys[:, 0]))  # by cell, largest count first
+    first = np.ones(len(order), bool)
+    first[1:] = pair_keys[order[1:], 0] != pair_keys[order[:-1], 0]
+    winner = np.zeros(len(pair_keys), bool)
+    winner[order[first]] = True
+    return winner[pair_inverse.ravel()]

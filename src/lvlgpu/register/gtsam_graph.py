@@ -1,0 +1,75 @@
+"""The pose graph of :mod:`lvlgpu.register.posegraph`, solved by GTSAM 4.3 (``lvlgpu[gtsam]``).
+
+The same factors in GTSAM's conventions: Pose3's tangent is (rotation, translation) with a
+**right** perturbation X exp(xi), and BetweenFactor's error is Log(Z^-1 X_i^-1 X_j). Our edge
+information is for a left perturbation in frame i (T_ij = exp(delta) X_i^-1 X_j), so it becomes
+Ad_Z^T H Ad_Z; our prior (head position and rotation about the head) becomes a Gaussian on the
+tangent at I through B = [[I, 0], [[P]x, I]]. Covariances come back through Ad_X (left about the
+site origin), so :func:`solve_graph_gtsam` returns what :func:`~lvlgpu.register.posegraph.solve_graph`
+does. docs/registration.md measures the two against each other.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lvlgpu.register.posegraph import (Edge, GraphSolution, Prior, adjoint, edge_error, prior_error, skew,
+                                      sqrt_information)
+
+
+def gtsam_available() -> bool:
+    try:
+        import gtsam  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _information_noise(gtsam, info: np.ndarray):
+    info = 0.5 * (info + info.T)
+    # GTSAM's Gaussian needs a positive definite matrix: a free direction gets a tiny weight
+    floor = 1e-12 * max(float(np.trace(info)), 1.0)
+    return gtsam.noiseModel.Gaussian.Information(info + floor * np.eye(6))
+
+
+def solve_graph_gtsam(poses: dict[int, np.ndarray], edges: list[Edge], priors: dict[int, Prior], *,
+                      fixed: int | None = None, iterations: int = 50) -> GraphSolution:
+    """:func:`lvlgpu.register.posegraph.solve_graph` by GTSAM's Levenberg-Marquardt and Marginals."""
+    import gtsam
+
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for k, p in poses.items():
+        values.insert(k, gtsam.Pose3(np.asarray(p, np.float64)))
+    used = [e for e in edges if e.i in poses and e.j in poses]
+    for e in used:
+        ad = adjoint(e.pose)
+        graph.add(gtsam.BetweenFactorPose3(e.i, e.j, gtsam.Pose3(e.pose),
+                                           _information_noise(gtsam, ad.T @ e.information @ ad)))
+    for k, p in priors.items():
+        if k not in poses:
+            continue
+        b = np.eye(6)
+        b[3:, :3] = skew(p.position_m)
+        cov = b @ np.diag([np.radians(p.sigma_deg) ** 2] * 3 + [p.sigma_m ** 2] * 3) @ b.T
+        graph.add(gtsam.PriorFactorPose3(k, gtsam.Pose3(np.eye(4)), gtsam.noiseModel.Gaussian.Covariance(cov)))
+    if fixed is not None and fixed in poses:
+        graph.add(gtsam.NonlinearEqualityPose3(fixed, gtsam.Pose3(np.asarray(poses[fixed], np.float64))))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(iterations)
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(1e-12)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    result = optimizer.optimize()
+    solved = {k: result.atPose3(k).matrix() for k in poses}
+    marginals = gtsam.Marginals(graph, result)
+    covariance = {}
+    for k in poses:
+        if k == fixed:
+            covariance[k] = np.zeros((6, 6))
+            continue
+        ad = adjoint(solved[k])  # right -> left about the site origin
+        covariance[k] = ad @ marginals.marginalCovariance(k) @ ad.T
+    edge_res = [sqrt_information(e.information) @ edge_error(e, solved[e.i], solved[e.j]) for e in used]
+    prior_res = {k: prior_error(p, solved[k]) for k, p in priors.items() if k in solved}
+    return GraphSolution(solved, covariance, edge_res, prior_res, 1.0, int(optimizer.iterations()), True)
