@@ -88,21 +88,32 @@ def scan_points(room: Room, head, *, azimuth: int = 720, elevation: int = 125, h
     return pts + np.random.default_rng(seed).normal(0.0, noise_m, pts.shape)
 
 
-def ring_positions(rooms_x: int = 3, rooms_y: int = 2, size_m: float = 4.0, per_room: int = 2,
-                   seed: int = 0) -> list[np.ndarray]:
-    """Head positions: ``per_room`` per room, away from the walls, at 1.2 m."""
+def ring_positions(rooms_x: int = 3, rooms_y: int = 2, size_m: float = 4.0, per_room: int = 1,
+                   seed: int = 0, room: Room | None = None) -> list[np.ndarray]:
+    """Head positions at 1.2 m, in ring order: ``per_room`` in each room, and one in each door of
+    the ring (a surveyor's station that sees both rooms), so neighbours share a good view."""
     rng = np.random.default_rng(seed + 100)
     out = []
     ring = [(i, 0) for i in range(rooms_x)] + [(rooms_x - 1, j) for j in range(1, rooms_y)]
     ring += [(i, rooms_y - 1) for i in range(rooms_x - 2, -1, -1)] + [(0, j) for j in range(rooms_y - 2, 0, -1)]
-    for gx, gy in ring:
-        for k in range(per_room):
+    doors = [s for s in (room.surfaces if room is not None else ()) if s.kind == "wall" and s.holes]
+    for k, (gx, gy) in enumerate(ring):
+        for _ in range(per_room):
             c = np.array([(gx + 0.5) * size_m, (gy + 0.5) * size_m, 1.2])
-            out.append(c + np.r_[rng.uniform(-1.0, 1.0, 2), 0.0] * (size_m / 4))
+            out.append(c + np.r_[rng.uniform(-1.0, 1.0, 2), 0.0] * (size_m / 5))
+        nx, ny = ring[(k + 1) % len(ring)]
+        for s in doors:  # the door between this room and the next
+            (h0, h1), _ = s.holes[0]
+            mid = 0.5 * (h0 + h1)
+            p = np.array([mid, s.offset_m, 1.2]) if s.axis == 1 else np.array([s.offset_m, mid, 1.2])
+            a = np.floor(p[:2] / size_m - 0.5 * np.eye(2)[s.axis]).astype(int)
+            b = a + np.eye(2, dtype=int)[s.axis]
+            if {tuple(a), tuple(b)} == {(gx, gy), (nx, ny)}:
+                out.append(p)
     return out
 
 
-def campaign(*, rooms_x: int = 3, rooms_y: int = 2, per_room: int = 2, offset_m: float = 0.15,
+def campaign(*, rooms_x: int = 3, rooms_y: int = 2, per_room: int = 1, offset_m: float = 0.15,
              offset_deg: float = 8.0, dz_m: float = 0.05, seed: int = 0, **scan):
     """Clouds as their scan.toml places them, priors, and the truth.
 
@@ -112,7 +123,7 @@ def campaign(*, rooms_x: int = 3, rooms_y: int = 2, per_room: int = 2, offset_m:
     from lvlgpu.register.posegraph import Prior
 
     room = ring_building(rooms_x, rooms_y, seed=seed)
-    heads = ring_positions(rooms_x, rooms_y, per_room=per_room, seed=seed)
+    heads = ring_positions(rooms_x, rooms_y, per_room=per_room, seed=seed, room=room)
     rng = np.random.default_rng(seed + 7)
     clouds, priors, truth = [], [], []
     for k, head in enumerate(heads):

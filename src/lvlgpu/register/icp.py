@@ -89,7 +89,7 @@ def _system(target: Target, moved: np.ndarray, ok, idx, huber_m: float):
 
 
 def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_m, inlier_m: float,
-              iterations: int = 30, tol: float = 1e-6, subspace: bool = False) -> IcpResult:
+              iterations: int = 30, tol: float = 1e-5, subspace: bool = False) -> IcpResult:
     """Point-to-plane ICP of ``source`` onto ``target`` from ``init``.
 
     Args:
@@ -101,7 +101,8 @@ def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_
         inlier_m: point-to-plane residuals above this are down-weighted (Huber), and are not
             inliers in the result.
         iterations: the most steps per stage.
-        tol: stop a stage when the step's rotation (rad) and translation (m) are below this.
+        tol: stop a stage when the step's rotation (rad) and translation (m) are below this (10 um:
+            far below the scans' noise; at 1 um a stage can dither to its cap without gaining).
         subspace: move only along the directions the correspondences constrain
             (:mod:`lvlgpu.register.degeneracy`); along the others the pose stays where ``init``
             put it, so ICP cannot slide along a wall (the prior holds there).

@@ -57,7 +57,8 @@ class RegisterSettings:
         candidates: partners per position kept by the prior overlap test (posed inputs).
         candidate_min: the least prior overlap (two-way share of occupied cells) of a candidate.
         max_edge_deg, max_edge_m: an edge whose residual after the solve exceeds either (the
-            motion of its overlap's centre; default max(5 voxels, 5 cm)) is dropped.
+            motion of its overlap's centre, along the directions it constrains; default
+            max(3 voxels, 3 cm)) is dropped.
         max_prior_sigmas: a prior the solution puts farther than this many sigmas from scan.toml
             is contradicted by the overlap: dropped and reported.
         graph: the pose-graph solver: "numpy" (ours) or "gtsam" (docs/registration.md).
@@ -499,9 +500,10 @@ def solve_parts(n: int, edges: list[Edge], priors: list, names: list[str], *, se
     frame and is left out, as is a single input that overlaps nothing.
     """
     solve = _solver(settings)
-    max_edge_m = settings.max_edge_m or max(5 * voxel_m, 0.05)
+    max_edge_m = settings.max_edge_m or max(3 * voxel_m, 0.03)
     parts = components(n, edges)
-    reference = parts[0][0]
+    # the first input is the site frame (CONVENTIONS.md) unless it overlaps nothing
+    reference = 0 if any(0 in p and len(p) > 1 for p in parts) else parts[0][0]
     poses: dict[int, np.ndarray] = {}
     covariance: dict[int, np.ndarray] = {}
     failed, warnings, contradictions, factors = [], [], [], []

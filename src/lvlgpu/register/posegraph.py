@@ -290,10 +290,16 @@ def head_sigmas(covariance: np.ndarray, position_m) -> tuple[np.ndarray, np.ndar
 
 
 def edge_residual(e: Edge, xi: np.ndarray, xj: np.ndarray) -> tuple[float, float]:
-    """(rotation deg, motion m of the overlap's centre) between the edge's pose and the graph's."""
-    from lvlgpu.register.geometry import rotation_angle_deg
-
+    """(rotation deg, motion m of the overlap's centre) between the edge's pose and the graph's,
+    along the directions the edge constrains (its free axes, where the prior decides, left out)."""
     diff = e.pose @ invert_pose(xj) @ xi  # I when the graph agrees with the edge
     c = np.zeros(3) if e.centre is None else np.asarray(e.centre, np.float64)
-    moved = diff[:3, :3] @ c + diff[:3, 3] - c
-    return rotation_angle_deg(diff[:3, :3]), float(np.linalg.norm(moved))
+    omega = vector_from_rotation(diff[:3, :3])
+    shift = diff[:3, :3] @ c + diff[:3, 3] - c  # the centre's motion: v' of the centred frame
+    for axis in e.free:
+        k = "xyz".index(axis[-1])
+        if axis.startswith("r"):
+            omega[k] = 0.0
+        else:
+            shift[k] = 0.0
+    return float(np.degrees(np.linalg.norm(omega))), float(np.linalg.norm(shift))
