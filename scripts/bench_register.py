@@ -4,6 +4,16 @@ ICP pipeline on the same pair, in the same run; and our numpy ICP vs small_gicp 
 prepared pair. Medians over repeats after one warm-up; errors against the known pose; JSON out.
 
     .venv/bin/python scripts/bench_register.py --json bench_register.json [--repeats 3] [--points 1000000]
+
+``--building`` times whole campaigns instead (ring buildings of tests/building_clouds.py: rooms with
+doors, a station in each room and each door, +-15 deg scans of ~90 k points, scan.toml off by up to
+15 cm / 8 deg / 5 cm): seconds, candidate pairs per position, errors against the truth, the share
+of positions within 2 sigma, the scaling exponent of time against positions, and our ICP against
+small_gicp on the same campaign. ``--graph`` times the pose graph alone: ours against GTSAM on
+synthetic grids of 30 and 120 positions (same factors), with their agreement.
+
+    .venv/bin/python scripts/bench_register.py --building --json bench_building.json [--sizes 12,30,42]
+    .venv/bin/python scripts/bench_register.py --graph --json bench_graph.json
 """
 
 from __future__ import annotations
@@ -73,12 +83,123 @@ def open3d_pipeline(a, b, *, voxel: float = 0.05, fine_voxel: float = 0.02, seed
     return np.asarray(icp.transformation)
 
 
+# positions -> (rooms_x, rooms_y, per_room) of a ring building: ring rooms x (per_room + 1 door station)
+BUILDINGS = {12: (3, 2, 1), 24: (5, 3, 1), 30: (4, 3, 2), 42: (5, 4, 2)}
+
+
+def building_campaign(n: int, seed: int = 0):
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "tests"))
+    from building_clouds import campaign
+
+    rx, ry, per = BUILDINGS[n]
+    return campaign(rooms_x=rx, rooms_y=ry, per_room=per, seed=seed)
+
+
+def building_figures(clouds, priors, truth, reg) -> dict:
+    from lvlgpu.register import pose_error
+
+    rot, xy, z, inside = [], [], [], 0
+    for k in range(len(clouds)):
+        if reg.poses[k] is None:
+            continue
+        head = np.r_[priors[k].position_m, 1.0]
+        err = (reg.poses[k] @ head - truth[k] @ head)[:3]
+        rot.append(pose_error(reg.poses[k], truth[k])[0])
+        xy.append(float(np.hypot(err[0], err[1])))
+        z.append(float(abs(err[2])))
+        if k:
+            inside += bool(np.all(np.abs(err) <= 2 * np.asarray(reg.sigma_m[k], float) + 1e-3))
+    return {"positions": len(clouds), "merged": len(rot), "parts": len(reg.parts), "pairs_tried": reg.candidates,
+            "pairs_per_position": reg.candidates / len(clouds), "edges": len(reg.edges),
+            "max_rot_err_deg": max(rot), "max_xy_err_m": max(xy), "max_z_err_m": max(z),
+            "within_2_sigma": inside / max(1, len(clouds) - 1), "timings_s": reg.timings_s}
+
+
+def bench_building(args) -> dict:
+    from lvlgpu.register import RegisterSettings, register_clouds
+
+    sizes = [int(v) for v in args.sizes.split(",")]
+    report: dict = {"cores": args.workers, "repeats": args.repeats, "runs": []}
+    for n in sizes:
+        clouds, priors, truth, _ = building_campaign(n)
+        times, reg = [], None
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            reg = register_clouds(clouds, priors=priors, workers=args.workers)
+            times.append(time.perf_counter() - t)
+        row = {"median_s": statistics.median(times), "all_s": times,
+               "points_per_position": float(np.mean([len(c) for c in clouds])), **building_figures(clouds, priors,
+                                                                                                    truth, reg)}
+        report["runs"].append(row)
+        print(json.dumps(row), flush=True)
+    if len(sizes) > 1:
+        n = np.log([r["positions"] for r in report["runs"]])
+        t = np.log([r["median_s"] for r in report["runs"]])
+        report["scaling_exponent"] = float(np.polyfit(n, t, 1)[0])
+    from lvlgpu.register.icp import small_gicp_available
+
+    if small_gicp_available():  # the ICP kernels at building scale: the same campaign, each kernel
+        clouds, priors, truth, _ = building_campaign(sizes[0])
+        rows = {}
+        for icp in ("numpy", "small_gicp"):
+            t = time.perf_counter()
+            reg = register_clouds(clouds, priors=priors, workers=args.workers, settings=RegisterSettings(icp=icp))
+            rows[icp] = {"wall_s": time.perf_counter() - t, **building_figures(clouds, priors, truth, reg)}
+        report["icp_at_building_scale"] = rows
+    return report
+
+
+def bench_graph(args) -> dict:
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "tests"))
+    from test_register_graph import _loop_graph
+
+    from lvlgpu.register import pose_error
+    from lvlgpu.register.gtsam_graph import gtsam_available, solve_graph_gtsam
+    from lvlgpu.register.posegraph import solve_graph
+
+    report: dict = {"repeats": args.repeats, "runs": []}
+    for n in (30, 120):
+        heads, truth, edges, priors = _loop_graph(0, n)
+        init = {k: np.eye(4) for k in truth}
+        row: dict = {"positions": n, "edges": len(edges)}
+        solvers = {"numpy": solve_graph}
+        if gtsam_available():
+            solvers["gtsam"] = solve_graph_gtsam
+        sols = {}
+        for name, fn in solvers.items():
+            med, times, sols[name] = _median_time(lambda: fn(init, edges, priors, fixed=0), args.repeats)
+            err = max(pose_error(sols[name].poses[k], truth[k])[0] for k in truth)
+            row[name] = {"median_s": med, "all_s": times, "max_rot_err_deg": err}
+        if "gtsam" in sols:
+            row["max_pose_difference_m"] = max(pose_error(sols["numpy"].poses[k], sols["gtsam"].poses[k])[1]
+                                               for k in truth)
+        report["runs"].append(row)
+        print(json.dumps(row), flush=True)
+    return report
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--json", default="bench_register.json")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--points", type=int, default=1_000_000)
+    ap.add_argument("--building", action="store_true", help="time whole campaigns (see the docstring)")
+    ap.add_argument("--sizes", default="12,30,42", help="--building: positions per campaign (12, 24, 30, 42)")
+    ap.add_argument("--workers", type=int, default=2, help="--building: threads (the 2 cores)")
+    ap.add_argument("--graph", action="store_true", help="time the pose graph alone: ours vs GTSAM")
     args = ap.parse_args()
+    if args.building or args.graph:
+        report = bench_building(args) if args.building else bench_graph(args)
+        with open(args.json, "w") as fh:
+            json.dump(report, fh, indent=2)
+        print(json.dumps({k: v for k, v in report.items() if k != "runs"}, indent=2))
+        return
 
     from lvlgpu.register import RegisterSettings, pose_error, register_clouds
     from lvlgpu.register.geometry import cloud_diagonal

@@ -20,10 +20,13 @@ from lvlgpu.register.coarse import PlaneSet, direction_clusters, rotation_hypoth
 from lvlgpu.register.geometry import apply_pose, rotation_from_vector, vector_from_rotation
 from lvlgpu.register.posegraph import Edge, optimise_poses, spanning_tree_poses
 
-# (nominal position, nominal start angle, true position, true start angle); 1: 15 cm and 7.5 deg off
+# (nominal position, nominal start angle, true position, true start angle); 1: 15 cm and 7.5 deg off;
+# 3: the same and 5 cm too low (issue 24: neither position sees floor or ceiling, so nothing the two
+# scans share fixes the height)
 POSITIONS = [((2.5, 1.8, 1.2), 0.0, (2.5, 1.8, 1.2), 0.0),
              ((3.2, 2.4, 1.3), 0.0, (3.3, 2.512, 1.3), 7.5),
-             ((1.8, 2.6, 1.1), 20.0, (1.7, 2.7, 1.12), 14.0)]
+             ((1.8, 2.6, 1.1), 20.0, (1.7, 2.7, 1.12), 14.0),
+             ((3.2, 2.4, 1.3), 0.0, (3.3, 2.512, 1.35), 7.5)]
 SIZE = ["--steps", "120", "--width", "480", "--height", "360"]
 
 
@@ -39,7 +42,7 @@ def true_matrix(k: int) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory):
-    """Three scan sets of the simulated room made by `lvlgpu simulate` with true and nominal poses."""
+    """Four scan sets of the simulated room made by `lvlgpu simulate` with true and nominal poses."""
     root = tmp_path_factory.mktemp("campaign")
     paths = []
     for k, (nom_p, nom_a, true_p, true_a) in enumerate(POSITIONS):
@@ -155,11 +158,39 @@ def test_run_pair_gives_each_true_plane_once(campaign, tmp_path):
 
 
 @pytest.mark.slow
+def test_walls_only_pair_keeps_the_height_from_scan_toml(campaign, tmp_path, capsys):
+    """Issue 24: the overlap fixes rotation and horizontal position, not the height; ICP must not
+    slide along it, the height stays scan.toml's (5 cm off), and registration says so."""
+    out = tmp_path / "walls"
+    assert main(["register", str(campaign[0]), str(campaign[3]), "-o", str(out)]) == 0
+    doc = json.loads((out / "registration.json").read_text())
+    m = np.array(doc["inputs"][1]["matrix"])
+    rot, _ = pose_error(m, true_matrix(3))
+    head = np.r_[POSITIONS[3][0], 1.0]
+    err = m @ head - true_matrix(3) @ head
+    assert rot <= 0.1, rot
+    assert np.hypot(err[0], err[1]) <= 0.01, err
+    assert abs(err[2]) <= 0.05 + 0.01, err  # the prior's own error plus 1 cm (it was 54 cm)
+    one = doc["inputs"][1]
+    assert one["unconstrained"] == ["z"] and doc["inputs"][0]["unconstrained"] == []
+    # the 1-sigma: scan.toml's 10 cm in z, millimetres across; the truth within 2 sigma
+    assert one["sigma_m"][2] == pytest.approx(0.10, rel=0.05)
+    assert max(one["sigma_m"][:2]) < 0.01 and max(one["sigma_deg"]) < 0.5
+    assert np.all(np.abs(err[:3]) <= 2 * np.maximum(one["sigma_m"], 1e-3) + 1e-3)
+    link = doc["links"][0]
+    assert link["kept"] and link["free"] == ["z"] and link["strength"] > 0.002
+    warning = f"{campaign[3]}: height not constrained by the overlap: kept from scan.toml"
+    assert doc["warnings"] == [warning]
+    assert capsys.readouterr().err.count("not constrained") == 1  # named once
+    assert (out / "clouds" / "00-pos0.ply").is_file() and (out / "clouds" / "01-pos3.ply").is_file()
+
+
+@pytest.mark.slow
 def test_three_positions_pose_graph(campaign):
     from lvlgpu.engine.place import load_inputs
 
-    inputs = load_inputs([str(p) for p in campaign])
-    reg = register_clouds([i.points for i in inputs], has_pose=[True] * 3)
+    inputs = load_inputs([str(p) for p in campaign[:3]])
+    reg = register_clouds([i.points for i in inputs], priors=[i.prior for i in inputs])
     assert reg.failed == [] and reg.reference == 0
     assert len(reg.edges) == 3  # every pair overlaps: a loop, solved as one pose graph
     for k in range(3):

@@ -107,8 +107,9 @@ class ScanConfig:
     """The head's motion: K steps over a full turn, starting angle, head position P.
 
     position_sigma_m and heading_sigma_deg are the 1-sigma errors of position_m and of the
-    heading (start_angle_deg) as measured: registration holds the pose there where no overlap
-    constrains it (docs/registration.md). The heading sigma also bounds the head's tilt.
+    heading (start_angle_deg) as measured, tilt_sigma_deg that of the head's levelling (the cloud
+    takes the head axis as vertical): registration holds the pose there where no overlap
+    constrains it (docs/registration.md).
     """
 
     steps: int
@@ -117,6 +118,7 @@ class ScanConfig:
     frames: str = "frames/{k:06d}.png"
     position_sigma_m: float = 0.10
     heading_sigma_deg: float = 5.0
+    tilt_sigma_deg: float = 1.0
 
     def __post_init__(self):
         _require_number(self.steps, "scan.steps", positive=True, integer=True)
@@ -129,6 +131,7 @@ class ScanConfig:
         _check_frame_pattern(self.frames)
         _require_number(self.position_sigma_m, "scan.position_sigma_m", positive=True)
         _require_number(self.heading_sigma_deg, "scan.heading_sigma_deg", positive=True)
+        _require_number(self.tilt_sigma_deg, "scan.tilt_sigma_deg", positive=True)
 
     def angles_deg(self) -> list[float]:
         """phi_k = start + 360 k / K, k = 0..K-1 (eq. 6, counting from 0)."""
@@ -292,7 +295,7 @@ class ScanSetConfig:
         else:
             d["camera"]["principal_point_px"] = list(d["camera"]["principal_point_px"])
         d["scan"]["position_m"] = list(d["scan"]["position_m"])
-        for key in ("position_sigma_m", "heading_sigma_deg"):  # written only where not the default
+        for key in ("position_sigma_m", "heading_sigma_deg", "tilt_sigma_deg"):  # written only where not the default
             if d["scan"][key] == ScanConfig.__dataclass_fields__[key].default:
                 del d["scan"][key]
         if self.calibration is not None:

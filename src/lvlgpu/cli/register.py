@@ -27,8 +27,8 @@ def add_register_arguments(parser) -> None:
                    help="a pair sharing less than this fraction of points is not registered (default 0.3)")
     g.add_argument("--icp", choices=("auto", "numpy", "small_gicp"), default="auto",
                    help="point-to-plane ICP: ours (numpy, the default under auto) or small_gicp")
-    g.add_argument("--graph", choices=("numpy", "gtsam"), default="numpy",
-                   help="pose-graph solver: ours (default) or GTSAM (docs/registration.md)")
+    g.add_argument("--graph", choices=("auto", "numpy", "gtsam"), default="auto",
+                   help="pose-graph solver: GTSAM (auto, where installed) or ours (docs/registration.md)")
     g.add_argument("--candidates", type=int, default=3, metavar="K",
                    help="partners per position picked by the scan.toml overlap test (default 3)")
     g.add_argument("--merge-voxel-m", type=float, default=None, metavar="M",

@@ -59,7 +59,7 @@ def load_inputs(paths: list[str], *, cloud_settings: CloudSettings | None = None
             scan = ScanSet(p)
             cloud = scan_to_cloud(scan, cloud_settings or CloudSettings(), progress=progress)
             sc = scan.config.scan
-            prior = Prior(tuple(sc.position_m), sc.position_sigma_m, sc.heading_sigma_deg)
+            prior = Prior(tuple(sc.position_m), sc.position_sigma_m, sc.heading_sigma_deg, sc.tilt_sigma_deg)
             out.append(PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan), prior))
         else:
             cloud = read_cloud(p)
@@ -73,6 +73,14 @@ def _num(v):
 
 def _matrix(pose):
     return None if pose is None else [[float(v) for v in row] for row in pose]
+
+
+def _head(inp: PlaceInput, pose) -> list[float] | None:
+    """The registered head position in the site frame (a cloud file: its cloud's centre)."""
+    if pose is None:
+        return None
+    p = np.asarray(inp.prior.position_m if inp.prior is not None else np.mean(inp.points, axis=0), np.float64)
+    return [float(v) for v in pose[:3, :3] @ p + pose[:3, 3]]
 
 
 def link_records(reg) -> list[dict]:
@@ -105,7 +113,8 @@ def registration_document(inputs: list[PlaceInput], reg) -> dict:
                     "rmse_m": _num(rmse), "overlap": float(ov), "merged": pose is not None,
                     "sigma_m": None if sm is None else [_num(v) for v in sm],
                     "sigma_deg": None if sd is None else [_num(v) for v in sd],
-                    "unconstrained": list(fr), "part": part_of.get(k)}
+                    "unconstrained": list(fr), "part": part_of.get(k),
+                    "position_m": _head(inp, pose)}
                    for k, (inp, pose, rmse, ov, sm, sd, fr) in enumerate(zip(inputs, reg.poses, reg.rmse_m,
                                                                          reg.overlap, sigma_m, sigma_deg, free))],
         "pairs": [{"inputs": [e.i, e.j], "matrix": _matrix(e.pose),
@@ -121,7 +130,7 @@ def registration_document(inputs: list[PlaceInput], reg) -> dict:
 
 
 def _write_registration(folder: Path, inputs: list[PlaceInput], reg, *, merge_voxel_m: float | None = None,
-                        clouds: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+                        clouds: bool = False, report: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
     """merged.ply (thinned where positions overlap with ``merge_voxel_m``), registration.json, and
     (``clouds``) clouds/NN-name.ply: each placed input's cloud in the site frame."""
     from lvlgpu.io.clouds import write_cloud
@@ -138,6 +147,10 @@ def _write_registration(folder: Path, inputs: list[PlaceInput], reg, *, merge_vo
                             inp.colors)
     doc = registration_document(inputs, reg)
     write_text_atomic(folder / "registration.json", json.dumps(doc, indent=1) + "\n")
+    if clouds and report:
+        from lvlgpu.report.registration import registration_page
+
+        write_text_atomic(folder / "report.html", registration_page(doc, f"{len(inputs)} positions"))
     return pts, cols
 
 
@@ -170,13 +183,14 @@ def register_inputs(paths: list[str], out_dir: str | Path, *, settings=None,
                     client=None, merge_voxel_m: float | None = None):
     """``lvlgpu register``: returns the Registration (``failed`` lists inputs left out).
 
-    Writes OUT/registration.json, OUT/merged.ply and OUT/clouds/ (each position in the site frame).
+    Writes OUT/registration.json, OUT/merged.ply, OUT/clouds/ (each position in the site frame) and
+    OUT/report.html (the positions and links seen from above, the link table).
     """
     out_dir = check_output_dir(out_dir)
     inputs = load_inputs(paths, cloud_settings=cloud_settings, progress=progress)
     reg = _register(inputs, settings, workers, client)
     with atomic_dir(out_dir) as tmp:
-        _write_registration(tmp, inputs, reg, merge_voxel_m=merge_voxel_m, clouds=True)
+        _write_registration(tmp, inputs, reg, merge_voxel_m=merge_voxel_m, clouds=True, report=True)
     _report_failed(inputs, reg)
     return reg
 
@@ -234,7 +248,8 @@ def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
             t = time.perf_counter()
             names = ", ".join(Path(i.path).name for i in inputs)
             write_report(tmp, summary, cloud=SimpleNamespace(points=pts, colors=cols), planes=planes,
-                         title=f"{len(inputs)} positions: {names}")
+                         title=f"{len(inputs)} positions: {names}",
+                         registration=registration_document(inputs, reg))
             summary["timings"]["report_s"] = round(time.perf_counter() - t, 4)
         write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2, default=str))
     _report_failed(inputs, reg)

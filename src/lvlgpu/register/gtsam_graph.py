@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from lvlgpu.register.posegraph import (Edge, GraphSolution, Prior, adjoint, edge_error, prior_error, skew,
-                                      sqrt_information)
+from lvlgpu.register.posegraph import (Edge, GraphSolution, Prior, adjoint, edge_error, finish_solution, prior_error,
+                                      skew, sqrt_information)
 
 
 def gtsam_available() -> bool:
@@ -51,7 +51,7 @@ def solve_graph_gtsam(poses: dict[int, np.ndarray], edges: list[Edge], priors: d
             continue
         b = np.eye(6)
         b[3:, :3] = skew(p.position_m)
-        cov = b @ np.diag([np.radians(p.sigma_deg) ** 2] * 3 + [p.sigma_m ** 2] * 3) @ b.T
+        cov = b @ np.diag(np.r_[p.rotation_sigma_rad ** 2, [p.sigma_m ** 2] * 3]) @ b.T
         graph.add(gtsam.PriorFactorPose3(k, gtsam.Pose3(np.eye(4)), gtsam.noiseModel.Gaussian.Covariance(cov)))
     if fixed is not None and fixed in poses:
         graph.add(gtsam.NonlinearEqualityPose3(fixed, gtsam.Pose3(np.asarray(poses[fixed], np.float64))))
@@ -72,4 +72,6 @@ def solve_graph_gtsam(poses: dict[int, np.ndarray], edges: list[Edge], priors: d
         covariance[k] = ad @ marginals.marginalCovariance(k) @ ad.T
     edge_res = [sqrt_information(e.information) @ edge_error(e, solved[e.i], solved[e.j]) for e in used]
     prior_res = {k: prior_error(p, solved[k]) for k, p in priors.items() if k in solved}
-    return GraphSolution(solved, covariance, edge_res, prior_res, 1.0, int(optimizer.iterations()), True)
+    free_nodes = len([k for k in poses if k != fixed])
+    return finish_solution(solved, covariance, used, edge_res, prior_res, free_nodes, int(optimizer.iterations()),
+                           True)

@@ -36,16 +36,16 @@ from lvlgpu.register.posegraph import (Edge, Prior, components, edge_residual, h
                                       spanning_tree_poses)
 
 log = logging.getLogger(__name__)
-GRAPH_SOLVERS = ("numpy", "gtsam")
+GRAPH_SOLVERS = ("auto", "numpy", "gtsam")
 
 
 @dataclass(frozen=True)
 class RegisterSettings:
-    """How clouds are registered (lengths in metres; None: from the size of the first cloud).
+    """How clouds are registered (lengths in metres; None: from the clouds' size, :func:`scale_length`).
 
     Attributes:
-        voxel_m: ICP sampling voxel (default: the cloud's diagonal / 350, e.g. 2 cm for a 5 m room).
-        cell_m: overlap voxel of the coarse search (default: the diagonal / 70).
+        voxel_m: ICP sampling voxel (default: the scale length / 350, e.g. 2 cm for a 5 m room).
+        cell_m: overlap voxel of the coarse search (default: the scale length / 70).
         min_overlap: a pair whose share of points on the other (a target point within cell_m / 2,
             a point-to-plane residual within 2 voxels) is below this is not an edge.
         icp: "auto", "numpy" or "small_gicp" (docs/registration.md).
@@ -58,10 +58,11 @@ class RegisterSettings:
         candidate_min: the least prior overlap (two-way share of occupied cells) of a candidate.
         max_edge_deg, max_edge_m: an edge whose residual after the solve exceeds either (the
             motion of its overlap's centre, along the directions it constrains; default
-            max(3 voxels, 3 cm)) is dropped.
+            max(1 voxel, 3 cm)) is dropped.
         max_prior_sigmas: a prior the solution puts farther than this many sigmas from scan.toml
             is contradicted by the overlap: dropped and reported.
-        graph: the pose-graph solver: "numpy" (ours) or "gtsam" (docs/registration.md).
+        graph: the pose-graph solver: "gtsam", "numpy" (ours), or "auto": GTSAM where installed
+            (the ``register`` extra), else ours (docs/registration.md measures both).
     """
 
     voxel_m: float | None = None
@@ -79,7 +80,7 @@ class RegisterSettings:
     max_edge_deg: float = 1.0
     max_edge_m: float | None = None
     max_prior_sigmas: float = 5.0
-    graph: str = "numpy"
+    graph: str = "auto"
 
     def __post_init__(self):
         for key in ("voxel_m", "cell_m"):
@@ -279,7 +280,8 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
     scores = [evaluate(src.sample, tgt.target, q.pose, cell_m, inlier).overlap
               + edge_overlap(src, tgt, q.pose, cell_m) for q in quick]
     best = quick[int(np.argmax(scores))]
-    fine = point_to_plane_icp(src.icp_points, tgt.target, best.pose, max_dist_m=[cell_m, cell_m / 2],
+    # the quick ICP ran both stages already: the fine one needs only the last, on more points
+    fine = point_to_plane_icp(src.icp_points, tgt.target, best.pose, max_dist_m=[cell_m / 2],
                               inlier_m=inlier, iterations=30, method=settings.icp, subspace=subspace)
     final = evaluate(src.icp_points, tgt.target, fine.pose, cell_m / 2, inlier)
     log.debug("%s: %d candidates, coarse score %.3f, overlap %.3f, rmse %.4f m", label, len(cands),
@@ -365,9 +367,26 @@ def _pair_task(args):
     return register_pair(tgt, src, **kw)
 
 
+def scale_length(clouds: list[np.ndarray], priors: list) -> float:
+    """The length the voxel and the cell scale with (D / 350, D / 70).
+
+    Bare clouds: the first cloud's diagonal (the box of 98 % of its points). Scan sets: three times
+    the median distance from the heads to their points (the median over the positions): a room's
+    diagonal for a position in a room (7.1 m against 7.8 m for the simulated room), where the
+    diagonal of a building position that sees through its doors is twice that and its voxels too
+    coarse for the tilt (measured: 0.27 deg against 0.05 deg on a ring of rooms).
+    """
+    medians = [float(np.median(np.linalg.norm(np.asarray(c[:: max(1, len(c) // 20000)], np.float64)
+                                             - np.asarray(p.position_m), axis=1)))
+               for c, p in zip(clouds, priors) if p is not None]
+    if not medians:
+        return cloud_diagonal(clouds[0])
+    return 3.0 * float(np.median(medians))
+
+
 def _prior_scale(prior: Prior) -> np.ndarray:
     """The prior's 1-sigma per axis (AXES order: rx, ry, rz in deg; x, y, z in m)."""
-    return np.array([prior.sigma_deg] * 3 + [prior.sigma_m] * 3)
+    return np.r_[np.degrees(prior.rotation_sigma_rad), [prior.sigma_m] * 3]
 
 
 def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = None,
@@ -406,7 +425,7 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
     names = [str(k) for k in range(n)] if names is None else list(names)
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    diag = cloud_diagonal(clouds[0])
+    diag = scale_length(clouds, priors)
     voxel = settings.voxel_m or diag / 350.0
     cell = settings.cell_m or diag / 70.0
     tasks = [(np.asarray(c, np.float64), {"has_pose": p, "voxel_m": voxel, "cell_m": cell, "sample": settings.sample,
@@ -482,11 +501,11 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
 
 
 def _solver(settings: RegisterSettings):
-    if settings.graph == "gtsam":
-        from lvlgpu.register.gtsam_graph import gtsam_available, solve_graph_gtsam
+    from lvlgpu.register.gtsam_graph import gtsam_available, solve_graph_gtsam
 
+    if settings.graph == "gtsam" or (settings.graph == "auto" and gtsam_available()):
         if not gtsam_available():
-            raise BackendUnavailable("--graph gtsam needs GTSAM: pip install 'lvlgpu[gtsam]'")
+            raise BackendUnavailable("--graph gtsam needs GTSAM: pip install 'lvlgpu[register]'")
         return solve_graph_gtsam
     return solve_graph
 
@@ -500,7 +519,7 @@ def solve_parts(n: int, edges: list[Edge], priors: list, names: list[str], *, se
     frame and is left out, as is a single input that overlaps nothing.
     """
     solve = _solver(settings)
-    max_edge_m = settings.max_edge_m or max(3 * voxel_m, 0.03)
+    max_edge_m = settings.max_edge_m or max(voxel_m, 0.03)
     parts = components(n, edges)
     # the first input is the site frame (CONVENTIONS.md) unless it overlaps nothing
     reference = 0 if any(0 in p and len(p) > 1 for p in parts) else parts[0][0]
@@ -550,7 +569,7 @@ def solve_parts(n: int, edges: list[Edge], priors: list, names: list[str], *, se
                 pos = np.asarray(priors[k].position_m)
                 moved = sol.poses[k][:3, :3] @ pos + sol.poses[k][:3, 3]
                 msg = (f"{names[k]}: the overlap puts it {np.linalg.norm(moved - pos):.2f} m and "
-                       f"{np.degrees(np.linalg.norm(sol.prior_residuals[k][:3]) * np.radians(priors[k].sigma_deg)):.1f}"
+                       f"{np.degrees(np.linalg.norm(sol.prior_residuals[k][:3] * priors[k].rotation_sigma_rad)):.1f}"
                        f" deg from its scan.toml pose (more than {settings.max_prior_sigmas:g} sigma): scan.toml "
                        "is wrong there; its pose is taken from the overlap alone")
                 warnings.append(msg)

@@ -9,7 +9,8 @@ Two kinds of factor, each a whitened 6-vector:
   direction the overlap leaves free H_ij is zero (:mod:`lvlgpu.register.degeneracy`), so the
   edge says nothing there;
 - a **prior** on node k: scan.toml's pose, X_k = I, with the head position P_k known to
-  ``sigma_m`` and the rotation to ``sigma_rad``: ``[vec(R_k) / sigma_rad, (X_k P_k - P_k) / sigma_m]``.
+  ``sigma_m`` and the rotation to ``sigma_rad`` (tilt, tilt, heading):
+  ``[vec(R_k) / sigma_rad, (X_k P_k - P_k) / sigma_m]``.
 
 :func:`solve_graph` minimises the sum of squares by Levenberg-Marquardt (analytic first-order
 Jacobians, each factor touching one or two nodes; a dense normal matrix: a building has at most
@@ -51,12 +52,18 @@ class Edge:
 
 @dataclass(frozen=True)
 class Prior:
-    """A node's prior: X = I, the head at ``position_m`` (site frame) within ``sigma_m``, rotation within
-    ``sigma_deg`` (heading and tilt)."""
+    """A node's prior: X = I, the head at ``position_m`` (site frame) within ``sigma_m``, the heading
+    within ``sigma_deg`` and the tilt (about x and y) within ``tilt_deg`` (a levelled head)."""
 
     position_m: tuple[float, float, float]
     sigma_m: float = 0.10
     sigma_deg: float = 5.0
+    tilt_deg: float = 1.0
+
+    @property
+    def rotation_sigma_rad(self) -> np.ndarray:
+        """(3,) about x, y, z."""
+        return np.radians([self.tilt_deg, self.tilt_deg, self.sigma_deg])
 
 
 def vec(pose: np.ndarray) -> np.ndarray:
@@ -146,7 +153,7 @@ def prior_error(p: Prior, x: np.ndarray) -> np.ndarray:
     """[vec(R) / sigma_rad, (X P - P) / sigma_m]: whitened."""
     pos = np.asarray(p.position_m, np.float64)
     moved = x[:3, :3] @ pos + x[:3, 3] - pos
-    return np.concatenate([vector_from_rotation(x[:3, :3]) / np.radians(p.sigma_deg), moved / p.sigma_m])
+    return np.concatenate([vector_from_rotation(x[:3, :3]) / p.rotation_sigma_rad, moved / p.sigma_m])
 
 
 @dataclass
@@ -223,7 +230,7 @@ def solve_graph(poses: dict[int, np.ndarray], edges: list[Edge], priors: dict[in
                 continue
             x = state[k][:3, :3] @ np.asarray(p.position_m, np.float64) + state[k][:3, 3]
             j = np.zeros((6, 6))
-            j[:3, :3] = np.eye(3) / np.radians(p.sigma_deg)
+            j[:3, :3] = np.diag(1.0 / p.rotation_sigma_rad)
             j[3:, :3] = -skew(x) / p.sigma_m
             j[3:, 3:] = np.eye(3) / p.sigma_m
             add(h, g, [(col[k], j)], prior_error(p, state[k]))
@@ -259,15 +266,23 @@ def solve_graph(poses: dict[int, np.ndarray], edges: list[Edge], priors: dict[in
 
     edge_res = [s @ edge_error(e, current[e.i], current[e.j]) for e, s in zip(used, sqrt_h)]
     prior_res = {k: prior_error(p, current[k]) for k, p in priors.items() if k in current}
+    covariance = {k: (cov_all[col[k]:col[k] + 6, col[k]:col[k] + 6] if k in col else np.zeros((6, 6))) for k in current}
+    return finish_solution(current, covariance, used, edge_res, prior_res, len(nodes), steps, converged)
+
+
+def finish_solution(poses, covariance, edges, edge_res, prior_res, free_nodes: int, iterations: int,
+                    converged: bool) -> GraphSolution:
+    """The a-posteriori variance factor (chi^2 over the redundancy: observations the edges and
+    priors make, less the unknowns) and the covariances scaled by it where it exceeds 1 (the
+    edges' noise model was too optimistic; below 1 it is kept, the safe side)."""
     observations = sum(int(np.sum(np.linalg.eigvalsh(e.information) > 1e-12 * max(np.trace(e.information), 1e-30)))
-                       for e in used) + 6 * len(prior_res)
-    redundancy = observations - size
+                       for e in edges) + 6 * len(prior_res)
+    redundancy = observations - 6 * free_nodes
     chi2 = float(sum(np.sum(r ** 2) for r in edge_res) + sum(np.sum(r ** 2) for r in prior_res.values()))
     factor = chi2 / redundancy if redundancy > 0 else 1.0
     scale = max(1.0, factor)
-    covariance = {k: (scale * cov_all[col[k]:col[k] + 6, col[k]:col[k] + 6] if k in col else np.zeros((6, 6)))
-                  for k in current}
-    return GraphSolution(current, covariance, edge_res, prior_res, float(factor), steps, converged, redundancy)
+    covariance = {k: scale * c for k, c in covariance.items()}
+    return GraphSolution(poses, covariance, edge_res, prior_res, float(factor), iterations, converged, redundancy)
 
 
 def optimise_poses(poses: dict[int, np.ndarray], edges: list[Edge], reference: int, **kw) -> dict[int, np.ndarray]:

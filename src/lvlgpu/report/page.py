@@ -20,6 +20,7 @@ from lvlgpu.io.atomic import write_text_atomic
 from lvlgpu.report.figures import coverage_svg, points_per_frame_svg, rangefinder_figures, shift_svg
 from lvlgpu.report.html import (asset_text, b64, esc, flatten, fmt_num, import_map, key_values, page,
                                 script_json, table)
+from lvlgpu.report.registration import registration_section
 
 REPORT_NAME = "report.html"
 #: points drawn in the 3-D view at most (the page then stays near 4 MB of cloud data)
@@ -31,7 +32,7 @@ _TIMING_KEYS = ("timings", "timings_s")
 
 
 def write_report(out_dir: str | Path, summary: dict, *, cloud=None, planes=None,
-                 title: str | None = None, point_budget: int = POINT_BUDGET) -> Path:
+                 title: str | None = None, point_budget: int = POINT_BUDGET, registration: dict | None = None) -> Path:
     """Write ``out_dir``/report.html from a job's results and its summary.
 
     Args:
@@ -43,20 +44,22 @@ def write_report(out_dir: str | Path, summary: dict, *, cloud=None, planes=None,
         planes: the :class:`~lvlgpu.planes.extract.PlanesResult`, or None.
         title: the page's heading (default: the input's file name).
         point_budget: points drawn at most.
+        registration: a registration.json document: its top view and link table are shown.
 
     Returns:
         The path written (atomically).
     """
     out_dir = Path(out_dir)
     html = report_html(summary, cloud=cloud, planes=planes, title=title, point_budget=point_budget,
-                       level_images=_level_images(out_dir, planes))
+                       level_images=_level_images(out_dir, planes), registration=registration)
     path = out_dir / REPORT_NAME
     write_text_atomic(path, html)
     return path
 
 
 def report_html(summary: dict, *, cloud=None, planes=None, title: str | None = None,
-                point_budget: int = POINT_BUDGET, level_images: dict[int, bytes] | None = None) -> str:
+                point_budget: int = POINT_BUDGET, level_images: dict[int, bytes] | None = None,
+                registration: dict | None = None) -> str:
     """The page's text (see :func:`write_report`); ``level_images``: plane id -> PNG bytes."""
     from lvlgpu import __version__
 
@@ -68,6 +71,7 @@ def report_html(summary: dict, *, cloud=None, planes=None, title: str | None = N
     body = [
         _header(title, source, summary, __version__, view),
         _view_section(view),
+        registration_section(registration),
         _planes_section(records, level_images or {}),
         _rangefinder_section(figs, summary, cloud),
         _timings_section(summary),
