@@ -87,7 +87,9 @@ def test_contradictory_priors_are_reported_not_averaged(ring):
     pick = [0, 1, 2]
     reg = register_clouds([clouds[k] for k in pick] + [shifted], priors=[priors[k] for k in pick] + [liar],
                           names=["p0", "p1", "p2", "p7"])
-    assert 3 in reg.failed and reg.poses[3] is None  # not merged at p2's spot
+    # not joined to p2 (its rooms look like another door's, so it may well find a partner elsewhere:
+    # the ring's rooms are alike; what matters is that the two are reported, not averaged)
+    assert not any(lk["kept"] for lk in reg.links if lk["inputs"] == [2, 3])
     assert any(c["inputs"] == [2, 3] for c in reg.contradictions), reg.contradictions
     assert any("p2 and p7: scan.toml puts them 0.05 m apart" in w for w in reg.warnings), reg.warnings
     rot, _ = pose_error(reg.poses[2], truth[2])  # p2 itself is not pulled towards p7

@@ -22,9 +22,11 @@ def add_register_arguments(parser) -> None:
     """The registration flags (also taken by ``run`` with several scan sets)."""
     g = parser.add_argument_group("registration")
     g.add_argument("--voxel", type=float, default=None, metavar="M",
-                   help="ICP sampling voxel (default: the first cloud's diagonal / 350)")
+                   help="ICP sampling voxel (default: 3x the heads' median distance to their points / 350; "
+                        "bare clouds: the first cloud's diagonal / 350)")
     g.add_argument("--min-overlap", type=float, default=0.3, metavar="F",
-                   help="a pair sharing less than this fraction of points is not registered (default 0.3)")
+                   help="a pair sharing less than this fraction of points is not registered (default 0.3; "
+                        "two scan sets: 0.15, their priors and the pose graph check the pair)")
     g.add_argument("--icp", choices=("auto", "numpy", "small_gicp"), default="auto",
                    help="point-to-plane ICP: ours (numpy, the default under auto) or small_gicp")
     g.add_argument("--graph", choices=("auto", "numpy", "gtsam"), default="auto",

@@ -48,6 +48,9 @@ class RegisterSettings:
         cell_m: overlap voxel of the coarse search (default: the scale length / 70).
         min_overlap: a pair whose share of points on the other (a target point within cell_m / 2,
             a point-to-plane residual within 2 voxels) is below this is not an edge.
+        min_overlap_posed: the same for two scan sets: their priors bound the search and the graph
+            checks every edge against the others, so a view through a door (a fifth of the points)
+            may join two rooms.
         icp: "auto", "numpy" or "small_gicp" (docs/registration.md).
         max_rotation_deg, max_shift_m: how far from a scan.toml pose the coarse search looks.
         sample: points per cloud in the coarse overlap score.
@@ -68,6 +71,7 @@ class RegisterSettings:
     voxel_m: float | None = None
     cell_m: float | None = None
     min_overlap: float = 0.3
+    min_overlap_posed: float = 0.15
     icp: str = "auto"
     max_rotation_deg: float = 20.0
     max_shift_m: float = 1.0
@@ -287,8 +291,9 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
     log.debug("%s: %d candidates, coarse score %.3f, overlap %.3f, rmse %.4f m", label, len(cands),
               cands[0][1], final.overlap, final.rmse_m)
     found = {"overlap": float(final.overlap), "rmse_m": float(final.rmse_m)}
-    if final.overlap < settings.min_overlap:
-        found["reason"] = f"overlap {final.overlap:.2f} below {settings.min_overlap:.2f}"
+    least = settings.min_overlap_posed if init is not None else settings.min_overlap
+    if final.overlap < least:
+        found["reason"] = f"overlap {final.overlap:.2f} below {least:.2f}"
         return None, found
     info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m)
     if init is not None and not constraint.constrained.all():
@@ -305,17 +310,21 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
                 constraint.strength, centre), found
 
 
-def prior_overlap(a: Prepared, b: Prepared, *, cell_m: float) -> float:
-    """Two-way share of occupied ``cell_m`` cells two posed clouds share where their priors place them."""
+def prior_overlap(a: Prepared, b: Prepared, *, cell_m: float, scorers: dict | None = None) -> float:
+    """Two-way share of occupied ``cell_m`` cells two posed clouds share where their priors place them
+    (``scorers``: a cache of each cloud's occupancy, by id)."""
     from lvlgpu.register.coarse import OccupancyScorer, _two_way
 
     lo = np.maximum(a.sample.min(axis=0), b.sample.min(axis=0)) - cell_m
     hi = np.minimum(a.sample.max(axis=0), b.sample.max(axis=0)) + cell_m
     if np.any(lo > hi):  # boxes apart: nothing shared
         return 0.0
+    scorers = {} if scorers is None else scorers
+    for p in (a, b):
+        if id(p) not in scorers:
+            scorers[id(p)] = OccupancyScorer(p.sample, cell_m)
     eye = np.eye(4)[None]
-    return float(_two_way(eye, OccupancyScorer(a.sample, cell_m), OccupancyScorer(b.sample, cell_m),
-                          a.sample, b.sample)[0])
+    return float(_two_way(eye, scorers[id(a)], scorers[id(b)], a.sample, b.sample)[0])
 
 
 def candidate_pairs(prepared: list[Prepared], *, cell_m: float, keep: int, minimum: float
@@ -324,6 +333,8 @@ def candidate_pairs(prepared: list[Prepared], *, cell_m: float, keep: int, minim
 
     Each posed position keeps its ``keep`` best partners whose prior overlap is at least
     ``minimum``; the union of those is the candidate set (about ``keep`` n pairs, not n^2 / 2).
+    The test itself is a box check and two sorted lookups of 3000 points a pair (each cloud's
+    occupied cells are built once).
 
     Returns:
         (sorted (i, j) pairs with i < j, {(i, j): prior overlap} of the posed pairs scored).
@@ -331,16 +342,41 @@ def candidate_pairs(prepared: list[Prepared], *, cell_m: float, keep: int, minim
     n = len(prepared)
     scores: dict[tuple[int, int], float] = {}
     pairs: set[tuple[int, int]] = set()
+    scorers: dict = {}
     for i in range(n):
         for j in range(i + 1, n):
             if prepared[i].has_pose and prepared[j].has_pose:
-                scores[(i, j)] = prior_overlap(prepared[i], prepared[j], cell_m=cell_m)
+                scores[(i, j)] = prior_overlap(prepared[i], prepared[j], cell_m=cell_m, scorers=scorers)
             else:
                 pairs.add((i, j))
     for k in range(n):
         mine = sorted(((s, p) for p, s in scores.items() if k in p and s >= minimum), reverse=True)
         pairs.update(p for _, p in mine[:keep])
     return sorted(pairs), scores
+
+
+def bridging_pairs(n: int, edges: list[Edge], scores: dict, tried: set, *, minimum: float,
+                   per_gap: int = 2) -> list[tuple[int, int]]:
+    """Pairs that may join the graph's parts: for each two parts, the ``per_gap`` untried posed
+    pairs across them with the best prior overlap (at least ``minimum``).
+
+    Each position keeps only its best few partners, so two neighbours on either side of a door may
+    each prefer the positions of their own room and the chain breaks there; these pairs are tried
+    next, until the parts join or no pair across them is left.
+    """
+    parts = components(n, edges)
+    if len(parts) < 2:
+        return []
+    part_of = {k: p for p, part in enumerate(parts) for k in part}
+    best: dict[tuple[int, int], list] = {}
+    for (i, j), score in scores.items():
+        a, b = sorted((part_of[i], part_of[j]))
+        if a != b and score >= minimum and (i, j) not in tried:
+            best.setdefault((a, b), []).append((score, (i, j)))
+    out = []
+    for gap in best.values():
+        out += [p for _, p in sorted(gap, reverse=True)[:per_gap]]
+    return sorted(set(out))
 
 
 def _map(fn, items: list, *, workers: int = 1, client=None) -> list:
@@ -440,26 +476,27 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
     timings["candidates_s"] = time.perf_counter() - t
     t = time.perf_counter()
     kw = {"voxel_m": voxel, "cell_m": cell, "settings": settings}
-    if client is not None:
-        remote = client.scatter(prepared, broadcast=False)
-        items = [(remote[i], remote[j], {**kw, "label": f"{names[j]} -> {names[i]}"}) for i, j in pairs]
-    else:
-        items = [(prepared[i], prepared[j], {**kw, "label": f"{names[j]} -> {names[i]}"}) for i, j in pairs]
-    results = _map(_pair_task, items, workers=workers, client=client)
-    timings["pairs_s"] = time.perf_counter() - t
-
+    source = client.scatter(prepared, broadcast=False) if client is not None else prepared
     edges: list[Edge] = []
     links: list[dict] = []
-    for (i, j), (edge, found) in zip(pairs, results):
-        link = {"inputs": [i, j], "kept": edge is not None, "reason": found.get("reason"),
-                "overlap": found.get("overlap", 0.0), "rmse_m": found.get("rmse_m"),
-                "prior_overlap": prior_scores.get((i, j))}
-        if edge is not None:
-            edge = Edge(i, j, edge.pose, edge.information, edge.overlap, edge.rmse_m, edge.free, edge.strength,
-                        edge.centre)
-            edges.append(edge)
-            link.update(edge=edge)
-        links.append(link)
+    tried: set[tuple[int, int]] = set()
+    while pairs:
+        items = [(source[i], source[j], {**kw, "label": f"{names[j]} -> {names[i]}"}) for i, j in pairs]
+        results = _map(_pair_task, items, workers=workers, client=client)
+        tried.update(pairs)
+        for (i, j), (edge, found) in zip(pairs, results):
+            link = {"inputs": [i, j], "kept": edge is not None, "reason": found.get("reason"),
+                    "overlap": found.get("overlap", 0.0), "rmse_m": found.get("rmse_m"),
+                    "prior_overlap": prior_scores.get((i, j))}
+            if edge is not None:
+                edge = Edge(i, j, edge.pose, edge.information, edge.overlap, edge.rmse_m, edge.free,
+                            edge.strength, edge.centre)
+                edges.append(edge)
+                link.update(edge=edge)
+            links.append(link)
+        pairs = bridging_pairs(n, edges, prior_scores, tried, minimum=settings.candidate_min)
+    timings["pairs_s"] = time.perf_counter() - t
+    pairs = sorted(tried)
 
     t = time.perf_counter()
     graph = solve_parts(n, edges, priors, names, settings=settings, voxel_m=voxel, links=links)

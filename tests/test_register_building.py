@@ -1,0 +1,74 @@
+"""Issue 24's building: 30 positions through rooms, corridor and doors, around a loop.
+
+The campaign is part B's simulator (lvlgpu.sim.building.simulate_campaign): scan.toml poses off by
+up to 15 cm, 5 cm in height and 8 deg; position 0 exact (the site frame is the building's). Every
+pose must come out within 0.2 deg and 2 cm of the truth, the stated 1-sigma must cover the error
+(at least 90 % of the positions within 2 sigma), and without the loop's links the same campaign
+must show its drift (the loop is what holds it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lvlgpu.register import RegisterSettings, pose_error, register_clouds
+from lvlgpu.register.pipeline import solve_parts
+from lvlgpu.register.posegraph import Prior
+
+N = 30
+SCAN = {"steps": 480, "rows": 100}  # 48 k points a position: the test's budget; the bench runs 90 k
+
+
+@pytest.fixture(scope="module")
+def building():
+    from lvlgpu.sim.building import simulate_campaign
+
+    camp = simulate_campaign(N, seed=0, **SCAN)
+    clouds = [p.points for p in camp.positions]
+    priors = [Prior(p.position_m) for p in camp.positions]
+    truth = [p.matrix for p in camp.positions]
+    reg = register_clouds(clouds, priors=priors, names=[p.name for p in camp.positions], workers=2)
+    return camp, priors, truth, reg
+
+
+def _errors(poses, priors, truth):
+    rot, dist = [], []
+    for k in range(N):
+        head = np.r_[priors[k].position_m, 1.0]
+        rot.append(pose_error(poses[k], truth[k])[0])
+        dist.append((poses[k] @ head - truth[k] @ head)[:3])
+    return np.array(rot), np.array(dist)
+
+
+@pytest.mark.slow
+def test_building_every_pose_within_tolerance(building):
+    _, priors, truth, reg = building
+    assert reg.failed == [] and len(reg.parts) == 1
+    assert reg.candidates <= 4 * N
+    rot, err = _errors(reg.poses, priors, truth)
+    assert rot.max() <= 0.2, rot.round(3)
+    assert np.linalg.norm(err, axis=1).max() <= 0.02, np.abs(err).max(axis=0)
+
+
+@pytest.mark.slow
+def test_building_sigma_covers_the_truth(building):
+    _, priors, truth, reg = building
+    _, err = _errors(reg.poses, priors, truth)
+    inside = [bool(np.all(np.abs(err[k]) <= 2 * np.asarray(reg.sigma_m[k], float) + 1e-4)) for k in range(1, N)]
+    assert np.mean(inside) >= 0.9, inside
+
+
+@pytest.mark.slow
+def test_building_without_the_loop_drifts(building):
+    _, priors, truth, reg = building
+    loop = [e for e in reg.edges if abs(e.i - e.j) > N / 2]  # the route's end back to its start
+    assert loop, "the campaign closes its loop"
+    chain = [e for e in reg.edges if abs(e.i - e.j) <= N / 2]
+    links = [dict(lk) for lk in reg.links]
+    open_graph = solve_parts(N, chain, priors, [str(k) for k in range(N)], settings=RegisterSettings(),
+                             voxel_m=0.02, links=links)
+    _, err_open = _errors([open_graph["poses"][k] for k in range(N)], priors, truth)
+    _, err_loop = _errors(reg.poses, priors, truth)
+    drift, closed = np.linalg.norm(err_open, axis=1).max(), np.linalg.norm(err_loop, axis=1).max()
+    assert drift > 1.5 * closed, (drift, closed)
