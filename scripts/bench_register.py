@@ -5,14 +5,14 @@ prepared pair. Medians over repeats after one warm-up; errors against the known 
 
     .venv/bin/python scripts/bench_register.py --json bench_register.json [--repeats 3] [--points 1000000]
 
-``--building`` times whole campaigns instead (ring buildings of tests/building_clouds.py: rooms with
-doors, a station in each room and each door, +-15 deg scans of ~90 k points, scan.toml off by up to
-15 cm / 8 deg / 5 cm): seconds, candidate pairs per position, errors against the truth, the share
-of positions within 2 sigma, the scaling exponent of time against positions, and our ICP against
-small_gicp on the same campaign. ``--graph`` times the pose graph alone: ours against GTSAM on
+``--building`` times whole campaigns instead (lvlgpu.sim.building: 4 rooms, a corridor, doors, a
+slanted wall and a loop; positions along the route, ~90 k points each, scan.toml off by up to 15 cm
+/ 8 deg / 5 cm): seconds, candidate pairs per position, errors against the truth with the loop and
+without its links, the share of positions within 2 sigma, the scaling exponent of time against
+positions, and our ICP against small_gicp on the same campaign. ``--graph`` times the pose graph alone: ours against GTSAM on
 synthetic grids of 30 and 120 positions (same factors), with their agreement.
 
-    .venv/bin/python scripts/bench_register.py --building --json bench_building.json [--sizes 12,30,42]
+    .venv/bin/python scripts/bench_register.py --building --json bench_building.json [--sizes 12,30,40]
     .venv/bin/python scripts/bench_register.py --graph --json bench_graph.json
 """
 
@@ -83,19 +83,33 @@ def open3d_pipeline(a, b, *, voxel: float = 0.05, fine_voxel: float = 0.02, seed
     return np.asarray(icp.transformation)
 
 
-# positions -> (rooms_x, rooms_y, per_room) of a ring building: ring rooms x (per_room + 1 door station)
-BUILDINGS = {12: (3, 2, 1), 24: (5, 3, 1), 30: (4, 3, 2), 42: (5, 4, 2)}
-
-
 def building_campaign(n: int, seed: int = 0):
-    import pathlib
-    import sys
+    """The building of lvlgpu.sim.building (4 rooms, a corridor, doors, a slanted wall, loops):
+    n positions along its route, ~90 k points each; (clouds, priors, truth matrices)."""
+    from lvlgpu.register.posegraph import Prior
+    from lvlgpu.sim.building import simulate_campaign
 
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "tests"))
-    from building_clouds import campaign
+    camp = simulate_campaign(n, seed=seed)
+    return ([p.points for p in camp.positions], [Prior(p.position_m) for p in camp.positions],
+            [p.matrix for p in camp.positions], camp)
 
-    rx, ry, per = BUILDINGS[n]
-    return campaign(rooms_x=rx, rooms_y=ry, per_room=per, seed=seed)
+
+def without_loop(clouds, priors, truth, reg) -> dict:
+    """The same graph less the links that close the route (its end back to its start): the drift."""
+    from lvlgpu.register import RegisterSettings, pose_error
+    from lvlgpu.register.pipeline import solve_parts
+
+    n = len(clouds)
+    chain = [e for e in reg.edges if abs(e.i - e.j) <= n / 2]
+    g = solve_parts(n, chain, priors, [str(k) for k in range(n)], settings=RegisterSettings(), voxel_m=0.02,
+                    links=[dict(lk) for lk in reg.links])
+    rot, dist = [], []
+    for k, pose in g["poses"].items():
+        head = np.r_[priors[k].position_m, 1.0]
+        rot.append(pose_error(pose, truth[k])[0])
+        dist.append(float(np.linalg.norm((pose @ head - truth[k] @ head)[:3])))
+    return {"loop_links": len(reg.edges) - len(chain),
+            "max_rot_err_deg": max(rot), "max_err_m": max(dist)}
 
 
 def building_figures(clouds, priors, truth, reg) -> dict:
@@ -113,6 +127,7 @@ def building_figures(clouds, priors, truth, reg) -> dict:
         if k:
             inside += bool(np.all(np.abs(err) <= 2 * np.asarray(reg.sigma_m[k], float) + 1e-3))
     return {"positions": len(clouds), "merged": len(rot), "parts": len(reg.parts), "pairs_tried": reg.candidates,
+            "without_loop": without_loop(clouds, priors, truth, reg),
             "pairs_per_position": reg.candidates / len(clouds), "edges": len(reg.edges),
             "max_rot_err_deg": max(rot), "max_xy_err_m": max(xy), "max_z_err_m": max(z),
             "within_2_sigma": inside / max(1, len(clouds) - 1), "timings_s": reg.timings_s}
@@ -143,7 +158,7 @@ def bench_building(args) -> dict:
 
     if small_gicp_available():  # the ICP kernels at building scale: the same campaign, each kernel
         clouds, priors, truth, _ = building_campaign(sizes[0])
-        rows = {}
+        rows: dict = {}
         for icp in ("numpy", "small_gicp"):
             t = time.perf_counter()
             reg = register_clouds(clouds, priors=priors, workers=args.workers, settings=RegisterSettings(icp=icp))
@@ -190,7 +205,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--points", type=int, default=1_000_000)
     ap.add_argument("--building", action="store_true", help="time whole campaigns (see the docstring)")
-    ap.add_argument("--sizes", default="12,30,42", help="--building: positions per campaign (12, 24, 30, 42)")
+    ap.add_argument("--sizes", default="12,30,40", help="--building: positions per campaign (12..40)")
     ap.add_argument("--workers", type=int, default=2, help="--building: threads (the 2 cores)")
     ap.add_argument("--graph", action="store_true", help="time the pose graph alone: ours vs GTSAM")
     args = ap.parse_args()

@@ -238,12 +238,16 @@ def _hold_free(pose: np.ndarray, init: np.ndarray, constraint) -> np.ndarray:
     return exp6(a @ scaled) @ init
 
 
-def edge_information(res, points: np.ndarray, *, patch_m: float) -> tuple[np.ndarray, object]:
+def edge_information(res, points: np.ndarray, *, patch_m: float, floor_m: float) -> tuple[np.ndarray, object]:
     """The information an ICP result gives the pose graph, and its constraint analysis.
 
     The normal matrix counts every correspondence as an independent measurement with the
     residuals' spread; neighbouring points share their errors (the triangulation's bias varies
     slowly over a wall), so the count is that of ``patch_m`` cells holding inliers, not of points.
+    Even so a pair is not registered better than its sampling allows: along every constrained
+    direction the 1-sigma is at least ``floor_m`` (a turn: floor_m / L, L the overlap's spread).
+    Measured on the 30-position building: without the floor 72 % of the positions were within
+    2 sigma of the truth (the errors are the scans' bias, which the residuals do not show).
     Free directions get no information (:meth:`Constraint.project_information`).
     """
     inliers = points[res.mask] if res.mask is not None else points
@@ -252,7 +256,14 @@ def edge_information(res, points: np.ndarray, *, patch_m: float) -> tuple[np.nda
     patches = len(np.unique(voxel_keys(inliers, patch_m))) if len(inliers) else 1
     per_patch = max(1.0, res.inliers / max(patches, 1))
     sigma2 = max(res.rmse_m, 1e-4) ** 2 * per_patch
-    return constraint.project_information(res.information) / sigma2, constraint
+    info = constraint.project_information(res.information) / sigma2
+    # cap the information in the centred, scaled frame (metres along every axis there)
+    a = constraint.scaling
+    w, v = np.linalg.eigh(0.5 * (a.T @ info @ a + (a.T @ info @ a).T))
+    w = np.minimum(np.maximum(w, 0.0), 1.0 / floor_m ** 2)
+    a_inv = np.linalg.inv(a)
+    capped = a_inv.T @ (v * w) @ v.T @ a_inv
+    return 0.5 * (capped + capped.T), constraint
 
 
 def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float,
@@ -295,7 +306,7 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
     if final.overlap < least:
         found["reason"] = f"overlap {final.overlap:.2f} below {least:.2f}"
         return None, found
-    info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m)
+    info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10)
     if init is not None and not constraint.constrained.all():
         # the coarse pose moved the free directions too (a triad of slightly tilted planes): put
         # them back where the prior has them and let ICP settle the constrained ones again
@@ -304,7 +315,7 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
             held = point_to_plane_icp(src.icp_points, tgt.target, held, max_dist_m=[cell_m / 2], inlier_m=inlier,
                                       iterations=30, method=settings.icp, subspace=True).pose
         final = evaluate(src.icp_points, tgt.target, held, cell_m / 2, inlier)
-        info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m)
+        info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10)
     centre = constraint.centre
     return Edge(-1, -1, final.pose, info, final.overlap, final.rmse_m, tuple(constraint.free_axes()),
                 constraint.strength, centre), found
@@ -551,36 +562,34 @@ def solve_parts(n: int, edges: list[Edge], priors: list, names: list[str], *, se
                 voxel_m: float, links: list[dict]) -> dict:
     """Solve each connected part of the graph; drop disagreeing edges and contradicted priors.
 
-    The reference is the lowest input of the largest part. A part without the reference is
-    placed by its priors; a part with neither (bare clouds) cannot be placed in the reference
-    frame and is left out, as is a single input that overlaps nothing.
+    The reference is input 0 (the site frame) unless it overlaps nothing; then the lowest input of
+    the largest part. A part without the reference is placed by its priors; a part with neither
+    (bare clouds) cannot be placed in the reference frame and is left out, as is a single input
+    that overlaps nothing. Dropping an edge may split a part: the parts are then found again.
     """
     solve = _solver(settings)
     max_edge_m = settings.max_edge_m or max(voxel_m, 0.03)
-    parts = components(n, edges)
-    # the first input is the site frame (CONVENTIONS.md) unless it overlaps nothing
-    reference = 0 if any(0 in p and len(p) > 1 for p in parts) else parts[0][0]
-    poses: dict[int, np.ndarray] = {}
-    covariance: dict[int, np.ndarray] = {}
-    failed, warnings, contradictions, factors = [], [], [], []
-    free: dict[int, list[str]] = {}
-    kept: list[Edge] = []
     link_of = {(lk["inputs"][0], lk["inputs"][1]): lk for lk in links}
-    for part in parts:
-        fixed = reference if reference in part else None
-        part_priors = {k: priors[k] for k in part if priors[k] is not None}
-        if len(part) == 1 and fixed is None:
-            failed.append(part[0])
-            continue
-        if fixed is None and not part_priors:
-            failed.extend(part)
-            continue
-        part_edges = [e for e in edges if e.i in part]
-        start = {k: np.eye(4) for k in part_priors}
-        if fixed is not None:
-            start[fixed] = np.eye(4)
-        init = spanning_tree_poses(n, part_edges, fixed if fixed is not None else min(part_priors), start=start)
-        while True:
+    edges = list(edges)
+    drop_warnings: list[str] = []
+    dropped_priors: set[int] = set()
+    prior_messages: list[dict] = []
+    while True:
+        parts = components(n, edges)
+        # the first input is the site frame (CONVENTIONS.md) unless it overlaps nothing
+        reference = 0 if any(0 in p and len(p) > 1 for p in parts) else parts[0][0]
+        solved, split = [], False
+        for part in parts:
+            fixed = reference if reference in part else None
+            part_priors = {k: priors[k] for k in part if priors[k] is not None and k not in dropped_priors}
+            if (len(part) == 1 and fixed is None) or (fixed is None and not part_priors):
+                solved.append((part, None, [], fixed))
+                continue
+            part_edges = [e for e in edges if e.i in part]
+            start = {k: np.eye(4) for k in part_priors}
+            if fixed is not None:
+                start[fixed] = np.eye(4)
+            init = spanning_tree_poses(n, part_edges, fixed if fixed is not None else min(part_priors), start=start)
             sol = solve(init, part_edges, part_priors, fixed=fixed)
             worst, worst_score = None, 1.0
             for e in part_edges:
@@ -588,30 +597,43 @@ def solve_parts(n: int, edges: list[Edge], priors: list, names: list[str], *, se
                 score = max(rot / settings.max_edge_deg, shift / max_edge_m)
                 if score > worst_score:
                     worst, worst_score = e, score
-            if worst is None:
+            if worst is not None:  # a wrong match pulls every pose: drop the worst, solve again
+                edges = [e for e in edges if e is not worst]
+                link = link_of[(worst.i, worst.j)]
+                link["kept"], link["reason"] = False, "disagrees with the other pairs and the priors (a wrong match)"
+                drop_warnings.append(f"{names[worst.j]} -> {names[worst.i]}: disagrees with the other pairs (a "
+                                     f"wrong match, overlap {worst.overlap:.2f}); left out of the pose graph")
+                split = True
                 break
-            part_edges = [e for e in part_edges if e is not worst]
-            link = link_of[(worst.i, worst.j)]
-            link["kept"], link["reason"] = False, "disagrees with the other pairs and the priors (a wrong match)"
-            warnings.append(f"{names[worst.j]} -> {names[worst.i]}: disagrees with the other pairs (a wrong "
-                            f"match, overlap {worst.overlap:.2f}); left out of the pose graph")
-            if not any(worst.i in (e.i, e.j) for e in part_edges) or not any(worst.j in (e.i, e.j) for e in part_edges):
-                break  # the part falls apart: solve it as it is; the next call to the caller splits it
-        # a prior the overlap puts far from scan.toml: the scan.toml pose is wrong, not the data
-        bad = [k for k, r in sol.prior_residuals.items() if np.linalg.norm(r) > settings.max_prior_sigmas
-               and (fixed is not None or len(part_priors) > 1) and len(part) > 1]
-        if bad:
-            for k in bad:
-                del part_priors[k]
-                pos = np.asarray(priors[k].position_m)
-                moved = sol.poses[k][:3, :3] @ pos + sol.poses[k][:3, 3]
-                msg = (f"{names[k]}: the overlap puts it {np.linalg.norm(moved - pos):.2f} m and "
-                       f"{np.degrees(np.linalg.norm(sol.prior_residuals[k][:3] * priors[k].rotation_sigma_rad)):.1f}"
-                       f" deg from its scan.toml pose (more than {settings.max_prior_sigmas:g} sigma): scan.toml "
-                       "is wrong there; its pose is taken from the overlap alone")
-                warnings.append(msg)
-                contradictions.append({"inputs": [k], "message": msg})
-            sol = solve(sol.poses, part_edges, part_priors, fixed=fixed)
+            # a prior the overlap puts far from scan.toml: the scan.toml pose is wrong, not the data
+            bad = [k for k, r in sol.prior_residuals.items() if np.linalg.norm(r) > settings.max_prior_sigmas
+                   and (fixed is not None or len(part_priors) > 1) and len(part) > 1]
+            if bad:
+                for k in bad:
+                    dropped_priors.add(k)
+                    pos = np.asarray(priors[k].position_m)
+                    moved = sol.poses[k][:3, :3] @ pos + sol.poses[k][:3, 3]
+                    turn = np.degrees(np.linalg.norm(sol.prior_residuals[k][:3] * priors[k].rotation_sigma_rad))
+                    msg = (f"{names[k]}: the overlap puts it {np.linalg.norm(moved - pos):.2f} m and {turn:.1f} deg "
+                           f"from its scan.toml pose (more than {settings.max_prior_sigmas:g} sigma): scan.toml "
+                           "is wrong there; its pose is taken from the overlap alone")
+                    drop_warnings.append(msg)
+                    prior_messages.append({"inputs": [k], "message": msg})
+                split = True
+                break
+            solved.append((part, sol, part_edges, fixed))
+        if not split:
+            break
+
+    poses: dict[int, np.ndarray] = {}
+    covariance: dict[int, np.ndarray] = {}
+    failed, warnings, factors = [], list(drop_warnings), []
+    free: dict[int, list[str]] = {}
+    kept: list[Edge] = []
+    for part, sol, part_edges, fixed in solved:
+        if sol is None:
+            failed.extend(part)
+            continue
         factors.append({"inputs": part, "variance_factor": round(float(sol.variance_factor), 4),
                         "redundancy": int(sol.redundancy)})
         kept += part_edges
@@ -629,7 +651,7 @@ def solve_parts(n: int, edges: list[Edge], priors: list, names: list[str], *, se
         if free[k]:
             how = "kept from scan.toml" if priors[k] is not None else "searched by overlap (no scan.toml pose)"
             warnings.append(f"{names[k]}: {describe_free(free[k])} not constrained by the overlap: {how}")
-    contradictions += _spot_contradictions(priors, names, link_of, warnings)
+    contradictions = prior_messages + _spot_contradictions(priors, names, link_of, warnings)
     return {"poses": poses, "covariance": covariance, "failed": sorted(failed), "warnings": warnings,
             "edges": kept, "free": free, "parts": parts, "reference": reference,
             "variance_factor": factors, "contradictions": contradictions}
