@@ -183,6 +183,8 @@ def test_walls_only_pair_keeps_the_height_from_scan_toml(campaign, tmp_path, cap
     assert doc["warnings"] == [warning]
     assert capsys.readouterr().err.count("not constrained") == 1  # named once
     assert (out / "clouds" / "00-pos0.ply").is_file() and (out / "clouds" / "01-pos3.ply").is_file()
+    page = (out / "report.html").read_text("utf-8")  # the top view and the link table
+    assert page.count('class="link-row"') == 1 and '<svg class="top-view"' in page and "pos3" in page
 
 
 @pytest.mark.slow

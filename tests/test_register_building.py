@@ -68,7 +68,14 @@ def test_building_without_the_loop_drifts(building):
     links = [dict(lk) for lk in reg.links]
     open_graph = solve_parts(N, chain, priors, [str(k) for k in range(N)], settings=RegisterSettings(),
                              voxel_m=0.02, links=links)
-    _, err_open = _errors([open_graph["poses"][k] for k in range(N)], priors, truth)
-    _, err_loop = _errors(reg.poses, priors, truth)
+    rot_open, err_open = _errors([open_graph["poses"][k] for k in range(N)], priors, truth)
+    rot_loop, err_loop = _errors(reg.poses, priors, truth)
     drift, closed = np.linalg.norm(err_open, axis=1).max(), np.linalg.norm(err_loop, axis=1).max()
-    assert drift > 1.5 * closed, (drift, closed)
+    # the heading drifts along the chain (measured at 90 k points: 0.055 deg against 0.015 deg with the
+    # loop; positions 4.2 mm against 2.5 mm, the priors bounding them)
+    assert rot_open.max() > 1.5 * rot_loop.max(), (rot_open.max(), rot_loop.max())
+    assert drift >= closed, (drift, closed)
+    # registration.json states it without the truth: how far the loops move the positions
+    check = reg.loop_check
+    assert check is not None and check["loop_links"]
+    assert check["max_turn_deg"] > 0.5 * (rot_open.max() - rot_loop.max())

@@ -124,6 +124,7 @@ def registration_document(inputs: list[PlaceInput], reg) -> dict:
         "candidates": int(reg.candidates),
         "variance_factor": list(reg.variance_factor),
         "contradictions": list(reg.contradictions),
+        "loop_check": reg.loop_check,
         "warnings": list(reg.warnings),
         "timings_s": {k: round(v, 4) for k, v in reg.timings_s.items()},
     }

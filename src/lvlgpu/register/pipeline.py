@@ -29,7 +29,8 @@ import numpy as np
 
 from lvlgpu.errors import BackendUnavailable, InputError
 from lvlgpu.register.coarse import PlaneSet, coarse_candidates
-from lvlgpu.register.geometry import apply_pose, cloud_diagonal, invert_pose, voxel_downsample, voxel_keys
+from lvlgpu.register.geometry import (apply_pose, cloud_diagonal, invert_pose, rotation_angle_deg, voxel_downsample,
+                                     voxel_keys)
 from lvlgpu.register.icp import ICP_METHODS, Target, evaluate, point_to_plane_icp
 from lvlgpu.register.degeneracy import AXES, analyse, describe_free, spread
 from lvlgpu.register.posegraph import (Edge, Prior, components, edge_residual, head_sigmas, solve_graph,
@@ -139,6 +140,7 @@ class Registration:
         variance_factor: per part, chi^2 / redundancy of the solve.
         contradictions: priors the overlap contradicts, and positions whose priors put them at one
             spot while their scans do not overlap.
+        loop_check: what the loops hold (:func:`loop_check`), None without a loop.
     """
 
     reference: int
@@ -157,6 +159,7 @@ class Registration:
     candidates: int = 0
     variance_factor: list = field(default_factory=list)
     contradictions: list = field(default_factory=list)
+    loop_check: dict | None = None
 
 
 def require_scipy() -> None:
@@ -543,9 +546,51 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
         unconstrained.append(free)
     for w in warnings:
         log.warning("%s", w)
+    t = time.perf_counter()
+    check = loop_check(n, kept_edges, priors, names, poses, settings=settings, voxel_m=voxel)
+    timings["loop_check_s"] = time.perf_counter() - t
     return Registration(graph["reference"], [poses.get(k) for k in range(n)], rmse, overlap, kept_edges,
                         graph["failed"], warnings, timings, sigma_m, sigma_deg, unconstrained, links,
-                        graph["parts"], len(pairs), graph["variance_factor"], graph["contradictions"])
+                        graph["parts"], len(pairs), graph["variance_factor"], graph["contradictions"], check)
+
+
+def loop_check(n: int, edges: list[Edge], priors: list, names: list[str], poses: dict, *,
+               settings: RegisterSettings, voxel_m: float) -> dict | None:
+    """How far the loops move the positions: the graph solved again on a chain alone.
+
+    The chain is the spanning tree that joins positions nearest in input order first (the order a
+    surveyor walks); the other links close loops. Solving without them (priors kept) shows the
+    drift the loops take out: the largest head motion and turn between the two solutions.
+    """
+    parent = list(range(n))
+
+    def root(k):
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    chain, loops = [], []
+    for e in sorted(edges, key=lambda e: (abs(e.i - e.j), e.i)):
+        a, b = root(e.i), root(e.j)
+        if a == b:
+            loops.append(e)
+        else:
+            parent[a] = b
+            chain.append(e)
+    if not loops:
+        return None
+    open_graph = solve_parts(n, chain, priors, names, settings=settings, voxel_m=voxel_m,
+                             links=[{"inputs": [e.i, e.j], "kept": True} for e in chain])
+    shift, turn = 0.0, 0.0
+    for k, pose in open_graph["poses"].items():
+        if poses.get(k) is None:
+            continue
+        head = np.asarray(priors[k].position_m if priors[k] is not None else (0.0, 0.0, 0.0), np.float64)
+        moved = (pose[:3, :3] @ head + pose[:3, 3]) - (poses[k][:3, :3] @ head + poses[k][:3, 3])
+        shift = max(shift, float(np.linalg.norm(moved)))
+        turn = max(turn, rotation_angle_deg(pose[:3, :3].T @ poses[k][:3, :3]))
+    return {"loop_links": [[e.i, e.j] for e in loops], "max_shift_m": shift, "max_turn_deg": turn}
 
 
 def _solver(settings: RegisterSettings):

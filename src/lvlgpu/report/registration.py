@@ -98,9 +98,12 @@ def registration_section(doc: dict | None) -> str:
                       pos_rows)
     warnings = "".join(f"<li>{esc(w)}</li>" for w in doc.get("warnings", []))
     extra = ""
-    for key, label in (("loop_check", "Without the loop's links"),):
-        if doc.get(key):
-            extra += f"<h3>{label}</h3><p class=\"mono\">{esc(doc[key])}</p>"
+    check = doc.get("loop_check")
+    if check:
+        loops = ", ".join(f"{names[i]} - {names[j]}" for i, j in check["loop_links"])
+        extra = ("<h3>The loops</h3><p>Solved again without the links that close loops (" + esc(loops)
+                 + f"), the positions move by up to {fmt_num(check['max_shift_m'] * 1000, 1)} mm and "
+                 f"{fmt_num(check['max_turn_deg'], 3)} deg: the drift the loops take out.</p>")
     return ('<section id="registration-section"><h2>Registration</h2>'
             f'<p class="note">{len(doc["inputs"])} positions, {doc.get("candidates", 0)} pairs tried, '
             f'{sum(1 for lk in doc.get("links", []) if lk["kept"])} kept; links coloured by their residual '
