@@ -534,15 +534,16 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
     sigma_m, sigma_deg, unconstrained = [], [], []
     for k in range(n):
         if poses.get(k) is None:
-            sigma_m.append(None), sigma_deg.append(None), unconstrained.append([])
+            sigma_m.append(None)
+            sigma_deg.append(None)
+            unconstrained.append([])
             continue
         head = priors[k].position_m if priors[k] is not None else np.asarray(clouds[k], np.float64).mean(axis=0)
         sm, sd = head_sigmas(covariance[k], head)
         free = graph["free"].get(k, [])
-        sigma = np.concatenate([sd, sm])
+        # a bare cloud's free axis has no sigma (nothing, not even a prior, bounds it): null
         sigma_m.append([None if a in free and priors[k] is None else float(v) for a, v in zip(AXES[3:], sm)])
         sigma_deg.append([None if a in free and priors[k] is None else float(v) for a, v in zip(AXES[:3], sd)])
-        del sigma
         unconstrained.append(free)
     for w in warnings:
         log.warning("%s", w)
