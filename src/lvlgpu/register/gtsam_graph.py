@@ -25,6 +25,13 @@ def gtsam_available() -> bool:
     return True
 
 
+def _edge_noise(gtsam, info: np.ndarray, robust: bool):
+    noise = _information_noise(gtsam, info)
+    if not robust:
+        return noise
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(ROBUST_K), noise)
+
+
 def _information_noise(gtsam, info: np.ndarray):
     info = 0.5 * (info + info.T)
     # GTSAM's Gaussian needs a positive definite matrix: a free direction gets a tiny weight
@@ -32,9 +39,17 @@ def _information_noise(gtsam, info: np.ndarray):
     return gtsam.noiseModel.Gaussian.Information(info + floor * np.eye(6))
 
 
+ROBUST_K = 3.0  # Cauchy's scale, in whitened units (sigmas): a wrong match weighs little beyond it
+
+
 def solve_graph_gtsam(poses: dict[int, np.ndarray], edges: list[Edge], priors: dict[int, Prior], *,
-                      fixed: int | None = None, iterations: int = 50) -> GraphSolution:
-    """:func:`lvlgpu.register.posegraph.solve_graph` by GTSAM's Levenberg-Marquardt and Marginals."""
+                      fixed: int | None = None, iterations: int = 50, robust: bool = False) -> GraphSolution:
+    """:func:`lvlgpu.register.posegraph.solve_graph` by GTSAM's Levenberg-Marquardt and Marginals.
+
+    ``robust``: the edges under a Cauchy kernel, so that one wrong match cannot pull the others
+    towards it; the caller then finds it by its residual (the covariances of a robust solve are
+    not the model's: solve again without it for those).
+    """
     import gtsam
 
     graph = gtsam.NonlinearFactorGraph()
@@ -45,7 +60,7 @@ def solve_graph_gtsam(poses: dict[int, np.ndarray], edges: list[Edge], priors: d
     for e in used:
         ad = adjoint(e.pose)
         graph.add(gtsam.BetweenFactorPose3(e.i, e.j, gtsam.Pose3(e.pose),
-                                           _information_noise(gtsam, ad.T @ e.information @ ad)))
+                                           _edge_noise(gtsam, ad.T @ e.information @ ad, robust)))
     for k, p in priors.items():
         if k not in poses:
             continue

@@ -636,6 +636,8 @@ def solve_parts(n: int, edges: list[Edge], priors: list, names: list[str], *, se
             if fixed is not None:
                 start[fixed] = np.eye(4)
             init = spanning_tree_poses(n, part_edges, fixed if fixed is not None else min(part_priors), start=start)
+            # not robust: a Cauchy pass here (solve(..., robust=True)) fixed the rotations of a sparse
+            # campaign but let a partition's two faces shift a position of the 30-position one 12 cm
             sol = solve(init, part_edges, part_priors, fixed=fixed)
             worst, worst_score = None, 1.0
             for e in part_edges:

@@ -183,7 +183,8 @@ class GraphSolution:
 
 
 def solve_graph(poses: dict[int, np.ndarray], edges: list[Edge], priors: dict[int, Prior], *,
-                fixed: int | None = None, iterations: int = 50, tol: float = 1e-9) -> GraphSolution:
+                fixed: int | None = None, iterations: int = 50, tol: float = 1e-9,
+                robust: bool = False) -> GraphSolution:
     """Levenberg-Marquardt over the non-fixed nodes of ``poses`` (see the module docstring).
 
     Args:
@@ -192,6 +193,8 @@ def solve_graph(poses: dict[int, np.ndarray], edges: list[Edge], priors: dict[in
         priors: node -> Prior (nodes without one are bare clouds).
         fixed: a node held at its initial pose (the reference), or None (priors fix the frame).
         iterations: the most steps; ``converged`` says whether the step fell below ``tol``.
+        robust: accepted for the solvers' common signature; this one has no robust kernel (GTSAM's
+            has: :func:`lvlgpu.register.gtsam_graph.solve_graph_gtsam`).
     """
     nodes = sorted(k for k in poses if k != fixed)
     col = {k: 6 * c for c, k in enumerate(nodes)}
