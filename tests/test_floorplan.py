@@ -122,11 +122,15 @@ def check_plan_against_truth(doc: dict, truth: dict) -> None:
         assert Polygon(doc["rooms"][hold[0]]["polygon"]).exterior.is_ccw
 
 
-def test_floor_plan_of_the_building_matches_its_truth(plan, campaign):
+def test_floor_plan_of_the_building_matches_its_truth(plan, campaign, merged):
     doc = plan.to_json()
     assert doc["floor_m"] == pytest.approx(0.0, abs=0.01) and doc["cut_height_m"] == 1.0
     check_plan_against_truth(doc, campaign.building.to_json())
     assert len(doc["positions"]) == len(campaign.positions)
+    # each wall names the vertical planes on its faces (planes.json ids)
+    _, _, planes = merged
+    vertical = {r["id"] for r in planes.records if abs(r["normal"][2]) < 0.1}
+    assert all(w["plane_ids"] and set(w["plane_ids"]) <= vertical for w in doc["walls"])
 
 
 def test_areas_are_what_the_polygons_enclose(plan):
@@ -246,3 +250,38 @@ def test_floor_plan_of_a_cloud_registered_a_few_mm_off(campaign):
     cols = np.concatenate([p.colors for p in campaign.positions])
     doc = floor_plan(pts, extract_planes(pts, cols), positions=[p.true_position_m for p in campaign.positions]).to_json()
     check_plan_against_truth(doc, campaign.building.to_json())
+
+
+def test_a_cloud_without_walls_is_bad_input():
+    rng = np.random.default_rng(0)
+    floor = np.column_stack([rng.uniform(0, 5, 20000), rng.uniform(0, 4, 20000), rng.normal(0, 0.002, 20000)])
+    records = [{"id": 0, "normal": [0.0, 0.0, 1.0], "offset_m": 0.0, "area_m2": 20.0, "points": 20000}]
+    with pytest.raises(InputError, match="floor-plan-height"):
+        floor_plan(floor, records)  # nothing at 1 m
+    box = np.concatenate([floor, floor + [0.0, 0.0, 1.0]])  # a second floor at the cut height, no wall
+    with pytest.raises(InputError) as exc:
+        floor_plan(box, records)
+    assert exc.value.key == "planes"
+
+
+def test_floor_plan_of_the_non_orthogonal_room():
+    """The Atlanta room (walls at 90, 135, 101.5 deg, a wing at 30 deg; two of them meet at 18.5 deg):
+    every wall of its 8-sided plan, joined at the corners, and its area."""
+    from shapely.geometry import Polygon
+
+    from lvlgpu.sim.atlanta import FLOOR_PLAN, _west_corner
+    from lvlgpu.sim.cloud import sample_room_cloud
+
+    pts, cols, _ = sample_room_cloud(300_000, room="atlanta", noise_m=0.002, seed=2)
+    doc = floor_plan(pts, extract_planes(pts, cols)).to_json()
+    plan = FLOOR_PLAN + (_west_corner(),)
+    for a, b in zip(plan, plan[1:] + plan[:1]):
+        match = [w for w in doc["walls"] if _angle_deg(w["p0"], w["p1"], a, b) <= WALL_ANGLE_DEG
+                 and max(_line_distance(a, w["p0"], w["p1"]), _line_distance(b, w["p0"], w["p1"])) <= WALL_OFFSET_M]
+        assert match, (a, b)
+        # joined at the corners: its ends at the plan's vertices
+        w = match[0]
+        assert min(math.dist(w["p0"], a) + math.dist(w["p1"], b), math.dist(w["p0"], b) + math.dist(w["p1"], a)) < 0.05
+    assert len(doc["rooms"]) == 1
+    # the 2 x 1.5 m panel (30 deg from vertical) crosses the cut and stands in the room as thin walls
+    assert doc["rooms"][0]["area_m2"] == pytest.approx(Polygon(plan).area, rel=AREA_REL)

@@ -7,17 +7,19 @@ Method (up known; plan coordinates: CONVENTIONS.md, floor-plan.json):
 2. wall directions: the vertical planes' normals seen along up, grouped within
    ``direction_tol_deg`` (weighted by their points);
 3. faces: per direction, a 1-D level histogram of the slab's points along the normal (1 cm bins,
-   the level-image idea in plan); every peak is a face candidate, its points (within
-   ``face_band_m``) split along the line where they leave a gap of ``min_opening_m`` or more; each
-   run is refitted (total least squares) and kept when long and dense enough. The extractor's planes
-   give the directions; the histogram finds both faces of a thin wall, which the 3-D extractor
-   takes for one surface seen twice;
+   the level-image idea in plan); each local maximum is a face candidate: one trimmed
+   total-least-squares line through its points (within ``face_band_m``), its band's points split
+   where they leave a gap of ``min_opening_m`` or more, each piece kept when long, dense and straight
+   everywhere (a wall of another direction crossing the band is not). The extractor's planes give
+   the directions; the histogram finds both faces of a thin wall, which the 3-D extractor takes for
+   one surface seen twice;
 4. walls: two parallel runs ``min_thickness_m``..``max_thickness_m`` apart, overlapping along the
    line with no points between them, are the two faces of one wall (its centre line and thickness);
    a run alone is a wall seen from one side (the line on its face). Collinear pieces of one wall
    with a gap of ``min_opening_m``..``max_opening_m`` between them, through which the slab is seen
    on both sides, are one wall with an opening (a door, a passage);
 5. ends: a wall end within ``join_m`` of another wall's line is extended to it (a corner, a T);
+   each wall names the vertical planes on its faces (``plane_ids``);
 6. rooms: the free floor left by the walls (openings closed) within the plan's box, as shapely
    polygons: every piece not touching the box is a room, counter-clockwise, with its area.
 
@@ -38,6 +40,7 @@ from lvlgpu.errors import InputError
 log = logging.getLogger(__name__)
 
 ONE_FACE_BAND_M = 0.10  # how thick a wall seen from one side is drawn (outwards from its face)
+ROOM_BAND_M = 0.01      # ... and how thick it counts for the rooms (a free-standing face takes no floor)
 
 
 @dataclass(frozen=True)
@@ -103,9 +106,9 @@ class Wall:
     def length_m(self) -> float:
         return float(np.linalg.norm(self.p1 - self.p0))
 
-    def band(self, *, with_caps: bool = True):
+    def band(self, *, with_caps: bool = True, one_face_m: float = ONE_FACE_BAND_M):
         """The wall's footprint (shapely Polygon): ±thickness/2 about a two-face wall's line, a
-        one-face wall's ONE_FACE_BAND_M outwards from its face."""
+        one-face wall's ``one_face_m`` outwards from its face."""
         from shapely.geometry import Polygon
 
         t = self.direction
@@ -114,7 +117,7 @@ class Wall:
             lo, hi = -self.thickness_m / 2, self.thickness_m / 2
         else:
             sign = 1.0 if self.outward @ n > 0 else -1.0
-            lo, hi = sorted((0.0, sign * ONE_FACE_BAND_M))
+            lo, hi = sorted((0.0, sign * one_face_m))
         c0, c1 = (self.caps if with_caps else (0.0, 0.0))
         a = self.p0 - c0 * t
         b = self.p1 + c1 * t
@@ -261,11 +264,31 @@ def floor_plan(points, planes, *, up=None, positions=None, settings: FloorPlanSe
     runs = _face_runs(xy, directions, settings)
     walls = _walls(runs, xy, settings, pos_xy)
     _join_ends(walls, settings)
+    _name_planes(walls, records, u, ex, ey, settings)
     rooms, areas = _rooms(walls)
     log.info("floor plan at %.2f m (floor %.3f m): %d walls, %d openings, %d rooms", cut, floor_m, len(walls),
              sum(len(w.openings) for w in walls), len(rooms))
     return FloorPlan(up=u, x_axis=ex, floor_m=floor_m, cut_height_m=settings.cut_height_m, walls=walls,
                      rooms=rooms, room_areas_m2=areas, positions=pos, warnings=warnings)
+
+
+def _name_planes(walls, records, u, ex, ey, settings) -> None:
+    """Each wall's plane_ids: the vertical planes (planes.json ids) lying on one of its faces."""
+    planes = []
+    for r in records:
+        n = np.asarray(r["normal"], np.float64)
+        m = np.array([n @ ex, n @ ey])
+        if abs(n @ u) > math.sin(math.radians(10.0)) or np.linalg.norm(m) < 1e-9:
+            continue
+        # n . x = d with x = a ex + b ey + h u: in plan m . (a, b) = d - h (n . u), h ~ the cut
+        planes.append((int(r.get("id", len(planes))), m / np.linalg.norm(m), float(r["offset_m"]) / np.linalg.norm(m)))
+    for w in walls:
+        t = w.direction
+        nn = np.array([-t[1], t[0]])
+        mid = (w.p0 + w.p1) / 2
+        faces = [mid + nn * w.thickness_m / 2, mid - nn * w.thickness_m / 2] if w.faces == 2 else [mid]
+        w.plane_ids = sorted({pid for pid, m, d in planes for f in faces
+                              if abs(m @ nn) > math.cos(math.radians(2.0)) and abs(m @ f - d) <= settings.face_band_m})
 
 
 def _floor_height(records, u, height, warnings) -> float:
@@ -351,13 +374,18 @@ def _face_runs(xy: np.ndarray, directions, settings: FloorPlanSettings) -> list[
         is_peak = (smooth >= near_l) & (smooth > near_r) & (smooth >= left) & (smooth > right)
         is_peak &= smooth >= settings.min_density * settings.min_wall_m
         peaks = np.flatnonzero(is_peak)[np.argsort(-smooth[is_peak])]
+        by_offset = np.argsort(off)
+        sorted_off = off[by_offset]
         for i in peaks:
             centre = lo + (i + 0.5) * 0.01
-            sel = free & (np.abs(off - centre) <= band)
-            if sel.sum() < settings.min_density * settings.min_wall_m:
+            # the points a line within 1 degree of this direction can reach (a 12 m wall: 21 cm)
+            a, b = np.searchsorted(sorted_off, [centre - band - 0.25, centre + band + 0.25])
+            window = by_offset[a:b]
+            window = window[free[window]]
+            idx = window[np.abs(off[window] - centre) <= band]
+            if len(idx) < settings.min_density * settings.min_wall_m:
                 continue
-            idx = np.flatnonzero(sel)
-            line = _line_runs(xy, idx, free, settings, pids, m)
+            line = _line_runs(xy, idx, window, settings, pids, m)
             if line:  # one line through the peak, its pieces along it
                 for run in line:
                     runs.append(run)
@@ -377,25 +405,26 @@ def _face_runs(xy: np.ndarray, directions, settings: FloorPlanSettings) -> list[
     return runs
 
 
-def _line_runs(xy, idx, free, settings, pids, family) -> list[_Run]:
+def _line_runs(xy, idx, window, settings, pids, family) -> list[_Run]:
     """The pieces of one face line through a peak's points: the line fitted to all of them (trimmed),
     its band's points split at gaps of min_opening_m, each piece long, dense and straight enough.
     A sparse stretch (a far end seen at a grazing angle) is kept on the line the rest of it gives.
-    Empty when the line is off its family's direction (the peak is not one line)."""
+    ``window``: the free points the line may take. Empty when the line is off its family's direction
+    (the peak is not one line)."""
     if len(idx) < 3:
         return []
     c, t = _tls_line(xy[idx])
     if abs(t @ family) > math.sin(math.radians(settings.direction_tol_deg)):
         return []
     n = np.array([-t[1], t[0]])
-    near = np.flatnonzero(free & (np.abs((xy - c) @ n) <= settings.face_band_m))
+    near = window[np.abs((xy[window] - c) @ n) <= settings.face_band_m]
     c, t = _tls_line(xy[near])
     if abs(t @ family) > math.sin(math.radians(settings.direction_tol_deg)):
         return []
     if t @ np.array([1.0, 1e-9]) < 0:  # a fixed sense for each direction, so pieces line up
         t = -t
     n = np.array([-t[1], t[0]])
-    near = np.flatnonzero(free & (np.abs((xy - c) @ n) <= settings.face_band_m))
+    near = window[np.abs((xy[window] - c) @ n) <= settings.face_band_m]
     s = (xy[near] - c) @ t
     order = np.argsort(s)
     near, s = near[order], s[order]
@@ -688,7 +717,8 @@ def _join_ends(walls: list[Wall], settings: FloorPlanSettings) -> None:
             end = w.p0 if k == 0 else w.p1
             out = -w.direction if k == 0 else w.direction
             for j, v in enumerate(walls):
-                if j == i or abs(w.direction @ v.direction) > math.cos(math.radians(20.0)):
+                # any wall that is not (nearly) parallel: two walls at 18.5 deg meet too
+                if j == i or abs(w.direction @ v.direction) > math.cos(math.radians(5.0)):
                     continue
                 vn = np.array([-v.direction[1], v.direction[0]])
                 # onto v's line: its centre line (two faces) or its face (one face)
@@ -700,7 +730,9 @@ def _join_ends(walls: list[Wall], settings: FloorPlanSettings) -> None:
                 if not -settings.join_m <= sv <= v.length_m + settings.join_m:
                     continue
                 # how far its band must run past the joint to overlap v's band
-                cap = ONE_FACE_BAND_M if v.faces == 1 else 0.0
+                # (a face meeting a face closes the outer corner square; a thick wall meeting a face
+                # goes half way into its band, so a slanted one does not stick out beyond it)
+                cap = 0.0 if v.faces == 2 else ONE_FACE_BAND_M if w.faces == 1 else ONE_FACE_BAND_M / 2
                 if best is None or abs(along) < abs(best[0]):
                     best = (along, hit, cap)
             ends.append((i, k, best))
@@ -728,7 +760,7 @@ def _rooms(walls: list[Wall]) -> tuple[list[np.ndarray], list[float]]:
 
     if not walls:
         return [], []
-    solid = shapely.union_all([w.band() for w in walls])
+    solid = shapely.union_all([w.band(one_face_m=ROOM_BAND_M) for w in walls])
     x0, y0, x1, y1 = solid.bounds
     frame = box(x0 - 1.0, y0 - 1.0, x1 + 1.0, y1 + 1.0)
     free = frame.difference(solid)
