@@ -111,6 +111,11 @@ class ScanConfig:
     laser stay, the object turns: CONVENTIONS.md, "Turntables"; position_m is ignored there).
     ``working_radius_m`` / ``working_height_m``: the turntable's working volume, a cylinder on the
     table top; None takes the calibration's radius (see :func:`working_volume`).
+
+    position_sigma_m and heading_sigma_deg are the 1-sigma errors of position_m and of the
+    heading (start_angle_deg) as measured, tilt_sigma_deg that of the head's levelling (the cloud
+    takes the head axis as vertical): registration holds the pose there where no overlap
+    constrains it (docs/registration.md).
     """
 
     steps: int
@@ -120,6 +125,9 @@ class ScanConfig:
     mount: str = "head"
     working_radius_m: float | None = None
     working_height_m: float | None = None
+    position_sigma_m: float = 0.10
+    heading_sigma_deg: float = 5.0
+    tilt_sigma_deg: float = 1.0
 
     def __post_init__(self):
         if self.mount not in MOUNTS:
@@ -135,6 +143,9 @@ class ScanConfig:
         _require_number(self.start_angle_deg, "scan.start_angle_deg")
         object.__setattr__(self, "position_m", _require_vector(self.position_m, "scan.position_m", 3))
         _check_frame_pattern(self.frames)
+        _require_number(self.position_sigma_m, "scan.position_sigma_m", positive=True)
+        _require_number(self.heading_sigma_deg, "scan.heading_sigma_deg", positive=True)
+        _require_number(self.tilt_sigma_deg, "scan.tilt_sigma_deg", positive=True)
 
     def angles_deg(self) -> list[float]:
         """phi_k = start + 360 k / K, k = 0..K-1 (eq. 6, counting from 0)."""
@@ -313,8 +324,10 @@ class ScanSetConfig:
         else:
             d["camera"]["principal_point_px"] = list(d["camera"]["principal_point_px"])
         d["scan"]["position_m"] = list(d["scan"]["position_m"])
-        for key, default in (("mount", "head"), ("working_radius_m", None), ("working_height_m", None)):
-            if d["scan"][key] == default:  # a head's scan.toml stays as it was
+        for key, default in (("mount", "head"), ("working_radius_m", None), ("working_height_m", None),
+                             *((k, ScanConfig.__dataclass_fields__[k].default)
+                               for k in ("position_sigma_m", "heading_sigma_deg", "tilt_sigma_deg"))):
+            if d["scan"][key] == default:  # written only where not the default: a head's scan.toml stays as it was
                 del d["scan"][key]
         if self.calibration is not None:
             d["calibration"] = self.calibration.to_dict()
