@@ -285,3 +285,17 @@ def test_floor_plan_of_the_non_orthogonal_room():
     assert len(doc["rooms"]) == 1
     # the 2 x 1.5 m panel (30 deg from vertical) crosses the cut and stands in the room as thin walls
     assert doc["rooms"][0]["area_m2"] == pytest.approx(Polygon(plan).area, rel=AREA_REL)
+
+
+def test_run_of_one_scan_set_refuses_a_floor_plan(tmp_path, capsys):
+    """A floor plan is drawn from the merged cloud of several positions (`run A B --floor-plan`); with
+    one scan set the flag is refused up front (exit 2, naming it), nothing written."""
+    from lvlgpu.cli.main import main
+
+    scan = tmp_path / "one"
+    assert main(["-q", "simulate", str(scan), "--steps", "12", "--width", "160", "--height", "120"]) == 0
+    capsys.readouterr()
+    assert main(["run", str(scan), "-o", str(tmp_path / "out"), "--floor-plan"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--floor-plan" in err[0]
+    assert not (tmp_path / "out").exists()

@@ -146,8 +146,15 @@ def test_run_pair_gives_each_true_plane_once(campaign, tmp_path):
 
     truth = [s.plane_truth() for s in default_room().surfaces]
     out, single = tmp_path / "run", tmp_path / "single"
-    assert main(["-q", "run", str(campaign[0]), str(campaign[1]), "-o", str(out)]) == 0
+    assert main(["-q", "run", str(campaign[0]), str(campaign[1]), "-o", str(out), "--floor-plan"]) == 0
     assert main(["-q", "run", str(campaign[0]), "-o", str(single)]) == 0
+    # the merged cloud's floor plan (issue 24): the room's 5 x 4 m, the registered heads on it
+    plan = json.loads((out / "floor-plan.json").read_text())
+    assert [round(r["area_m2"], 1) for r in plan["rooms"]] == [20.0]
+    for k in (0, 1):
+        assert np.hypot(*np.subtract(plan["positions"][k]["xy"], POSITIONS[k][2][:2])) <= 0.01
+    assert (out / "floor-plan.svg").is_file() and (out / "floor-plan.dxf").is_file()
+    assert json.loads((out / "summary.json").read_text())["floor_plan"]["rooms"] == 1
     for name in ("registration.json", "merged.ply", "cloud.ply", "planes.json", "summary.json",
                  "preview.png", "report.html"):
         assert (out / name).is_file()

@@ -171,7 +171,7 @@ def run(args) -> int:
 
 
 def floor_plan_summary(plan) -> dict:
-    """summary.json's "floor_plan": the counts and the cut."""
-    return {"cut_height_m": plan.cut_height_m, "floor_m": plan.floor_m, "walls": len(plan.walls),
-            "openings": len(plan.openings()), "rooms": len(plan.rooms),
-            "area_m2": float(sum(plan.room_areas_m2)), "warnings": list(plan.warnings)}
+    """summary.json's "floor_plan" (:func:`lvlgpu.planes.floorplan.floor_plan_summary`)."""
+    from lvlgpu.planes.floorplan import floor_plan_summary as summary
+
+    return summary(plan)

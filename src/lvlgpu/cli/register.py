@@ -121,16 +121,18 @@ def run_several(args) -> int:
     import logging
 
     from lvlgpu.cli.common import cloud_settings_from_args, level_settings_from_args, progress
+    from lvlgpu.cli.planes import floor_plan_settings_from_args
     from lvlgpu.engine.place import run_place
 
     settings = register_settings_from_args(args)
+    plan_settings = floor_plan_settings_from_args(args)
     workers, client, merge_voxel = execution_from_args(args)
     try:
         summary = run_place(args.scanset, args.out, settings=settings,
                             cloud_settings=cloud_settings_from_args(args),
                             level_settings=level_settings_from_args(args), progress=progress,
                             report=not getattr(args, "no_report", False), workers=workers, client=client,
-                            merge_voxel_m=merge_voxel)
+                            merge_voxel_m=merge_voxel, floor_plan_settings=plan_settings)
     finally:
         if client is not None:
             client.close()

@@ -19,9 +19,11 @@ def add_arguments(parser):
     add_calibration_argument(parser)
     add_level_arguments(parser)
     add_report_argument(parser)
+    from lvlgpu.cli.planes import add_floor_plan_arguments
     from lvlgpu.cli.register import add_register_arguments
 
     add_register_arguments(parser)
+    add_floor_plan_arguments(parser)  # several positions: the merged cloud's floor plan
 
 
 def run(args) -> int:
@@ -32,6 +34,11 @@ def run(args) -> int:
 
         return run_several(args)
     args.scanset = args.scanset[0]
+    if args.floor_plan or args.floor_plan_height_m is not None:
+        from lvlgpu.errors import InputError
+
+        raise InputError("a floor plan is drawn from several positions here (run A B ...); for one cloud: "
+                         "lvlgpu planes CLOUD --floor-plan", key="--floor-plan")
 
     from lvlgpu.engine.job import run_scanset
 

@@ -267,8 +267,11 @@ def _safe_name(k: int, path: str) -> str:
 def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
               cloud_settings: CloudSettings | None = None, level_settings: LevelSettings | None = None,
               progress=None, report: bool = True, workers: int = 1, client=None,
-              merge_voxel_m: float | None = None) -> dict:
+              merge_voxel_m: float | None = None, floor_plan_settings=None) -> dict:
     """``lvlgpu run A B ...``: clouds, registration, merged cloud, and the planes of the merged cloud.
+
+    ``floor_plan_settings`` (a :class:`lvlgpu.planes.floorplan.FloorPlanSettings`): also the merged
+    cloud's floor plan, OUT/floor-plan.json, .svg and .dxf, with the registered head positions.
 
     OUT/clouds/NN-name.ply (each input's cloud in the site frame), OUT/registration.json, OUT/merged.ply,
     OUT/cloud.ply (the merged cloud), the planes outputs of ``lvlgpu run`` and (``report``)
@@ -300,6 +303,17 @@ def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
         timings["planes_s"] = time.perf_counter() - t
         write_cloud(tmp / "cloud.ply", pts.astype(np.float32), cols)
         write_planes_outputs(tmp, planes, cloud_points=pts, cloud_colors=cols)
+        plan = None
+        if floor_plan_settings is not None:
+            from lvlgpu.io.floorplan import write_floor_plan
+            from lvlgpu.planes.floorplan import floor_plan
+
+            t = time.perf_counter()
+            heads = [h for inp, pose in zip(inputs, reg.poses) if (h := _head(inp, pose)) is not None]
+            plan = floor_plan(pts, planes, positions=np.asarray(heads) if heads else None,
+                              settings=floor_plan_settings)
+            write_floor_plan(tmp, plan)
+            timings["floor_plan_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t0
         summary = {"inputs": [i.path for i in inputs], "reference": reg.reference,
                    "failed": [inputs[k].path for k in reg.failed],
@@ -308,6 +322,10 @@ def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
                    "planes": len(planes.planes), "timings": {k: round(v, 4) for k, v in timings.items()},
                    "settings": {"cloud": asdict(cloud_settings), "levels": asdict(level_settings),
                                 "register": asdict(settings) if settings is not None else None}}
+        if plan is not None:
+            from lvlgpu.planes.floorplan import floor_plan_summary
+
+            summary["floor_plan"] = floor_plan_summary(plan)
         if report:
             from types import SimpleNamespace
 

@@ -776,3 +776,10 @@ def _rooms(walls: list[Wall]) -> tuple[list[np.ndarray], list[float]]:
         rings.append(np.asarray(part.exterior.coords[:-1], np.float64))
     order = np.argsort([-a for a in areas])
     return [rings[k] for k in order], [areas[k] for k in order]
+
+
+def floor_plan_summary(plan) -> dict:
+    """summary.json's "floor_plan": the counts and the cut."""
+    return {"cut_height_m": plan.cut_height_m, "floor_m": plan.floor_m, "walls": len(plan.walls),
+            "openings": len(plan.openings()), "rooms": len(plan.rooms),
+            "area_m2": float(sum(plan.room_areas_m2)), "warnings": list(plan.warnings)}
