@@ -53,9 +53,9 @@ def stream_client(args):
         raise InputError(f"must be >= 1, got {args.chunk_points}", key="--chunk-points")
     if not args.scheduler:
         return None, lambda: None
-    from lvlgpu.engine.batch import _connect
+    from lvlgpu.engine.batch import connect_scheduler
 
-    client = _connect(args.scheduler)
+    client = connect_scheduler(args.scheduler)
     return client, client.close
 
 

@@ -257,10 +257,19 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         n_levels += n
     timings.update(totals)
 
+    final = finish_planes(candidates, settings=settings, strip_px=strip_px, dedupe_m=dedupe_m,
+                          max_tilt_deg=max_tilt_deg, timings=timings)
+    timings["total_s"] = time.perf_counter() - t0
+    return PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings, n_levels, frame)
+
+
+def finish_planes(candidates, *, settings, strip_px: int, dedupe_m: float, max_tilt_deg: float,
+                  timings: dict) -> list["Plane"]:
+    """The candidates' plane polygons, deduplicated and numbered (in memory and streamed alike);
+    their times go into ``timings`` (polygons_s, dedupe_s)."""
     t = time.perf_counter()
     planes = [_build_plane(img, e, settings=settings, strip_px=strip_px, family=fam) for img, e, fam in candidates]
     timings["polygons_s"] = time.perf_counter() - t
-
     t = time.perf_counter()
     kept = _dedupe(planes, dedupe_m=dedupe_m, max_angle_deg=2.0 * max_tilt_deg)
     final = []
@@ -268,8 +277,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         rec = dict(p.record, id=i, level_image=f"levels/plane-{i:03d}/level.json")
         final.append(Plane(rec, p.level, p.element, p.mesh, p.vertices_m, p.triangles, p.uv))
     timings["dedupe_s"] = time.perf_counter() - t
-    timings["total_s"] = time.perf_counter() - t0
-    return PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings, n_levels, frame)
+    return final
 
 
 def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px, max_tilt_deg, min_coverage,

@@ -400,7 +400,7 @@ def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_p
         InputError: an unreadable or malformed file (naming it), fewer than 10 finite points.
     """
     from lvlgpu.levels.frame import find_frame
-    from lvlgpu.planes.extract import PlanesResult, Plane, _build_plane, _dedupe, scan_of
+    from lvlgpu.planes.extract import PlanesResult, finish_planes, scan_of
 
     settings = LevelSettings() if settings is None else settings
     t0 = time.perf_counter()
@@ -443,16 +443,8 @@ def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_p
                              progress=progress, colored=sample.cloud.colors is not None)
     timings["elements_s"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    planes = [_build_plane(img, e, settings=settings, strip_px=strip_px, family=fam) for img, e, fam in candidates]
-    timings["polygons_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    kept = _dedupe(planes, dedupe_m=dedupe_m, max_angle_deg=2.0 * max_tilt_deg)
-    final = []
-    for i, p in enumerate(kept):
-        rec = dict(p.record, id=i, level_image=f"levels/plane-{i:03d}/level.json")
-        final.append(Plane(rec, p.level, p.element, p.mesh, p.vertices_m, p.triangles, p.uv))
-    timings["dedupe_s"] = time.perf_counter() - t
+    final = finish_planes(candidates, settings=settings, strip_px=strip_px, dedupe_m=dedupe_m,
+                          max_tilt_deg=max_tilt_deg, timings=timings)
     timings["total_s"] = time.perf_counter() - t0
     timings["passes"] = run.passes
     result = PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings,

@@ -223,16 +223,7 @@ def project(device: Device, rot, t, pts) -> np.ndarray:
 
 def fits_in_image(device: Device, board: BoardSpec, rot, t) -> bool:
     """The whole sheet is in front of the camera and inside the image (a few pixels spare)."""
-    outline = board_outline(board)
-    edges = np.concatenate([a + (b - a) * np.linspace(0, 1, 12)[:, None]
-                            for a, b in zip(outline, np.roll(outline, -1, axis=0))])
-    cam = edges @ np.asarray(rot).T + np.asarray(t).reshape(3)
-    if (cam[:, 2] < 0.1).any():
-        return False
-    uv = project(device, rot, t, edges)
-    m = EDGE_MARGIN_PX
-    return bool((uv[:, 0] >= m).all() and (uv[:, 0] <= device.width_px - 1 - m).all()
-                and (uv[:, 1] >= m).all() and (uv[:, 1] <= device.height_px - 1 - m).all())
+    return _sheet_in_image(device, board_outline(board), rot, t)
 
 
 def _ray(device: Device, u: float, v: float) -> np.ndarray:
