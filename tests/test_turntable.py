@@ -315,3 +315,14 @@ def test_calibration_file_without_mount_on_a_turntable(small_turntable, tmp_path
                                                      calibration_source=str(cal_file)))
     assert load_calibration(cal_file).head_center_m != pytest.approx(table["head_center_m"])  # as a head's
     np.testing.assert_allclose(got.points, ref.points, atol=1e-6)
+
+
+def test_turntable_scan_registers_without_a_prior(small_turntable):
+    """register follows the mount: a turntable's cloud is in the table's frame, and where the
+    object stood on the table in another scan is a pose nothing measured, so its scan set enters
+    registration as a cloud file does (no prior, the coarse search), not placed by scan.toml."""
+    from lvlgpu.engine.place import load_input
+
+    (tt,) = load_input(str(small_turntable.root))
+    assert tt.kind == "scanset" and not tt.has_pose and tt.prior is None
+    assert tt.scan is not None and len(tt.scan[0]) == len(tt.points)

@@ -214,7 +214,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
             fr = reader.get(k0, k1)
             timings["decode_wait"] += time.perf_counter() - t0
             if clearance_from_reader:  # frames first and first + 1 (the chunk's next frame at the least)
-                work.measure_clearance(fr[:2])
+                work.measure_clearance(fr[:2], row_step=4)
                 clearance_from_reader = False
             if pool is None:
                 fut = concurrent.futures.Future()

@@ -39,10 +39,11 @@ class PlaceInput:
     pose: np.ndarray | None = None
     prior: object = None
     scan: tuple | None = None  # (frame, row) of a scan set's cloud (or a cloud file with them)
+    posed: bool = True  # False: a turntable's scan set, its cloud in the table's frame (no site pose)
 
     @property
     def has_pose(self) -> bool:
-        return self.kind == "scanset" or self.pose is not None
+        return (self.kind == "scanset" and self.posed) or self.pose is not None
 
 
 def load_inputs(paths: list[str], *, cloud_settings: CloudSettings | None = None,
@@ -73,6 +74,10 @@ def load_input(p: str, *, cloud_settings: CloudSettings | None = None, progress=
         scan = ScanSet(p)
         cloud = scan_to_cloud(scan, cloud_settings or CloudSettings(), progress=progress)
         sc = scan.config.scan
+        if sc.mount == "turntable":  # the object in the table's frame: each placement of it on the
+            # table is a pose nothing measured, so it registers as a cloud file does (no prior)
+            return [PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan),
+                               scan=scan_of(cloud.extra), posed=False)]
         prior = Prior(tuple(sc.position_m), sc.position_sigma_m, sc.heading_sigma_deg, sc.tilt_sigma_deg)
         return [PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan), prior=prior,
                            scan=scan_of(cloud.extra))]

@@ -163,10 +163,16 @@ class ChunkWork:
         t["undistort_failed"] = 0 if failed is None else int(be.to_numpy(failed)[:n].sum())
         return part, sh, t
 
-    def measure_clearance(self, frames: np.ndarray) -> float:
+    def measure_clearance(self, frames: np.ndarray, *, row_step: int = 1) -> float:
         """The stripe's clearance (:func:`lvlgpu.rangefinder.clear.stripe_clearance`) on a sample
-        of the scan's frames (N, H, W, 3), kept for every chunk: the same whatever the chunks."""
-        found = detect_laser(frames[:, :, self.c0:], color=self.laser_color, rows=self.row_sel,
+        of the scan's frames (N, H, W, 3), kept for every chunk: the same whatever the chunks.
+        ``row_step``: the stripe found on every row_step-th row only (a head's check, which only
+        rules the clear-frame search out: a quarter of the rows give the glow's median as well,
+        at a quarter of the detection's time)."""
+        rows = self.row_sel
+        if row_step > 1:
+            rows = np.arange(frames.shape[1])[::row_step] if rows is None else np.asarray(rows)[::row_step]
+        found = detect_laser(frames[:, :, self.c0:], color=self.laser_color, rows=rows,
                              max_width=self.max_width)
         self.clearance = stripe_clearance(frames, np.asarray(found.u) + self.c0)
         # a head that turns the scene by more than twice the glow a step leaves every point clear
