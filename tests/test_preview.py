@@ -34,3 +34,25 @@ def test_one_panel_and_empty_scene():
     assert empty.shape == (48, 128, 3) and (empty == 250).all()
     with pytest.raises(InputError, match="panels"):
         render_preview(pts, cols, panels=3)
+
+
+def test_splat_is_a_z_buffer():
+    """Every pixel takes the colour of the nearest point whose square covers it (brute force over
+    the points), squares clipped at the border: the docstring's rule, checked on random points."""
+    from lvlgpu.render.preview import _splat
+
+    rng = np.random.default_rng(3)
+    h, w, radius, n = 23, 31, 1, 400
+    uv = rng.uniform(-2, [w + 1, h + 1], (n, 2))
+    depth = rng.permutation(n).astype(np.float64)  # distinct depths: one nearest point
+    colors = rng.integers(0, 255, (n, 3), dtype=np.uint8)
+    img = np.zeros((h, w, 3), np.uint8)
+    _splat(img, uv, depth, colors, radius)
+    ui, vi = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+    want = np.zeros_like(img)
+    for y in range(h):
+        for x in range(w):
+            cover = (np.abs(ui - x) <= radius) & (np.abs(vi - y) <= radius)
+            if cover.any():
+                want[y, x] = colors[np.flatnonzero(cover)[np.argmax(depth[cover])]]
+    np.testing.assert_array_equal(img, want)

@@ -71,16 +71,29 @@ def _align(up: np.ndarray) -> np.ndarray:
 
 
 def _splat(img, uv, depth, colors, radius):
+    """Each point as a (2 radius + 1)-px square; the nearest point's square wins each pixel.
+
+    A z-buffer by ranks: the points sorted far to near, each pixel centre keeps the nearest rank
+    landing on it (the last write of an ascending order), and a grey dilation by the square gives
+    every pixel the nearest rank whose square covers it (one write and one dilation, not one write
+    per offset). Squares reaching past the border are clipped there."""
     h, w = img.shape[:2]
     order = np.argsort(depth, kind="stable")  # far first (depth grows towards the viewer)
-    uv, colors = uv[order], colors[order]
-    ui = np.rint(uv[:, 0]).astype(np.int64)
-    vi = np.rint(uv[:, 1]).astype(np.int64)
-    for du in range(-radius, radius + 1):
-        for dv in range(-radius, radius + 1):
-            u, v = ui + du, vi + dv
-            ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-            img[v[ok], u[ok]] = colors[ok]
+    ui = np.rint(uv[order, 0]).astype(np.int64)
+    vi = np.rint(uv[order, 1]).astype(np.int64)
+    rank = np.arange(len(order), dtype=np.float32)  # exact in float32 below 2**24 points
+    pad = radius  # centres just outside the image still cover its border pixels
+    ok = (ui >= -pad) & (ui < w + pad) & (vi >= -pad) & (vi < h + pad)
+    zbuf = np.full((h + 2 * pad, w + 2 * pad), -1.0, np.float32)
+    zbuf[vi[ok] + pad, ui[ok] + pad] = rank[ok]
+    if radius:
+        zbuf = cv2.dilate(zbuf, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8),
+                          borderType=cv2.BORDER_CONSTANT, borderValue=-1.0)
+    ranks = zbuf[pad:pad + h, pad:pad + w].astype(np.int64)
+    hit = ranks >= 0
+    ranks[~hit] = len(order)  # a spare row of the colour table (a gather is faster than a masked write)
+    table = np.concatenate([np.asarray(colors, np.uint8)[order], np.zeros((1, 3), np.uint8)])
+    np.copyto(img, np.take(table, ranks, axis=0), where=hit[..., None])
 
 
 def render_preview(points=None, colors=None, planes=(), *, size=(960, 720), azimuth_deg=-60.0,
@@ -128,15 +141,15 @@ def render_preview(points=None, colors=None, planes=(), *, size=(960, 720), azim
     if not allp:
         return np.full((h, w * panels, 3), background, np.uint8)
     stack = np.concatenate(allp)
-    lo, hi = np.percentile(stack, 0.5, axis=0), np.percentile(stack, 99.5, axis=0)
+    lo, hi = np.percentile(stack, [0.5, 99.5], axis=0)
     if ring_pts:
         rp = np.concatenate(ring_pts)
         lo, hi = np.minimum(lo, rp.min(0)), np.maximum(hi, rp.max(0))
     cam = _Camera(lo, hi, (w, h), azimuth_deg, elevation_deg, up_vector)
     up = np.array([0.0, 0.0, 1.0]) if up_vector is None else np.asarray(up_vector, np.float64)
     up = up / np.linalg.norm(up)
-    heights = stack @ up
-    cut = np.percentile(heights, 0.5) + cutaway * (np.percentile(heights, 99.5) - np.percentile(heights, 0.5))
+    h_lo, h_hi = np.percentile(stack @ up, [0.5, 99.5])
+    cut = h_lo + cutaway * (h_hi - h_lo)
     if pts is not None and cutaway < 1:
         low = pts @ up <= cut
         pts, cols = pts[low], cols[low]
