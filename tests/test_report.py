@@ -160,7 +160,10 @@ def test_planes_report_of_a_cloud_file_escapes_its_name(run_out, tmp_path):
     stages = ("read_s", "frame_s", "levels_s", "images_s", "elements_s", "polygons_s", "write_s", "report_s")
     assert all(t[k] >= 0 for k in stages) and sum(t[k] for k in stages) <= t["run_s"]
     assert set(summary["writes_s"]) == {"planes.json", "planes.ply", "planes.glb", "levels", "preview.png"}
-    assert sum(summary["writes_s"].values()) <= t["write_s"]
+    # preview.png is drawn on a thread beside the other writes and the report: those on the main
+    # thread lie within write_s (which adds any wait for the preview), the preview within the run
+    assert sum(v for k, v in summary["writes_s"].items() if k != "preview.png") <= t["write_s"]
+    assert summary["writes_s"]["preview.png"] <= t["run_s"] - t["read_s"] - t["frame_s"]
     assert {"normals_s", "modes_s", "refine_s"} <= set(summary["frame_steps_s"])
     assert summary["frame_steps_s"]["total_s"] <= t["frame_s"]
     assert main(["-q", "planes", str(cloud), "-o", str(tmp_path / "p2"), "--no-report"]) == 0

@@ -91,6 +91,7 @@ def _require_plan_libraries() -> None:
 
 
 def run(args) -> int:
+    import concurrent.futures
     import json
     import time
     from pathlib import Path
@@ -98,7 +99,7 @@ def run(args) -> int:
     from lvlgpu.errors import InputError
     from lvlgpu.io.atomic import atomic_dir, check_output_dir, write_text_atomic
     from lvlgpu.io.clouds import Cloud, read_cloud
-    from lvlgpu.io.planes import write_planes_outputs
+    from lvlgpu.io.planes import write_planes_outputs, write_preview
     from lvlgpu.planes.stream import extract_planes_file
 
     if args.strip < 1:
@@ -127,11 +128,15 @@ def run(args) -> int:
         t = time.perf_counter()
         plan = floor_plan(read_cloud(args.cloud).points, result, settings=plan_settings)
         t_plan = time.perf_counter() - t
-    with atomic_dir(out) as tmp:  # a failed or interrupted write keeps an earlier OUT intact
+    # a failed or interrupted write keeps an earlier OUT intact; preview.png is drawn on a thread
+    # beside the other writes and report.html (the pool is joined before the folder is renamed)
+    with atomic_dir(out) as tmp, concurrent.futures.ThreadPoolExecutor(1) as pool:
+        preview = None if args.no_preview else pool.submit(write_preview, tmp, result, cloud.points,
+                                                           cloud.colors)
         t = time.perf_counter()
         writes: dict[str, float] = {}
         write_planes_outputs(tmp, result, cloud_points=cloud.points, cloud_colors=cloud.colors,
-                             texture=args.texture, preview=not args.no_preview, timings=writes)
+                             texture=args.texture, preview=False, timings=writes)
         t_write = time.perf_counter() - t
         summary = {
             "cloud": str(args.cloud), "points": sample.count, "skipped_nonfinite": sample.skipped_nonfinite,
@@ -163,6 +168,10 @@ def run(args) -> int:
             t = time.perf_counter()
             write_report(tmp, summary, cloud=cloud, planes=result)
             summary["timings_s"]["report_s"] = time.perf_counter() - t
+        if preview is not None:
+            t = time.perf_counter()
+            writes["preview.png"] = preview.result()  # its own seconds, beside the writes above
+            summary["timings_s"]["write_s"] += time.perf_counter() - t  # the main thread's wait for it
         summary["timings_s"]["run_s"] = time.perf_counter() - t0  # read to report, in all
         write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2) + "\n")
     log.info("%s: %d planes, %.1f m^2, %.2f s", out, len(result.planes), summary["area_m2"],

@@ -33,11 +33,11 @@ def write_planes_outputs(out_dir: str | Path, result, *, cloud_points=None, clou
         name -> path of each file or folder written: planes.json, planes.ply, planes.glb,
         levels, preview.png.
     """
-    from lvlgpu.io.images import encode_image, write_image
+    from lvlgpu.io.images import encode_image
     from lvlgpu.io.level_images import write_level_image
     from lvlgpu.io.meshes import MeshPart, write_glb, write_mesh_ply
-    from lvlgpu.planes.export import TEXTURE_MODES, plane_rings, planes_mesh_arrays, texture_rgba
-    from lvlgpu.render.preview import plane_color, render_preview
+    from lvlgpu.planes.export import TEXTURE_MODES, planes_mesh_arrays, texture_rgba
+    from lvlgpu.render.preview import plane_color
 
     if texture not in TEXTURE_MODES:
         raise InputError(f"must be one of {', '.join(TEXTURE_MODES)}, got {texture!r}", key="--texture")
@@ -74,8 +74,22 @@ def write_planes_outputs(out_dir: str | Path, result, *, cloud_points=None, clou
     done("levels")
 
     if preview:
-        up = result.up if result.planes else None  # the frame's up, in input coordinates
-        img = render_preview(cloud_points, cloud_colors, plane_rings(result), up_vector=up)
-        write_image(out / "preview.png", img)
+        write_preview(out, result, cloud_points, cloud_colors)
         done("preview.png")
     return written
+
+
+def write_preview(out_dir: str | Path, result, cloud_points=None, cloud_colors=None) -> float:
+    """OUT/preview.png: the cloud (subsampled) and the plane polygons; returns its seconds.
+
+    Thread-safe beside the other outputs (it writes only preview.png, and its numpy and OpenCV work
+    releases the GIL): ``lvlgpu planes`` draws it while it writes the rest and report.html."""
+    from lvlgpu.io.images import write_image
+    from lvlgpu.planes.export import plane_rings
+    from lvlgpu.render.preview import render_preview
+
+    t = time.perf_counter()
+    up = result.up if result.planes else None  # the frame's up, in input coordinates
+    img = render_preview(cloud_points, cloud_colors, plane_rings(result), up_vector=up)
+    write_image(Path(out_dir) / "preview.png", img)
+    return time.perf_counter() - t
