@@ -27,6 +27,7 @@ from lvlgpu.cli.main import main
 from lvlgpu.config import load_calibration, load_scanset_config, preset_path
 from lvlgpu.sim.captures import (device_from_config, diy_captures, diy_device, render_plate,
                                  turned_pose)
+from test_calibrate import _listing, _refused  # the bad-input checks of the twin path's tests
 
 BOARD = "chessboard:8x6:0.02"
 MARKERS = "DICT_4X4_50:0.025"
@@ -233,15 +234,6 @@ def test_real_ciclop_laser_plane_with_and_without_twins(real_data, tmp_path):
 # Bad input: exit 2, one line naming the flag or folder, nothing written
 
 
-def _refused(rc, err, *names):
-    lines = [ln for ln in err.strip().splitlines() if ln.startswith("lvlgpu ")]
-    assert rc == 2 and len(lines) == 1 and "Traceback" not in err, err
-    for name in names:
-        assert name in lines[0], (name, lines[0])
-
-
-def _listing(root: Path):
-    return sorted(p.relative_to(root).as_posix() for p in root.rglob("*"))
 
 
 @pytest.mark.parametrize("spec", ["DICT_9X9_50:0.03", "DICT_4X4_50", "DICT_4X4_50:0.03:x",

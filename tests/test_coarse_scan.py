@@ -132,25 +132,29 @@ def test_lvlgpu_shift_of_a_coarse_scan_reports_the_standard_shift(coarse, capsys
     assert captured.err.count(WARNING) == 1
 
 
+class _Recording:
+    """A scan set that tells ``on_read(k)`` of every frame it decodes."""
+
+    def __init__(self, scan, on_read):
+        self.scan, self.on_read = scan, on_read
+        self.config, self.shape = scan.config, scan.shape
+
+    def __len__(self):
+        return len(self.scan)
+
+    def angles_rad(self):
+        return self.scan.angles_rad()
+
+    def read_frame(self, k):
+        self.on_read(k)
+        return self.scan.read_frame(k)
+
+
 def test_part_of_a_turn_reads_no_frame_before_it(twenty_steps):
     """frames=(first, stop) reads frames first..stop only (the bench holds no others)."""
-    scan = twenty_steps.scanset()
     read = []
-
-    class Recording:
-        config, shape = scan.config, scan.shape
-
-        def __len__(self):
-            return len(scan)
-
-        def angles_rad(self):
-            return scan.angles_rad()
-
-        def read_frame(self, k):
-            read.append(k)
-            return scan.read_frame(k)
-
-    part = scan_to_cloud(Recording(), CloudSettings(chunk_frames=3), frames=(5, 12))
+    part = scan_to_cloud(_Recording(twenty_steps.scanset(), lambda k: read.append(k)),
+                         CloudSettings(chunk_frames=3), frames=(5, 12))
     assert min(read) == 5 and max(read) == 12
     first = part.extra["frame"] == 5
     assert (part.extra["colour_source"][first] != SOURCE_PREVIOUS).all()
@@ -165,21 +169,8 @@ def test_every_frame_is_decoded_once_and_none_on_the_main_thread(twenty_steps, c
 
     scan = twenty_steps.scanset()
     read = []
-
-    class Recording:
-        config, shape = scan.config, scan.shape
-
-        def __len__(self):
-            return len(scan)
-
-        def angles_rad(self):
-            return scan.angles_rad()
-
-        def read_frame(self, k):
-            read.append((k, threading.current_thread() is threading.main_thread()))
-            return scan.read_frame(k)
-
-    res = scan_to_cloud(Recording(), CloudSettings(chunk_frames=chunk), frames=frames)
+    recording = _Recording(scan, lambda k: read.append((k, threading.current_thread() is threading.main_thread())))
+    res = scan_to_cloud(recording, CloudSettings(chunk_frames=chunk), frames=frames)
     first, stop = frames or (0, len(scan))
     assert sorted(k for k, _ in read) == sorted(set(range(first, stop + 1)) if frames else range(len(scan)))
     assert not any(main for _, main in read)
