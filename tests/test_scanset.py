@@ -99,3 +99,21 @@ def test_frame_count_must_match_steps(tmp_path):
     cfg = _config()
     with pytest.raises(InputError, match="got 3 frames"):
         write_scanset(tmp_path / "s", cfg, _frames(cfg)[:3])
+
+
+def test_frames_folder_linked_out_of_the_scanset(tmp_path):
+    """The frame folder itself a link to elsewhere: each frame leaves the scan set, though no frame
+    is a link (the open checks each folder once, not each frame)."""
+    cfg = _config()
+    write_scanset(tmp_path / "s", cfg, _frames(cfg))
+    (tmp_path / "s/frames").rename(tmp_path / "elsewhere")
+    (tmp_path / "s/frames").symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(InputError, match=r"000000\.png.*leaves the scan set"):
+        ScanSet(tmp_path / "s")
+    # a link that stays inside is fine: frames/ pointing at a sibling folder of the scan set
+    (tmp_path / "s/frames").unlink()
+    (tmp_path / "elsewhere").rename(tmp_path / "s/kept")
+    (tmp_path / "s/frames").symlink_to(tmp_path / "s/kept")
+    scan = ScanSet(tmp_path / "s")
+    assert scan.frame_path(2) == tmp_path / "s/frames/000002.png"
+    assert scan.read_frame(2).shape == (24, 32, 3)

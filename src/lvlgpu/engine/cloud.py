@@ -27,6 +27,7 @@ import numpy as np
 from lvlgpu.config import CalibrationConfig, CloudSettings, working_volume
 from lvlgpu.engine.frames import (FrameReader, check_threads, opencv_single_threaded,
                                   set_thread_budget, usable_cpus)
+from lvlgpu.engine.memory import keep_freed_memory
 from lvlgpu.errors import InputError
 from lvlgpu.io.scanset import ScanSet
 from lvlgpu.rangefinder.chunk import SHIFT_FIELDS, ChunkWork
@@ -121,6 +122,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     from lvlgpu.backend import get_backend
 
     settings = settings or CloudSettings()
+    keep_freed_memory()  # frames and chunk buffers reuse freed pages (see lvlgpu.engine.memory)
     if decode_threads is None:
         decode_threads = min(8, max(2, usable_cpus()))
     check_threads(decode_threads, "decode_threads")

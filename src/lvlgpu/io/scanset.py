@@ -5,6 +5,7 @@ Frames are read lazily, one at a time; nothing holds all K in memory.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -35,11 +36,44 @@ class ScanSet:
             raise InputError(f"not a scan set (no {SCAN_TOML})", path=self.root)
         self.config: ScanSetConfig = load_scanset_config(toml)
         self._root_resolved = self.root.resolve()
+        self._checked: list[Path] | None = None  # every frame's path, once check_frames passed
         if check_frames:
-            for k in range(len(self)):
-                p = self.frame_path(k)
-                if not p.is_file():
-                    raise InputError(f"missing frame {k} of {len(self)}", path=p)
+            self._checked = self._check_frames()
+
+    def _check_frames(self) -> list[Path]:
+        """Every frame's path, checked: it exists, is a file and stays inside the scan set.
+
+        One listing per frame folder and one ``resolve`` per folder, not one per frame: a
+        per-frame ``resolve`` walked every component of every path, 30-50 ms of the main thread
+        on 180 frames before the first could be decoded (issue 23). Only a frame that is itself
+        a link is resolved on its own (where it points is the question)."""
+        paths = [self.root / self.config.scan.frames.format(k=k) for k in range(len(self))]
+        folders: dict[Path, tuple[bool, dict]] = {}
+        for k, p in enumerate(paths):
+            if p.parent not in folders:
+                folders[p.parent] = self._folder(p.parent)
+            inside, entries = folders[p.parent]
+            entry = entries.get(p.name)
+            if not inside or (entry is not None and entry.is_symlink()):
+                self._check_inside(p)
+            if entry is None or not entry.is_file():  # DirEntry.is_file follows a link
+                raise InputError(f"missing frame {k} of {len(self)}", path=p)
+        return paths
+
+    def _folder(self, folder: Path) -> tuple[bool, dict]:
+        """(whether the folder resolves inside the scan set, its entries by name)."""
+        resolved = folder.resolve()
+        inside = resolved == self._root_resolved or self._root_resolved in resolved.parents
+        try:
+            with os.scandir(folder) as it:
+                entries = {e.name: e for e in it}
+        except (FileNotFoundError, NotADirectoryError):
+            entries = {}
+        return inside, entries
+
+    def _check_inside(self, p: Path) -> None:
+        if self._root_resolved not in p.resolve().parents:
+            raise InputError("frame path leaves the scan set", path=p, key="scan.frames")
 
     @property
     def name(self) -> str:
@@ -58,10 +92,10 @@ class ScanSet:
         """Path of frame k; InputError if the pattern leaves the scan set (through a link, say)."""
         if not 0 <= k < len(self):
             raise IndexError(f"frame {k} out of range 0..{len(self) - 1}")
+        if self._checked is not None:  # checked at open (a link made since is read as it is)
+            return self._checked[k]
         p = self.root / self.config.scan.frames.format(k=k)
-        resolved = p.resolve()
-        if self._root_resolved not in resolved.parents:
-            raise InputError("frame path leaves the scan set", path=p, key="scan.frames")
+        self._check_inside(p)
         return p
 
     def read_frame(self, k: int) -> np.ndarray:
