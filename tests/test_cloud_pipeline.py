@@ -211,6 +211,42 @@ def test_compute_threads_give_the_same_cloud(small_scan):
     assert three.stats["counts"]["compute_threads"] == 3
 
 
+def test_head_clearance_measured_in_the_first_chunk(small_scan, monkeypatch):
+    """A head's clearance comes from the first chunk's own stripe (no detection of its own); the
+    other chunks wait for it, so a first chunk that fails must end the run, not hang it."""
+    import threading
+
+    from lvlgpu.rangefinder import chunk as chunk_mod
+
+    scan = small_scan.scanset()
+    res = scan_to_cloud(scan, CloudSettings(chunk_frames=4), compute_threads=3)
+    assert res.stats["counts"]["stripe_clearance_px"] >= 1
+    work_calls = []
+    real = chunk_mod.ChunkWork._work
+
+    def failing(self, frames, k0, k1):
+        work_calls.append(k0)
+        if k0 == 0:
+            raise RuntimeError("chunk 0 failed")
+        return real(self, frames, k0, k1)
+
+    monkeypatch.setattr(chunk_mod.ChunkWork, "_work", failing)
+    outcome = []
+    t = threading.Thread(target=lambda: outcome.append(_raises(scan)), daemon=True)
+    t.start()
+    t.join(60)
+    assert not t.is_alive(), "a failed first chunk left the others waiting"
+    assert outcome == ["chunk 0 failed"] and 0 in work_calls
+
+
+def _raises(scan):
+    try:
+        scan_to_cloud(scan, CloudSettings(chunk_frames=4), compute_threads=3)
+    except RuntimeError as exc:
+        return str(exc)
+    return None
+
+
 def test_part_of_a_turn(small_scan):
     scan = small_scan.scanset()
     full = scan_to_cloud(scan, CloudSettings(chunk_frames=8))

@@ -153,9 +153,10 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
                     w, h, work.expected, k_total)
     # the stripe's glow, measured once for the whole scan. A turntable's on frames spread over the
     # turn (read here); a head's only rules the clear-frame search out (its step is several glows
-    # wide), so it takes the first two frames from the reader's first chunk, decoded once, off the
-    # main thread (issue 23: no frame decoded twice)
-    clearance_from_reader = settings.colour == "reproject" and not work.turntable
+    # wide), so the first chunk's work measures it on frames 0 and 1 from the stripe it finds there
+    # (issue 23: no frame decoded twice, no detection of its own, nothing on the main thread)
+    if settings.colour == "reproject" and not work.turntable:
+        work.measure_in_first_chunk()
     if settings.colour == "reproject" and work.turntable:
         from lvlgpu.rangefinder.clear import CLEARANCE_FRAMES, sample_frames
 
@@ -215,9 +216,6 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
                                         return_when=concurrent.futures.FIRST_COMPLETED)
             fr = reader.get(k0, k1)
             timings["decode_wait"] += time.perf_counter() - t0
-            if clearance_from_reader:  # frames first and first + 1 (the chunk's next frame at the least)
-                work.measure_clearance(fr[:2], row_step=4)
-                clearance_from_reader = False
             if pool is None:
                 fut = concurrent.futures.Future()
                 fut.set_result(work(fr, k0, k1))

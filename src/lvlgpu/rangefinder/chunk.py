@@ -96,11 +96,29 @@ class ChunkWork:
         self.max_width = default_max_width(w)
         self.clearance = None  # px, the scan's (measure_clearance); None: each chunk measures its own
         self.clear_search = True  # search frames clear of the stripe (off: the next frame is, always)
+        self._clearance_set = None  # measure_in_first_chunk's event: set once chunk 0 measured
         # a head's stripe lies right of cx; a turntable's laser crosses the optical axis at the
         # table, so its stripe shows on both sides
         self.c0 = 0 if self.turntable else laser_columns(model.cx, w)
 
     def __call__(self, frames: np.ndarray, k0: int, k1: int):
+        if self._clearance_set is None or k0 > 0:
+            return self._work(frames, k0, k1)
+        try:
+            return self._work(frames, k0, k1)
+        finally:  # whatever happened: the other chunks never wait for a chunk that failed
+            self._clearance_set.set()
+
+    def measure_in_first_chunk(self) -> None:
+        """Measure the scan's clearance in the first chunk's work, from the stripe it finds on
+        frames 0 and 1 anyway (a head's check: no detection of its own, nothing on the main
+        thread, issue 23). Every later chunk waits for it before its colours; the first chunk
+        never waits, so chunks may run on any number of threads in any order after it starts."""
+        import threading
+
+        self._clearance_set = threading.Event()
+
+    def _work(self, frames: np.ndarray, k0: int, k1: int):
         be, settings, expected = self.be, self.settings, self.expected
         h, w = self.shape
         n = k1 - k0
@@ -147,6 +165,12 @@ class ChunkWork:
         fi, ri = np.nonzero(np.isfinite(u_h) & np.all(np.isfinite(pts_h), axis=2))
         points, colors = pts_h[fi, ri].astype(np.float32), cols_h[fi, ri]
         src = be.to_numpy(source)[:n][fi, ri].astype(np.uint8)
+        if self._clearance_set is not None:
+            if k0 == 0:
+                m = min(2, n)  # frames 0 and 1 (a chunk of one frame: frame 0)
+                self._set_clearance(stripe_clearance(host[:m], u_h[:m]))
+            else:
+                self._clearance_set.wait()
         if settings.colour == "reproject" and len(fi) and self.clear_search:
             clearance = self.clearance if self.clearance is not None else stripe_clearance(host[:n], u_h)
             colors, src = self._clear_colours(host, u_h, points, fi, colors, src, ang[:n], dx[:n],
@@ -163,18 +187,17 @@ class ChunkWork:
         t["undistort_failed"] = 0 if failed is None else int(be.to_numpy(failed)[:n].sum())
         return part, sh, t
 
-    def measure_clearance(self, frames: np.ndarray, *, row_step: int = 1) -> float:
+    def measure_clearance(self, frames: np.ndarray) -> float:
         """The stripe's clearance (:func:`lvlgpu.rangefinder.clear.stripe_clearance`) on a sample
-        of the scan's frames (N, H, W, 3), kept for every chunk: the same whatever the chunks.
-        ``row_step``: the stripe found on every row_step-th row only (a head's check, which only
-        rules the clear-frame search out: a quarter of the rows give the glow's median as well,
-        at a quarter of the detection's time)."""
+        of the scan's frames (N, H, W, 3), kept for every chunk: the same whatever the chunks (a
+        turntable's, on frames spread over the turn)."""
         rows = self.row_sel
-        if row_step > 1:
-            rows = np.arange(frames.shape[1])[::row_step] if rows is None else np.asarray(rows)[::row_step]
         found = detect_laser(frames[:, :, self.c0:], color=self.laser_color, rows=rows,
                              max_width=self.max_width)
-        self.clearance = stripe_clearance(frames, np.asarray(found.u) + self.c0)
+        return self._set_clearance(stripe_clearance(frames, np.asarray(found.u) + self.c0))
+
+    def _set_clearance(self, clearance: float) -> float:
+        self.clearance = clearance
         # a head that turns the scene by more than twice the glow a step leaves every point clear
         # in the next frame: the paper's rule as it is, no search (the 2-degree head: 32 px a step)
         self.clear_search = self.turntable or self.expected <= 2 * self.clearance + 2
