@@ -5,6 +5,13 @@ Both minimise ``sum w (n_q . (R p + t - q))^2`` over the correspondences (p, nea
 linearised 6x6 system each step (rotation by a small-angle vector, applied exactly by Rodrigues)
 with Huber weights, and lowers the correspondence distance in stages so a coarse start converges.
 docs/registration.md compares the two.
+
+Where each cloud's sensor origin is known (a scan set's head), its normals point towards the
+sensor that saw the surface, and a correspondence whose two normals, the source's turned by the
+current pose, differ by more than ``NORMAL_AGREE_DEG`` is no correspondence (:func:`agreeing`): a
+thin wall's face seen from room A points into A, its other face seen from room B into B, so the
+two faces 12 cm apart are no longer one repeated surface (docs/registration.md, "the sparse
+campaign").
 """
 
 from __future__ import annotations
@@ -18,6 +25,11 @@ from lvlgpu.register.geometry import apply_pose, estimate_normals, make_pose, ro
 
 log = logging.getLogger(__name__)
 ICP_METHODS = ("auto", "numpy", "small_gicp")
+# two oriented normals this far apart are not one surface: two faces of a wall, 180 deg apart, are
+# told apart; a surface seen from two sides of its normal (a few degrees of normal noise, a corner's
+# blended normals) is not
+NORMAL_AGREE_DEG = 60.0
+MIN_PLANARITY = 0.3  # points on a line or in a blob give no trustworthy normal
 
 
 @dataclass(frozen=True, eq=False)
@@ -30,14 +42,20 @@ class Target:
     normals: np.ndarray
     coarse: np.ndarray | None = None
     coarse_planarity: np.ndarray | None = None
+    coarse_normals: np.ndarray | None = None
+    coarse_tree: object = None
+    oriented: bool = False  # the normals point towards the sensor (a viewpoint was given)
 
     @classmethod
-    def build(cls, points: np.ndarray, *, normal_voxel_m: float, k: int = 16) -> "Target":
+    def build(cls, points: np.ndarray, *, normal_voxel_m: float, k: int = 16, viewpoint=None) -> "Target":
         """Normals by PCA on the cloud sampled at ``normal_voxel_m``, each point taking its nearest.
 
         A rotary scan is a fan of dense vertical lines a few degrees apart: the nearest neighbours
         of a point all lie on its own line, which gives no normal. On a grid coarser than the line
         spacing the neighbours reach the next lines.
+
+        ``viewpoint`` (3,): the sensor origin in the cloud's frame; each normal is turned to face
+        it (a surface is seen from the side its normal points to).
         """
         from scipy.spatial import cKDTree
 
@@ -45,14 +63,53 @@ class Target:
         coarse = voxel_downsample(pts, normal_voxel_m)
         coarse_tree = cKDTree(coarse)
         coarse_normals, coarse_planarity = estimate_normals(coarse, coarse_tree, k=k)
+        if viewpoint is not None:
+            coarse_normals = orient_towards(coarse_normals, coarse, viewpoint)
         _, nearest = coarse_tree.query(pts, workers=-1)
         normals, planarity = coarse_normals[nearest], coarse_planarity[nearest]
         tree = cKDTree(pts)
-        keep = planarity > 0.3  # points on a line or in a blob give no trustworthy normal
+        keep = planarity > MIN_PLANARITY
         if keep.sum() >= 3 and not keep.all():
             pts, normals = pts[keep], normals[keep]
             tree = cKDTree(pts)
-        return cls(pts, tree, normals, coarse, coarse_planarity)
+        return cls(pts, tree, normals, coarse, coarse_planarity, coarse_normals, coarse_tree, viewpoint is not None)
+
+    def normals_at(self, points: np.ndarray) -> np.ndarray | None:
+        """(N, 3) the oriented normals of points of this same cloud (their nearest coarse cell's),
+        NaN where that cell gives no trustworthy normal; None when the normals are not oriented."""
+        if not self.oriented:
+            return None
+        _, nearest = self.coarse_tree.query(np.asarray(points, np.float64), workers=-1)
+        out = self.coarse_normals[nearest].copy()
+        planarity = self.coarse_planarity[nearest]
+        out[~(planarity > MIN_PLANARITY)] = np.nan
+        return out
+
+
+def orient_towards(normals: np.ndarray, points: np.ndarray, viewpoint) -> np.ndarray:
+    """(N, 3) ``normals`` flipped where they point away from ``viewpoint`` (PCL's
+    flipNormalTowardsViewpoint, Open3D's orient_normals_towards_camera_location)."""
+    away = np.einsum("ij,ij->i", normals, np.asarray(viewpoint, np.float64) - points) < 0
+    out = normals.copy()
+    out[away] *= -1.0
+    return out
+
+
+def agreeing(target: Target, pose: np.ndarray, source_normals: np.ndarray | None, ok: np.ndarray,
+             idx: np.ndarray, *, max_deg: float = NORMAL_AGREE_DEG) -> tuple[np.ndarray, np.ndarray]:
+    """The correspondences (``ok`` over the source points, ``idx`` into the target for each True)
+    whose oriented normals agree within ``max_deg`` under ``pose``; all of them where either side
+    has no oriented normals (no viewpoint; a source point whose normal is NaN passes)."""
+    if source_normals is None or not target.oriented or not ok.any():
+        return ok, idx
+    turned = source_normals[ok] @ pose[:3, :3].T
+    cos = np.einsum("ij,ij->i", turned, target.normals[idx])
+    good = ~(cos < np.cos(np.radians(max_deg)))  # NaN (no source normal) passes
+    if good.all():
+        return ok, idx
+    ok = ok.copy()
+    ok[np.flatnonzero(ok)[~good]] = False
+    return ok, idx[good]
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,7 +148,8 @@ def _system(target: Target, moved: np.ndarray, ok, idx, huber_m: float):
 
 
 def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_m, inlier_m: float,
-              iterations: int = 30, tol: float = 1e-5, subspace: bool = False) -> IcpResult:
+              iterations: int = 30, tol: float = 1e-5, subspace: bool = False,
+              source_normals: np.ndarray | None = None) -> IcpResult:
     """Point-to-plane ICP of ``source`` onto ``target`` from ``init``.
 
     Args:
@@ -108,6 +166,9 @@ def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_
         subspace: move only along the directions the correspondences constrain
             (:mod:`lvlgpu.register.degeneracy`); along the others the pose stays where ``init``
             put it, so ICP cannot slide along a wall (the prior holds there).
+        source_normals: (N, 3) the source points' oriented normals (:meth:`Target.normals_at`);
+            with an oriented target, correspondences whose normals disagree are dropped
+            (:func:`agreeing`).
     """
     from lvlgpu.register.degeneracy import analyse, spread
 
@@ -120,6 +181,7 @@ def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_
         for _ in range(iterations):
             moved = apply_pose(pose, src)
             ok, idx = _correspond(target, moved, max_dist)
+            ok, idx = agreeing(target, pose, source_normals, ok, idx)
             if ok.sum() < 6:
                 break
             h, g, _ = _system(target, moved, ok, idx, huber)
@@ -135,18 +197,21 @@ def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_
             steps += 1
             if np.linalg.norm(dx[:3]) < tol and np.linalg.norm(dx[3:]) < tol:
                 break
-    return evaluate(src, target, pose, float(stages[-1]), inlier_m, iterations=steps)
+    return evaluate(src, target, pose, float(stages[-1]), inlier_m, iterations=steps,
+                    source_normals=source_normals)
 
 
 def evaluate(source: np.ndarray, target: Target, pose: np.ndarray, max_dist_m: float, inlier_m: float, *,
-             iterations: int = 0) -> IcpResult:
+             iterations: int = 0, source_normals: np.ndarray | None = None) -> IcpResult:
     """RMSE, overlap and information of ``pose``.
 
-    An inlier has a target point within ``max_dist_m`` and a point-to-plane residual within
-    ``inlier_m``; overlap is the inliers' share of the source points, rmse_m their RMS residual.
+    An inlier has a target point within ``max_dist_m``, a point-to-plane residual within
+    ``inlier_m`` and, with oriented normals on both sides, a normal that agrees (:func:`agreeing`);
+    overlap is the inliers' share of the source points, rmse_m their RMS residual.
     """
     moved = apply_pose(pose, source)
     ok, idx = _correspond(target, moved, max_dist_m)
+    ok, idx = agreeing(target, pose, source_normals, ok, idx)
     if ok.sum() >= 6:
         r = np.einsum("ij,ij->i", moved[ok] - target.points[idx], target.normals[idx])
         good = np.abs(r) <= inlier_m
@@ -168,8 +233,9 @@ def small_gicp_available() -> bool:
 
 
 def icp_small_gicp(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_m, inlier_m: float,
-                   iterations: int = 30, threads: int = 2) -> IcpResult:
-    """The same problem solved by small_gicp's point-to-plane ICP (one stage per distance)."""
+                   iterations: int = 30, threads: int = 2, source_normals: np.ndarray | None = None) -> IcpResult:
+    """The same problem solved by small_gicp's point-to-plane ICP (one stage per distance); it has
+    no normal check of its own, so ``source_normals`` only enter the final evaluation."""
     import small_gicp
 
     src = np.asarray(source, np.float64)
@@ -189,7 +255,8 @@ def icp_small_gicp(source: np.ndarray, target: Target, init: np.ndarray, *, max_
 
 
 def point_to_plane_icp(source, target: Target, init, *, max_dist_m, inlier_m: float, iterations: int = 30,
-                       method: str = "auto", subspace: bool = False) -> IcpResult:
+                       method: str = "auto", subspace: bool = False,
+                       source_normals: np.ndarray | None = None) -> IcpResult:
     """Dispatch: ``numpy`` (ours), ``small_gicp``, or ``auto`` (numpy: see docs/registration.md).
 
     ``subspace`` (numpy only; small_gicp has no such option) keeps unconstrained directions fixed.
@@ -204,6 +271,6 @@ def point_to_plane_icp(source, target: Target, init, *, max_dist_m, inlier_m: fl
 
             raise InputError("small_gicp is not installed: pip install 'lvlgpu[register]'", key="--icp")
         return icp_small_gicp(source, target, init, max_dist_m=max_dist_m, inlier_m=inlier_m,
-                              iterations=iterations)
+                              iterations=iterations, source_normals=source_normals)
     return icp_numpy(source, target, init, max_dist_m=max_dist_m, inlier_m=inlier_m, iterations=iterations,
-                     subspace=subspace)
+                     subspace=subspace, source_normals=source_normals)

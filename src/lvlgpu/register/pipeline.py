@@ -67,6 +67,9 @@ class RegisterSettings:
             is contradicted by the overlap: dropped and reported.
         graph: the pose-graph solver: "gtsam", "numpy" (ours), or "auto": GTSAM where installed
             (the ``register`` extra), else ours (docs/registration.md measures both).
+        oriented_normals: orient each scan set's normals towards its head (its scan.toml
+            position) and drop correspondences whose normals disagree (icp.agreeing): two faces
+            of a thin wall are then not one surface. Off only to measure what it does.
     """
 
     voxel_m: float | None = None
@@ -86,6 +89,7 @@ class RegisterSettings:
     max_edge_m: float | None = None
     max_prior_sigmas: float = 5.0
     graph: str = "auto"
+    oriented_normals: bool = True
 
     def __post_init__(self):
         for key in ("voxel_m", "cell_m"):
@@ -105,7 +109,8 @@ class RegisterSettings:
 @dataclass(frozen=True, eq=False)
 class Prepared:
     """One input ready to register: its sampled points, ICP target, planes, overlap sample, and the
-    random subset of the points that the fine ICP moves."""
+    random subset of the points that the fine ICP moves; with a viewpoint, the oriented normals of
+    the sample and of that subset (None without)."""
 
     points: np.ndarray
     target: Target
@@ -115,6 +120,8 @@ class Prepared:
     icp_points: np.ndarray
     edges: np.ndarray
     edge_tree: object
+    sample_normals: np.ndarray | None = None
+    icp_normals: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -189,8 +196,9 @@ def _planes_of(points: np.ndarray, voxel: float) -> PlaneSet:
 
 
 def prepare(points: np.ndarray, *, has_pose: bool, voxel_m: float, cell_m: float, sample: int,
-            seed: int, icp_points: int = 30_000) -> Prepared:
-    """Sample a cloud, find its planes, build its ICP target."""
+            seed: int, icp_points: int = 30_000, viewpoint=None) -> Prepared:
+    """Sample a cloud, find its planes, build its ICP target (normals towards ``viewpoint``, the
+    sensor origin in the cloud's frame, where given)."""
     ds = voxel_downsample(points, voxel_m)
     if len(ds) < 10:
         raise InputError(f"has only {len(ds)} distinct points at {voxel_m:.3g} m", key="points")
@@ -198,10 +206,11 @@ def prepare(points: np.ndarray, *, has_pose: bool, voxel_m: float, cell_m: float
     from scipy.spatial import cKDTree
 
     order = rng.permutation(len(ds))
-    target = Target.build(ds, normal_voxel_m=cell_m)
+    target = Target.build(ds, normal_voxel_m=cell_m, viewpoint=viewpoint)
     edges = edge_points(target)
-    return Prepared(ds, target, _planes_of(ds, voxel_m), ds[order[:sample]],
-                    has_pose, ds[order[:icp_points]], edges, cKDTree(edges) if len(edges) else None)
+    picked, moved = ds[order[:sample]], ds[order[:icp_points]]
+    return Prepared(ds, target, _planes_of(ds, voxel_m), picked, has_pose, moved, edges,
+                    cKDTree(edges) if len(edges) else None, target.normals_at(picked), target.normals_at(moved))
 
 
 EDGE_PLANARITY = 0.85  # below this a neighbourhood is bent: an edge, a corner, a frame, furniture
@@ -291,17 +300,19 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
     # a pose from plane pairs is within about a cell; the scan.toml pose alone may be 10 deg off.
     # Wide correspondence distances on a close pose let it slide onto the wrong surface.
     near, far = [cell_m, cell_m / 2], [3 * cell_m, 1.5 * cell_m, cell_m, cell_m / 2]
+    sn, fn = src.sample_normals, src.icp_normals  # None without a viewpoint: no normal check
     quick = [point_to_plane_icp(src.sample, tgt.target, pose, max_dist_m=near if planes else far, inlier_m=inlier,
-                                iterations=10, method=settings.icp, subspace=subspace)
+                                iterations=10, method=settings.icp, subspace=subspace, source_normals=sn)
              for (pose, _), planes in zip(cands, from_planes)]
     # the overlap of all points, plus that of the edge points (see edge_points)
-    scores = [evaluate(src.sample, tgt.target, q.pose, cell_m, inlier).overlap
+    scores = [evaluate(src.sample, tgt.target, q.pose, cell_m, inlier, source_normals=sn).overlap
               + edge_overlap(src, tgt, q.pose, cell_m) for q in quick]
     best = quick[int(np.argmax(scores))]
     # the quick ICP ran both stages already: the fine one needs only the last, on more points
     fine = point_to_plane_icp(src.icp_points, tgt.target, best.pose, max_dist_m=[cell_m / 2],
-                              inlier_m=inlier, iterations=30, method=settings.icp, subspace=subspace)
-    final = evaluate(src.icp_points, tgt.target, fine.pose, cell_m / 2, inlier)
+                              inlier_m=inlier, iterations=30, method=settings.icp, subspace=subspace,
+                              source_normals=fn)
+    final = evaluate(src.icp_points, tgt.target, fine.pose, cell_m / 2, inlier, source_normals=fn)
     log.debug("%s: %d candidates, coarse score %.3f, overlap %.3f, rmse %.4f m", label, len(cands),
               cands[0][1], final.overlap, final.rmse_m)
     found = {"overlap": float(final.overlap), "rmse_m": float(final.rmse_m)}
@@ -316,8 +327,8 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
         held = _hold_free(final.pose, init, constraint)
         if subspace:
             held = point_to_plane_icp(src.icp_points, tgt.target, held, max_dist_m=[cell_m / 2], inlier_m=inlier,
-                                      iterations=30, method=settings.icp, subspace=True).pose
-        final = evaluate(src.icp_points, tgt.target, held, cell_m / 2, inlier)
+                                      iterations=30, method=settings.icp, subspace=True, source_normals=fn).pose
+        final = evaluate(src.icp_points, tgt.target, held, cell_m / 2, inlier, source_normals=fn)
         info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10)
     centre = constraint.centre
     return Edge(-1, -1, final.pose, info, final.overlap, final.rmse_m, tuple(constraint.free_axes()),
@@ -467,6 +478,7 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
     if has_pose is None:
         has_pose = [p is not None for p in priors]
     has_pose = list(has_pose)
+    given = [p is not None for p in priors]
     for k in range(n):
         if has_pose[k] and priors[k] is None:
             priors[k] = Prior(tuple(float(v) for v in np.asarray(clouds[k], np.float64).mean(axis=0)))
@@ -478,8 +490,13 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
     diag = scale_length(clouds, priors)
     voxel = settings.voxel_m or diag / 350.0
     cell = settings.cell_m or diag / 70.0
+    # a prior the caller gave is a sensor's station (scan.toml's head, an E57 scan's pose); one made
+    # here from a cloud's centroid is not, and its cloud's normals stay unoriented (no check)
+    viewpoints = [priors[k].position_m if settings.oriented_normals and has_pose[k] and given[k] else None
+                  for k in range(n)]
     tasks = [(np.asarray(c, np.float64), {"has_pose": p, "voxel_m": voxel, "cell_m": cell, "sample": settings.sample,
-                                          "seed": settings.seed + k, "icp_points": settings.icp_points})
+                                          "seed": settings.seed + k, "icp_points": settings.icp_points,
+                                          "viewpoint": viewpoints[k]})
              for k, (c, p) in enumerate(zip(clouds, has_pose))]
     prepared = _map(_prepare_task, tasks, workers=workers, client=client)
     timings["prepare_s"] = time.perf_counter() - t
@@ -528,7 +545,8 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
         e = max(mine, key=lambda e: e.overlap)
         other = e.j if e.i == k else e.i
         rel = invert_pose(poses[other]) @ poses[k]
-        res = evaluate(prepared[k].icp_points, prepared[other].target, rel, cell / 2, 2 * voxel)
+        res = evaluate(prepared[k].icp_points, prepared[other].target, rel, cell / 2, 2 * voxel,
+                       source_normals=prepared[k].icp_normals)
         rmse[k], overlap[k] = res.rmse_m, res.overlap
 
     sigma_m, sigma_deg, unconstrained = [], [], []
