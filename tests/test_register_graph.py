@@ -135,3 +135,45 @@ def test_graph_holds_the_free_height_at_the_prior_and_says_so():
         # across the grid the edges fix the positions to millimetres, 1-sigma covering the truth
         err = (moved - truth[k] @ np.r_[heads[k], 1.0])[:2]
         assert np.all(np.abs(err) <= 4 * sm[:2] + 1e-4), (k, err, sm)
+
+
+def _thin_wall_views(seed):
+    """Two views of a 12 cm partition (x -0.06 .. 0.06): A (head at x -2) sees its west face, B
+    (head at x 2) its east face; both see the room's east wall (x 4; A through a door), a floor
+    and a north wall (y 2). The partition's faces are the largest surfaces of each view; only the
+    others are really shared."""
+    rng = np.random.default_rng(seed)
+
+    def wall_x(n, x, y0, y1):
+        return np.stack([np.full(n, x), rng.uniform(y0, y1, n), rng.uniform(0.3, 2.0, n)], 1)
+
+    def shared():
+        floor = np.stack([rng.uniform(0.5, 4.0, 8000), rng.uniform(-2.0, 2.0, 8000), np.zeros(8000)], 1)
+        north = np.stack([rng.uniform(0.5, 4.0, 4000), np.full(4000, 2.0), rng.uniform(0.3, 2.0, 4000)], 1)
+        return [wall_x(6000, 4.0, -0.5, 0.5), floor, north]
+
+    a = np.vstack([wall_x(30000, -0.06, -2.0, 2.0)] + shared())
+    b = np.vstack([wall_x(30000, 0.06, -2.0, 2.0)] + shared())
+    return (voxel_downsample(p + rng.normal(0, 0.002, p.shape), 0.02) for p in (a, b))
+
+
+def test_oriented_normals_tell_a_thin_wall_s_two_faces_apart():
+    """Issue 24's sparse campaign in small: B's prior puts it 8 cm west of the truth, its face of
+    the partition 4 cm from A's face. Unoriented, ICP lays face on face (12 cm off); with each
+    view's normals turned towards its head the two faces point apart (180 deg), their pairs are
+    dropped, and the shared east wall brings B home."""
+    a, b = _thin_wall_views(3)
+    start = make_pose(np.eye(3), [-0.08, 0.0, 0.0])
+    stages, inlier = [0.15, 0.08, 0.04], 0.02
+    plain = icp_numpy(b, Target.build(a, normal_voxel_m=0.1), start, max_dist_m=stages, inlier_m=inlier)
+    assert plain.pose[0, 3] == pytest.approx(-0.12, abs=0.01)  # the trap: face on face
+    target = Target.build(a, normal_voxel_m=0.1, viewpoint=(-2.0, 0.0, 1.2))
+    normals = Target.build(b, normal_voxel_m=0.1, viewpoint=(2.0, 0.0, 1.2)).normals_at(b)
+    assert target.oriented and normals.shape == b.shape
+    assert Target.build(a, normal_voxel_m=0.1).normals_at(a) is None  # no viewpoint: no check
+    res = icp_numpy(b, target, start, max_dist_m=stages, inlier_m=inlier, source_normals=normals)
+    np.testing.assert_allclose(res.pose[:3, 3], 0.0, atol=0.003)
+    # the overlap counts agreeing normals only: face on face looks best unoriented, worst oriented
+    right = evaluate(b, target, res.pose, 0.04, inlier, source_normals=normals).overlap
+    wrong = evaluate(b, target, plain.pose, 0.04, inlier, source_normals=normals).overlap
+    assert plain.overlap > 0.8 > right > wrong + 0.1, (plain.overlap, right, wrong)
