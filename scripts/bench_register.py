@@ -9,7 +9,8 @@ prepared pair. Medians over repeats after one warm-up; errors against the known 
 slanted wall and a loop; positions along the route, ~90 k points each, scan.toml off by up to 15 cm
 / 8 deg / 5 cm): seconds, candidate pairs per position, errors against the truth with the loop and
 without its links, the share of positions within 2 sigma, the scaling exponent of time against
-positions, and our ICP against small_gicp on the same campaign. ``--graph`` times the pose graph alone: ours against GTSAM on
+positions, and on the smallest campaign our ICP against small_gicp and against itself without the
+oriented-normal check (``oriented_normals=False``: the time ratio and the errors). ``--graph`` times the pose graph alone: ours against GTSAM on
 synthetic grids of 30 and 120 positions (same factors), with their agreement.
 
     .venv/bin/python scripts/bench_register.py --building --json bench_building.json [--sizes 12,30,40]
@@ -156,14 +157,20 @@ def bench_building(args) -> dict:
         report["scaling_exponent"] = float(np.polyfit(n, t, 1)[0])
     from lvlgpu.register.icp import small_gicp_available
 
-    if small_gicp_available():  # the ICP kernels at building scale: the same campaign, each kernel
-        clouds, priors, truth, _ = building_campaign(sizes[0])
-        rows: dict = {}
-        for icp in ("numpy", "small_gicp"):
-            t = time.perf_counter()
-            reg = register_clouds(clouds, priors=priors, workers=args.workers, settings=RegisterSettings(icp=icp))
-            rows[icp] = {"wall_s": time.perf_counter() - t, **building_figures(clouds, priors, truth, reg)}
-        report["icp_at_building_scale"] = rows
+    # the ICP kernels at building scale, and ours without the oriented-normal check (what the check
+    # costs or saves, and the sparse campaign's failure it removes): the same campaign, one run each
+    clouds, priors, truth, _ = building_campaign(sizes[0])
+    variants = {"numpy": RegisterSettings(icp="numpy"),
+                "numpy_without_normal_check": RegisterSettings(icp="numpy", oriented_normals=False)}
+    if small_gicp_available():
+        variants["small_gicp"] = RegisterSettings(icp="small_gicp")
+    rows: dict = {}
+    for name, settings in variants.items():
+        t = time.perf_counter()
+        reg = register_clouds(clouds, priors=priors, workers=args.workers, settings=settings)
+        rows[name] = {"wall_s": time.perf_counter() - t, **building_figures(clouds, priors, truth, reg)}
+    rows["normal_check_time_ratio"] = rows["numpy"]["wall_s"] / rows["numpy_without_normal_check"]["wall_s"]
+    report["icp_at_building_scale"] = rows
     return report
 
 
