@@ -115,9 +115,8 @@ def test_sparse_campaign_every_pose_within_tolerance(sparse):
         assert np.linalg.norm((e.pose @ head - rel @ head)[:3]) <= 0.01, (e.i, e.j)
 
 
-@pytest.mark.slow
-def test_floor_plan_of_the_registered_building(building):
-    """The plan of the 30 positions merged at their registered poses (not the true ones): every wall
+def _check_registered_plan(camp, priors, reg) -> None:
+    """The plan of the positions merged at their registered poses (not the true ones): every wall
     within 2 cm and 0.5 deg, every room's area within 1.5 %, every door within 5 cm of its width,
     nothing more than 5 cm from a true wall (tests/test_floorplan.py's checks)."""
     pytest.importorskip("shapely")
@@ -127,8 +126,19 @@ def test_floor_plan_of_the_registered_building(building):
     from lvlgpu.planes.floorplan import floor_plan
     from lvlgpu.register.pipeline import merge_clouds
 
-    camp, priors, _, reg = building
     pts, cols, _ = merge_clouds([p.points for p in camp.positions], reg.poses, [p.colors for p in camp.positions])
     heads = [(pose @ np.r_[pr.position_m, 1.0])[:3] for pose, pr in zip(reg.poses, priors)]
     doc = floor_plan(pts, extract_planes(pts, cols), positions=heads).to_json()
     check_plan_against_truth(doc, camp.building.to_json())
+
+
+@pytest.mark.slow
+def test_floor_plan_of_the_registered_building(building):
+    camp, priors, _, reg = building
+    _check_registered_plan(camp, priors, reg)
+
+
+@pytest.mark.slow
+def test_floor_plan_of_the_registered_sparse_campaign(sparse):
+    camp, priors, _, reg = sparse
+    _check_registered_plan(camp, priors, reg)
