@@ -4,7 +4,10 @@
 scan.toml, whose pose is known to ``position_sigma_m`` and ``heading_sigma_deg``; a bare cloud file
 has none. The steps:
 
-1. **Prepare** each cloud (sampling, normals, planes), in parallel.
+1. **Prepare** each cloud (sampling, normals, planes), in parallel. A scan set's normals point
+   towards its head (its prior's position), and a correspondence whose normals disagree is none
+   (:func:`lvlgpu.register.icp.agreeing`): the two faces of a thin wall, seen from the rooms either
+   side of it, are not one surface.
 2. **Candidates**: two posed clouds are a candidate pair when their clouds, as the priors place
    them, share occupied cells (a cheap overlap test, :func:`candidate_pairs`); each position keeps
    its best few partners, so a building of n positions has about 3n pairs, not n^2 / 2. A pair
