@@ -10,8 +10,9 @@ slanted wall and a loop; positions along the route, ~90 k points each, scan.toml
 / 8 deg / 5 cm): seconds, candidate pairs per position, errors against the truth with the loop and
 without its links, the share of positions within 2 sigma, the scaling exponent of time against
 positions, and on the smallest campaign our ICP against small_gicp and against itself without the
-oriented-normal check (``oriented_normals=False``: the time ratio and the errors). ``--graph`` times the pose graph alone: ours against GTSAM on
-synthetic grids of 30 and 120 positions (same factors), with their agreement.
+oriented-normal check (``oriented_normals=False``: the time ratio and the errors). ``--graph``
+times the pose graph alone: ours against GTSAM on synthetic grids of 30 and 120 positions (same
+factors), with their agreement.
 
     .venv/bin/python scripts/bench_register.py --building --json bench_building.json [--sizes 12,30,40]
     .venv/bin/python scripts/bench_register.py --graph --json bench_graph.json
