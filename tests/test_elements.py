@@ -144,3 +144,55 @@ def test_small_holes_are_filled_large_kept():
     assert out[5, 5] and out[10:13, 20:22].all()
     assert not out[15:25, 5:15].any()
     np.testing.assert_array_equal(fill_small_holes(m, max_cells=0), m)
+
+
+from lvlgpu.planes.elements import bound_by_line  # noqa: E402
+
+
+def test_an_element_ends_on_the_line_where_its_neighbour_cuts_it():
+    """Hand-checked columns: a line at row 9.6 (the neighbour's plane) and an element below it.
+    Cells whose centres lie before the line (row 9's centre 9.5 < 9.6) fill up to it, so the end
+    lands on the cell edge nearest the line (10); cells past it (the neighbour's own strip) go."""
+    m = np.zeros((24, 6), bool)
+    m[1:8, 1] = True      # ends at row 7: rows 8 and 9 fill (2 cells <= 5)
+    m[1:4, 2] = True      # ends at row 3: rows 4..9 are 6 cells > 5, left open
+    m[1:12, 3] = True     # reaches past the line by 2 cells: rows 10, 11 go
+    m[1:21, 4] = True     # 11 cells past the line (> 5): a T junction, left as it is
+    m[1:5, 5] = True      # ends at row 4: rows 5..9 are exactly 5 cells, filled
+    out = bound_by_line(m, np.full(6, 9.6), max_gap_px=5)
+    expect = m.copy()
+    expect[1:10, 1] = True
+    expect[10:12, 3] = False
+    expect[1:10, 5] = True
+    np.testing.assert_array_equal(out, expect)
+    assert not out[:, 0].any()  # an empty column stays empty
+    # the line at 9.4 instead: row 9's centre is past it, so the end lands on edge 9
+    out = bound_by_line(m, np.full(6, 9.4), max_gap_px=5)
+    assert out[1:9, 1].all() and not out[9:, 1].any() and not out[9:, 3].any()
+
+
+def test_an_element_beyond_the_line_and_a_slanted_line():
+    """The element on the line's high side (rows grow away from it), and a line whose row
+    changes from column to column (a neighbour at an angle)."""
+    m = np.zeros((20, 4), bool)
+    m[12:19, :] = True
+    m[8, 1] = True  # one cell of the neighbour's strip past the line
+    edge = np.array([9.6, 10.6, 11.6, 12.4])
+    out = bound_by_line(m, edge, max_gap_px=5)
+    expect = np.zeros_like(m)
+    for c, first in enumerate((10, 11, 12, 12)):  # the first row whose centre lies past the edge's row
+        expect[first:19, c] = True
+    np.testing.assert_array_equal(out, expect)
+    # max_gap_px 2: column 0's two cells still fill; column 1's strip cell, 2.1 cells past the
+    # line, is now farther than the limit, so that column continues past the neighbour
+    out = bound_by_line(m, edge, max_gap_px=2)
+    expect = m.copy()
+    expect[10:12, 0] = True
+    np.testing.assert_array_equal(out, expect)
+
+
+def test_bound_by_line_checks_the_edge_shape():
+    from lvlgpu.errors import InputError
+
+    with pytest.raises(InputError, match="edge"):
+        bound_by_line(np.ones((4, 5), bool), np.zeros(4), max_gap_px=2)

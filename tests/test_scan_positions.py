@@ -163,25 +163,47 @@ def test_scan_normals_give_every_wall_family_votes():
     assert set(votes) == {0, 1} and min(votes.values()) > 0.3 * max(votes.values())
 
 
+def _wall_areas(room, pos, angle):
+    lines = scan_lines(room, _at(sim_config(), pos, angle), seed=0)
+    result = extract_planes(lines.points, settings=LevelSettings(), scan=(lines.frame, lines.row))
+    return {s.name: sum(r["area_m2"] for r in result.records if _on(r, s)) for s in room.surfaces if s.kind == "wall"}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("pos", [(2.5, 1.8, 1.2), (3.0, 2.0, 1.2)])
 def test_areas_follow_the_lines_not_the_grid(pos):
-    """The head moved 1 cm or turned 0.5 degrees: each wall's area moves by at most 8 % (the old
-    gap closing, up to its measured 90th-percentile gap: 20-21 % at these positions). The
-    issue's 2 % is not reached: the covered band itself moves by up to 5 % here, lines coming and
-    going at the walls' ends (see docs/planes.md)."""
+    """The head moved 1 cm or turned 0.5 degrees: each wall's area moves by at most the issue's
+    2 % (measured: 1.5 %; 6.6-7.6 % before the walls were bounded by the walls they meet, 20-21 %
+    with the measured-gap closing). The band between the room's corners moves by 0.6 % at most
+    under these moves (the head farther from a wall sees a taller band)."""
     room = box_room()
-
-    def areas(p, angle):
-        lines = scan_lines(room, _at(sim_config(), p, angle), seed=0)
-        records = extract_planes(lines.points, settings=LevelSettings(), scan=(lines.frame, lines.row)).records
-        return {s.name: sum(r["area_m2"] for r in records if _on(r, s)) for s in room.surfaces if s.kind == "wall"}
-
-    ref = areas(pos, 0.0)
+    ref = _wall_areas(room, pos, 0.0)
     for dx, dy, turn in ((0.01, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.5), (0.0, 0.0, -0.5)):
-        got = areas((pos[0] + dx, pos[1] + dy, pos[2]), turn)
+        got = _wall_areas(room, (pos[0] + dx, pos[1] + dy, pos[2]), turn)
         for name, area in ref.items():
-            assert area > 2.0 and abs(got[name] - area) <= 0.08 * area, (name, dx, dy, turn, area, got[name])
+            assert area > 2.0 and abs(got[name] - area) <= 0.02 * area, (name, dx, dy, turn, area, got[name])
+
+
+@pytest.mark.parametrize("pos, angle", [((3.0, 2.0, 1.2), 61.0), ((2.5, 1.8, 1.2), 0.0)])
+def test_walls_end_at_the_room_corners(pos, angle):
+    """Each wall of the box room ends where it meets its neighbours (the true corners, to half a
+    cell), not at whichever scan line came last (up to 17 cm short at these positions)."""
+    room = box_room()
+    lines = scan_lines(room, _at(sim_config(), pos, angle), seed=0)
+    result = extract_planes(lines.points, settings=LevelSettings(), scan=(lines.frame, lines.row))
+    qd = result.settings.qd_m
+    for s in room.surfaces:
+        if s.kind != "wall":
+            continue
+        found = [p for p in result.planes if _on(p.record, s)]
+        assert len(found) == 1, s.name
+        p = found[0]
+        rows, cols = np.nonzero(p.element.mask)
+        cells = p.level.cell_to_space(cols + p.element.bbox[1], rows + p.element.bbox[0], use_depth=False)
+        along = 1 - s.axis  # a wall x = c runs along y, a wall y = c along x
+        lo, hi = room.extent_m[along]
+        assert abs(cells[:, along].min() - 0.5 * qd - lo) <= 0.5 * qd + 1e-9, (s.name, cells[:, along].min())
+        assert abs(cells[:, along].max() + 0.5 * qd - hi) <= 0.5 * qd + 1e-9, (s.name, cells[:, along].max())
 
 
 @pytest.mark.slow

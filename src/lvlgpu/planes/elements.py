@@ -171,7 +171,8 @@ def close_scan_gaps(mask, *, max_gap_px: int, every_run: bool = False) -> np.nda
     percentile) depends on where the lines fall in the grid, and the lines' spacing grows towards
     a wall's grazing end: the head moved 1 cm or turned 0.5 degrees changed such a wall's area by
     up to 21 %; by run length, up to 8 % (a line coming or going at a wall's end, or where the
-    spacing crosses the limit, still moves it). It is not the default: on a striped cloud of
+    spacing crosses the limit, still moves it; the ends are then moved onto the walls a wall
+    meets, ``planes.extract.bound_walls``). It is not the default: on a striped cloud of
     unknown organisation (room_scan1.pcd's rings) it fills more than the lines' own gap, and a
     hole a rounding flip opens or closes then changes with the cloud's frame.
 
@@ -212,6 +213,53 @@ def _run_distances(lines: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     last = np.maximum.accumulate(np.where(lines, idx, -big), axis=1)
     nxt = np.minimum.accumulate(np.where(lines, idx, n + big)[:, ::-1], axis=1)[:, ::-1]
     return idx - last, nxt - idx
+
+
+def bound_by_line(mask, edge, *, max_gap_px: int) -> np.ndarray:
+    """An element's end moved onto the line where a neighbouring plane cuts it (a room's corner).
+
+    A rotary scan's element ends at its last scan line, which lies anywhere within one line
+    spacing of the corner, so its area changes as lines come and go there; the corner itself does
+    not move. The line runs across the columns: ``edge[c]`` is its row coordinate in column ``c``
+    (cell edges at integers, row r spans [r, r + 1)). The element lies on the side of the line
+    that holds most of its cells. In each column:
+
+    - where the element reaches more than ``max_gap_px`` cells past the line, it continues beyond
+      the neighbour (a T junction): the column is left as it is;
+    - otherwise its cells past the line (their centres beyond it: the neighbour's own strip,
+      which the gap closing joined) go, and the cells from its last one up to the line (those
+      whose centres lie before it) fill where they are at most ``max_gap_px`` (the gap closing's
+      own limit: the corner closes like one more scan line).
+
+    Args:
+        mask: (H, W) bool, one element's cells.
+        edge: (W,) float row coordinate of the line in each column (may lie outside the image;
+            cells outside it are not filled).
+        max_gap_px: the widest gap filled, and the farthest the element may reach past the line
+            and still end there, cells.
+
+    Returns:
+        (H, W) bool, the element bounded by the line.
+    """
+    mask = _check_mask(mask)
+    edge = np.asarray(edge, np.float64)
+    if edge.shape != (mask.shape[1],):
+        raise InputError(f"must have shape ({mask.shape[1]},), got {edge.shape}", key="edge")
+    if not mask.any():
+        return mask.copy()
+    centre = np.arange(mask.shape[0], dtype=np.float64)[:, None] + 0.5
+    beyond = centre - edge[None, :]  # > 0: past the line, on its high-row side
+    if np.count_nonzero(mask & (beyond > 0)) > np.count_nonzero(mask & (beyond < 0)):
+        beyond = -beyond  # the element lies on the high side: past the line is towards low rows
+    past = beyond > 0
+    deep = (mask & (beyond > max_gap_px)).any(axis=0)
+    near = mask & ~past
+    # the nearest near cell's distance to the line, in cells, per column (inf where none)
+    last = np.where(near, -beyond, np.inf).min(axis=0)
+    # cells between that cell and the line: centres within (0, last) cells before the line
+    fill = ~past & (-beyond < last[None, :]) & (np.ceil(last)[None, :] - 1 <= max_gap_px)
+    out = np.where(deep[None, :], mask, (mask & ~past) | (fill & np.isfinite(last)[None, :]))
+    return out
 
 
 def hole_labels(mask) -> tuple[np.ndarray, int]:

@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -35,9 +35,9 @@ import numpy as np
 from lvlgpu.backend import finite_rows
 from lvlgpu.config import LevelSettings
 from lvlgpu.errors import InputError
-from lvlgpu.planes.elements import (CellMoments, Element, cell_moment_sums, close_scan_gaps, coverage_mask, fill_small_holes,
-                                    filter_elements, label_elements, measure_elements_moments, moment_bits,
-                                    remove_thin_parts)
+from lvlgpu.planes.elements import (CellMoments, Element, bound_by_line, cell_moment_sums, close_scan_gaps, coverage_mask,
+                                    fill_small_holes, filter_elements, label_elements, measure_elements,
+                                    measure_elements_moments, moment_bits, remove_thin_parts)
 from lvlgpu.planes.polygons import PlaneMesh, plane_mesh, to_space, triangle_areas_3d
 from lvlgpu.planes.trace import trace_cell_edges
 
@@ -226,7 +226,8 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         scan: optional (frame, row) arrays, (N,) each, of a rotary scan's cloud (``CloudResult.extra``,
             ``cloud``'s PLY columns): the frame search's normals then come from the neighbouring
             scan lines (:func:`lvlgpu.levels.frame.scan_normals`), and the level images' gaps
-            between scan lines fill by each run's length (``close_scan_gaps(every_run=True)``).
+            between scan lines fill by each run's length (``close_scan_gaps(every_run=True)``), and
+            each wall's ends move onto the walls it meets (:func:`bound_walls`).
 
     Returns:
         A :class:`PlanesResult`, planes sorted by area, largest first.
@@ -258,26 +259,167 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     timings.update(totals)
 
     final = finish_planes(candidates, settings=settings, strip_px=strip_px, dedupe_m=dedupe_m,
-                          max_tilt_deg=max_tilt_deg, timings=timings)
+                          max_tilt_deg=max_tilt_deg, timings=timings,
+                          walls_up=None if scan is None else np.asarray(frame.up, np.float64))
     timings["total_s"] = time.perf_counter() - t0
     return PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings, n_levels, frame)
 
 
 def finish_planes(candidates, *, settings, strip_px: int, dedupe_m: float, max_tilt_deg: float,
-                  timings: dict) -> list["Plane"]:
+                  timings: dict, walls_up=None) -> list["Plane"]:
     """The candidates' plane polygons, deduplicated and numbered (in memory and streamed alike);
-    their times go into ``timings`` (polygons_s, dedupe_s)."""
+    their times go into ``timings`` (polygons_s, dedupe_s).
+
+    ``walls_up`` (a rotary scan's cloud: its up direction): the candidates are deduplicated on
+    their fits first, then each wall's ends move onto the walls it meets (:func:`bound_walls`,
+    its time in corners_s), and only then are the polygons built."""
+    if walls_up is not None:
+        t = time.perf_counter()
+        kept = _dedupe([_unbuilt_plane(img, e, family=fam) for img, e, fam in candidates], dedupe_m=dedupe_m,
+                       max_angle_deg=2.0 * max_tilt_deg)
+        timings["dedupe_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        candidates = bound_walls([(p.level, p.element, p.record["family"]) for p in kept], up=walls_up,
+                                 settings=settings)
+        timings["corners_s"] = time.perf_counter() - t
     t = time.perf_counter()
     planes = [_build_plane(img, e, settings=settings, strip_px=strip_px, family=fam) for img, e, fam in candidates]
     timings["polygons_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    kept = _dedupe(planes, dedupe_m=dedupe_m, max_angle_deg=2.0 * max_tilt_deg)
+    if walls_up is None:
+        t = time.perf_counter()
+        kept = _dedupe(planes, dedupe_m=dedupe_m, max_angle_deg=2.0 * max_tilt_deg)
+        timings["dedupe_s"] = time.perf_counter() - t
+    else:
+        kept = sorted(planes, key=lambda p: -p.record["area_m2"])
     final = []
     for i, p in enumerate(kept):
         rec = dict(p.record, id=i, level_image=f"levels/plane-{i:03d}/level.json")
         final.append(Plane(rec, p.level, p.element, p.mesh, p.vertices_m, p.triangles, p.uv))
-    timings["dedupe_s"] = time.perf_counter() - t
     return final
+
+
+def _unbuilt_plane(img, e: Element, *, family: int) -> "Plane":
+    """A candidate as :func:`_dedupe` reads it (its fit, area and family; no polygons yet)."""
+    normal = np.asarray(e.normal, np.float64)
+    if normal @ img.rotation[_AXIS[img.axis]] < 0:
+        normal = -normal
+    record = {"normal": [float(v) for v in normal], "offset_m": float(normal @ e.centroid_m), "area_m2": e.area_m2,
+              "family": int(family)}
+    return Plane(record, img, e, None, None, None, None)
+
+
+_WALL_TILT_DEG = 10.0  # a plane within this of vertical is a wall
+_CORNER_MIN_DEG = 30.0  # two walls meeting at less than this make no corner worth snapping to
+
+
+def bound_walls(candidates, *, up, settings: LevelSettings) -> list[tuple]:
+    """Each wall's ends moved onto the walls it meets (a rotary scan's cloud: a room's corners).
+
+    An element of a sparse scan ends at its last scan line, anywhere within a line spacing of
+    the corner (lines 2 degrees apart are 10 cm apart on a wall 3 m away), so its area changes as
+    the head moves a centimetre and a line comes or goes there. Where another wall (at least
+    30 degrees from it) reaches within ``max_gap_m`` (and a cell) of its plane, and its own end
+    lies within ``max_gap_m`` of the line where the two planes meet, its end is moved onto that
+    line (:func:`bound_by_line`), as room-layout methods close a room at the walls'
+    intersections. The element's fit is kept (the cells added hold no points).
+
+    Args:
+        candidates: [(level image, element, family)], deduplicated.
+        up: (3,) the cloud's up direction.
+        settings: qD and max_gap_m.
+
+    Returns:
+        The candidates in the same order; a bounded wall's image is its own padded by
+        ``max_gap_m`` and a cell on every side (the grid where it was), the others as given.
+    """
+    up = np.asarray(up, np.float64)
+    is_wall = [abs(float(np.asarray(e.normal) @ up)) < math.sin(math.radians(_WALL_TILT_DEG)) for _, e, _ in candidates]
+    gap_px = int(settings.max_gap_m / settings.qd_m)
+    pad = gap_px + 1
+    reach = pad * settings.qd_m
+    cells = [_cell_centres_of(img, e) if w else None for (img, e, _), w in zip(candidates, is_wall)]
+    cos_min = math.cos(math.radians(_CORNER_MIN_DEG))
+    out = []
+    for i, (img, e, fam) in enumerate(candidates):
+        meets = [j for j, (_, f, _) in enumerate(candidates)
+                 if is_wall[i] and is_wall[j] and j != i and abs(float(np.asarray(e.normal) @ np.asarray(f.normal))) < cos_min
+                 and _walls_meet(cells[i], cells[j], e, f, reach=reach)]
+        if not meets:
+            out.append((img, e, fam))
+            continue
+        big = _padded_image(img, pad)
+        before = np.pad(e.full_mask((img.height_px, img.width_px)), pad)
+        mask = before
+        for j in meets:
+            edge, across_columns = _meeting_line(big, e, candidates[j][1])
+            if across_columns:
+                mask = bound_by_line(mask, edge, max_gap_px=gap_px)
+            else:
+                mask = bound_by_line(mask.T, edge, max_gap_px=gap_px).T
+        if np.array_equal(mask, before):
+            out.append((img, e, fam))
+        else:
+            out.append((big, _remeasured(e, mask, qd_m=settings.qd_m), fam))
+    return out
+
+
+def _cell_centres_of(img, e: Element) -> np.ndarray:
+    """(C, 3) the centres of an element's cells on its level, in space."""
+    rows, cols = np.nonzero(e.mask)
+    return img.cell_to_space(cols + e.bbox[1], rows + e.bbox[0], use_depth=False)
+
+
+def _walls_meet(cells_p: np.ndarray, cells_q: np.ndarray, p: Element, q: Element, *, reach: float) -> bool:
+    """Whether two walls reach within ``reach`` of each other's planes at the same place: the
+    cells of each near the other's plane have overlapping bounding boxes (grown by ``reach``)."""
+    near_p = cells_p[np.abs(cells_p @ np.asarray(q.normal, np.float64) - q.offset_m) <= reach]
+    near_q = cells_q[np.abs(cells_q @ np.asarray(p.normal, np.float64) - p.offset_m) <= reach]
+    if not len(near_p) or not len(near_q):
+        return False
+    lo = np.maximum(near_p.min(axis=0), near_q.min(axis=0))
+    hi = np.minimum(near_p.max(axis=0), near_q.max(axis=0))
+    return bool(np.all(lo <= hi + 2.0 * reach))
+
+
+def _padded_image(img, pad: int):
+    """The level image with ``pad`` empty cells added on every side (the origin moved by whole
+    cells, so the grid stays where it was): room for an element to grow to a corner."""
+    qd = img.qd_m
+    return replace(img, depth=np.pad(img.depth, pad, constant_values=np.nan),
+                   color=np.pad(img.color, ((pad, pad), (pad, pad), (0, 0))), count=np.pad(img.count, pad),
+                   origin_m=(img.origin_m[0] - pad * qd, img.origin_m[1] - pad * qd))
+
+
+def _meeting_line(img, p: Element, q: Element) -> tuple[np.ndarray, bool]:
+    """Where q's fitted plane cuts p's, in p's image: (edge, True) with edge (W,) the line's row
+    coordinate in each column, where the line runs more across the columns than the rows; else
+    (edge (H,), False), its column coordinate in each row."""
+    k = _AXIS[img.axis]
+    ia, ib = (_AXIS[a] for a in img.image_axes)
+    rot = img.rotation
+    n_p = rot @ np.asarray(p.normal, np.float64)  # both planes in the levelled frame (q = R x)
+    n_q = rot @ np.asarray(q.normal, np.float64)
+    # p: n_p . x = o_p gives x_k from (a, b); put it into q: alpha a + beta b = gamma
+    alpha = n_q[ia] - n_q[k] * n_p[ia] / n_p[k]
+    beta = n_q[ib] - n_q[k] * n_p[ib] / n_p[k]
+    gamma = q.offset_m - n_q[k] * p.offset_m / n_p[k]
+    qd, (ox, oy) = img.qd_m, img.origin_m
+    if abs(beta) >= abs(alpha):
+        a = ox + (np.arange(img.width_px) + 0.5) * qd
+        return ((gamma - alpha * a) / beta - oy) / qd, True
+    b = oy + (np.arange(img.height_px) + 0.5) * qd
+    return ((gamma - beta * b) / alpha - ox) / qd, False
+
+
+def _remeasured(e: Element, mask: np.ndarray, *, qd_m: float) -> Element:
+    """The element with its cells replaced by ``mask`` (its largest 8-connected part): the outline
+    measured again, the points' fit kept (the cells added hold no points)."""
+    labels, n = label_elements(mask)
+    if n > 1:
+        labels = np.where(labels == np.argmax(np.bincount(labels.ravel())[1:]) + 1, 1, 0).astype(np.int32)
+    g = measure_elements(labels, qd_m=qd_m)[0]
+    return replace(e, bbox=g.bbox, mask=g.mask, cells=g.cells, area_m2=g.area_m2, total_area_m2=g.total_area_m2,
+                   perimeter_m=g.perimeter_m, holes=g.holes)
 
 
 def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px, max_tilt_deg, min_coverage,
@@ -466,7 +608,7 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
         return []
     # cells off the fitted planes (a neighbour crossing the slab at a shallow angle) out, then the
     # elements again: their outlines and fits without the neighbour (where any cell went)
-    on_plane = _on_plane_mask(img, found, min_width_px=min_width_px)
+    on_plane = _on_plane_mask(img, found, min_width_px=min_width_px, held_only=every_run)
     if np.array_equal(on_plane, _union(found, on_plane.shape)):
         return found
     return planes_of(label_elements(on_plane)[0])
@@ -527,13 +669,19 @@ def _relevel(select, img, e: Element, **opts):
     return new, best[0], [f for f in near if f is not best[0]]
 
 
-def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float = 0.01, sigmas: float = 4.0) -> np.ndarray:
+def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float = 0.01, sigmas: float = 4.0,
+                   held_only: bool = False) -> np.ndarray:
     """The elements' cells whose mean point lies on the element's fitted plane, thin parts removed.
 
     A cell is off its plane when its distance from it exceeds ``sigmas`` robust standard
     deviations (1.4826 MAD) of the element's cell distances, and at least ``min_tol_m``. Where a
     neighbouring surface meets a plane at a shallow angle (a 160-degree corner), it crosses the
     slab over several cells, wide enough to pass the thin-part opening; its cells lie off the plane.
+
+    ``held_only`` (a rotary scan's cloud): the spread is that of the cells holding points. The
+    cells the gap closing filled sit on the level; a sparse scan has as many of them as cells
+    with points, and they shrank the tolerance to ``min_tol_m``, which cut cells of the far,
+    noisier lines (a wall 4 m away lost its two end lines to it under a 0.5 degree turn).
     """
     keep = np.zeros((img.height_px, img.width_px), bool)
     for e in elements:
@@ -541,7 +689,10 @@ def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float = 0.01,
         rows, cols = rows + e.bbox[0], cols + e.bbox[1]
         centres = img.cell_to_space(cols, rows, use_depth=True)
         dist = np.abs(centres @ np.asarray(e.normal, np.float64) - e.offset_m)
-        mad = float(np.median(np.abs(dist - np.median(dist))))
+        spread = dist
+        if held_only and img.count[rows, cols].any():
+            spread = dist[img.count[rows, cols] > 0]
+        mad = float(np.median(np.abs(spread - np.median(spread))))
         ok = dist <= max(min_tol_m, sigmas * 1.4826 * mad)
         keep[rows[ok], cols[ok]] = True
     return remove_thin_parts(keep, min_width_px=min_width_px)
