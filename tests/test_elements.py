@@ -146,7 +146,7 @@ def test_small_holes_are_filled_large_kept():
     np.testing.assert_array_equal(fill_small_holes(m, max_cells=0), m)
 
 
-from lvlgpu.planes.elements import bound_by_line  # noqa: E402
+from lvlgpu.planes.elements import bound_by_line, close_runs  # noqa: E402
 
 
 def test_an_element_ends_on_the_line_where_its_neighbour_cuts_it():
@@ -196,3 +196,15 @@ def test_bound_by_line_checks_the_edge_shape():
 
     with pytest.raises(InputError, match="edge"):
         bound_by_line(np.ones((4, 5), bool), np.zeros(4), max_gap_px=2)
+
+
+def test_close_runs_fills_short_runs_between_cells_both_ways():
+    m = np.zeros((8, 12), bool)
+    m[1, [0, 3, 9]] = True     # runs of 2 (filled) and 5 (> 3, open) along row 1
+    m[[3, 7], 5] = True        # a run of 3 down column 5: filled
+    m[5, 10] = True            # alone: nothing to close against
+    out = close_runs(m, max_gap_px=3)
+    expect = m.copy()
+    expect[1, 1:3] = True
+    expect[4:7, 5] = True
+    np.testing.assert_array_equal(out, expect)

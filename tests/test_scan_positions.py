@@ -173,9 +173,9 @@ def _wall_areas(room, pos, angle):
 @pytest.mark.parametrize("pos", [(2.5, 1.8, 1.2), (3.0, 2.0, 1.2)])
 def test_areas_follow_the_lines_not_the_grid(pos):
     """The head moved 1 cm or turned 0.5 degrees: each wall's area moves by at most the issue's
-    2 % (measured: 1.5 %; 6.6-7.6 % before the walls were bounded by the walls they meet, 20-21 %
-    with the measured-gap closing). The band between the room's corners moves by 0.6 % at most
-    under these moves (the head farther from a wall sees a taller band)."""
+    2 % (measured: 0.1-1.0 % per wall; 0.8-6.6 % at be07553, before the walls were bounded by the
+    walls they meet and the off-plane rule's dropped rows were refilled; 20-21 % with the
+    measured-gap closing). The band the lines span between the room's corners moves by 0.3 %."""
     room = box_room()
     ref = _wall_areas(room, pos, 0.0)
     for dx, dy, turn in ((0.01, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.5), (0.0, 0.0, -0.5)):

@@ -171,7 +171,7 @@ def close_scan_gaps(mask, *, max_gap_px: int, every_run: bool = False) -> np.nda
     percentile) depends on where the lines fall in the grid, and the lines' spacing grows towards
     a wall's grazing end: the head moved 1 cm or turned 0.5 degrees changed such a wall's area by
     up to 21 %; by run length, up to 8 % (a line coming or going at a wall's end, or where the
-    spacing crosses the limit, still moves it; the ends are then moved onto the walls a wall
+    spacing crosses the limit, still moves it; a wall's ends are then moved onto the walls it
     meets, ``planes.extract.bound_walls``). It is not the default: on a striped cloud of
     unknown organisation (room_scan1.pcd's rings) it fills more than the lines' own gap, and a
     hole a rounding flip opens or closes then changes with the cloud's frame.
@@ -191,9 +191,7 @@ def close_scan_gaps(mask, *, max_gap_px: int, every_run: bool = False) -> np.nda
         if gap == 0:
             continue
         if every_run:
-            lines = out.T if axis == 0 else out  # a view: fills along the rows of `lines`
-            before, after = _run_distances(lines.astype(bool))
-            lines[(lines == 0) & (before + after - 1 <= max_gap_px)] = 1  # the run a cell lies in
+            _fill_runs(out.T if axis == 0 else out, max_gap_px=max_gap_px)  # out.T: a view, down the columns
             continue
         shape = (1, gap + 1) if axis == 1 else (gap + 1, 1)  # cv2 kernels are (rows, cols)
         kernel = np.ones(shape, np.uint8)
@@ -204,15 +202,24 @@ def close_scan_gaps(mask, *, max_gap_px: int, every_run: bool = False) -> np.nda
     return out.astype(bool)
 
 
-def _run_distances(lines: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For every cell, the distance (cells) along its row to the nearest occupied cell before it
-    and after it (a huge number where there is none on that side)."""
-    big = np.int64(1) << 40
-    n = lines.shape[1]
-    idx = np.arange(n, dtype=np.int64)[None, :]
-    last = np.maximum.accumulate(np.where(lines, idx, -big), axis=1)
-    nxt = np.minimum.accumulate(np.where(lines, idx, n + big)[:, ::-1], axis=1)[:, ::-1]
-    return idx - last, nxt - idx
+def close_runs(mask, *, max_gap_px: int) -> np.ndarray:
+    """Every run of at most ``max_gap_px`` empty cells between two occupied cells filled, down
+    the columns and then along the rows (whether or not the image is striped), (H, W) bool."""
+    out = _check_mask(mask).astype(np.uint8)
+    _fill_runs(out.T, max_gap_px=max_gap_px)
+    _fill_runs(out, max_gap_px=max_gap_px)
+    return out.astype(bool)
+
+
+def _fill_runs(lines: np.ndarray, *, max_gap_px: int) -> None:
+    """In place, along each row of ``lines`` ((n, L) uint8; a view is fine): fill each run of
+    empty cells between two occupied cells that is at most ``max_gap_px`` long."""
+    line, pos = np.nonzero(lines)  # sorted by row, then position along it
+    step = pos[1:] - pos[:-1] - 1
+    at = np.flatnonzero((line[1:] == line[:-1]) & (step >= 1) & (step <= max_gap_px))
+    r_line, r_start, r_len = line[at], pos[at] + 1, step[at]
+    first = np.repeat(np.cumsum(r_len) - r_len, r_len)  # where each filled cell's run starts in the list
+    lines[np.repeat(r_line, r_len), np.repeat(r_start, r_len) + np.arange(int(r_len.sum())) - first] = 1
 
 
 def bound_by_line(mask, edge, *, max_gap_px: int) -> np.ndarray:

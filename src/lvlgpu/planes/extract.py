@@ -35,9 +35,9 @@ import numpy as np
 from lvlgpu.backend import finite_rows
 from lvlgpu.config import LevelSettings
 from lvlgpu.errors import InputError
-from lvlgpu.planes.elements import (CellMoments, Element, bound_by_line, cell_moment_sums, close_scan_gaps, coverage_mask,
-                                    fill_small_holes, filter_elements, label_elements, measure_elements,
-                                    measure_elements_moments, moment_bits, remove_thin_parts)
+from lvlgpu.planes.elements import (CellMoments, Element, bound_by_line, cell_moment_sums, close_runs, close_scan_gaps,
+                                    coverage_mask, fill_small_holes, filter_elements, label_elements,
+                                    measure_elements, measure_elements_moments, moment_bits, remove_thin_parts)
 from lvlgpu.planes.polygons import PlaneMesh, plane_mesh, to_space, triangle_areas_3d
 from lvlgpu.planes.trace import trace_cell_edges
 
@@ -608,7 +608,8 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
         return []
     # cells off the fitted planes (a neighbour crossing the slab at a shallow angle) out, then the
     # elements again: their outlines and fits without the neighbour (where any cell went)
-    on_plane = _on_plane_mask(img, found, min_width_px=min_width_px, held_only=every_run)
+    on_plane = _on_plane_mask(img, found, min_width_px=min_width_px, held_only=every_run,
+                              refill_px=int(settings.max_gap_m / settings.qd_m) if every_run else 0)
     if np.array_equal(on_plane, _union(found, on_plane.shape)):
         return found
     return planes_of(label_elements(on_plane)[0])
@@ -670,7 +671,7 @@ def _relevel(select, img, e: Element, **opts):
 
 
 def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float = 0.01, sigmas: float = 4.0,
-                   held_only: bool = False) -> np.ndarray:
+                   held_only: bool = False, refill_px: int = 0) -> np.ndarray:
     """The elements' cells whose mean point lies on the element's fitted plane, thin parts removed.
 
     A cell is off its plane when its distance from it exceeds ``sigmas`` robust standard
@@ -682,6 +683,14 @@ def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float = 0.01,
     cells the gap closing filled sit on the level; a sparse scan has as many of them as cells
     with points, and they shrank the tolerance to ``min_tol_m``, which cut cells of the far,
     noisier lines (a wall 4 m away lost its two end lines to it under a 0.5 degree turn).
+    ``refill_px`` (a rotary scan's ``max_gap_m`` in cells): the element's cells that lie in a run
+    of at most that many dropped cells between kept ones, down a column or along a row, come
+    back. A line's depth noise runs along its rays, which cross a wall at an angle, so a line
+    spills into the next row of cells with the points that lie deeper or shallower than the
+    rest: that row's mean is off the plane by 1-2 cm at 4 m while the surface there is the plane,
+    and dropping it cut rows of cells across a wall (up to 6 % of its area, changing with the
+    grid's phase). A neighbour crossing the slab lies at the element's outline, not between kept
+    cells, and stays out.
     """
     keep = np.zeros((img.height_px, img.width_px), bool)
     for e in elements:
@@ -695,6 +704,8 @@ def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float = 0.01,
         mad = float(np.median(np.abs(spread - np.median(spread))))
         ok = dist <= max(min_tol_m, sigmas * 1.4826 * mad)
         keep[rows[ok], cols[ok]] = True
+    if refill_px > 0:
+        keep |= _union(elements, keep.shape) & close_runs(keep, max_gap_px=refill_px)
     return remove_thin_parts(keep, min_width_px=min_width_px)
 
 
