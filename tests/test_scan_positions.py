@@ -187,7 +187,8 @@ def test_areas_follow_the_lines_not_the_grid(pos):
 @pytest.mark.parametrize("pos, angle", [((3.0, 2.0, 1.2), 61.0), ((2.5, 1.8, 1.2), 0.0)])
 def test_walls_end_at_the_room_corners(pos, angle):
     """Each wall of the box room ends where it meets its neighbours (the true corners, to half a
-    cell), not at whichever scan line came last (up to 17 cm short at these positions)."""
+    cell), not at whichever scan line came last (at be07553: up to 10 cm short of a corner, or
+    4 cm past it where the gap closing joined the neighbour's strip, at these positions)."""
     room = box_room()
     lines = scan_lines(room, _at(sim_config(), pos, angle), seed=0)
     result = extract_planes(lines.points, settings=LevelSettings(), scan=(lines.frame, lines.row))
