@@ -341,9 +341,11 @@ def bound_walls(candidates, *, up, settings: LevelSettings) -> list[tuple]:
     cos_min = math.cos(math.radians(_CORNER_MIN_DEG))
     out = []
     for i, (img, e, fam) in enumerate(candidates):
-        meets = [j for j, (_, f, _) in enumerate(candidates)
-                 if is_wall[i] and is_wall[j] and j != i and abs(float(np.asarray(e.normal) @ np.asarray(f.normal))) < cos_min
-                 and _walls_meet(cells[i], cells[j], e, f, reach=reach)]
+        meets = []
+        if is_wall[i]:
+            meets = [j for j, (_, f, _) in enumerate(candidates)
+                     if j != i and is_wall[j] and abs(float(np.asarray(e.normal) @ np.asarray(f.normal))) < cos_min
+                     and _walls_meet(cells[i], cells[j], e, f, reach=reach)]
         if not meets:
             out.append((img, e, fam))
             continue
