@@ -64,9 +64,12 @@ class Backend:
         return jax.device_put(arr, self._native)
 
     def to_numpy(self, x) -> np.ndarray:
-        """Copy an array of this backend to host memory as numpy."""
+        """Copy an array of this backend to host memory as numpy (a :class:`Padded` array's
+        first ``n`` rows)."""
         if isinstance(x, np.ndarray):
             return x
+        if isinstance(x, Padded):
+            return self.to_numpy(x.data)[:x.n]
         if self.name == "torch":
             return x.detach().cpu().numpy()
         return np.asarray(x)
@@ -133,6 +136,35 @@ class Backend:
 
             return jax.jit(fn, **kwargs)
         return fn
+
+
+@dataclass(frozen=True, eq=False)
+class Padded:
+    """A backend array padded along its first axis to a :func:`size_bucket` (jax compiles one
+    program per array shape, so kernels see a few bucketed shapes instead of every slab's own).
+
+    Attributes:
+        data: the padded array; rows ``n`` and after are padding (the producer says what they hold).
+        n: the number of real rows.
+    """
+
+    data: Any
+    n: int
+
+    def __len__(self) -> int:
+        return self.n
+
+
+def size_bucket(n: int, minimum: int = 1024, per_octave: int = 4) -> int:
+    """The padded length for ``n`` rows: ``minimum``, or the next of ``per_octave`` sizes evenly
+    spaced in each octave (2**e, 1.25 * 2**e, 1.5 * 2**e, 1.75 * 2**e at 4). At most 25 %
+    padding, and 4 compiled programs per doubling of the size."""
+    n = int(n)
+    if n <= minimum:
+        return int(minimum)
+    octave = (n - 1).bit_length() - 1  # 2**octave <= n - 1 < 2**(octave + 1)
+    step = max(1, (1 << octave) // per_octave)
+    return -(-n // step) * step
 
 
 def finite_rows(points: np.ndarray) -> np.ndarray:

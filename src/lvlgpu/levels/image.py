@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lvlgpu.backend import get_backend
+from lvlgpu.backend import Padded, get_backend
 from lvlgpu.errors import InputError
 from lvlgpu.levels.rotation import _check_rotation, check_rotation_matrix, hv_of_matrix, level_points, rotation_matrix
 
@@ -313,37 +313,25 @@ def _scatter_mean_xp(bk, index, depth, colors, size):
     if bk.name == "jax":
         sums = _segment_sum_jax(bk, values, xp.astype(idx, xp.int64), size)
     else:
-        sums = bk.scatter_add(idx, values, size)
-    sums = bk.to_numpy(bk.block(sums)).astype(np.float64)
+        sums = bk.to_numpy(bk.block(bk.scatter_add(idx, values, size))).astype(np.float64)
+    return _means_of_sums(sums, colors is not None)
+
+
+def _means_of_sums(sums: np.ndarray, colored: bool) -> CellMeans:
+    """CellMeans of (S, 2 or 5) host sums of [1, depth, R, G, B] per cell."""
     count = sums[:, 0].astype(np.int64)
     with np.errstate(invalid="ignore", divide="ignore"):
         means = sums[:, 1:] / count[:, None]
-    return CellMeans(count, means[:, 0], None if colors is None else means[:, 1:])
-
-
-def _bucket(n: int, minimum: int = 1024) -> int:
-    """The power of two at or above ``n`` (at least ``minimum``)."""
-    return max(minimum, 1 << max(0, int(n) - 1).bit_length())
-
-
-@functools.lru_cache(maxsize=None)
-def _segment_sum_kernel(rows: int, segments: int):
-    import jax
-
-    return jax.jit(lambda values, index: jax.ops.segment_sum(values, index, num_segments=segments))
+    return CellMeans(count, means[:, 0], means[:, 1:] if colored else None)
 
 
 def _segment_sum_jax(bk, values, index, size: int):
-    """jit-compiled segment sums with fixed shapes: the points padded to a power of two (zero
-    rows into a spare segment), the segments rounded up likewise, so images of any size share
-    a few compiled kernels instead of one per slab."""
-    xp = bk.xp
-    n = int(values.shape[0])
-    rows, segments = _bucket(n), _bucket(size + 1)
-    if rows > n:
-        values = xp.concatenate([values, xp.zeros((rows - n, values.shape[1]), dtype=values.dtype)])
-        index = xp.concatenate([index, xp.full((rows - n,), size, dtype=index.dtype)])
-    return _segment_sum_kernel(rows, segments)(values, index)[:size]
+    """jit-compiled segment sums with fixed shapes (:func:`lvlgpu.levels.jax_slabs.segment_sum`:
+    the rows and segments padded to size buckets on the host), so images of any size share a few
+    compiled kernels instead of one per slab."""
+    from lvlgpu.levels.jax_slabs import segment_sum
+
+    return segment_sum(bk, bk.to_numpy(values), bk.to_numpy(index), size)
 
 
 def _nonzero(bk, mask):
@@ -438,6 +426,9 @@ def level_image(points, colors=None, *, axis: str, level_m: float, thickness_m: 
 
         return level_image_chunked(pts, colors, axis=axis, level_m=level_m, thickness_m=thickness_m,
                                    qd_m=qd_m, frame=frame)
+    if bk.name == "jax":  # the bucketed kernels: a few compiled programs for every slab and cloud
+        return LevelledCloud(pts, colors, rotation_deg=rotation_deg, rotation=rotation, backend=backend,
+                             device=device).image(axis=axis, level_m=level_m, thickness_m=thickness_m, qd_m=qd_m)
     with _x64(bk):
         keep, a, b, c = _select_slab(bk, pts, axis, level_m, thickness_m, frame[2])
         return _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, frame)
@@ -527,10 +518,8 @@ def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, fram
         sub = _nonzero(bk, ok)
         keep, a, b, c = (_take(bk, x, sub) for x in (keep, a, b, c))
     n = int(keep.shape[0])
-    image_axes = IMAGE_AXES[axis]
     if n == 0:
-        return LevelImage(np.zeros((0, 0), np.float32), np.zeros((0, 0, 4), np.uint8), np.zeros((0, 0), np.int32),
-                          axis, image_axes, level_m, thickness_m, qd_m, (0.0, 0.0), rot, 0, matrix)
+        return _empty_image(axis, level_m, thickness_m, qd_m, frame)
     ox, oy = float(xp.min(a)), float(xp.min(b))
     width = int(math.floor((float(xp.max(a)) - ox) / qd_m)) + 1
     height = int(math.floor((float(xp.max(b)) - oy) / qd_m)) + 1
@@ -547,6 +536,12 @@ def _rasterise(bk, keep, a, b, c, colors, axis, level_m, thickness_m, qd_m, fram
     means = CellMeans(means.count, level_m + means.depth * (2.0 ** -bits), means.color)
     return _image_from_means(means, (height, width), axis, level_m, thickness_m, qd_m, (ox, oy), rot, n,
                              matrix)
+
+
+def _empty_image(axis, level_m, thickness_m, qd_m, frame) -> LevelImage:
+    """The 0x0 image of a slab without points."""
+    return LevelImage(np.zeros((0, 0), np.float32), np.zeros((0, 0, 4), np.uint8), np.zeros((0, 0), np.int32),
+                      axis, IMAGE_AXES[axis], level_m, thickness_m, qd_m, (0.0, 0.0), frame[0], 0, frame[1])
 
 
 def _image_from_means(means: CellMeans, shape, axis, level_m, thickness_m, qd_m, origin, rot, n,
@@ -595,16 +590,27 @@ class LevelledCloud:
         self._frame = level_frame(rotation_deg, rotation)
         self.rotation_deg = self._frame[0]
         self._bk = get_backend(backend, device)
+        self._n = int(pts.shape[0])
+        # jax: the rows padded with NaN to a size bucket (NaN is in no slab), so that clouds of
+        # nearby sizes run the same compiled programs (lvlgpu.levels.jax_slabs)
+        self._padded = self._bk.name == "jax"
         with _x64(self._bk):
-            self._points = self._bk.asarray(pts)
-            self._colors = None if colors is None else self._bk.asarray(colors)
+            if self._padded:
+                from lvlgpu.levels.jax_slabs import pad_rows
+
+                self._points = pad_rows(self._bk, pts, np.nan).data
+                self._colors = None if colors is None else pad_rows(self._bk, colors, 0)
+            else:
+                self._points = self._bk.asarray(pts)
+                self._colors = None if colors is None else self._bk.asarray(colors)
         self._coords: dict[str, object] = {}
 
     def __len__(self) -> int:
-        return int(self._points.shape[0])
+        return self._n
 
     def coordinate(self, axis: str):
-        """(N,) float64 levelled coordinate along ``axis`` (a backend array, cached)."""
+        """(N,) float64 levelled coordinate along ``axis`` (a backend array, cached); on jax a
+        :class:`lvlgpu.backend.Padded` one (rows past N are NaN)."""
         axis = check_axis(axis)
         if axis not in self._coords:
             bk = self._bk
@@ -613,7 +619,7 @@ class LevelledCloud:
                     col = bk.xp.astype(self._points[:, AXIS_INDEX[axis]], bk.xp.float64)
                 else:
                     col = _levelled_column(bk.xp, self._points, self._frame[2], AXIS_INDEX[axis])
-            self._coords[axis] = col
+            self._coords[axis] = Padded(col, self._n) if self._padded else col
         return self._coords[axis]
 
     def slab_coordinate(self, axis: str, index):
@@ -623,18 +629,32 @@ class LevelledCloud:
         axis = check_axis(axis)
         bk = self._bk
         with _x64(bk):
-            # jax compiles each eager op for each new shape: a slab's own rows would compile
-            # anew per slab, so there the whole column is levelled once and cached
-            if axis in self._coords or self._frame[2] is None or bk.name == "jax":
+            if self._padded:  # jax: the slab's indices are host ones (see slab)
+                return self._host_column(axis)[np.asarray(index)]
+            if axis in self._coords or self._frame[2] is None:
                 return _take(bk, self.coordinate(axis), index)
             return _levelled_column(bk.xp, _take(bk, self._points, index), self._frame[2], AXIS_INDEX[axis])
 
     def slab(self, axis: str, level_m: float, thickness_m: float):
-        """Indices (input order, backend int64) of the points with level_m - t/2 <= c < level_m + t/2."""
+        """Indices (input order, backend int64) of the points with level_m - t/2 <= c < level_m + t/2
+        (on jax host numpy ones: a new shape per slab would compile every program anew; the
+        slab's images there come from masks over the whole padded cloud)."""
         c = self.coordinate(axis)
         lo, hi = float(level_m) - thickness_m / 2.0, float(level_m) + thickness_m / 2.0
         with _x64(self._bk):
+            if self._padded:
+                from lvlgpu.levels.jax_slabs import slab_mask
+
+                return np.flatnonzero(slab_mask(c, lo, hi))
             return _nonzero(self._bk, (c >= lo) & (c < hi))
+
+    def _host_column(self, axis: str) -> np.ndarray:
+        """(N,) float64 host copy of a levelled coordinate (jax: the slabs' rows are gathered on
+        the host; the column is copied once per axis)."""
+        key = ("host", axis)
+        if key not in self._coords:
+            self._coords[key] = self._bk.to_numpy(self.coordinate(axis))
+        return self._coords[key]
 
     def image(self, *, axis: str, level_m: float, thickness_m: float, qd_m: float, slab=None) -> LevelImage:
         """The level image of one slab; identical to :func:`level_image` of the same cloud.
@@ -646,6 +666,8 @@ class LevelledCloud:
         axis, level_m, thickness_m, qd_m, _ = _check_level_args(axis, level_m, thickness_m, qd_m,
                                                                 self.rotation_deg)
         bk = self._bk
+        if self._padded:  # the slab is the mask of its bounds (``slab`` would give these rows)
+            return self._padded_image(axis, level_m, thickness_m, qd_m)
         keep = self.slab(axis, level_m, thickness_m) if slab is None else slab
         ia, ib = (a for a in IMAGE_AXES[axis])
         with _x64(bk):
@@ -653,3 +675,23 @@ class LevelledCloud:
             b = self.slab_coordinate(ib, keep)
             c = _take(bk, self.coordinate(axis), keep)
             return _rasterise(bk, keep, a, b, c, self._colors, axis, level_m, thickness_m, qd_m, self._frame)
+
+    def _padded_image(self, axis: str, level_m: float, thickness_m: float, qd_m: float) -> LevelImage:
+        """:meth:`image` on jax: the bucketed kernels of :mod:`lvlgpu.levels.jax_slabs` (the same
+        formulas as :func:`_rasterise`, so the same image)."""
+        from lvlgpu.levels.jax_slabs import slab_sums
+
+        bk = self._bk
+        ia, ib = IMAGE_AXES[axis]
+        bits = depth_bits(thickness_m)
+        lo, hi = level_m - thickness_m / 2.0, level_m + thickness_m / 2.0
+        with _x64(bk):
+            got = slab_sums(bk, self.coordinate(axis), self.coordinate(ia), self.coordinate(ib), self._colors,
+                            lo=lo, hi=hi, level_m=level_m, qd_m=qd_m, bits=bits)
+        if got is None:
+            return _empty_image(axis, level_m, thickness_m, qd_m, self._frame)
+        n, origin, shape, sums = got
+        means = _means_of_sums(sums, self._colors is not None)
+        means = CellMeans(means.count, level_m + means.depth * (2.0 ** -bits), means.color)
+        return _image_from_means(means, shape, axis, level_m, thickness_m, qd_m, origin, self._frame[0], n,
+                                 self._frame[1])

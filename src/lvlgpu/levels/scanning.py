@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lvlgpu.backend import get_backend
+from lvlgpu.backend import Padded, get_backend
 from lvlgpu.errors import InputError
 from lvlgpu.levels.image import AXIS_INDEX, _positive, check_axis
 from lvlgpu.levels.image import level_frame
@@ -114,6 +114,18 @@ def _histogram(bk, c, step_m: float, with_sums: bool, *, from_minimum: bool = Fa
     return counts, edges, level_sums(counts, sums_q, edges, bits)
 
 
+def _padded_histogram(bk, column, step_m: float):
+    """(finite points, (counts, edges, sums)) of a :class:`Padded` column on jax, as
+    :func:`_histogram` gives them with ``from_minimum`` (the same bins and exact sums)."""
+    from lvlgpu.levels.jax_slabs import histogram
+
+    got = histogram(bk, column, step_m, lambda lo, hi: histogram_bins(lo, hi, step_m, from_minimum=True))
+    if got is None:
+        raise InputError("no finite points", key="points")
+    n, counts, sums_q, (_, _, _, edges, bits) = got
+    return n, (counts, edges, level_sums(counts, sums_q, edges, bits))
+
+
 def _run(bk, fn, *args):
     if bk.name == "jax":
         import jax
@@ -188,6 +200,8 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
     bk = get_backend(backend, device)
 
     def go():
+        if isinstance(coordinate, Padded):  # jax: masked, on bucketed shapes (no compile per cloud)
+            return _padded_histogram(bk, coordinate, step_m)
         if coordinate is None:
             c = _axis_coords(bk, points, axis, rmat)
         else:  # the caller's levelled coordinate along this axis (no second pass over the points)
