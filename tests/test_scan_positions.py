@@ -5,8 +5,9 @@ The sweeps use the laser's truth as the cloud (:func:`lvlgpu.sim.lines.scan_line
 scanner's 648 x 486 rows, lines 2 degrees apart, each point's frame and row, depth noise of a
 0.1 px stripe error), which has the structure the rangefinder gives at a fraction of a rendered
 scan's cost; the rendered path (frames, ``lvlgpu cloud``, ``lvlgpu planes``) runs at the issue's
-own failing position. A turntable mount (another issue) joins here as one more device: give
-``_sweep`` its config (see ``DEVICES``)."""
+own failing position. Each sweep runs the default LevelSettings on every installed backend
+(numpy, torch, jax) for the test scanner, and on numpy for the realistic device; the turntable's
+sweep is tests/test_turntable_positions.py."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import pytest
 
 from conftest import installed_backends
 from lvlgpu.config import LevelSettings
+from lvlgpu.planes.elements import scan_max_gap_m
 from lvlgpu.planes.extract import extract_planes
 from lvlgpu.sim.lines import covered_bands_m2, scan_lines
 from lvlgpu.sim.room import box_room, default_room
@@ -28,11 +30,13 @@ WALL_MARGIN_M = 0.7  # a tripod's head stands at least this far from a wall
 MIN_COVERED_M2 = 2.0
 AREA_TOLERANCE = 0.30
 OFF_SURFACE_M2 = 1.0
-# the scanners a sweep runs for: name -> (config factory, the level images' max gap, m). Lines 4
-# degrees apart are 0.3-0.35 m apart on a wall 4.5-5 m away, past the default 0.25 m (set for
-# 2 degrees): the realistic device is run with --max-gap 0.45. A turntable mount joins here.
-DEVICES = {"test": (lambda: sim_config(), 0.25), "realistic": (lambda: realistic_config(steps=90), 0.45)}
+# the scanners a sweep runs for, with the default LevelSettings: the gap closing's limit follows
+# each scan's own angular step (scan_max_gap_m: 0.25 m for the test scanner's lines 2 degrees
+# apart, 0.5 m for the realistic device's 4 degrees, 0.3-0.35 m apart on a far wall). The
+# turntable's sweep is tests/test_turntable_positions.py (its objects need scaled thresholds).
+DEVICES = {"test": lambda: sim_config(), "realistic": lambda: realistic_config(steps=90)}
 LINE_CELLS_M = 0.1  # a noisy line takes up to two cells: lines this much past the max gap still close
+BACKENDS = [b for b in ("numpy", "torch", "jax") if b in installed_backends()]
 
 
 def _positions(room, n: int, seed: int):
@@ -90,45 +94,66 @@ def _problems(room, lines, records, max_gap_m: float = 0.25) -> list[str]:
 
 
 def _sweep(room, positions, *, device: str = "test", backend: str = "numpy") -> dict:
-    make, max_gap = DEVICES[device]
-    config, settings = make(), LevelSettings(backend=backend, max_gap_m=max_gap)
+    config, settings = DEVICES[device](), LevelSettings(backend=backend)
     failures = {}
     for k, (pos, angle) in enumerate(positions):
         lines = scan_lines(room, _at(config, pos, angle), seed=k)
         result = extract_planes(lines.points, settings=settings, scan=(lines.frame, lines.row))
-        bad = _problems(room, lines, result.records, max_gap)
+        bad = _problems(room, lines, result.records, scan_max_gap_m(settings.max_gap_m, lines.frame))
         if bad:
             failures[f"head {np.round(pos, 2).tolist()} start {angle:.1f}"] = bad
     return failures
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("name", ["box", "furnished"])
-def test_every_covered_wall_found_across_20_positions(name):
+def test_every_covered_wall_found_across_20_positions(name, backend):
+    """On every installed backend (jax's level images run on bucketed shapes, so 20 scans of
+    their own sizes compile a few programs, not some 300 each: see docs/levels.md)."""
     room = box_room() if name == "box" else default_room()
-    failures = _sweep(room, _positions(room, 20, seed=21))
+    failures = _sweep(room, _positions(room, 20, seed=21), backend=backend)
     assert not failures, failures
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backend", [b for b in ("torch", "jax") if b in installed_backends()])
+@pytest.mark.parametrize("backend", [b for b in BACKENDS if b != "numpy"])
 def test_positions_on_other_backends(backend):
-    """The issue's failing position of the box room, and on torch one of the furnished room (jax
-    compiles per array shape and every position's slabs have their own: 140 s for the first
-    position on a loaded 2-core machine, 5 s for it again)."""
-    cases = [(box_room(), [((3.0, 2.0, 1.2), 61.0)])]
-    if backend == "torch":
-        cases.append((default_room(), _positions(default_room(), 1, seed=6)))
+    """The issue's failing position of the box room, and one of the furnished room."""
+    cases = [(box_room(), [((3.0, 2.0, 1.2), 61.0)]), (default_room(), _positions(default_room(), 1, seed=6))]
     for room, positions in cases:
         failures = _sweep(room, positions, backend=backend)
         assert not failures, failures
 
 
-def test_realistic_device_across_positions():
-    """The realistic device's scan: 90 steps (lines 4 degrees apart, 20-35 cm on a far wall)."""
-    for room, seed in ((box_room(), 7), (default_room(), 8)):
-        failures = _sweep(room, _positions(room, 3, seed=seed), device="realistic")
-        assert not failures, failures
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["box", "furnished"])
+def test_realistic_device_across_20_positions(name):
+    """The realistic device's scan, 90 steps (lines 4 degrees apart, 20-35 cm on a far wall), with
+    the default settings: the gap closing's limit follows the scan's step (0.5 m here; with a
+    fixed 0.25 m the far wall is cut into bands: 1 of the first 6 heads fails in each room)."""
+    room = box_room() if name == "box" else default_room()
+    failures = _sweep(room, _positions(room, 20, seed=21), device="realistic")
+    assert not failures, failures
+
+
+def test_realistic_gap_limit_follows_the_step():
+    """scan_max_gap_m: 0.25 m at 180 steps, 0.5 m at 90, never below the setting; and the
+    realistic device at a head where the fixed 0.25 m found 4.65 m^2 of the far wall's 8.2 (0.5 m: 8.36)."""
+    frames = np.arange(180, dtype=np.int32)
+    assert scan_max_gap_m(0.25, frames) == 0.25
+    assert scan_max_gap_m(0.25, frames[:90]) == pytest.approx(0.5)
+    assert scan_max_gap_m(0.25, np.arange(360, dtype=np.int32)) == 0.25
+    assert scan_max_gap_m(0.0, frames[:90]) == 0.0
+    room = box_room()
+    lines = scan_lines(room, _at(DEVICES["realistic"](), (4.29, 2.28, 1.35), 32.1), seed=0)
+    wall = room.surface("wall_west")
+    covered = sum(covered_bands_m2(lines, room, wall.id, max_gap_m=0.5 + LINE_CELLS_M))
+    scan = (lines.frame, lines.row)
+    result = extract_planes(lines.points, scan=scan)
+    assert result.settings.max_gap_m == pytest.approx(0.5)
+    found = sum(p["area_m2"] for p in result.records if _on(p, wall))
+    assert abs(found - covered) <= AREA_TOLERANCE * covered, (found, covered)
 
 
 def test_one_wall_family_still_levels_its_perpendicular():

@@ -125,6 +125,30 @@ def coverage_mask(count, *, min_fraction: float = 0.5, window_px: int = 5, min_c
     return occ & ((c >= min_fraction * mean) | (mean < min_count) | ~eq7_boundary(occ))
 
 
+SCAN_GAP_STEP_DEG = 2.0  # LevelSettings.max_gap_m is set for lines this far apart (180 steps a turn)
+
+
+def scan_max_gap_m(max_gap_m: float, frame) -> float:
+    """The gap closing's limit on a rotary scan's cloud: ``max_gap_m`` scaled by the scan's own
+    angular step over :data:`SCAN_GAP_STEP_DEG`, never below ``max_gap_m``.
+
+    A scan's K frames are one full turn (``scan.steps``), so its lines are 360/K degrees apart and
+    lie d * 2 pi / K apart on a wall d away, the gap the closing must bridge. The default 0.25 m
+    bridges lines 2 degrees apart up to 7 m away; lines 4 degrees apart (the realistic device's 90
+    steps) are 0.3-0.35 m apart on a room's far wall, and get 0.5 m: the same 7 m. K is read off
+    the frames, max(frame) + 1 (a cloud keeps every frame that has a point).
+
+    Args:
+        max_gap_m: the settings' limit (0 keeps the closing off).
+        frame: (N,) the points' frame numbers.
+    """
+    f = np.asarray(frame)
+    if max_gap_m <= 0 or f.size == 0 or not np.issubdtype(f.dtype, np.integer):
+        return max_gap_m
+    steps = int(f.max()) + 1
+    return max_gap_m * max(1.0, (360.0 / steps) / SCAN_GAP_STEP_DEG)
+
+
 def scan_gap_px(mask, *, axis: int, max_gap_px: int, min_share: float = 0.2) -> int:
     """The regular gap between scan lines along one image axis, in cells (0: none).
 

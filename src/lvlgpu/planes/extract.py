@@ -206,7 +206,10 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     Args:
         points: (N, 3) float points, metres (non-finite rows are skipped).
         colors: optional (N, 3) uint8 RGB.
-        settings: qD, min area, level step, slab thickness, polygon method, backend, device.
+        settings: qD, min area, level step, slab thickness, polygon method, backend, device. With
+            ``scan``, ``max_gap_m`` is the gap of lines 2 degrees apart and scales with the scan's
+            angular step (:func:`lvlgpu.planes.elements.scan_max_gap_m`; the result's settings
+            hold the limit used).
         progress: a tqdm-like factory, called as ``progress(total=L, desc="planes", unit="level")``
             (the same contract as :func:`lvlgpu.rangefinder.scan_to_cloud`).
         min_width_px: parts of the level images narrower than this (cells) are removed first.
@@ -231,9 +234,14 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     Returns:
         A :class:`PlanesResult`, planes sorted by area, largest first.
     """
+    import dataclasses
+
     from lvlgpu.levels.frame import find_frame
+    from lvlgpu.planes.elements import scan_max_gap_m
 
     settings = LevelSettings() if settings is None else settings
+    if scan is not None:  # the gaps between a rotary scan's lines as its own angular step sets them
+        settings = dataclasses.replace(settings, max_gap_m=scan_max_gap_m(settings.max_gap_m, scan[0]))
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     pts, cols = _check_cloud(points, colors)

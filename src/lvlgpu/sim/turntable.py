@@ -48,10 +48,12 @@ BLOOM_SIGMA_PX = 4.0
 BLOOM_SHARE = 0.25
 SUBCOLUMNS = (-1.0 / 3.0, 0.0, 1.0 / 3.0)
 
-# surface ids (the truth's "surface" codes)
-WALL, FLOOR, TABLE, RIM, CYLINDER, CAP, SPHERE = range(7)
-SURFACE_NAMES = ("wall", "floor", "table", "rim", "cylinder", "cap", "sphere")
+# surface ids (the truth's "surface" codes); a box's top and its four sides (its own +x, -x, +y, -y)
+WALL, FLOOR, TABLE, RIM, CYLINDER, CAP, SPHERE, BOX_TOP, BOX_XP, BOX_XM, BOX_YP, BOX_YM = range(12)
+SURFACE_NAMES = ("wall", "floor", "table", "rim", "cylinder", "cap", "sphere", "box_top", "box_xp", "box_xm",
+                 "box_yp", "box_ym")
 BACKGROUND = (WALL, FLOOR)
+BOX_FACES = (BOX_TOP, BOX_XP, BOX_XM, BOX_YP, BOX_YM)
 
 
 @dataclass(frozen=True)
@@ -70,10 +72,39 @@ class TurntableScene:
     marker_radius_m: float = 0.085  # the markers' centres from the axis
     marker_side_m: float = 0.02
     marker_angles_deg: tuple[float, ...] = (20.0, 110.0, 200.0, 290.0)
+    # what stands on the table: any of "cylinder", "sphere", "box"
+    objects: tuple[str, ...] = ("cylinder", "sphere")
+    box_xy_m: tuple[float, float] = (0.0, 0.0)  # the box's centre on the table
+    box_size_m: tuple[float, float, float] = (0.07, 0.05, 0.04)  # along its own x and y; its height
+    box_yaw_deg: float = 0.0  # its own x from the table's x, counter-clockwise about z
 
     @property
     def top_m(self) -> float:
-        return max(self.cylinder_height_m, self.sphere_center_m[2] + self.sphere_radius_m)
+        tops = [0.0]
+        if "cylinder" in self.objects:
+            tops.append(self.cylinder_height_m)
+        if "sphere" in self.objects:
+            tops.append(self.sphere_center_m[2] + self.sphere_radius_m)
+        if "box" in self.objects:
+            tops.append(self.box_size_m[2])
+        return max(tops)
+
+    def box_faces(self) -> dict[int, tuple[np.ndarray, float]]:
+        """{surface id: (unit normal (3,), offset)} of the box's top and sides, table frame (the
+        face is normal . p = offset, the normal pointing out of the box)."""
+        a = math.radians(self.box_yaw_deg)
+        ex, ey = np.array([math.cos(a), math.sin(a), 0.0]), np.array([-math.sin(a), math.cos(a), 0.0])
+        c = np.array([self.box_xy_m[0], self.box_xy_m[1], 0.0])
+        hx, hy, h = self.box_size_m[0] / 2.0, self.box_size_m[1] / 2.0, self.box_size_m[2]
+        return {BOX_TOP: (np.array([0.0, 0.0, 1.0]), h), BOX_XP: (ex, float(ex @ c) + hx),
+                BOX_XM: (-ex, float(-ex @ c) + hx), BOX_YP: (ey, float(ey @ c) + hy), BOX_YM: (-ey, float(-ey @ c) + hy)}
+
+    def box_local(self, p: np.ndarray) -> np.ndarray:
+        """Table-frame points (N, 3) in the box's own frame (origin at its foot's centre)."""
+        a = math.radians(self.box_yaw_deg)
+        q = np.asarray(p, np.float64) - np.array([self.box_xy_m[0], self.box_xy_m[1], 0.0])
+        return np.stack([math.cos(a) * q[:, 0] + math.sin(a) * q[:, 1], -math.sin(a) * q[:, 0] + math.cos(a) * q[:, 1],
+                         q[:, 2]], axis=1)
 
 
 def turntable_config(*, steps: int | None = None, width: int | None = None,
@@ -179,14 +210,33 @@ def _hit_objects(scene: TurntableScene, o, d):
     t = _vertical_cylinder(o, d, 0.0, 0.0, scene.table_radius_m)
     z = at(t, 2)
     take(t, RIM, (z <= 0.0) & (z >= -scene.rim_depth_m))
-    cx, cy = scene.cylinder_xy_m
-    t = _vertical_cylinder(o, d, cx, cy, scene.cylinder_radius_m)
-    z = at(t, 2)
-    take(t, CYLINDER, (z >= 0.0) & (z <= scene.cylinder_height_m))
-    t = _plane(o, d, 2, scene.cylinder_height_m)
-    take(t, CAP, (at(t, 0) - cx) ** 2 + (at(t, 1) - cy) ** 2 <= scene.cylinder_radius_m ** 2)
-    take(_sphere(o, d, scene.sphere_center_m, scene.sphere_radius_m), SPHERE, np.ones(len(d), bool))
+    if "cylinder" in scene.objects:
+        cx, cy = scene.cylinder_xy_m
+        t = _vertical_cylinder(o, d, cx, cy, scene.cylinder_radius_m)
+        z = at(t, 2)
+        take(t, CYLINDER, (z >= 0.0) & (z <= scene.cylinder_height_m))
+        t = _plane(o, d, 2, scene.cylinder_height_m)
+        take(t, CAP, (at(t, 0) - cx) ** 2 + (at(t, 1) - cy) ** 2 <= scene.cylinder_radius_m ** 2)
+    if "sphere" in scene.objects:
+        take(_sphere(o, d, scene.sphere_center_m, scene.sphere_radius_m), SPHERE, np.ones(len(d), bool))
+    if "box" in scene.objects:
+        for code, (n, off) in scene.box_faces().items():
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (off - np.broadcast_to(o, d.shape) @ n) / (d @ n)
+            t = np.where(np.isfinite(t) & (d @ n < 0), t, np.inf)  # a face is met from outside only
+            hit = np.broadcast_to(o, d.shape) + np.where(np.isfinite(t), t, 0.0)[:, None] * d
+            take(t, code, _on_box_face(scene, hit, code))
     return best, sid
+
+
+def _on_box_face(scene: TurntableScene, p: np.ndarray, code: int) -> np.ndarray:
+    """(N,) bool: points of a box face's plane that lie within the face."""
+    q = scene.box_local(p)
+    hx, hy, h = scene.box_size_m[0] / 2.0, scene.box_size_m[1] / 2.0, scene.box_size_m[2]
+    eps = 1e-12
+    in_x, in_y, in_z = np.abs(q[:, 0]) <= hx + eps, np.abs(q[:, 1]) <= hy + eps, (q[:, 2] >= 0.0) & (q[:, 2] <= h + eps)
+    return {BOX_TOP: in_x & in_y, BOX_XP: in_y & in_z, BOX_XM: in_y & in_z, BOX_YP: in_x & in_z,
+            BOX_YM: in_x & in_z}[code]
 
 
 def _hit_background(scene: TurntableScene, o, d):
@@ -285,8 +335,11 @@ def true_rgb(scene: TurntableScene, sid: np.ndarray, p: np.ndarray) -> np.ndarra
         return (60 + 30 * np.sin(tau * (z - sz) / 0.04), 120 + 40 * np.sin(np.arctan2(y - sy, x - sx)),
                 185 + 25 * np.cos(tau * (x - sx) / 0.05))
 
+    def box(x, y, z):  # cardboard
+        return 185 + 15 * np.sin(tau * (x + y) / 0.03), 150 + 10 * np.sin(tau * z / 0.025), 105 + 0 * x
+
     for code, fn in ((WALL, wall), (FLOOR, floor), (TABLE, table), (RIM, rim), (CYLINDER, cylinder),
-                     (CAP, cap), (SPHERE, sphere)):
+                     (CAP, cap), (SPHERE, sphere)) + tuple((f, box) for f in BOX_FACES):
         m = np.flatnonzero(sid == code)
         if m.size:
             q = p[m]
@@ -341,16 +394,7 @@ class _Rig:
         self.cand = np.flatnonzero(cand)
 
     def _emitter(self):
-        """The laser emitter, rest frame: on the sheet, beside the camera, at the camera's height
-        and distance from the axis."""
-        c = self.centre
-        n = self.plane_n
-        g = np.cross(n, [0.0, 0.0, 1.0])
-        g /= np.linalg.norm(g)
-        if g @ c < 0:
-            g = -g
-        dist = math.hypot(c[0], c[1])
-        return np.array([g[0] * dist, g[1] * dist, c[2]])
+        return _emitter(self.centre, self.plane_n)
 
     def rays(self, u, v):
         pts = np.stack([u, v], axis=1).astype(np.float64)[:, None, :]
@@ -437,6 +481,93 @@ class _Rig:
         return t, sid, rest, rotate_z(rest, -phi)
 
 
+def _emitter(centre, plane_n):
+    """The laser emitter, rest frame: on the sheet, beside the camera, at the camera's height
+    and distance from the axis."""
+    g = np.cross(plane_n, [0.0, 0.0, 1.0])
+    g /= np.linalg.norm(g)
+    if g @ centre < 0:
+        g = -g
+    dist = math.hypot(centre[0], centre[1])
+    return np.array([g[0] * dist, g[1] * dist, centre[2]])
+
+
+def turntable_lines(config: ScanSetConfig, scene: TurntableScene, *, noise_px: float = 0.1, seed: int = 0,
+                    rays_per_row: float = 3.0):
+    """A turntable scan's cloud straight from the laser's truth, without rendering (the
+    turntable's :func:`lvlgpu.sim.lines.scan_lines`): per frame, the sheet's rays from the
+    emitter meet the table and its objects (the still wall and floor, which the working volume
+    drops, give no point); a point the camera sees is kept with its frame and its camera row
+    (one point per row, the ray nearest the row's centre), in the table frame, as ``lvlgpu cloud``
+    writes a turntable's cloud. Depth noise along the camera's ray as a stripe ``noise_px`` off
+    gives it (D = h f / u).
+
+    Returns:
+        :class:`lvlgpu.sim.lines.ScanLines` (surface ids of this module).
+    """
+    from lvlgpu.rangefinder.device import head_rotation
+    from lvlgpu.sim.lines import ScanLines
+
+    cal, cam = config.calibration, config.camera
+    m = head_rotation(cal)  # camera -> rest
+    centre = m @ -np.asarray(cal.head_center_m, np.float64)
+    plane_n = m @ np.asarray(cal.laser_plane[:3], np.float64)
+    emitter = _emitter(centre, plane_n)
+    k_mat, dist = np.asarray(cal.camera_matrix, np.float64), np.asarray(cal.distortion, np.float64)
+    # the sheet's fan: from the emitter towards the axis (horizontal, in the sheet) and up
+    inward = -np.array([emitter[0], emitter[1], 0.0]) / math.hypot(emitter[0], emitter[1])
+    reach = math.hypot(emitter[0], emitter[1])
+    lo = math.atan2(-scene.rim_depth_m - emitter[2], reach - scene.table_radius_m) - 0.02
+    hi = math.atan2(scene.top_m - emitter[2], reach + scene.table_radius_m) + 0.02
+
+    def fan(n):
+        theta = np.linspace(lo, hi, n)
+        return np.cos(theta)[:, None] * inward[None, :] + np.sin(theta)[:, None] * np.array([0.0, 0.0, 1.0])
+
+    # as many rays as the rows the fan spans on the table's axis plane, rays_per_row each
+    probe = fan(64)
+    on_axis = (emitter[None, :] + (reach / (probe @ inward))[:, None] * probe - centre[None, :]) @ m
+    v = cv2.projectPoints(on_axis.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), k_mat, dist)[0][:, 0, 1]
+    dirs = fan(int(rays_per_row * min(cam.height_px, np.ptp(v) + 2)) + 2)
+    bg_t, _ = _hit_background(scene, emitter[None, :], dirs)
+    rng = np.random.default_rng([seed, 0x7AB1])
+    h, f = config.laser.baseline_m, float(k_mat[0, 0])
+    # every frame's rays at once, each turned into the table frame by its frame's angle
+    phi = np.radians(np.asarray(config.scan.angles_deg(), np.float64))
+    frame = np.repeat(np.arange(len(phi)), len(dirs))
+    d_t = _rotate_each(np.tile(dirs, (len(phi), 1)), -phi[frame])
+    e_t = _rotate_each(np.broadcast_to(emitter, d_t.shape), -phi[frame])
+    t, sid = _hit_objects(scene, e_t, d_t)
+    hit = np.flatnonzero(np.isfinite(t) & (t < np.tile(bg_t, len(phi))))
+    table = e_t[hit] + t[hit, None] * d_t[hit]
+    o_cam = _rotate_each(np.broadcast_to(centre, (len(hit), 3)), -phi[frame[hit]])
+    t_cam, _ = _hit_objects(scene, o_cam, table - o_cam)
+    rest = _rotate_each(table, phi[frame[hit]])
+    cam_pts = (rest - centre[None, :]) @ m  # rest -> camera: m.T p, row-wise
+    uv = cv2.projectPoints(cam_pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), k_mat, dist)[0][:, 0]
+    row = np.rint(uv[:, 1]).astype(np.int64)
+    seen = (t_cam >= 1.0 - 1e-7) & (cam_pts[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= cam.width_px - 1) \
+        & (row >= 0) & (row < cam.height_px)
+    idx = np.flatnonzero(seen)
+    # one point per frame and row: the ray whose image lies nearest the row's centre
+    key = frame[hit[idx]] * cam.height_px + row[idx]
+    order = idx[np.lexsort((np.abs(uv[idx, 1] - row[idx]), key))]
+    key = frame[hit[order]] * cam.height_px + row[order]
+    first = order[np.r_[True, key[1:] != key[:-1]]] if len(order) else order
+    depth = np.linalg.norm(cam_pts[first], axis=1)
+    noisy = h * f / (h * f / depth + noise_px * rng.standard_normal(len(first)))
+    ray = table[first] - o_cam[first]
+    points = o_cam[first] + ray * (noisy / depth)[:, None]
+    return ScanLines(points, frame[hit[first]].astype(np.int32), row[first].astype(np.int32),
+                     sid[hit[first]].astype(np.int32))
+
+
+def _rotate_each(v, phi):
+    """(N, 3) vectors each turned about z by its own angle (N,)."""
+    c, s = np.cos(phi), np.sin(phi)
+    return np.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1], v[:, 2]], axis=1)
+
+
 def _reflectance(rgb):
     """The green laser's share reflected: the green albedo (0-1)."""
     return rgb[:, 1] / 255.0
@@ -516,15 +647,32 @@ def surface_distance(scene: TurntableScene, p: np.ndarray):
     cands.append(np.hypot(z, edge))
     rim_out = np.maximum(np.maximum(z, -scene.rim_depth_m - z), 0.0)
     cands.append(np.hypot(r - scene.table_radius_m, rim_out))
-    cx, cy = scene.cylinder_xy_m
-    rc = np.hypot(x - cx, y - cy)
-    hz = scene.cylinder_height_m
-    out_z = np.maximum(np.maximum(-z, z - hz), 0.0)
-    cands.append(np.hypot(rc - scene.cylinder_radius_m, out_z))
-    cands.append(np.hypot(z - hz, np.maximum(rc - scene.cylinder_radius_m, 0.0)))
-    cands.append(np.abs(np.linalg.norm(p - np.asarray(scene.sphere_center_m), axis=1) - scene.sphere_radius_m))
+    codes = [TABLE, RIM]
+    if "cylinder" in scene.objects:
+        cx, cy = scene.cylinder_xy_m
+        rc = np.hypot(x - cx, y - cy)
+        hz = scene.cylinder_height_m
+        out_z = np.maximum(np.maximum(-z, z - hz), 0.0)
+        cands.append(np.hypot(rc - scene.cylinder_radius_m, out_z))
+        cands.append(np.hypot(z - hz, np.maximum(rc - scene.cylinder_radius_m, 0.0)))
+        codes += [CYLINDER, CAP]
+    if "sphere" in scene.objects:
+        cands.append(np.abs(np.linalg.norm(p - np.asarray(scene.sphere_center_m), axis=1) - scene.sphere_radius_m))
+        codes.append(SPHERE)
+    if "box" in scene.objects:  # the distance to each face's rectangle
+        q = scene.box_local(p)
+        half = np.array([scene.box_size_m[0] / 2.0, scene.box_size_m[1] / 2.0])
+        h = scene.box_size_m[2]
+        out_xy = np.maximum(np.abs(q[:, :2]) - half, 0.0)
+        out_z = np.maximum(np.maximum(-q[:, 2], q[:, 2] - h), 0.0)
+        cands.append(np.hypot(q[:, 2] - h, np.hypot(out_xy[:, 0], out_xy[:, 1])))
+        for axis, sign, code in ((0, 1, BOX_XP), (0, -1, BOX_XM), (1, 1, BOX_YP), (1, -1, BOX_YM)):
+            other = out_xy[:, 1 - axis]
+            cands.append(np.sqrt((sign * q[:, axis] - half[axis]) ** 2 + other ** 2 + out_z ** 2))
+            codes.append(code)
+        codes.insert(len(codes) - 4, BOX_TOP)
     d = np.stack(cands, axis=1)
-    codes = np.array([TABLE, RIM, CYLINDER, CAP, SPHERE])
+    codes = np.array(codes)
     i = np.argmin(d, axis=1)
     return d[np.arange(len(p)), i], codes[i]
 
@@ -542,4 +690,8 @@ def nearest_surface_point(scene: TurntableScene, p: np.ndarray, sid: np.ndarray)
     c = np.asarray(scene.sphere_center_m)
     v = q[m] - c
     q[m] = c + v / np.linalg.norm(v, axis=1, keepdims=True) * scene.sphere_radius_m
+    if "box" in scene.objects:
+        for code, (n, off) in scene.box_faces().items():
+            m = sid == code
+            q[m] -= (q[m] @ n - off)[:, None] * n[None, :]
     return q
