@@ -42,6 +42,7 @@ MIN_COVERED_M2 = 2.0 * S * S
 AREA_TOLERANCE = 0.30
 OFF_SURFACE_M2 = 1.0 * S * S
 ON_PLANE_M = 0.05 * S
+COS_2_DEG = math.cos(math.radians(2.0))  # a plane's normal within 2 degrees of its surface's
 LINE_CELLS_M = 0.1 * S  # a noisy line takes up to two cells (as tests/test_scan_positions.py)
 
 
@@ -119,7 +120,7 @@ def _true_surfaces(scene):
 def _on(record, n, off) -> bool:
     """The record's plane is the face n . p = off (its normal may point either way)."""
     dot = float(np.dot(record["normal"], n))
-    return abs(dot) > math.cos(math.radians(2.0)) and abs(math.copysign(1.0, dot) * record["offset_m"] - off) < ON_PLANE_M
+    return abs(dot) > COS_2_DEG and abs(math.copysign(1.0, dot) * record["offset_m"] - off) < ON_PLANE_M
 
 
 def _problems(scene, lines, records, max_gap_m: float) -> list[str]:
@@ -138,7 +139,7 @@ def _problems(scene, lines, records, max_gap_m: float) -> list[str]:
         if p["area_m2"] < OFF_SURFACE_M2:
             continue
         centre = np.asarray(p["boundary_m"][0]).mean(axis=0)
-        if not any(abs(float(np.dot(p["normal"], n))) > math.cos(math.radians(2.0)) and abs(centre @ n - off) < ON_PLANE_M
+        if not any(abs(float(np.dot(p["normal"], n))) > COS_2_DEG and abs(centre @ n - off) < ON_PLANE_M
                    for _, n, off in _true_surfaces(scene)):
             bad.append(f"{p['area_m2'] * 1e4:.1f} cm^2 off every surface: normal {np.round(p['normal'], 3).tolist()}")
     return bad

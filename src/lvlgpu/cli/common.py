@@ -108,8 +108,9 @@ def add_level_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--thickness", type=float, default=None, metavar="M",
                    help="slab thickness (default: from each level's peak)")
     g.add_argument("--max-gap", type=float, default=0.25, metavar="M",
-                   help="fill gaps up to this wide between a rotary scanner's lines (default 0.25 m; "
-                        "0: off)")
+                   help="fill gaps up to this wide between a rotary scanner's lines 2 deg apart; a "
+                        "scan's cloud (frame and row) scales it by its step over 2 deg, never below "
+                        "(default 0.25 m; 0: off)")
     g.add_argument("--min-hole", type=float, default=0.05, metavar="M2",
                    help="fill holes up to this large: missing returns, not openings (default 0.05 m^2)")
     g.add_argument("--polygons", choices=("edges", "strips"), default="edges",

@@ -25,7 +25,6 @@ thickness, 10 nm for a 4 cm slab), so the float64 sum of up to 2**31 of them is 
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 

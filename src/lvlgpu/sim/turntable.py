@@ -96,8 +96,9 @@ class TurntableScene:
         ex, ey = np.array([math.cos(a), math.sin(a), 0.0]), np.array([-math.sin(a), math.cos(a), 0.0])
         c = np.array([self.box_xy_m[0], self.box_xy_m[1], 0.0])
         hx, hy, h = self.box_size_m[0] / 2.0, self.box_size_m[1] / 2.0, self.box_size_m[2]
-        return {BOX_TOP: (np.array([0.0, 0.0, 1.0]), h), BOX_XP: (ex, float(ex @ c) + hx),
-                BOX_XM: (-ex, float(-ex @ c) + hx), BOX_YP: (ey, float(ey @ c) + hy), BOX_YM: (-ey, float(-ey @ c) + hy)}
+        return {BOX_TOP: (np.array([0.0, 0.0, 1.0]), h),
+                BOX_XP: (ex, float(ex @ c) + hx), BOX_XM: (-ex, float(-ex @ c) + hx),
+                BOX_YP: (ey, float(ey @ c) + hy), BOX_YM: (-ey, float(-ey @ c) + hy)}
 
     def box_local(self, p: np.ndarray) -> np.ndarray:
         """Table-frame points (N, 3) in the box's own frame (origin at its foot's centre)."""
