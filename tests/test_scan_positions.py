@@ -11,6 +11,7 @@ sweep is tests/test_turntable_positions.py."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -93,15 +94,34 @@ def _problems(room, lines, records, max_gap_m: float = 0.25) -> list[str]:
     return bad
 
 
+@contextlib.contextmanager
+def _one_torch_thread(backend: str):
+    """torch on one thread for the sweep (restored after). Its kernels here are small (80 k
+    points): a second thread gains nothing, and where other jobs share the cores its waiting
+    threads made a position 5x slower (3.1 s against 0.62 s, numpy 0.62 s)."""
+    if backend != "torch":
+        yield
+        return
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _sweep(room, positions, *, device: str = "test", backend: str = "numpy") -> dict:
     config, settings = DEVICES[device](), LevelSettings(backend=backend)
     failures = {}
-    for k, (pos, angle) in enumerate(positions):
-        lines = scan_lines(room, _at(config, pos, angle), seed=k)
-        result = extract_planes(lines.points, settings=settings, scan=(lines.frame, lines.row))
-        bad = _problems(room, lines, result.records, scan_max_gap_m(settings.max_gap_m, lines.frame))
-        if bad:
-            failures[f"head {np.round(pos, 2).tolist()} start {angle:.1f}"] = bad
+    with _one_torch_thread(backend):
+        for k, (pos, angle) in enumerate(positions):
+            lines = scan_lines(room, _at(config, pos, angle), seed=k)
+            result = extract_planes(lines.points, settings=settings, scan=(lines.frame, lines.row))
+            bad = _problems(room, lines, result.records, scan_max_gap_m(settings.max_gap_m, lines.frame))
+            if bad:
+                failures[f"head {np.round(pos, 2).tolist()} start {angle:.1f}"] = bad
     return failures
 
 
