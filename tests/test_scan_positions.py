@@ -75,13 +75,17 @@ def _problems(room, lines, records, max_gap_m: float = 0.25) -> list[str]:
     for s in room.surfaces:
         if s.kind != "wall":
             continue
-        # the bands a plane can be: those that exceed min_area (1 m^2) still at the tolerance's
-        # low end (a door or window splits a wall into bands; one of 1.05 m^2 may measure 0.98)
+        # the bands that must be planes: those that exceed min_area (1 m^2) still at the
+        # tolerance's low end (a door or window splits a wall into bands; one of 1.05 m^2 may
+        # measure 0.98); and those that may be: they exceed it at the high end (a band of
+        # 1.17 m^2 measured as 1.23 is a plane, rightly)
         bands = covered_bands_m2(lines, room, s.id, max_gap_m=max_gap_m + LINE_CELLS_M)
         covered = sum(a for a in bands if a * (1.0 - AREA_TOLERANCE) > 1.0)
+        may = sum(a for a in bands if a * (1.0 + AREA_TOLERANCE) > 1.0)
         found = [p for p in records if _on(p, s)]
         area = sum(p["area_m2"] for p in found)
-        if covered >= MIN_COVERED_M2 and (not found or abs(area - covered) > AREA_TOLERANCE * covered):
+        if covered >= MIN_COVERED_M2 and (not found or area < (1.0 - AREA_TOLERANCE) * covered
+                                          or area > (1.0 + AREA_TOLERANCE) * may):
             bad.append(f"{s.name}: {covered:.2f} m^2 covered, found {[round(p['area_m2'], 2) for p in found]}")
     for p in records:
         if p["area_m2"] < OFF_SURFACE_M2:

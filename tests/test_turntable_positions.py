@@ -129,10 +129,14 @@ def _problems(scene, lines, records, max_gap_m: float) -> list[str]:
     for code in BOX_FACES:
         n, off, _, _ = _face_frame(scene, code)
         bands = covered_bands_m2(lines, scene, code, max_gap_m=max_gap_m + LINE_CELLS_M)
+        # the bands that must be planes (over min_area at the tolerance's low end) and those that
+        # may be (at its high end), as for a room's walls
         covered = sum(a for a in bands if a * (1.0 - AREA_TOLERANCE) > OFF_SURFACE_M2)
+        may = sum(a for a in bands if a * (1.0 + AREA_TOLERANCE) > OFF_SURFACE_M2)
         found = [p for p in records if _on(p, n, off)]
         area = sum(p["area_m2"] for p in found)
-        if covered >= MIN_COVERED_M2 and (not found or abs(area - covered) > AREA_TOLERANCE * covered):
+        if covered >= MIN_COVERED_M2 and (not found or area < (1.0 - AREA_TOLERANCE) * covered
+                                          or area > (1.0 + AREA_TOLERANCE) * may):
             bad.append(f"{SURFACE_NAMES[code]}: {covered * 1e4:.1f} cm^2 covered, found "
                        f"{[round(p['area_m2'] * 1e4, 1) for p in found]}")
     for p in records:
