@@ -42,13 +42,18 @@ MIN_COVERED_M2 = 2.0 * S * S
 AREA_TOLERANCE = 0.30
 OFF_SURFACE_M2 = 1.0 * S * S
 ON_PLANE_M = 0.05 * S
+# the sheet holds the table's axis, so a side whose plane passes d from the axis is met at
+# sin(angle) = d / (distance along the face): its lines' spacing grows as 1 / sin^2 along it and
+# the far part is past the gap closing's reach (4 mm from the axis: a 7.6 cm side found at 15 of
+# 22-27 cm^2); this margin is the turntable's WALL_MARGIN_M
+AXIS_MARGIN_M = 0.01
 COS_2_DEG = math.cos(math.radians(2.0))  # a plane's normal within 2 degrees of its surface's
 LINE_CELLS_M = 0.1 * S  # a noisy line takes up to two cells (as tests/test_scan_positions.py)
 
 
 def _placements(n: int, seed: int, scene: TurntableScene = TurntableScene()):
     """n random boxes (3-8 cm by 3-8 cm, 3-6 cm high) standing wholly on the table, yaw and the
-    table's start angle uniform."""
+    table's start angle uniform, no side's plane within AXIS_MARGIN_M of the axis."""
     rng = np.random.default_rng(seed)
     out = []
     while len(out) < n:
@@ -59,7 +64,10 @@ def _placements(n: int, seed: int, scene: TurntableScene = TurntableScene()):
         a = float(rng.uniform(0.0, 2.0 * math.pi))
         box = dataclasses.replace(scene, objects=("box",), box_xy_m=(r * math.cos(a), r * math.sin(a)),
                                   box_size_m=size, box_yaw_deg=float(rng.uniform(0.0, 360.0)))
-        out.append((box, float(rng.uniform(0.0, 360.0))))
+        start = float(rng.uniform(0.0, 360.0))
+        if min(abs(off) for _, off in box.box_faces().values()) < AXIS_MARGIN_M:
+            continue  # a side whose plane nearly holds the axis: the sheet sweeps it edge-on
+        out.append((box, start))
     return out
 
 
