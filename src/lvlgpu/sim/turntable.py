@@ -221,23 +221,37 @@ def _hit_objects(scene: TurntableScene, o, d):
     if "sphere" in scene.objects:
         take(_sphere(o, d, scene.sphere_center_m, scene.sphere_radius_m), SPHERE, np.ones(len(d), bool))
     if "box" in scene.objects:
-        for code, (n, off) in scene.box_faces().items():
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = (off - np.broadcast_to(o, d.shape) @ n) / (d @ n)
-            t = np.where(np.isfinite(t) & (d @ n < 0), t, np.inf)  # a face is met from outside only
-            hit = np.broadcast_to(o, d.shape) + np.where(np.isfinite(t), t, 0.0)[:, None] * d
-            take(t, code, _on_box_face(scene, hit, code))
+        for code, t, ok in _box_hits(scene, o, d):
+            take(t, code, ok)
     return best, sid
 
 
-def _on_box_face(scene: TurntableScene, p: np.ndarray, code: int) -> np.ndarray:
-    """(N,) bool: points of a box face's plane that lie within the face."""
-    q = scene.box_local(p)
-    hx, hy, h = scene.box_size_m[0] / 2.0, scene.box_size_m[1] / 2.0, scene.box_size_m[2]
+def _box_hits(scene: TurntableScene, o, d):
+    """[(surface, t (N,), within the face (N,) bool)] of rays with the box's top and sides, met
+    from outside; in the box's own frame (one turn of the rays, not one per face)."""
+    a = math.radians(scene.box_yaw_deg)
+    c, s = math.cos(a), math.sin(a)
+    ox = np.broadcast_to(o, d.shape)[:, 0] - scene.box_xy_m[0]
+    oy = np.broadcast_to(o, d.shape)[:, 1] - scene.box_xy_m[1]
+    ol = np.stack([c * ox + s * oy, -s * ox + c * oy, np.broadcast_to(o, d.shape)[:, 2]], axis=1)
+    dl = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
+    lo = np.array([-scene.box_size_m[0] / 2.0, -scene.box_size_m[1] / 2.0, 0.0])
+    hi = np.array([scene.box_size_m[0] / 2.0, scene.box_size_m[1] / 2.0, scene.box_size_m[2]])
     eps = 1e-12
-    in_x, in_y, in_z = np.abs(q[:, 0]) <= hx + eps, np.abs(q[:, 1]) <= hy + eps, (q[:, 2] >= 0.0) & (q[:, 2] <= h + eps)
-    return {BOX_TOP: in_x & in_y, BOX_XP: in_y & in_z, BOX_XM: in_y & in_z, BOX_YP: in_x & in_z,
-            BOX_YM: in_x & in_z}[code]
+    out = []
+    for code, axis, sign in ((BOX_TOP, 2, 1), (BOX_XP, 0, 1), (BOX_XM, 0, -1), (BOX_YP, 1, 1), (BOX_YM, 1, -1)):
+        value = hi[axis] if sign > 0 else lo[axis]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (value - ol[:, axis]) / dl[:, axis]
+        t = np.where(np.isfinite(t) & (sign * dl[:, axis] < 0), t, np.inf)  # from outside only
+        tt = np.where(np.isfinite(t), t, 0.0)
+        ok = np.ones(len(d), bool)
+        for other in (0, 1, 2):
+            if other != axis:
+                q = ol[:, other] + tt * dl[:, other]
+                ok &= (q >= lo[other] - eps) & (q <= hi[other] + eps)
+        out.append((code, t, ok))
+    return out
 
 
 def _hit_background(scene: TurntableScene, o, d):
