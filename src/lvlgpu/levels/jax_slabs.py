@@ -3,14 +3,15 @@
 jax compiles every operation, eager ones included, once per array shape. A cloud's slabs all
 have their own number of points and its images their own number of cells, so the eager path
 compiled some 300 small programs per cloud (15 of its 20 s on the box room's scan, 2 cores), and
-again for the next cloud. Here every array a kernel sees is padded to a
-:func:`lvlgpu.backend.size_bucket` (points: the cloud's rows padded with NaN; a slab's indices:
-its count's bucket; cells: the image's size's bucket) and the padding is masked, so a new slab,
-image or cloud mostly reuses programs compiled before. Every operation is the one the eager path
-does (the same float64 formulas, integer sums), so images and histograms are bit-identical.
+again for the next cloud. Here a kernel sees only bucketed shapes (:func:`lvlgpu.backend.size_bucket`):
+the cloud's rows padded with NaN, which no slab holds; a slab as a mask over them, never a gather
+of its own rows; an image's cells and a histogram's bins rounded up to a power of two. So a new
+slab, image or cloud mostly reuses programs compiled before. Every operation is the one the eager
+path does (the same float64 formulas, integer sums), so images and histograms are bit-identical.
 
-All functions take and return backend arrays of the jax :class:`lvlgpu.backend.Backend` and are
-called inside ``jax.enable_x64``.
+The kernels take backend arrays of the jax :class:`lvlgpu.backend.Backend` (padded columns:
+:class:`lvlgpu.backend.Padded`) and run inside ``jax.enable_x64``; the small results (extents,
+cell sums, masks) come back as host numpy.
 """
 
 from __future__ import annotations
