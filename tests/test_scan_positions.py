@@ -268,3 +268,25 @@ def test_gap_closing_by_run_length():
     assert not by_gap[39:42, 2:10].all()  # a run of 4 > the measured gap (3): left open
     assert by_run[2:43, 2:10].all() and not by_run[43:50, 2:10].any()  # runs <= 5 filled, 7 not
     assert not by_run[:, :2].any() and not by_run[:, 10:].any() and not by_run[51:].any()  # no growth
+
+
+@pytest.mark.slow
+def test_rendered_realistic_scan_gives_every_wall_with_the_defaults(tmp_path):
+    """The realistic device's scan rendered (648 x 486, 90 steps, the furnished room), `lvlgpu
+    cloud` with its true calibration (scan.toml is nominal), `lvlgpu planes` with no options:
+    every wall the lines cover by >= 2 m^2 is found within 30 % of its band (the gap limit read
+    off the PLY's frames: 0.5 m). The scaling's end to end path; at this head a fixed 0.25 m
+    passes too (wall_south 3.56 of 4.13 m^2, against 4.05): the sweep's heads are where it fails."""
+    from lvlgpu.cli.main import main
+    from lvlgpu.sim.scan import simulate_scanset
+
+    config = DEVICES["realistic"]()
+    sim = simulate_scanset(tmp_path / "scan", seed=0, config=config)
+    truth_cal = sim.truth_dir / "calibration.toml"
+    assert main(["-q", "cloud", str(sim.root), "-o", str(tmp_path / "c.ply"), "--calibration", str(truth_cal)]) == 0
+    assert main(["-q", "planes", str(tmp_path / "c.ply"), "-o", str(tmp_path / "pl"), "--no-report",
+                 "--no-preview"]) == 0
+    records = json.loads((tmp_path / "pl" / "planes.json").read_text())["planes"]
+    lines = scan_lines(sim.room, config, seed=0)
+    bad = _problems(sim.room, lines, records, scan_max_gap_m(LevelSettings().max_gap_m, lines.frame))
+    assert not bad, bad
