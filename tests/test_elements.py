@@ -208,3 +208,51 @@ def test_close_runs_fills_short_runs_between_cells_both_ways():
     expect[1, 1:3] = True
     expect[4:7, 5] = True
     np.testing.assert_array_equal(out, expect)
+
+
+def test_gaps_between_adjacent_frames_close_up_to_the_cap():
+    """A rotary scan's lines (columns 2, 5, 12, 30, 33 here, frames 7, 8, 9, 10, 20): the runs
+    between adjacent frames fill whatever their length up to the cap (2 -> 10 cells, 6 and 17
+    long), the one between frames 10 and 20 only by run length (2 cells: fills; at 7 it would
+    not), and nothing grows past the lines; without frames only runs <= max_gap fill."""
+    from lvlgpu.planes.elements import close_scan_gaps
+
+    m = np.zeros((8, 40), bool)
+    cols, frames = [2, 5, 12, 30, 33], [7, 8, 9, 10, 20]
+    lo = np.full(m.shape, -1)
+    for c, f in zip(cols, frames):
+        m[1:7, c] = True
+        lo[1:7, c] = f
+    out = close_scan_gaps(m, max_gap_px=3, every_run=True, frames=(lo, lo.copy()), line_cap_px=17)
+    assert out[1:7, 2:34].all() and not out[:, :2].any() and not out[:, 34:].any()
+    assert not out[0].any() and not out[7].any()
+    capped = close_scan_gaps(m, max_gap_px=3, every_run=True, frames=(lo, lo.copy()), line_cap_px=16)
+    assert capped[1:7, 2:13].all() and not capped[1:7, 13:30].any()  # 17 > 16: left open
+    lo2 = lo.copy()
+    lo2[:, 33] = 30  # frames 10 and 30 with a run of 2: fills by run length
+    m2 = m.copy()
+    m2[:, 33] = False
+    m2[1:7, 37] = True
+    lo2[1:7, 37] = 30
+    far = close_scan_gaps(m2, max_gap_px=3, every_run=True, frames=(lo2, lo2.copy()), line_cap_px=17)
+    assert not far[1:7, 31:37].any()  # 6 cells between frames 10 and 30: not neighbours, > max_gap
+    plain = close_scan_gaps(m, max_gap_px=3, every_run=True)
+    assert plain[1:7, 2:6].all() and not plain[1:7, 6:12].any()
+
+
+def test_bound_by_line_reaches_within_twice_the_last_spacing():
+    """With ``held`` (the cells holding points) an element's end fills to the line only up to
+    twice its last two lines' spacing there: lines at rows 10 and 14 (spacing 4), the line at
+    row 22: a gap of 7 cells fills (<= 8), at row 24 (9 cells) it does not; the cap still binds."""
+    from lvlgpu.planes.elements import bound_by_line
+
+    held = np.zeros((30, 6), bool)
+    held[[10, 14], :] = True
+    mask = np.zeros_like(held)
+    mask[10:15, :] = True
+    near = bound_by_line(mask, np.full(6, 22.0), max_gap_px=3, fill_px=20, held=held)
+    assert near[10:22].all() and not near[22:].any()
+    far = bound_by_line(mask, np.full(6, 24.0), max_gap_px=3, fill_px=20, held=held)
+    assert np.array_equal(far, mask)
+    capped = bound_by_line(mask, np.full(6, 22.0), max_gap_px=3, fill_px=6, held=held)
+    assert np.array_equal(capped, mask)

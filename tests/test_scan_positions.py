@@ -19,7 +19,7 @@ import pytest
 
 from conftest import installed_backends
 from lvlgpu.config import LevelSettings
-from lvlgpu.planes.extract import extract_planes
+from lvlgpu.planes.extract import LINE_CAP, extract_planes
 from lvlgpu.sim.lines import covered_bands_m2, scan_lines
 from lvlgpu.sim.room import box_room, default_room
 from lvlgpu.sim.scan import realistic_config, sim_config
@@ -70,13 +70,19 @@ def _problems(room, lines, records, max_gap_m: float = 0.25) -> list[str]:
     for s in room.surfaces:
         if s.kind != "wall":
             continue
-        # the bands a plane can be: those that exceed min_area (1 m^2) still at the tolerance's
-        # low end (a door or window splits a wall into bands; one of 1.05 m^2 may measure 0.98)
-        bands = covered_bands_m2(lines, room, s.id, max_gap_m=max_gap_m + LINE_CELLS_M)
+        # the bands that must be planes: those that exceed min_area (1 m^2) still at the
+        # tolerance's low end (a door or window splits a wall into bands; one of 1.05 m^2 may
+        # measure 0.98); and those that may be: they exceed it at the high end (a band of
+        # 1.17 m^2 measured as 1.23 is a plane, rightly). Lines of adjacent frames join up to
+        # the closing's cap and reach the room's corners (line_cap_px, bound_walls).
+        bands = covered_bands_m2(lines, room, s.id, max_gap_m=max_gap_m + LINE_CELLS_M,
+                                 line_cap_m=LINE_CAP * max_gap_m + LINE_CELLS_M)
         covered = sum(a for a in bands if a * (1.0 - AREA_TOLERANCE) > 1.0)
+        may = sum(a for a in bands if a * (1.0 + AREA_TOLERANCE) > 1.0)
         found = [p for p in records if _on(p, s)]
         area = sum(p["area_m2"] for p in found)
-        if covered >= MIN_COVERED_M2 and (not found or abs(area - covered) > AREA_TOLERANCE * covered):
+        if covered >= MIN_COVERED_M2 and (not found or area < (1.0 - AREA_TOLERANCE) * covered
+                                          or area > (1.0 + AREA_TOLERANCE) * may):
             bad.append(f"{s.name}: {covered:.2f} m^2 covered, found {[round(p['area_m2'], 2) for p in found]}")
     for p in records:
         if p["area_m2"] < OFF_SURFACE_M2:
@@ -242,3 +248,43 @@ def test_gap_closing_by_run_length():
     assert not by_gap[39:42, 2:10].all()  # a run of 4 > the measured gap (3): left open
     assert by_run[2:43, 2:10].all() and not by_run[43:50, 2:10].any()  # runs <= 5 filled, 7 not
     assert not by_run[:, :2].any() and not by_run[:, 10:].any() and not by_run[51:].any()  # no growth
+
+
+def _band_m2(lines, room, surface) -> float:
+    """The band the lines span on a wall from corner to corner (the truth; each line's height,
+    interpolated between lines and held to the corners), m^2."""
+    along = 1 - surface.axis
+    on = lines.surface_id == surface.id
+    segs = sorted((float(np.median(lines.points[on & (lines.frame == k), along])),
+                   float(np.ptp(lines.points[on & (lines.frame == k), 2]))) for k in np.unique(lines.frame[on]))
+    pos, height = np.array(segs).T
+    lo, hi = room.extent_m[along]
+    x = np.linspace(lo, hi, 4001)
+    return float(np.trapezoid(np.interp(x, pos, height), x))
+
+
+@pytest.mark.slow
+def test_areas_follow_the_lines_at_grazing_ends():
+    """Eight random heads in the box room (scripts/scan_area_moves.py --seed 2, the first eight),
+    three of them 1.3-1.7 m from a 6 m wall whose far end the lines graze (spacing 0.3-0.7 m,
+    past max_gap_m): each wall's area moves by at most 2 % under a 1 cm move or a 0.5 degree
+    turn, and lies within 3 % of the corner-to-corner band. Measured 0.5-1.0 % and -0.6..+1.4 %;
+    at 2f076da (gaps closed by run length alone) 10.1 %, 12.7 % and 3.3 % at the grazing heads,
+    and down to -27 % against the band: the band past the last line within max_gap_m came and
+    went with the move. Lines of adjacent frames now close whatever their spacing, up to the
+    cap (close_scan_gaps(frames=...)), and a wall reaches a corner within twice its last lines'
+    spacing (bound_by_line(held=...))."""
+    room = box_room()
+    rng = np.random.default_rng(2)
+    heads = [(float(rng.uniform(1.5, 4.5)), float(rng.uniform(1.2, 2.8)), 1.2) for _ in range(8)]
+    for pos in heads:
+        ref = _wall_areas(room, pos, 0.0)
+        lines = scan_lines(room, _at(sim_config(), pos, 0.0), seed=0)
+        for s in room.surfaces:
+            if s.kind == "wall":
+                band = _band_m2(lines, room, s)
+                assert abs(ref[s.name] - band) <= 0.03 * band, (pos, s.name, ref[s.name], band)
+        for dx, dy, turn in ((0.01, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.5), (0.0, 0.0, -0.5)):
+            got = _wall_areas(room, (pos[0] + dx, pos[1] + dy, pos[2]), turn)
+            for name, area in ref.items():
+                assert abs(got[name] - area) <= 0.02 * area, (pos, name, dx, dy, turn, area, got[name])

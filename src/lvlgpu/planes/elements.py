@@ -158,7 +158,8 @@ def scan_gap_px(mask, *, axis: int, max_gap_px: int, min_share: float = 0.2) -> 
     return int(np.ceil(np.percentile(short, 90)))
 
 
-def close_scan_gaps(mask, *, max_gap_px: int, every_run: bool = False) -> np.ndarray:
+def close_scan_gaps(mask, *, max_gap_px: int, every_run: bool = False, frames=None,
+                    line_cap_px: int = 0) -> np.ndarray:
     """Fill the gaps between the scan lines of a striped level image (see :func:`scan_gap_px`).
 
     Each image axis is closed (dilation then erosion) with a 1-D kernel one cell longer than the
@@ -176,17 +177,39 @@ def close_scan_gaps(mask, *, max_gap_px: int, every_run: bool = False) -> np.nda
     unknown organisation (room_scan1.pcd's rings) it fills more than the lines' own gap, and a
     hole a rounding flip opens or closes then changes with the cloud's frame.
 
+    ``frames`` (with ``every_run``: the scan frames of each cell's points, (lo, hi) (H, W) int,
+    -1 where a cell holds none): a run between two cells whose lines are adjacent frames (k and
+    k + 1) also fills up to ``line_cap_px``, whatever its length. Two neighbouring lines on one
+    plane sampled the surface between them continuously (as organised-cloud meshing joins
+    neighbouring rows), and which lines are neighbours does not change when the head moves a
+    centimetre, while their spacing on a wall's grazing end grows past ``max_gap_px`` there
+    (0.25-0.75 m): by run length alone the band beyond the last line within the limit came or
+    went with a 1 cm move (3-13 % of a 6 m wall). Lines that are not neighbours (an object's
+    shadow between them) keep the run-length limit.
+
     Args:
         mask: (H, W) bool occupancy.
         max_gap_px: the longest gap to fill, cells (0 disables).
         every_run: fill by each run's length (above), not up to the measured gap.
+        frames: optional (lo, hi) per-cell frame range (above); only with ``every_run``.
+        line_cap_px: the longest gap between neighbouring lines filled, cells.
 
     Returns:
         (H, W) bool.
     """
     occ = _check_mask(mask)
     out = occ.astype(np.uint8)
+    if frames is not None:
+        lo, hi = (np.array(f, np.int64) for f in frames)  # copies: the filled cells take frames
     for axis in (0, 1):
+        if every_run and frames is not None:
+            # no test for stripes: the frames say which runs lie between lines (a wall whose
+            # lines are dense at one end and 0.3-0.6 m apart at its grazing end has too few
+            # short runs to read as striped, and then had no gap closed at all)
+            view = (lambda a: a.T) if axis == 0 else (lambda a: a)  # views: down the columns for axis 0
+            _fill_runs_by_frames(view(out), view(lo), view(hi), max_gap_px=max_gap_px,
+                                 line_cap_px=max(line_cap_px, max_gap_px))
+            continue
         gap = scan_gap_px(occ, axis=axis, max_gap_px=max_gap_px)
         if gap == 0:
             continue
@@ -222,7 +245,32 @@ def _fill_runs(lines: np.ndarray, *, max_gap_px: int) -> None:
     lines[np.repeat(r_line, r_len), np.repeat(r_start, r_len) + np.arange(int(r_len.sum())) - first] = 1
 
 
-def bound_by_line(mask, edge, *, max_gap_px: int) -> np.ndarray:
+def _fill_runs_by_frames(lines: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, max_gap_px: int,
+                         line_cap_px: int) -> None:
+    """In place, along each row of ``lines`` ((n, L) uint8; views are fine): fill each run of
+    empty cells between two occupied cells that is at most ``max_gap_px`` long, or at most
+    ``line_cap_px`` long where the two cells' frames (``lo``/``hi`` (n, L) int, -1: none) are
+    adjacent (one's lowest frame is the other's highest + 1). The filled cells take the frames of
+    both ends (so the next axis sees them as part of those lines)."""
+    line, pos = np.nonzero(lines)
+    step = pos[1:] - pos[:-1] - 1
+    a, b = (line[:-1], pos[:-1]), (line[1:], pos[1:])
+    lo_a, hi_a, lo_b, hi_b = lo[a], hi[a], lo[b], hi[b]
+    known = (lo_a >= 0) & (lo_b >= 0)
+    adjacent = known & ((lo_b == hi_a + 1) | (lo_a == hi_b + 1))
+    ok = (line[1:] == line[:-1]) & (step >= 1) & ((step <= max_gap_px) | (adjacent & (step <= line_cap_px)))
+    at = np.flatnonzero(ok)
+    r_line, r_start, r_len = line[at], pos[at] + 1, step[at]
+    first = np.repeat(np.cumsum(r_len) - r_len, r_len)
+    rr = np.repeat(r_line, r_len)
+    cc = np.repeat(r_start, r_len) + np.arange(int(r_len.sum())) - first
+    lines[rr, cc] = 1
+    both = np.repeat(known[at], r_len)
+    lo[rr[both], cc[both]] = np.repeat(np.minimum(lo_a, lo_b)[at], r_len)[both]
+    hi[rr[both], cc[both]] = np.repeat(np.maximum(hi_a, hi_b)[at], r_len)[both]
+
+
+def bound_by_line(mask, edge, *, max_gap_px: int, fill_px: int | None = None, held=None) -> np.ndarray:
     """An element's end moved onto the line where a neighbouring plane cuts it (a room's corner).
 
     A rotary scan's element ends at its last scan line, which lies anywhere within one line
@@ -244,6 +292,14 @@ def bound_by_line(mask, edge, *, max_gap_px: int) -> np.ndarray:
             cells outside it are not filled).
         max_gap_px: the widest gap filled, and the farthest the element may reach past the line
             and still end there, cells.
+        fill_px: the widest gap filled where it differs from ``max_gap_px`` (a rotary scan's
+            neighbouring-line cap: the wall's last line and the next, on the neighbour, are
+            neighbouring frames, so the surface between them reaches the corner).
+        held: with ``fill_px``, (H, W) bool the cells holding points: in each column the gap
+            filled is at most twice the spacing of the element's last two lines there (the
+            corner lies before the next line, whose spacing grows by far less than that between
+            neighbours; a door between the last line and the corner is wider), and at least
+            ``max_gap_px``.
 
     Returns:
         (H, W) bool, the element bounded by the line.
@@ -264,8 +320,23 @@ def bound_by_line(mask, edge, *, max_gap_px: int) -> np.ndarray:
     # the nearest near cell's distance to the line, in cells, per column (inf where none)
     last = np.where(near, -beyond, np.inf).min(axis=0)
     # cells between that cell and the line: centres within (0, last) cells before the line
-    fill = ~past & (-beyond < last[None, :]) & (np.ceil(last)[None, :] - 1 <= max_gap_px)
+    limit = np.full(mask.shape[1], float(max_gap_px if fill_px is None else fill_px))
+    if fill_px is not None and held is not None:
+        limit = np.minimum(limit, np.maximum(max_gap_px, 2.0 * _last_spacing(mask & held & ~past, -beyond)))
+    fill = ~past & (-beyond < last[None, :]) & (np.ceil(last)[None, :] - 1 <= limit[None, :])
     out = np.where(deep[None, :], mask, (mask & ~past) | (fill & np.isfinite(last)[None, :]))
+    return out
+
+
+def _last_spacing(held: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """(W,) per column, the distance (cells) from the held run nearest the line (``dist``: each
+    cell's distance before it) to the next held cell beyond that run; 0 where there is none."""
+    out = np.zeros(held.shape[1])
+    for c in np.flatnonzero(held.any(axis=0)):
+        d = np.sort(dist[held[:, c], c])
+        breaks = np.flatnonzero(np.diff(d) > 1.5)  # the first empty cell after the nearest run
+        if breaks.size:
+            out[c] = d[breaks[0] + 1] - d[0]
     return out
 
 

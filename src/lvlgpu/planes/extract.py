@@ -253,7 +253,8 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         found, n = _frame_candidates(pts, cols, lf, settings=settings, progress=progress, totals=totals,
                                      min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
                                      min_coverage=min_coverage, max_rms_m=max_rms_m, min_density=min_density,
-                                     relevel_deg=relevel_deg, every_run=scan is not None)
+                                     relevel_deg=relevel_deg, every_run=scan is not None,
+                                     scan_frames=None if scan is None else (pts, _check_scan(scan, points, len(pts))[0]))
         candidates += found
         n_levels += n
     timings.update(totals)
@@ -335,8 +336,9 @@ def bound_walls(candidates, *, up, settings: LevelSettings) -> list[tuple]:
     up = np.asarray(up, np.float64)
     is_wall = [abs(float(np.asarray(e.normal) @ up)) < math.sin(math.radians(_WALL_TILT_DEG)) for _, e, _ in candidates]
     gap_px = int(settings.max_gap_m / settings.qd_m)
-    pad = gap_px + 1
-    reach = pad * settings.qd_m
+    cap_px = line_cap_px(settings)
+    pad = cap_px + 1
+    reach, near = pad * settings.qd_m, (gap_px + 1) * settings.qd_m
     cells = [_cell_centres_of(img, e) if w else None for (img, e, _), w in zip(candidates, is_wall)]
     cos_min = math.cos(math.radians(_CORNER_MIN_DEG))
     out = []
@@ -345,19 +347,19 @@ def bound_walls(candidates, *, up, settings: LevelSettings) -> list[tuple]:
         if is_wall[i]:
             meets = [j for j, (_, f, _) in enumerate(candidates)
                      if j != i and is_wall[j] and abs(float(np.asarray(e.normal) @ np.asarray(f.normal))) < cos_min
-                     and _walls_meet(cells[i], cells[j], e, f, reach=reach)]
+                     and _walls_meet(cells[i], cells[j], e, f, reach=reach, reach_q=near)]
         if not meets:
             out.append((img, e, fam))
             continue
         big = _padded_image(img, pad)
         before = np.pad(e.full_mask((img.height_px, img.width_px)), pad)
-        mask = before
+        mask, held = before, big.count > 0
         for j in meets:
             edge, across_columns = _meeting_line(big, e, candidates[j][1])
             if across_columns:
-                mask = bound_by_line(mask, edge, max_gap_px=gap_px)
+                mask = bound_by_line(mask, edge, max_gap_px=gap_px, fill_px=cap_px, held=held)
             else:
-                mask = bound_by_line(mask.T, edge, max_gap_px=gap_px).T
+                mask = bound_by_line(mask.T, edge, max_gap_px=gap_px, fill_px=cap_px, held=held.T).T
         if np.array_equal(mask, before):
             out.append((img, e, fam))
         else:
@@ -371,11 +373,14 @@ def _cell_centres_of(img, e: Element) -> np.ndarray:
     return img.cell_to_space(cols + e.bbox[1], rows + e.bbox[0], use_depth=False)
 
 
-def _walls_meet(cells_p: np.ndarray, cells_q: np.ndarray, p: Element, q: Element, *, reach: float) -> bool:
+def _walls_meet(cells_p: np.ndarray, cells_q: np.ndarray, p: Element, q: Element, *, reach: float,
+                reach_q: float | None = None) -> bool:
     """Whether two walls reach within ``reach`` of each other's planes at the same place: the
-    cells of each near the other's plane have overlapping bounding boxes (grown by ``reach``)."""
+    cells of each near the other's plane (q's within ``reach_q`` of p's, where given) have
+    overlapping bounding boxes (grown by ``reach``)."""
+    reach_q = reach if reach_q is None else reach_q
     near_p = cells_p[np.abs(cells_p @ np.asarray(q.normal, np.float64) - q.offset_m) <= reach]
-    near_q = cells_q[np.abs(cells_q @ np.asarray(p.normal, np.float64) - p.offset_m) <= reach]
+    near_q = cells_q[np.abs(cells_q @ np.asarray(p.normal, np.float64) - p.offset_m) <= reach_q]
     if not len(near_p) or not len(near_q):
         return False
     lo = np.maximum(near_p.min(axis=0), near_q.min(axis=0))
@@ -425,8 +430,11 @@ def _remeasured(e: Element, mask: np.ndarray, *, qd_m: float) -> Element:
 
 
 def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px, max_tilt_deg, min_coverage,
-                      max_rms_m, min_density, relevel_deg, every_run=False):
-    """Level scanning, level images and elements in one level frame: [(image, element, family)]."""
+                      max_rms_m, min_density, relevel_deg, every_run=False, scan_frames=None):
+    """Level scanning, level images and elements in one level frame: [(image, element, family)].
+
+    ``scan_frames`` (a rotary scan's cloud): (points, frame of each point), for the frames of each
+    level image's cells (:func:`cell_frames`)."""
     from lvlgpu.backend import get_backend
     from lvlgpu.levels import IMAGE_AXES, LevelledCloud, find_levels
 
@@ -445,7 +453,7 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
     t_img = t_elem = 0.0
     candidates = []
     opts = dict(settings=settings, min_coverage=min_coverage, min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
-                every_run=every_run,
+                every_run=every_run, scan_frames=scan_frames,
                 max_rms_m=settings.qd_m if max_rms_m is None else max_rms_m, min_density=min_density)
     bar = progress(total=len(levels), desc="planes", unit="level") if progress is not None else None
     select = array_slab_select(pts, cols)
@@ -467,7 +475,10 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
         t = time.perf_counter()
         sel = None
         if _has_large_part(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px,
-                           every_run=every_run):
+                           every_run=every_run) or (
+                scan_frames is not None
+                and _has_large_part(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px,
+                                    every_run=every_run, frames=cell_frames(img, *scan_frames))):
             sel = bk.to_numpy(keep)  # the slab's indices (input order), its points and cells on the host
             ia, ib = IMAGE_AXES[lv.axis]
             moments = image_moments(img, pts[sel], None if cols is None else cols[sel],
@@ -567,28 +578,64 @@ def _cells(img, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([ri, ci], 1)
 
 
-def _element_mask(img, *, settings, min_coverage, min_width_px, every_run=False) -> np.ndarray:
-    """The level image's cells that can be part of an element (the paper's occupancy, cleaned)."""
+def _element_mask(img, *, settings, min_coverage, min_width_px, every_run=False, frames=None) -> np.ndarray:
+    """The level image's cells that can be part of an element (the paper's occupancy, cleaned);
+    ``frames``: the cells' scan frames (:func:`cell_frames`), or None."""
     covered = coverage_mask(img.count, min_fraction=min_coverage)
     # scan lines first: 1-cell lines with gaps between them would be removed as thin parts
-    covered = close_scan_gaps(covered, max_gap_px=int(settings.max_gap_m / settings.qd_m), every_run=every_run)
+    covered = close_scan_gaps(covered, max_gap_px=int(settings.max_gap_m / settings.qd_m), every_run=every_run,
+                              frames=frames, line_cap_px=line_cap_px(settings))
     covered = fill_small_holes(covered, max_cells=int(settings.min_hole_m2 / settings.qd_m ** 2))
     return remove_thin_parts(covered, min_width_px=min_width_px)
 
 
-def _has_large_part(img, *, settings, min_coverage, min_width_px, every_run=False) -> bool:
+LINE_CAP = 4.0  # the widest gap between neighbouring scan lines filled, in max_gap_m
+
+
+def line_cap_px(settings) -> int:
+    """The widest gap between two neighbouring scan lines (adjacent frames) a level image fills,
+    cells: ``LINE_CAP`` x ``max_gap_m`` (1 m at the defaults; lines 2 degrees apart are that far
+    apart on a wall 1.2 m away at 78 degrees from its normal)."""
+    return int(LINE_CAP * settings.max_gap_m / settings.qd_m)
+
+
+def cell_frames(img, pts: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi): the lowest and highest scan frame of each cell's points in the level image's slab,
+    (H, W) int64, -1 where a cell holds none (the points and their frames, the whole cloud)."""
+    from lvlgpu.levels.image import AXIS_INDEX
+    from lvlgpu.levels.rotation import level_points
+
+    q = level_points(pts, img.rotation_deg, rotation=img.matrix)
+    a = q[:, AXIS_INDEX[img.image_axes[0]]]
+    b = q[:, AXIS_INDEX[img.image_axes[1]]]
+    col = np.floor((a - img.origin_m[0]) / img.qd_m).astype(np.int64)
+    row = np.floor((b - img.origin_m[1]) / img.qd_m).astype(np.int64)
+    h, w = img.height_px, img.width_px
+    sel = ((np.abs(q[:, AXIS_INDEX[img.axis]] - img.level_m) <= 0.5 * img.thickness_m)
+           & (col >= 0) & (col < w) & (row >= 0) & (row < h))
+    flat, f = row[sel] * w + col[sel], np.asarray(frame, np.int64)[sel]
+    lo = np.full(h * w, np.iinfo(np.int64).max)
+    hi = np.full(h * w, -1, np.int64)
+    np.minimum.at(lo, flat, f)
+    np.maximum.at(hi, flat, f)
+    lo[hi < 0] = -1
+    return lo.reshape(h, w), hi.reshape(h, w)
+
+
+def _has_large_part(img, *, settings, min_coverage, min_width_px, every_run=False, frames=None) -> bool:
     """Whether any element of the image could exceed min_area (checked before the slab's points
-    are gathered on the host)."""
+    are gathered on the host; ``frames``: its cells' scan frames, where the run-length closing
+    alone found none, :func:`cell_frames`)."""
     if img.points == 0:
         return False
     labels, n = label_elements(_element_mask(img, settings=settings, min_coverage=min_coverage,
-                                             min_width_px=min_width_px, every_run=every_run))
+                                             min_width_px=min_width_px, every_run=every_run, frames=frames))
     counts = np.bincount(labels.ravel(), minlength=n + 1)
     return n > 0 and bool((counts[1:] * settings.qd_m ** 2 > settings.min_area_m2).any())
 
 
 def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_tilt_deg,
-                    max_rms_m, min_density, every_run=False) -> list[Element]:
+                    max_rms_m, min_density, every_run=False, scan_frames=None) -> list[Element]:
     """The elements of one level image that are planes along its scanning axis.
 
     Labelled (8-connected) on the cleaned occupancy, measured with the slab's points, kept when
@@ -596,8 +643,9 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
     cells off each fitted plane are dropped and the elements measured again.
     """
     axis_dir = img.rotation[_AXIS[img.axis]]
+    frames = None if scan_frames is None else cell_frames(img, *scan_frames)
     mask = _element_mask(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px,
-                         every_run=every_run)
+                         every_run=every_run, frames=frames)
 
     def planes_of(labels):
         labels = _large_labels(labels, min_cells=settings.min_area_m2 / settings.qd_m ** 2)

@@ -72,14 +72,22 @@ def scan_lines(room: Room, config: ScanSetConfig, *, noise_px: float = 0.1, f_px
 
 
 def covered_bands_m2(lines: ScanLines, room: Room, surface_id: int, *, max_gap_m: float = 0.35,
-                     min_height_m: float = 0.1) -> list[float]:
+                     min_height_m: float = 0.1, line_cap_m: float = 0.0) -> list[float]:
     """The areas of a wall the scan lines cover, as the level images' gap closing reads them
     (:func:`lvlgpu.planes.elements.close_scan_gaps`): between each two neighbouring lines on the
     wall at most ``max_gap_m`` apart (the closing's limit of 0.25 m of empty cells and the two
     cells a noisy line can take, at the defaults), the band both lines span (a trapezoid of
     their heights). One area per band (lines farther apart, a door between them, or lines
     shorter than ``min_height_m`` on the wall -- slivers beside a window, which a level image
-    removes as thin parts -- start another), largest first. Walls only (vertical surfaces)."""
+    removes as thin parts -- start another), largest first. Walls only (vertical surfaces).
+
+    ``line_cap_m`` (a rotary scan's cloud, whose frames say which lines are neighbours: the
+    closing's cap on the gap between adjacent frames, :func:`lvlgpu.planes.extract.line_cap_px`,
+    plus the two cells): two lines of adjacent frames (k, k + 1) at most this far apart also
+    join, whatever the gap (the surface between them was swept continuously); and the band
+    reaches the room's corner from the wall's first or last line where that line is at most this
+    far from it and at most twice the spacing of the last two lines (the next frame's line lies
+    on the wall met there; a door between the last line and the corner is wider)."""
     s = room.surfaces[surface_id]
     along = [a for a in PLANE_AXES[s.axis] if a != 2][0]
     on = lines.surface_id == surface_id
@@ -92,15 +100,28 @@ def covered_bands_m2(lines: ScanLines, room: Room, surface_id: int, *, max_gap_m
         # the line's height on the wall: its runs of consecutive rows (a window splits it)
         cut = np.flatnonzero(np.diff(row) > 1) + 1
         height = sum(float(np.ptp(z)) for z in np.split(p[:, 2], cut))
-        segs.append((float(np.median(p[:, along])), height))
+        segs.append((float(np.median(p[:, along])), height, int(k)))
     segs.sort()
-    bands, area = [], 0.0
-    for (s0, h0), (s1, h1) in zip(segs, segs[1:]):
-        if s1 - s0 <= max_gap_m and min(h0, h1) >= min_height_m:
+    bands, area, first, last = [], 0.0, False, False  # first/last: the bands hold the wall's end lines
+    for i, ((s0, h0, k0), (s1, h1, k1)) in enumerate(zip(segs, segs[1:])):
+        joined = s1 - s0 <= max_gap_m or (abs(k1 - k0) == 1 and s1 - s0 <= line_cap_m)
+        if joined and min(h0, h1) >= min_height_m:
             area += (s1 - s0) * 0.5 * (h0 + h1)
+            first |= i == 0
+            last = i == len(segs) - 2
         elif area > 0.0:
             bands.append(area)
             area = 0.0
     if area > 0.0:
         bands.append(area)
+    if line_cap_m > 0.0 and bands:
+        lo, hi = room.extent_m[along]
+        (s0, h0, _), (s1, h1, _) = segs[0], segs[-1]
+        # as far as the closing reaches a corner: within the cap and twice the last lines' spacing
+        reach0 = min(line_cap_m, 2.0 * (segs[1][0] - s0) + 0.05)
+        reach1 = min(line_cap_m, 2.0 * (s1 - segs[-2][0]) + 0.05)
+        if first and s0 - lo <= reach0:
+            bands[0] += (s0 - lo) * h0
+        if last and hi - s1 <= reach1:
+            bands[-1] += (hi - s1) * h1
     return sorted(bands, reverse=True)
