@@ -226,8 +226,9 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         scan: optional (frame, row) arrays, (N,) each, of a rotary scan's cloud (``CloudResult.extra``,
             ``cloud``'s PLY columns): the frame search's normals then come from the neighbouring
             scan lines (:func:`lvlgpu.levels.frame.scan_normals`), and the level images' gaps
-            between scan lines fill by each run's length (``close_scan_gaps(every_run=True)``), and
-            each wall's ends move onto the walls it meets (:func:`bound_walls`).
+            between scan lines fill by each run's length (``close_scan_gaps(every_run=True)``) and,
+            between lines of adjacent frames, up to :func:`line_cap_px`, and each wall's ends move
+            onto the walls it meets (:func:`bound_walls`).
 
     Returns:
         A :class:`PlanesResult`, planes sorted by area, largest first.
@@ -254,7 +255,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
                                      min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
                                      min_coverage=min_coverage, max_rms_m=max_rms_m, min_density=min_density,
                                      relevel_deg=relevel_deg, every_run=scan is not None,
-                                     scan_frames=None if scan is None else (pts, _check_scan(scan, points, len(pts))[0]))
+                                     scan_frames=None if scan is None else ScanFrames(pts, _check_scan(scan, points, len(pts))[0]))
         candidates += found
         n_levels += n
     timings.update(totals)
@@ -320,8 +321,10 @@ def bound_walls(candidates, *, up, settings: LevelSettings) -> list[tuple]:
     the corner (lines 2 degrees apart are 10 cm apart on a wall 3 m away), so its area changes as
     the head moves a centimetre and a line comes or goes there. Where another wall (at least
     30 degrees from it) reaches within ``max_gap_m`` (and a cell) of its plane, and its own end
-    lies within ``max_gap_m`` of the line where the two planes meet, its end is moved onto that
-    line (:func:`bound_by_line`), as room-layout methods close a room at the walls'
+    lies within the lines' cap (:func:`line_cap_px`) and twice its last two lines' spacing of the
+    line where the two planes meet (the corner lies before the next frame's line, which is on the
+    neighbour: at a grazing end 0.3-0.7 m past the last line; a door there is wider), its end is
+    moved onto that line (:func:`bound_by_line`), as room-layout methods close a room at the walls'
     intersections. The element's fit is kept (the cells added hold no points).
 
     Args:
@@ -331,7 +334,7 @@ def bound_walls(candidates, *, up, settings: LevelSettings) -> list[tuple]:
 
     Returns:
         The candidates in the same order; a bounded wall's image is its own padded by
-        ``max_gap_m`` and a cell on every side (the grid where it was), the others as given.
+        the cap and a cell on every side (the grid where it was), the others as given.
     """
     up = np.asarray(up, np.float64)
     is_wall = [abs(float(np.asarray(e.normal) @ up)) < math.sin(math.radians(_WALL_TILT_DEG)) for _, e, _ in candidates]
@@ -433,7 +436,7 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
                       max_rms_m, min_density, relevel_deg, every_run=False, scan_frames=None):
     """Level scanning, level images and elements in one level frame: [(image, element, family)].
 
-    ``scan_frames`` (a rotary scan's cloud): (points, frame of each point), for the frames of each
+    ``scan_frames`` (a rotary scan's cloud): its :class:`ScanFrames`, for the frames of each
     level image's cells (:func:`cell_frames`)."""
     from lvlgpu.backend import get_backend
     from lvlgpu.levels import IMAGE_AXES, LevelledCloud, find_levels
@@ -478,7 +481,7 @@ def _frame_candidates(pts, cols, lf, *, settings, progress, totals, min_width_px
                            every_run=every_run) or (
                 scan_frames is not None
                 and _has_large_part(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px,
-                                    every_run=every_run, frames=cell_frames(img, *scan_frames))):
+                                    every_run=every_run, frames=cell_frames(img, scan_frames))):
             sel = bk.to_numpy(keep)  # the slab's indices (input order), its points and cells on the host
             ia, ib = IMAGE_AXES[lv.axis]
             moments = image_moments(img, pts[sel], None if cols is None else cols[sel],
@@ -599,21 +602,37 @@ def line_cap_px(settings) -> int:
     return int(LINE_CAP * settings.max_gap_m / settings.qd_m)
 
 
-def cell_frames(img, pts: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(lo, hi): the lowest and highest scan frame of each cell's points in the level image's slab,
-    (H, W) int64, -1 where a cell holds none (the points and their frames, the whole cloud)."""
-    from lvlgpu.levels.image import AXIS_INDEX
-    from lvlgpu.levels.rotation import level_points
+class ScanFrames:
+    """A rotary scan's points and each one's frame, with their levelled coordinates kept per
+    level frame (every level image of a frame shares them)."""
 
-    q = level_points(pts, img.rotation_deg, rotation=img.matrix)
-    a = q[:, AXIS_INDEX[img.image_axes[0]]]
-    b = q[:, AXIS_INDEX[img.image_axes[1]]]
-    col = np.floor((a - img.origin_m[0]) / img.qd_m).astype(np.int64)
-    row = np.floor((b - img.origin_m[1]) / img.qd_m).astype(np.int64)
+    def __init__(self, pts: np.ndarray, frame: np.ndarray):
+        self.pts, self.frame = pts, np.asarray(frame, np.int64)
+        self._levelled: dict = {}
+
+    def levelled(self, img) -> np.ndarray:
+        from lvlgpu.levels.rotation import level_points
+
+        key = (tuple(img.rotation_deg), None if img.matrix is None else np.asarray(img.matrix).tobytes())
+        if key not in self._levelled:
+            if len(self._levelled) > 8:
+                self._levelled.clear()
+            self._levelled[key] = level_points(self.pts, img.rotation_deg, rotation=img.matrix)
+        return self._levelled[key]
+
+
+def cell_frames(img, scan: ScanFrames) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi): the lowest and highest scan frame of each cell's points in the level image's slab,
+    (H, W) int64, -1 where a cell holds none."""
+    from lvlgpu.levels.image import AXIS_INDEX
+
+    q, frame = scan.levelled(img), scan.frame
+    inside = np.flatnonzero(np.abs(q[:, AXIS_INDEX[img.axis]] - img.level_m) <= 0.5 * img.thickness_m)
+    col = np.floor((q[inside, AXIS_INDEX[img.image_axes[0]]] - img.origin_m[0]) / img.qd_m).astype(np.int64)
+    row = np.floor((q[inside, AXIS_INDEX[img.image_axes[1]]] - img.origin_m[1]) / img.qd_m).astype(np.int64)
     h, w = img.height_px, img.width_px
-    sel = ((np.abs(q[:, AXIS_INDEX[img.axis]] - img.level_m) <= 0.5 * img.thickness_m)
-           & (col >= 0) & (col < w) & (row >= 0) & (row < h))
-    flat, f = row[sel] * w + col[sel], np.asarray(frame, np.int64)[sel]
+    sel = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    flat, f = row[sel] * w + col[sel], frame[inside[sel]]
     lo = np.full(h * w, np.iinfo(np.int64).max)
     hi = np.full(h * w, -1, np.int64)
     np.minimum.at(lo, flat, f)
@@ -643,7 +662,7 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
     cells off each fitted plane are dropped and the elements measured again.
     """
     axis_dir = img.rotation[_AXIS[img.axis]]
-    frames = None if scan_frames is None else cell_frames(img, *scan_frames)
+    frames = None if scan_frames is None else cell_frames(img, scan_frames)
     mask = _element_mask(img, settings=settings, min_coverage=min_coverage, min_width_px=min_width_px,
                          every_run=every_run, frames=frames)
 
