@@ -670,7 +670,8 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
         labels = _large_labels(labels, min_cells=settings.min_area_m2 / settings.qd_m ** 2)
         elems = measure_elements_moments(labels, qd_m=settings.qd_m, moments=moments)
         return [e for e in filter_elements(elems, min_area_m2=settings.min_area_m2, min_points=3, max_rms_m=max_rms_m)
-                if _tilt_deg(e.normal, axis_dir) <= max_tilt_deg and e.points >= min_density * e.cells]
+                if _tilt_deg(e.normal, axis_dir) <= max_tilt_deg and e.points >= min_density * e.cells
+                and (frames is None or _lines_in(e, frames) >= _MIN_LINES)]
 
     found = planes_of(label_elements(mask)[0])
     if not found:
@@ -682,6 +683,20 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
     if np.array_equal(on_plane, _union(found, on_plane.shape)):
         return found
     return planes_of(label_elements(on_plane)[0])
+
+
+_MIN_LINES = 3  # the scan lines an element of a rotary scan's cloud needs
+
+
+def _lines_in(e: Element, frames) -> int:
+    """How many scan frames an element's cells hold. Two lines of adjacent frames on two
+    surfaces that both cross a slab (a wall's strip and a corridor's seen through a door
+    beside it, 1.5 m apart) lie in its plane and the gap closing joins them across; a surface
+    is swept by more lines than two."""
+    r0, c0, r1, c1 = e.bbox
+    lo, hi = (f[r0:r1, c0:c1][e.mask] for f in frames)
+    held = lo >= 0
+    return int(np.unique(np.concatenate([lo[held], hi[held]])).size)
 
 
 def _union(elements, shape) -> np.ndarray:
