@@ -14,6 +14,45 @@ _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
 
 
+def _spng_decoder():
+    """libspng's PNG decoder from imagecodecs (the ``png`` extra), or None where it is missing.
+
+    It decodes the simulator's and the cameras' 8-bit RGB PNGs in 0.79-0.82x OpenCV's time on
+    this machine (180 frames of 648x486: 1.25 s against 1.51 s, one thread), the same pixels.
+    Frames are most of a scan's work on 2 cores (docs/bench.md), so this is most of what a run
+    can gain. The private ``_spng`` module imports in 7 ms; the package's top level in 26 ms.
+    """
+    if not _SPNG:
+        try:
+            from imagecodecs._spng import spng_decode
+        except ImportError:
+            try:
+                from imagecodecs import spng_decode
+            except ImportError:
+                spng_decode = None
+        _SPNG.append(spng_decode)
+    return _SPNG[0]
+
+
+_SPNG: list = []  # [decoder or None], filled on first use (any thread: a list append is atomic)
+
+
+def _decode_png_rgb(data: bytes) -> np.ndarray | None:
+    """An 8-bit three-channel PNG decoded by libspng, or None: no libspng, or a PNG that is
+    grey, has alpha or 16 bits (OpenCV converts those as it always has), or that libspng refuses
+    (OpenCV then gives its verdict)."""
+    decode = _spng_decoder() if data.startswith(_PNG_MAGIC) else None
+    if decode is None:
+        return None
+    try:
+        img = decode(data)
+    except Exception:  # noqa: BLE001 - any refusal: OpenCV decides and words the error
+        return None
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        return None
+    return img
+
+
 def _looks_truncated(data: bytes) -> str | None:
     """Why an encoded PNG/JPEG is incomplete (OpenCV decodes truncated JPEGs silently)."""
     if data.startswith(_PNG_MAGIC):
@@ -50,13 +89,21 @@ def read_image_rgb(path: str | Path, *, expect_shape: tuple[int, int] | None = N
     why = _looks_truncated(data)
     if why:
         raise InputError(why, path=path)
+    img = _decode_png_rgb(data)
+    if img is not None:
+        return _checked_shape(img, expect_shape, path)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if _IMREAD_RGB is None else _IMREAD_RGB)
     if img is None:
         raise InputError("not a readable PNG/JPEG image", path=path)
+    img = _checked_shape(img, expect_shape, path)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if _IMREAD_RGB is None else img
+
+
+def _checked_shape(img: np.ndarray, expect_shape, path) -> np.ndarray:
     if expect_shape is not None and img.shape[:2] != tuple(expect_shape):
         raise InputError(f"frame is {img.shape[1]}x{img.shape[0]} px, scan.toml says "
                          f"{expect_shape[1]}x{expect_shape[0]}", path=path)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if _IMREAD_RGB is None else img
+    return img
 
 
 def encode_image(rgb_or_rgba: np.ndarray, suffix: str = ".png") -> bytes:
