@@ -28,7 +28,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _positions(room, n: int, seed: int):
     """n random head positions 0.7 m from the walls, 1.0-1.5 m high, outside the furniture, and
-    start angles (tests/test_scan_positions.py's draw)."""
+    start angles (tests/test_scan_positions.py's draw, lvlgpu.sim.lines.random_heads). A copy on
+    purpose: the baseline tree this script times may predate random_heads."""
     import numpy as np
 
     rng = np.random.default_rng(seed)

@@ -16,9 +16,7 @@ a benchmark (one run each).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import math
 import sys
 
 import numpy as np
@@ -26,38 +24,15 @@ import numpy as np
 MOVES = ((0.01, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.5), (0.0, 0.0, -0.5))  # dx m, dy m, turn deg
 
 
-def _on(record, surface, max_m: float = 0.05) -> bool:
-    n = np.zeros(3)
-    n[surface.axis] = 1.0
-    dot = float(np.dot(record["normal"], n))
-    return abs(abs(dot) - 1.0) < 2e-3 and abs(math.copysign(1.0, dot) * record["offset_m"] - surface.offset_m) < max_m
-
-
-def corner_band_m2(lines, room, surface) -> float:
-    """The band the scan lines span on a wall, between the room's corners (m^2)."""
-    along = 1 - surface.axis
-    on = lines.surface_id == surface.id
-    segs = sorted((float(np.median(lines.points[on & (lines.frame == k), along])),
-                   float(np.ptp(lines.points[on & (lines.frame == k), 2]))) for k in np.unique(lines.frame[on]))
-    if len(segs) < 2:
-        return 0.0
-    pos, height = np.array(segs).T
-    lo, hi = room.extent_m[along]
-    x = np.linspace(lo, hi, 4001)
-    return float(np.trapezoid(np.interp(x, pos, height), x))
-
-
 def wall_areas(room, config, pos, angle: float) -> dict:
     """{wall: (found m^2, band m^2)} of one scan."""
     from lvlgpu.config import LevelSettings
     from lvlgpu.planes.extract import extract_planes
-    from lvlgpu.sim.lines import scan_lines
+    from lvlgpu.sim.lines import at_head, corner_band_m2, on_surface, scan_lines
 
-    config = dataclasses.replace(config, scan=dataclasses.replace(config.scan, position_m=tuple(pos),
-                                                                  start_angle_deg=angle))
-    lines = scan_lines(room, config, seed=0)
+    lines = scan_lines(room, at_head(config, pos, angle), seed=0)
     records = extract_planes(lines.points, settings=LevelSettings(), scan=(lines.frame, lines.row)).records
-    return {s.name: (sum(r["area_m2"] for r in records if _on(r, s)), corner_band_m2(lines, room, s))
+    return {s.name: (sum(r["area_m2"] for r in records if on_surface(r, s)), corner_band_m2(lines, room, s))
             for s in room.surfaces if s.kind == "wall"}
 
 

@@ -12,7 +12,6 @@ sweep is tests/test_turntable_positions.py."""
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import math
 
@@ -23,7 +22,10 @@ from conftest import installed_backends
 from lvlgpu.config import LevelSettings
 from lvlgpu.planes.elements import scan_max_gap_m
 from lvlgpu.planes.extract import LINE_CAP, extract_planes
-from lvlgpu.sim.lines import covered_bands_m2, scan_lines
+from lvlgpu.sim.lines import at_head as _at
+from lvlgpu.sim.lines import corner_band_m2 as _band_m2
+from lvlgpu.sim.lines import covered_bands_m2, random_heads, scan_lines
+from lvlgpu.sim.lines import on_surface as _on
 from lvlgpu.sim.room import box_room, default_room
 from lvlgpu.sim.scan import realistic_config, sim_config
 
@@ -38,35 +40,6 @@ OFF_SURFACE_M2 = 1.0
 DEVICES = {"test": lambda: sim_config(), "realistic": lambda: realistic_config(steps=90)}
 LINE_CELLS_M = 0.1  # a noisy line takes up to two cells: lines this much past the max gap still close
 BACKENDS = [b for b in ("numpy", "torch", "jax") if b in installed_backends()]
-
-
-def _positions(room, n: int, seed: int):
-    """n random head positions (WALL_MARGIN_M from the walls, 1.0-1.5 m high, not in the box)
-    and start angles."""
-    rng = np.random.default_rng(seed)
-    (x0, x1), (y0, y1), _ = room.extent_m
-    out = []
-    while len(out) < n:
-        pos = (float(rng.uniform(x0 + WALL_MARGIN_M, x1 - WALL_MARGIN_M)),
-               float(rng.uniform(y0 + WALL_MARGIN_M, y1 - WALL_MARGIN_M)), float(rng.uniform(1.0, 1.5)))
-        angle = float(rng.uniform(0.0, 360.0))
-        try:
-            room.check_inside(pos)
-        except Exception:
-            continue
-        out.append((pos, angle))
-    return out
-
-
-def _at(config, pos, angle):
-    return dataclasses.replace(config, scan=dataclasses.replace(config.scan, position_m=pos, start_angle_deg=angle))
-
-
-def _on(record, surface, max_m: float = 0.05) -> bool:
-    n = np.zeros(3)
-    n[surface.axis] = 1.0
-    return (abs(abs(float(np.dot(record["normal"], n))) - 1.0) < 2e-3
-            and abs(math.copysign(1.0, float(np.dot(record["normal"], n))) * record["offset_m"] - surface.offset_m) < max_m)
 
 
 def _problems(room, lines, records, max_gap_m: float = 0.25) -> list[str]:
@@ -138,7 +111,7 @@ def test_every_covered_wall_found_across_20_positions(name, backend):
     """On every installed backend (jax's level images run on bucketed shapes, so 20 scans of
     their own sizes compile a few programs, not some 300 each: see docs/levels.md)."""
     room = box_room() if name == "box" else default_room()
-    failures = _sweep(room, _positions(room, 20, seed=21), backend=backend)
+    failures = _sweep(room, random_heads(room, 20, seed=21, margin_m=WALL_MARGIN_M), backend=backend)
     assert not failures, failures
 
 
@@ -146,7 +119,7 @@ def test_every_covered_wall_found_across_20_positions(name, backend):
 @pytest.mark.parametrize("backend", [b for b in BACKENDS if b != "numpy"])
 def test_positions_on_other_backends(backend):
     """The issue's failing position of the box room, and one of the furnished room."""
-    cases = [(box_room(), [((3.0, 2.0, 1.2), 61.0)]), (default_room(), _positions(default_room(), 1, seed=6))]
+    cases = [(box_room(), [((3.0, 2.0, 1.2), 61.0)]), (default_room(), random_heads(default_room(), 1, seed=6, margin_m=WALL_MARGIN_M))]
     for room, positions in cases:
         failures = _sweep(room, positions, backend=backend)
         assert not failures, failures
@@ -159,7 +132,7 @@ def test_realistic_device_across_20_positions(name):
     the default settings: the gap closing's limit follows the scan's step (0.5 m here; with a
     fixed 0.25 m the far wall is cut into bands: 1 of the first 6 heads fails in each room)."""
     room = box_room() if name == "box" else default_room()
-    failures = _sweep(room, _positions(room, 20, seed=21), device="realistic")
+    failures = _sweep(room, random_heads(room, 20, seed=21, margin_m=WALL_MARGIN_M), device="realistic")
     assert not failures, failures
 
 
@@ -315,19 +288,6 @@ def test_rendered_realistic_scan_gives_every_wall_with_the_defaults(tmp_path):
     lines = scan_lines(sim.room, config, seed=0)
     bad = _problems(sim.room, lines, records, scan_max_gap_m(LevelSettings().max_gap_m, lines.frame))
     assert not bad, bad
-
-
-def _band_m2(lines, room, surface) -> float:
-    """The band the lines span on a wall from corner to corner (the truth; each line's height,
-    interpolated between lines and held to the corners), m^2."""
-    along = 1 - surface.axis
-    on = lines.surface_id == surface.id
-    segs = sorted((float(np.median(lines.points[on & (lines.frame == k), along])),
-                   float(np.ptp(lines.points[on & (lines.frame == k), 2]))) for k in np.unique(lines.frame[on]))
-    pos, height = np.array(segs).T
-    lo, hi = room.extent_m[along]
-    x = np.linspace(lo, hi, 4001)
-    return float(np.trapezoid(np.interp(x, pos, height), x))
 
 
 @pytest.mark.slow

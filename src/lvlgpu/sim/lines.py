@@ -11,6 +11,8 @@ path (:func:`lvlgpu.sim.simulate_scanset`, then ``lvlgpu cloud``) is tested at a
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -125,3 +127,53 @@ def covered_bands_m2(lines: ScanLines, room: Room, surface_id: int, *, max_gap_m
         if last and hi - s1 <= reach1:
             bands[-1] += (hi - s1) * h1
     return sorted(bands, reverse=True)
+
+
+def random_heads(room: Room, n: int, *, seed: int, margin_m: float = 0.7,
+                 height_m: tuple[float, float] = (1.0, 1.5)) -> list[tuple[tuple[float, float, float], float]]:
+    """n random (head position, start angle in degrees): ``margin_m`` from the walls (a tripod's
+    head), ``height_m`` high, outside the furniture. The draw the position sweeps share
+    (tests/test_scan_positions.py, scripts/bench_jax_shapes.py)."""
+    rng = np.random.default_rng(seed)
+    (x0, x1), (y0, y1), _ = room.extent_m
+    out = []
+    while len(out) < n:
+        pos = (float(rng.uniform(x0 + margin_m, x1 - margin_m)),
+               float(rng.uniform(y0 + margin_m, y1 - margin_m)), float(rng.uniform(*height_m)))
+        angle = float(rng.uniform(0.0, 360.0))
+        try:
+            room.check_inside(pos)
+        except Exception:  # noqa: BLE001 - inside a piece of furniture: draw again
+            continue
+        out.append((pos, angle))
+    return out
+
+
+def at_head(config: ScanSetConfig, position_m, start_angle_deg: float = 0.0) -> ScanSetConfig:
+    """``config`` with its head at ``position_m`` and its turn starting at ``start_angle_deg``."""
+    return dataclasses.replace(config, scan=dataclasses.replace(
+        config.scan, position_m=tuple(float(v) for v in position_m), start_angle_deg=float(start_angle_deg)))
+
+
+def on_surface(record: dict, surface, max_m: float = 0.05) -> bool:
+    """Whether a planes.json record lies on one of the room's axis-aligned surfaces: its normal
+    along the surface's axis, its plane within ``max_m``."""
+    n = np.zeros(3)
+    n[surface.axis] = 1.0
+    dot = float(np.dot(record["normal"], n))
+    return abs(abs(dot) - 1.0) < 2e-3 and abs(math.copysign(1.0, dot) * record["offset_m"] - surface.offset_m) < max_m
+
+
+def corner_band_m2(lines: ScanLines, room: Room, surface) -> float:
+    """The band the scan lines span on a wall from corner to corner (the truth: each line's
+    height, interpolated between lines and held to the corners), m^2; 0 with fewer than 2 lines."""
+    along = 1 - surface.axis
+    on = lines.surface_id == surface.id
+    segs = sorted((float(np.median(lines.points[on & (lines.frame == k), along])),
+                   float(np.ptp(lines.points[on & (lines.frame == k), 2]))) for k in np.unique(lines.frame[on]))
+    if len(segs) < 2:
+        return 0.0
+    pos, height = np.array(segs).T
+    lo, hi = room.extent_m[along]
+    x = np.linspace(lo, hi, 4001)
+    return float(np.trapezoid(np.interp(x, pos, height), x))
