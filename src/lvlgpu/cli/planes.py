@@ -96,12 +96,14 @@ def run(args) -> int:
     import time
     from pathlib import Path
 
+    from lvlgpu.engine.memory import keep_freed_memory
     from lvlgpu.errors import InputError
     from lvlgpu.io.atomic import atomic_dir, check_output_dir, write_text_atomic
     from lvlgpu.io.clouds import Cloud, read_cloud
     from lvlgpu.io.planes import write_planes_outputs, write_preview
     from lvlgpu.planes.stream import extract_planes_file
 
+    keep_freed_memory()  # chunk columns and level images reuse freed pages (lvlgpu.engine.memory)
     if args.strip < 1:
         raise InputError(f"must be >= 1, got {args.strip}", key="--strip")
     settings = level_settings_from_args(args)

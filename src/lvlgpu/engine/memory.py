@@ -10,9 +10,12 @@ cores (issue 23). A three-channel split of a chunk cost 8 ms where the same copy
 memory costs 2.5 ms.
 
 :func:`keep_freed_memory` raises glibc's mmap and trim thresholds once per process, so such
-buffers come from the heap and their pages are reused. Memory that is freed stays with the
-process, up to ``TRIM_BYTES`` beyond what is live. Elsewhere (macOS, Windows, musl) it does
-nothing.
+buffers come from the heap and their pages are reused. Freed memory stays with the process, up to
+``TRIM_BYTES`` beyond what is live. ``lvlgpu planes`` takes it too (its chunks' columns and images
+are the same few sizes): at 1 M points its page faults fall from 54 k to 40 k and its system time
+by a quarter, for the same peak RSS (166 MB against 168 MB). Thresholds of 64 MB / 256 MB took the
+faults to 22 k but the peak RSS to 214 MB; the scan's faults are 22 k with either. Elsewhere
+(macOS, Windows, musl) it does nothing.
 """
 
 from __future__ import annotations
@@ -26,8 +29,8 @@ __all__ = ["keep_freed_memory", "MMAP_BYTES", "TRIM_BYTES"]
 log = logging.getLogger(__name__)
 
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's malloc.h
-MMAP_BYTES = 64 << 20  # allocations below this come from the heap (a chunk's frames: 11 MB)
-TRIM_BYTES = 256 << 20  # free heap kept at its top before it is returned to the kernel
+MMAP_BYTES = 32 << 20  # below this from the heap (a chunk's frames: 11 MB; glibc's own dynamic cap)
+TRIM_BYTES = 64 << 20  # free heap kept at its top before it is returned to the kernel
 
 _done: list = []
 
