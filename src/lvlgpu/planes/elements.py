@@ -261,12 +261,24 @@ def close_runs(mask, *, max_gap_px: int) -> np.ndarray:
 def _fill_runs(lines: np.ndarray, *, max_gap_px: int) -> None:
     """In place, along each row of ``lines`` ((n, L) uint8; a view is fine): fill each run of
     empty cells between two occupied cells that is at most ``max_gap_px`` long."""
+    line, pos, step = _gaps(lines)
+    at = np.flatnonzero((step >= 1) & (step <= max_gap_px))
+    lines[_run_cells(line[at], pos[at] + 1, step[at])] = 1
+
+
+def _gaps(lines: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The occupied cells of ``lines`` (n, L) as (line, pos), sorted along each row, and for
+    each cell but the last the empty cells to the next one on its row (-1 where it is the row's
+    last)."""
     line, pos = np.nonzero(lines)  # sorted by row, then position along it
-    step = pos[1:] - pos[:-1] - 1
-    at = np.flatnonzero((line[1:] == line[:-1]) & (step >= 1) & (step <= max_gap_px))
-    r_line, r_start, r_len = line[at], pos[at] + 1, step[at]
-    first = np.repeat(np.cumsum(r_len) - r_len, r_len)  # where each filled cell's run starts in the list
-    lines[np.repeat(r_line, r_len), np.repeat(r_start, r_len) + np.arange(int(r_len.sum())) - first] = 1
+    step = np.where(line[1:] == line[:-1], pos[1:] - pos[:-1] - 1, -1)
+    return line, pos, step
+
+
+def _run_cells(r_line: np.ndarray, r_start: np.ndarray, r_len: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, positions) of every cell of the runs (line, first cell, length)."""
+    first = np.repeat(np.cumsum(r_len) - r_len, r_len)  # where each cell's run starts in the list
+    return np.repeat(r_line, r_len), np.repeat(r_start, r_len) + np.arange(int(r_len.sum())) - first
 
 
 def _fill_runs_by_frames(lines: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, max_gap_px: int,
@@ -276,18 +288,14 @@ def _fill_runs_by_frames(lines: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, m
     ``line_cap_px`` long where the two cells' frames (``lo``/``hi`` (n, L) int, -1: none) are
     adjacent (one's lowest frame is the other's highest + 1). The filled cells take the frames of
     both ends (so the next axis sees them as part of those lines)."""
-    line, pos = np.nonzero(lines)
-    step = pos[1:] - pos[:-1] - 1
+    line, pos, step = _gaps(lines)
     a, b = (line[:-1], pos[:-1]), (line[1:], pos[1:])
     lo_a, hi_a, lo_b, hi_b = lo[a], hi[a], lo[b], hi[b]
     known = (lo_a >= 0) & (lo_b >= 0)
     adjacent = known & ((lo_b == hi_a + 1) | (lo_a == hi_b + 1))
-    ok = (line[1:] == line[:-1]) & (step >= 1) & ((step <= max_gap_px) | (adjacent & (step <= line_cap_px)))
-    at = np.flatnonzero(ok)
-    r_line, r_start, r_len = line[at], pos[at] + 1, step[at]
-    first = np.repeat(np.cumsum(r_len) - r_len, r_len)
-    rr = np.repeat(r_line, r_len)
-    cc = np.repeat(r_start, r_len) + np.arange(int(r_len.sum())) - first
+    at = np.flatnonzero((step >= 1) & ((step <= max_gap_px) | (adjacent & (step <= line_cap_px))))
+    r_len = step[at]
+    rr, cc = _run_cells(line[at], pos[at] + 1, r_len)
     lines[rr, cc] = 1
     both = np.repeat(known[at], r_len)
     lo[rr[both], cc[both]] = np.repeat(np.minimum(lo_a, lo_b)[at], r_len)[both]

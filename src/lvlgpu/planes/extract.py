@@ -236,21 +236,22 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     Returns:
         A :class:`PlanesResult`, planes sorted by area, largest first.
     """
-    import dataclasses
-
     from lvlgpu.levels.frame import find_frame
     from lvlgpu.planes.elements import scan_max_gap_m
 
     settings = LevelSettings() if settings is None else settings
-    if scan is not None:  # the gaps between a rotary scan's lines as its own angular step sets them
-        settings = dataclasses.replace(settings, max_gap_m=scan_max_gap_m(settings.max_gap_m, scan[0]))
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     pts, cols = _check_cloud(points, colors)
+    scan = _check_scan(scan, points, len(pts))  # the finite points' (frame, row), or None
+    scan_frames = None
+    if scan is not None:  # the gaps between a rotary scan's lines as its own angular step sets them
+        settings = replace(settings, max_gap_m=scan_max_gap_m(settings.max_gap_m, scan[0]))
+        scan_frames = ScanFrames(pts, scan[0])
     t = time.perf_counter()
     if frame is None:
         frame = find_frame(pts, min_area_m2=settings.min_area_m2, backend=settings.backend,
-                           device=settings.device, scan=_check_scan(scan, points, len(pts)))
+                           device=settings.device, scan=scan)
     timings["frame_s"] = time.perf_counter() - t
     timings["rotation_s"] = timings["frame_s"]  # the name earlier summaries used
     log.debug("up %s, %d families, %d level frames", np.round(frame.up, 4), len(frame.families), len(frame.frames))
@@ -263,7 +264,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
                                      min_width_px=min_width_px, max_tilt_deg=max_tilt_deg,
                                      min_coverage=min_coverage, max_rms_m=max_rms_m, min_density=min_density,
                                      relevel_deg=relevel_deg, every_run=scan is not None,
-                                     scan_frames=None if scan is None else ScanFrames(pts, _check_scan(scan, points, len(pts))[0]))
+                                     scan_frames=scan_frames)
         candidates += found
         n_levels += n
     timings.update(totals)
