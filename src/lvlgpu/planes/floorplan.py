@@ -39,49 +39,83 @@ from lvlgpu.errors import InputError
 
 log = logging.getLogger(__name__)
 
-ONE_FACE_BAND_M = 0.10  # how thick a wall seen from one side is drawn (outwards from its face)
+REFERENCE_QD_M = 0.05   # the qD the building lengths below are given at; every default scales with qD
+ONE_FACE_BAND_M = 0.10  # how thick a wall seen from one side is drawn (outwards from its face), at 5 cm qD
 ROOM_BAND_M = 0.01      # ... and how thick it counts for the rooms (a free-standing face takes no floor)
+MIN_ROOM_M2 = 1.0       # smaller free pieces are not rooms (at 5 cm qD; scales with qD squared)
+
+# A building's lengths at qD 5 cm (FloorPlanSettings' defaults, each scaled by qD / 5 cm)
+_BUILDING = {"cut_height_m": 1.0, "slab_m": 0.30, "face_band_m": 0.04, "min_opening_m": 0.6, "max_opening_m": 3.0,
+             "min_thickness_m": 0.04, "max_thickness_m": 0.45, "min_wall_m": 0.3, "join_m": 0.35}
+_MIN_DENSITY = 8.0  # points per metre at 5 cm qD (divided by the scale: the same points per wall)
 
 
 @dataclass(frozen=True)
 class FloorPlanSettings:
     """How a floor plan is cut (metres, degrees).
 
+    Every length left None is its building value below times ``unit`` = qD / 5 cm (issue 31: a plan
+    is scale-free; at qD 5 cm it is the building's): a cloud and its qD shrunk by s give the plan
+    shrunk by s. A length given is used as it is (``--floor-plan-height-m 1.2`` is 1.2 m at any qD).
+
     Attributes:
-        cut_height_m: the cut above the floor found (``--floor-plan-height-m``).
-        slab_m: thickness of the slab of points around the cut. A rotary head's rows are far apart
-            at range (125 rows over 90 deg: 13 cm at 8 m), so a thin slab misses far walls.
-        face_band_m: points within this of a face line belong to it (wide enough for the spread of a
-            face seen from positions registered a centimetre or two apart); faces, walls and pieces
-            within it of each other are one.
-        min_opening_m: gaps along a wall at least this wide are openings (doors, passages).
-        max_opening_m: wider gaps separate two walls.
-        min_thickness_m, max_thickness_m: two parallel faces this far apart are one wall.
-        min_wall_m: shorter runs are dropped (a jamb, a stray return).
-        min_density: points per metre a run must have.
+        cut_height_m: the cut above the floor found (``--floor-plan-height-m``; 1.0 m at 5 cm qD).
+        slab_m: thickness of the slab of points around the cut (0.30 m). A rotary head's rows are far
+            apart at range (125 rows over 90 deg: 13 cm at 8 m), so a thin slab misses far walls.
+        face_band_m: points within this of a face line belong to it (4 cm: wide enough for the spread
+            of a face seen from positions registered a centimetre or two apart); faces, walls and
+            pieces within it of each other are one.
+        min_opening_m: gaps along a wall at least this wide are openings (doors, passages; 0.6 m).
+        max_opening_m: wider gaps separate two walls (3 m).
+        min_thickness_m, max_thickness_m: two parallel faces this far apart are one wall (4..45 cm).
+        min_wall_m: shorter runs are dropped (a jamb, a stray return; 0.3 m).
+        min_density: points per metre a run must have (8 at 5 cm qD, divided by ``unit``).
         direction_tol_deg: vertical planes within this are one wall direction.
-        join_m: a wall end this close to another wall's line is extended to it.
+        join_m: a wall end this close to another wall's line is extended to it (0.35 m).
+        qd_m: the qD the lengths follow (None: the planes' own, a PlanesResult's settings.qd_m, else
+            5 cm).
     """
 
-    cut_height_m: float = 1.0
-    slab_m: float = 0.30
-    face_band_m: float = 0.04
-    min_opening_m: float = 0.6
-    max_opening_m: float = 3.0
-    min_thickness_m: float = 0.04
-    max_thickness_m: float = 0.45
-    min_wall_m: float = 0.3
-    min_density: float = 8.0
+    cut_height_m: float | None = None
+    slab_m: float | None = None
+    face_band_m: float | None = None
+    min_opening_m: float | None = None
+    max_opening_m: float | None = None
+    min_thickness_m: float | None = None
+    max_thickness_m: float | None = None
+    min_wall_m: float | None = None
+    min_density: float | None = None
     direction_tol_deg: float = 1.0
-    join_m: float = 0.35
+    join_m: float | None = None
+    qd_m: float | None = None
 
     def __post_init__(self):
-        for key in ("cut_height_m", "slab_m", "face_band_m", "min_opening_m", "max_opening_m", "min_thickness_m",
-                    "max_thickness_m", "min_wall_m", "direction_tol_deg", "join_m"):
+        for key in (*_BUILDING, "min_density", "direction_tol_deg", "qd_m"):
             v = getattr(self, key)
+            if v is None and key != "direction_tol_deg":
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                name = "--floor-plan-height-m" if key == "cut_height_m" else key
+                name = {"cut_height_m": "--floor-plan-height-m", "qd_m": "--qd"}.get(key, key)
                 raise InputError(f"must be a number > 0, got {v!r}", key=name)
+
+    @property
+    def unit(self) -> float:
+        """qD / 5 cm: the factor every building length is scaled by (1.0 at the building's qD)."""
+        return (self.qd_m or REFERENCE_QD_M) / REFERENCE_QD_M
+
+    def resolved(self, qd_m: float | None = None) -> FloorPlanSettings:
+        """Every length a number: the ones left None at the building's value times qD / 5 cm, with
+        ``qd_m`` (the planes') where the settings name none."""
+        import dataclasses
+
+        qd = self.qd_m if self.qd_m is not None else qd_m if qd_m is not None else REFERENCE_QD_M
+        if isinstance(qd, bool) or not isinstance(qd, (int, float)) or not math.isfinite(qd) or qd <= 0:
+            raise InputError(f"must be a number > 0, got {qd!r}", key="--qd")
+        unit = qd / REFERENCE_QD_M
+        filled = {k: v * unit for k, v in _BUILDING.items() if getattr(self, k) is None}
+        if self.min_density is None:
+            filled["min_density"] = _MIN_DENSITY / unit
+        return dataclasses.replace(self, qd_m=qd, **filled)
 
 
 @dataclass
@@ -99,34 +133,121 @@ class Wall:
 
     @property
     def direction(self) -> np.ndarray:
-        d = self.p1 - self.p0
-        return d / np.linalg.norm(d)
+        """Unit p0 -> p1 ((0, 0) for a wall of no length: see :func:`degenerate_reason`)."""
+        d = np.asarray(self.p1, np.float64) - np.asarray(self.p0, np.float64)
+        norm = float(np.linalg.norm(d))
+        return d / norm if norm > 0 and math.isfinite(norm) else np.zeros(2)
 
     @property
     def length_m(self) -> float:
-        return float(np.linalg.norm(self.p1 - self.p0))
+        return float(np.linalg.norm(np.asarray(self.p1, np.float64) - np.asarray(self.p0, np.float64)))
 
     def band(self, *, with_caps: bool = True, one_face_m: float = ONE_FACE_BAND_M):
         """The wall's footprint (shapely Polygon): ±thickness/2 about a two-face wall's line, a
-        one-face wall's ``one_face_m`` outwards from its face."""
+        one-face wall's ``one_face_m`` outwards from its face; an empty Polygon for a degenerate
+        wall (:func:`degenerate_reason`), which has no footprint."""
         from shapely.geometry import Polygon
 
+        if degenerate_reason(self) is not None or not (math.isfinite(one_face_m) and one_face_m > 0):
+            return Polygon()
         t = self.direction
         n = np.array([-t[1], t[0]])
         if self.faces == 2:
             lo, hi = -self.thickness_m / 2, self.thickness_m / 2
         else:
-            sign = 1.0 if self.outward @ n > 0 else -1.0
+            sign = 1.0 if np.asarray(self.outward, np.float64) @ n > 0 else -1.0
             lo, hi = sorted((0.0, sign * one_face_m))
-        c0, c1 = (self.caps if with_caps else (0.0, 0.0))
-        a = self.p0 - c0 * t
-        b = self.p1 + c1 * t
+        c0, c1 = (_cap(c) for c in self.caps) if with_caps else (0.0, 0.0)
+        a = np.asarray(self.p0, np.float64) - c0 * t
+        b = np.asarray(self.p1, np.float64) + c1 * t
         return Polygon([a + lo * n, b + lo * n, b + hi * n, a + hi * n])
+
+
+def _cap(c) -> float:
+    """A cap as drawn: a finite length >= 0 (anything else draws none)."""
+    try:
+        c = float(c)
+    except (TypeError, ValueError):
+        return 0.0
+    return c if math.isfinite(c) and c > 0 else 0.0
+
+
+def degenerate_reason(w, *, min_length_m: float = 0.0) -> str | None:
+    """Why a wall has no footprint a plan can draw, or None when it has one.
+
+    Degenerate: ends that are not two finite plan points, ends ``min_length_m`` or less apart (zero
+    length, near-duplicate ends), a thickness that is not finite or (two faces) not > 0, faces other
+    than 1 or 2, or a one-face wall without a finite outward normal off its line. Such a wall would
+    give shapely/GEOS a ring that does not close (NaN) or a polygon of no area.
+    """
+    try:
+        p0, p1 = (np.asarray(p, np.float64) for p in (w.p0, w.p1))
+    except (TypeError, ValueError):
+        return "ends that are not numbers"
+    if p0.shape != (2,) or p1.shape != (2,) or not (np.all(np.isfinite(p0)) and np.all(np.isfinite(p1))):
+        return "ends that are not finite plan points"
+    length = float(np.linalg.norm(p1 - p0))
+    if not math.isfinite(length) or length <= max(min_length_m, 0.0):
+        return f"ends {length:.3g} m apart"
+    if w.faces not in (1, 2):
+        return f"{w.faces!r} faces"
+    try:
+        thickness = float(w.thickness_m)
+    except (TypeError, ValueError):
+        return "a thickness that is not a number"
+    if not math.isfinite(thickness) or thickness < 0 or (w.faces == 2 and thickness <= 0):
+        return f"thickness {thickness:g} m"
+    if w.faces == 1:
+        if w.outward is None:
+            return "one face and no side it was seen from"
+        try:
+            out = np.asarray(w.outward, np.float64)
+        except (TypeError, ValueError):
+            return "an outward normal that is not numbers"
+        d = (p1 - p0) / length
+        if out.shape != (2,) or not np.all(np.isfinite(out)) or abs(float(out @ np.array([-d[1], d[0]]))) < 1e-9:
+            return "an outward normal that is not finite or lies along it"
+    return None
+
+
+def drop_degenerate(walls, *, min_length_m: float = 0.0, warnings: list[str] | None = None) -> tuple[list, int]:
+    """(the walls that have a footprint, how many were dropped); each dropped one is logged (and
+    added to ``warnings``) with why. Openings of a kept wall outside it or not finite are dropped
+    too, and non-finite caps drawn as none."""
+    kept, dropped = [], 0
+    for k, w in enumerate(walls):
+        why = degenerate_reason(w, min_length_m=min_length_m)
+        if why is not None:
+            dropped += 1
+            log.warning("floor plan: wall %d dropped (%s)", k, why)
+            continue
+        length = w.length_m
+        good = []
+        for o in w.openings:
+            try:
+                s0, s1 = (float(v) for v in o)
+            except (TypeError, ValueError):
+                continue
+            if math.isfinite(s0) and math.isfinite(s1):
+                s0, s1 = max(min(s0, s1), 0.0), min(max(s0, s1), length)
+                if s1 > s0:
+                    good.append((s0, s1))
+        w.openings = good
+        w.caps = [_cap(c) for c in (list(w.caps) + [0.0, 0.0])[:2]]
+        kept.append(w)
+    if dropped and warnings is not None:
+        warnings.append(f"{dropped} degenerate wall(s) dropped (no length, or ends that are not finite)")
+    return kept, dropped
 
 
 @dataclass
 class FloorPlan:
-    """What :func:`floor_plan` found (plan coordinates, metres)."""
+    """What :func:`floor_plan` found (plan coordinates, metres).
+
+    ``dropped_walls``: degenerate walls left out (:func:`degenerate_reason`); ``unit``: qD / 5 cm,
+    the scale its drawing lengths follow (a one-face wall's band, the SVG's pixels per metre);
+    ``parts``: where the campaign fell into parts, one dict per part (``part`` numbered from 1,
+    ``inputs``, ``file`` of its own plan or None, ``error``), else empty."""
 
     up: np.ndarray
     x_axis: np.ndarray
@@ -137,6 +258,31 @@ class FloorPlan:
     room_areas_m2: list[float]
     positions: list[tuple[int, np.ndarray]]
     warnings: list[str] = field(default_factory=list)
+    dropped_walls: int = 0
+    unit: float = 1.0
+    parts: list[dict] = field(default_factory=list)
+
+    def checked(self) -> FloorPlan:
+        """A copy fit to draw and write: degenerate walls dropped (and counted), openings clipped to
+        their wall, non-finite positions and rooms that are not finite rings of 3 or more left out.
+        The writers and :meth:`to_json` draw this; a plan :func:`floor_plan` made is unchanged by it."""
+        import dataclasses
+
+        walls = [dataclasses.replace(w, openings=list(w.openings), caps=list(w.caps)) for w in self.walls]
+        walls, dropped = drop_degenerate(walls)
+        rooms, areas = [], []
+        for ring, area in zip(self.rooms, self.room_areas_m2):
+            r = np.asarray(ring, np.float64)
+            if (r.ndim == 2 and r.shape[1] == 2 and len(r) >= 3 and np.all(np.isfinite(r))
+                    and math.isfinite(float(area))):
+                rooms.append(r)
+                areas.append(float(area))
+        positions = [(i, np.asarray(p, np.float64)) for i, p in self.positions
+                     if np.asarray(p, np.float64).shape == (2,) and np.all(np.isfinite(np.asarray(p, np.float64)))]
+        unit = float(self.unit) if math.isfinite(float(self.unit)) and self.unit > 0 else 1.0
+        return dataclasses.replace(self, walls=walls, rooms=rooms, room_areas_m2=areas, positions=positions,
+                                   dropped_walls=int(self.dropped_walls) + dropped, unit=unit,
+                                   warnings=list(self.warnings), parts=[dict(p) for p in self.parts])
 
     def openings(self) -> list[dict]:
         out = []
@@ -147,19 +293,26 @@ class FloorPlan:
         return out
 
     def to_json(self) -> dict:
-        """The floor-plan.json document (CONVENTIONS.md)."""
-        return {
-            "up": _list(self.up), "x_axis": _list(self.x_axis), "floor_m": float(self.floor_m),
-            "cut_height_m": float(self.cut_height_m),
+        """The floor-plan.json document (CONVENTIONS.md), of :meth:`checked`."""
+        plan = self.checked()
+        part_of = {int(k): p["part"] for p in plan.parts for k in p.get("inputs", [])}
+        doc = {
+            "up": _list(plan.up), "x_axis": _list(plan.x_axis), "floor_m": float(plan.floor_m),
+            "cut_height_m": float(plan.cut_height_m),
             "walls": [{"p0": _xy(w.p0), "p1": _xy(w.p1), "thickness_m": float(w.thickness_m), "faces": int(w.faces),
                        "length_m": w.length_m, "plane_ids": sorted(set(int(i) for i in w.plane_ids))}
-                      for w in self.walls],
-            "openings": self.openings(),
+                      for w in plan.walls],
+            "openings": plan.openings(),
             "rooms": [{"polygon": [_xy(p) for p in ring], "area_m2": float(a)}
-                      for ring, a in zip(self.rooms, self.room_areas_m2)],
-            "positions": [{"input": int(i), "xy": _xy(p)} for i, p in self.positions],
-            "warnings": list(self.warnings),
+                      for ring, a in zip(plan.rooms, plan.room_areas_m2)],
+            "positions": [{"input": int(i), "xy": _xy(p), **({"part": part_of[int(i)]} if int(i) in part_of else {})}
+                          for i, p in plan.positions],
+            "dropped_walls": int(plan.dropped_walls),
+            "warnings": list(plan.warnings),
         }
+        if plan.parts:
+            doc["parts"] = plan.parts
+        return doc
 
 
 def _xy(p) -> list[float]:
@@ -212,40 +365,54 @@ def _records(planes) -> list[dict]:
 
 
 def floor_plan(points, planes, *, up=None, positions=None, settings: FloorPlanSettings | None = None,
-               cut_height_m: float | None = None) -> FloorPlan:
+               cut_height_m: float | None = None, plane_records=None) -> FloorPlan:
     """The floor plan of a cloud from its planes.
 
     Args:
-        points: (N, 3) the cloud (metres), the one the planes were found in.
-        planes: a PlanesResult, or planes.json records (normal, offset_m, points, id).
+        points: (N, 3) the cloud (metres), the one the planes were found in; rows that are not
+            finite are left out.
+        planes: a PlanesResult, or planes.json records (normal, offset_m, points, id); records
+            without a finite, non-zero normal and a finite offset are left out (with a warning).
         up: (3,) the up direction (default: the PlanesResult's, else +z).
-        positions: scan head positions (K, 3) in the cloud's frame, or None.
-        settings: the cut (default FloorPlanSettings()); ``cut_height_m`` overrides its cut height.
+        positions: scan head positions (K, 3) in the cloud's frame, or None (an entry None: not placed).
+        settings: the cut (default FloorPlanSettings(): the building's lengths scaled by the planes'
+            qD / 5 cm); ``cut_height_m`` overrides its cut height.
+        plane_records: the planes the walls' ``plane_ids`` name (default: ``planes``), e.g. the
+            merged cloud's planes.json for the plan of one part of a campaign.
 
     Returns:
-        A :class:`FloorPlan`.
+        A :class:`FloorPlan`; walls whose footprint came out degenerate are dropped and counted
+        (``dropped_walls``, a warning).
 
     Raises:
-        InputError: no vertical plane, or no points at the cut (key "--floor-plan-height-m").
+        InputError: no vertical plane, or no points at the cut (key "--floor-plan-height-m"), or a
+            position that is not a finite (x, y, z).
     """
     settings = settings or FloorPlanSettings()
     if cut_height_m is not None:
         import dataclasses
 
         settings = dataclasses.replace(settings, cut_height_m=cut_height_m)
+    settings = settings.resolved(_planes_qd(planes))
+    unit = settings.unit
     pts = np.asarray(points, np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
         raise InputError(f"points: expected (N, 3) with N >= 1, got {pts.shape}", key="points")
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():
+        pts = pts[finite]
+        if len(pts) == 0:
+            raise InputError("points: none is finite", key="points")
     if up is None:
         up = planes.up if hasattr(planes, "up") else (0.0, 0.0, 1.0)
     u, ex, ey = plan_axes(up)
-    records = _records(planes)
     warnings: list[str] = []
+    records = _usable_records(_records(planes), warnings)
     height = pts @ u
     floor_m = _floor_height(records, u, height, warnings)
     cut = floor_m + settings.cut_height_m
     slab = np.abs(height - cut) <= settings.slab_m / 2
-    xy = np.stack([pts[slab] @ ex, pts[slab] @ ey], 1)
+    xy = _without_far_strays(np.stack([pts[slab] @ ex, pts[slab] @ ey], 1))
     if len(xy) < 20:
         raise InputError(f"no wall at {settings.cut_height_m:g} m above the floor found ({floor_m:.3f} m): "
                          f"{len(xy)} points in the cut", key="--floor-plan-height-m")
@@ -262,14 +429,84 @@ def floor_plan(points, planes, *, up=None, positions=None, settings: FloorPlanSe
                 pos.append((i, np.array([p @ ex, p @ ey])))
     pos_xy = np.array([p for _, p in pos]) if pos else None
     runs = _face_runs(xy, directions, settings)
-    walls = _walls(runs, xy, settings, pos_xy)
-    _join_ends(walls, settings)
-    _name_planes(walls, records, u, ex, ey, settings)
-    rooms, areas = _rooms(walls)
+    min_length = _MIN_WALL_FRACTION * settings.min_wall_m
+    walls, dropped = drop_degenerate(_walls(runs, xy, settings, pos_xy), min_length_m=min_length)
+    _join_ends(walls, settings, min_length_m=min_length)
+    walls, more = drop_degenerate(walls, min_length_m=min_length)
+    dropped += more
+    if dropped:
+        warnings.append(f"{dropped} degenerate wall(s) dropped (no length, or ends that are not finite)")
+    named = records if plane_records is None else _usable_records(_records(plane_records), [])
+    _name_planes(walls, named, u, ex, ey, settings)
+    rooms, areas = _rooms(walls, unit=unit)
     log.info("floor plan at %.2f m (floor %.3f m): %d walls, %d openings, %d rooms", cut, floor_m, len(walls),
              sum(len(w.openings) for w in walls), len(rooms))
     return FloorPlan(up=u, x_axis=ex, floor_m=floor_m, cut_height_m=settings.cut_height_m, walls=walls,
-                     rooms=rooms, room_areas_m2=areas, positions=pos, warnings=warnings)
+                     rooms=rooms, room_areas_m2=areas, positions=pos, warnings=warnings, dropped_walls=dropped,
+                     unit=unit)
+
+
+# a wall shorter than this share of min_wall_m after its ends are joined has no direction to draw
+_MIN_WALL_FRACTION = 1.0 / 30.0
+
+
+def _planes_qd(planes) -> float | None:
+    """The qD the planes were found at (a PlanesResult's settings), or None."""
+    qd = getattr(getattr(planes, "settings", None), "qd_m", None)
+    return float(qd) if isinstance(qd, (int, float)) and math.isfinite(qd) and qd > 0 else None
+
+
+def _usable_records(records, warnings: list[str]) -> list[dict]:
+    """The plane records with a finite, non-zero 3-vector normal and a finite offset (the others
+    cannot be cut; each is counted in a warning)."""
+    out, bad = [], 0
+    for r in records:
+        try:
+            n = np.asarray(r["normal"], np.float64)
+            d = float(r["offset_m"])
+        except (KeyError, TypeError, ValueError):
+            bad += 1
+            continue
+        if n.shape != (3,) or not np.all(np.isfinite(n)) or not math.isfinite(d) or np.linalg.norm(n) < 1e-9:
+            bad += 1
+            continue
+        out.append(r)
+    if bad:
+        warnings.append(f"{bad} plane record(s) without a finite normal and offset left out")
+        log.warning("floor plan: %d plane record(s) without a finite normal and offset left out", bad)
+    return out
+
+
+def _id(r, default: int) -> int:
+    """A record's planes.json id (``default`` where it has none that is a whole number)."""
+    v = r.get("id", default)
+    if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
+        return int(v)
+    if isinstance(v, float) and math.isfinite(v) and v == int(v):
+        return int(v)
+    return default
+
+
+def _weight(r, *keys) -> float:
+    """A record's weight: the first of ``keys`` it has as a finite number > 0, else 1."""
+    for k in keys:
+        v = r.get(k)
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0:
+            return float(v)
+    return 1.0
+
+
+def _without_far_strays(xy: np.ndarray) -> np.ndarray:
+    """The cut's points less strays far outside the rest (beyond the central 99 % by more than its
+    own span): one stray point a kilometre off would make the face histograms that long."""
+    if len(xy) < 200:
+        return xy
+    lo, hi = np.percentile(xy, [0.5, 99.5], axis=0)
+    span = np.maximum(hi - lo, 1e-9)
+    if np.all(xy.max(axis=0) - xy.min(axis=0) <= 4.0 * span):
+        return xy
+    keep = np.all((xy >= lo - span) & (xy <= hi + span), axis=1)
+    return xy[keep]
 
 
 def _name_planes(walls, records, u, ex, ey, settings) -> None:
@@ -281,7 +518,7 @@ def _name_planes(walls, records, u, ex, ey, settings) -> None:
         if abs(n @ u) > math.sin(math.radians(10.0)) or np.linalg.norm(m) < 1e-9:
             continue
         # n . x = d with x = a ex + b ey + h u: in plan m . (a, b) = d - h (n . u), h ~ the cut
-        planes.append((int(r.get("id", len(planes))), m / np.linalg.norm(m), float(r["offset_m"]) / np.linalg.norm(m)))
+        planes.append((_id(r, len(planes)), m / np.linalg.norm(m), float(r["offset_m"]) / np.linalg.norm(m)))
     for w in walls:
         t = w.direction
         nn = np.array([-t[1], t[0]])
@@ -297,7 +534,7 @@ def _floor_height(records, u, height, warnings) -> float:
         n = np.asarray(r["normal"], np.float64)
         c = float(n @ u)
         if abs(c) > math.cos(math.radians(5.0)):
-            horizontal.append((float(r["offset_m"]) / c, float(r.get("area_m2", r.get("points", 1)))))
+            horizontal.append((float(r["offset_m"]) / c, _weight(r, "area_m2", "points")))
     if horizontal:
         biggest = max(a for _, a in horizontal)
         return min(h for h, a in horizontal if a >= 0.25 * biggest)
@@ -313,8 +550,10 @@ def _wall_directions(records, u, ex, ey, settings) -> list[tuple[np.ndarray, lis
         if abs(n @ u) > math.sin(math.radians(10.0)):
             continue
         m = np.array([n @ ex, n @ ey])
+        if np.linalg.norm(m) < 1e-12:
+            continue
         m /= np.linalg.norm(m)
-        cand.append((float(r.get("points", r.get("area_m2", 1.0))), m, int(r.get("id", len(cand)))))
+        cand.append((_weight(r, "points", "area_m2"), m, _id(r, len(cand))))
     cand.sort(key=lambda c: -c[0])
     groups: list[list] = []
     tol = math.cos(math.radians(settings.direction_tol_deg))
@@ -331,15 +570,16 @@ def _wall_directions(records, u, ex, ey, settings) -> list[tuple[np.ndarray, lis
     return [(g[1], g[2]) for g in groups]
 
 
-def _tls_line(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _tls_line(p: np.ndarray, *, floor_m: float = 0.004) -> tuple[np.ndarray, np.ndarray]:
     """Centre and unit direction of the total-least-squares line through (M, 2) points, trimmed: points
-    far off the line (a wall it meets at a corner, a jamb, inside the face band) are left out."""
+    far off the line (a wall it meets at a corner, a jamb, inside the face band) are left out (farther
+    than 3 robust sigmas and ``floor_m``)."""
     keep = np.ones(len(p), bool)
     for _ in range(3):
         c = p[keep].mean(axis=0)
         _, _, vt = np.linalg.svd(p[keep] - c, full_matrices=False)
         res = np.abs((p - c) @ np.array([-vt[0][1], vt[0][0]]))
-        limit = max(3.0 * 1.4826 * float(np.median(res[keep])), 0.004)
+        limit = max(3.0 * 1.4826 * float(np.median(res[keep])), floor_m)
         new = res <= limit
         if new.sum() < 3 or np.array_equal(new, keep):
             break
@@ -359,11 +599,12 @@ def _face_runs(xy: np.ndarray, directions, settings: FloorPlanSettings) -> list[
     free = np.ones(len(xy), bool)
     runs: list[_Run] = []
     band = settings.face_band_m
+    bin_m = 0.01 * settings.unit  # 1 cm at 5 cm qD
     for m, pids in directions:
         t = np.array([-m[1], m[0]])
         off = xy @ m
         lo = off.min()
-        bins = np.floor((off - lo) / 0.01).astype(np.int64)
+        bins = np.floor((off - lo) / bin_m).astype(np.int64)
         counts = np.bincount(bins[free], minlength=bins.max() + 1).astype(np.float64)
         smooth = np.convolve(counts, np.ones(5), mode="same")  # ±2 cm
         # local maxima of the smoothed histogram (a face is a peak a few bins wide), strongest first
@@ -377,9 +618,10 @@ def _face_runs(xy: np.ndarray, directions, settings: FloorPlanSettings) -> list[
         by_offset = np.argsort(off)
         sorted_off = off[by_offset]
         for i in peaks:
-            centre = lo + (i + 0.5) * 0.01
+            centre = lo + (i + 0.5) * bin_m
             # the points a line within 1 degree of this direction can reach (a 12 m wall: 21 cm)
-            a, b = np.searchsorted(sorted_off, [centre - band - 0.25, centre + band + 0.25])
+            reach = 0.25 * settings.unit
+            a, b = np.searchsorted(sorted_off, [centre - band - reach, centre + band + reach])
             window = by_offset[a:b]
             window = window[free[window]]
             idx = window[np.abs(off[window] - centre) <= band]
@@ -413,12 +655,15 @@ def _line_runs(xy, idx, window, settings, pids, family) -> list[_Run]:
     (the peak is not one line)."""
     if len(idx) < 3:
         return []
-    c, t = _tls_line(xy[idx])
+    trim = 0.004 * settings.unit
+    c, t = _tls_line(xy[idx], floor_m=trim)
     if abs(t @ family) > math.sin(math.radians(settings.direction_tol_deg)):
         return []
     n = np.array([-t[1], t[0]])
     near = window[np.abs((xy[window] - c) @ n) <= settings.face_band_m]
-    c, t = _tls_line(xy[near])
+    if len(near) < 3:
+        return []
+    c, t = _tls_line(xy[near], floor_m=trim)
     if abs(t @ family) > math.sin(math.radians(settings.direction_tol_deg)):
         return []
     if t @ np.array([1.0, 1e-9]) < 0:  # a fixed sense for each direction, so pieces line up
@@ -433,7 +678,7 @@ def _line_runs(xy, idx, window, settings, pids, family) -> list[_Run]:
         length = float(s[b - 1] - s[a])
         if length < settings.min_wall_m or b - a < settings.min_density * max(length, settings.min_wall_m):
             continue
-        if not _straight_everywhere(xy[near[a:b]], c, t):
+        if not _straight_everywhere(xy[near[a:b]], c, t, chunk_m=0.4 * settings.unit):
             continue
         out.append(_Run(c=c, t=t, n=n, s0=float(s[a]), s1=float(s[b - 1]), idx=near[a:b], plane_ids=list(pids),
                         occupied=s[a:b].copy()))
@@ -443,15 +688,18 @@ def _line_runs(xy, idx, window, settings, pids, family) -> list[_Run]:
 def _fit_run(xy, idx, free, settings, pids, family) -> _Run | None:
     """Refit a candidate run twice (line, then its band's points); None when too short, sparse, not
     straight or off its family's direction (points of a wall of another direction crossing the band)."""
+    trim, margin = 0.004 * settings.unit, 0.05 * settings.unit
     for _ in range(2):
         if len(idx) < 3:
             return None
-        c, t = _tls_line(xy[idx])
+        c, t = _tls_line(xy[idx], floor_m=trim)
         n = np.array([-t[1], t[0]])
         s_all = (xy - c) @ t
         near = free & (np.abs((xy - c) @ n) <= settings.face_band_m)
-        near &= (s_all >= s_all[idx].min() - 0.05) & (s_all <= s_all[idx].max() + 0.05)
+        near &= (s_all >= s_all[idx].min() - margin) & (s_all <= s_all[idx].max() + margin)
         idx = np.flatnonzero(near)
+    if len(idx) < 3:
+        return None
     s = (xy[idx] - c) @ t
     order = np.argsort(s)
     idx, s = idx[order], s[order]
@@ -462,13 +710,13 @@ def _fit_run(xy, idx, free, settings, pids, family) -> _Run | None:
     length = float(s[-1] - s[0]) if len(s) else 0.0
     if length < settings.min_wall_m or len(s) < settings.min_density * max(length, settings.min_wall_m):
         return None
-    c, t = _tls_line(xy[idx])
+    c, t = _tls_line(xy[idx], floor_m=trim)
     if abs(t @ family) > math.sin(math.radians(settings.direction_tol_deg)):
         return None
     if t @ np.array([1.0, 1e-9]) < 0:  # a fixed sense for each direction, so pieces line up
         t = -t
     n = np.array([-t[1], t[0]])
-    if not _straight_everywhere(xy[idx], c, t):
+    if not _straight_everywhere(xy[idx], c, t, chunk_m=0.4 * settings.unit):
         return None
     s = np.sort((xy[idx] - c) @ t)
     return _Run(c=c, t=t, n=n, s0=float(s[0]), s1=float(s[-1]), idx=idx, plane_ids=list(pids), occupied=s)
@@ -541,13 +789,14 @@ def _pair_faces(runs, xy, settings, positions=None):
             inside = (d > lo + settings.face_band_m) & (d < hi - settings.face_band_m)
             # (the jambs of an opening at the ends stand between the faces: leave 5 cm at each end)
             ends = sorted(((b.c + b.s0 * b.t - a.c) @ a.t, (b.c + b.s1 * b.t - a.c) @ a.t))
-            inside &= (s > max(a.s0, ends[0]) + 0.05) & (s < min(a.s1, ends[1]) - 0.05)
+            jamb = 0.05 * settings.unit
+            inside &= (s > max(a.s0, ends[0]) + jamb) & (s < min(a.s1, ends[1]) - jamb)
             if inside.sum() > 0.05 * (len(a.idx) + len(b.idx)):
                 continue
             if best is None or abs(gap) < abs(best[1]):
                 best = (j, gap)
         if best is None:
-            pieces.append(_one_face_piece(a, xy, positions))
+            pieces.append(_one_face_piece(a, xy, positions, unit=settings.unit))
             used.add(i)
             continue
         j, gap = best
@@ -566,22 +815,23 @@ def _pair_faces(runs, xy, settings, positions=None):
     return pieces
 
 
-def _one_face_piece(a: _Run, xy: np.ndarray, positions: np.ndarray | None) -> dict:
+def _one_face_piece(a: _Run, xy: np.ndarray, positions: np.ndarray | None, *, unit: float = 1.0) -> dict:
     """A face seen from one side: the seen side is the side of the scan positions facing it (the
-    nearer weigh more), else where more of the slab's other points lie."""
+    nearer weigh more), else where more of the slab's other points lie (lengths at 5 cm qD, times
+    ``unit``)."""
     plus = minus = 0.0
     if positions is not None and len(positions):
         rel = positions - a.c
         s, d = rel @ a.t, rel @ a.n
-        near = (s > a.s0 - 2.0) & (s < a.s1 + 2.0) & (np.abs(d) > 0.05)
-        w = 1.0 / (1.0 + np.abs(d[near]))
+        near = (s > a.s0 - 2.0 * unit) & (s < a.s1 + 2.0 * unit) & (np.abs(d) > 0.05 * unit)
+        w = 1.0 / (1.0 * unit + np.abs(d[near]))
         plus, minus = float(w[d[near] > 0].sum()), float(w[d[near] < 0].sum())
     if plus == minus:
         rel = xy - a.c
         s, d = rel @ a.t, rel @ a.n
         along = (s > a.s0) & (s < a.s1)
-        plus = float((along & (d > 0.1) & (d < 20.0)).sum())
-        minus = float((along & (d < -0.1) & (d > -20.0)).sum())
+        plus = float((along & (d > 0.1 * unit) & (d < 20.0 * unit)).sum())
+        minus = float((along & (d < -0.1 * unit) & (d > -20.0 * unit)).sum())
     outward = -a.n if plus >= minus else a.n
     return {"c": a.c, "t": a.t, "n": a.n, "s0": a.s0, "s1": a.s1, "thickness": 0.0, "faces": 1,
             "plane_ids": a.plane_ids, "occupied": a.occupied, "outward": outward, "idx": a.idx}
@@ -653,15 +903,22 @@ def _wall_of(spans, c, t, n, xy, settings) -> Wall:
     faces = pieces[0]["faces"]
     pts = xy[np.concatenate([p["idx"] for p in pieces])]
     offset0 = float(np.mean([p["c"] @ n for p in pieces]))
-    if faces == 2:
-        side = (pts @ n - offset0) > 0
-        groups = [pts[side], pts[~side]]
+    trim = 0.004 * settings.unit
+    side = (pts @ n - offset0) > 0
+    if faces == 2 and side.any() and not side.all():
+        tt, offsets = _joint_lines([pts[side], pts[~side]], t, floor_m=trim)
+        offset, thickness = float(np.mean(offsets)), abs(offsets[0] - offsets[1])
+    elif faces == 2:
+        # one face's points only (faces adopted onto a wall's face line, its other face unseen
+        # here): the line on that face, the centre line half the wall's thickness behind it
+        thickness = float(np.mean([p["thickness"] for p in pieces]))
+        tt, offsets = _joint_lines([pts], t, floor_m=trim)
+        behind = -1.0 if side.all() else 1.0  # all on the +n side: the centre is on its -n side
+        offset = offsets[0] + behind * thickness / 2
     else:
-        groups = [pts]
-    tt, offsets = _joint_lines(groups, t)
+        tt, offsets = _joint_lines([pts], t, floor_m=trim)
+        offset, thickness = float(np.mean(offsets)), 0.0
     nn = np.array([-tt[1], tt[0]])
-    offset = float(np.mean(offsets))
-    thickness = abs(offsets[0] - offsets[1]) if faces == 2 else 0.0
     origin = offset * nn
     s_all = [(xy[p["idx"]] - origin) @ tt for p in pieces]
     order = np.argsort([v.min() for v in s_all])
@@ -672,13 +929,13 @@ def _wall_of(spans, c, t, n, xy, settings) -> Wall:
     # openings: gaps between consecutive pieces, at least min_opening_m wide, seen through
     reach = spans[0][1]
     for a, b in spans[1:]:
-        if a - reach >= settings.min_opening_m and _seen_through(xy, origin, tt, nn, reach, a):
+        if a - reach >= settings.min_opening_m and _seen_through(xy, origin, tt, nn, reach, a, unit=settings.unit):
             wall.openings.append((float(reach - s0), float(a - s0)))
         reach = max(reach, b)
     return wall
 
 
-def _joint_lines(groups, t) -> tuple[np.ndarray, list[float]]:
+def _joint_lines(groups, t, *, floor_m: float = 0.004) -> tuple[np.ndarray, list[float]]:
     """One direction and an offset per group of points (a wall's faces), by total least squares on each
     group's centred points, trimmed as :func:`_tls_line` trims."""
     keeps = [np.ones(len(g), bool) for g in groups]
@@ -690,7 +947,7 @@ def _joint_lines(groups, t) -> tuple[np.ndarray, list[float]]:
         nn = np.array([-tt[1], tt[0]])
         res = [np.abs((g - m) @ nn) for g, m in zip(groups, means)]
         med = float(np.median(np.concatenate([r[k] for r, k in zip(res, keeps)])))
-        limit = max(3.0 * 1.4826 * med, 0.004)
+        limit = max(3.0 * 1.4826 * med, floor_m)
         new = [r <= limit for r in res]
         if any(k.sum() < 3 for k in new) or all(np.array_equal(a, b) for a, b in zip(new, keeps)):
             break
@@ -698,32 +955,44 @@ def _joint_lines(groups, t) -> tuple[np.ndarray, list[float]]:
     return tt, [float(m @ nn) for m in means]
 
 
-def _seen_through(xy, origin, t, n, s0, s1) -> bool:
+def _seen_through(xy, origin, t, n, s0, s1, *, unit: float = 1.0) -> bool:
     """An opening lets the scanner see past the wall line: slab points beyond it on both sides, within
     the gap's span (an unseen stretch of an outer wall has nothing behind it)."""
     rel = xy - origin
     s, d = rel @ t, rel @ n
-    inside = (s > s0 + 0.05) & (s < s1 - 0.05)
-    return bool((inside & (d > 0.2)).sum() >= 3 and (inside & (d < -0.2)).sum() >= 3)
+    inside = (s > s0 + 0.05 * unit) & (s < s1 - 0.05 * unit)
+    return bool((inside & (d > 0.2 * unit)).sum() >= 3 and (inside & (d < -0.2 * unit)).sum() >= 3)
 
 
-def _join_ends(walls: list[Wall], settings: FloorPlanSettings) -> None:
+def _join_ends(walls: list[Wall], settings: FloorPlanSettings, *, min_length_m: float = 0.0) -> None:
     """Extend each wall end that stops short of another wall (within join_m) onto its line: a two-face
-    wall onto the other's centre line, a face onto the other's face; bands then overlap at the joint."""
+    wall onto the other's centre line, a face onto the other's face; bands then overlap at the joint.
+    A move that would leave the wall ``min_length_m`` long or less, or turn it end for end, is not
+    made (two joints pulling a short wall's ends past each other). Degenerate walls
+    (:func:`degenerate_reason`) neither move nor take others' ends."""
+    unit = settings.unit
+    one_face_band = ONE_FACE_BAND_M * unit
+    good = [degenerate_reason(w) is None for w in walls]
+    for w, ok in zip(walls, good):
+        if ok:
+            w.p0, w.p1 = np.asarray(w.p0, np.float64), np.asarray(w.p1, np.float64)
+            w.caps = [_cap(c) for c in (list(w.caps) + [0.0, 0.0])[:2]]
     ends = []
     for i, w in enumerate(walls):
         for k in (0, 1):
             best = None
+            if not good[i]:
+                break
             end = w.p0 if k == 0 else w.p1
             out = -w.direction if k == 0 else w.direction
             for j, v in enumerate(walls):
                 # any wall that is not (nearly) parallel: two walls at 18.5 deg meet too
-                if j == i or abs(w.direction @ v.direction) > math.cos(math.radians(5.0)):
+                if j == i or not good[j] or abs(w.direction @ v.direction) > math.cos(math.radians(5.0)):
                     continue
                 vn = np.array([-v.direction[1], v.direction[0]])
                 # onto v's line: its centre line (two faces) or its face (one face)
                 along = ((v.p0 - end) @ vn) / (out @ vn)
-                if not -0.2 <= along <= settings.join_m:
+                if not -0.2 * unit <= along <= settings.join_m:
                     continue
                 hit = end + along * out
                 sv = (hit - v.p0) @ v.direction
@@ -732,7 +1001,7 @@ def _join_ends(walls: list[Wall], settings: FloorPlanSettings) -> None:
                 # how far its band must run past the joint to overlap v's band
                 # (a face meeting a face closes the outer corner square; a thick wall meeting a face
                 # goes half way into its band, so a slanted one does not stick out beyond it)
-                cap = 0.0 if v.faces == 2 else ONE_FACE_BAND_M if w.faces == 1 else ONE_FACE_BAND_M / 2
+                cap = 0.0 if v.faces == 2 else one_face_band if w.faces == 1 else one_face_band / 2
                 if best is None or abs(along) < abs(best[0]):
                     best = (along, hit, cap)
             ends.append((i, k, best))
@@ -741,7 +1010,10 @@ def _join_ends(walls: list[Wall], settings: FloorPlanSettings) -> None:
             continue
         _, hit, cap = best
         w = walls[i]
-        shift = (hit - (w.p0 if k == 0 else w.p1)) @ w.direction
+        d = w.direction
+        if ((w.p1 - hit) if k == 0 else (hit - w.p0)) @ d <= min_length_m:
+            continue  # its ends would meet or cross: the wall stays as it was found there
+        shift = (hit - (w.p0 if k == 0 else w.p1)) @ d
         for o in range(len(w.openings)):  # openings are measured from p0
             if k == 0:
                 w.openings[o] = (w.openings[o][0] - shift, w.openings[o][1] - shift)
@@ -752,34 +1024,59 @@ def _join_ends(walls: list[Wall], settings: FloorPlanSettings) -> None:
         w.caps[k] = cap
 
 
-def _rooms(walls: list[Wall]) -> tuple[list[np.ndarray], list[float]]:
-    """Free floor bounded by walls (openings closed): pieces of the plan's box not touching its edge."""
+def wall_bands(walls, *, one_face_m: float = ONE_FACE_BAND_M, with_caps: bool = True) -> list:
+    """The footprints of the walls that have one (shapely Polygons of area > 0, made valid): a
+    degenerate wall gives none (:func:`degenerate_reason`)."""
+    import shapely
+
+    out = []
+    for w in walls:
+        b = w.band(one_face_m=one_face_m, with_caps=with_caps)
+        if b.is_empty:
+            continue
+        if not b.is_valid:
+            b = shapely.make_valid(b)
+        if b.area > 0:
+            out.append(b)
+    return out
+
+
+def _rooms(walls: list[Wall], *, unit: float = 1.0) -> tuple[list[np.ndarray], list[float]]:
+    """Free floor bounded by walls (openings closed): pieces of the plan's box not touching its edge
+    (at least 1 m² times ``unit`` squared); degenerate walls take no floor."""
     import shapely
     from shapely.geometry import Polygon, box
     from shapely.geometry.polygon import orient
 
-    if not walls:
+    bands = wall_bands(walls, one_face_m=ROOM_BAND_M * unit)
+    if not bands:
         return [], []
-    solid = shapely.union_all([w.band(one_face_m=ROOM_BAND_M) for w in walls])
+    solid = shapely.union_all(bands)
     x0, y0, x1, y1 = solid.bounds
-    frame = box(x0 - 1.0, y0 - 1.0, x1 + 1.0, y1 + 1.0)
+    frame = box(x0 - 1.0 * unit, y0 - 1.0 * unit, x1 + 1.0 * unit, y1 + 1.0 * unit)
     free = frame.difference(solid)
     parts = list(free.geoms) if hasattr(free, "geoms") else [free]
     rings, areas = [], []
     for part in parts:
-        if not isinstance(part, Polygon) or part.area < 1.0:
+        if not isinstance(part, Polygon) or part.area < MIN_ROOM_M2 * unit * unit:
             continue
         if part.exterior.intersects(frame.exterior):
             continue  # the outside
         areas.append(float(part.area))
-        part = orient(part.simplify(0.001), sign=1.0)
+        part = orient(part.simplify(0.001 * unit), sign=1.0)
         rings.append(np.asarray(part.exterior.coords[:-1], np.float64))
     order = np.argsort([-a for a in areas])
     return [rings[k] for k in order], [areas[k] for k in order]
 
 
 def floor_plan_summary(plan) -> dict:
-    """summary.json's "floor_plan": the counts and the cut."""
-    return {"cut_height_m": plan.cut_height_m, "floor_m": plan.floor_m, "walls": len(plan.walls),
-            "openings": len(plan.openings()), "rooms": len(plan.rooms),
-            "area_m2": float(sum(plan.room_areas_m2)), "warnings": list(plan.warnings)}
+    """summary.json's "floor_plan": the counts and the cut (of :meth:`FloorPlan.checked`), the
+    walls dropped as degenerate, and the campaign's parts where it fell into parts."""
+    plan = plan.checked()
+    out = {"cut_height_m": plan.cut_height_m, "floor_m": plan.floor_m, "walls": len(plan.walls),
+           "openings": len(plan.openings()), "rooms": len(plan.rooms),
+           "area_m2": float(sum(plan.room_areas_m2)), "dropped_walls": int(plan.dropped_walls),
+           "warnings": list(plan.warnings)}
+    if plan.parts:
+        out["parts"] = [dict(p) for p in plan.parts]
+    return out
