@@ -65,7 +65,8 @@ def add_floor_plan_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--floor-plan", action="store_true",
                    help="write floor-plan.json, floor-plan.svg and floor-plan.dxf: walls, openings, rooms")
     g.add_argument("--floor-plan-height-m", type=float, default=None, metavar="M",
-                   help="cut the walls this high above the floor found (default 1.0; implies --floor-plan)")
+                   help="cut the walls this high above the floor found (default 1.0 m at --qd 0.05, "
+                        "scaled with qD like every length of the plan; implies --floor-plan)")
 
 
 def floor_plan_settings_from_args(args):
@@ -75,7 +76,8 @@ def floor_plan_settings_from_args(args):
     height = getattr(args, "floor_plan_height_m", None)
     if not getattr(args, "floor_plan", False) and height is None:
         return None
-    settings = FloorPlanSettings(cut_height_m=1.0 if height is None else height)
+    # lengths left unset follow the planes' qD (1.0 m cut and the building's sizes at 5 cm)
+    settings = FloorPlanSettings(cut_height_m=height)
     _require_plan_libraries()
     return settings
 

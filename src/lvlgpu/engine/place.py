@@ -310,14 +310,9 @@ def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
         write_planes_outputs(tmp, planes, cloud_points=pts, cloud_colors=cols)
         plan = None
         if floor_plan_settings is not None:
-            from lvlgpu.io.floorplan import write_floor_plan
-            from lvlgpu.planes.floorplan import floor_plan
-
             t = time.perf_counter()
-            heads = [h for inp, pose in zip(inputs, reg.poses) if (h := _head(inp, pose)) is not None]
-            plan = floor_plan(pts, planes, positions=np.asarray(heads) if heads else None,
-                              settings=floor_plan_settings)
-            write_floor_plan(tmp, plan)
+            plan = _floor_plans(tmp, inputs, reg, pts, planes, settings=floor_plan_settings,
+                                level_settings=level_settings, merge_voxel_m=merge_voxel_m)
             timings["floor_plan_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t0
         summary = {"inputs": [i.path for i in inputs], "reference": reg.reference,
@@ -345,6 +340,63 @@ def run_place(paths: list[str], out_dir: str | Path, *, settings=None,
         write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2, default=str))
     _report_failed(inputs, reg)
     return summary
+
+
+def _floor_plans(folder: Path, inputs: list[PlaceInput], reg, pts: np.ndarray, planes, *, settings,
+                 level_settings: LevelSettings, merge_voxel_m: float | None = None):
+    """FOLDER/floor-plan.json, .svg, .dxf: the merged cloud's plan, each position numbered by input.
+
+    Where the campaign falls into parts (two or more with placed positions: the graph has no link
+    between them, so they stand where their scan.toml poses put them relative to each other), each
+    part also gets its own plan, FOLDER/floor-plan-part-N.json, .svg, .dxf (N: registration.json's
+    ``parts[N - 1]``, as the log's "part N"), from its own positions' cloud and planes, its walls
+    naming the merged cloud's planes.json ids; floor-plan.json marks the parts (``parts``, each
+    position's ``part``). A part whose plan cannot be cut (no wall in its cut) is named in a warning
+    and gets no files; the others are written. Returns the merged cloud's FloorPlan.
+    """
+    from types import SimpleNamespace
+
+    from lvlgpu.errors import LvlgpuError
+    from lvlgpu.io.floorplan import write_floor_plan, write_floor_plan_files
+    from lvlgpu.planes import extract_planes
+    from lvlgpu.planes.floorplan import floor_plan, floor_plan_summary
+    from lvlgpu.register import merge_clouds
+
+    heads = [_head(inp, pose) for inp, pose in zip(inputs, reg.poses)]  # None: not placed
+    plan = floor_plan(pts, planes, positions=heads, settings=settings)
+    placed = [(n, [k for k in part if reg.poses[k] is not None]) for n, part in enumerate(reg.parts, 1)]
+    placed = [(n, part) for n, part in placed if part]
+    if len(placed) > 1:
+        entries = []
+        for n, part in placed:
+            names = [inputs[k].path for k in part]
+            entry = {"part": n, "inputs": [int(k) for k in part], "names": names, "file": None}
+            try:
+                part_pts, part_cols, _ = merge_clouds([inputs[k].points for k in part], [reg.poses[k] for k in part],
+                                                      [inputs[k].colors for k in part], voxel_m=merge_voxel_m)
+                scan = merged_scan([inputs[k] for k in part], SimpleNamespace(poses=[reg.poses[k] for k in part]))
+                if scan is not None and len(scan[0]) != len(part_pts):  # thinned where positions overlap
+                    scan = None
+                part_planes = extract_planes(part_pts, part_cols, settings=level_settings, scan=scan)
+                part_plan = floor_plan(part_pts, part_planes, positions=[h if k in part else None
+                                                                         for k, h in enumerate(heads)],
+                                       settings=settings, plane_records=planes)
+                part_plan.parts = [{"part": n, "inputs": entry["inputs"], "names": names, "file": None}]
+                stem = f"floor-plan-part-{n}"
+                write_floor_plan_files(folder, part_plan, stem=stem)
+                entry["file"] = f"{stem}.json"
+                entry.update({k: v for k, v in floor_plan_summary(part_plan).items()
+                              if k in ("walls", "openings", "rooms", "area_m2", "dropped_walls")})
+            except LvlgpuError as exc:
+                entry["error"] = str(exc)
+                log.warning("part %d (%s): no floor plan of its own: %s", n, ", ".join(names), exc)
+            entries.append(entry)
+        plan.parts = entries
+        plan.warnings.append(f"the positions fall into {len(placed)} parts with no link between them: this plan "
+                             "places them by their scan.toml poses relative to each other; "
+                             "floor-plan-part-N.json is each part's own")
+    write_floor_plan(folder, plan)
+    return plan
 
 
 def run_group(place_dir: str | Path, out_dir: str | Path, *, cloud_settings: CloudSettings | None = None,

@@ -5,6 +5,11 @@ its measured thickness, a one-face wall a thin band outside its face) with the o
 rooms as closed polygons with their areas, the scan positions and a scale bar. Plan metres; the SVG
 turns y up; the DXF is in metres ($INSUNITS 6) on layers WALLS, WALL_LINES, OPENINGS, ROOMS,
 POSITIONS and SCALE. Each file is written atomically. ezdxf comes with ``lvlgpu[plan]``.
+
+Every writer draws :meth:`FloorPlan.checked` (degenerate walls left out and counted, openings
+clipped to their wall, non-finite positions and rooms left out), so no wall reaches shapely without
+a footprint. Drawing lengths (margins, the one-face band, labels, pixels per metre) follow the
+plan's ``unit`` (qD / 5 cm): a plan shrunk with its qD is drawn the same, shrunk.
 """
 
 from __future__ import annotations
@@ -26,51 +31,84 @@ _MARGIN_M = 0.8
 
 def write_floor_plan(out_dir, plan, *, dxf: bool = True) -> dict[str, Path]:
     """Write OUT/floor-plan.json, floor-plan.svg and (``dxf``) floor-plan.dxf; returns their paths."""
+    return write_floor_plan_files(out_dir, plan, stem="floor-plan", dxf=dxf)
+
+
+def write_floor_plan_files(out_dir, plan, *, stem: str, dxf: bool = True) -> dict[str, Path]:
+    """OUT/STEM.json, STEM.svg and (``dxf``) STEM.dxf of one plan (``floor-plan-part-2`` for a
+    campaign's second part); returns their paths."""
     out = Path(out_dir)
-    paths = {"json": out / JSON_NAME, "svg": out / SVG_NAME}
+    plan = plan.checked()
+    paths = {"json": out / f"{stem}.json", "svg": out / f"{stem}.svg"}
     write_text_atomic(paths["json"], json.dumps(plan.to_json(), indent=1) + "\n")
     write_text_atomic(paths["svg"], floor_plan_svg(plan))
     if dxf:
-        paths["dxf"] = out / DXF_NAME
+        paths["dxf"] = out / f"{stem}.dxf"
         write_text_atomic(paths["dxf"], floor_plan_dxf(plan))
     return paths
 
 
 def wall_pieces(plan):
-    """The walls' footprint with the openings cut out (a shapely geometry)."""
+    """The walls' footprint with the openings cut out (a shapely geometry; None without a wall
+    that has a footprint)."""
     import shapely
 
+    from lvlgpu.planes.floorplan import ONE_FACE_BAND_M, wall_bands
+
+    plan = plan.checked()
+    unit = _unit(plan)
     pieces = []
     for w in plan.walls:
-        solid = w.band()
-        for s0, s1 in w.openings:
-            gap = _opening_box(w, s0, s1)
-            solid = solid.difference(gap)
-        pieces.append(solid)
+        for solid in wall_bands([w], one_face_m=ONE_FACE_BAND_M * unit):
+            for s0, s1 in w.openings:
+                gap = _opening_box(w, s0, s1, unit=unit)
+                solid = solid.difference(gap)
+            if not solid.is_empty:
+                pieces.append(solid)
     return shapely.union_all(pieces) if pieces else None
 
 
-def _opening_box(w, s0, s1):
+def _opening_box(w, s0, s1, *, unit: float = 1.0):
     from shapely.geometry import Polygon
 
     t = w.direction
     n = np.array([-t[1], t[0]])
     a, b = w.p0 + s0 * t, w.p0 + s1 * t
-    h = 0.5  # wider than any wall band
+    h = max(0.5 * unit, float(w.thickness_m))  # wider than any wall band
     return Polygon([a - h * n, b - h * n, b + h * n, a + h * n])
 
 
+def _unit(plan) -> float:
+    u = float(getattr(plan, "unit", 1.0))
+    return u if math.isfinite(u) and u > 0 else 1.0
+
+
 def _polygons(geom):
+    """The polygons of a shapely geometry (a collection's lines and points left out)."""
+    from shapely.geometry import Polygon
+
     if geom is None or geom.is_empty:
         return []
-    return list(geom.geoms) if hasattr(geom, "geoms") else [geom]
+    parts = list(geom.geoms) if hasattr(geom, "geoms") else [geom]
+    out = []
+    for p in parts:
+        if hasattr(p, "geoms"):
+            out.extend(_polygons(p))
+        elif isinstance(p, Polygon) and not p.is_empty:
+            out.append(p)
+    return out
 
 
 def _extent(plan):
+    unit = _unit(plan)
     pts = [w.p0 for w in plan.walls] + [w.p1 for w in plan.walls] + [p for _, p in plan.positions]
-    pts = np.asarray(pts, np.float64) if pts else np.zeros((1, 2))
-    lo, hi = pts.min(axis=0) - _MARGIN_M, pts.max(axis=0) + _MARGIN_M
-    lo[1] -= 0.6  # room for the scale bar
+    pts += [p for ring in plan.rooms for p in ring]
+    pts = np.asarray(pts, np.float64).reshape(-1, 2) if pts else np.zeros((1, 2))
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if not len(pts):
+        pts = np.zeros((1, 2))
+    lo, hi = pts.min(axis=0) - _MARGIN_M * unit, pts.max(axis=0) + _MARGIN_M * unit
+    lo[1] -= 0.6 * unit  # room for the scale bar
     return lo, hi
 
 
@@ -82,12 +120,15 @@ def _scale_bar_m(width_m: float) -> float:
 
 
 def floor_plan_svg(plan) -> str:
-    """The plan as one SVG document (metres scaled to _PX_PER_M px, y up)."""
+    """The plan as one SVG document (metres scaled to _PX_PER_M px over the plan's unit, y up)."""
+    plan = plan.checked()
+    unit = _unit(plan)
+    px = _PX_PER_M / unit
     lo, hi = _extent(plan)
-    w_px, h_px = (hi - lo) * _PX_PER_M
+    w_px, h_px = (hi - lo) * px
 
     def xy(p):
-        return f"{(p[0] - lo[0]) * _PX_PER_M:.2f},{(hi[1] - p[1]) * _PX_PER_M:.2f}"
+        return f"{(p[0] - lo[0]) * px:.2f},{(hi[1] - p[1]) * px:.2f}"
 
     def ring_path(coords):
         pts = list(coords)
@@ -121,17 +162,24 @@ def floor_plan_svg(plan) -> str:
         out.append(f'<circle cx="{x}" cy="{y}" r="4"/><text x="{float(x) + 6:.2f}" y="{float(y) - 4:.2f}" '
                    f'font-size="10">{int(i)}</text>')
     bar = _scale_bar_m(hi[0] - lo[0])
-    x0, y0 = 0.4 * _PX_PER_M, (hi[1] - lo[1] - 0.35) * _PX_PER_M
-    out.append(f'</g><g class="scale-bar"><rect x="{x0:.2f}" y="{y0:.2f}" width="{bar * _PX_PER_M:.2f}" height="5" '
+    x0, y0 = 0.4 * unit * px, (hi[1] - lo[1] - 0.35 * unit) * px
+    out.append(f'</g><g class="scale-bar"><rect x="{x0:.2f}" y="{y0:.2f}" width="{bar * px:.2f}" height="5" '
                f'fill="#000000"/><text x="{x0:.2f}" y="{y0 - 4:.2f}">{bar:g} m</text></g>')
     out.append("</svg>")
     return "\n".join(out) + "\n"
 
 
 def _label_point(ring):
+    """A point inside the room to write its area at (the ring's mean where it is not a valid polygon)."""
+    import shapely
     from shapely.geometry import Polygon
 
-    p = Polygon(ring).representative_point()
+    poly = Polygon(ring)
+    if not poly.is_valid:
+        poly = shapely.make_valid(poly)
+    if poly.is_empty:
+        return np.asarray(ring, np.float64).mean(axis=0)
+    p = poly.representative_point()
     return np.array([p.x, p.y])
 
 
@@ -144,6 +192,9 @@ def floor_plan_dxf(plan) -> str:
     """The plan as DXF text (R2010, metres)."""
     import ezdxf
     from ezdxf import units
+
+    plan = plan.checked()
+    unit = _unit(plan)
 
     doc = ezdxf.new("R2010")
     doc.units = units.M
@@ -164,18 +215,20 @@ def floor_plan_dxf(plan) -> str:
     for ring, area in zip(plan.rooms, plan.room_areas_m2):
         msp.add_lwpolyline([tuple(p) for p in ring], close=True, dxfattribs={"layer": "ROOMS"})
         c = _label_point(ring)
-        msp.add_text(f"{area:.2f} m2", height=0.2, dxfattribs={"layer": "ROOMS"}).set_placement(
+        msp.add_text(f"{area:.2f} m2", height=0.2 * unit, dxfattribs={"layer": "ROOMS"}).set_placement(
             tuple(c), align=ezdxf.enums.TextEntityAlignment.MIDDLE_CENTER)
     for i, p in plan.positions:
-        msp.add_circle(tuple(p), radius=0.08, dxfattribs={"layer": "POSITIONS"})
-        msp.add_text(str(int(i)), height=0.15, dxfattribs={"layer": "POSITIONS"}).set_placement(
-            (float(p[0]) + 0.1, float(p[1]) + 0.1))
+        msp.add_circle(tuple(p), radius=0.08 * unit, dxfattribs={"layer": "POSITIONS"})
+        msp.add_text(str(int(i)), height=0.15 * unit, dxfattribs={"layer": "POSITIONS"}).set_placement(
+            (float(p[0]) + 0.1 * unit, float(p[1]) + 0.1 * unit))
     lo, hi = _extent(plan)
     bar = _scale_bar_m(hi[0] - lo[0])
-    x0, y0 = lo[0] + 0.4, lo[1] + 0.2
-    msp.add_lwpolyline([(x0, y0), (x0 + bar, y0), (x0 + bar, y0 + 0.08), (x0, y0 + 0.08)], close=True,
+    x0, y0 = lo[0] + 0.4 * unit, lo[1] + 0.2 * unit
+    tall = 0.08 * unit
+    msp.add_lwpolyline([(x0, y0), (x0 + bar, y0), (x0 + bar, y0 + tall), (x0, y0 + tall)], close=True,
                        dxfattribs={"layer": "SCALE"})
-    msp.add_text(f"{bar:g} m", height=0.15, dxfattribs={"layer": "SCALE"}).set_placement((x0, y0 + 0.15))
+    msp.add_text(f"{bar:g} m", height=0.15 * unit, dxfattribs={"layer": "SCALE"}).set_placement(
+        (x0, y0 + 0.15 * unit))
     buf = io.StringIO()
     doc.write(buf)
     return buf.getvalue()
