@@ -176,7 +176,7 @@ def degenerate_reason(w, *, min_length_m: float = 0.0) -> str | None:
     """Why a wall has no footprint a plan can draw, or None when it has one.
 
     Degenerate: ends that are not two finite plan points, ends ``min_length_m`` or less apart (zero
-    length, near-duplicate ends), a thickness that is not finite or (two faces) not > 0, faces other
+    length, near-duplicate ends; at least 1e-9 of the coordinates' size), a thickness that is not finite or (two faces) not > 0, faces other
     than 1 or 2, or a one-face wall without a finite outward normal off its line. Such a wall would
     give shapely/GEOS a ring that does not close (NaN) or a polygon of no area.
     """
@@ -187,7 +187,9 @@ def degenerate_reason(w, *, min_length_m: float = 0.0) -> str | None:
     if p0.shape != (2,) or p1.shape != (2,) or not (np.all(np.isfinite(p0)) and np.all(np.isfinite(p1))):
         return "ends that are not finite plan points"
     length = float(np.linalg.norm(p1 - p0))
-    if not math.isfinite(length) or length <= max(min_length_m, 0.0):
+    # ends a few float roundings apart tell no direction (1e-9 of the coordinates' size)
+    rounding = 1e-9 * max(1.0, float(np.abs(p0).max()), float(np.abs(p1).max()))
+    if not math.isfinite(length) or length <= max(min_length_m, rounding):
         return f"ends {length:.3g} m apart"
     if w.faces not in (1, 2):
         return f"{w.faces!r} faces"
@@ -520,9 +522,12 @@ def _name_planes(walls, records, u, ex, ey, settings) -> None:
         # n . x = d with x = a ex + b ey + h u: in plan m . (a, b) = d - h (n . u), h ~ the cut
         planes.append((_id(r, len(planes)), m / np.linalg.norm(m), float(r["offset_m"]) / np.linalg.norm(m)))
     for w in walls:
+        if degenerate_reason(w) is not None:  # no faces to name planes on
+            w.plane_ids = []
+            continue
         t = w.direction
         nn = np.array([-t[1], t[0]])
-        mid = (w.p0 + w.p1) / 2
+        mid = (np.asarray(w.p0, np.float64) + np.asarray(w.p1, np.float64)) / 2
         faces = [mid + nn * w.thickness_m / 2, mid - nn * w.thickness_m / 2] if w.faces == 2 else [mid]
         w.plane_ids = sorted({pid for pid, m, d in planes for f in faces
                               if abs(m @ nn) > math.cos(math.radians(2.0)) and abs(m @ f - d) <= settings.face_band_m})
