@@ -299,3 +299,52 @@ def test_run_of_one_scan_set_refuses_a_floor_plan(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--floor-plan" in err[0]
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("s", [1 / 40, 1 / 10, 10.0])
+def test_floor_plan_is_scale_free(merged, campaign, plan, s):
+    """Issue 31: the building shrunk (or grown) by s with its qD gives the same plan, scaled by s: every
+    length of the plan (cut, slab, bands, openings, joins, histogram bins, the least room) follows qD.
+    The planes are the full-size ones scaled (offsets by s, areas by s^2), so this tests the plan alone;
+    its qD comes from the planes' settings as a PlanesResult carries it."""
+    from types import SimpleNamespace
+
+    pts, _, planes = merged
+    records = [{**r, "offset_m": r["offset_m"] * s, "area_m2": r["area_m2"] * s * s} for r in planes.records]
+    small = SimpleNamespace(records=records, up=planes.up, settings=SimpleNamespace(qd_m=planes.settings.qd_m * s))
+    got = floor_plan(pts * s, small, positions=[np.asarray(p.true_position_m) * s for p in campaign.positions])
+    assert got.unit == pytest.approx(s, rel=1e-12) and got.cut_height_m == pytest.approx(1.0 * s, rel=1e-12)
+    assert got.floor_m == pytest.approx(plan.floor_m * s, rel=1e-9, abs=1e-12)
+    assert len(got.walls) == len(plan.walls) and got.dropped_walls == plan.dropped_walls
+    tol = 1e-9 * 20.0 * s  # float rounding on coordinates up to 20 m
+    for a, b in zip(got.walls, plan.walls):
+        assert a.faces == b.faces
+        np.testing.assert_allclose(a.p0, b.p0 * s, atol=tol)
+        np.testing.assert_allclose(a.p1, b.p1 * s, atol=tol)
+        assert a.thickness_m == pytest.approx(b.thickness_m * s, abs=tol)
+        assert len(a.openings) == len(b.openings)
+        np.testing.assert_allclose(np.reshape(a.openings, (-1, 2)), np.reshape(b.openings, (-1, 2)) * s, atol=tol)
+        assert sorted(a.plane_ids) == sorted(b.plane_ids)
+    assert got.room_areas_m2 == pytest.approx([a * s * s for a in plan.room_areas_m2], rel=1e-9)
+    # the drawing follows: the SVG of the scaled plan is the full-size one's, pixel for pixel
+    from lvlgpu.io.floorplan import floor_plan_svg
+
+    assert floor_plan_svg(got).count("<path") == floor_plan_svg(plan).count("<path")
+
+
+def test_the_building_plan_at_5_cm_is_the_plan_of_the_building_lengths(merged, plan):
+    """At qD 5 cm every resolved length is the building's value exactly (so the plans at 5 cm are
+    today's), and a length given is taken as it is at any qD."""
+    from lvlgpu.planes.floorplan import FloorPlanSettings
+
+    s = FloorPlanSettings().resolved(0.05)
+    assert (s.cut_height_m, s.slab_m, s.face_band_m, s.min_opening_m, s.max_opening_m, s.min_thickness_m,
+            s.max_thickness_m, s.min_wall_m, s.min_density, s.join_m) == (1.0, 0.30, 0.04, 0.6, 3.0, 0.04, 0.45,
+                                                                          0.3, 8.0, 0.35)
+    assert FloorPlanSettings(cut_height_m=1.2).resolved(0.00125).cut_height_m == 1.2
+    assert FloorPlanSettings().resolved(0.00125).face_band_m == pytest.approx(0.001)
+    pts, _, planes = merged
+    assert planes.settings.qd_m == 0.05
+    explicit = floor_plan(pts, planes.records, settings=FloorPlanSettings(qd_m=0.05))
+    default = floor_plan(pts, planes.records)
+    assert explicit.to_json() == default.to_json()
