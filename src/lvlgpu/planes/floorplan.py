@@ -23,7 +23,10 @@ Method (up known; plan coordinates: CONVENTIONS.md, floor-plan.json):
 6. rooms: the free floor left by the walls (openings closed) within the plan's box, as shapely
    polygons: every piece not touching the box is a room, counter-clockwise, with its area.
 
-The 2-D geometry of step 6 uses shapely (``lvlgpu[plan]``). Everything here is host numpy, float64.
+Every length is a building's at qD = 5 cm times qD / 5 cm (:class:`FloorPlanSettings`): a cloud and its
+qD scaled by s give the plan scaled by s. A wall whose footprint comes out degenerate (ends not finite,
+no length, no thickness or side) is dropped and counted (:func:`degenerate_reason`), never handed to
+shapely. The 2-D geometry of step 6 uses shapely (``lvlgpu[plan]``). Everything here is host numpy, float64.
 Files (floor-plan.json / .svg / .dxf) are written by :mod:`lvlgpu.io.floorplan`.
 """
 
@@ -176,9 +179,10 @@ def degenerate_reason(w, *, min_length_m: float = 0.0) -> str | None:
     """Why a wall has no footprint a plan can draw, or None when it has one.
 
     Degenerate: ends that are not two finite plan points, ends ``min_length_m`` or less apart (zero
-    length, near-duplicate ends; at least 1e-9 of the coordinates' size), a thickness that is not finite or (two faces) not > 0, faces other
-    than 1 or 2, or a one-face wall without a finite outward normal off its line. Such a wall would
-    give shapely/GEOS a ring that does not close (NaN) or a polygon of no area.
+    length, near-duplicate ends; at least 1e-9 of the coordinates' size), a thickness that is not
+    finite or (two faces) not > 0, faces other than 1 or 2, or a one-face wall without a finite
+    outward normal off its line. Such a wall would give shapely/GEOS a ring that does not close
+    (NaN) or a polygon of no area.
     """
     try:
         p0, p1 = (np.asarray(p, np.float64) for p in (w.p0, w.p1))
