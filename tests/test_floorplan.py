@@ -314,6 +314,7 @@ def test_floor_plan_is_scale_free(merged, campaign, plan, s):
     small = SimpleNamespace(records=records, up=planes.up, settings=SimpleNamespace(qd_m=planes.settings.qd_m * s))
     got = floor_plan(pts * s, small, positions=[np.asarray(p.true_position_m) * s for p in campaign.positions])
     assert got.unit == pytest.approx(s, rel=1e-12) and got.cut_height_m == pytest.approx(1.0 * s, rel=1e-12)
+    assert got.to_json()["qd_m"] == pytest.approx(0.05 * s, rel=1e-12)
     assert got.floor_m == pytest.approx(plan.floor_m * s, rel=1e-9, abs=1e-12)
     assert len(got.walls) == len(plan.walls) and got.dropped_walls == plan.dropped_walls
     tol = 1e-9 * 20.0 * s  # float rounding on coordinates up to 20 m

@@ -314,6 +314,7 @@ class FloorPlan:
             "positions": [{"input": int(i), "xy": _xy(p), **({"part": part_of[int(i)]} if int(i) in part_of else {})}
                           for i, p in plan.positions],
             "dropped_walls": int(plan.dropped_walls),
+            "qd_m": float(plan.unit * REFERENCE_QD_M),  # the qD its lengths followed
             "warnings": list(plan.warnings),
         }
         if plan.parts:
@@ -1085,7 +1086,7 @@ def floor_plan_summary(plan) -> dict:
     out = {"cut_height_m": plan.cut_height_m, "floor_m": plan.floor_m, "walls": len(plan.walls),
            "openings": len(plan.openings()), "rooms": len(plan.rooms),
            "area_m2": float(sum(plan.room_areas_m2)), "dropped_walls": int(plan.dropped_walls),
-           "warnings": list(plan.warnings)}
+           "qd_m": float(plan.unit * REFERENCE_QD_M), "warnings": list(plan.warnings)}
     if plan.parts:
         out["parts"] = [dict(p) for p in plan.parts]
     return out
