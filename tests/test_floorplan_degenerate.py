@@ -373,3 +373,25 @@ def test_random_clouds_of_walls_give_a_plan_or_an_input_error(segments, seed):
     assert all(degenerate_reason(w) is None for w in plan.walls)
     json.dumps(plan.to_json(), allow_nan=False)
     ET.fromstring(floor_plan_svg(plan))
+
+
+def test_pairing_faces_with_positions_that_are_not_finite_is_pairing_them_without_positions():
+    """_walls / _pair_faces / _one_face_piece take the positions: ones that are not finite tell no side,
+    so the walls are those found with no positions at all (the side from the slab's points)."""
+    pts, records = _box_room_cloud(3)
+    pts = pts[:-8000]  # the walls only: each is seen from one side (one face)
+    s = FloorPlanSettings().resolved()
+    u, ex, ey = fp.plan_axes((0.0, 0.0, 1.0))
+    slab = np.abs(pts[:, 2] - 1.0) <= s.slab_m / 2
+    xy = np.stack([pts[slab] @ ex, pts[slab] @ ey], 1)
+    runs = fp._face_runs(xy, fp._wall_directions(records, u, ex, ey, s), s)
+    alone = fp._walls(runs, xy, s, None)
+    bad = fp._walls(runs, xy, s, np.array([[NAN, 1.0], [INF, -INF]]))
+    assert len(alone) == 4 and all(w.faces == 1 for w in alone)
+    for a, b in zip(alone, bad):
+        np.testing.assert_array_equal(a.p0, b.p0)
+        np.testing.assert_array_equal(a.outward, b.outward)
+    # the seen side is the room's inside (the slab's other points), each outward normal points away
+    for w in alone:
+        mid = (w.p0 + w.p1) / 2
+        assert (np.array([3.0, 2.0]) - mid) @ w.outward < 0

@@ -831,6 +831,9 @@ def _one_face_piece(a: _Run, xy: np.ndarray, positions: np.ndarray | None, *, un
     ``unit``)."""
     plus = minus = 0.0
     if positions is not None and len(positions):
+        positions = np.asarray(positions, np.float64).reshape(-1, 2)
+        positions = positions[np.all(np.isfinite(positions), axis=1)]  # a position not finite tells no side
+    if positions is not None and len(positions):
         rel = positions - a.c
         s, d = rel @ a.t, rel @ a.n
         near = (s > a.s0 - 2.0 * unit) & (s < a.s1 + 2.0 * unit) & (np.abs(d) > 0.05 * unit)
