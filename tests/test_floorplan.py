@@ -349,3 +349,21 @@ def test_the_building_plan_at_5_cm_is_the_plan_of_the_building_lengths(merged, p
     explicit = floor_plan(pts, planes.records, settings=FloorPlanSettings(qd_m=0.05))
     default = floor_plan(pts, planes.records)
     assert explicit.to_json() == default.to_json()
+
+
+def test_floor_plan_at_the_test_scanner_s_elevations(campaign):
+    """Issue 29: the test scanner sees within +-15 deg of the horizon, no floor close by (the floor is
+    found from the lowest points seen far off, a warning says so). The building's positions, each kept
+    to the points within 15 deg of its head's horizon, at their true poses: the issue's figures hold."""
+    pts, cols = [], []
+    for p in campaign.positions:
+        world = p.points @ p.world_from_scan[:3, :3].T + p.world_from_scan[:3, 3]
+        d = world - np.asarray(p.true_position_m)
+        keep = np.degrees(np.abs(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))) <= 15.0
+        pts.append(world[keep])
+        cols.append(p.colors[keep])
+    pts, cols = np.concatenate(pts), np.concatenate(cols)
+    plan = floor_plan(pts, extract_planes(pts, cols), positions=[p.true_position_m for p in campaign.positions])
+    doc = plan.to_json()
+    assert doc["dropped_walls"] == 0 and abs(doc["floor_m"]) <= 0.02
+    check_plan_against_truth(doc, campaign.building.to_json())
