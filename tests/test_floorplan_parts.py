@@ -107,3 +107,41 @@ def test_a_campaign_in_parts_gets_a_plan_per_part(scansets, tmp_path, capsys):
         planes = json.loads((out / "planes.json").read_text())["planes"]
         ids = {p["id"] for p in planes}
         assert all(set(w["plane_ids"]) <= ids for w in doc["walls"])  # they name the run's planes.json
+
+
+def test_a_part_whose_cut_has_no_wall_is_named_and_the_others_are_written(tmp_path, caplog):
+    """engine.place._floor_plans on a registration in three parts: a room seen from two positions, a
+    floor alone (nothing to cut) and a third position left out: the room's part gets its plan, the
+    floor's part an error naming it, and floor-plan.json marks both."""
+    from types import SimpleNamespace
+
+    from lvlgpu.config import LevelSettings
+    from lvlgpu.engine.place import PlaceInput, _floor_plans
+    from lvlgpu.planes import extract_planes
+    from lvlgpu.planes.floorplan import FloorPlanSettings
+    from lvlgpu.register import merge_clouds
+    from test_floorplan_degenerate import _box_room_cloud
+
+    room, _ = _box_room_cloud(5)
+    half = len(room) // 2
+    rng = np.random.default_rng(2)
+    floor = np.column_stack([rng.uniform(20, 26, 5000), rng.uniform(0, 4, 5000), rng.normal(0, 0.002, 5000)])
+    clouds = [room[:half], room[half:], floor, floor + [0.0, 10.0, 0.0]]
+    inputs = [PlaceInput(f"p{k}", "cloud", c, None) for k, c in enumerate(clouds)]
+    poses = [np.eye(4), np.eye(4), np.eye(4), None]
+    reg = SimpleNamespace(poses=poses, parts=[[0, 1], [2], [3]])
+    pts, cols, _ = merge_clouds(clouds, poses)
+    planes = extract_planes(pts, cols)
+    with caplog.at_level("WARNING"):
+        plan = _floor_plans(tmp_path, inputs, reg, pts, planes, settings=FloorPlanSettings(),
+                            level_settings=LevelSettings())
+    assert [p["part"] for p in plan.parts] == [1, 2]  # part 3 has no placed position
+    assert plan.parts[0]["file"] == "floor-plan-part-1.json" and plan.parts[0]["rooms"] == 1
+    assert plan.parts[1]["file"] is None and plan.parts[1]["error"]
+    assert any("part 2 (p2)" in r.getMessage() for r in caplog.records)
+    doc = json.loads((tmp_path / "floor-plan-part-1.json").read_text())
+    assert doc["rooms"][0]["area_m2"] == pytest.approx(24.0, rel=0.015)
+    assert [p["input"] for p in doc["positions"]] == [0, 1]
+    assert not (tmp_path / "floor-plan-part-2.json").exists()
+    whole = json.loads((tmp_path / "floor-plan.json").read_text())
+    assert [p["part"] for p in whole["positions"]] == [1, 1, 2] and len(whole["parts"]) == 2
