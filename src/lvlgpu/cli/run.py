@@ -2,7 +2,9 @@
 levels/plane-NNN/, preview.png, summary.json, report.html (CONVENTIONS.md).
 
 Several scan sets of one place (``lvlgpu run A B ... -o DIR``) are registered first
-(DIR/registration.json, DIR/merged.ply, DIR/clouds/) and the planes are those of the merged cloud."""
+(DIR/registration.json, DIR/merged.ply, DIR/clouds/) and the planes are those of the merged cloud;
+with --floor-plan also DIR/floor-plan.json, .svg, .dxf, and where the positions fall into parts
+DIR/floor-plan-part-N.* for each part (exit 1, everything written; docs/floorplan.md)."""
 
 from __future__ import annotations
 
