@@ -304,6 +304,8 @@ def _axis_step(views: _Views, board: BoardSpec, k, dist, *, markers: MarkerSpec 
               "center_std_mm": [float(v) * 1000.0 for v in fit.center_std_m],
               "axis_std_deg": fit.axis_std_deg, "reach_radius_m": fit.reach_radius_m,
               "views": per_view}
+    if fit.circles is not None:  # loose markers on a turntable: the circles checked (issue 30)
+        report["circles"] = fit.circles
     radius = None
     if mount == "turntable":
         radius = fit.working_radius_m

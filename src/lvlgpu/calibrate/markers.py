@@ -3,7 +3,8 @@
 Markers of one size lie anywhere (on a turntable, on a wall in front of a head), in no known
 layout; each is tracked on its own through the axis views by its id. Detection is OpenCV's
 ``cv2.aruco.ArucoDetector`` (OpenCV >= 4.7; the free ``cv2.aruco.detectMarkers`` function was
-removed then), with sub-pixel corner refinement; a marker's pose is ``cv2.solvePnPGeneric`` with
+removed then) on the image enlarged twice with parameters for small markers, with sub-pixel
+corner refinement; a marker's pose is ``cv2.solvePnPGeneric`` with
 ``SOLVEPNP_IPPE_SQUARE``, which returns both poses a square allows (a square seen obliquely has a
 mirror pose with nearly the same reprojection error); both are kept, and the axis fit picks the
 one that agrees with the marker's other views (:mod:`lvlgpu.calibrate.turntable`).
@@ -73,23 +74,66 @@ def parse_markers(spec: str) -> MarkerSpec:
     return MarkerSpec(name, side)
 
 
+UPSAMPLE = 2  # markers are searched in the image enlarged this much: a marker a few pixels across
+
+
+def _detector(spec: MarkerSpec):
+    """An ArucoDetector for small, oblique markers: the default parameters find markers of 25
+    px and more; a hobby table's markers, 30 mm seen at 15-25 degrees, are 8-12 px tall. The
+    image is searched enlarged (UPSAMPLE), with the shortest perimeter, corner distance and
+    border distance lowered and eight pixels a cell for the bit sampling."""
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+    params.minMarkerPerimeterRate = 0.01
+    params.polygonalApproxAccuracyRate = 0.06
+    params.minCornerDistanceRate = 0.02
+    params.minDistanceToBorder = 1
+    params.adaptiveThreshWinSizeMin = 3
+    params.adaptiveThreshWinSizeMax = 33
+    params.adaptiveThreshWinSizeStep = 4
+    params.perspectiveRemovePixelPerCell = 8
+    params.perspectiveRemoveIgnoredMarginPerCell = 0.25
+    return cv2.aruco.ArucoDetector(spec.aruco_dictionary(), params)
+
+
 def detect_markers(gray: np.ndarray, spec: MarkerSpec) -> dict[int, np.ndarray]:
     """{id: (4, 2) float64 corners} of the markers found in a (H, W) uint8 image.
 
+    The search runs on the image enlarged UPSAMPLE times (cubic), the corners are mapped back
+    (pixel centres at integers) and refined on the image itself (:func:`refine_marker_corners`).
     An id seen twice in one view (two prints of one marker) is ambiguous for tracking: both are
     left out.
     """
-    params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
-    detector = cv2.aruco.ArucoDetector(spec.aruco_dictionary(), params)
     gray = np.ascontiguousarray(gray)
-    corners, ids, _ = detector.detectMarkers(gray)
+    big = cv2.resize(gray, None, fx=UPSAMPLE, fy=UPSAMPLE, interpolation=cv2.INTER_CUBIC)
+    corners, ids, _ = _detector(spec).detectMarkers(big)
     if ids is None:
         return {}
     ids = ids.reshape(-1).tolist()
     grey = gray.astype(np.float32)
-    return {int(i): refine_marker_corners(grey, np.asarray(c, np.float64).reshape(4, 2))
+    return {int(i): refine_marker_corners(
+                grey, (np.asarray(c, np.float64).reshape(4, 2) + 0.5) / UPSAMPLE - 0.5)
             for i, c in zip(ids, corners) if ids.count(i) == 1}
+
+
+def marker_centre(corners: np.ndarray, camera_matrix, distortion) -> np.ndarray:
+    """(3,) unit ray of a marker's centre: where its diagonals cross, in undistorted normalised
+    coordinates (a projective image of the square's centre, unlike the corners' mean)."""
+    xy = cv2.undistortPoints(np.asarray(corners, np.float64).reshape(4, 1, 2),
+                             np.asarray(camera_matrix, np.float64),
+                             np.asarray(distortion, np.float64)).reshape(4, 2)
+    p = np.column_stack([xy, np.ones(4)])
+    x = np.cross(np.cross(p[0], p[2]), np.cross(p[1], p[3]))
+    ray = x / x[2] if abs(x[2]) > 1e-12 else p.mean(axis=0)
+    return ray / np.linalg.norm(ray)
+
+
+def marker_size_px(corners: np.ndarray) -> float:
+    """A marker's size in the image, pixels: the mean of its longer pair of opposite sides (an
+    oblique marker's depth comes from the sides the view does not shorten)."""
+    c = np.asarray(corners, np.float64)
+    side = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
+    return float(max(side[0] + side[2], side[1] + side[3]) / 2.0)
 
 
 def refine_marker_corners(grey: np.ndarray, corners: np.ndarray, *, iterations: int = 2) -> np.ndarray:

@@ -28,6 +28,7 @@ a head, the axis' point nearest the camera centre (CONVENTIONS.md).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -65,6 +66,11 @@ class Track:
     image_points: dict = field(default_factory=dict)
     poses: dict = field(default_factory=dict)
 
+    @property
+    def is_marker(self) -> bool:
+        """A loose marker (named "marker ID"), not a board."""
+        return self.name.startswith("marker ")
+
 
 @dataclass(frozen=True)
 class RotationFit:
@@ -80,7 +86,9 @@ class RotationFit:
         reach_radius_m: the farthest the objects reached from the axis, metres.
         views_used: view indices with at least one observation used.
         observations: [(track name, view index, rms px, used)].
-        points: corners used.
+        points: corners used (a marker fit: centres used).
+        circles: a turntable's marker fit: the circles' check (:func:`fit_marker_circles`);
+            None otherwise.
     """
 
     axis: np.ndarray
@@ -94,6 +102,7 @@ class RotationFit:
     views_used: tuple[int, ...]
     observations: tuple[tuple[str, int, float, bool], ...]
     points: int
+    circles: dict | None = None
 
     @property
     def working_radius_m(self) -> float:
@@ -225,6 +234,9 @@ def fit_rotation(tracks: list[Track], step_deg: float, camera_matrix, distortion
     if not tracks:
         raise InputError(f"no marker (or board) is seen in {MIN_VIEWS} or more axis views; turn the "
                          "table by smaller steps or keep the markers in view", path=where)
+    if mount == "turntable" and all(t.is_marker for t in tracks):
+        fit, circles = fit_marker_circles(tracks, step_deg, camera_matrix, distortion, where=where)
+        return dataclasses.replace(fit, circles=circles)
     k = np.asarray(camera_matrix, np.float64)
     dist = np.asarray(distortion, np.float64)
     try:
@@ -298,3 +310,304 @@ def _solve(problem: _Problem, a0, c0, s0):
 
     x, res, jac = levenberg_marquardt(residuals, x0)
     return x, res, jac, e1, e2
+
+
+# -- loose markers on a turntable: the axis from the markers' centres ------------------------------
+
+FLIP_LIMIT_DEG = 30.0      # a marker whose pose (either IPPE solution) tilts more off the table: misread
+CENTRE_NOISE = 0.5         # a centre's image noise, of the corners' (four corners' diagonals)
+SIZE_NOISE = 0.7           # a marker's size noise, of the corners'
+
+
+@dataclass(frozen=True)
+class _Obs:
+    """Every marker observation's centre, flattened: ray (N, 3) unit, range (N,) m from IPPE,
+    size (N,) px, track (N,), view (N,), flipped (N,) bool (the pose kept is not IPPE's first)."""
+
+    ray: np.ndarray
+    rng: np.ndarray
+    size: np.ndarray
+    track: np.ndarray
+    view: np.ndarray
+    flipped: np.ndarray
+
+
+def _marker_observations(tracks: list[Track], k, dist) -> tuple[_Obs, np.ndarray, int]:
+    """Each observation's centre from its IPPE pose, the flips resolved against the table plane.
+
+    IPPE gives a square two poses, mirrored about the line of sight; a small oblique marker's
+    two reproject almost alike, and the first is often the wrong one. Both put the centre nearly
+    on the same spot, so a plane through the best poses' centres (weighted by the markers' size
+    squared) is the table's whatever the flips; each observation then keeps the pose whose
+    normal is nearer that plane's, and one whose both poses tilt more than FLIP_LIMIT_DEG off it
+    is dropped (its corners misread). Returns (observations, the plane's normal, dropped).
+    """
+    from lvlgpu.calibrate.markers import marker_centre, marker_size_px
+
+    rows = []
+    for m, tr in enumerate(tracks):
+        for v in sorted(tr.poses):
+            corners = tr.image_points[v]
+            rows.append((m, v, marker_centre(corners, k, dist), marker_size_px(corners), tr.poses[v]))
+    size = np.array([r[3] for r in rows])
+    best = np.array([r[4][0][1] for r in rows])
+    w = size ** 2
+    mean = np.average(best, axis=0, weights=w)
+    _, _, vt = np.linalg.svd((best - mean) * np.sqrt(w)[:, None], full_matrices=False)
+    normal = vt[2]
+    keep, t_kept, flipped = [], [], []
+    limit = math.cos(math.radians(FLIP_LIMIT_DEG))
+    for i, (m, v, ray, s, cands) in enumerate(rows):
+        dots = [abs(float(rot[:, 2] @ normal)) for rot, _ in cands]
+        j = int(np.argmax(dots))
+        if dots[j] < limit:
+            continue
+        keep.append(i)
+        t_kept.append(cands[j][1])
+        flipped.append(j != 0)
+    keep = np.array(keep, dtype=np.int64)
+    t_kept = np.array(t_kept).reshape(-1, 3)
+    rays = np.array([rows[i][2] for i in keep]).reshape(-1, 3)
+    obs = _Obs(ray=rays, rng=np.einsum("ij,ij->i", t_kept, rays), size=size[keep],
+               track=np.array([rows[i][0] for i in keep], np.int64),
+               view=np.array([rows[i][1] for i in keep], np.int64), flipped=np.array(flipped, bool))
+    return obs, normal, len(rows) - len(keep)
+
+
+class _Circles:
+    """Coaxial circles through the observations' centres, the table's angle free in every view.
+
+    Marker m's centre in view v is ``c + h_m a + r_m (cos psi e1 + sin psi e2)``, psi = theta_m
+    + phi_v, (e1, e2) across the axis a. The angles are free (a hobby table's steps are not all
+    alike: belts, backlash); the step is measured from them afterwards. A centre's residual is
+    whitened by its uncertainty: across the ray its image noise (CENTRE_NOISE of a corner's, in
+    pixels at the focal length), along it the range's from the marker's size (SIZE_NOISE of a
+    corner's over the size in pixels): the larger a marker looks, the more its range counts.
+    With ``own_centres`` each marker also gets its own centre offset (the circles' spread).
+    """
+
+    def __init__(self, obs: _Obs, n_tracks: int, f_px: float, a0, c0, *, own_centres: bool = False):
+        self.obs, self.m, self.f = obs, n_tracks, f_px
+        self.a0, self.c0 = a0, c0
+        self.e1, self.e2 = _perpendicular_basis(a0)
+        self.views = np.unique(obs.view)
+        self.view_pos = np.searchsorted(self.views, obs.view)
+        self.own = own_centres
+        x_lat = f_px / (obs.rng * CENTRE_NOISE)
+        x_rng = obs.size / (obs.rng * SIZE_NOISE)
+        self.w_lat, self.w_rng = x_lat, x_rng
+        helper = np.where(np.abs(obs.ray[:, 0:1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        u1 = np.cross(obs.ray, helper)
+        self.u1 = u1 / np.linalg.norm(u1, axis=1, keepdims=True)
+        self.u2 = np.cross(obs.ray, self.u1)
+        self.x_obs = obs.ray * obs.rng[:, None]
+
+    def split(self, x):
+        nv, m = len(self.views), self.m
+        a = self.a0 + x[0] * self.e1 + x[1] * self.e2
+        a = a / np.linalg.norm(a)
+        c = self.c0 + x[2] * self.e1 + x[3] * self.e2
+        phi = np.concatenate([[0.0], x[4:4 + nv - 1]])
+        per = x[4 + nv - 1:].reshape(m, -1)
+        return a, c, phi, per
+
+    def predict(self, x):
+        a, c, phi, per = self.split(x)
+        b1 = self.e1 - (self.e1 @ a) * a
+        b1 /= np.linalg.norm(b1)
+        b2 = np.cross(a, b1)
+        t = self.obs.track
+        h, r, theta = per[t, 0], per[t, 1], per[t, 2]
+        psi = theta + phi[self.view_pos]
+        p = c + h[:, None] * a + r[:, None] * (np.cos(psi)[:, None] * b1 + np.sin(psi)[:, None] * b2)
+        if self.own:
+            p = p + per[t, 3:4] * b1 + per[t, 4:5] * b2
+        return p
+
+    def residuals(self, x):
+        e = self.x_obs - self.predict(x)
+        return np.concatenate([np.einsum("ij,ij->i", e, self.u1) * self.w_lat,
+                               np.einsum("ij,ij->i", e, self.u2) * self.w_lat,
+                               np.einsum("ij,ij->i", e, self.obs.ray) * self.w_rng])
+
+    def obs_norm(self, res):
+        n = len(self.obs.rng)
+        return np.sqrt(res[:n] ** 2 + res[n:2 * n] ** 2 + res[2 * n:] ** 2)
+
+
+def _initial_circles(obs: _Obs, normal: np.ndarray, n_tracks: int):
+    """Closed-form start: circles in the plane across the normal (Kasa), the common centre
+    weighted by views, each view's angle the circular mean of its markers' angles."""
+    e1, e2 = _perpendicular_basis(normal)
+    x = obs.ray * obs.rng[:, None]
+    xy = np.column_stack([x @ e1, x @ e2])
+    centres, weights = [], []
+    for m in range(n_tracks):
+        sel = obs.track == m
+        c2 = _circle_2d(xy[sel]) if sel.sum() >= MIN_VIEWS else None
+        if c2 is not None:
+            centres.append(c2)
+            weights.append(sel.sum())
+    if not centres:
+        raise InputError("the axis views do not show a turn (the markers' centres lie on a line)")
+    c2 = np.average(np.array(centres), axis=0, weights=weights)
+    ang = np.arctan2(xy[:, 1] - c2[1], xy[:, 0] - c2[0])
+    heights = x @ normal
+    c = c2[0] * e1 + c2[1] * e2 + float(np.median(heights)) * normal
+    # theta_m of the reference marker 0 is 0 (the gauge): phi_v from it where seen, then the rest
+    views = np.unique(obs.view)
+    phi = np.full(len(views), np.nan)
+    theta = np.full(n_tracks, np.nan)
+    order = np.argsort(-np.bincount(obs.track, minlength=n_tracks))
+    theta[order[0]] = 0.0
+    for _ in range(n_tracks + 1):
+        for i, v in enumerate(views):
+            sel = (obs.view == v) & np.isfinite(theta[obs.track])
+            if np.isnan(phi[i]) and sel.any():
+                phi[i] = np.angle(np.exp(1j * (ang[sel] - theta[obs.track[sel]])).mean())
+        for m in range(n_tracks):
+            sel = (obs.track == m) & np.isfinite(phi[np.searchsorted(views, obs.view)])
+            if np.isnan(theta[m]) and sel.any():
+                theta[m] = np.angle(np.exp(1j * (ang[sel] - phi[np.searchsorted(views, obs.view[sel])])).mean())
+    phi = np.nan_to_num(phi)
+    theta = np.nan_to_num(theta)
+    per = []
+    for m in range(n_tracks):
+        sel = obs.track == m
+        rad = np.hypot(xy[sel, 0] - c2[0], xy[sel, 1] - c2[1])
+        per.append([float(np.median(heights[sel])) - float(np.median(heights)),
+                    float(np.median(rad)) if sel.any() else 0.0, theta[m]])
+    return normal, c, phi, np.array(per)
+
+
+def fit_marker_circles(tracks: list[Track], step_deg: float, camera_matrix, distortion, *,
+                       where: str = "axis/") -> tuple[RotationFit, dict]:
+    """A turntable's axis from loose markers' centres: a plane, then coaxial circles.
+
+    Each observation's centre comes from its IPPE pose with the flips resolved
+    (:func:`_marker_observations`); the circles are fitted jointly (:class:`_Circles`); an
+    observation whose whitened residual stays far above the rest's is left out and the fit run
+    again. Then each marker's circle is fitted on its own (its own centre, the axis and the
+    angles held) and the circles' spread reported: how far their centres lie from the common
+    one, across the axis, and how far their planes lie apart along it.
+
+    Returns:
+        (the fit, the circles' report: per marker its radius, height, own centre's offset and
+        views; the spreads; the flips resolved; the step's irregularity).
+    """
+    tracks = [t for t in tracks if len(t.poses) >= MIN_VIEWS]
+    if not tracks:
+        raise InputError(f"no marker is seen in {MIN_VIEWS} or more axis views; turn the table by "
+                         "smaller steps or keep the markers in view", path=where)
+    k = np.asarray(camera_matrix, np.float64)
+    dist = np.asarray(distortion, np.float64)
+    f_px = float(np.sqrt(k[0, 0] * k[1, 1]))
+    obs, normal, misread = _marker_observations(tracks, k, dist)
+    if len(np.unique(obs.view)) < MIN_VIEWS:
+        raise InputError(f"only {len(np.unique(obs.view))} axis view(s) show a marker lying on the "
+                         f"table, at least {MIN_VIEWS} are needed", path=where)
+    try:
+        a0, c0, phi0, per0 = _initial_circles(obs, normal, len(tracks))
+    except InputError as exc:
+        raise InputError(exc.reason, path=where) from None
+    keep = np.ones(len(obs.rng), bool)
+    outliers = np.zeros(len(obs.rng), bool)
+    for _ in range(4):
+        sub = _subset(obs, keep)
+        model = _Circles(sub, len(tracks), f_px, a0, c0)
+        views = model.views
+        phi_init = phi0[np.searchsorted(np.unique(obs.view), views)]
+        # the first view's angle is the gauge (0): every marker's theta takes it up
+        x0 = np.concatenate([[0.0] * 4, phi_init[1:] - phi_init[0], (per0 + [0, 0, phi_init[0]]).ravel()])
+        x, res, jac = levenberg_marquardt(model.residuals, x0)
+        norm = model.obs_norm(res)
+        limit = max(3.0, OUTLIER_FACTOR * float(np.median(norm)))
+        bad = norm > limit
+        if not bad.any():
+            break
+        idx = np.flatnonzero(keep)
+        keep[idx[bad]] = False
+        outliers[idx[bad]] = True
+    a, c, phi, per = model.split(x)
+    views = model.views
+    # the step: the angles' slope over the view index; a as phi grows the way step_deg says
+    vv = views.astype(np.float64)
+    slope = float(np.polyfit(vv, np.unwrap(phi), 1)[0])
+    if slope * step_deg < 0:  # the axis the other way up: the heights along it turn too
+        a, slope, phi = -a, -slope, -phi
+        per = per * [-1.0, 1.0, 1.0]
+    resid = np.unwrap(phi) - np.polyval(np.polyfit(vv, np.unwrap(phi), 1), vv)
+    dof = max(1, res.size - x.size)
+    sigma2 = float(res @ res) / dof
+    cov = np.linalg.pinv(jac.T @ jac) * sigma2
+    nv = len(views)
+    g = np.zeros(x.size)
+    vc = vv - vv.mean()
+    g[4:4 + nv - 1] = (vc / (vc @ vc))[1:]   # d slope / d phi_v (phi_0 = 0 is the gauge)
+    step_std = math.sqrt(max(float(g @ cov @ g), 0.0))
+    e1, e2 = model.e1, model.e2
+    cov_c = np.outer(e1, e1) * cov[2, 2] + np.outer(e2, e2) * cov[3, 3] + \
+        (np.outer(e1, e2) + np.outer(e2, e1)) * cov[2, 3]
+    heights, radii = per[:, 0], per[:, 1]
+    # where the axis meets the table top: the lowest marker's plane (all lie on the table)
+    top = c + a * float(heights.min())
+    own = _own_circles(sub, len(tracks), f_px, x, model)
+    n_res = len(sub.rng)
+    rms_px = float(np.sqrt(np.mean(res[:2 * n_res] ** 2)) * CENTRE_NOISE)
+    reach = float(max(radii) + math.sqrt(2) * max(t.extent[:, :2].max() for t in tracks))
+    observations = []
+    kept_set = {(int(sub.track[i]), int(sub.view[i])): float(model.obs_norm(res)[i] * CENTRE_NOISE)
+                for i in range(n_res)}
+    for m, tr in enumerate(tracks):
+        for v in sorted(tr.image_points):
+            r = kept_set.get((m, v))
+            observations.append((tr.name, v, float("nan") if r is None else r, r is not None))
+    fit = RotationFit(
+        axis=a, center_m=top, step_deg=math.degrees(slope), step_std_deg=math.degrees(step_std),
+        axis_std_deg=math.degrees(math.sqrt(max(cov[0, 0] + cov[1, 1], 0.0))),
+        center_std_m=np.sqrt(np.clip(np.diag(cov_c), 0.0, None)), rms_px=rms_px,
+        reach_radius_m=reach, views_used=tuple(int(v) for v in views),
+        observations=tuple(observations), points=int(n_res))
+    circles = []
+    for m, tr in enumerate(tracks):
+        n_m = int((sub.track == m).sum())
+        circles.append({"object": tr.name, "views": n_m, "radius_mm": float(radii[m]) * 1e3,
+                        "height_mm": float(heights[m] - heights.min()) * 1e3,
+                        "own_centre_off_mm": float(own[m]) * 1e3 if np.isfinite(own[m]) else None})
+    offs = [o for o in own if np.isfinite(o)]
+    report = {"method": "marker centres (IPPE, flips resolved against the table plane), coaxial "
+                        "circles, the table's angle free in every view",
+              "circles": circles,
+              "centre_spread_mm": float(np.sqrt(np.mean(np.square(offs)))) * 1e3 if offs else None,
+              "plane_spread_mm": float(np.ptp(heights)) * 1e3,
+              "ippe_flips_resolved": int(sub.flipped.sum()),
+              "misread_left_out": int(misread), "outliers_left_out": int(outliers.sum()),
+              "step_irregularity_deg": float(np.degrees(np.sqrt(np.mean(resid ** 2))))}
+    return fit, report
+
+
+def _subset(obs: _Obs, keep: np.ndarray) -> _Obs:
+    return _Obs(*(getattr(obs, f)[keep] for f in ("ray", "rng", "size", "track", "view", "flipped")))
+
+
+def _own_circles(obs: _Obs, n_tracks: int, f_px: float, x, joint: _Circles) -> np.ndarray:
+    """(M,) each marker's own circle centre's offset from the common one, across the axis, m
+    (the axis and the angles held at the joint fit's): NaN for a marker seen in too few views."""
+    out = np.full(n_tracks, np.nan)
+    _, _, phi, per = joint.split(x)
+    for m in range(n_tracks):
+        sel = obs.track == m
+        if sel.sum() < MIN_VIEWS + 2:
+            continue
+        sub = _subset(obs, sel)
+        sub = _Obs(sub.ray, sub.rng, sub.size, np.zeros(sel.sum(), np.int64), sub.view, sub.flipped)
+        one = _Circles(sub, 1, f_px, joint.a0, joint.c0, own_centres=True)  # the joint's basis
+        phis = phi[np.searchsorted(joint.views, one.views)]
+
+        def res(y, one=one, phis=phis):
+            full = np.concatenate([x[:4], phis[1:] - phis[0], [y[0], y[1], y[2] + phis[0], y[3], y[4]]])
+            return one.residuals(full)
+
+        y, _, _ = levenberg_marquardt(res, np.array([per[m, 0], per[m, 1], per[m, 2], 0.0, 0.0]))
+        out[m] = math.hypot(y[3], y[4])
+    return out

@@ -21,6 +21,7 @@ folder ``lvlgpu calibrate`` reads with these views (hardware/camera.py, SimBoard
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -414,6 +415,45 @@ DEFAULT_MARKERS = ((3, 0.075, 0.02, 0.4), (7, -0.03, 0.078, 1.9), (11, -0.07, -0
                    (19, 0.02, -0.082, 2.8))
 
 
+@dataclass(frozen=True)
+class TableLook:
+    """How the axis views of a table look: the camera's blur and noise, the print's own blur and
+    grain, and the webcam's JPEG. The default is the clean look of issue 22's captures;
+    :data:`REAL_LOOK` the one real hobby captures have (issue 30).
+
+    Attributes:
+        blur_px: the optics' Gaussian blur, pixels.
+        noise_dn: sensor noise (Gaussian sigma), DN.
+        light_dn: white paper's level.
+        print_blur_m: the printed markers' own blur (ink spread, a soft printer), Gaussian sigma
+            on the paper, metres.
+        grain: the paper's and the print's texture: multiplicative noise of this sigma, in
+            0.2 mm cells.
+        jpeg_quality: the frames pass through a JPEG of this quality (a webcam's MJPEG); None:
+            not.
+    """
+
+    blur_px: float = BLUR_SIGMA_PX
+    noise_dn: float = 1.5
+    light_dn: float = 200.0
+    print_blur_m: float = 0.0
+    grain: float = 0.0
+    jpeg_quality: int | None = None
+
+
+REAL_LOOK = TableLook(blur_px=0.9, noise_dn=3.0, light_dn=170.0, print_blur_m=0.00015, grain=0.05,
+                      jpeg_quality=85)
+
+
+def real_diy_device(width_px: int = 640, height_px: int = 480) -> tuple[Device, Turntable]:
+    """The hobby table as real captures show it (issue 30): the webcam 0.45 m from the axis,
+    looking down only 20 degrees, 20 mm markers (25 x 10 px, the oblique sides 8-12 px), whose
+    IPPE poses flip; seen with :data:`REAL_LOOK` and a table whose steps are not all alike
+    (``diy_captures(angle_jitter_deg=)``)."""
+    device, table = diy_device(width_px, height_px, elevation_deg=20.0, distance_m=0.45)
+    return device, dataclasses.replace(table, marker_side_m=0.02)
+
+
 def turntable_of(calibration: CalibrationConfig, *, step_deg: float = 360.0 / 320.0) -> Turntable:
     """The table a turntable's [calibration] places (its axis and table-top point), with the
     default four loose markers (DICT_4X4_50, 25 mm)."""
@@ -467,8 +507,9 @@ def _sheet_texture(board: BoardSpec, margin_m: float, px_per_square: int = 48):
 
 
 @functools.lru_cache(maxsize=2)
-def _table_texture(table: Turntable, ppm: float = 4000.0):
-    """The table top: a dark disc with the markers on white squares; -1 off the disc."""
+def _table_texture(table: Turntable, ppm: float = 4000.0, print_blur_m: float = 0.0, grain: float = 0.0):
+    """The table top: a dark disc with the markers on white squares; -1 off the disc. The print
+    blurred by ``print_blur_m`` (sigma, metres) and grained by ``grain`` (TableLook)."""
     r = table.radius_m
     size = int(math.ceil(2 * r * ppm))
     c = (np.arange(size) + 0.5) / ppm - r
@@ -492,34 +533,52 @@ def _table_texture(table: Turntable, ppm: float = 4000.0):
         mapy = ((ly / side + 0.5) * px - 0.5).astype(np.float32)
         val = cv2.remap(img, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
         tex = np.where(on_paper, val, tex)
+    if print_blur_m > 0:
+        disc = tex >= 0
+        tex = np.where(disc, cv2.GaussianBlur(np.where(disc, tex, 0.12 / REFLECTANCE[1]), (0, 0),
+                                              print_blur_m * ppm), -1.0)
+    if grain > 0:  # 0.2 mm cells of paper and toner texture, fixed for the table
+        cells = max(1, int(round(0.0002 * ppm)))
+        rng = np.random.default_rng(12345)
+        g = rng.normal(1.0, grain, (size // cells + 1, size // cells + 1)).astype(np.float32)
+        g = cv2.resize(g, (size, size), interpolation=cv2.INTER_LINEAR)[:size, :size]
+        tex = np.where(tex >= 0, np.clip(tex * g, 0.0, 1.2), -1.0)
     # texture values are reflectance / white (as a print's 0..1); the disc's 0.12 is dark grey
     return tex.astype(np.float32), ppm, (-r, -r)
 
 
 def render_table_view(device: Device, table: Turntable, phi_rad: float, *,
                       rng: np.random.Generator | None = None, light_dn: float = 200.0,
-                      noise_dn: float = 1.5) -> np.ndarray:
-    """The empty table with its markers once it has turned phi, laser off, (H, W, 3) uint8 RGB."""
+                      noise_dn: float = 1.5, look: TableLook | None = None) -> np.ndarray:
+    """The empty table with its markers once it has turned phi, laser off, (H, W, 3) uint8 RGB.
+    ``look`` (TableLook) overrides light_dn and noise_dn."""
     rot, t = table.pose(phi_rad)
-    return render_plate(device, table, rot, t, rng=rng, light_dn=light_dn, noise_dn=noise_dn)
+    return render_plate(device, table, rot, t, rng=rng, light_dn=light_dn, noise_dn=noise_dn, look=look)
 
 
 def render_plate(device: Device, table: Turntable, rot, t, *, rng: np.random.Generator | None = None,
-                 light_dn: float = 200.0, noise_dn: float = 1.5) -> np.ndarray:
+                 light_dn: float = 200.0, noise_dn: float = 1.5,
+                 look: TableLook | None = None) -> np.ndarray:
     """The table's top (its disc and markers) at any pose X_cam = R p + t: a marker plate fixed
     in front of a turning head, say. (H, W, 3) uint8 RGB."""
+    look = TableLook(light_dn=light_dn, noise_dn=noise_dn) if look is None else look
     rot = np.asarray(rot, np.float64)
     t = np.asarray(t, np.float64).reshape(3)
     bx, by, hit = _board_coords(device, rot, t, TABLE_SUPERSAMPLE)
-    tex = _sample_texture(_table_texture(table), bx, by, hit)
+    tex = _sample_texture(_table_texture(table, print_blur_m=look.print_blur_m, grain=look.grain),
+                          bx, by, hit)
     hi = REFLECTANCE[1]
     wall = BACKGROUND_DN / LIGHT_DN["camera"]
     refl = _downsample(np.where(np.isfinite(tex), tex * hi, wall).astype(np.float32), TABLE_SUPERSAMPLE)
-    img = np.repeat((light_dn * refl)[..., None], 3, axis=2).astype(np.float32)
-    img = cv2.GaussianBlur(img, (0, 0), BLUR_SIGMA_PX)
-    if rng is not None and noise_dn > 0:
-        img += rng.normal(0.0, noise_dn, img.shape).astype(np.float32)
-    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    img = np.repeat((look.light_dn * refl)[..., None], 3, axis=2).astype(np.float32)
+    img = cv2.GaussianBlur(img, (0, 0), look.blur_px)
+    if rng is not None and look.noise_dn > 0:
+        img += rng.normal(0.0, look.noise_dn, img.shape).astype(np.float32)
+    out = np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    if look.jpeg_quality is not None:
+        ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(look.jpeg_quality)])
+        out = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+    return out
 
 
 def board_on_table_pose(table: Turntable, board: BoardSpec, phi_rad: float, *,
@@ -690,13 +749,16 @@ def diy_laser_poses(device: Device, board: BoardSpec, n: int = 8, *, margin_m: f
 def diy_captures(root, device: Device, table: Turntable, board: BoardSpec, *, margin_m: float = 0.02,
                  camera_views: int = 12, laser_views: int = 8, axis_views: int = 40,
                  axis_every: int = 8, nominal_step_deg: float | None = None,
-                 style: LaserStyle = LaserStyle(), hands: bool = True, seed: int = 0):
+                 style: LaserStyle = LaserStyle(), hands: bool = True, seed: int = 0,
+                 look: TableLook = TableLook(), angle_jitter_deg: float = 0.0):
     """Write a captures folder as an owner of a home-made turntable takes it (issue 22):
     camera/ (board views), laser/ (hand-held, laser on only: no twins; saturated stripes, some on
     the margin only; with ``hands``, a hand over the sheet's edge in the stripe's way in every
     other view), axis/ (the empty table with its loose markers, one image every
     ``axis_every`` table steps; axis.toml says mount = "turntable" and step_deg =
-    axis_every x ``nominal_step_deg``, default the table's true step).
+    axis_every x ``nominal_step_deg``, default the table's true step). The axis views look as
+    ``look`` says, and the table stands ``angle_jitter_deg`` (Gaussian sigma) off each commanded
+    angle (a belt's and a stepper's irregular steps).
 
     Returns the root (a Path).
     """
@@ -718,8 +780,10 @@ def diy_captures(root, device: Device, table: Turntable, board: BoardSpec, *, ma
     (root / "axis").mkdir(parents=True, exist_ok=True)
     (root / "axis" / "axis.toml").write_text(
         f'step_deg = {axis_every * nominal!r}\nmount = "turntable"\n')
+    jitter = np.random.default_rng([seed, 3]).normal(0.0, angle_jitter_deg, axis_views)
     for i in range(axis_views):
-        phi = math.radians(i * axis_every * table.step_deg)
+        phi = math.radians(i * axis_every * table.step_deg + (jitter[i] if i else 0.0))
         write_image(root / "axis" / f"{i:03d}.png",
-                    render_table_view(device, table, phi, rng=np.random.default_rng([seed, 2, i])))
+                    render_table_view(device, table, phi, rng=np.random.default_rng([seed, 2, i]),
+                                      look=look))
     return root
