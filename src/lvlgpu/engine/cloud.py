@@ -162,6 +162,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
 
         work.measure_clearance(np.stack([scanset.read_frame(int(k))
                                          for k in sample_frames(first, stop, CLEARANCE_FRAMES)]))
+    across = _AcrossTurn.start(work, settings, n_frames, tuple(scanset.shape))
     bounds = chunk_bounds(n_frames, chunk, taper=not fixed_shapes)
     pieces_left = collections.Counter(k0 // chunk for k0, _ in bounds)
     timings = collections.defaultdict(float)
@@ -183,6 +184,9 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
         def collect():
             fut, c, k0, n = pending.popleft()
             part, sh, t = fut.result()
+            stripes = part.pop("_stripes", None)
+            if across is not None and stripes is not None:
+                across.stripes[k0:k0 + n] = stripes
             if k0 > 0:  # before the chunk's release (its buffer may hold frame k0 - 1); pair
                 # (k0 - 1, k0) is the last of the piece before. Position 0 waits for the turn's end.
                 _colour_from_previous(work, part, reader.frame_before(k0), k=first + k0,
@@ -216,6 +220,8 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
                                         return_when=concurrent.futures.FIRST_COMPLETED)
             fr = reader.get(k0, k1)
             timings["decode_wait"] += time.perf_counter() - t0
+            if across is not None:
+                across.keep(fr, k0, k1)
             if pool is None:
                 fut = concurrent.futures.Future()
                 fut.set_result(work(fr, k0, k1))
@@ -237,6 +243,12 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     shifts = ShiftResult(**{name: np.concatenate([getattr(s, name) for s in shift_parts])
                             for name in SHIFT_FIELDS})
     volume_counts = _working_volume(scanset, calibration, merged)  # before colours: fewer to finish
+    if across is not None:
+        t_across = time.perf_counter()
+        volume_counts["colour_second_pass"] = across.finish(
+            work, merged, lambda pos: scanset.read_frame(first + pos), first=first,
+            whole_turn=(first, stop) == (0, k_total))
+        timings["colour_second_pass"] = time.perf_counter() - t_across
     colour_counts = _finish_colours(merged, settings)
     timings["total"] = time.perf_counter() - t_start
     timings["overlap"] = max(0.0, 1.0 - timings["decode_wait"] / timings["decode"]) \
@@ -263,6 +275,58 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
              "calibration": calibration_record(calibration, calibration_source)}
     return CloudResult(points=merged.pop("points"), colors=merged.pop("colors"), extra=merged,
                        stats=stats, shifts=shifts)
+
+
+class _AcrossTurn:
+    """A turntable's second colour pass (issue 30): the points their chunk left under the glow,
+    coloured from the nearest frame of the whole turn where they lie clear
+    (:func:`lvlgpu.rangefinder.clear.colour_across_turn`). While the scan streams by it keeps
+    every chunk's stripes ((K, H) float32) and evenly spaced frames within
+    ``clear.KEYFRAME_BYTES``; memory does not grow with K beyond the stripes."""
+
+    def __init__(self, n_frames: int, shape: tuple[int, int]):
+        from lvlgpu.rangefinder.clear import keyframe_positions
+
+        h, w = shape
+        self.stripes = np.full((n_frames, h), np.nan, np.float32)
+        self.kept_at = keyframe_positions(n_frames, h * w * 3)
+        self.kept = np.zeros((len(self.kept_at), h, w, 3), np.uint8)
+
+    @classmethod
+    def start(cls, work: ChunkWork, settings: CloudSettings, n_frames: int, shape):
+        if not (work.turntable and settings.colour == "reproject" and work.clear_search):
+            return None
+        return cls(n_frames, shape)
+
+    def keep(self, frames: np.ndarray, k0: int, k1: int) -> None:
+        """Copy the kept positions among a chunk's frames k0..k1-1 (``frames`` holds them first)."""
+        lo, hi = np.searchsorted(self.kept_at, [k0, k1])
+        for slot in range(lo, hi):
+            self.kept[slot] = frames[self.kept_at[slot] - k0]
+
+    def finish(self, work: ChunkWork, merged: dict, read, *, first: int, whole_turn: bool) -> dict:
+        """Recolour ``merged``'s under-glow points in place; the counts for summary.json."""
+        from lvlgpu.rangefinder.clear import FILL_ROWS, colour_across_turn, fill_rows
+        from lvlgpu.rangefinder.colour import SOURCE_CLEAR, SOURCE_GLOW
+
+        glow = np.flatnonzero(merged["colour_source"] == SOURCE_GLOW)
+        n_pos = len(self.stripes)
+        counts = {"under_glow_before": int(glow.size), "cleared": 0,
+                  "frames_kept": int(len(self.kept_at)), "frames_read_again": 0}
+        if glow.size == 0:
+            return counts
+        phi = np.asarray(work.angles[first:first + n_pos], np.float64)
+        colors, found, decodes = colour_across_turn(
+            merged["points"][glow], merged["frame"][glow].astype(np.int64) - first,
+            fill_rows(self.stripes, FILL_ROWS), phi, self.kept, self.kept_at, read,
+            model=work.model, position_m=work.position_m, clearance=float(work.clearance),
+            gamma=float(work.settings.gamma), period=n_pos if whole_turn else None,
+            reach=max(1, n_pos // 4))
+        got = glow[found]
+        merged["colors"][got] = colors[found]
+        merged["colour_source"][got] = SOURCE_CLEAR
+        counts.update(cleared=int(found.sum()), frames_read_again=int(decodes))
+        return counts
 
 
 def _colour_from_previous(work: ChunkWork, part: dict, prev, *, k: int, dx_prev: float) -> None:

@@ -181,6 +181,8 @@ class ChunkWork:
                 "reliable": sh.reliable[fi].astype(np.uint8),
                 "colour_source": src,
                 "_no_previous": fi == 0}  # the first frame: the engine has its previous frame
+        if self.turntable and settings.colour == "reproject" and self.clear_search:
+            part["_stripes"] = u_h.astype(np.float32)  # the second pass's clear test (engine)
         t["stripe_gap_rows"] = stripe_gap_rows(u_h[:, self.rows])
         t["colour"] = time.perf_counter() - t4
         # laser pixels the lens model could not invert (reported, never placed)

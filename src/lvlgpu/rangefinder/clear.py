@@ -198,3 +198,119 @@ def clear_colours(images: np.ndarray, stripes: np.ndarray, points: np.ndarray, f
                                                    best[glow, 2]), gamma=gamma)
         source[glow] = SOURCE_GLOW
     return colors, source, offset
+
+
+# -- across the whole turn: the points a chunk left under the glow ----------------------------------
+
+KEYFRAME_BYTES = 48 * 1024 * 1024  # frames kept during the pass for the second one, at most this much
+MAX_DECODES = 32                   # frames decoded again at most, for the points the kept ones miss
+
+
+def keyframe_positions(n_frames: int, frame_bytes: int, *, budget: int = KEYFRAME_BYTES) -> np.ndarray:
+    """The positions (0..n_frames-1) whose frames are kept while the scan streams by: evenly
+    spaced, as many as ``budget`` bytes hold (at least 2, at most every frame)."""
+    n_key = int(min(n_frames, max(2, budget // max(1, int(frame_bytes)))))
+    return np.unique(np.linspace(0, n_frames - 1, n_key).round().astype(np.int64))
+
+
+def _circular(d: np.ndarray, period: int | None) -> np.ndarray:
+    return d if period is None else (d + period // 2) % period - period // 2
+
+
+def clear_in(points: np.ndarray, phi: np.ndarray, stripes: np.ndarray, image: np.ndarray, *, model,
+             position_m, clearance: float, width: int, height: int):
+    """Where points (N, 3) land in images ``image`` (N,) (indices into ``stripes`` (P, H)) at
+    pose angles phi (N,), and whether they lie clear of those images' stripes: (x, y, clear)."""
+    x, y = world_to_pixels(np.asarray(points, np.float32), np.asarray(phi, np.float32), model, position_m)
+    inside = inside_image(x, y, width=width, height=height)
+    row = np.clip(np.round(np.nan_to_num(y)), 0, height - 1).astype(np.int64)
+    stripe = stripes[image, row]
+    dist = np.where(np.isnan(stripe), np.inf, np.abs(x - stripe))
+    return x, y, inside & (dist > clearance)
+
+
+def colour_across_turn(points: np.ndarray, position: np.ndarray, stripes: np.ndarray,
+                       phi: np.ndarray, kept: np.ndarray, kept_at: np.ndarray, read, *, model,
+                       position_m, clearance: float, gamma: float, period: int | None,
+                       reach: int, max_decodes: int = MAX_DECODES):
+    """Colours of points that lay under the glow in every frame of their chunk, from the
+    nearest frame of the turn where they lie clear (the second pass).
+
+    First the frames kept during the pass (``kept`` (F, H, W, 3) uint8 at positions
+    ``kept_at`` (F,)), nearest first; then, for the points none of them shows clear, the frames
+    that show the most of them clear (the nearest on a tie), read again one at a time
+    (``read(position)``), at most ``max_decodes``. The stripe of every frame is known from the
+    pass, so telling where a point lies clear needs no frame: only frames that colour points are
+    read. Frames farther than ``reach`` positions are not used (occlusion is not checked, and a
+    point turned a quarter turn away faces elsewhere).
+
+    Args:
+        points: (N, 3) the points; position: (N,) int the position of each one's own frame.
+        stripes: (P, H) the stripe of every position (rows filled, :func:`fill_rows`).
+        phi: (P,) the pose angle of every position.
+        period: P for a whole turn (position P is position 0 again), None for a part of one.
+
+    Returns:
+        (colors (N, 3) uint8, found (N,) bool, frames read again).
+    """
+    n = len(points)
+    n_pos, h = stripes.shape
+    colors = np.zeros((n, 3), np.uint8)
+    found = np.zeros(n, bool)
+    if n == 0:
+        return colors, found, 0
+    width = kept.shape[2]
+    pts = np.asarray(points, np.float32)
+    if len(kept_at):
+        dist = np.abs(_circular(kept_at[None, :] - position[:, None], period))
+        order = np.argsort(dist, axis=1, kind="stable")
+        todo = np.arange(n)
+        for r in range(len(kept_at)):
+            slot = order[todo, r]
+            near = dist[todo, slot] <= reach
+            todo, slot = todo[near], slot[near]
+            if todo.size == 0:
+                break
+            key = kept_at[slot]
+            x, y, ok = clear_in(pts[todo], phi[key], stripes, key, model=model, position_m=position_m,
+                                clearance=clearance, width=width, height=h)
+            got = todo[ok]
+            if got.size:
+                colors[got] = apply_gamma(bilinear_sample(kept, slot[ok].astype(np.int32), x[ok], y[ok]),
+                                          gamma=gamma)
+                found[got] = True
+            todo = todo[~ok]
+    # the rest: every frame in reach tested by its stripe, the ones that clear the most read again
+    rest = np.flatnonzero(~found)
+    decodes = 0
+    if rest.size and max_decodes > 0:
+        offs = np.arange(-reach, reach + 1)
+        cand = position[rest][:, None] + offs[None, :]
+        valid = (cand >= 0) & (cand < n_pos) if period is None else np.ones(cand.shape, bool)
+        cand = cand % n_pos
+        r_idx = np.repeat(np.arange(rest.size), offs.size)
+        flat = cand.ravel()
+        x, y, ok = clear_in(pts[rest][r_idx], phi[flat], stripes, flat, model=model,
+                            position_m=position_m, clearance=clearance, width=width, height=h)
+        ok &= valid.ravel()
+        clear = np.zeros((rest.size, n_pos), bool)
+        clear[r_idx[ok], flat[ok]] = True
+        near = np.full((rest.size, n_pos), np.iinfo(np.int64).max // 4, np.int64)
+        near[r_idx[ok], flat[ok]] = np.abs(np.tile(offs, rest.size))[ok]
+        xs = np.zeros((rest.size, n_pos), np.float32)
+        ys = np.zeros((rest.size, n_pos), np.float32)
+        xs[r_idx[ok], flat[ok]], ys[r_idx[ok], flat[ok]] = x[ok], y[ok]
+        left = clear.any(axis=1)
+        while left.any() and decodes < max_decodes:
+            count = clear[left].sum(axis=0)
+            cost = np.where(clear[left], near[left], 0).sum(axis=0)
+            key = int(np.lexsort((cost, -count))[0])
+            pick = np.flatnonzero(left & clear[:, key])
+            img = np.ascontiguousarray(read(key))[None]
+            decodes += 1
+            got = rest[pick]
+            colors[got] = apply_gamma(bilinear_sample(img, np.zeros(pick.size, np.int32), xs[pick, key],
+                                                      ys[pick, key]), gamma=gamma)
+            found[got] = True
+            left[pick] = False
+    return colors, found, decodes
