@@ -16,8 +16,8 @@ import pytest
 from lvlgpu.config import CloudSettings, load_scanset_config
 from lvlgpu.engine.cloud import scan_to_cloud
 from lvlgpu.rangefinder.colour import SOURCE_CLEAR, SOURCE_GLOW
-from lvlgpu.sim.turntable import (TABLE, nearest_surface_point,
-                                  simulate_turntable, surface_distance, true_rgb, turntable_config)
+from lvlgpu.sim.turntable import (TABLE, nearest_surface_point, simulate_turntable,
+                                  surface_distance, true_rgb, turntable_config, turntable_lines)
 
 from lvlgpu.cli.main import main
 
@@ -107,7 +107,9 @@ def test_turntable_true_colours(turntable_scan, turntable_cloud):
     assert sum(sources.values()) == len(cloud.points)
     assert sources["nearest_clear"] >= 0.5 * len(cloud.points)
     src = cloud.extra["colour_source"][on]
-    assert np.median(err[src == SOURCE_CLEAR]) <= 3 and np.median(err[src == SOURCE_GLOW]) <= 6
+    # under the glow stay only the points no frame of the turn shows clear (issue 30's second
+    # pass; test_turntable_no_glow_where_the_turn_shows_it_clear): fewer than 1 %
+    assert np.median(err[src == SOURCE_CLEAR]) <= 3 and (src == SOURCE_GLOW).mean() < 0.01
     assert counts["stripe_clearance_px"] >= 3
     # the next frame's colour of every point, through the true model: the laser's, not the surface's
     scan = turntable_scan.scanset()
@@ -126,6 +128,108 @@ def test_turntable_true_colours(turntable_scan, turntable_cloud):
     sampled = np.isin(frame, np.arange(0, k_total, 40))
     next_err = np.abs(nxt[sampled] - truth[sampled])
     assert np.median(next_err) >= 3 * max(np.median(err[sampled]), 1.0)
+
+
+@pytest.fixture(scope="module")
+def turntable_truth(turntable_scan):
+    """The laser's truth of the full scan (sim.turntable.turntable_lines): every lit point the
+    camera sees, per frame and row, table frame."""
+    return turntable_lines(turntable_scan.config, turntable_scan.scene)
+
+
+def _foot_distance(scene, xy: np.ndarray) -> np.ndarray:
+    """Distance across the table top from the objects' feet (the cylinder's side, the sphere's
+    12 mm ring of contact... its foot), metres."""
+    cyl = np.hypot(*(xy - scene.cylinder_xy_m).T) - scene.cylinder_radius_m
+    sph = np.hypot(*(xy - np.asarray(scene.sphere_center_m[:2])).T) - 0.012
+    return np.minimum(cyl, sph)
+
+
+def _cells_covered(p: np.ndarray, radius: float, q: float) -> np.ndarray:
+    n = int(round(2 * radius / q))
+    p = p[np.hypot(p[:, 0], p[:, 1]) < radius - 0.005]
+    ij = np.floor((p[:, :2] + radius) / q).astype(int)
+    covered = np.zeros((n, n), bool)
+    covered[ij[:, 1], ij[:, 0]] = True
+    return covered.ravel()
+
+
+@pytest.mark.slow
+def test_turntable_no_ring_lost_at_the_foot(turntable_scan, turntable_cloud, turntable_truth):
+    """Must show (issue 30): the table top's 5 mm cells next to the objects' feet (0.5-2 cm out)
+    are covered as the rest are (>= 3 cm out), of the cells the laser's truth lights and the
+    camera sees; all free cells >= 90 % (82.8 % before: the slanted table-top stripe's rows were
+    dropped as too wide)."""
+    scene, q = turntable_scan.scene, 0.005
+    r = scene.table_radius_m
+    centres = np.arange(-r, r, q) + q / 2
+    cx, cy = np.meshgrid(centres, centres)
+    cells = np.c_[cx.ravel(), cy.ravel()]
+    foot = _foot_distance(scene, cells)
+    free = (np.hypot(*cells.T) <= r - q) & (foot > q)
+    p = turntable_cloud.points.astype(np.float64)
+    d, sid = surface_distance(scene, p)
+    got = _cells_covered(p[(sid == TABLE) & (d <= ON_SURFACE_M)], r, q)
+    truth = turntable_truth
+    seen = _cells_covered(truth.points[truth.surface_id == TABLE], r, q)
+    ring = free & seen & (foot > q) & (foot <= 0.02)
+    rest = free & seen & (foot >= 0.03)
+    assert ring.sum() >= 150 and rest.sum() >= 500
+    assert got[ring].mean() >= 0.95 and got[ring].mean() >= got[rest].mean() - 0.03
+    assert got[free].mean() >= 0.9
+    # the table's rows the truth lights are found, near the feet as elsewhere
+    tp = truth.points[truth.surface_id == TABLE]
+    near = (_foot_distance(scene, tp[:, :2]) <= 0.02) & (np.hypot(tp[:, 0], tp[:, 1]) < 0.1)
+    keys = set(zip(turntable_cloud.extra["frame"].tolist(), turntable_cloud.extra["row"].tolist()))
+    frame_row = np.c_[truth.frame, truth.row][truth.surface_id == TABLE]
+    found = np.array([(f, rr) in keys for f, rr in frame_row.tolist()])
+    far = (_foot_distance(scene, tp[:, :2]) >= 0.03) & (np.hypot(tp[:, 0], tp[:, 1]) < 0.1)
+    assert found[near].mean() >= 0.85 and found[far].mean() >= 0.85
+
+
+@pytest.mark.slow
+def test_turntable_no_glow_where_the_turn_shows_it_clear(turntable_scan, turntable_cloud,
+                                                         turntable_truth):
+    """Must show (issue 30): no point is coloured under the glow where a frame within a quarter
+    turn of its own shows it clear of the true stripe (the laser's truth, projected; 2 px spare
+    for the detection); under 1 % of the points stay under the glow (19 % when the search saw
+    only its chunk's frames); the points the second pass coloured take their true colour."""
+    from lvlgpu.rangefinder.camera_model import CameraModel, world_to_pixels
+    from lvlgpu.rangefinder.clear import FILL_ROWS, fill_rows
+    from lvlgpu.rangefinder.colour import inside_image
+
+    cloud, scene = turntable_cloud, turntable_scan.scene
+    scan = turntable_scan.scanset()
+    k_total, (h, w) = len(scan), scan.shape
+    model = CameraModel.from_calibration(scan.config.calibration)
+    phi = -np.radians(scan.config.scan.angles_deg()).astype(np.float32)
+    truth = turntable_truth
+    u_true, _ = world_to_pixels(truth.points.astype(np.float32), phi[truth.frame], model, (0.0, 0.0, 0.0))
+    stripes = np.full((k_total, h), np.nan, np.float32)
+    stripes[truth.frame, truth.row] = u_true
+    stripes = fill_rows(stripes, FILL_ROWS)
+    src = cloud.extra["colour_source"]
+    counts = cloud.stats["counts"]
+    assert (src == SOURCE_GLOW).mean() < 0.01
+    assert counts["colour_second_pass"]["under_glow_before"] >= 0.1 * len(src)
+    glow = np.flatnonzero(src == SOURCE_GLOW)
+    clearance = counts["stripe_clearance_px"] + 2.0
+    shown_clear = np.zeros(glow.size, bool)
+    pts, own = cloud.points[glow], cloud.extra["frame"][glow].astype(np.int64)
+    for off in range(-k_total // 4, k_total // 4 + 1):
+        j = (own + off) % k_total
+        x, y = world_to_pixels(pts, phi[j], model, (0.0, 0.0, 0.0))
+        row = np.clip(np.round(np.nan_to_num(y)), 0, h - 1).astype(np.int64)
+        s = stripes[j, row]
+        shown_clear |= inside_image(x, y, width=w, height=h) & (np.isnan(s) | (np.abs(x - s) > clearance))
+    assert not shown_clear.any()
+    # the colours the second pass found, against the surfaces' true colours
+    p = cloud.points.astype(np.float64)
+    d, sid = surface_distance(scene, p)
+    on = d <= ON_SURFACE_M
+    err = np.abs(cloud.colors[on].astype(float)
+                 - true_rgb(scene, sid[on], nearest_surface_point(scene, p[on], sid[on])))
+    assert np.median(err[src[on] == SOURCE_CLEAR]) <= 3 and np.median(err) <= 1.4
 
 
 def test_turntable_config_keys(tmp_path):

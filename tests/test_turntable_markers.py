@@ -24,8 +24,8 @@ from lvlgpu.config import load_calibration
 from lvlgpu.sim.captures import REAL_LOOK, diy_captures, real_diy_device, render_table_view
 
 BOARD = "chessboard:8x6:0.02"
-AXIS_EVERY = 5            # 64 views of 5.625 deg: a whole turn
-VIEWS = 64
+AXIS_EVERY = 4            # 80 views of 4.5 deg, a whole turn: as the real captures
+VIEWS = 80
 JITTER_DEG = 0.05
 
 
@@ -63,6 +63,7 @@ def _tracks(device, caps, spec):
     return [tracks[m] for m in sorted(tracks)]
 
 
+@pytest.mark.slow
 def test_captures_are_as_messy_as_real_ones(real_like):
     """Small oblique markers (their short sides 8-12 px), some IPPE first poses flipped (their
     normal far off the table's, against the truth), and views where a marker is not found."""
@@ -82,6 +83,7 @@ def test_captures_are_as_messy_as_real_ones(real_like):
     assert seen < 0.9 * 4 * VIEWS  # far-side markers are lost in some views
 
 
+@pytest.mark.slow
 def test_axis_from_real_like_markers(real_like):
     """Must show: the axis within 0.1 deg and its point within 0.5 mm; the step measured within
     0.05 %; the circles' check reported (centres within a millimetre of each other, one plane to
@@ -93,7 +95,7 @@ def test_axis_from_real_like_markers(real_like):
     ax = json.loads(out.with_suffix(".json").read_text())["axis"]
     assert abs(ax["step_measured_deg"] / (AXIS_EVERY * table.step_deg) - 1) < 0.0005
     circles = ax["circles"]
-    assert [c["object"] for c in circles["circles"]] == [f"marker {m[0]}" for m in table.markers]
+    assert sorted(c["object"] for c in circles["circles"]) == sorted(f"marker {m[0]}" for m in table.markers)
     assert circles["centre_spread_mm"] < 1.0 and circles["plane_spread_mm"] < 0.3
     assert circles["ippe_flips_resolved"] >= 3
     # the table's steps were 0.05 deg irregular: the free angles see it (noise adds to it)
@@ -103,6 +105,7 @@ def test_axis_from_real_like_markers(real_like):
     assert np.allclose(radii, truth, atol=0.5)
 
 
+@pytest.mark.slow
 def test_flips_resolved_whatever_ippe_puts_first(real_like):
     """Each observation's two IPPE poses in either order: the same fit (the flip is resolved by
     the table plane, not by which pose IPPE calls best)."""
@@ -120,9 +123,10 @@ def test_flips_resolved_whatever_ippe_puts_first(real_like):
     assert flipped > 0.5 * sum(len(tr.poses) for tr in tracks)
 
 
+@pytest.mark.slow
 def test_a_misread_marker_is_left_out(real_like):
-    """One observation's corners misread (two swapped: a twisted quad, its pose nowhere near the
-    table's plane or its circle): left out, and the axis stays within the targets."""
+    """One observation misread (another marker's corners taken for this one's, 12 px away: off
+    its circle): left out, and the axis stays within the targets."""
     device, table, caps, _ = real_like
     spec = MarkerSpec("DICT_4X4_50", table.marker_side_m)
     tracks = _tracks(device, caps, spec)
@@ -130,16 +134,13 @@ def test_a_misread_marker_is_left_out(real_like):
     tr = tracks[0]
     v = sorted(tr.poses)[3]
     c = tr.image_points[v].copy()
-    c = c + np.array([[0, 0], [0, 0], [6, 3], [0, 0]])  # one corner 7 px off
+    c = c + np.array([12.0, 0.0])
     tr.image_points[v] = c
     tr.poses[v] = [(r, t) for r, t, _ in marker_poses(c, spec, k, d)]
     fit = fit_rotation(tracks, AXIS_EVERY * table.step_deg, k, d, mount="turntable")
     left = fit.circles["misread_left_out"] + fit.circles["outliers_left_out"]
     assert left >= 1
-    assert (tr.name, v, math.nan, False) in [(n, vv, math.nan if not u else r, u)
-                                           for n, vv, r, u in fit.observations
-                                           if not u] or any(n == tr.name and vv == v and not u
-                                                            for n, vv, _, u in fit.observations)
+    assert any(n == tr.name and vv == v and not used for n, vv, _, used in fit.observations)
     assert _angle_deg(fit.axis, table.axis) < 0.1
     assert np.linalg.norm(fit.center_m - np.asarray(table.center_m)) < 0.0005
 

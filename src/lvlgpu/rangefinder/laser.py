@@ -243,7 +243,11 @@ def _detect(frames, *, color, min_strength, max_width, other_weight, min_width, 
                                                max_width=max_width, subpixel=subpixel,
                                                max_step=max_step)
     limit = _width_limit(xp, width, strength, max_width=max_width, min_width=min_width)
-    bad = (width > limit) | (width < min_width)
+    # a slanted stripe covers its own width plus its travel across the row: the table top's
+    # stripe runs 2-3 px a row, and where it passes onto the object it bends (issue 30)
+    spacing = 1.0 if rows is None else float(np.median(np.diff(rows))) if len(rows) > 1 else 1.0
+    slope = _row_travel(xp, xp.reshape(u, (b, r)), spacing)
+    bad = (width > xp.minimum(limit + xp.reshape(slope, (-1,)), float(max_width))) | (width < min_width)
     out = [xp.where(bad, float("nan"), u), xp.where(bad, 0.0, strength), xp.where(bad, 0.0, width),
            saturated & ~bad]
     out = [xp.reshape(a, (b, r)) for a in out]
@@ -409,6 +413,19 @@ def _width_limit(xp, width, strength, *, max_width: int, min_width: int):
     lim = xp.minimum(xp.maximum(2.0 * ref + 1.0, float(min_width + 1)), float(max_width))
     n = xp.sum(xp.astype(found, xp.int32))
     return xp.where(n < 8, float(max_width), lim)
+
+
+def _row_travel(xp, u, spacing: float):
+    """(B, R) float32: how far the stripe moves across u per image row at each row, from the
+    rows above and below it (the larger; 0 where neither holds a peak): a stripe slanted by s px
+    a row is s px wider in its row than upright. ``spacing``: image rows between analysed rows."""
+    f32 = xp.float32
+    d = xp.abs(u[:, 1:] - u[:, :-1]) / float(spacing)
+    d = xp.where(xp.isnan(d), 0.0, d)
+    zero = xp.zeros((u.shape[0], 1), dtype=f32, device=array_device(u))
+    up = xp.concat([zero, xp.astype(d, f32)], axis=1)
+    down = xp.concat([xp.astype(d, f32), zero], axis=1)
+    return xp.maximum(up, down)
 
 
 def _masked_median(xp, values, mask):
