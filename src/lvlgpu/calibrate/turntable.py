@@ -321,11 +321,12 @@ SIZE_NOISE = 0.7           # a marker's size noise, of the corners'
 
 @dataclass(frozen=True)
 class _Obs:
-    """Every marker observation's centre, flattened: ray (N, 3) unit, range (N,) m from IPPE,
-    size (N,) px, track (N,), view (N,), flipped (N,) bool (the pose kept is not IPPE's first)."""
+    """Every marker observation's centre, flattened: ray (N, 3) unit, range_m (N,) along it from
+    IPPE, size (N,) px, track (N,), view (N,), flipped (N,) bool (the pose kept is not IPPE's
+    first)."""
 
     ray: np.ndarray
-    rng: np.ndarray
+    range_m: np.ndarray
     size: np.ndarray
     track: np.ndarray
     view: np.ndarray
@@ -368,7 +369,7 @@ def _marker_observations(tracks: list[Track], k, dist) -> tuple[_Obs, np.ndarray
     keep = np.array(keep, dtype=np.int64)
     t_kept = np.array(t_kept).reshape(-1, 3)
     rays = np.array([rows[i][2] for i in keep]).reshape(-1, 3)
-    obs = _Obs(ray=rays, rng=np.einsum("ij,ij->i", t_kept, rays), size=size[keep],
+    obs = _Obs(ray=rays, range_m=np.einsum("ij,ij->i", t_kept, rays), size=size[keep],
                track=np.array([rows[i][0] for i in keep], np.int64),
                view=np.array([rows[i][1] for i in keep], np.int64), flipped=np.array(flipped, bool))
     return obs, normal, len(rows) - len(keep)
@@ -393,14 +394,13 @@ class _Circles:
         self.views = np.unique(obs.view)
         self.view_pos = np.searchsorted(self.views, obs.view)
         self.own = own_centres
-        x_lat = f_px / (obs.rng * CENTRE_NOISE)
-        x_rng = obs.size / (obs.rng * SIZE_NOISE)
-        self.w_lat, self.w_rng = x_lat, x_rng
+        self.w_lat = f_px / (obs.range_m * CENTRE_NOISE)      # 1 / (the centre's sigma across the ray)
+        self.w_rng = obs.size / (obs.range_m * SIZE_NOISE)    # 1 / (its range's sigma)
         helper = np.where(np.abs(obs.ray[:, 0:1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
         u1 = np.cross(obs.ray, helper)
         self.u1 = u1 / np.linalg.norm(u1, axis=1, keepdims=True)
         self.u2 = np.cross(obs.ray, self.u1)
-        self.x_obs = obs.ray * obs.rng[:, None]
+        self.x_obs = obs.ray * obs.range_m[:, None]
 
     def split(self, x):
         nv, m = len(self.views), self.m
@@ -431,7 +431,7 @@ class _Circles:
                                np.einsum("ij,ij->i", e, self.obs.ray) * self.w_rng])
 
     def obs_norm(self, res):
-        n = len(self.obs.rng)
+        n = len(self.obs.range_m)
         return np.sqrt(res[:n] ** 2 + res[n:2 * n] ** 2 + res[2 * n:] ** 2)
 
 
@@ -439,7 +439,7 @@ def _initial_circles(obs: _Obs, normal: np.ndarray, n_tracks: int):
     """Closed-form start: circles in the plane across the normal (Kasa), the common centre
     weighted by views, each view's angle the circular mean of its markers' angles."""
     e1, e2 = _perpendicular_basis(normal)
-    x = obs.ray * obs.rng[:, None]
+    x = obs.ray * obs.range_m[:, None]
     xy = np.column_stack([x @ e1, x @ e2])
     centres, weights = [], []
     for m in range(n_tracks):
@@ -510,8 +510,8 @@ def fit_marker_circles(tracks: list[Track], step_deg: float, camera_matrix, dist
         a0, c0, phi0, per0 = _initial_circles(obs, normal, len(tracks))
     except InputError as exc:
         raise InputError(exc.reason, path=where) from None
-    keep = np.ones(len(obs.rng), bool)
-    outliers = np.zeros(len(obs.rng), bool)
+    keep = np.ones(len(obs.range_m), bool)
+    outliers = np.zeros(len(obs.range_m), bool)
     for _ in range(4):
         sub = _subset(obs, keep)
         model = _Circles(sub, len(tracks), f_px, a0, c0)
@@ -552,8 +552,9 @@ def fit_marker_circles(tracks: list[Track], step_deg: float, camera_matrix, dist
     # where the axis meets the table top: the lowest marker's plane (all lie on the table)
     top = c + a * float(heights.min())
     own = _own_circles(sub, len(tracks), f_px, x, model)
-    n_res = len(sub.rng)
-    rms_px = float(np.sqrt(np.mean(res[:2 * n_res] ** 2)) * CENTRE_NOISE)
+    n_res = len(sub.range_m)
+    # the centres' image residual, pixels (the whitening undone)
+    rms_px = float(np.sqrt(np.mean(res[:n_res] ** 2 + res[n_res:2 * n_res] ** 2)) * CENTRE_NOISE)
     reach = float(max(radii) + math.sqrt(2) * max(t.extent[:, :2].max() for t in tracks))
     observations = []
     kept_set = {(int(sub.track[i]), int(sub.view[i])): float(model.obs_norm(res)[i] * CENTRE_NOISE)
@@ -587,7 +588,7 @@ def fit_marker_circles(tracks: list[Track], step_deg: float, camera_matrix, dist
 
 
 def _subset(obs: _Obs, keep: np.ndarray) -> _Obs:
-    return _Obs(*(getattr(obs, f)[keep] for f in ("ray", "rng", "size", "track", "view", "flipped")))
+    return _Obs(*(getattr(obs, f)[keep] for f in ("ray", "range_m", "size", "track", "view", "flipped")))
 
 
 def _own_circles(obs: _Obs, n_tracks: int, f_px: float, x, joint: _Circles) -> np.ndarray:
@@ -600,7 +601,7 @@ def _own_circles(obs: _Obs, n_tracks: int, f_px: float, x, joint: _Circles) -> n
         if sel.sum() < MIN_VIEWS + 2:
             continue
         sub = _subset(obs, sel)
-        sub = _Obs(sub.ray, sub.rng, sub.size, np.zeros(sel.sum(), np.int64), sub.view, sub.flipped)
+        sub = _Obs(sub.ray, sub.range_m, sub.size, np.zeros(sel.sum(), np.int64), sub.view, sub.flipped)
         one = _Circles(sub, 1, f_px, joint.a0, joint.c0, own_centres=True)  # the joint's basis
         phis = phi[np.searchsorted(joint.views, one.views)]
 
