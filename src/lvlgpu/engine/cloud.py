@@ -243,9 +243,10 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     shifts = ShiftResult(**{name: np.concatenate([getattr(s, name) for s in shift_parts])
                             for name in SHIFT_FIELDS})
     volume_counts = _working_volume(scanset, calibration, merged)  # before colours: fewer to finish
+    across_counts = {}
     if across is not None:
         t_across = time.perf_counter()
-        volume_counts["colour_second_pass"] = across.finish(
+        across_counts["colour_second_pass"] = across.finish(
             work, merged, lambda pos: scanset.read_frame(first + pos), first=first,
             whole_turn=(first, stop) == (0, k_total))
         timings["colour_second_pass"] = time.perf_counter() - t_across
@@ -259,7 +260,7 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
               "decode_threads": decode_threads, "compute_threads": compute_threads,
               "unsearchable_pairs": int(len(shifts)) if work.unsearchable else 0,
               "standard_shift_pairs": int(len(shifts) - shifts.reliable.sum()), **colour_counts,
-              **volume_counts, "stripe_clearance_px": work.clearance,
+              **volume_counts, **across_counts, "stripe_clearance_px": work.clearance,
               "stripe_gap_rows": int(timings.pop("stripe_gap_rows", 0)),
               "undistort_failed": int(timings.pop("undistort_failed", 0))}
     if counts["undistort_failed"]:
