@@ -176,7 +176,7 @@ def refine_marker_corners(grey: np.ndarray, corners: np.ndarray, *, iterations: 
             r = np.arange(len(j))
             g0, g1, g2 = grad[r, j - 1], grad[r, j], grad[r, j + 1]
             den = g0 - 2 * g1 + g2
-            frac = np.where(np.abs(den) > 1e-9, 0.5 * (g0 - g2) / den, 0.0)
+            frac = np.where(np.abs(den) > 1e-9, 0.5 * (g0 - g2) / np.where(np.abs(den) > 1e-9, den, 1.0), 0.0)
             off = offs[j] + np.clip(frac, -1, 1) * (offs[1] - offs[0])
             edge = pts[inside] + off[:, None] * normal
             centre = edge.mean(axis=0)
