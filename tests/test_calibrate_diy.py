@@ -124,6 +124,11 @@ def test_report_says_what_each_step_used(owner):
     assert ax["views_used"] == 16 and len(ax["views"]) == 16 and all(v["used"] for v in ax["views"])
     assert ax["objects"] == ["marker 11", "marker 19", "marker 3", "marker 7"]
     assert ax["target"] == MARKERS and ax["mount"] == "turntable"
+    # the clean kind of issue 30's check: four circles about one centre, in one plane
+    circles = ax["circles"]
+    assert len(circles["circles"]) == 4 and all(c["views"] == 16 for c in circles["circles"])
+    assert circles["centre_spread_mm"] < 0.5 and circles["plane_spread_mm"] < 0.2
+    assert circles["misread_left_out"] == 0 and circles["outliers_left_out"] == 0
 
 
 def test_a_step_mismatch_warns_and_measures(owner, tmp_path, capsys):
