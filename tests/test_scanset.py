@@ -77,14 +77,24 @@ def test_truncated_jpeg_is_refused(tmp_path):
         read_image_rgb(p)
 
 
-def test_frame_link_leaving_the_scanset(tmp_path):
+def test_a_frame_that_is_a_link_is_followed(tmp_path):
+    """A link the owner made is followed (issue 30), to a file outside the scan set too."""
     cfg = _config()
     write_scanset(tmp_path / "s", cfg, _frames(cfg))
     outside = tmp_path / "outside.png"
     (tmp_path / "s/frames/000003.png").rename(outside)
     (tmp_path / "s/frames/000003.png").symlink_to(outside)
-    with pytest.raises(InputError, match="leaves the scan set"):
-        ScanSet(tmp_path / "s").frame_path(3)
+    scan = ScanSet(tmp_path / "s")
+    assert np.array_equal(scan.read_frame(3), read_image_rgb(outside))
+
+
+def test_a_frame_link_to_nowhere_is_named(tmp_path):
+    cfg = _config()
+    write_scanset(tmp_path / "s", cfg, _frames(cfg))
+    (tmp_path / "s/frames/000003.png").unlink()
+    (tmp_path / "s/frames/000003.png").symlink_to(tmp_path / "gone.png")
+    with pytest.raises(InputError, match=r"000003\.png.*frame 3 is a link to nowhere"):
+        ScanSet(tmp_path / "s")
 
 
 def test_not_a_scanset(tmp_path):
@@ -101,19 +111,20 @@ def test_frame_count_must_match_steps(tmp_path):
         write_scanset(tmp_path / "s", cfg, _frames(cfg)[:3])
 
 
-def test_frames_folder_linked_out_of_the_scanset(tmp_path):
-    """The frame folder itself a link to elsewhere: each frame leaves the scan set, though no frame
-    is a link (the open checks each folder once, not each frame)."""
+def test_frames_folder_that_is_a_link_is_followed(tmp_path):
+    """The frames folder a link to a folder elsewhere (a data disk, ../shared): followed; a link
+    to nowhere is named; a pattern climbing out (../) stays refused by scan.toml's check."""
     cfg = _config()
     write_scanset(tmp_path / "s", cfg, _frames(cfg))
     (tmp_path / "s/frames").rename(tmp_path / "elsewhere")
-    (tmp_path / "s/frames").symlink_to(tmp_path / "elsewhere")
-    with pytest.raises(InputError, match=r"000000\.png.*leaves the scan set"):
-        ScanSet(tmp_path / "s")
-    # a link that stays inside is fine: frames/ pointing at a sibling folder of the scan set
-    (tmp_path / "s/frames").unlink()
-    (tmp_path / "elsewhere").rename(tmp_path / "s/kept")
-    (tmp_path / "s/frames").symlink_to(tmp_path / "s/kept")
+    (tmp_path / "s/frames").symlink_to(tmp_path / "elsewhere", target_is_directory=True)
     scan = ScanSet(tmp_path / "s")
     assert scan.frame_path(2) == tmp_path / "s/frames/000002.png"
     assert scan.read_frame(2).shape == (24, 32, 3)
+    (tmp_path / "s/frames").unlink()
+    (tmp_path / "s/frames").symlink_to(tmp_path / "nowhere", target_is_directory=True)
+    with pytest.raises(InputError, match=r"frames.*link to nowhere.*nowhere") as exc:
+        ScanSet(tmp_path / "s")
+    assert exc.value.key == "scan.frames"
+    with pytest.raises(InputError, match="must stay inside the scan set"):
+        _config(frames="frames/../../elsewhere/{k:06d}.png")

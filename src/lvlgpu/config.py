@@ -19,6 +19,9 @@ from typing import Any
 from lvlgpu.errors import InputError
 
 LASER_COLORS = ("green", "red")
+ROTATIONS = (0, 90, 180, 270)   # [camera] rotate: degrees clockwise, as cv2.ROTATE_90_CLOCKWISE
+FLIPS = ("none", "horizontal", "vertical")   # [camera] flip, after the turn
+TURNS = ("ccw", "cw")   # [scan] turn: right-handed about head_axis (phi increasing), or left-handed
 MOUNTS = ("head", "turntable")   # the seed paper's rotary head; a turntable under a fixed camera
 MAX_SIDE_PX = 65536        # frame width and height: larger is a typo, not a camera
 MAX_STEPS = 1_000_000      # frames per turn (0.00036 deg a step)
@@ -49,15 +52,24 @@ def _require_vector(value: Any, key: str, n: int, *, path: str | None = None) ->
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """The camera: image size, focal length and pixel pitch (square pixels)."""
+    """The camera: image size, focal length and pixel pitch (square pixels).
+
+    ``width_px`` / ``height_px`` are the frames as stored. ``rotate`` (degrees clockwise) and
+    ``flip`` (after the turn) say how the camera was mounted: every frame is turned so as it is
+    read (CONVENTIONS.md, "Camera mounting"), and pixel coordinates, the principal point and the
+    calibration are those of the turned image (:attr:`image_shape`).
+    """
 
     width_px: int
     height_px: int
     focal_length_mm: float
     pixel_size_mm: float
     principal_point_px: tuple[float, float] | None = None
+    rotate: int = 0
+    flip: str = "none"
 
     def __post_init__(self):
+        check_orientation(self.rotate, self.flip, section="camera")
         _require_number(self.width_px, "camera.width_px", positive=True, integer=True)
         _require_number(self.height_px, "camera.height_px", positive=True, integer=True)
         _require_number(self.focal_length_mm, "camera.focal_length_mm", positive=True)
@@ -81,23 +93,63 @@ class CameraConfig:
         return self.focal_length_mm / self.pixel_size_mm
 
     @property
+    def stored_shape(self) -> tuple[int, int]:
+        """(H, W) of the frames as stored."""
+        return self.height_px, self.width_px
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """(H, W) of the frames as turned by ``rotate`` (what every stage sees)."""
+        return turned_shape(self.stored_shape, self.rotate)
+
+    @property
     def cx(self) -> float:
-        return (self.width_px - 1) / 2.0 if self.principal_point_px is None else self.principal_point_px[0]
+        return (self.image_shape[1] - 1) / 2.0 if self.principal_point_px is None else self.principal_point_px[0]
 
     @property
     def cy(self) -> float:
-        return (self.height_px - 1) / 2.0 if self.principal_point_px is None else self.principal_point_px[1]
+        return (self.image_shape[0] - 1) / 2.0 if self.principal_point_px is None else self.principal_point_px[1]
+
+
+def check_orientation(rotate: Any, flip: Any, *, section: str, path: str | None = None) -> None:
+    """InputError naming ``SECTION.rotate`` / ``SECTION.flip`` unless they are a right angle and
+    one of FLIPS."""
+    if isinstance(rotate, bool) or not isinstance(rotate, int) or rotate not in ROTATIONS:
+        raise InputError(f"must be 0, 90, 180 or 270 (degrees clockwise), got {rotate!r}", path=path,
+                         key=f"{section}.rotate")
+    if flip not in FLIPS:
+        raise InputError(f"must be one of {', '.join(repr(f) for f in FLIPS)}, got {flip!r}", path=path,
+                         key=f"{section}.flip")
+
+
+def turned_shape(shape: tuple[int, int], rotate: int) -> tuple[int, int]:
+    """(H, W) of an image of ``shape`` (H, W) turned by ``rotate`` degrees."""
+    h, w = shape
+    return (w, h) if rotate in (90, 270) else (h, w)
+
+
+def check_turn(turn: Any, *, key: str, path: str | None = None) -> int:
+    """+1 for "ccw" (phi increasing), -1 for "cw"; InputError naming ``key`` otherwise."""
+    if turn not in TURNS:
+        raise InputError(f'must be "ccw" (right-handed about the axis, phi increasing) or "cw", '
+                         f"got {turn!r}", path=path, key=key)
+    return 1 if turn == "ccw" else -1
 
 
 @dataclass(frozen=True)
 class LaserConfig:
-    """The laser sheet: lateral offset h from the optical axis (towards +u) and its colour."""
+    """The laser sheet: lateral offset h from the optical axis (towards +u) and its colour.
+
+    ``index``: which of the calibration's ``laser_planes`` lit these frames (0-based).
+    """
 
     baseline_m: float
     color: str = "green"
+    index: int = 0
 
     def __post_init__(self):
         _require_number(self.baseline_m, "laser.baseline_m", positive=True)
+        _require_number(self.index, "laser.index", nonnegative=True, integer=True)
         if self.color not in LASER_COLORS:
             raise InputError(f"must be one of {', '.join(LASER_COLORS)}, got {self.color!r}",
                              key="laser.color")
@@ -128,8 +180,10 @@ class ScanConfig:
     position_sigma_m: float = 0.10
     heading_sigma_deg: float = 5.0
     tilt_sigma_deg: float = 1.0
+    turn: str = "ccw"
 
     def __post_init__(self):
+        check_turn(self.turn, key="scan.turn")
         if self.mount not in MOUNTS:
             raise InputError(f"must be one of {', '.join(MOUNTS)}, got {self.mount!r}", key="scan.mount")
         for name in ("working_radius_m", "working_height_m"):
@@ -147,9 +201,15 @@ class ScanConfig:
         _require_number(self.heading_sigma_deg, "scan.heading_sigma_deg", positive=True)
         _require_number(self.tilt_sigma_deg, "scan.tilt_sigma_deg", positive=True)
 
+    @property
+    def turn_sign(self) -> int:
+        """+1 where phi increases from frame to frame (turn = "ccw"), -1 where it decreases."""
+        return 1 if self.turn == "ccw" else -1
+
     def angles_deg(self) -> list[float]:
-        """phi_k = start + 360 k / K, k = 0..K-1 (eq. 6, counting from 0)."""
-        return [self.start_angle_deg + 360.0 * k / self.steps for k in range(self.steps)]
+        """phi_k = start +- 360 k / K, k = 0..K-1 (eq. 6, counting from 0; minus where turn = "cw")."""
+        s = 360.0 * self.turn_sign
+        return [self.start_angle_deg + s * k / self.steps for k in range(self.steps)]
 
 
 def _check_frame_pattern(pattern: str) -> None:
@@ -199,6 +259,16 @@ def _require_unit(vector: tuple[float, ...], key: str) -> tuple[float, ...]:
     return tuple(v / norm for v in vector)
 
 
+def _checked_plane(value: Any, key: str) -> tuple[float, float, float, float]:
+    """[nx, ny, nz, d] with |n| = 1 (normalised) and d > 0."""
+    plane = _require_vector(value, key, 4)
+    normal = _require_unit(plane[:3], key)
+    if plane[3] <= 0:
+        raise InputError(f"d must be > 0 (n . X = d, n pointing away from the camera), "
+                         f"got {plane[3]!r}", key=key)
+    return (*normal, plane[3])
+
+
 @dataclass(frozen=True)
 class CalibrationConfig:
     """A real head's calibration: the ``[calibration]`` table (CONVENTIONS.md, "Calibrated devices").
@@ -214,16 +284,18 @@ class CalibrationConfig:
 
     camera_matrix: tuple[tuple[float, float, float], ...]
     distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
-    laser_plane: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.2)
+    laser_plane: tuple[float, float, float, float] | None = None   # None: laser_planes[0], else (1, 0, 0, 0.2)
     head_axis: tuple[float, float, float] = (0.0, -1.0, 0.0)
     head_center_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     mount: str = "head"
     working_radius_m: float | None = None
+    laser_planes: tuple[tuple[float, float, float, float], ...] | None = None
 
     def __post_init__(self):
         if self.mount not in MOUNTS:
             raise InputError(f"must be one of {', '.join(MOUNTS)}, got {self.mount!r}",
                              key="calibration.mount")
+        self._set_laser_planes()
         if self.working_radius_m is not None:
             _require_number(self.working_radius_m, "calibration.working_radius_m", positive=True)
         k = _require_matrix(self.camera_matrix, "calibration.camera_matrix", 3, 3)
@@ -242,18 +314,48 @@ class CalibrationConfig:
                              f"(OpenCV's models), got {n!r}", key="calibration.distortion")
         object.__setattr__(self, "distortion",
                            tuple(float(_require_number(v, "calibration.distortion")) for v in dist))
-        plane = _require_vector(self.laser_plane, "calibration.laser_plane", 4)
-        normal = _require_unit(plane[:3], "calibration.laser_plane")
-        if plane[3] <= 0:
-            raise InputError(f"d must be > 0 (n . X = d, n pointing away from the camera), "
-                             f"got {plane[3]!r}", key="calibration.laser_plane")
-        object.__setattr__(self, "laser_plane", (*normal, plane[3]))
         axis = _require_unit(_require_vector(self.head_axis, "calibration.head_axis", 3),
                              "calibration.head_axis")
         object.__setattr__(self, "head_axis", axis)
         c = _require_vector(self.head_center_m, "calibration.head_center_m", 3)
         along = 0.0 if self.mount == "turntable" else sum(a * b for a, b in zip(c, axis))
         object.__setattr__(self, "head_center_m", tuple(ci - along * ai for ci, ai in zip(c, axis)))
+
+    def _set_laser_planes(self) -> None:
+        """Check laser_plane and laser_planes; laser_plane is the first of laser_planes."""
+        planes = None
+        if self.laser_planes is not None:
+            key = "calibration.laser_planes"
+            if not isinstance(self.laser_planes, (list, tuple)) or not self.laser_planes:
+                raise InputError(f"must be a list of [nx, ny, nz, d] planes, got {self.laser_planes!r}",
+                                 key=key)
+            planes = tuple(_checked_plane(p, key) for p in self.laser_planes)
+            object.__setattr__(self, "laser_planes", planes)
+        if self.laser_plane is None:
+            object.__setattr__(self, "laser_plane", planes[0] if planes else (1.0, 0.0, 0.0, 0.2))
+            return
+        plane = _checked_plane(self.laser_plane, "calibration.laser_plane")
+        if planes and max(abs(a - b) for a, b in zip(plane, planes[0])) > UNIT_TOLERANCE:
+            raise InputError(f"must be the first of laser_planes ({list(planes[0])}), got {list(plane)}",
+                             key="calibration.laser_plane")
+        object.__setattr__(self, "laser_plane", planes[0] if planes else plane)
+
+    def for_laser(self, index: int, *, path: str | None = None) -> "CalibrationConfig":
+        """The calibration with ``laser_plane`` the plane of laser ``index`` (0-based, a scan
+        set's ``[laser] index``); laser 0 is the calibration itself.
+
+        Raises:
+            InputError: naming ``laser.index`` where there is no such laser.
+        """
+        planes = self.laser_planes or (self.laser_plane,)
+        if not 0 <= index < len(planes):
+            raise InputError(f"is {index} but the calibration has {len(planes)} laser plane(s) "
+                             f"(laser_planes, 0-based)", path=path, key="laser.index")
+        if index == 0:
+            return self
+        from dataclasses import replace
+
+        return replace(self, laser_plane=planes[index], laser_planes=None)
 
     @property
     def fx(self) -> float:
@@ -287,6 +389,8 @@ class CalibrationConfig:
             d["mount"] = self.mount
         if self.working_radius_m is not None:
             d["working_radius_m"] = float(self.working_radius_m)
+        if self.laser_planes is not None and len(self.laser_planes) > 1:
+            d["laser_planes"] = [list(p) for p in self.laser_planes]
         return d
 
     def digest(self) -> str:
@@ -319,6 +423,10 @@ class ScanSetConfig:
 
     def to_dict(self) -> dict:
         d = {"camera": asdict(self.camera), "laser": asdict(self.laser), "scan": asdict(self.scan)}
+        for section, key, default in (("camera", "rotate", 0), ("camera", "flip", "none"),
+                                      ("laser", "index", 0), ("scan", "turn", "ccw")):
+            if d[section][key] == default:  # written only where set: older scan.toml files stay as they were
+                del d[section][key]
         if d["camera"]["principal_point_px"] is None:
             del d["camera"]["principal_point_px"]
         else:

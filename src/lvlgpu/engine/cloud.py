@@ -381,6 +381,7 @@ def calibration_in_force(scanset: ScanSet, settings: CloudSettings) -> tuple[Cal
                          path=scanset.root / "scan.toml", key="calibration.head_axis")
     else:
         return cfg.device, "ideal"
+    cal = cal.for_laser(cfg.laser.index, path=str(scanset.root / "scan.toml"))  # [laser] index
     h, w = scanset.shape
     if not (0 <= cal.cx < w and 0 <= cal.cy < h):
         raise InputError(f"principal point ({cal.cx:g}, {cal.cy:g}) lies outside the {w}x{h} "

@@ -64,15 +64,33 @@ def _looks_truncated(data: bytes) -> str | None:
     return None
 
 
-def read_image_rgb(path: str | Path, *, expect_shape: tuple[int, int] | None = None) -> np.ndarray:
-    """Read an 8-bit image as RGB.
+_ROTATE_CODES = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}
+_FLIP_CODES = {"horizontal": 1, "vertical": 0}
+
+
+def orient(img: np.ndarray, *, rotate: int = 0, flip: str = "none") -> np.ndarray:
+    """An image as the camera's mounting says (CONVENTIONS.md, "Camera mounting"): turned by
+    ``rotate`` degrees clockwise (as ``cv2.ROTATE_90_CLOCKWISE``), then flipped ("horizontal":
+    left-right, "vertical": top-bottom). (H, W[, C]) in, (H', W'[, C]) out; the same array
+    where nothing is asked."""
+    if rotate:
+        img = cv2.rotate(img, _ROTATE_CODES[rotate])
+    if flip != "none":
+        img = cv2.flip(img, _FLIP_CODES[flip])
+    return img
+
+
+def read_image_rgb(path: str | Path, *, expect_shape: tuple[int, int] | None = None,
+                   rotate: int = 0, flip: str = "none") -> np.ndarray:
+    """Read an 8-bit image as RGB, turned as the camera was mounted.
 
     Args:
         path: PNG or JPEG file.
-        expect_shape: (H, W) the image must have, if given.
+        expect_shape: (H, W) the image must have as stored, if given.
+        rotate, flip: the mounting (:func:`orient`), applied after the size check.
 
     Returns:
-        (H, W, 3) uint8 RGB.
+        (H, W, 3) uint8 RGB, (W, H, 3) after a turn by 90 or 270 degrees.
 
     Raises:
         InputError: missing, unreadable, truncated or wrong-sized file (the message names it).
@@ -91,12 +109,13 @@ def read_image_rgb(path: str | Path, *, expect_shape: tuple[int, int] | None = N
         raise InputError(why, path=path)
     img = _decode_png_rgb(data)
     if img is not None:
-        return _checked_shape(img, expect_shape, path)
+        return orient(_checked_shape(img, expect_shape, path), rotate=rotate, flip=flip)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if _IMREAD_RGB is None else _IMREAD_RGB)
     if img is None:
         raise InputError("not a readable PNG/JPEG image", path=path)
     img = _checked_shape(img, expect_shape, path)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if _IMREAD_RGB is None else img
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if _IMREAD_RGB is None else img
+    return orient(img, rotate=rotate, flip=flip)
 
 
 def _checked_shape(img: np.ndarray, expect_shape, path) -> np.ndarray:

@@ -35,45 +35,50 @@ class ScanSet:
         if not toml.is_file():
             raise InputError(f"not a scan set (no {SCAN_TOML})", path=self.root)
         self.config: ScanSetConfig = load_scanset_config(toml)
-        self._root_resolved = self.root.resolve()
+        cam = self.config.camera
+        self._orient = {"rotate": cam.rotate, "flip": cam.flip}
         self._checked: list[Path] | None = None  # every frame's path, once check_frames passed
         if check_frames:
             self._checked = self._check_frames()
 
     def _check_frames(self) -> list[Path]:
-        """Every frame's path, checked: it exists, is a file and stays inside the scan set.
+        """Every frame's path, checked: it exists and is a file.
 
-        One listing per frame folder and one ``resolve`` per folder, not one per frame: a
-        per-frame ``resolve`` walked every component of every path, 30-50 ms of the main thread
-        on 180 frames before the first could be decoded (issue 23). Only a frame that is itself
-        a link is resolved on its own (where it points is the question)."""
+        The pattern cannot climb out of the scan set (scan.toml's check refuses ``../`` and
+        absolute paths), and links the owner made are followed: a frames folder that is a link to
+        a data disk is a normal thing to do (issue 30). A link to nowhere is named as such. One
+        listing per frame folder, not one ``stat`` per frame (issue 23)."""
         paths = [self.root / self.config.scan.frames.format(k=k) for k in range(len(self))]
-        folders: dict[Path, tuple[bool, dict]] = {}
+        folders: dict[Path, dict] = {}
         for k, p in enumerate(paths):
             if p.parent not in folders:
                 folders[p.parent] = self._folder(p.parent)
-            inside, entries = folders[p.parent]
-            entry = entries.get(p.name)
-            if not inside or (entry is not None and entry.is_symlink()):
-                self._check_inside(p)
+            entry = folders[p.parent].get(p.name)
+            if entry is not None and entry.is_symlink() and not p.exists():
+                raise InputError(f"frame {k} is a link to nowhere (-> {os.readlink(p)})", path=p)
             if entry is None or not entry.is_file():  # DirEntry.is_file follows a link
                 raise InputError(f"missing frame {k} of {len(self)}", path=p)
         return paths
 
-    def _folder(self, folder: Path) -> tuple[bool, dict]:
-        """(whether the folder resolves inside the scan set, its entries by name)."""
-        resolved = folder.resolve()
-        inside = resolved == self._root_resolved or self._root_resolved in resolved.parents
+    def _folder(self, folder: Path) -> dict:
+        """A frame folder's entries by name; InputError where it is a link to nowhere."""
         try:
             with os.scandir(folder) as it:
-                entries = {e.name: e for e in it}
+                return {e.name: e for e in it}
         except (FileNotFoundError, NotADirectoryError):
-            entries = {}
-        return inside, entries
+            self._check_links(folder)
+            return {}
 
-    def _check_inside(self, p: Path) -> None:
-        if self._root_resolved not in p.resolve().parents:
-            raise InputError("frame path leaves the scan set", path=p, key="scan.frames")
+    def _check_links(self, folder: Path) -> None:
+        """InputError naming the first link on the way to ``folder`` that points nowhere."""
+        p = self.root
+        for part in folder.relative_to(self.root).parts:
+            p = p / part
+            if p.is_symlink() and not p.exists():
+                raise InputError(f"the frames folder is a link to nowhere (-> {os.readlink(p)})",
+                                 path=p, key="scan.frames")
+            if not p.exists():
+                return
 
     @property
     def name(self) -> str:
@@ -81,26 +86,25 @@ class ScanSet:
 
     @property
     def shape(self) -> tuple[int, int]:
-        """(H, W) of every frame."""
-        cam = self.config.camera
-        return cam.height_px, cam.width_px
+        """(H, W) of every frame as read: turned as ``[camera] rotate`` says."""
+        return self.config.camera.image_shape
 
     def __len__(self) -> int:
         return self.config.scan.steps
 
     def frame_path(self, k: int) -> Path:
-        """Path of frame k; InputError if the pattern leaves the scan set (through a link, say)."""
+        """Path of frame k (inside the scan set by its pattern; links are followed)."""
         if not 0 <= k < len(self):
             raise IndexError(f"frame {k} out of range 0..{len(self) - 1}")
-        if self._checked is not None:  # checked at open (a link made since is read as it is)
+        if self._checked is not None:
             return self._checked[k]
-        p = self.root / self.config.scan.frames.format(k=k)
-        self._check_inside(p)
-        return p
+        return self.root / self.config.scan.frames.format(k=k)
 
     def read_frame(self, k: int) -> np.ndarray:
-        """Frame k as (H, W, 3) uint8 RGB, checked against the camera size."""
-        return read_image_rgb(self.frame_path(k), expect_shape=self.shape)
+        """Frame k as (H, W, 3) uint8 RGB (:attr:`shape`), checked against the camera size as
+        stored and turned as the camera was mounted."""
+        return read_image_rgb(self.frame_path(k), expect_shape=self.config.camera.stored_shape,
+                              **self._orient)
 
     def frames(self, indices: Iterable[int] | None = None) -> Iterator[np.ndarray]:
         """Frames one at a time (lazy)."""
@@ -121,7 +125,7 @@ def write_scan_toml(root: str | Path, config: ScanSetConfig) -> Path:
 
 def write_frame(root: str | Path, config: ScanSetConfig, k: int, rgb: np.ndarray) -> Path:
     """Write frame k atomically (lossless PNG unless the pattern says JPEG)."""
-    cam = config.camera
+    cam = config.camera  # frames are written as stored (write_scanset's caller turns nothing)
     if rgb.shape != (cam.height_px, cam.width_px, 3) or rgb.dtype != np.uint8:
         raise InputError(f"frame {k} must be ({cam.height_px}, {cam.width_px}, 3) uint8, "
                          f"got {rgb.shape} {rgb.dtype}", key="frame")

@@ -74,6 +74,9 @@ class ChunkWork:
         position_m = (0.0, 0.0, 0.0) if self.turntable else scan.position_m
         self.f_px, self.cx, self.cy, self.position_m = model.fx, model.cx, model.cy, position_m
         self.angles = -np.asarray(angles_rad) if self.turntable else np.asarray(angles_rad)
+        # the pose angle's step from frame to frame: a turntable turning ccw (phi increasing) moves
+        # the head seen from the object by -360/K; [scan] turn = "cw" reverses both
+        self.pose_step_sign = -scan.turn_sign if self.turntable else scan.turn_sign
         self.expected = standard_shift(cam.f_px, len(self.angles))
         self.rows = sample_rows(h, settings.points_per_frame)
         self.row_sel = None if settings.points_per_frame is None else self.rows
@@ -90,7 +93,10 @@ class ChunkWork:
         self.unsearchable = (settings.shift != "fixed" and not self.turntable
                              and searchable_geometry((h, w), self.expected) is None)
         # a turntable's turn is the stepper's: the image shift of a still wall says nothing of it
-        if settings.shift != "fixed" and not self.unsearchable and not self.turntable:
+        # a head turning cw moves the scene towards -u: the search looks for +Delta only, so the
+        # standard shift (with the turn's sign, colour_dx) stands in for it
+        if settings.shift != "fixed" and not self.unsearchable and not self.turntable \
+                and scan.turn_sign > 0:
             crop = match_crop(match_geometry((h, w), expected_dx=self.expected), (h, w))
             self.grey = _grey_fn(be, las.color, crop)
         self.max_width = default_max_width(w)
@@ -206,8 +212,9 @@ class ChunkWork:
     def colour_dx(self, dx):
         """The shift the colour kernels step by: the measured one on a head; on a turntable the
         table's nominal turn, which moves the pose angle -360/K (phi_k + atan(dx / f) = -phi_k+1)."""
-        return -np.abs(np.full_like(np.asarray(dx, np.float64), self.expected)) if self.turntable \
-            else dx
+        if self.turntable or self.pose_step_sign < 0:
+            return self.pose_step_sign * np.abs(np.full_like(np.asarray(dx, np.float64), self.expected))
+        return dx
 
     def _clear_colours(self, host, u_h, points, fi, colors, src, ang, dx, clearance):
         """Recolour the chunk's points from the nearest frame where they lie clear of the stripe
