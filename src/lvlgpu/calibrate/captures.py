@@ -36,7 +36,7 @@ from lvlgpu.calibrate.laser import (RANSAC_THRESHOLD_M, PlaneFit, board_plane, f
                                     stripe_pixels, undistort_rays)
 from lvlgpu.calibrate.markers import MarkerSpec, detect_markers, marker_poses
 from lvlgpu.calibrate.turntable import Track, fit_rotation
-from lvlgpu.config import CalibrationConfig, load_toml
+from lvlgpu.config import CalibrationConfig, check_orientation, check_turn, load_toml
 from lvlgpu.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -57,14 +57,50 @@ class CalibrationResult:
     overlay: np.ndarray
 
 
+CAPTURES_TOML = "captures.toml"
+
+
+def captures_orientation(root: Path) -> dict:
+    """{"rotate", "flip"} of ROOT/captures.toml's ``[camera]`` table (none: no turn).
+
+    Raises:
+        InputError: an unknown key or table, or a rotate that is not a right angle (naming it).
+    """
+    path = root / CAPTURES_TOML
+    if not path.is_file():
+        return {"rotate": 0, "flip": "none"}
+    data = load_toml(path)
+    for key in data:
+        if key != "camera":
+            raise InputError("unknown table (known: camera)", path=path, key=key)
+    cam = data.get("camera", {})
+    if not isinstance(cam, dict):
+        raise InputError("must be a table", path=path, key="camera")
+    for key in cam:
+        if key not in ("rotate", "flip"):
+            raise InputError("unknown key (known: rotate, flip)", path=path, key=f"camera.{key}")
+    out = {"rotate": cam.get("rotate", 0), "flip": cam.get("flip", "none")}
+    check_orientation(out["rotate"], out["flip"], section="camera", path=str(path))
+    return out
+
+
+def laser_folders(root: Path) -> list[str]:
+    """The laser capture folders present, in laser order: laser/, laser2/, laser3/ ..."""
+    names = ["laser"] + [f"laser{i}" for i in range(2, 100)]
+    return [n for n in names if (root / n).is_dir() and any(
+        p.suffix.lower() in IMAGE_SUFFIXES for p in (root / n).iterdir())]
+
+
 class _Views:
-    """Reads the images of a captures folder, checks they share one size, records skips."""
+    """Reads the images of a captures folder, turned as captures.toml says, checks they share one
+    size, records skips."""
 
     def __init__(self, root: Path):
         self.root = root
         self.size: tuple[int, int] | None = None
         self.skipped: list[dict] = []
         self.drawings: list[np.ndarray] = []
+        self.orientation = captures_orientation(root)
 
     def name(self, path: Path) -> str:
         return path.relative_to(self.root).as_posix()
@@ -78,7 +114,7 @@ class _Views:
     def read(self, path: Path) -> np.ndarray:
         from lvlgpu.io.images import read_image_rgb
 
-        rgb = read_image_rgb(path)
+        rgb = read_image_rgb(path, **self.orientation)
         size = (rgb.shape[1], rgb.shape[0])
         if self.size is None:
             self.size = size
@@ -153,10 +189,10 @@ def _camera_step(views: _Views, board: BoardSpec) -> tuple[CameraCalibration, li
 
 
 def _laser_step(views: _Views, board: BoardSpec, k, dist, color: str,
-                margin_m: float) -> tuple[PlaneFit, list[dict]]:
-    """The laser plane from laser/NN.png (with NN-off.png where it exists); module docstring."""
-    paths = [p for p in views.images("laser") if not p.stem.endswith("-off")]
-    twins = {p.stem[:-4]: p for p in views.images("laser") if p.stem.endswith("-off")}
+                margin_m: float, folder: str = "laser") -> tuple[PlaneFit, list[dict]]:
+    """The laser plane from FOLDER/NN.png (with NN-off.png where it exists); module docstring."""
+    paths = [p for p in views.images(folder) if not p.stem.endswith("-off")]
+    twins = {p.stem[:-4]: p for p in views.images(folder) if p.stem.endswith("-off")}
     texture = _print_texture(board)
     pooled, used, planes, shown = [], [], [], []
     for path in paths:
@@ -193,7 +229,7 @@ def _laser_step(views: _Views, board: BoardSpec, k, dist, color: str,
         used.append(entry)
         if len(shown) < 3:
             shown.append(_draw(on, det, px, views.name(path)))
-    where = str(views.root / "laser")
+    where = str(views.root / folder)
     if len(used) < 2:
         raise InputError(f"only {len(used)} usable laser pose(s), at least 2 are needed (see the "
                          "views named as skipped above)", path=where)
@@ -227,10 +263,11 @@ def _sheet_outline(board: BoardSpec, margin_m: float, rot, t, k, dist) -> np.nda
     return uv.reshape(-1, 2)
 
 
-AXIS_KEYS = ("step_deg", "mount")
+AXIS_KEYS = ("step_deg", "mount", "turn")
 
 
 def _axis_settings(folder: Path) -> tuple[float, str]:
+    """(step_deg, mount) of axis.toml; ``turn = "cw"`` gives the step its sign (phi decreasing)."""
     settings = load_toml(folder / "axis.toml")
     unknown = set(settings) - set(AXIS_KEYS)
     if unknown:
@@ -244,7 +281,8 @@ def _axis_settings(folder: Path) -> tuple[float, str]:
     if mount not in ("head", "turntable"):
         raise InputError(f'must be "head" or "turntable", got {mount!r}', path=folder / "axis.toml",
                          key="mount")
-    return float(step), mount
+    sign = check_turn(settings.get("turn", "ccw"), key="turn", path=str(folder / "axis.toml"))
+    return sign * float(step), mount
 
 
 def _axis_step(views: _Views, board: BoardSpec, k, dist, *, markers: MarkerSpec | None,
@@ -424,13 +462,23 @@ def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, 
         "per_view": [{"view": n, "rms_px": e} for n, e in zip(cam_views, cam.view_rms_px)],
         "views": [{"view": n, "used": True} for n in cam_views] + _skipped_in(views, "camera/")}
 
-    if views.images("laser"):
-        fit, used = _laser_step(views, board, k, dist, laser_color, margin)
-        plane = fit.plane
-        report["laser"] = {"source": "captures", "poses_used": len(used), "points": fit.points,
-                           "outliers": fit.outliers, "residual_rms_mm": fit.rms_m * 1000.0,
-                           "plane": [float(v) for v in plane], "per_pose": used,
-                           "views": used + _skipped_in(views, "laser/")}
+    folders = laser_folders(root)
+    planes = []
+    if folders and folders[0] != "laser":
+        raise InputError(f"{folders[0]}/ without laser/: the first laser's views go in laser/",
+                         path=root / "laser")
+    for folder in folders:  # laser/, laser2/ ...: one plane each, in that order (laser_planes)
+        fit, used = _laser_step(views, board, k, dist, laser_color, margin, folder)
+        planes.append(fit.plane)
+        entry = {"source": "captures", "folder": f"{folder}/", "poses_used": len(used),
+                 "points": fit.points, "outliers": fit.outliers, "residual_rms_mm": fit.rms_m * 1000.0,
+                 "plane": [float(v) for v in fit.plane], "per_pose": used,
+                 "views": used + _skipped_in(views, f"{folder}/")}
+        if len(folders) > 1:
+            report.setdefault("lasers", []).append(entry)
+        report.setdefault("laser", entry)
+    if planes:
+        plane = planes[0]
     elif baseline_m is not None:
         plane = np.array([1.0, 0.0, 0.0, float(baseline_m)])
         report["laser"] = {"source": "ideal sheet from --baseline-m (no laser captures)",
@@ -464,6 +512,7 @@ def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, 
         camera_matrix=tuple(tuple(float(v) for v in row) for row in
                             ((k[0, 0], 0.0, k[0, 2]), (0.0, k[1, 1], k[1, 2]), (0.0, 0.0, 1.0))),
         distortion=tuple(float(v) for v in dist), laser_plane=tuple(float(v) for v in plane),
+        laser_planes=tuple(tuple(float(v) for v in p) for p in planes) if len(planes) > 1 else None,
         head_axis=tuple(float(v) for v in axis), head_center_m=tuple(float(v) for v in center),
         mount=mount, working_radius_m=radius)
     report["axis"].update({"head_axis": list(calibration.head_axis),

@@ -1,7 +1,8 @@
 """Calibrate a real head or turntable from its captures: camera intrinsics, laser plane and axis.
 
 CAPTURES holds camera/*.png (board views, laser off), laser/NN.png (laser on; with NN-off.png, the
-same view laser off, where the owner took one) and axis/*.png with axis.toml (step_deg, mount =
+same view laser off, where the owner took one; laser2/, laser3/ ... for more lasers: laser_planes),
+captures.toml ([camera] rotate / flip, applied to every capture) and axis/*.png with axis.toml (step_deg, mount =
 "head" or "turntable": the board or loose ArUco markers, --markers DICT:SIDE_M, turned step_deg
 between images); every step whose folder is there runs (camera always). Writes the [calibration]
 table to -o (with mount and working_radius_m on a turntable), and beside it calibration.json
@@ -17,7 +18,8 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("captures", metavar="CAPTURES", help="captures folder (camera/, laser/, axis/)")
+    parser.add_argument("captures", metavar="CAPTURES",
+                        help="captures folder (camera/, laser/[, laser2/ ...], axis/[, captures.toml])")
     parser.add_argument("--board", required=True, metavar="SPEC",
                         help="chessboard:9x6:0.025 or charuco:7x5:0.04:0.03:DICT_4X4_50[:legacy]")
     parser.add_argument("-o", "--out", "--output", dest="output", required=True, metavar="FILE",
@@ -86,10 +88,10 @@ def run(args) -> int:
     cam = report["camera"]
     log.info("camera: %d views, RMS %.3f px (fx %.2f fy %.2f cx %.2f cy %.2f)", cam["views_used"],
              cam["rms_px"], cam["fx"], cam["fy"], cam["cx"], cam["cy"])
-    las = report["laser"]
-    if "points" in las:
-        log.info("laser: %d poses, %d points, residual RMS %.3f mm", las["poses_used"], las["points"],
-                 las["residual_rms_mm"])
+    for i, las in enumerate(report.get("lasers", [report["laser"]])):
+        if "points" in las:
+            log.info("laser %d (%s): %d poses, %d points, residual RMS %.3f mm", i,
+                     las.get("folder", "laser/"), las["poses_used"], las["points"], las["residual_rms_mm"])
     ax = report["axis"]
     log.info("axis: %s; offset %.1f mm", ax["source"], ax["offset_mm"])
     if "step_measured_deg" in ax:
