@@ -55,7 +55,7 @@ turn = "cw"
 steps = {steps}
 start_angle_deg = 0.0
 frames = "frames/{{k:06d}}.jpg"
-working_radius_m = 0.07
+working_radius_m = 0.06
 working_height_m = 0.155
 """
 

@@ -101,6 +101,7 @@ class _Views:
         self.skipped: list[dict] = []
         self.drawings: list[np.ndarray] = []
         self.orientation = captures_orientation(root)
+        self._found: dict = {}  # (resolved path, how) -> Detection or None
 
     def name(self, path: Path) -> str:
         return path.relative_to(self.root).as_posix()
@@ -131,17 +132,32 @@ class _Views:
         name = self.name(path)
         return next((s["reason"] for s in self.skipped if s["view"] == name), None)
 
-    def find_board(self, rgb: np.ndarray, board: BoardSpec, *, laser_color: str | None = None):
-        """The board in a view, looked for in each of board_images' greys in turn."""
+    def find_board(self, rgb: np.ndarray, board: BoardSpec, *, laser_color: str | None = None,
+                   path: Path | None = None):
+        """The board in a view, looked for in each of board_images' greys in turn. A laser-off
+        view read before under another name (``path``: camera/ and axis/ may link to the same
+        files, as a FabScan run's do) is not searched again: a miss costs seconds on large views."""
+        key = (path.resolve(), "find") if path is not None and laser_color is None else None
+        if key is not None and key in self._found:
+            return self._found[key]
+        if key is not None and self._found.get((key[0], "grey")) is not None:
+            return self._found[(key[0], "grey")]  # board_images' first grey is that view's grey
+        det = None
         for grey in board_images(rgb, laser_color=laser_color):
             det = detect_board(grey, board)
             if det is not None:
-                return det if laser_color is None else clear_of_stripe(det, stripe_mask(rgb, laser_color))
-        return None
+                det = det if laser_color is None else clear_of_stripe(det, stripe_mask(rgb, laser_color))
+                break
+        if key is not None:
+            self._found[key] = det
+        return det
 
     def detect(self, path: Path, board: BoardSpec) -> tuple[np.ndarray, Detection | None]:
         rgb = self.read(path)
-        det = detect_board(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), board)
+        key = (path.resolve(), "grey")
+        if key not in self._found:
+            self._found[key] = detect_board(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), board)
+        det = self._found[key]
         if det is None:
             self.skip(path, "board not found")
         return rgb, det
@@ -378,7 +394,7 @@ def _track_objects(views: _Views, paths, board: BoardSpec, k, dist, *, markers: 
                 tr.image_points[i] = corners
                 tr.poses[i] = [(r, t) for r, t, _ in marker_poses(corners, markers, k, dist)]
             continue
-        det = views.find_board(rgb, board)
+        det = views.find_board(rgb, board, path=path)
         if det is None:
             views.skip(path, "board not found")
             continue

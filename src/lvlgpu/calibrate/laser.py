@@ -60,7 +60,10 @@ def stripe_pixels(on_rgb: np.ndarray, off_rgb: np.ndarray, outline_px: np.ndarra
     """
     from lvlgpu.rangefinder.laser import detect_laser
 
-    diff = cv2.subtract(np.ascontiguousarray(on_rgb), np.ascontiguousarray(off_rgb))  # saturates at 0
+    if dark_exposure(on_rgb, off_rgb):  # only the stripe shows: nothing to take away
+        diff = np.ascontiguousarray(on_rgb)
+    else:
+        diff = cv2.subtract(np.ascontiguousarray(on_rgb), np.ascontiguousarray(off_rgb))  # saturates at 0
     line = detect_laser(diff[None], color=color, min_strength=MIN_STRENGTH).to_numpy()
     v = np.flatnonzero(line.found[0])
     u = line.u[0, v].astype(np.float64)
@@ -73,6 +76,18 @@ def stripe_pixels(on_rgb: np.ndarray, off_rgb: np.ndarray, outline_px: np.ndarra
     inside = np.array([cv2.pointPolygonTest(hull, (float(a), float(b)), False) > 0 for a, b in zip(u, v)],
                       bool)
     return np.column_stack([u[inside], v[inside].astype(np.float64)]) if len(u) else np.zeros((0, 2))
+
+
+DARK_FRACTION = 0.25   # a laser view this much darker than its twin is a dark exposure
+
+
+def dark_exposure(on_rgb: np.ndarray, off_rgb: np.ndarray) -> bool:
+    """The laser-on view is a dark exposure (FabScan's: only the stripe shows), its median grey a
+    fraction of its lit twin's. The difference of the two would then take the lit board away from
+    the stripe (a stripe of 255 on a board lit to 200 leaves 55); the view is used as it is."""
+    grey_on = cv2.cvtColor(np.ascontiguousarray(on_rgb[::4, ::4]), cv2.COLOR_RGB2GRAY)
+    grey_off = cv2.cvtColor(np.ascontiguousarray(off_rgb[::4, ::4]), cv2.COLOR_RGB2GRAY)
+    return float(np.median(grey_on)) < DARK_FRACTION * max(float(np.median(grey_off)), 1.0)
 
 
 def uniform_print(off_grey: np.ndarray, u: np.ndarray, v: np.ndarray, *, half_px: int = 4,

@@ -37,6 +37,9 @@ import numpy as np
 from lvlgpu.calibrate.axis import _perpendicular_basis, levenberg_marquardt
 from lvlgpu.errors import InputError
 
+__all__ = ["AxisRefinement", "MergedScans", "RotationFit", "ScanPoints", "Track", "fit_rotation",
+           "from_table", "merge_scans", "table_flatness", "table_top", "to_table"]
+
 MIN_VIEWS = 3
 OUTLIER_PX = 1.0           # an observation is an outlier above max(this, OUTLIER_FACTOR x median)
 OUTLIER_FACTOR = 6.0
@@ -298,3 +301,250 @@ def _solve(problem: _Problem, a0, c0, s0):
 
     x, res, jac = levenberg_marquardt(residuals, x0)
     return x, res, jac, e1, e2
+
+
+# -- the axis refined from scans of one object by several lasers ----------------------------------
+#
+# A board turned on the table fixes the axis as it was for the calibration; a table taken apart
+# and put back, or calibrated months after the scans (FabScan's run: two months), may not be where
+# the board says. Scans of one object by two lasers (one on each side of the camera) see the
+# object from two sides: with the axis' point off by delta across the axis, each laser's cloud is
+# wrong by about the same radius delta, with opposite signs, and the clouds disagree. The scans
+# themselves fix what the board cannot:
+#
+# 1. The axis direction and the table top's height: the table top turns in its own plane, so its
+#    laser points of every frame of every scan lie on one plane in the camera frame, whose normal
+#    is the axis (for a table square to its axis). That plane (RANSAC, then least squares) gives
+#    the direction and moves the axis' point onto the table top.
+# 2. The axis' point across the axis: the shift s (table frame, 2 DOF) and each further scan's
+#    turn psi_j about the axis (its start angle differs) that bring the clouds together: a robust
+#    (truncated) mean squared distance of each scan's object points to the first scan's, minimised
+#    by Nelder-Mead from the best psi of a coarse search.
+
+TABLE_BIN_M = 0.0005         # the table-top search's histogram bin
+TABLE_BAND_M = 0.0015        # table-top points: this near the densest layer at the bottom
+OBJECT_ABOVE_M = 0.003       # object points: this far above the table top
+AGREE_M = 0.001              # "agreeing": within this of the other cloud
+TRUNCATE_M = 0.003           # the merge's cost counts no distance beyond this
+MERGE_POINTS = 20000         # points per scan the merge's cost uses (a fixed random subsample)
+
+
+@dataclass(frozen=True)
+class ScanPoints:
+    """One scan's laser points in the camera frame.
+
+    Attributes:
+        points: (N, 3) float64 camera frame, metres.
+        phi: (N,) float64 the table's angle phi of each point's frame, radians.
+    """
+
+    points: np.ndarray
+    phi: np.ndarray
+
+
+@dataclass(frozen=True)
+class AxisRefinement:
+    """The axis as the scans place it.
+
+    Attributes:
+        axis: (3,) unit, camera frame (phi increasing right-handed about it).
+        center_m: (3,) the axis' point on the table top, camera frame.
+        turns_deg: (J,) each scan's turn about the axis onto the first (0 for the first).
+        tilt_deg: the angle between the board's axis and this one.
+        height_shift_m: how far the table top moved along the axis.
+        center_shift_m: how far the axis' point moved across the axis.
+        table_rms_m: (J,) the table top's RMS off its plane in each scan's cloud, metres.
+        agree_before, agree_after: the share of the other scans' object points within AGREE_M
+            of the first scan's after the best turn alone, with the board's axis and with this.
+        refined: whether the axis was refined (else it is the calibration's).
+    """
+
+    axis: np.ndarray
+    center_m: np.ndarray
+    turns_deg: np.ndarray
+    tilt_deg: float
+    height_shift_m: float
+    center_shift_m: float
+    table_rms_m: np.ndarray
+    agree_before: float
+    agree_after: float
+    refined: bool = True
+
+
+def _head_rotation(axis) -> np.ndarray:
+    """M of a turntable with this axis (:func:`lvlgpu.rangefinder.device.head_rotation`)."""
+    from types import SimpleNamespace
+
+    from lvlgpu.rangefinder.device import head_rotation
+
+    return head_rotation(SimpleNamespace(head_axis=tuple(np.asarray(axis, np.float64))))
+
+
+def to_table(points: np.ndarray, phi: np.ndarray, axis, center) -> np.ndarray:
+    """(N, 3) table-frame points of camera-frame points seen at table angles phi:
+    R_z(-phi) M (X - c) (CONVENTIONS.md, "Turntables")."""
+    m = _head_rotation(axis)
+    q = (np.asarray(points, np.float64) - np.asarray(center, np.float64)) @ m.T
+    c, s = np.cos(-phi), np.sin(-phi)
+    return np.column_stack([c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1], q[:, 2]])
+
+
+def from_table(points: np.ndarray, phi: np.ndarray, axis, center) -> np.ndarray:
+    """The inverse of :func:`to_table`: camera-frame points of table-frame points."""
+    m = _head_rotation(axis)
+    p = np.asarray(points, np.float64)
+    c, s = np.cos(phi), np.sin(phi)
+    q = np.column_stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1], p[:, 2]])
+    return q @ m + np.asarray(center, np.float64)
+
+
+def table_top(z: np.ndarray, *, band_m: float = TABLE_BAND_M) -> np.ndarray:
+    """(N,) bool: the points of the densest thin layer in the lowest quarter of the heights z (a
+    turntable cloud's table top: a fifth of its points in a millimetre)."""
+    lo, hi = np.percentile(z, [0.5, 99.5])
+    low = z[(z >= lo) & (z <= lo + 0.25 * (hi - lo))]
+    if len(low) < 10:
+        return np.zeros(len(z), bool)
+    hist, edges = np.histogram(low, bins=max(1, int(np.ceil((low.max() - low.min()) / TABLE_BIN_M))))
+    peak = edges[int(np.argmax(hist))] + TABLE_BIN_M / 2
+    return np.abs(z - peak) < band_m
+
+
+def _turned(p: np.ndarray, psi: float) -> np.ndarray:
+    c, s = np.cos(psi), np.sin(psi)
+    return np.column_stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1], p[:, 2]])
+
+
+def _moved(p: np.ndarray, phi: np.ndarray, shift) -> np.ndarray:
+    """Table-frame points as placed with the axis' point moved by ``shift`` (table frame at
+    phi = 0, across the axis): p' = p - R_z(-phi) shift."""
+    c, sn = np.cos(-phi), np.sin(-phi)
+    return p - np.column_stack([c * shift[0] - sn * shift[1], sn * shift[0] + c * shift[1],
+                                np.zeros(len(p))])
+
+
+def table_flatness(points: np.ndarray) -> float:
+    """RMS distance (metres) of a table-frame cloud's table top (:func:`table_top`) from its
+    least-squares plane; NaN where none is found."""
+    top = points[table_top(points[:, 2])]
+    if len(top) < 10:
+        return float("nan")
+    centre = top.mean(axis=0)
+    _, _, vt = np.linalg.svd(top - centre, full_matrices=False)
+    return float(np.sqrt(np.mean(((top - centre) @ vt[2]) ** 2)))
+
+
+@dataclass(frozen=True)
+class MergedScans:
+    """Several scans of one object in one table frame (:func:`merge_scans`).
+
+    Attributes:
+        points: per scan (N_j, 3) float64 table-frame points, turned onto the first scan.
+        refinement: the axis as placed (refined or the board's) and the agreement figures.
+    """
+
+    points: list
+    refinement: "AxisRefinement"
+
+    def record(self) -> dict:
+        """summary.json's ``merge``: turns, shifts, agreement and table flatness (mm, deg)."""
+        r = self.refinement
+        return {"turns_deg": [float(v) for v in r.turns_deg], "refined": r.refined,
+                "head_axis": [float(v) for v in r.axis], "head_center_m": [float(v) for v in r.center_m],
+                "height_shift_mm": r.height_shift_m * 1000.0, "center_shift_mm": r.center_shift_m * 1000.0,
+                "agree_1mm_before": r.agree_before, "agree_1mm": r.agree_after,
+                "table_rms_mm": [float(v) * 1000.0 for v in r.table_rms_m]}
+
+
+def merge_scans(scans: list[ScanPoints], axis, center, *, refine: bool, seed: int = 0,
+                where: str = "scans") -> MergedScans:
+    """One table frame for several lasers' scans of one object (the comment above).
+
+    Args:
+        scans: two or more, camera frame; the first is the reference of the turns.
+        axis, center: the calibration's axis and its point on the table top (camera frame).
+        refine: move the axis' point onto the scans' table top (along the axis) and across the
+            axis to where the scans agree best; else only each scan's turn is found.
+
+    Raises:
+        InputError: fewer than two scans, no table top where refining, or scipy missing.
+    """
+    try:
+        from scipy.optimize import minimize
+        from scipy.spatial import cKDTree
+    except ImportError:
+        raise InputError("merging scans needs scipy (pip install 'lvlgpu[register]')", path=where) from None
+    if len(scans) < 2:
+        raise InputError("merging needs scans by two or more lasers", path=where)
+    a, c0 = np.asarray(axis, np.float64), np.asarray(center, np.float64)
+    c1 = c0
+    if refine:  # the table top: the densest layer low in each scan, along the board's axis
+        heights = []
+        for sc in scans:
+            z = to_table(sc.points, sc.phi, a, c0)[:, 2]
+            heights.append(z[table_top(z)])
+        pooled = np.concatenate(heights)
+        if len(pooled) < 100:
+            raise InputError(f"only {len(pooled)} table-top points in the scans: the table top must "
+                             "show around the object to refine the axis", path=where)
+        c1 = c0 + float(np.median(pooled)) * a
+    rng = np.random.default_rng(seed)
+    objs = []
+    for sc in scans:
+        t = to_table(sc.points, sc.phi, a, c1)
+        top = t[table_top(t[:, 2]), 2]  # the object: above the table top the scan shows
+        floor = float(np.median(top)) if len(top) >= 10 else 0.0
+        keep = np.flatnonzero(t[:, 2] > floor + OBJECT_ABOVE_M)
+        keep = keep if len(keep) <= MERGE_POINTS else rng.choice(keep, MERGE_POINTS, replace=False)
+        objs.append((t[keep], sc.phi[keep]))
+
+    def cost(shift, psis, *, truncate=TRUNCATE_M, stride=1):
+        tree = cKDTree(_moved(*objs[0], shift))
+        total = 0.0
+        for j in range(1, len(objs)):
+            p = _turned(_moved(*objs[j], shift)[::stride], psis[j - 1])
+            dist, _ = tree.query(p, distance_upper_bound=truncate)
+            total += float(np.mean(np.minimum(dist, truncate) ** 2))
+        return total / truncate ** 2
+
+    def agree(shift, psis) -> float:
+        tree = cKDTree(_moved(*objs[0], shift))
+        near = [tree.query(_turned(_moved(*objs[j], shift), psis[j - 1]),
+                           distance_upper_bound=AGREE_M)[0] < AGREE_M for j in range(1, len(objs))]
+        return float(np.mean(np.concatenate(near)))
+
+    zero = np.zeros(2)
+    psis = []
+    for j in range(1, len(objs)):  # each scan's turn: a coarse search, then a finer one
+        def one(psi, j=j):
+            return cost(zero, [psi if i == j - 1 else 0.0 for i in range(len(objs) - 1)],
+                        truncate=4 * TRUNCATE_M, stride=4)
+        grid = np.radians(np.arange(0.0, 360.0, 2.0))
+        best = grid[int(np.argmin([one(p) for p in grid]))]
+        fine = best + np.radians(np.arange(-2.0, 2.01, 0.25))
+        psis.append(float(fine[int(np.argmin([one(p) for p in fine]))]))
+    before = agree(zero, psis)
+    n_shift = 2 if refine else 0
+    x0 = np.concatenate([np.zeros(n_shift), psis])
+    step = np.concatenate([np.full(n_shift, 0.002), np.full(len(psis), np.radians(1.0))])
+
+    def fun(x):
+        return cost(x[:2] if refine else zero, list(x[n_shift:]))
+
+    res = minimize(fun, x0, method="Nelder-Mead",
+                   options={"initial_simplex": np.vstack([x0] + [x0 + np.eye(len(x0))[i] * step[i]
+                                                                 for i in range(len(x0))]),
+                            "xatol": 1e-6, "fatol": 1e-7, "maxiter": 400 * len(x0)})
+    shift = res.x[:2] if refine else zero
+    psis = [float(v) for v in res.x[n_shift:]]
+    after = agree(shift, psis)
+    c2 = from_table(np.array([[shift[0], shift[1], 0.0]]), np.zeros(1), a, c1)[0]
+    placed = []
+    for j, sc in enumerate(scans):
+        t = to_table(sc.points, sc.phi, a, c2)
+        placed.append(t if j == 0 else _turned(t, psis[j - 1]))
+    fit = AxisRefinement(axis=a, center_m=c2, turns_deg=np.degrees([0.0] + psis), tilt_deg=0.0,
+                         height_shift_m=float(a @ (c1 - c0)), center_shift_m=float(np.hypot(*shift)),
+                         table_rms_m=np.array([table_flatness(p) for p in placed]),
+                         agree_before=before, agree_after=after, refined=refine)
+    return MergedScans(placed, fit)

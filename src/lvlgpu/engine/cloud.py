@@ -160,8 +160,12 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     if settings.colour == "reproject" and work.turntable:
         from lvlgpu.rangefinder.clear import CLEARANCE_FRAMES, sample_frames
 
-        work.measure_clearance(np.stack([scanset.read_frame(int(k))
-                                         for k in sample_frames(first, stop, CLEARANCE_FRAMES)]))
+        samples = np.stack([scanset.read_frame(int(k)) for k in sample_frames(first, stop, CLEARANCE_FRAMES)])
+        if work.check_texture(samples):
+            log.info("%s: dark frames, no texture pass: the points take the laser's own colour "
+                     "(colour source \"laser\")", scanset.root)
+        else:
+            work.measure_clearance(samples)
     bounds = chunk_bounds(n_frames, chunk, taper=not fixed_shapes)
     pieces_left = collections.Counter(k0 // chunk for k0, _ in bounds)
     timings = collections.defaultdict(float)

@@ -31,7 +31,7 @@ import numpy as np
 from lvlgpu.backend import array_device
 from lvlgpu.rangefinder.camera_model import CameraModel, pixels_to_world
 from lvlgpu.rangefinder.clear import FILL_ROWS, clear_colours, fill_rows, stripe_clearance
-from lvlgpu.rangefinder.colour import (SOURCE_NONE, apply_gamma, bilinear_sample,
+from lvlgpu.rangefinder.colour import (SOURCE_LASER, SOURCE_NONE, apply_gamma, bilinear_sample,
                                       colour_by_reprojection, colour_by_shift,
                                       colour_next_or_previous, inside_image, project_points)
 from lvlgpu.rangefinder.laser import LaserLine, default_max_width, detect_laser, laser_columns, sample_rows
@@ -101,6 +101,7 @@ class ChunkWork:
             self.grey = _grey_fn(be, las.color, crop)
         self.max_width = default_max_width(w)
         self.clearance = None  # px, the scan's (measure_clearance); None: each chunk measures its own
+        self.no_texture = False  # dark frames, no texture pass (check_texture)
         self.clear_search = True  # search frames clear of the stripe (off: the next frame is, always)
         self._clearance_set = None  # measure_in_first_chunk's event: set once chunk 0 measured
         # a head's stripe lies right of cx; a turntable's laser crosses the optical axis at the
@@ -177,7 +178,9 @@ class ChunkWork:
                 self._set_clearance(stripe_clearance(host[:m], u_h[:m]))
             else:
                 self._clearance_set.wait()
-        if settings.colour == "reproject" and len(fi) and self.clear_search:
+        if self.no_texture:  # dark frames: the stripe's own colour, marked as such
+            colors, src = laser_colours(host, u_h, fi, ri), np.full(len(fi), SOURCE_LASER, np.uint8)
+        elif settings.colour == "reproject" and len(fi) and self.clear_search:
             clearance = self.clearance if self.clearance is not None else stripe_clearance(host[:n], u_h)
             colors, src = self._clear_colours(host, u_h, points, fi, colors, src, ang[:n], dx[:n],
                                               clearance)
@@ -192,6 +195,14 @@ class ChunkWork:
         # laser pixels the lens model could not invert (reported, never placed)
         t["undistort_failed"] = 0 if failed is None else int(be.to_numpy(failed)[:n].sum())
         return part, sh, t
+
+    def check_texture(self, frames: np.ndarray) -> bool:
+        """Whether the scan has no texture pass: its frames (a sample (N, H, W, 3)) are dark
+        exposures where only the stripe shows (FabScan's). Its points then take the stripe's own
+        colour, marked "laser" (:data:`SOURCE_LASER`), never a colour made up from the dark."""
+        grey = frames[:, ::4, ::4].max(axis=3)
+        self.no_texture = bool(np.percentile(grey, DARK_PERCENTILE) < DARK_LEVEL)
+        return self.no_texture
 
     def measure_clearance(self, frames: np.ndarray) -> float:
         """The stripe's clearance (:func:`lvlgpu.rangefinder.clear.stripe_clearance`) on a sample
@@ -269,6 +280,16 @@ class ChunkWork:
 
 
 SHIFT_FIELDS = ("dx", "dy", "score", "reliable", "measured_dx", "psr")
+DARK_PERCENTILE, DARK_LEVEL = 95.0, 20  # frames whose 95th percentile is this dark show only the stripe
+
+
+def laser_colours(frames: np.ndarray, u: np.ndarray, fi: np.ndarray, ri: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8: the colour of each point's own frame at its stripe centre (frames (B, H, W, 3),
+    u (B, H) columns, fi / ri the points' frame and row): what the camera saw of the laser there."""
+    if not len(fi):
+        return np.zeros((0, 3), np.uint8)
+    col = np.clip(np.rint(u[fi, ri]).astype(np.int64), 0, frames.shape[2] - 1)
+    return frames[fi, ri, col]
 
 
 def stripe_gap_rows(u: np.ndarray) -> int:

@@ -168,8 +168,9 @@ UNCOLOURED_RGB = (128, 128, 128)  # the colour of a point that lands in neither 
 SOURCE_NONE, SOURCE_NEXT, SOURCE_PREVIOUS = 0, 1, 2  # where a point's colour came from
 SOURCE_CLEAR = 3  # a farther frame, the nearest where the point lies clear of the stripe
 SOURCE_GLOW = 4   # the next (or previous) frame, though the stripe's glow still lies on the point
+SOURCE_LASER = 5  # no texture pass (dark frames): the stripe's own colour at the point
 SOURCE_NAMES = {SOURCE_NONE: "none", SOURCE_NEXT: "next", SOURCE_PREVIOUS: "previous",
-                SOURCE_CLEAR: "nearest_clear", SOURCE_GLOW: "under_glow"}
+                SOURCE_CLEAR: "nearest_clear", SOURCE_GLOW: "under_glow", SOURCE_LASER: "laser"}
 
 
 def inside_image(x, y, *, width: int, height: int):

@@ -339,7 +339,7 @@ def _mount_and_colours(cloud) -> str:
                      f"(radius {vol.get('radius_m', 0):g} m, height {vol.get('height_m', 0):g} m) dropped.")
     names = {"next": "the next frame", "previous": "the previous frame",
              "nearest_clear": "the nearest frame clear of the stripe", "under_glow": "under the stripe's glow",
-             "none": "uncoloured"}
+             "laser": "the laser's own colour (no texture pass)", "none": "uncoloured"}
     parts.append("Colours: " + ", ".join(f"{sources.get(k, 0):,} {v}" for k, v in names.items()
                                          if sources.get(k)) + ".")
     if counts.get("stripe_clearance_px") is not None:
