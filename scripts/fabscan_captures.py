@@ -76,8 +76,17 @@ def _mean_grey(path: Path) -> float:
     return float(img.mean())
 
 
-def sort_captures(src: Path, out: Path, *, camera=CAMERA_PASS, scanner=SCANNER_PASS) -> Path:
-    """OUT/captures from SRC/calibration_8x10 (module docstring). Returns the captures folder."""
+def sort_captures(src: Path, out: Path, *, camera=CAMERA_PASS, scanner=SCANNER_PASS,
+                  laser_every: int = 1) -> Path:
+    """OUT/captures from SRC/calibration_8x10 (module docstring). Returns the captures folder.
+
+    ``camera``: the camera pass' frames for camera/ and axis/, evenly spaced (a subsample, e.g.
+    range(8, 44, 3), makes axis.toml's step a multiple of 3.6 deg); ``laser_every``: keep every
+    n-th laser position (fewer views, a faster calibration)."""
+    camera = list(camera)
+    spacing = {b - a for a, b in zip(camera, camera[1:])}
+    if len(spacing) > 1:
+        raise SystemExit(f"camera frames must be evenly spaced, got {camera}")
     cal = src / "calibration_8x10"
     frame = {i: cal / f"calibration_{i:03d}.jpg" for i in range(134)}
     missing = [str(p) for i, p in frame.items() if (i in camera or i in scanner) and not p.is_file()]
@@ -89,14 +98,16 @@ def sort_captures(src: Path, out: Path, *, camera=CAMERA_PASS, scanner=SCANNER_P
         _link(cap / "axis" / f"{n:03d}.jpg", frame[i])  # consecutive positions, 3.6 deg apart
     (cap / "axis" / "axis.toml").write_text(
         f'# the camera pass: -64 motor steps (3.6 deg counter-clockwise from above) a view\n'
-        f'step_deg = {STEP_DEG}\nmount = "turntable"\nturn = "ccw"\n')
-    lit, lasers = None, []
+        f'step_deg = {STEP_DEG * (spacing.pop() if spacing else 1):g}\nmount = "turntable"\nturn = "ccw"\n')
+    lit, lasers, position = None, [], -1
     for i in scanner:
         if _mean_grey(frame[i]) >= DARK_MEAN:
             lit, lasers = i, []
             continue
         lasers.append(i)
-        if lit is None:
+        if len(lasers) == 1:
+            position += 1
+        if lit is None or position % laser_every:
             continue
         folder = "laser" if len(lasers) == 1 else f"laser{len(lasers)}"
         _link(cap / folder / f"{i:03d}.jpg", frame[i])

@@ -1,0 +1,132 @@
+"""A FabScan Pi end to end on its own frames (../shared/data/real/fabscan, GPL-2.0 test data; its
+README.md says what each frame is and where the traps are): the camera mounted on its side
+([camera] rotate = 90), two red lasers (laser/, laser2/), dark exposures without a texture pass,
+the board standing on the turning table, a table that turns clockwise.
+
+The oracles: FabScan's own calibration of this run (fabscan-config-d106be4.json) and the plain
+OpenCV calibration its README gives. The captures are subsampled (12 camera views, 12 axis views
+10.8 deg apart, every other laser position) so that the calibration takes seconds, not minutes.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lvlgpu.cli.main import main
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+from fabscan_captures import sort_captures, sort_scan  # noqa: E402
+
+BOARD = "chessboard:10x8:0.007"
+MARGIN = "0.012"   # the bottom inner-corner row stands 12 mm above the table (origin_distance)
+FABSCAN_K = {"fx": 1319.597, "fy": 1322.35, "cx": 625.54, "cy": 808.36}   # fabscan-config-d106be4.json
+PLAIN_K = {"fx": 1322.7, "fy": 1324.4, "cx": 619.4, "cy": 823.7}          # its README: plain OpenCV
+PLAIN_PLANES = [((0.806, -0.025, 0.591), 0.0757), ((-0.846, -0.022, 0.533), 0.0756)]
+
+
+@pytest.fixture(scope="module")
+def fabscan(real_data) -> Path:
+    src = real_data / "fabscan"
+    if not (src / "calibration_8x10").is_dir():
+        pytest.skip("../shared/data/real/fabscan is not present")
+    return src
+
+
+@pytest.fixture(scope="module")
+def calibrated(fabscan, tmp_path_factory):
+    """`lvlgpu calibrate` of the sorted, subsampled captures: (report, calibration.toml path)."""
+    out = tmp_path_factory.mktemp("fabscan")
+    cap = sort_captures(fabscan, out, camera=range(8, 44, 3), laser_every=2)
+    cal = out / "cal.toml"
+    rc = main(["calibrate", str(cap), "--board", BOARD, "--laser-color", "red", "--board-margin-m", MARGIN,
+               "-o", str(cal)])
+    assert rc == 0
+    return json.loads(cal.with_suffix(".json").read_text()), cal
+
+
+def test_the_sorted_captures_are_the_runs_passes(fabscan, tmp_path):
+    cap = sort_captures(fabscan, tmp_path)
+    assert len(list((cap / "camera").glob("*.jpg"))) == 49          # frames 1-49: 0 is stale
+    assert len(list((cap / "axis").glob("*.jpg"))) == 49
+    for folder in ("laser", "laser2"):   # 17 positions facing the camera, each with its lit twin
+        views = sorted((cap / folder).glob("*.jpg"))
+        assert len(views) == 34 and sum(p.stem.endswith("-off") for p in views) == 17
+    # laser 0's frame follows its position's lit frame, laser 1's comes after it
+    assert (cap / "laser/068.jpg").resolve().name == "calibration_068.jpg"
+    assert (cap / "laser/068-off.jpg").resolve().name == "calibration_067.jpg"
+    assert (cap / "laser2/069-off.jpg").resolve().name == "calibration_067.jpg"
+    assert "rotate = 90" in (cap / "captures.toml").read_text()
+
+
+def test_camera_against_fabscans_own_intrinsics(calibrated):
+    cam = calibrated[0]["camera"]
+    assert calibrated[0]["image_size"] == [1232, 1640]   # the portrait image FabScan calibrates
+    for key in ("fx", "fy"):
+        assert cam[key] == pytest.approx(FABSCAN_K[key], rel=0.01)
+    # the principal point: FabScan's lies 7 and 15 px from what OpenCV finds in these views (its
+    # README: 619.4, 823.7); lvlgpu agrees with plain OpenCV within 1 %
+    for key in ("cx", "cy"):
+        assert cam[key] == pytest.approx(PLAIN_K[key], rel=0.01)
+    assert cam["rms_px"] < 1.0
+
+
+def test_both_laser_planes(calibrated):
+    report, path = calibrated
+    lasers = report["lasers"]
+    assert [las["folder"] for las in lasers] == ["laser/", "laser2/"]
+    for las, (normal, d) in zip(lasers, PLAIN_PLANES):
+        assert las["residual_rms_mm"] <= 0.2
+        n = np.asarray(las["plane"][:3])
+        assert np.degrees(np.arccos(abs(n @ normal) / np.linalg.norm(normal))) < 1.0
+        assert las["plane"][3] == pytest.approx(d, abs=0.0007)
+    text = path.read_text()
+    assert "laser_planes = [[" in text
+
+
+def test_axis_from_the_board_turned_on_the_table(calibrated):
+    ax = calibrated[0]["axis"]
+    assert ax["mount"] == "turntable" and ax["target"] == "board"
+    assert ax["step_measured_deg"] == pytest.approx(10.8, rel=0.003)   # 3 x 64 motor steps of 6400
+    # FabScan's platform_translation (mm, camera frame), across the axis: the same point
+    fab = np.array([-5.430927137402857, 43.62788603762748, 135.60691021341583]) / 1000.0
+    a, c = np.asarray(ax["head_axis"]), np.asarray(ax["head_center_m"])
+    d = c - fab
+    assert np.linalg.norm(d - (d @ a) * a) < 0.0015
+    assert abs(a @ [0.0, -1.0, 0.0]) > 0.998   # the table's up is the portrait image's up
+
+
+def test_a_capture_without_the_board_is_refused(fabscan, tmp_path, capsys):
+    cap = sort_captures(fabscan, tmp_path, camera=range(1, 3))   # the board edge-on: not found
+    rc = main(["calibrate", str(cap), "--board", BOARD, "--laser-color", "red", "-o", str(tmp_path / "c.toml")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    errors = [line for line in err if ": error:" in line]   # the views skipped are logged before it
+    assert len(errors) == 1 and errors[0] == err[-1]
+    assert "camera" in err[-1] and "usable board view" in err[-1] and "Traceback" not in "\n".join(err)
+    assert not (tmp_path / "c.toml").exists()
+
+
+@pytest.mark.slow
+def test_the_bust_from_both_lasers(fabscan, calibrated, tmp_path):
+    """Each laser's scan, and the two merged: after a turn about the axis (the scans start at other
+    table angles) and the axis refined from them, 90 % of one within 1 mm of the other."""
+    _, cal = calibrated
+    scans = [sort_scan(fabscan, tmp_path, "1_1", index=0, lag=1),   # 1_1/ lags a frame
+             sort_scan(fabscan, tmp_path, "1_2", index=1, lag=0)]
+    out = tmp_path / "bust.ply"
+    rc = main(["cloud", *map(str, scans), "--calibration", str(cal), "--refine-axis",
+               "--points-per-frame", "820", "-o", str(out)])
+    assert rc == 0
+    summary = json.loads((tmp_path / "bust.summary.json").read_text())
+    merge = summary["merge"]
+    assert merge["agree_1mm"] >= 0.9 > merge["agree_1mm_before"]
+    assert 2.0 < merge["center_shift_mm"] < 6.0      # its README: an axis moved about 4 mm
+    for per in summary["per_scan"]:
+        assert per["counts"]["colour_sources"]["laser"] == per["points"]   # no texture pass
+    refined = (tmp_path / "bust.calibration.toml").read_text()
+    assert "head_center_m" in refined
