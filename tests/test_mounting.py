@@ -135,3 +135,126 @@ def test_laser_planes_first_is_laser_plane():
     with pytest.raises(InputError) as exc:
         _cal(laser_planes=[PLANE_A, (0.0, 0.0, 1.0, -0.1)])
     assert exc.value.key == "calibration.laser_planes"
+
+
+# -- against the simulated turntable: the same frames, mounted or turning otherwise --------------
+
+@pytest.fixture(scope="module")
+def small_table(tmp_path_factory):
+    from lvlgpu.sim.turntable import simulate_turntable, turntable_config
+
+    return simulate_turntable(tmp_path_factory.mktemp("mt") / "small",
+                              config=turntable_config(steps=40, width=160, height=120), seed=3)
+
+
+def _variant(sim, dst, *, order, store, **edits):
+    """A copy of the simulated scan set whose frame j is the original frame order(j), stored as
+    store(image) would store it, with scan.toml's keys edited (section.key = value)."""
+    from dataclasses import replace
+
+    from lvlgpu.config import load_scanset_config
+
+    src = sim.scanset()
+    cfg = load_scanset_config(src.root / "scan.toml")
+    sections = {"camera": cfg.camera, "scan": cfg.scan}
+    for key, value in edits.items():
+        section, name = key.split("__")
+        sections[section] = replace(sections[section], **{name: value})
+    new = replace(cfg, camera=sections["camera"], scan=sections["scan"])
+    frames = [store(cv2.cvtColor(cv2.imread(str(src.frame_path(order(j)))), cv2.COLOR_BGR2RGB))
+              for j in range(len(src))]
+    return write_scanset(dst, new, frames)
+
+
+def _cloud(scan):
+    from lvlgpu.config import CloudSettings
+    from lvlgpu.engine.cloud import scan_to_cloud
+
+    return scan_to_cloud(scan, CloudSettings())
+
+
+def test_a_camera_on_its_side_gives_the_same_cloud(small_table, tmp_path):
+    """The frames stored as a camera on its side gives them (turned back by 270, flipped), read
+    with rotate = 90 and flip: the very images, so the very cloud, with the calibration of the
+    turned image."""
+    base = _cloud(small_table.scanset())
+    side = _variant(small_table, tmp_path / "side", order=lambda j: j,
+                    store=lambda im: cv2.rotate(cv2.flip(im, 1), cv2.ROTATE_90_COUNTERCLOCKWISE),
+                    camera__width_px=120, camera__height_px=160, camera__rotate=90,
+                    camera__flip="horizontal")
+    assert side.shape == (120, 160)
+    got = _cloud(side)
+    assert np.array_equal(got.points, base.points) and np.array_equal(got.colors, base.colors)
+
+
+def test_a_table_turning_clockwise(small_table, tmp_path):
+    """The same positions visited the other way round: frame j is the original frame -j, and
+    turn = "cw" counts phi down, so every frame lands where it did."""
+    k = len(small_table.scanset())
+    base = _cloud(small_table.scanset())
+    cw = _variant(small_table, tmp_path / "cw", order=lambda j: (-j) % k, store=lambda im: im,
+                  scan__turn="cw")
+    got = _cloud(cw)
+    assert len(got.points) == len(base.points)
+    orig = (-got.extra["frame"]) % k  # each point's original frame
+    a = np.lexsort((base.extra["row"], base.extra["frame"]))
+    b = np.lexsort((got.extra["row"], orig))
+    np.testing.assert_allclose(got.points[b], base.points[a], atol=2e-6)
+    # and the colours still come from the object: the same points coloured alike
+    diff = np.abs(got.colors[b].astype(int) - base.colors[a].astype(int)).sum(axis=1)
+    assert np.median(diff) <= 6
+
+
+def test_dark_frames_take_the_stripes_own_colour(small_table):
+    """No texture pass (frames dark but for the stripe): the points are coloured by the stripe
+    itself, marked "laser"; frames with a scene are not taken for such."""
+    from lvlgpu.config import CloudSettings
+    from lvlgpu.engine.cloud import calibration_in_force
+    from lvlgpu.backend import get_backend
+    from lvlgpu.rangefinder.chunk import ChunkWork, laser_colours
+
+    scan = small_table.scanset()
+    cal, _ = calibration_in_force(scan, CloudSettings())
+    work = ChunkWork(scan.config, cal, CloudSettings(), get_backend("numpy", "cpu"), shape=scan.shape,
+                     angles_rad=scan.angles_rad(), chunk=8, first=0, fixed_shapes=False)
+    lit = np.stack([scan.read_frame(k) for k in range(4)])
+    assert not work.check_texture(lit)
+    dark = np.zeros_like(lit)
+    dark[:, :, 70:74, 0] = 240   # a red stripe, the rest black
+    assert work.check_texture(dark)
+    u = np.full((4, dark.shape[1]), np.nan, np.float32)
+    u[:, 10:20] = 71.6
+    fi, ri = np.nonzero(np.isfinite(u))
+    assert (laser_colours(dark, u, fi, ri) == [240, 0, 0]).all()
+
+
+def test_captures_toml_is_checked(tmp_path, capsys):
+    (tmp_path / "cap" / "camera").mkdir(parents=True)
+    (tmp_path / "cap" / "camera" / "0.png").write_bytes(encode_image(np.zeros((16, 16, 3), np.uint8)))
+    (tmp_path / "cap" / "captures.toml").write_text("[camera]\nrotate = 45\n")
+    rc = main(["calibrate", str(tmp_path / "cap"), "--board", "chessboard:4x3:0.02", "-o",
+               str(tmp_path / "c.toml")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "captures.toml" in err[0] and "camera.rotate" in err[0]
+    (tmp_path / "cap" / "captures.toml").write_text("[camera]\nturn = 90\n")
+    rc = main(["calibrate", str(tmp_path / "cap"), "--board", "chessboard:4x3:0.02", "-o",
+               str(tmp_path / "c.toml")])
+    assert rc == 2 and "camera.turn" in capsys.readouterr().err
+    assert not (tmp_path / "c.toml").exists()
+
+
+def test_axis_toml_turn_and_laser_folders(tmp_path):
+    from lvlgpu.calibrate.captures import _axis_settings, laser_folders
+
+    (tmp_path / "axis").mkdir()
+    (tmp_path / "axis" / "axis.toml").write_text('step_deg = 3.6\nmount = "turntable"\nturn = "cw"\n')
+    assert _axis_settings(tmp_path / "axis") == (-3.6, "turntable")
+    (tmp_path / "axis" / "axis.toml").write_text('step_deg = 3.6\nturn = "left"\n')
+    with pytest.raises(InputError) as exc:
+        _axis_settings(tmp_path / "axis")
+    assert exc.value.key == "turn"
+    for name in ("laser", "laser2", "laser3", "laser10"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "0.png").write_bytes(b"")
+    (tmp_path / "laser4").mkdir()   # empty: not a laser's views
+    assert laser_folders(tmp_path) == ["laser", "laser2", "laser3", "laser10"]
