@@ -489,14 +489,16 @@ def merge_scans(scans: list[ScanPoints], axis, center, *, refine: bool, seed: in
                              "show around the object to refine the axis", path=where)
         c1 = c0 + float(np.median(pooled)) * a
     rng = np.random.default_rng(seed)
-    objs = []
+    objs, whole = [], []   # the cost's subsample of each scan's object points, and all of them
     for sc in scans:
         t = to_table(sc.points, sc.phi, a, c1)
         top = t[table_top(t[:, 2]), 2]  # the object: above the table top the scan shows
         floor = float(np.median(top)) if len(top) >= 10 else 0.0
         keep = np.flatnonzero(t[:, 2] > floor + OBJECT_ABOVE_M)
-        keep = keep if len(keep) <= MERGE_POINTS else rng.choice(keep, MERGE_POINTS, replace=False)
-        objs.append((t[keep], sc.phi[keep]))
+        whole.append((t[keep], sc.phi[keep]))
+        keep = np.arange(len(keep)) if len(keep) <= MERGE_POINTS else rng.choice(len(keep), MERGE_POINTS,
+                                                                                  replace=False)
+        objs.append((whole[-1][0][keep], whole[-1][1][keep]))
 
     def cost(shift, psis, *, truncate=TRUNCATE_M, stride=1):
         tree = cKDTree(_moved(*objs[0], shift))
@@ -507,10 +509,10 @@ def merge_scans(scans: list[ScanPoints], axis, center, *, refine: bool, seed: in
             total += float(np.mean(np.minimum(dist, truncate) ** 2))
         return total / truncate ** 2
 
-    def agree(shift, psis) -> float:
-        tree = cKDTree(_moved(*objs[0], shift))
-        near = [tree.query(_turned(_moved(*objs[j], shift), psis[j - 1]),
-                           distance_upper_bound=AGREE_M)[0] < AGREE_M for j in range(1, len(objs))]
+    def agree(shift, psis) -> float:  # all the points: a subsample would leave gaps between them
+        tree = cKDTree(_moved(*whole[0], shift))
+        near = [tree.query(_turned(_moved(*whole[j], shift), psis[j - 1]),
+                           distance_upper_bound=AGREE_M)[0] < AGREE_M for j in range(1, len(whole))]
         return float(np.mean(np.concatenate(near)))
 
     zero = np.zeros(2)
