@@ -126,6 +126,7 @@ def test_the_bust_from_both_lasers(fabscan, calibrated, tmp_path):
     merge = summary["merge"]
     assert merge["agree_1mm"] >= 0.9 > merge["agree_1mm_before"]
     assert 2.0 < merge["center_shift_mm"] < 6.0      # its README: an axis moved about 4 mm
+    assert max(merge["table_rms_mm"]) <= 0.4          # the free table top, in each scan's cloud
     for per in summary["per_scan"]:
         assert per["counts"]["colour_sources"]["laser"] == per["points"]   # no texture pass
     refined = (tmp_path / "bust.calibration.toml").read_text()

@@ -258,3 +258,22 @@ def test_axis_toml_turn_and_laser_folders(tmp_path):
         (tmp_path / name / "0.png").write_bytes(b"")
     (tmp_path / "laser4").mkdir()   # empty: not a laser's views
     assert laser_folders(tmp_path) == ["laser", "laser2", "laser3", "laser10"]
+
+
+def test_table_flatness_leaves_the_foot_and_the_rim_out():
+    """A flat table (0.1 mm noise) with an object's flared foot and a rounded rim falling into its
+    layer: the free table top is the table's noise, the whole layer is not."""
+    from lvlgpu.calibrate.turntable import table_flatness
+
+    rng = np.random.default_rng(0)
+    r = np.sqrt(rng.uniform(0.0, 0.06 ** 2, 40000))
+    t = rng.uniform(0, 2 * np.pi, len(r))
+    z = rng.normal(0.0, 0.0001, len(r))
+    z += np.where(r < 0.022, 0.0012 * (0.022 - r) / 0.004, 0.0)   # the foot rising into the layer
+    z -= np.where(r > 0.058, 0.0012 * (r - 0.058) / 0.002, 0.0)   # the rim falling off
+    table = np.column_stack([r * np.cos(t), r * np.sin(t), z])[r >= 0.018]
+    bust = np.column_stack([0.018 * np.cos(t[:5000]), 0.018 * np.sin(t[:5000]),
+                            rng.uniform(0.004, 0.05, 5000)])
+    cloud = np.concatenate([table, bust])
+    assert table_flatness(cloud) == pytest.approx(0.0001, rel=0.1)
+    assert table_flatness(cloud, free=False) > 0.00025

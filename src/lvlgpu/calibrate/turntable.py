@@ -324,6 +324,7 @@ def _solve(problem: _Problem, a0, c0, s0):
 TABLE_BIN_M = 0.0005         # the table-top search's histogram bin
 TABLE_BAND_M = 0.0015        # table-top points: this near the densest layer at the bottom
 OBJECT_ABOVE_M = 0.003       # object points: this far above the table top
+TABLE_CLEAR_M = 0.003        # the free table top: this far from the object's foot and the table's rim
 AGREE_M = 0.001              # "agreeing": within this of the other cloud
 TRUNCATE_M = 0.003           # the merge's cost counts no distance beyond this
 MERGE_POINTS = 20000         # points per scan the merge's cost uses (a fixed random subsample)
@@ -353,7 +354,9 @@ class AxisRefinement:
         tilt_deg: the angle between the board's axis and this one.
         height_shift_m: how far the table top moved along the axis.
         center_shift_m: how far the axis' point moved across the axis.
-        table_rms_m: (J,) the table top's RMS off its plane in each scan's cloud, metres.
+        table_rms_m: (J,) the free table top's RMS off its plane in each scan's cloud, metres
+            (:func:`table_flatness`); table_layer_rms_m the same of the whole layer (the object's
+            foot and the table's rim in it).
         agree_before, agree_after: the share of the other scans' object points within AGREE_M
             of the first scan's after the best turn alone, with the board's axis and with this.
         refined: whether the axis was refined (else it is the calibration's).
@@ -369,6 +372,7 @@ class AxisRefinement:
     agree_before: float
     agree_after: float
     refined: bool = True
+    table_layer_rms_m: np.ndarray | None = None
 
 
 def _head_rotation(axis) -> np.ndarray:
@@ -423,10 +427,30 @@ def _moved(p: np.ndarray, phi: np.ndarray, shift) -> np.ndarray:
                                 np.zeros(len(p))])
 
 
-def table_flatness(points: np.ndarray) -> float:
-    """RMS distance (metres) of a table-frame cloud's table top (:func:`table_top`) from its
-    least-squares plane; NaN where none is found."""
-    top = points[table_top(points[:, 2])]
+def table_flatness(points: np.ndarray, *, free: bool = True, clear_m: float = TABLE_CLEAR_M,
+                   rim_m: float = TABLE_CLEAR_M) -> float:
+    """RMS distance (metres) of a table-frame cloud's free table top from its least-squares plane;
+    NaN where none is found (``free=False``: of the table's whole layer).
+
+    The free table top: the points of the table's layer (:func:`table_top`) farther than
+    ``clear_m`` across the axis from every point of the object above it (where the object's foot
+    meets the table, its lowest points fall in the layer) and ``rim_m`` inside the layer's outer
+    radius (the table's rounded rim). On FabScan's scans the whole layer is 0.51 / 0.58 mm off
+    its plane, its 15-25 mm ring at the bust's foot 0.66 / 0.94 mm and its outer 5 mm 0.66 /
+    0.61 mm, the free top between them 0.10-0.18 mm.
+    """
+    from scipy.spatial import cKDTree
+
+    layer = table_top(points[:, 2])
+    top = points[layer]
+    if len(top) < 10:
+        return float("nan")
+    obj = points[points[:, 2] > float(np.median(top[:, 2])) + OBJECT_ABOVE_M]
+    r = np.hypot(top[:, 0], top[:, 1])
+    keep = r < np.percentile(r, 99.5) - rim_m if free else np.ones(len(top), bool)
+    if len(obj) and free:
+        keep &= cKDTree(obj[:, :2]).query(top[:, :2], distance_upper_bound=clear_m)[0] > clear_m
+    top = top[keep]
     if len(top) < 10:
         return float("nan")
     centre = top.mean(axis=0)
@@ -453,7 +477,8 @@ class MergedScans:
                 "head_axis": [float(v) for v in r.axis], "head_center_m": [float(v) for v in r.center_m],
                 "height_shift_mm": r.height_shift_m * 1000.0, "center_shift_mm": r.center_shift_m * 1000.0,
                 "agree_1mm_before": r.agree_before, "agree_1mm": r.agree_after,
-                "table_rms_mm": [float(v) * 1000.0 for v in r.table_rms_m]}
+                "table_rms_mm": [float(v) * 1000.0 for v in r.table_rms_m],
+                "table_layer_rms_mm": [float(v) * 1000.0 for v in r.table_layer_rms_m]}
 
 
 def merge_scans(scans: list[ScanPoints], axis, center, *, refine: bool, seed: int = 0,
@@ -548,5 +573,7 @@ def merge_scans(scans: list[ScanPoints], axis, center, *, refine: bool, seed: in
     fit = AxisRefinement(axis=a, center_m=c2, turns_deg=np.degrees([0.0] + psis), tilt_deg=0.0,
                          height_shift_m=float(a @ (c1 - c0)), center_shift_m=float(np.hypot(*shift)),
                          table_rms_m=np.array([table_flatness(p) for p in placed]),
+                         table_layer_rms_m=np.array([table_flatness(p, free=False)
+                                                     for p in placed]),
                          agree_before=before, agree_after=after, refined=refine)
     return MergedScans(placed, fit)
