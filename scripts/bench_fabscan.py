@@ -24,14 +24,22 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
+def _cpu_s() -> float:
+    """User + system seconds of this process, every thread (ended ones too)."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
 def _timed(fn, repeat: int) -> dict:
     fn()  # warm-up
     walls, cpus = [], []
     for _ in range(repeat):
-        w0, c0 = time.perf_counter(), time.process_time()
+        w0, c0 = time.perf_counter(), _cpu_s()
         fn()
         walls.append(time.perf_counter() - w0)
-        cpus.append(time.process_time() - c0)
+        cpus.append(_cpu_s() - c0)
     return {"wall_s": statistics.median(walls), "cpu_s": statistics.median(cpus), "walls_s": walls}
 
 
