@@ -485,6 +485,11 @@ def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, 
                          path=root / "laser")
     for folder in folders:  # laser/, laser2/ ...: one plane each, in that order (laser_planes)
         fit, used = _laser_step(views, board, k, dist, laser_color, margin, folder)
+        if abs(fit.plane[1]) > abs(fit.plane[0]):  # the sheet lies across the rows, not down them
+            log.warning("%s: the laser sheet runs across the image rows (normal %s); the stripe is "
+                        "analysed row by row: give captures.toml and scan.toml [camera] rotate = 90 "
+                        "(or 270) so that it runs down them", root / folder,
+                        np.round(fit.plane[:3], 3).tolist())
         planes.append(fit.plane)
         entry = {"source": "captures", "folder": f"{folder}/", "poses_used": len(used),
                  "points": fit.points, "outliers": fit.outliers, "residual_rms_mm": fit.rms_m * 1000.0,
