@@ -277,3 +277,25 @@ def test_table_flatness_leaves_the_foot_and_the_rim_out():
     cloud = np.concatenate([table, bust])
     assert table_flatness(cloud) == pytest.approx(0.0001, rel=0.1)
     assert table_flatness(cloud, free=False) > 0.00025
+
+
+def test_a_head_turning_clockwise(tmp_path):
+    """A head's frames visited the other way round, turn = "cw": every point where it was, and
+    the colours (the standard shift with the turn's sign: the search looks for +Delta only) still
+    those of the same points."""
+    from dataclasses import replace
+
+    from lvlgpu.sim import simulate_scanset
+
+    sim = simulate_scanset(tmp_path / "head", steps=36, width=192, height=144, seed=2)
+    src = sim.scanset() if hasattr(sim, "scanset") else ScanSet(tmp_path / "head")
+    k = len(src)
+    cfg = replace(src.config, scan=replace(src.config.scan, turn="cw"))
+    cw = write_scanset(tmp_path / "cw", cfg, [src.read_frame((-j) % k) for j in range(k)])
+    base, got = _cloud(src), _cloud(cw)
+    assert len(got.points) == len(base.points) > 1000
+    a = np.lexsort((base.extra["row"], base.extra["frame"]))
+    b = np.lexsort((got.extra["row"], (-got.extra["frame"]) % k))
+    np.testing.assert_allclose(got.points[b], base.points[a], atol=2e-5)
+    diff = np.abs(got.colors[b].astype(int) - base.colors[a].astype(int)).sum(axis=1)
+    assert np.median(diff) <= 12
