@@ -299,3 +299,18 @@ def test_a_head_turning_clockwise(tmp_path):
     np.testing.assert_allclose(got.points[b], base.points[a], atol=2e-5)
     diff = np.abs(got.colors[b].astype(int) - base.colors[a].astype(int)).sum(axis=1)
     assert np.median(diff) <= 12
+
+
+def test_laser_index_picks_the_plane_in_force(tmp_path):
+    from lvlgpu.config import CloudSettings
+    from lvlgpu.engine.cloud import calibration_in_force
+
+    cfg = _config(index=1)
+    scan = write_scanset(tmp_path / "s", cfg, _frames(cfg))
+    with pytest.raises(InputError) as exc:   # the ideal head has one sheet
+        calibration_in_force(scan, CloudSettings())
+    assert exc.value.key == "laser.index"
+    cal = CalibrationConfig(camera_matrix=((400.0, 0, 15.5), (0, 400.0, 11.5), (0, 0, 1.0)),
+                            laser_planes=[PLANE_A, PLANE_B])
+    got, _ = calibration_in_force(scan, CloudSettings(calibration=cal, calibration_source="x.toml"))
+    assert got.laser_plane == pytest.approx(cal.for_laser(1).laser_plane)

@@ -384,7 +384,7 @@ def calibration_in_force(scanset: ScanSet, settings: CloudSettings) -> tuple[Cal
                          "head_axis and head_center_m, or --calibration FILE",
                          path=scanset.root / "scan.toml", key="calibration.head_axis")
     else:
-        return cfg.device, "ideal"
+        return cfg.device.for_laser(cfg.laser.index, path=str(scanset.root / "scan.toml")), "ideal"
     cal = cal.for_laser(cfg.laser.index, path=str(scanset.root / "scan.toml"))  # [laser] index
     h, w = scanset.shape
     if not (0 <= cal.cx < w and 0 <= cal.cy < h):
