@@ -13,7 +13,7 @@ import pytest
 from lvlgpu.cli.main import main
 from lvlgpu.config import CalibrationConfig, scanset_config_from_dict
 from lvlgpu.errors import InputError
-from lvlgpu.io.images import encode_image, orient, read_image_rgb
+from lvlgpu.io.images import encode_image, orient
 from lvlgpu.io.scanset import ScanSet, write_scanset
 
 
@@ -288,7 +288,7 @@ def test_a_head_turning_clockwise(tmp_path):
     from lvlgpu.sim import simulate_scanset
 
     sim = simulate_scanset(tmp_path / "head", steps=36, width=192, height=144, seed=2)
-    src = sim.scanset() if hasattr(sim, "scanset") else ScanSet(tmp_path / "head")
+    src = ScanSet(tmp_path / "head")
     k = len(src)
     cfg = replace(src.config, scan=replace(src.config.scan, turn="cw"))
     cw = write_scanset(tmp_path / "cw", cfg, [src.read_frame((-j) % k) for j in range(k)])

@@ -312,14 +312,17 @@ def _solve(problem: _Problem, a0, c0, s0):
 # wrong by about the same radius delta, with opposite signs, and the clouds disagree. The scans
 # themselves fix what the board cannot:
 #
-# 1. The axis direction and the table top's height: the table top turns in its own plane, so its
-#    laser points of every frame of every scan lie on one plane in the camera frame, whose normal
-#    is the axis (for a table square to its axis). That plane (RANSAC, then least squares) gives
-#    the direction and moves the axis' point onto the table top.
+# 1. The table top's height: the densest thin layer low in each scan's cloud (a fifth of its
+#    points); the axis' point moves along the axis onto it.
 # 2. The axis' point across the axis: the shift s (table frame, 2 DOF) and each further scan's
 #    turn psi_j about the axis (its start angle differs) that bring the clouds together: a robust
 #    (truncated) mean squared distance of each scan's object points to the first scan's, minimised
 #    by Nelder-Mead from the best psi of a coarse search.
+#
+# The axis' direction is the board's: fitted instead to the table top's own plane (its points of
+# every frame lie on one plane in the camera frame where the table is square to its axis), it
+# tilted by 1.5 deg on FabScan's scans and the clouds agreed less (81 % against 91 % within 1 mm),
+# the table no flatter.
 
 TABLE_BIN_M = 0.0005         # the table-top search's histogram bin
 TABLE_BAND_M = 0.0015        # table-top points: this near the densest layer at the bottom
@@ -351,7 +354,6 @@ class AxisRefinement:
         axis: (3,) unit, camera frame (phi increasing right-handed about it).
         center_m: (3,) the axis' point on the table top, camera frame.
         turns_deg: (J,) each scan's turn about the axis onto the first (0 for the first).
-        tilt_deg: the angle between the board's axis and this one.
         height_shift_m: how far the table top moved along the axis.
         center_shift_m: how far the axis' point moved across the axis.
         table_rms_m: (J,) the free table top's RMS off its plane in each scan's cloud, metres
@@ -365,7 +367,6 @@ class AxisRefinement:
     axis: np.ndarray
     center_m: np.ndarray
     turns_deg: np.ndarray
-    tilt_deg: float
     height_shift_m: float
     center_shift_m: float
     table_rms_m: np.ndarray
@@ -570,7 +571,7 @@ def merge_scans(scans: list[ScanPoints], axis, center, *, refine: bool, seed: in
     for j, sc in enumerate(scans):
         t = to_table(sc.points, sc.phi, a, c2)
         placed.append(t if j == 0 else _turned(t, psis[j - 1]))
-    fit = AxisRefinement(axis=a, center_m=c2, turns_deg=np.degrees([0.0] + psis), tilt_deg=0.0,
+    fit = AxisRefinement(axis=a, center_m=c2, turns_deg=np.degrees([0.0] + psis),
                          height_shift_m=float(a @ (c1 - c0)), center_shift_m=float(np.hypot(*shift)),
                          table_rms_m=np.array([table_flatness(p) for p in placed]),
                          table_layer_rms_m=np.array([table_flatness(p, free=False)
