@@ -55,8 +55,10 @@ turn = "cw"
 steps = {steps}
 start_angle_deg = 0.0
 frames = "frames/{{k:06d}}.jpg"
+# the working volume: the table (57.7 mm radius) and the bust (76 mm tall); the static laser line
+# on the housing behind, a ring 63 mm from the axis and 95-125 mm up, stays out
 working_radius_m = 0.06
-working_height_m = 0.155
+working_height_m = 0.09
 """
 
 
