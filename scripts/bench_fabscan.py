@@ -5,8 +5,9 @@
 The scan set is FabScan's 1_2/ with all its 101 frames (frame 100 repeats frame 0: the timing is of
 the 101 frames, the geometry of a 101-step turn is beside the point here), sorted by links as
 scripts/fabscan_captures.py does, on 2 threads (``--cpus``). The baseline, timed in the same run on
-the same frames: decoding and turning the 101 JPEGs alone (cv2.imdecode on the same threads), the
-floor no cloud can beat. Medians of ``--repeat`` runs after one warm-up; wall and process CPU
+the same frames: decoding and turning the 101 JPEGs alone with plain OpenCV (cv2.imdecode on the
+same threads), and lvlgpu's own decode (read_image_rgb: libjpeg-turbo where imagecodecs is
+installed). Medians of ``--repeat`` runs after one warm-up; wall and process CPU
 seconds (CPU / cpus bounds what idle cores would take when the machine is shared).
 """
 
@@ -53,6 +54,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     import cv2
+    import numpy as np
 
     from fabscan_captures import sort_scan
     from lvlgpu.config import CloudSettings, load_calibration
@@ -69,12 +71,21 @@ def main(argv=None) -> int:
                                  calibration_source=str(args.calibration))
         paths = [scan.frame_path(k) for k in range(len(scan))]
 
-        def decode_only():
+        def opencv_decode(p):
+            img = cv2.imdecode(np.frombuffer(p.read_bytes(), np.uint8), cv2.IMREAD_COLOR)
+            return cv2.rotate(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), cv2.ROTATE_90_CLOCKWISE)
+
+        def decode_only():  # plain OpenCV, on the same threads
+            with concurrent.futures.ThreadPoolExecutor(args.cpus) as pool:
+                list(pool.map(opencv_decode, paths))
+
+        def lvlgpu_decode():  # read_image_rgb: libjpeg-turbo where imagecodecs is installed
             with concurrent.futures.ThreadPoolExecutor(args.cpus) as pool:
                 list(pool.map(lambda p: read_image_rgb(p, rotate=90), paths))
 
         cv2.setNumThreads(1)
         base = _timed(decode_only, args.repeat)
+        ours = _timed(lvlgpu_decode, args.repeat)
         points = []
 
         def cloud():
@@ -82,11 +93,13 @@ def main(argv=None) -> int:
 
         run = _timed(cloud, args.repeat)
     out = {"frames": len(paths), "frame_px": [1640, 1232], "cpus": args.cpus, "repeat": args.repeat,
-           "baseline_decode": base, "cloud": run, "points": points[-1],
-           "cloud_over_decode": run["wall_s"] / base["wall_s"]}
+           "baseline_decode": base, "lvlgpu_decode": ours, "cloud": run, "points": points[-1],
+           "cloud_over_decode": run["wall_s"] / base["wall_s"],
+           "decode_over_opencv_cpu": ours["cpu_s"] / base["cpu_s"]}
     args.out.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"{len(paths)} frames: cloud {run['wall_s']:.2f} s wall ({run['cpu_s']:.2f} s CPU), decode alone "
-          f"{base['wall_s']:.2f} s ({base['cpu_s']:.2f} s CPU): {out['cloud_over_decode']:.2f}x")
+    print(f"{len(paths)} frames: cloud {run['wall_s']:.2f} s wall ({run['cpu_s']:.2f} s CPU); OpenCV's decode "
+          f"alone {base['wall_s']:.2f} s ({base['cpu_s']:.2f} s CPU): {out['cloud_over_decode']:.2f}x; lvlgpu's "
+          f"decode {ours['wall_s']:.2f} s ({ours['cpu_s']:.2f} s CPU, {out['decode_over_opencv_cpu']:.2f}x OpenCV's)")
     return 0
 
 
