@@ -135,8 +135,9 @@ class _Views:
     def find_board(self, rgb: np.ndarray, board: BoardSpec, *, laser_color: str | None = None,
                    path: Path | None = None):
         """The board in a view, looked for in each of board_images' greys in turn. A laser-off
-        view read before under another name (``path``: camera/ and axis/ may link to the same
-        files, as a FabScan run's do) is not searched again: a miss costs seconds on large views."""
+        view read before under another name (``path``: camera/ and axis/, and the twins of laser/
+        and laser2/, may link to the same files, as a FabScan run's do) is not searched again: a
+        miss costs seconds on large views."""
         key = (path.resolve(), "find") if path is not None and laser_color is None else None
         if key is not None and key in self._found:
             return self._found[key]
@@ -217,7 +218,7 @@ def _laser_step(views: _Views, board: BoardSpec, k, dist, color: str,
         off = views.read(twin) if twin is not None else None
         det, found_in = None, None
         if off is not None:  # the board's corners without the stripe across them
-            det, found_in = views.find_board(off, board), "laser-off twin"
+            det, found_in = views.find_board(off, board, path=twin), "laser-off twin"
         if det is None:
             det, found_in = views.find_board(on, board, laser_color=color), "laser-on view"
         if det is None:
