@@ -314,3 +314,56 @@ def test_laser_index_picks_the_plane_in_force(tmp_path):
                             laser_planes=[PLANE_A, PLANE_B])
     got, _ = calibration_in_force(scan, CloudSettings(calibration=cal, calibration_source="x.toml"))
     assert got.laser_plane == pytest.approx(cal.for_laser(1).laser_plane)
+
+
+def _object_scans(rng, a, c_true, turn_rad):
+    """Two lasers' scans of one object on a table (camera frame, synthetic): each point seen at the
+    table angle where it faces its laser (one 60 deg to one side of the camera, one to the other),
+    the second scan started turn_rad later."""
+    from lvlgpu.calibrate.turntable import ScanPoints, from_table
+
+    n = 6000
+    u, v = rng.uniform(0, 2 * np.pi, n), rng.uniform(-1, 1, n)
+    s = np.sqrt(1 - v * v)
+    body = np.column_stack([0.020 * s * np.cos(u) + 0.003, 0.028 * s * np.sin(u) - 0.002,
+                            0.035 * v + 0.040])           # an ellipsoid standing on the table
+    body = body[body[:, 2] > 0.006]
+    r, t = np.sqrt(rng.uniform(0.025 ** 2, 0.055 ** 2, 3000)), rng.uniform(0, 2 * np.pi, 3000)
+    table = np.column_stack([r * np.cos(t), r * np.sin(t), np.zeros(len(r))])
+    scans = []
+    for j, side in enumerate((np.radians(60.0), np.radians(-60.0))):
+        p = np.concatenate([body, table]) + rng.normal(0, 0.0001, (len(body) + len(table), 3))
+        az = np.arctan2(p[:, 1], p[:, 0])
+        phi = np.round((az - side) / np.radians(3.6)) * np.radians(3.6)   # the frame that saw it
+        phi = phi + (turn_rad if j else 0.0)
+        # in the table frame of scan j the object stands turned by -turn: p_j = R(-turn) p
+        psi = -turn_rad if j else 0.0
+        pj = np.column_stack([np.cos(psi) * p[:, 0] - np.sin(psi) * p[:, 1],
+                              np.sin(psi) * p[:, 0] + np.cos(psi) * p[:, 1], p[:, 2]])
+        scans.append(ScanPoints(from_table(pj, phi, a, c_true), phi))
+    return scans
+
+
+def test_merge_finds_the_axis_and_the_turn():
+    """Synthetic scans by two lasers of one object, the calibration's axis 4 mm off across it and
+    2 mm along it: the merge moves it back, turns the second scan onto the first, and the clouds
+    agree; without refining they do not."""
+    from lvlgpu.calibrate.turntable import merge_scans
+
+    rng = np.random.default_rng(5)
+    a = np.array([0.0, -0.9995, -0.0316])
+    a /= np.linalg.norm(a)
+    c_true = np.array([-0.005, 0.041, 0.135])
+    scans = _object_scans(rng, a, c_true, np.radians(40.0))
+    e = np.cross(a, [1.0, 0.0, 0.0])
+    e /= np.linalg.norm(e)
+    c_wrong = c_true + 0.004 * e + 0.002 * a
+    plain = merge_scans(scans, a, c_wrong, refine=False)
+    fit = merge_scans(scans, a, c_wrong, refine=True)
+    assert plain.refinement.agree_after < 0.5
+    assert fit.refinement.agree_after > 0.98
+    assert np.linalg.norm(fit.refinement.center_m - c_true) < 0.0003
+    assert fit.refinement.center_shift_m == pytest.approx(0.004, abs=0.0003)
+    assert fit.refinement.height_shift_m == pytest.approx(-0.002, abs=0.0002)
+    assert fit.refinement.turns_deg[1] == pytest.approx(40.0, abs=0.1)
+    assert fit.refinement.table_rms_m[0] < 0.00015

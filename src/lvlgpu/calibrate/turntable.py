@@ -571,7 +571,7 @@ def merge_scans(scans: list[ScanPoints], axis, center, *, refine: bool, seed: in
     for j, sc in enumerate(scans):
         t = to_table(sc.points, sc.phi, a, c2)
         placed.append(t if j == 0 else _turned(t, psis[j - 1]))
-    fit = AxisRefinement(axis=a, center_m=c2, turns_deg=np.degrees([0.0] + psis),
+    fit = AxisRefinement(axis=a, center_m=c2, turns_deg=np.degrees([0.0] + psis) % 360.0,
                          height_shift_m=float(a @ (c1 - c0)), center_shift_m=float(np.hypot(*shift)),
                          table_rms_m=np.array([table_flatness(p) for p in placed]),
                          table_layer_rms_m=np.array([table_flatness(p, free=False)
