@@ -367,3 +367,16 @@ def test_merge_finds_the_axis_and_the_turn():
     assert fit.refinement.height_shift_m == pytest.approx(-0.002, abs=0.0002)
     assert fit.refinement.turns_deg[1] == pytest.approx(40.0, abs=0.1)
     assert fit.refinement.table_rms_m[0] < 0.00015
+
+
+def test_merging_asks_for_turntable_scans(tmp_path, capsys):
+    cfg = _config()
+    for name in ("a", "b"):
+        write_scanset(tmp_path / name, cfg, _frames(cfg))
+    rc = main(["cloud", str(tmp_path / "a"), str(tmp_path / "b"), "-o", str(tmp_path / "m.ply")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "scan.mount" in err[0] and "turntable" in err[0]
+    rc = main(["cloud", str(tmp_path / "a"), "--refine-axis", "-o", str(tmp_path / "m.ply")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "two or more scan sets" in err[0]
+    assert not (tmp_path / "m.ply").exists()
