@@ -41,7 +41,12 @@ def _decode_png_rgb(data: bytes) -> np.ndarray | None:
     """An 8-bit three-channel PNG decoded by libspng, or None: no libspng, or a PNG that is
     grey, has alpha or 16 bits (OpenCV converts those as it always has), or that libspng refuses
     (OpenCV then gives its verdict)."""
-    decode = _spng_decoder() if data.startswith(_PNG_MAGIC) else None
+    return _rgb8(_spng_decoder() if data.startswith(_PNG_MAGIC) else None, data)
+
+
+def _rgb8(decode, data: bytes) -> np.ndarray | None:
+    """``decode(data)`` where it gives (H, W, 3) uint8; None where there is no decoder, it refuses
+    the data (OpenCV then decides and words the error) or gives anything else."""
     if decode is None:
         return None
     try:
@@ -81,16 +86,7 @@ def _decode_jpeg_rgb(data: bytes) -> np.ndarray | None:
     CMYK one, or one libjpeg refuses (OpenCV then gives its verdict)."""
     if not data.startswith(b"\xff\xd8") or b"Exif\x00" in data[:65536]:
         return None
-    decode = _jpeg_decoder()
-    if decode is None:
-        return None
-    try:
-        img = decode(data)
-    except Exception:  # noqa: BLE001 - any refusal: OpenCV decides and words the error
-        return None
-    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-        return None
-    return img
+    return _rgb8(_jpeg_decoder(), data)
 
 
 def _looks_truncated(data: bytes) -> str | None:
