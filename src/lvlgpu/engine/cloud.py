@@ -160,8 +160,12 @@ def scan_to_cloud(scanset: ScanSet, settings: CloudSettings | None = None, *,
     if settings.colour == "reproject" and work.turntable:
         from lvlgpu.rangefinder.clear import CLEARANCE_FRAMES, sample_frames
 
-        work.measure_clearance(np.stack([scanset.read_frame(int(k))
-                                         for k in sample_frames(first, stop, CLEARANCE_FRAMES)]))
+        samples = np.stack([scanset.read_frame(int(k)) for k in sample_frames(first, stop, CLEARANCE_FRAMES)])
+        if work.check_texture(samples):
+            log.info("%s: dark frames, no texture pass: the points take the laser's own colour "
+                     "(colour source \"laser\")", scanset.root)
+        else:
+            work.measure_clearance(samples)
     across = _AcrossTurn.start(work, settings, n_frames, tuple(scanset.shape))
     bounds = chunk_bounds(n_frames, chunk, taper=not fixed_shapes)
     pieces_left = collections.Counter(k0 // chunk for k0, _ in bounds)
@@ -445,7 +449,8 @@ def calibration_in_force(scanset: ScanSet, settings: CloudSettings) -> tuple[Cal
                          "head_axis and head_center_m, or --calibration FILE",
                          path=scanset.root / "scan.toml", key="calibration.head_axis")
     else:
-        return cfg.device, "ideal"
+        return cfg.device.for_laser(cfg.laser.index, path=str(scanset.root / "scan.toml")), "ideal"
+    cal = cal.for_laser(cfg.laser.index, path=str(scanset.root / "scan.toml"))  # [laser] index
     h, w = scanset.shape
     if not (0 <= cal.cx < w and 0 <= cal.cy < h):
         raise InputError(f"principal point ({cal.cx:g}, {cal.cy:g}) lies outside the {w}x{h} "

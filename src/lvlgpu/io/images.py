@@ -41,7 +41,12 @@ def _decode_png_rgb(data: bytes) -> np.ndarray | None:
     """An 8-bit three-channel PNG decoded by libspng, or None: no libspng, or a PNG that is
     grey, has alpha or 16 bits (OpenCV converts those as it always has), or that libspng refuses
     (OpenCV then gives its verdict)."""
-    decode = _spng_decoder() if data.startswith(_PNG_MAGIC) else None
+    return _rgb8(_spng_decoder() if data.startswith(_PNG_MAGIC) else None, data)
+
+
+def _rgb8(decode, data: bytes) -> np.ndarray | None:
+    """``decode(data)`` where it gives (H, W, 3) uint8; None where there is no decoder, it refuses
+    the data (OpenCV then decides and words the error) or gives anything else."""
     if decode is None:
         return None
     try:
@@ -51,6 +56,37 @@ def _decode_png_rgb(data: bytes) -> np.ndarray | None:
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
         return None
     return img
+
+
+def _jpeg_decoder():
+    """libjpeg-turbo's decoder from imagecodecs (the ``png`` extra), or None where it is missing.
+
+    It decodes FabScan Pi's 1640 x 1232 frames in 2.7 ms (dark, only the stripe) and 4.5 ms (lit)
+    of CPU against OpenCV's 8.0 and 7.1 ms on this machine, the same pixels (imagecodecs bundles
+    libjpeg-turbo 3.1, straight to RGB), and a scan's frames are decoded once each on 2 cores.
+    """
+    if not _JPEG:
+        try:
+            from imagecodecs._jpeg8 import jpeg8_decode
+        except ImportError:
+            try:
+                from imagecodecs import jpeg8_decode
+            except ImportError:
+                jpeg8_decode = None
+        _JPEG.append(jpeg8_decode)
+    return _JPEG[0]
+
+
+_JPEG: list = []  # [decoder or None], as _SPNG
+
+
+def _decode_jpeg_rgb(data: bytes) -> np.ndarray | None:
+    """An 8-bit colour JPEG decoded by libjpeg-turbo, or None: no decoder, not a JPEG, one with
+    EXIF data (OpenCV turns the image as its orientation tag says; libjpeg does not), a grey or
+    CMYK one, or one libjpeg refuses (OpenCV then gives its verdict)."""
+    if not data.startswith(b"\xff\xd8") or b"Exif\x00" in data[:65536]:
+        return None
+    return _rgb8(_jpeg_decoder(), data)
 
 
 def _looks_truncated(data: bytes) -> str | None:
@@ -64,15 +100,33 @@ def _looks_truncated(data: bytes) -> str | None:
     return None
 
 
-def read_image_rgb(path: str | Path, *, expect_shape: tuple[int, int] | None = None) -> np.ndarray:
-    """Read an 8-bit image as RGB.
+_ROTATE_CODES = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}
+_FLIP_CODES = {"horizontal": 1, "vertical": 0}
+
+
+def orient(img: np.ndarray, *, rotate: int = 0, flip: str = "none") -> np.ndarray:
+    """An image as the camera's mounting says (CONVENTIONS.md, "Camera mounting"): turned by
+    ``rotate`` degrees clockwise (as ``cv2.ROTATE_90_CLOCKWISE``), then flipped ("horizontal":
+    left-right, "vertical": top-bottom). (H, W[, C]) in, (H', W'[, C]) out; the same array
+    where nothing is asked."""
+    if rotate:
+        img = cv2.rotate(img, _ROTATE_CODES[rotate])
+    if flip != "none":
+        img = cv2.flip(img, _FLIP_CODES[flip])
+    return img
+
+
+def read_image_rgb(path: str | Path, *, expect_shape: tuple[int, int] | None = None,
+                   rotate: int = 0, flip: str = "none") -> np.ndarray:
+    """Read an 8-bit image as RGB, turned as the camera was mounted.
 
     Args:
         path: PNG or JPEG file.
-        expect_shape: (H, W) the image must have, if given.
+        expect_shape: (H, W) the image must have as stored, if given.
+        rotate, flip: the mounting (:func:`orient`), applied after the size check.
 
     Returns:
-        (H, W, 3) uint8 RGB.
+        (H, W, 3) uint8 RGB, (W, H, 3) after a turn by 90 or 270 degrees.
 
     Raises:
         InputError: missing, unreadable, truncated or wrong-sized file (the message names it).
@@ -90,13 +144,16 @@ def read_image_rgb(path: str | Path, *, expect_shape: tuple[int, int] | None = N
     if why:
         raise InputError(why, path=path)
     img = _decode_png_rgb(data)
+    if img is None:
+        img = _decode_jpeg_rgb(data)
     if img is not None:
-        return _checked_shape(img, expect_shape, path)
+        return orient(_checked_shape(img, expect_shape, path), rotate=rotate, flip=flip)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if _IMREAD_RGB is None else _IMREAD_RGB)
     if img is None:
         raise InputError("not a readable PNG/JPEG image", path=path)
     img = _checked_shape(img, expect_shape, path)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if _IMREAD_RGB is None else img
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if _IMREAD_RGB is None else img
+    return orient(img, rotate=rotate, flip=flip)
 
 
 def _checked_shape(img: np.ndarray, expect_shape, path) -> np.ndarray:
