@@ -497,6 +497,9 @@ class CloudSettings:
             raise InputError(f"must be true or false, got {self.drop_uncoloured!r}", key="--drop-uncoloured")
 
 
+ROOM_QD_M = 0.05  # the paper's qD: the planes stage's default lengths are set at it (LevelSettings.unit_m)
+
+
 @dataclass(frozen=True)
 class LevelSettings:
     """How a cloud becomes planes (``lvlgpu planes`` flags; the paper: qD 5 cm, area > 1 m^2).
@@ -504,20 +507,31 @@ class LevelSettings:
     ``max_gap_m`` is the widest gap between a rotary scanner's lines that a level image fills
     before its elements are labelled (lines 2 deg apart are 9 cm apart at 2.5 m); 0 disables.
     Holes of at most ``min_hole_m2`` (missing returns, not openings) are filled likewise.
+
+    Scale-free: ``level_step_m``, ``max_gap_m`` and ``min_hole_m2`` left None are taken from qD,
+    as multiples of :attr:`unit_m` = qD / 5 cm (0.02 m, 0.25 m and 0.05 m^2 at qD 5 cm, exactly
+    the paper's; 0.4, 5 and 20 qD^2 in general), and every other length of the planes stage is
+    too (docs/planes.md, "Scale"). So a cloud shrunk by s, with qD and min_area shrunk by s and
+    s^2, gives the same planes shrunk by s. ``dataclasses.replace(settings, qd_m=...)`` keeps
+    the lengths already resolved: build a new LevelSettings for another qD.
     """
 
-    qd_m: float = 0.05
+    qd_m: float = ROOM_QD_M
     min_area_m2: float = 1.0
-    level_step_m: float = 0.02
+    level_step_m: float | None = None
     thickness_m: float | None = None
     polygons: str = "edges"
-    max_gap_m: float = 0.25
-    min_hole_m2: float = 0.05
+    max_gap_m: float | None = None
+    min_hole_m2: float | None = None
     backend: str = "numpy"
     device: str = "cpu"
 
     def __post_init__(self):
         _require_number(self.qd_m, "--qd", positive=True)
+        unit = self.qd_m / ROOM_QD_M  # exactly 1.0 at qD 5 cm: the defaults are the paper's values
+        for name, room, power in (("level_step_m", 0.02, 1), ("max_gap_m", 0.25, 1), ("min_hole_m2", 0.05, 2)):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, room * unit ** power)
         _require_number(self.max_gap_m, "--max-gap", nonnegative=True)
         _require_number(self.min_hole_m2, "--min-hole", nonnegative=True)
         _require_number(self.min_area_m2, "--min-area", nonnegative=True)
@@ -528,6 +542,12 @@ class LevelSettings:
             raise InputError(f"must be edges or strips, got {self.polygons!r}", key="--polygons")
         if self.backend not in BACKENDS:
             raise InputError(f"must be one of {', '.join(BACKENDS)}, got {self.backend!r}", key="--backend")
+
+    @property
+    def unit_m(self) -> float:
+        """qD / 5 cm: the planes stage's room-sized constants (the frame search's voxels, the
+        dedupe distance, ...) are multiplied by it, so they scale with qD (1.0 at qD 5 cm)."""
+        return self.qd_m / ROOM_QD_M
 
 
 def preset_path(name: str) -> Path:

@@ -84,7 +84,9 @@ class Backend:
     def block(self, x):
         """Wait until ``x`` is computed (jax is asynchronous) and return it."""
         if self.name == "jax":
-            return x.block_until_ready()
+            # a host array (a kernel that padded and gathered on the host) is ready already
+            wait = getattr(x, "block_until_ready", None)
+            return x if wait is None else wait()
         self.synchronize()
         return x
 

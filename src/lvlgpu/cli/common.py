@@ -100,19 +100,23 @@ def add_cloud_arguments(parser: argparse.ArgumentParser) -> None:
 def add_level_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``lvlgpu planes`` (also taken by ``run``, ``batch`` and ``demo``)."""
     g = parser.add_argument_group("planes")
-    g.add_argument("--qd", type=float, default=0.05, metavar="M", help="cell size qD (default 0.05 m)")
-    g.add_argument("--min-area", type=float, default=1.0, metavar="M2",
-                   help="keep planes larger than this (default 1 m^2)")
-    g.add_argument("--level-step", type=float, default=0.02, metavar="M",
-                   help="level histogram step dL (default 0.02 m)")
+    g.add_argument("--qd", type=float, default=None, metavar="M",
+                   help="cell size qD (default 0.05 m; a turntable's scan or cloud: its working volume's "
+                        "diameter / 250, 1 mm for a 25 cm table)")
+    g.add_argument("--min-area", type=float, default=None, metavar="M2",
+                   help="keep planes larger than this (default 1 m^2; a turntable's: (diameter / 25)^2, 1 cm^2 "
+                        "for a 25 cm table)")
+    g.add_argument("--level-step", type=float, default=None, metavar="M",
+                   help="level histogram step dL (default 0.4 qD: 0.02 m at qD 5 cm)")
     g.add_argument("--thickness", type=float, default=None, metavar="M",
                    help="slab thickness (default: from each level's peak)")
-    g.add_argument("--max-gap", type=float, default=0.25, metavar="M",
+    g.add_argument("--max-gap", type=float, default=None, metavar="M",
                    help="fill gaps up to this wide between a rotary scanner's lines 2 deg apart; a "
                         "scan's cloud (frame and row) scales it by its step over 2 deg, never below "
-                        "(default 0.25 m; 0: off)")
-    g.add_argument("--min-hole", type=float, default=0.05, metavar="M2",
-                   help="fill holes up to this large: missing returns, not openings (default 0.05 m^2)")
+                        "(default 5 qD: 0.25 m at qD 5 cm; 0: off)")
+    g.add_argument("--min-hole", type=float, default=None, metavar="M2",
+                   help="fill holes up to this large: missing returns, not openings (default 20 qD^2: "
+                        "0.05 m^2 at qD 5 cm)")
     g.add_argument("--polygons", choices=("edges", "strips"), default="edges",
                    help="plane outlines along cell edges (default) or the paper's column strips")
 
@@ -136,9 +140,18 @@ def cloud_settings_from_args(args):
                          calibration=calibration, calibration_source=path)
 
 
-def level_settings_from_args(args):
+def level_settings_from_args(args, *, defaults: tuple[float, float] | None = None):
+    """LevelSettings of the planes flags; ``defaults``: (qD, min area) where --qd / --min-area are
+    not given (an object's scale: :func:`lvlgpu.planes.scale.object_defaults`), else 5 cm and 1 m^2.
+    The lengths not given derive from qD (LevelSettings)."""
     from lvlgpu.config import LevelSettings
 
-    return LevelSettings(qd_m=args.qd, min_area_m2=args.min_area, level_step_m=args.level_step,
-                         thickness_m=args.thickness, max_gap_m=args.max_gap, min_hole_m2=args.min_hole,
-                         polygons=args.polygons, backend=args.backend, device=args.device)
+    qd, area = (None, None) if defaults is None else defaults
+    qd = args.qd if args.qd is not None else qd
+    area = args.min_area if args.min_area is not None else area
+    extra = {} if qd is None else {"qd_m": qd}
+    if area is not None:
+        extra["min_area_m2"] = area
+    return LevelSettings(level_step_m=args.level_step, thickness_m=args.thickness, max_gap_m=args.max_gap,
+                         min_hole_m2=args.min_hole, polygons=args.polygons, backend=args.backend,
+                         device=args.device, **extra)

@@ -588,8 +588,15 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
                mode_radius_deg: float = 4.0,
                parallel_deg: float = 3.0, merge_deg: float = 1.0, refine_points: int = 20_000,
                tolerance_deg: float = 0.02, hv_tolerance_deg: float = 0.05, seed: int = 0,
-               rng: np.random.Generator | None = None, scan=None) -> Frame:
+               rng: np.random.Generator | None = None, scan=None, unit_m: float = 1.0) -> Frame:
     """Find the up direction, the wall families and the slanted planes' directions of a cloud.
+
+    Scale-free: the search's lengths (the voxels' 0.1-0.6 m, the density grid's 0.2 m, the
+    refinement's 2 cm to 4 mm bins, the scan normals' baselines) are room-sized constants in
+    units of ``unit_m`` metres (the planes' qD / 5 cm, :attr:`lvlgpu.config.LevelSettings.unit_m`):
+    the points are divided by it first, so a cloud shrunk by s with ``unit_m`` and
+    ``min_area_m2`` shrunk alike (s, s^2) gives the same directions, to rounding. At 1.0 (qD 5 cm)
+    nothing is divided.
 
     Args:
         points: (N, 3) metres, any frame (non-finite rows are ignored).
@@ -611,6 +618,7 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
         scan: optional (frame, row) arrays, (N,) each: a rotary scan's organisation. The normals
             then come from each point's neighbours in the frames before and after
             (:func:`scan_normals`), which span the surface where a voxel holds one scan line.
+        unit_m: the length unit of the search's constants, metres (above; > 0).
 
     Returns:
         A :class:`Frame`.
@@ -627,12 +635,17 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
         pts = pts[finite]
     if len(pts) < 10:
         raise InputError(f"need at least 10 finite points, got {len(pts)}", key="points")
+    unit = float(unit_m) if isinstance(unit_m, (int, float, np.floating)) else math.nan
+    if not (math.isfinite(unit) and unit > 0):
+        raise InputError(f"must be a number > 0, got {unit_m!r}", key="unit_m")
+    min_area_m2 = min_area_m2 / (unit * unit)  # in units^2, as the points below
+    normal_voxel_m = None if normal_voxel_m is None else normal_voxel_m / unit
     timings = {}
     t = time.perf_counter()
     point_normals = None
     if scan is not None:  # before the subsample: a point's neighbours are the scan's, all of them
         frame_ids, rows = (np.asarray(a)[finite] for a in scan)
-        point_normals = scan_normals(pts.astype(np.float64), frame_ids, rows)
+        point_normals = scan_normals(_in_units(pts, unit), frame_ids, rows)
     if scan is not None and rng is not None:
         raise InputError("scan normals need the whole cloud, not a subsample drawn already", key="scan")
     if rng is None:  # else ``points`` is frame_sample's subsample, drawn while streaming
@@ -640,7 +653,7 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
         if pick is not None:
             pts = pts[pick]
             point_normals = None if point_normals is None else point_normals[pick]
-    pts = pts.astype(np.float64)
+    pts = _in_units(pts, unit)
     # the voxel grid and the sphere's vote grid are laid in the cloud's own principal axes, so a
     # rigidly moved cloud gets the same voxels, normals and modes (equivariance), not a grid
     # that depends on the frame the cloud arrived in
@@ -728,6 +741,14 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
     frames = level_frames(up, families, hv_tolerance_deg=hv_tolerance_deg)
     timings["total_s"] = time.perf_counter() - t0
     return Frame(up, families, frames, timings)
+
+
+def _in_units(points: np.ndarray, unit: float) -> np.ndarray:
+    """The points in float64 units of ``unit`` metres (a copy; not divided at 1.0)."""
+    pts = np.asarray(points).astype(np.float64)
+    if unit != 1.0:
+        pts /= unit
+    return pts
 
 
 def frame_sample(n: int, *, max_points: int = 200_000, seed: int = 0):

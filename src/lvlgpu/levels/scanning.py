@@ -163,10 +163,14 @@ def level_histogram(points, *, axis: str, step_m: float, rotation_deg=(0.0, 0.0)
     return _run(bk, go)
 
 
+BACKGROUND_STEPS = 25  # the background's window each side, in level steps (0.5 m at 2 cm)
+SEPARATION_STEPS = 5  # peaks closer than this many level steps are one (0.1 m at 2 cm)
+
+
 def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | None = None,
                 min_fraction: float = 0.001, prominence: float = 1.2, significance: float = 6.0,
-                background_m: float = 0.5,
-                min_separation_m: float = 0.1, rotation_deg=(0.0, 0.0), rotation=None,
+                background_m: float | None = None,
+                min_separation_m: float | None = None, rotation_deg=(0.0, 0.0), rotation=None,
                 backend: str = "numpy", device: str = "cpu", coordinate=None) -> list[Level]:
     """Peaks of the level histogram: plane candidates perpendicular to ``axis``.
 
@@ -177,6 +181,11 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
     standard deviations of a Poisson background (sqrt b), to at least ``prominence`` times b.
     The peak grows over neighbouring bins while they stay above half its height over the
     background; its level is the mean coordinate of the points in those bins.
+
+    Scale-free by default: ``background_m`` and ``min_separation_m`` left None are
+    :data:`BACKGROUND_STEPS` and :data:`SEPARATION_STEPS` level steps (0.5 m and 0.1 m at the
+    default 2 cm step, which is 0.4 qD: LevelSettings), so a cloud shrunk with its step finds
+    the same peaks.
 
     Args:
         points: (N, 3) metres.
@@ -219,7 +228,8 @@ def find_levels(points, *, axis: str, step_m: float = 0.02, min_points: int | No
 
 def levels_of_histogram(counts, edges, sums, *, points: int, axis: str, step_m: float, min_points: int | None = None,
                         min_fraction: float = 0.001, prominence: float = 1.2, significance: float = 6.0,
-                        background_m: float = 0.5, min_separation_m: float = 0.1, rotation_deg=(0.0, 0.0),
+                        background_m: float | None = None, min_separation_m: float | None = None,
+                        rotation_deg=(0.0, 0.0),
                         rotation=None) -> list[Level]:
     """:func:`find_levels`' peaks of a histogram already counted (out of core: summed over chunks).
 
@@ -233,14 +243,17 @@ def levels_of_histogram(counts, edges, sums, *, points: int, axis: str, step_m: 
     step_m = _positive(step_m, "step_m")
     prominence = _positive(prominence, "prominence")
     significance = _positive(significance, "significance")
-    background_m = _positive(background_m, "background_m")
-    min_separation_m = _positive(min_separation_m, "min_separation_m")
+    bg_bins, sep_bins = BACKGROUND_STEPS, SEPARATION_STEPS
+    if background_m is not None:
+        bg_bins = max(2, int(round(_positive(background_m, "background_m") / step_m)))
+    if min_separation_m is not None:
+        sep_bins = max(1, int(round(_positive(min_separation_m, "min_separation_m") / step_m)))
     (h, v), matrix, _ = level_frame(rotation_deg, rotation)
     if min_points is None:
         min_points = max(20, int(math.ceil(min_fraction * points)))
     return _peaks(counts, edges, sums, axis=axis, step_m=step_m, min_points=int(min_points),
-                  prominence=prominence, significance=significance, bg_bins=max(2, int(round(background_m / step_m))),
-                  sep_bins=max(1, int(round(min_separation_m / step_m))), rotation=(h, v),
+                  prominence=prominence, significance=significance, bg_bins=bg_bins, sep_bins=sep_bins,
+                  rotation=(h, v),
                   matrix=None if matrix is None else tuple(tuple(float(x) for x in row) for row in matrix))
 
 

@@ -198,7 +198,7 @@ def _overlap(a: "Plane", b: "Plane") -> float:
 def extract_planes(points, colors=None, *, settings: LevelSettings | None = None,
                    progress: Callable | None = None,
                    min_width_px: int = 2, max_tilt_deg: float = 10.0, strip_px: int = 1,
-                   dedupe_m: float = 0.15, min_coverage: float = 0.5, frame=None,
+                   dedupe_m: float | None = None, min_coverage: float = 0.5, frame=None,
                    max_rms_m: float | None = None, min_density: float = 0.5,
                    relevel_deg: float = 0.1, scan=None) -> PlanesResult:
     """Find the planes of a cloud.
@@ -215,7 +215,8 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         min_width_px: parts of the level images narrower than this (cells) are removed first.
         max_tilt_deg: an element's fitted normal must lie within this of its scanning axis.
         strip_px: strip width nS of ``--polygons strips``.
-        dedupe_m: two planes of one axis closer than this that overlap are one plane.
+        dedupe_m: two planes of one axis closer than this that overlap are one plane (default
+            :data:`DEDUPE_M` x ``settings.unit_m``: 0.15 m at qD 5 cm).
         min_coverage: cells holding fewer than this fraction of their neighbours' points (cells
             the outline cuts) are left out of the elements (:func:`coverage_mask`); 0 keeps all.
         frame: a :class:`lvlgpu.levels.frame.Frame` to use instead of searching for one.
@@ -251,7 +252,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     t = time.perf_counter()
     if frame is None:
         frame = find_frame(pts, min_area_m2=settings.min_area_m2, backend=settings.backend,
-                           device=settings.device, scan=scan)
+                           device=settings.device, scan=scan, unit_m=settings.unit_m)
     timings["frame_s"] = time.perf_counter() - t
     timings["rotation_s"] = timings["frame_s"]  # the name earlier summaries used
     log.debug("up %s, %d families, %d level frames", np.round(frame.up, 4), len(frame.families), len(frame.frames))
@@ -276,14 +277,20 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     return PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings, n_levels, frame)
 
 
-def finish_planes(candidates, *, settings, strip_px: int, dedupe_m: float, max_tilt_deg: float,
+DEDUPE_M = 0.15  # extract_planes' dedupe distance at qD 5 cm (x LevelSettings.unit_m)
+ON_PLANE_TOL_M = 0.01  # the off-plane rule's least tolerance at qD 5 cm (x LevelSettings.unit_m)
+
+
+def finish_planes(candidates, *, settings, strip_px: int, dedupe_m: float | None, max_tilt_deg: float,
                   timings: dict, walls_up=None) -> list["Plane"]:
     """The candidates' plane polygons, deduplicated and numbered (in memory and streamed alike);
     their times go into ``timings`` (polygons_s, dedupe_s).
 
     ``walls_up`` (a rotary scan's cloud: its up direction): the candidates are deduplicated on
     their fits first, then each wall's ends move onto the walls it meets (:func:`bound_walls`,
-    its time in corners_s), and only then are the polygons built."""
+    its time in corners_s), and only then are the polygons built. ``dedupe_m`` None:
+    :data:`DEDUPE_M` x ``settings.unit_m``."""
+    dedupe_m = DEDUPE_M * settings.unit_m if dedupe_m is None else dedupe_m
     if walls_up is not None:
         t = time.perf_counter()
         kept = _dedupe([_unbuilt_plane(img, e, family=fam) for img, e, fam in candidates], dedupe_m=dedupe_m,
@@ -688,6 +695,7 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
     # cells off the fitted planes (a neighbour crossing the slab at a shallow angle) out, then the
     # elements again: their outlines and fits without the neighbour (where any cell went)
     on_plane = _on_plane_mask(img, found, min_width_px=min_width_px, held_only=every_run,
+                              min_tol_m=ON_PLANE_TOL_M * settings.unit_m,
                               refill_px=int(settings.max_gap_m / settings.qd_m) if every_run else 0)
     if np.array_equal(on_plane, _union(found, on_plane.shape)):
         return found
@@ -763,12 +771,13 @@ def _relevel(select, img, e: Element, **opts):
     return new, best[0], [f for f in near if f is not best[0]]
 
 
-def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float = 0.01, sigmas: float = 4.0,
+def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float, sigmas: float = 4.0,
                    held_only: bool = False, refill_px: int = 0) -> np.ndarray:
     """The elements' cells whose mean point lies on the element's fitted plane, thin parts removed.
 
     A cell is off its plane when its distance from it exceeds ``sigmas`` robust standard
-    deviations (1.4826 MAD) of the element's cell distances, and at least ``min_tol_m``. Where a
+    deviations (1.4826 MAD) of the element's cell distances, and at least ``min_tol_m``
+    (:data:`ON_PLANE_TOL_M` x qD / 5 cm). Where a
     neighbouring surface meets a plane at a shallow angle (a 160-degree corner), it crosses the
     slab over several cells, wide enough to pass the thin-part opening; its cells lie off the plane.
 

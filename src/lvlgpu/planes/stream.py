@@ -376,7 +376,7 @@ def open_source(cloud, *, client=None):
 def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_points: int = CHUNK_POINTS,
                         client=None, image_cells: int = IMAGE_CELLS,
                         min_width_px: int = 2, max_tilt_deg: float = 10.0, strip_px: int = 1,
-                        dedupe_m: float = 0.15, min_coverage: float = 0.5, max_rms_m: float | None = None,
+                        dedupe_m: float | None = None, min_coverage: float = 0.5, max_rms_m: float | None = None,
                         min_density: float = 0.5, relevel_deg: float = 0.1, progress=None):
     """The planes of a cloud file, out of core: bit-identical to
     :func:`lvlgpu.planes.extract.extract_planes` on the same points in memory.
@@ -424,7 +424,7 @@ def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_p
     timings["sample_s"] = time.perf_counter() - t
     t = time.perf_counter()
     frame = find_frame(sample.points_for_frame, min_area_m2=settings.min_area_m2, backend=settings.backend,
-                       device=settings.device, rng=sample.rng)
+                       device=settings.device, rng=sample.rng, unit_m=settings.unit_m)
     timings["frame_s"] = time.perf_counter() - t
     timings["rotation_s"] = timings["frame_s"]
 
