@@ -30,34 +30,12 @@ from typing import Iterator
 import numpy as np
 
 from lvlgpu.errors import InputError
+from lvlgpu.io.cloud_types import CloudChunk  # noqa: F401  (also this module's name for it)
 from lvlgpu.io.files import reading_file
 
 log = logging.getLogger(__name__)
 
 CHUNK_POINTS = 1 << 20  # rows per chunk: 1 M points of a PLY's 15-byte records are 15 MB
-
-
-@dataclass(frozen=True, eq=False)
-class CloudChunk:
-    """Consecutive rows of a cloud file.
-
-    Attributes:
-        points: (n, 3) x, y, z in metres, C-contiguous; float32 where the file stores float32,
-            else float64 (the policy of :func:`lvlgpu.io.clouds.read_cloud`); finite rows only.
-        colors: (n, 3) uint8 RGB, or None when the file has no colour.
-        start: the file row of the chunk's first row.
-        rows: the file rows the chunk covers (n plus the non-finite rows dropped).
-        skipped_nonfinite: rows dropped because a coordinate was NaN or infinite.
-    """
-
-    points: np.ndarray
-    colors: np.ndarray | None
-    start: int
-    rows: int
-    skipped_nonfinite: int = 0
-
-    def __len__(self) -> int:
-        return len(self.points)
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
 
@@ -22,6 +21,7 @@ import numpy as np
 
 from lvlgpu.errors import InputError
 from lvlgpu.io.atomic import atomic_path
+from lvlgpu.io.cloud_types import Cloud  # noqa: F401  (also this module's name for it)
 from lvlgpu.io.files import reading_file
 from lvlgpu.io.pcd import read_pcd, write_pcd
 from lvlgpu.io.ply import COLOR_NAMES, loadtxt_quiet, read_ply, valid_property_name, write_ply
@@ -33,32 +33,6 @@ LAS_EXTRA_HINT = "reading or writing LAS/LAZ needs laspy: pip install 'lvlgpu[la
 _RESERVED = {"x", "y", "z", "red", "green", "blue", "rgb", "rgba"}
 # LAS stores integers times a scale: a power of two keeps the scaling exact in float64.
 LAS_SCALE = 2.0 ** -13  # about 0.12 mm
-
-
-@dataclass(frozen=True, eq=False)
-class Cloud:
-    """A point cloud read from a file.
-
-    Attributes:
-        points: (N, 3) x, y, z in metres; float32 where the file stores float32, else float64.
-        colors: (N, 3) uint8 RGB, or None when the file has no colour.
-        extra: further per-point properties, name -> (N,) array (PCD fields with COUNT > 1
-            give (N, COUNT)), in file order, in the file's dtype.
-        skipped_nonfinite: points dropped because a coordinate was NaN or infinite.
-        path: the file read.
-        skipped_invalid: points dropped because the scanner flagged them invalid (E57's
-            invalid states; a non-finite E57 point is counted here too).
-    """
-
-    points: np.ndarray
-    colors: np.ndarray | None
-    extra: dict[str, np.ndarray] = field(default_factory=dict)
-    skipped_nonfinite: int = 0
-    path: Path | None = None
-    skipped_invalid: int = 0
-
-    def __len__(self) -> int:
-        return len(self.points)
 
 
 def _suffix(path: Path, *, key: str | None = None) -> str:

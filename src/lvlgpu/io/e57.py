@@ -43,29 +43,7 @@ _CHILD = Path(__file__).with_name("e57_child.py")
 _HEADER_LIMIT = 1 << 26  # a metadata message larger than 64 MiB is not one the child sends
 
 
-try:  # the chunk type of the out-of-core readers (io/chunks.py, issue 25 part B)
-    from lvlgpu.io.chunks import CloudChunk
-except ImportError:  # pragma: no cover - the same fields, where io/chunks.py is not there
-    @dataclass(frozen=True, eq=False)
-    class CloudChunk:
-        """One chunk of a cloud read piece by piece.
-
-        Attributes:
-            points: (n, 3) x, y, z in metres (float64 for E57, in the common frame), all finite.
-            colors: (n, 3) uint8 RGB, or None when the file has no colour.
-            start: the file row of the chunk's first row (rows count every point, kept or not).
-            rows: rows of the file the chunk covers (n + skipped_nonfinite).
-            skipped_nonfinite: rows dropped (E57: flagged invalid or not finite).
-        """
-
-        points: np.ndarray
-        colors: np.ndarray | None
-        start: int
-        rows: int
-        skipped_nonfinite: int
-
-        def __len__(self) -> int:
-            return len(self.points)
+from lvlgpu.io.cloud_types import Cloud, CloudChunk  # the readers' types (io/chunks.py, io/clouds.py)
 
 
 @dataclass(frozen=True, eq=False)
@@ -487,8 +465,6 @@ def read_e57(path: str | os.PathLike):
     index of each point's scan in the file) when the file has several scans.
     ``skipped_invalid`` counts the points dropped (flagged invalid or non-finite).
     """
-    from lvlgpu.io.clouds import Cloud
-
     path = Path(path)
     scans, _, parts = _collect(path, DEFAULT_CHUNK_POINTS)
     blocks = [b for i in sorted(parts) for b in parts[i] if len(b.points)]

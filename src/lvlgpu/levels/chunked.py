@@ -26,7 +26,7 @@ import os
 
 import numpy as np
 
-from lvlgpu.levels.image import (AXIS_INDEX, IMAGE_AXES, CellMeans, LevelImage, _bincount_packed_colors,
+from lvlgpu.levels.cells import (AXIS_INDEX, IMAGE_AXES, CellMeans, LevelImage, _bincount_packed_colors,
                                  _float32_bounds, _image_from_means, _levelled_column, depth_bits,
                                  depth_of_sums, quantise_depth)
 

@@ -38,6 +38,7 @@ from lvlgpu.errors import InputError
 from lvlgpu.planes.elements import (CellMoments, Element, bound_by_line, cell_moment_sums, close_runs, close_scan_gaps,
                                     coverage_mask, fill_small_holes, filter_elements, label_elements,
                                     measure_elements, measure_elements_moments, moment_bits, remove_thin_parts)
+from lvlgpu.planes.passes import _cell_index, cell_centres, moment_bounds, slab_image_moments
 from lvlgpu.planes.polygons import PlaneMesh, plane_mesh, to_space, triangle_areas_3d
 from lvlgpu.planes.trace import trace_cell_edges
 
@@ -539,7 +540,6 @@ def array_slab_select(pts, cols):
     ``rot`` and its cell moments, by the out-of-core code on the arrays (so that a file's chunks
     give exactly the same)."""
     from lvlgpu.io.chunks import ArrayCloud
-    from lvlgpu.planes.stream import slab_image_moments
 
     cloud = ArrayCloud(pts, cols)
 
@@ -547,17 +547,6 @@ def array_slab_select(pts, cols):
         return slab_image_moments(cloud, rot, axis=axis, level_m=level_m, thickness_m=thickness_m, qd_m=qd_m)
 
     return select
-
-
-def cell_centres(img) -> np.ndarray:
-    """(H x W, 3) float64 the cells' centres on the level, in space, raster order."""
-    rows, cols = np.divmod(np.arange(img.height_px * img.width_px), img.width_px)
-    return img.cell_to_space(cols, rows, use_depth=False)
-
-
-def moment_bounds(img) -> tuple[int, float]:
-    """(points, bound) for :func:`moment_bits`: a point lies within qD + t of its cell's centre."""
-    return img.points, img.qd_m + img.thickness_m
 
 
 def image_moments(img, slab, slab_cols, a: np.ndarray, b: np.ndarray) -> CellMoments:
@@ -576,14 +565,6 @@ def image_moments(img, slab, slab_cols, a: np.ndarray, b: np.ndarray) -> CellMom
     if slab_cols is not None:
         color = _bincount_packed_colors(flat, np.asarray(slab_cols, np.uint8), size, int(count.max()))
     return CellMoments(count.astype(np.int64), s1, s2, color, centres, bits)
-
-
-def _cell_index(x: np.ndarray, origin: float, qd: float) -> np.ndarray:
-    """floor((x - origin) / qD) as int64: the rasteriser's ops, in its order."""
-    x = np.asarray(x, np.float64) - origin
-    x /= qd
-    np.floor(x, out=x)
-    return x.astype(np.int64)
 
 
 def _tilt_deg(normal, axis_dir) -> float:
