@@ -106,7 +106,17 @@ def run(args) -> int:
     keep_freed_memory()  # chunk columns and level images reuse freed pages (lvlgpu.engine.memory)
     if args.strip < 1:
         raise InputError(f"must be >= 1, got {args.strip}", key="--strip")
-    settings = level_settings_from_args(args)
+    radius = cloud_working_radius(args.cloud)
+    defaults = None
+    if radius is not None:
+        from lvlgpu.planes.scale import object_defaults
+
+        defaults = object_defaults(radius_m=radius)
+    settings = level_settings_from_args(args, defaults=defaults)
+    if defaults is not None:
+        log.info("%s: a turntable's cloud (working volume radius %.3g m): planes at qD %.3g mm, min area "
+                 "%.3g cm^2 (--qd / --min-area to change)", args.cloud, radius, settings.qd_m * 1e3,
+                 settings.min_area_m2 * 1e4)
     plan_settings = floor_plan_settings_from_args(args)
     out = Path(args.out)
     check_output_dir(out, flag="--out")
@@ -153,7 +163,10 @@ def run(args) -> int:
             "frame_steps_s": dict(result.frame.timings_s) if result.frame is not None else {},
             "writes_s": writes,
             "settings": {"qd_m": settings.qd_m, "min_area_m2": settings.min_area_m2,
+                         "scale": ("room" if radius is None else
+                                   {"working_radius_m": radius, "from": "turntable working volume"}),
                          "level_step_m": settings.level_step_m, "thickness_m": settings.thickness_m,
+                         "max_gap_m": settings.max_gap_m, "min_hole_m2": settings.min_hole_m2,
                          "polygons": settings.polygons, "strip_px": args.strip, "texture": args.texture,
                          "backend": settings.backend, "device": settings.device,
                          "chunk_points": args.chunk_points, "scheduler": args.scheduler},
@@ -179,6 +192,30 @@ def run(args) -> int:
     log.info("%s: %d planes, %.1f m^2, %.2f s", out, len(result.planes), summary["area_m2"],
              time.perf_counter() - t0)
     return 0
+
+
+def cloud_working_radius(cloud) -> float | None:
+    """The working volume's radius of a turntable's cloud, from the summary ``lvlgpu cloud``
+    wrote beside it (CLOUD.summary.json) or, for ``lvlgpu run``'s OUT/cloud.ply, OUT/summary.json;
+    None where neither records one (a room's cloud, a file from elsewhere: a room's scale). An
+    unreadable summary is no summary (the cloud itself is what the command reads)."""
+    import json
+    from pathlib import Path
+
+    from lvlgpu.cli.cloud import summary_path
+    from lvlgpu.planes.scale import working_radius_of_summary
+
+    path = Path(cloud)
+    for candidate in (summary_path(path), path.with_name("summary.json") if path.name == "cloud.ply" else None):
+        if candidate is None or not candidate.is_file():
+            continue
+        try:
+            radius = working_radius_of_summary(json.loads(candidate.read_text()))
+        except (OSError, ValueError, UnicodeDecodeError):
+            continue
+        if radius is not None:
+            return radius
+    return None
 
 
 def floor_plan_summary(plan) -> dict:

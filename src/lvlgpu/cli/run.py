@@ -43,8 +43,32 @@ def run(args) -> int:
     from lvlgpu.engine.job import run_scanset
 
     log = logging.getLogger("lvlgpu")
-    summary = run_scanset(args.scanset, args.out, cloud_settings=cloud_settings_from_args(args),
-                          level_settings=level_settings_from_args(args), report=not args.no_report)
+    cloud_settings = cloud_settings_from_args(args)
+    defaults = scanset_level_defaults(args.scanset, cloud_settings)
+    level_settings = level_settings_from_args(args, defaults=defaults)
+    if defaults is not None:  # what the planes stage takes, and why (summary.json's settings.levels too)
+        log.info("%s: a turntable's scan: planes at qD %.3g mm, min area %.3g cm^2 (from its working volume; "
+                 "--qd / --min-area to change)", args.scanset, level_settings.qd_m * 1e3,
+                 level_settings.min_area_m2 * 1e4)
+    summary = run_scanset(args.scanset, args.out, cloud_settings=cloud_settings,
+                          level_settings=level_settings, report=not args.no_report)
     log.info("%s: %d frames -> %d points, %d planes in %.1f s -> %s", args.scanset, summary["frames"],
              summary["points"], summary["planes"], summary["timings"]["total_s"], args.out)
     return 0
+
+
+def scanset_level_defaults(scanset_dir, cloud_settings):
+    """(qD, least area) of a turntable's scan set, from its working volume
+    (:func:`lvlgpu.planes.scale.object_defaults`); None for a rotary head's (a room's 5 cm, 1 m^2)."""
+    from lvlgpu.io.scanset import ScanSet
+
+    scan = ScanSet(scanset_dir)
+    if scan.config.scan.mount != "turntable":
+        return None
+    from lvlgpu.config import working_volume
+    from lvlgpu.engine.cloud import calibration_in_force
+    from lvlgpu.planes.scale import object_defaults
+
+    calibration, _ = calibration_in_force(scan, cloud_settings)
+    radius, _ = working_volume(scan.config.scan, calibration)
+    return object_defaults(radius_m=radius)

@@ -343,11 +343,44 @@ def sphere_modes(normals: np.ndarray, *, min_votes: int, radius_deg: float = 4.0
         m = m / np.linalg.norm(m)
         # the tail of a larger mode's votes (voxels across an edge) is not a direction of its own
         tail = any(c * tail_ratio > count and _angle_deg(m, d) <= tail_deg for d, c in modes)
+        if count >= min_votes and not tail and count < large_share * len(normals) \
+                and _spread_mode(normals, m, radius_deg, count):
+            tail = True  # a curved surface's band of normals, not a family
         if count >= min_votes and not tail:
             modes.append((m, count))
         votes -= near[members].sum(axis=0)
         alive &= ~members
     return modes
+
+
+SPREAD_SHARE = 0.1  # a mode with this share of its votes again on both sides beyond it is a curve's band
+SPREAD_BALANCE = 0.4  # ... and the sides within this ratio of each other (office1's walls: 0.25 is too loose)
+
+
+def _spread_mode(others: np.ndarray, m: np.ndarray, radius_deg: float, count: int) -> bool:
+    """Whether a mode is a point of a band of normals (a cylinder's: a turntable's rim, a
+    column) rather than a family: beyond its votes (1.5 to 3 radii from it) the other normals
+    hold at least :data:`SPREAD_SHARE` of its count on *both* sides along their main spread, the
+    two sides within :data:`SPREAD_BALANCE` of each other (all
+    the normals, those of modes taken before too: a band taken mode by mode stays a band).
+
+    A plane family's normals are a concentration: what lies beyond it is a neighbouring family
+    (on one side: the atlanta room's walls 11.5 degrees apart) or the thin tails of voxels across
+    its edges. A cylinder's normals are spread evenly along a great circle, so each of its modes
+    has as many beyond it on both sides; its slabs would cut tangent strips off the curve."""
+    if len(others) == 0:
+        return False
+    cos_in, cos_out = math.cos(math.radians(1.5 * radius_deg)), math.cos(math.radians(3.0 * radius_deg))
+    dot = others @ m
+    ring = (np.abs(dot) < cos_in) & (np.abs(dot) >= cos_out)
+    if np.count_nonzero(ring) < 2 * SPREAD_SHARE * count:
+        return False
+    v = others[ring] * np.sign(dot[ring])[:, None]
+    d = v - (v @ m)[:, None] * m[None, :]  # the ring's offsets from the mode, in its tangent plane
+    side = d @ _principal_axis(d)
+    lo, hi = sorted((np.count_nonzero(side < 0), np.count_nonzero(side > 0)))
+    # even on both sides, as a band is (a neighbouring family or an edge's tail is on one)
+    return bool(lo >= SPREAD_SHARE * count and lo >= SPREAD_BALANCE * hi)
 
 
 # ---------------------------------------------------------------------------------------------

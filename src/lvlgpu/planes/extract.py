@@ -667,7 +667,7 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
         labels = _large_labels(labels, min_cells=settings.min_area_m2 / settings.qd_m ** 2)
         elems = measure_elements_moments(labels, qd_m=settings.qd_m, moments=moments)
         return [e for e in filter_elements(elems, min_area_m2=settings.min_area_m2, min_points=3, max_rms_m=max_rms_m)
-                if _tilt_deg(e.normal, axis_dir) <= max_tilt_deg and e.points >= min_density * e.cells
+                if _tilt_deg(e.normal, axis_dir) <= max_tilt_deg and _dense(e, img, min_density, frames)
                 and (frames is None or _lines_in(e, frames) >= _MIN_LINES)]
 
     found = planes_of(label_elements(mask)[0])
@@ -684,6 +684,22 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
 
 
 _MIN_LINES = 3  # the scan lines an element of a rotary scan's cloud needs
+HELD_SHARE = 0.2  # a rotary scan's element whose cells hold points this often is a surface, however few
+
+
+def _dense(e: Element, img, min_density: float, frames) -> bool:
+    """Whether an element holds enough points to be a surface: ``min_density`` points a cell on
+    average, or (a rotary scan's cloud: ``frames`` given) points in at least :data:`HELD_SHARE`
+    of its cells. A scan's rows can lie farther apart than qD along its lines (a turntable's
+    table top at qD 1 mm: rows 2-3 mm apart, 0.4 points a cell, though its lines sweep it all);
+    a few stray lines joined across a void by the gap closing hold points in a few of its cells."""
+    if e.points >= min_density * e.cells:
+        return True
+    if frames is None:
+        return False
+    r0, c0, r1, c1 = e.bbox
+    held = np.count_nonzero(img.count[r0:r1, c0:c1][e.mask] > 0)
+    return held >= HELD_SHARE * e.cells
 
 
 def _lines_in(e: Element, frames) -> int:
