@@ -326,3 +326,66 @@ def test_turntable_scan_registers_without_a_prior(small_turntable):
     (tt,) = load_input(str(small_turntable.root))
     assert tt.kind == "scanset" and not tt.has_pose and tt.prior is None
     assert tt.scan is not None and len(tt.scan[0]) == len(tt.points)
+
+
+# -- issue 31: the planes stage at an object's scale -------------------------------------------
+
+def _visible_disc_m2(scene) -> float:
+    """The table top the camera can see: its disc less the cylinder's footprint (the sphere
+    touches it at a point)."""
+    return np.pi * (scene.table_radius_m ** 2 - scene.cylinder_radius_m ** 2)
+
+
+@pytest.mark.slow
+def test_run_with_no_options_finds_the_table_top(turntable_scan, tmp_path, capsys):
+    """`lvlgpu run` on the turntable's scan set, no options: qD and min area from the working
+    volume (1 mm, 1 cm^2, printed and in summary.json), the table top level within 0.2 degrees of
+    the axis at its height.
+
+    Its area: the rendered cloud covers 82 % of the top's 5 mm cells (the laser's own lines,
+    sim.turntable.turntable_lines, cover 96 %: the stripe is lost on the markers and in bands
+    beside the objects' feet, issue 30), and two of those bands run from the cylinder to the rim,
+    so the top is two planes. Together they must hold 65-105 % of the visible disc (measured 69 %);
+    the 5 % of the issue holds on the laser's truth (tests/test_turntable_positions.py)."""
+    import logging
+
+    out = tmp_path / "out"
+    logging.getLogger("lvlgpu").setLevel(logging.INFO)
+    rc, err = _cli(capsys, "run", str(turntable_scan.root), "-o", str(out), "--no-report")
+    assert rc == 0, err
+    assert "qD 1 mm, min area 1 cm^2" in err
+    summary = json.loads((out / "summary.json").read_text())
+    levels = summary["settings"]["levels"]
+    assert levels["qd_m"] == pytest.approx(0.001) and levels["min_area_m2"] == pytest.approx(1e-4)
+    assert levels["max_gap_m"] == pytest.approx(0.005) and levels["level_step_m"] == pytest.approx(0.0004)
+    planes = json.loads((out / "planes.json").read_text())["planes"]
+    top = [p for p in planes if abs(p["normal"][2]) >= np.cos(np.radians(0.2)) and abs(p["offset_m"]) <= 1e-3]
+    assert top, [(p["normal"], p["offset_m"]) for p in planes]
+    area = sum(p["area_m2"] for p in top)
+    disc = _visible_disc_m2(turntable_scan.scene)
+    assert 0.65 * disc <= area <= 1.05 * disc, (area, disc)
+    assert summary["timings"]["planes_s"] <= 5.0  # a loose bound: the benchmark is scripts/bench_planes.py --turntable
+
+
+def test_planes_of_a_turntable_cloud_take_the_object_scale(small_turntable, tmp_path, capsys):
+    """`lvlgpu planes` on the cloud `lvlgpu cloud` wrote from a turntable's scan set reads its
+    working volume from CLOUD.summary.json (qD 1 mm, 1 cm^2); --qd wins; a cloud without such a
+    summary keeps a room's 5 cm and 1 m^2."""
+    cloud = tmp_path / "t.ply"
+    rc, err = _cli(capsys, "-q", "cloud", str(small_turntable.root), "-o", str(cloud))
+    assert rc == 0, err
+    rc, err = _cli(capsys, "-q", "planes", str(cloud), "-o", str(tmp_path / "p"), "--no-report", "--no-preview")
+    assert rc == 0, err
+    settings = json.loads((tmp_path / "p" / "summary.json").read_text())["settings"]
+    assert settings["qd_m"] == pytest.approx(0.001) and settings["min_area_m2"] == pytest.approx(1e-4)
+    assert settings["scale"]["working_radius_m"] == pytest.approx(0.125)
+    rc, err = _cli(capsys, "-q", "planes", str(cloud), "-o", str(tmp_path / "q"), "--no-report", "--no-preview",
+                   "--qd", "0.002")
+    settings = json.loads((tmp_path / "q" / "summary.json").read_text())["settings"]
+    assert settings["qd_m"] == 0.002 and settings["min_area_m2"] == pytest.approx(1e-4)
+    assert settings["level_step_m"] == pytest.approx(0.0008)
+    bare = tmp_path / "bare.ply"
+    shutil.copy(cloud, bare)
+    rc, err = _cli(capsys, "-q", "planes", str(bare), "-o", str(tmp_path / "r"), "--no-report", "--no-preview")
+    settings = json.loads((tmp_path / "r" / "summary.json").read_text())["settings"]
+    assert (settings["qd_m"], settings["min_area_m2"], settings["scale"]) == (0.05, 1.0, "room")
