@@ -22,6 +22,14 @@ CLI of another revision (a temporary `git worktree add`, the same environment, o
 differs) in the same rounds: the JSON gets the per-round ratios ours / REV (median, range) and
 both trees' start-up (`lvlgpu --version`).
 
+    .venv/bin/python scripts/bench_planes.py --turntable [--repeats 5] [--json bench_planes_turntable.json]
+
+--turntable: the planes of the simulated turntable's scan (sim.turntable.turntable_lines: the
+turntable preset's 320 steps, a box on the table, the table frame, in metres) at the object
+defaults `lvlgpu run` takes there (planes.scale.object_defaults: qD 1 mm, 1 cm^2), in this
+process: the median of --repeats after a warm-up, with the cores this process may use, the
+machine's load, and what was found (the table top's tilt and area, the planes).
+
     .venv/bin/python scripts/bench_planes.py --huge [--huge-points 100000000] [--dask-workers 2]
         [--json bench_planes_huge.json]
 
@@ -203,6 +211,42 @@ def _dask_run(ply: str, out: str, workers: int, local_json: str) -> dict:
     return run
 
 
+def turntable_main(args) -> int:
+    """--turntable: see the module's docstring."""
+    import math
+
+    from bench_compare import load
+
+    from lvlgpu.config import LevelSettings
+    from lvlgpu.planes.extract import extract_planes
+    from lvlgpu.planes.scale import object_defaults
+    from lvlgpu.sim.turntable import TurntableScene, turntable_config, turntable_lines
+
+    config = turntable_config()
+    radius = config.scan.working_radius_m or config.calibration.working_radius_m
+    qd, area = object_defaults(radius_m=radius)
+    scene = TurntableScene(objects=("box",), box_xy_m=(0.02, -0.01), box_size_m=(0.07, 0.05, 0.04), box_yaw_deg=20.0)
+    lines = turntable_lines(config, scene, seed=0)
+    settings = LevelSettings(qd_m=qd, min_area_m2=area)
+    run = lambda: extract_planes(lines.points, settings=settings, scan=(lines.frame, lines.row))  # noqa: E731
+    machine = load()
+    median, times, result = _median_time(run, args.repeats)
+    top = [r for r in result.records if abs(r["normal"][2]) > math.cos(math.radians(0.2)) and abs(r["offset_m"]) < qd]
+    disc = math.pi * scene.table_radius_m ** 2 - scene.box_size_m[0] * scene.box_size_m[1]
+    report = {"points": int(len(lines.points)), "qd_m": qd, "min_area_m2": area, "median_s": median,
+              "times_s": [round(t, 4) for t in times], "cores": len(os.sched_getaffinity(0)),
+              "machine_start": machine, "machine_end": load(), "planes": len(result.records),
+              "table_top_m2": [r["area_m2"] for r in top], "visible_disc_m2": disc,
+              "stages_s": {k: round(v, 4) for k, v in result.timings_s.items()},
+              "when": time.strftime("%Y-%m-%d %H:%M:%S")}
+    print(f"turntable planes: {len(lines.points)} points, qD {qd * 1e3:.2g} mm, {len(result.records)} planes, "
+          f"median {median:.3f} s ({', '.join(f'{t:.3f}' for t in times)}) on {report['cores']} cores; table top "
+          f"{[round(a * 1e4, 1) for a in report['table_top_m2']]} cm^2 of a visible {disc * 1e4:.1f}")
+    with open(args.json, "w") as fh:
+        json.dump(report, fh, indent=2)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--json", default=None)
@@ -213,11 +257,15 @@ def main() -> int:
                     help="time the whole `lvlgpu planes` CLI against Open3D, in fresh processes")
     ap.add_argument("--compare", default=None, metavar="REV",
                     help="with --cli: also the CLI of this git revision, interleaved; ratios in the JSON")
+    ap.add_argument("--turntable", action="store_true", help="the turntable's planes at the object defaults")
     ap.add_argument("--huge", action="store_true", help="out of core: 1 M, 10 M and --huge-points from PLY files")
     ap.add_argument("--huge-points", type=int, default=100_000_000)
     ap.add_argument("--dask-workers", type=int, default=0)
     ap.add_argument("--huge-ply", help="the largest cloud already written (by _write_room_ply; kept)")
     args = ap.parse_args()
+    if args.turntable:
+        args.json = args.json or "bench_planes_turntable.json"
+        return turntable_main(args)
     if args.huge:
         args.json = args.json or "bench_planes_huge.json"
         huge(args)
