@@ -59,16 +59,27 @@ def run(args) -> int:
 
 def scanset_level_defaults(scanset_dir, cloud_settings):
     """(qD, least area) of a turntable's scan set, from its working volume
-    (:func:`lvlgpu.planes.scale.object_defaults`); None for a rotary head's (a room's 5 cm, 1 m^2)."""
-    from lvlgpu.io.scanset import ScanSet
+    (:func:`lvlgpu.planes.scale.object_defaults`); None for a rotary head's (a room's 5 cm, 1 m^2).
 
-    scan = ScanSet(scanset_dir)
-    if scan.config.scan.mount != "turntable":
+    Only scan.toml is read (the frames are the run's to open and check); a scan set it cannot read
+    gets None here and the run's own error."""
+    from pathlib import Path
+
+    from lvlgpu.config import load_scanset_config, working_volume
+    from lvlgpu.errors import InputError
+    from lvlgpu.io.scanset import SCAN_TOML
+
+    toml = Path(scanset_dir) / SCAN_TOML
+    try:
+        config = load_scanset_config(toml) if toml.is_file() else None
+    except (InputError, OSError):
         return None
-    from lvlgpu.config import working_volume
-    from lvlgpu.engine.cloud import calibration_in_force
+    if config is None or config.scan.mount != "turntable":
+        return None
+    calibration = cloud_settings.calibration or config.calibration
+    if calibration is None:
+        return None
     from lvlgpu.planes.scale import object_defaults
 
-    calibration, _ = calibration_in_force(scan, cloud_settings)
-    radius, _ = working_volume(scan.config.scan, calibration)
+    radius, _ = working_volume(config.scan, calibration)
     return object_defaults(radius_m=radius)
