@@ -12,8 +12,8 @@ of the rig's working volume, radius 12.5 cm: qD 1 mm, min area 1 cm^2; every oth
 qD):
 
 - every box face the stripe covers by >= 2 cm^2 is found, its area within 30 % of its covered band
-  (between neighbouring lines at most the gap closing's limit + two cells apart, as for a room's
-  walls);
+  (between neighbouring frames' lines at most the closing's cap, 4 x the gap limit, + two cells
+  apart, as for a room's walls);
 - the table top is one plane within 0.2 degrees of the axis, its area within 5 % of the visible
   disc (the table's disc less the box's footprint);
 - at most 3 cm^2 in all lies off a true surface in planes >= 1 cm^2 (the table's top and the box's
@@ -36,7 +36,7 @@ import pytest
 
 from lvlgpu.config import LevelSettings
 from lvlgpu.planes.elements import scan_max_gap_m
-from lvlgpu.planes.extract import extract_planes
+from lvlgpu.planes.extract import LINE_CAP, extract_planes
 from lvlgpu.planes.scale import object_defaults
 from lvlgpu.sim.turntable import BOX_FACES, SURFACE_NAMES, TABLE, TurntableScene, turntable_config, turntable_lines
 
@@ -160,7 +160,9 @@ def _problems(scene, lines, records, max_gap_m: float) -> list[str]:
     bad = []
     for code in BOX_FACES:
         n, off, _, _ = _face_frame(scene, code)
-        bands = covered_bands_m2(lines, scene, code, max_gap_m=max_gap_m + LINE_CELLS_M)
+        # neighbouring frames' lines join up to the closing's cap (line_cap_px), as for a room's
+        # walls (tests/test_scan_positions.py); the bands here are of neighbouring frames only
+        bands = covered_bands_m2(lines, scene, code, max_gap_m=LINE_CAP * max_gap_m + LINE_CELLS_M)
         # the bands that must be planes (over min_area at the tolerance's low end) and those that
         # may be (at its high end), as for a room's walls
         covered = sum(a for a in bands if a * (1.0 - AREA_TOLERANCE) > OFF_SURFACE_M2)
