@@ -145,3 +145,16 @@ def test_shrunk_room_with_room_lengths_is_not_found(box_room):
     frame = find_frame(box_room[0] * s, min_area_m2=s * s)  # a room's voxels: 0.1-0.6 m on a 25 cm cloud
     got = extract_planes(box_room[0] * s, settings=settings, frame=frame).records
     assert len(got) < 7
+
+
+def test_find_rotation_is_scale_free():
+    """The paper's R(h, v) search, in units of qD / 5 cm, likewise (the box room turned 23 degrees
+    and tilted 4, not moved: R(h, v) takes tilts under 10 degrees)."""
+    from lvlgpu.levels.rotation import find_rotation
+
+    pts, _, truth = sample_room_cloud(60_000, yaw_deg=23.0, tilt_deg=4.0, noise_m=0.002, seed=5)
+    full = find_rotation(pts)
+    assert (full.h_deg, full.v_deg) == pytest.approx(tuple(truth["rotation_deg"]), abs=0.1)
+    for s in SCALES:
+        got = find_rotation(pts * s, unit_m=s)
+        assert (got.h_deg, got.v_deg) == pytest.approx((full.h_deg, full.v_deg), abs=1e-6)

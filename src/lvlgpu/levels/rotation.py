@@ -395,8 +395,12 @@ def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_ti
                   coarse_step_deg: float = 1.0, tolerance_deg: float = 0.05, bin_m: float = 0.05,
                   min_bin_m: float = 0.005, max_points: int = 50_000, coarse_points: int = 5_000,
                   family_ratio: float = 0.25, family_separation_deg: float = 5.0,
-                  voxel_m: float | None = 0.05, seed: int = 0) -> RotationResult:
+                  voxel_m: float | None = 0.05, seed: int = 0, unit_m: float = 1.0) -> RotationResult:
     """Find R(h, v) that makes the dominant planes perpendicular to the axes.
+
+    Scale-free with ``unit_m`` (qD / 5 cm, as :func:`lvlgpu.levels.frame.find_frame`): the points
+    are divided by it first, so ``bin_m``, ``min_bin_m`` and ``voxel_m`` (room-sized defaults)
+    are in its units; a cloud shrunk by s with ``unit_m`` = s gives the same (h, v).
 
     Args:
         points: (N, 3) cloud, metres (non-finite rows are ignored).
@@ -414,6 +418,7 @@ def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_ti
         voxel_m: thin the cloud to one point per voxel of this edge first (even density);
             None keeps every point.
         seed: seed of the subsample (the result is deterministic).
+        unit_m: the length unit of the bins and the voxel, metres (> 0).
 
     Returns:
         RotationResult with the dominant (h, v), h in (-45, 45], and every family found.
@@ -427,6 +432,10 @@ def find_rotation(points, *, backend: str = "numpy", device: str = "cpu", max_ti
             raise InputError(f"must be a positive number, got {val!r}", key=name)
     if max_tilt_deg >= 45:
         raise InputError("must be below 45 degrees", key="max_tilt_deg")
+    if not (isinstance(unit_m, (int, float)) and math.isfinite(unit_m) and unit_m > 0):
+        raise InputError(f"must be a positive number, got {unit_m!r}", key="unit_m")
+    if unit_m != 1.0:  # the bins and the voxel are in units of unit_m
+        points = np.asarray(points, np.float64) / float(unit_m)
     bk = get_backend(backend, device)
     pts, host, radius = _prepare(points, max_points, seed, bk, voxel_m)
     heads: dict[int, _Sample] = {}
