@@ -17,12 +17,11 @@ qD):
 - the table top is one plane within 0.2 degrees of the axis, its area within 5 % of the visible
   disc (the table's disc less the box's footprint);
 - at most 3 cm^2 in all lies off a true surface in planes >= 1 cm^2 (the table's top and the box's
-  faces: normal within 2 degrees, the centre within 2 qD of the plane). Measured: 17 of the 20
-  placements have none; three have one plane of 1.5-2.7 cm^2, a slab of the box's own wall
-  family (or one the rim gives) across the box's vertical edge or the rim's foot. The table's rim is a cylinder 1.2 cm deep: the
+  faces: normal within 2 degrees, the centre within 2 qD of the plane). Measured: none at any of
+  the 20 placements (the table top within -0.05..+0.74 % of the visible disc). The table's rim is a cylinder 1.2 cm deep: the
   level frames' slabs cut strips of 2-3 cm^2 off it where it is tangent to them (its normals make
   no family, :func:`lvlgpu.levels.frame._spread_mode`, but the box's families' slabs touch it). Those
-  lie on the rim and are counted apart: at most ten (measured: 4-10; a curvature test is not
+  lie on the rim and are counted apart: at most eight (measured: 4-6; a curvature test is not
   built, docs/planes.md).
 """
 
@@ -48,7 +47,7 @@ OFF_SURFACE_M2 = MIN_AREA_M2
 ON_PLANE_M = 2.0 * QD_M
 TABLE_TILT_DEG = 0.2
 TABLE_AREA_TOLERANCE = 0.05
-MAX_RIM_STRIPS = 10
+MAX_RIM_STRIPS = 8
 OFF_SURFACE_BUDGET_M2 = 3.0 * MIN_AREA_M2
 # the sheet holds the table's axis, so a side whose plane passes d from the axis is met at
 # sin(angle) = d / (distance along the face): its lines' spacing grows as 1 / sin^2 along it and

@@ -318,7 +318,7 @@ def sphere_modes(normals: np.ndarray, *, min_votes: int, radius_deg: float = 4.0
     near = np.abs(n32 @ dirs.T) >= cos_r  # (M, K) bool
     votes = near.sum(axis=0).astype(np.int64)
     alive = np.ones(len(normals), bool)
-    modes = []
+    modes, bands = [], []
     while len(modes) < max_modes:
         k = int(np.argmax(votes))
         if votes[k] < min_votes // 2:  # a grid cell sees part of a mode: its mean shift gathers the rest
@@ -346,11 +346,21 @@ def sphere_modes(normals: np.ndarray, *, min_votes: int, radius_deg: float = 4.0
         if count >= min_votes and not tail and count < large_share * len(normals) \
                 and _spread_mode(normals, m, radius_deg, count):
             tail = True  # a curved surface's band of normals, not a family
+            bands.append(m)
         if count >= min_votes and not tail:
             modes.append((m, count))
         votes -= near[members].sum(axis=0)
         alive &= ~members
-    return modes
+    return _without_band_ends(modes, bands, radius_deg, large_share * len(normals))
+
+
+def _without_band_ends(modes: list, bands: list, radius_deg: float, large: float) -> list:
+    """The modes less the ends of bands: a mode (under ``large`` votes) within 3 radii of a
+    mode :func:`_spread_mode` found to be a band's point is that band's too (a band the box on a
+    turntable interrupts ends in modes whose rings are one-sided). Families are never band points
+    (office1's walls, the atlanta room's), so none of theirs is near one."""
+    reach = math.cos(math.radians(3.0 * radius_deg))
+    return [(m, c) for m, c in modes if c >= large or not any(abs(float(b @ m)) >= reach for b in bands)]
 
 
 SPREAD_SHARE = 0.1  # a mode with this share of its votes again on both sides beyond it is a curve's band
