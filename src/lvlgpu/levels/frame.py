@@ -318,7 +318,7 @@ def sphere_modes(normals: np.ndarray, *, min_votes: int, radius_deg: float = 4.0
     near = np.abs(n32 @ dirs.T) >= cos_r  # (M, K) bool
     votes = near.sum(axis=0).astype(np.int64)
     alive = np.ones(len(normals), bool)
-    modes = []
+    modes, bands = [], []
     while len(modes) < max_modes:
         k = int(np.argmax(votes))
         if votes[k] < min_votes // 2:  # a grid cell sees part of a mode: its mean shift gathers the rest
@@ -343,11 +343,54 @@ def sphere_modes(normals: np.ndarray, *, min_votes: int, radius_deg: float = 4.0
         m = m / np.linalg.norm(m)
         # the tail of a larger mode's votes (voxels across an edge) is not a direction of its own
         tail = any(c * tail_ratio > count and _angle_deg(m, d) <= tail_deg for d, c in modes)
+        if count >= min_votes and not tail and count < large_share * len(normals) \
+                and _spread_mode(normals, m, radius_deg, count):
+            tail = True  # a curved surface's band of normals, not a family
+            bands.append(m)
         if count >= min_votes and not tail:
             modes.append((m, count))
         votes -= near[members].sum(axis=0)
         alive &= ~members
-    return modes
+    return _without_band_ends(modes, bands, radius_deg, large_share * len(normals))
+
+
+def _without_band_ends(modes: list, bands: list, radius_deg: float, large: float) -> list:
+    """The modes less the ends of bands: a mode (under ``large`` votes) within 3 radii of a
+    mode :func:`_spread_mode` found to be a band's point is that band's too (a band the box on a
+    turntable interrupts ends in modes whose rings are one-sided). Families are never band points
+    (office1's walls, the atlanta room's), so none of theirs is near one."""
+    reach = math.cos(math.radians(3.0 * radius_deg))
+    return [(m, c) for m, c in modes if c >= large or not any(abs(float(b @ m)) >= reach for b in bands)]
+
+
+SPREAD_SHARE = 0.1  # a mode with this share of its votes again on both sides beyond it is a curve's band
+SPREAD_BALANCE = 0.4  # ... and the sides within this ratio of each other (office1's walls: 0.25 is too loose)
+
+
+def _spread_mode(others: np.ndarray, m: np.ndarray, radius_deg: float, count: int) -> bool:
+    """Whether a mode is a point of a band of normals (a cylinder's: a turntable's rim, a
+    column) rather than a family: beyond its votes (1.5 to 3 radii from it) the other normals
+    hold at least :data:`SPREAD_SHARE` of its count on *both* sides along their main spread, the
+    two sides within :data:`SPREAD_BALANCE` of each other (all
+    the normals, those of modes taken before too: a band taken mode by mode stays a band).
+
+    A plane family's normals are a concentration: what lies beyond it is a neighbouring family
+    (on one side: the atlanta room's walls 11.5 degrees apart) or the thin tails of voxels across
+    its edges. A cylinder's normals are spread evenly along a great circle, so each of its modes
+    has as many beyond it on both sides; its slabs would cut tangent strips off the curve."""
+    if len(others) == 0:
+        return False
+    cos_in, cos_out = math.cos(math.radians(1.5 * radius_deg)), math.cos(math.radians(3.0 * radius_deg))
+    dot = others @ m
+    ring = (np.abs(dot) < cos_in) & (np.abs(dot) >= cos_out)
+    if np.count_nonzero(ring) < 2 * SPREAD_SHARE * count:
+        return False
+    v = others[ring] * np.sign(dot[ring])[:, None]
+    d = v - (v @ m)[:, None] * m[None, :]  # the ring's offsets from the mode, in its tangent plane
+    side = d @ _principal_axis(d)
+    lo, hi = sorted((np.count_nonzero(side < 0), np.count_nonzero(side > 0)))
+    # even on both sides, as a band is (a neighbouring family or an edge's tail is on one)
+    return bool(lo >= SPREAD_SHARE * count and lo >= SPREAD_BALANCE * hi)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -588,8 +631,15 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
                mode_radius_deg: float = 4.0,
                parallel_deg: float = 3.0, merge_deg: float = 1.0, refine_points: int = 20_000,
                tolerance_deg: float = 0.02, hv_tolerance_deg: float = 0.05, seed: int = 0,
-               rng: np.random.Generator | None = None, scan=None) -> Frame:
+               rng: np.random.Generator | None = None, scan=None, unit_m: float = 1.0) -> Frame:
     """Find the up direction, the wall families and the slanted planes' directions of a cloud.
+
+    Scale-free: the search's lengths (the voxels' 0.1-0.6 m, the density grid's 0.2 m, the
+    refinement's 2 cm to 4 mm bins, the scan normals' baselines) are room-sized constants in
+    units of ``unit_m`` metres (the planes' qD / 5 cm, :attr:`lvlgpu.config.LevelSettings.unit_m`):
+    the points are divided by it first, so a cloud shrunk by s with ``unit_m`` and
+    ``min_area_m2`` shrunk alike (s, s^2) gives the same directions, to rounding. At 1.0 (qD 5 cm)
+    nothing is divided.
 
     Args:
         points: (N, 3) metres, any frame (non-finite rows are ignored).
@@ -611,6 +661,7 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
         scan: optional (frame, row) arrays, (N,) each: a rotary scan's organisation. The normals
             then come from each point's neighbours in the frames before and after
             (:func:`scan_normals`), which span the surface where a voxel holds one scan line.
+        unit_m: the length unit of the search's constants, metres (above; > 0).
 
     Returns:
         A :class:`Frame`.
@@ -627,12 +678,17 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
         pts = pts[finite]
     if len(pts) < 10:
         raise InputError(f"need at least 10 finite points, got {len(pts)}", key="points")
+    unit = float(unit_m) if isinstance(unit_m, (int, float, np.floating)) else math.nan
+    if not (math.isfinite(unit) and unit > 0):
+        raise InputError(f"must be a number > 0, got {unit_m!r}", key="unit_m")
+    min_area_m2 = min_area_m2 / (unit * unit)  # in units^2, as the points below
+    normal_voxel_m = None if normal_voxel_m is None else normal_voxel_m / unit
     timings = {}
     t = time.perf_counter()
     point_normals = None
     if scan is not None:  # before the subsample: a point's neighbours are the scan's, all of them
         frame_ids, rows = (np.asarray(a)[finite] for a in scan)
-        point_normals = scan_normals(pts.astype(np.float64), frame_ids, rows)
+        point_normals = scan_normals(_in_units(pts, unit), frame_ids, rows)
     if scan is not None and rng is not None:
         raise InputError("scan normals need the whole cloud, not a subsample drawn already", key="scan")
     if rng is None:  # else ``points`` is frame_sample's subsample, drawn while streaming
@@ -640,7 +696,7 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
         if pick is not None:
             pts = pts[pick]
             point_normals = None if point_normals is None else point_normals[pick]
-    pts = pts.astype(np.float64)
+    pts = _in_units(pts, unit)
     # the voxel grid and the sphere's vote grid are laid in the cloud's own principal axes, so a
     # rigidly moved cloud gets the same voxels, normals and modes (equivariance), not a grid
     # that depends on the frame the cloud arrived in
@@ -728,6 +784,14 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
     frames = level_frames(up, families, hv_tolerance_deg=hv_tolerance_deg)
     timings["total_s"] = time.perf_counter() - t0
     return Frame(up, families, frames, timings)
+
+
+def _in_units(points: np.ndarray, unit: float) -> np.ndarray:
+    """The points in float64 units of ``unit`` metres (a copy; not divided at 1.0)."""
+    pts = np.asarray(points).astype(np.float64)
+    if unit != 1.0:
+        pts /= unit
+    return pts
 
 
 def frame_sample(n: int, *, max_points: int = 200_000, seed: int = 0):

@@ -38,6 +38,7 @@ from lvlgpu.errors import InputError
 from lvlgpu.planes.elements import (CellMoments, Element, bound_by_line, cell_moment_sums, close_runs, close_scan_gaps,
                                     coverage_mask, fill_small_holes, filter_elements, label_elements,
                                     measure_elements, measure_elements_moments, moment_bits, remove_thin_parts)
+from lvlgpu.planes.passes import _cell_index, cell_centres, moment_bounds, slab_image_moments
 from lvlgpu.planes.polygons import PlaneMesh, plane_mesh, to_space, triangle_areas_3d
 from lvlgpu.planes.trace import trace_cell_edges
 
@@ -198,7 +199,7 @@ def _overlap(a: "Plane", b: "Plane") -> float:
 def extract_planes(points, colors=None, *, settings: LevelSettings | None = None,
                    progress: Callable | None = None,
                    min_width_px: int = 2, max_tilt_deg: float = 10.0, strip_px: int = 1,
-                   dedupe_m: float = 0.15, min_coverage: float = 0.5, frame=None,
+                   dedupe_m: float | None = None, min_coverage: float = 0.5, frame=None,
                    max_rms_m: float | None = None, min_density: float = 0.5,
                    relevel_deg: float = 0.1, scan=None) -> PlanesResult:
     """Find the planes of a cloud.
@@ -215,7 +216,8 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
         min_width_px: parts of the level images narrower than this (cells) are removed first.
         max_tilt_deg: an element's fitted normal must lie within this of its scanning axis.
         strip_px: strip width nS of ``--polygons strips``.
-        dedupe_m: two planes of one axis closer than this that overlap are one plane.
+        dedupe_m: two planes of one axis closer than this that overlap are one plane (default
+            :data:`DEDUPE_M` x ``settings.unit_m``: 0.15 m at qD 5 cm).
         min_coverage: cells holding fewer than this fraction of their neighbours' points (cells
             the outline cuts) are left out of the elements (:func:`coverage_mask`); 0 keeps all.
         frame: a :class:`lvlgpu.levels.frame.Frame` to use instead of searching for one.
@@ -251,7 +253,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     t = time.perf_counter()
     if frame is None:
         frame = find_frame(pts, min_area_m2=settings.min_area_m2, backend=settings.backend,
-                           device=settings.device, scan=scan)
+                           device=settings.device, scan=scan, unit_m=settings.unit_m)
     timings["frame_s"] = time.perf_counter() - t
     timings["rotation_s"] = timings["frame_s"]  # the name earlier summaries used
     log.debug("up %s, %d families, %d level frames", np.round(frame.up, 4), len(frame.families), len(frame.frames))
@@ -276,14 +278,20 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     return PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings, n_levels, frame)
 
 
-def finish_planes(candidates, *, settings, strip_px: int, dedupe_m: float, max_tilt_deg: float,
+DEDUPE_M = 0.15  # extract_planes' dedupe distance at qD 5 cm (x LevelSettings.unit_m)
+ON_PLANE_TOL_M = 0.01  # the off-plane rule's least tolerance at qD 5 cm (x LevelSettings.unit_m)
+
+
+def finish_planes(candidates, *, settings, strip_px: int, dedupe_m: float | None, max_tilt_deg: float,
                   timings: dict, walls_up=None) -> list["Plane"]:
     """The candidates' plane polygons, deduplicated and numbered (in memory and streamed alike);
     their times go into ``timings`` (polygons_s, dedupe_s).
 
     ``walls_up`` (a rotary scan's cloud: its up direction): the candidates are deduplicated on
     their fits first, then each wall's ends move onto the walls it meets (:func:`bound_walls`,
-    its time in corners_s), and only then are the polygons built."""
+    its time in corners_s), and only then are the polygons built. ``dedupe_m`` None:
+    :data:`DEDUPE_M` x ``settings.unit_m``."""
+    dedupe_m = DEDUPE_M * settings.unit_m if dedupe_m is None else dedupe_m
     if walls_up is not None:
         t = time.perf_counter()
         kept = _dedupe([_unbuilt_plane(img, e, family=fam) for img, e, fam in candidates], dedupe_m=dedupe_m,
@@ -532,7 +540,6 @@ def array_slab_select(pts, cols):
     ``rot`` and its cell moments, by the out-of-core code on the arrays (so that a file's chunks
     give exactly the same)."""
     from lvlgpu.io.chunks import ArrayCloud
-    from lvlgpu.planes.stream import slab_image_moments
 
     cloud = ArrayCloud(pts, cols)
 
@@ -540,17 +547,6 @@ def array_slab_select(pts, cols):
         return slab_image_moments(cloud, rot, axis=axis, level_m=level_m, thickness_m=thickness_m, qd_m=qd_m)
 
     return select
-
-
-def cell_centres(img) -> np.ndarray:
-    """(H x W, 3) float64 the cells' centres on the level, in space, raster order."""
-    rows, cols = np.divmod(np.arange(img.height_px * img.width_px), img.width_px)
-    return img.cell_to_space(cols, rows, use_depth=False)
-
-
-def moment_bounds(img) -> tuple[int, float]:
-    """(points, bound) for :func:`moment_bits`: a point lies within qD + t of its cell's centre."""
-    return img.points, img.qd_m + img.thickness_m
 
 
 def image_moments(img, slab, slab_cols, a: np.ndarray, b: np.ndarray) -> CellMoments:
@@ -569,14 +565,6 @@ def image_moments(img, slab, slab_cols, a: np.ndarray, b: np.ndarray) -> CellMom
     if slab_cols is not None:
         color = _bincount_packed_colors(flat, np.asarray(slab_cols, np.uint8), size, int(count.max()))
     return CellMoments(count.astype(np.int64), s1, s2, color, centres, bits)
-
-
-def _cell_index(x: np.ndarray, origin: float, qd: float) -> np.ndarray:
-    """floor((x - origin) / qD) as int64: the rasteriser's ops, in its order."""
-    x = np.asarray(x, np.float64) - origin
-    x /= qd
-    np.floor(x, out=x)
-    return x.astype(np.int64)
 
 
 def _tilt_deg(normal, axis_dir) -> float:
@@ -679,7 +667,7 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
         labels = _large_labels(labels, min_cells=settings.min_area_m2 / settings.qd_m ** 2)
         elems = measure_elements_moments(labels, qd_m=settings.qd_m, moments=moments)
         return [e for e in filter_elements(elems, min_area_m2=settings.min_area_m2, min_points=3, max_rms_m=max_rms_m)
-                if _tilt_deg(e.normal, axis_dir) <= max_tilt_deg and e.points >= min_density * e.cells
+                if _tilt_deg(e.normal, axis_dir) <= max_tilt_deg and _dense(e, img, min_density, frames)
                 and (frames is None or _lines_in(e, frames) >= _MIN_LINES)]
 
     found = planes_of(label_elements(mask)[0])
@@ -688,6 +676,7 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
     # cells off the fitted planes (a neighbour crossing the slab at a shallow angle) out, then the
     # elements again: their outlines and fits without the neighbour (where any cell went)
     on_plane = _on_plane_mask(img, found, min_width_px=min_width_px, held_only=every_run,
+                              min_tol_m=ON_PLANE_TOL_M * settings.unit_m,
                               refill_px=int(settings.max_gap_m / settings.qd_m) if every_run else 0)
     if np.array_equal(on_plane, _union(found, on_plane.shape)):
         return found
@@ -695,6 +684,22 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
 
 
 _MIN_LINES = 3  # the scan lines an element of a rotary scan's cloud needs
+HELD_SHARE = 0.2  # a rotary scan's element whose cells hold points this often is a surface, however few
+
+
+def _dense(e: Element, img, min_density: float, frames) -> bool:
+    """Whether an element holds enough points to be a surface: ``min_density`` points a cell on
+    average, or (a rotary scan's cloud: ``frames`` given) points in at least :data:`HELD_SHARE`
+    of its cells. A scan's rows can lie farther apart than qD along its lines (a turntable's
+    table top at qD 1 mm: rows 2-3 mm apart, 0.4 points a cell, though its lines sweep it all);
+    a few stray lines joined across a void by the gap closing hold points in a few of its cells."""
+    if e.points >= min_density * e.cells:
+        return True
+    if frames is None:
+        return False
+    r0, c0, r1, c1 = e.bbox
+    held = np.count_nonzero(img.count[r0:r1, c0:c1][e.mask] > 0)
+    return held >= HELD_SHARE * e.cells
 
 
 def _lines_in(e: Element, frames) -> int:
@@ -763,12 +768,13 @@ def _relevel(select, img, e: Element, **opts):
     return new, best[0], [f for f in near if f is not best[0]]
 
 
-def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float = 0.01, sigmas: float = 4.0,
+def _on_plane_mask(img, elements, *, min_width_px: int, min_tol_m: float, sigmas: float = 4.0,
                    held_only: bool = False, refill_px: int = 0) -> np.ndarray:
     """The elements' cells whose mean point lies on the element's fitted plane, thin parts removed.
 
     A cell is off its plane when its distance from it exceeds ``sigmas`` robust standard
-    deviations (1.4826 MAD) of the element's cell distances, and at least ``min_tol_m``. Where a
+    deviations (1.4826 MAD) of the element's cell distances, and at least ``min_tol_m``
+    (:data:`ON_PLANE_TOL_M` x qD / 5 cm). Where a
     neighbouring surface meets a plane at a shallow angle (a 160-degree corner), it crosses the
     slab over several cells, wide enough to pass the thin-part opening; its cells lie off the plane.
 
