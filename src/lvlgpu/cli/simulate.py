@@ -62,8 +62,8 @@ def add_arguments(parser):
                         help="--cloud: rotation about x (p' = Rz(yaw) Rx(tilt) p, about the origin)")
     parser.add_argument("--noise", type=float, default=None, metavar="M",
                         help="--cloud: Gaussian noise per coordinate, metres (default 0); --building: range noise (default 0.002)")
-    parser.add_argument("--room", choices=("default", "atlanta"), default="default",
-                        help="--cloud: the furnished box room, or the non-orthogonal one (walls at 90, 135 "
+    parser.add_argument("--room", choices=("box", "default", "atlanta"), default="box",
+                        help="--cloud: the furnished box room ('default' is its old name), or the non-orthogonal one (walls at 90, 135 "
                              "and 101.5 deg, a chamfer, a wing turned 30 deg, a panel 30 deg from vertical)")
     parser.add_argument("--move", metavar="AX,AY,AZ,DEG,TX,TY,TZ",
                         help="--cloud: then move the whole cloud rigidly: turn DEG about the axis (AX,AY,AZ) "
@@ -103,8 +103,10 @@ def _cloud(args) -> int:
         raise InputError("the room cloud is written as PLY; give a .ply name", path=out, key="--cloud")
     check_writable_dir(out, flag="--cloud")
     move = None if args.move is None else parse_move(args.move)
+    room = "default" if args.room == "box" else args.room  # the contract's "box" is the sampler's "default"
     points, colors, truth = sample_room_cloud(args.points, yaw_deg=args.yaw, tilt_deg=args.tilt,
-                                              noise_m=0.0 if args.noise is None else args.noise, seed=args.seed, room=args.room, move=move)
+                                              noise_m=0.0 if args.noise is None else args.noise,
+                                              seed=args.seed, room=room, move=move)
     truth = {k: v for k, v in truth.items() if k != "surface_id"}
     write_cloud(out, points, colors)
     truth_path = out.with_name(out.name[: -len(out.suffix)] + ".truth.json")
