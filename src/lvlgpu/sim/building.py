@@ -309,6 +309,144 @@ def _at_y(line, y: float) -> float:
     return float(ax + (y - ay) * (bx - ax) / (by - ay))
 
 
+OFFICE_HEIGHT_M = 2.7
+OFFICE_DOOR_M = 1.0
+
+
+def office_building() -> Building:
+    """Issue 29's office: four rooms and a corridor, every wall 12 cm thick, 2.7 m high, five 1 m
+    doors (D3 between R1 and R2, so corridor -> R1 -> R2 -> corridor is a loop; D1, D2, D4, D5 to
+    the corridor) and one wall that leans in plan (R3 | R4: from (6.0, 5.72) to (7.0, 9.6), 75.5
+    deg to the x axis). No furniture. Inner faces of the exterior walls at x 0, 12 and y 0, 9.6;
+    the corridor y 4.0 .. 5.6::
+
+        y 9.6 +-----------------------+----------------------+
+              |   R3                   \\         R4          |
+        y 5.72+------D4----------------+\\--------------D5----+
+              |   corridor                                   |
+        y 4.0 +------D1------+--------------------D2---------+
+              |   R1         D3        R2                    |
+        y 0   +--------------+-------------------------------+
+              x 0          x 5.0                          x 12
+    """
+    tex = [Texture(p, a, b, sc, 300 + k) for k, (p, a, b, sc) in enumerate([
+        ("noise", (175, 150, 95), (80, 105, 125), 0.35), ("stripes", (165, 110, 95), (95, 125, 150), 0.12),
+        ("tiles", (95, 120, 150), (70, 70, 72), 0.2), ("noise", (120, 150, 120), (70, 80, 100), 0.25),
+        ("stripes", (120, 90, 140), (200, 190, 170), 0.2), ("noise", (140, 160, 180), (90, 90, 110), 0.3)])]
+    x1, y1 = 12.0, 9.6
+    t = PARTITION_M / 2.0
+    cs, cn = 4.0 - t, 5.6 + t
+    slant0, slant1 = (6.0, cn + t), (7.0, y1)
+    w = OFFICE_DOOR_M
+    walls = [
+        Wall(0, "exterior_south", (0.0, -t), (x1, -t), PARTITION_M, tex[0], exterior=True, extend_m=2 * t),
+        Wall(1, "exterior_east", (x1 + t, 0.0), (x1 + t, y1), PARTITION_M, tex[1], exterior=True, extend_m=2 * t),
+        Wall(2, "exterior_north", (x1, y1 + t), (0.0, y1 + t), PARTITION_M, tex[0], exterior=True, extend_m=2 * t),
+        Wall(3, "exterior_west", (-t, y1), (-t, 0.0), PARTITION_M, tex[2], exterior=True, extend_m=2 * t),
+        Wall(4, "corridor_south", (0.0, cs), (x1, cs), PARTITION_M, tex[3], openings=(
+            Opening("D1", 1.5, 1.5 + w, rooms=("R1", "corridor")),
+            Opening("D2", 8.5, 8.5 + w, rooms=("R2", "corridor")))),
+        Wall(5, "corridor_north", (0.0, cn), (x1, cn), PARTITION_M, tex[4], openings=(
+            Opening("D4", 2.0, 2.0 + w, rooms=("corridor", "R3")),
+            Opening("D5", 9.8, 9.8 + w, rooms=("corridor", "R4")))),
+        Wall(6, "partition_south", (5.0, 0.0), (5.0, cs - t), PARTITION_M, tex[5], openings=(
+            Opening("D3", 1.0, 1.0 + w, rooms=("R1", "R2")),)),
+        Wall(7, "partition_slanted", slant0, slant1, PARTITION_M, tex[1], extend_m=0.09),
+    ]
+    d = np.subtract(slant1, slant0) / math.dist(slant0, slant1)
+    left = np.array([-d[1], d[0]])
+    west_face = [np.asarray(p) + t * left for p in (slant0, slant1)]
+    east_face = [np.asarray(p) - t * left for p in (slant0, slant1)]
+    rooms = (
+        Room("R1", ((0.0, 0.0), (5.0 - t, 0.0), (5.0 - t, 4.0 - 2 * t), (0.0, 4.0 - 2 * t))),
+        Room("R2", ((5.0 + t, 0.0), (x1, 0.0), (x1, 4.0 - 2 * t), (5.0 + t, 4.0 - 2 * t))),
+        Room("corridor", ((0.0, 4.0), (x1, 4.0), (x1, 5.6), (0.0, 5.6))),
+        Room("R3", ((0.0, cn + t), (_at_y(west_face, cn + t), cn + t), (_at_y(west_face, y1), y1), (0.0, y1))),
+        Room("R4", ((_at_y(east_face, cn + t), cn + t), (x1, cn + t), (x1, y1), (_at_y(east_face, y1), y1))),
+    )
+    # the default route (the dense campaigns' walk): through every room and door
+    route = ((1.4, 1.4), (3.6, 1.5), (5.0, 1.5), (6.6, 1.5), (9.0, 2.4), (9.0, 4.8), (10.3, 4.8), (10.3, 7.2),
+             (9.4, 8.4), (10.3, 6.6), (10.3, 4.8), (2.5, 4.8), (2.5, 7.2), (3.5, 8.4), (2.5, 6.4), (2.0, 4.8),
+             (2.0, 2.6))
+    return Building(walls=tuple(walls), rooms=rooms, route=route, height_m=OFFICE_HEIGHT_M)
+
+
+def surveyor_stations(building: Building, n_positions: int, *, rng=None) -> list[tuple[tuple[float, float], str]]:
+    """Tripod stations as surveyors place them: one standing in every doorway (on the wall's centre
+    line, the door's middle: it sees both rooms through the reveal), the rest spread over the rooms
+    and the corridor (the room named "corridor" covered along its length), in walking order
+    (greedy nearest neighbour from the first room's first station).
+
+    16 positions: 5 doorways, two per room, three in the corridor (the office). Generally: one per
+    door, then the rest shared out, the corridor getting ``3 / 16`` of them and each room an equal
+    share of the remainder. ``rng`` shifts the room and corridor stations by up to 0.2 m (a
+    surveyor does not stand on a grid).
+
+    Returns:
+        [((x, y), where)]: where is the room's name or the door's.
+    """
+    doors = building.doors()
+    rooms = [r for r in building.rooms if r.name != "corridor"]
+    corridor = [r for r in building.rooms if r.name == "corridor"]
+    rest = int(n_positions) - len(doors)
+    n_corr = int(round(rest * 3 / 11)) if corridor else 0
+    per_room = (rest - n_corr) // max(len(rooms), 1)
+    n_corr = rest - per_room * len(rooms)
+    if per_room < 1 or rest < 0:
+        raise InputError(f"needs at least {len(doors) + len(rooms) + 1} positions for {len(doors)} doors and "
+                         f"{len(rooms)} rooms, got {n_positions}", key="--positions")
+    out = [(tuple(0.5 * (np.asarray(d["p0"]) + np.asarray(d["p1"]))), d["name"]) for d in doors]
+
+    def jitter():
+        return np.zeros(2) if rng is None else rng.uniform(-0.2, 0.2, 2)
+
+    def spread_in(room: Room, k: int, along_only: bool = False):
+        r = np.asarray(room.polygon, np.float64)
+        lo, hi = r.min(axis=0), r.max(axis=0)
+        size = hi - lo
+        long_axis = int(np.argmax(size))
+        if along_only or k <= 2:
+            cols, rows_ = (k, 1) if long_axis == 0 else (1, k)
+        else:
+            cols = int(math.ceil(math.sqrt(k * size[0] / size[1])))
+            rows_ = int(math.ceil(k / cols))
+        placed = []
+        for c in range(cols):
+            for rr in range(rows_):
+                if len(placed) == k:
+                    break
+                f = np.array([(c + 0.5) / cols, (rr + 0.5) / rows_])
+                if k == 2 and not along_only:  # two in a room: across its diagonal
+                    f = np.array([0.3, 0.35]) if c + rr == 0 else np.array([0.7, 0.65])
+                p = lo + f * size + (0.0 if along_only else jitter())
+                if along_only:
+                    p[1 - long_axis] = lo[1 - long_axis] + 0.5 * size[1 - long_axis]
+                    p[long_axis] += 0.0 if rng is None else rng.uniform(-0.2, 0.2)
+                # a station inside the room and clear of its walls
+                for _ in range(50):
+                    from lvlgpu.sim.atlanta import _inside
+
+                    if _inside(p[None], room.polygon)[0] and building.clearance(p) >= 0.6:
+                        break
+                    p = p + 0.1 * (np.mean(r, axis=0) - p) / max(np.linalg.norm(np.mean(r, axis=0) - p), 1e-9)
+                placed.append((tuple(float(v) for v in p), room.name))
+        return placed
+
+    for room in rooms:
+        out += spread_in(room, per_room)
+    for room in corridor:
+        out += spread_in(room, n_corr, along_only=True)
+    # walking order: nearest neighbour from the first room's first station
+    start = next(k for k, (_, where) in enumerate(out) if where == rooms[0].name)
+    order, left = [start], set(range(len(out))) - {start}
+    while left:
+        here = np.asarray(out[order[-1]][0])
+        nxt = min(left, key=lambda k: (float(np.linalg.norm(np.asarray(out[k][0]) - here)), k))
+        order.append(nxt)
+        left.remove(nxt)
+    return [((float(out[k][0][0]), float(out[k][0][1])), out[k][1]) for k in order]
+
+
 # ----------------------------------------------------------------------------------------------
 # Ray casting
 
@@ -480,6 +618,81 @@ def head_rays(position_m, start_angle_deg: float, *, steps: int, rows: int, elev
     return np.repeat(origins, rows, axis=0), dirs.reshape(-1, 3)
 
 
+SCANNERS = ("dense", "test", "paper")
+
+
+def scanner_config(scanner: str):
+    """The scan set configuration of a line scanner: "test" (the test scanner, 648 x 486 px, 180
+    steps, +-14.9 deg) or "paper" (configs/paper-scanner.toml: 2590 x 1942 px, 336 steps, +-28.1
+    deg); None for "dense" (rays straight from geometry, :func:`head_rays`)."""
+    if scanner not in SCANNERS:
+        raise InputError(f"must be one of {', '.join(SCANNERS)}, got {scanner!r}", key="--scanner")
+    from lvlgpu.sim.scan import sim_config
+
+    if scanner == "dense":
+        return None
+    if scanner == "test":
+        return sim_config()
+    from lvlgpu.config import CameraConfig, ScanConfig, ScanSetConfig
+    from lvlgpu.config import LaserConfig
+
+    # configs/paper-scanner.toml (kept here too: the package does not ship the repository's configs)
+    return ScanSetConfig(camera=CameraConfig(width_px=2590, height_px=1942, focal_length_mm=4.0, pixel_size_mm=0.0022),
+                         laser=LaserConfig(baseline_m=0.2, color="green"),
+                         scan=ScanConfig(steps=336, start_angle_deg=0.0, position_m=(2.5, 1.8, 1.2),
+                                         frames="frames/{k:06d}.png"))
+
+
+def line_rays(position_m, start_angle_deg: float, config, *, steps: int | None = None,
+              row_step: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The laser rays of a rotary line scanner (:mod:`lvlgpu.sim.lines`' geometry): frame k at
+    phi_k = start + 360 k / K, its sheet through P + h r spanned by d and z, row v's ray d + b z with
+    b = (cy - v) / f; every ``row_step``-th row (fewer points per line, the same lines).
+
+    Returns:
+        origins (K R', 3), directions (K R', 3) (t is the depth along d), frame (K R',), row (K R',).
+    """
+    cam = config.camera
+    k_n = int(config.scan.steps if steps is None else steps)
+    phi = np.deg2rad(start_angle_deg + 360.0 * np.arange(k_n) / k_n)
+    rows = np.arange(0, cam.height_px, int(row_step))
+    b = (cam.cy - rows.astype(np.float64)) / cam.f_px
+    d = np.stack([-np.cos(phi), -np.sin(phi), np.zeros(k_n)], 1)
+    r = np.stack([-np.sin(phi), np.cos(phi), np.zeros(k_n)], 1)
+    origins = np.asarray(position_m, np.float64)[None] + config.laser.baseline_m * r
+    dirs = d[:, None, :] + b[None, :, None] * np.array([0.0, 0.0, 1.0])
+    frame = np.repeat(np.arange(k_n, dtype=np.int32), len(rows))
+    return (np.repeat(origins, len(rows), axis=0), dirs.reshape(-1, 3), frame,
+            np.tile(rows.astype(np.int32), k_n))
+
+
+def line_scan(building: Building, position_m, start_angle_deg: float, config, *, rng, noise_px: float = 0.1,
+              steps: int | None = None, row_step: int = 1):
+    """What a line scanner at ``position_m`` gives: the first hit of each laser ray where the stripe
+    lies inside the image (depth >= h f / (W - 0.5 - cx)) and the camera at P sees it (nothing
+    nearer on its ray), its depth off by the triangulation's error (a stripe ``noise_px`` off moves
+    a point at depth D by D^2 / (h f) per pixel: at the test scanner's 4 m, 8.8 mm a 0.1 px).
+
+    Returns:
+        (points (N, 3) world, surface (N,), st (N, 2) texture coordinates).
+    """
+    cam = config.camera
+    h, f = config.laser.baseline_m, cam.f_px
+    origins, dirs, _, _ = line_rays(position_m, start_angle_deg, config, steps=steps, row_step=row_step)
+    t, sid, st = cast_building(building, origins, dirs)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        keep = np.isfinite(t) & (cam.cx + h * f / t <= cam.width_px - 0.5)
+    t, sid, st, origins, dirs = t[keep], sid[keep], st[keep], origins[keep], dirs[keep]
+    pts = origins + t[:, None] * dirs
+    pos = np.asarray(position_m, np.float64)
+    t_cam, _, _ = cast_building(building, np.broadcast_to(pos, pts.shape), pts - pos)
+    seen = t_cam >= 1.0 - 1e-7
+    t, sid, st, origins, dirs = t[seen], sid[seen], st[seen], origins[seen], dirs[seen]
+    if noise_px > 0:
+        t = h * f / (h * f / t + noise_px * rng.standard_normal(len(t)))
+    return origins + t[:, None] * dirs, sid, st
+
+
 def _route_points(route, n: int) -> np.ndarray:
     """n points evenly spaced by arc length along the closed polyline ``route``, from its start."""
     r = np.asarray(route, np.float64)
@@ -501,27 +714,44 @@ def _room_of(building: Building, xy) -> str:
     return "door"
 
 
-def simulate_campaign(n_positions: int = 30, *, seed: int = 0, steps: int = 720, rows: int = 125,
-                      position_error_m: float = 0.15, height_error_m: float = 0.05,
+def simulate_campaign(n_positions: int = 30, *, seed: int = 0, steps: int | None = None, rows: int = 125,
+                      position_error_m: float = 0.15, height_error_m: float | None = None,
                       heading_error_deg: float = 8.0, noise_m: float = 0.002, elevation_deg: float = 45.0,
                       baseline_m: float = 0.2, building: Building | None = None,
-                      exact_reference: bool = True) -> Campaign:
-    """A campaign of ``n_positions`` tripod positions along the building's closed route.
+                      exact_reference: bool = True, scanner: str = "dense", layout: str | None = None,
+                      row_step: int = 1, noise_px: float = 0.1) -> Campaign:
+    """A campaign of ``n_positions`` tripod positions through a building.
 
-    Each position's true pose: on the route (evenly spaced, in walking order, so the last position
-    closes the loop back to the first), the head 1.1 .. 1.5 m high, any start angle. Its scan.toml
-    (nominal) pose is off by a horizontal shift of up to ``position_error_m`` (uniform magnitude in
-    [0.2, 1] of it, any direction), up to ``height_error_m`` vertically and up to
-    ``heading_error_deg`` in heading (seeded); the reference position 0 is exact when
-    ``exact_reference`` (the site frame is the building's).
+    Each position's true pose: at a station of the ``layout`` -- "route": evenly spaced along the
+    building's closed route, in walking order (the last closes the loop back to the first);
+    "surveyor": :func:`surveyor_stations` (one in every doorway, the rooms and the corridor
+    covered) -- the head 1.1 .. 1.5 m high, any start angle. Its scan.toml (nominal) pose is off
+    by a horizontal shift of up to ``position_error_m`` (uniform magnitude in [0.2, 1] of it, any
+    direction), up to ``height_error_m`` vertically and up to ``heading_error_deg`` in heading
+    (seeded); the reference position 0 is exact when ``exact_reference`` (the site frame is the
+    building's).
+
+    What a position sees is the ``scanner``'s (:data:`SCANNERS`): "dense" samples rays straight
+    from geometry (``steps`` azimuths x ``rows`` elevations within +-``elevation_deg``: floor,
+    ceiling and every wall densely); "test" and "paper" are the line scanners of
+    :func:`scanner_config` (:func:`line_scan`: vertical lines 360 / K degrees apart within the
+    camera's field of view, the camera's occlusion, triangulation noise ``noise_px``).
 
     Args:
         n_positions: 12 .. 40.
-        seed: seeds the poses, their errors and the range noise.
-        steps, rows: rays per turn and per frame (K x R points per position; 720 x 125 ~ 90 k).
-        noise_m: range noise, standard deviation along the ray, metres.
-        elevation_deg: the head sees +-elevation_deg vertically.
-        baseline_m: the laser sheet's offset to the right of the head axis.
+        seed: seeds the poses, their errors and the noise.
+        steps: "dense": rays per turn (default 720); a line scanner: frames per turn (default
+            its own: 180 test, 336 paper).
+        rows: "dense": rays per frame (720 x 125 ~ 90 k points).
+        row_step: a line scanner: every row_step-th row of its image (fewer points per line).
+        noise_m: "dense": range noise, standard deviation along the ray, metres.
+        noise_px: a line scanner: the stripe's sub-pixel error, standard deviation, px.
+        elevation_deg: "dense": the head sees +-elevation_deg vertically.
+        baseline_m: "dense": the laser sheet's offset to the right of the head axis.
+        height_error_m: default 0.05 for "dense" (today's campaigns), 0 for a line scanner (the
+            tripod's height is measured).
+        building: default :func:`default_building` ("route"), :func:`office_building` ("surveyor").
+        layout: default "route" for "dense", "surveyor" for a line scanner.
 
     Returns:
         A :class:`Campaign` (its ``truth`` is truth.json).
@@ -529,22 +759,40 @@ def simulate_campaign(n_positions: int = 30, *, seed: int = 0, steps: int = 720,
     Raises:
         InputError: a count or size out of range (key names the argument).
     """
+    config = scanner_config(scanner)
+    layout = ("route" if config is None else "surveyor") if layout is None else layout
+    if layout not in ("route", "surveyor"):
+        raise InputError(f"must be route or surveyor, got {layout!r}", key="layout")
+    if steps is None:
+        steps = 720 if config is None else config.scan.steps
+    if height_error_m is None:
+        height_error_m = 0.05 if config is None else 0.0
     for key, value, lo, hi in (("--positions", n_positions, MIN_POSITIONS, MAX_POSITIONS),
-                               ("--steps", steps, 8, 20000), ("--rows", rows, 2, 20000)):
+                               ("--steps", steps, 8, 20000), ("--rows", rows, 2, 20000),
+                               ("--row-step", row_step, 1, 1000)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not lo <= value <= hi:
             raise InputError(f"must be a whole number in {lo}..{hi}, got {value!r}", key=key)
     for key, value in (("position_error_m", position_error_m), ("height_error_m", height_error_m),
-                       ("heading_error_deg", heading_error_deg), ("--noise", noise_m)):
+                       ("heading_error_deg", heading_error_deg), ("--noise", noise_m), ("noise_px", noise_px)):
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
             raise InputError(f"must be a number >= 0, got {value!r}", key=key)
-    building = default_building() if building is None else building
+    if building is None:
+        building = default_building() if layout == "route" else office_building()
     rng = np.random.default_rng([seed, 24])
-    xy = _route_points(building.route, int(n_positions))
+    if layout == "route":
+        xy = _route_points(building.route, int(n_positions))
+        where = [None] * len(xy)
+    else:
+        stations = surveyor_stations(building, int(n_positions), rng=np.random.default_rng([seed, 29]))
+        xy = np.array([p for p, _ in stations])
+        doors = {d["name"] for d in building.doors()}
+        where = [w if w in doors else None for _, w in stations]
     textures = _textures(building)
     reference_from_world = None
     positions = []
     for k in range(int(n_positions)):
-        if building.clearance(xy[k]) < HEAD_CLEARANCE_M:
+        # a doorway station stands between the jambs, 0.5 m from each: closer than a room's
+        if where[k] is None and building.clearance(xy[k]) < HEAD_CLEARANCE_M:
             raise InputError(f"position {k} at {xy[k].round(3).tolist()} stands within {HEAD_CLEARANCE_M} m "
                              "of a wall", key="route")
         true_p = np.array([xy[k][0], xy[k][1], rng.uniform(1.1, 1.5)])
@@ -556,15 +804,19 @@ def simulate_campaign(n_positions: int = 30, *, seed: int = 0, steps: int = 720,
         if k == 0 and exact_reference:
             err, err_a = np.zeros(3), 0.0
         nom_p, nom_a = true_p + err, true_a + err_a
-        origins, dirs = head_rays(true_p, true_a, steps=int(steps), rows=int(rows), elevation_deg=elevation_deg,
-                                  baseline_m=baseline_m)
-        t, sid, st = cast_building(building, origins, dirs)
-        keep = np.isfinite(t)
-        t, sid, st, origins, dirs = t[keep], sid[keep], st[keep], origins[keep], dirs[keep]
+        if config is None:
+            origins, dirs = head_rays(true_p, true_a, steps=int(steps), rows=int(rows), elevation_deg=elevation_deg,
+                                      baseline_m=baseline_m)
+            t, sid, st = cast_building(building, origins, dirs)
+            keep = np.isfinite(t)
+            t, sid, st, origins, dirs = t[keep], sid[keep], st[keep], origins[keep], dirs[keep]
+            if noise_m > 0:
+                t = t + rng.normal(0.0, noise_m, len(t))
+            world = origins + t[:, None] * dirs
+        else:
+            world, sid, st = line_scan(building, true_p, true_a, config, rng=rng, noise_px=noise_px,
+                                       steps=int(steps), row_step=int(row_step))
         rgb = _colours(textures, sid, st)
-        if noise_m > 0:
-            t = t + rng.normal(0.0, noise_m, len(t))
-        world = origins + t[:, None] * dirs
         world_from_head = head_pose(true_p, true_a)
         scan_from_head = head_pose(nom_p, nom_a)
         world_from_scan = world_from_head @ np.linalg.inv(scan_from_head)
@@ -577,10 +829,14 @@ def simulate_campaign(n_positions: int = 30, *, seed: int = 0, steps: int = 720,
             surface=sid.astype(np.int32), position_m=tuple(float(v) for v in nom_p),
             start_angle_deg=float(nom_a), true_position_m=tuple(float(v) for v in true_p),
             true_start_angle_deg=true_a, world_from_scan=world_from_scan,
-            matrix=reference_from_world @ world_from_scan, room=_room_of(building, xy[k])))
+            matrix=reference_from_world @ world_from_scan, room=where[k] or _room_of(building, xy[k])))
     settings = {"seed": int(seed), "steps": int(steps), "rows": int(rows), "position_error_m": position_error_m,
                 "height_error_m": height_error_m, "heading_error_deg": heading_error_deg, "noise_m": noise_m,
-                "elevation_deg": elevation_deg, "baseline_m": baseline_m, "exact_reference": exact_reference}
+                "elevation_deg": elevation_deg, "baseline_m": baseline_m, "exact_reference": exact_reference,
+                "scanner": scanner, "layout": layout}
+    if config is not None:
+        settings.update(row_step=int(row_step), noise_px=noise_px, rows=len(range(0, config.camera.height_px,
+                                                                                  int(row_step))))
     return Campaign(building=building, positions=tuple(positions), settings=settings)
 
 
@@ -692,3 +948,42 @@ def write_campaign(campaign: Campaign, out_dir, *, frames: tuple[int, int, int] 
             write_scan_toml(folder, nominal)
             write_cloud(folder / "cloud.ply", p.points.astype(np.float32), p.colors)
         write_text_atomic(tmp / "truth.json", json.dumps(campaign.truth, indent=1) + "\n")
+
+
+def campaign_errors(campaign: Campaign, poses: list, sigma_m: list | None = None) -> dict:
+    """How far registered poses lie from the truth once the site's one rigid motion is removed.
+
+    ``poses[k]`` takes position k's cloud into the reference frame (registration.json's matrix;
+    None: left out). The rigid motion best putting the registered heads on the true ones (a
+    least-squares fit, Kabsch) is removed first: a registration is free to place the whole site
+    within its reference's prior.
+
+    Returns:
+        {"rot_deg": (n,), "head_m": (n,) (NaN where left out), "motion": (4, 4) the motion removed,
+        "within_2_sigma": share of the placed positions other than 0 whose head error lies within
+        2 ``sigma_m`` on every axis (None without sigma_m)}.
+    """
+    from lvlgpu.register.geometry import rotation_angle_deg
+
+    n = len(campaign.positions)
+    placed = [k for k in range(n) if poses[k] is not None]
+    heads = [np.r_[campaign.positions[k].position_m, 1.0] for k in range(n)]
+    est = np.array([(poses[k] @ heads[k])[:3] for k in placed])
+    true = np.array([(campaign.positions[k].matrix @ heads[k])[:3] for k in placed])
+    ce, ct = est.mean(axis=0), true.mean(axis=0)
+    u, _, vt = np.linalg.svd((est - ce).T @ (true - ct))
+    r = (u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt).T
+    motion = np.eye(4)
+    motion[:3, :3], motion[:3, 3] = r, ct - r @ ce
+    rot, dist = np.full(n, np.nan), np.full(n, np.nan)
+    inside = []
+    for k in placed:
+        m = motion @ poses[k]
+        t = campaign.positions[k].matrix
+        rot[k] = rotation_angle_deg(m[:3, :3].T @ t[:3, :3])
+        err = (m @ heads[k] - t @ heads[k])[:3]
+        dist[k] = float(np.linalg.norm(err))
+        if sigma_m is not None and k and sigma_m[k] is not None:
+            inside.append(bool(np.all(np.abs(err) <= 2 * np.asarray(sigma_m[k], float) + 1e-4)))
+    return {"rot_deg": rot, "head_m": dist, "motion": motion,
+            "within_2_sigma": float(np.mean(inside)) if inside else None}
