@@ -181,3 +181,24 @@ def describe_free(axes: list[str]) -> str:
     if len(words) <= 1:
         return "".join(words)
     return ", ".join(words[:-1]) + " and " + words[-1]
+
+
+def residual_components(constraint: Constraint, delta: np.ndarray) -> np.ndarray:
+    """(6,) a left perturbation ``delta`` (rotation vector, translation; the edge's frame) along
+    each eigen-direction of ``constraint``, in its scaled units (metres: a turn times the spread L)."""
+    return constraint.vectors.T @ np.linalg.solve(constraint.scaling, np.asarray(delta, np.float64))
+
+
+def is_rotation(constraint: Constraint) -> np.ndarray:
+    """(6,) bool per eigen-direction: a turn about the centre (the blocks are analysed apart)."""
+    return np.sum(constraint.vectors[:3] ** 2, axis=0) > 0.5
+
+
+def release(constraint: Constraint, h: np.ndarray, directions: np.ndarray) -> tuple[Constraint, np.ndarray]:
+    """The constraint and information ``h`` with the eigen-directions where ``directions`` (6,) bool
+    is set left free: what an edge says once the graph has shown it wrong along those alone (a
+    corridor pair along the corridor)."""
+    constrained = constraint.constrained & ~np.asarray(directions, bool)
+    out = Constraint(constraint.scaling, constraint.eigenvalues, constraint.vectors, constrained,
+                     constraint.centre, constraint.scale_m)
+    return out, out.project_information(h)

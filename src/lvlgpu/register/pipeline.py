@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -35,7 +35,8 @@ from lvlgpu.register.coarse import PlaneSet, coarse_candidates
 from lvlgpu.register.geometry import (apply_pose, cloud_diagonal, invert_pose, rotation_angle_deg, voxel_downsample,
                                      voxel_keys)
 from lvlgpu.register.icp import ICP_METHODS, Target, evaluate, point_to_plane_icp
-from lvlgpu.register.degeneracy import AXES, analyse, describe_free, spread
+from lvlgpu.register.degeneracy import (AXES, WORDS, analyse, describe_free, is_rotation, release,
+                                       residual_components, spread)
 from lvlgpu.register.posegraph import (Edge, Prior, components, edge_residual, head_sigmas, solve_graph,
                                       spanning_tree_poses)
 
@@ -52,9 +53,17 @@ class RegisterSettings:
         cell_m: overlap voxel of the coarse search (default: the scale length / 70).
         min_overlap: a pair whose share of points on the other (a target point within cell_m / 2,
             a point-to-plane residual within 2 voxels) is below this is not an edge.
-        min_overlap_posed: the same for two scan sets: their priors bound the search and the graph
-            checks every edge against the others, so a view through a door (a fifth of the points)
-            may join two rooms.
+        min_overlap_posed: the same for two scan sets, a last guard for pairs that share almost
+            nothing: their priors bound the search and the graph checks every edge against the
+            others and the priors, direction by direction, so a view through a door (a tenth of the
+            points) may join two rooms. Measured on the office campaigns (docs/registration.md).
+        weak_overlap: a posed pair below this share is a weak link: its information is scaled by
+            (overlap / weak_overlap)^2 (an edge with a large sigma, not a refusal).
+        weak_constraint: a constrained direction whose scaled eigenvalue
+            (:mod:`lvlgpu.register.degeneracy`) is below this is weakly constrained: where the
+            solved graph disagrees with an edge along such directions only (a corridor pair along
+            the corridor, held by its far end walls), they are left to the other links and the
+            priors and the edge is kept for the rest.
         icp: "auto", "numpy" or "small_gicp" (docs/registration.md).
         max_rotation_deg, max_shift_m: how far from a scan.toml pose the coarse search looks.
         sample: points per cloud in the coarse overlap score.
@@ -78,7 +87,9 @@ class RegisterSettings:
     voxel_m: float | None = None
     cell_m: float | None = None
     min_overlap: float = 0.3
-    min_overlap_posed: float = 0.15
+    min_overlap_posed: float = 0.05
+    weak_overlap: float = 0.15
+    weak_constraint: float = 0.05
     icp: str = "auto"
     max_rotation_deg: float = 20.0
     max_shift_m: float = 1.0
@@ -99,8 +110,9 @@ class RegisterSettings:
             v = getattr(self, key)
             if v is not None and not (isinstance(v, (int, float)) and v > 0):
                 raise InputError(f"must be a number > 0, got {v!r}", key=key)
-        if not 0.0 <= self.min_overlap <= 1.0:
-            raise InputError(f"must be in [0, 1], got {self.min_overlap!r}", key="min_overlap")
+        for key in ("min_overlap", "min_overlap_posed", "weak_overlap"):
+            if not 0.0 <= getattr(self, key) <= 1.0:
+                raise InputError(f"must be in [0, 1], got {getattr(self, key)!r}", key=key)
         if self.icp not in ICP_METHODS:
             raise InputError(f"must be one of {', '.join(ICP_METHODS)}, got {self.icp!r}", key="icp")
         if self.graph not in GRAPH_SOLVERS:
@@ -253,7 +265,8 @@ def _hold_free(pose: np.ndarray, init: np.ndarray, constraint) -> np.ndarray:
     return exp6(a @ scaled) @ init
 
 
-def edge_information(res, points: np.ndarray, *, patch_m: float, floor_m: float) -> tuple[np.ndarray, object]:
+def edge_information(res, points: np.ndarray, *, patch_m: float, floor_m: float,
+                     weak: float = 0.0) -> tuple[np.ndarray, object]:
     """The information an ICP result gives the pose graph, and its constraint analysis.
 
     The normal matrix counts every correspondence as an independent measurement with the
@@ -272,8 +285,18 @@ def edge_information(res, points: np.ndarray, *, patch_m: float, floor_m: float)
     per_patch = max(1.0, res.inliers / max(patches, 1))
     sigma2 = max(res.rmse_m, 1e-4) ** 2 * per_patch
     info = constraint.project_information(res.information) / sigma2
-    # cap the information in the centred, scaled frame (metres along every axis there)
     a = constraint.scaling
+    if weak > 0:
+        # a direction held weakly (few far surfaces: a corridor's end walls, the tilt from a band of
+        # wall) is held with their bias too: its sigma grows as sqrt(weak / eigenvalue)
+        v = constraint.vectors
+        f = np.sqrt(np.clip(constraint.eigenvalues / weak, 0.0, 1.0))
+        hs = v.T @ (a.T @ info @ a) @ v
+        hs = (f[:, None] * hs * f[None, :])
+        a_inv = np.linalg.inv(a)
+        info = a_inv.T @ (v @ hs @ v.T) @ a_inv
+        info = 0.5 * (info + info.T)
+    # cap the information in the centred, scaled frame (metres along every axis there)
     w, v = np.linalg.eigh(0.5 * (a.T @ info @ a + (a.T @ info @ a).T))
     w = np.minimum(np.maximum(w, 0.0), 1.0 / floor_m ** 2)
     a_inv = np.linalg.inv(a)
@@ -321,9 +344,11 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
     found = {"overlap": float(final.overlap), "rmse_m": float(final.rmse_m)}
     least = settings.min_overlap_posed if init is not None else settings.min_overlap
     if final.overlap < least:
-        found["reason"] = f"overlap {final.overlap:.2f} below {least:.2f}"
+        found["reason"] = (f"overlap {final.overlap:.2f} below {least:.2f}: they share almost nothing" if init is not None
+                           else f"overlap {final.overlap:.2f} below {least:.2f}")
         return None, found
-    info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10)
+    info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10,
+                                            weak=settings.weak_constraint)
     if init is not None and not constraint.constrained.all():
         # the coarse pose moved the free directions too (a triad of slightly tilted planes): put
         # them back where the prior has them and let ICP settle the constrained ones again
@@ -332,10 +357,16 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
             held = point_to_plane_icp(src.icp_points, tgt.target, held, max_dist_m=[cell_m / 2], inlier_m=inlier,
                                       iterations=30, method=settings.icp, subspace=True, source_normals=fn).pose
         final = evaluate(src.icp_points, tgt.target, held, cell_m / 2, inlier, source_normals=fn)
-        info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10)
+        info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10,
+                                            weak=settings.weak_constraint)
     centre = constraint.centre
+    if init is not None and final.overlap < settings.weak_overlap:
+        # a weak link: its few shared surfaces may be a door's reveal or a far wall seen edge-on;
+        # it joins the graph with a larger sigma, and the graph judges it with the others
+        info = info * (final.overlap / settings.weak_overlap) ** 2
+        found["weak"] = True
     return Edge(-1, -1, final.pose, info, final.overlap, final.rmse_m, tuple(constraint.free_axes()),
-                constraint.strength, centre), found
+                constraint.strength, centre, constraint), found
 
 
 def prior_overlap(a: Prepared, b: Prepared, *, cell_m: float, scorers: dict | None = None) -> float:
@@ -523,8 +554,7 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
                     "overlap": found.get("overlap", 0.0), "rmse_m": found.get("rmse_m"),
                     "prior_overlap": prior_scores.get((i, j))}
             if edge is not None:
-                edge = Edge(i, j, edge.pose, edge.information, edge.overlap, edge.rmse_m, edge.free,
-                            edge.strength, edge.centre)
+                edge = replace(edge, i=i, j=j)
                 edges.append(edge)
                 link.update(edge=edge)
             links.append(link)
@@ -660,12 +690,34 @@ def solve_parts(n: int, edges: list[Edge], priors: list, names: list[str], *, se
             # not robust: a Cauchy pass here (solve(..., robust=True)) fixed the rotations of a sparse
             # campaign but let a partition's two faces shift a position of the 30-position one 12 cm
             sol = solve(init, part_edges, part_priors, fixed=fixed)
-            worst, worst_score = None, 1.0
+            worst, worst_score, loose = None, 1.0, []
             for e in part_edges:
-                rot, shift = edge_residual(e, sol.poses[e.i], sol.poses[e.j])
-                score = max(rot / settings.max_edge_deg, shift / max_edge_m)
+                # judged against the others: the graph solved without it (its own pull left out)
+                rest = [x for x in part_edges if x is not e]
+                alone = solve({k: v.copy() for k, v in sol.poses.items()}, rest, part_priors, fixed=fixed)
+                score, off = judge_edge(e, alone.poses[e.i], alone.poses[e.j], max_deg=settings.max_edge_deg,
+                                        max_m=max_edge_m, weak=settings.weak_constraint,
+                                        covariance=alone.covariance[e.i] + alone.covariance[e.j])
                 if score > worst_score:
                     worst, worst_score = e, score
+                if off is not None:
+                    loose.append((e, off))
+            if worst is None and loose:
+                # the graph disagrees with these edges only along directions they hold weakly (a
+                # corridor pair along the corridor): those are left to the other links and the
+                # priors, and each edge keeps what it says across them
+                for e, off in loose:
+                    held, info = release(e.constraint, e.information, off)
+                    new = replace(e, information=info, constraint=held, free=tuple(held.free_axes()),
+                                  strength=held.strength)
+                    edges = [new if x is e else x for x in edges]
+                    link = link_of[(e.i, e.j)]
+                    link["edge"] = new
+                    link.setdefault("released", []).extend(_direction_words(e.constraint, off))
+                    log.info("%s -> %s: %s left to the other links (held weakly, disagreed)", names[e.j],
+                             names[e.i], ", ".join(_direction_words(e.constraint, off)))
+                split = True
+                break
             if worst is not None:  # a wrong match pulls every pose: drop the worst, solve again
                 edges = [e for e in edges if e is not worst]
                 link = link_of[(worst.i, worst.j)]
@@ -720,10 +772,85 @@ def solve_parts(n: int, edges: list[Edge], priors: list, names: list[str], *, se
         if free[k]:
             how = "kept from scan.toml" if priors[k] is not None else "searched by overlap (no scan.toml pose)"
             warnings.append(f"{names[k]}: {describe_free(free[k])} not constrained by the overlap: {how}")
+    if len(parts) > 1:
+        warnings += _part_reasons(parts, reference, names, link_of)
     contradictions = prior_messages + _spot_contradictions(priors, names, link_of, warnings)
     return {"poses": poses, "covariance": covariance, "failed": sorted(failed), "warnings": warnings,
             "edges": kept, "free": free, "parts": parts, "reference": reference,
             "variance_factor": factors, "contradictions": contradictions}
+
+
+def judge_edge(e: Edge, xi: np.ndarray, xj: np.ndarray, *, max_deg: float, max_m: float,
+               weak: float, covariance: np.ndarray | None = None) -> tuple[float, np.ndarray | None]:
+    """How an edge agrees with the poses ``xi``, ``xj`` the rest of the graph gives, along the
+    directions it constrains only.
+
+    The residual (the edge's pose against the graph's) is split along the edge's eigen-directions
+    (:func:`lvlgpu.register.degeneracy.residual_components`: a turn about the overlap's centre
+    times its spread, metres; a shift, metres) and each compared with ``max_deg`` / ``max_m``, or
+    with 3 sigma of where the rest puts it where that is larger (``covariance``: the two nodes'
+    (6, 6) covariances summed, left perturbations in the site frame): where only the priors place
+    two positions relative to each other, a link that disagrees with them by less than their
+    sigma agrees.
+
+    Returns:
+        (score, loose): the largest ratio along the strongly constrained directions (over 1: the
+        edge disagrees where it is sure, a wrong match); and (6,) bool the weakly constrained
+        directions (scaled eigenvalue below ``weak``) where it disagrees, or None.
+    """
+    if e.constraint is None:  # an edge made elsewhere: its overlap centre's motion, free axes left out
+        rot, shift = edge_residual(e, xi, xj)
+        return max(rot / max_deg, shift / max_m), None
+    c = e.constraint
+    from lvlgpu.register.posegraph import vec
+
+    comp = residual_components(c, vec(e.pose @ invert_pose(xj) @ xi))
+    limit = np.where(is_rotation(c), np.radians(max_deg) * c.scale_m, max_m)
+    if covariance is not None:
+        from lvlgpu.register.posegraph import adjoint
+
+        ad = adjoint(invert_pose(xi))  # the site frame's perturbations into the edge's frame i
+        m = c.vectors.T @ np.linalg.inv(c.scaling) @ ad
+        sigma = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", m, covariance, m), 0.0))
+        limit = np.maximum(limit, 3.0 * sigma)
+    ratio = np.abs(comp) / limit
+    strong = c.constrained & (c.eigenvalues >= weak)
+    off = c.constrained & (c.eigenvalues < weak) & (ratio > 1.0)
+    return (float(ratio[strong].max()) if strong.any() else 0.0), (off if off.any() else None)
+
+
+def _direction_words(c, directions: np.ndarray) -> list[str]:
+    """Eigen-directions in words: the axis each lies closest to (its largest share)."""
+    out = []
+    for k in np.flatnonzero(directions):
+        v = c.vectors[:, k] ** 2
+        out.append(WORDS[AXES[int(np.argmax(v))]])
+    return out
+
+
+def _part_reasons(parts: list[list[int]], reference: int, names: list[str], link_of: dict) -> list[str]:
+    """For each part of a graph in several: which links to the rest were tried, and why each
+    failed, in words."""
+    out = []
+    for part in parts:
+        inside = set(part)
+        tried = [(i, j, lk) for (i, j), lk in sorted(link_of.items()) if (i in inside) != (j in inside)]
+        who = ", ".join(names[k] for k in part) if len(part) <= 6 else f"{names[part[0]]} and {len(part) - 1} more"
+        what = "the reference part" if reference in inside else "a part"
+        if not tried:
+            out.append(f"{who} ({what}): no link to the rest was tried: their scan.toml poses put no "
+                       "shared surfaces within reach of another part's")
+            continue
+        why = "; ".join(f"{names[j]} -> {names[i]}: {_in_words(lk)}" for i, j, lk in tried)
+        out.append(f"{who} ({what}): links to the rest tried and failed: {why}")
+    return out
+
+
+def _in_words(link: dict) -> str:
+    reason = link.get("reason") or "not kept"
+    if "disagrees" in reason:
+        return f"overlap {link.get('overlap', 0.0):.2f}, but its pose disagrees with the other links and the priors"
+    return reason
 
 
 def _free_axes(k: int, sol, prior: Prior | None, edges: list[Edge], fixed: int | None) -> list[str]:

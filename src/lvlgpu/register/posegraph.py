@@ -36,7 +36,9 @@ class Edge:
 
     ``free``: the axes its overlap leaves to the prior (:data:`lvlgpu.register.degeneracy.AXES`);
     ``strength``: the smallest constrained scaled eigenvalue; ``centre``: where in cloud i the
-    overlap lies (the residual after optimisation is the motion of that point).
+    overlap lies (the residual after optimisation is the motion of that point); ``constraint``:
+    the analysis (:class:`lvlgpu.register.degeneracy.Constraint`) whose constrained directions the
+    information holds, by which the graph judges the edge direction by direction.
     """
 
     i: int
@@ -48,6 +50,7 @@ class Edge:
     free: tuple[str, ...] = ()
     strength: float = 0.0
     centre: np.ndarray | None = None
+    constraint: object | None = None  # its degeneracy.Constraint: the directions it constrains
 
 
 @dataclass(frozen=True)

@@ -954,8 +954,8 @@ def campaign_errors(campaign: Campaign, poses: list, sigma_m: list | None = None
     """How far registered poses lie from the truth once the site's one rigid motion is removed.
 
     ``poses[k]`` takes position k's cloud into the reference frame (registration.json's matrix;
-    None: left out). The rigid motion best putting the registered heads on the true ones (a
-    least-squares fit, Kabsch) is removed first: a registration is free to place the whole site
+    None: left out). The rigid motion best putting the registered heads, and points 1 m from
+    them along each axis, on the true ones (a least-squares fit, Kabsch) is removed first: a registration is free to place the whole site
     within its reference's prior.
 
     Returns:
@@ -968,8 +968,10 @@ def campaign_errors(campaign: Campaign, poses: list, sigma_m: list | None = None
     n = len(campaign.positions)
     placed = [k for k in range(n) if poses[k] is not None]
     heads = [np.r_[campaign.positions[k].position_m, 1.0] for k in range(n)]
-    est = np.array([(poses[k] @ heads[k])[:3] for k in placed])
-    true = np.array([(campaign.positions[k].matrix @ heads[k])[:3] for k in placed])
+    # each pose by its head and six points 1 m from it: the fit sees the turns (a common tilt) too
+    arms = np.vstack([np.zeros(3), np.eye(3), -np.eye(3)])
+    est = np.array([(poses[k] @ np.r_[heads[k][:3] + a, 1.0])[:3] for k in placed for a in arms])
+    true = np.array([(campaign.positions[k].matrix @ np.r_[heads[k][:3] + a, 1.0])[:3] for k in placed for a in arms])
     ce, ct = est.mean(axis=0), true.mean(axis=0)
     u, _, vt = np.linalg.svd((est - ce).T @ (true - ct))
     r = (u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt).T
