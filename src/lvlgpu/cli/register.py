@@ -27,9 +27,11 @@ def add_register_arguments(parser) -> None:
     g.add_argument("--voxel", type=float, default=None, metavar="M",
                    help="ICP sampling voxel (default: 3x the heads' median distance to their points / 350; "
                         "bare clouds: the first cloud's diagonal / 350)")
-    g.add_argument("--min-overlap", type=float, default=0.3, metavar="F",
-                   help="a pair sharing less than this fraction of points is not registered (default 0.3; "
-                        "two scan sets: 0.15, their priors and the pose graph check the pair)")
+    g.add_argument("--min-overlap", type=float, default=None, metavar="F",
+                   help="a pair sharing less than this fraction of points is not registered (default 0.3 for "
+                        "bare clouds; two scan sets: 0.15, their priors and the pose graph check the pair); "
+                        "given, it applies to both: below 0.15 a pair of scan sets is a weak link, an edge with a "
+                        "larger sigma")
     g.add_argument("--icp", choices=("auto", "numpy", "small_gicp"), default="auto",
                    help="point-to-plane ICP: ours (numpy, the default under auto) or small_gicp")
     g.add_argument("--graph", choices=("auto", "numpy", "gtsam"), default="auto",
@@ -50,7 +52,7 @@ def register_settings_from_args(args):
 
     if args.voxel is not None and not args.voxel > 0:
         raise InputError(f"must be > 0, got {args.voxel}", key="--voxel")
-    if not 0.0 <= args.min_overlap <= 1.0:
+    if args.min_overlap is not None and not 0.0 <= args.min_overlap <= 1.0:
         raise InputError(f"must be in [0, 1], got {args.min_overlap}", key="--min-overlap")
     if args.candidates < 1:
         raise InputError(f"must be >= 1, got {args.candidates}", key="--candidates")
@@ -58,8 +60,10 @@ def register_settings_from_args(args):
         raise InputError(f"must be > 0, got {args.merge_voxel_m}", key="--merge-voxel-m")
     if args.register_workers < 1:
         raise InputError(f"must be >= 1, got {args.register_workers}", key="--register-workers")
-    return RegisterSettings(voxel_m=args.voxel, min_overlap=args.min_overlap, icp=args.icp, graph=args.graph,
-                            candidates=args.candidates)
+    overlap = {} if args.min_overlap is None else {"min_overlap": args.min_overlap,
+                                                    "min_overlap_posed": args.min_overlap}
+    return RegisterSettings(voxel_m=args.voxel, icp=args.icp, graph=args.graph, candidates=args.candidates,
+                            **overlap)
 
 
 def execution_from_args(args, scheduler_flag: str = "--register-scheduler"):

@@ -85,6 +85,14 @@ def add_arguments(parser):
                         "(every pixel is ray-cast: 36,96,72 takes ~0.1 s a frame)")
     b.add_argument("--heading-error-deg", type=float, default=8.0, metavar="DEG",
                    help="--building: largest heading error of a scan.toml pose (default 8)")
+    b.add_argument("--scanner", choices=("dense", "test", "paper"), default="dense",
+                   help="--building: what a position sees: dense (rays straight from geometry, 720 x 125 within "
+                        "+-45 deg: floor, ceiling, every wall; the default), test (the test scanner's laser lines: "
+                        "180 steps, +-15 deg) or paper (configs/paper-scanner.toml: 2590x1942, 336 steps); a line "
+                        "scanner scans issue 29's office from surveyor stations (one in every doorway), the "
+                        "tripod height exact")
+    b.add_argument("--row-step", type=int, default=1, metavar="N",
+                   help="--building with a line scanner: every N-th row of its image (fewer points a line)")
 
 
 def _cloud(args) -> int:
@@ -129,10 +137,10 @@ def _building(args) -> int:
         if not (math.isfinite(value) and value >= 0):
             raise InputError(f"must be a number >= 0, got {value}", key=flag)
     t = time.perf_counter()
-    campaign = simulate_campaign(args.positions, seed=args.seed, steps=720 if args.steps is None else args.steps,
+    campaign = simulate_campaign(args.positions, seed=args.seed, steps=args.steps,
                                  rows=args.rows, position_error_m=args.position_error_m,
                                  heading_error_deg=args.heading_error_deg,
-                                 noise_m=noise)
+                                 noise_m=noise, scanner=args.scanner, row_step=args.row_step)
     frames = None
     if args.frames is not None:
         from lvlgpu.cli.common import parse_numbers

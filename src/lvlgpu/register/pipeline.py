@@ -63,7 +63,12 @@ class RegisterSettings:
             (:mod:`lvlgpu.register.degeneracy`) is below this is weakly constrained: where the
             solved graph disagrees with an edge along such directions only (a corridor pair along
             the corridor, held by its far end walls), they are left to the other links and the
-            priors and the edge is kept for the rest.
+            priors and the edge is kept for the rest, and its information there is scaled by
+            eigenvalue / weak_constraint. 0 (the default): off. Measured on the office campaigns
+            (docs/registration.md): 0.05 helped at 11 k points a position and hurt at 87 k.
+        judge: what an edge's residual is measured against: "graph" (the solution with every edge,
+            the default) or "others" (the graph solved without it, its tolerance widened to 3 sigma
+            of where the others put the pair: :func:`judge_edge`; one solve per edge).
         icp: "auto", "numpy" or "small_gicp" (docs/registration.md).
         max_rotation_deg, max_shift_m: how far from a scan.toml pose the coarse search looks.
         sample: points per cloud in the coarse overlap score.
@@ -87,9 +92,10 @@ class RegisterSettings:
     voxel_m: float | None = None
     cell_m: float | None = None
     min_overlap: float = 0.3
-    min_overlap_posed: float = 0.05
+    min_overlap_posed: float = 0.15
     weak_overlap: float = 0.15
-    weak_constraint: float = 0.05
+    weak_constraint: float = 0.0
+    judge: str = "graph"
     icp: str = "auto"
     max_rotation_deg: float = 20.0
     max_shift_m: float = 1.0
@@ -115,6 +121,8 @@ class RegisterSettings:
                 raise InputError(f"must be in [0, 1], got {getattr(self, key)!r}", key=key)
         if self.icp not in ICP_METHODS:
             raise InputError(f"must be one of {', '.join(ICP_METHODS)}, got {self.icp!r}", key="icp")
+        if self.judge not in ("graph", "others"):
+            raise InputError(f"must be graph or others, got {self.judge!r}", key="judge")
         if self.graph not in GRAPH_SOLVERS:
             raise InputError(f"must be one of {', '.join(GRAPH_SOLVERS)}, got {self.graph!r}", key="graph")
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 1:
@@ -692,12 +700,19 @@ def solve_parts(n: int, edges: list[Edge], priors: list, names: list[str], *, se
             sol = solve(init, part_edges, part_priors, fixed=fixed)
             worst, worst_score, loose = None, 1.0, []
             for e in part_edges:
-                # judged against the others: the graph solved without it (its own pull left out)
-                rest = [x for x in part_edges if x is not e]
-                alone = solve({k: v.copy() for k, v in sol.poses.items()}, rest, part_priors, fixed=fixed)
-                score, off = judge_edge(e, alone.poses[e.i], alone.poses[e.j], max_deg=settings.max_edge_deg,
-                                        max_m=max_edge_m, weak=settings.weak_constraint,
-                                        covariance=alone.covariance[e.i] + alone.covariance[e.j])
+                if settings.judge == "others":
+                    # judged against the others: the graph solved without it (its own pull left out)
+                    rest = [x for x in part_edges if x is not e]
+                    alone = solve({k: v.copy() for k, v in sol.poses.items()}, rest, part_priors, fixed=fixed)
+                    score, off = judge_edge(e, alone.poses[e.i], alone.poses[e.j], max_deg=settings.max_edge_deg,
+                                            max_m=max_edge_m, weak=settings.weak_constraint,
+                                            covariance=alone.covariance[e.i] + alone.covariance[e.j])
+                elif settings.weak_constraint > 0:
+                    score, off = judge_edge(e, sol.poses[e.i], sol.poses[e.j], max_deg=settings.max_edge_deg,
+                                            max_m=max_edge_m, weak=settings.weak_constraint)
+                else:  # the overlap centre's motion and turn along the constrained axes
+                    rot, shift = edge_residual(e, sol.poses[e.i], sol.poses[e.j])
+                    score, off = max(rot / settings.max_edge_deg, shift / max_edge_m), None
                 if score > worst_score:
                     worst, worst_score = e, score
                 if off is not None:

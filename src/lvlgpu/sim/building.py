@@ -923,7 +923,11 @@ def write_campaign(campaign: Campaign, out_dir, *, frames: tuple[int, int, int] 
     from lvlgpu.io.scanset import write_frame, write_scan_toml
     from lvlgpu.sim.scan import sim_config
 
-    if frames is None:
+    line_config = scanner_config(campaign.settings.get("scanner", "dense"))
+    if frames is None and line_config is not None:  # the line scanner's own scan.toml
+        base = dataclasses.replace(line_config, scan=dataclasses.replace(
+            line_config.scan, steps=int(campaign.settings["steps"])))
+    elif frames is None:
         base = sim_config(steps=int(campaign.settings.get("steps", 180)))
     else:
         steps, width, height = (int(v) for v in frames)
@@ -989,3 +993,26 @@ def campaign_errors(campaign: Campaign, poses: list, sigma_m: list | None = None
             inside.append(bool(np.all(np.abs(err) <= 2 * np.asarray(sigma_m[k], float) + 1e-4)))
     return {"rot_deg": rot, "head_m": dist, "motion": motion,
             "within_2_sigma": float(np.mean(inside)) if inside else None}
+
+
+def surface_distance(building: Building, points: np.ndarray, surface: np.ndarray) -> np.ndarray:
+    """(N,) distance of each point (building frame) to the nearest face plane of the surface it was
+    drawn from (``surface``: a wall's id, FLOOR_ID or CEILING_ID; NaN for furniture): a wall's two
+    faces, its ends, its openings' jambs and lintel undersides. For points near their surface, as
+    a registered cloud's are, this is their distance to it."""
+    pts = np.asarray(points, np.float64)
+    out = np.full(len(pts), np.nan)
+    out[surface == FLOOR_ID] = np.abs(pts[surface == FLOOR_ID, 2])
+    out[surface == CEILING_ID] = np.abs(pts[surface == CEILING_ID, 2] - building.height_m)
+    for w in building.walls:
+        m = surface == w.id
+        if not m.any():
+            continue
+        rel = pts[m, :2] - np.asarray(w.p0)
+        s, n, z = rel @ w.direction, rel @ w.left, pts[m, 2]
+        cands = [np.abs(np.abs(n) - w.thickness_m / 2.0), np.abs(s + w.extend_m),
+                 np.abs(s - w.length_m - w.extend_m)]
+        for o in w.openings:
+            cands += [np.abs(s - o.s0), np.abs(s - o.s1), np.abs(z - o.height_m)]
+        out[m] = np.min(cands, axis=0)
+    return out

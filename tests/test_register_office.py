@@ -1,0 +1,174 @@
+"""Issue 29: building campaigns at the devices' own geometry (the office of
+lvlgpu.sim.building.office_building scanned by the test scanner's and the paper scanner's laser
+lines from surveyor stations), and links judged by what they constrain.
+
+The campaign's truth is the simulator's (true poses, the building's surfaces); the registration
+is judged against it after the site's one rigid motion (sim.building.campaign_errors).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from lvlgpu.register import RegisterSettings, register_clouds
+from lvlgpu.register.degeneracy import analyse, release
+from lvlgpu.register.pipeline import _part_reasons, judge_edge
+from lvlgpu.register.posegraph import Edge, Prior, exp6
+from lvlgpu.sim.building import (CEILING_ID, FLOOR_ID, campaign_errors, office_building, simulate_campaign,
+                                 surveyor_stations)
+
+
+@pytest.fixture(scope="module")
+def office16():
+    return simulate_campaign(16, seed=0, scanner="test", row_step=8)
+
+
+@pytest.fixture(scope="module")
+def office16_full():
+    return simulate_campaign(16, seed=0, scanner="test")  # 180 lines x 486 rows: ~87 k points a position
+
+
+def test_the_office_is_the_issues_building():
+    b = office_building()
+    assert b.height_m == pytest.approx(2.7)
+    assert {w.thickness_m for w in b.walls} == {0.12}
+    doors = b.doors()
+    assert len(doors) == 5 and all(d["width_m"] == pytest.approx(1.0) for d in doors)
+    pairs = {tuple(sorted(d["rooms"])) for d in doors}
+    assert ("R1", "R2") in pairs  # corridor - R1 - R2 - corridor is a loop
+    assert {"R1", "R2", "R3", "R4"} <= {r for d in doors for r in d["rooms"]}
+    angles = [math.degrees(math.atan2(*np.subtract(w.p1, w.p0)[::-1])) % 180 for w in b.walls]
+    assert sum(1 for a in angles if min(a % 90, 90 - a % 90) > 5) == 1  # one wall leans in plan
+
+
+@pytest.mark.parametrize("n, doorway, per_room, corridor", [(16, 5, 2, 3), (30, 5, 4, 9)])
+def test_surveyor_stations(n, doorway, per_room, corridor):
+    b = office_building()
+    st = surveyor_stations(b, n, rng=np.random.default_rng(0))
+    where = [w for _, w in st]
+    assert len(st) == n
+    assert sum(w.startswith("D") for w in where) == doorway
+    assert all(where.count(r) == per_room for r in ("R1", "R2", "R3", "R4"))
+    assert where.count("corridor") == corridor
+    door_xy = {d["name"]: 0.5 * (np.asarray(d["p0"]) + np.asarray(d["p1"])) for d in b.doors()}
+    for xy, w in st:  # a doorway station stands in its door; the others clear of the walls
+        if w in door_xy:
+            assert np.allclose(xy, door_xy[w])
+        else:
+            assert b.clearance(xy) >= 0.5
+    xs = sorted(xy[0] for xy, w in st if w == "corridor")
+    assert xs[0] < 2.5 and xs[-1] > 9.5  # the corridor covered
+
+
+def test_test_scanner_campaign_geometry(office16):
+    c = office16
+    assert c.settings["scanner"] == "test" and c.settings["steps"] == 180
+    for p in c.positions:
+        rel = p.points @ p.world_from_scan[:3, :3].T + p.world_from_scan[:3, 3] - np.asarray(p.true_position_m)
+        # vertical lines within the camera's +-14.9 deg: the floor and the ceiling only 4 m away
+        # and more (a head at 1.1 .. 1.5 m), a few per cent of the points
+        horiz = np.hypot(rel[:, 0], rel[:, 1])
+        far = np.isin(p.surface, [FLOOR_ID, CEILING_ID])
+        assert far.mean() < 0.06 and (horiz[far] > 4.0).all()
+        depth = np.sqrt(np.maximum(horiz ** 2 - 0.2 ** 2, 1e-12))  # along d, from the laser at P + h r
+        assert np.degrees(np.arctan2(np.abs(rel[:, 2]), depth)).max() < 15.0
+        # the tripod height is exact, the rest within 15 cm and 8 deg
+        assert p.position_m[2] == p.true_position_m[2]
+        assert math.dist(p.position_m[:2], p.true_position_m[:2]) <= 0.15 + 1e-9
+        assert abs(p.start_angle_deg - p.true_start_angle_deg) <= 8.0 + 1e-9
+    # lines 2 deg apart: azimuths of one position's points fall on 180 lines (phi_k, seen from P + h r)
+    assert sum(p.room.startswith("D") for p in c.positions) == 5
+
+
+def test_paper_scanner_sees_the_floor_nearby_and_more_rows():
+    c = simulate_campaign(16, seed=1, scanner="paper", row_step=64)
+    assert c.settings["steps"] == 336
+    p = c.positions[0]
+    assert np.isin(p.surface, [FLOOR_ID]).any()  # +-28 deg reaches the floor 2.3 m from a 1.2 m head
+    truth = p.points @ p.world_from_scan[:3, :3].T + p.world_from_scan[:3, 3]
+    from lvlgpu.sim.building import surface_distance
+
+    assert np.nanmedian(surface_distance(c.building, truth, p.surface)) < 0.005
+
+
+def _constraint(weak_axis_eig: float):
+    """A corridor-like analysis: x (along) weakly held, y and heading strongly, z free."""
+    h = np.diag([0.05, 0.05, 0.5, weak_axis_eig, 0.9, 0.0]) * 1000.0
+    return analyse(h, 1000, np.zeros(3), 1.0), h
+
+
+def test_a_corridor_link_disagreeing_along_its_length_is_released_not_dropped():
+    c, h = _constraint(0.02)
+    e = Edge(0, 1, exp6(np.r_[0, 0, 0, 0.08, 0.0, 0.0]), h, 0.3, 0.01, ("z",), c.strength, np.zeros(3), c)
+    score, off = judge_edge(e, np.eye(4), np.eye(4), max_deg=1.0, max_m=0.03, weak=0.05)
+    assert score < 1.0 and off is not None
+    held, info = release(c, h, off)
+    assert "x" in held.free_axes() and np.allclose(info[3, 3], 0.0, atol=1e-9)
+    # the same 8 cm across the corridor is a wrong match
+    e = Edge(0, 1, exp6(np.r_[0, 0, 0, 0.0, 0.08, 0.0]), h, 0.3, 0.01, ("z",), c.strength, np.zeros(3), c)
+    score, off = judge_edge(e, np.eye(4), np.eye(4), max_deg=1.0, max_m=0.03, weak=0.05)
+    assert score > 1.0
+    # ... unless the rest of the graph places the two no better than 5 cm there (priors alone)
+    cov = np.diag([1e-6] * 3 + [0.05 ** 2] * 3)
+    score, _ = judge_edge(e, np.eye(4), np.eye(4), max_deg=1.0, max_m=0.03, weak=0.05, covariance=cov)
+    assert score < 1.0
+
+
+def test_parts_say_which_links_were_tried_and_why():
+    links = {(0, 1): {"inputs": [0, 1], "kept": True, "reason": None},
+             (1, 2): {"inputs": [1, 2], "kept": False, "reason": "overlap 0.03 below 0.05: they share almost nothing"},
+             (0, 2): {"inputs": [0, 2], "kept": False, "overlap": 0.2,
+                      "reason": "disagrees with the other pairs and the priors (a wrong match)"}}
+    out = _part_reasons([[0, 1], [2], [3]], 0, ["a", "b", "c", "d"], links)
+    assert "share almost nothing" in out[0] and "disagrees" in out[0]
+    assert out[1].startswith("c (a part)") and "c -> b" in out[1]
+    assert "no link to the rest was tried" in out[2]
+
+
+def test_min_overlap_flag_applies_to_scan_sets():
+    import argparse
+
+    from lvlgpu.cli.register import add_register_arguments, register_settings_from_args
+
+    ap = argparse.ArgumentParser()
+    add_register_arguments(ap)
+    s = register_settings_from_args(ap.parse_args(["--min-overlap", "0.12"]))
+    assert s.min_overlap == s.min_overlap_posed == 0.12
+    s = register_settings_from_args(ap.parse_args([]))
+    assert s.min_overlap == 0.3 and s.min_overlap_posed == RegisterSettings().min_overlap_posed
+
+
+def _register(c, **kw):
+    clouds = [p.points for p in c.positions]
+    priors = [Prior(p.position_m) for p in c.positions]
+    return register_clouds(clouds, priors=priors, names=[p.name for p in c.positions], workers=2,
+                           settings=RegisterSettings(**kw))
+
+
+def _surface_distance(c, reg):
+    """Median distance of the merged cloud (registered poses, the site's motion removed) to the
+    surfaces each point was drawn from."""
+    from lvlgpu.sim.building import surface_distance
+
+    e = campaign_errors(c, reg.poses)
+    ref = c.positions[0].world_from_scan @ np.linalg.inv(c.positions[0].matrix)  # reference -> building
+    d = []
+    for k, p in enumerate(c.positions):
+        m = ref @ e["motion"] @ reg.poses[k]
+        d.append(surface_distance(c.building, p.points @ m[:3, :3].T + m[:3, 3], p.surface))
+    return float(np.nanmedian(np.concatenate(d)))
+
+
+@pytest.mark.slow
+def test_sixteen_positions_at_the_test_scanners_geometry(office16_full):
+    """The issue's 16 positions at the test scanner's full lines: one part, every position within
+    0.25 deg and 3 cm after the site's motion, the merged cloud within 5 mm of the surfaces."""
+    reg = _register(office16_full)
+    assert reg.failed == [] and len(reg.parts) == 1
+    e = campaign_errors(office16_full, reg.poses, reg.sigma_m)
+    assert np.nanmax(e["head_m"]) <= 0.03, e["head_m"]
+    assert np.nanmax(e["rot_deg"]) <= 0.25, e["rot_deg"]
+    assert _surface_distance(office16_full, reg) <= 0.005
