@@ -15,6 +15,7 @@ times the pose graph alone: ours against GTSAM on synthetic grids of 30 and 120 
 factors), with their agreement.
 
     .venv/bin/python scripts/bench_register.py --building --json bench_building.json [--sizes 12,30,40]
+    .venv/bin/python scripts/bench_register.py --building --scanner test --sizes 16,30 --repeats 1 --json office.json
     .venv/bin/python scripts/bench_register.py --graph --json bench_graph.json
 """
 
@@ -85,13 +86,15 @@ def open3d_pipeline(a, b, *, voxel: float = 0.05, fine_voxel: float = 0.02, seed
     return np.asarray(icp.transformation)
 
 
-def building_campaign(n: int, seed: int = 0):
+def building_campaign(n: int, seed: int = 0, scanner: str = "dense", row_step: int = 1):
     """The building of lvlgpu.sim.building (4 rooms, a corridor, doors, a slanted wall, loops):
-    n positions along its route, ~90 k points each; (clouds, priors, truth matrices)."""
+    n positions along its route, ~90 k points each; or (``scanner`` "test" / "paper") issue 29's
+    office from surveyor stations, scanned by that scanner's lines (every ``row_step``-th row);
+    (clouds, priors, truth matrices, campaign)."""
     from lvlgpu.register.posegraph import Prior
     from lvlgpu.sim.building import simulate_campaign
 
-    camp = simulate_campaign(n, seed=seed)
+    camp = simulate_campaign(n, seed=seed, scanner=scanner, row_step=row_step)
     return ([p.points for p in camp.positions], [Prior(p.position_m) for p in camp.positions],
             [p.matrix for p in camp.positions], camp)
 
@@ -135,13 +138,31 @@ def building_figures(clouds, priors, truth, reg) -> dict:
             "within_2_sigma": inside / max(1, len(clouds) - 1), "timings_s": reg.timings_s}
 
 
+def site_figures(camp, reg) -> dict:
+    """Errors after the site's one rigid motion (sim.building.campaign_errors) and the merged
+    cloud's median distance to the surfaces (sim.building.surface_distance)."""
+    from lvlgpu.sim.building import campaign_errors, surface_distance
+
+    e = campaign_errors(camp, reg.poses, reg.sigma_m)
+    ref = camp.positions[0].world_from_scan @ np.linalg.inv(camp.positions[0].matrix)
+    d = []
+    for k, p in enumerate(camp.positions):
+        if reg.poses[k] is not None:
+            m = ref @ e["motion"] @ reg.poses[k]
+            d.append(surface_distance(camp.building, p.points @ m[:3, :3].T + m[:3, 3], p.surface))
+    return {"site_max_rot_err_deg": float(np.nanmax(e["rot_deg"])), "site_max_err_m": float(np.nanmax(e["head_m"])),
+            "site_within_2_sigma": e["within_2_sigma"],
+            "merged_median_surface_distance_m": float(np.nanmedian(np.concatenate(d)))}
+
+
 def bench_building(args) -> dict:
     from lvlgpu.register import RegisterSettings, register_clouds
 
     sizes = [int(v) for v in args.sizes.split(",")]
-    report: dict = {"cores": args.workers, "repeats": args.repeats, "runs": []}
+    report: dict = {"cores": args.workers, "repeats": args.repeats, "scanner": args.scanner,
+                    "row_step": args.row_step, "runs": []}
     for n in sizes:
-        clouds, priors, truth, _ = building_campaign(n)
+        clouds, priors, truth, camp = building_campaign(n, scanner=args.scanner, row_step=args.row_step)
         times, reg = [], None
         for _ in range(args.repeats):
             t = time.perf_counter()
@@ -149,7 +170,15 @@ def bench_building(args) -> dict:
             times.append(time.perf_counter() - t)
         row = {"median_s": statistics.median(times), "all_s": times,
                "points_per_position": float(np.mean([len(c) for c in clouds])), **building_figures(clouds, priors,
-                                                                                                    truth, reg)}
+                                                                                                    truth, reg),
+               **site_figures(camp, reg)}
+        if args.scanner != "dense":
+            # issue 29's judge (each link against the others, weak directions released) on the same
+            # campaign, one run
+            t = time.perf_counter()
+            other = register_clouds(clouds, priors=priors, workers=args.workers, settings=RegisterSettings(
+                judge="others", weak_constraint=0.05, min_overlap_posed=0.05))
+            row["judge_others"] = {"wall_s": time.perf_counter() - t, **site_figures(camp, other)}
         report["runs"].append(row)
         print(json.dumps(row), flush=True)
     if len(sizes) > 1:
@@ -160,6 +189,8 @@ def bench_building(args) -> dict:
 
     # the ICP kernels at building scale, and ours without the oriented-normal check (what the check
     # costs or saves, and the sparse campaign's failure it removes): the same campaign, one run each
+    if args.scanner != "dense":
+        return report
     clouds, priors, truth, _ = building_campaign(sizes[0])
     variants = {"numpy": RegisterSettings(icp="numpy"),
                 "numpy_without_normal_check": RegisterSettings(icp="numpy", oriented_normals=False)}
@@ -215,6 +246,10 @@ def main() -> None:
     ap.add_argument("--building", action="store_true", help="time whole campaigns (see the docstring)")
     ap.add_argument("--sizes", default="12,30,40", help="--building: positions per campaign (12..40)")
     ap.add_argument("--workers", type=int, default=2, help="--building: threads (the 2 cores)")
+    ap.add_argument("--scanner", choices=("dense", "test", "paper"), default="dense",
+                    help="--building: dense (today's +-45 deg campaigns) or issue 29's office scanned by the test "
+                         "or the paper scanner's lines (then --sizes 16,30)")
+    ap.add_argument("--row-step", type=int, default=1, help="--building with a line scanner: every N-th row")
     ap.add_argument("--graph", action="store_true", help="time the pose graph alone: ours vs GTSAM")
     args = ap.parse_args()
     if args.building or args.graph:
