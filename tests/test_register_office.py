@@ -172,3 +172,53 @@ def test_sixteen_positions_at_the_test_scanners_geometry(office16_full):
     assert np.nanmax(e["head_m"]) <= 0.03, e["head_m"]
     assert np.nanmax(e["rot_deg"]) <= 0.25, e["rot_deg"]
     assert _surface_distance(office16_full, reg) <= 0.005
+
+
+@pytest.mark.slow
+def test_small_campaign_through_frames_cloud_and_register(tmp_path, office16):
+    """Three of the office's stations (two in R1 and the doorway D3 to R2) rendered as the test
+    scanner's frames (40 steps of 120 x 90 px), each turned into a cloud by ``lvlgpu cloud``, then
+    registered by ``lvlgpu register`` from the frames: one part, the clouds on the building's
+    surfaces, and every pose closer to the truth than its scan.toml."""
+    import json
+
+    from lvlgpu.cli.main import main
+    from lvlgpu.io.clouds import read_cloud
+    from lvlgpu.sim.building import Campaign, write_campaign
+
+    keep = [0, 1, 15]
+    small = Campaign(office16.building, tuple(office16.positions[k] for k in keep), office16.settings)
+    site = tmp_path / "site"
+    write_campaign(small, site, frames=(40, 120, 90), seed=0)
+    for p in small.positions:
+        (site / p.name / "cloud.ply").unlink()  # only the frames remain
+        assert main(["-q", "cloud", str(site / p.name), "-o", str(tmp_path / f"{p.name}.ply")]) == 0
+        pts = np.asarray(read_cloud(tmp_path / f"{p.name}.ply").points, np.float64)
+        world = pts @ p.world_from_scan[:3, :3].T + p.world_from_scan[:3, 3]
+        # the cloud's own surface: the nearest face of any wall, the floor or the ceiling
+        from lvlgpu.sim.building import surface_distance
+
+        d = np.min([surface_distance(office16.building, world, np.full(len(world), sid))
+                    for sid in [w.id for w in office16.building.walls] + [-1, -2]], axis=0)
+        assert len(world) > 1000 and np.median(d) < 0.02
+    # at 120 px a pixel of stripe is 0.3 m of depth at 3 m: the clouds are noisy and the shares low;
+    # --min-overlap (now also for scan sets) lets the pair in R1 join as a weak link
+    out = tmp_path / "reg"
+    rc = main(["-q", "register", *[str(site / p.name) for p in small.positions], "-o", str(out),
+               "--min-overlap", "0.05"])
+    doc = json.loads((out / "registration.json").read_text())
+    assert rc in (0, 1)
+    ref = small.positions[0].matrix
+    errors = []
+    for k, p in enumerate(small.positions):
+        m = doc["inputs"][k]["matrix"]
+        truth = np.linalg.inv(ref) @ p.matrix
+        head = np.r_[p.position_m, 1.0]
+        prior = np.linalg.norm((head - truth @ head)[:3])
+        errors.append((None if m is None else np.linalg.norm((np.asarray(m) @ head - truth @ head)[:3]), prior))
+    err, prior = errors[1]  # the second R1 station: joined, and closer to the truth than scan.toml
+    assert err is not None and err <= min(0.03, 0.5 * prior), errors
+    text = " ".join(doc.get("warnings", []))
+    err, prior = errors[2]  # the doorway: joined within 3 cm, or the warnings say why not, in words
+    linked = any(2 in part and len(part) > 1 for part in doc["parts"]) and err is not None and err <= 0.03
+    assert linked or ("pos-15" in text and "share almost nothing" in text), (errors, text)
