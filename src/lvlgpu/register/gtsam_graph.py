@@ -75,9 +75,16 @@ def solve_graph_gtsam(poses: dict[int, np.ndarray], edges: list[Edge], priors: d
     params.setRelativeErrorTol(1e-12)
     params.setAbsoluteErrorTol(1e-12)
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    result = optimizer.optimize()
+    try:
+        result = optimizer.optimize()
+        marginals = gtsam.Marginals(graph, result)
+    except RuntimeError:
+        # an indeterminate system (a node left with a free direction and no prior there: GTSAM
+        # does not solve it); ours keeps a free direction's step at zero and gives its covariance
+        from lvlgpu.register.posegraph import solve_graph
+
+        return solve_graph(poses, edges, priors, fixed=fixed, iterations=iterations)
     solved = {k: result.atPose3(k).matrix() for k in poses}
-    marginals = gtsam.Marginals(graph, result)
     covariance = {}
     for k in poses:
         if k == fixed:

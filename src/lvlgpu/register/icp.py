@@ -148,7 +148,7 @@ def _system(target: Target, moved: np.ndarray, ok, idx, huber_m: float):
 
 
 def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_m, inlier_m: float,
-              iterations: int = 30, tol: float = 1e-5, subspace: bool = False,
+              iterations: int = 30, tol: float = 1e-5, subspace: bool = False, free_below: float | None = None,
               source_normals: np.ndarray | None = None) -> IcpResult:
     """Point-to-plane ICP of ``source`` onto ``target`` from ``init``.
 
@@ -163,6 +163,8 @@ def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_
         iterations: the most steps per stage.
         tol: stop a stage when the step's rotation (rad) and translation (m) are below this (10 um:
             far below the scans' noise; at 1 um a stage can dither to its cap without gaining).
+        free_below: with subspace, the scaled eigenvalue below which a translation counts as free
+            (default :data:`lvlgpu.register.degeneracy.CONSTRAINED_MIN`).
         subspace: move only along the directions the correspondences constrain
             (:mod:`lvlgpu.register.degeneracy`); along the others the pose stays where ``init``
             put it, so ICP cannot slide along a wall (the prior holds there).
@@ -187,7 +189,8 @@ def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_
             h, g, _ = _system(target, moved, ok, idx, huber)
             if subspace:
                 centre, scale = spread(moved[ok])
-                dx = analyse(h, int(ok.sum()), centre, scale).solve(h, g)
+                kw = {} if free_below is None else {"threshold": free_below}
+                dx = analyse(h, int(ok.sum()), centre, scale, **kw).solve(h, g)
             else:
                 # a little damping keeps a direction the planes do not constrain where it started
                 damp = 1e-6 * np.trace(h) / 6.0
@@ -256,10 +259,11 @@ def icp_small_gicp(source: np.ndarray, target: Target, init: np.ndarray, *, max_
 
 def point_to_plane_icp(source, target: Target, init, *, max_dist_m, inlier_m: float, iterations: int = 30,
                        method: str = "auto", subspace: bool = False,
-                       source_normals: np.ndarray | None = None) -> IcpResult:
+                       source_normals: np.ndarray | None = None, free_below: float | None = None) -> IcpResult:
     """Dispatch: ``numpy`` (ours), ``small_gicp``, or ``auto`` (numpy: see docs/registration.md).
 
-    ``subspace`` (numpy only; small_gicp has no such option) keeps unconstrained directions fixed.
+    ``subspace`` (numpy only; small_gicp has no such option) keeps unconstrained directions fixed
+    (``free_below``: the translation threshold, :func:`icp_numpy`).
     """
     if method not in ICP_METHODS:
         from lvlgpu.errors import InputError
@@ -273,4 +277,4 @@ def point_to_plane_icp(source, target: Target, init, *, max_dist_m, inlier_m: fl
         return icp_small_gicp(source, target, init, max_dist_m=max_dist_m, inlier_m=inlier_m,
                               iterations=iterations, source_normals=source_normals)
     return icp_numpy(source, target, init, max_dist_m=max_dist_m, inlier_m=inlier_m, iterations=iterations,
-                     subspace=subspace, source_normals=source_normals)
+                     subspace=subspace, source_normals=source_normals, free_below=free_below)

@@ -35,7 +35,7 @@ from lvlgpu.register.coarse import PlaneSet, coarse_candidates
 from lvlgpu.register.geometry import (apply_pose, cloud_diagonal, invert_pose, rotation_angle_deg, voxel_downsample,
                                      voxel_keys)
 from lvlgpu.register.icp import ICP_METHODS, Target, evaluate, point_to_plane_icp
-from lvlgpu.register.degeneracy import (AXES, WORDS, analyse, describe_free, is_rotation, release,
+from lvlgpu.register.degeneracy import (AXES, CONSTRAINED_MIN, WORDS, analyse, describe_free, is_rotation, release,
                                        residual_components, spread)
 from lvlgpu.register.posegraph import (Edge, Prior, components, edge_residual, head_sigmas, solve_graph,
                                       spanning_tree_poses)
@@ -66,6 +66,18 @@ class RegisterSettings:
             priors and the edge is kept for the rest, and its information there is scaled by
             eigenvalue / weak_constraint. 0 (the default): off. Measured on the office campaigns
             (docs/registration.md): 0.05 helped at 11 k points a position and hurt at 87 k.
+        free_below_posed: for two scan sets, a translation whose scaled eigenvalue is below this
+            carries no information into the graph (:mod:`lvlgpu.register.degeneracy`; default its
+            CONSTRAINED_MIN, 0.01, as for bare clouds): raised to 0.05, a corridor pair constrains
+            across the corridor and the heading only, and leaves the few per cent of normals its
+            end walls and door jambs give along it to the other links and the priors. The ICP
+            still moves along them (held at a prior 15 cm off, the jambs would bias the rest).
+            Measured on the office (docs/registration.md): 0.05 frees R3's link to the corridor
+            too, and its three stations come out 4.5 cm off; not the default.
+        line_reach: two scan sets' overlap share counts a point within a cell of the other's
+            points, not half a cell (a rotary head's lines lie apart: :func:`shared`). Off by
+            default: measured on the office, the links it lets in include a corridor pair that
+            slid along the corridor, and the graph then dropped that station's prior.
         judge: what an edge's residual is measured against: "graph" (the solution with every edge,
             the default) or "others" (the graph solved without it, its tolerance widened to 3 sigma
             of where the others put the pair: :func:`judge_edge`; one solve per edge).
@@ -96,6 +108,8 @@ class RegisterSettings:
     weak_overlap: float = 0.15
     weak_constraint: float = 0.0
     judge: str = "graph"
+    line_reach: bool = False
+    free_below_posed: float = CONSTRAINED_MIN
     icp: str = "auto"
     max_rotation_deg: float = 20.0
     max_shift_m: float = 1.0
@@ -274,7 +288,7 @@ def _hold_free(pose: np.ndarray, init: np.ndarray, constraint) -> np.ndarray:
 
 
 def edge_information(res, points: np.ndarray, *, patch_m: float, floor_m: float,
-                     weak: float = 0.0) -> tuple[np.ndarray, object]:
+                     weak: float = 0.0, free_below: float = CONSTRAINED_MIN) -> tuple[np.ndarray, object]:
     """The information an ICP result gives the pose graph, and its constraint analysis.
 
     The normal matrix counts every correspondence as an independent measurement with the
@@ -288,7 +302,7 @@ def edge_information(res, points: np.ndarray, *, patch_m: float, floor_m: float,
     """
     inliers = points[res.mask] if res.mask is not None else points
     centre, scale = spread(apply_pose(res.pose, inliers))
-    constraint = analyse(res.information, res.inliers, centre, scale)
+    constraint = analyse(res.information, res.inliers, centre, scale, threshold=free_below)
     patches = len(np.unique(voxel_keys(inliers, patch_m))) if len(inliers) else 1
     per_patch = max(1.0, res.inliers / max(patches, 1))
     sigma2 = max(res.rmse_m, 1e-4) ** 2 * per_patch
@@ -331,6 +345,10 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
         return None, {"reason": "no plane pairs to align and no initial pose", "overlap": 0.0}
     inlier = 2 * voxel_m
     subspace = settings.icp != "small_gicp"
+    # two scan sets: a direction held by a few per cent of the normals (a corridor's far end walls,
+    # a door's jambs along it) is left to the priors and the other links in the graph; the ICP
+    # still uses them (held at a prior 15 cm off, the jambs and openings would bias the rest)
+    free_below = settings.free_below_posed if init is not None else CONSTRAINED_MIN
     # a pose from plane pairs is within about a cell; the scan.toml pose alone may be 10 deg off.
     # Wide correspondence distances on a close pose let it slide onto the wrong surface.
     near, far = [cell_m, cell_m / 2], [3 * cell_m, 1.5 * cell_m, cell_m, cell_m / 2]
@@ -347,16 +365,17 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
                               inlier_m=inlier, iterations=30, method=settings.icp, subspace=subspace,
                               source_normals=fn)
     final = evaluate(src.icp_points, tgt.target, fine.pose, cell_m / 2, inlier, source_normals=fn)
+    share = shared(src, tgt, final, fine.pose, cell_m=cell_m, inlier_m=inlier, settings=settings)
     log.debug("%s: %d candidates, coarse score %.3f, overlap %.3f, rmse %.4f m", label, len(cands),
-              cands[0][1], final.overlap, final.rmse_m)
-    found = {"overlap": float(final.overlap), "rmse_m": float(final.rmse_m)}
+              cands[0][1], share, final.rmse_m)
+    found = {"overlap": float(share), "rmse_m": float(final.rmse_m)}
     least = settings.min_overlap_posed if init is not None else settings.min_overlap
-    if final.overlap < least:
-        found["reason"] = (f"overlap {final.overlap:.2f} below {least:.2f}: they share almost nothing" if init is not None
-                           else f"overlap {final.overlap:.2f} below {least:.2f}")
+    if share < least:
+        found["reason"] = (f"overlap {share:.2f} below {least:.2f}: they share almost nothing" if init is not None
+                           else f"overlap {share:.2f} below {least:.2f}")
         return None, found
     info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10,
-                                            weak=settings.weak_constraint)
+                                        weak=settings.weak_constraint)
     if init is not None and not constraint.constrained.all():
         # the coarse pose moved the free directions too (a triad of slightly tilted planes): put
         # them back where the prior has them and let ICP settle the constrained ones again
@@ -365,16 +384,41 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
             held = point_to_plane_icp(src.icp_points, tgt.target, held, max_dist_m=[cell_m / 2], inlier_m=inlier,
                                       iterations=30, method=settings.icp, subspace=True, source_normals=fn).pose
         final = evaluate(src.icp_points, tgt.target, held, cell_m / 2, inlier, source_normals=fn)
+        share = shared(src, tgt, final, held, cell_m=cell_m, inlier_m=inlier, settings=settings)
+    if free_below != CONSTRAINED_MIN:
+        info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10,
+                                            weak=settings.weak_constraint, free_below=free_below)
+    elif init is not None and not constraint.constrained.all():
         info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10,
                                             weak=settings.weak_constraint)
     centre = constraint.centre
-    if init is not None and final.overlap < settings.weak_overlap:
+    found["overlap"] = float(share)
+    if init is not None and share < settings.weak_overlap:
         # a weak link: its few shared surfaces may be a door's reveal or a far wall seen edge-on;
         # it joins the graph with a larger sigma, and the graph judges it with the others
-        info = info * (final.overlap / settings.weak_overlap) ** 2
+        info = info * (share / settings.weak_overlap) ** 2
         found["weak"] = True
-    return Edge(-1, -1, final.pose, info, final.overlap, final.rmse_m, tuple(constraint.free_axes()),
+    return Edge(-1, -1, final.pose, info, share, final.rmse_m, tuple(constraint.free_axes()),
                 constraint.strength, centre, constraint), found
+
+
+def shared(src: Prepared, tgt: Prepared, final, pose: np.ndarray, *, cell_m: float, inlier_m: float,
+           settings: RegisterSettings) -> float:
+    """The share of src's points on tgt's surfaces under ``pose`` (what the overlap floor judges).
+
+    ``final`` counts a point with a target point within cell / 2 (the fine ICP's reach). A rotary
+    head's cloud is vertical lines 360 / K degrees apart: at the test scanner's 2 deg they are
+    14 cm apart at 4 m, so a point of another position that falls between two lines is farther
+    than that from both, though on the same wall. With ``settings.line_reach`` two scan sets'
+    points count within a whole cell of a target point (the point-to-plane residual and the
+    normal check still hold), which is what the share says on lines: measured on the office's
+    test-scanner campaigns, a doorway and the room beside it share 0.10 at cell / 2 and 0.19 at a
+    cell, the same as two ±45-deg scans of them.
+    """
+    if not (settings.line_reach and src.has_pose and tgt.has_pose and src.icp_normals is not None):
+        return float(final.overlap)
+    wide = evaluate(src.icp_points, tgt.target, pose, cell_m, inlier_m, source_normals=src.icp_normals)
+    return float(max(wide.overlap, final.overlap))
 
 
 def prior_overlap(a: Prepared, b: Prepared, *, cell_m: float, scorers: dict | None = None) -> float:
