@@ -222,3 +222,17 @@ def test_small_campaign_through_frames_cloud_and_register(tmp_path, office16):
     err, prior = errors[2]  # the doorway: joined within 3 cm, or the warnings say why not, in words
     linked = any(2 in part and len(part) > 1 for part in doc["parts"]) and err is not None and err <= 0.03
     assert linked or ("pos-15" in text and "share almost nothing" in text), (errors, text)
+
+
+def test_gtsam_indeterminate_system_falls_back_to_our_solver():
+    """Nodes with no prior joined by edges that say nothing about their tilt: GTSAM finds the
+    system indeterminate (it raised); the graph is solved by ours instead."""
+    pytest.importorskip("gtsam")
+    from lvlgpu.register.gtsam_graph import solve_graph_gtsam
+
+    h = np.diag([0.0, 0.0, 1e4, 1e4, 1e4, 1e4])  # tilts free
+    step = exp6(np.r_[0, 0, 0.01, 0.1, 0.0, 0.0])
+    edges = [Edge(0, 1, step, h, 0.5, 0.01, ("rx", "ry")), Edge(1, 2, step, h, 0.5, 0.01, ("rx", "ry"))]
+    sol = solve_graph_gtsam({k: np.eye(4) for k in range(3)}, edges, {}, fixed=0)
+    assert np.allclose(sol.poses[1], step, atol=1e-6)
+    assert np.allclose(sol.poses[2], step @ step, atol=1e-6)

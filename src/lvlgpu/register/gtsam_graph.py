@@ -78,20 +78,20 @@ def solve_graph_gtsam(poses: dict[int, np.ndarray], edges: list[Edge], priors: d
     try:
         result = optimizer.optimize()
         marginals = gtsam.Marginals(graph, result)
+        solved = {k: result.atPose3(k).matrix() for k in poses}
+        covariance = {}
+        for k in poses:
+            if k == fixed:
+                covariance[k] = np.zeros((6, 6))
+                continue
+            ad = adjoint(solved[k])  # right -> left about the site origin
+            covariance[k] = ad @ marginals.marginalCovariance(k) @ ad.T
     except RuntimeError:
         # an indeterminate system (a node left with a free direction and no prior there: GTSAM
         # does not solve it); ours keeps a free direction's step at zero and gives its covariance
         from lvlgpu.register.posegraph import solve_graph
 
         return solve_graph(poses, edges, priors, fixed=fixed, iterations=iterations)
-    solved = {k: result.atPose3(k).matrix() for k in poses}
-    covariance = {}
-    for k in poses:
-        if k == fixed:
-            covariance[k] = np.zeros((6, 6))
-            continue
-        ad = adjoint(solved[k])  # right -> left about the site origin
-        covariance[k] = ad @ marginals.marginalCovariance(k) @ ad.T
     edge_res = [sqrt_information(e.information) @ edge_error(e, solved[e.i], solved[e.j]) for e in used]
     prior_res = {k: prior_error(p, solved[k]) for k, p in priors.items() if k in solved}
     free_nodes = len([k for k in poses if k != fixed])
