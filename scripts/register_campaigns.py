@@ -3,6 +3,7 @@ oriented-normal check, each against its truth. docs/registration.md's sparse-cam
 
     .venv/bin/python scripts/register_campaigns.py --json sweep.json --runs 12:0:on 12:0:off 30:0:on
         [--steps 480 --rows 100]
+    .venv/bin/python scripts/register_campaigns.py --scanner test --runs 16:0:on 30:0:on [--row-step 4]
 
 A run is POSITIONS:SEED:on|off. Each row: seconds (one run, not a benchmark), candidate pairs, edges,
 the edges the graph dropped with their true error, the largest rotation and head-position error,
@@ -18,12 +19,16 @@ import time
 import numpy as np
 
 
-def run(n: int, seed: int, check: bool, *, steps: int, rows: int, workers: int) -> dict:
+def run(n: int, seed: int, check: bool, *, steps: int, rows: int, workers: int, scanner: str = "dense",
+        row_step: int = 1) -> dict:
     from lvlgpu.register import RegisterSettings, pose_error, register_clouds
     from lvlgpu.register.posegraph import Prior
     from lvlgpu.sim.building import simulate_campaign
 
-    camp = simulate_campaign(n, seed=seed, steps=steps, rows=rows)
+    if scanner == "dense":
+        camp = simulate_campaign(n, seed=seed, steps=steps, rows=rows)
+    else:  # issue 29's office at a line scanner's own geometry (its own steps and rows)
+        camp = simulate_campaign(n, seed=seed, scanner=scanner, row_step=row_step)
     clouds = [p.points for p in camp.positions]
     priors = [Prior(p.position_m) for p in camp.positions]
     truth = [p.matrix for p in camp.positions]
@@ -52,7 +57,12 @@ def run(n: int, seed: int, check: bool, *, steps: int, rows: int, workers: int) 
             rel = np.linalg.inv(truth[i]) @ truth[j]
             dropped.append({"inputs": [i, j], "true_error_m": head_error(edge.pose, rel, j).tolist(),
                             "true_error_deg": pose_error(edge.pose, rel)[0]})
-    return {"positions": n, "seed": seed, "normal_check": check, "points_per_position": steps * rows,
+    from lvlgpu.sim.building import campaign_errors
+
+    site = campaign_errors(camp, reg.poses, reg.sigma_m)
+    return {"positions": n, "seed": seed, "normal_check": check, "scanner": scanner,
+            "points_per_position": float(np.mean([len(c) for c in clouds])),
+            "site_max_rot_err_deg": float(np.nanmax(site["rot_deg"])), "site_max_err_m": float(np.nanmax(site["head_m"])),
             "seconds": seconds, "pairs_tried": reg.candidates, "edges": len(reg.edges), "dropped": dropped,
             "parts": len(reg.parts), "failed": reg.failed, "max_rot_err_deg": max(rot), "max_err_m": max(dist),
             "within_2_sigma": float(np.mean(inside)) if inside else None}
@@ -65,11 +75,15 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=480)
     ap.add_argument("--rows", type=int, default=100)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--scanner", choices=("dense", "test", "paper"), default="dense",
+                    help="dense: the +-45 deg campaigns (--steps, --rows); test / paper: issue 29's office")
+    ap.add_argument("--row-step", type=int, default=1, help="a line scanner: every N-th row")
     args = ap.parse_args()
     rows = []
     for spec in args.runs:
         n, seed, check = spec.split(":")
-        rows.append(run(int(n), int(seed), check == "on", steps=args.steps, rows=args.rows, workers=args.workers))
+        rows.append(run(int(n), int(seed), check == "on", steps=args.steps, rows=args.rows, workers=args.workers,
+                        scanner=args.scanner, row_step=args.row_step))
         print(json.dumps({k: v for k, v in rows[-1].items() if k != "dropped"}), flush=True)
     with open(args.json, "w") as fh:
         json.dump({"runs": rows}, fh, indent=2)
