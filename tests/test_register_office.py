@@ -236,3 +236,21 @@ def test_gtsam_indeterminate_system_falls_back_to_our_solver():
     sol = solve_graph_gtsam({k: np.eye(4) for k in range(3)}, edges, {}, fixed=0)
     assert np.allclose(sol.poses[1], step, atol=1e-6)
     assert np.allclose(sol.poses[2], step @ step, atol=1e-6)
+
+
+def test_simulate_building_cli_line_scanner(tmp_path):
+    import json
+
+    from lvlgpu.cli.main import main
+    from lvlgpu.config import load_scanset_config
+
+    out = tmp_path / "office"
+    assert main(["-q", "simulate", "--building", str(out), "--positions", "16", "--scanner", "paper",
+                 "--row-step", "64"]) == 0
+    truth = json.loads((out / "truth.json").read_text())
+    assert truth["scanner"] == "paper" and truth["layout"] == "surveyor" and truth["n_positions"] == 16
+    cfg = load_scanset_config(out / "pos-03" / "scan.toml")
+    assert (cfg.camera.width_px, cfg.camera.height_px, cfg.scan.steps) == (2590, 1942, 336)
+    assert sum(p["room"].startswith("D") for p in truth["positions"]) == 5
+    assert main(["-q", "simulate", "--building", str(tmp_path / "x"), "--scanner", "test", "--row-step", "0"]) == 2
+    assert not (tmp_path / "x").exists()
