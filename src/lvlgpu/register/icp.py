@@ -45,9 +45,11 @@ class Target:
     coarse_normals: np.ndarray | None = None
     coarse_tree: object = None
     oriented: bool = False  # the normals point towards the sensor (a viewpoint was given)
+    weights: np.ndarray | None = None  # per point, 1 / its range noise's variance (relative), or None
 
     @classmethod
-    def build(cls, points: np.ndarray, *, normal_voxel_m: float, k: int = 16, viewpoint=None) -> "Target":
+    def build(cls, points: np.ndarray, *, normal_voxel_m: float, k: int = 16, viewpoint=None,
+              range_weight: bool = False) -> "Target":
         """Normals by PCA on the cloud sampled at ``normal_voxel_m``, each point taking its nearest.
 
         A rotary scan is a fan of dense vertical lines a few degrees apart: the nearest neighbours
@@ -56,6 +58,12 @@ class Target:
 
         ``viewpoint`` (3,): the sensor origin in the cloud's frame; each normal is turned to face
         it (a surface is seen from the side its normal points to).
+
+        ``range_weight`` (with a viewpoint): a triangulating head's depth error grows as the
+        range squared (D^2 / (h f) per pixel of stripe), so each point weighs (D_median / D)^4 in
+        the ICP's normal equations and its information (clipped to 0.01 .. 4): a corridor's far
+        end walls, 5-10 m off and 2-7 cm noisy, no longer hold its length and tilt as firmly as
+        the near side walls hold the rest.
         """
         from scipy.spatial import cKDTree
 
@@ -72,7 +80,12 @@ class Target:
         if keep.sum() >= 3 and not keep.all():
             pts, normals = pts[keep], normals[keep]
             tree = cKDTree(pts)
-        return cls(pts, tree, normals, coarse, coarse_planarity, coarse_normals, coarse_tree, viewpoint is not None)
+        weights = None
+        if range_weight and viewpoint is not None:
+            rng = np.linalg.norm(pts - np.asarray(viewpoint, np.float64), axis=1)
+            weights = np.clip((np.median(rng) / np.maximum(rng, 1e-3)) ** 4, 0.01, 4.0)
+        return cls(pts, tree, normals, coarse, coarse_planarity, coarse_normals, coarse_tree, viewpoint is not None,
+                   weights)
 
     def normals_at(self, points: np.ndarray) -> np.ndarray | None:
         """(N, 3) the oriented normals of points of this same cloud (their nearest coarse cell's),
@@ -143,6 +156,8 @@ def _system(target: Target, moved: np.ndarray, ok, idx, huber_m: float):
     jac = np.hstack([np.cross(p, n), n])
     abs_r = np.abs(r)
     w = np.where(abs_r <= huber_m, 1.0, huber_m / np.maximum(abs_r, 1e-30))
+    if target.weights is not None:
+        w = w * target.weights[idx]
     jw = jac * w[:, None]
     return jw.T @ jac, jw.T @ r, r
 

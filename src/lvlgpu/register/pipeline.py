@@ -74,6 +74,7 @@ class RegisterSettings:
             still moves along them (held at a prior 15 cm off, the jambs would bias the rest).
             Measured on the office (docs/registration.md): 0.05 frees R3's link to the corridor
             too, and its three stations come out 4.5 cm off; not the default.
+        range_weight: weigh a scan set's points by their range noise (:meth:`Target.build`).
         line_reach: two scan sets' overlap share counts a point within a cell of the other's
             points, not half a cell (a rotary head's lines lie apart: :func:`shared`). Off by
             default: measured on the office, the links it lets in include a corridor pair that
@@ -110,6 +111,7 @@ class RegisterSettings:
     judge: str = "graph"
     line_reach: bool = False
     free_below_posed: float = CONSTRAINED_MIN
+    range_weight: bool = False
     icp: str = "auto"
     max_rotation_deg: float = 20.0
     max_shift_m: float = 1.0
@@ -233,7 +235,7 @@ def _planes_of(points: np.ndarray, voxel: float) -> PlaneSet:
 
 
 def prepare(points: np.ndarray, *, has_pose: bool, voxel_m: float, cell_m: float, sample: int,
-            seed: int, icp_points: int = 30_000, viewpoint=None) -> Prepared:
+            seed: int, icp_points: int = 30_000, viewpoint=None, range_weight: bool = False) -> Prepared:
     """Sample a cloud, find its planes, build its ICP target (normals towards ``viewpoint``, the
     sensor origin in the cloud's frame, where given)."""
     ds = voxel_downsample(points, voxel_m)
@@ -243,7 +245,7 @@ def prepare(points: np.ndarray, *, has_pose: bool, voxel_m: float, cell_m: float
     from scipy.spatial import cKDTree
 
     order = rng.permutation(len(ds))
-    target = Target.build(ds, normal_voxel_m=cell_m, viewpoint=viewpoint)
+    target = Target.build(ds, normal_voxel_m=cell_m, viewpoint=viewpoint, range_weight=range_weight)
     edges = edge_points(target)
     picked, moved = ds[order[:sample]], ds[order[:icp_points]]
     return Prepared(ds, target, _planes_of(ds, voxel_m), picked, has_pose, moved, edges,
@@ -582,7 +584,7 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
                   for k in range(n)]
     tasks = [(np.asarray(c, np.float64), {"has_pose": p, "voxel_m": voxel, "cell_m": cell, "sample": settings.sample,
                                           "seed": settings.seed + k, "icp_points": settings.icp_points,
-                                          "viewpoint": viewpoints[k]})
+                                          "viewpoint": viewpoints[k], "range_weight": settings.range_weight})
              for k, (c, p) in enumerate(zip(clouds, has_pose))]
     prepared = _map(_prepare_task, tasks, workers=workers, client=client)
     timings["prepare_s"] = time.perf_counter() - t
