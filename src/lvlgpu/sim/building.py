@@ -259,16 +259,10 @@ def default_building() -> Building:
         ("stripes", (120, 90, 140), (200, 190, 170), 0.2), ("noise", (140, 160, 180), (90, 90, 110), 0.3),
         ("wood", (150, 100, 60), (105, 65, 40), 0.05)])]
     x1, y1 = 12.0, 9.6
-    e = EXTERIOR_M / 2.0
     t = PARTITION_M / 2.0
     cs, cn = 4.0 - t, 5.6 + t  # corridor walls' centre lines (corridor y 4.0 .. 5.6)
     slant0, slant1 = (6.0, cn + t), (7.0, y1)
-    walls = [
-        # exterior walls counter-clockwise, so their left face is the inner one; boxed to the outer corners
-        Wall(0, "exterior_south", (0.0, -e), (x1, -e), EXTERIOR_M, tex[0], exterior=True, extend_m=2 * e),
-        Wall(1, "exterior_east", (x1 + e, 0.0), (x1 + e, y1), EXTERIOR_M, tex[1], exterior=True, extend_m=2 * e),
-        Wall(2, "exterior_north", (x1, y1 + e), (0.0, y1 + e), EXTERIOR_M, tex[0], exterior=True, extend_m=2 * e),
-        Wall(3, "exterior_west", (-e, y1), (-e, 0.0), EXTERIOR_M, tex[2], exterior=True, extend_m=2 * e),
+    walls = _exterior_walls(x1, y1, EXTERIOR_M, tex) + [
         Wall(4, "corridor_south", (0.0, cs), (x1, cs), PARTITION_M, tex[3], openings=(
             Opening("D1", 1.5, 2.4, rooms=("R1", "corridor")), Opening("D2", 8.0, 9.0, rooms=("R2", "corridor")))),
         Wall(5, "corridor_north", (0.0, cn), (x1, cn), PARTITION_M, tex[4], openings=(
@@ -285,15 +279,7 @@ def default_building() -> Building:
     # rooms: free floor between wall faces (counter-clockwise), closed across doors on the face line
     d = np.subtract(slant1, slant0) / math.dist(slant0, slant1)
     left = np.array([-d[1], d[0]])
-    west_face = [np.asarray(p) + t * left for p in (slant0, slant1)]   # R3's side
-    east_face = [np.asarray(p) - t * left for p in (slant0, slant1)]   # R4's side
-    rooms = (
-        Room("R1", ((0.0, 0.0), (5.0 - t, 0.0), (5.0 - t, 4.0 - 2 * t), (0.0, 4.0 - 2 * t))),
-        Room("R2", ((5.0 + t, 0.0), (x1, 0.0), (x1, 4.0 - 2 * t), (5.0 + t, 4.0 - 2 * t))),
-        Room("corridor", ((0.0, 4.0), (x1, 4.0), (x1, 5.6), (0.0, 5.6))),
-        Room("R3", ((0.0, cn + t), (_at_y(west_face, cn + t), cn + t), (_at_y(west_face, y1), y1), (0.0, y1))),
-        Room("R4", ((_at_y(east_face, cn + t), cn + t), (x1, cn + t), (x1, y1), (_at_y(east_face, y1), y1))),
-    )
+    rooms = _rooms(x1, y1, t, slant0, slant1)
     # the route: through every room, crossing each door square to it (0.5 m either side)
     sd = np.asarray(slant0) + 1.6 * d
     r4_side, r3_side = sd - 0.5 * left, sd + 0.5 * left
@@ -302,6 +288,36 @@ def default_building() -> Building:
              (float(r3_side[0]), float(r3_side[1])), (4.2, 7.9), (2.2, 7.0), (2.425, 6.2), (2.425, 5.1),
              (5.5, 4.8), (1.95, 4.5), (1.95, 3.4))
     return Building(walls=tuple(walls), rooms=rooms, route=route, furniture=furniture)
+
+
+def _rooms(x1: float, y1: float, t: float, slant0, slant1) -> tuple[Room, ...]:
+    """The five rooms both buildings share (R1, R2 south of the corridor y 4.0 .. 5.6, split at x 5;
+    R3, R4 north of it, split by the slanted partition slant0 -> slant1 of half-thickness t): free
+    floor between wall faces, counter-clockwise, closed across doors on the face line."""
+    cn = 5.6 + t
+    d = np.subtract(slant1, slant0) / math.dist(slant0, slant1)
+    left = np.array([-d[1], d[0]])
+    west_face = [np.asarray(p) + t * left for p in (slant0, slant1)]   # R3's side
+    east_face = [np.asarray(p) - t * left for p in (slant0, slant1)]   # R4's side
+    return (
+        Room("R1", ((0.0, 0.0), (5.0 - t, 0.0), (5.0 - t, 4.0 - 2 * t), (0.0, 4.0 - 2 * t))),
+        Room("R2", ((5.0 + t, 0.0), (x1, 0.0), (x1, 4.0 - 2 * t), (5.0 + t, 4.0 - 2 * t))),
+        Room("corridor", ((0.0, 4.0), (x1, 4.0), (x1, 5.6), (0.0, 5.6))),
+        Room("R3", ((0.0, cn + t), (_at_y(west_face, cn + t), cn + t), (_at_y(west_face, y1), y1), (0.0, y1))),
+        Room("R4", ((_at_y(east_face, cn + t), cn + t), (x1, cn + t), (x1, y1), (_at_y(east_face, y1), y1))),
+    )
+
+
+def _exterior_walls(x1: float, y1: float, thickness_m: float, tex) -> list[Wall]:
+    """Walls 0..3: the exterior counter-clockwise (their left face is the inner one, at x 0, x1 and
+    y 0, y1), boxed to the outer corners."""
+    e = thickness_m / 2.0
+    return [
+        Wall(0, "exterior_south", (0.0, -e), (x1, -e), thickness_m, tex[0], exterior=True, extend_m=2 * e),
+        Wall(1, "exterior_east", (x1 + e, 0.0), (x1 + e, y1), thickness_m, tex[1], exterior=True, extend_m=2 * e),
+        Wall(2, "exterior_north", (x1, y1 + e), (0.0, y1 + e), thickness_m, tex[0], exterior=True, extend_m=2 * e),
+        Wall(3, "exterior_west", (-e, y1), (-e, 0.0), thickness_m, tex[2], exterior=True, extend_m=2 * e),
+    ]
 
 
 def _at_y(line, y: float) -> float:
@@ -338,11 +354,7 @@ def office_building() -> Building:
     cs, cn = 4.0 - t, 5.6 + t
     slant0, slant1 = (6.0, cn + t), (7.0, y1)
     w = OFFICE_DOOR_M
-    walls = [
-        Wall(0, "exterior_south", (0.0, -t), (x1, -t), PARTITION_M, tex[0], exterior=True, extend_m=2 * t),
-        Wall(1, "exterior_east", (x1 + t, 0.0), (x1 + t, y1), PARTITION_M, tex[1], exterior=True, extend_m=2 * t),
-        Wall(2, "exterior_north", (x1, y1 + t), (0.0, y1 + t), PARTITION_M, tex[0], exterior=True, extend_m=2 * t),
-        Wall(3, "exterior_west", (-t, y1), (-t, 0.0), PARTITION_M, tex[2], exterior=True, extend_m=2 * t),
+    walls = _exterior_walls(x1, y1, PARTITION_M, tex) + [
         Wall(4, "corridor_south", (0.0, cs), (x1, cs), PARTITION_M, tex[3], openings=(
             Opening("D1", 1.5, 1.5 + w, rooms=("R1", "corridor")),
             Opening("D2", 8.5, 8.5 + w, rooms=("R2", "corridor")))),
@@ -353,17 +365,7 @@ def office_building() -> Building:
             Opening("D3", 1.0, 1.0 + w, rooms=("R1", "R2")),)),
         Wall(7, "partition_slanted", slant0, slant1, PARTITION_M, tex[1], extend_m=0.09),
     ]
-    d = np.subtract(slant1, slant0) / math.dist(slant0, slant1)
-    left = np.array([-d[1], d[0]])
-    west_face = [np.asarray(p) + t * left for p in (slant0, slant1)]
-    east_face = [np.asarray(p) - t * left for p in (slant0, slant1)]
-    rooms = (
-        Room("R1", ((0.0, 0.0), (5.0 - t, 0.0), (5.0 - t, 4.0 - 2 * t), (0.0, 4.0 - 2 * t))),
-        Room("R2", ((5.0 + t, 0.0), (x1, 0.0), (x1, 4.0 - 2 * t), (5.0 + t, 4.0 - 2 * t))),
-        Room("corridor", ((0.0, 4.0), (x1, 4.0), (x1, 5.6), (0.0, 5.6))),
-        Room("R3", ((0.0, cn + t), (_at_y(west_face, cn + t), cn + t), (_at_y(west_face, y1), y1), (0.0, y1))),
-        Room("R4", ((_at_y(east_face, cn + t), cn + t), (x1, cn + t), (x1, y1), (_at_y(east_face, y1), y1))),
-    )
+    rooms = _rooms(x1, y1, t, slant0, slant1)
     # the default route (the dense campaigns' walk): through every room and door
     route = ((1.4, 1.4), (3.6, 1.5), (5.0, 1.5), (6.6, 1.5), (9.0, 2.4), (9.0, 4.8), (10.3, 4.8), (10.3, 7.2),
              (9.4, 8.4), (10.3, 6.6), (10.3, 4.8), (2.5, 4.8), (2.5, 7.2), (3.5, 8.4), (2.5, 6.4), (2.0, 4.8),
