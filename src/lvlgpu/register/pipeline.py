@@ -111,7 +111,7 @@ class RegisterSettings:
     judge: str = "graph"
     line_reach: bool = False
     free_below_posed: float = CONSTRAINED_MIN
-    range_weight: bool = False
+    range_weight: bool = True
     icp: str = "auto"
     max_rotation_deg: float = 20.0
     max_shift_m: float = 1.0
