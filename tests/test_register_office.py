@@ -254,3 +254,26 @@ def test_simulate_building_cli_line_scanner(tmp_path):
     assert sum(p["room"].startswith("D") for p in truth["positions"]) == 5
     assert main(["-q", "simulate", "--building", str(tmp_path / "x"), "--scanner", "test", "--row-step", "0"]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_range_weights_follow_the_triangulation_noise():
+    """A scan set's points weigh (D_median / D)^4 (depth noise grows as D^2), clipped; which
+    directions are held is judged on the unweighted matrix, so a far wall still holds its axis."""
+    from lvlgpu.register.icp import Target, evaluate
+
+    rng = np.random.default_rng(0)
+    near = np.c_[np.full(2000, 1.0), rng.uniform(-1, 1, 2000), rng.uniform(-0.5, 0.5, 2000)]  # x = 1 wall
+    far = np.c_[rng.uniform(-1, 1, 2000), np.full(2000, 8.0), rng.uniform(-0.5, 0.5, 2000)]   # y = 8 wall
+    pts = np.vstack([near, far])
+    t = Target.build(pts, normal_voxel_m=0.2, viewpoint=(0.0, 0.0, 0.0), range_weight=True)
+    d = np.linalg.norm(t.points, axis=1)
+    assert t.weights.max() <= 4.0 and t.weights.min() >= 0.01
+    med = np.median(d)
+    assert np.allclose(t.weights[d > 7.5], np.clip((med / d[d > 7.5]) ** 4, 0.01, 4.0))
+    assert np.all(t.weights[d < 1.5] == 4.0)
+    res = evaluate(pts[::7], t, np.eye(4), 0.1, 0.05)
+    assert res.plain is not None
+    # the far wall holds y in the plain matrix as much as the near wall holds x; weighted, far less
+    assert res.plain[4, 4] == pytest.approx(res.plain[3, 3], rel=0.2)
+    assert res.information[4, 4] < 0.05 * res.information[3, 3]
+    assert Target.build(pts, normal_voxel_m=0.2, viewpoint=(0.0, 0.0, 0.0)).weights is None

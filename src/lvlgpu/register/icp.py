@@ -17,7 +17,7 @@ campaign").
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -138,6 +138,7 @@ class IcpResult:
     information: np.ndarray
     iterations: int
     mask: np.ndarray | None = None  # (N,) bool: the source points that are inliers
+    plain: np.ndarray | None = None  # the normal matrix without range weights (None: information is)
 
 
 def _correspond(target: Target, moved: np.ndarray, max_dist: float):
@@ -160,6 +161,14 @@ def _system(target: Target, moved: np.ndarray, ok, idx, huber_m: float):
         w = w * target.weights[idx]
     jw = jac * w[:, None]
     return jw.T @ jac, jw.T @ r, r
+
+
+def _plain_information(target: Target, moved: np.ndarray, ok, idx, huber_m: float) -> np.ndarray:
+    """The normal matrix without the range weights: which directions the surfaces constrain is a
+    matter of where they face, not of how noisy they are (the degeneracy analysis uses this)."""
+    if target.weights is None:
+        return _system(target, moved, ok, idx, huber_m)[0]
+    return _system(replace(target, weights=None), moved, ok, idx, huber_m)[0]
 
 
 def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_m, inlier_m: float,
@@ -205,7 +214,8 @@ def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_
             if subspace:
                 centre, scale = spread(moved[ok])
                 kw = {} if free_below is None else {"threshold": free_below}
-                dx = analyse(h, int(ok.sum()), centre, scale, **kw).solve(h, g)
+                plain = h if target.weights is None else _plain_information(target, moved, ok, idx, huber)
+                dx = analyse(plain, int(ok.sum()), centre, scale, **kw).solve(h, g)
             else:
                 # a little damping keeps a direction the planes do not constrain where it started
                 damp = 1e-6 * np.trace(h) / 6.0
@@ -239,7 +249,9 @@ def evaluate(source: np.ndarray, target: Target, pose: np.ndarray, max_dist_m: f
         return IcpResult(pose, float("inf"), float(ok.mean()) if len(ok) else 0.0, int(ok.sum()),
                          np.zeros((6, 6)), iterations)
     h, _, r = _system(target, moved, ok, idx, inlier_m)
-    return IcpResult(pose, float(np.sqrt(np.mean(r * r))), float(ok.mean()), int(ok.sum()), h, iterations, ok)
+    plain = None if target.weights is None else _plain_information(target, moved, ok, idx, inlier_m)
+    return IcpResult(pose, float(np.sqrt(np.mean(r * r))), float(ok.mean()), int(ok.sum()), h, iterations, ok,
+                     plain)
 
 
 def small_gicp_available() -> bool:

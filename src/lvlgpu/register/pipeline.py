@@ -304,7 +304,9 @@ def edge_information(res, points: np.ndarray, *, patch_m: float, floor_m: float,
     """
     inliers = points[res.mask] if res.mask is not None else points
     centre, scale = spread(apply_pose(res.pose, inliers))
-    constraint = analyse(res.information, res.inliers, centre, scale, threshold=free_below)
+    # which directions are held: where the surfaces face (the unweighted matrix), not their noise
+    plain = res.information if getattr(res, "plain", None) is None else res.plain
+    constraint = analyse(plain, res.inliers, centre, scale, threshold=free_below)
     patches = len(np.unique(voxel_keys(inliers, patch_m))) if len(inliers) else 1
     per_patch = max(1.0, res.inliers / max(patches, 1))
     sigma2 = max(res.rmse_m, 1e-4) ** 2 * per_patch
