@@ -74,7 +74,12 @@ class RegisterSettings:
             still moves along them (held at a prior 15 cm off, the jambs would bias the rest).
             Measured on the office (docs/registration.md): 0.05 frees R3's link to the corridor
             too, and its three stations come out 4.5 cm off; not the default.
-        range_weight: weigh a scan set's points by their range noise (:meth:`Target.build`).
+        range_weight: weigh a scan set's points by their range noise, (D_median / D)^4, in the
+            ICP and its information (:meth:`Target.build`); which directions are held is still
+            judged on the unweighted matrix. Measured on the office's test-scanner campaigns it
+            halves the worst turn (16 positions 0.230 -> 0.108 deg; 30: 0.457 -> 0.160 deg,
+            42 -> 24 mm), but on the +-45 deg campaigns (constant 2 mm range noise) the share
+            within 2 sigma falls from 100 % to 83 %: off by default (docs/registration.md).
         line_reach: two scan sets' overlap share counts a point within a cell of the other's
             points, not half a cell (a rotary head's lines lie apart: :func:`shared`). Off by
             default: measured on the office, the links it lets in include a corridor pair that
@@ -111,7 +116,7 @@ class RegisterSettings:
     judge: str = "graph"
     line_reach: bool = False
     free_below_posed: float = CONSTRAINED_MIN
-    range_weight: bool = True
+    range_weight: bool = False
     icp: str = "auto"
     max_rotation_deg: float = 20.0
     max_shift_m: float = 1.0
