@@ -173,12 +173,14 @@ def bench_building(args) -> dict:
                                                                                                     truth, reg),
                **site_figures(camp, reg)}
         if args.scanner != "dense":
-            # issue 29's judge (each link against the others, weak directions released) on the same
-            # campaign, one run
-            t = time.perf_counter()
-            other = register_clouds(clouds, priors=priors, workers=args.workers, settings=RegisterSettings(
-                judge="others", weak_constraint=0.05, min_overlap_posed=0.05))
-            row["judge_others"] = {"wall_s": time.perf_counter() - t, **site_figures(camp, other)}
+            # issue 29's settings on the same campaign, one run each: the judge (each link against
+            # the others, weak directions released) and the range weights
+            for name, settings in (("judge_others", RegisterSettings(judge="others", weak_constraint=0.05,
+                                                                     min_overlap_posed=0.05)),
+                                   ("range_weight", RegisterSettings(range_weight=True))):
+                t = time.perf_counter()
+                other = register_clouds(clouds, priors=priors, workers=args.workers, settings=settings)
+                row[name] = {"wall_s": time.perf_counter() - t, **site_figures(camp, other)}
         report["runs"].append(row)
         print(json.dumps(row), flush=True)
     if len(sizes) > 1:
