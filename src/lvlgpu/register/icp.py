@@ -17,7 +17,7 @@ campaign").
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -45,9 +45,11 @@ class Target:
     coarse_normals: np.ndarray | None = None
     coarse_tree: object = None
     oriented: bool = False  # the normals point towards the sensor (a viewpoint was given)
+    weights: np.ndarray | None = None  # per point, 1 / its range noise's variance (relative), or None
 
     @classmethod
-    def build(cls, points: np.ndarray, *, normal_voxel_m: float, k: int = 16, viewpoint=None) -> "Target":
+    def build(cls, points: np.ndarray, *, normal_voxel_m: float, k: int = 16, viewpoint=None,
+              range_weight: bool = False) -> "Target":
         """Normals by PCA on the cloud sampled at ``normal_voxel_m``, each point taking its nearest.
 
         A rotary scan is a fan of dense vertical lines a few degrees apart: the nearest neighbours
@@ -56,6 +58,12 @@ class Target:
 
         ``viewpoint`` (3,): the sensor origin in the cloud's frame; each normal is turned to face
         it (a surface is seen from the side its normal points to).
+
+        ``range_weight`` (with a viewpoint): a triangulating head's depth error grows as the
+        range squared (D^2 / (h f) per pixel of stripe), so each point weighs (D_median / D)^4 in
+        the ICP's normal equations and its information (clipped to 0.01 .. 4): a corridor's far
+        end walls, 5-10 m off and 2-7 cm noisy, no longer hold its length and tilt as firmly as
+        the near side walls hold the rest.
         """
         from scipy.spatial import cKDTree
 
@@ -72,7 +80,12 @@ class Target:
         if keep.sum() >= 3 and not keep.all():
             pts, normals = pts[keep], normals[keep]
             tree = cKDTree(pts)
-        return cls(pts, tree, normals, coarse, coarse_planarity, coarse_normals, coarse_tree, viewpoint is not None)
+        weights = None
+        if range_weight and viewpoint is not None:
+            rng = np.linalg.norm(pts - np.asarray(viewpoint, np.float64), axis=1)
+            weights = np.clip((np.median(rng) / np.maximum(rng, 1e-3)) ** 4, 0.01, 4.0)
+        return cls(pts, tree, normals, coarse, coarse_planarity, coarse_normals, coarse_tree, viewpoint is not None,
+                   weights)
 
     def normals_at(self, points: np.ndarray) -> np.ndarray | None:
         """(N, 3) the oriented normals of points of this same cloud (their nearest coarse cell's),
@@ -125,6 +138,7 @@ class IcpResult:
     information: np.ndarray
     iterations: int
     mask: np.ndarray | None = None  # (N,) bool: the source points that are inliers
+    plain: np.ndarray | None = None  # the normal matrix without range weights (None: information is)
 
 
 def _correspond(target: Target, moved: np.ndarray, max_dist: float):
@@ -143,12 +157,22 @@ def _system(target: Target, moved: np.ndarray, ok, idx, huber_m: float):
     jac = np.hstack([np.cross(p, n), n])
     abs_r = np.abs(r)
     w = np.where(abs_r <= huber_m, 1.0, huber_m / np.maximum(abs_r, 1e-30))
+    if target.weights is not None:
+        w = w * target.weights[idx]
     jw = jac * w[:, None]
     return jw.T @ jac, jw.T @ r, r
 
 
+def _plain_information(target: Target, moved: np.ndarray, ok, idx, huber_m: float) -> np.ndarray:
+    """The normal matrix without the range weights: which directions the surfaces constrain is a
+    matter of where they face, not of how noisy they are (the degeneracy analysis uses this)."""
+    if target.weights is None:
+        return _system(target, moved, ok, idx, huber_m)[0]
+    return _system(replace(target, weights=None), moved, ok, idx, huber_m)[0]
+
+
 def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_m, inlier_m: float,
-              iterations: int = 30, tol: float = 1e-5, subspace: bool = False,
+              iterations: int = 30, tol: float = 1e-5, subspace: bool = False, free_below: float | None = None,
               source_normals: np.ndarray | None = None) -> IcpResult:
     """Point-to-plane ICP of ``source`` onto ``target`` from ``init``.
 
@@ -163,6 +187,8 @@ def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_
         iterations: the most steps per stage.
         tol: stop a stage when the step's rotation (rad) and translation (m) are below this (10 um:
             far below the scans' noise; at 1 um a stage can dither to its cap without gaining).
+        free_below: with subspace, the scaled eigenvalue below which a translation counts as free
+            (default :data:`lvlgpu.register.degeneracy.CONSTRAINED_MIN`).
         subspace: move only along the directions the correspondences constrain
             (:mod:`lvlgpu.register.degeneracy`); along the others the pose stays where ``init``
             put it, so ICP cannot slide along a wall (the prior holds there).
@@ -187,7 +213,9 @@ def icp_numpy(source: np.ndarray, target: Target, init: np.ndarray, *, max_dist_
             h, g, _ = _system(target, moved, ok, idx, huber)
             if subspace:
                 centre, scale = spread(moved[ok])
-                dx = analyse(h, int(ok.sum()), centre, scale).solve(h, g)
+                kw = {} if free_below is None else {"threshold": free_below}
+                plain = h if target.weights is None else _plain_information(target, moved, ok, idx, huber)
+                dx = analyse(plain, int(ok.sum()), centre, scale, **kw).solve(h, g)
             else:
                 # a little damping keeps a direction the planes do not constrain where it started
                 damp = 1e-6 * np.trace(h) / 6.0
@@ -221,7 +249,9 @@ def evaluate(source: np.ndarray, target: Target, pose: np.ndarray, max_dist_m: f
         return IcpResult(pose, float("inf"), float(ok.mean()) if len(ok) else 0.0, int(ok.sum()),
                          np.zeros((6, 6)), iterations)
     h, _, r = _system(target, moved, ok, idx, inlier_m)
-    return IcpResult(pose, float(np.sqrt(np.mean(r * r))), float(ok.mean()), int(ok.sum()), h, iterations, ok)
+    plain = None if target.weights is None else _plain_information(target, moved, ok, idx, inlier_m)
+    return IcpResult(pose, float(np.sqrt(np.mean(r * r))), float(ok.mean()), int(ok.sum()), h, iterations, ok,
+                     plain)
 
 
 def small_gicp_available() -> bool:
@@ -256,10 +286,11 @@ def icp_small_gicp(source: np.ndarray, target: Target, init: np.ndarray, *, max_
 
 def point_to_plane_icp(source, target: Target, init, *, max_dist_m, inlier_m: float, iterations: int = 30,
                        method: str = "auto", subspace: bool = False,
-                       source_normals: np.ndarray | None = None) -> IcpResult:
+                       source_normals: np.ndarray | None = None, free_below: float | None = None) -> IcpResult:
     """Dispatch: ``numpy`` (ours), ``small_gicp``, or ``auto`` (numpy: see docs/registration.md).
 
-    ``subspace`` (numpy only; small_gicp has no such option) keeps unconstrained directions fixed.
+    ``subspace`` (numpy only; small_gicp has no such option) keeps unconstrained directions fixed
+    (``free_below``: the translation threshold, :func:`icp_numpy`).
     """
     if method not in ICP_METHODS:
         from lvlgpu.errors import InputError
@@ -273,4 +304,4 @@ def point_to_plane_icp(source, target: Target, init, *, max_dist_m, inlier_m: fl
         return icp_small_gicp(source, target, init, max_dist_m=max_dist_m, inlier_m=inlier_m,
                               iterations=iterations, source_normals=source_normals)
     return icp_numpy(source, target, init, max_dist_m=max_dist_m, inlier_m=inlier_m, iterations=iterations,
-                     subspace=subspace, source_normals=source_normals)
+                     subspace=subspace, source_normals=source_normals, free_below=free_below)

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -35,7 +35,8 @@ from lvlgpu.register.coarse import PlaneSet, coarse_candidates
 from lvlgpu.register.geometry import (apply_pose, cloud_diagonal, invert_pose, rotation_angle_deg, voxel_downsample,
                                      voxel_keys)
 from lvlgpu.register.icp import ICP_METHODS, Target, evaluate, point_to_plane_icp
-from lvlgpu.register.degeneracy import AXES, analyse, describe_free, spread
+from lvlgpu.register.degeneracy import (AXES, CONSTRAINED_MIN, WORDS, analyse, describe_free, is_rotation, release,
+                                       residual_components, spread)
 from lvlgpu.register.posegraph import (Edge, Prior, components, edge_residual, head_sigmas, solve_graph,
                                       spanning_tree_poses)
 
@@ -52,9 +53,40 @@ class RegisterSettings:
         cell_m: overlap voxel of the coarse search (default: the scale length / 70).
         min_overlap: a pair whose share of points on the other (a target point within cell_m / 2,
             a point-to-plane residual within 2 voxels) is below this is not an edge.
-        min_overlap_posed: the same for two scan sets: their priors bound the search and the graph
-            checks every edge against the others, so a view through a door (a fifth of the points)
-            may join two rooms.
+        min_overlap_posed: the same for two scan sets, a last guard for pairs that share almost
+            nothing: their priors bound the search and the graph checks every edge against the
+            others and the priors, direction by direction, so a view through a door (a tenth of the
+            points) may join two rooms. Measured on the office campaigns (docs/registration.md).
+        weak_overlap: a posed pair below this share is a weak link: its information is scaled by
+            (overlap / weak_overlap)^2 (an edge with a large sigma, not a refusal).
+        weak_constraint: a constrained direction whose scaled eigenvalue
+            (:mod:`lvlgpu.register.degeneracy`) is below this is weakly constrained: where the
+            solved graph disagrees with an edge along such directions only (a corridor pair along
+            the corridor, held by its far end walls), they are left to the other links and the
+            priors and the edge is kept for the rest, and its information there is scaled by
+            eigenvalue / weak_constraint. 0 (the default): off. Measured on the office campaigns
+            (docs/registration.md): 0.05 helped at 11 k points a position and hurt at 87 k.
+        free_below_posed: for two scan sets, a translation whose scaled eigenvalue is below this
+            carries no information into the graph (:mod:`lvlgpu.register.degeneracy`; default its
+            CONSTRAINED_MIN, 0.01, as for bare clouds): raised to 0.05, a corridor pair constrains
+            across the corridor and the heading only, and leaves the few per cent of normals its
+            end walls and door jambs give along it to the other links and the priors. The ICP
+            still moves along them (held at a prior 15 cm off, the jambs would bias the rest).
+            Measured on the office (docs/registration.md): 0.05 frees R3's link to the corridor
+            too, and its three stations come out 4.5 cm off; not the default.
+        range_weight: weigh a scan set's points by their range noise, (D_median / D)^4, in the
+            ICP and its information (:meth:`Target.build`); which directions are held is still
+            judged on the unweighted matrix. Measured on the office's test-scanner campaigns it
+            halves the worst turn (16 positions 0.230 -> 0.108 deg; 30: 0.457 -> 0.160 deg,
+            42 -> 24 mm), but on the +-45 deg campaigns (constant 2 mm range noise) the share
+            within 2 sigma falls from 100 % to 83 %: off by default (docs/registration.md).
+        line_reach: two scan sets' overlap share counts a point within a cell of the other's
+            points, not half a cell (a rotary head's lines lie apart: :func:`shared`). Off by
+            default: measured on the office, the links it lets in include a corridor pair that
+            slid along the corridor, and the graph then dropped that station's prior.
+        judge: what an edge's residual is measured against: "graph" (the solution with every edge,
+            the default) or "others" (the graph solved without it, its tolerance widened to 3 sigma
+            of where the others put the pair: :func:`judge_edge`; one solve per edge).
         icp: "auto", "numpy" or "small_gicp" (docs/registration.md).
         max_rotation_deg, max_shift_m: how far from a scan.toml pose the coarse search looks.
         sample: points per cloud in the coarse overlap score.
@@ -79,6 +111,12 @@ class RegisterSettings:
     cell_m: float | None = None
     min_overlap: float = 0.3
     min_overlap_posed: float = 0.15
+    weak_overlap: float = 0.15
+    weak_constraint: float = 0.0
+    judge: str = "graph"
+    line_reach: bool = False
+    free_below_posed: float = CONSTRAINED_MIN
+    range_weight: bool = False
     icp: str = "auto"
     max_rotation_deg: float = 20.0
     max_shift_m: float = 1.0
@@ -99,10 +137,13 @@ class RegisterSettings:
             v = getattr(self, key)
             if v is not None and not (isinstance(v, (int, float)) and v > 0):
                 raise InputError(f"must be a number > 0, got {v!r}", key=key)
-        if not 0.0 <= self.min_overlap <= 1.0:
-            raise InputError(f"must be in [0, 1], got {self.min_overlap!r}", key="min_overlap")
+        for key in ("min_overlap", "min_overlap_posed", "weak_overlap"):
+            if not 0.0 <= getattr(self, key) <= 1.0:
+                raise InputError(f"must be in [0, 1], got {getattr(self, key)!r}", key=key)
         if self.icp not in ICP_METHODS:
             raise InputError(f"must be one of {', '.join(ICP_METHODS)}, got {self.icp!r}", key="icp")
+        if self.judge not in ("graph", "others"):
+            raise InputError(f"must be graph or others, got {self.judge!r}", key="judge")
         if self.graph not in GRAPH_SOLVERS:
             raise InputError(f"must be one of {', '.join(GRAPH_SOLVERS)}, got {self.graph!r}", key="graph")
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 1:
@@ -199,7 +240,7 @@ def _planes_of(points: np.ndarray, voxel: float) -> PlaneSet:
 
 
 def prepare(points: np.ndarray, *, has_pose: bool, voxel_m: float, cell_m: float, sample: int,
-            seed: int, icp_points: int = 30_000, viewpoint=None) -> Prepared:
+            seed: int, icp_points: int = 30_000, viewpoint=None, range_weight: bool = False) -> Prepared:
     """Sample a cloud, find its planes, build its ICP target (normals towards ``viewpoint``, the
     sensor origin in the cloud's frame, where given)."""
     ds = voxel_downsample(points, voxel_m)
@@ -209,7 +250,7 @@ def prepare(points: np.ndarray, *, has_pose: bool, voxel_m: float, cell_m: float
     from scipy.spatial import cKDTree
 
     order = rng.permutation(len(ds))
-    target = Target.build(ds, normal_voxel_m=cell_m, viewpoint=viewpoint)
+    target = Target.build(ds, normal_voxel_m=cell_m, viewpoint=viewpoint, range_weight=range_weight)
     edges = edge_points(target)
     picked, moved = ds[order[:sample]], ds[order[:icp_points]]
     return Prepared(ds, target, _planes_of(ds, voxel_m), picked, has_pose, moved, edges,
@@ -253,7 +294,8 @@ def _hold_free(pose: np.ndarray, init: np.ndarray, constraint) -> np.ndarray:
     return exp6(a @ scaled) @ init
 
 
-def edge_information(res, points: np.ndarray, *, patch_m: float, floor_m: float) -> tuple[np.ndarray, object]:
+def edge_information(res, points: np.ndarray, *, patch_m: float, floor_m: float,
+                     weak: float = 0.0, free_below: float = CONSTRAINED_MIN) -> tuple[np.ndarray, object]:
     """The information an ICP result gives the pose graph, and its constraint analysis.
 
     The normal matrix counts every correspondence as an independent measurement with the
@@ -267,13 +309,25 @@ def edge_information(res, points: np.ndarray, *, patch_m: float, floor_m: float)
     """
     inliers = points[res.mask] if res.mask is not None else points
     centre, scale = spread(apply_pose(res.pose, inliers))
-    constraint = analyse(res.information, res.inliers, centre, scale)
+    # which directions are held: where the surfaces face (the unweighted matrix), not their noise
+    plain = res.information if getattr(res, "plain", None) is None else res.plain
+    constraint = analyse(plain, res.inliers, centre, scale, threshold=free_below)
     patches = len(np.unique(voxel_keys(inliers, patch_m))) if len(inliers) else 1
     per_patch = max(1.0, res.inliers / max(patches, 1))
     sigma2 = max(res.rmse_m, 1e-4) ** 2 * per_patch
     info = constraint.project_information(res.information) / sigma2
-    # cap the information in the centred, scaled frame (metres along every axis there)
     a = constraint.scaling
+    if weak > 0:
+        # a direction held weakly (few far surfaces: a corridor's end walls, the tilt from a band of
+        # wall) is held with their bias too: its sigma grows as sqrt(weak / eigenvalue)
+        v = constraint.vectors
+        f = np.sqrt(np.clip(constraint.eigenvalues / weak, 0.0, 1.0))
+        hs = v.T @ (a.T @ info @ a) @ v
+        hs = (f[:, None] * hs * f[None, :])
+        a_inv = np.linalg.inv(a)
+        info = a_inv.T @ (v @ hs @ v.T) @ a_inv
+        info = 0.5 * (info + info.T)
+    # cap the information in the centred, scaled frame (metres along every axis there)
     w, v = np.linalg.eigh(0.5 * (a.T @ info @ a + (a.T @ info @ a).T))
     w = np.minimum(np.maximum(w, 0.0), 1.0 / floor_m ** 2)
     a_inv = np.linalg.inv(a)
@@ -300,6 +354,10 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
         return None, {"reason": "no plane pairs to align and no initial pose", "overlap": 0.0}
     inlier = 2 * voxel_m
     subspace = settings.icp != "small_gicp"
+    # two scan sets: a direction held by a few per cent of the normals (a corridor's far end walls,
+    # a door's jambs along it) is left to the priors and the other links in the graph; the ICP
+    # still uses them (held at a prior 15 cm off, the jambs and openings would bias the rest)
+    free_below = settings.free_below_posed if init is not None else CONSTRAINED_MIN
     # a pose from plane pairs is within about a cell; the scan.toml pose alone may be 10 deg off.
     # Wide correspondence distances on a close pose let it slide onto the wrong surface.
     near, far = [cell_m, cell_m / 2], [3 * cell_m, 1.5 * cell_m, cell_m, cell_m / 2]
@@ -316,14 +374,17 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
                               inlier_m=inlier, iterations=30, method=settings.icp, subspace=subspace,
                               source_normals=fn)
     final = evaluate(src.icp_points, tgt.target, fine.pose, cell_m / 2, inlier, source_normals=fn)
+    share = shared(src, tgt, final, fine.pose, cell_m=cell_m, inlier_m=inlier, settings=settings)
     log.debug("%s: %d candidates, coarse score %.3f, overlap %.3f, rmse %.4f m", label, len(cands),
-              cands[0][1], final.overlap, final.rmse_m)
-    found = {"overlap": float(final.overlap), "rmse_m": float(final.rmse_m)}
+              cands[0][1], share, final.rmse_m)
+    found = {"overlap": float(share), "rmse_m": float(final.rmse_m)}
     least = settings.min_overlap_posed if init is not None else settings.min_overlap
-    if final.overlap < least:
-        found["reason"] = f"overlap {final.overlap:.2f} below {least:.2f}"
+    if share < least:
+        found["reason"] = (f"overlap {share:.2f} below {least:.2f}: they share almost nothing" if init is not None
+                           else f"overlap {share:.2f} below {least:.2f}")
         return None, found
-    info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10)
+    info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10,
+                                        weak=settings.weak_constraint)
     if init is not None and not constraint.constrained.all():
         # the coarse pose moved the free directions too (a triad of slightly tilted planes): put
         # them back where the prior has them and let ICP settle the constrained ones again
@@ -332,10 +393,41 @@ def register_pair(tgt: Prepared, src: Prepared, *, voxel_m: float, cell_m: float
             held = point_to_plane_icp(src.icp_points, tgt.target, held, max_dist_m=[cell_m / 2], inlier_m=inlier,
                                       iterations=30, method=settings.icp, subspace=True, source_normals=fn).pose
         final = evaluate(src.icp_points, tgt.target, held, cell_m / 2, inlier, source_normals=fn)
-        info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10)
+        share = shared(src, tgt, final, held, cell_m=cell_m, inlier_m=inlier, settings=settings)
+    if free_below != CONSTRAINED_MIN:
+        info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10,
+                                            weak=settings.weak_constraint, free_below=free_below)
+    elif init is not None and not constraint.constrained.all():
+        info, constraint = edge_information(final, src.icp_points, patch_m=5 * cell_m, floor_m=voxel_m / 10,
+                                            weak=settings.weak_constraint)
     centre = constraint.centre
-    return Edge(-1, -1, final.pose, info, final.overlap, final.rmse_m, tuple(constraint.free_axes()),
-                constraint.strength, centre), found
+    found["overlap"] = float(share)
+    if init is not None and share < settings.weak_overlap:
+        # a weak link: its few shared surfaces may be a door's reveal or a far wall seen edge-on;
+        # it joins the graph with a larger sigma, and the graph judges it with the others
+        info = info * (share / settings.weak_overlap) ** 2
+        found["weak"] = True
+    return Edge(-1, -1, final.pose, info, share, final.rmse_m, tuple(constraint.free_axes()),
+                constraint.strength, centre, constraint), found
+
+
+def shared(src: Prepared, tgt: Prepared, final, pose: np.ndarray, *, cell_m: float, inlier_m: float,
+           settings: RegisterSettings) -> float:
+    """The share of src's points on tgt's surfaces under ``pose`` (what the overlap floor judges).
+
+    ``final`` counts a point with a target point within cell / 2 (the fine ICP's reach). A rotary
+    head's cloud is vertical lines 360 / K degrees apart: at the test scanner's 2 deg they are
+    14 cm apart at 4 m, so a point of another position that falls between two lines is farther
+    than that from both, though on the same wall. With ``settings.line_reach`` two scan sets'
+    points count within a whole cell of a target point (the point-to-plane residual and the
+    normal check still hold), which is what the share says on lines: measured on the office's
+    test-scanner campaigns, a doorway and the room beside it share 0.10 at cell / 2 and 0.19 at a
+    cell, the same as two ±45-deg scans of them.
+    """
+    if not (settings.line_reach and src.has_pose and tgt.has_pose and src.icp_normals is not None):
+        return float(final.overlap)
+    wide = evaluate(src.icp_points, tgt.target, pose, cell_m, inlier_m, source_normals=src.icp_normals)
+    return float(max(wide.overlap, final.overlap))
 
 
 def prior_overlap(a: Prepared, b: Prepared, *, cell_m: float, scorers: dict | None = None) -> float:
@@ -499,7 +591,7 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
                   for k in range(n)]
     tasks = [(np.asarray(c, np.float64), {"has_pose": p, "voxel_m": voxel, "cell_m": cell, "sample": settings.sample,
                                           "seed": settings.seed + k, "icp_points": settings.icp_points,
-                                          "viewpoint": viewpoints[k]})
+                                          "viewpoint": viewpoints[k], "range_weight": settings.range_weight})
              for k, (c, p) in enumerate(zip(clouds, has_pose))]
     prepared = _map(_prepare_task, tasks, workers=workers, client=client)
     timings["prepare_s"] = time.perf_counter() - t
@@ -523,8 +615,7 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
                     "overlap": found.get("overlap", 0.0), "rmse_m": found.get("rmse_m"),
                     "prior_overlap": prior_scores.get((i, j))}
             if edge is not None:
-                edge = Edge(i, j, edge.pose, edge.information, edge.overlap, edge.rmse_m, edge.free,
-                            edge.strength, edge.centre)
+                edge = replace(edge, i=i, j=j)
                 edges.append(edge)
                 link.update(edge=edge)
             links.append(link)
@@ -660,12 +751,41 @@ def solve_parts(n: int, edges: list[Edge], priors: list, names: list[str], *, se
             # not robust: a Cauchy pass here (solve(..., robust=True)) fixed the rotations of a sparse
             # campaign but let a partition's two faces shift a position of the 30-position one 12 cm
             sol = solve(init, part_edges, part_priors, fixed=fixed)
-            worst, worst_score = None, 1.0
+            worst, worst_score, loose = None, 1.0, []
             for e in part_edges:
-                rot, shift = edge_residual(e, sol.poses[e.i], sol.poses[e.j])
-                score = max(rot / settings.max_edge_deg, shift / max_edge_m)
+                if settings.judge == "others":
+                    # judged against the others: the graph solved without it (its own pull left out)
+                    rest = [x for x in part_edges if x is not e]
+                    alone = solve({k: v.copy() for k, v in sol.poses.items()}, rest, part_priors, fixed=fixed)
+                    score, off = judge_edge(e, alone.poses[e.i], alone.poses[e.j], max_deg=settings.max_edge_deg,
+                                            max_m=max_edge_m, weak=settings.weak_constraint,
+                                            covariance=alone.covariance[e.i] + alone.covariance[e.j])
+                elif settings.weak_constraint > 0:
+                    score, off = judge_edge(e, sol.poses[e.i], sol.poses[e.j], max_deg=settings.max_edge_deg,
+                                            max_m=max_edge_m, weak=settings.weak_constraint)
+                else:  # the overlap centre's motion and turn along the constrained axes
+                    rot, shift = edge_residual(e, sol.poses[e.i], sol.poses[e.j])
+                    score, off = max(rot / settings.max_edge_deg, shift / max_edge_m), None
                 if score > worst_score:
                     worst, worst_score = e, score
+                if off is not None:
+                    loose.append((e, off))
+            if worst is None and loose:
+                # the graph disagrees with these edges only along directions they hold weakly (a
+                # corridor pair along the corridor): those are left to the other links and the
+                # priors, and each edge keeps what it says across them
+                for e, off in loose:
+                    held, info = release(e.constraint, e.information, off)
+                    new = replace(e, information=info, constraint=held, free=tuple(held.free_axes()),
+                                  strength=held.strength)
+                    edges = [new if x is e else x for x in edges]
+                    link = link_of[(e.i, e.j)]
+                    link["edge"] = new
+                    link.setdefault("released", []).extend(_direction_words(e.constraint, off))
+                    log.info("%s -> %s: %s left to the other links (held weakly, disagreed)", names[e.j],
+                             names[e.i], ", ".join(_direction_words(e.constraint, off)))
+                split = True
+                break
             if worst is not None:  # a wrong match pulls every pose: drop the worst, solve again
                 edges = [e for e in edges if e is not worst]
                 link = link_of[(worst.i, worst.j)]
@@ -720,10 +840,85 @@ def solve_parts(n: int, edges: list[Edge], priors: list, names: list[str], *, se
         if free[k]:
             how = "kept from scan.toml" if priors[k] is not None else "searched by overlap (no scan.toml pose)"
             warnings.append(f"{names[k]}: {describe_free(free[k])} not constrained by the overlap: {how}")
+    if len(parts) > 1:
+        warnings += _part_reasons(parts, reference, names, link_of)
     contradictions = prior_messages + _spot_contradictions(priors, names, link_of, warnings)
     return {"poses": poses, "covariance": covariance, "failed": sorted(failed), "warnings": warnings,
             "edges": kept, "free": free, "parts": parts, "reference": reference,
             "variance_factor": factors, "contradictions": contradictions}
+
+
+def judge_edge(e: Edge, xi: np.ndarray, xj: np.ndarray, *, max_deg: float, max_m: float,
+               weak: float, covariance: np.ndarray | None = None) -> tuple[float, np.ndarray | None]:
+    """How an edge agrees with the poses ``xi``, ``xj`` the rest of the graph gives, along the
+    directions it constrains only.
+
+    The residual (the edge's pose against the graph's) is split along the edge's eigen-directions
+    (:func:`lvlgpu.register.degeneracy.residual_components`: a turn about the overlap's centre
+    times its spread, metres; a shift, metres) and each compared with ``max_deg`` / ``max_m``, or
+    with 3 sigma of where the rest puts it where that is larger (``covariance``: the two nodes'
+    (6, 6) covariances summed, left perturbations in the site frame): where only the priors place
+    two positions relative to each other, a link that disagrees with them by less than their
+    sigma agrees.
+
+    Returns:
+        (score, loose): the largest ratio along the strongly constrained directions (over 1: the
+        edge disagrees where it is sure, a wrong match); and (6,) bool the weakly constrained
+        directions (scaled eigenvalue below ``weak``) where it disagrees, or None.
+    """
+    if e.constraint is None:  # an edge made elsewhere: its overlap centre's motion, free axes left out
+        rot, shift = edge_residual(e, xi, xj)
+        return max(rot / max_deg, shift / max_m), None
+    c = e.constraint
+    from lvlgpu.register.posegraph import vec
+
+    comp = residual_components(c, vec(e.pose @ invert_pose(xj) @ xi))
+    limit = np.where(is_rotation(c), np.radians(max_deg) * c.scale_m, max_m)
+    if covariance is not None:
+        from lvlgpu.register.posegraph import adjoint
+
+        ad = adjoint(invert_pose(xi))  # the site frame's perturbations into the edge's frame i
+        m = c.vectors.T @ np.linalg.inv(c.scaling) @ ad
+        sigma = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", m, covariance, m), 0.0))
+        limit = np.maximum(limit, 3.0 * sigma)
+    ratio = np.abs(comp) / limit
+    strong = c.constrained & (c.eigenvalues >= weak)
+    off = c.constrained & (c.eigenvalues < weak) & (ratio > 1.0)
+    return (float(ratio[strong].max()) if strong.any() else 0.0), (off if off.any() else None)
+
+
+def _direction_words(c, directions: np.ndarray) -> list[str]:
+    """Eigen-directions in words: the axis each lies closest to (its largest share)."""
+    out = []
+    for k in np.flatnonzero(directions):
+        v = c.vectors[:, k] ** 2
+        out.append(WORDS[AXES[int(np.argmax(v))]])
+    return out
+
+
+def _part_reasons(parts: list[list[int]], reference: int, names: list[str], link_of: dict) -> list[str]:
+    """For each part of a graph in several: which links to the rest were tried, and why each
+    failed, in words."""
+    out = []
+    for part in parts:
+        inside = set(part)
+        tried = [(i, j, lk) for (i, j), lk in sorted(link_of.items()) if (i in inside) != (j in inside)]
+        who = ", ".join(names[k] for k in part) if len(part) <= 6 else f"{names[part[0]]} and {len(part) - 1} more"
+        what = "the reference part" if reference in inside else "a part"
+        if not tried:
+            out.append(f"{who} ({what}): no link to the rest was tried: their scan.toml poses put no "
+                       "shared surfaces within reach of another part's")
+            continue
+        why = "; ".join(f"{names[j]} -> {names[i]}: {_in_words(lk)}" for i, j, lk in tried)
+        out.append(f"{who} ({what}): links to the rest tried and failed: {why}")
+    return out
+
+
+def _in_words(link: dict) -> str:
+    reason = link.get("reason") or "not kept"
+    if "disagrees" in reason:
+        return f"overlap {link.get('overlap', 0.0):.2f}, but its pose disagrees with the other links and the priors"
+    return reason
 
 
 def _free_axes(k: int, sol, prior: Prior | None, edges: list[Edge], fixed: int | None) -> list[str]:
