@@ -440,17 +440,61 @@ def _visible_disc_m2(scene) -> float:
     return np.pi * (scene.table_radius_m ** 2 - scene.cylinder_radius_m ** 2)
 
 
+def _visible_top_m2(config, scene, *, step_m: float = 0.0005) -> float:
+    """The table top the scan can see, from the simulator's geometry alone: the cells of a
+    ``step_m`` grid on the disc (outside the cylinder's foot) that, at a turn where the laser's
+    sheet crosses them, both the emitter lights and the camera sees inside its image (the sim's
+    own ray caster, as its renderer and ``turntable_lines`` use), less the markers' black cells
+    (the stripe all but vanishes on them: no point, by the renderer's design). m^2."""
+    import cv2
+
+    from lvlgpu.rangefinder.device import head_rotation
+    from lvlgpu.sim import turntable as sim
+
+    cal, cam = config.calibration, config.camera
+    m = head_rotation(cal)  # camera -> rest
+    centre = m @ -np.asarray(cal.head_center_m, np.float64)
+    n = m @ np.asarray(cal.laser_plane[:3], np.float64)
+    emitter = sim._emitter(centre, n)
+    k_mat, dist = np.asarray(cal.camera_matrix, np.float64), np.asarray(cal.distortion, np.float64)
+    r = scene.table_radius_m
+    g = np.arange(-r + step_m / 2, r, step_m)
+    x, y = np.meshgrid(g, g)
+    q = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    cx, cy = scene.cylinder_xy_m
+    q = q[(q[:, 0] ** 2 + q[:, 1] ** 2 <= r ** 2) & ((q[:, 0] - cx) ** 2 + (q[:, 1] - cy) ** 2 > scene.cylinder_radius_m ** 2)]
+    # the turns phi at which R_z(phi) q lies in the sheet n . (p - emitter) = 0: a cos + b sin = c
+    a, b, c = n[0] * q[:, 0] + n[1] * q[:, 1], n[1] * q[:, 0] - n[0] * q[:, 1], float(n @ emitter)
+    rho = np.hypot(a, b)
+    crossed = np.abs(c) <= rho
+    seen = np.zeros(len(q), bool)
+    for sign in (1.0, -1.0):
+        phi = np.arctan2(b, a) + sign * np.arccos(np.clip(c / np.maximum(rho, 1e-12), -1.0, 1.0))
+        e_t = sim._rotate_each(np.broadcast_to(emitter, q.shape), -phi)
+        o_t = sim._rotate_each(np.broadcast_to(centre, q.shape), -phi)
+        lit = sim._hit_objects(scene, e_t, q - e_t)[0] >= 1.0 - 1e-7
+        unhidden = sim._hit_objects(scene, o_t, q - o_t)[0] >= 1.0 - 1e-7
+        p_cam = (sim._rotate_each(q, phi) - centre) @ m
+        uv = cv2.projectPoints(p_cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), k_mat, dist)[0][:, 0]
+        in_image = (p_cam[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= cam.width_px - 1) & (uv[:, 1] >= -0.5) \
+            & (uv[:, 1] < cam.height_px - 0.5)
+        seen |= crossed & lit & unhidden & in_image
+    return float(np.count_nonzero(seen & (sim.marker_value(scene, q) != 0)) * step_m ** 2)
+
+
 @pytest.mark.slow
 def test_run_with_no_options_finds_the_table_top(turntable_scan, tmp_path, capsys):
     """`lvlgpu run` on the turntable's scan set, no options: qD and min area from the working
     volume (1 mm, 1 cm^2, printed and in summary.json), the table top level within 0.2 degrees of
-    the axis at its height.
+    the axis at its height, as one plane whose area is within the issue's 5 % of the visible top.
 
-    Its area: the rendered cloud covers 82 % of the top's 5 mm cells (the laser's own lines,
-    sim.turntable.turntable_lines, cover 96 %: the stripe is lost on the markers and in bands
-    beside the objects' feet, issue 30), and two of those bands run from the cylinder to the rim,
-    so the top is two planes. Together they must hold 65-105 % of the visible disc (measured 69 %);
-    the 5 % of the issue holds on the laser's truth (tests/test_turntable_positions.py)."""
+    The visible top, from the simulator's geometry (``_visible_top_m2``): the disc less the
+    cylinder's foot is 341.6 cm^2; 9.9 cm^2 of it the laser never lights and 7.9 the camera never
+    sees (around the sphere's and the cylinder's feet), 0.8 more is lit and seen only at different
+    turns, and 12.6 are the markers' black cells (no stripe): 314.9 cm^2 visible. Measured: one
+    plane of 312.4 cm^2 (99.2 %; it covers 306.4 of the visible cells, misses 8.5: 2.3 at the rim
+    beyond 10.5 cm, 4.3 of white marker cells between black ones, 1.8 beside the cylinder's foot;
+    and it closes 4.1 of black cells inside the markers)."""
     import logging
 
     out = tmp_path / "out"
@@ -465,9 +509,11 @@ def test_run_with_no_options_finds_the_table_top(turntable_scan, tmp_path, capsy
     planes = json.loads((out / "planes.json").read_text())["planes"]
     top = [p for p in planes if abs(p["normal"][2]) >= np.cos(np.radians(0.2)) and abs(p["offset_m"]) <= 1e-3]
     assert top, [(p["normal"], p["offset_m"]) for p in planes]
-    area = sum(p["area_m2"] for p in top)
+    assert len(top) == 1, [(p["normal"], p["offset_m"], p["area_m2"]) for p in top]
+    visible = _visible_top_m2(turntable_scan.config, turntable_scan.scene)
     disc = _visible_disc_m2(turntable_scan.scene)
-    assert 0.65 * disc <= area <= 1.05 * disc, (area, disc)
+    assert 0.88 * disc <= visible <= 0.95 * disc, (visible, disc)  # the shadows and markers: 8 %
+    assert abs(top[0]["area_m2"] - visible) <= 0.05 * visible, (top[0]["area_m2"], visible)
     assert summary["timings"]["planes_s"] <= 5.0  # a loose bound: the benchmark is scripts/bench_planes.py --turntable
 
 
