@@ -244,7 +244,7 @@ def _detect(frames, *, color, min_strength, max_width, other_weight, min_width, 
                                                max_step=max_step)
     limit = _width_limit(xp, width, strength, max_width=max_width, min_width=min_width)
     # a slanted stripe covers its own width plus its travel across the row: the table top's
-    # stripe runs 2-3 px a row, and where it passes onto the object it bends (issue 30)
+    # stripe runs 2-3 px a row (issue 30)
     spacing = 1.0 if rows is None else float(np.median(np.diff(rows))) if len(rows) > 1 else 1.0
     slope = _row_travel(xp, xp.reshape(u, (b, r)), spacing)
     bad = (width > xp.minimum(limit + xp.reshape(slope, (-1,)), float(max_width))) | (width < min_width)
@@ -416,16 +416,24 @@ def _width_limit(xp, width, strength, *, max_width: int, min_width: int):
 
 
 def _row_travel(xp, u, spacing: float):
-    """(B, R) float32: how far the stripe moves across u per image row at each row, from the
-    rows above and below it (the larger; 0 where neither holds a peak): a stripe slanted by s px
-    a row is s px wider in its row than upright. ``spacing``: image rows between analysed rows."""
+    """(B, R) float32: how far the stripe moves across u per image row at each row: a stripe
+    slanted by s px a row is s px wider in its row than upright. ``spacing``: image rows between
+    analysed rows.
+
+    From the rows above and below: the larger move where both hold a peak and agree within
+    1 px a row (a straight slant), the smaller where they disagree (a bend, or a jump onto
+    another surface: a row there whose run straddles both has a centre of mass between them,
+    0.3 mm RMS off the simulated table top, issue 30), 0 where either holds none."""
     f32 = xp.float32
-    d = xp.abs(u[:, 1:] - u[:, :-1]) / float(spacing)
-    d = xp.where(xp.isnan(d), 0.0, d)
+    d = xp.astype(xp.abs(u[:, 1:] - u[:, :-1]) / float(spacing), f32)
+    has = ~xp.isnan(d)
+    d = xp.where(has, d, 0.0)
+    no = xp.zeros((u.shape[0], 1), dtype=xp.bool, device=array_device(u))
     zero = xp.zeros((u.shape[0], 1), dtype=f32, device=array_device(u))
-    up = xp.concat([zero, xp.astype(d, f32)], axis=1)
-    down = xp.concat([xp.astype(d, f32), zero], axis=1)
-    return xp.maximum(up, down)
+    up, down = xp.concat([zero, d], axis=1), xp.concat([d, zero], axis=1)
+    both = xp.concat([no, has], axis=1) & xp.concat([has, no], axis=1)
+    agree = xp.abs(up - down) <= 1.0
+    return xp.where(both, xp.where(agree, xp.maximum(up, down), xp.minimum(up, down)), 0.0)
 
 
 def _masked_median(xp, values, mask):
