@@ -43,6 +43,7 @@ from lvlgpu.backend import array_device, array_namespace
 from lvlgpu.errors import InputError
 
 SATURATION_LEVEL = 250
+SATURATED_MAX_STEP = 1.5  # detect_laser's max_step for rows whose stripe clips (see there)
 
 
 @dataclass(frozen=True)
@@ -139,7 +140,8 @@ def detect_laser(frames, *, color: str = "green", min_strength: float = 25.0,
         min_width: narrowest run accepted, pixels.
         max_step: drop unsaturated rows where the scene's grey-level step across the stripe
             (between its flanks) exceeds this fraction of the stripe's amplitude: a texture edge
-            under the stripe biases the centre there.
+            under the stripe biases the centre there. Rows whose stripe clips, where the
+            amplitude seen is less than the light's, are held to ``SATURATED_MAX_STEP`` (1.5).
         other_weight: see :func:`laser_score`.
         rows: (R,) rows to analyse (``sample_rows``); the others get NaN. Default all.
         subpixel: "auto" (Gaussian fit on unsaturated peaks up to 4 px wide, centre of mass
@@ -546,7 +548,10 @@ def _run_analysis(xp, lum, prof, c0, peak, *, m: int, min_strength: float, max_w
         off = centroid
     else:
         off = xp.where(~saturated & (width <= 4), gauss, centroid)
-    ok = ok & (saturated | (step <= max_step))
+    # a clipped stripe's amplitude is understated, so its step is held to a looser limit; exempt
+    # altogether, the stripe on a marker's black-white cell edges kept rows 0.2-0.4 mm off the
+    # simulated table top (issue 30)
+    ok = ok & (step <= xp.where(saturated, SATURATED_MAX_STEP, max_step))
     u = xp.where(ok, xp.astype(c0, f32) + off, float("nan"))
     edge = (left < 2) | (right > 2 * m - 2)
     return (u, xp.where(ok, peak, 0.0), xp.where(ok, width, 0.0), saturated & ok, edge)
