@@ -72,6 +72,7 @@ def test_turntable_table_top_flat(turntable_scan, turntable_cloud):
     coef, *_ = np.linalg.lstsq(a, p[top, 2], rcond=None)
     rms = np.sqrt(np.mean((p[top, 2] - a @ coef) ** 2))
     assert rms <= 0.3e-3
+    assert rms <= 0.064e-3  # issue 30: the earlier figure stays (0.060 mm; 0.075 when jumps widened rows)
     assert np.degrees(np.arctan(np.hypot(*coef[:2]))) <= 0.05 and abs(coef[2]) <= 0.2e-3
     # the real target's coverage: >= 80 % of the table top's 5 mm cells that the objects leave free
     scene, q = turntable_scan.scene, 0.005
