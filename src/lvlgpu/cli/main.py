@@ -24,6 +24,7 @@ COMMANDS = {
     "shift": "measure the inter-frame shift of consecutive frames",
     "levels": "rasterise one level of a cloud into level images",
     "planes": "find planes in a cloud: polygons, areas, meshes",
+    "mesh": "closed meshes of a cloud's objects (turntable) or a room, to print or measure",
     "run": "scan set to cloud, planes and preview",
     "batch": "run many scan sets, locally or on a Dask cluster",
     "acquire": "drive a rotary head over GRBL and capture a scan set",

@@ -1,6 +1,7 @@
-"""Triangle meshes on disk: binary PLY with vertex colours, and glTF 2.0 binary (.glb).
+"""Triangle meshes on disk: binary PLY with vertex colours, glTF 2.0 binary (.glb), binary STL
+and Wavefront OBJ (vertex colours as the common ``v x y z r g b`` extension).
 
-Both writers are atomic (lvlgpu.io.atomic). Coordinates are metres, float32 in the files.
+Every writer is atomic (lvlgpu.io.atomic). Coordinates are metres, float32 in the files.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ class MeshPart:
         color: (3,) uint8 RGB of the whole part.
         uv: optional (V, 2) float texture coordinates in [0, 1] (u right, v down).
         texture_png: optional PNG bytes of the part's texture (used with ``uv``).
+        vertex_colors: optional (V, 3) uint8 RGB per vertex (instead of ``color``).
     """
 
     name: str
@@ -33,6 +35,7 @@ class MeshPart:
     color: tuple[int, int, int]
     uv: np.ndarray | None = None
     texture_png: bytes | None = None
+    vertex_colors: np.ndarray | None = None
 
 
 def _check_mesh(vertices, triangles, key: str = "mesh"):
@@ -43,7 +46,8 @@ def _check_mesh(vertices, triangles, key: str = "mesh"):
     return v, t
 
 
-def write_mesh_ply(path: str | Path, vertices, triangles, colors) -> None:
+def write_mesh_ply(path: str | Path, vertices, triangles, colors, *,
+                   comment: str = "lvlgpu plane polygons") -> None:
     """Write a binary little-endian PLY triangle mesh with per-vertex RGB.
 
     Args:
@@ -56,7 +60,7 @@ def write_mesh_ply(path: str | Path, vertices, triangles, colors) -> None:
     c = np.asarray(colors, np.uint8).reshape(-1, 3)
     if len(c) != len(v):
         raise InputError(f"colors must have one row per vertex ({len(v)}), got {len(c)}", key="colors")
-    header = ("ply\nformat binary_little_endian 1.0\ncomment lvlgpu plane polygons\n"
+    header = (f"ply\nformat binary_little_endian 1.0\ncomment {comment}\n"
               f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
               "property uchar red\nproperty uchar green\nproperty uchar blue\n"
               f"element face {len(t)}\nproperty list uchar int vertex_indices\nend_header\n")
@@ -119,10 +123,15 @@ def glb_bytes(parts: list[MeshPart]) -> bytes:
         v, t = _check_mesh(part.vertices, part.triangles, key=part.name)
         if len(t) == 0:
             continue
-        rgb = np.asarray(part.color, np.float32).reshape(3) / 255.0
+        if part.vertex_colors is not None:
+            vc = np.asarray(part.vertex_colors, np.float32).reshape(-1, 3) / 255.0
+            if len(vc) != len(v):
+                raise InputError(f"vertex_colors must have one row per vertex ({len(v)}), got {len(vc)}",
+                                 key=part.name)
+        else:
+            vc = np.tile(np.asarray(part.color, np.float32).reshape(3) / 255.0, (len(v), 1))
         attrs = {"POSITION": add_accessor(np.ascontiguousarray(v, "<f4"), _FLOAT, "VEC3", _ARRAY_BUFFER, True),
-                 "COLOR_0": add_accessor(np.tile(rgb, (len(v), 1)).astype("<f4"), _FLOAT, "VEC3",
-                                         _ARRAY_BUFFER)}
+                 "COLOR_0": add_accessor(np.ascontiguousarray(vc, "<f4"), _FLOAT, "VEC3", _ARRAY_BUFFER)}
         pbr = {"baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0}
         if part.uv is not None and part.texture_png is not None:
             attrs["TEXCOORD_0"] = add_accessor(np.asarray(part.uv, "<f4").reshape(-1, 2), _FLOAT,
@@ -155,3 +164,70 @@ def glb_bytes(parts: list[MeshPart]) -> bytes:
     if blob:
         chunks += struct.pack("<II", len(blob), _CHUNK_BIN) + bytes(blob)
     return struct.pack("<III", _GLB_MAGIC, _GLB_VERSION, 12 + len(chunks)) + chunks
+
+
+MESH_SUFFIXES = (".ply", ".stl", ".obj", ".glb")
+
+
+def mesh_suffix(path: str | Path, *, key: str | None = None) -> str:
+    """The mesh format of ``path`` (its suffix, lower case), or InputError naming the suffixes."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        raise InputError(f"unknown mesh format {Path(path).suffix or '(no suffix)'!r} (expected one of "
+                         f"{', '.join(MESH_SUFFIXES)})", path=path, key=key)
+    return suffix
+
+
+def write_mesh(path: str | Path, vertices, triangles, colors=None, *, parts: list[MeshPart] | None = None) -> None:
+    """Write a triangle mesh; the format comes from the suffix (.ply, .stl, .obj, .glb).
+
+    Args:
+        path: output file.
+        vertices: (V, 3) float metres.
+        triangles: (T, 3) int, counter-clockwise seen from outside (STL's facet normals follow).
+        colors: optional (V, 3) uint8 RGB per vertex (PLY, OBJ, GLB; STL has none). PLY without
+            colours gets grey.
+        parts: GLB only: the scene's meshes one by one (default: one part of the whole mesh).
+    """
+    suffix = mesh_suffix(path)
+    v, t = _check_mesh(vertices, triangles)
+    c = None if colors is None else np.asarray(colors, np.uint8).reshape(-1, 3)
+    if c is not None and len(c) != len(v):
+        raise InputError(f"colors must have one row per vertex ({len(v)}), got {len(c)}", key="colors")
+    if suffix == ".ply":
+        write_mesh_ply(path, v, t, c if c is not None else np.full((len(v), 3), 200, np.uint8),
+                       comment="lvlgpu mesh")
+    elif suffix == ".stl":
+        write_bytes_atomic(path, stl_bytes(v, t))
+    elif suffix == ".obj":
+        write_bytes_atomic(path, obj_bytes(v, t, c))
+    else:
+        if parts is None:
+            parts = [MeshPart(name="mesh", vertices=v, triangles=t, color=(200, 200, 200), vertex_colors=c)]
+        write_glb(path, parts)
+
+
+def stl_bytes(vertices, triangles) -> bytes:
+    """Binary STL: an 80-byte header, the facet count, and per facet its unit normal, three
+    corners (float32) and a zero attribute word."""
+    v, t = _check_mesh(vertices, triangles)
+    p = v.astype(np.float64)[t]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+    rec = np.zeros(len(t), dtype=[("n", "<f4", 3), ("p", "<f4", (3, 3)), ("a", "<u2")])
+    rec["n"], rec["p"] = n, p
+    header = b"lvlgpu mesh, metres".ljust(80, b" ")
+    return header + np.uint32(len(t)).astype("<u4").tobytes() + rec.tobytes()
+
+
+def obj_bytes(vertices, triangles, colors=None) -> bytes:
+    """Wavefront OBJ text: ``v x y z [r g b]`` (colours 0..1) and 1-based ``f a b c``."""
+    v, t = _check_mesh(vertices, triangles)
+    if colors is not None:
+        cols = np.column_stack([v.astype(np.float64), np.asarray(colors, np.float64) / 255.0])
+        vtext = "\n".join("v %.7g %.7g %.7g %.4g %.4g %.4g" % tuple(r) for r in cols.tolist())
+    else:
+        vtext = "\n".join("v %.7g %.7g %.7g" % tuple(r) for r in v.astype(np.float64).tolist())
+    ftext = "\n".join("f %d %d %d" % tuple(r) for r in (t + 1).tolist())
+    return ("# lvlgpu mesh, metres\n" + vtext + "\n" + ftext + "\n").encode("ascii")

@@ -1,0 +1,192 @@
+"""Pure kernels on triangle meshes: cut by the table plane and cap, measure, check closedness.
+
+Every function takes and returns numpy arrays: vertices (V, 3) float64 metres, triangles (T, 3)
+int64 with counter-clockwise winding seen from outside (outward normals), colours (V, 3) uint8 or
+None. Nothing here imports the mesh library.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_ON_PLANE = 1e-12  # a vertex this close to the cutting plane counts as above it (no degenerate cut)
+
+
+def cut_and_cap(vertices, triangles, colors=None, *, z0: float = 0.0):
+    """Keep the part of a closed mesh at z >= z0 and close it with flat caps on the plane z = z0.
+
+    The caps are the cut's loops, triangulated (earcut) with the loops' own vertices only, so
+    every cut edge is shared by one side face and one cap face: a closed, consistently wound input
+    gives a closed, consistently wound output. Caps face down (normal -z). A loop inside another
+    (a ring-shaped footprint) is a hole of it.
+
+    Args:
+        vertices: (V, 3) float.
+        triangles: (T, 3) int, outward normals.
+        colors: optional (V, 3) uint8; cut vertices get the colour interpolated along their edge.
+        z0: the plane's height, metres.
+
+    Returns:
+        (vertices (V', 3) float64, triangles (T', 3) int64, colors (V', 3) uint8 or None).
+    """
+    v = np.asarray(vertices, np.float64)
+    t = np.asarray(triangles, np.int64).reshape(-1, 3)
+    h = v[:, 2] - z0
+    h = np.where(np.abs(h) < _ON_PLANE, _ON_PLANE, h)
+    up = h > 0
+    n_up = up[t].sum(axis=1)
+    keep = t[n_up == 3]
+    mixed = t[(n_up == 1) | (n_up == 2)]
+    mixed_up = up[mixed]
+    if len(mixed) == 0:
+        return _compact(v, keep, colors)
+    # rotate each mixed triangle so that its odd vertex (the lone one above or below) comes first
+    lone_up = mixed_up.sum(axis=1) == 1
+    odd = np.where(lone_up, np.argmax(mixed_up, axis=1), np.argmin(mixed_up, axis=1))
+    rows = np.arange(len(mixed))[:, None]
+    r = mixed[rows, (odd[:, None] + np.arange(3)) % 3]
+    a, b, c = r[:, 0], r[:, 1], r[:, 2]
+    # one new vertex per cut edge, shared by the two triangles of the edge
+    edges = np.concatenate([np.stack([a, b], 1), np.stack([c, a], 1)])
+    lo, hi = edges.min(axis=1), edges.max(axis=1)
+    key = lo * (len(v) + 1) + hi
+    uniq, inv = np.unique(key, return_inverse=True)
+    e0, e1 = uniq // (len(v) + 1), uniq % (len(v) + 1)
+    s = h[e0] / (h[e0] - h[e1])
+    cut = v[e0] + s[:, None] * (v[e1] - v[e0])
+    cut[:, 2] = z0
+    base = len(v)
+    ab, ca = base + inv[:len(a)], base + inv[len(a):]
+    v2 = np.concatenate([v, cut])
+    c2 = None
+    if colors is not None:
+        col = np.asarray(colors, np.float64)
+        cc = col[e0] + s[:, None] * (col[e1] - col[e0])
+        c2 = np.concatenate([col, cc]).round().clip(0, 255).astype(np.uint8)
+    # the lone vertex above: one triangle (a, ab, ca); the lone one below: the quad ab, b, c, ca
+    t_one = np.stack([a, ab, ca], 1)[lone_up]
+    q = ~lone_up
+    t_quad = np.concatenate([np.stack([ab, b, c], 1)[q], np.stack([ab, c, ca], 1)[q]])
+    sides = np.concatenate([keep, t_one, t_quad])
+    caps = _caps(v2, sides, base)
+    return _compact(v2, np.concatenate([sides, caps]), c2)
+
+
+def _caps(v: np.ndarray, tri: np.ndarray, first_cut: int) -> np.ndarray:
+    """Cap triangles (normal -z) over the cut's boundary loops (vertices >= first_cut)."""
+    import mapbox_earcut
+
+    d = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    d = d[(d[:, 0] >= first_cut) & (d[:, 1] >= first_cut)]
+    if len(d) == 0:
+        return np.empty((0, 3), np.int64)
+    # a boundary edge has no reverse twin
+    n = len(v) + 1
+    fwd = d[:, 0] * n + d[:, 1]
+    rev = d[:, 1] * n + d[:, 0]
+    d = d[~np.isin(fwd, rev)]
+    nxt = dict(zip(d[:, 0].tolist(), d[:, 1].tolist()))
+    loops, seen = [], set()
+    for start in nxt:
+        if start in seen:
+            continue
+        loop, i = [], start
+        while i not in seen and i in nxt:
+            seen.add(i)
+            loop.append(i)
+            i = nxt[i]
+        if len(loop) >= 3 and i == start:
+            loops.append(np.array(loop))
+    xy = v[:, :2]
+    areas = [_signed_area(xy[lp]) for lp in loops]
+    outers = [k for k, a in enumerate(areas) if a > 0]
+    holes = [k for k, a in enumerate(areas) if a <= 0]
+    owner = {k: [] for k in outers}
+    for k in holes:
+        p = xy[loops[k][0]]
+        inside = [o for o in outers if _inside(p, xy[loops[o]])]
+        if inside:  # the smallest loop around it
+            owner[min(inside, key=lambda o: areas[o])].append(k)
+    out = []
+    for o in outers:
+        rings = [loops[o]] + [loops[k] for k in owner[o]]
+        idx = np.concatenate(rings)
+        ends = np.cumsum([len(rg) for rg in rings]).astype(np.uint32)
+        local = mapbox_earcut.triangulate_float64(xy[idx], ends).reshape(-1, 3)
+        tri_c = idx[local]
+        p = v[tri_c]
+        nz = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])[:, 2]
+        tri_c = np.where((nz > 0)[:, None], tri_c[:, ::-1], tri_c)  # facing down
+        out.append(tri_c)
+    return np.concatenate(out) if out else np.empty((0, 3), np.int64)
+
+
+def _signed_area(xy: np.ndarray) -> float:
+    x, y = xy[:, 0], xy[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+
+
+def _inside(p: np.ndarray, poly: np.ndarray) -> bool:
+    """Even-odd ray casting: is the 2-D point inside the polygon (M, 2)?"""
+    x, y = poly[:, 0], poly[:, 1]
+    x2, y2 = np.roll(x, -1), np.roll(y, -1)
+    crosses = (y > p[1]) != (y2 > p[1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xs = x + (p[1] - y) * (x2 - x) / (y2 - y)
+    return bool(np.count_nonzero(crosses & (xs > p[0])) % 2)
+
+
+def _compact(v, t, c):
+    """Drop unreferenced vertices and degenerate triangles (two equal indices)."""
+    t = t[(t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 2] != t[:, 0])]
+    used = np.zeros(len(v), bool)
+    used[t.ravel()] = True
+    remap = np.cumsum(used) - 1
+    return (np.asarray(v, np.float64)[used], remap[t].astype(np.int64),
+            None if c is None else np.asarray(c, np.uint8)[used])
+
+
+def volume(vertices, triangles) -> float:
+    """Enclosed volume, m^3 (the divergence theorem: signed tetrahedra from the origin)."""
+    p = np.asarray(vertices, np.float64)[np.asarray(triangles)]
+    return float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
+
+
+def area(vertices, triangles) -> float:
+    """Surface area, m^2."""
+    p = np.asarray(vertices, np.float64)[np.asarray(triangles)]
+    return float(0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum())
+
+
+def is_closed(triangles) -> bool:
+    """Every edge shared by exactly two faces, which run it in opposite directions (a closed,
+    consistently wound surface)."""
+    t = np.asarray(triangles, np.int64).reshape(-1, 3)
+    if len(t) == 0:
+        return False
+    d = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    n = int(t.max()) + 1
+    fwd = d[:, 0] * n + d[:, 1]
+    u, counts = np.unique(fwd, return_counts=True)
+    if (counts != 1).any():  # a directed edge twice: inconsistent winding or a non-manifold edge
+        return False
+    rev = d[:, 1] * n + d[:, 0]
+    return bool(np.isin(rev, u, assume_unique=False).all())
+
+
+def largest_components(triangles, n_vertices: int, *, keep: int = 1) -> np.ndarray:
+    """(T,) bool: the faces of the ``keep`` largest edge-connected pieces (by face count)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    t = np.asarray(triangles, np.int64).reshape(-1, 3)
+    if len(t) == 0:
+        return np.zeros(0, bool)
+    rows = np.concatenate([t[:, 0], t[:, 1], t[:, 2]])
+    cols = np.concatenate([t[:, 1], t[:, 2], t[:, 0]])
+    g = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n_vertices, n_vertices))
+    _, lab = connected_components(g, directed=False)
+    face_lab = lab[t[:, 0]]
+    counts = np.bincount(face_lab)
+    best = np.argsort(counts)[::-1][:keep]
+    return np.isin(face_lab, best)
