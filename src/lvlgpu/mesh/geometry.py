@@ -74,8 +74,6 @@ def cut_and_cap(vertices, triangles, colors=None, *, z0: float = 0.0):
 
 def _caps(v: np.ndarray, tri: np.ndarray, first_cut: int) -> np.ndarray:
     """Cap triangles (normal -z) over the cut's boundary loops (vertices >= first_cut)."""
-    import mapbox_earcut
-
     d = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
     d = d[(d[:, 0] >= first_cut) & (d[:, 1] >= first_cut)]
     if len(d) == 0:
@@ -112,13 +110,47 @@ def _caps(v: np.ndarray, tri: np.ndarray, first_cut: int) -> np.ndarray:
         rings = [loops[o]] + [loops[k] for k in owner[o]]
         idx = np.concatenate(rings)
         ends = np.cumsum([len(rg) for rg in rings]).astype(np.uint32)
-        local = mapbox_earcut.triangulate_float64(xy[idx], ends).reshape(-1, 3)
-        tri_c = idx[local]
+        tri_c = idx[triangulate_polygon(xy[idx], ends)]
         p = v[tri_c]
         nz = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])[:, 2]
         tri_c = np.where((nz > 0)[:, None], tri_c[:, ::-1], tri_c)  # facing down
         out.append(tri_c)
     return np.concatenate(out) if out else np.empty((0, 3), np.int64)
+
+
+def triangulate_polygon(xy: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """(K, 3) indices into ``xy`` (M, 2) triangulating the polygon whose rings (the outer first,
+    then its holes) end at ``ends``, with its own vertices only: earcut, and where earcut leaves out
+    a triangle or two (it does where a long ring runs nearly straight) GEOS's constrained Delaunay
+    triangulation (shapely, where installed)."""
+    import mapbox_earcut
+
+    ends = np.asarray(ends, np.uint32)
+    local = mapbox_earcut.triangulate_float64(np.asarray(xy, np.float64), ends).reshape(-1, 3).astype(np.int64)
+    if len(local) != len(xy) + 2 * (len(ends) - 1) - 2:
+        local = _cdt(np.asarray(xy, np.float64), ends, local)
+    return local
+
+
+def _cdt(xy: np.ndarray, ends: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """(K, 3) indices into ``xy`` of a constrained Delaunay triangulation of the polygon whose
+    rings end at ``ends`` (the outer first), or ``fallback`` where shapely is missing or the
+    triangulation needs points of its own."""
+    try:
+        import shapely
+    except ImportError:
+        return fallback
+    starts = np.concatenate([[0], ends[:-1]]).astype(int)
+    rings = [xy[a:b] for a, b in zip(starts, ends.astype(int))]
+    tris = shapely.constrained_delaunay_triangles(shapely.Polygon(rings[0], rings[1:]))
+    coords = shapely.get_coordinates(shapely.get_exterior_ring(shapely.get_parts(tris)))
+    coords = coords.reshape(-1, 4, 2)[:, :3]
+    lookup = {(float(x), float(y)): i for i, (x, y) in enumerate(xy.tolist())}
+    try:
+        return np.array([[lookup[(float(x), float(y))] for x, y in tri] for tri in coords.tolist()],
+                        np.int64).reshape(-1, 3)
+    except KeyError:  # a Steiner point: not ours to add
+        return fallback
 
 
 def _signed_area(xy: np.ndarray) -> float:

@@ -397,7 +397,6 @@ def _nearest_colors(p, c, q, o3d) -> np.ndarray:
 def _table_slab(p, c, *, z0, spacing, thickness: float = 0.003) -> MeshPiece:
     """The table top as a closed slab: its outline at z0, extruded ``thickness`` down."""
     import cv2
-    import mapbox_earcut
 
     cell = 4.0 * spacing
     lo = p[:, :2].min(axis=0) - 2 * cell
@@ -407,12 +406,13 @@ def _table_slab(p, c, *, z0, spacing, thickness: float = 0.003) -> MeshPiece:
     img[ij[:, 1], ij[:, 0]] = 255
     img = cv2.morphologyEx(img, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
     contours, _ = cv2.findContours(img, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    outline = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
+    outline = max(contours, key=cv2.contourArea)
+    outline = cv2.approxPolyDP(outline, 1.0, True).reshape(-1, 2).astype(np.float64)  # a cell's tolerance
     xy = lo + (outline + 0.5) * cell
     if geometry._signed_area(xy) < 0:
         xy = xy[::-1]
     m = len(xy)
-    top = mapbox_earcut.triangulate_float64(xy, np.array([m], np.uint32)).reshape(-1, 3).astype(np.int64)
+    top = geometry.triangulate_polygon(xy, np.array([m]))
     p3 = np.column_stack([xy, np.zeros(m)])
     nz = np.cross(p3[top[:, 1]] - p3[top[:, 0]], p3[top[:, 2]] - p3[top[:, 0]])[:, 2]
     top = np.where((nz < 0)[:, None], top[:, ::-1], top)  # facing up
