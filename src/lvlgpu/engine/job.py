@@ -1,7 +1,7 @@
 """One scan set to the ``lvlgpu run`` layout (CONVENTIONS.md, "Outputs of lvlgpu run").
 
 OUT/cloud.ply, planes.json, planes.ply, planes.glb, levels/plane-NNN/, preview.png, summary.json,
-report.html.
+report.html; a turntable's scan set also mesh.ply, mesh.stl and mesh.json (lvlgpu.mesh.job).
 The folder is built under a temporary name beside OUT and renamed when complete, so a failed or
 interrupted run leaves no partial output and an earlier OUT intact.
 """
@@ -70,10 +70,20 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
                             scan=scan_of(cloud.extra))
     timings["planes_s"] = time.perf_counter() - t
 
+    mesh = mesh_summary = None
+    if scan.config.scan.mount == "turntable":  # the objects' closed meshes (lvlgpu.mesh.job)
+        from lvlgpu.mesh.job import turntable_mesh
+
+        mesh, mesh_summary = turntable_mesh(cloud, timings)
+
     with atomic_dir(out_dir) as tmp:
         t = time.perf_counter()
         write_cloud(tmp / "cloud.ply", cloud.points, cloud.colors)
         write_planes_outputs(tmp, planes, cloud_points=cloud.points, cloud_colors=cloud.colors)
+        if mesh is not None:
+            from lvlgpu.mesh.job import write_run_mesh
+
+            write_run_mesh(tmp, mesh)
         timings["write_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
         summary = {
@@ -90,11 +100,13 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
             "settings": {"cloud": asdict(cloud_settings), "levels": asdict(level_settings)},
             "machine": {"python": platform.python_version(), "platform": platform.platform()},
         }
+        if mesh_summary is not None:
+            summary["mesh"] = mesh_summary
         if report:
             from lvlgpu.report import write_report
 
             t = time.perf_counter()
-            write_report(tmp, summary, cloud=cloud, planes=planes)
+            write_report(tmp, summary, cloud=cloud, planes=planes, mesh=mesh)
             summary["timings"]["report_s"] = round(time.perf_counter() - t, 4)
         write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2, default=_jsonable))
     return summary

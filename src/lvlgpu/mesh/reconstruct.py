@@ -33,7 +33,7 @@ MESH_HINT = "meshing needs Open3D: pip install 'lvlgpu[mesh]'"
 STRAY_RADIUS = 4.0        # spacings: the neighbourhood of the stray test
 STRAY_NEIGHBOURS = 6      # fewer neighbours than this within it: a stray point
 MIN_PIECE = 0.002         # share of the points: a smaller piece is stray (a speck, a reflection)
-MIN_PIECE_POINTS = 50
+MIN_PIECE_POINTS = 200    # a piece of fewer points is no object to print
 PIECE_CELL = 4.0          # spacings: the occupancy cell that splits the objects apart
 TABLE_SIGMAS = 5.0        # the table's points lie within this many sigmas of its height
 TABLE_MIN_M = 0.0005      # ... and never closer than this
@@ -343,18 +343,24 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
         pc.colors = o3d.utility.Vector3dVector(cc.astype(np.float64) / 255.0)
     extent = float((allp.max(axis=0) - allp.min(axis=0)).max())
     depth = settings.depth or default_depth(extent, spacing)
-    mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=depth, scale=POISSON_SCALE)
-    v = np.asarray(mesh.vertices)
-    tri = np.asarray(mesh.triangles, np.int64)
-    if len(tri) == 0:
-        return None, depth
-    col = None
-    if c is not None and mesh.has_vertex_colors():
-        col = (np.asarray(mesh.vertex_colors) * 255).round().clip(0, 255).astype(np.uint8)
-    keep = geometry.largest_components(tri, len(v))
-    v, tri, col = geometry._compact(v, tri[keep], col)
-    v, tri, col = geometry.cut_and_cap(v, tri, col, z0=z0)
-    if len(tri) == 0:
+    v = tri = None
+    for scale, d in ((POISSON_SCALE, depth), (2 * POISSON_SCALE, depth + (settings.depth is None))):
+        # sparse or one-sided data can carry the surface out of the octree's cube, where it
+        # ends open: once more in a cube twice as wide (one level deeper: the same cell)
+        mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=d, scale=scale)
+        v, tri = np.asarray(mesh.vertices), np.asarray(mesh.triangles, np.int64)
+        if len(tri) == 0:
+            continue
+        col = None
+        if c is not None and mesh.has_vertex_colors():
+            col = (np.asarray(mesh.vertex_colors) * 255).round().clip(0, 255).astype(np.uint8)
+        keep = geometry.largest_components(tri, len(v))
+        v, tri, col = geometry._compact(v, tri[keep], col)
+        v, tri, col = geometry.cut_and_cap(v, tri, col, z0=z0)
+        depth = d
+        if geometry.is_closed(tri):
+            break
+    if tri is None or len(tri) == 0:
         return None, depth
     return MeshPiece("object", v, tri, col, points=len(p)), depth
 

@@ -33,7 +33,8 @@ _TIMING_KEYS = ("timings", "timings_s")
 
 
 def write_report(out_dir: str | Path, summary: dict, *, cloud=None, planes=None,
-                 title: str | None = None, point_budget: int = POINT_BUDGET, registration: dict | None = None) -> Path:
+                 title: str | None = None, point_budget: int = POINT_BUDGET, registration: dict | None = None,
+                 mesh=None) -> Path:
     """Write ``out_dir``/report.html from a job's results and its summary.
 
     Args:
@@ -46,6 +47,8 @@ def write_report(out_dir: str | Path, summary: dict, *, cloud=None, planes=None,
         title: the page's heading (default: the input's file name).
         point_budget: points drawn at most.
         registration: a registration.json document: its top view and link table are shown.
+        mesh: a :class:`~lvlgpu.mesh.MeshResult` (a turntable's closed meshes), drawn in the
+            3-D view (decimated to :data:`lvlgpu.mesh.job.REPORT_TRIANGLES`).
 
     Returns:
         The path written (atomically).
@@ -53,7 +56,7 @@ def write_report(out_dir: str | Path, summary: dict, *, cloud=None, planes=None,
     out_dir = Path(out_dir)
     html = report_html(summary, cloud=cloud, planes=planes, title=title, point_budget=point_budget,
                        level_images=_level_images(out_dir, planes), floor_plan=_floor_plan(out_dir),
-                       registration=registration)
+                       registration=registration, mesh=mesh)
     path = out_dir / REPORT_NAME
     write_text_atomic(path, html)
     return path
@@ -61,7 +64,8 @@ def write_report(out_dir: str | Path, summary: dict, *, cloud=None, planes=None,
 
 def report_html(summary: dict, *, cloud=None, planes=None, title: str | None = None,
                 point_budget: int = POINT_BUDGET, level_images: dict[int, bytes] | None = None,
-                floor_plan: tuple[bytes, dict] | None = None, registration: dict | None = None) -> str:
+                floor_plan: tuple[bytes, dict] | None = None, registration: dict | None = None,
+                mesh=None) -> str:
     """The page's text (see :func:`write_report`); ``level_images``: plane id -> PNG bytes;
     ``floor_plan``: floor-plan.svg's bytes and floor-plan.json's object, where written;
     ``registration``: registration.json's object (top view and link table)."""
@@ -72,9 +76,12 @@ def report_html(summary: dict, *, cloud=None, planes=None, title: str | None = N
     title = title or (Path(str(source)).name if source else "lvlgpu")
     figs = rangefinder_figures(cloud, steps=summary.get("frames")) if cloud is not None else None
     view = view_data(cloud, planes, point_budget=point_budget)
+    if mesh is not None:
+        view["mesh"] = mesh_view_data(mesh, np.asarray(view["origin"]))
     body = [
         _header(title, source, summary, __version__, view),
         _view_section(view),
+        _mesh_section(view.get("mesh")),
         registration_section(registration),
         _planes_section(records, level_images or {}),
         _floor_plan_section(floor_plan),
@@ -178,6 +185,20 @@ def _plane_data(plane, origin: np.ndarray, color) -> dict:
     return data
 
 
+def mesh_view_data(mesh, origin: np.ndarray) -> dict:
+    """The view's mesh: vertices float32 (relative to ``origin``), triangles uint32, colours
+    uint8 (grey where the mesh has none), and each component's figures."""
+    from lvlgpu.mesh.job import report_mesh
+
+    v, t, c = report_mesh(mesh)
+    c = np.full((len(v), 3), 190, np.uint8) if c is None else c
+    comps = [{k: rec[k] for k in ("kind", "volume_m3", "area_m2", "closed")} for rec in mesh.to_json()["components"]]
+    return {"vertices_f32": b64((np.asarray(v, np.float64) - origin).astype("<f4").tobytes()),
+            "triangles_u32": b64(np.asarray(t, "<u4").tobytes()),
+            "colors_u8": b64(np.ascontiguousarray(c, np.uint8).tobytes()),
+            "triangles": int(len(t)), "components": comps}
+
+
 def _level_images(out_dir: Path, planes) -> dict[int, bytes]:
     """Plane id -> the bytes of its colour level image (levels/plane-NNN/color.png), where written."""
     images = {}
@@ -221,13 +242,26 @@ def _header(title: str, source, summary: dict, version: str, view: dict) -> str:
             f"<p class=\"note\">input: <code>{esc(source)}</code></p></header>")
 
 
+def _mesh_section(mesh: dict | None) -> str:
+    """The mesh's components: kind, volume, area, closed (mesh.json's figures)."""
+    if not mesh:
+        return ""
+    rows = [[str(i), c["kind"], "" if c["volume_m3"] is None else f"{c['volume_m3'] * 1e6:.2f}",
+             f"{c['area_m2'] * 1e4:.2f}", "yes" if c["closed"] else "no"] for i, c in enumerate(mesh["components"])]
+    return (f'<section id="mesh-section"><h2>Mesh</h2><p class="note">mesh.ply, mesh.stl and mesh.json: '
+            f'{len(rows)} components, {fmt_num(mesh["triangles"])} triangles drawn in the 3-D view.</p>'
+            + table(["#", "kind", "volume cm³", "area cm²", "closed"], rows) + "</section>")
+
+
 def _view_section(view: dict) -> str:
     shown = view["cloud"]["count"] if view["cloud"] else 0
     note = (f"{fmt_num(shown)} of {fmt_num(view['points_total'])} points drawn "
             f"(at most {fmt_num(POINT_BUDGET)}, an even random subsample). " if view["points_total"] else "")
+    mesh_box = ('<label><input type="checkbox" id="show-mesh" checked> mesh</label>\n'
+                if view.get("mesh") else "")
     return f"""<section id="view-section"><h2>3-D view</h2>
 <div class="controls">
-<label><input type="checkbox" id="show-cloud" checked> cloud</label>
+{mesh_box}<label><input type="checkbox" id="show-cloud" checked> cloud</label>
 <label><input type="checkbox" id="show-planes" checked> plane polygons</label>
 <label>cut above <input type="range" id="cut" min="5" max="100" value="85"> <span id="cut-label"></span></label>
 <label>point size <input type="range" id="point-size" min="1" max="8" value="3"></label>

@@ -1,5 +1,5 @@
-// The 3-D view of report.html: the cloud as coloured points, the planes as translucent polygons
-// with outlines, orbit/zoom/pan (OrbitControls), a height cut, hover and click for a plane's figures.
+// The 3-D view of report.html: the cloud as coloured points, a turntable's mesh (where the job made
+// one), the planes as translucent polygons with outlines, orbit/zoom/pan (OrbitControls), a height cut, hover and click for a plane's figures.
 // Data: the JSON in <script id="report-data"> (written by lvlgpu.report.page). Sets
 // window.lvlgpuReport = {ready, points, planes, error, screenOf} once the first frame is drawn.
 import * as THREE from "three";
@@ -7,7 +7,7 @@ import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 
 // a narrow field of view from afar: close to preview.png's orthographic look, little distortion
 const FOV_DEG = 30;
-const state = (window.lvlgpuReport = { ready: false, points: 0, planes: 0, error: null });
+const state = (window.lvlgpuReport = { ready: false, points: 0, planes: 0, meshTriangles: 0, error: null });
 const data = JSON.parse(document.getElementById("report-data").textContent);
 
 function bytes(b64) {
@@ -65,6 +65,18 @@ function planeObjects(plane, clip) {
   return group;
 }
 
+// a turntable's closed meshes (lvlgpu mesh): vertex colours, lit from the camera and from above
+function meshObject(mesh, clip) {
+  const geom = new THREE.BufferGeometry();
+  geom.setAttribute("position", new THREE.BufferAttribute(new Float32Array(bytes(mesh.vertices_f32)), 3));
+  geom.setAttribute("color", new THREE.BufferAttribute(new Uint8Array(bytes(mesh.colors_u8)), 3, true));
+  geom.setIndex(new THREE.BufferAttribute(new Uint32Array(bytes(mesh.triangles_u32)), 1));
+  geom.computeVertexNormals();
+  const mat = new THREE.MeshLambertMaterial({ vertexColors: true, side: THREE.DoubleSide,
+                                              clippingPlanes: [clip] });
+  return new THREE.Mesh(geom, mat);
+}
+
 function planeText(p) {
   return `plane ${p.id}: ${fmt(p.area_m2, 2)} m² (${fmt(p.total_area_m2, 2)} m² with holes filled), ` +
          `${p.holes} hole${p.holes === 1 ? "" : "s"}`;
@@ -95,6 +107,16 @@ function main() {
     cloud = pointCloud(data.cloud, clip);
     scene.add(cloud);
     state.points = data.cloud.count;
+  }
+  let surface = null;
+  if (data.mesh && data.mesh.triangles > 0) {
+    surface = meshObject(data.mesh, clip);
+    scene.add(surface);
+    scene.add(new THREE.AmbientLight(0xffffff, 0.55));
+    const sun = new THREE.DirectionalLight(0xffffff, 0.9);
+    sun.position.copy(up).multiplyScalar(radius * 4).add(new THREE.Vector3(radius, radius, 0));
+    scene.add(sun);
+    state.meshTriangles = data.mesh.triangles;
   }
   const planeGroup = new THREE.Group();
   const meshes = [];
@@ -150,6 +172,11 @@ function main() {
   cut.addEventListener("input", applyCut);
   document.getElementById("show-planes").addEventListener("change", (ev) => {
     planeGroup.visible = ev.target.checked;
+    render();
+  });
+  const showMesh = document.getElementById("show-mesh");
+  if (showMesh) showMesh.addEventListener("change", (ev) => {
+    if (surface) surface.visible = ev.target.checked;
     render();
   });
   document.getElementById("show-cloud").addEventListener("change", (ev) => {
