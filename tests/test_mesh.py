@@ -280,3 +280,37 @@ def test_shapes_truth_is_exact():
         # points pushed off along a random direction lie within the push of the surface
         off = s + rng.normal(size=s.shape) * 1e-3
         assert (o.distance(off) <= np.linalg.norm(off - s, axis=1) + 1e-12).all()
+
+
+# --- a room: plane polygons joined to the rest ----------------------------------------------------
+
+@pytest.mark.slow
+def test_room_cloud_gives_planes_and_the_rest(tmp_path, capsys):
+    """A room of the simulator with a ball in it (2 mm noise): the planes come as planes.glb's
+    polygons, the ball as a Poisson surface trimmed to its points, on the true ball."""
+    _open3d()
+    from lvlgpu.sim.cloud import sample_room_cloud
+
+    rng = np.random.default_rng(4)
+    p, c, _ = sample_room_cloud(120_000, noise_m=0.002, seed=4)
+    ball = Sphere(xy=(2.0, 1.5), radius=0.3, unseen_m=0.05)
+    bp = ball.sample(15_000, rng) + rng.normal(0, 0.002, (15_000, 3))
+    cloud = tmp_path / "room.ply"
+    write_cloud(cloud, np.concatenate([p, bp]), np.concatenate([c, np.full((len(bp), 3), 220, np.uint8)]))
+    out = tmp_path / "room.glb"
+    rc, _, err = run_cli(["-q", "mesh", str(cloud), "-o", str(out)], capsys)
+    assert rc == 0, err
+    rep = json.loads(out.with_suffix(".json").read_text())
+    assert rep["scene"] == "room"
+    planes = [x for x in rep["components"] if x["kind"] == "plane"]
+    rest = [x for x in rep["components"] if x["kind"] == "rest"]
+    assert len(planes) >= 6 and sum(x["area_m2"] for x in planes) > 50  # floor, ceiling, walls
+    scene = trimesh.load(out)
+    geoms = list(scene.geometry.values())
+    assert len(geoms) == len(rep["components"])
+    on_ball = [g for g in geoms if np.median(ball.distance(g.vertices)) < 0.01]
+    assert len(on_ball) == 1 and rest
+    d = ball.distance(on_ball[0].vertices)
+    assert np.median(d) <= 0.002 and np.percentile(d, 90) <= 0.01
+    cover = distance_to_mesh(ball.sample(5000, rng), on_ball[0].vertices, on_ball[0].faces)
+    assert np.mean(cover <= 0.005) >= 0.95
