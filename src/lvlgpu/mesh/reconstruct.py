@@ -41,7 +41,7 @@ VOXEL_SPACINGS = 2.0      # the default Poisson cell, in point spacings
 POISSON_SCALE = 1.5       # the octree's cube over the object's box: room for the surface to close
 DEPTH_RANGE = (5, 10)
 TURNTABLE_MAX_M = 1.0     # a cloud whose box fits in this is a turntable's (else a room's)
-MAX_POINTS = 3_000_000    # more are subsampled (memory: docs/mesh.md)
+MAX_POINTS = 1_000_000    # more are subsampled (memory and time bounded: docs/mesh.md)
 
 
 @dataclass(frozen=True)
