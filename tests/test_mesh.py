@@ -314,3 +314,18 @@ def test_room_cloud_gives_planes_and_the_rest(tmp_path, capsys):
     assert np.median(d) <= 0.002 and np.percentile(d, 90) <= 0.01
     cover = distance_to_mesh(ball.sample(5000, rng), on_ball[0].vertices, on_ball[0].faces)
     assert np.mean(cover <= 0.005) >= 0.95
+
+
+def test_edges_of_touching_sheets_are_unzipped():
+    """Two closed cubes that share one edge (four faces on it): each keeps its own copy."""
+    a = trimesh.creation.box((1, 1, 1))
+    b = trimesh.creation.box((1, 1, 1))
+    b.apply_translation((1, 1, 0))  # touching a along the vertical edge x = y = 0.5
+    m = trimesh.util.concatenate([a, b])
+    m.merge_vertices()
+    assert not geometry.is_closed(m.faces)  # the shared edge has four faces
+    v, t, _ = geometry.split_nonmanifold_edges(m.vertices, m.faces)
+    assert geometry.is_closed(t)
+    back = trimesh.Trimesh(v, t)  # merged by position again, as an STL reader does
+    assert back.is_watertight and back.is_winding_consistent
+    assert back.volume == pytest.approx(2.0, rel=1e-4)

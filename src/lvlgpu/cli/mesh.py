@@ -36,7 +36,7 @@ def run(args) -> int:
 
     from lvlgpu.io.clouds import read_cloud
     from lvlgpu.io.meshes import mesh_suffix
-    from lvlgpu.mesh.reconstruct import MeshSettings, open3d
+    from lvlgpu.mesh.reconstruct import MeshSettings, open3d, scan_lines
     from lvlgpu.mesh.write import write_mesh_outputs
 
     out = Path(args.out)
@@ -49,7 +49,7 @@ def run(args) -> int:
     cloud = read_cloud(args.cloud)
     from lvlgpu.mesh import mesh_cloud
 
-    result = mesh_cloud(cloud.points, cloud.colors, settings=settings)
+    result = mesh_cloud(cloud.points, cloud.colors, settings=settings, lines=scan_lines(cloud.extra))
     result.points_dropped["nonfinite"] += cloud.skipped_nonfinite
     paths = write_mesh_outputs(result, [out])
     comps = result.to_json()["components"]
@@ -57,3 +57,4 @@ def run(args) -> int:
              sum(c["closed"] for c in comps), result.points_used, sum(result.points_dropped.values()),
              result.timings_s.get("total_s", 0.0), ", ".join(str(p) for p in paths))
     return 0
+

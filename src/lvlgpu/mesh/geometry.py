@@ -206,6 +206,80 @@ def is_closed(triangles) -> bool:
     return bool(np.isin(rev, u, assume_unique=False).all())
 
 
+def split_nonmanifold_edges(vertices, triangles, colors=None, *, nudge_m: float = 2e-6):
+    """Unzip the edges that four (or more) faces share: where two sheets of a marching-cubes
+    surface touch along an edge, each vertex of such an edge gets one copy per fan of faces round
+    it (the fans joined across manifold edges only), so each sheet keeps its own edge.
+
+    Every copy is moved ``nudge_m`` towards its fan's centre, so that a format without shared
+    vertices (STL), read back and merged by position, does not join the sheets again.
+
+    Returns:
+        (vertices, triangles, colors) with every edge shared by at most two faces (where the
+        input was consistently wound, by two of opposite directions).
+    """
+    v = np.array(vertices, np.float64)
+    t = np.array(triangles, np.int64)
+    c = None if colors is None else np.asarray(colors, np.uint8)
+    n = len(v) + 1
+    und = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    key = und[:, 0] * n + und[:, 1]
+    uk, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    bad = cnt[inv] > 2
+    if not bad.any():
+        return v, t, c
+    bad_keys = set(uk[cnt > 2].tolist())
+    touched = set(np.unique(und[bad]).tolist())
+    faces_of: dict[int, list[int]] = {}
+    for f in np.flatnonzero(np.isin(t, list(touched)).any(axis=1)).tolist():
+        for x in t[f].tolist():
+            if x in touched:
+                faces_of.setdefault(x, []).append(f)
+    orig, t0 = v.copy(), t.copy()  # the fans and centres are the input's
+    extra_v, extra_c = [], []
+    nv = len(v)
+    for x, fs in faces_of.items():
+        parent = {f: f for f in fs}
+
+        def find(a):
+            while parent[a] != a:
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            return a
+
+        by_other: dict[int, list[int]] = {}
+        for f in fs:
+            for y in t0[f].tolist():
+                if y != x:
+                    by_other.setdefault(y, []).append(f)
+        for y, group in by_other.items():
+            if len(group) == 2 and (min(x, y) * n + max(x, y)) not in bad_keys:
+                parent[find(group[0])] = find(group[1])
+        fans: dict[int, list[int]] = {}
+        for f in fs:
+            fans.setdefault(find(f), []).append(f)
+        if len(fans) < 2:
+            continue
+        for i, fan in enumerate(fans.values()):
+            step = orig[t0[fan]].reshape(-1, 3).mean(axis=0) - orig[x]
+            norm = np.linalg.norm(step)
+            pos = orig[x] + (step / norm * nudge_m if norm > 0 else 0.0)
+            if i == 0:  # the first fan keeps x
+                v[x] = pos
+                continue
+            extra_v.append(pos)
+            if c is not None:
+                extra_c.append(c[x])
+            for f in fan:
+                t[f][t[f] == x] = nv
+            nv += 1
+    if extra_v:
+        v = np.concatenate([v, np.asarray(extra_v)])
+        if c is not None:
+            c = np.concatenate([c, np.asarray(extra_c, np.uint8)])
+    return v, t, c
+
+
 def largest_components(triangles, n_vertices: int, *, keep: int = 1) -> np.ndarray:
     """(T,) bool: the faces of the ``keep`` largest edge-connected pieces (by face count)."""
     from scipy.sparse import coo_matrix

@@ -24,7 +24,9 @@ def turntable_mesh(cloud, timings: dict):
 
     t = time.perf_counter()
     try:
-        result = mesh_cloud(cloud.points, cloud.colors)
+        from lvlgpu.mesh.reconstruct import scan_lines
+
+        result = mesh_cloud(cloud.points, cloud.colors, lines=scan_lines(getattr(cloud, "extra", None) or {}))
     except InputError as exc:
         log.warning("no mesh: %s", exc)
         return None, {"error": str(exc)}

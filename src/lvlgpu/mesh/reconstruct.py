@@ -32,7 +32,7 @@ log = logging.getLogger("lvlgpu.mesh")
 MESH_HINT = "meshing needs Open3D: pip install 'lvlgpu[mesh]'"
 STRAY_RADIUS = 4.0        # spacings: the neighbourhood of the stray test
 STRAY_NEIGHBOURS = 6      # fewer neighbours than this within it: a stray point
-MIN_PIECE = 0.002         # share of the points: a smaller piece is stray (a speck, a reflection)
+MIN_PIECE = 0.01          # share of the points: a smaller piece is stray (a speck, a clip, a reflection)
 MIN_PIECE_POINTS = 200    # a piece of fewer points is no object to print
 PIECE_CELL = 4.0          # spacings: the occupancy cell that splits the objects apart
 TABLE_SIGMAS = 5.0        # the table's points lie within this many sigmas of its height
@@ -141,6 +141,18 @@ def join_pieces(pieces):
     return np.concatenate(vs), np.concatenate(ts), (np.concatenate(cs) if coloured else None)
 
 
+def scan_lines(extra: dict):
+    """(N,) int64 scan line of each point from a cloud's ``frame`` (and ``scan``) columns, or None."""
+    frame = extra.get("frame")
+    if frame is None or np.ndim(frame) != 1:
+        return None
+    lines = np.asarray(frame, np.int64)
+    scan = extra.get("scan")
+    if scan is not None and np.shape(scan) == lines.shape:
+        lines = lines + np.asarray(scan, np.int64) * (int(lines.max(initial=0)) + 1)
+    return lines
+
+
 def open3d():
     """The Open3D module, or InputError with the extra to install."""
     try:
@@ -151,13 +163,16 @@ def open3d():
     return o3d
 
 
-def mesh_cloud(points, colors=None, *, settings: MeshSettings | None = None) -> MeshResult:
+def mesh_cloud(points, colors=None, *, settings: MeshSettings | None = None, lines=None) -> MeshResult:
     """Closed meshes of a cloud's objects (or, for a room, its planes and the rest).
 
     Args:
         points: (N, 3) float metres. Non-finite rows are dropped and counted.
         colors: optional (N, 3) uint8 RGB.
         settings: MeshSettings (defaults: depth from the spacing, the table left out).
+        lines: optional (N,) int, the scan line (frame) of each point. A laser scanner's points
+            are dense along its lines and sparse across them; with ``lines`` the default detail
+            comes from both spacings (:func:`point_spacing`), not from the dense one alone.
 
     Returns:
         MeshResult.
@@ -175,17 +190,22 @@ def mesh_cloud(points, colors=None, *, settings: MeshSettings | None = None) -> 
     c = None if colors is None else np.asarray(colors, np.uint8).reshape(-1, 3)
     if c is not None and len(c) != len(p):
         raise InputError(f"must have one row per point ({len(p)}), got {len(c)}", key="colors")
+    ln = None if lines is None else np.asarray(lines).reshape(-1)
+    if ln is not None and len(ln) != len(p):
+        raise InputError(f"must have one entry per point ({len(p)}), got {len(ln)}", key="lines")
     dropped = {"nonfinite": 0, "subsampled": 0, "stray": 0, "table": 0}
     ok = np.isfinite(p).all(axis=1)
     if not ok.all():
         dropped["nonfinite"] = int(len(p) - ok.sum())
         p, c = p[ok], (None if c is None else c[ok])
+        ln = None if ln is None else ln[ok]
     if len(p) < 100:
         raise InputError(f"too few points to mesh ({len(p)} finite, at least 100)", key="points")
     if len(p) > settings.max_points:
         keep = np.sort(np.random.default_rng(settings.seed).choice(len(p), settings.max_points, replace=False))
         dropped["subsampled"] = int(len(p) - len(keep))
         p, c = p[keep], (None if c is None else c[keep])
+        ln = None if ln is None else ln[keep]
     p = p.astype(np.float64)
     scene = settings.scene
     if scene == "auto":
@@ -194,7 +214,7 @@ def mesh_cloud(points, colors=None, *, settings: MeshSettings | None = None) -> 
     o3d = open3d()
     timings = {}
     t = time.perf_counter()
-    spacing = point_spacing(p, o3d)
+    spacing = point_spacing(p, o3d, lines=ln)
     timings["spacing_s"] = time.perf_counter() - t
     info = {"spacing_m": spacing}
     if scene == "turntable":
@@ -214,8 +234,12 @@ def mesh_cloud(points, colors=None, *, settings: MeshSettings | None = None) -> 
     return MeshResult(pieces, scene, used, dropped, {**asdict(settings), **info}, timings)
 
 
-def point_spacing(p: np.ndarray, o3d) -> float:
-    """The median distance to the nearest other point, metres (on up to 200 k points)."""
+def point_spacing(p: np.ndarray, o3d, *, lines=None) -> float:
+    """The point spacing, metres: the median distance to the nearest other point (on up to 200 k
+    points). With ``lines`` (N,) (each point's scan line), the geometric mean of that and the
+    median distance to the nearest point of another line: a scanner's points lie 0.2 mm apart
+    along its stripe and 2.5 mm across (FabScan's bust), and the surface's density is their
+    product's."""
     sub = p if len(p) <= 200_000 else p[np.random.default_rng(1).choice(len(p), 200_000, replace=False)]
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
     d = np.asarray(pc.compute_nearest_neighbor_distance())
@@ -223,7 +247,20 @@ def point_spacing(p: np.ndarray, o3d) -> float:
     if len(d) == 0:
         raise InputError("every point is at the same place", key="points")
     # a subsample's spacing is wider: scale back to the full density (surface: sqrt of the ratio)
-    return float(np.median(d) * math.sqrt(len(sub) / len(p)))
+    along = float(np.median(d) * math.sqrt(len(sub) / len(p)))
+    if lines is None or len(np.unique(lines[: min(len(lines), 100_000)])) < 2:
+        return along
+    from scipy.spatial import cKDTree
+
+    q = np.random.default_rng(2).choice(len(p), min(len(p), 20_000), replace=False)
+    dist, idx = cKDTree(p).query(p[q], k=48)
+    other = lines[idx] != lines[q][:, None]
+    has = other.any(axis=1)
+    if not has.any():
+        return along
+    first = np.argmax(other, axis=1)
+    across = float(np.median(dist[np.arange(len(q)), first][has]))
+    return max(along, math.sqrt(along * across))
 
 
 def not_stray(p: np.ndarray, spacing: float, o3d) -> np.ndarray:
@@ -356,6 +393,8 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
             col = (np.asarray(mesh.vertex_colors) * 255).round().clip(0, 255).astype(np.uint8)
         keep = geometry.largest_components(tri, len(v))
         v, tri, col = geometry._compact(v, tri[keep], col)
+        # marching cubes lets two sheets share an edge where they touch (a bust's ear): unzipped
+        v, tri, col = geometry.split_nonmanifold_edges(v, tri, col)
         v, tri, col = geometry.cut_and_cap(v, tri, col, z0=z0)
         depth = d
         if geometry.is_closed(tri):
