@@ -128,13 +128,15 @@ def main(argv=None) -> int:
     ap.add_argument("--points", type=int, default=250_000)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--libraries", action="store_true", help="also compare Open3D and pymeshlab")
+    ap.add_argument("--no-speed", action="store_true", help="only the libraries' comparison")
     ap.add_argument("--library-points", type=int, default=100_000)
     ap.add_argument("--library-depth", type=int, default=8)
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
     out = {"machine": {"python": platform.python_version(), "platform": platform.platform(),
-                       "cpus": os.cpu_count(), "load_1min": os.getloadavg()[0]},
-           "speed": speed(args.points, args.repeats)}
+                       "cpus": os.cpu_count(), "load_1min": os.getloadavg()[0]}}
+    if not args.no_speed:
+        out["speed"] = speed(args.points, args.repeats)
     if args.libraries:
         out["libraries"] = libraries(args.library_points, args.library_depth)
     out["machine"]["load_1min_after"] = os.getloadavg()[0]

@@ -206,7 +206,20 @@ def is_closed(triangles) -> bool:
     return bool(np.isin(rev, u, assume_unique=False).all())
 
 
-def split_nonmanifold_edges(vertices, triangles, colors=None, *, nudge_m: float = 2e-6):
+def split_nonmanifold_edges(vertices, triangles, colors=None, *, nudge_m: float = 2e-6, rounds: int = 8):
+    """Unzip the edges that four (or more) faces share (see :func:`_split_once`), round after
+    round while some are left and fewer each time (a chain of them frees one more end a round)."""
+    v, t, c = vertices, triangles, colors
+    left = None
+    for _ in range(rounds):
+        v, t, c, bad = _split_once(v, t, c, nudge_m=nudge_m)
+        if bad == 0 or (left is not None and bad >= left):
+            break
+        left = bad
+    return np.asarray(v, np.float64), np.asarray(t, np.int64), c
+
+
+def _split_once(vertices, triangles, colors=None, *, nudge_m: float = 2e-6):
     """Unzip the edges that four (or more) faces share: where two sheets of a marching-cubes
     surface touch along an edge, each vertex of such an edge gets one copy per fan of faces round
     it (the fans joined across manifold edges only), so each sheet keeps its own edge.
@@ -227,7 +240,7 @@ def split_nonmanifold_edges(vertices, triangles, colors=None, *, nudge_m: float 
     uk, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
     bad = cnt[inv] > 2
     if not bad.any():
-        return v, t, c
+        return v, t, c, 0
     bad_keys = set(uk[cnt > 2].tolist())
     touched = set(np.unique(und[bad]).tolist())
     faces_of: dict[int, list[int]] = {}
@@ -236,9 +249,10 @@ def split_nonmanifold_edges(vertices, triangles, colors=None, *, nudge_m: float 
             if x in touched:
                 faces_of.setdefault(x, []).append(f)
     orig, t0 = v.copy(), t.copy()  # the fans and centres are the input's
-    extra_v, extra_c = [], []
-    nv = len(v)
-    for x, fs in faces_of.items():
+
+    def fans_at(x, fs, pairs_of):
+        """The faces round x in groups joined across x's manifold edges and the given pairs of
+        the faces on its non-manifold ones."""
         parent = {f: f for f in fs}
 
         def find(a):
@@ -253,14 +267,36 @@ def split_nonmanifold_edges(vertices, triangles, colors=None, *, nudge_m: float 
                 if y != x:
                     by_other.setdefault(y, []).append(f)
         for y, group in by_other.items():
-            if len(group) == 2 and (min(x, y) * n + max(x, y)) not in bad_keys:
-                parent[find(group[0])] = find(group[1])
-        fans: dict[int, list[int]] = {}
+            k = min(x, y) * n + max(x, y)
+            if k not in bad_keys:
+                if len(group) == 2:
+                    parent[find(group[0])] = find(group[1])
+            else:
+                for f, g in pairs_of.get(k, []):
+                    parent[find(f)] = find(g)
+        groups: dict[int, list[int]] = {}
         for f in fs:
-            fans.setdefault(find(f), []).append(f)
+            groups.setdefault(find(f), []).append(f)
+        return list(groups.values()), by_other
+
+    # each non-manifold edge's faces in pairs, one pair per sheet: the sheets round its first
+    # end (two faces of the edge in each), else round the edge by the solid wedges between them
+    pairs_of: dict[int, list[tuple[int, int]]] = {}
+    for k in sorted(bad_keys):
+        x, y = k // n, k % n
+        groups, by_other = fans_at(x, faces_of[x], {})
+        on_edge = set(by_other.get(y, []))
+        pairs = [tuple(sorted(set(g) & on_edge)) for g in groups if len(set(g) & on_edge) == 2]
+        if 2 * len(pairs) != len(on_edge):
+            pairs = _sheet_pairs(orig, t0, x, y, sorted(on_edge))
+        pairs_of[k] = pairs
+    extra_v, extra_c = [], []
+    nv = len(v)
+    for x, fs in faces_of.items():
+        fans, _ = fans_at(x, fs, pairs_of)
         if len(fans) < 2:
             continue
-        for i, fan in enumerate(fans.values()):
+        for i, fan in enumerate(fans):
             step = orig[t0[fan]].reshape(-1, 3).mean(axis=0) - orig[x]
             norm = np.linalg.norm(step)
             pos = orig[x] + (step / norm * nudge_m if norm > 0 else 0.0)
@@ -277,7 +313,38 @@ def split_nonmanifold_edges(vertices, triangles, colors=None, *, nudge_m: float 
         v = np.concatenate([v, np.asarray(extra_v)])
         if c is not None:
             c = np.concatenate([c, np.asarray(extra_c, np.uint8)])
-    return v, t, c
+    return v, t, c, len(bad_keys)
+
+
+def _sheet_pairs(v, t, x, y, faces):
+    """Pairs of the faces on a non-manifold edge (x, y) that bound the same solid: round the edge,
+    the wedge between two neighbouring faces is inside a solid where the first face's outward
+    normal points away from it."""
+    o, axis = v[x], v[y] - v[x]
+    axis = axis / (np.linalg.norm(axis) or 1.0)
+    e1 = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    angles, sides = [], []
+    for f in faces:
+        w = [k for k in t[f].tolist() if k != x and k != y]
+        if not w:
+            return []
+        r = v[w[0]] - o
+        theta = np.arctan2(r @ e2, r @ e1)
+        p = v[t[f]]
+        nrm = np.cross(p[1] - p[0], p[2] - p[0])
+        tang = np.array([-np.sin(theta), np.cos(theta)])  # the direction of increasing angle
+        angles.append(theta)
+        sides.append(float(np.array([nrm @ e1, nrm @ e2]) @ tang))
+    order = np.argsort(angles)
+    pairs = []
+    m = len(order)
+    for i in range(m):
+        a, b = order[i], order[(i + 1) % m]
+        if sides[a] < 0:  # a's outside lies towards decreasing angle: the wedge a -> b is solid
+            pairs.append((faces[a], faces[b]))
+    return pairs
 
 
 def largest_components(triangles, n_vertices: int, *, keep: int = 1) -> np.ndarray:

@@ -381,9 +381,13 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
     extent = float((allp.max(axis=0) - allp.min(axis=0)).max())
     depth = settings.depth or default_depth(extent, spacing)
     v = tri = None
-    for scale, d in ((POISSON_SCALE, depth), (2 * POISSON_SCALE, depth + (settings.depth is None))):
+    tries = [(POISSON_SCALE, depth), (2 * POISSON_SCALE, depth + (settings.depth is None))]
+    if settings.depth is None:
+        tries += [(POISSON_SCALE, d) for d in range(depth - 1, max(DEPTH_RANGE[0], depth - 3) - 1, -1)]
+    for scale, d in tries:
         # sparse or one-sided data can carry the surface out of the octree's cube, where it
-        # ends open: once more in a cube twice as wide (one level deeper: the same cell)
+        # ends open: once more in a cube twice as wide (one level deeper: the same cell); where
+        # sheets touch along chains of edges that cannot be unzipped, coarser, a level at a time
         mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=d, scale=scale)
         v, tri = np.asarray(mesh.vertices), np.asarray(mesh.triangles, np.int64)
         if len(tri) == 0:
@@ -395,13 +399,26 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
         v, tri, col = geometry._compact(v, tri[keep], col)
         # marching cubes lets two sheets share an edge where they touch (a bust's ear): unzipped
         v, tri, col = geometry.split_nonmanifold_edges(v, tri, col)
-        v, tri, col = geometry.cut_and_cap(v, tri, col, z0=z0)
         depth = d
-        if geometry.is_closed(tri):
+        if not geometry.is_closed(tri):
+            continue
+        cut = _cut_closed(v, tri, col, z0=z0, spacing=spacing)
+        if cut is not None:
+            v, tri, col = cut
             break
     if tri is None or len(tri) == 0:
         return None, depth
     return MeshPiece("object", v, tri, col, points=len(p)), depth
+
+
+def _cut_closed(v, tri, col, *, z0, spacing):
+    """The closed mesh cut and capped on the table plane; where a cut's loop folds over itself
+    (the cap cannot close it), the cut a little higher, at up to 2 spacings; None where none closes."""
+    for lift in (0.0, 0.5, 1.0, 2.0):
+        out = geometry.cut_and_cap(v, tri, col, z0=z0 + lift * spacing)
+        if len(out[1]) and geometry.is_closed(out[1]):
+            return out
+    return None
 
 
 def default_depth(extent_m: float, spacing_m: float) -> int:
