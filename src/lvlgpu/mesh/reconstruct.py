@@ -381,13 +381,15 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
     extent = float((allp.max(axis=0) - allp.min(axis=0)).max())
     depth = settings.depth or default_depth(extent, spacing)
     v = tri = None
-    tries = [(POISSON_SCALE, depth), (2 * POISSON_SCALE, depth + (settings.depth is None))]
+    # sheets that touch along a chain of edges (which cannot be unzipped) come and go with the
+    # octree's grid: the same cell on a shifted grid first (a wider cube), then coarser cells;
+    # sparse or one-sided data can carry the surface out of the cube, where it ends open: in a
+    # cube twice as wide (one level deeper: the same cell)
+    tries = [(POISSON_SCALE, depth), (1.9, depth), (1.7, depth), (2 * POISSON_SCALE, depth + (settings.depth is None))]
     if settings.depth is None:
-        tries += [(POISSON_SCALE, d) for d in range(depth - 1, max(DEPTH_RANGE[0], depth - 3) - 1, -1)]
+        for d in range(depth - 1, max(DEPTH_RANGE[0], depth - 2) - 1, -1):
+            tries += [(POISSON_SCALE, d), (1.9, d)]
     for scale, d in tries:
-        # sparse or one-sided data can carry the surface out of the octree's cube, where it
-        # ends open: once more in a cube twice as wide (one level deeper: the same cell); where
-        # sheets touch along chains of edges that cannot be unzipped, coarser, a level at a time
         mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=d, scale=scale)
         v, tri = np.asarray(mesh.vertices), np.asarray(mesh.triangles, np.int64)
         if len(tri) == 0:
