@@ -54,3 +54,17 @@ def test_run_on_a_turntable_writes_the_mesh(tmp_path, capsys):
     verts = np.frombuffer(base64.b64decode(data["mesh"]["vertices_f32"]), "<f4").reshape(-1, 3)
     assert len(tris) == 3 * data["mesh"]["triangles"] and tris.max() < len(verts)
     assert np.allclose(verts.mean(0) + data["origin"], ply.vertices.mean(0), atol=0.005)
+    # in a real browser, where Debian's chromium is installed: the mesh is drawn, without errors
+    from lvlgpu.report.browser import find_chromium, load_page
+
+    exe = find_chromium()
+    if exe is None:
+        return
+    res = load_page(out / "report.html", ready="window.lvlgpuReport && (window.lvlgpuReport.ready || "
+                    "window.lvlgpuReport.error)", chromium=exe,
+                    expressions={"state": "({ready: lvlgpuReport.ready, error: lvlgpuReport.error, "
+                                          "tris: lvlgpuReport.meshTriangles})"})
+    assert res.errors == [], res.errors
+    assert res.values["state"]["ready"] and res.values["state"]["error"] is None
+    assert res.values["state"]["tris"] == data["mesh"]["triangles"]
+    (tmp_path / "report.png").write_bytes(res.screenshot_png)

@@ -361,6 +361,10 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
     n = np.where((np.einsum("ij,ij->i", n, p - centre) < 0)[:, None], -n, n)
     # the base: the lowest band mirrored under the table plane, and a bottom across the footprint
     band = z_tab + 3.0 * spacing
+    flat = (p[:, 2] < band) & (np.abs(n[:, 2]) > 0.7)
+    if flat.any():  # the table's own noisy top at the object's foot, not the object's wall
+        p, n = p[~flat], n[~flat]
+        c = None if c is None else c[~flat]
     low = p[:, 2] < band
     extra_p, extra_n = [], []
     if low.sum() >= 10:
@@ -368,7 +372,9 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
         mp[:, 2] = 2 * z0 - mp[:, 2]
         mn = n[low].copy()
         mn[:, 2] = -mn[:, 2]
-        bottom = _footprint_points(p[low, :2], cell=2.0 * spacing, z=2 * z0 - band)
+        # the outline from a taller band: the thin one holds too few points to close a ring
+        foot = p[:, 2] < z_tab + max(10.0 * spacing, 0.002)
+        bottom = _footprint_points(p[foot, :2], cell=2.0 * spacing, z=2 * z0 - band)
         extra_p += [mp, bottom]
         extra_n += [mn, np.tile([0.0, 0.0, -1.0], (len(bottom), 1))]
     allp = np.concatenate([p] + extra_p)
@@ -430,22 +436,42 @@ def default_depth(extent_m: float, spacing_m: float) -> int:
     return int(np.clip(math.ceil(math.log2(max(cells, 2.0))), *DEPTH_RANGE))
 
 
-def _footprint_points(xy: np.ndarray, *, cell: float, z: float) -> np.ndarray:
-    """Grid points (M, 3) at height z over the filled outline of the 2-D points (its holes filled:
-    the outline of a wall's foot encloses the floor of the object)."""
+def _footprint_points(xy: np.ndarray, *, cell: float, z: float, outline_cells: float = 3.0) -> np.ndarray:
+    """Grid points (M, 3), ``cell`` apart, at height z over the filled outline of the 2-D points.
+
+    The outline is drawn on a grid ``outline_cells`` times coarser and closed there, so that the
+    gaps of a wall's foot (a ring of points with holes in it) do not open it; its inside is filled:
+    the floor of the object.
+    """
     import cv2
 
-    lo = xy.min(axis=0) - 2 * cell
-    ij = np.floor((xy - lo) / cell).astype(np.int64)
+    coarse = cell * outline_cells
+    lo = xy.min(axis=0) - 2 * coarse
+    ij = np.floor((xy - lo) / coarse).astype(np.int64)
     w, h = ij.max(axis=0) + 3
     img = np.zeros((int(h), int(w)), np.uint8)
     img[ij[:, 1], ij[:, 0]] = 255
-    img = cv2.morphologyEx(img, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    contours, _ = cv2.findContours(img, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    filled = np.zeros_like(img)
-    cv2.drawContours(filled, contours, -1, 255, thickness=cv2.FILLED)
-    yy, xx = np.nonzero(filled)
-    return np.column_stack([lo[0] + (xx + 0.5) * cell, lo[1] + (yy + 0.5) * cell, np.full(len(xx), z)])
+    hull = np.zeros_like(img)
+    cv2.fillConvexPoly(hull, cv2.convexHull(np.column_stack([ij[:, 0], ij[:, 1]]).astype(np.int32)), 255)
+    filled = hull
+    for k in (3, 5, 7, 9):  # the smallest closing whose outline holds most of the hull
+        closed = cv2.morphologyEx(img, cv2.MORPH_CLOSE, np.ones((k, k), np.uint8))
+        contours, _ = cv2.findContours(closed, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        inside = np.zeros_like(img)
+        cv2.drawContours(inside, contours, -1, 255, thickness=cv2.FILLED)
+        if np.count_nonzero(inside) >= 0.7 * np.count_nonzero(hull):
+            filled = inside
+            break
+    thinner = cv2.erode(filled, np.ones((3, 3), np.uint8))  # the closing's growth taken back
+    filled = thinner if thinner.any() else filled
+    # the fine grid over the coarse mask
+    gx = np.arange(lo[0] + cell / 2, lo[0] + w * coarse, cell)
+    gy = np.arange(lo[1] + cell / 2, lo[1] + h * coarse, cell)
+    X, Y = np.meshgrid(gx, gy)
+    ci = np.clip(((X - lo[0]) / coarse).astype(np.int64), 0, w - 1)
+    cj = np.clip(((Y - lo[1]) / coarse).astype(np.int64), 0, h - 1)
+    inside = filled[cj, ci] > 0
+    return np.column_stack([X[inside], Y[inside], np.full(int(inside.sum()), z)])
 
 
 def _nearest_colors(p, c, q, o3d) -> np.ndarray:
