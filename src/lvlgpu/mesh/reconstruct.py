@@ -337,8 +337,9 @@ def _turntable(p, c, spacing, settings, o3d, dropped, timings, info):
     depths = []
     for k in big:
         m = lab == k
-        piece, depth = _object(obj_p[m], None if obj_c is None else obj_c[m], z0=z0, z_tab=z_tab,
-                               spacing=spacing, settings=settings, o3d=o3d)
+        piece, depth, n_flat = _object(obj_p[m], None if obj_c is None else obj_c[m], z0=z0, z_tab=z_tab,
+                                       spacing=spacing, settings=settings, o3d=o3d)
+        dropped["table"] += n_flat
         if piece is not None:
             pieces.append(piece)
             depths.append(depth)
@@ -352,7 +353,8 @@ def _turntable(p, c, spacing, settings, o3d, dropped, timings, info):
 
 
 def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
-    """One object's closed mesh (MeshPiece, depth), or (None, depth) if Poisson gave nothing."""
+    """One object's closed mesh: (MeshPiece or None where Poisson gave nothing, depth, the
+    table's points at its foot left out)."""
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
     n = np.asarray(pc.normals)
@@ -362,7 +364,8 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
     # the base: the lowest band mirrored under the table plane, and a bottom across the footprint
     band = z_tab + 3.0 * spacing
     flat = (p[:, 2] < band) & (np.abs(n[:, 2]) > 0.7)
-    if flat.any():  # the table's own noisy top at the object's foot, not the object's wall
+    n_flat = int(flat.sum())
+    if n_flat:  # the table's own noisy top at the object's foot, not the object's wall
         p, n = p[~flat], n[~flat]
         c = None if c is None else c[~flat]
     low = p[:, 2] < band
@@ -415,8 +418,8 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
             v, tri, col = cut
             break
     if tri is None or len(tri) == 0:
-        return None, depth
-    return MeshPiece("object", v, tri, col, points=len(p)), depth
+        return None, depth, n_flat
+    return MeshPiece("object", v, tri, col, points=len(p)), depth, n_flat
 
 
 def _cut_closed(v, tri, col, *, z0, spacing):
