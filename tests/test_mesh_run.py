@@ -43,7 +43,7 @@ def test_run_on_a_turntable_writes_the_mesh(tmp_path, capsys):
     assert np.median(d) < 0.0005
     sc = sim.scene
     cyl = np.pi * sc.cylinder_radius_m ** 2 * sc.cylinder_height_m
-    assert max(c["volume_m3"] for c in comps) == pytest.approx(cyl, rel=0.15)
+    assert max(c["volume_m3"] for c in comps) == pytest.approx(cyl, rel=0.10)
     assert json.loads((out / "mesh.json").read_text())["components"] == comps
     # report.html: the mesh section and the mesh in the 3-D view's data
     html = (out / "report.html").read_text()

@@ -363,9 +363,10 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
     n = np.where((np.einsum("ij,ij->i", n, p - centre) < 0)[:, None], -n, n)
     # the base: the lowest band mirrored under the table plane, and a bottom across the footprint
     band = z_tab + 3.0 * spacing
-    flat = (p[:, 2] < band) & (np.abs(n[:, 2]) > 0.7)
+    # the table's own noisy top above the cut, at the object's foot (a skirt round it if meshed)
+    flat = (p[:, 2] < z_tab + max(10.0 * spacing, 0.002)) & (np.abs(n[:, 2]) > 0.7)
     n_flat = int(flat.sum())
-    if n_flat:  # the table's own noisy top at the object's foot, not the object's wall
+    if n_flat:
         p, n = p[~flat], n[~flat]
         c = None if c is None else c[~flat]
     low = p[:, 2] < band
@@ -376,7 +377,8 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
         mn = n[low].copy()
         mn[:, 2] = -mn[:, 2]
         # the outline from a taller band: the thin one holds too few points to close a ring
-        foot = p[:, 2] < z_tab + max(10.0 * spacing, 0.002)
+        # (the walls' points only: a noisy table's top above the cut would widen it into a skirt)
+        foot = (p[:, 2] < z_tab + max(10.0 * spacing, 0.002)) & (np.abs(n[:, 2]) < 0.7)
         bottom = _footprint_points(p[foot, :2], cell=2.0 * spacing, z=2 * z0 - band)
         extra_p += [mp, bottom]
         extra_n += [mn, np.tile([0.0, 0.0, -1.0], (len(bottom), 1))]
@@ -439,12 +441,12 @@ def default_depth(extent_m: float, spacing_m: float) -> int:
     return int(np.clip(math.ceil(math.log2(max(cells, 2.0))), *DEPTH_RANGE))
 
 
-def _footprint_points(xy: np.ndarray, *, cell: float, z: float, outline_cells: float = 3.0) -> np.ndarray:
+def _footprint_points(xy: np.ndarray, *, cell: float, z: float, outline_cells: float = 1.0) -> np.ndarray:
     """Grid points (M, 3), ``cell`` apart, at height z over the filled outline of the 2-D points.
 
-    The outline is drawn on a grid ``outline_cells`` times coarser and closed there, so that the
-    gaps of a wall's foot (a ring of points with holes in it) do not open it; its inside is filled:
-    the floor of the object.
+    The outline is drawn on a grid of ``outline_cells`` cells and closed there by the smallest
+    kernel that makes it hold most of its convex hull, so that the gaps of a wall's foot (a ring of
+    points with holes in it) do not open it; its inside is filled: the floor of the object.
     """
     import cv2
 
@@ -457,7 +459,7 @@ def _footprint_points(xy: np.ndarray, *, cell: float, z: float, outline_cells: f
     hull = np.zeros_like(img)
     cv2.fillConvexPoly(hull, cv2.convexHull(np.column_stack([ij[:, 0], ij[:, 1]]).astype(np.int32)), 255)
     filled = hull
-    for k in (3, 5, 7, 9):  # the smallest closing whose outline holds most of the hull
+    for k in (3, 5, 9, 13, 17):  # the smallest closing whose outline holds most of the hull
         closed = cv2.morphologyEx(img, cv2.MORPH_CLOSE, np.ones((k, k), np.uint8))
         contours, _ = cv2.findContours(closed, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         inside = np.zeros_like(img)
