@@ -363,8 +363,8 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
     n = np.where((np.einsum("ij,ij->i", n, p - centre) < 0)[:, None], -n, n)
     # the base: the lowest band mirrored under the table plane, and a bottom across the footprint
     band = z_tab + 3.0 * spacing
-    # the table's own noisy top above the cut, at the object's foot (a skirt round it if meshed)
-    flat = (p[:, 2] < z_tab + max(10.0 * spacing, 0.002)) & (np.abs(n[:, 2]) > 0.7)
+    # the table's own noisy top just above the cut, at the object's foot (not the object's wall)
+    flat = (p[:, 2] < band) & (np.abs(n[:, 2]) > 0.7)
     n_flat = int(flat.sum())
     if n_flat:
         p, n = p[~flat], n[~flat]
