@@ -441,16 +441,17 @@ def default_depth(extent_m: float, spacing_m: float) -> int:
     return int(np.clip(math.ceil(math.log2(max(cells, 2.0))), *DEPTH_RANGE))
 
 
-def _footprint_points(xy: np.ndarray, *, cell: float, z: float, outline_cells: float = 1.0) -> np.ndarray:
+def _footprint_points(xy: np.ndarray, *, cell: float, z: float, outline_cells: float = 3.0) -> np.ndarray:
     """Grid points (M, 3), ``cell`` apart, at height z over the filled outline of the 2-D points.
 
-    The outline is drawn on a grid of ``outline_cells`` cells and closed there by the smallest
+    The outline is drawn on a grid of ``outline_cells`` cells (at most 2 mm) and closed there by the smallest
     kernel that makes it hold most of its convex hull, so that the gaps of a wall's foot (a ring of
     points with holes in it) do not open it; its inside is filled: the floor of the object.
     """
     import cv2
 
-    coarse = cell * outline_cells
+    # at most 2 mm: a sparse cloud's coarse cells would widen the footprint into a skirt
+    coarse = max(cell, min(cell * outline_cells, 0.002))
     lo = xy.min(axis=0) - 2 * coarse
     ij = np.floor((xy - lo) / coarse).astype(np.int64)
     w, h = ij.max(axis=0) + 3
