@@ -780,6 +780,8 @@ def _pair_faces(runs, xy, settings, positions=None):
             continue
         a = runs[i]
         best = None
+        plus, minus = _position_votes(a, positions, unit=settings.unit, window_m=math.inf)
+        one_sided = (plus > 0) != (minus > 0)
         for j in order:
             if j == i or j in used:
                 continue
@@ -803,6 +805,15 @@ def _pair_faces(runs, xy, settings, positions=None):
             inside &= (s > max(a.s0, ends[0]) + jamb) & (s < min(a.s1, ends[1]) - jamb)
             if inside.sum() > 0.05 * (len(a.idx) + len(b.idx)):
                 continue
+            # the two faces of one wall are seen from its two sides: where every scan position stands
+            # on one side and nothing is seen beyond the far run (an outer wall's face), the near run
+            # is that face's points spread (seen edge-on from afar: the range noise, the registration)
+            if one_sided:
+                out = -1.0 if plus > 0 else 1.0  # along a.n, away from the positions
+                far = max(0.0, gap, key=lambda v: out * v)  # the far run's d
+                beyond = (out * (d - far) > settings.face_band_m) & (s > a.s0) & (s < a.s1)
+                if beyond.sum() <= 0.05 * (len(a.idx) + len(b.idx)):
+                    continue
             if best is None or abs(gap) < abs(best[1]):
                 best = (j, gap)
         if best is None:
@@ -825,20 +836,27 @@ def _pair_faces(runs, xy, settings, positions=None):
     return pieces
 
 
+def _position_votes(a: _Run, positions, *, unit: float = 1.0, window_m: float = 2.0) -> tuple[float, float]:
+    """The weights (1 / (1 m + d)) of the finite scan positions on run ``a``'s +n and -n sides, of
+    those within ``window_m`` (times ``unit``) past its ends along it."""
+    if positions is None:
+        return 0.0, 0.0
+    positions = np.asarray(positions, np.float64).reshape(-1, 2)
+    positions = positions[np.all(np.isfinite(positions), axis=1)]  # a position not finite tells no side
+    if not len(positions):
+        return 0.0, 0.0
+    rel = positions - a.c
+    s, d = rel @ a.t, rel @ a.n
+    near = (s > a.s0 - window_m * unit) & (s < a.s1 + window_m * unit) & (np.abs(d) > 0.05 * unit)
+    w = 1.0 / (1.0 * unit + np.abs(d[near]))
+    return float(w[d[near] > 0].sum()), float(w[d[near] < 0].sum())
+
+
 def _one_face_piece(a: _Run, xy: np.ndarray, positions: np.ndarray | None, *, unit: float = 1.0) -> dict:
     """A face seen from one side: the seen side is the side of the scan positions facing it (the
     nearer weigh more), else where more of the slab's other points lie (lengths at 5 cm qD, times
     ``unit``)."""
-    plus = minus = 0.0
-    if positions is not None and len(positions):
-        positions = np.asarray(positions, np.float64).reshape(-1, 2)
-        positions = positions[np.all(np.isfinite(positions), axis=1)]  # a position not finite tells no side
-    if positions is not None and len(positions):
-        rel = positions - a.c
-        s, d = rel @ a.t, rel @ a.n
-        near = (s > a.s0 - 2.0 * unit) & (s < a.s1 + 2.0 * unit) & (np.abs(d) > 0.05 * unit)
-        w = 1.0 / (1.0 * unit + np.abs(d[near]))
-        plus, minus = float(w[d[near] > 0].sum()), float(w[d[near] < 0].sum())
+    plus, minus = _position_votes(a, positions, unit=unit)
     if plus == minus:
         rel = xy - a.c
         s, d = rel @ a.t, rel @ a.n
