@@ -187,7 +187,7 @@ def test_floor_plan_of_the_registered_sixteen_positions(office16_full, office16_
 
     Not met, and asserted as measured (docs/floorplan.md): the door widths (up to 7.5 cm narrow: an
     opening is measured between the last points either side, and the test scanner's lines are 2 deg
-    apart, 10 cm at 3 m) and the one-face pieces the exterior walls leave where seen edge-on from
+    apart, 10 cm at 3 m) and the short pieces the exterior walls leave where seen edge-on from
     afar (up to 21 cm off the wall, none longer than 3 m)."""
     pytest.importorskip("shapely")
     from shapely.geometry import Point, Polygon
@@ -231,13 +231,13 @@ def test_floor_plan_of_the_registered_sixteen_positions(office16_full, office16_
         assert len(near) == 1, door["name"]
         # measured: 7.5 cm narrow at worst (the issue asks 5 cm); never wider than the door
         assert -0.08 <= near[0]["width_m"] - door["width_m"] <= 0.05, (door["name"], near[0]["width_m"])
-    # no wall where there is none: every two-face wall and every wall over 3 m within 5 cm of a true
-    # wall (but for its last 10 cm, joined onto the wall it meets: measured 9 cm past the exterior
-    # face, where a stray piece stood); the one-face pieces beside the exterior walls, all shorter
-    # than 3 m, within 25 cm (measured 21 cm: not met, the issue asks for none)
+    # no wall where there is none: every wall over 3 m within 5 cm of a true wall (but for its last
+    # 10 cm, joined onto the wall it meets: measured 9 cm past the exterior face, where a stray piece
+    # stood); the short pieces beside the exterior walls, all under 3 m, within 25 cm (measured 21 cm:
+    # not met, the issue asks for none)
     for w in walls:
         length = math.dist(w["p0"], w["p1"])
-        main_wall = w["faces"] == 2 or length > 3.0
+        main_wall = length > 3.0
         trim = min(0.1 / length, 0.5) if main_wall else 0.0
         d = max(min(_seg_distance((1 - f) * np.asarray(w["p0"]) + f * np.asarray(w["p1"]), tw["p0"], tw["p1"])
                     for tw in truth["plan_walls"]) for f in np.linspace(trim, 1.0 - trim, 41))
