@@ -16,8 +16,6 @@ import json
 import sys
 import time
 
-import numpy as np
-
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -25,11 +23,10 @@ def main(argv=None) -> int:
     ap.add_argument("--depth", type=int, default=None)
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
-    from scipy.spatial import cKDTree
-
     from lvlgpu.io.clouds import read_cloud
     from lvlgpu.mesh import MeshSettings, mesh_cloud
     from lvlgpu.mesh import geometry
+    from lvlgpu.mesh.measure import cloud_fit
     from lvlgpu.mesh.reconstruct import open3d, scan_lines
 
     o3d = open3d()
@@ -39,18 +36,14 @@ def main(argv=None) -> int:
                         lines=scan_lines(cloud.extra))
     seconds = time.perf_counter() - t
     v, tri, _ = result.arrays()
-    p = cloud.points[cloud.points[:, 2] > result.settings["table_cut_m"]].astype(np.float64)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(tri.astype(np.uint32)))
-    d_points = scene.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy()
-    above = v[:, 2] > result.settings["table_z_m"] + 1e-4
-    d_vertices, _ = cKDTree(p).query(v[above])
+    fit = cloud_fit(v, tri, cloud.points, table_cut_m=result.settings["table_cut_m"],
+                    table_z_m=result.settings["table_z_m"], o3d=o3d)
     out = {"cloud": args.cloud, "points": int(len(cloud.points)), "seconds": seconds,
            "depths": result.settings["depths"], "spacing_m": result.settings["spacing_m"],
            "components": [{"closed": geometry.is_closed(pc.triangles), "points": pc.points,
                            "volume_m3": geometry.volume(pc.vertices, pc.triangles)} for pc in result.pieces],
-           "cloud_within_1mm": float(np.mean(d_points <= 0.001)),
-           "vertex_to_cloud_median_mm": float(np.median(d_vertices) * 1e3),
+           "cloud_within_1mm": fit["cloud_within_1mm"],
+           "vertex_to_cloud_median_mm": fit["vertex_to_cloud_median_mm"],
            "points_dropped_by": result.points_dropped}
     text = json.dumps(out, indent=1)
     if args.json:

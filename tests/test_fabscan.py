@@ -111,23 +111,53 @@ def test_a_capture_without_the_board_is_refused(fabscan, tmp_path, capsys):
     assert not (tmp_path / "c.toml").exists()
 
 
+@pytest.fixture(scope="module")
+def bust(fabscan, calibrated, tmp_path_factory) -> Path:
+    """The bust's cloud, both lasers merged (`lvlgpu cloud 1_1 1_2 --refine-axis`): bust.ply, with
+    bust.summary.json and bust.calibration.toml beside it. Made once for the module's tests."""
+    _, cal = calibrated
+    out = tmp_path_factory.mktemp("bust")
+    scans = [sort_scan(fabscan, out, "1_1", index=0, lag=1),   # 1_1/ lags a frame
+             sort_scan(fabscan, out, "1_2", index=1, lag=0)]
+    rc = main(["cloud", *map(str, scans), "--calibration", str(cal), "--refine-axis",
+               "--points-per-frame", "820", "-o", str(out / "bust.ply")])
+    assert rc == 0
+    return out / "bust.ply"
+
+
 @pytest.mark.slow
-def test_the_bust_from_both_lasers(fabscan, calibrated, tmp_path):
+def test_the_bust_from_both_lasers(bust):
     """Each laser's scan, and the two merged: after a turn about the axis (the scans start at other
     table angles) and the axis refined from them, 90 % of one within 1 mm of the other."""
-    _, cal = calibrated
-    scans = [sort_scan(fabscan, tmp_path, "1_1", index=0, lag=1),   # 1_1/ lags a frame
-             sort_scan(fabscan, tmp_path, "1_2", index=1, lag=0)]
-    out = tmp_path / "bust.ply"
-    rc = main(["cloud", *map(str, scans), "--calibration", str(cal), "--refine-axis",
-               "--points-per-frame", "820", "-o", str(out)])
-    assert rc == 0
-    summary = json.loads((tmp_path / "bust.summary.json").read_text())
+    summary = json.loads(bust.with_suffix(".summary.json").read_text())
     merge = summary["merge"]
     assert merge["agree_1mm"] >= 0.9 > merge["agree_1mm_before"]
     assert 2.0 < merge["center_shift_mm"] < 6.0      # its README: an axis moved about 4 mm
     assert max(merge["table_rms_mm"]) <= 0.4          # the free table top, in each scan's cloud
     for per in summary["per_scan"]:
         assert per["counts"]["colour_sources"]["laser"] == per["points"]   # no texture pass
-    refined = (tmp_path / "bust.calibration.toml").read_text()
+    refined = bust.with_suffix(".calibration.toml").read_text()
     assert "head_center_m" in refined
+
+
+@pytest.mark.slow
+def test_the_bust_meshed_closed_and_on_its_data(bust, tmp_path):
+    """`lvlgpu mesh` at its default depth: one closed piece (trimesh the oracle) that covers the
+    bust's data without inventing it (issue 32's "real frames")."""
+    trimesh = pytest.importorskip("trimesh")
+    pytest.importorskip("open3d")
+    from lvlgpu.io.clouds import read_cloud
+    from lvlgpu.mesh.measure import cloud_fit
+
+    out = tmp_path / "bust.stl"
+    assert main(["mesh", str(bust), "-o", str(out)]) == 0
+    mesh = trimesh.load(out, force="mesh", process=True)   # STL: vertices merged on load
+    parts = mesh.split(only_watertight=False)
+    assert len(parts) == 1
+    assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+    doc = json.loads(out.with_suffix(".json").read_text())
+    fit = cloud_fit(mesh.vertices, mesh.faces, read_cloud(bust).points,
+                    table_cut_m=doc["settings"]["table_cut_m"], table_z_m=doc["settings"]["table_z_m"])
+    assert fit["cloud_points"] > 50_000
+    assert fit["cloud_within_1mm"] >= 0.90
+    assert fit["vertex_to_cloud_median_mm"] <= 1.0
