@@ -363,3 +363,28 @@ def largest_components(triangles, n_vertices: int, *, keep: int = 1) -> np.ndarr
     counts = np.bincount(face_lab)
     best = np.argsort(counts)[::-1][:keep]
     return np.isin(face_lab, best)
+
+
+def largest_edge_piece(triangles) -> np.ndarray:
+    """(T,) bool: the faces of the largest piece (by face count) whose faces join along edges.
+
+    Unlike :func:`largest_components` (pieces joined at any vertex), a piece touching the rest at a
+    single vertex counts apart: after the cut on the table, a sliver of the surface poking through
+    the plane becomes a closed speck of two to four faces hanging at a vertex of the object.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    t = np.asarray(triangles, np.int64).reshape(-1, 3)
+    if len(t) == 0:
+        return np.zeros(0, bool)
+    e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    face = np.tile(np.arange(len(t)), 3)
+    _, edge_id = np.unique(e, axis=0, return_inverse=True)
+    edge_id = edge_id.reshape(-1)
+    # faces and edges as one bipartite graph: faces 0..T-1, edges T..
+    g = coo_matrix((np.ones(len(face), np.int8), (face, len(t) + edge_id)),
+                   shape=(len(t) + edge_id.max() + 1,) * 2)
+    _, lab = connected_components(g, directed=False)
+    face_lab = lab[: len(t)]
+    return face_lab == np.argmax(np.bincount(face_lab))

@@ -396,13 +396,14 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
     # octree's grid: the same cell on a shifted grid first (a wider cube), then coarser cells;
     # sparse or one-sided data can carry the surface out of the cube, where it ends open: in a
     # cube twice as wide (one level deeper: the same cell). Each coarser level gets the same
-    # three shifted grids before the next is tried: FabScan's bust closes at depth 7 only on the
-    # 1.7 cube, and depth 6 no longer covers its data (85 % of its points within 1 mm, not 90 %)
+    # three shifted grids and the wide cube (its cell twice as coarse) before the next is tried:
+    # FabScan's bust closes at depth 7 only on the 1.7 or the 3.0 cube, and depth 6 no longer
+    # covers its data (85-90 % of its points within 1 mm, not 90 %)
     shifts = (POISSON_SCALE, 1.9, 1.7)
     tries = [(s, depth) for s in shifts] + [(2 * POISSON_SCALE, depth + (settings.depth is None))]
     if settings.depth is None:
         for d in range(depth - 1, max(DEPTH_RANGE[0], depth - 2) - 1, -1):
-            tries += [(s, d) for s in shifts]
+            tries += [(s, d) for s in shifts] + [(2 * POISSON_SCALE, d)]
     for scale, d in tries:
         mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=d, scale=scale)
         v, tri = np.asarray(mesh.vertices), np.asarray(mesh.triangles, np.int64)
@@ -421,6 +422,8 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
         cut = _cut_closed(v, tri, col, z0=z0, spacing=spacing)
         if cut is not None:
             v, tri, col = cut
+            # the cut's specks (closed slivers hanging at a vertex) are not the object
+            v, tri, col = geometry._compact(v, tri[geometry.largest_edge_piece(tri)], col)
             break
     if tri is None or len(tri) == 0:
         return None, depth, n_flat
