@@ -397,7 +397,7 @@ def _object(p, c, *, z0, z_tab, spacing, settings, o3d):
     # sparse or one-sided data can carry the surface out of the cube, where it ends open: in a
     # cube twice as wide (one level deeper: the same cell). Each coarser level gets the same
     # three shifted grids and the wide cube (its cell twice as coarse) before the next is tried:
-    # FabScan's bust closes at depth 7 only on the 1.7 or the 3.0 cube, and depth 6 no longer
+    # FabScan's bust closes at depth 7 only on these added grids, and depth 6 no longer
     # covers its data (85-90 % of its points within 1 mm, not 90 %)
     shifts = (POISSON_SCALE, 1.9, 1.7)
     tries = [(s, depth) for s in shifts] + [(2 * POISSON_SCALE, depth + (settings.depth is None))]
