@@ -420,6 +420,13 @@ def _frame_range(frames, k_total: int) -> tuple[int, int]:
     return first, stop
 
 
+def _scan_toml(scanset) -> str:
+    """Where a scan set's [laser] index is read, for its errors (a stand-in scan set built in
+    memory, as the benchmarks and tests make, has no folder)."""
+    root = getattr(scanset, "root", None)
+    return "scan.toml" if root is None else str(root / "scan.toml")
+
+
 def calibration_in_force(scanset: ScanSet, settings: CloudSettings) -> tuple[CalibrationConfig, str]:
     """The camera model a scan set is processed with, and where it came from: ``--calibration
     FILE`` (the flag wins), the scan set's ``[calibration]`` table, or the ideal model ("ideal").
@@ -449,8 +456,8 @@ def calibration_in_force(scanset: ScanSet, settings: CloudSettings) -> tuple[Cal
                          "head_axis and head_center_m, or --calibration FILE",
                          path=scanset.root / "scan.toml", key="calibration.head_axis")
     else:
-        return cfg.device.for_laser(cfg.laser.index, path=str(scanset.root / "scan.toml")), "ideal"
-    cal = cal.for_laser(cfg.laser.index, path=str(scanset.root / "scan.toml"))  # [laser] index
+        return cfg.device.for_laser(cfg.laser.index, path=_scan_toml(scanset)), "ideal"
+    cal = cal.for_laser(cfg.laser.index, path=_scan_toml(scanset))  # [laser] index
     h, w = scanset.shape
     if not (0 <= cal.cx < w and 0 <= cal.cy < h):
         raise InputError(f"principal point ({cal.cx:g}, {cal.cy:g}) lies outside the {w}x{h} "
