@@ -438,6 +438,7 @@ def floor_plan(points, planes, *, up=None, positions=None, settings: FloorPlanSe
     runs = _face_runs(xy, directions, settings)
     min_length = _MIN_WALL_FRACTION * settings.min_wall_m
     walls, dropped = drop_degenerate(_walls(runs, xy, settings, pos_xy), min_length_m=min_length)
+    walls = _without_edge_on_strays(walls, settings)
     _join_ends(walls, settings, min_length_m=min_length)
     walls, more = drop_degenerate(walls, min_length_m=min_length)
     dropped += more
@@ -927,6 +928,51 @@ def _merge_collinear(pieces, xy, settings) -> list[Wall]:
     return walls
 
 
+# a short piece lying wholly within this of a longer wall's line (at 5 cm qD, times the unit: 2.5 wall
+# thicknesses of 12 cm) is that wall's face seen edge-on from afar
+_EDGE_ON_BAND_M = 0.30
+_EDGE_ON_DEG = 20.0
+
+
+def _without_edge_on_strays(walls: list[Wall], settings: FloorPlanSettings) -> list[Wall]:
+    """Drop the short pieces that a longer wall's face leaves beside it where seen edge-on from far
+    along it: the range noise grows with the depth and spreads the face's points, at a grazing angle,
+    into slanted bands a few wall thicknesses wide, whose leftovers (once the face took its own) fit
+    short lines of their own (issue 29: up to 21 cm off the face, 15 deg to it).
+
+    A wall is such a piece when it is at most max_opening_m long and half as long as another wall,
+    within _EDGE_ON_DEG of it (or, at any angle, with its ends either side of that wall's line: no
+    true wall runs through another), and both its ends lie within _EDGE_ON_BAND_M of that wall's
+    line and within its span (join_m past its ends). A true wall there would stand a cavity's width
+    from the longer one, along it; a short stub across it (a pilaster's side) is kept.
+    """
+    unit = settings.unit
+    band = _EDGE_ON_BAND_M * unit
+    keep = []
+    lengths = [w.length_m for w in walls]
+    for i, w in enumerate(walls):
+        stray = False
+        if degenerate_reason(w) is None and lengths[i] <= settings.max_opening_m:
+            for j, v in enumerate(walls):
+                if j == i or lengths[j] < 2.0 * lengths[i] or degenerate_reason(v) is not None:
+                    continue
+                vn = np.array([-v.direction[1], v.direction[0]])
+                ends = np.array([w.p0, w.p1], np.float64) - v.p0
+                off, along = ends @ vn, ends @ v.direction
+                if abs(w.direction @ v.direction) < math.cos(math.radians(_EDGE_ON_DEG)) and off[0] * off[1] > 0:
+                    continue
+                if (np.abs(off) <= band).all() and (along >= -settings.join_m).all() \
+                        and (along <= lengths[j] + settings.join_m).all():
+                    stray = True
+                    break
+        if not stray:
+            keep.append(w)
+    if len(keep) < len(walls):
+        log.info("floor plan: %d short piece(s) beside longer walls dropped (their faces seen edge-on)",
+                 len(walls) - len(keep))
+    return keep
+
+
 def _wall_of(spans, c, t, n, xy, settings) -> Wall:
     """One wall from collinear pieces: one line fitted to all their points (two faces: one direction,
     two offsets, by total least squares on each face's centred points), openings at the gaps."""
@@ -961,9 +1007,42 @@ def _wall_of(spans, c, t, n, xy, settings) -> Wall:
     reach = spans[0][1]
     for a, b in spans[1:]:
         if a - reach >= settings.min_opening_m and _seen_through(xy, origin, tt, nn, reach, a, unit=settings.unit):
-            wall.openings.append((float(reach - s0), float(a - s0)))
+            lo, hi = _opening_edges(xy, s_all, origin, tt, nn, reach, a, thickness, settings)
+            wall.openings.append((float(lo - s0), float(hi - s0)))
         reach = max(reach, b)
     return wall
+
+
+def _opening_edges(xy, s_faces, origin, t, n, s0, s1, thickness, settings) -> tuple[float, float]:
+    """The edges of an opening between the last face points at ``s0`` and ``s1`` (along ``t`` from
+    ``origin``, metres): the scan lines sample a face every line spacing, so its last point falls short
+    of the edge by up to one spacing (a door measured narrow by up to two).
+
+    Where the reveal (the jamb face, across the wall's thickness at the edge) is in the cut, the edge
+    is the median s of its points: those between the faces, from the last face point to one local
+    spacing into the gap. Else the edge is moved half the local spacing into the gap (the expected
+    shortfall of the last point), the spacing the median step between the face's points over the last
+    0.3 m (times ``unit``) before the edge."""
+    unit = settings.unit
+    faces = np.sort(np.concatenate(s_faces))
+    rel = xy - origin
+    s, d = rel @ t, rel @ n
+    between = np.abs(d) < thickness / 2 - settings.face_band_m / 2 if thickness > 0 else np.zeros(len(xy), bool)
+    edges = []
+    for edge, into in ((s0, 1.0), (s1, -1.0)):
+        side = faces[(faces <= edge + 1e-9) & (faces >= edge - 0.3 * unit)] if into > 0 else \
+            faces[(faces >= edge - 1e-9) & (faces <= edge + 0.3 * unit)]
+        step = float(np.median(np.diff(side))) if len(side) >= 3 else 0.0
+        reach = min(max(2.0 * step, 0.05 * unit), 0.25 * unit, (s1 - s0) / 4)
+        # the reveal's points spread along the wall by their range noise (seen at a slant): the
+        # last face point may be one of its outliers, so look both ways from it
+        span = max(reach, 0.1 * unit)
+        jamb = s[between & (s >= edge - span) & (s <= edge + span)]
+        if len(jamb) >= 3:
+            edges.append(float(np.median(jamb)))
+        else:
+            edges.append(edge + into * min(step / 2, reach))
+    return edges[0], edges[1]
 
 
 def _joint_lines(groups, t, *, floor_m: float = 0.004) -> tuple[np.ndarray, list[float]]:
