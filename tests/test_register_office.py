@@ -183,12 +183,10 @@ def test_sixteen_positions_at_the_test_scanners_geometry(office16_full, office16
 def test_floor_plan_of_the_registered_sixteen_positions(office16_full, office16_registered):
     """The plan of the 16 test-scanner positions merged at their registered poses (the site's one
     rigid motion removed, so the plan is in the building's frame), cut as ``lvlgpu run --floor-plan``
-    cuts it: every wall within 2 cm and 0.5 deg, every room within 1.5 %, every door found.
-
-    Not met, and asserted as measured (docs/floorplan.md): the door widths (up to 7.5 cm narrow: an
-    opening is measured between the last points either side, and the test scanner's lines are 2 deg
-    apart, 10 cm at 3 m) and the short pieces the exterior walls leave where seen edge-on from
-    afar (up to 21 cm off the wall, none longer than 3 m)."""
+    cuts it: every wall within 2 cm and 0.5 deg, every room within 1.5 %, every door found, its
+    width within 5 cm (measured from the reveal's points: the last face points fall up to a line
+    spacing, 10 cm at 3 m, short of the jamb), and no wall where there is none (the short pieces an
+    exterior wall leaves where seen edge-on from afar dropped): 8 walls for 8."""
     pytest.importorskip("shapely")
     from shapely.geometry import Point, Polygon
     from test_floorplan import (AREA_REL, STRAY_M, WALL_ANGLE_DEG, WALL_OFFSET_M, _angle_deg, _line_distance,
@@ -229,19 +227,14 @@ def test_floor_plan_of_the_registered_sixteen_positions(office16_full, office16_
         mid = (np.asarray(door["p0"]) + np.asarray(door["p1"])) / 2
         near = [o for o in openings if math.dist(mid, (np.asarray(o["p0"]) + np.asarray(o["p1"])) / 2) < 0.2]
         assert len(near) == 1, door["name"]
-        # measured: 7.5 cm narrow at worst (the issue asks 5 cm); never wider than the door
-        assert -0.08 <= near[0]["width_m"] - door["width_m"] <= 0.05, (door["name"], near[0]["width_m"])
-    # no wall where there is none: every wall over 3 m within 5 cm of a true wall (but for its last
-    # 10 cm, joined onto the wall it meets: measured 9 cm past the exterior face, where a stray piece
-    # stood); the short pieces beside the exterior walls, all under 3 m, within 25 cm (measured 21 cm:
-    # not met, the issue asks for none)
+        assert abs(near[0]["width_m"] - door["width_m"]) <= 0.05, (door["name"], near[0]["width_m"])
+    # no wall where there is none: as many walls as the truth's, every point of each (ends included)
+    # within 5 cm of a true wall
+    assert len(walls) == len(truth["plan_walls"]), [(w["p0"], w["p1"]) for w in walls]
     for w in walls:
-        length = math.dist(w["p0"], w["p1"])
-        main_wall = length > 3.0
-        trim = min(0.1 / length, 0.5) if main_wall else 0.0
         d = max(min(_seg_distance((1 - f) * np.asarray(w["p0"]) + f * np.asarray(w["p1"]), tw["p0"], tw["p1"])
-                    for tw in truth["plan_walls"]) for f in np.linspace(trim, 1.0 - trim, 41))
-        assert d <= (STRAY_M if main_wall else 0.25), (w, d)
+                    for tw in truth["plan_walls"]) for f in np.linspace(0.0, 1.0, 41))
+        assert d <= STRAY_M, (w, d)
 
 
 @pytest.mark.slow
@@ -347,3 +340,22 @@ def test_range_weights_follow_the_triangulation_noise():
     assert res.plain[4, 4] == pytest.approx(res.plain[3, 3], rel=0.2)
     assert res.information[4, 4] < 0.05 * res.information[3, 3]
     assert Target.build(pts, normal_voxel_m=0.2, viewpoint=(0.0, 0.0, 0.0)).weights is None
+
+
+def test_edge_on_strays_dropped_a_pilaster_and_a_cavity_wall_kept():
+    """The rule that drops the office's stray pieces (issue 29): a short piece slanted 15 deg beside
+    a long exterior face, or one crossing its line, goes; a short stub standing on one side across
+    the face (a pilaster's side), and a piece farther off than 2.5 wall thicknesses, stay."""
+    from lvlgpu.planes.floorplan import FloorPlanSettings, Wall, _without_edge_on_strays
+
+    def wall(p0, p1, faces=1):
+        return Wall(p0=np.array(p0, float), p1=np.array(p1, float), thickness_m=0.0 if faces == 1 else 0.12,
+                    faces=faces, outward=np.array([1.0, 0.0]) if faces == 1 else None)
+
+    face = wall((12.0, 0.0), (12.0, 9.6))
+    slanted = wall((11.74, 5.65), (12.12, 4.22))       # 15 deg to the face, 21 cm off at most
+    across = wall((11.83, 0.975), (12.16, 0.951))      # 33 cm across the face's line
+    stub = wall((11.75, 3.0), (12.0, 3.0))             # 25 cm on the inner side only
+    apart = wall((11.5, 6.0), (11.5, 8.0))              # 50 cm off, parallel: a wall of its own
+    kept = _without_edge_on_strays([face, slanted, across, stub, apart], FloorPlanSettings().resolved())
+    assert [id(w) for w in kept] == [id(face), id(stub), id(apart)]
