@@ -1007,22 +1007,26 @@ def _wall_of(spans, c, t, n, xy, settings) -> Wall:
     reach = spans[0][1]
     for a, b in spans[1:]:
         if a - reach >= settings.min_opening_m and _seen_through(xy, origin, tt, nn, reach, a, unit=settings.unit):
-            lo, hi = _opening_edges(xy, s_all, origin, tt, nn, reach, a, thickness, settings)
+            lo, hi = _opening_edges(xy, s_all, origin, tt, nn, reach, a, thickness=thickness, settings=settings)
             wall.openings.append((float(lo - s0), float(hi - s0)))
         reach = max(reach, b)
     return wall
 
 
-def _opening_edges(xy, s_faces, origin, t, n, s0, s1, thickness, settings) -> tuple[float, float]:
-    """The edges of an opening between the last face points at ``s0`` and ``s1`` (along ``t`` from
-    ``origin``, metres): the scan lines sample a face every line spacing, so its last point falls short
-    of the edge by up to one spacing (a door measured narrow by up to two).
+def _opening_edges(xy, s_faces, origin, t, n, s0, s1, *, thickness, settings) -> tuple[float, float]:
+    """The edges of an opening between the last face points at ``s0`` and ``s1`` (metres along ``t``
+    from ``origin``; ``xy`` (N, 2) the slab's points, ``s_faces`` the wall's face points' s, ``n``
+    the wall's normal, ``thickness`` its thickness, 0 for one face): the scan lines sample a face
+    every line spacing, so its last point falls short of the edge by up to one spacing (a door
+    measured narrow by up to two; 10 cm at 3 m with lines 2 deg apart).
 
     Where the reveal (the jamb face, across the wall's thickness at the edge) is in the cut, the edge
-    is the median s of its points: those between the faces, from the last face point to one local
-    spacing into the gap. Else the edge is moved half the local spacing into the gap (the expected
-    shortfall of the last point), the spacing the median step between the face's points over the last
-    0.3 m (times ``unit``) before the edge."""
+    is the median s of its points: those strictly between the faces within max(10 cm, two local
+    spacings) of the last face point, either way (its points spread along the wall by their range
+    noise, and the last face point may be one of them). Else the edge is moved half the local
+    spacing into the gap (the expected shortfall of a uniformly placed last line), the spacing the
+    median step between the face's points over the last 0.3 m before the edge (lengths times
+    ``unit``). Edges that would cross stay at ``s0``, ``s1``."""
     unit = settings.unit
     faces = np.sort(np.concatenate(s_faces))
     rel = xy - origin
@@ -1034,14 +1038,14 @@ def _opening_edges(xy, s_faces, origin, t, n, s0, s1, thickness, settings) -> tu
             faces[(faces >= edge - 1e-9) & (faces <= edge + 0.3 * unit)]
         step = float(np.median(np.diff(side))) if len(side) >= 3 else 0.0
         reach = min(max(2.0 * step, 0.05 * unit), 0.25 * unit, (s1 - s0) / 4)
-        # the reveal's points spread along the wall by their range noise (seen at a slant): the
-        # last face point may be one of its outliers, so look both ways from it
-        span = max(reach, 0.1 * unit)
+        span = max(reach, 0.1 * unit)  # both ways: the last face point may be a reveal point's outlier
         jamb = s[between & (s >= edge - span) & (s <= edge + span)]
         if len(jamb) >= 3:
             edges.append(float(np.median(jamb)))
         else:
             edges.append(edge + into * min(step / 2, reach))
+    if not edges[0] < edges[1]:
+        return s0, s1
     return edges[0], edges[1]
 
 
