@@ -10,7 +10,6 @@ set runs first and is left out; each timed run includes starting its worker proc
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import tempfile
@@ -31,7 +30,6 @@ def main(argv=None) -> int:
 
     from lvlgpu.config import CloudSettings
     from lvlgpu.engine.batch import batch_throughput
-    from lvlgpu.io.atomic import write_text_atomic
     from lvlgpu.sim import simulate_scanset
 
     with tempfile.TemporaryDirectory(prefix="lvlgpu-bench-batch-") as tmp:
@@ -44,11 +42,9 @@ def main(argv=None) -> int:
                                   cloud_settings=CloudSettings(backend=args.backend))
     result = {"bench": "batch", "frame_size_px": [args.width, args.height], "steps": args.steps,
               "python": platform.python_version(), "platform": platform.platform(), **result}
-    text = json.dumps(result, indent=2)
-    if args.json:
-        write_text_atomic(args.json, text + "\n")
-    else:
-        print(text)
+    from lvlgpu.bench.report import emit_json
+
+    emit_json(result, args.json, indent=2)
     return 0
 
 

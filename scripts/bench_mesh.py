@@ -19,7 +19,6 @@ Two parts, one JSON (stdout, or --json FILE):
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -140,13 +139,9 @@ def main(argv=None) -> int:
     if args.libraries:
         out["libraries"] = libraries(args.library_points, args.library_depth)
     out["machine"]["load_1min_after"] = os.getloadavg()[0]
-    text = json.dumps(out, indent=1)
-    if args.json:
-        from lvlgpu.io.atomic import write_text_atomic
+    from lvlgpu.bench.report import emit_json
 
-        write_text_atomic(args.json, text + "\n")
-    else:
-        print(text)
+    emit_json(out, args.json, indent=1)
     return 0
 
 

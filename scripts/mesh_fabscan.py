@@ -12,7 +12,6 @@ cap closing the footprint has no data under it, so it is left out).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 
@@ -45,13 +44,9 @@ def main(argv=None) -> int:
            "cloud_within_1mm": fit["cloud_within_1mm"],
            "vertex_to_cloud_median_mm": fit["vertex_to_cloud_median_mm"],
            "points_dropped_by": result.points_dropped}
-    text = json.dumps(out, indent=1)
-    if args.json:
-        from lvlgpu.io.atomic import write_text_atomic
+    from lvlgpu.bench.report import emit_json
 
-        write_text_atomic(args.json, text + "\n")
-    else:
-        print(text)
+    emit_json(out, args.json, indent=1)
     return 0
 
 

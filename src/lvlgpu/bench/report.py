@@ -138,3 +138,17 @@ def format_batch(batch: dict | None) -> str:
                      f"scan sets/h, {r['frames_per_s']:.1f} frames/s, x{r['speedup']:.2f} vs "
                      f"{batch['runs'][0]['workers']} worker(s)")
     return "\n".join(lines)
+
+
+def emit_json(doc: dict, path=None, *, indent: int = 1) -> None:
+    """A benchmark script's result: written to ``path`` (atomically, so a killed run leaves an
+    earlier file intact), or printed where no path is given."""
+    import json
+
+    text = json.dumps(doc, indent=indent)
+    if path:
+        from lvlgpu.io.atomic import write_text_atomic
+
+        write_text_atomic(path, text + "\n")
+    else:
+        print(text)
