@@ -124,3 +124,17 @@ def test_settings_validate():
     with pytest.raises(InputError, match="--qd"):
         LevelSettings(qd_m=-0.05)
     assert LevelSettings().qd_m == 0.05 and LevelSettings().min_area_m2 == 1.0
+
+
+def test_level_settings_up_is_a_direction():
+    """LevelSettings.up (a turntable's table frame: z up) is normalised; anything that is not a
+    direction names the key."""
+    from lvlgpu.config import LevelSettings
+    from lvlgpu.errors import InputError
+
+    assert LevelSettings().up is None
+    assert LevelSettings(up=(0, 0, 2)).up == (0.0, 0.0, 1.0)
+    for bad in [(0, 0, 0), (0, 0, float("nan")), (1, 2), "z"]:
+        with pytest.raises(InputError) as err:
+            LevelSettings(up=bad)
+        assert err.value.key == "up"

@@ -161,3 +161,20 @@ def test_the_bust_meshed_closed_and_on_its_data(bust, tmp_path):
     assert fit["cloud_points"] > 50_000
     assert fit["cloud_within_1mm"] >= 0.90
     assert fit["vertex_to_cloud_median_mm"] <= 1.0
+
+
+@pytest.mark.slow
+def test_the_bust_cloud_is_levelled_along_its_table_frame(bust, tmp_path):
+    """`lvlgpu planes` of the bust's cloud takes its up from the table frame (z up the axis) and
+    refines it on the table top, where searching it let the bust's curved patches outvote the
+    table (FabScan's laser-0 cloud: up came out horizontal, (-0.82, 0.57, 0.00)); at qD 1 mm the
+    table top is a plane (docs/planes.md, "Known limits": the default, 0.48 mm here, misses it)."""
+    out = tmp_path / "planes"
+    assert main(["-q", "planes", str(bust), "-o", str(out), "--qd", "0.001", "--min-area", "0.0001",
+                 "--no-report", "--no-preview"]) == 0
+    doc = json.loads((out / "planes.json").read_text())
+    up = np.asarray(doc["frame"]["up"])
+    assert np.degrees(np.arccos(min(1.0, up[2]))) <= 0.5, up
+    top = [p for p in doc["planes"] if abs(p["normal"][2]) >= np.cos(np.radians(0.5)) and abs(p["offset_m"]) <= 0.02]
+    assert top and max(p["area_m2"] for p in top) >= 0.005, [(p["normal"], p["offset_m"], p["area_m2"])
+                                                               for p in doc["planes"]]

@@ -633,9 +633,22 @@ class LevelSettings:
     min_hole_m2: float | None = None
     backend: str = "numpy"
     device: str = "cpu"
+    # the cloud's up where its frame says it (a turntable's cloud is in the table frame, z up the
+    # axis: CONVENTIONS.md); None: the frame search finds it. An object's curved patches can
+    # outvote a small table top in that search (the FabScan Pi's bust: up came out horizontal)
+    up: tuple[float, float, float] | None = None
 
     def __post_init__(self):
         _require_number(self.qd_m, "--qd", positive=True)
+        if self.up is not None:
+            try:
+                up = [float(v) for v in self.up]
+            except (TypeError, ValueError):
+                up = []
+            norm = math.sqrt(sum(v * v for v in up)) if len(up) == 3 else math.nan
+            if not (math.isfinite(norm) and norm > 0):
+                raise InputError(f"must be three finite numbers, not all zero, got {self.up!r}", key="up")
+            object.__setattr__(self, "up", tuple(v / norm for v in up))
         unit = self.qd_m / ROOM_QD_M  # exactly 1.0 at qD 5 cm: the defaults are the paper's values
         for name, room, power in (("level_step_m", 0.02, 1), ("max_gap_m", 0.25, 1), ("min_hole_m2", 0.05, 2)):
             if getattr(self, name) is None:

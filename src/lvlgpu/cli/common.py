@@ -142,8 +142,9 @@ def cloud_settings_from_args(args):
 
 def level_settings_from_args(args, *, defaults: tuple[float, float] | None = None):
     """LevelSettings of the planes flags; ``defaults``: (qD, min area) where --qd / --min-area are
-    not given (an object's scale: :func:`lvlgpu.planes.scale.object_defaults`), else 5 cm and 1 m^2.
-    The lengths not given derive from qD (LevelSettings)."""
+    not given (an object's scale: :func:`lvlgpu.planes.scale.object_defaults`; such a cloud is in the
+    table frame, so its up is z, not searched), else 5 cm and 1 m^2. The lengths not given derive
+    from qD (LevelSettings)."""
     from lvlgpu.config import LevelSettings
 
     qd, area = (None, None) if defaults is None else defaults
@@ -152,6 +153,8 @@ def level_settings_from_args(args, *, defaults: tuple[float, float] | None = Non
     extra = {} if qd is None else {"qd_m": qd}
     if area is not None:
         extra["min_area_m2"] = area
+    if defaults is not None:  # a turntable's cloud: the table frame, z up the axis (CONVENTIONS.md)
+        extra["up"] = (0.0, 0.0, 1.0)
     return LevelSettings(level_step_m=args.level_step, thickness_m=args.thickness, max_gap_m=args.max_gap,
                          min_hole_m2=args.min_hole, polygons=args.polygons, backend=args.backend,
                          device=args.device, **extra)

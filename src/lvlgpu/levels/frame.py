@@ -631,7 +631,8 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
                mode_radius_deg: float = 4.0,
                parallel_deg: float = 3.0, merge_deg: float = 1.0, refine_points: int = 20_000,
                tolerance_deg: float = 0.02, hv_tolerance_deg: float = 0.05, seed: int = 0,
-               rng: np.random.Generator | None = None, scan=None, unit_m: float = 1.0) -> Frame:
+               rng: np.random.Generator | None = None, scan=None, unit_m: float = 1.0,
+               up=None) -> Frame:
     """Find the up direction, the wall families and the slanted planes' directions of a cloud.
 
     Scale-free: the search's lengths (the voxels' 0.1-0.6 m, the density grid's 0.2 m, the
@@ -662,6 +663,9 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
             then come from each point's neighbours in the frames before and after
             (:func:`scan_normals`), which span the surface where a voxel holds one scan line.
         unit_m: the length unit of the search's constants, metres (above; > 0).
+        up: optional (3,) the cloud's up where its frame says it (a turntable's table frame: z
+            up the axis); it is refined on its own planes where there are, and its sign kept.
+            None: the up is searched.
 
     Returns:
         A :class:`Frame`.
@@ -724,7 +728,12 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
     modes = sphere_modes(voters, min_votes=max(8, int(min_votes * share)), radius_deg=mode_radius_deg)
     modes = [(m @ canon, int(round(c / share))) for m, c in modes]  # back to the input's frame
     normals = normals @ canon
-    up0 = choose_up(modes, parallel_deg=parallel_deg)
+    known_up = up is not None
+    if known_up:
+        up0 = np.asarray(up, np.float64)
+        up0 = up0 / np.linalg.norm(up0)
+    else:
+        up0 = choose_up(modes, parallel_deg=parallel_deg)
     timings["modes_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -747,7 +756,7 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
         member = members(up0)
         if len(member) >= 10:
             up = refine_direction(bk, member, up0, tolerance_deg=tolerance_deg, axes=canon)
-    else:
+    elif not known_up:
         # no floor or ceiling: the walls' common perpendicular, from the walls refined on their own
         sharp = []
         for m, c in modes:
@@ -755,7 +764,7 @@ def find_frame(points, *, min_area_m2: float = 1.0, backend: str = "numpy", devi
             if _angle_deg(m, up0) >= 90.0 - parallel_deg and len(member) >= 10:
                 sharp.append((refine_direction(bk, member, m, tolerance_deg=tolerance_deg, axes=canon), c))
         up = _common_perpendicular(sharp, up0, parallel_deg)
-    up = _orient(up, pts, up=True)
+    up = _orient(up, pts, up=True) if not known_up else (up if up @ up0 > 0 else -up)
     up_votes = int(sum(c for _, c in par))
     walls, slanted = [], []
     for m, c in modes:

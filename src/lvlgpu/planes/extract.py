@@ -253,7 +253,7 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     t = time.perf_counter()
     if frame is None:
         frame = find_frame(pts, min_area_m2=settings.min_area_m2, backend=settings.backend,
-                           device=settings.device, scan=scan, unit_m=settings.unit_m)
+                           device=settings.device, scan=scan, unit_m=settings.unit_m, up=settings.up)
     timings["frame_s"] = time.perf_counter() - t
     timings["rotation_s"] = timings["frame_s"]  # the name earlier summaries used
     log.debug("up %s, %d families, %d level frames", np.round(frame.up, 4), len(frame.families), len(frame.frames))

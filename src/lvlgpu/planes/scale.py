@@ -36,10 +36,16 @@ def room_defaults() -> tuple[float, float]:
 
 def working_radius_of_summary(summary: dict) -> float | None:
     """The working volume's radius recorded in a cloud's summary (``lvlgpu cloud``'s
-    CLOUD.summary.json: ``counts``; ``lvlgpu run``'s summary.json: ``cloud_stats.counts``), or
+    CLOUD.summary.json: ``counts``, or each of ``per_scan`` for several lasers' scans merged;
+    ``lvlgpu run``'s summary.json: ``cloud_stats.counts``), or
     None where it records none (a rotary head's scan, a cloud from elsewhere)."""
     if not isinstance(summary, dict):
         return None
+    per_scan = summary.get("per_scan")
+    if isinstance(per_scan, list) and per_scan and "counts" not in summary:
+        # `lvlgpu cloud A B --refine-axis`: one turntable's scans merged in the first's table frame
+        radii = [working_radius_of_summary(one) for one in per_scan]
+        return max(radii) if radii and all(r is not None for r in radii) else None
     counts = summary.get("counts")
     if not isinstance(counts, dict):
         stats = summary.get("cloud_stats")

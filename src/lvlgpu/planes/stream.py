@@ -123,7 +123,7 @@ def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_p
     timings["sample_s"] = time.perf_counter() - t
     t = time.perf_counter()
     frame = find_frame(sample.points_for_frame, min_area_m2=settings.min_area_m2, backend=settings.backend,
-                       device=settings.device, rng=sample.rng, unit_m=settings.unit_m)
+                       device=settings.device, rng=sample.rng, unit_m=settings.unit_m, up=settings.up)
     timings["frame_s"] = time.perf_counter() - t
     timings["rotation_s"] = timings["frame_s"]
 
