@@ -944,7 +944,7 @@ def _without_edge_on_strays(walls: list[Wall], settings: FloorPlanSettings) -> l
     within _EDGE_ON_DEG of it (or, at any angle, with its ends either side of that wall's line: no
     true wall runs through another), and both its ends lie within _EDGE_ON_BAND_M of that wall's
     line and within its span (join_m past its ends). A true wall there would stand a cavity's width
-    from the longer one, along it; a short stub across it (a pilaster's side) is kept.
+    from the longer one, along it; a short wall on one side of it (a pilaster's side) is kept.
     """
     unit = settings.unit
     band = _EDGE_ON_BAND_M * unit
