@@ -90,6 +90,30 @@ def _assert_targets(got, report, tr):
     assert np.linalg.norm(np.subtract(got.head_center_m, tr.head_center_m)) < 0.003
 
 
+def test_known_intrinsics_are_used_as_given(captured, truth):
+    """calibrate_folder(camera=(K, dist)): the simulator's true intrinsics kept as they are, the
+    laser plane and axis found with them to the same targets, and the reprojection error they leave
+    on camera/ reported; a principal point 20 px off leaves a larger one (how other programs'
+    intrinsics are judged: docs/calibration.md, FabScan)."""
+    from lvlgpu.calibrate.captures import calibrate_folder
+
+    caps, out = captured
+    tr = truth.calibration
+    k, d = np.array(tr.camera_matrix), np.array(tr.distortion)
+    res = calibrate_folder(caps, parse_board(BOARD), camera=(k, d))
+    cam = res.report["camera"]
+    assert cam["source"] == "given" and cam["views_used"] == 12
+    assert np.array_equal(np.array(res.calibration.camera_matrix), k)
+    assert np.array_equal(np.array(res.calibration.distortion), d)
+    _assert_targets(res.calibration, res.report, tr)
+    fitted = json.loads((out / "calibration.json").read_text())["camera"]
+    assert fitted["source"] == "fitted" and fitted["rms_px"] <= cam["rms_px"] <= 0.3
+    off = k.copy()
+    off[0, 2] += 20.0
+    worse = calibrate_folder(caps, parse_board(BOARD), camera=(off, d)).report["camera"]["rms_px"]
+    assert worse > 1.5 * cam["rms_px"], (worse, cam["rms_px"])
+
+
 @pytest.mark.slow
 def test_recovers_the_realistic_device_other_seed(truth, tmp_path):
     """The same targets with other poses and noise (sim:seed=3): the figures are not one seed's."""

@@ -89,6 +89,31 @@ def calibrate_camera(detections: list[Detection], image_size: tuple[int, int], *
         corners=int(allerr.size))
 
 
+def camera_with_intrinsics(detections: list[Detection], camera_matrix, distortion) -> CameraCalibration:
+    """A :class:`CameraCalibration` for intrinsics known beforehand (an earlier calibration, or
+    another program's): each view's pose by :func:`board_pose`, and the reprojection errors they
+    leave, so that known intrinsics are judged on the same views and by the same RMS as fitted ones.
+
+    Args:
+        detections: one per usable view.
+        camera_matrix: (3, 3) pixels.
+        distortion: (5,) OpenCV's (k1, k2, p1, p2, k3).
+    """
+    k = np.asarray(camera_matrix, np.float64).reshape(3, 3)
+    dist = np.asarray(distortion, np.float64).reshape(-1)
+    poses, errors = [], []
+    for det in detections:
+        rot, t, _ = board_pose(det, k, dist)
+        rvec = cv2.Rodrigues(rot)[0].reshape(3)
+        poses.append((rvec, t))
+        errors.append(reprojection_errors(det, rvec, t, k, dist))
+    allerr = np.concatenate(errors)
+    return CameraCalibration(
+        camera_matrix=k, distortion=dist, rms_px=float(np.sqrt(np.mean(allerr ** 2))),
+        view_rms_px=tuple(float(np.sqrt(np.mean(e ** 2))) for e in errors), poses=tuple(poses),
+        corners=int(allerr.size))
+
+
 def board_pose(detection: Detection, camera_matrix, distortion) -> tuple[np.ndarray, np.ndarray, float]:
     """(R (3, 3), t (3,), RMS px): the board's pose in the camera frame, X_cam = R X_board + t.
 

@@ -30,7 +30,7 @@ import numpy as np
 from lvlgpu.calibrate.axis import fit_axis
 from lvlgpu.calibrate.board import (BoardSpec, Detection, board_images, clear_of_stripe, detect_board,
                                     stripe_mask)
-from lvlgpu.calibrate.camera import CameraCalibration, board_pose, calibrate_camera
+from lvlgpu.calibrate.camera import CameraCalibration, board_pose, calibrate_camera, camera_with_intrinsics
 from lvlgpu.calibrate.laser import (RANSAC_THRESHOLD_M, PlaneFit, board_plane, fit_plane, lift_to_board,
                                     on_white_print, one_plane_only, panel_mask, stripe_on_panel,
                                     stripe_pixels, undistort_rays)
@@ -188,7 +188,7 @@ def tile(images: list[np.ndarray], *, columns: int = 3, width_px: int = 1296) ->
     return np.vstack(rows)
 
 
-def _camera_step(views: _Views, board: BoardSpec) -> tuple[CameraCalibration, list[str], list]:
+def _camera_step(views: _Views, board: BoardSpec, known=None) -> tuple[CameraCalibration, list[str], list]:
     paths = views.images("camera")
     if not paths:
         raise InputError("no board views (camera/*.png)", path=views.root / "camera")
@@ -200,7 +200,12 @@ def _camera_step(views: _Views, board: BoardSpec) -> tuple[CameraCalibration, li
             names.append(views.name(path))
             if len(shown) < 3:
                 shown.append(_draw(rgb, det, None, views.name(path)))
-    cam = calibrate_camera(found, views.size, where=str(views.root / "camera"))
+    if known is None:
+        cam = calibrate_camera(found, views.size, where=str(views.root / "camera"))
+    elif not found:
+        raise InputError("no usable board view to judge the given intrinsics on", path=views.root / "camera")
+    else:
+        cam = camera_with_intrinsics(found, *known)
     views.drawings.extend(shown)
     return cam, names, found
 
@@ -446,7 +451,7 @@ def _sheet_corners(board: BoardSpec, margin_m: float) -> np.ndarray:
 
 def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, baseline_m=None,
                      laser_color: str = "green", board_margin_m: float | None = None,
-                     markers: MarkerSpec | None = None) -> CalibrationResult:
+                     markers: MarkerSpec | None = None, camera=None) -> CalibrationResult:
     """Calibrate from a captures folder (module docstring); writes nothing.
 
     Args:
@@ -459,6 +464,9 @@ def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, 
         board_margin_m: the white margin of the board's flat panel past its printed squares
             (default: one square).
         markers: loose ArUco markers tracked in the axis views instead of the board.
+        camera: (camera_matrix (3, 3), distortion (5,)) known beforehand, for the turned image:
+            used as they are (the camera step only finds the board in camera/ and reports the
+            reprojection error these intrinsics leave there); None to fit them.
 
     Raises:
         InputError: naming the file, folder or flag at fault.
@@ -468,11 +476,12 @@ def calibrate_folder(root: str | Path, board: BoardSpec, *, axis_offset_m=None, 
         raise InputError("no such captures folder", path=root)
     margin = board.square_m if board_margin_m is None else float(board_margin_m)
     views = _Views(root)
-    cam, cam_views, _ = _camera_step(views, board)
+    cam, cam_views, _ = _camera_step(views, board, camera)
     k, dist = cam.camera_matrix, cam.distortion
     report: dict = {"captures": str(root), "board": board_spec_text(board), "board_margin_m": margin,
                     "image_size": list(views.size)}
     report["camera"] = {
+        "source": "fitted" if camera is None else "given",
         "views_used": len(cam_views),
         "views_skipped": sum(v["view"].startswith("camera/") for v in views.skipped),
         "rms_px": cam.rms_px, "corners": cam.corners,
