@@ -6,6 +6,7 @@ the board standing on the turning table, a table that turns clockwise.
 The oracles: FabScan's own calibration of this run (fabscan-config-d106be4.json) and the plain
 OpenCV calibration its README gives. The captures are subsampled (12 camera views, 12 axis views
 10.8 deg apart, every other laser position) so that the calibration takes seconds, not minutes.
+Why FabScan's principal point is not lvlgpu's: docs/calibration.md, scripts/fabscan_intrinsics.py.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import json
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -68,11 +70,60 @@ def test_camera_against_fabscans_own_intrinsics(calibrated):
     assert calibrated[0]["image_size"] == [1232, 1640]   # the portrait image FabScan calibrates
     for key in ("fx", "fy"):
         assert cam[key] == pytest.approx(FABSCAN_K[key], rel=0.01)
-    # the principal point: FabScan's lies 7 and 15 px from what OpenCV finds in these views (its
-    # README: 619.4, 823.7); lvlgpu agrees with plain OpenCV within 1 %
+    # the principal point from views on both sides of the turn: plain OpenCV's within 1 % (its
+    # README: 619.4, 823.7), not FabScan's (625.5, 808.4: 1.1 and 1.8 % off), which comes from
+    # views on one side only (the next test)
     for key in ("cx", "cy"):
         assert cam[key] == pytest.approx(PLAIN_K[key], rel=0.01)
     assert cam["rms_px"] < 1.0
+
+
+ONE_SIDE = range(8, 24, 3)    # the first six of the calibrated captures' twelve camera views
+HELD_OUT = (58, 62, 66, 76, 88, 100, 112, 120)   # scanner-pass board views, across its half turn
+
+
+def _views(fabscan, frames):
+    from lvlgpu.calibrate.board import detect_board, parse_board
+    from lvlgpu.io.images import read_image_rgb
+
+    board = parse_board(BOARD)
+    out = []
+    for i in frames:
+        rgb = read_image_rgb(fabscan / "calibration_8x10" / f"calibration_{i:03d}.jpg", rotate=90)
+        det = detect_board(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), board)
+        assert det is not None, i
+        out.append(det)
+    return out
+
+
+def _reprojection_rms(views, k, dist) -> float:
+    from lvlgpu.calibrate.camera import camera_with_intrinsics
+
+    return camera_with_intrinsics(views, k, dist).rms_px
+
+
+def test_fabscans_principal_point_is_one_side_of_the_turn(fabscan, calibrated):
+    """FabScan fits only the first 15 camera-pass views it finds the board in
+    (FSCalibrationActor._capture_camera_calibration: `if len(self.object_points) < 15`), all with
+    the board turned to one side. lvlgpu's camera step given such views (the first half of the
+    captures' camera views) finds FabScan's camera within 1 %, principal point included. On board
+    views neither was fitted on (the scanner pass'), the intrinsics from both sides reproject
+    better than FabScan's and than these: they describe the camera better."""
+    from lvlgpu.calibrate.camera import calibrate_camera
+
+    side = calibrate_camera(_views(fabscan, ONE_SIDE), (1232, 1640))
+    k = side.camera_matrix
+    for key, value in zip(("fx", "fy", "cx", "cy"), (k[0, 0], k[1, 1], k[0, 2], k[1, 2])):
+        assert value == pytest.approx(FABSCAN_K[key], rel=0.01), key
+    assert abs(k[1, 2] - PLAIN_K["cy"]) > 10.0           # and 15 px from both sides' cy
+    cam = calibrated[0]["camera"]
+    both = (np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]]), cam["distortion"])
+    fab = json.loads((fabscan / "fabscan-config-d106be4.json").read_text())["calibration"]
+    held = _views(fabscan, HELD_OUT)
+    rms_both = _reprojection_rms(held, *both)
+    rms_fabscan = _reprojection_rms(held, fab["camera_matrix"], fab["distortion_vector"])
+    rms_side = _reprojection_rms(held, k, side.distortion)
+    assert rms_both < 0.97 * min(rms_fabscan, rms_side), (rms_both, rms_fabscan, rms_side)
 
 
 def test_both_laser_planes(calibrated):
