@@ -14,13 +14,15 @@ This script measures, on ../shared/data/real/fabscan (its README):
   does: how far the principal point moves with the views, and the run whose distortion is nearest
   FabScan's (a fingerprint of the views it used);
 - ``sets``: the pass' views on each side, all of them, both passes; OpenCV's formal sigma;
+- ``models``: all views with other lens models (k3 fixed, no tangential terms, k1 alone, fixed
+  aspect, rational);
 - ``held_out``: the reprojection RMS each candidate's intrinsics leave on views none was fitted
   on (the scanner pass' lit board views; each side's fit on the other side), a pose per view by
   PnP with the intrinsics fixed;
 - ``principal_point_sweep``: the principal point held, the rest fitted on all camera-pass views;
 - ``downstream`` (``--downstream``, about 2 minutes): `lvlgpu calibrate` of the captures
   tests/test_fabscan.py sorts, with lvlgpu's own camera and with given intrinsics (FabScan's, the
-  fingerprint run's), then `lvlgpu cloud` of both scans with --refine-axis: the two lasers' clouds
+  fingerprint run's, FabScan's principal point with the rest fitted on all views), then `lvlgpu cloud` of both scans with --refine-axis: the two lasers' clouds
   agreeing within 1 mm, the table top's flatness, the laser planes' RMS.
 
     .venv/bin/python scripts/fabscan_intrinsics.py ../shared/data/real/fabscan [--downstream] [--json FILE]
@@ -90,15 +92,17 @@ def summary(k, d, ref=None) -> dict:
     return out
 
 
-def downstream(src: Path, candidates: dict) -> dict:
+def downstream(src: Path, candidates: dict, *, lowest_corner_row: float) -> dict:
     """`lvlgpu calibrate` + `lvlgpu cloud --refine-axis` of tests/test_fabscan.py's captures with
-    each candidate's intrinsics (None: lvlgpu's own fit)."""
+    each candidate's intrinsics (None: lvlgpu's own fit); with each, the share of the table top's
+    points (within 1.5 mm of z = 0) seen below ``lowest_corner_row``, where no board corner was."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from fabscan_captures import sort_captures, sort_scan
 
     from lvlgpu.calibrate.board import parse_board
     from lvlgpu.calibrate.captures import calibrate_folder, calibration_toml
     from lvlgpu.cli.main import main
+    from lvlgpu.io.clouds import read_cloud
 
     out = {}
     with tempfile.TemporaryDirectory(prefix="fabscan-intrinsics-") as tmp:
@@ -114,11 +118,16 @@ def downstream(src: Path, candidates: dict) -> dict:
                      "--points-per-frame", "820", "-o", str(ply)]) != 0:
                 raise SystemExit(f"lvlgpu cloud failed with the {name} intrinsics")
             merge = json.loads(ply.with_suffix(".summary.json").read_text())["merge"]
+            cloud = read_cloud(ply)
+            table = np.abs(cloud.points[:, 2]) < 0.0015
+            rows = np.asarray(cloud.extra["row"])[table]
             cam = res.report["camera"]
             out[name] = {"cx": cam["cx"], "cy": cam["cy"], "camera_rms_px": cam["rms_px"],
                          "laser_rms_mm": [las["residual_rms_mm"] for las in res.report["lasers"]],
                          "agree_1mm": merge["agree_1mm"], "center_shift_mm": merge["center_shift_mm"],
-                         "table_rms_mm": merge["table_rms_mm"]}
+                         "table_rms_mm": merge["table_rms_mm"],
+                         "table_points_below_corners": float(np.mean(rows > lowest_corner_row)),
+                         "table_rows_5_50_95": [float(v) for v in np.percentile(rows, [5, 50, 95])]}
     return out
 
 
@@ -150,7 +159,8 @@ def main(argv=None) -> int:
     cam_views = [i for i in CAMERA_PASS if i in ours and i > 0]
     lit_views = [i for i in SCANNER_PASS if i in ours]
     doc: dict = {"fabscan": ref, "image_size": list(size), "views_found": {"camera_pass": cam_views,
-                                                                             "scanner_pass": lit_views}}
+                                                                             "scanner_pass": lit_views},
+                 "lowest_corner_row": float(max(ours[i][:, 1].max() for i in ours))}
 
     # FabScan's own procedure on these JPEGs: the first 15 camera-pass views its detector finds
     theirs = {}
@@ -178,6 +188,14 @@ def main(argv=None) -> int:
     doc["sets"] = {name: dict(summary(f["K"], f["d"], ref), views=len(f["views"]), rms_px=f["rms_px"],
                               sigma_cx_cy_px=f["sigma_cx_cy_px"]) for name, f in fits.items()}
 
+    models = {"k3 fixed": cv2.CALIB_FIX_K3, "k3 fixed, no tangential": cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
+              "k1 alone": cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3, "fixed aspect": cv2.CALIB_FIX_ASPECT_RATIO,
+              "rational": cv2.CALIB_RATIONAL_MODEL}
+    doc["models"] = {name: {key: dict(summary(f["K"], f["d"], ref), rms_px=f["rms_px"])
+                            for key, ids in (("camera pass", cam_views), ("both passes", cam_views + lit_views))
+                            for f in [fit(ours, ids, obj, size, flags=flag)]}
+                     for name, flag in models.items()}
+
     cands = {"FabScan's config": (fab_k, fab_d), "FabScan's procedure here": (proc["K"], proc["d"]),
              **{name: (f["K"], f["d"]) for name, f in fits.items() if name != "both passes"}}
     doc["held_out"] = {
@@ -190,7 +208,7 @@ def main(argv=None) -> int:
                                                         *cands["all camera-pass views (lvlgpu)"])}
 
     base = fits["all camera-pass views (lvlgpu)"]["K"]
-    sweep = []
+    sweep, held_pp = [], None
     for cx, cy in [(ref["cx"], ref["cy"])] + [(base[0, 2], cy) for cy in (808.0, 816.0, base[1, 2], 832.0, 840.0, 848.0)]:
         guess = base.copy()
         guess[0, 2], guess[1, 2] = cx, cy
@@ -198,12 +216,15 @@ def main(argv=None) -> int:
                 flags=cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_PRINCIPAL_POINT)
         sweep.append({"cx": float(cx), "cy": float(cy), "fit_rms_px": f["rms_px"],
                       "held_out_rms_px": held_out_rms(ours, lit_views, obj, f["K"], f["d"])})
+        held_pp = held_pp or (f["K"], f["d"])   # the first: FabScan's principal point
     doc["principal_point_sweep"] = sweep
 
     if args.downstream:
         fp = fits["fingerprint run"]
         doc["downstream"] = downstream(args.fabscan, {"lvlgpu": None, "fabscan": (fab_k, fab_d),
-                                                      "fingerprint run": (fp["K"], fp["d"])})
+                                                      "fingerprint run": (fp["K"], fp["d"]),
+                                                      "fabscan principal point, rest fitted": held_pp},
+                                       lowest_corner_row=doc["lowest_corner_row"])
     emit_json(doc, args.json, indent=1)
     return 0
 
