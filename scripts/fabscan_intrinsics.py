@@ -20,10 +20,11 @@ This script measures, on ../shared/data/real/fabscan (its README):
   on (the scanner pass' lit board views; each side's fit on the other side), a pose per view by
   PnP with the intrinsics fixed;
 - ``principal_point_sweep``: the principal point held, the rest fitted on all camera-pass views;
-- ``downstream`` (``--downstream``, about 2 minutes): `lvlgpu calibrate` of the captures
+- ``downstream`` (``--downstream``, about 3 minutes): `lvlgpu calibrate` of the captures
   tests/test_fabscan.py sorts, with lvlgpu's own camera and with given intrinsics (FabScan's, the
-  fingerprint run's, FabScan's principal point with the rest fitted on all views), then `lvlgpu cloud` of both scans with --refine-axis: the two lasers' clouds
-  agreeing within 1 mm, the table top's flatness, the laser planes' RMS.
+  fingerprint run's, FabScan's principal point with the rest fitted on all views), then `lvlgpu
+  cloud` of both scans with --refine-axis: the two lasers' clouds agreeing within 1 mm, the table
+  top's flatness, the laser planes' RMS, and where in the image the table top was seen.
 
     .venv/bin/python scripts/fabscan_intrinsics.py ../shared/data/real/fabscan [--downstream] [--json FILE]
 """
@@ -209,7 +210,8 @@ def main(argv=None) -> int:
 
     base = fits["all camera-pass views (lvlgpu)"]["K"]
     sweep, held_pp = [], None
-    for cx, cy in [(ref["cx"], ref["cy"])] + [(base[0, 2], cy) for cy in (808.0, 816.0, base[1, 2], 832.0, 840.0, 848.0)]:
+    held_cy = (808.0, 816.0, base[1, 2], 832.0, 840.0, 848.0)
+    for cx, cy in [(ref["cx"], ref["cy"])] + [(base[0, 2], cy) for cy in held_cy]:
         guess = base.copy()
         guess[0, 2], guess[1, 2] = cx, cy
         f = fit(ours, cam_views, obj, size, guess=guess,
