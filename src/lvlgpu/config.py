@@ -637,9 +637,15 @@ class LevelSettings:
     # axis: CONVENTIONS.md); None: the frame search finds it. An object's curved patches can
     # outvote a small table top in that search (the FabScan Pi's bust: up came out horizontal)
     up: tuple[float, float, float] | None = None
+    # qD (and the lengths left to derive from it) is a default, to be raised to the cloud's own
+    # measured floor where that is larger (:func:`lvlgpu.planes.scale.floored_settings`: an
+    # object's working volume can ask for finer cells than its scanner's lines and noise fill)
+    qd_floor: bool = False
 
     def __post_init__(self):
         _require_number(self.qd_m, "--qd", positive=True)
+        if not isinstance(self.qd_floor, bool):
+            raise InputError(f"must be true or false, got {self.qd_floor!r}", key="qd_floor")
         if self.up is not None:
             try:
                 up = [float(v) for v in self.up]
@@ -650,9 +656,14 @@ class LevelSettings:
                 raise InputError(f"must be three finite numbers, not all zero, got {self.up!r}", key="up")
             object.__setattr__(self, "up", tuple(v / norm for v in up))
         unit = self.qd_m / ROOM_QD_M  # exactly 1.0 at qD 5 cm: the defaults are the paper's values
+        derived = []
         for name, room, power in (("level_step_m", 0.02, 1), ("max_gap_m", 0.25, 1), ("min_hole_m2", 0.05, 2)):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, room * unit ** power)
+                derived.append(name)
+        # not a field (asdict and replace leave it out): which lengths came from qD, so that a
+        # raised qD derives them again (floored_settings)
+        object.__setattr__(self, "_derived", tuple(derived))
         _require_number(self.max_gap_m, "--max-gap", nonnegative=True)
         _require_number(self.min_hole_m2, "--min-hole", nonnegative=True)
         _require_number(self.min_area_m2, "--min-area", nonnegative=True)
@@ -663,6 +674,14 @@ class LevelSettings:
             raise InputError(f"must be edges or strips, got {self.polygons!r}", key="--polygons")
         if self.backend not in BACKENDS:
             raise InputError(f"must be one of {', '.join(BACKENDS)}, got {self.backend!r}", key="--backend")
+
+    def with_qd(self, qd_m: float) -> "LevelSettings":
+        """These settings at another qD, the lengths that were derived from qD derived again
+        from the new one (those given are kept; ``dataclasses.replace`` keeps them all)."""
+        from dataclasses import fields
+
+        given = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in self._derived}
+        return LevelSettings(**dict(given, qd_m=qd_m))
 
     @property
     def unit_m(self) -> float:

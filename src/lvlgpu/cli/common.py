@@ -143,7 +143,8 @@ def cloud_settings_from_args(args):
 def level_settings_from_args(args, *, defaults: tuple[float, float] | None = None):
     """LevelSettings of the planes flags; ``defaults``: (qD, min area) where --qd / --min-area are
     not given (an object's scale: :func:`lvlgpu.planes.scale.object_defaults`; such a cloud is in the
-    table frame, so its up is z, not searched), else 5 cm and 1 m^2. The lengths not given derive
+    table frame, so its up is z, not searched, and its default qD has the cloud's own floor under it:
+    ``qd_floor``), else 5 cm and 1 m^2. The lengths not given derive
     from qD (LevelSettings)."""
     from lvlgpu.config import LevelSettings
 
@@ -155,6 +156,9 @@ def level_settings_from_args(args, *, defaults: tuple[float, float] | None = Non
         extra["min_area_m2"] = area
     if defaults is not None:  # a turntable's cloud: the table frame, z up the axis (CONVENTIONS.md)
         extra["up"] = (0.0, 0.0, 1.0)
+        # the working volume's qD is raised to what the cloud's own lines and noise support
+        # (planes.scale.floored_settings); a qD given is taken as it is
+        extra["qd_floor"] = args.qd is None
     return LevelSettings(level_step_m=args.level_step, thickness_m=args.thickness, max_gap_m=args.max_gap,
                          min_hole_m2=args.min_hole, polygons=args.polygons, backend=args.backend,
                          device=args.device, **extra)

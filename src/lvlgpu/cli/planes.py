@@ -116,9 +116,9 @@ def run(args) -> int:
         defaults = object_defaults(radius_m=radius)
     settings = level_settings_from_args(args, defaults=defaults)
     if defaults is not None:
-        log.info("%s: a turntable's cloud (working volume radius %.3g m): planes at qD %.3g mm, min area "
+        log.info("%s: a turntable's cloud (working volume radius %.3g m): planes at qD %.3g mm%s, min area "
                  "%.3g cm^2 (--qd / --min-area to change)", args.cloud, radius, settings.qd_m * 1e3,
-                 settings.min_area_m2 * 1e4)
+                 " or the cloud's floor" if settings.qd_floor else "", settings.min_area_m2 * 1e4)
     plan_settings = floor_plan_settings_from_args(args)
     out = Path(args.out)
     check_output_dir(out, flag="--out")
@@ -131,6 +131,11 @@ def run(args) -> int:
                                              chunk_points=args.chunk_points, client=client)
     finally:
         close()
+    if result.scale is not None:  # qD raised to the cloud's floor, or why not
+        from lvlgpu.planes.scale import floor_note
+
+        settings = settings.with_qd(result.settings.qd_m) if result.scale["raised"] else settings
+        log.info("%s: %s", args.cloud, floor_note(result.scale))
     t_read = result.timings_s.get("sample_s", 0.0)
     cloud = Cloud(sample.points, sample.colors, path=Path(args.cloud))  # the frame's subsample: previews
     plan = None
@@ -166,7 +171,8 @@ def run(args) -> int:
             "writes_s": writes,
             "settings": {"qd_m": settings.qd_m, "min_area_m2": settings.min_area_m2,
                          "scale": ("room" if radius is None else
-                                   {"working_radius_m": radius, "from": "turntable working volume"}),
+                                   {"working_radius_m": radius, "from": "turntable working volume",
+                                    "qd_floor": result.scale}),
                          "level_step_m": settings.level_step_m, "thickness_m": settings.thickness_m,
                          "max_gap_m": settings.max_gap_m, "min_hole_m2": settings.min_hole_m2,
                          "polygons": settings.polygons, "strip_px": args.strip, "texture": args.texture,

@@ -107,6 +107,8 @@ class PlanesResult:
         timings_s: seconds per stage.
         candidates: number of levels scanned.
         frame: the :class:`lvlgpu.levels.frame.Frame` found (up, families, level frames).
+        scale: where the settings asked for the cloud's floor under qD (``qd_floor``), why qD is
+            what it is (:func:`lvlgpu.planes.scale.floored_settings`); else None.
     """
 
     planes: list[Plane]
@@ -115,6 +117,7 @@ class PlanesResult:
     timings_s: dict = field(default_factory=dict)
     candidates: int = 0
     frame: object = None
+    scale: dict | None = None
 
     @property
     def up(self) -> np.ndarray:
@@ -240,12 +243,14 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     """
     from lvlgpu.levels.frame import find_frame
     from lvlgpu.planes.elements import scan_max_gap_m
+    from lvlgpu.planes.scale import floored_settings
 
     settings = LevelSettings() if settings is None else settings
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     pts, cols = _check_cloud(points, colors)
     scan = _check_scan(scan, points, len(pts))  # the finite points' (frame, row), or None
+    settings, scale = floored_settings(settings, pts)  # an object's default qD: not below its cloud's
     scan_frames = None
     if scan is not None:  # the gaps between a rotary scan's lines as its own angular step sets them
         settings = replace(settings, max_gap_m=scan_max_gap_m(settings.max_gap_m, scan[0]))
@@ -275,7 +280,8 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
                           max_tilt_deg=max_tilt_deg, timings=timings,
                           walls_up=None if scan is None else np.asarray(frame.up, np.float64))
     timings["total_s"] = time.perf_counter() - t0
-    return PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings, n_levels, frame)
+    return PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings, n_levels, frame,
+                        scale)
 
 
 DEDUPE_M = 0.15  # extract_planes' dedupe distance at qD 5 cm (x LevelSettings.unit_m)

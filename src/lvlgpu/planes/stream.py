@@ -101,6 +101,7 @@ def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_p
         InputError: an unreadable or malformed file (naming it), fewer than 10 finite points.
     """
     from lvlgpu.levels.frame import find_frame
+    from lvlgpu.planes.scale import floored_settings
     settings = LevelSettings() if settings is None else settings
     t0 = time.perf_counter()
     whole = read_whole(cloud)
@@ -121,6 +122,9 @@ def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_p
     t = time.perf_counter()
     sample = _draw_sample(run)
     timings["sample_s"] = time.perf_counter() - t
+    # an object's default qD: not below what its cloud supports, measured on the frame's sample
+    # (a thinned cloud's, so over 200 k points the floor comes out higher than the whole cloud's)
+    settings, scale = floored_settings(settings, sample.points_for_frame)
     t = time.perf_counter()
     frame = find_frame(sample.points_for_frame, min_area_m2=settings.min_area_m2, backend=settings.backend,
                        device=settings.device, rng=sample.rng, unit_m=settings.unit_m, up=settings.up)
@@ -147,7 +151,7 @@ def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_p
     timings["total_s"] = time.perf_counter() - t0
     timings["passes"] = run.passes
     result = PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings,
-                          sum(len(s[2]) for s in scans), frame)
+                          sum(len(s[2]) for s in scans), frame, scale)
     return result, sample.cloud
 
 
