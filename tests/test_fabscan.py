@@ -165,16 +165,70 @@ def test_the_bust_meshed_closed_and_on_its_data(bust, tmp_path):
 
 @pytest.mark.slow
 def test_the_bust_cloud_is_levelled_along_its_table_frame(bust, tmp_path):
-    """`lvlgpu planes` of the bust's cloud takes its up from the table frame (z up the axis) and
-    refines it on the table top, where searching it let the bust's curved patches outvote the
-    table (FabScan's laser-0 cloud: up came out horizontal, (-0.82, 0.57, 0.00)); at qD 1 mm the
-    table top is a plane (docs/planes.md, "Known limits": the default, 0.48 mm here, misses it)."""
+    """`lvlgpu planes` of the bust's cloud, no options, takes its up from the table frame (z up the
+    axis) and refines it on the table top, where searching it let the bust's curved patches
+    outvote the table (FabScan's laser-0 cloud: up came out horizontal, (-0.82, 0.57, 0.00)); qD is
+    the working volume's 0.48 mm raised to the cloud's floor (both lasers' table layers merged
+    spread 1 mm: some 2 mm), and the table top is a plane."""
     out = tmp_path / "planes"
-    assert main(["-q", "planes", str(bust), "-o", str(out), "--qd", "0.001", "--min-area", "0.0001",
-                 "--no-report", "--no-preview"]) == 0
+    assert main(["-q", "planes", str(bust), "-o", str(out), "--no-report", "--no-preview"]) == 0
     doc = json.loads((out / "planes.json").read_text())
+    floor = json.loads((out / "summary.json").read_text())["settings"]["scale"]["qd_floor"]
+    assert floor["raised"] and floor["default_qd_m"] == pytest.approx(0.00048) and doc["qd_m"] == floor["qd_m"]
     up = np.asarray(doc["frame"]["up"])
     assert np.degrees(np.arccos(min(1.0, up[2]))) <= 0.5, up
     top = [p for p in doc["planes"] if abs(p["normal"][2]) >= np.cos(np.radians(0.5)) and abs(p["offset_m"]) <= 0.02]
     assert top and max(p["area_m2"] for p in top) >= 0.005, [(p["normal"], p["offset_m"], p["area_m2"])
                                                                for p in doc["planes"]]
+
+
+@pytest.fixture(scope="module")
+def laser0(fabscan, calibrated, tmp_path_factory) -> Path:
+    """Laser 0's cloud alone (`lvlgpu cloud 1_1`, issue 31's real turntable): l0.ply with
+    l0.summary.json beside it."""
+    _, cal = calibrated
+    out = tmp_path_factory.mktemp("laser0")
+    scan = sort_scan(fabscan, out, "1_1", index=0, lag=1)
+    assert main(["-q", "cloud", str(scan), "--calibration", str(cal), "-o", str(out / "l0.ply")]) == 0
+    return out / "l0.ply"
+
+
+def _free_table(points, level_m: float):
+    """The oracle's table top: the least-squares plane of the points within 2 mm of the table's
+    level and inside 55 mm of the axis (the working volume's edge, 57 mm, holds a ring of other
+    points), and the free table's area: the annulus between the layer's 1st and 99th percentile
+    radii (the bust's foot, the table's edge)."""
+    z = points[:, 2]
+    r = np.hypot(points[:, 0], points[:, 1])
+    q = points[(np.abs(z - level_m) <= 0.002) & (r <= 0.055)]
+    a = np.c_[q[:, :2], np.ones(len(q))]
+    (gx, gy, _), *_ = np.linalg.lstsq(a, q[:, 2], rcond=None)
+    normal = np.array([-gx, -gy, 1.0]) / np.linalg.norm([gx, gy, 1.0])
+    r_in, r_out = np.quantile(np.hypot(q[:, 0], q[:, 1]), [0.01, 0.99])
+    return normal, np.pi * (r_out ** 2 - r_in ** 2)
+
+
+@pytest.mark.slow
+def test_laser0_table_top_at_the_defaults(laser0, tmp_path):
+    """`lvlgpu planes l0.ply`, no options (issue 31: at the working volume's qD 0.48 mm the table's
+    cells held points in 19 % of it, below the fifth an element needs, and no table top was
+    found): qD is raised to the cloud's floor, 2 x the table layer's noise (0.46 mm robust sigma;
+    its lines fill cells of 0.58 mm), 0.92 mm, recorded in summary.json with why; the table top is
+    one plane within 0.1 deg of the oracle's least-squares table (and 1 deg of z), its area
+    90-115 % of the free table's annulus (measured: 86.6 cm^2, 106 % of 81.6; the outline is rounded out
+    by up to a cell, and the bust's foot is no circle)."""
+    from lvlgpu.io.clouds import read_cloud
+
+    out = tmp_path / "planes"
+    assert main(["-q", "planes", str(laser0), "-o", str(out), "--no-report", "--no-preview"]) == 0
+    doc = json.loads((out / "planes.json").read_text())
+    floor = json.loads((out / "summary.json").read_text())["settings"]["scale"]["qd_floor"]
+    measured = floor["measured"]
+    assert floor["raised"] and floor["default_qd_m"] == pytest.approx(0.00048)
+    assert 0.0003 <= measured["noise_m"] <= 0.0007 and measured["spacing_m"] <= measured["floor_m"]
+    assert 0.0006 <= doc["qd_m"] == measured["floor_m"] <= 0.002
+    top = [p for p in doc["planes"] if abs(p["normal"][2]) >= np.cos(np.radians(1.0))]
+    assert len(top) == 1, [(p["normal"], p["offset_m"], p["area_m2"]) for p in doc["planes"]]
+    normal, free_m2 = _free_table(read_cloud(laser0).points.astype(np.float64), measured["level_m"])
+    assert np.degrees(np.arccos(min(1.0, abs(float(np.dot(top[0]["normal"], normal)))))) <= 0.1
+    assert 0.9 * free_m2 <= top[0]["area_m2"] <= 1.15 * free_m2, (top[0]["area_m2"], free_m2)

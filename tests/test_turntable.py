@@ -520,15 +520,20 @@ def test_run_with_no_options_finds_the_table_top(turntable_scan, tmp_path, capsy
 
 def test_planes_of_a_turntable_cloud_take_the_object_scale(small_turntable, tmp_path, capsys):
     """`lvlgpu planes` on the cloud `lvlgpu cloud` wrote from a turntable's scan set reads its
-    working volume from CLOUD.summary.json (qD 1 mm, 1 cm^2); --qd wins; a cloud without such a
-    summary keeps a room's 5 cm and 1 m^2."""
+    working volume from CLOUD.summary.json (qD 1 mm, 1 cm^2), qD raised to the cloud's own floor
+    (this small scan's 80 steps of 4.5 degrees and 120 camera rows fill no cells of 1 mm: its
+    floor is some 4 mm, recorded with why); --qd wins; a cloud without such a summary keeps a
+    room's 5 cm and 1 m^2."""
     cloud = tmp_path / "t.ply"
     rc, err = _cli(capsys, "-q", "cloud", str(small_turntable.root), "-o", str(cloud))
     assert rc == 0, err
     rc, err = _cli(capsys, "-q", "planes", str(cloud), "-o", str(tmp_path / "p"), "--no-report", "--no-preview")
     assert rc == 0, err
     settings = json.loads((tmp_path / "p" / "summary.json").read_text())["settings"]
-    assert settings["qd_m"] == pytest.approx(0.001) and settings["min_area_m2"] == pytest.approx(1e-4)
+    floor = settings["scale"]["qd_floor"]
+    assert floor["default_qd_m"] == pytest.approx(0.001) and settings["min_area_m2"] == pytest.approx(1e-4)
+    assert floor["raised"] and settings["qd_m"] == floor["qd_m"] == floor["measured"]["floor_m"]
+    assert 0.002 < settings["qd_m"] < 0.008 and settings["level_step_m"] == pytest.approx(0.4 * settings["qd_m"])
     assert settings["scale"]["working_radius_m"] == pytest.approx(0.125)
     rc, err = _cli(capsys, "-q", "planes", str(cloud), "-o", str(tmp_path / "q"), "--no-report", "--no-preview",
                    "--qd", "0.002")

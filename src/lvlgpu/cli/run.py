@@ -49,11 +49,15 @@ def run(args) -> int:
     defaults = scanset_level_defaults(args.scanset, cloud_settings)
     level_settings = level_settings_from_args(args, defaults=defaults)
     if defaults is not None:  # what the planes stage takes, and why (summary.json's settings.levels too)
-        log.info("%s: a turntable's scan: planes at qD %.3g mm, min area %.3g cm^2 (from its working volume; "
+        log.info("%s: a turntable's scan: planes at qD %.3g mm, min area %.3g cm^2 (from its working volume%s; "
                  "--qd / --min-area to change)", args.scanset, level_settings.qd_m * 1e3,
-                 level_settings.min_area_m2 * 1e4)
+                 level_settings.min_area_m2 * 1e4, ", or the cloud's floor" if level_settings.qd_floor else "")
     summary = run_scanset(args.scanset, args.out, cloud_settings=cloud_settings,
                           level_settings=level_settings, report=not args.no_report)
+    if "scale" in summary["settings"]:
+        from lvlgpu.planes.scale import floor_note
+
+        log.info("%s: %s", args.scanset, floor_note(summary["settings"]["scale"]))
     log.info("%s: %d frames -> %d points, %d planes in %.1f s -> %s", args.scanset, summary["frames"],
              summary["points"], summary["planes"], summary["timings"]["total_s"], args.out)
     return 0

@@ -97,9 +97,12 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
                         **{f"planes.{k}": v for k, v in getattr(planes, "timings", {}).items()}},
             "calibration": cloud.stats.get("calibration"),  # which camera model: source, digest
             "cloud_stats": {k: v for k, v in cloud.stats.items() if k != "timings"},
-            "settings": {"cloud": asdict(cloud_settings), "levels": asdict(level_settings)},
+            # the planes' settings as taken (an object's qD raised to its cloud's floor: "scale")
+            "settings": {"cloud": asdict(cloud_settings), "levels": asdict(_taken(level_settings, planes))},
             "machine": {"python": platform.python_version(), "platform": platform.platform()},
         }
+        if planes.scale is not None:
+            summary["settings"]["scale"] = planes.scale
         if mesh_summary is not None:
             summary["mesh"] = mesh_summary
         if report:
@@ -110,3 +113,12 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
             summary["timings"]["report_s"] = round(time.perf_counter() - t, 4)
         write_text_atomic(tmp / "summary.json", json.dumps(summary, indent=2, default=_jsonable))
     return summary
+
+
+def _taken(level_settings: LevelSettings, planes) -> LevelSettings:
+    """The level settings the planes stage took: those given, at the qD it raised them to where
+    the cloud's floor was above an object's default (:func:`lvlgpu.planes.scale.floored_settings`;
+    ``planes.settings`` also holds a rotary scan's gap limit, which the summary keeps as given)."""
+    if planes.scale is not None and planes.scale["raised"]:
+        return level_settings.with_qd(planes.settings.qd_m)
+    return level_settings
