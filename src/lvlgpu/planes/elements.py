@@ -711,3 +711,39 @@ def measure_elements_moments(labels, *, qd_m: float, moments: CellMoments) -> li
                            points=int(np_[k]), centroid_m=cent[k], color=col[k], normal=normal[k],
                            offset_m=float(offset[k]), rms_m=float(rms[k])))
     return out
+
+
+def bending_deg(e: Element, moments: CellMoments, *, width_px: int) -> float:
+    """How far an element's surface turns across it, degrees: a curved patch's normal turns
+    (a bust's cheek, a cylinder's side), a plane's does not, whatever its noise.
+
+    The mean point of each of its cells that holds points (from the level image's
+    :class:`CellMoments`; ``width_px`` its width) is taken in the element's fitted plane frame,
+    height h over (u, v), and fitted with a quadric h = a + b u + c v + d u^2 + e uv + f v^2,
+    weighted by the cells' points. The bending is twice the largest deviation of the quadric's
+    slope (b + 2 d u + e v, c + e u + 2 f v) from its mean over the cells, as an angle: for a
+    cap of a sphere of radius R and width L, about L / R. Scale-free (an angle); the cells'
+    noise enters the fit as noise of its slope only, which averages out over the cells."""
+    r0, c0, _, _ = e.bbox
+    rr, cc = np.nonzero(e.mask)
+    flat = (rr + r0) * int(width_px) + (cc + c0)
+    cnt = moments.count[flat]
+    held = cnt > 0
+    if np.count_nonzero(held) < 12:  # twice the quadric's six terms
+        return 0.0
+    flat, w = flat[held], cnt[held].astype(np.float64)
+    d = moments.centres[flat] + moments.s1[flat] * (2.0 ** -moments.bits) / w[:, None] - np.asarray(e.centroid_m)
+    n = np.asarray(e.normal, np.float64)
+    a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    u, v, h = d @ a, d @ np.cross(n, a), d @ n
+    size = max(float(np.ptp(u)), float(np.ptp(v)))
+    if not size > 0:
+        return 0.0
+    u, v = u / size, v / size  # a well-conditioned fit; its slopes are per ``size``, below per metre
+    design = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], axis=1)
+    sw = np.sqrt(w)
+    (_, b, c, dd, ee, ff), *_ = np.linalg.lstsq(design * sw[:, None], h * sw, rcond=None)
+    gu, gv = (b + 2.0 * dd * u + ee * v) / size, (c + ee * u + 2.0 * ff * v) / size
+    dev = np.hypot(gu - np.average(gu, weights=w), gv - np.average(gv, weights=w))
+    return float(np.degrees(2.0 * np.arctan(float(dev.max()))))

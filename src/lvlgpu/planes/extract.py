@@ -35,7 +35,7 @@ import numpy as np
 from lvlgpu.backend import finite_rows
 from lvlgpu.config import LevelSettings
 from lvlgpu.errors import InputError
-from lvlgpu.planes.elements import (CellMoments, Element, bound_by_line, cell_moment_sums, close_runs, close_scan_gaps,
+from lvlgpu.planes.elements import (CellMoments, Element, bending_deg, bound_by_line, cell_moment_sums, close_runs, close_scan_gaps,
                                     coverage_mask, fill_small_holes, filter_elements, label_elements,
                                     measure_elements, measure_elements_moments, moment_bits, remove_thin_parts)
 from lvlgpu.planes.passes import _cell_index, cell_centres, moment_bounds, slab_image_moments
@@ -684,9 +684,15 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
     on_plane = _on_plane_mask(img, found, min_width_px=min_width_px, held_only=every_run,
                               min_tol_m=ON_PLANE_TOL_M * settings.unit_m,
                               refill_px=int(settings.max_gap_m / settings.qd_m) if every_run else 0)
-    if np.array_equal(on_plane, _union(found, on_plane.shape)):
-        return found
-    return planes_of(label_elements(on_plane)[0])
+    if not np.array_equal(on_plane, _union(found, on_plane.shape)):
+        found = planes_of(label_elements(on_plane)[0])
+    # a curved surface's patch is no plane however flat its slab makes it look (a bust's cheek, a
+    # table's rim): its surface turns across it (measured last, on the cleaned outline, so that a
+    # neighbour's strip at the outline does not count as a bend)
+    return [e for e in found if bending_deg(e, moments, width_px=img.width_px) <= MAX_BEND_DEG]
+
+
+MAX_BEND_DEG = 5.0  # the most an element's surface may turn across it (half the tilt allowed its normal)
 
 
 _MIN_LINES = 3  # the scan lines an element of a rotary scan's cloud needs
