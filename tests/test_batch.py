@@ -396,3 +396,62 @@ def test_cli_batch_bad_input_exits_2(tmp_path, capsys):
     assert "nowhere" in capsys.readouterr().err
     assert main(["batch", str(tmp_path), "-o", str(tmp_path / "r"), "--workers", "0"]) == 2
     assert not (tmp_path / "r").exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# Each scan set's own planes scale (issue 31)
+
+
+def settings_work(scanset_dir, out_dir, *, cloud_settings=None, level_settings=None, progress=None,
+                  report=True):
+    """Writes the planes settings the batch handed it (OUT/summary.json: qd_m, min_area_m2, up,
+    qd_floor, level_step_m, backend)."""
+    from dataclasses import asdict
+
+    with atomic_dir(Path(out_dir)) as tmp:
+        keep = {k: v for k, v in asdict(level_settings).items()
+                if k in ("qd_m", "min_area_m2", "up", "qd_floor", "level_step_m", "backend")}
+        summary = {"frames": 0, "points": 0, "planes": 0, "levels": keep}
+        (tmp / "summary.json").write_text(json.dumps(summary))
+    return summary
+
+
+def test_batch_takes_each_scan_sets_own_scale(tmp_path):
+    """A batch of a turntable's scan set and a room's, no planes flags: the turntable's gets the
+    object-scale defaults `lvlgpu run` takes (lvlgpu.engine.job.scanset_level_settings: qD 1 mm,
+    1 cm^2 for the rig's 12.5 cm working volume, up z, the cloud's floor under qD), the room's
+    5 cm and 1 m^2; options given (a level step, a qD) go over each; settings given whole are
+    every scan set's."""
+    from lvlgpu.config import LevelSettings
+    from lvlgpu.engine.job import scanset_level_settings
+    from lvlgpu.sim.turntable import turntable_config
+
+    camp = tmp_path / "campaign"
+    make_scanset(camp / "room", 0)
+    config = turntable_config(steps=STEPS, width=W, height=H)
+    write_scanset(camp / "table", config, [np.zeros((H, W, 3), np.uint8)] * STEPS)
+
+    def levels(root, name):
+        return json.loads((root / name / "summary.json").read_text())["levels"]
+
+    root = tmp_path / "out"
+    run_batch([camp], root, work=settings_work, report=False)
+    table, room = levels(root, "table"), levels(root, "room")
+    assert table["qd_m"] == pytest.approx(0.001) and table["min_area_m2"] == pytest.approx(1e-4)
+    assert table["up"] == [0.0, 0.0, 1.0] and table["qd_floor"] is True
+    assert (room["qd_m"], room["min_area_m2"], room["up"], room["qd_floor"]) == (0.05, 1.0, None, False)
+    # the same function `lvlgpu run` and run_scanset(level_settings=None) take
+    got = scanset_level_settings(camp / "table")
+    assert (got.qd_m, got.min_area_m2, got.up, got.qd_floor) == (table["qd_m"], table["min_area_m2"], (0.0, 0.0, 1.0),
+                                                                 True)
+    root = tmp_path / "opts"
+    run_batch([camp], root, work=settings_work, report=False, level_options={"level_step_m": 0.0003, "qd_m": None})
+    assert levels(root, "table")["level_step_m"] == 0.0003 and levels(root, "table")["qd_floor"] is True
+    assert levels(root, "room")["level_step_m"] == 0.0003 and levels(root, "room")["qd_m"] == 0.05
+    root = tmp_path / "qd"
+    run_batch([camp], root, work=settings_work, report=False, level_options={"qd_m": 0.002})
+    assert levels(root, "table")["qd_m"] == 0.002 and levels(root, "table")["qd_floor"] is False
+    assert levels(root, "table")["min_area_m2"] == pytest.approx(1e-4)
+    root = tmp_path / "whole"
+    run_batch([camp], root, work=settings_work, report=False, level_settings=LevelSettings(qd_m=0.01))
+    assert levels(root, "table")["qd_m"] == levels(root, "room")["qd_m"] == 0.01

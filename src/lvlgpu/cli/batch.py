@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from lvlgpu.cli.common import (add_calibration_argument, add_cloud_arguments, add_level_arguments,
                                add_report_argument,
-                               cloud_settings_from_args, level_settings_from_args, progress)
+                               cloud_settings_from_args, level_options_from_args, progress)
 
 
 def add_arguments(parser):
@@ -51,7 +51,7 @@ def run(args) -> int:
                      res["points"], res["planes"], res["wall_s"])
 
     summary = run_batch(args.scansets, args.out, cloud_settings=cloud_settings_from_args(args),
-                        level_settings=level_settings_from_args(args), workers=args.workers,
+                        level_options=level_options_from_args(args), workers=args.workers,
                         scheduler=args.scheduler, force=args.force, hash_frames=args.hash_frames,
                         progress=progress, on_result=report, report=not args.no_report,
                         groups=args.groups)

@@ -140,25 +140,18 @@ def cloud_settings_from_args(args):
                          calibration=calibration, calibration_source=path)
 
 
-def level_settings_from_args(args, *, defaults: tuple[float, float] | None = None):
-    """LevelSettings of the planes flags; ``defaults``: (qD, min area) where --qd / --min-area are
-    not given (an object's scale: :func:`lvlgpu.planes.scale.object_defaults`; such a cloud is in the
-    table frame, so its up is z, not searched, and its default qD has the cloud's own floor under it:
-    ``qd_floor``), else 5 cm and 1 m^2. The lengths not given derive
-    from qD (LevelSettings)."""
-    from lvlgpu.config import LevelSettings
+def level_options_from_args(args) -> dict:
+    """The planes flags as LevelSettings keyword arguments (None: not given)."""
+    return {"qd_m": args.qd, "min_area_m2": args.min_area, "level_step_m": args.level_step,
+            "thickness_m": args.thickness, "max_gap_m": args.max_gap, "min_hole_m2": args.min_hole,
+            "polygons": args.polygons, "backend": args.backend, "device": args.device}
 
-    qd, area = (None, None) if defaults is None else defaults
-    qd = args.qd if args.qd is not None else qd
-    area = args.min_area if args.min_area is not None else area
-    extra = {} if qd is None else {"qd_m": qd}
-    if area is not None:
-        extra["min_area_m2"] = area
-    if defaults is not None:  # a turntable's cloud: the table frame, z up the axis (CONVENTIONS.md)
-        extra["up"] = (0.0, 0.0, 1.0)
-        # the working volume's qD is raised to what the cloud's own lines and noise support
-        # (planes.scale.floored_settings); a qD given is taken as it is
-        extra["qd_floor"] = args.qd is None
-    return LevelSettings(level_step_m=args.level_step, thickness_m=args.thickness, max_gap_m=args.max_gap,
-                         min_hole_m2=args.min_hole, polygons=args.polygons, backend=args.backend,
-                         device=args.device, **extra)
+
+def level_settings_from_args(args, *, radius_m: float | None = None):
+    """LevelSettings of the planes flags over a scan's default scale: a turntable's working
+    volume of ``radius_m`` (an object's qD and least area, :func:`lvlgpu.planes.scale.object_defaults`,
+    with the cloud's own floor under a default qD; such a cloud is in the table frame, so its up is
+    z, not searched), else a room's 5 cm and 1 m^2 (:func:`lvlgpu.planes.scale.level_settings`)."""
+    from lvlgpu.planes.scale import level_settings
+
+    return level_settings(radius_m=radius_m, options=level_options_from_args(args))

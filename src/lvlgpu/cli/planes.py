@@ -109,13 +109,8 @@ def run(args) -> int:
     if args.strip < 1:
         raise InputError(f"must be >= 1, got {args.strip}", key="--strip")
     radius = cloud_working_radius(args.cloud)
-    defaults = None
+    settings = level_settings_from_args(args, radius_m=radius)
     if radius is not None:
-        from lvlgpu.planes.scale import object_defaults
-
-        defaults = object_defaults(radius_m=radius)
-    settings = level_settings_from_args(args, defaults=defaults)
-    if defaults is not None:
         log.info("%s: a turntable's cloud (working volume radius %.3g m): planes at qD %.3g mm%s, min area "
                  "%.3g cm^2 (--qd / --min-area to change)", args.cloud, radius, settings.qd_m * 1e3,
                  " or the cloud's floor" if settings.qd_floor else "", settings.min_area_m2 * 1e4)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from lvlgpu.cli.common import (add_calibration_argument, add_cloud_arguments, add_level_arguments,
                                add_report_argument,
-                               cloud_settings_from_args, level_settings_from_args)
+                               cloud_settings_from_args, level_options_from_args)
 
 
 def add_arguments(parser):
@@ -42,13 +42,12 @@ def run(args) -> int:
         raise InputError("a floor plan is drawn from several positions here (run A B ...); for one cloud: "
                          "lvlgpu planes CLOUD --floor-plan", key="--floor-plan")
 
-    from lvlgpu.engine.job import run_scanset
+    from lvlgpu.engine.job import run_scanset, scanset_level_settings
 
     log = logging.getLogger("lvlgpu")
     cloud_settings = cloud_settings_from_args(args)
-    defaults = scanset_level_defaults(args.scanset, cloud_settings)
-    level_settings = level_settings_from_args(args, defaults=defaults)
-    if defaults is not None:  # what the planes stage takes, and why (summary.json's settings.levels too)
+    level_settings = scanset_level_settings(args.scanset, cloud_settings, options=level_options_from_args(args))
+    if level_settings.up is not None:  # a turntable's: what the planes take, and why (summary.json too)
         log.info("%s: a turntable's scan: planes at qD %.3g mm, min area %.3g cm^2 (from its working volume%s; "
                  "--qd / --min-area to change)", args.scanset, level_settings.qd_m * 1e3,
                  level_settings.min_area_m2 * 1e4, ", or the cloud's floor" if level_settings.qd_floor else "")
@@ -61,31 +60,3 @@ def run(args) -> int:
     log.info("%s: %d frames -> %d points, %d planes in %.1f s -> %s", args.scanset, summary["frames"],
              summary["points"], summary["planes"], summary["timings"]["total_s"], args.out)
     return 0
-
-
-def scanset_level_defaults(scanset_dir, cloud_settings):
-    """(qD, least area) of a turntable's scan set, from its working volume
-    (:func:`lvlgpu.planes.scale.object_defaults`); None for a rotary head's (a room's 5 cm, 1 m^2).
-
-    Only scan.toml is read (the frames are the run's to open and check); a scan set it cannot read
-    gets None here and the run's own error."""
-    from pathlib import Path
-
-    from lvlgpu.config import load_scanset_config, working_volume
-    from lvlgpu.errors import InputError
-    from lvlgpu.io.scanset import SCAN_TOML
-
-    toml = Path(scanset_dir) / SCAN_TOML
-    try:
-        config = load_scanset_config(toml) if toml.is_file() else None
-    except (InputError, OSError):
-        return None
-    if config is None or config.scan.mount != "turntable":
-        return None
-    calibration = cloud_settings.calibration or config.calibration
-    if calibration is None:
-        return None
-    from lvlgpu.planes.scale import object_defaults
-
-    radius, _ = working_volume(config.scan, calibration)
-    return object_defaults(radius_m=radius)

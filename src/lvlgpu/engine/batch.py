@@ -216,12 +216,15 @@ def run_one(task: dict) -> dict:
     into the output folder, after the folder is complete.
 
     Args:
-        task: ``{"item": BatchItem, "work": callable, "cloud_settings", "level_settings",
-            "key", "fingerprint", "settings", "progress": tqdm-like factory or None}``.
+        task: ``{"item": BatchItem, "work": callable, "cloud_settings", "level_settings" (None:
+            the scan set's own, ``"level_options"`` over them), "key", "fingerprint", "settings",
+            "progress": tqdm-like factory or None}``.
 
     Returns:
         The scan set's result dict (status "ok" or "failed"; see :func:`run_batch`).
     """
+    from lvlgpu.engine.job import scanset_level_settings
+
     item: BatchItem = task["item"]
     cloud_settings: CloudSettings = task["cloud_settings"]
     worker = f"{socket.gethostname()}:{os.getpid()}"
@@ -230,8 +233,12 @@ def run_one(task: dict) -> dict:
     # only a batch without reports tells the work so: a work of its own need not know the flag
     no_report = {} if task.get("report", True) else {"report": False}
     try:
+        # a batch's planes settings, or each scan set's own scale (a turntable's from its working
+        # volume, lvlgpu.engine.job.scanset_level_settings) with the batch's options over it
+        level_settings = task["level_settings"] or scanset_level_settings(item.scanset, cloud_settings,
+                                                                          options=task.get("level_options"))
         summary = task["work"](item.scanset, item.out_dir, cloud_settings=cloud_settings,
-                               level_settings=task["level_settings"], progress=task.get("progress"),
+                               level_settings=level_settings, progress=task.get("progress"),
                                **no_report)
         summary = summary if isinstance(summary, dict) else {}
         if not item.out_dir.is_dir() or not any(item.out_dir.iterdir()):
@@ -377,7 +384,7 @@ def _run_dask(tasks, client, backend: str, done: Callable[[dict], None]) -> None
 
 def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
               cloud_settings: CloudSettings | None = None,
-              level_settings: LevelSettings | None = None,
+              level_settings: LevelSettings | None = None, level_options: dict | None = None,
               workers: int = 1, scheduler: str | None = None, client=None,
               force: bool = False, hash_frames: bool = False, work: Work | None = None,
               progress: Callable | None = None, work_progress: Callable | None = None,
@@ -389,7 +396,12 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
         inputs: scan set folders, folders of scan sets, or globs (see :func:`find_scansets`).
         root: the batch's output folder.
         cloud_settings: how frames become clouds (default CloudSettings()).
-        level_settings: how clouds become planes (default: LevelSettings on the cloud's backend).
+        level_settings: how clouds become planes, the same for every scan set; None (the
+            default): each scan set's own (:func:`lvlgpu.engine.job.scanset_level_settings`: a
+            room's qD 5 cm and 1 m^2, a turntable's from its working volume, as ``lvlgpu run``
+            takes them), with ``level_options`` over them.
+        level_options: LevelSettings keyword arguments (None values not given) over each scan
+            set's own settings, where ``level_settings`` is None (``lvlgpu batch``'s planes flags).
         workers: local worker processes; 1 runs in this process. Ignored with a scheduler.
         scheduler: a Dask scheduler address (``tcp://HOST:PORT``) to submit the scan sets to.
         client: an existing ``distributed.Client`` to use instead of ``scheduler``.
@@ -426,8 +438,13 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise InputError(f"must be a whole number >= 1, got {workers!r}", key="--workers")
     cloud_settings = cloud_settings or CloudSettings()
-    level_settings = level_settings or LevelSettings(backend=cloud_settings.backend,
-                                                     device=cloud_settings.device)
+    options = {k: v for k, v in (level_options or {}).items() if v is not None}
+    if level_settings is None:  # each scan set's own; the backend checked is the one they get
+        backend = (options.get("backend", cloud_settings.backend), options.get("device", cloud_settings.device))
+        levels_record = {"per_scan_set": True, "options": options}
+    else:
+        backend = (level_settings.backend, level_settings.device)
+        levels_record = asdict(level_settings)
     if work is None and groups:
         from lvlgpu.engine.place import run_group
 
@@ -440,10 +457,10 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
         from lvlgpu.backend import get_backend
 
         get_backend(cloud_settings.backend, cloud_settings.device)
-        if cloud_settings.backend != level_settings.backend or cloud_settings.device != level_settings.device:
-            get_backend(level_settings.backend, level_settings.device)
+        if (cloud_settings.backend, cloud_settings.device) != backend:
+            get_backend(*backend)
     settings = {"lvlgpu": __version__, "work": _work_name(work),
-                "cloud": asdict(cloud_settings), "levels": asdict(level_settings)}
+                "cloud": asdict(cloud_settings), "levels": levels_record}
 
     own_client = connect_scheduler(scheduler) if distributed_run and client is None else None
     try:
@@ -471,8 +488,8 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
                                    backend=cloud_settings.backend, done=done, groups=groups)
             if task is not None:
                 tasks.append({**task, "work": work, "cloud_settings": cloud_settings,
-                              "level_settings": level_settings, "progress": work_progress,
-                              "report": report})
+                              "level_settings": level_settings, "level_options": options,
+                              "progress": work_progress, "report": report})
         if distributed_run:
             mode, n_workers = "dask", _dask_worker_count(client)
             if tasks:

@@ -23,6 +23,43 @@ from lvlgpu.io.atomic import json_default as _jsonable
 OUTPUT_FILES = ("cloud.ply", "planes.json", "planes.ply", "planes.glb", "preview.png", "summary.json")
 
 
+def scanset_working_radius(scanset_dir, cloud_settings: CloudSettings | None = None) -> float | None:
+    """The working volume's radius of a turntable's scan set (``[scan]``, or its calibration's:
+    ``cloud_settings.calibration`` wins over scan.toml's), or None for a rotary head's (a room).
+
+    Only scan.toml is read (the frames are the run's to open and check); a scan set it cannot read
+    gets None here and the run's own error."""
+    from lvlgpu.config import load_scanset_config, working_volume
+    from lvlgpu.io.scanset import SCAN_TOML
+
+    toml = Path(scanset_dir) / SCAN_TOML
+    try:
+        config = load_scanset_config(toml) if toml.is_file() else None
+    except (InputError, OSError):
+        return None
+    if config is None or config.scan.mount != "turntable":
+        return None
+    calibration = (cloud_settings.calibration if cloud_settings is not None else None) or config.calibration
+    if calibration is None:
+        return None
+    radius, _ = working_volume(config.scan, calibration)
+    return radius
+
+
+def scanset_level_settings(scanset_dir, cloud_settings: CloudSettings | None = None, *,
+                           options: dict | None = None) -> LevelSettings:
+    """The planes' settings of a scan set: ``options`` (LevelSettings keyword arguments, None
+    values not given) over its scale's defaults: an object's on a turntable (its working volume,
+    :func:`lvlgpu.planes.scale.level_settings`), a room's otherwise; the backend and device the
+    cloud's where ``options`` gives none. ``lvlgpu run``, ``batch`` and :func:`run_scanset` take them."""
+    from lvlgpu.planes.scale import level_settings
+
+    cloud_settings = cloud_settings or CloudSettings()
+    opts = {"backend": cloud_settings.backend, "device": cloud_settings.device}
+    opts.update({k: v for k, v in (options or {}).items() if v is not None})
+    return level_settings(radius_m=scanset_working_radius(scanset_dir, cloud_settings), options=opts)
+
+
 def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
                 cloud_settings: CloudSettings | None = None,
                 level_settings: LevelSettings | None = None,
@@ -33,7 +70,9 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
         scanset_dir: a scan set folder (scan.toml + frames).
         out_dir: the output folder; replaced atomically when the run succeeds.
         cloud_settings: how frames become the cloud (defaults: CloudSettings()).
-        level_settings: how the cloud becomes planes (defaults: the paper's qD 5 cm, > 1 m^2).
+        level_settings: how the cloud becomes planes (default: the scan set's,
+            :func:`scanset_level_settings`: a room's qD 5 cm and 1 m^2, a turntable's from its
+            working volume).
         progress: optional tqdm-like factory passed to the stages.
         report: write OUT/report.html (its seconds are summary.json's ``timings.report_s``).
 
@@ -52,8 +91,7 @@ def run_scanset(scanset_dir: str | Path, out_dir: str | Path, *,
     from lvlgpu.planes.extract import scan_of
 
     cloud_settings = cloud_settings or CloudSettings()
-    level_settings = level_settings or LevelSettings(backend=cloud_settings.backend,
-                                                     device=cloud_settings.device)
+    level_settings = level_settings or scanset_level_settings(scanset_dir, cloud_settings)
     t_start = time.perf_counter()
     scan = ScanSet(scanset_dir)
     out_dir = check_output_dir(out_dir)

@@ -42,6 +42,27 @@ def object_defaults(*, radius_m: float) -> tuple[float, float]:
     return diameter / OBJECT_CELLS, (diameter / OBJECT_AREA_SIDE) ** 2
 
 
+def level_settings(*, radius_m: float | None = None, options: dict | None = None):
+    """The planes' :class:`lvlgpu.config.LevelSettings` at a scan's default scale, ``options`` over it.
+
+    ``radius_m``: a turntable's working volume radius (its cloud is in the table frame): qD and
+    the least area are :func:`object_defaults`' where ``options`` gives none, up is z (not
+    searched), and a default qD has the cloud's own floor under it (``qd_floor``); None: a
+    room's (5 cm, 1 m^2, the frame searched). ``options``: LevelSettings keyword arguments (a
+    None value is not given: the lengths not given derive from qD). What ``lvlgpu run``,
+    ``planes`` and ``batch`` and :func:`lvlgpu.engine.job.run_scanset` take."""
+    from lvlgpu.config import LevelSettings
+
+    given = {k: v for k, v in (options or {}).items() if v is not None}
+    if radius_m is not None:
+        qd, area = object_defaults(radius_m=radius_m)
+        given.setdefault("min_area_m2", area)
+        if "qd_m" not in given:
+            given.update(qd_m=qd, qd_floor=True)
+        given.setdefault("up", (0.0, 0.0, 1.0))  # the table frame: z up the axis (CONVENTIONS.md)
+    return LevelSettings(**given)
+
+
 def room_defaults() -> tuple[float, float]:
     """(qD, least area) of a room: 5 cm and 1 m^2 (the paper's)."""
     return ROOM_QD_M, ROOM_MIN_AREA_M2
