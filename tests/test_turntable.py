@@ -493,9 +493,12 @@ def test_run_with_no_options_finds_the_table_top(turntable_scan, tmp_path, capsy
     cylinder's foot is 341.6 cm^2; 9.9 cm^2 of it the laser never lights and 7.9 the camera never
     sees (around the sphere's and the cylinder's feet), 0.8 more is lit and seen only at different
     turns, and 12.6 are the markers' black cells (no stripe): 314.9 cm^2 visible. Measured: one
-    plane of 312.4 cm^2 (99.2 %; it covers 306.4 of the visible cells, misses 8.5: 2.3 at the rim
-    beyond 10.5 cm, 4.3 of white marker cells between black ones, 1.8 beside the cylinder's foot;
-    and it closes 4.1 of black cells inside the markers)."""
+    plane of 304.1 cm^2 (96.6 %; 312.4 cm^2 before the table frame's up of 466dd0c).
+
+    The cloud's floor under qD is measured and recorded, and below the default here (its lines
+    fill cells of 0.89 mm), so qD stays 1 mm. Every plane is level and at the table's or the
+    cylinder cap's height: the 1.5 cm^2 plane tilted 2.2 deg at the cap's edge (one line on the cap,
+    the cylinder's side below it) bends 13.7 deg across it and is no plane (docs/planes.md)."""
     import logging
 
     out = tmp_path / "out"
@@ -507,7 +510,14 @@ def test_run_with_no_options_finds_the_table_top(turntable_scan, tmp_path, capsy
     levels = summary["settings"]["levels"]
     assert levels["qd_m"] == pytest.approx(0.001) and levels["min_area_m2"] == pytest.approx(1e-4)
     assert levels["max_gap_m"] == pytest.approx(0.005) and levels["level_step_m"] == pytest.approx(0.0004)
+    floor = summary["settings"]["scale"]
+    assert floor["raised"] is False and floor["default_qd_m"] == floor["qd_m"] == pytest.approx(0.001)
+    assert 0.0005 <= floor["measured"]["floor_m"] <= 0.001
     planes = json.loads((out / "planes.json").read_text())["planes"]
+    cap_z = turntable_scan.scene.cylinder_height_m
+    for p in planes:
+        z = p["offset_m"] * np.sign(p["normal"][2])
+        assert abs(p["normal"][2]) >= np.cos(np.radians(0.2)) and min(abs(z), abs(z - cap_z)) <= 1e-3, p["normal"]
     top = [p for p in planes if abs(p["normal"][2]) >= np.cos(np.radians(0.2)) and abs(p["offset_m"]) <= 1e-3]
     assert top, [(p["normal"], p["offset_m"]) for p in planes]
     assert len(top) == 1, [(p["normal"], p["offset_m"], p["area_m2"]) for p in top]

@@ -21,8 +21,8 @@ qD):
   the 20 placements (the table top within -0.05..+0.74 % of the visible disc). The table's rim is a cylinder 1.2 cm deep: the
   level frames' slabs cut strips of 2-3 cm^2 off it where it is tangent to them (its normals make
   no family, :func:`lvlgpu.levels.frame._spread_mode`, but the box's families' slabs touch it). Those
-  lie on the rim and are counted apart: at most eight (measured: 4-6; a curvature test is not
-  built, docs/planes.md).
+  lie on the rim and are counted apart: none (their surface bends 10-15 deg across them, over the
+  elements' 5 deg, :func:`lvlgpu.planes.elements.bending_deg`; 4-6 a placement before that test).
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ OFF_SURFACE_M2 = MIN_AREA_M2
 ON_PLANE_M = 2.0 * QD_M
 TABLE_TILT_DEG = 0.2
 TABLE_AREA_TOLERANCE = 0.05
-MAX_RIM_STRIPS = 8
+MAX_RIM_STRIPS = 0
 OFF_SURFACE_BUDGET_M2 = 3.0 * MIN_AREA_M2
 # the sheet holds the table's axis, so a side whose plane passes d from the axis is met at
 # sin(angle) = d / (distance along the face): its lines' spacing grows as 1 / sin^2 along it and
