@@ -455,3 +455,36 @@ def test_batch_takes_each_scan_sets_own_scale(tmp_path):
     root = tmp_path / "whole"
     run_batch([camp], root, work=settings_work, report=False, level_settings=LevelSettings(qd_m=0.01))
     assert levels(root, "table")["qd_m"] == levels(root, "room")["qd_m"] == 0.01
+
+
+def test_run_scanset_without_settings_takes_the_scan_sets_own(tmp_path, monkeypatch):
+    """run_scanset(level_settings=None) hands the planes stage the scan set's own settings
+    (scanset_level_settings): a turntable's object scale, a room's 5 cm. The cloud and the planes
+    are stand-ins here (the wiring is what is tested; the stages have their own tests)."""
+    import lvlgpu.engine.cloud
+    import lvlgpu.planes
+    from lvlgpu.engine.job import run_scanset
+    from lvlgpu.sim.turntable import turntable_config
+
+    got = []
+
+    class Taken(Exception):
+        pass
+
+    def fake_planes(points, colors=None, *, settings=None, **kw):
+        got.append(settings)
+        raise Taken
+
+    monkeypatch.setattr(lvlgpu.engine.cloud, "scan_to_cloud", lambda scan, settings, progress=None: type(
+        "C", (), {"points": np.zeros((10, 3), np.float32), "colors": None, "extra": {}, "stats": {}})())
+    monkeypatch.setattr(lvlgpu.planes, "extract_planes", fake_planes)
+    write_scanset(tmp_path / "table", turntable_config(steps=STEPS, width=W, height=H),
+                  [np.zeros((H, W, 3), np.uint8)] * STEPS)
+    make_scanset(tmp_path / "room", 0)
+    for name in ("table", "room"):
+        with pytest.raises(Taken):
+            run_scanset(tmp_path / name, tmp_path / f"out-{name}")
+    table, room = got
+    assert (table.qd_m, table.min_area_m2, table.up, table.qd_floor) == (pytest.approx(0.001), pytest.approx(1e-4),
+                                                                         (0.0, 0.0, 1.0), True)
+    assert (room.qd_m, room.min_area_m2, room.up, room.qd_floor) == (0.05, 1.0, None, False)
