@@ -9,7 +9,7 @@ starting at a random angle: 20 draws.
 
 In metres, at the defaults ``lvlgpu run`` takes for a turntable (:func:`lvlgpu.planes.scale.object_defaults`
 of the rig's working volume, radius 12.5 cm: qD 1 mm, min area 1 cm^2; every other length derives from
-qD):
+qD; an object's planes bend at most 5 degrees across them):
 
 - every box face the stripe covers by >= 2 cm^2 is found, its area within 30 % of its covered band
   (between neighbouring frames' lines at most the closing's cap, 4 x the gap limit, + two cells
@@ -36,7 +36,7 @@ import pytest
 from lvlgpu.config import LevelSettings
 from lvlgpu.planes.elements import scan_max_gap_m
 from lvlgpu.planes.extract import LINE_CAP, extract_planes
-from lvlgpu.planes.scale import object_defaults
+from lvlgpu.planes.scale import OBJECT_MAX_BEND_DEG, object_defaults
 from lvlgpu.sim.turntable import BOX_FACES, SURFACE_NAMES, TABLE, TurntableScene, turntable_config, turntable_lines
 
 QD_M, MIN_AREA_M2 = object_defaults(radius_m=turntable_config().scan.working_radius_m
@@ -199,7 +199,7 @@ def _problems(scene, lines, records, max_gap_m: float) -> list[str]:
 
 
 def _sweep(placements) -> dict:
-    settings = LevelSettings(qd_m=QD_M, min_area_m2=MIN_AREA_M2)
+    settings = LevelSettings(qd_m=QD_M, min_area_m2=MIN_AREA_M2, max_bend_deg=OBJECT_MAX_BEND_DEG)
     failures = {}
     for k, (scene, start) in enumerate(placements):
         lines = turntable_lines(_config(start), scene, seed=k)

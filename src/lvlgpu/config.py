@@ -641,11 +641,17 @@ class LevelSettings:
     # measured floor where that is larger (:func:`lvlgpu.planes.scale.floored_settings`: an
     # object's working volume can ask for finer cells than its scanner's lines and noise fill)
     qd_floor: bool = False
+    # the most an element's surface may turn across it, degrees (an object's curved patches are
+    # no planes: lvlgpu.planes.elements.bending_deg); None: no such test (a room's planes are its
+    # walls and floors, uneven or not)
+    max_bend_deg: float | None = None
 
     def __post_init__(self):
         _require_number(self.qd_m, "--qd", positive=True)
         if not isinstance(self.qd_floor, bool):
             raise InputError(f"must be true or false, got {self.qd_floor!r}", key="qd_floor")
+        if self.max_bend_deg is not None:
+            _require_number(self.max_bend_deg, "max_bend_deg", positive=True)
         if self.up is not None:
             try:
                 up = [float(v) for v in self.up]

@@ -216,15 +216,12 @@ def run_one(task: dict) -> dict:
     into the output folder, after the folder is complete.
 
     Args:
-        task: ``{"item": BatchItem, "work": callable, "cloud_settings", "level_settings" (None:
-            the scan set's own, ``"level_options"`` over them), "key", "fingerprint", "settings",
-            "progress": tqdm-like factory or None}``.
+        task: ``{"item": BatchItem, "work": callable, "cloud_settings", "level_settings",
+            "key", "fingerprint", "settings", "progress": tqdm-like factory or None}``.
 
     Returns:
         The scan set's result dict (status "ok" or "failed"; see :func:`run_batch`).
     """
-    from lvlgpu.engine.job import scanset_level_settings
-
     item: BatchItem = task["item"]
     cloud_settings: CloudSettings = task["cloud_settings"]
     worker = f"{socket.gethostname()}:{os.getpid()}"
@@ -233,12 +230,8 @@ def run_one(task: dict) -> dict:
     # only a batch without reports tells the work so: a work of its own need not know the flag
     no_report = {} if task.get("report", True) else {"report": False}
     try:
-        # a batch's planes settings, or each scan set's own scale (a turntable's from its working
-        # volume, lvlgpu.engine.job.scanset_level_settings) with the batch's options over it
-        level_settings = task["level_settings"] or scanset_level_settings(item.scanset, cloud_settings,
-                                                                          options=task.get("level_options"))
         summary = task["work"](item.scanset, item.out_dir, cloud_settings=cloud_settings,
-                               level_settings=level_settings, progress=task.get("progress"),
+                               level_settings=task["level_settings"], progress=task.get("progress"),
                                **no_report)
         summary = summary if isinstance(summary, dict) else {}
         if not item.out_dir.is_dir() or not any(item.out_dir.iterdir()):
@@ -482,14 +475,20 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
 
     mode, interrupted, n_workers = "in-process", True, 1
     try:
+        from lvlgpu.engine.job import scanset_level_settings
+
         tasks = []
         for item in items:
-            task = _task_or_result(item, settings=settings, force=force, hash_frames=hash_frames,
-                                   backend=cloud_settings.backend, done=done, groups=groups)
+            # the batch's planes settings, or each scan set's own scale (a turntable's from its
+            # working volume, as `lvlgpu run` takes it) with the batch's options over it; the
+            # record that says it is finished holds what it got
+            own = level_settings or scanset_level_settings(item.scanset, cloud_settings, options=options)
+            task = _task_or_result(item, settings={**settings, "levels": asdict(own)}, force=force,
+                                   hash_frames=hash_frames, backend=cloud_settings.backend, done=done,
+                                   groups=groups)
             if task is not None:
                 tasks.append({**task, "work": work, "cloud_settings": cloud_settings,
-                              "level_settings": level_settings, "level_options": options,
-                              "progress": work_progress, "report": report})
+                              "level_settings": own, "progress": work_progress, "report": report})
         if distributed_run:
             mode, n_workers = "dask", _dask_worker_count(client)
             if tasks:

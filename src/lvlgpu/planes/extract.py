@@ -686,13 +686,12 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
                               refill_px=int(settings.max_gap_m / settings.qd_m) if every_run else 0)
     if not np.array_equal(on_plane, _union(found, on_plane.shape)):
         found = planes_of(label_elements(on_plane)[0])
+    if settings.max_bend_deg is None:
+        return found
     # a curved surface's patch is no plane however flat its slab makes it look (a bust's cheek, a
     # table's rim): its surface turns across it (measured last, on the cleaned outline, so that a
     # neighbour's strip at the outline does not count as a bend)
-    return [e for e in found if bending_deg(e, moments, width_px=img.width_px) <= MAX_BEND_DEG]
-
-
-MAX_BEND_DEG = 5.0  # the most an element's surface may turn across it (half the tilt allowed its normal)
+    return [e for e in found if bending_deg(e, moments, width_px=img.width_px) <= settings.max_bend_deg]
 
 
 _MIN_LINES = 3  # the scan lines an element of a rotary scan's cloud needs
