@@ -410,7 +410,7 @@ def settings_work(scanset_dir, out_dir, *, cloud_settings=None, level_settings=N
 
     with atomic_dir(Path(out_dir)) as tmp:
         keep = {k: v for k, v in asdict(level_settings).items()
-                if k in ("qd_m", "min_area_m2", "up", "qd_floor", "level_step_m", "backend")}
+                if k in ("qd_m", "min_area_m2", "up", "qd_floor", "level_step_m", "backend", "max_bend_deg")}
         summary = {"frames": 0, "points": 0, "planes": 0, "levels": keep}
         (tmp / "summary.json").write_text(json.dumps(summary))
     return summary
@@ -438,8 +438,9 @@ def test_batch_takes_each_scan_sets_own_scale(tmp_path):
     run_batch([camp], root, work=settings_work, report=False)
     table, room = levels(root, "table"), levels(root, "room")
     assert table["qd_m"] == pytest.approx(0.001) and table["min_area_m2"] == pytest.approx(1e-4)
-    assert table["up"] == [0.0, 0.0, 1.0] and table["qd_floor"] is True
-    assert (room["qd_m"], room["min_area_m2"], room["up"], room["qd_floor"]) == (0.05, 1.0, None, False)
+    assert table["up"] == [0.0, 0.0, 1.0] and table["qd_floor"] is True and table["max_bend_deg"] == 5.0
+    assert (room["qd_m"], room["min_area_m2"], room["up"], room["qd_floor"], room["max_bend_deg"]) == (
+        0.05, 1.0, None, False, None)
     # the same function `lvlgpu run` and run_scanset(level_settings=None) take
     got = scanset_level_settings(camp / "table")
     assert (got.qd_m, got.min_area_m2, got.up, got.qd_floor) == (table["qd_m"], table["min_area_m2"], (0.0, 0.0, 1.0),

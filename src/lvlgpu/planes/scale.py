@@ -33,6 +33,9 @@ from lvlgpu.config import ROOM_QD_M
 ROOM_MIN_AREA_M2 = 1.0
 OBJECT_CELLS = 250.0  # a working volume's diameter, in cells of qD
 OBJECT_AREA_SIDE = 25.0  # the least area's side, as a share of the diameter (1 / this)
+# the most an object's plane may bend across it, degrees (half the 10 degrees its normal may lean
+# off its axis): its curved surfaces' patches bend more (elements.bending_deg)
+OBJECT_MAX_BEND_DEG = 5.0
 
 
 def object_defaults(*, radius_m: float) -> tuple[float, float]:
@@ -48,7 +51,8 @@ def level_settings(*, radius_m: float | None = None, options: dict | None = None
     ``radius_m``: a turntable's working volume radius (its cloud is in the table frame): qD and
     the least area are :func:`object_defaults`' where ``options`` gives none, up is z (not
     searched), and a default qD has the cloud's own floor under it (``qd_floor``); None: a
-    room's (5 cm, 1 m^2, the frame searched). ``options``: LevelSettings keyword arguments (a
+    room's (5 cm, 1 m^2, the frame searched). An object's elements bending more than
+    OBJECT_MAX_BEND_DEG across are curved patches, not planes. ``options``: LevelSettings keyword arguments (a
     None value is not given: the lengths not given derive from qD). What ``lvlgpu run``,
     ``planes`` and ``batch`` and :func:`lvlgpu.engine.job.run_scanset` take."""
     from lvlgpu.config import LevelSettings
@@ -60,6 +64,7 @@ def level_settings(*, radius_m: float | None = None, options: dict | None = None
         if "qd_m" not in given:
             given.update(qd_m=qd, qd_floor=True)
         given.setdefault("up", (0.0, 0.0, 1.0))  # the table frame: z up the axis (CONVENTIONS.md)
+        given.setdefault("max_bend_deg", OBJECT_MAX_BEND_DEG)  # an object's curved patches are no planes
     return LevelSettings(**given)
 
 
