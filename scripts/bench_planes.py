@@ -219,7 +219,7 @@ def turntable_main(args) -> int:
 
     from lvlgpu.config import LevelSettings
     from lvlgpu.planes.extract import extract_planes
-    from lvlgpu.planes.scale import object_defaults
+    from lvlgpu.planes.scale import level_settings, object_defaults
     from lvlgpu.sim.turntable import TurntableScene, turntable_config, turntable_lines
 
     config = turntable_config()
@@ -227,20 +227,31 @@ def turntable_main(args) -> int:
     qd, area = object_defaults(radius_m=radius)
     scene = TurntableScene(objects=("box",), box_xy_m=(0.02, -0.01), box_size_m=(0.07, 0.05, 0.04), box_yaw_deg=20.0)
     lines = turntable_lines(config, scene, seed=0)
-    settings = LevelSettings(qd_m=qd, min_area_m2=area)
+    # what `lvlgpu run` takes there (up z, the cloud's floor under qD, the bending test), and the
+    # same qD and least area alone (the frame searched, no floor, no bending), timed alternately
+    settings = level_settings(radius_m=radius)
+    plain = LevelSettings(qd_m=qd, min_area_m2=area)
     run = lambda: extract_planes(lines.points, settings=settings, scan=(lines.frame, lines.row))  # noqa: E731
+    run_plain = lambda: extract_planes(lines.points, settings=plain, scan=(lines.frame, lines.row))  # noqa: E731
     machine = load()
+    median_plain, times_plain, _ = _median_time(run_plain, args.repeats)
     median, times, result = _median_time(run, args.repeats)
+    median_plain2, times_plain2, _ = _median_time(run_plain, args.repeats)
+    times_plain = times_plain + times_plain2
+    median_plain = statistics.median(times_plain)
     top = [r for r in result.records if abs(r["normal"][2]) > math.cos(math.radians(0.2)) and abs(r["offset_m"]) < qd]
     disc = math.pi * scene.table_radius_m ** 2 - scene.box_size_m[0] * scene.box_size_m[1]
     report = {"points": int(len(lines.points)), "qd_m": qd, "min_area_m2": area, "median_s": median,
               "times_s": [round(t, 4) for t in times], "cores": len(os.sched_getaffinity(0)),
+              "given_qd_median_s": median_plain, "given_qd_times_s": [round(t, 4) for t in times_plain],
+              "ratio_to_given_qd": median / median_plain, "scale": result.scale,
               "machine_start": machine, "machine_end": load(), "planes": len(result.records),
               "table_top_m2": [r["area_m2"] for r in top], "visible_disc_m2": disc,
               "stages_s": {k: round(v, 4) for k, v in result.timings_s.items()},
               "when": time.strftime("%Y-%m-%d %H:%M:%S")}
     print(f"turntable planes: {len(lines.points)} points, qD {qd * 1e3:.2g} mm, {len(result.records)} planes, "
-          f"median {median:.3f} s ({', '.join(f'{t:.3f}' for t in times)}) on {report['cores']} cores; table top "
+          f"median {median:.3f} s ({', '.join(f'{t:.3f}' for t in times)}; the given qD alone {median_plain:.3f} s, "
+          f"ratio {median / median_plain:.3f}) on {report['cores']} cores; table top "
           f"{[round(a * 1e4, 1) for a in report['table_top_m2']]} cm^2 of a visible {disc * 1e4:.1f}")
     with open(args.json, "w") as fh:
         json.dump(report, fh, indent=2)
