@@ -35,8 +35,8 @@ import numpy as np
 from lvlgpu.backend import finite_rows
 from lvlgpu.config import LevelSettings
 from lvlgpu.errors import InputError
-from lvlgpu.planes.elements import (CellMoments, Element, bending_deg, bound_by_line, cell_moment_sums, close_runs, close_scan_gaps,
-                                    coverage_mask, fill_small_holes, filter_elements, label_elements,
+from lvlgpu.planes.elements import (CellMoments, Element, bending_deg, bound_by_line, cell_moment_sums, close_runs,
+                                    close_scan_gaps, coverage_mask, fill_small_holes, filter_elements, label_elements,
                                     measure_elements, measure_elements_moments, moment_bits, remove_thin_parts)
 from lvlgpu.planes.passes import _cell_index, cell_centres, moment_bounds, slab_image_moments
 from lvlgpu.planes.polygons import PlaneMesh, plane_mesh, to_space, triangle_areas_3d

@@ -52,8 +52,8 @@ def level_settings(*, radius_m: float | None = None, options: dict | None = None
     the least area are :func:`object_defaults`' where ``options`` gives none, up is z (not
     searched), and a default qD has the cloud's own floor under it (``qd_floor``); None: a
     room's (5 cm, 1 m^2, the frame searched). An object's elements bending more than
-    OBJECT_MAX_BEND_DEG across are curved patches, not planes. ``options``: LevelSettings keyword arguments (a
-    None value is not given: the lengths not given derive from qD). What ``lvlgpu run``,
+    OBJECT_MAX_BEND_DEG across are curved patches, not planes. ``options``: LevelSettings keyword
+    arguments (a None value is not given: the lengths not given derive from qD). What ``lvlgpu run``,
     ``planes`` and ``batch`` and :func:`lvlgpu.engine.job.run_scanset` take."""
     from lvlgpu.config import LevelSettings
 
@@ -258,5 +258,6 @@ def floor_note(why: dict | None) -> str | None:
     what = (f"its dominant surface (level {m['level_m'] * 1e3:.3g} mm, {m['layer_points']} points): lines fill "
             f"cells of {m['spacing_m'] * 1e3:.3g} mm, noise {m['noise_m'] * 1e3:.3g} mm")
     if why["raised"]:
-        return f"qD {why['qd_m'] * 1e3:.3g} mm: the default {why['default_qd_m'] * 1e3:.3g} mm raised to the floor of {what}"
+        return (f"qD {why['qd_m'] * 1e3:.3g} mm: the default {why['default_qd_m'] * 1e3:.3g} mm raised to the "
+                f"floor of {what}")
     return f"qD {why['qd_m'] * 1e3:.3g} mm (the default; the floor of {what}, is {m['floor_m'] * 1e3:.3g} mm)"
