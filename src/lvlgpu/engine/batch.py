@@ -445,6 +445,13 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
     work = work or _default_work()
     root = Path(root)
     items = plan_batch(inputs, root, groups=groups)
+    # the batch's planes settings, or each scan set's own scale (a turntable's from its working
+    # volume, as `lvlgpu run` takes it) with the batch's options over it: resolved (and a bad
+    # option refused) before anything is written
+    from lvlgpu.engine.job import scanset_level_settings
+
+    own_levels = [level_settings or scanset_level_settings(item.scanset, cloud_settings, options=options)
+                  for item in items]
     distributed_run = scheduler is not None or client is not None
     if not distributed_run:
         from lvlgpu.backend import get_backend
@@ -475,14 +482,9 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
 
     mode, interrupted, n_workers = "in-process", True, 1
     try:
-        from lvlgpu.engine.job import scanset_level_settings
-
         tasks = []
-        for item in items:
-            # the batch's planes settings, or each scan set's own scale (a turntable's from its
-            # working volume, as `lvlgpu run` takes it) with the batch's options over it; the
-            # record that says it is finished holds what it got
-            own = level_settings or scanset_level_settings(item.scanset, cloud_settings, options=options)
+        for item, own in zip(items, own_levels):
+            # the record that says it is finished holds the planes settings it got
             task = _task_or_result(item, settings={**settings, "levels": asdict(own)}, force=force,
                                    hash_frames=hash_frames, backend=cloud_settings.backend, done=done,
                                    groups=groups)
