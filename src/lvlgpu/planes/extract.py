@@ -250,7 +250,10 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     t0 = time.perf_counter()
     pts, cols = _check_cloud(points, colors)
     scan = _check_scan(scan, points, len(pts))  # the finite points' (frame, row), or None
+    t = time.perf_counter()
     settings, scale = floored_settings(settings, pts)  # an object's default qD: not below its cloud's
+    if scale is not None:
+        timings["floor_s"] = time.perf_counter() - t
     scan_frames = None
     if scan is not None:  # the gaps between a rotary scan's lines as its own angular step sets them
         settings = replace(settings, max_gap_m=scan_max_gap_m(settings.max_gap_m, scan[0]))

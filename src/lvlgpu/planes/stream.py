@@ -124,7 +124,10 @@ def extract_planes_file(cloud, *, settings: LevelSettings | None = None, chunk_p
     timings["sample_s"] = time.perf_counter() - t
     # an object's default qD: not below what its cloud supports, measured on the frame's sample
     # (a thinned cloud's, so over 200 k points the floor comes out higher than the whole cloud's)
+    t = time.perf_counter()
     settings, scale = floored_settings(settings, sample.points_for_frame)
+    if scale is not None:
+        timings["floor_s"] = time.perf_counter() - t
     t = time.perf_counter()
     frame = find_frame(sample.points_for_frame, min_area_m2=settings.min_area_m2, backend=settings.backend,
                        device=settings.device, rng=sample.rng, unit_m=settings.unit_m, up=settings.up)
