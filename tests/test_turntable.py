@@ -493,9 +493,12 @@ def test_run_with_no_options_finds_the_table_top(turntable_scan, tmp_path, capsy
     cylinder's foot is 341.6 cm^2; 9.9 cm^2 of it the laser never lights and 7.9 the camera never
     sees (around the sphere's and the cylinder's feet), 0.8 more is lit and seen only at different
     turns, and 12.6 are the markers' black cells (no stripe): 314.9 cm^2 visible. Measured: one
-    plane of 312.4 cm^2 (99.2 %; it covers 306.4 of the visible cells, misses 8.5: 2.3 at the rim
-    beyond 10.5 cm, 4.3 of white marker cells between black ones, 1.8 beside the cylinder's foot;
-    and it closes 4.1 of black cells inside the markers)."""
+    plane of 304.1 cm^2 (96.6 %; 312.4 cm^2 before the table frame's up of 466dd0c).
+
+    The cloud's floor under qD is measured and recorded, and below the default here (its lines
+    fill cells of 0.89 mm), so qD stays 1 mm. Every plane is level and at the table's or the
+    cylinder cap's height: the 1.5 cm^2 plane tilted 2.2 deg at the cap's edge (one line on the cap,
+    the cylinder's side below it) bends 13.7 deg across it and is no plane (docs/planes.md)."""
     import logging
 
     out = tmp_path / "out"
@@ -507,7 +510,14 @@ def test_run_with_no_options_finds_the_table_top(turntable_scan, tmp_path, capsy
     levels = summary["settings"]["levels"]
     assert levels["qd_m"] == pytest.approx(0.001) and levels["min_area_m2"] == pytest.approx(1e-4)
     assert levels["max_gap_m"] == pytest.approx(0.005) and levels["level_step_m"] == pytest.approx(0.0004)
+    floor = summary["settings"]["scale"]
+    assert floor["raised"] is False and floor["default_qd_m"] == floor["qd_m"] == pytest.approx(0.001)
+    assert 0.0005 <= floor["measured"]["floor_m"] <= 0.001
     planes = json.loads((out / "planes.json").read_text())["planes"]
+    cap_z = turntable_scan.scene.cylinder_height_m
+    for p in planes:
+        z = p["offset_m"] * np.sign(p["normal"][2])
+        assert abs(p["normal"][2]) >= np.cos(np.radians(0.2)) and min(abs(z), abs(z - cap_z)) <= 1e-3, p["normal"]
     top = [p for p in planes if abs(p["normal"][2]) >= np.cos(np.radians(0.2)) and abs(p["offset_m"]) <= 1e-3]
     assert top, [(p["normal"], p["offset_m"]) for p in planes]
     assert len(top) == 1, [(p["normal"], p["offset_m"], p["area_m2"]) for p in top]
@@ -520,15 +530,20 @@ def test_run_with_no_options_finds_the_table_top(turntable_scan, tmp_path, capsy
 
 def test_planes_of_a_turntable_cloud_take_the_object_scale(small_turntable, tmp_path, capsys):
     """`lvlgpu planes` on the cloud `lvlgpu cloud` wrote from a turntable's scan set reads its
-    working volume from CLOUD.summary.json (qD 1 mm, 1 cm^2); --qd wins; a cloud without such a
-    summary keeps a room's 5 cm and 1 m^2."""
+    working volume from CLOUD.summary.json (qD 1 mm, 1 cm^2), qD raised to the cloud's own floor
+    (this small scan's 80 steps of 4.5 degrees and 120 camera rows fill no cells of 1 mm: its
+    floor is some 4 mm, recorded with why); --qd wins; a cloud without such a summary keeps a
+    room's 5 cm and 1 m^2."""
     cloud = tmp_path / "t.ply"
     rc, err = _cli(capsys, "-q", "cloud", str(small_turntable.root), "-o", str(cloud))
     assert rc == 0, err
     rc, err = _cli(capsys, "-q", "planes", str(cloud), "-o", str(tmp_path / "p"), "--no-report", "--no-preview")
     assert rc == 0, err
     settings = json.loads((tmp_path / "p" / "summary.json").read_text())["settings"]
-    assert settings["qd_m"] == pytest.approx(0.001) and settings["min_area_m2"] == pytest.approx(1e-4)
+    floor = settings["scale"]["qd_floor"]
+    assert floor["default_qd_m"] == pytest.approx(0.001) and settings["min_area_m2"] == pytest.approx(1e-4)
+    assert floor["raised"] and settings["qd_m"] == floor["qd_m"] == floor["measured"]["floor_m"]
+    assert 0.002 < settings["qd_m"] < 0.008 and settings["level_step_m"] == pytest.approx(0.4 * settings["qd_m"])
     assert settings["scale"]["working_radius_m"] == pytest.approx(0.125)
     rc, err = _cli(capsys, "-q", "planes", str(cloud), "-o", str(tmp_path / "q"), "--no-report", "--no-preview",
                    "--qd", "0.002")

@@ -377,7 +377,7 @@ def _run_dask(tasks, client, backend: str, done: Callable[[dict], None]) -> None
 
 def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
               cloud_settings: CloudSettings | None = None,
-              level_settings: LevelSettings | None = None,
+              level_settings: LevelSettings | None = None, level_options: dict | None = None,
               workers: int = 1, scheduler: str | None = None, client=None,
               force: bool = False, hash_frames: bool = False, work: Work | None = None,
               progress: Callable | None = None, work_progress: Callable | None = None,
@@ -389,7 +389,12 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
         inputs: scan set folders, folders of scan sets, or globs (see :func:`find_scansets`).
         root: the batch's output folder.
         cloud_settings: how frames become clouds (default CloudSettings()).
-        level_settings: how clouds become planes (default: LevelSettings on the cloud's backend).
+        level_settings: how clouds become planes, the same for every scan set; None (the
+            default): each scan set's own (:func:`lvlgpu.engine.job.scanset_level_settings`: a
+            room's qD 5 cm and 1 m^2, a turntable's from its working volume, as ``lvlgpu run``
+            takes them), with ``level_options`` over them.
+        level_options: LevelSettings keyword arguments (None values not given) over each scan
+            set's own settings, where ``level_settings`` is None (``lvlgpu batch``'s planes flags).
         workers: local worker processes; 1 runs in this process. Ignored with a scheduler.
         scheduler: a Dask scheduler address (``tcp://HOST:PORT``) to submit the scan sets to.
         client: an existing ``distributed.Client`` to use instead of ``scheduler``.
@@ -426,8 +431,13 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise InputError(f"must be a whole number >= 1, got {workers!r}", key="--workers")
     cloud_settings = cloud_settings or CloudSettings()
-    level_settings = level_settings or LevelSettings(backend=cloud_settings.backend,
-                                                     device=cloud_settings.device)
+    options = {k: v for k, v in (level_options or {}).items() if v is not None}
+    if level_settings is None:  # each scan set's own; the backend checked is the one they get
+        backend = (options.get("backend", cloud_settings.backend), options.get("device", cloud_settings.device))
+        levels_record = {"per_scan_set": True, "options": options}
+    else:
+        backend = (level_settings.backend, level_settings.device)
+        levels_record = asdict(level_settings)
     if work is None and groups:
         from lvlgpu.engine.place import run_group
 
@@ -435,15 +445,22 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
     work = work or _default_work()
     root = Path(root)
     items = plan_batch(inputs, root, groups=groups)
+    # the batch's planes settings, or each scan set's own scale (a turntable's from its working
+    # volume, as `lvlgpu run` takes it) with the batch's options over it: resolved (and a bad
+    # option refused) before anything is written
+    from lvlgpu.engine.job import scanset_level_settings
+
+    own_levels = [level_settings or scanset_level_settings(item.scanset, cloud_settings, options=options)
+                  for item in items]
     distributed_run = scheduler is not None or client is not None
     if not distributed_run:
         from lvlgpu.backend import get_backend
 
         get_backend(cloud_settings.backend, cloud_settings.device)
-        if cloud_settings.backend != level_settings.backend or cloud_settings.device != level_settings.device:
-            get_backend(level_settings.backend, level_settings.device)
+        if (cloud_settings.backend, cloud_settings.device) != backend:
+            get_backend(*backend)
     settings = {"lvlgpu": __version__, "work": _work_name(work),
-                "cloud": asdict(cloud_settings), "levels": asdict(level_settings)}
+                "cloud": asdict(cloud_settings), "levels": levels_record}
 
     own_client = connect_scheduler(scheduler) if distributed_run and client is None else None
     try:
@@ -466,13 +483,14 @@ def run_batch(inputs: Sequence[str | Path], root: str | Path, *,
     mode, interrupted, n_workers = "in-process", True, 1
     try:
         tasks = []
-        for item in items:
-            task = _task_or_result(item, settings=settings, force=force, hash_frames=hash_frames,
-                                   backend=cloud_settings.backend, done=done, groups=groups)
+        for item, own in zip(items, own_levels):
+            # the record that says it is finished holds the planes settings it got
+            task = _task_or_result(item, settings={**settings, "levels": asdict(own)}, force=force,
+                                   hash_frames=hash_frames, backend=cloud_settings.backend, done=done,
+                                   groups=groups)
             if task is not None:
                 tasks.append({**task, "work": work, "cloud_settings": cloud_settings,
-                              "level_settings": level_settings, "progress": work_progress,
-                              "report": report})
+                              "level_settings": own, "progress": work_progress, "report": report})
         if distributed_run:
             mode, n_workers = "dask", _dask_worker_count(client)
             if tasks:

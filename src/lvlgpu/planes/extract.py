@@ -35,8 +35,8 @@ import numpy as np
 from lvlgpu.backend import finite_rows
 from lvlgpu.config import LevelSettings
 from lvlgpu.errors import InputError
-from lvlgpu.planes.elements import (CellMoments, Element, bound_by_line, cell_moment_sums, close_runs, close_scan_gaps,
-                                    coverage_mask, fill_small_holes, filter_elements, label_elements,
+from lvlgpu.planes.elements import (CellMoments, Element, bending_deg, bound_by_line, cell_moment_sums, close_runs,
+                                    close_scan_gaps, coverage_mask, fill_small_holes, filter_elements, label_elements,
                                     measure_elements, measure_elements_moments, moment_bits, remove_thin_parts)
 from lvlgpu.planes.passes import _cell_index, cell_centres, moment_bounds, slab_image_moments
 from lvlgpu.planes.polygons import PlaneMesh, plane_mesh, to_space, triangle_areas_3d
@@ -107,6 +107,8 @@ class PlanesResult:
         timings_s: seconds per stage.
         candidates: number of levels scanned.
         frame: the :class:`lvlgpu.levels.frame.Frame` found (up, families, level frames).
+        scale: where the settings asked for the cloud's floor under qD (``qd_floor``), why qD is
+            what it is (:func:`lvlgpu.planes.scale.floored_settings`); else None.
     """
 
     planes: list[Plane]
@@ -115,6 +117,7 @@ class PlanesResult:
     timings_s: dict = field(default_factory=dict)
     candidates: int = 0
     frame: object = None
+    scale: dict | None = None
 
     @property
     def up(self) -> np.ndarray:
@@ -240,12 +243,17 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
     """
     from lvlgpu.levels.frame import find_frame
     from lvlgpu.planes.elements import scan_max_gap_m
+    from lvlgpu.planes.scale import floored_settings
 
     settings = LevelSettings() if settings is None else settings
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     pts, cols = _check_cloud(points, colors)
     scan = _check_scan(scan, points, len(pts))  # the finite points' (frame, row), or None
+    t = time.perf_counter()
+    settings, scale = floored_settings(settings, pts)  # an object's default qD: not below its cloud's
+    if scale is not None:
+        timings["floor_s"] = time.perf_counter() - t
     scan_frames = None
     if scan is not None:  # the gaps between a rotary scan's lines as its own angular step sets them
         settings = replace(settings, max_gap_m=scan_max_gap_m(settings.max_gap_m, scan[0]))
@@ -275,7 +283,8 @@ def extract_planes(points, colors=None, *, settings: LevelSettings | None = None
                           max_tilt_deg=max_tilt_deg, timings=timings,
                           walls_up=None if scan is None else np.asarray(frame.up, np.float64))
     timings["total_s"] = time.perf_counter() - t0
-    return PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings, n_levels, frame)
+    return PlanesResult(final, tuple(float(a) for a in frame.rotation_deg), settings, timings, n_levels, frame,
+                        scale)
 
 
 DEDUPE_M = 0.15  # extract_planes' dedupe distance at qD 5 cm (x LevelSettings.unit_m)
@@ -678,9 +687,14 @@ def _image_elements(img, moments, *, settings, min_coverage, min_width_px, max_t
     on_plane = _on_plane_mask(img, found, min_width_px=min_width_px, held_only=every_run,
                               min_tol_m=ON_PLANE_TOL_M * settings.unit_m,
                               refill_px=int(settings.max_gap_m / settings.qd_m) if every_run else 0)
-    if np.array_equal(on_plane, _union(found, on_plane.shape)):
+    if not np.array_equal(on_plane, _union(found, on_plane.shape)):
+        found = planes_of(label_elements(on_plane)[0])
+    if settings.max_bend_deg is None:
         return found
-    return planes_of(label_elements(on_plane)[0])
+    # a curved surface's patch is no plane however flat its slab makes it look (a bust's cheek, a
+    # table's rim): its surface turns across it (measured last, on the cleaned outline, so that a
+    # neighbour's strip at the outline does not count as a bend)
+    return [e for e in found if bending_deg(e, moments, width_px=img.width_px) <= settings.max_bend_deg]
 
 
 _MIN_LINES = 3  # the scan lines an element of a rotary scan's cloud needs
