@@ -91,11 +91,10 @@ def building_campaign(n: int, seed: int = 0, scanner: str = "dense", row_step: i
     n positions along its route, ~90 k points each; or (``scanner`` "test" / "paper") issue 29's
     office from surveyor stations, scanned by that scanner's lines (every ``row_step``-th row);
     (clouds, priors, truth matrices, campaign)."""
-    from lvlgpu.register.posegraph import Prior
     from lvlgpu.sim.building import simulate_campaign
 
     camp = simulate_campaign(n, seed=seed, scanner=scanner, row_step=row_step)
-    return ([p.points for p in camp.positions], [Prior(p.position_m) for p in camp.positions],
+    return ([p.points for p in camp.positions], camp.priors(),
             [p.matrix for p in camp.positions], camp)
 
 

@@ -30,7 +30,7 @@ def run(n: int, seed: int, check: bool, *, steps: int, rows: int, workers: int, 
     else:  # issue 29's office at a line scanner's own geometry (its own steps and rows)
         camp = simulate_campaign(n, seed=seed, scanner=scanner, row_step=row_step)
     clouds = [p.points for p in camp.positions]
-    priors = [Prior(p.position_m) for p in camp.positions]
+    priors = camp.priors()
     truth = [p.matrix for p in camp.positions]
     t = time.perf_counter()
     reg = register_clouds(clouds, priors=priors, workers=workers, settings=RegisterSettings(oriented_normals=check))

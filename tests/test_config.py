@@ -138,3 +138,24 @@ def test_level_settings_up_is_a_direction():
         with pytest.raises(InputError) as err:
             LevelSettings(up=bad)
         assert err.value.key == "up"
+
+
+def test_scan_height_sigma_is_read_checked_and_written_only_when_set(tmp_path):
+    from lvlgpu.config import ScanConfig
+
+    assert ScanConfig(steps=10).height_sigma_m is None
+    assert ScanConfig(steps=10, height_sigma_m=0.003).height_sigma_m == 0.003
+    with pytest.raises(InputError, match="scan.height_sigma_m"):
+        ScanConfig(steps=10, height_sigma_m=-0.01)
+    import dataclasses
+    import tomllib
+
+    from lvlgpu.config import scanset_config_from_dict
+    from lvlgpu.sim.scan import sim_config
+
+    base = sim_config(steps=12)
+    assert "height_sigma_m" not in dumps_scanset_config(base)   # older scan.toml files stay as they were
+    taped = dataclasses.replace(base, scan=dataclasses.replace(base.scan, height_sigma_m=0.003))
+    text = dumps_scanset_config(taped)
+    assert "height_sigma_m = 0.003" in text
+    assert scanset_config_from_dict(tomllib.loads(text)).scan.height_sigma_m == 0.003

@@ -28,7 +28,7 @@ def _registered(n: int, **settings):
 
     camp = simulate_campaign(n, seed=0, **SCAN)
     clouds = [p.points for p in camp.positions]
-    priors = [Prior(p.position_m) for p in camp.positions]
+    priors = camp.priors()
     truth = [p.matrix for p in camp.positions]
     reg = register_clouds(clouds, priors=priors, names=[p.name for p in camp.positions], workers=2,
                           settings=RegisterSettings(**settings))

@@ -177,3 +177,27 @@ def test_oriented_normals_tell_a_thin_wall_s_two_faces_apart():
     right = evaluate(b, target, res.pose, 0.04, inlier, source_normals=normals).overlap
     wrong = evaluate(b, target, plain.pose, 0.04, inlier, source_normals=normals).overlap
     assert plain.overlap > 0.8 > right > wrong + 0.1, (plain.overlap, right, wrong)
+
+
+def test_a_taped_height_holds_the_free_height_in_both_solvers():
+    """scan.toml's height_sigma_m: z, which no edge of the grid constrains, is held to it (not to
+    position_sigma_m), in our solver and in GTSAM's; x and y keep position_sigma_m's prior."""
+    from dataclasses import replace
+
+    heads, truth, edges, priors = _loop_graph(1)
+    taped = {k: replace(p, height_sigma_m=0.003) for k, p in priors.items()}
+    assert np.allclose(taped[1].position_sigma, [0.1, 0.1, 0.003])
+    solvers = [solve_graph]
+    try:
+        from lvlgpu.register.gtsam_graph import solve_graph_gtsam
+        solvers.append(solve_graph_gtsam)
+    except ImportError:
+        pass
+    for solve in solvers:
+        sol = solve({k: np.eye(4) for k in truth}, edges, taped, fixed=0)
+        for k in range(1, 30):
+            sm, _ = head_sigmas(sol.covariance[k] / max(1.0, getattr(sol, "variance_factor", 1.0)), heads[k])
+            assert sm[2] == pytest.approx(0.003, rel=0.05), (solve.__name__, k, sm)
+            assert sm[0] < 0.05 and sm[1] < 0.05  # the grid's edges hold x and y
+            moved = sol.poses[k] @ np.r_[heads[k], 1.0]
+            assert moved[2] == pytest.approx(heads[k][2], abs=0.01)

@@ -143,7 +143,7 @@ def test_min_overlap_flag_applies_to_scan_sets():
 
 def _register(c, **kw):
     clouds = [p.points for p in c.positions]
-    priors = [Prior(p.position_m) for p in c.positions]
+    priors = c.priors()
     return register_clouds(clouds, priors=priors, names=[p.name for p in c.positions], workers=2,
                            settings=RegisterSettings(**kw))
 
@@ -359,3 +359,48 @@ def test_edge_on_strays_dropped_a_pilaster_and_a_cavity_wall_kept():
     apart = wall((11.5, 6.0), (11.5, 8.0))              # 50 cm off, parallel: a wall of its own
     kept = _without_edge_on_strays([face, slanted, across, stub, apart], FloorPlanSettings().resolved())
     assert [id(w) for w in kept] == [id(face), id(stub), id(apart)]
+
+
+def _room_walls(noise, seed=0):
+    """A 12 x 8 m room of walls seen from (2, 3, 0): each point off along its ray by noise(D)."""
+    rng = np.random.default_rng(seed)
+    walls = [np.c_[np.full(6000, -2.0), rng.uniform(-3, 5, 6000), rng.uniform(-1, 1, 6000)],
+             np.c_[np.full(6000, 10.0), rng.uniform(-3, 5, 6000), rng.uniform(-1, 1, 6000)],
+             np.c_[rng.uniform(-2, 10, 8000), np.full(8000, -3.0), rng.uniform(-1, 1, 8000)],
+             np.c_[rng.uniform(-2, 10, 8000), np.full(8000, 5.0), rng.uniform(-1, 1, 8000)]]
+    pts = np.vstack(walls)
+    ray = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    d = np.linalg.norm(pts, axis=1)
+    return pts + ray * (noise(d) * rng.standard_normal(len(d)))[:, None] + np.array([2.0, 3.0, 0.0])
+
+
+def test_noise_exponent_is_measured_on_the_scan_itself():
+    """A triangulating head's noise grows as D^2, a time-of-flight scanner's is flat: "auto" range
+    weights tell them apart from the scan's own walls (the office's stations measure 1.6-2.7,
+    the +-45 deg campaigns -1.8 .. 0.3)."""
+    from lvlgpu.register.icp import NOISE_EXPONENT_MIN, Target
+
+    view = (2.0, 3.0, 0.0)
+    head = _room_walls(lambda d: 0.0008 * d ** 2)
+    flat = _room_walls(lambda d: np.full_like(d, 0.004))
+    t_head = Target.build(head, normal_voxel_m=0.2, viewpoint=view, range_weight="auto")
+    t_flat = Target.build(flat, normal_voxel_m=0.2, viewpoint=view, range_weight="auto")
+    assert t_head.noise_exponent == pytest.approx(2.0, abs=0.4)
+    assert abs(t_flat.noise_exponent) < 0.5 < NOISE_EXPONENT_MIN
+    assert t_flat.weights is None
+    # weighed by its own exponent: (D_median / D)^(2 b), clipped
+    d = np.linalg.norm(t_head.points - np.asarray(view), axis=1)
+    b = min(t_head.noise_exponent, 3.0)
+    assert np.allclose(t_head.weights, np.clip((np.median(d) / d) ** (2 * b), 0.01, 4.0))
+    # no viewpoint, no ranges: nothing measured, nothing weighed
+    bare = Target.build(head, normal_voxel_m=0.2, range_weight="auto")
+    assert bare.weights is None and bare.noise_exponent is None
+
+
+def test_range_weight_setting_is_checked():
+    from lvlgpu.errors import InputError
+    from lvlgpu.register import RegisterSettings
+
+    assert RegisterSettings().range_weight == "auto"
+    with pytest.raises(InputError, match="range_weight"):
+        RegisterSettings(range_weight="sometimes")

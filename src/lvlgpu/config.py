@@ -166,8 +166,9 @@ class ScanConfig:
 
     position_sigma_m and heading_sigma_deg are the 1-sigma errors of position_m and of the
     heading (start_angle_deg) as measured, tilt_sigma_deg that of the head's levelling (the cloud
-    takes the head axis as vertical): registration holds the pose there where no overlap
-    constrains it (docs/registration.md).
+    takes the head axis as vertical), height_sigma_m that of the head's height alone where it is
+    measured better than its place (a tripod's height taped to a few mm; None: position_sigma_m):
+    registration holds the pose there where no overlap constrains it (docs/registration.md).
     """
 
     steps: int
@@ -181,6 +182,7 @@ class ScanConfig:
     heading_sigma_deg: float = 5.0
     tilt_sigma_deg: float = 1.0
     turn: str = "ccw"
+    height_sigma_m: float | None = None
 
     def __post_init__(self):
         check_turn(self.turn, key="scan.turn")
@@ -200,6 +202,8 @@ class ScanConfig:
         _require_number(self.position_sigma_m, "scan.position_sigma_m", positive=True)
         _require_number(self.heading_sigma_deg, "scan.heading_sigma_deg", positive=True)
         _require_number(self.tilt_sigma_deg, "scan.tilt_sigma_deg", positive=True)
+        if self.height_sigma_m is not None:
+            _require_number(self.height_sigma_m, "scan.height_sigma_m", positive=True)
 
     @property
     def turn_sign(self) -> int:
@@ -434,7 +438,8 @@ class ScanSetConfig:
         d["scan"]["position_m"] = list(d["scan"]["position_m"])
         for key, default in (("mount", "head"), ("working_radius_m", None), ("working_height_m", None),
                              *((k, ScanConfig.__dataclass_fields__[k].default)
-                               for k in ("position_sigma_m", "heading_sigma_deg", "tilt_sigma_deg"))):
+                               for k in ("position_sigma_m", "heading_sigma_deg", "tilt_sigma_deg",
+                                         "height_sigma_m"))):
             if d["scan"][key] == default:  # written only where not the default: a head's scan.toml stays as it was
                 del d["scan"][key]
         if self.calibration is not None:

@@ -78,7 +78,8 @@ def load_input(p: str, *, cloud_settings: CloudSettings | None = None, progress=
             # table is a pose nothing measured, so it registers as a cloud file does (no prior)
             return [PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan),
                                scan=scan_of(cloud.extra), posed=False)]
-        prior = Prior(tuple(sc.position_m), sc.position_sigma_m, sc.heading_sigma_deg, sc.tilt_sigma_deg)
+        prior = Prior(tuple(sc.position_m), sc.position_sigma_m, sc.heading_sigma_deg, sc.tilt_sigma_deg,
+                      sc.height_sigma_m)
         return [PlaceInput(str(p), "scanset", np.asarray(cloud.points), cloud.colors, len(scan), prior=prior,
                            scan=scan_of(cloud.extra))]
     if Path(p).suffix.lower() == ".e57":

@@ -66,7 +66,7 @@ def solve_graph_gtsam(poses: dict[int, np.ndarray], edges: list[Edge], priors: d
             continue
         b = np.eye(6)
         b[3:, :3] = skew(p.position_m)
-        cov = b @ np.diag(np.r_[p.rotation_sigma_rad ** 2, [p.sigma_m ** 2] * 3]) @ b.T
+        cov = b @ np.diag(np.r_[p.rotation_sigma_rad ** 2, p.position_sigma ** 2]) @ b.T
         graph.add(gtsam.PriorFactorPose3(k, gtsam.Pose3(np.eye(4)), gtsam.noiseModel.Gaussian.Covariance(cov)))
     if fixed is not None and fixed in poses:
         graph.add(gtsam.NonlinearEqualityPose3(fixed, gtsam.Pose3(np.asarray(poses[fixed], np.float64))))

@@ -30,6 +30,12 @@ ICP_METHODS = ("auto", "numpy", "small_gicp")
 # blended normals) is not
 NORMAL_AGREE_DEG = 60.0
 MIN_PLANARITY = 0.3  # points on a line or in a blob give no trustworthy normal
+# a scan whose measured noise grows at least this fast with range (sigma ~ D^b) is weighed by it:
+# a triangulating head's depth error grows as D^2 (b = 2: 1.7-2.4 measured on the test scanner's
+# office stations); a time-of-flight scanner's, or the simulator's constant 2 mm, is flat (b -1.5
+# .. 0.4 measured on the +-45 deg campaigns: near furniture and edges make the near bins rougher)
+NOISE_EXPONENT_MIN = 1.0
+NOISE_EXPONENT_MAX = 3.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -46,10 +52,11 @@ class Target:
     coarse_tree: object = None
     oriented: bool = False  # the normals point towards the sensor (a viewpoint was given)
     weights: np.ndarray | None = None  # per point, 1 / its range noise's variance (relative), or None
+    noise_exponent: float | None = None  # b in sigma ~ D^b as measured (range_weight="auto"), or None
 
     @classmethod
     def build(cls, points: np.ndarray, *, normal_voxel_m: float, k: int = 16, viewpoint=None,
-              range_weight: bool = False) -> "Target":
+              range_weight: bool | str = False) -> "Target":
         """Normals by PCA on the cloud sampled at ``normal_voxel_m``, each point taking its nearest.
 
         A rotary scan is a fan of dense vertical lines a few degrees apart: the nearest neighbours
@@ -63,7 +70,9 @@ class Target:
         range squared (D^2 / (h f) per pixel of stripe), so each point weighs (D_median / D)^4 in
         the ICP's normal equations and its information (clipped to 0.01 .. 4): a corridor's far
         end walls, 5-10 m off and 2-7 cm noisy, no longer hold its length and tilt as firmly as
-        the near side walls hold the rest.
+        the near side walls hold the rest. ``"auto"``: the growth is measured on the scan itself
+        (:func:`noise_exponent`); a scan whose noise grows as D^b with b >= NOISE_EXPONENT_MIN
+        weighs (D_median / D)^(2 b), any other is unweighted.
         """
         from scipy.spatial import cKDTree
 
@@ -80,12 +89,19 @@ class Target:
         if keep.sum() >= 3 and not keep.all():
             pts, normals = pts[keep], normals[keep]
             tree = cKDTree(pts)
-        weights = None
+        weights, exponent = None, None
         if range_weight and viewpoint is not None:
-            rng = np.linalg.norm(pts - np.asarray(viewpoint, np.float64), axis=1)
-            weights = np.clip((np.median(rng) / np.maximum(rng, 1e-3)) ** 4, 0.01, 4.0)
+            if range_weight == "auto":
+                exponent = noise_exponent(np.asarray(points, np.float64), viewpoint, coarse, coarse_normals,
+                                          coarse_planarity, coarse_tree)
+                power = None if exponent is None or exponent < NOISE_EXPONENT_MIN else min(exponent, NOISE_EXPONENT_MAX)
+            else:
+                power = 2.0
+            if power is not None:
+                rng = np.linalg.norm(pts - np.asarray(viewpoint, np.float64), axis=1)
+                weights = np.clip((np.median(rng) / np.maximum(rng, 1e-3)) ** (2.0 * power), 0.01, 4.0)
         return cls(pts, tree, normals, coarse, coarse_planarity, coarse_normals, coarse_tree, viewpoint is not None,
-                   weights)
+                   weights, exponent)
 
     def normals_at(self, points: np.ndarray) -> np.ndarray | None:
         """(N, 3) the oriented normals of points of this same cloud (their nearest coarse cell's),
@@ -97,6 +113,40 @@ class Target:
         planarity = self.coarse_planarity[nearest]
         out[~(planarity > MIN_PLANARITY)] = np.nan
         return out
+
+
+def noise_exponent(points: np.ndarray, viewpoint, coarse: np.ndarray, coarse_normals: np.ndarray,
+                   coarse_planarity: np.ndarray, coarse_tree, *, sample: int = 20_000, bins: int = 8,
+                   seed: int = 0) -> float | None:
+    """How a scan's noise grows with range: b in sigma ~ D^b, measured on its own flat surfaces.
+
+    Each (sampled) point's offset from its coarse cell's plane, along its ray (offset / |cos| of
+    the incidence: a head's error lies along the ray), is its noise; the median offset in
+    ``bins`` range bins (equal counts) against the bins' median range gives b as the slope of a
+    line in log-log (Theil-Sen: a bin of furniture or edges does not tilt it). Cells that are not
+    flat (planarity <= 0.95) or seen within 17 deg of edge-on are left out. None: too few such
+    points (fewer than 50 a bin) or too short a range span to tell.
+    """
+    pts = points[:: max(1, len(points) // sample)]
+    _, near = coarse_tree.query(pts, workers=1)
+    n, c, flat = coarse_normals[near], coarse[near], coarse_planarity[near]
+    ray = pts - np.asarray(viewpoint, np.float64)
+    dist = np.linalg.norm(ray, axis=1)
+    cos = np.abs(np.einsum("ij,ij->i", ray, n)) / np.maximum(dist, 1e-9)
+    ok = (flat > 0.95) & (cos > 0.3) & (dist > 0)
+    if ok.sum() < 50 * bins:
+        return None
+    along = np.abs(np.einsum("ij,ij->i", pts[ok] - c[ok], n[ok])) / cos[ok]
+    dist = dist[ok]
+    order = np.argsort(dist)
+    groups = np.array_split(order, bins)
+    d = np.log([np.median(dist[g]) for g in groups])
+    e = np.log([max(np.median(along[g]), 1e-9) for g in groups])
+    if d[-1] - d[0] < np.log(1.5):
+        return None
+    i, j = np.triu_indices(bins, 1)
+    apart = d[j] - d[i] >= 0.1  # bins at nearly one range give no slope, only noise
+    return float(np.median((e[j] - e[i])[apart] / (d[j] - d[i])[apart]))
 
 
 def orient_towards(normals: np.ndarray, points: np.ndarray, viewpoint) -> np.ndarray:

@@ -74,12 +74,16 @@ class RegisterSettings:
             still moves along them (held at a prior 15 cm off, the jambs would bias the rest).
             Measured on the office (docs/registration.md): 0.05 frees R3's link to the corridor
             too, and its three stations come out 4.5 cm off; not the default.
-        range_weight: weigh a scan set's points by their range noise, (D_median / D)^4, in the
-            ICP and its information (:meth:`Target.build`); which directions are held is still
-            judged on the unweighted matrix. Measured on the office's test-scanner campaigns it
-            halves the worst turn (16 positions 0.230 -> 0.108 deg; 30: 0.457 -> 0.160 deg,
-            42 -> 24 mm), but on the +-45 deg campaigns (constant 2 mm range noise) the share
-            within 2 sigma falls from 100 % to 83 %: off by default (docs/registration.md).
+        range_weight: weigh a scan set's points by their range noise in the ICP and its
+            information (:meth:`Target.build`); which directions are held is still judged on the
+            unweighted matrix. ``"auto"`` (the default): measure how each scan's noise grows with
+            range (:func:`lvlgpu.register.icp.noise_exponent`, sigma ~ D^b) and weigh by
+            (D_median / D)^(2 b) where b >= 1 (a triangulating head: b = 2), else not at all (a
+            time-of-flight scanner's flat noise); True: (D_median / D)^4 always; False: never.
+            Measured (docs/registration.md): on the office's test-scanner campaigns weights halve
+            the worst turn (16 positions 0.230 -> 0.108 deg; 30: 0.457 -> 0.160 deg, 42 ->
+            24 mm); forced on the +-45 deg campaigns (constant 2 mm range noise) the share within
+            2 sigma falls from 100 % to 83 %, which "auto" does not do (b measured -1.5 .. 0.4).
         line_reach: two scan sets' overlap share counts a point within a cell of the other's
             points, not half a cell (a rotary head's lines lie apart: :func:`shared`). Off by
             default: measured on the office, the links it lets in include a corridor pair that
@@ -116,7 +120,7 @@ class RegisterSettings:
     judge: str = "graph"
     line_reach: bool = False
     free_below_posed: float = CONSTRAINED_MIN
-    range_weight: bool = False
+    range_weight: bool | str = "auto"
     icp: str = "auto"
     max_rotation_deg: float = 20.0
     max_shift_m: float = 1.0
@@ -142,6 +146,8 @@ class RegisterSettings:
                 raise InputError(f"must be in [0, 1], got {getattr(self, key)!r}", key=key)
         if self.icp not in ICP_METHODS:
             raise InputError(f"must be one of {', '.join(ICP_METHODS)}, got {self.icp!r}", key="icp")
+        if self.range_weight not in (True, False, "auto"):
+            raise InputError(f"must be true, false or auto, got {self.range_weight!r}", key="range_weight")
         if self.judge not in ("graph", "others"):
             raise InputError(f"must be graph or others, got {self.judge!r}", key="judge")
         if self.graph not in GRAPH_SOLVERS:
@@ -240,7 +246,7 @@ def _planes_of(points: np.ndarray, voxel: float) -> PlaneSet:
 
 
 def prepare(points: np.ndarray, *, has_pose: bool, voxel_m: float, cell_m: float, sample: int,
-            seed: int, icp_points: int = 30_000, viewpoint=None, range_weight: bool = False) -> Prepared:
+            seed: int, icp_points: int = 30_000, viewpoint=None, range_weight: bool | str = False) -> Prepared:
     """Sample a cloud, find its planes, build its ICP target (normals towards ``viewpoint``, the
     sensor origin in the cloud's frame, where given)."""
     ds = voxel_downsample(points, voxel_m)
@@ -542,7 +548,7 @@ def scale_length(clouds: list[np.ndarray], priors: list) -> float:
 
 def _prior_scale(prior: Prior) -> np.ndarray:
     """The prior's 1-sigma per axis (AXES order: rx, ry, rz in deg; x, y, z in m)."""
-    return np.r_[np.degrees(prior.rotation_sigma_rad), [prior.sigma_m] * 3]
+    return np.r_[np.degrees(prior.rotation_sigma_rad), prior.position_sigma]
 
 
 def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = None,

@@ -9,8 +9,8 @@ Two kinds of factor, each a whitened 6-vector:
   direction the overlap leaves free H_ij is zero (:mod:`lvlgpu.register.degeneracy`), so the
   edge says nothing there;
 - a **prior** on node k: scan.toml's pose, X_k = I, with the head position P_k known to
-  ``sigma_m`` and the rotation to ``sigma_rad`` (tilt, tilt, heading):
-  ``[vec(R_k) / sigma_rad, (X_k P_k - P_k) / sigma_m]``.
+  ``sigma_m`` (its height to ``height_sigma_m`` where given) and the rotation to ``sigma_rad``
+  (tilt, tilt, heading): ``[vec(R_k) / sigma_rad, (X_k P_k - P_k) / sigma_xyz]``.
 
 :func:`solve_graph` minimises the sum of squares by Levenberg-Marquardt (analytic first-order
 Jacobians, each factor touching one or two nodes; a dense normal matrix: a building has at most
@@ -56,12 +56,20 @@ class Edge:
 @dataclass(frozen=True)
 class Prior:
     """A node's prior: X = I, the head at ``position_m`` (site frame) within ``sigma_m``, the heading
-    within ``sigma_deg`` and the tilt (about x and y) within ``tilt_deg`` (a levelled head)."""
+    within ``sigma_deg`` and the tilt (about x and y) within ``tilt_deg`` (a levelled head); the
+    height within ``height_sigma_m`` where given (a tripod's height taped), else ``sigma_m``."""
 
     position_m: tuple[float, float, float]
     sigma_m: float = 0.10
     sigma_deg: float = 5.0
     tilt_deg: float = 1.0
+    height_sigma_m: float | None = None
+
+    @property
+    def position_sigma(self) -> np.ndarray:
+        """(3,) m along x, y, z."""
+        return np.array([self.sigma_m, self.sigma_m, self.sigma_m if self.height_sigma_m is None
+                         else self.height_sigma_m])
 
     @property
     def rotation_sigma_rad(self) -> np.ndarray:
@@ -156,7 +164,7 @@ def prior_error(p: Prior, x: np.ndarray) -> np.ndarray:
     """[vec(R) / sigma_rad, (X P - P) / sigma_m]: whitened."""
     pos = np.asarray(p.position_m, np.float64)
     moved = x[:3, :3] @ pos + x[:3, 3] - pos
-    return np.concatenate([vector_from_rotation(x[:3, :3]) / p.rotation_sigma_rad, moved / p.sigma_m])
+    return np.concatenate([vector_from_rotation(x[:3, :3]) / p.rotation_sigma_rad, moved / p.position_sigma])
 
 
 @dataclass
@@ -237,8 +245,8 @@ def solve_graph(poses: dict[int, np.ndarray], edges: list[Edge], priors: dict[in
             x = state[k][:3, :3] @ np.asarray(p.position_m, np.float64) + state[k][:3, 3]
             j = np.zeros((6, 6))
             j[:3, :3] = np.diag(1.0 / p.rotation_sigma_rad)
-            j[3:, :3] = -skew(x) / p.sigma_m
-            j[3:, 3:] = np.eye(3) / p.sigma_m
+            j[3:, :3] = -skew(x) / p.position_sigma[:, None]
+            j[3:, 3:] = np.diag(1.0 / p.position_sigma)
             add(h, g, [(col[k], j)], prior_error(p, state[k]))
         return h, g
 

@@ -540,6 +540,10 @@ def _slab_hit(origin, direction, lo, hi):
 # Campaigns
 
 
+# a tripod's height taped from the mark: what a surveyor's scan.toml states where it is exact
+TAPED_HEIGHT_SIGMA_M = 0.003
+
+
 @dataclass(frozen=True, eq=False)
 class CampaignPosition:
     """One tripod position: its cloud as its scan.toml places it, its nominal and true poses.
@@ -581,6 +585,19 @@ class Campaign:
     building: Building
     positions: tuple[CampaignPosition, ...]
     settings: dict = field(default_factory=dict)
+
+    def priors(self) -> list:
+        """What each position's scan.toml says of its pose (:class:`~lvlgpu.register.posegraph.Prior`,
+        the default sigmas), with the height known to a tape's TAPED_HEIGHT_SIGMA_M where the
+        campaign's heights are exact (a line scanner's: ``height_error_m`` 0)."""
+        from lvlgpu.register.posegraph import Prior
+
+        return [Prior(p.position_m, height_sigma_m=self.height_sigma_m) for p in self.positions]
+
+    @property
+    def height_sigma_m(self) -> float | None:
+        """scan.toml's height_sigma_m: TAPED_HEIGHT_SIGMA_M where the heights are exact, else None."""
+        return TAPED_HEIGHT_SIGMA_M if self.settings.get("height_error_m", 1.0) == 0 else None
 
     @property
     def truth(self) -> dict:
@@ -942,7 +959,8 @@ def write_campaign(campaign: Campaign, out_dir, *, frames: tuple[int, int, int] 
         for k, p in enumerate(campaign.positions):
             folder = tmp / p.name
             folder.mkdir()
-            scan = dataclasses.replace(base.scan, position_m=p.position_m, start_angle_deg=p.start_angle_deg)
+            scan = dataclasses.replace(base.scan, position_m=p.position_m, start_angle_deg=p.start_angle_deg,
+                                       height_sigma_m=campaign.height_sigma_m)
             nominal = ScanSetConfig(camera=base.camera, laser=base.laser, scan=scan)
             if frames is not None:
                 true = ScanSetConfig(camera=base.camera, laser=base.laser, scan=dataclasses.replace(
