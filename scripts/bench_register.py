@@ -25,6 +25,7 @@ import argparse
 import json
 import statistics
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -171,14 +172,20 @@ def bench_building(args) -> dict:
                "points_per_position": float(np.mean([len(c) for c in clouds])), **building_figures(clouds, priors,
                                                                                                     truth, reg),
                **site_figures(camp, reg)}
-        if args.scanner != "dense":
-            # issue 29's settings on the same campaign, one run each: the judge (each link against
-            # the others, weak directions released) and the range weights
-            for name, settings in (("judge_others", RegisterSettings(judge="others", weak_constraint=0.05,
-                                                                     min_overlap_posed=0.05)),
-                                   ("range_weight", RegisterSettings(range_weight=True))):
+        if args.scanner != "dense" and not args.defaults_only:
+            # what each of issue 29's defaults brings, one left out at a time on the same campaign
+            # (one run each): the flat-cell normals (0.3: before), the measured range weights, the
+            # taped heights; and the judge that was tried and is not the default
+            untaped = [replace(p, height_sigma_m=None) for p in priors]
+            for name, settings, these in (
+                    ("blended_normals", RegisterSettings(min_planarity=0.3), priors),
+                    ("no_range_weight", RegisterSettings(range_weight=False), priors),
+                    ("untaped_height", RegisterSettings(), untaped),
+                    ("before_issue_29", RegisterSettings(min_planarity=0.3, range_weight=False), untaped),
+                    ("judge_others", RegisterSettings(judge="others", weak_constraint=0.05,
+                                                      min_overlap_posed=0.05), priors)):
                 t = time.perf_counter()
-                other = register_clouds(clouds, priors=priors, workers=args.workers, settings=settings)
+                other = register_clouds(clouds, priors=these, workers=args.workers, settings=settings)
                 row[name] = {"wall_s": time.perf_counter() - t, **site_figures(camp, other)}
         report["runs"].append(row)
         print(json.dumps(row), flush=True)
@@ -250,6 +257,8 @@ def main() -> None:
     ap.add_argument("--scanner", choices=("dense", "test", "paper"), default="dense",
                     help="--building: dense (today's +-45 deg campaigns) or issue 29's office scanned by the test "
                          "or the paper scanner's lines (then --sizes 16,30)")
+    ap.add_argument("--defaults-only", action="store_true",
+                    help="--building with a line scanner: skip the runs that leave one default out")
     ap.add_argument("--row-step", type=int, default=1, help="--building with a line scanner: every N-th row")
     ap.add_argument("--graph", action="store_true", help="time the pose graph alone: ours vs GTSAM")
     args = ap.parse_args()

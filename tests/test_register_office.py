@@ -404,3 +404,35 @@ def test_range_weight_setting_is_checked():
     assert RegisterSettings().range_weight == "auto"
     with pytest.raises(InputError, match="range_weight"):
         RegisterSettings(range_weight="sometimes")
+    assert RegisterSettings().min_planarity == 0.9
+    with pytest.raises(InputError, match="min_planarity"):
+        RegisterSettings(min_planarity=1.5)
+
+
+def test_target_normals_are_never_a_corners_blend():
+    """At a corner or a jamb a coarse cell straddles two faces; its PCA normal is a blend of
+    theirs (up to 45 deg off both at a right angle). The cells that bend most are left out of the
+    ICP target (their residuals pulled a corridor pair 27 mm along the corridor): the normals kept
+    are the faces' but for a few within 15 deg."""
+    from lvlgpu.register.geometry import estimate_normals, voxel_downsample
+    from lvlgpu.register.icp import Target
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(1)
+    east = np.c_[np.full(20000, 3.0), rng.uniform(-2, 2, 20000), rng.uniform(-1, 1, 20000)]   # x = 3
+    north = np.c_[rng.uniform(-2, 3, 20000), np.full(20000, 2.0), rng.uniform(-1, 1, 20000)]  # y = 2
+    pts = np.vstack([east, north]) + rng.normal(0, 0.002, (40000, 3))
+
+    def off_deg(normals):
+        return np.degrees(np.arccos(np.clip(np.max(np.abs(normals[:, :2]), axis=1), -1, 1)))
+
+    t = Target.build(pts, normal_voxel_m=0.2, viewpoint=(0.0, 0.0, 0.0))
+    kept = off_deg(t.normals)
+    assert kept.max() < 15.0
+    assert len(t.points) > 0.85 * len(pts)           # only the corner's strip is left out
+    # every cell with a normal (the old 0.3): the corner's blends reach 30 deg and beyond
+    coarse = voxel_downsample(pts, 0.2)
+    normals, planarity = estimate_normals(coarse, cKDTree(coarse))
+    every = off_deg(normals[planarity > 0.3])
+    assert every.max() > 30.0
+    assert np.mean(kept > 5.0) < 0.5 * np.mean(every > 5.0)

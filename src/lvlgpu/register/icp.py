@@ -29,7 +29,14 @@ ICP_METHODS = ("auto", "numpy", "small_gicp")
 # told apart; a surface seen from two sides of its normal (a few degrees of normal noise, a corner's
 # blended normals) is not
 NORMAL_AGREE_DEG = 60.0
-MIN_PLANARITY = 0.3  # points on a line or in a blob give no trustworthy normal
+# a target point takes its coarse cell's normal only where the cell is flat: at an edge, a corner
+# or a door's jamb (planarity below 0.9) the normal is a blend of the faces', and its residuals
+# pull the very directions few surfaces hold. Measured on the office's test-scanner campaigns
+# (docs/registration.md): with 0.3, a corridor pair slid 27 mm along the corridor, pulled by the
+# jamb cells of a passage, and the 30 stations came out 21 mm off, 79 % within 2 sigma; with 0.9,
+# 5.4 mm and 100 %. Such points are left out of the target, and a source point there has no
+# normal (it passes the normal check)
+MIN_PLANARITY = 0.9
 # a scan whose measured noise grows at least this fast with range (sigma ~ D^b) is weighed by it:
 # a triangulating head's depth error grows as D^2 (b = 2: 1.7-2.4 measured on the test scanner's
 # office stations); a time-of-flight scanner's, or the simulator's constant 2 mm, is flat (b -1.5
@@ -53,10 +60,11 @@ class Target:
     oriented: bool = False  # the normals point towards the sensor (a viewpoint was given)
     weights: np.ndarray | None = None  # per point, 1 / its range noise's variance (relative), or None
     noise_exponent: float | None = None  # b in sigma ~ D^b as measured (range_weight="auto"), or None
+    min_planarity: float = MIN_PLANARITY  # a coarse cell this flat or less gives no normal
 
     @classmethod
     def build(cls, points: np.ndarray, *, normal_voxel_m: float, k: int = 16, viewpoint=None,
-              range_weight: bool | str = False) -> "Target":
+              range_weight: bool | str = False, min_planarity: float = MIN_PLANARITY) -> "Target":
         """Normals by PCA on the cloud sampled at ``normal_voxel_m``, each point taking its nearest.
 
         A rotary scan is a fan of dense vertical lines a few degrees apart: the nearest neighbours
@@ -85,7 +93,7 @@ class Target:
         _, nearest = coarse_tree.query(pts, workers=-1)
         normals, planarity = coarse_normals[nearest], coarse_planarity[nearest]
         tree = cKDTree(pts)
-        keep = planarity > MIN_PLANARITY
+        keep = planarity > min_planarity
         if keep.sum() >= 3 and not keep.all():
             pts, normals = pts[keep], normals[keep]
             tree = cKDTree(pts)
@@ -101,7 +109,7 @@ class Target:
                 rng = np.linalg.norm(pts - np.asarray(viewpoint, np.float64), axis=1)
                 weights = np.clip((np.median(rng) / np.maximum(rng, 1e-3)) ** (2.0 * power), 0.01, 4.0)
         return cls(pts, tree, normals, coarse, coarse_planarity, coarse_normals, coarse_tree, viewpoint is not None,
-                   weights, exponent)
+                   weights, exponent, min_planarity)
 
     def normals_at(self, points: np.ndarray) -> np.ndarray | None:
         """(N, 3) the oriented normals of points of this same cloud (their nearest coarse cell's),
@@ -111,7 +119,7 @@ class Target:
         _, nearest = self.coarse_tree.query(np.asarray(points, np.float64), workers=-1)
         out = self.coarse_normals[nearest].copy()
         planarity = self.coarse_planarity[nearest]
-        out[~(planarity > MIN_PLANARITY)] = np.nan
+        out[~(planarity > self.min_planarity)] = np.nan
         return out
 
 

@@ -34,7 +34,7 @@ from lvlgpu.errors import BackendUnavailable, InputError
 from lvlgpu.register.coarse import PlaneSet, coarse_candidates
 from lvlgpu.register.geometry import (apply_pose, cloud_diagonal, invert_pose, rotation_angle_deg, voxel_downsample,
                                      voxel_keys)
-from lvlgpu.register.icp import ICP_METHODS, Target, evaluate, point_to_plane_icp
+from lvlgpu.register.icp import ICP_METHODS, MIN_PLANARITY, Target, evaluate, point_to_plane_icp
 from lvlgpu.register.degeneracy import (AXES, CONSTRAINED_MIN, WORDS, analyse, describe_free, is_rotation, release,
                                        residual_components, spread)
 from lvlgpu.register.posegraph import (Edge, Prior, components, edge_residual, head_sigmas, solve_graph,
@@ -84,6 +84,10 @@ class RegisterSettings:
             the worst turn (16 positions 0.230 -> 0.108 deg; 30: 0.457 -> 0.160 deg, 42 ->
             24 mm); forced on the +-45 deg campaigns (constant 2 mm range noise) the share within
             2 sigma falls from 100 % to 83 %, which "auto" does not do (b measured -1.5 .. 0.4).
+        min_planarity: a coarse cell of an ICP target this flat or less (1 - 3 lambda_min / sum)
+            gives no normal and its points are left out (:data:`lvlgpu.register.icp.MIN_PLANARITY`,
+            0.9: an edge's, a corner's or a jamb's normal is a blend of its faces'; 0.3 before
+            issue 29, measured against it in docs/registration.md).
         line_reach: two scan sets' overlap share counts a point within a cell of the other's
             points, not half a cell (a rotary head's lines lie apart: :func:`shared`). Off by
             default: measured on the office, the links it lets in include a corridor pair that
@@ -121,6 +125,7 @@ class RegisterSettings:
     line_reach: bool = False
     free_below_posed: float = CONSTRAINED_MIN
     range_weight: bool | str = "auto"
+    min_planarity: float = MIN_PLANARITY
     icp: str = "auto"
     max_rotation_deg: float = 20.0
     max_shift_m: float = 1.0
@@ -146,6 +151,8 @@ class RegisterSettings:
                 raise InputError(f"must be in [0, 1], got {getattr(self, key)!r}", key=key)
         if self.icp not in ICP_METHODS:
             raise InputError(f"must be one of {', '.join(ICP_METHODS)}, got {self.icp!r}", key="icp")
+        if not (isinstance(self.min_planarity, (int, float)) and 0 <= self.min_planarity < 1):
+            raise InputError(f"must be a number in [0, 1), got {self.min_planarity!r}", key="min_planarity")
         if self.range_weight not in (True, False, "auto"):
             raise InputError(f"must be true, false or auto, got {self.range_weight!r}", key="range_weight")
         if self.judge not in ("graph", "others"):
@@ -246,7 +253,8 @@ def _planes_of(points: np.ndarray, voxel: float) -> PlaneSet:
 
 
 def prepare(points: np.ndarray, *, has_pose: bool, voxel_m: float, cell_m: float, sample: int,
-            seed: int, icp_points: int = 30_000, viewpoint=None, range_weight: bool | str = False) -> Prepared:
+            seed: int, icp_points: int = 30_000, viewpoint=None, range_weight: bool | str = False,
+            min_planarity: float = MIN_PLANARITY) -> Prepared:
     """Sample a cloud, find its planes, build its ICP target (normals towards ``viewpoint``, the
     sensor origin in the cloud's frame, where given)."""
     ds = voxel_downsample(points, voxel_m)
@@ -256,7 +264,8 @@ def prepare(points: np.ndarray, *, has_pose: bool, voxel_m: float, cell_m: float
     from scipy.spatial import cKDTree
 
     order = rng.permutation(len(ds))
-    target = Target.build(ds, normal_voxel_m=cell_m, viewpoint=viewpoint, range_weight=range_weight)
+    target = Target.build(ds, normal_voxel_m=cell_m, viewpoint=viewpoint, range_weight=range_weight,
+                          min_planarity=min_planarity)
     edges = edge_points(target)
     picked, moved = ds[order[:sample]], ds[order[:icp_points]]
     return Prepared(ds, target, _planes_of(ds, voxel_m), picked, has_pose, moved, edges,
@@ -597,7 +606,8 @@ def register_clouds(clouds: list[np.ndarray], *, has_pose: list[bool] | None = N
                   for k in range(n)]
     tasks = [(np.asarray(c, np.float64), {"has_pose": p, "voxel_m": voxel, "cell_m": cell, "sample": settings.sample,
                                           "seed": settings.seed + k, "icp_points": settings.icp_points,
-                                          "viewpoint": viewpoints[k], "range_weight": settings.range_weight})
+                                          "viewpoint": viewpoints[k], "range_weight": settings.range_weight,
+                                          "min_planarity": settings.min_planarity})
              for k, (c, p) in enumerate(zip(clouds, has_pose))]
     prepared = _map(_prepare_task, tasks, workers=workers, client=client)
     timings["prepare_s"] = time.perf_counter() - t
