@@ -84,11 +84,13 @@ def test_building_without_the_loop_drifts(building):
     rot_open, err_open = _errors([open_graph["poses"][k] for k in range(N)], priors, truth)
     rot_loop, err_loop = _errors(reg.poses, priors, truth)
     drift, closed = np.linalg.norm(err_open, axis=1).max(), np.linalg.norm(err_loop, axis=1).max()
-    # the heading drifts along the chain (measured: 0.025 deg against 0.018 deg with the loop at this
-    # size; 0.070 against 0.021 deg at 90 k points; positions 4.3 mm against 3.5 mm, the priors
-    # bounding them)
+    # the heading drifts along the chain (measured: 0.0119 deg against 0.0079 deg with the loop at
+    # this size, 0.0066 against 0.0033 deg on average). Since the ICP takes normals from flat cells
+    # only (issue 29) the chain's positions no longer drift measurably at 30 positions (1.0 mm on
+    # average open, 1.2 mm closed; the worst 2.9 and 3.0 mm): the priors and the chain hold them
     assert rot_open.max() > 1.25 * rot_loop.max(), (rot_open.max(), rot_loop.max())
-    assert drift >= closed, (drift, closed)
+    assert rot_open.mean() > 1.5 * rot_loop.mean(), (rot_open.mean(), rot_loop.mean())
+    assert drift < 0.01 and closed < 0.01, (drift, closed)
     # registration.json states it without the truth: how far the loops move the positions
     check = reg.loop_check
     assert check is not None and check["loop_links"]
