@@ -985,7 +985,10 @@ def campaign_errors(campaign: Campaign, poses: list, sigma_m: list | None = None
     Returns:
         {"rot_deg": (n,), "head_m": (n,) (NaN where left out), "motion": (4, 4) the motion removed,
         "within_2_sigma": share of the placed positions other than 0 whose head error lies within
-        2 ``sigma_m`` on every axis (None without sigma_m)}.
+        2 ``sigma_m`` on every axis (None without sigma_m)}. sigma_m is registration.json's: the
+        1-sigma with the reference held, so this share is counted in the reference's frame (the
+        truth's ``matrix``), not after the site's motion, which moves the reference too (on the
+        paper scanner's 30 positions by 3.5 mm, against sigmas of 1.2 mm beside the reference).
     """
     from lvlgpu.register.geometry import rotation_angle_deg
 
@@ -1010,7 +1013,8 @@ def campaign_errors(campaign: Campaign, poses: list, sigma_m: list | None = None
         err = (m @ heads[k] - t @ heads[k])[:3]
         dist[k] = float(np.linalg.norm(err))
         if sigma_m is not None and k and sigma_m[k] is not None:
-            inside.append(bool(np.all(np.abs(err) <= 2 * np.asarray(sigma_m[k], float) + 1e-4)))
+            held = (poses[k] @ heads[k] - t @ heads[k])[:3]  # the reference held, as sigma_m is
+            inside.append(bool(np.all(np.abs(held) <= 2 * np.asarray(sigma_m[k], float) + 1e-4)))
     return {"rot_deg": rot, "head_m": dist, "motion": motion,
             "within_2_sigma": float(np.mean(inside)) if inside else None}
 
