@@ -143,7 +143,7 @@ def test_min_overlap_flag_applies_to_scan_sets():
 
 def _register(c, **kw):
     clouds = [p.points for p in c.positions]
-    priors = [Prior(p.position_m) for p in c.positions]
+    priors = c.priors()
     return register_clouds(clouds, priors=priors, names=[p.name for p in c.positions], workers=2,
                            settings=RegisterSettings(**kw))
 
@@ -177,6 +177,21 @@ def test_sixteen_positions_at_the_test_scanners_geometry(office16_full, office16
     assert np.nanmax(e["head_m"]) <= 0.03, e["head_m"]
     assert np.nanmax(e["rot_deg"]) <= 0.25, e["rot_deg"]
     assert _surface_distance(office16_full, reg) <= 0.005
+
+
+@pytest.mark.slow
+def test_thirty_positions_at_the_test_scanners_geometry():
+    """The issue's 30 stations (5 in doorways, 16 in rooms, 9 in the corridor) at the test
+    scanner's full lines, heights taped: one part, every pose within 0.2 deg and 2 cm of the truth
+    after the site's motion, at least 90 % of the positions within 2 sigma (measured: 0.117 deg,
+    5.4 mm, 100 %; with the blended normals of before, 21 mm and 79 %)."""
+    c = simulate_campaign(30, seed=0, scanner="test")
+    reg = _register(c)
+    assert reg.failed == [] and len(reg.parts) == 1
+    e = campaign_errors(c, reg.poses, reg.sigma_m)
+    assert np.nanmax(e["rot_deg"]) <= 0.2, e["rot_deg"]
+    assert np.nanmax(e["head_m"]) <= 0.02, e["head_m"]
+    assert e["within_2_sigma"] >= 0.9
 
 
 @pytest.mark.slow
@@ -359,3 +374,80 @@ def test_edge_on_strays_dropped_a_pilaster_and_a_cavity_wall_kept():
     apart = wall((11.5, 6.0), (11.5, 8.0))              # 50 cm off, parallel: a wall of its own
     kept = _without_edge_on_strays([face, slanted, across, stub, apart], FloorPlanSettings().resolved())
     assert [id(w) for w in kept] == [id(face), id(stub), id(apart)]
+
+
+def _room_walls(noise, seed=0):
+    """A 12 x 8 m room of walls seen from (2, 3, 0): each point off along its ray by noise(D)."""
+    rng = np.random.default_rng(seed)
+    walls = [np.c_[np.full(6000, -2.0), rng.uniform(-3, 5, 6000), rng.uniform(-1, 1, 6000)],
+             np.c_[np.full(6000, 10.0), rng.uniform(-3, 5, 6000), rng.uniform(-1, 1, 6000)],
+             np.c_[rng.uniform(-2, 10, 8000), np.full(8000, -3.0), rng.uniform(-1, 1, 8000)],
+             np.c_[rng.uniform(-2, 10, 8000), np.full(8000, 5.0), rng.uniform(-1, 1, 8000)]]
+    pts = np.vstack(walls)
+    ray = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    d = np.linalg.norm(pts, axis=1)
+    return pts + ray * (noise(d) * rng.standard_normal(len(d)))[:, None] + np.array([2.0, 3.0, 0.0])
+
+
+def test_noise_exponent_is_measured_on_the_scan_itself():
+    """A triangulating head's noise grows as D^2, a time-of-flight scanner's is flat: "auto" range
+    weights tell them apart from the scan's own walls (the office's stations measure 1.6-2.7,
+    the +-45 deg campaigns -1.8 .. 0.3)."""
+    from lvlgpu.register.icp import NOISE_EXPONENT_MIN, Target
+
+    view = (2.0, 3.0, 0.0)
+    head = _room_walls(lambda d: 0.0008 * d ** 2)
+    flat = _room_walls(lambda d: np.full_like(d, 0.004))
+    t_head = Target.build(head, normal_voxel_m=0.2, viewpoint=view, range_weight="auto")
+    t_flat = Target.build(flat, normal_voxel_m=0.2, viewpoint=view, range_weight="auto")
+    assert t_head.noise_exponent == pytest.approx(2.0, abs=0.4)
+    assert abs(t_flat.noise_exponent) < 0.5 < NOISE_EXPONENT_MIN
+    assert t_flat.weights is None
+    # weighed by its own exponent: (D_median / D)^(2 b), clipped
+    d = np.linalg.norm(t_head.points - np.asarray(view), axis=1)
+    b = min(t_head.noise_exponent, 3.0)
+    assert np.allclose(t_head.weights, np.clip((np.median(d) / d) ** (2 * b), 0.01, 4.0))
+    # no viewpoint, no ranges: nothing measured, nothing weighed
+    bare = Target.build(head, normal_voxel_m=0.2, range_weight="auto")
+    assert bare.weights is None and bare.noise_exponent is None
+
+
+def test_range_weight_setting_is_checked():
+    from lvlgpu.errors import InputError
+    from lvlgpu.register import RegisterSettings
+
+    assert RegisterSettings().range_weight == "auto"
+    with pytest.raises(InputError, match="range_weight"):
+        RegisterSettings(range_weight="sometimes")
+    assert RegisterSettings().min_planarity == 0.9
+    with pytest.raises(InputError, match="min_planarity"):
+        RegisterSettings(min_planarity=1.5)
+
+
+def test_target_normals_are_never_a_corners_blend():
+    """At a corner or a jamb a coarse cell straddles two faces; its PCA normal is a blend of
+    theirs (up to 45 deg off both at a right angle). The cells that bend most are left out of the
+    ICP target (their residuals pulled a corridor pair 27 mm along the corridor): the normals kept
+    are the faces' but for a few within 15 deg."""
+    from lvlgpu.register.geometry import estimate_normals, voxel_downsample
+    from lvlgpu.register.icp import Target
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(1)
+    east = np.c_[np.full(20000, 3.0), rng.uniform(-2, 2, 20000), rng.uniform(-1, 1, 20000)]   # x = 3
+    north = np.c_[rng.uniform(-2, 3, 20000), np.full(20000, 2.0), rng.uniform(-1, 1, 20000)]  # y = 2
+    pts = np.vstack([east, north]) + rng.normal(0, 0.002, (40000, 3))
+
+    def off_deg(normals):
+        return np.degrees(np.arccos(np.clip(np.max(np.abs(normals[:, :2]), axis=1), -1, 1)))
+
+    t = Target.build(pts, normal_voxel_m=0.2, viewpoint=(0.0, 0.0, 0.0))
+    kept = off_deg(t.normals)
+    assert kept.max() < 15.0
+    assert len(t.points) > 0.85 * len(pts)           # only the corner's strip is left out
+    # every cell with a normal (the old 0.3): the corner's blends reach 30 deg and beyond
+    coarse = voxel_downsample(pts, 0.2)
+    normals, planarity = estimate_normals(coarse, cKDTree(coarse))
+    every = off_deg(normals[planarity > 0.3])
+    assert every.max() > 30.0
+    assert np.mean(kept > 5.0) < 0.5 * np.mean(every > 5.0)

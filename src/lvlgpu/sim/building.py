@@ -540,6 +540,10 @@ def _slab_hit(origin, direction, lo, hi):
 # Campaigns
 
 
+# a tripod's height taped from the mark: what a surveyor's scan.toml states where it is exact
+TAPED_HEIGHT_SIGMA_M = 0.003
+
+
 @dataclass(frozen=True, eq=False)
 class CampaignPosition:
     """One tripod position: its cloud as its scan.toml places it, its nominal and true poses.
@@ -581,6 +585,19 @@ class Campaign:
     building: Building
     positions: tuple[CampaignPosition, ...]
     settings: dict = field(default_factory=dict)
+
+    def priors(self) -> list:
+        """What each position's scan.toml says of its pose (:class:`~lvlgpu.register.posegraph.Prior`,
+        the default sigmas), with the height known to a tape's TAPED_HEIGHT_SIGMA_M where the
+        campaign's heights are exact (a line scanner's: ``height_error_m`` 0)."""
+        from lvlgpu.register.posegraph import Prior
+
+        return [Prior(p.position_m, height_sigma_m=self.height_sigma_m) for p in self.positions]
+
+    @property
+    def height_sigma_m(self) -> float | None:
+        """scan.toml's height_sigma_m: TAPED_HEIGHT_SIGMA_M where the heights are exact, else None."""
+        return TAPED_HEIGHT_SIGMA_M if self.settings.get("height_error_m", 1.0) == 0 else None
 
     @property
     def truth(self) -> dict:
@@ -942,7 +959,8 @@ def write_campaign(campaign: Campaign, out_dir, *, frames: tuple[int, int, int] 
         for k, p in enumerate(campaign.positions):
             folder = tmp / p.name
             folder.mkdir()
-            scan = dataclasses.replace(base.scan, position_m=p.position_m, start_angle_deg=p.start_angle_deg)
+            scan = dataclasses.replace(base.scan, position_m=p.position_m, start_angle_deg=p.start_angle_deg,
+                                       height_sigma_m=campaign.height_sigma_m)
             nominal = ScanSetConfig(camera=base.camera, laser=base.laser, scan=scan)
             if frames is not None:
                 true = ScanSetConfig(camera=base.camera, laser=base.laser, scan=dataclasses.replace(
@@ -967,7 +985,10 @@ def campaign_errors(campaign: Campaign, poses: list, sigma_m: list | None = None
     Returns:
         {"rot_deg": (n,), "head_m": (n,) (NaN where left out), "motion": (4, 4) the motion removed,
         "within_2_sigma": share of the placed positions other than 0 whose head error lies within
-        2 ``sigma_m`` on every axis (None without sigma_m)}.
+        2 ``sigma_m`` on every axis (None without sigma_m)}. sigma_m is registration.json's: the
+        1-sigma with the reference held, so this share is counted in the reference's frame (the
+        truth's ``matrix``), not after the site's motion, which moves the reference too (on the
+        paper scanner's 30 positions by 3.5 mm, against sigmas of 1.2 mm beside the reference).
     """
     from lvlgpu.register.geometry import rotation_angle_deg
 
@@ -992,7 +1013,8 @@ def campaign_errors(campaign: Campaign, poses: list, sigma_m: list | None = None
         err = (m @ heads[k] - t @ heads[k])[:3]
         dist[k] = float(np.linalg.norm(err))
         if sigma_m is not None and k and sigma_m[k] is not None:
-            inside.append(bool(np.all(np.abs(err) <= 2 * np.asarray(sigma_m[k], float) + 1e-4)))
+            held = (poses[k] @ heads[k] - t @ heads[k])[:3]  # the reference held, as sigma_m is
+            inside.append(bool(np.all(np.abs(held) <= 2 * np.asarray(sigma_m[k], float) + 1e-4)))
     return {"rot_deg": rot, "head_m": dist, "motion": motion,
             "within_2_sigma": float(np.mean(inside)) if inside else None}
 
