@@ -96,6 +96,25 @@ def test_non_convergence_is_reported_not_guessed():
     assert np.isfinite(x[0]) and np.isnan(x[1]) and np.isnan(x[2])
 
 
+def test_a_runaway_newton_step_is_reported_without_numpy_warnings():
+    """FabScan's own lens (k3 -1.15) folds back near the corners of its 1232 x 1640 image: Newton
+    runs away there and overflows float32. Those pixels are reported as not converged (NaN), the
+    rest undistorted, and numpy raises no overflow warning."""
+    import warnings
+
+    k = [[1319.6, 0.0, 625.5], [0.0, 1322.4, 808.4], [0.0, 0.0, 1.0]]
+    model = CameraModel.from_calibration(CalibrationConfig(camera_matrix=k,
+                                                           distortion=[0.145, 0.154, -0.006, 0.006, -1.15]))
+    u, v = np.meshgrid(np.arange(0, 1232, 2.0, dtype=np.float32), np.arange(0, 1640, 2.0, dtype=np.float32))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        x, y, ok = undistort_pixels(u.ravel(), v.ravel(), model)
+    assert 0 < (~ok).sum() < 0.2 * ok.size
+    assert np.all(np.isnan(x[~ok])) and np.all(np.isfinite(x[ok]))
+    centre = (np.abs(u.ravel() - 625.5) < 200) & (np.abs(v.ravel() - 808.4) < 200)
+    assert ok[centre].all()
+
+
 def test_pixels_to_world_against_the_head_pose_reference():
     """Points on the realistic device's laser plane, projected by OpenCV, come back where the
     float64 pose reference puts them."""

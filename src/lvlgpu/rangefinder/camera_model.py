@@ -217,12 +217,17 @@ def undistort_pixels(u, v, model: CameraModel, *, tol_px: float | None = None,
 
         _, x, y = lax.while_loop(cond, body, (0, xd, yd))
     else:
-        x, y = xd, yd
-        for _ in range(max_steps):
-            if bool(xp.all(done(x, y) | skip)):
-                break
-            x, y = step(x, y)
-    ok = done(x, y)
+        # a Newton step that runs away (a strong k3 far out, where the lens folds back) overflows
+        # float32 before it is judged: such pixels come back not converged, reported, and numpy's
+        # warnings would only repeat that (FabScan's own lens, k3 -1.15, raised them per chunk)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            x, y = xd, yd
+            for _ in range(max_steps):
+                if bool(xp.all(done(x, y) | skip)):
+                    break
+                x, y = step(x, y)
+    with np.errstate(over="ignore", invalid="ignore"):
+        ok = done(x, y)
     nan = xp.full_like(x, float("nan"))
     return xp.where(ok, x, nan), xp.where(ok, y, nan), ok | skip
 
