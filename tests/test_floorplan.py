@@ -80,6 +80,8 @@ def _transform_truth(truth: dict, m: np.ndarray | None) -> dict:
 
 def check_plan_against_truth(doc: dict, truth: dict) -> None:
     """The issue's four floor-plan assertions (doc: floor-plan.json; truth: truth.json's building)."""
+    from shapely.geometry import Polygon
+
     walls = doc["walls"]
     # every true wall: a found wall of as many faces, within 2 cm (offset at both true ends) and 0.5 deg
     for tw in truth["plan_walls"]:
@@ -100,7 +102,14 @@ def check_plan_against_truth(doc: dict, truth: dict) -> None:
             p = (1 - f) * np.asarray(w["p0"]) + f * np.asarray(w["p1"])
             d = min(_seg_distance(p, tw["p0"], tw["p1"]) for tw in truth["plan_walls"])
             assert d <= STRAY_M, f"wall {w} strays {d:.3f} m from every true wall"
-    # every door: an opening of its wall, within 5 cm of its width; and no opening that is not a door
+    check_openings(doc, truth)
+    check_rooms(doc, truth)
+    for room in doc["rooms"]:
+        assert Polygon(room["polygon"]).exterior.is_ccw, room
+
+
+def check_openings(doc: dict, truth: dict) -> None:
+    """Every door: an opening of its wall, within 5 cm of its width; and no opening that is not a door."""
     openings = doc["openings"]
     assert len(openings) == len(truth["doors"])
     for door in truth["doors"]:
@@ -108,7 +117,10 @@ def check_plan_against_truth(doc: dict, truth: dict) -> None:
         near = [o for o in openings if math.dist(mid, (np.asarray(o["p0"]) + np.asarray(o["p1"])) / 2) < 0.2]
         assert len(near) == 1, door["name"]
         assert abs(near[0]["width_m"] - door["width_m"]) <= DOOR_WIDTH_M, (door["name"], near[0]["width_m"])
-    # every room: one found room holding its centre, its area within 1.5 %; and no other room
+
+
+def check_rooms(doc: dict, truth: dict) -> None:
+    """Every room: one found room holding its centre, its area within 1.5 %; and no other room."""
     from shapely.geometry import Point, Polygon
 
     found = [Polygon(r["polygon"]) for r in doc["rooms"]]
@@ -119,7 +131,6 @@ def check_plan_against_truth(doc: dict, truth: dict) -> None:
         assert len(hold) == 1, room["name"]
         area = doc["rooms"][hold[0]]["area_m2"]
         assert abs(area - room["area_m2"]) <= AREA_REL * room["area_m2"], (room["name"], area, room["area_m2"])
-        assert Polygon(doc["rooms"][hold[0]]["polygon"]).exterior.is_ccw
 
 
 def test_floor_plan_of_the_building_matches_its_truth(plan, campaign, merged):

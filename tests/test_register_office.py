@@ -203,9 +203,8 @@ def test_floor_plan_of_the_registered_sixteen_positions(office16_full, office16_
     spacing, 10 cm at 3 m, short of the jamb), and no wall where there is none (the short pieces an
     exterior wall leaves where seen edge-on from afar dropped): 8 walls for 8."""
     pytest.importorskip("shapely")
-    from shapely.geometry import Point, Polygon
-    from test_floorplan import (AREA_REL, STRAY_M, WALL_ANGLE_DEG, WALL_OFFSET_M, _angle_deg, _line_distance,
-                                _seg_distance)
+    from test_floorplan import (STRAY_M, WALL_ANGLE_DEG, WALL_OFFSET_M, _angle_deg, _line_distance, _seg_distance,
+                                check_openings, check_rooms)
 
     from lvlgpu.planes import extract_planes
     from lvlgpu.planes.floorplan import floor_plan
@@ -229,20 +228,8 @@ def test_floor_plan_of_the_registered_sixteen_positions(office16_full, office16_
         assert match, f"no wall found for {tw['name']}"
         if tw["faces"] == 2:
             assert all(abs(w["thickness_m"] - tw["thickness_m"]) <= WALL_OFFSET_M for w in match), tw["name"]
-    found = [Polygon(r["polygon"]) for r in doc["rooms"]]
-    assert len(found) == len(truth["rooms"])
-    for room in truth["rooms"]:
-        hold = [k for k, f in enumerate(found) if f.contains(Point(Polygon(room["polygon"]).representative_point()))]
-        assert len(hold) == 1, room["name"]
-        area = doc["rooms"][hold[0]]["area_m2"]
-        assert abs(area - room["area_m2"]) <= AREA_REL * room["area_m2"], (room["name"], area, room["area_m2"])
-    openings = doc["openings"]
-    assert len(openings) == len(truth["doors"])
-    for door in truth["doors"]:
-        mid = (np.asarray(door["p0"]) + np.asarray(door["p1"])) / 2
-        near = [o for o in openings if math.dist(mid, (np.asarray(o["p0"]) + np.asarray(o["p1"])) / 2) < 0.2]
-        assert len(near) == 1, door["name"]
-        assert abs(near[0]["width_m"] - door["width_m"]) <= 0.05, (door["name"], near[0]["width_m"])
+    check_rooms(doc, truth)
+    check_openings(doc, truth)
     # no wall where there is none: as many walls as the truth's, every point of each (ends included)
     # within 5 cm of a true wall
     assert len(walls) == len(truth["plan_walls"]), [(w["p0"], w["p1"]) for w in walls]
