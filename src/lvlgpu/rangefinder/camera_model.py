@@ -216,6 +216,7 @@ def undistort_pixels(u, v, model: CameraModel, *, tol_px: float | None = None,
             return (i + 1, *step(x, y))
 
         _, x, y = lax.while_loop(cond, body, (0, xd, yd))
+        ok = done(x, y)
     else:
         # a Newton step that runs away (a strong k3 far out, where the lens folds back) overflows
         # float32 before it is judged: such pixels come back not converged, reported, and numpy's
@@ -226,8 +227,7 @@ def undistort_pixels(u, v, model: CameraModel, *, tol_px: float | None = None,
                 if bool(xp.all(done(x, y) | skip)):
                     break
                 x, y = step(x, y)
-    with np.errstate(over="ignore", invalid="ignore"):
-        ok = done(x, y)
+            ok = done(x, y)
     nan = xp.full_like(x, float("nan"))
     return xp.where(ok, x, nan), xp.where(ok, y, nan), ok | skip
 
